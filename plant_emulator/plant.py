@@ -1,0 +1,196 @@
+"""The virtual rig: delay FIFO, DAC, amplifier, three geared drives, Delta mechanics, encoders.
+
+One call of :meth:`Plant.step_codes` is one sample of the Sensoray loop: the
+three DAC codes written at the sample boundary enter the input-delay FIFO, the
+codes leaving it drive the amplifiers during the sample, and the encoder
+counters at the end of the sample are returned.
+
+Integration: the state is (theta, omega, i, p) per joint. The armature current
+is stiff (L/Ra = 0.34 ms) but linear, so each (sub)step uses the exponential
+time-differencing RK4 of Cox and Matthews: exact for the linear part
+di/dt = -(Ra/L) i, classical RK4 for the mechanics. p is integrated with
+p_dot = J theta_dot and then reset to FK(theta) after every sample; the
+difference is the constraint drift, which is checked.
+"""
+from __future__ import annotations
+
+import math
+from collections import deque
+from dataclasses import dataclass
+from typing import Sequence
+
+from delta_hil.daq import DAC, Encoder
+from delta_hil.kinematics import Geometry, UnreachablePoseError
+from delta_hil.params import Config
+
+from .drive import Amplifier, Drive
+from .dynamics import DeltaDynamics
+
+__all__ = ["Plant", "PlantState", "PlantDiverged"]
+
+
+class PlantDiverged(RuntimeError):
+    """The rig left every physical assembly (singularity, constraint drift or non-finite state)."""
+
+
+@dataclass(frozen=True)
+class PlantState:
+    """Snapshot of the true state (SI units)."""
+
+    t: float
+    tick: int
+    theta: tuple[float, float, float]
+    theta_dot: tuple[float, float, float]
+    current: tuple[float, float, float]
+    p: tuple[float, float, float]
+    p_dot: tuple[float, float, float]
+    v_applied: tuple[float, float, float]
+    codes_applied: tuple[int, int, int]
+    fifo: tuple[tuple[int, int, int], ...]
+    counts: tuple[int, int, int]
+    constraint_drift_m: float
+
+
+def _etd_coefficients(c: float, h: float) -> tuple[float, float, float, float, float, float]:
+    """ETDRK4 scalars (E, E2, Q, f1, f2, f3) for the linear rate c [1/s] and step h [s]."""
+    x = c * h
+    E, E2 = math.exp(x), math.exp(x / 2)
+    Q = (E2 - 1.0) / c
+    den = h * h * c**3
+    f1 = (-4.0 - x + E * (4.0 - 3.0 * x + x * x)) / den
+    f2 = (2.0 + x + E * (-2.0 + x)) / den
+    f3 = (-4.0 - 3.0 * x - x * x + E * (4.0 - x)) / den
+    return E, E2, Q, f1, f2, f3
+
+
+class Plant:
+    """The full rig, advanced one sample per call."""
+
+    DRIFT_LIMIT_M = 1e-6  # constraint drift per sample beyond which the state is not trusted
+
+    def __init__(self, config: Config | None = None, start_m: Sequence[float] | None = None) -> None:
+        self.config = cfg = config or Config()
+        self.drive = Drive(cfg.drive)
+        self.amplifier = Amplifier(cfg.amplifier)
+        self.dac = DAC(cfg.daq)
+        self.encoder = Encoder(cfg.daq, cfg.drive.N)
+        self.dynamics = DeltaDynamics(cfg.robot, rotor_inertia=self.drive.rotor_inertia)
+        self.geometry: Geometry = self.dynamics.geometry
+        self.dt = cfg.timing.sample_time_s
+        self.substeps = cfg.timing.substeps
+        self.delay_samples = cfg.timing.delay_samples
+        self._h = self.dt / self.substeps
+        self._etd = _etd_coefficients(self.drive.electrical_pole, self._h)
+        self.reset(start_m if start_m is not None else cfg.trajectory.start_m)
+
+    def reset(self, start_m: Sequence[float]) -> None:
+        """At rest at pose start_m [m], zero current, FIFO full of zero codes, counters preloaded."""
+        self.theta0 = self.geometry.ik(start_m)
+        self.theta = self.theta0
+        self.omega = (0.0, 0.0, 0.0)
+        self.current = (0.0, 0.0, 0.0)
+        self.p = self.geometry.fk(self.theta)
+        self.p_dot = (0.0, 0.0, 0.0)
+        self.tick = 0
+        self.fifo: deque[tuple[int, int, int]] = deque([(0, 0, 0)] * self.delay_samples)
+        self.codes_applied = (0, 0, 0)
+        self.v_applied = (0.0, 0.0, 0.0)
+        self.max_drift_m = 0.0
+        self.last_drift_m = 0.0
+        self.counts = self._read_counters()
+
+    @property
+    def t(self) -> float:
+        """Simulated time [s]."""
+        return self.tick * self.dt
+
+    # -- one sample --------------------------------------------------------
+    def step_codes(self, codes: Sequence[int]) -> tuple[int, int, int]:
+        """Write three DAC codes at the sample boundary, advance one sample, return the counters."""
+        if len(codes) != 3:
+            raise ValueError(f"expected 3 DAC codes, got {len(codes)}")
+        codes = (self.dac.check(codes[0]), self.dac.check(codes[1]), self.dac.check(codes[2]))
+        if self.delay_samples:
+            self.fifo.append(codes)
+            codes = self.fifo.popleft()
+        self.codes_applied = codes
+        amp, dac = self.amplifier, self.dac
+        self.v_applied = (amp(dac.volts(codes[0])), amp(dac.volts(codes[1])), amp(dac.volts(codes[2])))
+        for _ in range(self.substeps):
+            self._integrate(self.v_applied)
+        self.tick += 1
+        self._project()
+        self.counts = self._read_counters()
+        return self.counts
+
+    def step_volts(self, volts: Sequence[float]) -> tuple[int, int, int]:
+        """As :meth:`step_codes` with DAC output volts rounded to the nearest code (out of range raises)."""
+        if len(volts) != 3:
+            raise ValueError(f"expected 3 voltages, got {len(volts)}")
+        return self.step_codes([self.dac.code(float(v)) for v in volts])
+
+    def _deriv(self, th, w, i, p, v):
+        drive = self.drive
+        tau = (drive.torque(i[0], th[0], w[0]), drive.torque(i[1], th[1], w[1]), drive.torque(i[2], th[2], w[2]))
+        tdd, pd, _ = self.dynamics.rhs(th, w, p, tau)
+        di = (drive.current_forcing(v[0], w[0]), drive.current_forcing(v[1], w[1]), drive.current_forcing(v[2], w[2]))
+        return w, tdd, di, pd
+
+    def _integrate(self, v) -> None:
+        h = self._h
+        hh = 0.5 * h
+        E, E2, Q, f1, f2, f3 = self._etd
+        th, w, i, p = self.theta, self.omega, self.current, self.p
+        r = range(3)
+        k1 = self._deriv(th, w, i, p, v)
+        a_th = tuple(th[j] + hh * k1[0][j] for j in r)
+        a_w = tuple(w[j] + hh * k1[1][j] for j in r)
+        a_i = tuple(E2 * i[j] + Q * k1[2][j] for j in r)
+        a_p = tuple(p[j] + hh * k1[3][j] for j in r)
+        k2 = self._deriv(a_th, a_w, a_i, a_p, v)
+        b_th = tuple(th[j] + hh * k2[0][j] for j in r)
+        b_w = tuple(w[j] + hh * k2[1][j] for j in r)
+        b_i = tuple(E2 * i[j] + Q * k2[2][j] for j in r)
+        b_p = tuple(p[j] + hh * k2[3][j] for j in r)
+        k3 = self._deriv(b_th, b_w, b_i, b_p, v)
+        c_th = tuple(th[j] + h * k3[0][j] for j in r)
+        c_w = tuple(w[j] + h * k3[1][j] for j in r)
+        c_i = tuple(E2 * a_i[j] + Q * (2.0 * k3[2][j] - k1[2][j]) for j in r)
+        c_p = tuple(p[j] + h * k3[3][j] for j in r)
+        k4 = self._deriv(c_th, c_w, c_i, c_p, v)
+        s = h / 6.0
+        self.theta = tuple(th[j] + s * (k1[0][j] + 2.0 * (k2[0][j] + k3[0][j]) + k4[0][j]) for j in r)
+        self.omega = tuple(w[j] + s * (k1[1][j] + 2.0 * (k2[1][j] + k3[1][j]) + k4[1][j]) for j in r)
+        self.current = tuple(E * i[j] + f1 * k1[2][j] + 2.0 * f2 * (k2[2][j] + k3[2][j]) + f3 * k4[2][j] for j in r)
+        self.p = tuple(p[j] + s * (k1[3][j] + 2.0 * (k2[3][j] + k3[3][j]) + k4[3][j]) for j in r)
+
+    def _project(self) -> None:
+        """Reset p to FK(theta), check the drift, refresh p_dot."""
+        th = self.theta
+        if not all(math.isfinite(x) for x in th + self.omega + self.current):
+            raise PlantDiverged(f"non-finite state at t = {self.t:.3f} s")
+        try:
+            p_fk = self.geometry.fk(th)
+            _, self.p_dot, _ = self.geometry.velocity_terms(th, self.omega, p_fk)
+        except UnreachablePoseError as exc:
+            raise PlantDiverged(f"no assembly at t = {self.t:.3f} s: {exc}") from None
+        drift = max(abs(p_fk[j] - self.p[j]) for j in range(3))
+        self.last_drift_m = drift
+        if drift > self.max_drift_m:
+            self.max_drift_m = drift
+        if drift > self.DRIFT_LIMIT_M:
+            raise PlantDiverged(f"constraint drift {drift:.2e} m at t = {self.t:.3f} s (assembly branch lost)")
+        self.p = p_fk
+
+    def _read_counters(self) -> tuple[int, int, int]:
+        enc, th, t0 = self.encoder, self.theta, self.theta0
+        return (enc.count(th[0], t0[0]), enc.count(th[1], t0[1]), enc.count(th[2], t0[2]))
+
+    # -- logging -----------------------------------------------------------
+    def state(self) -> PlantState:
+        """The true state after the last sample."""
+        return PlantState(
+            t=self.t, tick=self.tick, theta=self.theta, theta_dot=self.omega, current=self.current,
+            p=self.p, p_dot=self.p_dot, v_applied=self.v_applied, codes_applied=self.codes_applied,
+            fifo=tuple(self.fifo), counts=self.counts, constraint_drift_m=self.last_drift_m,
+        )

@@ -1,0 +1,68 @@
+import math
+
+import pytest
+
+from delta_hil.params import Config, ConfigError, DriveParams, RobotParams, load_config
+
+
+def test_defaults_are_the_papers_values(cfg):
+    assert (cfg.robot.a, cfg.robot.b, cfg.robot.r, cfg.robot.h) == (0.25, 0.50, 0.10, 0.045)
+    assert (cfg.robot.m_a, cfg.robot.m_b, cfg.robot.m_p) == (0.168, 0.3, 0.215)
+    assert (cfg.drive.K1, cfg.drive.Ra, cfg.drive.K2, cfg.drive.N) == (0.0724, 2.983, 0.0687, 16.0)
+    assert cfg.timing.sample_time_s == 1e-3 and cfg.timing.delay_samples == 10
+    assert cfg.daq.dac_lsb_v == pytest.approx(20 / 2**14)
+    # b0 of the paper's eq. (16): N K1 / (Ra (m_a/3 + m_b) a^2) = 17.45 rad/s^2/V
+    assert cfg.drive.N * cfg.drive.K1 / (cfg.drive.Ra * cfg.robot.I_a) == pytest.approx(17.45, abs=0.01)
+
+
+def test_toml_round_trip(tmp_path):
+    path = tmp_path / "rig.toml"
+    path.write_text("[drive]\nL = 2e-3\n[timing]\ndelay_s = 0.02\n[robot]\narm_angles_deg = [0, 120, 240]\n")
+    cfg = load_config(path)
+    assert cfg.drive.L == 2e-3 and cfg.timing.delay_samples == 20
+    assert cfg.robot.phi[1] == pytest.approx(2 * math.pi / 3)
+
+
+@pytest.mark.parametrize(
+    "text, key",
+    [
+        ("[drive]\nLL = 1\n", "drive.LL"),
+        ("[motor]\nL = 1\n", "[motor]"),
+        ("[drive]\nRa = 0\n", "drive.Ra"),
+        ("[robot]\nm_b = -0.3\n", "robot.m_b"),
+        ("[robot]\nm_b = 'heavy'\n", "robot.m_b"),
+        ("[robot]\nb = 0.05\n", "robot.b"),
+        ("[daq]\ndac_bits = 14.5\n", "daq.dac_bits"),
+        ("[daq]\ndecoding = 3\n", "daq.decoding"),
+        ("[daq]\nencoder_location = 'wrist'\n", "daq.encoder_location"),
+        ("[timing]\ndelay_s = 0.0105\n", "timing.delay_s"),
+        ("[drive]\neta = 1.5\n", "drive.eta"),
+        ("[trajectory]\nstart_m = [0, 0]\n", "trajectory.start_m"),
+        ("[drive]\nRa = nan\n", "drive.Ra"),
+    ],
+)
+def test_bad_values_name_the_key(tmp_path, text, key):
+    path = tmp_path / "bad.toml"
+    path.write_text(text)
+    with pytest.raises(ConfigError) as info:
+        load_config(path)
+    assert key in str(info.value)
+    assert "\n" not in str(info.value)
+
+
+def test_unreadable_files(tmp_path):
+    with pytest.raises(ConfigError, match="does not exist"):
+        load_config(tmp_path / "missing.toml")
+    bad = tmp_path / "corrupt.toml"
+    bad.write_text("[drive\nL=")
+    with pytest.raises(ConfigError, match="not valid TOML"):
+        load_config(bad)
+
+
+def test_direct_construction_is_validated():
+    with pytest.raises(ConfigError, match="drive.stribeck_peak"):
+        DriveParams(coulomb=0.1, stribeck_peak=0.05)
+    with pytest.raises(ConfigError, match="robot.g"):
+        RobotParams(g=True)
+    with pytest.raises(ConfigError, match="unknown key timing.dt"):
+        Config().replace(timing={"dt": 1})
