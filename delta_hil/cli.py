@@ -6,6 +6,8 @@ from __future__ import annotations
 
 import argparse
 import sys
+import time
+from pathlib import Path
 from typing import Sequence
 
 import numpy as np
@@ -47,6 +49,92 @@ def _demo(args: argparse.Namespace) -> int:
     return 0
 
 
+def _positive(text: str) -> float:
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number of seconds, got {text!r}") from None
+    if not (v > 0 and v < 1e6):
+        raise argparse.ArgumentTypeError(f"must be > 0 s, got {text}")
+    return v
+
+
+def _add_experiment_options(ap: argparse.ArgumentParser) -> None:
+    """Options shared by ``sim`` and ``run``; they override the configuration file."""
+    ap.add_argument("--config", help="TOML configuration file (both nodes load the same one)")
+    ap.add_argument("--controller", choices=["gpi-smith", "adrc", "pd"], help="control law (default gpi-smith)")
+    ap.add_argument("--delay-ms", type=float, help="input delay in ms, a whole number of samples (default 10)")
+    ap.add_argument("--preview", action=argparse.BooleanOptionalAction, default=None,
+                    help="feed theta*(t+T) to the forward loop (default off, the paper's form)")
+    ap.add_argument("--b0", choices=["paper", "effective"], help="input gain b0 (default paper)")
+    ap.add_argument("--duration", type=_positive, help="simulated seconds (default: the whole experiment, 15 s)")
+    ap.add_argument("--out", help="run folder (default runs/<command>-<time>)")
+    ap.add_argument("--no-plots", action="store_true", help="skip the PNG figures")
+
+
+def experiment_config(args: argparse.Namespace) -> Config:
+    """The configuration file with the command-line overrides applied."""
+    cfg = load_config(args.config)
+    ctl: dict = {}
+    if args.controller is not None:
+        ctl["law"] = args.controller
+    if args.preview is not None:
+        ctl["preview"] = args.preview
+    if args.b0 is not None:
+        ctl["b0"] = args.b0
+    over: dict = {"controller": ctl} if ctl else {}
+    if args.delay_ms is not None:
+        over["timing"] = {"delay_s": args.delay_ms * 1e-3}
+    try:
+        return cfg.replace(**over) if over else cfg
+    except ConfigError as exc:
+        if args.delay_ms is not None and "timing.delay_s" in str(exc):
+            raise UsageError(f"--delay-ms must be >= 0 and a whole number of {cfg.timing.sample_time_s * 1e3:g} ms samples, got {args.delay_ms:g}") from None
+        raise
+
+
+def _out_dir(args: argparse.Namespace, command: str) -> Path:
+    if args.out:
+        return Path(args.out)
+    return Path("runs") / f"{command}-{time.strftime('%Y%m%d-%H%M%S')}"
+
+
+def print_summary(report: dict, files: list[Path]) -> None:
+    """Short summary table of a run on stdout."""
+    rows = [("status", report["status"] + (f" at {report['ended_at_s']:.3f} s: {report['reason']}" if "reason" in report else "")),
+            ("controller", f"{report['controller']}{' + preview' if report['preview'] else ''}, b0 {report['b0']} "
+                           f"({report['b0_rad_s2_per_v'][0]:.3g} rad/s^2/V)"),
+            ("delay", f"{report['delay_ms']:g} ms"),
+            ("simulated", f"{report['duration_s']:g} s, {report['ticks']} ticks in {report['wall_s']:.2f} s wall")]
+    tr = report.get("tracking")
+    if tr:
+        what = "constant-speed circle" if tr["window_s"][0] > 0 else "whole run"
+        rows += [("window", f"{tr['window_s'][0]:g} .. {tr['window_s'][1]:g} s ({what})"),
+                 ("joint RMS", " / ".join(f"{v:.3f}" for v in tr["joint_rms_deg"]) + f" deg (max {tr['joint_max_deg']:.3f})"),
+                 ("Cartesian RMS", f"{tr['cartesian_rms_mm']:.3f} mm (max {tr['cartesian_max_mm']:.3f})")]
+    v = report["voltage"]
+    rows += [("|V| max", " / ".join(f"{x:.2f}" for x in v["max_abs_v"]) + f" V, saturated {100 * v['saturated_fraction']:.2f} % of ticks")]
+    for key, val in report.get("timing", {}).items():
+        rows.append((key, str(val)))
+    width = max(len(r[0]) for r in rows)
+    for k, val in rows:
+        print(f"{k:<{width}}  {val}")
+    if files:
+        print(f"{'written':<{width}}  {files[0].parent}/ ({', '.join(f.name for f in files)})")
+
+
+def _sim(args: argparse.Namespace) -> int:
+    """In-process closed loop of controller and plant, no bus."""
+    from .experiment import simulate, summarise, write_run
+
+    cfg = experiment_config(args)
+    result = simulate(cfg, args.duration)
+    report = summarise(result, mode="in-process")
+    files = write_run(_out_dir(args, "sim"), result, report, plots=not args.no_plots)
+    print_summary(report, files)
+    return 0 if result.status == "completed" else 1
+
+
 def build_parser() -> argparse.ArgumentParser:
     """The argument parser of ``delta-hil``."""
     ap = _Parser(prog="delta-hil", description="HIL stack for an input-delayed Delta robot.")
@@ -55,6 +143,9 @@ def build_parser() -> argparse.ArgumentParser:
     demo.add_argument("--config", help="TOML configuration file")
     demo.add_argument("--duration", type=float, default=0.5, help="simulated seconds (default 0.5)")
     demo.set_defaults(func=_demo)
+    sim = sub.add_parser("sim", help="in-process closed loop (controller and plant, no bus)")
+    _add_experiment_options(sim)
+    sim.set_defaults(func=_sim)
     return ap
 
 

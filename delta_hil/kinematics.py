@@ -127,21 +127,29 @@ class Geometry:
     def velocity_terms(self, theta: Sequence[float], theta_dot: Sequence[float], p: Sequence[float]):
         """J (rows), p_dot and J_dot theta_dot for the pose (theta, p).
 
-        J = J_x^-1 J_theta with J_x = [s_i^T], J_theta = diag(s_i . B_i').
+        J = J_x^-1 J_theta with J_x = [s_i^T], J_theta = diag(s_i . B_i'),
+        J_dot theta_dot = J_x^-1 [s_i . B_i'' theta_dot_i^2 - |s_i_dot|^2].
+        Unrolled over the three arms: this runs four times per plant sample.
         """
-        S, Bp, Bpp = self.arm_vectors(theta, p)
-        jt = [S[i][0] * Bp[i][0] + S[i][1] * Bp[i][1] + S[i][2] * Bp[i][2] for i in range(3)]
-        inv = _inverse3(S)
-        J = tuple(tuple(inv[r][c] * jt[c] for c in range(3)) for r in range(3))
-        w = theta_dot
-        pd = tuple(J[r][0] * w[0] + J[r][1] * w[1] + J[r][2] * w[2] for r in range(3))
-        q = []
-        for i in range(3):
-            sd = (pd[0] - Bp[i][0] * w[i], pd[1] - Bp[i][1] * w[i], pd[2] - Bp[i][2] * w[i])
-            curv = (S[i][0] * Bpp[i][0] + S[i][1] * Bpp[i][1] + S[i][2] * Bpp[i][2]) * w[i] * w[i]
-            q.append(curv - (sd[0] * sd[0] + sd[1] * sd[1] + sd[2] * sd[2]))
-        jdw = tuple(inv[r][0] * q[0] + inv[r][1] * q[1] + inv[r][2] * q[2] for r in range(3))
-        return J, pd, jdw
+        (s0, s1, s2), (b0, b1, b2), (c0, c1, c2) = self.arm_vectors(theta, p)
+        w0, w1, w2 = theta_dot
+        j0 = s0[0] * b0[0] + s0[1] * b0[1] + s0[2] * b0[2]
+        j1 = s1[0] * b1[0] + s1[1] * b1[1] + s1[2] * b1[2]
+        j2 = s2[0] * b2[0] + s2[1] * b2[1] + s2[2] * b2[2]
+        (i00, i01, i02), (i10, i11, i12), (i20, i21, i22) = _inverse3((s0, s1, s2))
+        J = ((i00 * j0, i01 * j1, i02 * j2), (i10 * j0, i11 * j1, i12 * j2), (i20 * j0, i21 * j1, i22 * j2))
+        u0, u1, u2 = j0 * w0, j1 * w1, j2 * w2
+        px = i00 * u0 + i01 * u1 + i02 * u2
+        py = i10 * u0 + i11 * u1 + i12 * u2
+        pz = i20 * u0 + i21 * u1 + i22 * u2
+        dx, dy, dz = px - b0[0] * w0, py - b0[1] * w0, pz - b0[2] * w0
+        q0 = (s0[0] * c0[0] + s0[1] * c0[1] + s0[2] * c0[2]) * w0 * w0 - (dx * dx + dy * dy + dz * dz)
+        dx, dy, dz = px - b1[0] * w1, py - b1[1] * w1, pz - b1[2] * w1
+        q1 = (s1[0] * c1[0] + s1[1] * c1[1] + s1[2] * c1[2]) * w1 * w1 - (dx * dx + dy * dy + dz * dz)
+        dx, dy, dz = px - b2[0] * w2, py - b2[1] * w2, pz - b2[2] * w2
+        q2 = (s2[0] * c2[0] + s2[1] * c2[1] + s2[2] * c2[2]) * w2 * w2 - (dx * dx + dy * dy + dz * dz)
+        jdw = (i00 * q0 + i01 * q1 + i02 * q2, i10 * q0 + i11 * q1 + i12 * q2, i20 * q0 + i21 * q1 + i22 * q2)
+        return J, (px, py, pz), jdw
 
 
 def _cross(u: Sequence[float], v: Sequence[float]) -> Vec3:

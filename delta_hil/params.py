@@ -76,8 +76,8 @@ def _check_value(section: str, f: dataclasses.Field, value: Any) -> Any:
             raise ConfigError(f"{key} must be one of {', '.join(choices)}, got {value!r}")
         return value
     if isinstance(default, tuple):
-        if not isinstance(value, (list, tuple)) or len(value) != len(default):
-            raise ConfigError(f"{key} must be a list of {len(default)} numbers [{unit}], got {value!r}")
+        if not isinstance(value, (list, tuple)) or (default and len(value) != len(default)):
+            raise ConfigError(f"{key} must be a list of {len(default) or 'any number of'} numbers [{unit}], got {value!r}")
         return tuple(_check_number(key, v, float, check, text, unit) for v in value)
     kind = int if isinstance(default, int) else float
     return _check_number(key, value, kind, check, text, unit)
@@ -256,11 +256,13 @@ class ControllerParams(_Section):
     zeta_c: tuple = _f((2.0, 2.0, 2.0), "1", doc="controller damping per joint")
     omega_c: tuple = _f((13.0, 13.0, 13.0), "rad/s", doc="controller natural frequency per joint")
     model_order: int = _f(5, "1", doc="observer internal-model order p")
+    observer_poly: str = _f("pairs", "", "any", doc="observer polynomial: (s^2 + 2 zeta_o omega_o s + omega_o^2)^k or (s + omega_o)^m",
+                            choices=("pairs", "real"))
+    observer_coefficients: tuple = _f((), "1", "any", doc="explicit lambda_{N-1}..lambda_0 (monic, leading 1 omitted); overrides observer_poly")
     b0: str = _f("paper", "", "any", doc="input gain: paper's simplified inertia or full model at start", choices=("paper", "effective"))
     preview: bool = _f(False, "", "any", doc="feed theta*(t+T) to the forward loop")
     discretisation: str = _f("zoh", "", "any", doc="observer discretisation", choices=("zoh", "euler"))
     velocity_filter_hz: float = _f(40.0, "Hz", doc="PD baseline: dirty-derivative bandwidth")
-    max_step_rad: float = _f(0.05, "rad", doc="largest plausible joint motion in one sample")
 
 
 @dataclass(frozen=True)
@@ -276,7 +278,7 @@ class TrajectoryParams(_Section):
     radius_m: float = _f(0.2, "m", doc="circle radius, centred on the z axis")
     period_s: float = _f(4.0, "s", doc="circle period at constant speed")
     ramp_s: float = _f(2.0, "s", doc="time to ramp the circle's angular speed from 0")
-    turns: float = _f(2.0, "1", doc="full turns at constant speed")
+    turns: float = _f(2.5, "1", doc="turns at constant speed; sets the default duration (15 s)")
 
 
 _SECTIONS = {

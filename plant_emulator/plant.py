@@ -24,7 +24,7 @@ from delta_hil.kinematics import Geometry, UnreachablePoseError
 from delta_hil.params import Config
 
 from .drive import Amplifier, Drive
-from .dynamics import DeltaDynamics
+from delta_hil.dynamics import DeltaDynamics
 
 __all__ = ["Plant", "PlantState", "PlantDiverged"]
 
@@ -61,6 +61,16 @@ def _etd_coefficients(c: float, h: float) -> tuple[float, float, float, float, f
     f2 = (2.0 + x + E * (-2.0 + x)) / den
     f3 = (-4.0 - 3.0 * x - x * x + E * (4.0 - x)) / den
     return E, E2, Q, f1, f2, f3
+
+
+def _axpy(a: float, x, b: float, y) -> tuple[float, float, float]:
+    """a x + b y for 3-tuples."""
+    return (a * x[0] + b * y[0], a * x[1] + b * y[1], a * x[2] + b * y[2])
+
+
+def _rk4_sum(x, s: float, k1, k2, k3, k4) -> tuple[float, float, float]:
+    """x + s (k1 + 2 k2 + 2 k3 + k4) for 3-tuples."""
+    return tuple(x[j] + s * (k1[j] + 2.0 * (k2[j] + k3[j]) + k4[j]) for j in (0, 1, 2))  # type: ignore[return-value]
 
 
 class Plant:
@@ -137,32 +147,27 @@ class Plant:
         return w, tdd, di, pd
 
     def _integrate(self, v) -> None:
+        """One ETDRK4 step of length h: exact for di/dt = -(Ra/L) i, classical RK4 elsewhere."""
         h = self._h
         hh = 0.5 * h
         E, E2, Q, f1, f2, f3 = self._etd
         th, w, i, p = self.theta, self.omega, self.current, self.p
-        r = range(3)
         k1 = self._deriv(th, w, i, p, v)
-        a_th = tuple(th[j] + hh * k1[0][j] for j in r)
-        a_w = tuple(w[j] + hh * k1[1][j] for j in r)
-        a_i = tuple(E2 * i[j] + Q * k1[2][j] for j in r)
-        a_p = tuple(p[j] + hh * k1[3][j] for j in r)
-        k2 = self._deriv(a_th, a_w, a_i, a_p, v)
-        b_th = tuple(th[j] + hh * k2[0][j] for j in r)
-        b_w = tuple(w[j] + hh * k2[1][j] for j in r)
-        b_i = tuple(E2 * i[j] + Q * k2[2][j] for j in r)
-        b_p = tuple(p[j] + hh * k2[3][j] for j in r)
-        k3 = self._deriv(b_th, b_w, b_i, b_p, v)
-        c_th = tuple(th[j] + h * k3[0][j] for j in r)
-        c_w = tuple(w[j] + h * k3[1][j] for j in r)
-        c_i = tuple(E2 * a_i[j] + Q * (2.0 * k3[2][j] - k1[2][j]) for j in r)
-        c_p = tuple(p[j] + h * k3[3][j] for j in r)
-        k4 = self._deriv(c_th, c_w, c_i, c_p, v)
+        a_i = _axpy(E2, i, Q, k1[2])
+        k2 = self._deriv(_axpy(1.0, th, hh, k1[0]), _axpy(1.0, w, hh, k1[1]), a_i, _axpy(1.0, p, hh, k1[3]), v)
+        k3 = self._deriv(_axpy(1.0, th, hh, k2[0]), _axpy(1.0, w, hh, k2[1]), _axpy(E2, i, Q, k2[2]),
+                         _axpy(1.0, p, hh, k2[3]), v)
+        c_i = _axpy(E2, a_i, Q, _axpy(2.0, k3[2], -1.0, k1[2]))
+        k4 = self._deriv(_axpy(1.0, th, h, k3[0]), _axpy(1.0, w, h, k3[1]), c_i, _axpy(1.0, p, h, k3[3]), v)
         s = h / 6.0
-        self.theta = tuple(th[j] + s * (k1[0][j] + 2.0 * (k2[0][j] + k3[0][j]) + k4[0][j]) for j in r)
-        self.omega = tuple(w[j] + s * (k1[1][j] + 2.0 * (k2[1][j] + k3[1][j]) + k4[1][j]) for j in r)
-        self.current = tuple(E * i[j] + f1 * k1[2][j] + 2.0 * f2 * (k2[2][j] + k3[2][j]) + f3 * k4[2][j] for j in r)
-        self.p = tuple(p[j] + s * (k1[3][j] + 2.0 * (k2[3][j] + k3[3][j]) + k4[3][j]) for j in r)
+        self.theta = _rk4_sum(th, s, k1[0], k2[0], k3[0], k4[0])
+        self.omega = _rk4_sum(w, s, k1[1], k2[1], k3[1], k4[1])
+        self.p = _rk4_sum(p, s, k1[3], k2[3], k3[3], k4[3])
+        a, b, c, d = k1[2], k2[2], k3[2], k4[2]
+        f2 *= 2.0
+        self.current = (E * i[0] + f1 * a[0] + f2 * (b[0] + c[0]) + f3 * d[0],
+                        E * i[1] + f1 * a[1] + f2 * (b[1] + c[1]) + f3 * d[1],
+                        E * i[2] + f1 * a[2] + f2 * (b[2] + c[2]) + f3 * d[2])
 
     def _project(self) -> None:
         """Reset p to FK(theta), check the drift, refresh p_dot."""

@@ -1,0 +1,48 @@
+"""Median and p99 wall time of one controller tick for all three joints.
+
+    python bench/controller_step.py [--controller gpi-smith|adrc|pd] [--seconds S]
+
+One tick = counter unwrapping, reference lookup, observer, predictor, law,
+rail limiting and DAC quantisation. The controller drives the virtual rig
+through the paper's experiment; only the controller's call is timed. Also
+prints the wall time of ``delta-hil sim`` for the default experiment (loop and
+set-up, no files written).
+"""
+from __future__ import annotations
+
+import argparse
+import time
+
+import numpy as np
+
+from controller.laws import Controller
+from delta_hil.experiment import simulate
+from delta_hil.params import Config
+from plant_emulator.plant import Plant
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--controller", default="gpi-smith", choices=["gpi-smith", "adrc", "pd"])
+    ap.add_argument("--seconds", type=float, default=15.0)
+    args = ap.parse_args()
+    cfg = Config().replace(controller={"law": args.controller})
+    ctl, plant = Controller(cfg, args.seconds), Plant(cfg)
+    n = int(args.seconds / cfg.timing.sample_time_s)
+    times = np.empty(n)
+    counts = plant.counts
+    for k in range(n):
+        t0 = time.perf_counter()
+        codes = ctl.step_counts(counts)
+        times[k] = time.perf_counter() - t0
+        counts = plant.step_codes(codes)
+    us = times[100:] * 1e6
+    print(f"controller tick ({args.controller}) over {us.size} ticks: median {np.median(us):.1f} us, "
+          f"p99 {np.percentile(us, 99):.1f} us, max {us.max():.1f} us")
+    result = simulate(cfg)
+    print(f"delta-hil sim, default {result.telemetry.n * cfg.timing.sample_time_s:g} s experiment: "
+          f"{result.wall_s:.2f} s wall ({result.extra['loop_wall_s']:.2f} s loop, the rest set-up)")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,137 @@
+"""Reference trajectories: the paper's hold / line / circle, a hold, a point-to-point move.
+
+Cartesian references p*(t), p*_dot, p*_ddot are closed-form; joint references
+come from inverse kinematics and the Jacobian::
+
+    theta* = IK(p*),  theta*_dot = J^-1 p*_dot,  theta*_ddot = J^-1 (p*_ddot - J_dot theta*_dot)
+
+The line uses the C4-smooth blend s(tau) = tau^5 (126 - 420 tau + 540 tau^2 -
+315 tau^3 + 70 tau^4); the circle's angular speed is ramped with the same blend
+from rest to 2 pi / period, then stays constant until the end of the run.
+The paper's line ends where the circle starts: (radius, 0, z_start).
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from delta_hil.kinematics import Geometry, solve3
+from delta_hil.params import RobotParams, TrajectoryParams
+
+__all__ = ["blend", "CartesianPath", "JointReference", "ReferenceTable"]
+
+# s(tau) and its integral and derivatives, as power-series coefficients (ascending powers)
+_S_ARR = np.array([0, 0, 0, 0, 0, 126, -420, 540, -315, 70], dtype=float)
+_S = _S_ARR.tolist()
+_S_INT = np.concatenate([[0.0], _S_ARR / np.arange(1, 11)]).tolist()
+_S_D1 = np.polynomial.polynomial.polyder(_S_ARR).tolist()
+_S_D2 = np.polynomial.polynomial.polyder(_S_ARR, 2).tolist()
+
+
+def blend(tau: float, order: int = 0) -> float:
+    """The C4 blend s(tau) on [0, 1] (order 0), its integral (order -1) or derivatives (1, 2)."""
+    coeffs = {0: _S, -1: _S_INT, 1: _S_D1, 2: _S_D2}[order]
+    if tau <= 0.0:
+        return 0.0
+    if tau >= 1.0:
+        return {0: 1.0, -1: 0.5 + (tau - 1.0), 1: 0.0, 2: 0.0}[order]
+    acc = 0.0
+    for c in coeffs[::-1]:  # Horner, plain floats (called per tick when the table is built)
+        acc = acc * tau + c
+    return acc
+
+
+@dataclass(frozen=True)
+class CartesianPath:
+    """Platform reference p*(t) [m] with closed-form derivatives."""
+
+    params: TrajectoryParams
+
+    @property
+    def circle_start_s(self) -> float:
+        """Time at which the circle's ramp starts [s] (paper kind)."""
+        return self.params.hold_s + self.params.line_s
+
+    @property
+    def constant_speed_s(self) -> float:
+        """Time from which the reference moves at constant speed on the circle [s] (paper kind)."""
+        return self.circle_start_s + self.params.ramp_s
+
+    @property
+    def default_duration_s(self) -> float:
+        """Duration that covers the whole planned experiment [s]."""
+        tp = self.params
+        if tp.kind == "paper":
+            return self.constant_speed_s + tp.turns * tp.period_s
+        return tp.hold_s + (tp.line_s if tp.kind == "point" else 0.0) + 1.0
+
+    def line_end(self) -> np.ndarray:
+        tp = self.params
+        return np.array([tp.radius_m, 0.0, tp.start_m[2]]) if tp.kind == "paper" else np.array(tp.target_m)
+
+    def __call__(self, t: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """p*, p*_dot, p*_ddot at time t [s]."""
+        tp = self.params
+        start = np.array(tp.start_m)
+        zero = np.zeros(3)
+        if tp.kind == "hold" or t <= tp.hold_s:
+            return start, zero, zero
+        if t <= self.circle_start_s or tp.kind == "point":
+            tau = (t - tp.hold_s) / tp.line_s
+            d = self.line_end() - start
+            return start + d * blend(tau), d * blend(tau, 1) / tp.line_s, d * blend(tau, 2) / tp.line_s**2
+        Omega = 2.0 * math.pi / tp.period_s
+        tau = (t - self.circle_start_s) / tp.ramp_s
+        phi = Omega * tp.ramp_s * blend(tau, -1)
+        phid = Omega * blend(tau)
+        phidd = Omega * blend(tau, 1) / tp.ramp_s
+        R, c, s = tp.radius_m, math.cos(phi), math.sin(phi)
+        p = np.array([R * c, R * s, tp.start_m[2]])
+        pd = np.array([-R * s * phid, R * c * phid, 0.0])
+        pdd = np.array([-R * s * phidd - R * c * phid**2, R * c * phidd - R * s * phid**2, 0.0])
+        return p, pd, pdd
+
+
+class JointReference:
+    """theta*, theta*_dot, theta*_ddot of a Cartesian path through IK and the Jacobian."""
+
+    def __init__(self, path: CartesianPath, robot: RobotParams | None = None) -> None:
+        self.path = path
+        self.geometry = Geometry(robot)
+
+    def __call__(self, t: float) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """(theta*, theta*_dot, theta*_ddot, p*) at time t."""
+        p, pd, pdd = self.path(t)
+        g = self.geometry
+        th = g.ik(p)
+        J, _, _ = g.velocity_terms(th, (0.0, 0.0, 0.0), p)
+        thd = solve3(J, pd)
+        _, _, jdw = g.velocity_terms(th, thd, p)
+        thdd = solve3(J, pdd - np.array(jdw))
+        return np.array(th), np.array(thd), np.array(thdd), p
+
+
+class ReferenceTable:
+    """The joint references sampled once per tick ahead of the run (the 1 ms path only indexes).
+
+    Row k holds the reference at t = k Ts; rows past the end repeat the last one.
+    """
+
+    def __init__(self, ref: JointReference, Ts: float, ticks: int) -> None:
+        self.Ts = Ts
+        rows = [ref(k * Ts) for k in range(ticks)]
+        self.theta = np.array([r[0] for r in rows])
+        self.theta_dot = np.array([r[1] for r in rows])
+        self.theta_ddot = np.array([r[2] for r in rows])
+        self.p = np.array([r[3] for r in rows])
+        #: (theta*, theta*_dot, theta*_ddot) per tick as float tuples, for the 1 ms path
+        self.rows = [(tuple(a), tuple(b), tuple(c)) for a, b, c in zip(self.theta.tolist(), self.theta_dot.tolist(), self.theta_ddot.tolist())]
+
+    def __len__(self) -> int:
+        return len(self.theta)
+
+    def index(self, k: int) -> int:
+        """Row for tick k, clamped to the table (the reference holds its last value)."""
+        return k if k < len(self.theta) else len(self.theta) - 1

@@ -1,0 +1,122 @@
+"""Closed-loop runs on the full coupled rig (quantisation, friction, back EMF), asserted against the targets."""
+import json
+import math
+
+import numpy as np
+import pytest
+
+from controller.laws import Controller
+from delta_hil.cli import main
+from delta_hil.experiment import simulate, summarise
+from delta_hil.params import Config
+from plant_emulator.plant import Plant
+
+
+def run(**controller) -> dict:
+    delay = controller.pop("delay_s", 0.01)
+    return summarise(simulate(Config().replace(controller=controller, timing={"delay_s": delay})))
+
+
+def test_paper_settings_meet_the_targets():
+    rep = run(law="gpi-smith")
+    assert rep["status"] == "completed" and rep["ticks"] == 15000
+    tr = rep["tracking"]
+    assert tr["window_s"] == [5.0, 15.0]
+    assert max(tr["joint_rms_deg"]) <= 0.6
+    assert tr["cartesian_rms_mm"] <= 3.0
+    assert max(rep["voltage"]["max_abs_v"]) <= 10.0
+    assert rep["voltage"]["saturated_fraction"] < 0.01
+
+
+def test_preview_and_effective_b0_meet_the_targets():
+    rep = run(law="gpi-smith", preview=True, b0="effective")
+    tr = rep["tracking"]
+    assert max(tr["joint_rms_deg"]) <= 0.2 and tr["cartesian_rms_mm"] <= 1.0
+    # regression margin below the target: with the predictor disabled this run gives 0.99 mm / 0.17 deg
+    assert tr["cartesian_rms_mm"] <= 0.6 and max(tr["joint_rms_deg"]) <= 0.1
+
+
+def test_the_predictor_matters(monkeypatch):
+    """Breaking the Taylor predictor (psi_hat(t+T) := psi_hat(t)) fails the paper-settings targets."""
+    init = Controller.__init__
+
+    def no_prediction(self, *a, **k):
+        init(self, *a, **k)
+        self.weights_list = (self.weights_list[0], self.weights_list[0])
+
+    monkeypatch.setattr(Controller, "__init__", no_prediction)
+    rep = run(law="gpi-smith")
+    assert rep["tracking"]["cartesian_rms_mm"] > 3.0 or max(rep["tracking"]["joint_rms_deg"]) > 0.6
+
+
+def test_an_unstable_run_ends_diverged_not_with_an_exception():
+    rep = run(law="gpi-smith", delay_s=0.1)
+    assert rep["status"] == "diverged"
+    assert 0 < rep["ended_at_s"] < 15 and rep["reason"]
+    assert rep["ticks"] < 15000
+
+
+def test_nan_or_missing_feedback_latches_a_zero_volt_fault():
+    ctl = Controller(Config(), 1.0)
+    plant = Plant(Config())
+    for _ in range(50):
+        codes = ctl.step_counts(plant.step_codes(ctl.step_counts(plant.counts)))
+    assert codes != (0, 0, 0)
+    assert ctl.step([0.0, math.nan, 0.0]) == (0, 0, 0)
+    assert "non-finite" in ctl.fault
+    assert ctl.step(list(plant.theta)) == (0, 0, 0)  # latched
+    assert all(np.isfinite(ctl.v_cmd)) and ctl.v_applied == (0.0, 0.0, 0.0)
+    ctl.reset()
+    assert ctl.fault is None
+    ctl.step_counts(plant.counts)
+    assert ctl.step_counts(None) == (0, 0, 0) and "missing" in ctl.fault
+
+
+def test_observer_is_fed_the_limited_command_the_plant_applies():
+    """With 4 V rails the arms cannot be held: the commands saturate, the observer sees 4 V, not more."""
+    cfg = Config().replace(amplifier={"rail_v": 4.0}, timing={"delay_s": 0.01})
+    ctl, plant = Controller(cfg, 1.0), Plant(cfg)
+    d = ctl.d
+    applied_ctl, applied_plant, cmd = [], [], []
+    for _ in range(300):
+        codes = ctl.step_counts(plant.counts)
+        applied_ctl.append(ctl.v_applied)
+        cmd.append(ctl.v_cmd)
+        plant.step_codes(codes)
+        applied_plant.append(plant.v_applied)
+        # what the observer is fed this tick: the controller's own history, delayed by T
+        fed = ctl._obs_in[:3]
+        assert np.allclose(fed, applied_plant[-1])
+    assert np.max(np.abs(cmd)) > 4.0  # the law asked for more
+    assert np.max(np.abs(applied_ctl)) <= 4.0 + 1e-9
+    assert np.allclose(np.array(applied_ctl)[: -d], np.array(applied_plant)[d:])
+
+
+def test_sim_command_writes_the_run_folder(tmp_path, capsys):
+    out = tmp_path / "run"
+    assert main(["sim", "--duration", "2", "--out", str(out), "--controller", "adrc", "--delay-ms", "5"]) == 0
+    rep = json.loads((out / "report.json").read_text())
+    for key in ("status", "mode", "controller", "delay_ms", "duration_s", "ticks", "wall_s", "tracking", "voltage"):
+        assert key in rep
+    assert rep["controller"] == "adrc" and rep["delay_ms"] == 5 and rep["ticks"] == 2000
+    assert len(rep["tracking"]["joint_rms_deg"]) == 3 and len(rep["voltage"]["max_abs_v"]) == 3
+    header = (out / "telemetry.csv").read_text().splitlines()[0].split(",")
+    assert header[0] == "t_s" and "theta_ref_1_deg" in header and "psi_pred_3_rad_s2" in header and "p_true_z_mm" in header
+    assert len((out / "telemetry.csv").read_text().splitlines()) == 2001
+    for fig in ("fig4_cartesian", "fig5_joints", "fig6_voltages", "fig7_disturbance"):
+        assert (out / f"{fig}.png").stat().st_size > 10_000
+    assert "Cartesian RMS" in capsys.readouterr().out
+
+
+@pytest.mark.parametrize("argv, words", [
+    (["sim", "--delay-ms", "10.5"], "--delay-ms"),
+    (["sim", "--delay-ms", "-3"], "--delay-ms"),
+    (["sim", "--controller", "lqr"], "--controller"),
+    (["sim", "--duration", "-1"], "--duration"),
+    (["sim", "--config", "/nonexistent.toml"], "does not exist"),
+    (["frobnicate"], "invalid choice"),
+])
+def test_bad_command_lines_give_one_line_and_exit_2(argv, words, capsys):
+    assert main(argv) == 2
+    err = capsys.readouterr().err.strip()
+    assert words in err and "\n" not in err and "Traceback" not in err

@@ -1,0 +1,73 @@
+"""Reference trajectory: closed-form derivatives against finite differences, smoothness at junctions."""
+import numpy as np
+import pytest
+
+from controller.trajectory import CartesianPath, JointReference, blend
+from delta_hil.kinematics import inverse_kinematics
+from delta_hil.params import TrajectoryParams
+
+PATH = CartesianPath(TrajectoryParams())
+JOINTS = JointReference(PATH)
+H = 1e-5
+
+
+def test_blend_is_c4_smooth_and_monotone():
+    for order in (1, 2):
+        assert blend(0.0, order) == 0.0 and blend(1.0, order) == 0.0
+    assert blend(0.0) == 0.0 and blend(1.0) == 1.0 and blend(0.5) == pytest.approx(0.5)
+    taus = np.linspace(0, 1, 201)
+    assert np.all(np.diff([blend(t) for t in taus]) >= 0)
+    assert blend(1.0, -1) == pytest.approx(0.5)  # integral of s over [0, 1]
+    # C4: s(h) = 126 h^5 + O(h^6) at both ends, so derivatives 1..4 vanish there; s is point-symmetric
+    h = 1e-2
+    assert blend(h) / h**5 == pytest.approx(126, rel=0.05)
+    assert (1 - blend(1 - h)) / h**5 == pytest.approx(126, rel=0.05)
+    for t in taus:
+        assert blend(t) + blend(1 - t) == pytest.approx(1.0, abs=1e-12)
+
+
+def test_paper_geometry_and_timing():
+    tp = PATH.params
+    p, pd, _ = PATH(0.5)
+    assert np.allclose(p, [0, 0, -0.4]) and np.allclose(pd, 0)
+    p, _, _ = PATH(tp.hold_s + tp.line_s)
+    assert np.allclose(p, [0.2, 0, -0.4])
+    for t in np.linspace(PATH.constant_speed_s, PATH.default_duration_s, 17):
+        p, pd, _ = PATH(t)
+        assert np.hypot(p[0], p[1]) == pytest.approx(0.2) and p[2] == pytest.approx(-0.4)
+        assert np.linalg.norm(pd) == pytest.approx(2 * np.pi * 0.2 / 4.0)
+    assert PATH.default_duration_s == pytest.approx(15.0)
+    turns = (PATH.default_duration_s - PATH.constant_speed_s) / tp.period_s
+    assert turns >= 2
+
+
+@pytest.mark.parametrize("t", [0.9, 1.3, 2.0, 2.7, 3.4, 4.1, 5.0, 6.3, 9.9, 14.2])
+def test_cartesian_and_joint_derivatives_equal_finite_differences(t):
+    p_m, _, _ = PATH(t - H)
+    p_p, _, _ = PATH(t + H)
+    p, pd, pdd = PATH(t)
+    assert np.allclose((p_p - p_m) / (2 * H), pd, atol=1e-7)
+    assert np.allclose((PATH(t + H)[1] - PATH(t - H)[1]) / (2 * H), pdd, atol=1e-6)
+    th, thd, thdd, _ = JOINTS(t)
+    assert np.allclose(th, inverse_kinematics(p), atol=1e-12)
+    assert np.allclose((JOINTS(t + H)[0] - JOINTS(t - H)[0]) / (2 * H), thd, atol=1e-7)
+    assert np.allclose((JOINTS(t + H)[1] - JOINTS(t - H)[1]) / (2 * H), thdd, atol=1e-5)
+
+
+@pytest.mark.parametrize("junction", ["hold_end", "line_end", "ramp_end"])
+def test_c2_at_every_junction(junction):
+    tp = PATH.params
+    t = {"hold_end": tp.hold_s, "line_end": tp.hold_s + tp.line_s, "ramp_end": PATH.constant_speed_s}[junction]
+    eps = 1e-7
+    for k in range(3):  # position, velocity and acceleration are continuous, for p* and theta*
+        assert np.allclose(PATH(t - eps)[k], PATH(t + eps)[k], atol=1e-5)
+        assert np.allclose(JOINTS(t - eps)[k], JOINTS(t + eps)[k], atol=1e-5)
+
+
+def test_hold_and_point_to_point():
+    hold = CartesianPath(TrajectoryParams(kind="hold"))
+    assert np.allclose(hold(3.0)[0], [0, 0, -0.4]) and np.allclose(hold(3.0)[1], 0)
+    ptp = CartesianPath(TrajectoryParams(kind="point", target_m=(0.05, 0.1, -0.45), hold_s=0.5, line_s=1.0))
+    assert np.allclose(ptp(0.2)[0], [0, 0, -0.4])
+    assert np.allclose(ptp(1.5)[0], [0.05, 0.1, -0.45]) and np.allclose(ptp(2.0)[1], 0)
+    assert ptp.default_duration_s == pytest.approx(2.5)
