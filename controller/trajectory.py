@@ -57,15 +57,12 @@ class CartesianPath:
     @property
     def constant_speed_s(self) -> float:
         """Time from which the reference moves at constant speed on the circle [s] (paper kind)."""
-        return self.circle_start_s + self.params.ramp_s
+        return self.params.constant_speed_s
 
     @property
     def default_duration_s(self) -> float:
         """Duration that covers the whole planned experiment [s]."""
-        tp = self.params
-        if tp.kind == "paper":
-            return self.constant_speed_s + tp.turns * tp.period_s
-        return tp.hold_s + (tp.line_s if tp.kind == "point" else 0.0) + 1.0
+        return self.params.default_duration_s
 
     def line_end(self) -> np.ndarray:
         tp = self.params

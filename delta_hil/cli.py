@@ -12,7 +12,9 @@ from typing import Sequence
 
 import numpy as np
 
+from .buses import BusError
 from .params import Config, ConfigError, load_config
+from .protocol import ProtocolError
 
 __all__ = ["main"]
 
@@ -135,6 +137,20 @@ def _sim(args: argparse.Namespace) -> int:
     return 0 if result.status == "completed" else 1
 
 
+def _run(args: argparse.Namespace) -> int:
+    """HIL run: plant emulator and controller as two processes on one bus."""
+    from .launcher import launch
+
+    cfg = experiment_config(args)
+    if args.log and Path(args.log).suffix.lower() not in (".blf", ".asc", ".log", ".csv", ".trc", ".mf4"):
+        raise UsageError(f"--log must end in .blf, .asc, .log (candump), .csv, .trc or .mf4, got {args.log!r}")
+    if not 0 < args.command_deadline_ms * 1e-3 < cfg.timing.sample_time_s:
+        raise UsageError(f"--command-deadline-ms must be > 0 and below the sample time, got {args.command_deadline_ms:g}")
+    report, files = launch(cfg, args, _out_dir(args, "run"), plots=not args.no_plots)
+    print_summary(report, files)
+    return 0 if report["status"] == "completed" else 1
+
+
 def build_parser() -> argparse.ArgumentParser:
     """The argument parser of ``delta-hil``."""
     ap = _Parser(prog="delta-hil", description="HIL stack for an input-delayed Delta robot.")
@@ -146,6 +162,19 @@ def build_parser() -> argparse.ArgumentParser:
     sim = sub.add_parser("sim", help="in-process closed loop (controller and plant, no bus)")
     _add_experiment_options(sim)
     sim.set_defaults(func=_sim)
+    run = sub.add_parser("run", help="HIL run: plant and controller as two processes over CAN")
+    _add_experiment_options(run)
+    run.add_argument("--mode", choices=["realtime", "lockstep"], default="realtime",
+                     help="realtime: 1 kHz wall clock (default); lockstep: the plant waits for each command")
+    run.add_argument("--log", help="bus log file name in the run folder (default bus.blf; .asc, .log, .csv by extension)")
+    run.add_argument("--command-deadline-ms", type=float, default=0.8,
+                     help="realtime: a command later than this after its tick started is a miss (default 0.8)")
+    run.add_argument("--start-timeout", type=float, default=30.0, help="seconds the nodes wait for each other (default 30)")
+    run.add_argument("--dbc", help="protocol DBC file (default: dbc/delta_hil.dbc)")
+    from .buses import add_bus_options
+
+    add_bus_options(run)
+    run.set_defaults(func=_run)
     return ap
 
 
@@ -154,7 +183,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     try:
         args = build_parser().parse_args(argv)
         return args.func(args)
-    except (UsageError, ConfigError) as exc:
+    except (UsageError, ConfigError, BusError, ProtocolError) as exc:
         print(f"delta-hil: error: {exc}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:

@@ -36,6 +36,7 @@ _GROUPS = [
     ("psi_pred", "rad_s2", 1.0, 3),
     ("v_cmd", "V", 1.0, 3),
     ("v_applied", "V", 1.0, 3),
+    ("dac_code", "code", 1.0, 3),
     ("p_true", "mm", 1e3, 3),
     ("p_ref", "mm", 1e3, 3),
 ]
@@ -60,14 +61,27 @@ class Telemetry:
     def __getitem__(self, name: str) -> np.ndarray:
         return self.data[name][: self.n]
 
+    #: the groups each side of the loop knows
+    PLANT_GROUPS = ("theta_true", "p_true")
+
     def record(self, k: int, ctl, plant_theta, plant_p) -> None:
         """Row k from the controller's last tick and the plant's true state at tick k."""
+        self.record_controller(k, ctl)
+        self.record_plant(k, plant_theta, plant_p)
+
+    def record_plant(self, k: int, theta, p) -> None:
+        """The rig's true joint angles and platform position at tick k."""
+        self.data["theta_true"][k] = theta
+        self.data["p_true"][k] = p
+        self.n = max(self.n, k + 1)
+
+    def record_controller(self, k: int, ctl) -> None:
+        """The controller's view of tick k, after its step."""
         d = self.data
         i = ctl.reference.index(k)
         d["theta_ref"][k] = ctl.reference.theta[i]
         d["p_ref"][k] = ctl.reference.p[i]
-        d["theta_true"][k] = plant_theta
-        d["p_true"][k] = plant_p
+        d["dac_code"][k] = ctl.codes
         d["theta_meas"][k] = ctl.theta_meas
         d["theta_hat"][k] = ctl.theta_hat
         d["omega_hat"][k] = ctl.omega_hat
@@ -75,7 +89,21 @@ class Telemetry:
         d["psi_pred"][k] = ctl.psi_pred
         d["v_cmd"][k] = ctl.v_cmd
         d["v_applied"][k] = ctl.v_applied
-        self.n = k + 1
+        self.n = max(self.n, k + 1)
+
+    def save(self, path: Path, groups: tuple[str, ...] | None = None) -> None:
+        """Write the recorded rows of some groups (default all) to an .npz file."""
+        names = groups or tuple(self.data)
+        np.savez(path, Ts=self.Ts, n=self.n, **{g: self.data[g][: self.n] for g in names})
+
+    def merge(self, path: Path) -> None:
+        """Fill groups from an .npz written by :meth:`save` (rows beyond ``ticks`` are ignored)."""
+        with np.load(path) as f:
+            for g in f.files:
+                if g in self.data:
+                    rows = f[g][: self.ticks]
+                    self.data[g][: len(rows)] = rows
+                    self.n = max(self.n, len(rows))
 
     def header(self) -> list[str]:
         cols = ["t_s"]

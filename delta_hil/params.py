@@ -34,6 +34,7 @@ __all__ = [
     "TrajectoryParams",
     "Config",
     "load_config",
+    "dump_config",
 ]
 
 
@@ -280,6 +281,18 @@ class TrajectoryParams(_Section):
     ramp_s: float = _f(2.0, "s", doc="time to ramp the circle's angular speed from 0")
     turns: float = _f(2.5, "1", doc="turns at constant speed; sets the default duration (15 s)")
 
+    @property
+    def constant_speed_s(self) -> float:
+        """Start of the constant-speed circle [s] (paper kind)."""
+        return self.hold_s + self.line_s + self.ramp_s
+
+    @property
+    def default_duration_s(self) -> float:
+        """Duration that covers the whole planned experiment [s]."""
+        if self.kind == "paper":
+            return self.constant_speed_s + self.turns * self.period_s
+        return self.hold_s + (self.line_s if self.kind == "point" else 0.0) + 1.0
+
 
 _SECTIONS = {
     "robot": RobotParams,
@@ -340,6 +353,26 @@ class Config:
     def to_dict(self) -> dict[str, dict[str, Any]]:
         """Plain nested dict (tuples as lists), suitable for JSON or TOML."""
         return {name: {k: list(v) if isinstance(v, tuple) else v for k, v in dataclasses.asdict(getattr(self, name)).items()} for name in _SECTIONS}
+
+
+def _toml_value(v: Any) -> str:
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if isinstance(v, str):
+        return '"' + v.replace("\\", "\\\\").replace('"', '\\"') + '"'
+    if isinstance(v, (list, tuple)):
+        return "[" + ", ".join(_toml_value(x) for x in v) + "]"
+    return repr(v)
+
+
+def dump_config(cfg: Config) -> str:
+    """The configuration as TOML text that :func:`load_config` reads back to an equal Config."""
+    lines = []
+    for name, values in cfg.to_dict().items():
+        lines.append(f"[{name}]")
+        lines += [f"{k} = {_toml_value(v)}" for k, v in values.items()]
+        lines.append("")
+    return "\n".join(lines)
 
 
 def load_config(path: str | Path | None) -> Config:

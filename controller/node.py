@@ -1,0 +1,174 @@
+"""The controller as a CAN node (``python -m controller``).
+
+It knows nothing of the plant beyond the frames of the DBC, so the same node
+drives the virtual rig over ``udp_loopback`` or ``vcan0`` and a real robot over
+``can0``. Per feedback tick k (Feedback1 and the Feedback2 with the same E2E
+counter) it runs one controller tick and answers with Command k. Before the
+first feedback it announces itself (ControllerStatus "ready" every 100 ms).
+
+A skipped feedback tick is a missing measurement: the controller latches its
+0 V fault, as the controller does in process. Results in ``--out``:
+``controller.npz`` (its telemetry per tick) and ``controller.json``.
+"""
+from __future__ import annotations
+
+import time
+from typing import Sequence
+
+from delta_hil.experiment import Telemetry
+from delta_hil.node import NodeContext, StopFlag, node_parser, run_node
+
+from .laws import Controller
+
+__all__ = ["ControllerNode", "main"]
+
+MODES = {"starting": 0, "ready": 1, "running": 2, "fault": 3, "finished": 4}
+LAWS = {"gpi-smith": 0, "adrc": 1, "pd": 2}
+PLANT_DONE = {2: "finished", 3: "fault", 4: "aborted"}
+SPIN_S = 0.5e-3  # lockstep: poll this long before blocking
+
+
+class ControllerNode:
+    """Runs a :class:`Controller` on the feedback frames of a bus."""
+
+    def __init__(self, ctx: NodeContext, duration_s: float | None, feedback_timeout_s: float, stop: StopFlag) -> None:
+        self.ctx, self.stop = ctx, stop
+        self.ctl = Controller(ctx.config, duration_s)
+        self.ticks = int(round(self.ctl.duration_s / self.ctl.Ts))
+        self.lsb = ctx.config.daq.dac_lsb_v
+        self.feedback_timeout = feedback_timeout_s
+        self.telemetry = Telemetry(self.ticks, self.ctl.Ts)
+        self._fb1: dict[int, tuple[int, int]] = {}  # E2E counter -> (tick mod 65536, count1)
+        self._fb2: dict[int, tuple[int, int]] = {}  # E2E counter -> (count2, count3)
+        self.stale = 0
+        self.status, self.reason = "completed", ""
+        self.plant_status: str | None = None
+        self.spin = 0.0
+
+    def _send_status(self, mode: str) -> None:
+        fault_code = 0
+        if self.ctl.fault:
+            fault_code = 1 if "missing" in self.ctl.fault else 2
+        self.ctx.send(self.ctx.codec.encode("ControllerStatus", {
+            "Mode": MODES[mode], "Law": LAWS[self.ctl.law], "FaultCode": fault_code,
+            "RxErrors": min(65535, sum(self.ctx.codec.stats.rejected.values())),
+            "LastTick": max(0, self.ctl.tick - 1) % 65536,
+        }))
+
+    def _feedback(self, timeout: float) -> tuple[int, tuple[int, int, int]] | None:
+        """The next complete feedback (full tick number, raw counters), or None on timeout."""
+        until = time.perf_counter() + timeout
+        while not self.stop:
+            remaining = until - time.perf_counter()
+            if remaining <= 0:
+                return None
+            frame = self.ctx.recv(remaining, self.spin)
+            if frame is None:
+                return None
+            got = self.ctx.codec.decode(frame)
+            if got is None:
+                continue
+            name, v = got
+            if name == "PlantStatus":
+                self.spin = SPIN_S if int(v["TimingMode"]) == 0 else 0.0  # poll in lockstep only (in real time it only adds jitter)
+                if int(v["Mode"]) in PLANT_DONE:
+                    self.plant_status = PLANT_DONE[int(v["Mode"])]
+                    return None
+                continue
+            c = frame.data[1] & 0x0F
+            if name == "Feedback1":
+                self._fb1[c] = (int(v["Tick"]), int(v["Count1"]))
+            elif name == "Feedback2":
+                self._fb2[c] = (int(v["Count2"]), int(v["Count3"]))
+            if c in self._fb1 and c in self._fb2:
+                (tick16, c1), (c2, c3) = self._fb1.pop(c), self._fb2.pop(c)
+                self._fb1.clear()
+                self._fb2.clear()
+                expected = self.ctl.tick
+                return expected + ((tick16 - expected + 32768) % 65536 - 32768), (c1, c2, c3)
+        return None
+
+    def _wait_for_plant(self, timeout: float) -> tuple[int, tuple[int, int, int]] | None:
+        until = time.perf_counter() + timeout
+        while not self.stop and time.perf_counter() < until and self.plant_status is None:
+            self._send_status("ready")
+            got = self._feedback(0.1)
+            if got is not None:
+                return got
+        return None
+
+    def run(self, start_timeout: float) -> None:
+        got = self._wait_for_plant(start_timeout)
+        if got is None:
+            self.status = "aborted" if self.stop else "fault"
+            if self.stop:
+                self.reason = self.stop.reason
+            elif self.plant_status:
+                self.reason = f"plant {self.plant_status} before the first tick"
+            else:
+                self.reason = f"no feedback within {start_timeout:g} s"
+            self._finish()
+            return
+        ctl = self.ctl
+        while got is not None:
+            k, counts = got
+            if k < ctl.tick:
+                self.stale += 1  # a repeated or late feedback
+            else:
+                while ctl.tick < k:  # feedback ticks skipped: missing measurements
+                    ctl.step_counts(None)
+                codes = ctl.step_counts(counts)
+                self.ctx.send(self.ctx.codec.encode("Command", {
+                    "Tick": k % 1024, "V1": codes[0] * self.lsb, "V2": codes[1] * self.lsb, "V3": codes[2] * self.lsb},
+                    strict=False))
+                if k < self.ticks:
+                    self.telemetry.record_controller(k, ctl)
+                if k % 10 == 9:
+                    self._send_status("fault" if ctl.fault else "running")
+                if ctl.tick >= self.ticks:
+                    break
+            got = self._feedback(self.feedback_timeout)
+        if self.stop:
+            self.status, self.reason = "aborted", self.stop.reason
+        elif ctl.fault:
+            self.status, self.reason = "fault", ctl.fault
+        elif ctl.tick < self.ticks:
+            if self.plant_status:
+                self.status, self.reason = "aborted", f"plant {self.plant_status} at tick {ctl.tick}"
+            else:
+                self.status, self.reason = "fault", f"feedback stopped for {self.feedback_timeout:g} s at tick {ctl.tick}"
+        self._finish()
+
+    def _finish(self) -> None:
+        final = "finished" if self.status == "completed" else "fault"
+        self._send_status(final)
+        out = self.ctx.out
+        self.telemetry.save(out / "controller.npz", tuple(g for g in self.telemetry.data if g not in Telemetry.PLANT_GROUPS))
+        self.ctx.write_json("controller.json", {
+            "status": self.status, "reason": self.reason, "ticks": self.ctl.tick, "fault": self.ctl.fault,
+            "stale_feedback": self.stale, "b0": list(self.ctl.b0),
+            "bus": {"choice": self.ctx.bus_choice, **{key: str(v) for key, v in self.ctx.bus_config.items()}},
+            "rx": self.ctx.codec.stats.as_dict(),
+        })
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """``python -m controller``: exit 0 completed, 1 fault/aborted, 2 bad usage."""
+    return run_node(_main, argv)
+
+
+def _main(argv: Sequence[str] | None) -> int:
+    ap = node_parser("controller", "The Delta controller as a CAN node.")
+    ap.add_argument("--feedback-timeout", type=float, default=2.0,
+                    help="seconds without feedback, once running, that end the run as a fault (default 2)")
+    args = ap.parse_args(argv)
+    stop = StopFlag()
+    ctx = NodeContext(args, receiver="Controller")
+    print(f"controller: bus {ctx.bus_config.get('interface')} {ctx.bus_config.get('channel')} ({ctx.bus_choice})", flush=True)
+    try:
+        node = ControllerNode(ctx, args.duration, args.feedback_timeout, stop)
+        node.run(args.start_timeout)
+    finally:
+        ctx.close()
+    print(f"controller: {node.status}{': ' + node.reason if node.reason else ''}", flush=True)
+    return 0 if node.status == "completed" else 1

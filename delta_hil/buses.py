@@ -1,0 +1,109 @@
+"""Opening a CAN bus from python-can configuration, and the ``--bus auto`` choice.
+
+The bus options are python-can's own (``can.cli.add_bus_arguments``:
+``--interface``, ``--channel``, ``--bitrate``, ``--fd``, ``--timing``,
+``--bus-kwargs``), and python-can's configuration (``CAN_INTERFACE`` /
+``CAN_CHANNEL`` / ``CAN_BITRATE`` environment variables, ``~/can.conf``, ...)
+applies as in its tools. Without any of those, ``--bus auto`` (the default)
+takes SocketCAN ``vcan0`` when it exists and is up, else the loopback-only
+``udp_loopback`` bus; ``--bus loopback`` forces the latter.
+"""
+from __future__ import annotations
+
+import argparse
+import os
+import random
+from pathlib import Path
+from typing import Any
+
+import can
+import can.cli
+import can.util
+
+from .loopback import DEFAULT_GROUP
+
+__all__ = ["BusError", "add_bus_options", "resolve_bus", "open_bus", "bus_argv", "vcan_is_up"]
+
+BITRATE = 1_000_000
+
+
+class BusError(RuntimeError):
+    """The requested bus cannot be opened: one line naming interface and channel."""
+
+
+def add_bus_options(ap: argparse.ArgumentParser) -> None:
+    """python-can's bus options plus ``--bus {auto,loopback}``."""
+    can.cli.add_bus_arguments(ap)
+    ap.add_argument("--bus", choices=["auto", "loopback"], default="auto",
+                    help="without --interface or python-can configuration: auto = vcan0 if up, else the loopback bus")
+
+
+def vcan_is_up(name: str = "vcan0") -> bool:
+    """True when the network interface exists and is administratively up."""
+    try:
+        return bool(int(Path(f"/sys/class/net/{name}/flags").read_text(), 16) & 0x1)
+    except (OSError, ValueError):
+        return False
+
+
+def _python_can_config() -> dict[str, Any] | None:
+    """Interface and channel from python-can's environment variables or config files, if any."""
+    try:
+        cfg = can.util.load_config()
+    except Exception:  # python-can raises when no interface is configured anywhere
+        return None
+    return {k: v for k, v in cfg.items() if k in ("interface", "channel", "bitrate", "fd", "data_bitrate")}
+
+
+def resolve_bus(args: argparse.Namespace, fresh_loopback_port: bool = False) -> tuple[dict[str, Any], str]:
+    """(python-can bus configuration, how it was chosen) from the command line and python-can config."""
+    explicit = {k: getattr(args, k) for k in ("interface", "channel", "bitrate", "fd", "data_bitrate", "timing") if k in args}
+    explicit.update(getattr(args, "bus_kwargs", {}) or {})
+    if "interface" in explicit:
+        return explicit, "as given on the command line"
+    if args.bus == "auto" and "channel" not in explicit:
+        if os.environ.get("CAN_INTERFACE") or _has_config_file():
+            cfg = _python_can_config()
+            if cfg:
+                return {**cfg, **explicit}, "from python-can's configuration"
+        if vcan_is_up("vcan0"):
+            return {"interface": "socketcan", "channel": "vcan0", **explicit}, "auto: SocketCAN vcan0 is up"
+    channel = explicit.pop("channel", None)
+    if channel is None:
+        port = random.randint(40000, 59999) if fresh_loopback_port else 43114
+        channel = f"{DEFAULT_GROUP}:{port}"
+    why = "forced by --bus loopback" if args.bus == "loopback" else "auto: no vcan0, loopback-only bus"
+    return {"interface": "udp_loopback", "channel": channel, **explicit}, why
+
+
+def _has_config_file() -> bool:
+    return any(Path(p).expanduser().exists() for p in can.util.CONFIG_FILES if p)
+
+
+def open_bus(config: dict[str, Any], can_filters: list[dict[str, int]] | None = None) -> can.BusABC:
+    """Open the bus; BusError with one line on failure."""
+    kw = {k: v for k, v in config.items() if v is not None}
+    try:
+        return can.Bus(**kw, can_filters=can_filters)
+    except Exception as exc:
+        msg = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
+        raise BusError(f"cannot open CAN bus interface={config.get('interface')!r} channel={config.get('channel')!r}: {msg}") from None
+
+
+def bus_argv(config: dict[str, Any]) -> list[str]:
+    """Command-line arguments that reproduce ``config`` for a child node."""
+    argv: list[str] = []
+    extra = {}
+    for k, v in config.items():
+        if k in ("interface", "channel", "bitrate"):
+            argv += [f"--{k}", str(v)]
+        elif k == "fd":
+            if v:
+                argv.append("--fd")
+        elif k == "data_bitrate":
+            argv += ["--data-bitrate", str(v)]
+        elif k != "timing":
+            extra[k] = v
+    if extra:
+        argv += ["--bus-kwargs", *(f"{k}={v}" for k, v in extra.items())]
+    return argv

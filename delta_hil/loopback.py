@@ -1,0 +1,158 @@
+"""``udp_loopback``: a python-can interface for a cross-process bus that never leaves the host.
+
+python-can's ``udp_multicast`` joins its group on INADDR_ANY and sends through
+the default multicast route, i.e. out of the machine's real network interface.
+This interface reuses its message packing and receive path but creates the
+socket itself, pinned to loopback from the first system call on:
+
+- receive: bound to the group address, joined with ``IP_ADD_MEMBERSHIP`` on
+  interface 127.0.0.1 (never on INADDR_ANY, not even briefly);
+- send: from a socket bound to 127.0.0.1, ``IP_MULTICAST_IF = 127.0.0.1``,
+  TTL 0 (host-local), loopback on.
+
+Registered through the ``can.interface`` entry point, so every python-can
+tool can use it, e.g. ``python -m can.logger -i udp_loopback -c 239.255.74.1:43114``.
+The channel is ``GROUP[:PORT]`` (IPv4 multicast group, default port 43114);
+``port`` may also be given as a keyword (``--bus-kwargs port=...``).
+
+Like udp_multicast it has no arbitration and no delivery guarantee; it is a
+1 kHz HIL transport, not a load tester (see the platform notes). Filters are
+applied in user space.
+"""
+from __future__ import annotations
+
+import socket
+import struct
+import time
+from typing import Any
+
+import can
+from can import CanProtocol
+from can.interfaces.udp_multicast.bus import GeneralPurposeUdpMulticastBus, UdpMulticastBus
+from can.interfaces.udp_multicast.utils import pack_message, unpack_message
+
+__all__ = ["LoopbackBus", "DEFAULT_GROUP", "DEFAULT_PORT", "parse_channel"]
+
+DEFAULT_GROUP = "239.255.74.1"
+DEFAULT_PORT = 43114
+LOOPBACK = "127.0.0.1"
+SO_TIMESTAMPNS = 35
+
+
+def parse_channel(channel: Any, port: int | None = None) -> tuple[str, int]:
+    """(group, port) from ``GROUP[:PORT]``; ValueError naming what is accepted on bad input."""
+    text = str(channel) if channel not in (None, "") else DEFAULT_GROUP
+    group, _, port_text = text.partition(":")
+    try:
+        p = int(port_text) if port_text else int(port) if port is not None else DEFAULT_PORT
+        packed = socket.inet_aton(group)
+    except (ValueError, OSError):
+        raise ValueError(f"udp_loopback channel must be an IPv4 multicast group[:port], got {text!r}") from None
+    if not (224 <= packed[0] <= 239) or not (1 <= p <= 65535):
+        raise ValueError(f"udp_loopback channel must be an IPv4 multicast group (224.0.0.0/4)[:port 1-65535], got {text!r}")
+    return group, p
+
+
+class _LoopbackMulticast(GeneralPurposeUdpMulticastBus):
+    """python-can's send/receive handler with a socket that only ever touches loopback."""
+
+    def _create_socket(self, address_family: socket.AddressFamily) -> socket.socket:
+        if address_family != socket.AF_INET:
+            raise OSError("udp_loopback is IPv4 only")
+        sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        try:
+            sock.setsockopt(socket.IPPROTO_IP, socket.IP_MULTICAST_IF, socket.inet_aton(LOOPBACK))
+            sock.setsockopt(socket.IPPROTO_IP, socket.IP_MULTICAST_TTL, struct.pack("@I", 0))
+            sock.setsockopt(socket.IPPROTO_IP, socket.IP_MULTICAST_LOOP, 1)
+            sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+            if hasattr(socket, "SO_REUSEPORT"):
+                sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEPORT, 1)
+            try:
+                sock.setsockopt(socket.SOL_SOCKET, SO_TIMESTAMPNS, 1)
+                self.timestamp_nanosecond = True
+            except OSError:
+                self.timestamp_nanosecond = False
+            sock.bind((self.group, self.port))
+            mreq = socket.inet_aton(self.group) + socket.inet_aton(LOOPBACK)
+            sock.setsockopt(socket.IPPROTO_IP, socket.IP_ADD_MEMBERSHIP, mreq)
+            return sock
+        except OSError:
+            sock.close()
+            raise
+
+
+def _sender_socket() -> socket.socket:
+    """An unbound UDP socket that sends to multicast groups through loopback only, TTL 0."""
+    sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    try:
+        sock.setsockopt(socket.IPPROTO_IP, socket.IP_MULTICAST_IF, socket.inet_aton(LOOPBACK))
+        sock.setsockopt(socket.IPPROTO_IP, socket.IP_MULTICAST_TTL, struct.pack("@I", 0))
+        sock.setsockopt(socket.IPPROTO_IP, socket.IP_MULTICAST_LOOP, 1)
+        sock.bind((LOOPBACK, 0))
+    except OSError:
+        sock.close()
+        raise
+    return sock
+
+
+class LoopbackBus(UdpMulticastBus):
+    """A python-can bus over IPv4 multicast pinned to the loopback interface (classic CAN frames).
+
+    Frames are sent from a second, unbound socket of this bus, so the bus can
+    recognise its own datagrams by their source port and drop them before
+    unpacking: a CAN controller does not receive its own frames either.
+    """
+
+    def __init__(self, channel: Any = None, port: int | None = None, receive_own_messages: bool = False,
+                 fd: bool = False, receive_buffer_bytes: int | None = None, **kwargs: Any) -> None:
+        try:
+            group, p = parse_channel(channel, port)
+        except ValueError as exc:
+            raise can.CanInitializationError(str(exc)) from None
+        if receive_own_messages:
+            raise can.CanInterfaceNotImplementedError("udp_loopback cannot receive its own messages")
+        kwargs.pop("bitrate", None)  # no bit timing on a datagram bus; accepted for tool compatibility
+        can.BusABC.__init__(self, f"{group}:{p}", **kwargs)
+        self._multicast = _LoopbackMulticast(group, p, hop_limit=0)
+        if receive_buffer_bytes:  # a recorder that drains in batches needs room (capped by net.core.rmem_max)
+            self._multicast._socket.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, int(receive_buffer_bytes))
+        self._tx = _sender_socket()
+        self._tx_destination = (group, p)
+        self._own_port = self._tx.getsockname()[1]
+        self._can_protocol = CanProtocol.CAN_FD if fd else CanProtocol.CAN_20
+        self.channel_info = f"udp_loopback {group}:{p} on {LOOPBACK}"
+
+    def send(self, msg: can.Message, timeout: float | None = None) -> None:
+        if msg.is_fd and self._can_protocol is not CanProtocol.CAN_FD:
+            raise can.CanOperationError("cannot send FD message over bus with CAN FD disabled")
+        try:
+            self._tx.sendto(pack_message(msg), self._tx_destination)
+        except OSError as error:
+            raise can.CanOperationError(f"failed to send via socket: {error}") from error
+
+    def _recv_internal(self, timeout: float | None) -> tuple[can.Message | None, bool]:
+        end = None if timeout is None else time.perf_counter() + timeout
+        while True:
+            result = self._multicast.recv(timeout if end is None else max(0.0, end - time.perf_counter()))
+            if not result:
+                return None, False
+            data, sender, timestamp = result
+            if sender[1] != self._own_port:
+                break
+            if end is not None and time.perf_counter() >= end:
+                return None, False
+        try:
+            msg = unpack_message(data, replace={"timestamp": timestamp}, check=True)
+        except Exception as exception:
+            raise can.CanOperationError("could not unpack received message") from exception
+        if msg.is_fd and self._can_protocol is not CanProtocol.CAN_FD:
+            return None, False
+        return msg, False
+
+    def shutdown(self) -> None:
+        super().shutdown()
+        self._tx.close()
+
+    @staticmethod
+    def _detect_available_configs() -> list[dict[str, Any]]:
+        return [{"interface": "udp_loopback", "channel": f"{DEFAULT_GROUP}:{DEFAULT_PORT}"}]

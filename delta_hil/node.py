@@ -1,0 +1,121 @@
+"""What both CAN nodes share: command line, bus opening, stop signals, result files."""
+from __future__ import annotations
+
+import argparse
+import json
+import signal
+import sys
+import time
+from pathlib import Path
+from typing import Any, Callable, Sequence
+
+import can
+
+from .buses import BusError, add_bus_options, open_bus, resolve_bus
+from .params import Config, ConfigError, load_config
+from .protocol import Codec, ProtocolError, load_database
+
+__all__ = ["NodeError", "node_parser", "NodeContext", "run_node", "StopFlag"]
+
+
+class NodeError(Exception):
+    """Bad usage or an environment problem: one line, exit status 2."""
+
+
+class _Parser(argparse.ArgumentParser):
+    def error(self, message: str) -> None:
+        raise NodeError(message)
+
+
+def node_parser(prog: str, description: str) -> argparse.ArgumentParser:
+    """Options every node takes: configuration, run folder, duration, DBC and the bus."""
+    ap = _Parser(prog=prog, description=description)
+    ap.add_argument("--config", help="TOML configuration file (the same for both nodes)")
+    ap.add_argument("--out", default=".", help="folder for this node's results (default: current)")
+    ap.add_argument("--duration", type=float, help="simulated seconds (default: the whole experiment)")
+    ap.add_argument("--dbc", help="protocol DBC file (default: the project's dbc/delta_hil.dbc)")
+    ap.add_argument("--start-timeout", type=float, default=30.0, help="seconds to wait for the other node (default 30)")
+    add_bus_options(ap)
+    return ap
+
+
+class StopFlag:
+    """Set by SIGINT or SIGTERM; the loops poll it and shut down cleanly."""
+
+    def __init__(self) -> None:
+        self.reason = ""
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            signal.signal(sig, self._handler)
+
+    def _handler(self, signum: int, _frame: Any) -> None:
+        self.reason = f"stopped by {signal.Signals(signum).name}"
+
+    def __bool__(self) -> bool:
+        return bool(self.reason)
+
+
+class NodeContext:
+    """Configuration, codec, bus and output folder of one node."""
+
+    def __init__(self, args: argparse.Namespace, receiver: str) -> None:
+        self.args = args
+        self.config: Config = load_config(args.config)
+        if args.duration is not None and not (0 < args.duration < 1e6):
+            raise NodeError(f"--duration must be > 0 s, got {args.duration}")
+        self.codec = Codec(load_database(args.dbc))
+        self._check_dac_matches_protocol()
+        self.out = Path(args.out)
+        self.out.mkdir(parents=True, exist_ok=True)
+        self.bus_config, self.bus_choice = resolve_bus(args)
+        # kernel-side (SocketCAN) or user-space filters: only the IDs this node consumes
+        self.bus: can.BusABC = open_bus(self.bus_config, self.codec.can_filters(receiver))
+
+    def _check_dac_matches_protocol(self) -> None:
+        sig = self.codec.db.get_message_by_name("Command").get_signal_by_name("V1")
+        lsb, (lo, hi) = self.config.daq.dac_lsb_v, self.config.daq.dac_code_range
+        if abs(sig.scale - lsb) > 1e-12 or round(sig.minimum / sig.scale) != lo or round(sig.maximum / sig.scale) != hi:
+            raise NodeError(f"the DBC's Command.V1 ({sig.scale} V per code, [{sig.minimum}, {sig.maximum}] V) does not match "
+                            f"daq.dac_bits / daq.dac_range_v ({lsb} V per code, codes {lo}..{hi})")
+
+    def recv(self, timeout: float, spin_s: float = 0.0) -> can.Message | None:
+        """Next frame within ``timeout`` s; polls without sleeping for the first ``spin_s`` s.
+
+        Lockstep uses a short spin: a blocking wake-up costs about 60 us per round trip here.
+        """
+        if spin_s > 0.0:
+            end = time.perf_counter() + min(spin_s, timeout)
+            while True:
+                frame = self.bus.recv(timeout=0.0)
+                if frame is not None:
+                    return frame
+                now = time.perf_counter()
+                if now >= end:
+                    timeout -= spin_s
+                    break
+        return self.bus.recv(timeout=max(0.0, timeout))
+
+    def send(self, frame: can.Message) -> None:
+        """Send one frame; a full transmit queue is counted, not fatal."""
+        try:
+            self.bus.send(frame, timeout=0.01)
+        except can.CanError:
+            self.codec.stats.rejected["tx_error"] += 1
+
+    def write_json(self, name: str, data: dict[str, Any]) -> None:
+        (self.out / name).write_text(json.dumps(data, indent=2) + "\n")
+
+    def close(self) -> None:
+        try:
+            self.bus.shutdown()
+        except Exception:
+            pass
+
+
+def run_node(body: Callable[[Sequence[str] | None], int], argv: Sequence[str] | None = None) -> int:
+    """Run a node's main; bad usage or environment gives one line on stderr and status 2."""
+    prog = Path(sys.argv[0]).name
+    try:
+        return body(argv)
+    except (NodeError, ConfigError, ProtocolError, BusError, ValueError) as exc:
+        print(f"{prog}: error: {exc}", file=sys.stderr)
+        return 2

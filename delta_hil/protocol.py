@@ -1,0 +1,196 @@
+"""The CAN protocol: the DBC in ``dbc/`` is the model; frames are encoded and decoded only through it.
+
+End-to-end protection: AUTOSAR E2E profile 2 (cantools' ``autosar.end_to_end``)
+on the control frames (Command, Feedback1, Feedback2). Profile 2 was chosen over
+profile 5 because it costs 12 bits of an 8-byte classic frame (CRC8-H2F in
+byte 0, 4-bit alive counter in byte 1) where profile 5 costs 24 (CRC16 + 8-bit
+counter), and the per-tick data (3 x 24-bit counters, 3 x 14-bit DAC codes and
+a tick number) would no longer fit two plus one frames; CRC8-H2F keeps a Hamming
+distance of 4 over the 56 protected bits. The data ID changes with the counter
+(profile 2's DataIDList): ``E2EDataID`` of the message (a DBC attribute) plus
+the counter value, so no two frames of different messages share one.
+
+Receivers check, in this order and counting each rejection by reason: error
+frame, remote frame, extended or unknown ID, DLC, E2E CRC, alive counter (must
+advance by exactly one, modulo 16; the first frame of a stream is accepted).
+"""
+from __future__ import annotations
+
+import os
+from collections import Counter
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Iterable
+
+import can
+import cantools
+from cantools.autosar.end_to_end import apply_profile2_crc, check_profile2_crc
+from cantools.database.can import Database, Message
+
+__all__ = [
+    "DBC_PATH",
+    "ProtocolError",
+    "load_database",
+    "Codec",
+    "RxStats",
+    "frame_bits_worst_case",
+    "worst_case_bus_load",
+]
+
+#: the protocol's DBC file (override with the DELTA_HIL_DBC environment variable or --dbc)
+DBC_PATH = Path(__file__).resolve().parents[1] / "dbc" / "delta_hil.dbc"
+
+REASONS = ("error_frame", "remote_frame", "unknown_id", "dlc", "crc", "counter", "out_of_range")
+
+
+class ProtocolError(ValueError):
+    """The DBC is missing or corrupt, or a value cannot be encoded."""
+
+
+def load_database(path: str | Path | None = None) -> Database:
+    """Load and check the protocol DBC (strict: overlapping signals or bad sizes are refused)."""
+    p = Path(path or os.environ.get("DELTA_HIL_DBC") or DBC_PATH)
+    try:
+        db = cantools.database.load_file(str(p), database_format="dbc", strict=True)
+    except FileNotFoundError:
+        raise ProtocolError(f"DBC file {p} does not exist") from None
+    except Exception as exc:  # cantools raises several parser errors
+        raise ProtocolError(f"DBC file {p} is not a valid DBC: {str(exc).splitlines()[0]}") from None
+    for name in ("Command", "Feedback1", "Feedback2", "PlantStatus", "ControllerStatus"):
+        try:
+            db.get_message_by_name(name)
+        except KeyError:
+            raise ProtocolError(f"DBC file {p} lacks message {name}") from None
+    return db
+
+
+def e2e_data_id(msg: Message) -> int | None:
+    """Base data ID of an E2E-protected message (DBC attribute E2EDataID), None when unprotected."""
+    attrs = msg.dbc.attributes if msg.dbc else {}
+    if "E2EProfile" in attrs and attrs["E2EProfile"].value == "P02":
+        return int(attrs["E2EDataID"].value)
+    return None
+
+
+@dataclass
+class RxStats:
+    """Accepted frames per message name and rejected frames per reason."""
+
+    accepted: Counter = field(default_factory=Counter)
+    rejected: Counter = field(default_factory=Counter)
+
+    @property
+    def e2e_errors(self) -> int:
+        return self.rejected["crc"] + self.rejected["counter"]
+
+    def as_dict(self) -> dict[str, Any]:
+        return {"accepted": dict(self.accepted), "rejected": {r: self.rejected[r] for r in REASONS if self.rejected[r]}}
+
+
+class Codec:
+    """Encode and decode this protocol's frames through the DBC, with E2E on the control frames.
+
+    One Codec per node: it owns the node's transmit alive counters and its
+    receive counters and statistics.
+    """
+
+    def __init__(self, db: Database | None = None) -> None:
+        self.db = db or load_database()
+        self.by_id = {m.frame_id: m for m in self.db.messages}
+        self._data_id = {m.name: e2e_data_id(m) for m in self.db.messages}
+        self._tx_counter: dict[str, int] = {}
+        self._rx_counter: dict[str, int] = {}
+        self.stats = RxStats()
+
+    # -- transmit ----------------------------------------------------------
+    def encode(self, name: str, signals: dict[str, Any], counter: int | None = None, strict: bool = True) -> can.Message:
+        """A frame of message ``name``; E2E messages get the next alive counter and their CRC.
+
+        ``strict=False`` skips cantools' range check, for the per-tick frames whose values
+        are in range by construction (DAC codes, 24-bit counters) and must be cheap.
+        """
+        msg = self.db.get_message_by_name(name)
+        base = self._data_id[name]
+        if base is not None:
+            c = (self._tx_counter.get(name, -1) + 1) % 16 if counter is None else counter
+            self._tx_counter[name] = c
+            signals = {**signals, "CRC": 0, "Counter": c}
+        try:
+            data = msg.encode(signals, scaling=True, padding=False, strict=strict)
+        except Exception as exc:
+            raise ProtocolError(f"cannot encode {name}: {exc}") from None
+        if base is not None:
+            data = apply_profile2_crc(data, (base + signals["Counter"]) & 0xFF)
+        return can.Message(arbitration_id=msg.frame_id, is_extended_id=False, data=data, dlc=msg.length)
+
+    # -- receive -----------------------------------------------------------
+    def decode(self, frame: can.Message) -> tuple[str, dict[str, Any]] | None:
+        """(message name, physical signal values) of a valid frame; None (and counted) otherwise."""
+        reason = self._check(frame)
+        if reason is not None:
+            self.stats.rejected[reason] += 1
+            return None
+        msg = self.by_id[frame.arbitration_id]
+        values = msg.decode(bytes(frame.data), decode_choices=False, scaling=True)
+        self.stats.accepted[msg.name] += 1
+        return msg.name, values
+
+    def _check(self, frame: can.Message) -> str | None:
+        if frame.is_error_frame:
+            return "error_frame"
+        if frame.is_remote_frame:
+            return "remote_frame"
+        msg = self.by_id.get(frame.arbitration_id)
+        if frame.is_extended_id or msg is None:
+            return "unknown_id"
+        if frame.dlc != msg.length or len(frame.data) != msg.length or frame.is_fd:
+            return "dlc"
+        base = self._data_id[msg.name]
+        if base is not None:
+            data = bytes(frame.data)
+            c = data[1] & 0x0F
+            if not check_profile2_crc(data, (base + c) & 0xFF):
+                return "crc"
+            last = self._rx_counter.get(msg.name)
+            self._rx_counter[msg.name] = c
+            if last is not None and c != (last + 1) % 16:
+                return "counter"
+        return None
+
+    def reset_rx_counters(self) -> None:
+        """Forget the receive alive counters (a new stream starts)."""
+        self._rx_counter.clear()
+
+    def can_filters(self, receiver: str) -> list[dict[str, int]]:
+        """python-can ``can_filters`` that pass exactly the messages ``receiver`` consumes."""
+        return [{"can_id": m.frame_id, "can_mask": 0x7FF, "extended": False}
+                for m in self.db.messages if receiver in m.receivers]
+
+
+def frame_bits_worst_case(data_bytes: int, extended: bool = False) -> int:
+    """Bits on the wire of a classic CAN frame with worst-case bit stuffing, including the 3-bit interframe space.
+
+    Standard frame: 47 + 8 n + floor((34 + 8 n - 1) / 4); extended: 67 + 8 n + floor((54 + 8 n - 1) / 4)
+    (Davis, Burns, Bril, Lukkien 2007).
+    """
+    if extended:
+        return 67 + 8 * data_bytes + (54 + 8 * data_bytes - 1) // 4
+    return 47 + 8 * data_bytes + (34 + 8 * data_bytes - 1) // 4
+
+
+def worst_case_bus_load(db: Database, bitrate: int = 1_000_000) -> tuple[float, list[tuple[str, float]]]:
+    """Worst-case load [%] of the DBC's periodic messages at ``bitrate``, total and per message."""
+    rows = []
+    for m in db.messages:
+        if m.cycle_time:
+            bits_per_s = frame_bits_worst_case(m.length, m.is_extended_frame) * 1000.0 / m.cycle_time
+            rows.append((m.name, 100.0 * bits_per_s / bitrate))
+    return sum(r[1] for r in rows), rows
+
+
+def measured_bus_load(frames: Iterable[can.Message], seconds: float, bitrate: int = 1_000_000) -> float:
+    """Load [%] of observed frames over ``seconds`` of wall time, each counted with worst-case stuffing."""
+    if seconds <= 0:
+        return 0.0
+    bits = sum(frame_bits_worst_case(len(f.data), f.is_extended_id) for f in frames)
+    return 100.0 * bits / (seconds * bitrate)

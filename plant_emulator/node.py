@@ -1,0 +1,205 @@
+"""The virtual rig as a CAN node (``python -m plant_emulator``). It owns simulated time.
+
+Tick k: publish Feedback1/Feedback2 (the counters after k samples), wait for
+Command k, apply it to the delay FIFO at the sample boundary and advance one
+sample, as the Sensoray loop read, computed and wrote within one 1 ms sample.
+
+- ``--mode lockstep``: wait for Command k as long as it takes, up to
+  ``--command-timeout`` (a timeout is a fault: 0 V, status fault, the run stops).
+  Deterministic and as fast as the processes go.
+- ``--mode realtime``: tick k starts at t0 + k Ts (absolute deadlines, sleep then
+  spin); Command k is accepted until ``--command-deadline-ms`` after the start of
+  the tick; past it the previous command is held and the miss is counted.
+
+Results in ``--out``: ``plant.npz`` (true joint angles and platform position per
+tick), ``plant_timing.npz`` (per-tick lateness, feedback-to-command latency,
+misses) and ``plant.json`` (status, counts, figures).
+"""
+from __future__ import annotations
+
+import time
+from typing import Sequence
+
+import numpy as np
+
+from delta_hil.clock import TickClock
+from delta_hil.experiment import Telemetry
+from delta_hil.node import NodeContext, NodeError, StopFlag, node_parser, run_node
+
+from .plant import Plant, PlantDiverged
+
+__all__ = ["PlantNode", "main"]
+
+MODES = {"waiting": 0, "running": 1, "finished": 2, "fault": 3, "aborted": 4}
+FAULT_COMMAND_TIMEOUT, FAULT_DIVERGED, FAULT_REJECTED = 1, 2, 4
+SPIN_S = 0.5e-3  # lockstep: poll this long before blocking (a blocking wake-up costs ~60 us per round trip)
+
+
+class PlantNode:
+    """Serves a :class:`Plant` over a bus, tick by tick."""
+
+    def __init__(self, ctx: NodeContext, mode: str, duration_s: float | None, command_deadline_s: float,
+                 command_timeout_s: float, stop: StopFlag) -> None:
+        self.ctx, self.mode, self.stop = ctx, mode, stop
+        cfg = ctx.config
+        self.plant = Plant(cfg)
+        self.Ts = cfg.timing.sample_time_s
+        if duration_s is None:
+            duration_s = cfg.trajectory.default_duration_s
+        self.ticks = int(round(duration_s / self.Ts))
+        self.clock = TickClock(self.Ts, realtime=(mode == "realtime"))
+        self.command_deadline = command_deadline_s
+        self.command_timeout = command_timeout_s
+        self.lsb = cfg.daq.dac_lsb_v
+        self.telemetry = Telemetry(self.ticks, self.Ts)
+        self.lateness = np.full(self.ticks, np.nan)
+        self.latency = np.full(self.ticks, np.nan)
+        self.missed = np.zeros(self.ticks, dtype=bool)
+        self.status, self.reason = "completed", ""
+        self.faults = 0
+        self.last_codes = (0, 0, 0)
+        self.late_commands = 0
+        self.controller_mode = None
+        self.spin = 0.0 if mode == "realtime" else SPIN_S
+
+    # -- frames ------------------------------------------------------------
+    def _send_feedback(self, k: int) -> None:
+        c = self.plant.counts
+        codec = self.ctx.codec
+        self.ctx.send(codec.encode("Feedback1", {"Tick": k % 65536, "Count1": c[0]}, strict=False))
+        self.ctx.send(codec.encode("Feedback2", {"Count2": c[1], "Count3": c[2]}, strict=False))
+
+    def _send_status(self, mode: str, k: int) -> None:
+        self.ctx.send(self.ctx.codec.encode("PlantStatus", {
+            "Mode": MODES[mode], "TimingMode": int(self.mode == "realtime"), "Watchdog": 0,
+            "Faults": self.faults | (FAULT_REJECTED if sum(self.ctx.codec.stats.rejected.values()) else 0),
+            "SimTime": round(k * self.Ts, 3), "MissedCommands": min(65535, int(self.missed.sum())),
+        }))
+
+    def _receive(self, timeout: float):
+        """One decoded frame (name, values) or None on timeout; tracks the controller's status."""
+        frame = self.ctx.recv(max(0.0, timeout), self.spin)
+        if frame is None:
+            return None
+        got = self.ctx.codec.decode(frame)
+        if got and got[0] == "ControllerStatus":
+            self.controller_mode = int(got[1]["Mode"])
+        return got or ("rejected", {})
+
+    def _wait_for_command(self, k: int, until: float) -> tuple[int, int, int] | None:
+        """Codes of Command k if it arrives before perf_counter() reaches ``until``."""
+        while not self.stop:
+            remaining = until - time.perf_counter()
+            if remaining <= 0:
+                return None
+            got = self._receive(min(remaining, 0.1))
+            if got is None or got[0] != "Command":
+                continue
+            v = got[1]
+            if int(v["Tick"]) != k % 1024:
+                self.late_commands += 1  # an answer to an earlier tick, arriving after its deadline
+                continue
+            return (round(v["V1"] / self.lsb), round(v["V2"] / self.lsb), round(v["V3"] / self.lsb))
+        return None
+
+    def _wait_for_controller(self, timeout: float) -> bool:
+        until = time.perf_counter() + timeout
+        while not self.stop and time.perf_counter() < until:
+            self._send_status("waiting", 0)
+            end = time.perf_counter() + 0.1
+            while time.perf_counter() < end:
+                self._receive(end - time.perf_counter())
+                if self.controller_mode in (1, 2):
+                    return True
+        return False
+
+    # -- the loop ------------------------------------------------------------
+    def run(self, start_timeout: float) -> None:
+        if not self._wait_for_controller(start_timeout):
+            self.status = "aborted" if self.stop else "fault"
+            self.reason = self.stop.reason or f"no controller answered within {start_timeout:g} s"
+            self._finish(0)
+            return
+        realtime = self.clock.realtime
+        self.clock.start()
+        k = 0
+        for k in range(self.ticks):
+            if self.stop:
+                self.status, self.reason = "aborted", self.stop.reason
+                break
+            deadline = self.clock.deadline(k)
+            self.lateness[k] = self.clock.wait_until(deadline)
+            self._send_feedback(k)
+            t_fb = time.perf_counter()
+            self.telemetry.record_plant(k, self.plant.theta, self.plant.p)
+            until = deadline + self.command_deadline if realtime else t_fb + self.command_timeout
+            codes = self._wait_for_command(k, until)
+            if codes is None:
+                if self.stop:
+                    self.status, self.reason = "aborted", self.stop.reason
+                    break
+                if not realtime:
+                    self.faults |= FAULT_COMMAND_TIMEOUT
+                    self.status, self.reason = "fault", f"no command for tick {k} within {self.command_timeout:g} s"
+                    break
+                self.missed[k] = True
+                codes = self.last_codes
+            else:
+                self.latency[k] = time.perf_counter() - t_fb
+            try:
+                self.plant.step_codes(codes)
+            except (PlantDiverged, ValueError) as exc:
+                self.faults |= FAULT_DIVERGED
+                self.status, self.reason = "diverged", str(exc)
+                break
+            self.last_codes = codes
+            if k % 10 == 9:
+                self._send_status("running", k)
+        else:
+            k = self.ticks
+        self._finish(k)
+
+    def _finish(self, k: int) -> None:
+        """Final status (three times, it may be the last frame anyone sees) and the result files."""
+        final = {"completed": "finished", "aborted": "aborted"}.get(self.status, "fault")
+        for _ in range(3):
+            self._send_status(final, k)
+            time.sleep(0.002)
+        wall = self.clock.elapsed()
+        out = self.ctx.out
+        self.telemetry.save(out / "plant.npz", Telemetry.PLANT_GROUPS)
+        np.savez(out / "plant_timing.npz", lateness_s=self.lateness[:k], latency_s=self.latency[:k], missed=self.missed[:k])
+        self.ctx.write_json("plant.json", {
+            "status": self.status, "reason": self.reason, "mode": self.mode, "ticks": int(k),
+            "ticks_planned": self.ticks, "wall_s": wall, "missed_commands": int(self.missed[:k].sum()),
+            "late_commands": self.late_commands, "max_constraint_drift_m": self.plant.max_drift_m,
+            "bus": {"choice": self.ctx.bus_choice, **{key: str(v) for key, v in self.ctx.bus_config.items()}},
+            "rx": self.ctx.codec.stats.as_dict(),
+        })
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """``python -m plant_emulator``: exit 0 completed, 1 fault/diverged/aborted, 2 bad usage."""
+    return run_node(_main, argv)
+
+
+def _main(argv: Sequence[str] | None) -> int:
+    ap = node_parser("plant_emulator", "The virtual Delta rig as a CAN node.")
+    ap.add_argument("--mode", choices=["lockstep", "realtime"], default="realtime")
+    ap.add_argument("--command-deadline-ms", type=float, default=0.8,
+                    help="real time: accept Command k until this long after the start of tick k (default 0.8)")
+    ap.add_argument("--command-timeout", type=float, default=5.0, help="lockstep: seconds to wait for a command (default 5)")
+    args = ap.parse_args(argv)
+    stop = StopFlag()
+    ctx = NodeContext(args, receiver="Plant")
+    if not 0 < args.command_deadline_ms * 1e-3 < ctx.config.timing.sample_time_s:
+        raise NodeError(f"--command-deadline-ms must be > 0 and shorter than the sample time "
+                        f"({ctx.config.timing.sample_time_s * 1e3:g} ms), got {args.command_deadline_ms:g}")
+    print(f"plant_emulator: bus {ctx.bus_config.get('interface')} {ctx.bus_config.get('channel')} ({ctx.bus_choice}), mode {args.mode}", flush=True)
+    try:
+        node = PlantNode(ctx, args.mode, args.duration, args.command_deadline_ms * 1e-3, args.command_timeout, stop)
+        node.run(args.start_timeout)
+    finally:
+        ctx.close()
+    print(f"plant_emulator: {node.status}{': ' + node.reason if node.reason else ''}", flush=True)
+    return 0 if node.status == "completed" else 1
