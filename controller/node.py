@@ -16,7 +16,7 @@ import time
 from typing import Sequence
 
 from delta_hil.experiment import Telemetry
-from delta_hil.node import NodeContext, StopFlag, node_parser, run_node
+from delta_hil.node import NodeContext, StopFlag, node_parser, run_node, set_realtime_priority
 
 from .laws import Controller
 
@@ -43,7 +43,7 @@ class ControllerNode:
         self.stale = 0
         self.status, self.reason = "completed", ""
         self.plant_status: str | None = None
-        self.spin = 0.0
+        self.realtime = False
 
     def _send_status(self, mode: str) -> None:
         fault_code = 0
@@ -62,7 +62,7 @@ class ControllerNode:
             remaining = until - time.perf_counter()
             if remaining <= 0:
                 return None
-            frame = self.ctx.recv(remaining, self.spin)
+            frame = self.ctx.recv(remaining, 0.0 if self.realtime else SPIN_S)  # polling in real time only adds jitter
             if frame is None:
                 return None
             got = self.ctx.codec.decode(frame)
@@ -70,7 +70,7 @@ class ControllerNode:
                 continue
             name, v = got
             if name == "PlantStatus":
-                self.spin = SPIN_S if int(v["TimingMode"]) == 0 else 0.0  # poll in lockstep only (in real time it only adds jitter)
+                self.realtime = int(v["TimingMode"]) == 1
                 if int(v["Mode"]) in PLANT_DONE:
                     self.plant_status = PLANT_DONE[int(v["Mode"])]
                     return None
@@ -164,9 +164,10 @@ def _main(argv: Sequence[str] | None) -> int:
     args = ap.parse_args(argv)
     stop = StopFlag()
     ctx = NodeContext(args, receiver="Controller")
-    print(f"controller: bus {ctx.bus_config.get('interface')} {ctx.bus_config.get('channel')} ({ctx.bus_choice})", flush=True)
     try:
         node = ControllerNode(ctx, args.duration, args.feedback_timeout, stop)
+        sched = set_realtime_priority(args.rt_priority)
+        print(f"controller: bus {ctx.bus_config.get('interface')} {ctx.bus_config.get('channel')} ({ctx.bus_choice}), {sched}", flush=True)
         node.run(args.start_timeout)
     finally:
         ctx.close()

@@ -144,6 +144,8 @@ def _run(args: argparse.Namespace) -> int:
     cfg = experiment_config(args)
     if args.log and Path(args.log).suffix.lower() not in (".blf", ".asc", ".log", ".csv", ".trc", ".mf4"):
         raise UsageError(f"--log must end in .blf, .asc, .log (candump), .csv, .trc or .mf4, got {args.log!r}")
+    if not 0 <= args.rt_priority <= 99:
+        raise UsageError(f"--rt-priority must be 0 (off) or 1..99, got {args.rt_priority}")
     if not 0 < args.command_deadline_ms * 1e-3 < cfg.timing.sample_time_s:
         raise UsageError(f"--command-deadline-ms must be > 0 and below the sample time, got {args.command_deadline_ms:g}")
     report, files = launch(cfg, args, _out_dir(args, "run"), plots=not args.no_plots)
@@ -171,6 +173,8 @@ def build_parser() -> argparse.ArgumentParser:
                      help="realtime: a command later than this after its tick started is a miss (default 0.8)")
     run.add_argument("--start-timeout", type=float, default=30.0, help="seconds the nodes wait for each other (default 30)")
     run.add_argument("--dbc", help="protocol DBC file (default: dbc/delta_hil.dbc)")
+    run.add_argument("--rt-priority", type=int, default=10,
+                     help="realtime: run both nodes under SCHED_FIFO with this priority where permitted (default 10; 0 = off)")
     from .buses import add_bus_options
 
     add_bus_options(run)

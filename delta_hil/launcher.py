@@ -108,8 +108,9 @@ def launch(cfg: Config, args, out: Path, plots: bool = True) -> tuple[dict[str, 
     print(f"bus: {bus_config.get('interface')} {bus_config.get('channel')} ({choice})", flush=True)
     duration = args.duration if args.duration is not None else cfg.trajectory.default_duration_s
     log_path = out / (args.log or "bus.blf")
+    rt = args.rt_priority if args.mode == "realtime" else 0  # lockstep polls: under SCHED_FIFO it starves the recorder
     common = ["--config", str(out / "config.toml"), "--out", str(out), "--duration", repr(duration),
-              "--start-timeout", repr(args.start_timeout), *bus_argv(bus_config)]
+              "--start-timeout", repr(args.start_timeout), "--rt-priority", str(rt), *bus_argv(bus_config)]
     if args.dbc:
         common += ["--dbc", args.dbc]
     tap_bus = open_bus({**bus_config, **({"receive_buffer_bytes": 8 << 20} if bus_config.get("interface") == "udp_loopback" else {})})

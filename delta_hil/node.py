@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import signal
 import sys
 import time
@@ -15,7 +16,7 @@ from .buses import BusError, add_bus_options, open_bus, resolve_bus
 from .params import Config, ConfigError, load_config
 from .protocol import Codec, ProtocolError, load_database
 
-__all__ = ["NodeError", "node_parser", "NodeContext", "run_node", "StopFlag"]
+__all__ = ["NodeError", "node_parser", "NodeContext", "run_node", "StopFlag", "set_realtime_priority"]
 
 
 class NodeError(Exception):
@@ -35,6 +36,8 @@ def node_parser(prog: str, description: str) -> argparse.ArgumentParser:
     ap.add_argument("--duration", type=float, help="simulated seconds (default: the whole experiment)")
     ap.add_argument("--dbc", help="protocol DBC file (default: the project's dbc/delta_hil.dbc)")
     ap.add_argument("--start-timeout", type=float, default=30.0, help="seconds to wait for the other node (default 30)")
+    ap.add_argument("--rt-priority", type=int, default=0,
+                    help="run under SCHED_FIFO with this priority (1-99; 0 = normal scheduling, the default)")
     add_bus_options(ap)
     return ap
 
@@ -80,7 +83,7 @@ class NodeContext:
     def recv(self, timeout: float, spin_s: float = 0.0) -> can.Message | None:
         """Next frame within ``timeout`` s; polls without sleeping for the first ``spin_s`` s.
 
-        Lockstep uses a short spin: a blocking wake-up costs about 60 us per round trip here.
+        Lockstep polls: a blocking wake-up costs 60 us or more per frame here.
         """
         if spin_s > 0.0:
             end = time.perf_counter() + min(spin_s, timeout)
@@ -109,6 +112,23 @@ class NodeContext:
             self.bus.shutdown()
         except Exception:
             pass
+
+
+def set_realtime_priority(priority: int) -> str:
+    """Switch this process to SCHED_FIFO ``priority``; returns what happened, in words.
+
+    Linux throttles real-time tasks to 95 % of each second by default
+    (kernel.sched_rt_runtime_us), so a runaway loop cannot lock the machine.
+    """
+    if priority == 0:
+        return "normal scheduling"
+    if not 1 <= priority <= 99:
+        raise NodeError(f"--rt-priority must be 0 (off) or 1..99, got {priority}")
+    try:
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
+    except (PermissionError, AttributeError, OSError) as exc:
+        return f"normal scheduling (SCHED_FIFO {priority} refused: {exc})"
+    return f"SCHED_FIFO priority {priority}"
 
 
 def run_node(body: Callable[[Sequence[str] | None], int], argv: Sequence[str] | None = None) -> int:

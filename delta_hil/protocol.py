@@ -20,7 +20,7 @@ import os
 from collections import Counter
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Iterable
+from typing import Any
 
 import can
 import cantools
@@ -186,11 +186,3 @@ def worst_case_bus_load(db: Database, bitrate: int = 1_000_000) -> tuple[float, 
             bits_per_s = frame_bits_worst_case(m.length, m.is_extended_frame) * 1000.0 / m.cycle_time
             rows.append((m.name, 100.0 * bits_per_s / bitrate))
     return sum(r[1] for r in rows), rows
-
-
-def measured_bus_load(frames: Iterable[can.Message], seconds: float, bitrate: int = 1_000_000) -> float:
-    """Load [%] of observed frames over ``seconds`` of wall time, each counted with worst-case stuffing."""
-    if seconds <= 0:
-        return 0.0
-    bits = sum(frame_bits_worst_case(len(f.data), f.is_extended_id) for f in frames)
-    return 100.0 * bits / (seconds * bitrate)

@@ -24,7 +24,7 @@ import numpy as np
 
 from delta_hil.clock import TickClock
 from delta_hil.experiment import Telemetry
-from delta_hil.node import NodeContext, NodeError, StopFlag, node_parser, run_node
+from delta_hil.node import NodeContext, NodeError, StopFlag, node_parser, run_node, set_realtime_priority
 
 from .plant import Plant, PlantDiverged
 
@@ -60,6 +60,8 @@ class PlantNode:
         self.last_codes = (0, 0, 0)
         self.late_commands = 0
         self.controller_mode = None
+        # lockstep polls for the command; in real time polling starves the controller of a core (measured:
+        # misses rose from ~0.5 % to 4-7 %), so the plant blocks
         self.spin = 0.0 if mode == "realtime" else SPIN_S
 
     # -- frames ------------------------------------------------------------
@@ -195,9 +197,11 @@ def _main(argv: Sequence[str] | None) -> int:
     if not 0 < args.command_deadline_ms * 1e-3 < ctx.config.timing.sample_time_s:
         raise NodeError(f"--command-deadline-ms must be > 0 and shorter than the sample time "
                         f"({ctx.config.timing.sample_time_s * 1e3:g} ms), got {args.command_deadline_ms:g}")
-    print(f"plant_emulator: bus {ctx.bus_config.get('interface')} {ctx.bus_config.get('channel')} ({ctx.bus_choice}), mode {args.mode}", flush=True)
     try:
         node = PlantNode(ctx, args.mode, args.duration, args.command_deadline_ms * 1e-3, args.command_timeout, stop)
+        sched = set_realtime_priority(args.rt_priority)
+        print(f"plant_emulator: bus {ctx.bus_config.get('interface')} {ctx.bus_config.get('channel')} ({ctx.bus_choice}), "
+              f"mode {args.mode}, {sched}", flush=True)
         node.run(args.start_timeout)
     finally:
         ctx.close()

@@ -1,0 +1,201 @@
+"""HIL over the loopback bus: two processes, the same codes as in process, a decodable log, nothing off-host."""
+import argparse
+import json
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import can
+import numpy as np
+import pytest
+
+from delta_hil import buses
+from delta_hil.cli import main
+from delta_hil.experiment import simulate
+from delta_hil.params import Config, load_config
+from delta_hil.protocol import DBC_PATH, load_database
+
+GROUP_HEX = "014AFFEF"  # 239.255.74.1 as /proc/net/igmp prints it
+
+
+def _tx_packets_off_loopback() -> int:
+    total = 0
+    for line in Path("/proc/net/dev").read_text().splitlines()[2:]:
+        name, data = line.split(":", 1)
+        if name.strip() != "lo":
+            total += int(data.split()[9])
+    return total
+
+
+def _igmp_devices_with_group() -> set[str]:
+    devices, current = set(), None
+    for line in Path("/proc/net/igmp").read_text().splitlines()[1:]:
+        if not line.startswith("\t"):
+            current = line.split()[1]
+        elif GROUP_HEX in line:
+            devices.add(current)
+    return devices
+
+
+def test_loopback_bus_is_a_python_can_interface_that_stays_on_lo():
+    assert "udp_loopback" in can.VALID_INTERFACES
+    a = can.Bus(interface="udp_loopback", channel="239.255.74.1:45210")
+    b = can.Bus(interface="udp_loopback", channel="239.255.74.1:45210")
+    try:
+        assert _igmp_devices_with_group() == {"lo"}  # joined on loopback only
+        assert socket.inet_ntoa(a._tx.getsockopt(socket.IPPROTO_IP, socket.IP_MULTICAST_IF, 4)) == "127.0.0.1"
+        assert a._tx.getsockopt(socket.IPPROTO_IP, socket.IP_MULTICAST_TTL) == 0
+        a.send(can.Message(arbitration_id=0x123, data=b"\x01\x02", is_extended_id=False))
+        got = b.recv(1.0)
+        assert got.arbitration_id == 0x123 and bytes(got.data) == b"\x01\x02"
+        assert a.recv(0.2) is None  # a node does not receive its own frames
+    finally:
+        a.shutdown()
+        b.shutdown()
+    with pytest.raises(can.CanInitializationError, match="multicast group"):
+        can.Bus(interface="udp_loopback", channel="10.0.0.1:5")
+
+
+def test_python_can_logger_listens_from_a_third_process(tmp_path):
+    log = tmp_path / "third.asc"
+    proc = subprocess.Popen([sys.executable, "-m", "can.logger", "-i", "udp_loopback", "-c", "239.255.74.1:45211",
+                             "-f", str(log)], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    try:
+        time.sleep(2.0)  # python-can's start-up
+        with can.Bus(interface="udp_loopback", channel="239.255.74.1:45211") as bus:
+            for k in range(5):
+                bus.send(can.Message(arbitration_id=0x110, data=bytes([k] * 8), is_extended_id=False))
+            time.sleep(0.3)
+    finally:
+        proc.send_signal(signal.SIGINT)
+        proc.wait(timeout=10)
+    frames = list(can.ASCReader(str(log)))
+    assert [f.data[0] for f in frames] == [0, 1, 2, 3, 4]
+
+
+def _bus_args(argv):
+    ap = argparse.ArgumentParser()
+    buses.add_bus_options(ap)
+    return ap.parse_args(argv)
+
+
+def test_bus_auto_picks_vcan0_when_up_else_loopback(monkeypatch):
+    monkeypatch.delenv("CAN_INTERFACE", raising=False)
+    monkeypatch.setattr(buses, "_has_config_file", lambda: False)
+    monkeypatch.setattr(buses, "vcan_is_up", lambda name="vcan0": False)
+    cfg, why = buses.resolve_bus(_bus_args([]))
+    assert cfg["interface"] == "udp_loopback" and "loopback" in why
+    monkeypatch.setattr(buses, "vcan_is_up", lambda name="vcan0": True)
+    cfg, why = buses.resolve_bus(_bus_args([]))
+    assert cfg == {"interface": "socketcan", "channel": "vcan0"} and "vcan0" in why
+    cfg, _ = buses.resolve_bus(_bus_args(["--bus", "loopback"]))
+    assert cfg["interface"] == "udp_loopback"
+    cfg, why = buses.resolve_bus(_bus_args(["-i", "pcan", "-c", "PCAN_USBBUS1", "-b", "1000000"]))
+    assert cfg == {"interface": "pcan", "channel": "PCAN_USBBUS1", "bitrate": 1000000} and "command line" in why
+    monkeypatch.setenv("CAN_INTERFACE", "virtual")
+    monkeypatch.setenv("CAN_CHANNEL", "lab")
+    cfg, why = buses.resolve_bus(_bus_args([]))
+    assert cfg["interface"] == "virtual" and cfg["channel"] == "lab" and "python-can" in why
+
+
+@pytest.fixture(scope="module")
+def lockstep_run(tmp_path_factory):
+    out = tmp_path_factory.mktemp("lockstep")
+    before = _tx_packets_off_loopback()
+    code = main(["run", "--mode", "lockstep", "--duration", "4", "--out", str(out), "--no-plots", "--preview", "--b0", "effective"])
+    after = _tx_packets_off_loopback()
+    return code, out, after - before
+
+
+def test_two_process_lockstep_run_equals_the_in_process_simulation(lockstep_run):
+    code, out, _ = lockstep_run
+    assert code == 0
+    report = json.loads((out / "report.json").read_text())
+    assert report["status"] == "completed" and report["mode"] == "lockstep" and report["ticks"] == 4000
+    cfg = load_config(out / "config.toml")
+    assert cfg.controller.preview and cfg.controller.b0 == "effective"
+    sim = simulate(cfg, 4.0)
+    hil_codes = np.load(out / "controller.npz")["dac_code"]
+    assert hil_codes.shape == (4000, 3)
+    assert np.array_equal(hil_codes, sim.telemetry["dac_code"])  # the same DAC codes, tick for tick
+    assert np.allclose(np.load(out / "plant.npz")["theta_true"], sim.telemetry["theta_true"], atol=0, rtol=0)
+
+
+def test_the_run_reports_bus_and_timing_figures(lockstep_run):
+    _, out, _ = lockstep_run
+    r = json.loads((out / "report.json").read_text())
+    frames = r["bus"]["frames"]
+    assert frames["Feedback1"] == frames["Feedback2"] == frames["Command"] == 4000
+    assert frames["PlantStatus"] >= 400 and frames["ControllerStatus"] >= 400 and "unknown" not in frames
+    assert r["bus"]["e2e_errors"] == 0 and r["bus"]["interface"] == "udp_loopback"
+    t = r["timing"]
+    assert t["ticks"] == 4000 and t["missed_commands"] == 0 and t["realtime_factor"] > 1.0
+    assert 0 < t["feedback_to_command_us"]["p50"] <= t["feedback_to_command_us"]["p99"] <= t["feedback_to_command_us"]["max"]
+    for key in ("joint_rms_deg", "cartesian_rms_mm"):
+        assert key in r["tracking"]
+
+
+def test_the_recorded_log_decodes_frame_by_frame(lockstep_run):
+    _, out, _ = lockstep_run
+    db = load_database()
+    n = 0
+    for frame in can.BLFReader(str(out / "bus.blf")):
+        msg = db.get_message_by_frame_id(frame.arbitration_id)
+        assert len(frame.data) == msg.length
+        db.decode_message(frame.arbitration_id, bytes(frame.data))
+        n += 1
+    report = json.loads((out / "report.json").read_text())
+    assert n == sum(report["bus"]["frames"].values())
+
+
+def test_a_run_sends_nothing_off_the_host(lockstep_run):
+    _, _, off_host_packets = lockstep_run
+    # the run put ~20 000 frames on the bus; any leak would show as thousands of packets
+    assert off_host_packets < 50
+
+
+def test_candump_log_decodes_with_the_cantools_command(tmp_path):
+    out = tmp_path / "run"
+    assert main(["run", "--mode", "lockstep", "--duration", "0.5", "--out", str(out), "--no-plots", "--log", "bus.log"]) == 0
+    text = (out / "bus.log").read_text().splitlines()
+    assert len(text) > 1500
+    decoded = subprocess.run([sys.executable, "-m", "cantools", "decode", "--single-line", str(DBC_PATH)],
+                             input="\n".join(text) + "\n", capture_output=True, text=True, check=True).stdout.splitlines()
+    assert len(decoded) == len(text)
+    assert not [line for line in decoded if "Unknown frame id" in line]
+    assert sum("Command(" in line for line in decoded) == 500
+
+
+def test_a_short_real_time_run_has_plausible_timing(tmp_path):
+    out = tmp_path / "rt"
+    assert main(["run", "--duration", "2", "--out", str(out), "--no-plots"]) == 0
+    r = json.loads((out / "report.json").read_text())
+    t = r["timing"]
+    assert r["mode"] == "realtime" and r["status"] == "completed"
+    assert 0.8 < t["realtime_factor"] < 1.1  # paced by the wall clock
+    assert t["missed_commands"] < 0.05 * 2000  # wide margin: the target (0.5 %) is a benchmark figure
+    assert t["tick_lateness_us"]["p99"] < 5000
+    assert t["feedback_to_command_us"]["p50"] < 800
+    assert 0 < r["bus"]["load_pct"] < 100
+
+
+@pytest.mark.parametrize("argv, words", [
+    (["run", "--interface", "socketcan", "--channel", "vcan9", "--duration", "0.1"], "cannot open CAN bus"),
+    (["run", "--log", "bus.txt"], "--log"),
+    (["run", "--mode", "fast"], "--mode"),
+    (["run", "--command-deadline-ms", "2"], "--command-deadline-ms"),
+])
+def test_bad_run_options_give_one_line_and_exit_2(argv, words, capsys, tmp_path):
+    assert main([*argv, "--out", str(tmp_path / "x")]) == 2
+    err = capsys.readouterr().err.strip()
+    assert words in err and "\n" not in err and "Traceback" not in err
+
+
+def test_nodes_reject_bad_usage_with_exit_2(tmp_path):
+    for module in ("plant_emulator", "controller"):
+        p = subprocess.run([sys.executable, "-m", module, "--config", str(tmp_path / "none.toml")], capture_output=True, text=True)
+        assert p.returncode == 2 and "does not exist" in p.stderr and "Traceback" not in p.stderr

@@ -1,0 +1,117 @@
+"""The DBC protocol: loads, fits, covers the rig's values; E2E produced, checked and counted."""
+import can
+import cantools
+import pytest
+
+from delta_hil.protocol import (
+    Codec, ProtocolError, frame_bits_worst_case, load_database, worst_case_bus_load,
+)
+
+
+@pytest.fixture
+def pair():
+    return Codec(), Codec()
+
+
+def test_dbc_loads_strictly_and_every_message_fits():
+    db = load_database()
+    assert {m.name for m in db.messages} == {"Command", "Feedback1", "Feedback2", "PlantStatus", "ControllerStatus"}
+    assert set(db.dbc.attributes) >= {"BusType", "Baudrate"} and db.dbc.attributes["Baudrate"].value == 1_000_000
+    for m in db.messages:
+        assert m.length == 8 and not m.is_extended_frame and not m.is_fd
+        assert sum(s.length for s in m.signals) <= 64
+        assert m.cycle_time in (1, 10) and len(m.senders) == 1 and m.receivers
+        for s in m.signals:
+            assert s.minimum is not None and s.maximum is not None
+    # control frames win arbitration over status frames
+    control = [db.get_message_by_name(n).frame_id for n in ("Command", "Feedback1", "Feedback2")]
+    status = [db.get_message_by_name(n).frame_id for n in ("PlantStatus", "ControllerStatus")]
+    assert max(control) < min(status)
+
+
+def test_signal_ranges_cover_what_the_rig_produces(pair):
+    tx, rx = pair
+    for count in (0, 1, 2**23, 2**24 - 1):  # the whole 24-bit counter, wrap included
+        name, v = rx.decode(tx.encode("Feedback1", {"Tick": 65535, "Count1": count}))
+        assert v["Count1"] == count and v["Tick"] == 65535
+    lsb = 10 / 8192
+    for code in (-8192, -1, 0, 1, 4365, 8191):  # the DAC's codes: -10 V .. +10 V - 1 LSB
+        _, v = rx.decode(tx.encode("Command", {"Tick": 1023, "V1": code * lsb, "V2": -code * lsb if code > -8192 else 0, "V3": 0}))
+        assert round(v["V1"] / lsb) == code
+    with pytest.raises(ProtocolError):
+        tx.encode("Command", {"Tick": 0, "V1": 10.0, "V2": 0, "V3": 0})  # +10 V is one LSB beyond the DAC
+
+
+def test_e2e_counter_and_crc_are_produced_and_checked(pair):
+    tx, rx = pair
+    frames = [tx.encode("Feedback2", {"Count2": k, "Count3": 7}) for k in range(40)]
+    assert [f.data[1] & 0xF for f in frames[:18]] == list(range(16)) + [0, 1]
+    assert len({f.data[0] for f in frames[:16]}) > 8  # the CRC covers counter and data id
+    for f in frames:
+        assert rx.decode(f) is not None
+    assert rx.stats.accepted["Feedback2"] == 40 and not rx.stats.rejected
+
+
+def test_bad_crc_and_stale_or_skipped_counters_are_rejected_and_counted(pair):
+    tx, rx = pair
+    good = [tx.encode("Command", {"Tick": k, "V1": 0.0, "V2": 0.0, "V3": 0.0}) for k in range(6)]
+    assert rx.decode(good[0]) is not None
+    corrupt = can.Message(arbitration_id=good[1].arbitration_id, data=bytes([good[1].data[0] ^ 0x01]) + bytes(good[1].data[1:]),
+                          is_extended_id=False)
+    assert rx.decode(corrupt) is None and rx.stats.rejected["crc"] == 1
+    flipped = bytearray(good[1].data)
+    flipped[5] ^= 0x10  # a data bit: caught by the CRC as well
+    assert rx.decode(can.Message(arbitration_id=0x100, data=flipped, is_extended_id=False)) is None
+    assert rx.stats.rejected["crc"] == 2
+    assert rx.decode(good[1]) is not None
+    assert rx.decode(good[1]) is None and rx.stats.rejected["counter"] == 1  # repeated (stale) counter
+    assert rx.decode(good[3]) is None and rx.stats.rejected["counter"] == 2  # one frame skipped
+    assert rx.decode(good[4]) is not None  # the stream resynchronises
+    assert rx.stats.e2e_errors == 4
+
+
+def test_foreign_and_malformed_frames_are_rejected_by_reason():
+    rx = Codec()
+    cases = [
+        (can.Message(arbitration_id=0x555, data=bytes(8), is_extended_id=False), "unknown_id"),
+        (can.Message(arbitration_id=0x100, data=bytes(8), is_extended_id=True), "unknown_id"),
+        (can.Message(arbitration_id=0x110, data=bytes(6), is_extended_id=False), "dlc"),
+        (can.Message(arbitration_id=0x110, is_remote_frame=True, dlc=8, is_extended_id=False), "remote_frame"),
+        (can.Message(arbitration_id=0x0, is_error_frame=True), "error_frame"),
+    ]
+    for frame, reason in cases:
+        assert rx.decode(frame) is None
+        assert rx.stats.rejected[reason] >= 1, reason
+
+
+def test_status_frames_are_not_e2e_protected_and_decode(pair):
+    tx, rx = pair
+    name, v = rx.decode(tx.encode("PlantStatus", {"Mode": 1, "TimingMode": 1, "Watchdog": 0, "Faults": 0,
+                                                   "SimTime": 12.345, "MissedCommands": 3}))
+    assert name == "PlantStatus" and v["SimTime"] == pytest.approx(12.345) and v["MissedCommands"] == 3
+
+
+def test_worst_case_bus_load_from_the_dbc_is_below_60_percent():
+    total, rows = worst_case_bus_load(load_database(), 1_000_000)
+    assert frame_bits_worst_case(8) == 135  # 8-byte standard frame, worst-case stuffing, with interframe space
+    # 3 control frames per ms and 2 status frames per 10 ms: (3 + 0.2) * 135 bits per ms
+    assert total == pytest.approx(3.2 * 135 / 10, rel=1e-9)
+    assert total <= 60.0
+    assert frame_bits_worst_case(8, extended=True) == 160
+
+
+def test_filters_pass_only_what_a_node_consumes():
+    codec = Codec()
+    plant = {f["can_id"] for f in codec.can_filters("Plant")}
+    ctl = {f["can_id"] for f in codec.can_filters("Controller")}
+    assert plant == {0x100, 0x301} and ctl == {0x110, 0x111, 0x300}
+
+
+def test_missing_or_corrupt_dbc_is_one_clear_error(tmp_path):
+    with pytest.raises(ProtocolError, match="does not exist"):
+        load_database(tmp_path / "none.dbc")
+    bad = tmp_path / "bad.dbc"
+    bad.write_text("BO_ 256 Command: 8 Controller\n SG_ X : 0|80@1+ (1,0) [0|1] \"\" Plant\n")
+    with pytest.raises(ProtocolError, match="not a valid DBC|lacks message"):
+        load_database(bad)
+    assert cantools.database.load_file(str(load_database.__globals__["DBC_PATH"]))
