@@ -147,8 +147,6 @@ class ControllerNode:
         self.ctx.write_json("controller.json", {
             "status": self.status, "reason": self.reason, "ticks": self.ctl.tick, "fault": self.ctl.fault,
             "stale_feedback": self.stale, "b0": list(self.ctl.b0),
-            "bus": {"choice": self.ctx.bus_choice, **{key: str(v) for key, v in self.ctx.bus_config.items()}},
-            "rx": self.ctx.codec.stats.as_dict(),
         })
 
 

@@ -105,6 +105,9 @@ class NodeContext:
             self.codec.stats.rejected["tx_error"] += 1
 
     def write_json(self, name: str, data: dict[str, Any]) -> None:
+        """Write this node's result file, adding the bus it used and its receive statistics."""
+        data = {**data, "bus": {"choice": self.bus_choice, **{k: str(v) for k, v in self.bus_config.items()}},
+                "rx": self.codec.stats.as_dict()}
         (self.out / name).write_text(json.dumps(data, indent=2) + "\n")
 
     def close(self) -> None:

@@ -175,8 +175,6 @@ class PlantNode:
             "status": self.status, "reason": self.reason, "mode": self.mode, "ticks": int(k),
             "ticks_planned": self.ticks, "wall_s": wall, "missed_commands": int(self.missed[:k].sum()),
             "late_commands": self.late_commands, "max_constraint_drift_m": self.plant.max_drift_m,
-            "bus": {"choice": self.ctx.bus_choice, **{key: str(v) for key, v in self.ctx.bus_config.items()}},
-            "rx": self.ctx.codec.stats.as_dict(),
         })
 
 
