@@ -40,7 +40,6 @@ __all__ = [
 #: the protocol's DBC file (override with the DELTA_HIL_DBC environment variable or --dbc)
 DBC_PATH = Path(__file__).resolve().parents[1] / "dbc" / "delta_hil.dbc"
 
-REASONS = ("error_frame", "remote_frame", "unknown_id", "dlc", "crc", "counter", "out_of_range")
 
 
 class ProtocolError(ValueError):
@@ -74,17 +73,19 @@ def e2e_data_id(msg: Message) -> int | None:
 
 @dataclass
 class RxStats:
-    """Accepted frames per message name and rejected frames per reason."""
+    """Frames sent and accepted per message name, rejected frames per reason."""
 
     accepted: Counter = field(default_factory=Counter)
     rejected: Counter = field(default_factory=Counter)
+    sent: Counter = field(default_factory=Counter)
 
     @property
     def e2e_errors(self) -> int:
         return self.rejected["crc"] + self.rejected["counter"]
 
     def as_dict(self) -> dict[str, Any]:
-        return {"accepted": dict(self.accepted), "rejected": {r: self.rejected[r] for r in REASONS if self.rejected[r]}}
+        return {"sent": dict(self.sent), "accepted": dict(self.accepted),
+                "rejected": {r: n for r, n in self.rejected.items() if n}}
 
 
 class Codec:
@@ -121,6 +122,7 @@ class Codec:
             raise ProtocolError(f"cannot encode {name}: {exc}") from None
         if base is not None:
             data = apply_profile2_crc(data, (base + signals["Counter"]) & 0xFF)
+        self.stats.sent[name] += 1
         return can.Message(arbitration_id=msg.frame_id, is_extended_id=False, data=data, dlc=msg.length)
 
     # -- receive -----------------------------------------------------------

@@ -15,3 +15,23 @@ def ideal_cfg() -> Config:
     return Config().replace(
         drive={"coulomb": 0.0, "stribeck_peak": 0.0, "viscous": 0.0, "ripple_amplitude": 0.0, "K2": 0.0},
     )
+
+
+def pytest_configure(config):
+    config.addinivalue_line("markers", "vcan: needs a real SocketCAN vcan0 (run inside tools/vcan-vm)")
+
+
+def pytest_collection_modifyitems(config, items):
+    """vcan tests skip where vcan0 is not up; with DELTA_HIL_REQUIRE_VCAN=1 (inside the VM) they must run."""
+    import os
+
+    from delta_hil.buses import vcan_is_up
+
+    if vcan_is_up("vcan0"):
+        return
+    if os.environ.get("DELTA_HIL_REQUIRE_VCAN") == "1":
+        raise pytest.UsageError("DELTA_HIL_REQUIRE_VCAN=1 but vcan0 is not up")
+    mark = pytest.mark.skip(reason="no SocketCAN vcan0 here (run them with tools/vcan-vm)")
+    for item in items:
+        if "vcan" in item.keywords:
+            item.add_marker(mark)

@@ -1,0 +1,139 @@
+"""Conformance over a genuine SocketCAN vcan0 (run inside tools/vcan-vm; skipped elsewhere).
+
+The emulated guest runs Python about ten times slower than the host, so the runs
+are lockstep and 4 s of simulated time: the hold, the line and the start of the circle.
+"""
+import argparse
+import json
+import re
+import signal
+import subprocess
+import threading
+import time
+
+import can
+import numpy as np
+import pytest
+
+from delta_hil import buses
+from delta_hil.cli import main
+from delta_hil.experiment import simulate
+from delta_hil.params import load_config
+from delta_hil.protocol import Codec, load_database
+
+pytestmark = pytest.mark.vcan
+
+SECONDS = 4.0
+SLOW = ["--start-timeout", "600", "--no-plots", "--mode", "lockstep"]
+CANDUMP = re.compile(r"^\((?P<t>[\d.]+)\)\s+(?P<ch>\S+)\s+(?P<id>[0-9A-F]+)#(?P<rest>\S*)")
+
+
+@pytest.fixture(scope="module")
+def vcan_run(tmp_path_factory):
+    out = tmp_path_factory.mktemp("vcan")
+    dump = open(out / "candump.log", "w")
+    reader = subprocess.Popen(["candump", "-L", "vcan0"], stdout=dump, stderr=subprocess.DEVNULL)
+    time.sleep(0.5)
+    try:
+        code = main(["run", "--interface", "socketcan", "--channel", "vcan0", "--duration", str(SECONDS), "--out", str(out), *SLOW])
+    finally:
+        time.sleep(0.5)
+        reader.send_signal(signal.SIGINT)
+        reader.wait(timeout=10)
+        dump.close()
+    return code, out
+
+
+def test_lockstep_over_vcan0_equals_loopback_and_sim(vcan_run, tmp_path):
+    code, out = vcan_run
+    assert code == 0
+    report = json.loads((out / "report.json").read_text())
+    assert report["bus"]["interface"] == "socketcan" and report["bus"]["channel"] == "vcan0"
+    assert report["status"] == "completed" and report["ticks"] == int(SECONDS * 1000)
+    loop = tmp_path / "loopback"
+    assert main(["run", "--bus", "loopback", "--duration", str(SECONDS), "--out", str(loop), *SLOW]) == 0
+    codes_vcan = np.load(out / "controller.npz")["dac_code"]
+    codes_loop = np.load(loop / "controller.npz")["dac_code"]
+    codes_sim = simulate(load_config(out / "config.toml"), SECONDS).telemetry["dac_code"]
+    assert codes_vcan.shape == (int(SECONDS * 1000), 3)
+    assert np.array_equal(codes_vcan, codes_loop)
+    assert np.array_equal(codes_vcan, codes_sim)
+
+
+def test_candump_capture_decodes_and_every_frame_is_in_the_dbc(vcan_run):
+    code, out = vcan_run
+    assert code == 0
+    db = load_database()
+    checker = Codec(db)  # an independent receiver: E2E CRCs and alive counters must all hold
+    seen = {}
+    for line in (out / "candump.log").read_text().splitlines():
+        m = CANDUMP.match(line)
+        assert m and m["ch"] == "vcan0", line
+        assert len(m["id"]) == 3, f"extended frame on the bus: {line}"
+        assert not m["rest"].startswith("R"), f"remote frame on the bus: {line}"
+        frame = can.Message(arbitration_id=int(m["id"], 16), data=bytes.fromhex(m["rest"]), is_extended_id=False)
+        msg = db.get_message_by_frame_id(frame.arbitration_id)  # KeyError: a frame outside the DBC
+        assert len(frame.data) == msg.length
+        assert checker.decode(frame) is not None, line
+        seen[msg.name] = seen.get(msg.name, 0) + 1
+    assert not checker.stats.rejected
+    assert seen["Feedback1"] == seen["Feedback2"] == seen["Command"] == int(SECONDS * 1000)
+    # each message came from the node the DBC names as its sender: the counts match what that node sent
+    plant = json.loads((out / "plant.json").read_text())["rx"]["sent"]
+    controller = json.loads((out / "controller.json").read_text())["rx"]["sent"]
+    for name, count in seen.items():
+        sender = db.get_message_by_name(name).senders[0]
+        assert (plant if sender == "Plant" else controller).get(name) == count, name
+        assert name not in (controller if sender == "Plant" else plant)
+
+
+@pytest.mark.parametrize("receiver, wanted, foreign", [("Plant", 0x100, 0x555), ("Controller", 0x300, 0x101)])
+def test_kernel_filters_keep_foreign_ids_away(receiver, wanted, foreign):
+    codec = Codec()
+    bus = can.Bus(interface="socketcan", channel="vcan0", can_filters=codec.can_filters(receiver))
+    try:
+        assert bus._is_filtered  # python-can: the filters are installed in the kernel (CAN_RAW_FILTER)
+        subprocess.run(["cansend", "vcan0", f"{foreign:03X}#1122334455667788"], check=True)
+        subprocess.run(["cansend", "vcan0", f"{wanted:03X}#0000000000000000"], check=True)
+        got = [bus.recv(2.0), bus.recv(0.5)]
+        assert got[0] is not None and got[0].arbitration_id == wanted
+        assert got[1] is None
+    finally:
+        bus.shutdown()
+
+
+def test_bus_auto_picks_vcan0(monkeypatch):
+    monkeypatch.delenv("CAN_INTERFACE", raising=False)
+    monkeypatch.setattr(buses, "_has_config_file", lambda: False)
+    ap = argparse.ArgumentParser()
+    buses.add_bus_options(ap)
+    config, why = buses.resolve_bus(ap.parse_args([]))
+    assert config == {"interface": "socketcan", "channel": "vcan0"} and "vcan0" in why
+
+
+def test_malformed_frames_are_rejected_and_counted_and_the_run_goes_on(tmp_path):
+    out = tmp_path / "hostile"
+    done = threading.Event()
+
+    def inject():
+        with can.Bus(interface="socketcan", channel="vcan0") as bus:
+            while not done.wait(0.3):
+                subprocess.run(["cansend", "vcan0", "100#0102"], check=False)  # Command with a wrong DLC
+                subprocess.run(["cansend", "vcan0", "110#R"], check=False)  # remote frame on a feedback ID
+                # an error frame of class CAN_ERR_BUSERROR (an error frame with no class bit reaches no socket)
+                bus.send(can.Message(arbitration_id=0x80, is_error_frame=True, data=bytes(8)))
+
+    t = threading.Thread(target=inject, daemon=True)
+    t.start()
+    try:
+        code = main(["run", "--interface", "socketcan", "--channel", "vcan0", "--duration", "2", "--out", str(out), *SLOW])
+    finally:
+        done.set()
+        t.join(timeout=10)
+    report = json.loads((out / "report.json").read_text())
+    assert code == 0 and report["status"] == "completed" and report["ticks"] == 2000
+    rejected = report["bus"]["rejected"]
+    assert rejected["plant"].get("dlc", 0) >= 1
+    assert rejected["controller"].get("remote_frame", 0) >= 1
+    assert rejected["plant"].get("error_frame", 0) + rejected["controller"].get("error_frame", 0) >= 1
+    assert report["bus"]["e2e_errors"] == 0
