@@ -84,6 +84,16 @@ class Controller:
         ticks = int(round(self.duration_s / Ts)) + self.d + 2
         self.reference = ReferenceTable(JointReference(self.path, cfg.robot), Ts, ticks)
         self.theta_start = self.reference.rows[0][0]
+        sp = cfg.safety
+        self.limits = (math.radians(sp.joint_min_deg), math.radians(sp.joint_max_deg))
+        self.max_step = sp.max_joint_speed_rad_s * Ts
+        lo, hi = self.limits
+        bad = np.argwhere((self.reference.theta < lo) | (self.reference.theta > hi))
+        if bad.size:
+            k, j = bad[0]
+            raise ConfigError(f"the reference leaves the joint limits: joint {j + 1} at "
+                              f"{math.degrees(self.reference.theta[k, j]):.1f} deg at t = {k * Ts:.3f} s "
+                              f"(safety.joint_min_deg / joint_max_deg = {sp.joint_min_deg:g} / {sp.joint_max_deg:g})")
         if self.law == "pd":
             dyn = DeltaDynamics(cfg.robot)
             volts_per_nm = cfg.drive.Ra / (cfg.drive.N * cfg.drive.K1)  # nominal motor model, eq. (15)
@@ -147,6 +157,8 @@ class Controller:
                 self.fault = f"feedback missing at tick {k}"
             elif len(theta) != 3 or not (math.isfinite(theta[0]) and math.isfinite(theta[1]) and math.isfinite(theta[2])):
                 self.fault = f"non-finite or malformed measurement at tick {k}: {tuple(theta)!r}"
+            else:
+                self.fault = self._implausible(k, theta)
         if self.fault is not None:
             self.v_cmd = self.v_applied = (0.0, 0.0, 0.0)
             self.codes = (0, 0, 0)
@@ -207,6 +219,18 @@ class Controller:
         inp[3:6] = self.y0
         self.observer.update(inp)
         return codes
+
+    def _implausible(self, k: int, theta: Sequence[float]) -> str | None:
+        """Why a finite measurement cannot be trusted (a jump or a joint past its stops), or None."""
+        lo, hi = self.limits
+        for j in range(3):
+            step = abs(theta[j] - self.theta_prev[j])
+            if k and step > self.max_step:
+                return (f"implausible encoder step on joint {j + 1} at tick {k}: {math.degrees(step):.2f} deg in one "
+                        f"sample (more than {self.config.safety.max_joint_speed_rad_s:g} rad/s)")
+            if not lo <= theta[j] <= hi:
+                return f"joint {j + 1} measured at {math.degrees(theta[j]):.1f} deg, outside its limits, at tick {k}"
+        return None
 
     def _output(self, v: Sequence[float]) -> tuple[tuple[int, int, int], tuple[float, float, float]]:
         """Limit to the amplifier rails, quantise to DAC codes; the voltage the plant will apply."""

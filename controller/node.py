@@ -7,7 +7,12 @@ counter) it runs one controller tick and answers with Command k. Before the
 first feedback it announces itself (ControllerStatus "ready" every 100 ms).
 
 A skipped feedback tick is a missing measurement: the controller latches its
-0 V fault, as the controller does in process. Results in ``--out``:
+0 V fault, as the controller does in process. It also faults (and keeps
+answering with 0 V) when ``safety.e2e_fault_after`` feedback frames in a row fail
+their E2E check, on an implausible encoder step or a joint past its limits, and
+when the plant reports its watchdog tripped; it stops when feedback stops for
+``safety.feedback_timeout_s``. It enables the plant's amplifiers (PlantControl)
+when it is ready, and never re-enables them by itself after a trip. Results in ``--out``:
 ``controller.npz`` (its telemetry per tick) and ``controller.json``.
 """
 from __future__ import annotations
@@ -44,16 +49,20 @@ class ControllerNode:
         self.status, self.reason = "completed", ""
         self.plant_status: str | None = None
         self.realtime = False
+        self.feedback_ids = {ctx.codec.db.get_message_by_name(n).frame_id for n in ("Feedback1", "Feedback2")}
+        self.e2e_in_row = 0
+        self.e2e_limit = ctx.config.safety.e2e_fault_after
 
     def _send_status(self, mode: str) -> None:
         fault_code = 0
         if self.ctl.fault:
-            fault_code = 1 if "missing" in self.ctl.fault else 2
-        self.ctx.send(self.ctx.codec.encode("ControllerStatus", {
+            f = self.ctl.fault
+            fault_code = 1 if "missing" in f else 3 if "E2E" in f else 4 if "plant" in f else 2
+        self.ctx.send("ControllerStatus", {
             "Mode": MODES[mode], "Law": LAWS[self.ctl.law], "FaultCode": fault_code,
             "RxErrors": min(65535, sum(self.ctx.codec.stats.rejected.values())),
             "LastTick": max(0, self.ctl.tick - 1) % 65536,
-        }))
+        }, self.ctl.tick * self.ctl.Ts)
 
     def _feedback(self, timeout: float) -> tuple[int, tuple[int, int, int]] | None:
         """The next complete feedback (full tick number, raw counters), or None on timeout."""
@@ -67,9 +76,17 @@ class ControllerNode:
                 return None
             got = self.ctx.codec.decode(frame)
             if got is None:
+                if frame.arbitration_id in self.feedback_ids:
+                    self.e2e_in_row += 1
+                    if self.e2e_in_row >= self.e2e_limit and not self.ctl.fault:
+                        self.ctl.fault = f"E2E: {self.e2e_in_row} feedback frames in a row rejected at tick {self.ctl.tick}"
                 continue
             name, v = got
+            if name in ("Feedback1", "Feedback2"):
+                self.e2e_in_row = 0
             if name == "PlantStatus":
+                if int(v["Watchdog"]) == 1 and not self.ctl.fault and self.ctl.tick:
+                    self.ctl.fault = f"plant watchdog tripped (reported at tick {self.ctl.tick})"
                 self.realtime = int(v["TimingMode"]) == 1
                 if int(v["Mode"]) in PLANT_DONE:
                     self.plant_status = PLANT_DONE[int(v["Mode"])]
@@ -92,6 +109,7 @@ class ControllerNode:
         until = time.perf_counter() + timeout
         while not self.stop and time.perf_counter() < until and self.plant_status is None:
             self._send_status("ready")
+            self.ctx.send("PlantControl", {"Request": 1})  # enable the amplifiers: we are ready
             got = self._feedback(0.1)
             if got is not None:
                 return got
@@ -117,10 +135,10 @@ class ControllerNode:
             else:
                 while ctl.tick < k:  # feedback ticks skipped: missing measurements
                     ctl.step_counts(None)
+                self.ctx.node_fault(k * ctl.Ts)
                 codes = ctl.step_counts(counts)
-                self.ctx.send(self.ctx.codec.encode("Command", {
-                    "Tick": k % 1024, "V1": codes[0] * self.lsb, "V2": codes[1] * self.lsb, "V3": codes[2] * self.lsb},
-                    strict=False))
+                self.ctx.send("Command", {"Tick": k % 1024, "V1": codes[0] * self.lsb, "V2": codes[1] * self.lsb,
+                                          "V3": codes[2] * self.lsb}, k * ctl.Ts, strict=False)
                 if k < self.ticks:
                     self.telemetry.record_controller(k, ctl)
                 if k % 10 == 9:
@@ -140,13 +158,15 @@ class ControllerNode:
         self._finish()
 
     def _finish(self) -> None:
+        if self.status == "aborted":  # stopped by a signal: take the amplifiers off at once
+            self.ctx.send("PlantControl", {"Request": 2})
         final = "finished" if self.status == "completed" else "fault"
         self._send_status(final)
         out = self.ctx.out
         self.telemetry.save(out / "controller.npz", tuple(g for g in self.telemetry.data if g not in Telemetry.PLANT_GROUPS))
         self.ctx.write_json("controller.json", {
             "status": self.status, "reason": self.reason, "ticks": self.ctl.tick, "fault": self.ctl.fault,
-            "stale_feedback": self.stale, "b0": list(self.ctl.b0),
+            "stale_feedback": self.stale, "b0": list(self.ctl.b0), "faults_injected": self.ctx.faults.events,
         })
 
 
@@ -157,13 +177,11 @@ def main(argv: Sequence[str] | None = None) -> int:
 
 def _main(argv: Sequence[str] | None) -> int:
     ap = node_parser("controller", "The Delta controller as a CAN node.")
-    ap.add_argument("--feedback-timeout", type=float, default=2.0,
-                    help="seconds without feedback, once running, that end the run as a fault (default 2)")
     args = ap.parse_args(argv)
     stop = StopFlag()
     ctx = NodeContext(args, receiver="Controller")
     try:
-        node = ControllerNode(ctx, args.duration, args.feedback_timeout, stop)
+        node = ControllerNode(ctx, args.duration, ctx.config.safety.feedback_timeout_s, stop)
         sched = set_realtime_priority(args.rt_priority)
         print(f"controller: bus {ctx.bus_config.get('interface')} {ctx.bus_config.get('channel')} ({ctx.bus_choice}), {sched}", flush=True)
         node.run(args.start_timeout)

@@ -30,7 +30,7 @@ class _Parser(argparse.ArgumentParser):
 
 def _demo(args: argparse.Namespace) -> int:
     """Physics demo: a free fall with 0 V and a pose held with the closed-form holding voltage."""
-    from plant_emulator.plant import Plant, PlantDiverged
+    from plant_emulator.plant import JointLimitError, Plant, PlantDiverged
 
     cfg = load_config(args.config)
     print(f"{'case':<10} {'t [s]':>6} {'theta [deg]':>26} {'p [mm]':>26} {'i [A]':>8}")
@@ -46,7 +46,7 @@ def _demo(args: argparse.Namespace) -> int:
                     print(f"{case:<10} {plant.t:6.2f} {th[0]:8.2f} {th[1]:8.2f} {th[2]:8.2f} "
                           f"{p[0]:8.2f} {p[1]:8.2f} {p[2]:8.2f} {plant.current[0]:8.3f}")
                 plant.step_codes(codes)
-        except PlantDiverged as exc:
+        except (PlantDiverged, JointLimitError) as exc:
             print(f"{case:<10} stopped: {exc}")
     return 0
 
@@ -148,6 +148,15 @@ def _run(args: argparse.Namespace) -> int:
         raise UsageError(f"--rt-priority must be 0 (off) or 1..99, got {args.rt_priority}")
     if not 0 < args.command_deadline_ms * 1e-3 < cfg.timing.sample_time_s:
         raise UsageError(f"--command-deadline-ms must be > 0 and below the sample time, got {args.command_deadline_ms:g}")
+    from .faults import parse_fault
+    from .protocol import load_database
+
+    senders = {m.name: m.senders[0] for m in load_database(args.dbc).messages if m.senders}
+    for text in args.fault:
+        try:
+            parse_fault(text, senders)
+        except ValueError as exc:
+            raise UsageError(str(exc)) from None
     report, files = launch(cfg, args, _out_dir(args, "run"), plots=not args.no_plots)
     print_summary(report, files)
     return 0 if report["status"] == "completed" else 1
@@ -173,6 +182,10 @@ def build_parser() -> argparse.ArgumentParser:
                      help="realtime: a command later than this after its tick started is a miss (default 0.8)")
     run.add_argument("--start-timeout", type=float, default=30.0, help="seconds the nodes wait for each other (default 30)")
     run.add_argument("--dbc", help="protocol DBC file (default: dbc/delta_hil.dbc)")
+    run.add_argument("--fault", action="append", default=[], metavar="SPEC",
+                     help="inject a fault, repeatable: drop|delay|duplicate|reorder|bitflip|freeze_counter:msg=NAME,..., "
+                          "stall|kill:node=controller,..., flood:rate=N (see delta_hil.faults)")
+    run.add_argument("--fault-seed", type=int, default=0, help="seed of the fault injection (default 0)")
     run.add_argument("--rt-priority", type=int, default=10,
                      help="realtime: run both nodes under SCHED_FIFO with this priority where permitted (default 10; 0 = off)")
     from .buses import add_bus_options

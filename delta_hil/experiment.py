@@ -144,7 +144,7 @@ def _check_divergence(telemetry: Telemetry, k: int) -> str:
 def simulate(config: Config, duration_s: float | None = None) -> RunResult:
     """In-process closed loop (``delta-hil sim``)."""
     from controller.laws import Controller
-    from plant_emulator.plant import Plant, PlantDiverged
+    from plant_emulator.plant import JointLimitError, Plant, PlantDiverged
 
     t0 = time.perf_counter()
     ctl = Controller(config, duration_s)
@@ -160,14 +160,16 @@ def simulate(config: Config, duration_s: float | None = None) -> RunResult:
         if ctl.fault:
             result.status, result.reason, result.ended_at_s = "fault", ctl.fault, k * ctl.Ts
             break
-        reason = _check_divergence(tel, k)
+        reason, status = _check_divergence(tel, k), "diverged"
         if not reason:
             try:
                 counts = plant.step_codes(codes)
                 continue
             except PlantDiverged as exc:
                 reason = str(exc)
-        result.status, result.reason, result.ended_at_s = "diverged", reason, k * ctl.Ts
+            except JointLimitError as exc:
+                reason, status = str(exc), "limit"
+        result.status, result.reason, result.ended_at_s = status, reason, k * ctl.Ts
         break
     result.wall_s = time.perf_counter() - t0
     result.extra["loop_wall_s"] = time.perf_counter() - t_loop

@@ -12,6 +12,8 @@ from __future__ import annotations
 
 import json
 import math
+import random
+import signal
 import subprocess
 import sys
 import threading
@@ -26,6 +28,7 @@ import numpy as np
 from .buses import bus_argv, open_bus, resolve_bus
 from .experiment import RunResult, Telemetry, summarise, write_run
 from .params import Config, dump_config
+from .faults import parse_fault
 from .protocol import Codec, frame_bits_worst_case, load_database
 
 __all__ = ["launch"]
@@ -91,6 +94,46 @@ class _Recorder(threading.Thread):
             listener.stop()
 
 
+class _Flood(threading.Thread):
+    """A third node that floods the bus with random frames (the ``flood`` fault)."""
+
+    def __init__(self, spec, bus_config: dict, tap: "_Tap", seed: int, log_path: Path) -> None:
+        super().__init__(name="flood", daemon=True)
+        self.spec, self.bus_config, self.tap, self.log_path = spec, bus_config, tap, log_path
+        self.rng = random.Random(f"{seed}:flood")
+        self._stop_event = threading.Event()
+        self.sent = 0
+
+    def run(self) -> None:
+        bus = open_bus(self.bus_config)
+        try:
+            while not self._stop_event.is_set() and self.tap.sim_time < self.spec.at:
+                time.sleep(0.01)
+            t0, period = time.perf_counter(), 1.0 / self.spec.rate
+            while not self._stop_event.is_set() and time.perf_counter() - t0 < self.spec.duration:
+                rng = self.rng
+                ext = rng.random() < 0.2
+                dlc = rng.randrange(9)
+                msg = can.Message(arbitration_id=rng.randrange(1 << (29 if ext else 11)), is_extended_id=ext,
+                                  is_remote_frame=rng.random() < 0.05, dlc=dlc, data=bytes(rng.randrange(256) for _ in range(dlc)))
+                if msg.is_remote_frame:
+                    msg.data = bytearray()
+                try:
+                    bus.send(msg)
+                    self.sent += 1
+                except can.CanError:
+                    pass
+                time.sleep(max(0.0, t0 + self.sent * period - time.perf_counter()))
+        finally:
+            bus.shutdown()
+            with open(self.log_path, "a") as fh:
+                fh.write(json.dumps({"node": "flood", "fault": self.spec.text, "detail": f"{self.sent} random frames sent"}) + "\n")
+
+    def stop(self) -> None:
+        self._stop_event.set()
+        self.join(timeout=5.0)
+
+
 def _percentiles_us(x: np.ndarray) -> dict[str, float] | None:
     x = x[np.isfinite(x)]
     if x.size == 0:
@@ -113,14 +156,23 @@ def launch(cfg: Config, args, out: Path, plots: bool = True) -> tuple[dict[str, 
               "--start-timeout", repr(args.start_timeout), "--rt-priority", str(rt), *bus_argv(bus_config)]
     if args.dbc:
         common += ["--dbc", args.dbc]
+    senders = {m.name: m.senders[0] for m in codec.db.messages if m.senders}
+    specs = [parse_fault(text, senders) for text in args.fault]  # ValueError: one line, exit 2
+    for text in args.fault:
+        common += ["--fault", text]
+    common += ["--fault-seed", str(args.fault_seed)]
     tap_bus = open_bus({**bus_config, **({"receive_buffer_bytes": 8 << 20} if bus_config.get("interface") == "udp_loopback" else {})})
     tap = _Tap(codec)
     recorder = _Recorder(tap_bus, [can.Logger(str(log_path)), tap])
     recorder.start()
     procs: dict[str, subprocess.Popen] = {}
+    floods = [_Flood(spec, bus_config, tap, args.fault_seed, out / "faults-flood.jsonl") for spec in specs if spec.kind == "flood"]
     aborted = ""
     t_start = time.perf_counter()
+    previous = signal.signal(signal.SIGTERM, _terminate)
     try:
+        for flood in floods:
+            flood.start()
         for name, module, extra in (
             ("controller", "controller", []),
             ("plant", "plant_emulator", ["--mode", args.mode, "--command-deadline-ms", repr(args.command_deadline_ms)]),
@@ -131,31 +183,59 @@ def launch(cfg: Config, args, out: Path, plots: bool = True) -> tuple[dict[str, 
         aborted = _supervise(procs, tap, duration)
     except KeyboardInterrupt:
         aborted = "interrupted (Ctrl-C)"
+    except _Terminated:
+        aborted = "terminated (SIGTERM)"
     finally:
+        signal.signal(signal.SIGTERM, previous)
+        for flood in floods:
+            flood.stop()
         _stop_all(procs)
         time.sleep(0.05)
         recorder.stop()  # drains, then flushes and closes the log
         tap_bus.shutdown()
     wall = time.perf_counter() - t_start
     result, report = _collect(cfg, out, duration, procs, tap, bus_config, choice, log_path, aborted, wall)
+    report["faults"] = _fault_report(specs, out)
     return report, write_run(out, result, report, plots=plots) + [log_path]
 
 
+class _Terminated(Exception):
+    """SIGTERM to the launcher."""
+
+
+def _terminate(_signum, _frame) -> None:
+    raise _Terminated()
+
+
+def _fault_report(specs, out: Path) -> dict[str, Any]:
+    """The faults asked for and the events the nodes recorded (faults-*.jsonl)."""
+    events: Counter = Counter()
+    for path in sorted(out.glob("faults-*.jsonl")):
+        for line in path.read_text().splitlines():
+            try:
+                events[json.loads(line)["fault"]] += 1
+            except (ValueError, KeyError):
+                continue
+    return {"injected": [dict(s.as_dict(), events=events.get(s.text, 0)) for s in specs],
+            "logs": sorted(p.name for p in out.glob("faults-*.jsonl"))}
+
+
 def _supervise(procs: dict[str, subprocess.Popen], tap: _Tap, duration: float) -> str:
-    """Wait for both nodes, printing progress; returns why the run was cut short ('' if it was not)."""
+    """Wait for both nodes, printing progress; returns why the run was cut short ('' if it was not).
+
+    A dead controller is the plant's business (its watchdog takes it to the safe state and
+    it finishes the run); a dead plant ends the run after the controller had 3 s to notice.
+    """
     last_print = 0.0
     while True:
         codes = {n: p.poll() for n, p in procs.items()}
         if all(c is not None for c in codes.values()):
             return ""
-        for name, code in codes.items():
-            if code not in (None, 0):
-                other = "plant" if name == "controller" else "controller"
-                if codes[other] is None:  # give the other node a moment to notice by itself
-                    try:
-                        procs[other].wait(timeout=3.0)
-                    except subprocess.TimeoutExpired:
-                        return f"{name} exited with status {code}"
+        if codes["plant"] not in (None, 0) and codes["controller"] is None:
+            try:
+                procs["controller"].wait(timeout=3.0)
+            except subprocess.TimeoutExpired:
+                return f"plant exited with status {codes['plant']}"
         now = time.perf_counter()
         if now - last_print > 1.0 and sys.stdout.isatty() or now - last_print > 5.0:
             print(f"  t = {tap.sim_time:6.2f} s / {duration:g} s", flush=True)
@@ -233,4 +313,7 @@ def _collect(cfg: Config, out: Path, duration: float, procs, tap: _Tap, bus_conf
         "load_pct": round(100.0 * tap.bits / (seconds * 1_000_000), 2) if seconds > 0 else None,
     }
     report["timing"] = timing
+    report["watchdog"] = plant.get("watchdog")
+    report["controller_node"] = {"status": ctl.get("status"), "reason": ctl.get("reason"), "fault": ctl.get("fault"),
+                                 "exit_status": procs["controller"].returncode if "controller" in procs else None}
     return result, report

@@ -13,6 +13,7 @@ from typing import Any, Callable, Sequence
 import can
 
 from .buses import BusError, add_bus_options, open_bus, resolve_bus
+from .faults import FaultInjector, parse_fault
 from .params import Config, ConfigError, load_config
 from .protocol import Codec, ProtocolError, load_database
 
@@ -36,6 +37,9 @@ def node_parser(prog: str, description: str) -> argparse.ArgumentParser:
     ap.add_argument("--duration", type=float, help="simulated seconds (default: the whole experiment)")
     ap.add_argument("--dbc", help="protocol DBC file (default: the project's dbc/delta_hil.dbc)")
     ap.add_argument("--start-timeout", type=float, default=30.0, help="seconds to wait for the other node (default 30)")
+    ap.add_argument("--fault", action="append", default=[], metavar="SPEC",
+                    help="inject a fault (repeatable), e.g. drop:msg=Command,p=0.1,at=2; see delta_hil.faults")
+    ap.add_argument("--fault-seed", type=int, default=0, help="seed of the fault injection (default 0)")
     ap.add_argument("--rt-priority", type=int, default=0,
                     help="run under SCHED_FIFO with this priority (1-99; 0 = normal scheduling, the default)")
     add_bus_options(ap)
@@ -69,6 +73,10 @@ class NodeContext:
         self._check_dac_matches_protocol()
         self.out = Path(args.out)
         self.out.mkdir(parents=True, exist_ok=True)
+        senders = {m.name: m.senders[0] for m in self.codec.db.messages if m.senders}
+        specs = [parse_fault(text, senders) for text in args.fault]
+        self.node = receiver.lower()
+        self.faults = FaultInjector(specs, self.node, self.codec, args.fault_seed, self.out / f"faults-{self.node}.jsonl")
         self.bus_config, self.bus_choice = resolve_bus(args)
         # kernel-side (SocketCAN) or user-space filters: only the IDs this node consumes
         self.bus: can.BusABC = open_bus(self.bus_config, self.codec.can_filters(receiver))
@@ -83,8 +91,14 @@ class NodeContext:
     def recv(self, timeout: float, spin_s: float = 0.0) -> can.Message | None:
         """Next frame within ``timeout`` s; polls without sleeping for the first ``spin_s`` s.
 
-        Lockstep polls: a blocking wake-up costs 60 us or more per frame here.
+        Lockstep polls: a blocking wake-up costs 60 us or more per frame here. Frames
+        the fault injection delayed are sent when due, in here.
         """
+        if self.faults.pending:
+            self._send_due()
+            nxt = self.faults.next_due()
+            if nxt is not None:
+                timeout = min(timeout, max(0.0, nxt - time.perf_counter()))
         if spin_s > 0.0:
             end = time.perf_counter() + min(spin_s, timeout)
             while True:
@@ -97,12 +111,36 @@ class NodeContext:
                     break
         return self.bus.recv(timeout=max(0.0, timeout))
 
-    def send(self, frame: can.Message) -> None:
-        """Send one frame; a full transmit queue is counted, not fatal."""
+    def send(self, name: str, signals: dict[str, Any], t: float = 0.0, strict: bool = True) -> None:
+        """Encode message ``name`` and put it on the bus (through the fault injection, if any).
+
+        ``t`` is the simulated time, for faults that start or stop at a time; ``strict=False``
+        skips the range check for the per-tick frames (see :meth:`Codec.encode`).
+        """
+        frame = self.codec.encode(name, signals, strict=strict)
+        frames = self.faults.outgoing(frame, name, t, time.perf_counter()) if self.faults else (frame,)
+        for f in frames:
+            self._put(f)
+
+    def _send_due(self) -> None:
+        for f in self.faults.due(time.perf_counter()):
+            self._put(f)
+
+    def _put(self, frame: can.Message) -> None:
         try:
             self.bus.send(frame, timeout=0.01)
         except can.CanError:
             self.codec.stats.rejected["tx_error"] += 1
+
+    def node_fault(self, t: float) -> None:
+        """Stall or kill this process when a node fault starts at simulated time t."""
+        action = self.faults.node_action(t) if self.faults.node_faults else None
+        if action is None:
+            return
+        kind, seconds = action
+        if kind == "kill":
+            os.kill(os.getpid(), signal.SIGKILL)
+        time.sleep(seconds)
 
     def write_json(self, name: str, data: dict[str, Any]) -> None:
         """Write this node's result file, adding the bus it used and its receive statistics."""
@@ -111,6 +149,7 @@ class NodeContext:
         (self.out / name).write_text(json.dumps(data, indent=2) + "\n")
 
     def close(self) -> None:
+        self.faults.close()
         try:
             self.bus.shutdown()
         except Exception:

@@ -32,6 +32,7 @@ __all__ = [
     "TimingParams",
     "ControllerParams",
     "TrajectoryParams",
+    "SafetyParams",
     "Config",
     "load_config",
     "dump_config",
@@ -294,6 +295,23 @@ class TrajectoryParams(_Section):
         return self.hold_s + (self.line_s if self.kind == "point" else 0.0) + 1.0
 
 
+@dataclass(frozen=True)
+class SafetyParams(_Section):
+    """Watchdogs, plausibility and limits (assumed values; set them from the real rig)."""
+
+    _name = "safety"
+    watchdog_s: float = _f(0.02, "s", "nonnegative", doc="plant: no valid command for this long (simulated time) -> 0 V; 0 disables")
+    joint_min_deg: float = _f(-60.0, "deg", "any", doc="lowest joint angle (the arms' lower stops)")
+    joint_max_deg: float = _f(90.0, "deg", "any", doc="highest joint angle (upper stops)")
+    max_joint_speed_rad_s: float = _f(50.0, "rad/s", doc="controller: a counter step faster than this in one sample is implausible")
+    e2e_fault_after: int = _f(5, "frames", doc="controller: this many rejected feedback frames in a row -> fault")
+    feedback_timeout_s: float = _f(2.0, "s", doc="controller: no feedback for this long (wall time) once running -> fault")
+
+    def _validate(self) -> None:
+        if self.joint_min_deg >= self.joint_max_deg:
+            self._fail("joint_min_deg", f"must be below joint_max_deg = {self.joint_max_deg}, got {self.joint_min_deg}")
+
+
 _SECTIONS = {
     "robot": RobotParams,
     "drive": DriveParams,
@@ -302,6 +320,7 @@ _SECTIONS = {
     "timing": TimingParams,
     "controller": ControllerParams,
     "trajectory": TrajectoryParams,
+    "safety": SafetyParams,
 }
 
 
@@ -316,6 +335,7 @@ class Config:
     timing: TimingParams = field(default_factory=TimingParams)
     controller: ControllerParams = field(default_factory=ControllerParams)
     trajectory: TrajectoryParams = field(default_factory=TrajectoryParams)
+    safety: SafetyParams = field(default_factory=SafetyParams)
 
     @classmethod
     def from_dict(cls, data: dict[str, Any]) -> "Config":

@@ -55,7 +55,7 @@ def load_database(path: str | Path | None = None) -> Database:
         raise ProtocolError(f"DBC file {p} does not exist") from None
     except Exception as exc:  # cantools raises several parser errors
         raise ProtocolError(f"DBC file {p} is not a valid DBC: {str(exc).splitlines()[0]}") from None
-    for name in ("Command", "Feedback1", "Feedback2", "PlantStatus", "ControllerStatus"):
+    for name in ("Command", "Feedback1", "Feedback2", "PlantControl", "PlantStatus", "ControllerStatus"):
         try:
             db.get_message_by_name(name)
         except KeyError:

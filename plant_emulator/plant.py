@@ -26,11 +26,15 @@ from delta_hil.params import Config
 from .drive import Amplifier, Drive
 from delta_hil.dynamics import DeltaDynamics
 
-__all__ = ["Plant", "PlantState", "PlantDiverged"]
+__all__ = ["Plant", "PlantState", "PlantDiverged", "JointLimitError"]
 
 
 class PlantDiverged(RuntimeError):
     """The rig left every physical assembly (singularity, constraint drift or non-finite state)."""
+
+
+class JointLimitError(RuntimeError):
+    """A joint reached its mechanical stop (``safety.joint_min_deg`` / ``joint_max_deg``)."""
 
 
 @dataclass(frozen=True)
@@ -91,6 +95,7 @@ class Plant:
         self.delay_samples = cfg.timing.delay_samples
         self._h = self.dt / self.substeps
         self._etd = _etd_coefficients(self.drive.electrical_pole, self._h)
+        self.limits = (math.radians(cfg.safety.joint_min_deg), math.radians(cfg.safety.joint_max_deg))
         self.reset(start_m if start_m is not None else cfg.trajectory.start_m)
 
     def reset(self, start_m: Sequence[float]) -> None:
@@ -107,7 +112,17 @@ class Plant:
         self.v_applied = (0.0, 0.0, 0.0)
         self.max_drift_m = 0.0
         self.last_drift_m = 0.0
+        self.enabled = True
         self.counts = self._read_counters()
+
+    def disable(self) -> None:
+        """Safe state: the amplifiers' enable line drops, 0 V from now on, the delay FIFO is flushed."""
+        self.enabled = False
+        self.fifo = deque([(0, 0, 0)] * self.delay_samples)
+
+    def enable(self) -> None:
+        """Leave the safe state: codes written from now on reach the motors (after the delay)."""
+        self.enabled = True
 
     @property
     def t(self) -> float:
@@ -120,6 +135,8 @@ class Plant:
         if len(codes) != 3:
             raise ValueError(f"expected 3 DAC codes, got {len(codes)}")
         codes = (self.dac.check(codes[0]), self.dac.check(codes[1]), self.dac.check(codes[2]))
+        if not self.enabled:
+            codes = (0, 0, 0)
         if self.delay_samples:
             self.fifo.append(codes)
             codes = self.fifo.popleft()
@@ -131,6 +148,11 @@ class Plant:
         self.tick += 1
         self._project()
         self.counts = self._read_counters()
+        lo, hi = self.limits
+        for j, th in enumerate(self.theta):
+            if not lo <= th <= hi:
+                raise JointLimitError(f"joint {j + 1} at {math.degrees(th):.1f} deg, outside its stops "
+                                      f"[{math.degrees(lo):g}, {math.degrees(hi):g}] deg at t = {self.t:.3f} s")
         return self.counts
 
     def step_volts(self, volts: Sequence[float]) -> tuple[int, int, int]:

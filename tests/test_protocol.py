@@ -15,16 +15,18 @@ def pair():
 
 def test_dbc_loads_strictly_and_every_message_fits():
     db = load_database()
-    assert {m.name for m in db.messages} == {"Command", "Feedback1", "Feedback2", "PlantStatus", "ControllerStatus"}
+    assert {m.name for m in db.messages} == {"Command", "Feedback1", "Feedback2", "PlantControl", "PlantStatus", "ControllerStatus"}
     assert set(db.dbc.attributes) >= {"BusType", "Baudrate"} and db.dbc.attributes["Baudrate"].value == 1_000_000
     for m in db.messages:
         assert m.length == 8 and not m.is_extended_frame and not m.is_fd
         assert sum(s.length for s in m.signals) <= 64
-        assert m.cycle_time in (1, 10) and len(m.senders) == 1 and m.receivers
+        periodic = m.dbc.attributes.get("GenMsgSendType") is None or m.dbc.attributes["GenMsgSendType"].value == "Cyclic"
+        assert (m.cycle_time in (1, 10)) if periodic else not m.cycle_time
+        assert len(m.senders) == 1 and m.receivers
         for s in m.signals:
             assert s.minimum is not None and s.maximum is not None
     # control frames win arbitration over status frames
-    control = [db.get_message_by_name(n).frame_id for n in ("Command", "Feedback1", "Feedback2")]
+    control = [db.get_message_by_name(n).frame_id for n in ("Command", "Feedback1", "Feedback2", "PlantControl")]
     status = [db.get_message_by_name(n).frame_id for n in ("PlantStatus", "ControllerStatus")]
     assert max(control) < min(status)
 
@@ -104,7 +106,7 @@ def test_filters_pass_only_what_a_node_consumes():
     codec = Codec()
     plant = {f["can_id"] for f in codec.can_filters("Plant")}
     ctl = {f["can_id"] for f in codec.can_filters("Controller")}
-    assert plant == {0x100, 0x301} and ctl == {0x110, 0x111, 0x300}
+    assert plant == {0x100, 0x120, 0x301} and ctl == {0x110, 0x111, 0x300}
 
 
 def test_missing_or_corrupt_dbc_is_one_clear_error(tmp_path):

@@ -1,0 +1,225 @@
+"""Built-in fault injection between a node and the bus: seeded, reproducible, recorded.
+
+A fault is given as ``KIND[:key=value,...]`` (``delta-hil run --fault``, repeatable)::
+
+    drop:msg=Command,p=0.1            drop a fraction p of a message's frames (p=1: all)
+    delay:msg=Command,ms=2            delay them by a fixed time, or ms=0.5-3 (uniform random)
+    duplicate:msg=Feedback1,p=0.05    send some twice
+    reorder:msg=Command,p=0.05        swap a frame with the sender's next frame
+    bitflip:msg=Command,p=0.01        flip one random bit of the payload; fix_crc=1 recomputes the E2E CRC
+    freeze_counter:msg=Command        the E2E alive counter stops advancing (CRC still valid)
+    stall:node=controller,ms=50       the node stops for a while (no frames in or out)
+    kill:node=controller              SIGKILL of the node's process
+    flood:rate=2000,for=1             random frames from a third node (the launcher), rate per second
+
+Every fault takes ``at=SECONDS`` (simulated time it starts, default 0) and
+``for=SECONDS`` (how long it lasts, default: to the end). Frame faults act in
+the sending node (the message's DBC sender), just before its frame reaches
+the bus; each injected event goes to ``faults-<node>.jsonl`` in the run folder.
+The random choices come from ``--fault-seed`` and the fault's position, so a
+run can be repeated exactly (in lockstep).
+"""
+from __future__ import annotations
+
+import json
+import random
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import can
+from cantools.autosar.end_to_end import apply_profile2_crc
+
+__all__ = ["FaultSpec", "parse_fault", "FaultInjector", "FRAME_KINDS", "NODE_KINDS"]
+
+FRAME_KINDS = ("drop", "delay", "duplicate", "reorder", "bitflip", "freeze_counter")
+NODE_KINDS = ("stall", "kill")
+KINDS = FRAME_KINDS + NODE_KINDS + ("flood",)
+_KEYS = {
+    "drop": {"msg", "p"}, "delay": {"msg", "ms"}, "duplicate": {"msg", "p"}, "reorder": {"msg", "p"},
+    "bitflip": {"msg", "p", "fix_crc"}, "freeze_counter": {"msg"}, "stall": {"node", "ms"}, "kill": {"node"},
+    "flood": {"rate"},
+}
+
+
+@dataclass(frozen=True)
+class FaultSpec:
+    """One parsed ``--fault``."""
+
+    kind: str
+    text: str
+    msg: str | None = None
+    node: str | None = None
+    p: float = 1.0
+    ms: tuple[float, float] = (0.0, 0.0)
+    fix_crc: bool = False
+    rate: float = 1000.0
+    at: float = 0.0
+    duration: float = float("inf")
+    extra: dict[str, Any] = field(default_factory=dict)
+
+    def active(self, t: float) -> bool:
+        return self.at <= t < self.at + self.duration
+
+    def as_dict(self) -> dict[str, Any]:
+        return {"spec": self.text, "kind": self.kind, "msg": self.msg, "node": self.node, "at_s": self.at,
+                "for_s": None if self.duration == float("inf") else self.duration}
+
+
+def _number(key: str, value: str, text: str, lo: float = 0.0, hi: float = float("inf")) -> float:
+    try:
+        v = float(value)
+    except ValueError:
+        raise ValueError(f"--fault {text!r}: {key} must be a number, got {value!r}") from None
+    if not lo <= v <= hi:
+        raise ValueError(f"--fault {text!r}: {key} must be in [{lo:g}, {hi:g}], got {value}")
+    return v
+
+
+def parse_fault(text: str, messages: dict[str, str]) -> FaultSpec:
+    """Parse one spec; ``messages`` maps message names to their sender node. ValueError names what is wrong."""
+    kind, _, rest = text.partition(":")
+    if kind not in KINDS:
+        raise ValueError(f"--fault {text!r}: unknown kind {kind!r}; accepted: {', '.join(KINDS)}")
+    kv: dict[str, str] = {}
+    for item in filter(None, rest.split(",")):
+        key, eq, value = item.partition("=")
+        if not eq:
+            raise ValueError(f"--fault {text!r}: expected key=value, got {item!r}")
+        kv[key.strip()] = value.strip()
+    allowed = _KEYS[kind] | {"at", "for"}
+    for key in kv:
+        if key not in allowed:
+            raise ValueError(f"--fault {text!r}: unknown key {key!r} for {kind}; accepted: {', '.join(sorted(allowed))}")
+    args: dict[str, Any] = {"kind": kind, "text": text}
+    if "msg" in _KEYS[kind]:
+        name = kv.get("msg")
+        if name not in messages:
+            raise ValueError(f"--fault {text!r}: msg must be one of {', '.join(messages)}, got {name!r}")
+        args["msg"], args["node"] = name, messages[name].lower()
+    if "node" in _KEYS[kind]:
+        node = kv.get("node", "controller")
+        if node not in ("controller", "plant"):
+            raise ValueError(f"--fault {text!r}: node must be controller or plant, got {node!r}")
+        args["node"] = node
+    if "p" in kv:
+        args["p"] = _number("p", kv["p"], text, 0.0, 1.0)
+    if "ms" in kv:
+        lo, _, hi = kv["ms"].partition("-")
+        a = _number("ms", lo, text, 0.0, 1e5)
+        args["ms"] = (a, _number("ms", hi, text, a, 1e5) if hi else a)
+    elif kind in ("delay", "stall"):
+        raise ValueError(f"--fault {text!r}: {kind} needs ms=MILLISECONDS")
+    if "fix_crc" in kv:
+        if kv["fix_crc"] not in ("0", "1"):
+            raise ValueError(f"--fault {text!r}: fix_crc must be 0 or 1, got {kv['fix_crc']!r}")
+        args["fix_crc"] = kv["fix_crc"] == "1"
+    if "rate" in kv:
+        args["rate"] = _number("rate", kv["rate"], text, 1.0, 1e5)
+    if "at" in kv:
+        args["at"] = _number("at", kv["at"], text, 0.0, 1e6)
+    if "for" in kv:
+        args["duration"] = _number("for", kv["for"], text, 0.0, 1e6)
+    return FaultSpec(**args)
+
+
+class FaultInjector:
+    """Applies one node's frame faults on its way to the bus, and tells it when to stall or die."""
+
+    def __init__(self, specs: list[FaultSpec], node: str, codec, seed: int, log_path: Path | None) -> None:
+        self.node = node
+        self.codec = codec
+        self.frame_faults = [s for s in specs if s.kind in FRAME_KINDS and s.node == node]
+        self.node_faults = [s for s in specs if s.kind in NODE_KINDS and s.node == node]
+        self.rng = random.Random(f"{seed}:{node}")
+        self.pending: list[tuple[float, int, can.Message]] = []  # (due wall time, order, frame)
+        self.held: dict[str, can.Message] = {}  # reorder: frame waiting for the sender's next one
+        self.frozen: dict[str, int] = {}
+        self.done_node_faults: set[int] = set()
+        self.events = 0
+        self._log = open(log_path, "a", buffering=1) if log_path and (self.frame_faults or self.node_faults) else None
+        self._order = 0
+
+    def __bool__(self) -> bool:
+        return bool(self.frame_faults or self.node_faults)
+
+    def _record(self, t: float, spec: FaultSpec, detail: str) -> None:
+        self.events += 1
+        if self._log:
+            self._log.write(json.dumps({"t_s": round(t, 6), "node": self.node, "fault": spec.text, "detail": detail}) + "\n")
+
+    def outgoing(self, frame: can.Message, name: str, t: float, now: float) -> list[can.Message]:
+        """What goes on the bus now instead of ``frame`` (sent at simulated time t, wall time now)."""
+        out = [frame]
+        for spec in self.frame_faults:
+            if spec.msg != name or not spec.active(t):
+                continue
+            new: list[can.Message] = []
+            for f in out:
+                new += self._apply(spec, f, name, t, now)
+            out = new
+        held = self.held.pop(name, None) if out else None
+        return out + ([held] if held is not None else [])
+
+    def _apply(self, spec: FaultSpec, f: can.Message, name: str, t: float, now: float) -> list[can.Message]:
+        k = spec.kind
+        if k in ("drop", "duplicate", "reorder", "bitflip") and self.rng.random() >= spec.p:
+            return [f]
+        if k == "drop":
+            self._record(t, spec, "dropped")
+            return []
+        if k == "duplicate":
+            self._record(t, spec, "sent twice")
+            return [f, f]
+        if k == "reorder":
+            if name in self.held:
+                return [f]
+            self.held[name] = f
+            self._record(t, spec, "held back behind the next frame")
+            return []
+        if k == "delay":
+            lo, hi = spec.ms
+            d = lo if hi == lo else self.rng.uniform(lo, hi)
+            self._order += 1
+            self.pending.append((now + d * 1e-3, self._order, f))
+            self._record(t, spec, f"delayed {d:.3f} ms")
+            return []
+        data = bytearray(f.data)
+        base = self.codec._data_id.get(name)
+        if k == "bitflip":
+            bit = self.rng.randrange(8 * len(data))
+            data[bit // 8] ^= 1 << (bit % 8)
+            if spec.fix_crc and base is not None:
+                data = apply_profile2_crc(bytes(data), (base + (data[1] & 0x0F)) & 0xFF)
+            self._record(t, spec, f"bit {bit} flipped{', CRC fixed' if spec.fix_crc else ''}")
+        elif k == "freeze_counter" and base is not None:
+            c = self.frozen.setdefault(name, data[1] & 0x0F)
+            data[1] = (data[1] & 0xF0) | c
+            data = apply_profile2_crc(bytes(data), (base + c) & 0xFF)
+            self._record(t, spec, f"alive counter frozen at {c}")
+        return [can.Message(arbitration_id=f.arbitration_id, data=bytes(data), is_extended_id=f.is_extended_id, dlc=f.dlc)]
+
+    def due(self, now: float) -> list[can.Message]:
+        """Delayed frames whose time has come, oldest first."""
+        if not self.pending:
+            return []
+        self.pending.sort()
+        ready = [p for p in self.pending if p[0] <= now]
+        self.pending = self.pending[len(ready):]
+        return [p[2] for p in ready]
+
+    def next_due(self) -> float | None:
+        return min(p[0] for p in self.pending) if self.pending else None
+
+    def node_action(self, t: float) -> tuple[str, float] | None:
+        """('stall', seconds) or ('kill', 0) when one of this node's faults starts at simulated time t."""
+        for i, spec in enumerate(self.node_faults):
+            if i not in self.done_node_faults and t >= spec.at:
+                self.done_node_faults.add(i)
+                self._record(t, spec, "stalled" if spec.kind == "stall" else "killed (SIGKILL)")
+                return spec.kind, spec.ms[0] * 1e-3
+        return None
+
+    def close(self) -> None:
+        if self._log:
+            self._log.close()
