@@ -50,7 +50,7 @@ class ControllerNode:
         self.plant_status: str | None = None
         self.realtime = False
         self.feedback_ids = {ctx.codec.db.get_message_by_name(n).frame_id for n in ("Feedback1", "Feedback2")}
-        self.e2e_in_row = 0
+        self.e2e_in_row: dict[int, int] = {}  # per feedback ID: rejected frames in a row
         self.e2e_limit = ctx.config.safety.e2e_fault_after
 
     def _send_status(self, mode: str) -> None:
@@ -76,14 +76,15 @@ class ControllerNode:
                 return None
             got = self.ctx.codec.decode(frame)
             if got is None:
-                if frame.arbitration_id in self.feedback_ids:
-                    self.e2e_in_row += 1
-                    if self.e2e_in_row >= self.e2e_limit and not self.ctl.fault:
-                        self.ctl.fault = f"E2E: {self.e2e_in_row} feedback frames in a row rejected at tick {self.ctl.tick}"
+                fid = frame.arbitration_id
+                if fid in self.feedback_ids and not frame.is_extended_id:
+                    self.e2e_in_row[fid] = n = self.e2e_in_row.get(fid, 0) + 1
+                    if n >= self.e2e_limit and not self.ctl.fault:
+                        self.ctl.fault = f"E2E: {n} frames of ID 0x{fid:03X} in a row rejected at tick {self.ctl.tick}"
                 continue
             name, v = got
             if name in ("Feedback1", "Feedback2"):
-                self.e2e_in_row = 0
+                self.e2e_in_row[frame.arbitration_id] = 0
             if name == "PlantStatus":
                 if int(v["Watchdog"]) == 1 and not self.ctl.fault and self.ctl.tick:
                     self.ctl.fault = f"plant watchdog tripped (reported at tick {self.ctl.tick})"

@@ -144,6 +144,8 @@ def _run(args: argparse.Namespace) -> int:
     cfg = experiment_config(args)
     if args.log and Path(args.log).suffix.lower() not in (".blf", ".asc", ".log", ".csv", ".trc", ".mf4"):
         raise UsageError(f"--log must end in .blf, .asc, .log (candump), .csv, .trc or .mf4, got {args.log!r}")
+    if not 0 < args.command_timeout < 1e3:
+        raise UsageError(f"--command-timeout must be > 0 s, got {args.command_timeout:g}")
     if not 0 <= args.rt_priority <= 99:
         raise UsageError(f"--rt-priority must be 0 (off) or 1..99, got {args.rt_priority}")
     if not 0 < args.command_deadline_ms * 1e-3 < cfg.timing.sample_time_s:
@@ -181,6 +183,8 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--command-deadline-ms", type=float, default=0.8,
                      help="realtime: a command later than this after its tick started is a miss (default 0.8)")
     run.add_argument("--start-timeout", type=float, default=30.0, help="seconds the nodes wait for each other (default 30)")
+    run.add_argument("--command-timeout", type=float, default=0.25,
+                     help="lockstep: wall seconds the plant waits for a command before the tick counts as missed (default 0.25)")
     run.add_argument("--dbc", help="protocol DBC file (default: dbc/delta_hil.dbc)")
     run.add_argument("--fault", action="append", default=[], metavar="SPEC",
                      help="inject a fault, repeatable: drop|delay|duplicate|reorder|bitflip|freeze_counter:msg=NAME,..., "

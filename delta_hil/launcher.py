@@ -95,11 +95,16 @@ class _Recorder(threading.Thread):
 
 
 class _Flood(threading.Thread):
-    """A third node that floods the bus with random frames (the ``flood`` fault)."""
+    """A third node that floods the bus with random frames (the ``flood`` fault).
 
-    def __init__(self, spec, bus_config: dict, tap: "_Tap", seed: int, log_path: Path) -> None:
+    Half of them use the protocol's own IDs with random DLC and data, so they pass
+    the nodes' receive filters and exercise their rejection paths; the rest have
+    random standard or extended IDs, which the filters keep away.
+    """
+
+    def __init__(self, spec, bus_config: dict, tap: "_Tap", seed: int, log_path: Path, ids: list[int]) -> None:
         super().__init__(name="flood", daemon=True)
-        self.spec, self.bus_config, self.tap, self.log_path = spec, bus_config, tap, log_path
+        self.spec, self.bus_config, self.tap, self.log_path, self.ids = spec, bus_config, tap, log_path, ids
         self.rng = random.Random(f"{seed}:flood")
         self._stop_event = threading.Event()
         self.sent = 0
@@ -112,9 +117,11 @@ class _Flood(threading.Thread):
             t0, period = time.perf_counter(), 1.0 / self.spec.rate
             while not self._stop_event.is_set() and time.perf_counter() - t0 < self.spec.duration:
                 rng = self.rng
-                ext = rng.random() < 0.2
+                ours = rng.random() < 0.5
+                ext = not ours and rng.random() < 0.3
                 dlc = rng.randrange(9)
-                msg = can.Message(arbitration_id=rng.randrange(1 << (29 if ext else 11)), is_extended_id=ext,
+                can_id = rng.choice(self.ids) if ours else rng.randrange(1 << (29 if ext else 11))
+                msg = can.Message(arbitration_id=can_id, is_extended_id=ext,
                                   is_remote_frame=rng.random() < 0.05, dlc=dlc, data=bytes(rng.randrange(256) for _ in range(dlc)))
                 if msg.is_remote_frame:
                     msg.data = bytearray()
@@ -166,7 +173,8 @@ def launch(cfg: Config, args, out: Path, plots: bool = True) -> tuple[dict[str, 
     recorder = _Recorder(tap_bus, [can.Logger(str(log_path)), tap])
     recorder.start()
     procs: dict[str, subprocess.Popen] = {}
-    floods = [_Flood(spec, bus_config, tap, args.fault_seed, out / "faults-flood.jsonl") for spec in specs if spec.kind == "flood"]
+    ids = [m.frame_id for m in codec.db.messages]
+    floods = [_Flood(spec, bus_config, tap, args.fault_seed, out / "faults-flood.jsonl", ids) for spec in specs if spec.kind == "flood"]
     aborted = ""
     t_start = time.perf_counter()
     previous = signal.signal(signal.SIGTERM, _terminate)
@@ -175,7 +183,8 @@ def launch(cfg: Config, args, out: Path, plots: bool = True) -> tuple[dict[str, 
             flood.start()
         for name, module, extra in (
             ("controller", "controller", []),
-            ("plant", "plant_emulator", ["--mode", args.mode, "--command-deadline-ms", repr(args.command_deadline_ms)]),
+            ("plant", "plant_emulator", ["--mode", args.mode, "--command-deadline-ms", repr(args.command_deadline_ms),
+                                         "--command-timeout", repr(args.command_timeout)]),
         ):
             log = open(out / f"{name}.log", "w")
             procs[name] = subprocess.Popen([sys.executable, "-m", module, *common, *extra], stdout=log, stderr=subprocess.STDOUT,

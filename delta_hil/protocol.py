@@ -11,8 +11,13 @@ distance of 4 over the 56 protected bits. The data ID changes with the counter
 the counter value, so no two frames of different messages share one.
 
 Receivers check, in this order and counting each rejection by reason: error
-frame, remote frame, extended or unknown ID, DLC, E2E CRC, alive counter (must
-advance by exactly one, modulo 16; the first frame of a stream is accepted).
+frame, remote frame, extended or unknown ID, DLC, E2E CRC, alive counter. As
+profile 2's MaxDeltaCounter, the counter may advance by 1 to ``max_delta_counter``
+(3 by default): a gap is frames lost on the way, counted under ``lost`` but the
+frame that arrives is good data; a repeated counter (a duplicate or stale frame)
+or a larger jump (a reordered or long-lost stream) is rejected. The first frame
+of a stream is accepted. (The conformance checker is stricter: any gap is a
+finding there.)
 """
 from __future__ import annotations
 
@@ -78,6 +83,7 @@ class RxStats:
     accepted: Counter = field(default_factory=Counter)
     rejected: Counter = field(default_factory=Counter)
     sent: Counter = field(default_factory=Counter)
+    lost: Counter = field(default_factory=Counter)
 
     @property
     def e2e_errors(self) -> int:
@@ -85,7 +91,7 @@ class RxStats:
 
     def as_dict(self) -> dict[str, Any]:
         return {"sent": dict(self.sent), "accepted": dict(self.accepted),
-                "rejected": {r: n for r, n in self.rejected.items() if n}}
+                "rejected": {r: n for r, n in self.rejected.items() if n}, "lost": dict(self.lost)}
 
 
 class Codec:
@@ -95,8 +101,9 @@ class Codec:
     receive counters and statistics.
     """
 
-    def __init__(self, db: Database | None = None) -> None:
+    def __init__(self, db: Database | None = None, max_delta_counter: int = 3) -> None:
         self.db = db or load_database()
+        self.max_delta = max_delta_counter
         self.by_id = {m.frame_id: m for m in self.db.messages}
         self._data_id = {m.name: e2e_data_id(m) for m in self.db.messages}
         self._tx_counter: dict[str, int] = {}
@@ -155,8 +162,12 @@ class Codec:
                 return "crc"
             last = self._rx_counter.get(msg.name)
             self._rx_counter[msg.name] = c
-            if last is not None and c != (last + 1) % 16:
-                return "counter"
+            if last is not None:
+                delta = (c - last) % 16
+                if delta == 0 or delta > self.max_delta:
+                    return "counter"
+                if delta > 1:
+                    self.stats.lost[msg.name] += delta - 1
         return None
 
     def reset_rx_counters(self) -> None:

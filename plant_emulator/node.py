@@ -75,6 +75,7 @@ class PlantNode:
         self.last_valid = 0  # tick of the last valid command (or of the last enable)
         self.trips: list[dict] = []
         self.enable_requests = 0
+        self.resting = ""
         self.plant.disable()
         # lockstep polls for the command; in real time polling starves the controller of a core (measured:
         # misses rose from ~0.5 % to 4-7 %), so the plant blocks
@@ -196,10 +197,20 @@ class PlantNode:
             self._check_watchdog(k)
             try:
                 self.plant.step_codes(codes)
-            except (PlantDiverged, JointLimitError) as exc:
+            except JointLimitError as exc:
+                if not self.plant.enabled or self.plant.v_applied == (0.0, 0.0, 0.0):
+                    # 0 V (safe state, or a controller in its fault state): the arms fell onto their stops,
+                    # where they rest; nothing more happens
+
+                    self.resting = f"; at 0 V the arms came to rest on their stops at t = {(k + 1) * self.Ts:.3f} s"
+                    k += 1
+                    break
                 self.faults |= FAULT_DIVERGED
-                self.status = "limit" if isinstance(exc, JointLimitError) else "diverged"
-                self.reason = str(exc)
+                self.status, self.reason = "limit", str(exc)
+                break
+            except PlantDiverged as exc:
+                self.faults |= FAULT_DIVERGED
+                self.status, self.reason = "diverged", str(exc)
                 break
             self.last_codes = codes
             if k % 10 == 9:
@@ -210,7 +221,7 @@ class PlantNode:
             trip = self.trips[-1]
             self.status = "safe_state"
             self.reason = (f"watchdog tripped at t = {trip['tripped_at_s']:.3f} s: no valid command since "
-                           f"t = {trip['last_valid_command_s']:.3f} s; not re-enabled")
+                           f"t = {trip['last_valid_command_s']:.3f} s; not re-enabled{self.resting}")
         self._finish(k)
 
     def _finish(self, k: int) -> None:

@@ -56,7 +56,7 @@ def test_e2e_counter_and_crc_are_produced_and_checked(pair):
 
 def test_bad_crc_and_stale_or_skipped_counters_are_rejected_and_counted(pair):
     tx, rx = pair
-    good = [tx.encode("Command", {"Tick": k, "V1": 0.0, "V2": 0.0, "V3": 0.0}) for k in range(6)]
+    good = [tx.encode("Command", {"Tick": k, "V1": 0.0, "V2": 0.0, "V3": 0.0}) for k in range(12)]
     assert rx.decode(good[0]) is not None
     corrupt = can.Message(arbitration_id=good[1].arbitration_id, data=bytes([good[1].data[0] ^ 0x01]) + bytes(good[1].data[1:]),
                           is_extended_id=False)
@@ -67,9 +67,11 @@ def test_bad_crc_and_stale_or_skipped_counters_are_rejected_and_counted(pair):
     assert rx.stats.rejected["crc"] == 2
     assert rx.decode(good[1]) is not None
     assert rx.decode(good[1]) is None and rx.stats.rejected["counter"] == 1  # repeated (stale) counter
-    assert rx.decode(good[3]) is None and rx.stats.rejected["counter"] == 2  # one frame skipped
-    assert rx.decode(good[4]) is not None  # the stream resynchronises
-    assert rx.stats.e2e_errors == 4
+    assert rx.decode(good[3]) is not None and rx.stats.lost["Command"] == 1  # one frame lost: the next is still good
+    assert rx.decode(good[2]) is None and rx.stats.rejected["counter"] == 2  # a late (reordered) frame
+    assert rx.decode(good[8]) is None and rx.stats.rejected["counter"] == 3  # a jump beyond MaxDeltaCounter
+    assert rx.decode(good[9]) is not None  # the stream resynchronises
+    assert rx.stats.e2e_errors == 5
 
 
 def test_foreign_and_malformed_frames_are_rejected_by_reason():

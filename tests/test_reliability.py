@@ -1,0 +1,199 @@
+"""Reliability: watchdog and safe states under built-in fault injection, hostile frames, clean shutdown."""
+import json
+import signal
+import subprocess
+import sys
+import threading
+import time
+import types
+
+import can
+import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+from delta_hil.cli import main
+from delta_hil.faults import parse_fault
+from delta_hil.protocol import Codec, load_database
+
+LOCKSTEP = ["--mode", "lockstep", "--no-plots", "--command-timeout", "0.02"]
+
+
+def run(tmp_path, name, *argv):
+    out = tmp_path / name
+    code = main(["run", "--out", str(out), *argv])
+    return code, json.loads((out / "report.json").read_text()), out
+
+
+def test_killed_controller_plant_reaches_the_safe_state_within_its_watchdog_time(tmp_path):
+    code, r, out = run(tmp_path, "kill", "--duration", "2", *LOCKSTEP, "--fault", "kill:node=controller,at=1.0")
+    assert code == 1 and r["status"] == "safe_state" and "watchdog tripped" in r["reason"]
+    trip = r["watchdog"]["trips"][0]
+    assert trip["last_valid_command_s"] == pytest.approx(0.999, abs=1e-9)
+    assert trip["reaction_s"] == pytest.approx(0.020, abs=1e-9)  # safety.watchdog_s of simulated time
+    assert r["controller_node"]["exit_status"] == -signal.SIGKILL
+    # the bus log written up to that point is complete and readable; no command after the kill
+    frames = list(can.BLFReader(str(out / "bus.blf")))
+    commands = [f for f in frames if f.arbitration_id == 0x100]
+    assert len(commands) == 1000 and r["bus"]["frames"]["Command"] == 1000
+    assert any(f.arbitration_id == 0x300 and f.data[0] >> 4 & 0x3 == 1 for f in frames)  # Watchdog "tripped" reported
+
+
+def test_dropped_commands_trip_the_watchdog_and_partial_drops_do_not(tmp_path):
+    code, r, _ = run(tmp_path, "drop-all", "--duration", "1.5", *LOCKSTEP, "--fault", "drop:msg=Command,p=1,at=1.0")
+    assert r["status"] == "safe_state"
+    assert r["watchdog"]["trips"][0]["tripped_at_s"] == pytest.approx(1.019, abs=1e-9)
+    code, r, _ = run(tmp_path, "drop-some", "--duration", "1.5", *LOCKSTEP, "--fault", "drop:msg=Command,p=0.05")
+    assert code == 0 and r["status"] == "completed" and r["watchdog"]["state"] == "armed"
+    assert 30 < r["timing"]["missed_commands"] < 120  # about 5 % of 1500, each held and counted
+    assert r["faults"]["injected"][0]["events"] == r["timing"]["missed_commands"]
+
+
+def test_a_fresh_command_stream_does_not_re_enable_only_an_explicit_enable_does(tmp_path):
+    """Real time: the controller stalls 100 ms, trips the watchdog, then resumes; the plant stays at 0 V
+    until a PlantControl 'enable' (sent here by a test node) re-arms it."""
+    channel = "239.255.74.1:45317"
+    seen = {}
+
+    def operator():
+        codec = Codec()
+        with can.Bus(interface="udp_loopback", channel=channel) as bus:
+            end = time.time() + 60
+            while time.time() < end:
+                f = bus.recv(0.5)
+                got = codec.decode(f) if f is not None else None
+                if got and got[0] == "PlantStatus" and got[1]["Watchdog"] == 1 and "trip" not in seen:
+                    seen["trip"] = got[1]["SimTime"]
+                if got and got[0] == "PlantStatus" and "trip" in seen and got[1]["SimTime"] >= seen["trip"] + 0.3:
+                    for _ in range(3):  # the first may fail the alive-counter check of a new sender
+                        bus.send(codec.encode("PlantControl", {"Request": 1}))
+                    seen["enable"] = got[1]["SimTime"]
+                    return
+
+    t = threading.Thread(target=operator, daemon=True)
+    t.start()
+    code, r, _ = run(tmp_path, "stall", "--duration", "2.5", "--no-plots", "-i", "udp_loopback", "-c", channel,
+                     "--fault", "stall:node=controller,at=1.0,ms=100")
+    t.join(timeout=5)
+    trip = r["watchdog"]["trips"][0]
+    assert trip["tripped_at_s"] == pytest.approx(trip["last_valid_command_s"] + 0.02, abs=1e-9)
+    assert "enable" in seen and trip["reenabled_at_s"] >= seen["enable"] - 0.02  # not before the explicit enable,
+    assert trip["reenabled_at_s"] - trip["tripped_at_s"] > 0.25  # although commands resumed ~80 ms after the trip
+    assert r["watchdog"]["state"] == "armed"
+    assert "watchdog" in r["controller_node"]["fault"]  # the controller noticed and went to 0 V itself
+
+
+def test_frozen_alive_counter_and_corrupted_feedback_put_the_controller_in_its_fault_state(tmp_path):
+    _, r, _ = run(tmp_path, "freeze", "--duration", "1.5", *LOCKSTEP, "--fault", "freeze_counter:msg=Feedback1,at=1.0")
+    assert "E2E" in r["controller_node"]["fault"]
+    assert r["bus"]["rejected"]["controller"]["counter"] >= 5
+    _, r, _ = run(tmp_path, "flip", "--duration", "1.5", *LOCKSTEP, "--fault", "bitflip:msg=Feedback1,p=1,at=1.0")
+    assert r["bus"]["rejected"]["controller"]["crc"] >= 5 and "E2E" in r["controller_node"]["fault"]
+    # with the CRC fixed the corruption passes E2E; the plausibility check must catch it
+    _, r, _ = run(tmp_path, "flipfix", "--duration", "1.5", *LOCKSTEP,
+                  "--fault", "bitflip:msg=Feedback1,p=1,fix_crc=1,at=1.0,for=0.01", "--fault-seed", "3")
+    assert "implausible encoder step" in r["controller_node"]["fault"]
+
+
+def test_duplicates_reordering_and_a_flood_are_rejected_counted_and_survived(tmp_path):
+    code, r, _ = run(tmp_path, "dup", "--duration", "1.5", *LOCKSTEP, "--fault", "duplicate:msg=Command,p=0.1",
+                     "--fault", "reorder:msg=Command,p=0.02", "--fault", "flood:rate=1000,at=0.5,for=0.5")
+    assert code == 0 and r["status"] == "completed" and r["watchdog"]["state"] == "armed"
+    plant, ctl = r["bus"]["rejected"]["plant"], r["bus"]["rejected"]["controller"]
+    assert plant.get("counter", 0) >= 100  # the repeated counters of the duplicates, the late reordered frames
+    # the flood's frames on the protocol's IDs reach the nodes and are rejected by reason (its foreign IDs
+    # never do: the receive filters keep them away)
+    assert sum(plant.values()) + sum(ctl.values()) - plant["counter"] > 150
+    assert {"dlc", "crc"} <= (set(plant) | set(ctl))
+
+
+def test_reordered_feedback_is_a_missing_measurement_and_the_controller_fails_safe(tmp_path):
+    _, r, _ = run(tmp_path, "reorder-fb", "--duration", "1.5", *LOCKSTEP, "--fault", "reorder:msg=Feedback2,p=0.02")
+    assert "feedback missing" in r["controller_node"]["fault"] and r["status"] == "fault"
+
+
+def test_delayed_commands_miss_their_deadline_in_real_time(tmp_path):
+    code, r, _ = run(tmp_path, "delay", "--duration", "1.5", "--no-plots", "--fault", "delay:msg=Command,ms=2,at=1.0")
+    assert r["status"] == "safe_state"  # every command after 1 s is 2 ms late: missed, then the watchdog
+    assert r["watchdog"]["trips"][0]["tripped_at_s"] == pytest.approx(1.02, abs=0.002)
+
+
+def test_sigterm_to_the_launcher_aborts_cleanly_with_a_readable_log(tmp_path):
+    out = tmp_path / "term"
+    proc = subprocess.Popen([sys.executable, "-m", "delta_hil.cli", "run", "--duration", "30", "--out", str(out), "--no-plots"],
+                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    time.sleep(6.0)
+    proc.send_signal(signal.SIGTERM)
+    assert proc.wait(timeout=30) == 1
+    r = json.loads((out / "report.json").read_text())
+    assert r["status"] == "aborted" and "SIGTERM" in r["reason"]
+    assert json.loads((out / "plant.json").read_text())["status"] == "aborted"
+    assert json.loads((out / "controller.json").read_text())["status"] == "aborted"
+    frames = list(can.BLFReader(str(out / "bus.blf")))
+    assert len(frames) > 1000
+    left = subprocess.run(["pgrep", "-f", str(out)], capture_output=True, text=True).stdout.strip()
+    assert not left  # no node left behind
+
+
+@pytest.mark.parametrize("spec, words", [
+    ("explode:msg=Command", "unknown kind"), ("drop:msg=Nope", "msg must be one of"), ("drop:msg=Command,p=2", "p must be in"),
+    ("delay:msg=Command", "needs ms"), ("stall:node=plantx,ms=5", "node must be"), ("drop:msg=Command,q=1", "unknown key"),
+])
+def test_bad_fault_specs_are_one_line_errors(spec, words, capsys, tmp_path):
+    assert main(["run", "--fault", spec, "--out", str(tmp_path / "x")]) == 2
+    err = capsys.readouterr().err.strip()
+    assert words in err and "\n" not in err
+
+
+frames = st.builds(
+    lambda ext, rid, dlc, data, remote, error: can.Message(
+        arbitration_id=rid & (0x1FFFFFFF if ext else 0x7FF), is_extended_id=ext, dlc=dlc,
+        data=b"" if remote else data[:dlc], is_remote_frame=remote, is_error_frame=error),
+    st.booleans(), st.integers(0, 0x1FFFFFFF), st.integers(0, 8), st.binary(min_size=8, max_size=8), st.booleans(),
+    st.booleans())
+
+
+@settings(max_examples=400, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(st.lists(frames, max_size=40))
+def test_any_frames_on_the_receive_path_never_crash_and_are_counted(garbage):
+    rx, tx = Codec(), Codec()
+    for f in garbage:
+        rx.decode(f)  # never raises
+    accepted = sum(rx.stats.accepted.values())
+    assert accepted + sum(rx.stats.rejected.values()) == len(garbage)
+    # state is not corrupted: a fresh valid stream is accepted after at most one counter resynchronisation
+    good = [tx.encode("Command", {"Tick": k, "V1": 1.0, "V2": -1.0, "V3": 0.0}) for k in range(3)]
+    results = [rx.decode(g) for g in good]
+    assert results[1] is not None and results[2] is not None
+    assert results[2][1]["V1"] == pytest.approx(1.0, abs=1e-3)
+
+
+@settings(max_examples=200, deadline=None)
+@given(st.lists(frames, max_size=30), st.integers(0, 65535), st.integers(0, 2**24 - 1))
+def test_controller_node_pairs_feedback_correctly_through_garbage(garbage, tick, count):
+    """The controller node's receive path: foreign garbage before a valid feedback pair changes nothing."""
+    from controller.node import ControllerNode
+
+    tx = Codec()
+    valid = [tx.encode("Feedback1", {"Tick": tick, "Count1": count}), tx.encode("Feedback2", {"Count2": 7, "Count3": count})]
+
+    class FakeCtx:
+        codec = Codec()
+        faults = None
+
+        def __init__(self):
+            foreign = [f for f in garbage if f.is_extended_id or f.arbitration_id not in (0x110, 0x111, 0x300)]
+            self.queue = foreign + valid
+
+        def recv(self, timeout, spin_s=0.0):
+            return self.queue.pop(0) if self.queue else None
+
+    node = ControllerNode.__new__(ControllerNode)
+    node.ctx, node.stop = FakeCtx(), ""
+    node._fb1, node._fb2, node.plant_status, node.realtime = {}, {}, None, False
+    node.feedback_ids, node.e2e_in_row, node.e2e_limit = {0x110, 0x111}, {}, 10**9
+
+    node.ctl = types.SimpleNamespace(tick=tick, Ts=1e-3, fault=None)
+    k, counts = node._feedback(1.0)
+    assert (k % 65536, counts) == (tick, (count, 7, count)) and k == tick
+    assert not node._fb1 and not node._fb2
