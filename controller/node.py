@@ -13,7 +13,8 @@ their E2E check, on an implausible encoder step or a joint past its limits, and
 when the plant reports its watchdog tripped; it stops when feedback stops for
 ``safety.feedback_timeout_s``. It enables the plant's amplifiers (PlantControl)
 when it is ready, and never re-enables them by itself after a trip. Results in ``--out``:
-``controller.npz`` (its telemetry per tick) and ``controller.json``.
+``controller.rows`` (its telemetry per tick, streamed: a SIGKILL loses at most
+the last 100 ticks) and ``controller.json``.
 """
 from __future__ import annotations
 
@@ -43,6 +44,8 @@ class ControllerNode:
         self.lsb = ctx.config.daq.dac_lsb_v
         self.feedback_timeout = feedback_timeout_s
         self.telemetry = Telemetry(self.ticks, self.ctl.Ts)
+        self.rows = self.telemetry.stream(ctx.out / "controller.rows",
+                                          tuple(g for g in self.telemetry.data if g not in Telemetry.PLANT_GROUPS))
         self._fb1: dict[int, tuple[int, int]] = {}  # E2E counter -> (tick mod 65536, count1)
         self._fb2: dict[int, tuple[int, int]] = {}  # E2E counter -> (count2, count3)
         self.stale = 0
@@ -142,6 +145,7 @@ class ControllerNode:
                                           "V3": codes[2] * self.lsb}, k * ctl.Ts, strict=False)
                 if k < self.ticks:
                     self.telemetry.record_controller(k, ctl)
+                    self.rows.write(k)
                 if k % 10 == 9:
                     self._send_status("fault" if ctl.fault else "running")
                 if ctl.tick >= self.ticks:
@@ -163,8 +167,7 @@ class ControllerNode:
             self.ctx.send("PlantControl", {"Request": 2})
         final = "finished" if self.status == "completed" else "fault"
         self._send_status(final)
-        out = self.ctx.out
-        self.telemetry.save(out / "controller.npz", tuple(g for g in self.telemetry.data if g not in Telemetry.PLANT_GROUPS))
+        self.rows.close()
         self.ctx.write_json("controller.json", {
             "status": self.status, "reason": self.reason, "ticks": self.ctl.tick, "fault": self.ctl.fault,
             "stale_feedback": self.stale, "b0": list(self.ctl.b0), "faults_injected": self.ctx.faults.events,

@@ -20,7 +20,7 @@ import numpy as np
 
 from .params import Config
 
-__all__ = ["Telemetry", "RunResult", "simulate", "summarise", "write_run", "DIVERGED_ERROR_DEG"]
+__all__ = ["Telemetry", "RowStream", "read_rows", "RunResult", "simulate", "summarise", "write_run", "DIVERGED_ERROR_DEG"]
 
 #: a joint tracking error beyond this ends the run as "diverged" (the real arms would hit their stops)
 DIVERGED_ERROR_DEG = 45.0
@@ -91,19 +91,19 @@ class Telemetry:
         d["v_applied"][k] = ctl.v_applied
         self.n = max(self.n, k + 1)
 
-    def save(self, path: Path, groups: tuple[str, ...] | None = None) -> None:
-        """Write the recorded rows of some groups (default all) to an .npz file."""
-        names = groups or tuple(self.data)
-        np.savez(path, Ts=self.Ts, n=self.n, **{g: self.data[g][: self.n] for g in names})
+    def stream(self, path: Path, groups: tuple[str, ...], flush_every: int = 100) -> "RowStream":
+        """Append these groups' rows to ``path`` as they are recorded (see :class:`RowStream`)."""
+        return RowStream(self, path, groups, flush_every)
 
     def merge(self, path: Path) -> None:
-        """Fill groups from an .npz written by :meth:`save` (rows beyond ``ticks`` are ignored)."""
-        with np.load(path) as f:
-            for g in f.files:
-                if g in self.data:
-                    rows = f[g][: self.ticks]
-                    self.data[g][: len(rows)] = rows
-                    self.n = max(self.n, len(rows))
+        """Fill groups from a file written by :class:`RowStream` (see :func:`read_rows`)."""
+        ticks, groups = read_rows(path)
+        keep = (ticks >= 0) & (ticks < self.ticks)
+        for g, rows in groups.items():
+            if g in self.data:
+                self.data[g][ticks[keep]] = rows[keep]
+        if keep.any():
+            self.n = max(self.n, int(ticks[keep].max()) + 1)
 
     def header(self) -> list[str]:
         cols = ["t_s"]
@@ -119,6 +119,48 @@ class Telemetry:
             w = csv.writer(fh)
             w.writerow(self.header())
             w.writerows((f"{v:.9g}" for v in row) for row in table)
+
+
+def _header(path: Path) -> Path:
+    """The column layout beside a row file: plant.rows -> plant.rows.json."""
+    return path.with_name(path.name + ".json")
+
+
+def read_rows(path: Path) -> tuple[np.ndarray, dict[str, np.ndarray]]:
+    """(tick numbers, rows per group) of a :class:`RowStream` file; a torn last row is ignored."""
+    header = json.loads(_header(Path(path)).read_text())
+    width = 1 + sum(w for _, w in header["groups"])
+    flat = np.fromfile(path, dtype="<f8")
+    rows = flat[: flat.size // width * width].reshape(-1, width)
+    out, col = {}, 1
+    for g, w in header["groups"]:
+        out[g] = rows[:, col:col + w]
+        col += w
+    return rows[:, 0].astype(int), out
+
+
+class RowStream:
+    """A node's telemetry on disk while it runs: float64 rows (tick, then the groups), flushed every
+    ``flush_every`` ticks, so a node killed with SIGKILL loses at most that many ticks of its data.
+    The column layout is in ``<file>.json`` beside it."""
+
+    def __init__(self, tel: Telemetry, path: Path, groups: tuple[str, ...], flush_every: int) -> None:
+        self.tel, self.groups, self.flush_every = tel, groups, flush_every
+        _header(path).write_text(json.dumps({"groups": [[g, tel.data[g].shape[1]] for g in groups],
+                                                         "Ts": tel.Ts}))
+        self._fh = open(path, "wb")
+        self._pending = 0
+
+    def write(self, k: int) -> None:
+        """Append row k (after it was recorded)."""
+        np.concatenate([[float(k)]] + [self.tel.data[g][k] for g in self.groups]).astype("<f8").tofile(self._fh)
+        self._pending += 1
+        if self._pending >= self.flush_every:
+            self._fh.flush()
+            self._pending = 0
+
+    def close(self) -> None:
+        self._fh.close()
 
 
 @dataclass
@@ -191,7 +233,9 @@ def summarise(result: RunResult, mode: str = "in-process") -> dict[str, Any]:
     cfg, tel = result.config, result.telemetry
     t = tel.t
     lo, hi = result.extra["window_s"]
-    sel = (t >= lo - 1e-9) & (t <= hi + 1e-9)
+    # rows both sides recorded (a node killed mid-run leaves the rest of its columns empty)
+    complete = np.all(np.isfinite(tel["theta_true"]), axis=1) & np.all(np.isfinite(tel["theta_ref"]), axis=1)
+    sel = (t >= lo - 1e-9) & (t <= hi + 1e-9) & complete
     report: dict[str, Any] = {
         "status": result.status,
         "mode": mode,
@@ -217,10 +261,10 @@ def summarise(result: RunResult, mode: str = "in-process") -> dict[str, Any]:
             "cartesian_rms_mm": round(float(np.sqrt(np.mean(ce**2))), 4),
             "cartesian_max_mm": round(float(np.max(ce)), 4),
         }
-    v = tel["v_cmd"]
+    v = tel["v_cmd"][np.all(np.isfinite(tel["v_cmd"]), axis=1)]
     report["voltage"] = {
-        "max_abs_v": np.max(np.abs(v), axis=0).round(3).tolist() if tel.n else [0.0] * 3,
-        "saturated_fraction": round(float(np.mean(np.any(np.abs(v) > cfg.amplifier.rail_v, axis=1))), 5) if tel.n else 0.0,
+        "max_abs_v": np.max(np.abs(v), axis=0).round(3).tolist() if len(v) else [0.0] * 3,
+        "saturated_fraction": round(float(np.mean(np.any(np.abs(v) > cfg.amplifier.rail_v, axis=1))), 5) if len(v) else 0.0,
     }
     report["plant"] = {"max_constraint_drift_m": result.extra["max_constraint_drift_m"]}
     report["config"] = cfg.to_dict()

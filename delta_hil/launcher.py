@@ -284,8 +284,8 @@ def _collect(cfg: Config, out: Path, duration: float, procs, tap: _Tap, bus_conf
     plant, ctl = _read_json(out / "plant.json"), _read_json(out / "controller.json")
     Ts = cfg.timing.sample_time_s
     tel = Telemetry(int(round(duration / Ts)), Ts)
-    for part in ("controller.npz", "plant.npz"):
-        if (out / part).exists():
+    for part in ("controller.rows", "plant.rows"):
+        if (out / part).exists() and (out / f"{part}.json").exists():
             tel.merge(out / part)
     n = min(plant.get("ticks", 0), tel.ticks)
     tel.n = n

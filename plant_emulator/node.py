@@ -20,8 +20,8 @@ not move again until an explicit PlantControl "enable"; a fresh command stream
 is not enough. Once tripped in lockstep the plant stops waiting for commands.
 SIGINT/SIGTERM: 0 V, status "aborted", results written.
 
-Results in ``--out``: ``plant.npz`` (true joint angles and platform position per
-tick), ``plant_timing.npz`` (per-tick lateness, feedback-to-command latency,
+Results in ``--out``: ``plant.rows`` (true joint angles and platform position per
+tick, streamed; see :class:`delta_hil.experiment.RowStream`), ``plant_timing.npz`` (per-tick lateness, feedback-to-command latency,
 misses) and ``plant.json`` (status, counts, figures).
 """
 from __future__ import annotations
@@ -62,6 +62,7 @@ class PlantNode:
         self.command_timeout = command_timeout_s
         self.lsb = cfg.daq.dac_lsb_v
         self.telemetry = Telemetry(self.ticks, self.Ts)
+        self.rows = self.telemetry.stream(ctx.out / "plant.rows", Telemetry.PLANT_GROUPS)
         self.lateness = np.full(self.ticks, np.nan)
         self.latency = np.full(self.ticks, np.nan)
         self.missed = np.zeros(self.ticks, dtype=bool)
@@ -177,6 +178,7 @@ class PlantNode:
             self._send_feedback(k)
             t_fb = time.perf_counter()
             self.telemetry.record_plant(k, self.plant.theta, self.plant.p)
+            self.rows.write(k)
             if self.watchdog == "tripped" and not realtime:
                 until = t_fb  # safe state in lockstep: nobody to wait for; still serve PlantControl
             elif realtime:  # measured from the feedback actually sent: a late plant must not blame the controller
@@ -233,7 +235,7 @@ class PlantNode:
             time.sleep(0.002)
         wall = self.clock.elapsed()
         out = self.ctx.out
-        self.telemetry.save(out / "plant.npz", Telemetry.PLANT_GROUPS)
+        self.rows.close()
         np.savez(out / "plant_timing.npz", lateness_s=self.lateness[:k], latency_s=self.latency[:k], missed=self.missed[:k])
         self.ctx.write_json("plant.json", {
             "status": self.status, "reason": self.reason, "mode": self.mode, "ticks": int(k),

@@ -15,7 +15,7 @@ import pytest
 
 from delta_hil import buses
 from delta_hil.cli import main
-from delta_hil.experiment import simulate
+from delta_hil.experiment import read_rows, simulate
 from delta_hil.params import Config, load_config
 from delta_hil.protocol import DBC_PATH, load_database
 
@@ -119,10 +119,10 @@ def test_two_process_lockstep_run_equals_the_in_process_simulation(lockstep_run)
     cfg = load_config(out / "config.toml")
     assert cfg.controller.preview and cfg.controller.b0 == "effective"
     sim = simulate(cfg, 4.0)
-    hil_codes = np.load(out / "controller.npz")["dac_code"]
+    hil_codes = read_rows(out / "controller.rows")[1]["dac_code"]
     assert hil_codes.shape == (4000, 3)
     assert np.array_equal(hil_codes, sim.telemetry["dac_code"])  # the same DAC codes, tick for tick
-    assert np.allclose(np.load(out / "plant.npz")["theta_true"], sim.telemetry["theta_true"], atol=0, rtol=0)
+    assert np.allclose(read_rows(out / "plant.rows")[1]["theta_true"], sim.telemetry["theta_true"], atol=0, rtol=0)
 
 
 def test_the_run_reports_bus_and_timing_figures(lockstep_run):

@@ -17,7 +17,7 @@ import pytest
 
 from delta_hil import buses
 from delta_hil.cli import main
-from delta_hil.experiment import simulate
+from delta_hil.experiment import read_rows, simulate
 from delta_hil.params import load_config
 from delta_hil.protocol import Codec, load_database
 
@@ -52,8 +52,8 @@ def test_lockstep_over_vcan0_equals_loopback_and_sim(vcan_run, tmp_path):
     assert report["status"] == "completed" and report["ticks"] == int(SECONDS * 1000)
     loop = tmp_path / "loopback"
     assert main(["run", "--bus", "loopback", "--duration", str(SECONDS), "--out", str(loop), *SLOW]) == 0
-    codes_vcan = np.load(out / "controller.npz")["dac_code"]
-    codes_loop = np.load(loop / "controller.npz")["dac_code"]
+    codes_vcan = read_rows(out / "controller.rows")[1]["dac_code"]
+    codes_loop = read_rows(loop / "controller.rows")[1]["dac_code"]
     codes_sim = simulate(load_config(out / "config.toml"), SECONDS).telemetry["dac_code"]
     assert codes_vcan.shape == (int(SECONDS * 1000), 3)
     assert np.array_equal(codes_vcan, codes_loop)

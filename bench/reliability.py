@@ -1,0 +1,75 @@
+"""Reliability table: each fault kind injected into a lockstep HIL run, and what the system did.
+
+    python bench/reliability.py [--out runs/reliability]
+
+Prints the Markdown table of README. "Safe state after" is the simulated time from
+the last valid command to the plant's watchdog trip (0 V). "Lost" compares the
+frames the bus recorder logged with the frames the nodes (and the flood) sent.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+from delta_hil.cli import main as delta_hil
+
+SCENARIOS = [
+    ("kill:node=controller,at=1.0", "lockstep", "SIGKILL of the controller at 1 s"),
+    ("stall:node=controller,at=1.0,ms=100", "realtime", "controller stalls 100 ms at 1 s"),
+    ("drop:msg=Command,p=1,at=1.0", "lockstep", "every Command dropped from 1 s"),
+    ("drop:msg=Command,p=0.05", "lockstep", "5 % of Commands dropped"),
+    ("delay:msg=Command,ms=2,at=1.0", "realtime", "Commands 2 ms late from 1 s"),
+    ("delay:msg=Command,ms=0-0.5", "realtime", "Commands delayed 0-0.5 ms (random)"),
+    ("duplicate:msg=Command,p=0.1", "lockstep", "10 % of Commands sent twice"),
+    ("reorder:msg=Command,p=0.02", "lockstep", "2 % of Commands swapped with the next"),
+    ("reorder:msg=Feedback2,p=0.02", "lockstep", "2 % of Feedback2 swapped with the next"),
+    ("bitflip:msg=Command,p=0.02", "lockstep", "one bit flipped in 2 % of Commands"),
+    ("bitflip:msg=Feedback1,p=1,fix_crc=1,at=1.0,for=0.01", "lockstep", "Feedback1 corrupted with a valid CRC at 1 s"),
+    ("freeze_counter:msg=Feedback1,at=1.0", "lockstep", "Feedback1 alive counter frozen from 1 s"),
+    ("flood:rate=2000,at=0.5,for=1", "lockstep", "2000 random frames/s for 1 s from a third node"),
+]
+
+
+def reaction(r: dict) -> str:
+    parts = []
+    ctl = r.get("controller_node") or {}
+    if ctl.get("fault"):
+        parts.append(f"controller fault: {ctl['fault'].split(' at tick')[0].split(' (reported')[0]}, 0 V")
+    if ctl.get("exit_status") not in (0, None, 1):
+        parts.append(f"controller exited {ctl['exit_status']}")
+    trips = r["watchdog"]["trips"]
+    if trips:
+        parts.append("plant watchdog tripped, 0 V" + (" until re-enabled" if trips[-1].get("reenabled_at_s") is None else ""))
+    rej = {**{f"plant {k}": v for k, v in r["bus"]["rejected"]["plant"].items()},
+           **{f"controller {k}": v for k, v in r["bus"]["rejected"]["controller"].items()}}
+    if rej:
+        parts.append("rejected " + ", ".join(f"{v} {k}" for k, v in sorted(rej.items())))
+    if r["timing"]["missed_commands"]:
+        parts.append(f"{r['timing']['missed_commands']} missed ticks held the last command")
+    return "; ".join(parts) or "nothing to do"
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--out", default="runs/reliability")
+    args = ap.parse_args()
+    print("| fault (`--fault`) | mode | what the system did | safe state after | run status | lost |")
+    print("|---|---|---|---|---|---|")
+    for i, (spec, mode, what) in enumerate(SCENARIOS):
+        out = Path(args.out) / f"{i:02d}"
+        delta_hil(["run", "--mode", mode, "--duration", "2", "--out", str(out), "--no-plots", "--command-timeout", "0.02",
+                   "--fault", spec])
+        r = json.loads((out / "report.json").read_text())
+        trips = r["watchdog"]["trips"]
+        safe = f"{1e3 * trips[0]['reaction_s']:.0f} ms" if trips else "-"
+        sent = sum(sum(json.loads((out / f).read_text())["rx"]["sent"].values()) for f in ("plant.json", "controller.json"))
+        for line in (out / "faults-flood.jsonl").read_text().splitlines() if (out / "faults-flood.jsonl").exists() else []:
+            sent += int(json.loads(line)["detail"].split()[0])
+        logged = sum(r["bus"]["frames"].values())
+        lost = "nothing" if logged >= sent else f"{sent - logged} frames missing from the log"
+        print(f"| `{spec}` ({what}) | {mode} | {reaction(r)} | {safe} | {r['status']} | {lost} |", flush=True)
+
+
+if __name__ == "__main__":
+    main()
