@@ -9,10 +9,13 @@ frames the bus recorder logged with the frames the nodes (and the flood) sent.
 from __future__ import annotations
 
 import argparse
+import contextlib
+import io
 import json
 from pathlib import Path
 
 from delta_hil.cli import main as delta_hil
+from delta_hil.experiment import read_rows
 
 SCENARIOS = [
     ("kill:node=controller,at=1.0", "lockstep", "SIGKILL of the controller at 1 s"),
@@ -58,17 +61,31 @@ def main() -> None:
     print("|---|---|---|---|---|---|")
     for i, (spec, mode, what) in enumerate(SCENARIOS):
         out = Path(args.out) / f"{i:02d}"
-        delta_hil(["run", "--mode", mode, "--duration", "2", "--out", str(out), "--no-plots", "--command-timeout", "0.02",
-                   "--fault", spec])
+        with contextlib.redirect_stdout(io.StringIO()):
+            delta_hil(["run", "--mode", mode, "--duration", "2", "--out", str(out), "--no-plots", "--command-timeout", "0.02",
+                       "--fault", spec])
         r = json.loads((out / "report.json").read_text())
         trips = r["watchdog"]["trips"]
         safe = f"{1e3 * trips[0]['reaction_s']:.0f} ms" if trips else "-"
-        sent = sum(sum(json.loads((out / f).read_text())["rx"]["sent"].values()) for f in ("plant.json", "controller.json"))
-        for line in (out / "faults-flood.jsonl").read_text().splitlines() if (out / "faults-flood.jsonl").exists() else []:
-            sent += int(json.loads(line)["detail"].split()[0])
-        logged = sum(r["bus"]["frames"].values())
-        lost = "nothing" if logged >= sent else f"{sent - logged} frames missing from the log"
-        print(f"| `{spec}` ({what}) | {mode} | {reaction(r)} | {safe} | {r['status']} | {lost} |", flush=True)
+        print(f"| `{spec}` ({what}) | {mode} | {reaction(r)} | {safe} | {r['status']} | {lost_anything(r, out)} |", flush=True)
+
+
+def lost_anything(r: dict, out: Path) -> str:
+    """Frames the nodes sent but the bus log lacks, and telemetry rows a killed node did not write."""
+    logged = r["bus"]["frames"]
+    notes = []
+    for node in ("plant", "controller"):
+        path = out / f"{node}.json"
+        if path.exists():
+            sent = json.loads(path.read_text())["rx"]["sent"]
+            missing = sum(max(0, n - logged.get(name, 0)) for name, n in sent.items())
+            if missing:
+                notes.append(f"{missing} {node} frames missing from the log")
+        else:  # killed: its last telemetry rows may not have reached the disk
+            ticks, _ = read_rows(out / f"{node}.rows")
+            answered = logged.get("Command" if node == "controller" else "Feedback1", 0)
+            notes.append(f"{node} killed: {max(0, answered - len(ticks))} of its {answered} telemetry rows lost")
+    return "; ".join(notes) or "nothing"
 
 
 if __name__ == "__main__":

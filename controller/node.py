@@ -32,6 +32,7 @@ MODES = {"starting": 0, "ready": 1, "running": 2, "fault": 3, "finished": 4}
 LAWS = {"gpi-smith": 0, "adrc": 1, "pd": 2}
 PLANT_DONE = {2: "finished", 3: "fault", 4: "aborted"}
 SPIN_S = 0.5e-3  # lockstep: poll this long before blocking
+MAX_TICK_GAP = 50  # feedback ticks that may be missing at once before the tick number itself is suspect
 
 
 class ControllerNode:
@@ -76,11 +77,12 @@ class ControllerNode:
                 return None
             frame = self.ctx.recv(remaining, 0.0 if self.realtime else SPIN_S)  # polling in real time only adds jitter
             if frame is None:
-                return None
+                continue  # a timeout, or a wake-up to send a delayed frame (fault injection)
+            e2e_before = self.ctx.codec.stats.e2e_errors
             got = self.ctx.codec.decode(frame)
             if got is None:
                 fid = frame.arbitration_id
-                if fid in self.feedback_ids and not frame.is_extended_id:
+                if fid in self.feedback_ids and self.ctx.codec.stats.e2e_errors > e2e_before:  # a CRC or counter failure
                     self.e2e_in_row[fid] = n = self.e2e_in_row.get(fid, 0) + 1
                     if n >= self.e2e_limit and not self.ctl.fault:
                         self.ctl.fault = f"E2E: {n} frames of ID 0x{fid:03X} in a row rejected at tick {self.ctl.tick}"
@@ -136,6 +138,10 @@ class ControllerNode:
             k, counts = got
             if k < ctl.tick:
                 self.stale += 1  # a repeated or late feedback
+            elif k - ctl.tick > MAX_TICK_GAP:  # a tick number no frame loss explains: the frame is not trusted
+                self.stale += 1
+                if not ctl.fault:
+                    ctl.fault = f"implausible feedback tick {k} while expecting {ctl.tick}"
             else:
                 while ctl.tick < k:  # feedback ticks skipped: missing measurements
                     ctl.step_counts(None)

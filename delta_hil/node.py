@@ -131,6 +131,9 @@ class NodeContext:
             self.bus.send(frame, timeout=0.01)
         except can.CanError:
             self.codec.stats.rejected["tx_error"] += 1
+            return
+        msg = self.codec.by_id.get(frame.arbitration_id)
+        self.codec.stats.sent[msg.name if msg else "unknown"] += 1
 
     def node_fault(self, t: float) -> None:
         """Stall or kill this process when a node fault starts at simulated time t."""

@@ -78,7 +78,7 @@ def e2e_data_id(msg: Message) -> int | None:
 
 @dataclass
 class RxStats:
-    """Frames sent and accepted per message name, rejected frames per reason."""
+    """Frames sent (put on the bus by the node) and accepted per message name, rejected frames per reason."""
 
     accepted: Counter = field(default_factory=Counter)
     rejected: Counter = field(default_factory=Counter)
@@ -129,7 +129,6 @@ class Codec:
             raise ProtocolError(f"cannot encode {name}: {exc}") from None
         if base is not None:
             data = apply_profile2_crc(data, (base + signals["Counter"]) & 0xFF)
-        self.stats.sent[name] += 1
         return can.Message(arbitration_id=msg.frame_id, is_extended_id=False, data=data, dlc=msg.length)
 
     # -- receive -----------------------------------------------------------

@@ -92,7 +92,7 @@ class PlantNode:
         self.ctx.send("PlantStatus", {
             "Mode": MODES[mode], "TimingMode": int(self.mode == "realtime"), "Watchdog": WATCHDOG[self.watchdog],
             "Faults": self.faults | (FAULT_REJECTED if sum(self.ctx.codec.stats.rejected.values()) else 0),
-            "SimTime": round(k * self.Ts, 3), "MissedCommands": min(65535, int(self.missed.sum())),
+            "SimTime": round(k * self.Ts, 3) % 16777.216, "MissedCommands": min(16383, int(self.missed.sum())),
         }, k * self.Ts)
 
     def _receive(self, timeout: float):

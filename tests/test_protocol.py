@@ -88,17 +88,19 @@ def test_foreign_and_malformed_frames_are_rejected_by_reason():
         assert rx.stats.rejected[reason] >= 1, reason
 
 
-def test_status_frames_are_not_e2e_protected_and_decode(pair):
+def test_status_frames_are_e2e_protected_too(pair):
     tx, rx = pair
     name, v = rx.decode(tx.encode("PlantStatus", {"Mode": 1, "TimingMode": 1, "Watchdog": 0, "Faults": 0,
                                                    "SimTime": 12.345, "MissedCommands": 3}))
     assert name == "PlantStatus" and v["SimTime"] == pytest.approx(12.345) and v["MissedCommands"] == 3
+    spoof = can.Message(arbitration_id=0x300, data=bytes([0, 1, 0, 1, 0, 0, 0, 0]), is_extended_id=False)
+    assert rx.decode(spoof) is None and rx.stats.rejected["crc"] == 1  # a garbage "watchdog tripped" is refused
 
 
 def test_worst_case_bus_load_from_the_dbc_is_below_60_percent():
     total, rows = worst_case_bus_load(load_database(), 1_000_000)
     assert frame_bits_worst_case(8) == 135  # 8-byte standard frame, worst-case stuffing, with interframe space
-    # 3 control frames per ms and 2 status frames per 10 ms: (3 + 0.2) * 135 bits per ms
+    # 3 control frames per ms and 2 status frames per 10 ms (PlantControl is sent on events only)
     assert total == pytest.approx(3.2 * 135 / 10, rel=1e-9)
     assert total <= 60.0
     assert frame_bits_worst_case(8, extended=True) == 160

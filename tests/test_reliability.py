@@ -36,7 +36,9 @@ def test_killed_controller_plant_reaches_the_safe_state_within_its_watchdog_time
     frames = list(can.BLFReader(str(out / "bus.blf")))
     commands = [f for f in frames if f.arbitration_id == 0x100]
     assert len(commands) == 1000 and r["bus"]["frames"]["Command"] == 1000
-    assert any(f.arbitration_id == 0x300 and f.data[0] >> 4 & 0x3 == 1 for f in frames)  # Watchdog "tripped" reported
+    db = load_database()
+    status = [db.decode_message(0x300, bytes(f.data)) for f in frames if f.arbitration_id == 0x300]
+    assert any(v["Watchdog"] == "tripped" for v in status)  # and reported in the status frame
 
 
 def test_dropped_commands_trip_the_watchdog_and_partial_drops_do_not(tmp_path):
