@@ -12,7 +12,10 @@ from typing import Sequence
 
 import numpy as np
 
+from controller.observer import HurwitzError
+
 from .buses import BusError
+from .kinematics import UnreachablePoseError
 from .params import Config, ConfigError, load_config
 from .protocol import ProtocolError
 
@@ -204,7 +207,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     try:
         args = build_parser().parse_args(argv)
         return args.func(args)
-    except (UsageError, ConfigError, BusError, ProtocolError) as exc:
+    except (UsageError, ConfigError, BusError, ProtocolError, UnreachablePoseError, HurwitzError) as exc:
         print(f"delta-hil: error: {exc}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:

@@ -137,6 +137,22 @@ def test_sigterm_to_the_launcher_aborts_cleanly_with_a_readable_log(tmp_path):
     assert not left  # no node left behind
 
 
+@pytest.mark.parametrize("argv, words", [
+    (["sim", "--config", "{tmp}/unreachable.toml"], "outside the workspace"),
+    (["sim", "--config", "{tmp}/limits.toml"], "joint limits"),
+    (["run", "--dbc", "{tmp}/none.dbc"], "does not exist"),
+    (["sim", "--config", "{tmp}/hurwitz.toml"], "Hurwitz"),
+])
+def test_references_outside_the_workspace_or_limits_and_a_missing_dbc_are_one_line_errors(argv, words, capsys, tmp_path):
+    (tmp_path / "unreachable.toml").write_text("[trajectory]\nradius_m = 0.6\n")
+    (tmp_path / "limits.toml").write_text("[safety]\njoint_max_deg = 10.0\n")
+    (tmp_path / "hurwitz.toml").write_text("[controller]\nobserver_coefficients = [1, -2, 3, 4, 5, 6, 7, 8]\n")
+    argv = [a.replace("{tmp}", str(tmp_path)) for a in argv]
+    assert main([*argv, "--out", str(tmp_path / "o")]) == 2
+    err = capsys.readouterr().err.strip()
+    assert words in err and "\n" not in err and "Traceback" not in err
+
+
 @pytest.mark.parametrize("spec, words", [
     ("explode:msg=Command", "unknown kind"), ("drop:msg=Nope", "msg must be one of"), ("drop:msg=Command,p=2", "p must be in"),
     ("delay:msg=Command", "needs ms"), ("stall:node=plantx,ms=5", "node must be"), ("drop:msg=Command,q=1", "unknown key"),
@@ -168,6 +184,37 @@ def test_any_frames_on_the_receive_path_never_crash_and_are_counted(garbage):
     results = [rx.decode(g) for g in good]
     assert results[1] is not None and results[2] is not None
     assert results[2][1]["V1"] == pytest.approx(1.0, abs=1e-3)
+
+
+@settings(max_examples=200, deadline=None)
+@given(st.lists(frames, max_size=30), st.integers(0, 5000))
+def test_plant_node_takes_only_a_valid_command_for_its_tick_through_garbage(garbage, tick):
+    """The plant node's receive path: nothing but Command k (valid E2E, right tick) becomes DAC codes."""
+    from plant_emulator.node import PlantNode
+
+    tx = Codec()
+    late = tx.encode("Command", {"Tick": (tick - 1) % 1024, "V1": 5.0, "V2": 5.0, "V3": 5.0})
+    lsb = 10 / 8192
+    good = tx.encode("Command", {"Tick": tick % 1024, "V1": 819 * lsb, "V2": -1638 * lsb, "V3": 410 * lsb})
+
+    foreign = [f for f in garbage if f.is_extended_id or f.arbitration_id not in (0x100, 0x120, 0x301)]
+
+    class FakeCtx:
+        codec = Codec()
+
+        def __init__(self):
+            self.queue = foreign + [late, good]
+
+        def recv(self, timeout, spin_s=0.0):
+            return self.queue.pop(0) if self.queue else None
+
+    node = PlantNode.__new__(PlantNode)
+    node.ctx, node.stop, node.spin, node.lsb = FakeCtx(), "", 0.0, lsb
+    node.late_commands, node.controller_mode = 0, None
+    codes = node._wait_for_command(tick, time.perf_counter() + 5.0)
+    assert codes == (819, -1638, 410) and node.late_commands == 1
+    stats = node.ctx.codec.stats
+    assert sum(stats.accepted.values()) + sum(stats.rejected.values()) == len(foreign) + 2  # every frame accounted for
 
 
 @settings(max_examples=200, deadline=None)
