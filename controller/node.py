@@ -113,10 +113,13 @@ class ControllerNode:
 
     def _wait_for_plant(self, timeout: float) -> tuple[int, tuple[int, int, int]] | None:
         until = time.perf_counter() + timeout
+        n = 0
         while not self.stop and time.perf_counter() < until and self.plant_status is None:
-            self._send_status("ready")
-            self.ctx.send("PlantControl", {"Request": 1})  # enable the amplifiers: we are ready
-            got = self._feedback(0.1)
+            self._send_status("ready")  # every 10 ms, its cycle time
+            if n % 10 == 0:
+                self.ctx.send("PlantControl", {"Request": 1})  # enable the amplifiers: we are ready (every 100 ms)
+            n += 1
+            got = self._feedback(0.01)
             if got is not None:
                 return got
         return None

@@ -5,11 +5,13 @@ Every command reports bad input as one line on stderr and exits with status 2.
 from __future__ import annotations
 
 import argparse
+import json
 import sys
 import time
 from pathlib import Path
 from typing import Sequence
 
+import can
 import numpy as np
 
 from controller.observer import HurwitzError
@@ -33,7 +35,7 @@ class _Parser(argparse.ArgumentParser):
 
 def _demo(args: argparse.Namespace) -> int:
     """Physics demo: a free fall with 0 V and a pose held with the closed-form holding voltage."""
-    from plant_emulator.plant import JointLimitError, Plant, PlantDiverged
+    from plant_emulator.plant import Plant, PlantDiverged
 
     cfg = load_config(args.config)
     print(f"{'case':<10} {'t [s]':>6} {'theta [deg]':>26} {'p [mm]':>26} {'i [A]':>8}")
@@ -49,7 +51,7 @@ def _demo(args: argparse.Namespace) -> int:
                     print(f"{case:<10} {plant.t:6.2f} {th[0]:8.2f} {th[1]:8.2f} {th[2]:8.2f} "
                           f"{p[0]:8.2f} {p[1]:8.2f} {p[2]:8.2f} {plant.current[0]:8.3f}")
                 plant.step_codes(codes)
-        except (PlantDiverged, JointLimitError) as exc:
+        except PlantDiverged as exc:
             print(f"{case:<10} stopped: {exc}")
     return 0
 
@@ -167,6 +169,55 @@ def _run(args: argparse.Namespace) -> int:
     return 0 if report["status"] == "completed" else 1
 
 
+def _check(args: argparse.Namespace) -> int:
+    """Protocol conformance check: passive (live or from a log) or active against one node."""
+    from .buses import open_bus, resolve_bus
+    from .checker import CheckOptions, PassiveChecker, check_controller, check_plant, listen
+    from .protocol import Codec, load_database
+
+    modes = [m for m in (args.listen is not None, args.log is not None, args.node is not None) if m]
+    if len(modes) != 1:
+        raise UsageError("give exactly one of --listen SECONDS, --log FILE or --node {plant,controller}")
+    if args.listen is not None and not args.listen > 0:
+        raise UsageError(f"--listen must be > 0 s, got {args.listen:g}")
+    db = load_database(args.dbc)
+    cfg = load_config(args.config)
+    opt = CheckOptions(cycle_tolerance_pct=args.cycle_tolerance_pct, jitter_fraction=args.jitter_fraction,
+                       gap_factor=args.gap_factor, command_deadline_ms=args.command_deadline_ms,
+                       late_tolerance_pct=args.late_tolerance_pct, timing=not args.no_timing)
+    if args.log is not None:
+        path = Path(args.log)
+        if not path.exists():
+            raise UsageError(f"--log {path} does not exist")
+        try:
+            frames = list(can.LogReader(str(path)))
+        except Exception as exc:
+            raise UsageError(f"--log {path} cannot be read as a python-can log (.blf, .asc, .log, .csv): {exc}") from None
+        report = PassiveChecker(db, opt).feed_all(frames).report()
+    else:
+        config, why = resolve_bus(args)
+        print(f"bus: {config.get('interface')} {config.get('channel')} ({why})", flush=True)
+        bus = open_bus(config)
+        try:
+            if args.listen is not None:
+                report = listen(bus, args.listen, PassiveChecker(db, opt), until_finished=args.until_finished).report()
+            elif args.node == "plant":
+                try:
+                    report = check_plant(bus, Codec(db), cfg, args.seconds, args.hold_volts, opt)
+                except ValueError as exc:
+                    raise UsageError(str(exc)) from None
+            else:
+                report = check_controller(bus, Codec(db), cfg, args.seconds, args.scenario, opt)
+        finally:
+            bus.shutdown()
+    print(report.table())
+    out = Path(args.json)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(json.dumps(report.as_dict(), indent=2) + "\n")
+    print(f"written {out}")
+    return 0 if report.passed else 1
+
+
 def build_parser() -> argparse.ArgumentParser:
     """The argument parser of ``delta-hil``."""
     ap = _Parser(prog="delta-hil", description="HIL stack for an input-delayed Delta robot.")
@@ -199,6 +250,26 @@ def build_parser() -> argparse.ArgumentParser:
 
     add_bus_options(run)
     run.set_defaults(func=_run)
+    check = sub.add_parser("check", help="protocol conformance check of a node, passive or active")
+    check.add_argument("--listen", type=float, metavar="SECONDS", help="passive: listen this long to a live bus")
+    check.add_argument("--log", help="passive: check a recorded log (.blf, .asc, candump .log, .csv)")
+    check.add_argument("--node", choices=["plant", "controller"], help="active: play the counterpart of this node")
+    check.add_argument("--until-finished", action="store_true", help="passive: stop early when a PlantStatus ends the run")
+    check.add_argument("--seconds", type=float, default=2.0, help="active: seconds of normal operation (default 2)")
+    check.add_argument("--hold-volts", type=float, default=0.0, help="active plant: command this (|V| <= 2) instead of 0 V")
+    check.add_argument("--scenario", choices=["stop", "implausible"], default="stop",
+                       help="active controller: end by stopping the feedback, or by an implausible counter jump")
+    check.add_argument("--config", help="the rig's configuration (rails, watchdog time, DAC)")
+    check.add_argument("--dbc", help="protocol DBC file (default: dbc/delta_hil.dbc)")
+    check.add_argument("--json", default="check.json", help="where to write every figure (default check.json)")
+    check.add_argument("--cycle-tolerance-pct", type=float, default=10.0, help="mean cycle time tolerance (default 10 %%)")
+    check.add_argument("--jitter-fraction", type=float, default=0.5, help="p99 interval error, fraction of the cycle (default 0.5)")
+    check.add_argument("--gap-factor", type=float, default=3.0, help="an interval of more cycles than this is a gap (default 3)")
+    check.add_argument("--command-deadline-ms", type=float, default=0.8, help="Command after its feedback (default 0.8)")
+    check.add_argument("--late-tolerance-pct", type=float, default=1.0, help="share of commands allowed past the deadline (default 1 %%)")
+    check.add_argument("--no-timing", action="store_true", help="do not judge wall-clock timing (replays, slow machines)")
+    add_bus_options(check)
+    check.set_defaults(func=_check)
     return ap
 
 

@@ -186,7 +186,7 @@ def _check_divergence(telemetry: Telemetry, k: int) -> str:
 def simulate(config: Config, duration_s: float | None = None) -> RunResult:
     """In-process closed loop (``delta-hil sim``)."""
     from controller.laws import Controller
-    from plant_emulator.plant import JointLimitError, Plant, PlantDiverged
+    from plant_emulator.plant import Plant, PlantDiverged
 
     t0 = time.perf_counter()
     ctl = Controller(config, duration_s)
@@ -206,11 +206,11 @@ def simulate(config: Config, duration_s: float | None = None) -> RunResult:
         if not reason:
             try:
                 counts = plant.step_codes(codes)
-                continue
+                if not plant.stop_hit:
+                    continue
+                reason, status = f"driven into a mechanical stop at t = {plant.t:.3f} s: {plant.stop_hit}", "limit"
             except PlantDiverged as exc:
                 reason = str(exc)
-            except JointLimitError as exc:
-                reason, status = str(exc), "limit"
         result.status, result.reason, result.ended_at_s = status, reason, k * ctl.Ts
         break
     result.wall_s = time.perf_counter() - t0

@@ -35,7 +35,7 @@ from delta_hil.clock import TickClock
 from delta_hil.experiment import Telemetry
 from delta_hil.node import NodeContext, NodeError, StopFlag, node_parser, run_node, set_realtime_priority
 
-from .plant import JointLimitError, Plant, PlantDiverged
+from .plant import Plant, PlantDiverged
 
 __all__ = ["PlantNode", "main"]
 
@@ -76,7 +76,6 @@ class PlantNode:
         self.last_valid = 0  # tick of the last valid command (or of the last enable)
         self.trips: list[dict] = []
         self.enable_requests = 0
-        self.resting = ""
         self.plant.disable()
         # lockstep polls for the command; in real time polling starves the controller of a core (measured:
         # misses rose from ~0.5 % to 4-7 %), so the plant blocks
@@ -141,7 +140,7 @@ class PlantNode:
         until = time.perf_counter() + timeout
         while not self.stop and time.perf_counter() < until:
             self._send_status("waiting", 0)
-            end = time.perf_counter() + 0.1
+            end = time.perf_counter() + 0.01  # PlantStatus keeps its 10 ms cycle while waiting
             while time.perf_counter() < end:
                 self._receive(end - time.perf_counter())
                 if self.controller_mode in (1, 2) and self.plant.enabled:
@@ -199,20 +198,13 @@ class PlantNode:
             self._check_watchdog(k)
             try:
                 self.plant.step_codes(codes)
-            except JointLimitError as exc:
-                if not self.plant.enabled or self.plant.v_applied == (0.0, 0.0, 0.0):
-                    # 0 V (safe state, or a controller in its fault state): the arms fell onto their stops,
-                    # where they rest; nothing more happens
-
-                    self.resting = f"; at 0 V the arms came to rest on their stops at t = {(k + 1) * self.Ts:.3f} s"
-                    k += 1
-                    break
-                self.faults |= FAULT_DIVERGED
-                self.status, self.reason = "limit", str(exc)
-                break
             except PlantDiverged as exc:
                 self.faults |= FAULT_DIVERGED
                 self.status, self.reason = "diverged", str(exc)
+                break
+            if self.plant.stop_hit and self.plant.enabled and any(codes):
+                self.faults |= FAULT_DIVERGED  # driven into a stop: the real arm would be damaged or the run unsafe
+                self.status, self.reason = "limit", f"driven into a mechanical stop at t = {self.plant.t:.3f} s: {self.plant.stop_hit}"
                 break
             self.last_codes = codes
             if k % 10 == 9:
@@ -223,7 +215,7 @@ class PlantNode:
             trip = self.trips[-1]
             self.status = "safe_state"
             self.reason = (f"watchdog tripped at t = {trip['tripped_at_s']:.3f} s: no valid command since "
-                           f"t = {trip['last_valid_command_s']:.3f} s; not re-enabled{self.resting}")
+                           f"t = {trip['last_valid_command_s']:.3f} s; not re-enabled")
         self._finish(k)
 
     def _finish(self, k: int) -> None:

@@ -26,15 +26,11 @@ from delta_hil.params import Config
 from .drive import Amplifier, Drive
 from delta_hil.dynamics import DeltaDynamics
 
-__all__ = ["Plant", "PlantState", "PlantDiverged", "JointLimitError"]
+__all__ = ["Plant", "PlantState", "PlantDiverged"]
 
 
 class PlantDiverged(RuntimeError):
     """The rig left every physical assembly (singularity, constraint drift or non-finite state)."""
-
-
-class JointLimitError(RuntimeError):
-    """A joint reached its mechanical stop (``safety.joint_min_deg`` / ``joint_max_deg``)."""
 
 
 @dataclass(frozen=True)
@@ -113,6 +109,7 @@ class Plant:
         self.max_drift_m = 0.0
         self.last_drift_m = 0.0
         self.enabled = True
+        self.stop_hit = ""
         self.counts = self._read_counters()
 
     def disable(self) -> None:
@@ -146,14 +143,27 @@ class Plant:
         for _ in range(self.substeps):
             self._integrate(self.v_applied)
         self.tick += 1
-        self._project()
+        self.stop_hit = self._stops()
+        self._project(check_drift=not self.stop_hit)
         self.counts = self._read_counters()
-        lo, hi = self.limits
-        for j, th in enumerate(self.theta):
-            if not lo <= th <= hi:
-                raise JointLimitError(f"joint {j + 1} at {math.degrees(th):.1f} deg, outside its stops "
-                                      f"[{math.degrees(lo):g}, {math.degrees(hi):g}] deg at t = {self.t:.3f} s")
         return self.counts
+
+    def _stops(self) -> str:
+        """Mechanical stops at safety.joint_min_deg / joint_max_deg: inelastic, the joint rests there.
+
+        Returns what hit (empty when nothing did)."""
+        lo, hi = self.limits
+        th, w = list(self.theta), list(self.omega)
+        hit = []
+        for j in range(3):
+            if th[j] < lo or th[j] > hi:
+                th[j] = min(hi, max(lo, th[j]))
+                if (th[j] == lo and w[j] < 0) or (th[j] == hi and w[j] > 0):
+                    hit.append(f"joint {j + 1} at {math.degrees(th[j]):g} deg ({w[j]:+.2f} rad/s)")
+                    w[j] = 0.0
+        if hit:
+            self.theta, self.omega = tuple(th), tuple(w)
+        return ", ".join(hit)
 
     def step_volts(self, volts: Sequence[float]) -> tuple[int, int, int]:
         """As :meth:`step_codes` with DAC output volts rounded to the nearest code (out of range raises)."""
@@ -191,8 +201,8 @@ class Plant:
                         E * i[1] + f1 * a[1] + f2 * (b[1] + c[1]) + f3 * d[1],
                         E * i[2] + f1 * a[2] + f2 * (b[2] + c[2]) + f3 * d[2])
 
-    def _project(self) -> None:
-        """Reset p to FK(theta), check the drift, refresh p_dot."""
+    def _project(self, check_drift: bool = True) -> None:
+        """Reset p to FK(theta), check the drift (not after a stop moved theta), refresh p_dot."""
         th = self.theta
         if not all(math.isfinite(x) for x in th + self.omega + self.current):
             raise PlantDiverged(f"non-finite state at t = {self.t:.3f} s")
@@ -201,7 +211,7 @@ class Plant:
             _, self.p_dot, _ = self.geometry.velocity_terms(th, self.omega, p_fk)
         except UnreachablePoseError as exc:
             raise PlantDiverged(f"no assembly at t = {self.t:.3f} s: {exc}") from None
-        drift = max(abs(p_fk[j] - self.p[j]) for j in range(3))
+        drift = max(abs(p_fk[j] - self.p[j]) for j in range(3)) if check_drift else 0.0
         self.last_drift_m = drift
         if drift > self.max_drift_m:
             self.max_drift_m = drift

@@ -1,0 +1,441 @@
+"""Protocol conformance checker (``delta-hil check``): does a node speak ``dbc/delta_hil.dbc`` correctly?
+
+Passive: every frame seen (live on a bus, or from a log file) is checked against
+the DBC. Active: the checker plays the counterpart of the node under test.
+Each check ends as pass, fail or skip with its figures; :func:`Report.as_dict`
+is the JSON file.
+
+Stricter than the nodes' receivers on purpose: any gap in an alive counter is a
+finding here (a receiver bridges up to two lost frames).
+"""
+from __future__ import annotations
+
+import time
+from collections import defaultdict
+from dataclasses import dataclass, field
+from typing import Any, Iterable
+
+import can
+import numpy as np
+from cantools.autosar.end_to_end import check_profile2_crc
+from cantools.database.can import Database
+
+from .protocol import e2e_data_id
+
+__all__ = ["CheckOptions", "Check", "PassiveChecker", "Report", "listen", "check_plant", "check_controller"]
+
+#: allowed transitions of each status frame's Mode (a mode may always repeat)
+TRANSITIONS = {
+    "PlantStatus": {0: {1, 2, 3, 4}, 1: {2, 3, 4}, 2: set(), 3: {4}, 4: set()},
+    "ControllerStatus": {0: {1, 2, 3, 4}, 1: {2, 3, 4}, 2: {3, 4}, 3: {4}, 4: set()},
+}
+
+
+@dataclass
+class CheckOptions:
+    """Tolerances of the timing checks."""
+
+    cycle_tolerance_pct: float = 10.0  # mean interval vs GenMsgCycleTime
+    jitter_fraction: float = 0.5  # p99 of |interval - cycle| as a fraction of the cycle time
+    gap_factor: float = 3.0  # an interval longer than this many cycles is a gap
+    command_deadline_ms: float = 0.8  # Command k must follow Feedback k within this
+    late_tolerance_pct: float = 1.0  # share of commands that may miss the deadline (a real-time loop on a PC does)
+    timing: bool = True  # False: skip wall-clock checks (lockstep runs, replays at another speed)
+
+
+@dataclass
+class Check:
+    """One line of the pass/fail table."""
+
+    name: str
+    status: str  # "pass", "fail" or "skip"
+    detail: str
+    figures: dict[str, Any] = field(default_factory=dict)
+
+
+@dataclass
+class Report:
+    checks: list[Check]
+    frames: int
+    seconds: float
+
+    @property
+    def passed(self) -> bool:
+        return all(c.status != "fail" for c in self.checks)
+
+    def as_dict(self) -> dict[str, Any]:
+        return {"passed": self.passed, "frames": self.frames, "seconds": round(self.seconds, 6),
+                "checks": [{"name": c.name, "status": c.status, "detail": c.detail, **c.figures} for c in self.checks]}
+
+    def table(self) -> str:
+        width = max(len(c.name) for c in self.checks)
+        lines = [f"{'check':<{width}}  result  detail"]
+        lines += [f"{c.name:<{width}}  {c.status.upper():<6}  {c.detail}" for c in self.checks]
+        lines.append(f"{'':<{width}}  {'PASS' if self.passed else 'FAIL':<6}  {self.frames} frames over {self.seconds:.3f} s")
+        return "\n".join(lines)
+
+
+class PassiveChecker:
+    """Feed frames with :meth:`feed` (timestamps in seconds), then :meth:`report`."""
+
+    def __init__(self, db: Database, options: CheckOptions | None = None) -> None:
+        self.db, self.opt = db, options or CheckOptions()
+        self.by_id = {m.frame_id: m for m in db.messages}
+        self.frames = 0
+        self.first: float | None = None
+        self.last: float | None = None
+        self.violations: dict[str, list[str]] = defaultdict(list)
+        self.times: dict[str, list[float]] = defaultdict(list)
+        self.counter: dict[str, int] = {}
+        self.fb_time: dict[int, float] = {}  # tick mod 1024 -> time of its Feedback1
+        self.fb_tick: int | None = None
+        self.cmd_latency: list[float] = []
+        self.mode: dict[str, int] = {}
+        self.sim_time: float | None = None
+        self.lockstep = False
+
+    def _flag(self, check: str, text: str) -> None:
+        if len(self.violations[check]) < 20:  # keep the first ones as examples
+            self.violations[check].append(text)
+        else:
+            self.violations[check].append("")
+
+    def feed_all(self, frames: Iterable[can.Message]) -> "PassiveChecker":
+        for f in frames:
+            self.feed(f)
+        return self
+
+    def feed(self, f: can.Message) -> None:
+        t = float(f.timestamp)
+        self.frames += 1
+        self.first = t if self.first is None else self.first
+        self.last = t
+        where = f"0x{f.arbitration_id:X} at {t - self.first:.6f} s"
+        if f.is_error_frame:
+            self._flag("frame format", f"error frame at {t - self.first:.6f} s")
+            return
+        msg = self.by_id.get(f.arbitration_id)
+        if msg is None or f.is_extended_id != msg.is_extended_frame:
+            self._flag("known IDs", f"frame {where} is not in the DBC" + (" (extended)" if f.is_extended_id else ""))
+            return
+        if f.is_remote_frame:
+            self._flag("frame format", f"remote frame {where} ({msg.name} defines none)")
+            return
+        data = bytes(f.data)
+        if f.dlc != msg.length or len(data) != msg.length:
+            self._flag("DLC", f"{msg.name} {where} has DLC {f.dlc}, the DBC says {msg.length}")
+            return
+        self.times[msg.name].append(t)
+        base = e2e_data_id(msg)
+        if base is not None:
+            c = data[1] & 0x0F
+            if not check_profile2_crc(data, (base + c) & 0xFF):
+                self._flag("E2E CRC", f"{msg.name} {where}: bad CRC")
+                return
+            last = self.counter.get(msg.name)
+            self.counter[msg.name] = c
+            if last is not None and c != (last + 1) % 16:
+                self._flag("alive counters", f"{msg.name} {where}: counter {last} -> {c} "
+                           f"({'repeated' if c == last else 'skipped'})")
+        values = msg.decode(data, decode_choices=False, scaling=True)
+        for s in msg.signals:
+            v = values[s.name]
+            if (s.minimum is not None and v < s.minimum - 1e-9) or (s.maximum is not None and v > s.maximum + 1e-9):
+                self._flag("signal ranges", f"{msg.name}.{s.name} = {v} {s.unit or ''} outside [{s.minimum}, {s.maximum}] {where}")
+        self._semantics(msg.name, values, t, where)
+
+    def _semantics(self, name: str, v: dict[str, Any], t: float, where: str) -> None:
+        if name == "Feedback1":
+            tick = int(v["Tick"])
+            if self.fb_tick is not None and tick != (self.fb_tick + 1) % 65536:
+                backwards = (tick - self.fb_tick) % 65536 > 32768 or tick == self.fb_tick
+                self._flag("ticks", f"Feedback1 tick {self.fb_tick} -> {tick} {where}"
+                           + (" goes backwards" if backwards else " skips"))
+            self.fb_tick = tick
+            self.fb_time[tick % 1024] = t
+        elif name == "Command":
+            k = int(v["Tick"])
+            t_fb = self.fb_time.pop(k, None)
+            if t_fb is None:
+                self._flag("command answers", f"Command for tick {k} {where} answers no pending feedback")
+            else:
+                self.cmd_latency.append(t - t_fb)
+        elif name in TRANSITIONS:
+            mode = int(v["Mode"])
+            last = self.mode.get(name)
+            if last is not None and mode != last and mode not in TRANSITIONS[name].get(last, set()):
+                self._flag("status modes", f"{name} mode {last} -> {mode} {where} is not a valid transition")
+            self.mode[name] = mode
+            if name == "PlantStatus":
+                self.lockstep = self.lockstep or int(v["TimingMode"]) == 0
+                st = float(v["SimTime"])
+                if self.sim_time is not None and st < self.sim_time - 1e-9:
+                    self._flag("status modes", f"PlantStatus SimTime {self.sim_time} -> {st} {where} goes backwards")
+                self.sim_time = st
+
+    # -- report ------------------------------------------------------------
+    def report(self) -> Report:
+        checks = [self._from_violations(name, what) for name, what in (
+            ("known IDs", "every ID is in the DBC, standard or extended as defined"),
+            ("frame format", "no remote or error frames"),
+            ("DLC", "every frame has its DBC length"),
+            ("signal ranges", "every signal within its DBC range"),
+            ("E2E CRC", "every profile-2 CRC valid"),
+            ("alive counters", "every alive counter advances by exactly one"),
+            ("ticks", "feedback ticks advance by one, never backwards"),
+            ("status modes", "status modes change only forwards; SimTime never goes back"),
+        )]
+        checks.append(self._command_check())
+        checks += self._cycle_checks()
+        return Report(checks, self.frames, (self.last - self.first) if self.frames else 0.0)
+
+    def _from_violations(self, name: str, what: str) -> Check:
+        found = self.violations.get(name, [])
+        if not found:
+            return Check(name, "pass", what, {"violations": 0})
+        examples = [x for x in found if x][:3]
+        return Check(name, "fail", f"{len(found)} violations, e.g. {examples[0]}", {"violations": len(found), "examples": examples})
+
+    def _command_check(self) -> Check:
+        found = self.violations.get("command answers", [])
+        lat = np.array(self.cmd_latency)
+        if not lat.size and not found:
+            return Check("command answers", "skip", "no Command/Feedback traffic seen")
+        figures: dict[str, Any] = {"answered": int(lat.size), "unanswered_commands": len(found)}
+        if lat.size:
+            figures.update(latency_us={"p50": round(float(np.percentile(lat, 50)) * 1e6, 1),
+                                       "p99": round(float(np.percentile(lat, 99)) * 1e6, 1),
+                                       "max": round(float(lat.max()) * 1e6, 1)})
+        late = int(np.sum(lat > self.opt.command_deadline_ms * 1e-3)) if lat.size else 0
+        figures["late"] = late
+        if found:
+            return Check("command answers", "fail", f"{len(found)} commands answer no feedback, e.g. {found[0]}", figures)
+        if not self.opt.timing or self.lockstep:
+            return Check("command answers", "pass", f"{lat.size} commands each answer a feedback tick (deadline not checked: "
+                         f"{'lockstep' if self.lockstep else 'timing off'})", figures)
+        if late > self.opt.late_tolerance_pct / 100 * lat.size:
+            return Check("command answers", "fail", f"{late} of {lat.size} commands later than "
+                         f"{self.opt.command_deadline_ms:g} ms after their feedback (tolerance {self.opt.late_tolerance_pct:g} %)", figures)
+        return Check("command answers", "pass", f"{lat.size} commands, {late} later than {self.opt.command_deadline_ms:g} ms "
+                     f"(tolerance {self.opt.late_tolerance_pct:g} %; p99 {figures['latency_us']['p99']:.0f} us)", figures)
+
+    def _cycle_checks(self) -> list[Check]:
+        out = []
+        span = (self.last - self.first) if self.frames else 0.0
+        for m in self.db.messages:
+            if not m.cycle_time:
+                continue
+            name, cycle = f"cycle {m.name}", m.cycle_time * 1e-3
+            t = np.array(self.times.get(m.name, []))
+            if t.size < 2:
+                if span > 5 * cycle and self.opt.timing and not self.lockstep:
+                    out.append(Check(name, "fail", f"{t.size} frames in {span:.3f} s, expected one every {m.cycle_time} ms",
+                                     {"frames": int(t.size)}))
+                else:
+                    out.append(Check(name, "skip", f"{t.size} frames: too few to judge"))
+                continue
+            dt = np.diff(t)
+            mean, jitter = float(dt.mean()), float(np.percentile(np.abs(dt - cycle), 99))
+            gaps = int(np.sum(dt > self.opt.gap_factor * cycle))
+            fig = {"frames": int(t.size), "mean_ms": round(mean * 1e3, 4), "jitter_p99_ms": round(jitter * 1e3, 4),
+                   "gaps": gaps, "max_interval_ms": round(float(dt.max()) * 1e3, 3)}
+            if not self.opt.timing or self.lockstep:
+                out.append(Check(name, "skip", f"wall-clock timing not judged ({'lockstep' if self.lockstep else 'timing off'})", fig))
+                continue
+            problems = []
+            if abs(mean - cycle) > self.opt.cycle_tolerance_pct / 100 * cycle:
+                problems.append(f"mean {mean * 1e3:.3f} ms vs {m.cycle_time} ms")
+            if jitter > self.opt.jitter_fraction * cycle:
+                problems.append(f"jitter p99 {jitter * 1e3:.3f} ms")
+            if gaps:
+                problems.append(f"{gaps} gaps (longest {dt.max() * 1e3:.1f} ms)")
+            out.append(Check(name, "fail" if problems else "pass",
+                             "; ".join(problems) or f"mean {mean * 1e3:.3f} ms, jitter p99 {jitter * 1e3:.3f} ms, no gaps", fig))
+        return out
+
+
+def listen(bus: can.BusABC, seconds: float, checker: PassiveChecker, until_finished: bool = False) -> PassiveChecker:
+    """Feed ``seconds`` of live traffic (or until a PlantStatus says the run ended) into ``checker``."""
+    end = time.monotonic() + seconds
+    while (remaining := end - time.monotonic()) > 0:
+        frame = bus.recv(timeout=min(remaining, 0.2))
+        if frame is not None:
+            checker.feed(frame)
+            if until_finished and checker.mode.get("PlantStatus") in (2, 3, 4):
+                break
+    return checker
+
+
+# -- active mode --------------------------------------------------------------
+
+
+class _Peer:
+    """The checker's own node on the bus: encodes through the DBC, feeds what it receives to a passive checker."""
+
+    def __init__(self, bus: can.BusABC, codec, passive: PassiveChecker) -> None:
+        self.bus, self.codec, self.passive = bus, codec, passive
+
+    def send(self, name: str, signals: dict[str, Any]) -> None:
+        frame = self.codec.encode(name, signals)
+        self.bus.send(frame)
+        frame.timestamp = time.time()  # the checker judges both sides of the conversation
+        self.passive.feed(frame)
+
+    def recv(self, timeout: float):
+        frame = self.bus.recv(timeout=max(0.0, timeout))
+        if frame is None:
+            return None
+        self.passive.feed(frame)
+        got = self.codec.decode(frame)
+        return (got[0], got[1], frame) if got else None
+
+
+def check_plant(bus: can.BusABC, codec, cfg, seconds: float = 2.0, hold_volts: float = 0.0,
+                options: CheckOptions | None = None) -> Report:
+    """Play the controller against a plant: zero-volt (or small hold) commands, then the watchdog and re-enable.
+
+    ``hold_volts`` is limited to +-2 V: enough to see the arms respond, too little to drive them hard.
+    """
+    if not -2.0 <= hold_volts <= 2.0:
+        raise ValueError(f"--hold-volts must be within +-2 V, got {hold_volts:g}")
+    passive = PassiveChecker(codec.db, options)
+    peer, checks = _Peer(bus, codec, passive), []
+    lsb = cfg.daq.dac_lsb_v
+    code = round(hold_volts / lsb)
+    status = {"Mode": 1, "Law": 0, "FaultCode": 0, "RxErrors": 0, "LastTick": 0}
+    fb: dict[int, int] = {}
+    state = {"watchdog": None, "sim": 0.0, "last_tick": None}
+
+    def pump(until: float, answer: bool) -> None:
+        while time.monotonic() < until:
+            got = peer.recv(until - time.monotonic())
+            if got is None:
+                continue
+            name, v, frame = got
+            if name == "PlantStatus":
+                state["watchdog"], state["sim"] = int(v["Watchdog"]), float(v["SimTime"])
+            elif name == "Feedback1":
+                fb[frame.data[1] & 0x0F] = int(v["Tick"])
+            elif name == "Feedback2" and answer and (frame.data[1] & 0x0F) in fb:
+                tick = fb.pop(frame.data[1] & 0x0F)
+                peer.send("Command", {"Tick": tick % 1024, "V1": code * lsb, "V2": code * lsb, "V3": code * lsb})
+                state["last_tick"] = tick
+                if tick % 10 == 9:
+                    peer.send("ControllerStatus", {**status, "Mode": 2, "LastTick": tick})
+
+    start = time.monotonic()
+    while state["last_tick"] is None and time.monotonic() - start < 30.0:  # handshake: ready + enable
+        peer.send("ControllerStatus", status)
+        peer.send("PlantControl", {"Request": 1})
+        pump(time.monotonic() + 0.1, answer=True)
+    if state["last_tick"] is None:
+        checks.append(Check("handshake", "fail", "no feedback within 30 s of ControllerStatus ready + PlantControl enable"))
+        return Report(checks + passive.report().checks, passive.frames, time.monotonic() - start)
+    checks.append(Check("handshake", "pass", "feedback started after ready + enable"))
+    pump(time.monotonic() + seconds, answer=True)
+    armed_before = state["watchdog"]
+    # commands stop: the watchdog must trip within its time
+    stop_tick, t_stop = state["last_tick"], time.monotonic()
+    while state["watchdog"] != 1 and time.monotonic() - t_stop < 20.0:
+        pump(time.monotonic() + 0.05, answer=False)
+    if state["watchdog"] == 1 and armed_before == 0:
+        reaction = state["sim"] - (stop_tick + 1) * cfg.timing.sample_time_s
+        ok = reaction <= cfg.safety.watchdog_s + 0.011  # + one status period (10 ms) of reporting delay
+        checks.append(Check("watchdog trips", "pass" if ok else "fail",
+                            f"tripped, reported {reaction * 1e3:.0f} ms (simulated) after the last command "
+                            f"(limit {cfg.safety.watchdog_s * 1e3:g} ms + one status period)", {"reaction_s": round(reaction, 6)}))
+    else:
+        checks.append(Check("watchdog trips", "fail", f"the watchdog did not trip within 20 s of the commands stopping "
+                            f"(Watchdog signal {state['watchdog']})"))
+        return Report(checks + passive.report().checks, passive.frames, time.monotonic() - start)
+    pump(time.monotonic() + 0.3, answer=True)  # a fresh command stream
+    checks.append(Check("no re-arm by commands", "pass" if state["watchdog"] == 1 else "fail",
+                        "still tripped after 0.3 s of fresh commands" if state["watchdog"] == 1 else
+                        "the watchdog re-armed on a fresh command stream, without PlantControl enable"))
+    peer.send("PlantControl", {"Request": 1})
+    t_en = time.monotonic()
+    while state["watchdog"] != 0 and time.monotonic() - t_en < 5.0:
+        pump(time.monotonic() + 0.05, answer=True)
+    checks.append(Check("re-arm on enable", "pass" if state["watchdog"] == 0 else "fail",
+                        "armed again after PlantControl enable" if state["watchdog"] == 0 else "still not armed 5 s after enable"))
+    peer.send("PlantControl", {"Request": 2})
+    peer.send("ControllerStatus", {**status, "Mode": 4})
+    return Report(checks + passive.report().checks, passive.frames, time.monotonic() - start)
+
+
+def check_controller(bus: can.BusABC, codec, cfg, seconds: float = 2.0, scenario: str = "stop",
+                     options: CheckOptions | None = None) -> Report:
+    """Play a plant at rest against a controller: command timing, E2E and rails, then its fault state
+    when feedback stops (``scenario="stop"``) or jumps implausibly (``"implausible"``)."""
+    opt = options or CheckOptions()
+    passive = PassiveChecker(codec.db, opt)
+    peer, checks = _Peer(bus, codec, passive), []
+    Ts, rail = cfg.timing.sample_time_s, cfg.amplifier.rail_v
+    counts = [cfg.daq.counter_preload] * 3
+    seen = {"enable": False, "mode": None, "fault": 0, "cmd": {}, "volts": 0.0}
+
+    def handle(timeout_until: float) -> None:
+        while (rem := timeout_until - time.perf_counter()) > 0:
+            got = peer.recv(rem)
+            if got is None:
+                continue
+            name, v, _ = got
+            if name == "PlantControl" and int(v["Request"]) == 1:
+                seen["enable"] = True
+            elif name == "ControllerStatus":
+                seen["mode"], seen["fault"] = int(v["Mode"]), int(v["FaultCode"])
+            elif name == "Command":
+                seen["cmd"][int(v["Tick"])] = (time.perf_counter(), max(abs(v["V1"]), abs(v["V2"]), abs(v["V3"])))
+                seen["volts"] = max(seen["volts"], abs(v["V1"]), abs(v["V2"]), abs(v["V3"]))
+
+    start = time.perf_counter()
+    while not (seen["enable"] and seen["mode"] in (1, 2)) and time.perf_counter() - start < 30.0:
+        peer.send("PlantStatus", {"Mode": 0, "TimingMode": 1, "Watchdog": 0, "Faults": 0, "SimTime": 0.0, "MissedCommands": 0})
+        handle(time.perf_counter() + 0.1)
+    if not seen["enable"]:
+        checks.append(Check("handshake", "fail", "no ControllerStatus ready + PlantControl enable within 30 s"))
+        return Report(checks + passive.report().checks, passive.frames, time.perf_counter() - start)
+    checks.append(Check("handshake", "pass", "ControllerStatus ready and PlantControl enable seen"))
+    n = int(round(seconds / Ts))
+    sent: dict[int, float] = {}
+    t0 = time.perf_counter()
+    jump_at = n // 2 if scenario == "implausible" else None
+    for k in range(n):
+        deadline = t0 + k * Ts
+        while time.perf_counter() < deadline:
+            handle(min(deadline, time.perf_counter() + 0.0002))
+        c = list(counts)
+        if jump_at is not None and k >= jump_at:
+            c[0] = (c[0] + 4000) % (1 << 24)  # half a revolution in one sample
+        peer.send("Feedback1", {"Tick": k % 65536, "Count1": c[0]})
+        peer.send("Feedback2", {"Count2": c[1], "Count3": c[2]})
+        sent[k % 1024] = time.perf_counter()
+        if k % 10 == 9:
+            peer.send("PlantStatus", {"Mode": 1, "TimingMode": 1, "Watchdog": 0, "Faults": 0, "SimTime": k * Ts, "MissedCommands": 0})
+    handle(time.perf_counter() + 0.05)
+    answered = [seen["cmd"][k][0] - sent[k] for k in sent if k in seen["cmd"]]
+    lat = np.array(answered)
+    on_time = float(np.mean(lat <= opt.command_deadline_ms * 1e-3)) if lat.size else 0.0
+    checks.append(Check("command timing", "pass" if lat.size >= 0.9 * min(n, 1024) and on_time >= 0.95 else "fail",
+                        f"{lat.size} answers, {100 * on_time:.1f} % within {opt.command_deadline_ms:g} ms",
+                        {"answers": int(lat.size), "on_time_fraction": round(on_time, 4),
+                         "p99_us": round(float(np.percentile(lat, 99)) * 1e6, 1) if lat.size else None}))
+    checks.append(Check("commands within rails", "pass" if seen["volts"] <= rail + 1e-9 else "fail",
+                        f"largest |V| {seen['volts']:.3f} V (rails +-{rail:g} V)"))
+    if scenario == "implausible":
+        ok = seen["mode"] == 3
+        late_cmds = [seen["cmd"][k % 1024][1] for k in range(jump_at + 12, n) if k % 1024 in seen["cmd"]]
+        zero = bool(late_cmds) and max(late_cmds) == 0.0
+        checks.append(Check("fault on implausible feedback", "pass" if ok and zero else "fail",
+                            f"ControllerStatus mode {seen['mode']} (fault code {seen['fault']}), commands after the jump "
+                            f"{'all 0 V' if zero else 'not all 0 V'}"))
+    else:
+        t_stop = time.perf_counter()
+        limit = cfg.safety.feedback_timeout_s + 2.0
+        while seen["mode"] != 3 and time.perf_counter() - t_stop < limit:
+            handle(time.perf_counter() + 0.1)
+        checks.append(Check("fault when feedback stops", "pass" if seen["mode"] == 3 else "fail",
+                            f"fault reported {time.perf_counter() - t_stop:.2f} s after the feedback stopped" if seen["mode"] == 3
+                            else f"no fault state reported within {limit:g} s (mode {seen['mode']})"))
+    peer.send("PlantStatus", {"Mode": 2, "TimingMode": 1, "Watchdog": 0, "Faults": 0, "SimTime": n * Ts, "MissedCommands": 0})
+    return Report(checks + passive.report().checks, passive.frames, time.perf_counter() - start)
