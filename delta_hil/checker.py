@@ -78,8 +78,12 @@ class Report:
 class PassiveChecker:
     """Feed frames with :meth:`feed` (timestamps in seconds), then :meth:`report`."""
 
-    def __init__(self, db: Database, options: CheckOptions | None = None) -> None:
+    def __init__(self, db: Database, options: CheckOptions | None = None, judge: set[str] | None = None,
+                 reactive: set[str] = frozenset()) -> None:
+        """``judge``: the DBC nodes whose timing is judged (active mode: the node under test); default all.
+        ``reactive``: messages whose pace the checker itself sets (their cycle is not judged)."""
         self.db, self.opt = db, options or CheckOptions()
+        self.judge, self.reactive = judge, reactive
         self.by_id = {m.frame_id: m for m in db.messages}
         self.frames = 0
         self.first: float | None = None
@@ -197,6 +201,8 @@ class PassiveChecker:
         return Check(name, "fail", f"{len(found)} violations, e.g. {examples[0]}", {"violations": len(found), "examples": examples})
 
     def _command_check(self) -> Check:
+        if self.judge is not None and "Controller" not in self.judge:
+            return Check("command answers", "skip", "the commands are the checker's own")
         found = self.violations.get("command answers", [])
         lat = np.array(self.cmd_latency)
         if not lat.size and not found:
@@ -223,7 +229,10 @@ class PassiveChecker:
         out = []
         span = (self.last - self.first) if self.frames else 0.0
         for m in self.db.messages:
-            if not m.cycle_time:
+            if not m.cycle_time or (self.judge is not None and not set(m.senders) & self.judge):
+                continue
+            if m.name in self.reactive:
+                out.append(Check(f"cycle {m.name}", "skip", "paced by the checker's own frames (see command timing)"))
                 continue
             name, cycle = f"cycle {m.name}", m.cycle_time * 1e-3
             t = np.array(self.times.get(m.name, []))
@@ -274,18 +283,21 @@ class _Peer:
 
     def __init__(self, bus: can.BusABC, codec, passive: PassiveChecker) -> None:
         self.bus, self.codec, self.passive = bus, codec, passive
+        self.record = True  # False during deliberate silences, which the timing checks must not see
 
     def send(self, name: str, signals: dict[str, Any]) -> None:
         frame = self.codec.encode(name, signals)
         self.bus.send(frame)
         frame.timestamp = time.time()  # the checker judges both sides of the conversation
-        self.passive.feed(frame)
+        if self.record:
+            self.passive.feed(frame)
 
     def recv(self, timeout: float):
         frame = self.bus.recv(timeout=max(0.0, timeout))
         if frame is None:
             return None
-        self.passive.feed(frame)
+        if self.record:
+            self.passive.feed(frame)
         got = self.codec.decode(frame)
         return (got[0], got[1], frame) if got else None
 
@@ -298,13 +310,13 @@ def check_plant(bus: can.BusABC, codec, cfg, seconds: float = 2.0, hold_volts: f
     """
     if not -2.0 <= hold_volts <= 2.0:
         raise ValueError(f"--hold-volts must be within +-2 V, got {hold_volts:g}")
-    passive = PassiveChecker(codec.db, options)
+    passive = PassiveChecker(codec.db, options, judge={"Plant"})
     peer, checks = _Peer(bus, codec, passive), []
     lsb = cfg.daq.dac_lsb_v
     code = round(hold_volts / lsb)
     status = {"Mode": 1, "Law": 0, "FaultCode": 0, "RxErrors": 0, "LastTick": 0}
     fb: dict[int, int] = {}
-    state = {"watchdog": None, "sim": 0.0, "last_tick": None}
+    state: dict[str, Any] = {"watchdog": None, "sim": 0.0, "last_tick": None, "trip_sim": None}
 
     def pump(until: float, answer: bool) -> None:
         while time.monotonic() < until:
@@ -314,6 +326,8 @@ def check_plant(bus: can.BusABC, codec, cfg, seconds: float = 2.0, hold_volts: f
             name, v, frame = got
             if name == "PlantStatus":
                 state["watchdog"], state["sim"] = int(v["Watchdog"]), float(v["SimTime"])
+                if state["watchdog"] == 1 and state["trip_sim"] is None:
+                    state["trip_sim"] = state["sim"]  # the first report of the trip
             elif name == "Feedback1":
                 fb[frame.data[1] & 0x0F] = int(v["Tick"])
             elif name == "Feedback2" and answer and (frame.data[1] & 0x0F) in fb:
@@ -334,12 +348,13 @@ def check_plant(bus: can.BusABC, codec, cfg, seconds: float = 2.0, hold_volts: f
     checks.append(Check("handshake", "pass", "feedback started after ready + enable"))
     pump(time.monotonic() + seconds, answer=True)
     armed_before = state["watchdog"]
-    # commands stop: the watchdog must trip within its time
+    # commands stop: the watchdog must trip within its time (the silence is deliberate: not judged as timing)
+    peer.record = False
     stop_tick, t_stop = state["last_tick"], time.monotonic()
     while state["watchdog"] != 1 and time.monotonic() - t_stop < 20.0:
         pump(time.monotonic() + 0.05, answer=False)
     if state["watchdog"] == 1 and armed_before == 0:
-        reaction = state["sim"] - (stop_tick + 1) * cfg.timing.sample_time_s
+        reaction = state["trip_sim"] - (stop_tick + 1) * cfg.timing.sample_time_s
         ok = reaction <= cfg.safety.watchdog_s + 0.011  # + one status period (10 ms) of reporting delay
         checks.append(Check("watchdog trips", "pass" if ok else "fail",
                             f"tripped, reported {reaction * 1e3:.0f} ms (simulated) after the last command "
@@ -368,7 +383,7 @@ def check_controller(bus: can.BusABC, codec, cfg, seconds: float = 2.0, scenario
     """Play a plant at rest against a controller: command timing, E2E and rails, then its fault state
     when feedback stops (``scenario="stop"``) or jumps implausibly (``"implausible"``)."""
     opt = options or CheckOptions()
-    passive = PassiveChecker(codec.db, opt)
+    passive = PassiveChecker(codec.db, opt, judge={"Controller"}, reactive={"Command"})
     peer, checks = _Peer(bus, codec, passive), []
     Ts, rail = cfg.timing.sample_time_s, cfg.amplifier.rail_v
     counts = [cfg.daq.counter_preload] * 3
@@ -430,6 +445,7 @@ def check_controller(bus: can.BusABC, codec, cfg, seconds: float = 2.0, scenario
                             f"ControllerStatus mode {seen['mode']} (fault code {seen['fault']}), commands after the jump "
                             f"{'all 0 V' if zero else 'not all 0 V'}"))
     else:
+        peer.record = False  # the silence is deliberate
         t_stop = time.perf_counter()
         limit = cfg.safety.feedback_timeout_s + 2.0
         while seen["mode"] != 3 and time.perf_counter() - t_stop < limit:

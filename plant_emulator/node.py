@@ -137,14 +137,15 @@ class PlantNode:
 
     def _wait_for_controller(self, timeout: float) -> bool:
         """Until the controller is ready and has enabled the amplifiers."""
-        until = time.perf_counter() + timeout
+        until = next_status = time.perf_counter()
+        until += timeout
         while not self.stop and time.perf_counter() < until:
-            self._send_status("waiting", 0)
-            end = time.perf_counter() + 0.01  # PlantStatus keeps its 10 ms cycle while waiting
-            while time.perf_counter() < end:
-                self._receive(end - time.perf_counter())
-                if self.controller_mode in (1, 2) and self.plant.enabled:
-                    return True
+            if time.perf_counter() >= next_status:
+                self._send_status("waiting", 0)
+                next_status += 0.01  # PlantStatus keeps its 10 ms cycle while waiting
+            self._receive(next_status - time.perf_counter())
+            if self.controller_mode in (1, 2) and self.plant.enabled:
+                return True
         return False
 
     def _check_watchdog(self, k: int) -> None:

@@ -137,3 +137,12 @@ def test_malformed_frames_are_rejected_and_counted_and_the_run_goes_on(tmp_path)
     assert rejected["controller"].get("remote_frame", 0) >= 1
     assert rejected["plant"].get("error_frame", 0) + rejected["controller"].get("error_frame", 0) >= 1
     assert report["bus"]["e2e_errors"] == 0
+
+
+def test_passive_check_of_the_vcan0_conformance_run_passes(vcan_run, tmp_path):
+    """The checker over what candump heard on vcan0 during the run (lockstep: timing not judged)."""
+    code, out = vcan_run
+    assert code == 0
+    assert main(["check", "--log", str(out / "candump.log"), "--json", str(tmp_path / "check.json")]) == 0
+    result = json.loads((tmp_path / "check.json").read_text())
+    assert result["passed"] and result["frames"] >= 3 * int(SECONDS * 1000)

@@ -1,0 +1,167 @@
+"""delta-hil check: our own nodes pass; every kind of violation is detected and named."""
+import json
+import subprocess
+import sys
+import time
+
+import can
+import pytest
+
+from delta_hil.checker import CheckOptions, PassiveChecker
+from delta_hil.cli import main
+from delta_hil.protocol import Codec, load_database
+
+
+def conversation(ticks=200, skip_counter_at=None, bad_crc_at=None, status_every=10, cycle_ms=1.0):
+    """A clean hand-made exchange, optionally with one defect; timestamps follow the DBC's cycles."""
+    plant, ctl = Codec(), Codec()
+    out = []
+    for k in range(ticks):
+        t = k * cycle_ms * 1e-3
+        fb1 = plant.encode("Feedback1", {"Tick": k, "Count1": 100})
+        fb2 = plant.encode("Feedback2", {"Count2": 100, "Count3": 100})
+        cmd = ctl.encode("Command", {"Tick": k % 1024, "V1": 0.0, "V2": 0.0, "V3": 0.0})
+        if skip_counter_at == k:
+            ctl.encode("Command", {"Tick": 0, "V1": 0.0, "V2": 0.0, "V3": 0.0})  # a frame never sent: a skipped counter
+        if bad_crc_at == k:
+            cmd.data[0] ^= 0xFF
+        fb1.timestamp, fb2.timestamp = t, t + 20e-6
+        cmd.timestamp = t + 200e-6
+        out += [fb1, fb2, cmd]
+        if status_every and k % status_every == 9:
+            ps = plant.encode("PlantStatus", {"Mode": 1, "TimingMode": 1, "Watchdog": 0, "Faults": 0, "SimTime": k * 1e-3, "MissedCommands": 0})
+            cs = ctl.encode("ControllerStatus", {"Mode": 2, "Law": 0, "FaultCode": 0, "RxErrors": 0, "LastTick": k})
+            ps.timestamp, cs.timestamp = t + 300e-6, t + 400e-6
+            out += [ps, cs]
+    return sorted(out, key=lambda f: f.timestamp)
+
+
+def checks_of(frames, **opt):
+    report = PassiveChecker(load_database(), CheckOptions(**opt)).feed_all(frames).report()
+    return report, {c.name: c for c in report.checks}
+
+
+def test_a_clean_conversation_passes():
+    report, c = checks_of(conversation())
+    assert report.passed, report.table()
+    assert c["cycle Feedback1"].status == "pass" and c["command answers"].status == "pass"
+
+
+@pytest.mark.parametrize("defect, check, words", [
+    ("unknown_id", "known IDs", "not in the DBC"),
+    ("dlc", "DLC", "DLC 4"),
+    ("range", "signal ranges", "outside"),
+    ("skipped", "alive counters", "skipped"),
+    ("repeated", "alive counters", "repeated"),
+    ("crc", "E2E CRC", "bad CRC"),
+    ("late", "command answers", "later than 0.8 ms"),
+    ("no_status", "cycle PlantStatus", "frames in"),
+    ("slow_cycle", "cycle Feedback1", "mean 1.200 ms"),
+    ("backwards", "ticks", "backwards"),
+    ("remote", "frame format", "remote frame"),
+])
+def test_each_violation_is_detected_and_named(defect, check, words):
+    frames = conversation(status_every=0 if defect == "no_status" else 10, cycle_ms=1.2 if defect == "slow_cycle" else 1.0,
+                          skip_counter_at=50 if defect == "skipped" else None, bad_crc_at=60 if defect == "crc" else None)
+    if defect == "late":
+        frames = conversation()
+        for f in frames:
+            if f.arbitration_id == 0x100 and (f.data[1] >> 4 | f.data[2] << 4) % 50 == 0:
+                f.timestamp += 2e-3  # every 50th command 2 ms late: 2 %, beyond the 1 % tolerance
+        frames.sort(key=lambda f: f.timestamp)
+    extra = {
+        "unknown_id": can.Message(arbitration_id=0x555, data=bytes(8), is_extended_id=False),
+        "dlc": can.Message(arbitration_id=0x110, data=bytes(4), is_extended_id=False),
+        "remote": can.Message(arbitration_id=0x111, is_remote_frame=True, dlc=8, is_extended_id=False),
+    }
+    if defect in extra:
+        f = extra[defect]
+        f.timestamp = frames[100].timestamp + 1e-6
+        frames.insert(101, f)
+    if defect == "range":  # Mode 7: the 3-bit field holds it, the DBC's range [0, 4] does not
+        f = Codec().encode("PlantStatus", {"Mode": 7, "TimingMode": 1, "Watchdog": 0, "Faults": 0, "SimTime": 0.0,
+                                           "MissedCommands": 0}, strict=False)
+    elif defect == "repeated":  # the same Feedback2 frame twice
+        f = [x for x in frames if x.arbitration_id == 0x111][-1]
+        f = can.Message(arbitration_id=f.arbitration_id, data=f.data, is_extended_id=False)
+    elif defect == "backwards":  # a second plant starting over at tick 3
+        f = Codec().encode("Feedback1", {"Tick": 3, "Count1": 100})
+    if defect in ("range", "repeated", "backwards"):
+        f.timestamp = frames[-1].timestamp + 1e-4
+        frames.append(f)
+    report, c = checks_of(frames)
+    assert not report.passed
+    assert c[check].status == "fail" and words in c[check].detail, c[check]
+
+
+def test_our_own_runs_pass_the_passive_check_in_both_modes(tmp_path, capsys):
+    for mode in ("lockstep", "realtime"):
+        out = tmp_path / mode
+        assert main(["run", "--mode", mode, "--duration", "2", "--out", str(out), "--no-plots"]) == 0
+        assert main(["check", "--log", str(out / "bus.blf"), "--json", str(out / "check.json")]) == 0, capsys.readouterr().out
+        result = json.loads((out / "check.json").read_text())
+        assert result["passed"] and result["frames"] > 6000
+        judged = {c["name"]: c["status"] for c in result["checks"]}
+        assert judged["cycle Feedback1"] == ("skip" if mode == "lockstep" else "pass")
+
+
+def test_a_replayed_log_passes_when_heard_live(tmp_path, capsys):
+    """The recorded log of a real-time run, replayed through python-can's player, passes a live passive check."""
+    out = tmp_path / "rt"
+    assert main(["run", "--duration", "1.5", "--out", str(out), "--no-plots"]) == 0
+    channel = "239.255.74.1:45411"
+    listener = subprocess.Popen([sys.executable, "-m", "delta_hil.cli", "check", "--listen", "30", "--until-finished",
+                                 "-i", "udp_loopback", "-c", channel, "--json", str(tmp_path / "live.json")],
+                                stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    time.sleep(3.0)
+    subprocess.run([sys.executable, "-m", "can.player", "-i", "udp_loopback", "-c", channel, str(out / "bus.blf")],
+                   check=True, capture_output=True)
+    text = listener.communicate(timeout=60)[0]
+    assert listener.returncode == 0, text
+    assert json.loads((tmp_path / "live.json").read_text())["passed"]
+
+
+def _node(module, channel, out, *extra):
+    return subprocess.Popen([sys.executable, "-m", module, "--bus", "loopback", "--channel", channel, "--out", str(out),
+                             "--duration", "60", *extra], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+
+
+@pytest.mark.parametrize("scenario", ["stop", "implausible"])
+def test_active_check_passes_against_our_controller(tmp_path, scenario):
+    channel = f"239.255.74.1:{45420 + (scenario == 'stop')}"
+    node = _node("controller", channel, tmp_path, "--rt-priority", "10")
+    try:
+        code = main(["check", "--node", "controller", "--scenario", scenario, "--bus", "loopback", "--channel", channel,
+                     "--json", str(tmp_path / "check.json")])
+    finally:
+        node.kill()
+        node.wait()
+    checks = {c["name"]: c["status"] for c in json.loads((tmp_path / "check.json").read_text())["checks"]}
+    assert code == 0, checks
+    assert checks["fault when feedback stops" if scenario == "stop" else "fault on implausible feedback"] == "pass"
+
+
+def test_active_check_passes_against_our_plant_and_fails_without_its_watchdog(tmp_path):
+    for watchdog, expect in ((0.02, 0), (0.0, 1)):
+        channel = f"239.255.74.1:{45430 + int(watchdog == 0)}"
+        cfg = tmp_path / f"wd{watchdog}.toml"
+        cfg.write_text(f"[safety]\nwatchdog_s = {watchdog}\n")
+        node = _node("plant_emulator", channel, tmp_path / str(watchdog), "--config", str(cfg), "--rt-priority", "10")
+        try:
+            code = main(["check", "--node", "plant", "--bus", "loopback", "--channel", channel, "--config", str(cfg),
+                         "--json", str(tmp_path / "plant.json")])
+        finally:
+            node.kill()
+            node.wait()
+        checks = {c["name"]: c["status"] for c in json.loads((tmp_path / "plant.json").read_text())["checks"]}
+        assert code == expect, checks
+        assert checks["watchdog trips"] == ("pass" if watchdog else "fail")
+
+
+def test_check_usage_errors_exit_2(capsys, tmp_path):
+    assert main(["check"]) == 2
+    assert main(["check", "--log", str(tmp_path / "missing.blf")]) == 2
+    assert main(["check", "--node", "plant", "--hold-volts", "5", "--bus", "loopback", "-c", "239.255.74.1:45440",
+                 "--json", str(tmp_path / "x.json")]) == 2
+    err = capsys.readouterr().err
+    assert "exactly one of" in err and "does not exist" in err and "+-2 V" in err
