@@ -220,12 +220,12 @@ class PlantNode:
         self._finish(k)
 
     def _finish(self, k: int) -> None:
-        """Final status (three times, it may be the last frame anyone sees) and the result files."""
+        """Final status (three times, 10 ms apart: it may be the last frame anyone sees) and the result files."""
         self.plant.disable()  # the run is over: amplifiers off
         final = {"completed": "finished", "aborted": "aborted"}.get(self.status, "fault")
-        for _ in range(3):
+        for _ in range(3):  # on its 10 ms cycle
             self._send_status(final, k)
-            time.sleep(0.002)
+            time.sleep(0.01)
         wall = self.clock.elapsed()
         out = self.ctx.out
         self.rows.close()
