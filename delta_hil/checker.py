@@ -36,7 +36,7 @@ class CheckOptions:
     """Tolerances of the timing checks."""
 
     cycle_tolerance_pct: float = 10.0  # mean interval vs GenMsgCycleTime
-    jitter_fraction: float = 0.5  # p99 of |interval - cycle| as a fraction of the cycle time
+    jitter_fraction: float = 0.5  # p99 of how much later than the cycle time frames come, as a fraction of it
     gap_factor: float = 3.0  # an interval longer than this many cycles is a gap
     command_deadline_ms: float = 0.8  # Command k must follow Feedback k within this
     late_tolerance_pct: float = 1.0  # share of commands that may miss the deadline (a real-time loop on a PC does)
@@ -244,7 +244,9 @@ class PassiveChecker:
                     out.append(Check(name, "skip", f"{t.size} frames: too few to judge"))
                 continue
             dt = np.diff(t)
-            mean, jitter = float(dt.mean()), float(np.percentile(np.abs(dt - cycle), 99))
+            # jitter on the late side: a frame may come early (status frames are also sent on a change of mode,
+            # a control frame after a late one catches up), but not late
+            mean, jitter = float(dt.mean()), float(np.percentile(np.maximum(dt - cycle, 0.0), 99))
             gaps = int(np.sum(dt > self.opt.gap_factor * cycle))
             fig = {"frames": int(t.size), "mean_ms": round(mean * 1e3, 4), "jitter_p99_ms": round(jitter * 1e3, 4),
                    "gaps": gaps, "max_interval_ms": round(float(dt.max()) * 1e3, 3)}
@@ -431,8 +433,11 @@ def check_controller(bus: can.BusABC, codec, cfg, seconds: float = 2.0, scenario
     answered = [seen["cmd"][k][0] - sent[k] for k in sent if k in seen["cmd"]]
     lat = np.array(answered)
     on_time = float(np.mean(lat <= opt.command_deadline_ms * 1e-3)) if lat.size else 0.0
-    checks.append(Check("command timing", "pass" if lat.size >= 0.9 * min(n, 1024) and on_time >= 0.95 else "fail",
-                        f"{lat.size} answers, {100 * on_time:.1f} % within {opt.command_deadline_ms:g} ms",
+    enough = lat.size >= 0.9 * min(n, 1024)
+    timely = on_time >= 0.95 or not opt.timing
+    checks.append(Check("command timing", "pass" if enough and timely else "fail",
+                        f"{lat.size} answers, {100 * on_time:.1f} % within {opt.command_deadline_ms:g} ms"
+                        + ("" if opt.timing else " (deadline not judged: --no-timing)"),
                         {"answers": int(lat.size), "on_time_fraction": round(on_time, 4),
                          "p99_us": round(float(np.percentile(lat, 99)) * 1e6, 1) if lat.size else None}))
     checks.append(Check("commands within rails", "pass" if seen["volts"] <= rail + 1e-9 else "fail",

@@ -263,7 +263,7 @@ def build_parser() -> argparse.ArgumentParser:
     check.add_argument("--dbc", help="protocol DBC file (default: dbc/delta_hil.dbc)")
     check.add_argument("--json", default="check.json", help="where to write every figure (default check.json)")
     check.add_argument("--cycle-tolerance-pct", type=float, default=10.0, help="mean cycle time tolerance (default 10 %%)")
-    check.add_argument("--jitter-fraction", type=float, default=0.5, help="p99 interval error, fraction of the cycle (default 0.5)")
+    check.add_argument("--jitter-fraction", type=float, default=0.5, help="p99 of the late interval error, fraction of the cycle (default 0.5)")
     check.add_argument("--gap-factor", type=float, default=3.0, help="an interval of more cycles than this is a gap (default 3)")
     check.add_argument("--command-deadline-ms", type=float, default=0.8, help="Command after its feedback (default 0.8)")
     check.add_argument("--late-tolerance-pct", type=float, default=1.0, help="share of commands allowed past the deadline (default 1 %%)")
