@@ -24,7 +24,7 @@ from delta_hil.protocol import Codec, load_database
 pytestmark = pytest.mark.vcan
 
 SECONDS = 4.0
-SLOW = ["--start-timeout", "600", "--no-plots", "--mode", "lockstep"]
+SLOW = ["--start-timeout", "600", "--no-plots", "--mode", "lockstep", "--command-timeout", "5"]  # the guest is ~10x slower
 CANDUMP = re.compile(r"^\((?P<t>[\d.]+)\)\s+(?P<ch>\S+)\s+(?P<id>[0-9A-F]+)#(?P<rest>\S*)")
 
 
