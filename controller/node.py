@@ -112,6 +112,7 @@ class ControllerNode:
         return None
 
     def _wait_for_plant(self, timeout: float) -> tuple[int, tuple[int, int, int]] | None:
+        self.ctx.drain()  # what queued up while the reference table was built is stale
         until = time.perf_counter() + timeout
         n = 0
         while not self.stop and time.perf_counter() < until and self.plant_status is None:

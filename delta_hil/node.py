@@ -111,6 +111,16 @@ class NodeContext:
                     break
         return self.bus.recv(timeout=max(0.0, timeout))
 
+    def drain(self) -> int:
+        """Discard the frames queued while this node was still setting up; returns how many.
+
+        Status frames keep arriving while a slow node builds its model, and a full socket
+        queue would drop the first frames of the run that follow."""
+        n = 0
+        while self.bus.recv(timeout=0.0) is not None:
+            n += 1
+        return n
+
     def send(self, name: str, signals: dict[str, Any], t: float = 0.0, strict: bool = True) -> None:
         """Encode message ``name`` and put it on the bus (through the fault injection, if any).
 

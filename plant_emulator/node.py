@@ -137,6 +137,7 @@ class PlantNode:
 
     def _wait_for_controller(self, timeout: float) -> bool:
         """Until the controller is ready and has enabled the amplifiers."""
+        self.ctx.drain()
         until = next_status = time.perf_counter()
         until += timeout
         while not self.stop and time.perf_counter() < until:
