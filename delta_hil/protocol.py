@@ -169,10 +169,6 @@ class Codec:
                     self.stats.lost[msg.name] += delta - 1
         return None
 
-    def reset_rx_counters(self) -> None:
-        """Forget the receive alive counters (a new stream starts)."""
-        self._rx_counter.clear()
-
     def can_filters(self, receiver: str) -> list[dict[str, int]]:
         """python-can ``can_filters`` that pass exactly the messages ``receiver`` consumes."""
         return [{"can_id": m.frame_id, "can_mask": 0x7FF, "extended": False}
