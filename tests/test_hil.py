@@ -1,7 +1,6 @@
 """HIL over the loopback bus: two processes, the same codes as in process, a decodable log, nothing off-host."""
 import argparse
 import json
-import os
 import signal
 import socket
 import subprocess
@@ -16,7 +15,7 @@ import pytest
 from delta_hil import buses
 from delta_hil.cli import main
 from delta_hil.experiment import read_rows, simulate
-from delta_hil.params import Config, load_config
+from delta_hil.params import load_config
 from delta_hil.protocol import DBC_PATH, load_database
 
 GROUP_HEX = "014AFFEF"  # 239.255.74.1 as /proc/net/igmp prints it

@@ -13,7 +13,6 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from delta_hil.cli import main
-from delta_hil.faults import parse_fault
 from delta_hil.protocol import Codec, load_database
 
 LOCKSTEP = ["--mode", "lockstep", "--no-plots", "--command-timeout", "0.02"]
