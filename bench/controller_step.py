@@ -15,9 +15,9 @@ import time
 
 import numpy as np
 
-from controller.laws import Controller
-from delta_hil.experiment import simulate
-from delta_hil.params import Config
+from controller.loop import Controller
+from delta_hil.app.experiment import simulate
+from delta_hil.core.params import Config
 from plant_emulator.plant import Plant
 
 

@@ -13,9 +13,9 @@ import json
 from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 
-from delta_hil.experiment import simulate, summarise
-from delta_hil.params import Config
-from delta_hil.plots import plot_delay_study
+from delta_hil.app.experiment import simulate, summarise
+from delta_hil.core.params import Config
+from delta_hil.app.plots import plot_delay_study
 
 VARIANTS = {
     "gpi-smith (paper)": {"law": "gpi-smith"},

@@ -11,7 +11,7 @@ import argparse
 import json
 from pathlib import Path
 
-from delta_hil.cli import main as delta_hil
+from delta_hil.app.cli import main as delta_hil
 
 
 def run(mode: str, duration: float, out: Path) -> dict:

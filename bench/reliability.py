@@ -14,8 +14,8 @@ import io
 import json
 from pathlib import Path
 
-from delta_hil.cli import main as delta_hil
-from delta_hil.experiment import read_rows
+from delta_hil.app.cli import main as delta_hil
+from delta_hil.core.telemetry import read_rows
 
 SCENARIOS = [
     ("kill:node=controller,at=1.0", "lockstep", "SIGKILL of the controller at 1 s"),

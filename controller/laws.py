@@ -1,8 +1,12 @@
-"""Control laws per joint: the paper's GPI Smith predictor and two baselines.
+"""Control laws as strategies behind one small interface, and the registry that names them.
 
-All laws see only what a rig gives them: encoder counter values once per tick
-(:meth:`Controller.step_counts`) or joint angles (:meth:`Controller.step`), and
-return DAC codes. Internally they work in armature volts.
+A law turns what the controller knows at tick k (the measured joint angles, the
+GPI observer's estimates, the reference table, the known delay) into three
+armature voltages. Everything around it (measurement checks, the output
+integral, the rails, DAC quantisation, the observer's input history) is the
+shared loop of :class:`controller.loop.Controller`.
+
+Built in:
 
 - ``gpi-smith`` (paper, eqs. 9/23): forward model theta_f_ddot = b0 v(t) + psi_hat(t+T),
   e_rr = theta_hat - theta_f(t-T), e_f = theta_f - theta*, and
@@ -11,236 +15,188 @@ return DAC codes. Internally they work in armature volts.
 - ``pd``: PD on the measured joint error with the same closed-loop poles, dirty-derivative
   velocity, plus gravity feed-forward from the nominal rigid-body model.
 
-The observer is fed the voltage the plant really receives: the command after
-the amplifier rails and DAC quantisation, delayed by T from the controller's own
-history, so saturation cannot wind it up. A NaN or missing measurement latches
-a fault that commands 0 V until :meth:`Controller.reset`.
+A law of one's own: subclass :class:`ControlLaw`, then either name it as
+``package.module:Class`` (``--controller`` or ``controller.law``) or register
+it under a short name through the ``delta_hil.laws`` entry-point group of its
+distribution. Its ``dbc_name`` is the value it reports in ControllerStatus.Law
+(a choice of the DBC's table; ``custom`` for laws outside this package).
 """
 from __future__ import annotations
 
+import importlib
 import math
-from typing import Sequence
+from importlib.metadata import entry_points
+from typing import TYPE_CHECKING, ClassVar, NamedTuple
 
 import numpy as np
 
-from delta_hil.daq import DAC, Encoder
-from delta_hil.dynamics import DeltaDynamics
-from delta_hil.kinematics import inverse_kinematics
-from delta_hil.params import Config, ConfigError
+from delta_hil.core.dynamics import DeltaDynamics
+from delta_hil.core.params import ConfigError
 
-from .observer import GPIObserver, poles_from_coefficients, poles_pairs, poles_real, taylor_weights
-from .trajectory import CartesianPath, JointReference, ReferenceTable
+if TYPE_CHECKING:
+    from .loop import Controller
 
-__all__ = ["Controller", "input_gain"]
+__all__ = ["ControlLaw", "Estimate", "GPISmith", "ADRC", "PD", "BUILTIN_LAWS", "ENTRY_POINT_GROUP",
+           "law_names", "resolve_law"]
+
+ENTRY_POINT_GROUP = "delta_hil.laws"
+Triple = tuple[float, float, float]
 
 
-def input_gain(cfg: Config, kind: str) -> np.ndarray:
-    """b0 per joint [rad/s^2 per V]: "paper" (eq. 16) or "effective" (full model at the start pose).
+class Estimate(NamedTuple):
+    """The GPI observer's estimates per joint at the start of a tick: angle [rad], velocity [rad/s]
+    and the lumped disturbance with its derivatives z1..zp (z[j][0] is psi_hat_j [rad/s^2])."""
 
-    "paper": N K1 / (Ra (m_a/3 + m_b) a^2), the simplified inertia of eq. (16).
-    "effective": the direct gain of the full model, eta N K1 / Ra * (M^-1)_ii with
-    M the rigid-body inertia at the start pose plus the reflected rotor inertia
-    N^2 J_m: the joint acceleration one volt on that joint produces while the
-    other joints' voltages stay unchanged, which is what b0 means in
-    theta_i_ddot = b0 v_i + psi_i (everything else is in psi_i). At home this is
-    4.6; 1 / M_ii would give 4.05, an underestimate of the real gain that
-    destabilises the Smith loop.
+    theta: Triple
+    omega: Triple
+    z: tuple[list[float], list[float], list[float]]
+
+
+class ControlLaw:
+    """One control law for the three joints. Subclass it, set ``name``, implement :meth:`volts`.
+
+    The controller builds the law once (``law = Class(controller)``) after its
+    configuration, gains (``k0``, ``k1``, ``b0`` per joint), observer and
+    reference table exist, calls :meth:`reset` at the start of every run, and
+    per tick :meth:`volts` then :meth:`applied`. The 1 ms path: no I/O, little allocation.
     """
-    d = cfg.drive
-    if kind == "paper":
-        return np.full(3, d.N * d.K1 / (d.Ra * cfg.robot.I_a))
-    if kind == "effective":
-        dyn = DeltaDynamics(cfg.robot, rotor_inertia=d.N**2 * d.J_m)
-        M = dyn.mass_matrix(inverse_kinematics(cfg.trajectory.start_m, cfg.robot))
-        return d.eta * d.N * d.K1 / d.Ra * np.diag(np.linalg.inv(M))
-    raise ValueError(f"b0 must be 'paper' or 'effective', got {kind!r}")
 
+    #: the name users give (``--controller NAME``)
+    name: ClassVar[str] = ""
+    #: its entry in the DBC's ControllerStatus.Law value table
+    dbc_name: ClassVar[str] = "custom"
 
-class Controller:
-    """One controller for the three joints, advanced once per tick."""
-
-    def __init__(self, config: Config | None = None, duration_s: float | None = None) -> None:
-        self.config = cfg = config or Config()
-        cp = cfg.controller
-        self.law = cp.law
-        self.Ts = Ts = cfg.timing.sample_time_s
-        self.d = cfg.timing.delay_samples
-        self.T = self.d * Ts
-        self.preview = cp.preview
-        self.b0 = input_gain(cfg, cp.b0).tolist()
-        self.k1 = [2.0 * z * w for z, w in zip(cp.zeta_c, cp.omega_c)]
-        self.k0 = [w * w for w in cp.omega_c]
-        self.dac = DAC(cfg.daq)
-        self.encoder = Encoder(cfg.daq, cfg.drive.N)
-        self.gain = cfg.amplifier.gain
-        self.rail = cfg.amplifier.rail_v
-        # observer
-        n, p = 2, cp.model_order
-        self.observer = GPIObserver(n, p, self.b0, self._poles(n + 1 + p), Ts, cp.discretisation)
-        self.weights_list = (taylor_weights(p, 0.0).tolist(), taylor_weights(p, self.T).tolist())
-        # reference, sampled ahead for the whole run (+ the preview horizon)
-        self.path = CartesianPath(cfg.trajectory)
-        self.duration_s = duration_s if duration_s is not None else self.path.default_duration_s
-        ticks = int(round(self.duration_s / Ts)) + self.d + 2
-        self.reference = ReferenceTable(JointReference(self.path, cfg.robot), Ts, ticks)
-        self.theta_start = self.reference.rows[0][0]
-        sp = cfg.safety
-        self.limits = (math.radians(sp.joint_min_deg), math.radians(sp.joint_max_deg))
-        self.max_step = sp.max_joint_speed_rad_s * Ts
-        lo, hi = self.limits
-        bad = np.argwhere((self.reference.theta < lo) | (self.reference.theta > hi))
-        if bad.size:
-            k, j = bad[0]
-            raise ConfigError(f"the reference leaves the joint limits: joint {j + 1} at "
-                              f"{math.degrees(self.reference.theta[k, j]):.1f} deg at t = {k * Ts:.3f} s "
-                              f"(safety.joint_min_deg / joint_max_deg = {sp.joint_min_deg:g} / {sp.joint_max_deg:g})")
-        if self.law == "pd":
-            dyn = DeltaDynamics(cfg.robot)
-            volts_per_nm = cfg.drive.Ra / (cfg.drive.N * cfg.drive.K1)  # nominal motor model, eq. (15)
-            self.gravity_volts = (np.array([dyn.gravity_torque(th) for th in self.reference.theta]) * volts_per_nm).tolist()
-            self.velocity_alpha = 1.0 - math.exp(-2.0 * math.pi * cp.velocity_filter_hz * Ts)
-        self.reset()
-
-    def _poles(self, degree: int) -> list[np.ndarray]:
-        """Designed observer poles per joint from the configuration."""
-        cp = self.config.controller
-        if cp.observer_coefficients:
-            return [poles_from_coefficients([1.0, *cp.observer_coefficients])] * 3
-        if cp.observer_poly == "real":
-            return [poles_real(w, degree) for w in cp.omega_o]
-        if degree % 2:
-            raise ConfigError(f"controller.observer_poly = 'pairs' needs an even degree n + 1 + p, got {degree}")
-        return [poles_pairs(z, w, degree // 2) for z, w in zip(cp.zeta_o, cp.omega_o)]
+    def __init__(self, ctl: Controller) -> None:
+        self.ctl = ctl
 
     def reset(self) -> None:
-        """At rest at the start pose; clears the fault, histories and the output integral."""
-        th0 = self.theta_start
-        zero = (0.0, 0.0, 0.0)
-        self.tick = 0
-        self.fault: str | None = None
-        self.observer.reset(th0)
-        self._obs_in = np.zeros(6)  # [v(t - T), y0] fed to the observer
-        self.y0 = [0.0, 0.0, 0.0]
-        self.theta_prev = th0
-        self.count_total = [self.config.daq.counter_preload] * 3
+        """At rest at the start pose (internal models, filters)."""
+
+    def volts(self, k: int, theta: Triple, est: Estimate) -> tuple[list[float], list[float]]:
+        """Armature volts per joint for tick k (before the rails), and the psi_hat each joint used [rad/s^2]."""
+        raise NotImplementedError
+
+    def applied(self, k: int, v_applied: Triple) -> None:
+        """The volts the plant will really apply for tick k (after the rails and the DAC)."""
+
+
+class GPISmith(ControlLaw):
+    """The paper's law: GPI observer, Taylor prediction of psi over T and a Smith predictor."""
+
+    name = dbc_name = "gpi-smith"
+
+    def reset(self) -> None:
+        c = self.ctl
+        th0 = c.theta_start
         self.theta_f, self.omega_f = list(th0), [0.0, 0.0, 0.0]
-        h = self.d + 1
-        self.hist_f = [(th0, zero)] * h  # forward model (theta_f, omega_f) at ticks k-d..k
-        self.hist_v = [zero] * h  # applied volts at ticks k-d..k
-        self.velocity = [0.0, 0.0, 0.0]
-        # last tick's signals (float tuples), for telemetry
-        self.theta_meas = th0
-        self.theta_hat, self.omega_hat = th0, zero
-        self.psi_now = self.psi_pred = zero
-        self.v_cmd = self.v_applied = zero
-        self.codes = (0, 0, 0)
+        self.hist_f = [(th0, (0.0, 0.0, 0.0))] * (c.d + 1)  # forward model (theta_f, omega_f) at ticks k-d..k
+        self._psi_pred: list[float] = [0.0, 0.0, 0.0]
 
-    # -- measurement ---------------------------------------------------------
-    def angles_from_counts(self, counts: Sequence[int]) -> tuple[float, float, float]:
-        """Unwrap the counters against the previous tick and convert to link angles [rad]."""
-        unwrap, tot = self.encoder.unwrap, self.count_total
-        tot[0], tot[1], tot[2] = unwrap(counts[0], tot[0]), unwrap(counts[1], tot[1]), unwrap(counts[2], tot[2])
-        off, scale, th0 = self.config.daq.counter_preload, 1.0 / self.encoder.counts_per_rad, self.theta_start
-        return (th0[0] + (tot[0] - off) * scale, th0[1] + (tot[1] - off) * scale, th0[2] + (tot[2] - off) * scale)
-
-    def step_counts(self, counts: Sequence[int] | None) -> tuple[int, int, int]:
-        """One tick from raw encoder counters (None: feedback missing)."""
-        return self.step(None if counts is None else self.angles_from_counts(counts))
-
-    # -- one tick -----------------------------------------------------------
-    def step(self, theta: Sequence[float] | None) -> tuple[int, int, int]:
-        """One tick from measured joint angles [rad]; returns the three DAC codes."""
-        k = self.tick
-        self.tick += 1
-        if self.fault is None:
-            if theta is None:
-                self.fault = f"feedback missing at tick {k}"
-            elif len(theta) != 3 or not (math.isfinite(theta[0]) and math.isfinite(theta[1]) and math.isfinite(theta[2])):
-                self.fault = f"non-finite or malformed measurement at tick {k}: {tuple(theta)!r}"
-            else:
-                self.fault = self._implausible(k, theta)
-        if self.fault is not None:
-            self.v_cmd = self.v_applied = (0.0, 0.0, 0.0)
-            self.codes = (0, 0, 0)
-            return self.codes
-        theta = self.theta_meas = (float(theta[0]), float(theta[1]), float(theta[2]))
-        Ts, d, law = self.Ts, self.d, self.law
-        if k:  # output integral (Remark 1), trapezoidal
-            half = 0.5 * Ts
-            self.y0 = [self.y0[j] + half * (theta[j] + self.theta_prev[j]) for j in range(3)]
-        xs = self.observer.x.tolist()
-        N, n1 = self.observer.size, 1
-        wn, wp = self.weights_list
-        rows = self.reference.rows
-        r_now = rows[self.reference.index(k)]
-        r_fwd = rows[self.reference.index(k + d)] if self.preview else r_now
+    def volts(self, k: int, theta: Triple, est: Estimate) -> tuple[list[float], list[float]]:
+        c = self.ctl
+        d, wp = c.d, c.weights_list[1]
+        rows = c.reference.rows
+        ref = rows[c.reference.index(k + d)] if c.preview else rows[c.reference.index(k)]
         th_f_old, om_f_old = self.hist_f[(k - d) % (d + 1)]
-        th_hat, om_hat, psi_now, psi_pred, v = [], [], [], [], []
+        v, pred = [], []
         for j in range(3):
-            base = j * N
-            x = xs[base:base + N]
-            z = x[n1 + 2:]
-            th_hat.append(x[n1])
-            om_hat.append(x[n1 + 1])
-            pn = z[0]
-            psi_now.append(pn)
-            if law == "gpi-smith":
-                pp = sum(zi * wi for zi, wi in zip(z, wp))
-                ref = r_fwd
-                e = self.theta_f[j] - ref[0][j] + x[n1] - th_f_old[j]  # e_f + e_rr
-                ed = self.omega_f[j] - ref[1][j] + x[n1 + 1] - om_f_old[j]
-                vj = (ref[2][j] - pp - self.k1[j] * ed - self.k0[j] * e) / self.b0[j]
-            elif law == "adrc":
-                pp = pn
-                e, ed = x[n1] - r_now[0][j], x[n1 + 1] - r_now[1][j]
-                vj = (r_now[2][j] - pn - self.k1[j] * ed - self.k0[j] * e) / self.b0[j]
-            else:  # pd
-                pp = pn
-                if k:
-                    self.velocity[j] += self.velocity_alpha * ((theta[j] - self.theta_prev[j]) / Ts - self.velocity[j])
-                e, ed = theta[j] - r_now[0][j], self.velocity[j] - r_now[1][j]
-                vj = self.gravity_volts[self.reference.index(k)][j] + (r_now[2][j] - self.k1[j] * ed - self.k0[j] * e) / self.b0[j]
-            psi_pred.append(pp)
-            v.append(vj)
-        self.theta_prev = theta
-        self.theta_hat, self.omega_hat = tuple(th_hat), tuple(om_hat)
-        self.psi_now, self.psi_pred, self.v_cmd = tuple(psi_now), tuple(psi_pred), tuple(v)
-        codes, v_app = self._output(v)
-        if law == "gpi-smith":  # forward model: exact ZOH of theta_f_ddot = b0 v + psi_hat(t+T)
-            hs = 0.5 * Ts * Ts
-            for j in range(3):
-                a = self.b0[j] * v_app[j] + psi_pred[j]
-                self.theta_f[j] += Ts * self.omega_f[j] + hs * a
-                self.omega_f[j] += Ts * a
-            self.hist_f[(k + 1) % (d + 1)] = (tuple(self.theta_f), tuple(self.omega_f))
-        self.hist_v[k % (d + 1)] = v_app
-        inp = self._obs_in
-        inp[0:3] = self.hist_v[(k - d) % (d + 1)]
-        inp[3:6] = self.y0
-        self.observer.update(inp)
-        return codes
+            pp = sum(zi * wi for zi, wi in zip(est.z[j], wp))
+            e = self.theta_f[j] - ref[0][j] + est.theta[j] - th_f_old[j]  # e_f + e_rr
+            ed = self.omega_f[j] - ref[1][j] + est.omega[j] - om_f_old[j]
+            v.append((ref[2][j] - pp - c.k1[j] * ed - c.k0[j] * e) / c.b0[j])
+            pred.append(pp)
+        self._psi_pred = pred
+        return v, pred
 
-    def _implausible(self, k: int, theta: Sequence[float]) -> str | None:
-        """Why a finite measurement cannot be trusted (a jump or a joint past its stops), or None."""
-        lo, hi = self.limits
+    def applied(self, k: int, v_applied: Triple) -> None:
+        """Forward model: exact ZOH of theta_f_ddot = b0 v + psi_hat(t+T)."""
+        c = self.ctl
+        Ts = c.Ts
+        hs = 0.5 * Ts * Ts
         for j in range(3):
-            step = abs(theta[j] - self.theta_prev[j])
-            if k and step > self.max_step:
-                return (f"implausible encoder step on joint {j + 1} at tick {k}: {math.degrees(step):.2f} deg in one "
-                        f"sample (more than {self.config.safety.max_joint_speed_rad_s:g} rad/s)")
-            if not lo <= theta[j] <= hi:
-                return f"joint {j + 1} measured at {math.degrees(theta[j]):.1f} deg, outside its limits, at tick {k}"
-        return None
+            a = c.b0[j] * v_applied[j] + self._psi_pred[j]
+            self.theta_f[j] += Ts * self.omega_f[j] + hs * a
+            self.omega_f[j] += Ts * a
+        self.hist_f[(k + 1) % (c.d + 1)] = (tuple(self.theta_f), tuple(self.omega_f))
 
-    def _output(self, v: Sequence[float]) -> tuple[tuple[int, int, int], tuple[float, float, float]]:
-        """Limit to the amplifier rails, quantise to DAC codes; the voltage the plant will apply."""
-        dac, g, rail = self.dac, self.gain, self.rail
-        codes = []
-        for vj in v:
-            vj = rail if vj > rail else -rail if vj < -rail else vj
-            c = round(vj / g / dac.lsb)
-            codes.append(dac.hi if c > dac.hi else dac.lo if c < dac.lo else c)
-        self.codes = (codes[0], codes[1], codes[2])
-        va = [g * dac.volts(c) for c in codes]
-        self.v_applied = tuple(rail if x > rail else -rail if x < -rail else x for x in va)  # type: ignore[assignment]
-        return self.codes, self.v_applied
+
+class ADRC(ControlLaw):
+    """The same observer and law on the estimated state: no predictor, no Smith structure."""
+
+    name = dbc_name = "adrc"
+
+    def volts(self, k: int, theta: Triple, est: Estimate) -> tuple[list[float], list[float]]:
+        c = self.ctl
+        r = c.reference.rows[c.reference.index(k)]
+        v, pred = [], []
+        for j in range(3):
+            pn = est.z[j][0]
+            e, ed = est.theta[j] - r[0][j], est.omega[j] - r[1][j]
+            v.append((r[2][j] - pn - c.k1[j] * ed - c.k0[j] * e) / c.b0[j])
+            pred.append(pn)
+        return v, pred
+
+
+class PD(ControlLaw):
+    """PD on the measured error, dirty-derivative velocity, gravity feed-forward from the nominal model."""
+
+    name = dbc_name = "pd"
+
+    def __init__(self, ctl: Controller) -> None:
+        super().__init__(ctl)
+        cfg = ctl.config
+        dyn = DeltaDynamics(cfg.robot)
+        volts_per_nm = cfg.drive.Ra / (cfg.drive.N * cfg.drive.K1)  # nominal motor model, eq. (15)
+        self.gravity_volts = (np.array([dyn.gravity_torque(th) for th in ctl.reference.theta]) * volts_per_nm).tolist()
+        self.alpha = 1.0 - math.exp(-2.0 * math.pi * cfg.controller.velocity_filter_hz * ctl.Ts)
+
+    def reset(self) -> None:
+        self.velocity = [0.0, 0.0, 0.0]
+
+    def volts(self, k: int, theta: Triple, est: Estimate) -> tuple[list[float], list[float]]:
+        c = self.ctl
+        i = c.reference.index(k)
+        r, g, prev = c.reference.rows[i], self.gravity_volts[i], c.theta_prev
+        v, pred = [], []
+        for j in range(3):
+            if k:
+                self.velocity[j] += self.alpha * ((theta[j] - prev[j]) / c.Ts - self.velocity[j])
+            e, ed = theta[j] - r[0][j], self.velocity[j] - r[1][j]
+            v.append(g[j] + (r[2][j] - c.k1[j] * ed - c.k0[j] * e) / c.b0[j])
+            pred.append(est.z[j][0])
+        return v, pred
+
+
+#: the laws of this package, by name
+BUILTIN_LAWS: dict[str, type[ControlLaw]] = {cls.name: cls for cls in (GPISmith, ADRC, PD)}
+
+
+def _entry_point_laws() -> dict[str, object]:
+    return {ep.name: ep for ep in entry_points(group=ENTRY_POINT_GROUP) if ep.name not in BUILTIN_LAWS}
+
+
+def law_names() -> list[str]:
+    """Every registered name: the built-in laws, then those of installed ``delta_hil.laws`` entry points."""
+    return [*BUILTIN_LAWS, *sorted(_entry_point_laws())]
+
+
+def resolve_law(spec: str) -> type[ControlLaw]:
+    """The law class for a registered name or ``package.module:Class``; ConfigError naming what is accepted."""
+    if spec in BUILTIN_LAWS:
+        return BUILTIN_LAWS[spec]
+    accepted = f"accepted: {', '.join(law_names())}, or package.module:Class"
+    eps = _entry_point_laws()
+    if spec not in eps and ":" not in spec:
+        raise ConfigError(f"controller.law: unknown law {spec!r}; {accepted}")
+    try:
+        if spec in eps:
+            obj = eps[spec].load()  # type: ignore[attr-defined]
+        else:
+            module, _, attr = spec.partition(":")
+            obj = getattr(importlib.import_module(module), attr)
+    except (ImportError, AttributeError, ValueError) as exc:
+        raise ConfigError(f"controller.law: cannot load {spec!r} ({type(exc).__name__}: {exc}); {accepted}") from None
+    if not (isinstance(obj, type) and issubclass(obj, ControlLaw)):
+        raise ConfigError(f"controller.law: {spec!r} is not a subclass of controller.laws.ControlLaw")
+    return obj
+

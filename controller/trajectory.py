@@ -17,8 +17,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from delta_hil.kinematics import Geometry, solve3
-from delta_hil.params import RobotParams, TrajectoryParams
+from delta_hil.core.kinematics import Geometry, solve3
+from delta_hil.core.params import RobotParams, TrajectoryParams
 
 __all__ = ["blend", "CartesianPath", "JointReference", "ReferenceTable"]
 

@@ -15,7 +15,7 @@ from __future__ import annotations
 
 import math
 
-from delta_hil.params import AmplifierParams, DriveParams
+from delta_hil.core.params import AmplifierParams, DriveParams
 
 __all__ = ["Drive", "Amplifier"]
 

@@ -1,4 +1,5 @@
-"""The Delta mechanics the rig integrates (defined in :mod:`delta_hil.dynamics`, shared with the controller)."""
-from delta_hil.dynamics import DeltaDynamics
+"""Documented import path of the rigid-body model (``plant_emulator.dynamics.DeltaDynamics``); it lives in
+:mod:`delta_hil.core.dynamics` because the controller uses the same nominal model."""
+from delta_hil.core.dynamics import DeltaDynamics
 
 __all__ = ["DeltaDynamics"]

@@ -21,65 +21,70 @@ is not enough. Once tripped in lockstep the plant stops waiting for commands.
 SIGINT/SIGTERM: 0 V, status "aborted", results written.
 
 Results in ``--out``: ``plant.rows`` (true joint angles and platform position per
-tick, streamed; see :class:`delta_hil.experiment.RowStream`), ``plant_timing.npz`` (per-tick lateness, feedback-to-command latency,
+tick, streamed; see :class:`delta_hil.core.telemetry.RowStream`), ``plant_timing.npz`` (per-tick lateness, feedback-to-command latency,
 misses) and ``plant.json`` (status, counts, figures).
 """
 from __future__ import annotations
 
 import time
-from typing import Sequence
+from collections.abc import Sequence
+from typing import Any
 
 import numpy as np
 
-from delta_hil.clock import TickClock
-from delta_hil.experiment import Telemetry
-from delta_hil.node import NodeContext, NodeError, StopFlag, node_parser, run_node, set_realtime_priority
+from delta_hil.core.clock import TickClock
+from delta_hil.core.node import Node, NodeContext, StopFlag
+from delta_hil.core.run import RunStatus
+from delta_hil.core.telemetry import Telemetry
+from delta_hil.core.ticks import CommandGate
 
-from .plant import Plant, PlantDiverged
+from .plant import Plant
 
 __all__ = ["PlantNode", "main"]
 
-MODES = {"waiting": 0, "running": 1, "finished": 2, "fault": 3, "aborted": 4}
-FAULT_COMMAND_MISSED, FAULT_DIVERGED, FAULT_REJECTED, FAULT_WATCHDOG = 1, 2, 4, 8
-WATCHDOG = {"armed": 0, "tripped": 1, "disabled": 2}
+FAULT_COMMAND_MISSED, FAULT_DIVERGED, FAULT_REJECTED, FAULT_WATCHDOG = 1, 2, 4, 8  # PlantStatus.Faults bit flags
 SPIN_S = 0.5e-3  # lockstep: poll this long before blocking (a blocking wake-up costs ~60 us per round trip)
+#: the final PlantStatus for each way a run ends
+FINAL_MODE = {RunStatus.COMPLETED: "finished", RunStatus.ABORTED: "aborted"}
 
 
-class PlantNode:
+class PlantNode(Node):
     """Serves a :class:`Plant` over a bus, tick by tick."""
 
-    def __init__(self, ctx: NodeContext, mode: str, duration_s: float | None, command_deadline_s: float,
-                 command_timeout_s: float, stop: StopFlag) -> None:
-        self.ctx, self.mode, self.stop = ctx, mode, stop
-        cfg = ctx.config
+    receiver, prog, status_message = "Plant", "plant_emulator", "PlantStatus"
+    description = "The virtual Delta rig as a CAN node."
+
+    def __init__(self, ctx: NodeContext, stop: StopFlag) -> None:
+        super().__init__(ctx, stop)
+        cfg, spec = ctx.config, ctx.spec
+        self.mode = spec.mode
         self.plant = Plant(cfg)
-        self.Ts = cfg.timing.sample_time_s
-        if duration_s is None:
-            duration_s = cfg.trajectory.default_duration_s
+        duration_s = spec.duration_s if spec.duration_s is not None else cfg.trajectory.default_duration_s
         self.ticks = int(round(duration_s / self.Ts))
-        self.clock = TickClock(self.Ts, realtime=(mode == "realtime"))
-        self.command_deadline = command_deadline_s
-        self.command_timeout = command_timeout_s
-        self.lsb = cfg.daq.dac_lsb_v
+        self.clock = TickClock(self.Ts, realtime=(self.mode == "realtime"))
+        self.gate = CommandGate(cfg.daq.dac_lsb_v)
         self.telemetry = Telemetry(self.ticks, self.Ts)
         self.rows = self.telemetry.stream(ctx.out / "plant.rows", Telemetry.PLANT_GROUPS)
         self.lateness = np.full(self.ticks, np.nan)
         self.latency = np.full(self.ticks, np.nan)
         self.missed = np.zeros(self.ticks, dtype=bool)
-        self.status, self.reason = "completed", ""
         self.faults = 0
         self.last_codes = (0, 0, 0)
-        self.late_commands = 0
-        self.controller_mode = None
+        self.controller_mode: str | None = None
         self.watchdog_ticks = int(round(cfg.safety.watchdog_s / self.Ts))
         self.watchdog = "armed" if self.watchdog_ticks else "disabled"
         self.last_valid = 0  # tick of the last valid command (or of the last enable)
-        self.trips: list[dict] = []
+        self.trips: list[dict[str, Any]] = []
         self.enable_requests = 0
         self.plant.disable()
         # lockstep polls for the command; in real time polling starves the controller of a core (measured:
         # misses rose from ~0.5 % to 4-7 %), so the plant blocks
-        self.spin = 0.0 if mode == "realtime" else SPIN_S
+        self.spin = 0.0 if self.mode == "realtime" else SPIN_S
+
+    @property
+    def late_commands(self) -> int:
+        """Commands that answered an earlier tick and arrived after their deadline."""
+        return self.gate.late
 
     # -- frames ------------------------------------------------------------
     def _send_feedback(self, k: int) -> None:
@@ -89,26 +94,26 @@ class PlantNode:
 
     def _send_status(self, mode: str, k: int) -> None:
         self.ctx.send("PlantStatus", {
-            "Mode": MODES[mode], "TimingMode": int(self.mode == "realtime"), "Watchdog": WATCHDOG[self.watchdog],
+            "Mode": mode, "TimingMode": self.mode, "Watchdog": self.watchdog,
             "Faults": self.faults | (FAULT_REJECTED if sum(self.ctx.codec.stats.rejected.values()) else 0),
             "SimTime": round(k * self.Ts, 3) % 16777.216, "MissedCommands": min(16383, int(self.missed.sum())),
         }, k * self.Ts)
 
-    def _receive(self, timeout: float):
+    def _receive(self, timeout: float) -> tuple[str, dict[str, Any]] | None:
         """One decoded frame (name, values) or None on timeout; tracks the controller's status."""
         frame = self.ctx.recv(max(0.0, timeout), self.spin)
         if frame is None:
             return None
         got = self.ctx.codec.decode(frame)
         if got and got[0] == "ControllerStatus":
-            self.controller_mode = int(got[1]["Mode"])
+            self.controller_mode = str(got[1]["Mode"])
         elif got and got[0] == "PlantControl":
-            self._control(int(got[1]["Request"]))
+            self._control(str(got[1]["Request"]))
         return got or ("rejected", {})
 
-    def _control(self, request: int) -> None:
-        """PlantControl: 1 enables the amplifiers (and re-arms a tripped watchdog), 2 disables them."""
-        if request == 1:
+    def _control(self, request: str) -> None:
+        """PlantControl: "enable" switches the amplifiers on (and re-arms a tripped watchdog), "disable" off."""
+        if request == "enable":
             self.enable_requests += 1
             if not self.plant.enabled:
                 self.plant.enable()
@@ -116,7 +121,7 @@ class PlantNode:
                 if self.watchdog == "tripped":
                     self.watchdog = "armed"
                     self.trips[-1]["reenabled_at_s"] = self.plant.tick * self.Ts
-        elif request == 2:
+        elif request == "disable":
             self.plant.disable()
 
     def _wait_for_command(self, k: int, until: float) -> tuple[int, int, int] | None:
@@ -128,26 +133,10 @@ class PlantNode:
             got = self._receive(min(remaining, 0.1))
             if got is None or got[0] != "Command":
                 continue
-            v = got[1]
-            if int(v["Tick"]) != k % 1024:
-                self.late_commands += 1  # an answer to an earlier tick, arriving after its deadline
-                continue
-            return (round(v["V1"] / self.lsb), round(v["V2"] / self.lsb), round(v["V3"] / self.lsb))
+            codes = self.gate.accept(got[1], k)
+            if codes is not None:
+                return codes
         return None
-
-    def _wait_for_controller(self, timeout: float) -> bool:
-        """Until the controller is ready and has enabled the amplifiers."""
-        self.ctx.drain()
-        until = next_status = time.perf_counter()
-        until += timeout
-        while not self.stop and time.perf_counter() < until:
-            if time.perf_counter() >= next_status:
-                self._send_status("waiting", 0)
-                next_status += 0.01  # PlantStatus keeps its 10 ms cycle while waiting
-            self._receive(next_status - time.perf_counter())
-            if self.controller_mode in (1, 2) and self.plant.enabled:
-                return True
-        return False
 
     def _check_watchdog(self, k: int) -> None:
         """Trip when no valid command has arrived for safety.watchdog_s of simulated time."""
@@ -160,36 +149,39 @@ class PlantNode:
             self._send_status("running", k)
 
     # -- the loop ------------------------------------------------------------
-    def run(self, start_timeout: float) -> None:
-        if not self._wait_for_controller(start_timeout):
-            self.status = "aborted" if self.stop else "fault"
-            self.reason = self.stop.reason or f"no controller answered within {start_timeout:g} s"
+    def run(self) -> None:
+        ready = self.handshake(lambda n: self._send_status("waiting", 0), self._controller_ready)
+        if ready is None:
+            if self.stop:
+                self.end(RunStatus.ABORTED, self.stop.reason)
+            else:
+                self.end(RunStatus.FAULT, f"no controller answered within {self.spec.start_timeout_s:g} s")
             self._finish(0)
             return
         realtime = self.clock.realtime
         self.clock.start()
         k = 0
-        for k in range(self.ticks):
+        for k in range(self.ticks):  # noqa: B007 - k is the tick reached when the loop ends
             if self.stop:
-                self.status, self.reason = "aborted", self.stop.reason
+                self.end(RunStatus.ABORTED, self.stop.reason)
                 break
             deadline = self.clock.deadline(k)
             self.lateness[k] = self.clock.wait_until(deadline)
             self.ctx.node_fault(k * self.Ts)
             self._send_feedback(k)
             t_fb = time.perf_counter()
-            self.telemetry.record_plant(k, self.plant.theta, self.plant.p)
+            self.telemetry.record(k, {"theta_true": self.plant.theta, "p_true": self.plant.p})
             self.rows.write(k)
             if self.watchdog == "tripped" and not realtime:
                 until = t_fb  # safe state in lockstep: nobody to wait for; still serve PlantControl
             elif realtime:  # measured from the feedback actually sent: a late plant must not blame the controller
-                until = max(deadline, t_fb) + self.command_deadline
+                until = max(deadline, t_fb) + self.spec.command_deadline_s
             else:
-                until = t_fb + self.command_timeout
+                until = t_fb + self.spec.command_timeout_s
             codes = self._wait_for_command(k, until)
             if codes is None:
                 if self.stop:
-                    self.status, self.reason = "aborted", self.stop.reason
+                    self.end(RunStatus.ABORTED, self.stop.reason)
                     break
                 self.missed[k] = True
                 self.faults |= FAULT_COMMAND_MISSED
@@ -198,41 +190,39 @@ class PlantNode:
                 self.latency[k] = time.perf_counter() - t_fb
                 self.last_valid = k
             self._check_watchdog(k)
-            try:
-                self.plant.step_codes(codes)
-            except PlantDiverged as exc:
+            ended = self.plant.step_checked(codes)
+            if ended is not None:
                 self.faults |= FAULT_DIVERGED
-                self.status, self.reason = "diverged", str(exc)
-                break
-            if self.plant.stop_hit and self.plant.enabled and any(codes):
-                self.faults |= FAULT_DIVERGED  # driven into a stop: the real arm would be damaged or the run unsafe
-                self.status, self.reason = "limit", f"driven into a mechanical stop at t = {self.plant.t:.3f} s: {self.plant.stop_hit}"
+                self.end(*ended)
                 break
             self.last_codes = codes
-            if k % 10 == 9:
+            if self.status_due(k):
                 self._send_status("running", k)
         else:
             k = self.ticks
-        if self.status == "completed" and self.watchdog == "tripped":
+        if self.status == RunStatus.COMPLETED and self.watchdog == "tripped":
             trip = self.trips[-1]
-            self.status = "safe_state"
-            self.reason = (f"watchdog tripped at t = {trip['tripped_at_s']:.3f} s: no valid command since "
-                           f"t = {trip['last_valid_command_s']:.3f} s; not re-enabled")
+            self.end(RunStatus.SAFE_STATE, f"watchdog tripped at t = {trip['tripped_at_s']:.3f} s: no valid command since "
+                                           f"t = {trip['last_valid_command_s']:.3f} s; not re-enabled")
         self._finish(k)
 
+    def _controller_ready(self, timeout: float) -> bool | None:
+        self._receive(timeout)
+        return True if self.controller_mode in ("ready", "running") and self.plant.enabled else None
+
     def _finish(self, k: int) -> None:
-        """Final status (three times, 10 ms apart: it may be the last frame anyone sees) and the result files."""
+        """Final status (three times, one status cycle apart: it may be the last frame anyone sees) and the results."""
         self.plant.disable()  # the run is over: amplifiers off
-        final = {"completed": "finished", "aborted": "aborted"}.get(self.status, "fault")
-        for _ in range(3):  # on its 10 ms cycle
+        final = FINAL_MODE.get(self.status, "fault")
+        for _ in range(3):
             self._send_status(final, k)
-            time.sleep(0.01)
+            time.sleep(self.status_every * self.Ts)
         wall = self.clock.elapsed()
-        out = self.ctx.out
         self.rows.close()
-        np.savez(out / "plant_timing.npz", lateness_s=self.lateness[:k], latency_s=self.latency[:k], missed=self.missed[:k])
-        self.ctx.write_json("plant.json", {
-            "status": self.status, "reason": self.reason, "mode": self.mode, "ticks": int(k),
+        np.savez(self.ctx.out / "plant_timing.npz", lateness_s=self.lateness[:k], latency_s=self.latency[:k],
+                 missed=self.missed[:k])
+        self.write_results({
+            "mode": self.mode, "ticks": int(k),
             "ticks_planned": self.ticks, "wall_s": wall, "missed_commands": int(self.missed[:k].sum()),
             "late_commands": self.late_commands, "max_constraint_drift_m": self.plant.max_drift_m,
             "watchdog": {"state": self.watchdog, "timeout_s": self.watchdog_ticks * self.Ts, "trips": self.trips,
@@ -243,31 +233,4 @@ class PlantNode:
 
 def main(argv: Sequence[str] | None = None) -> int:
     """``python -m plant_emulator``: exit 0 completed, 1 fault/diverged/aborted, 2 bad usage."""
-    return run_node(_main, argv)
-
-
-def _main(argv: Sequence[str] | None) -> int:
-    ap = node_parser("plant_emulator", "The virtual Delta rig as a CAN node.")
-    ap.add_argument("--mode", choices=["lockstep", "realtime"], default="realtime")
-    ap.add_argument("--command-deadline-ms", type=float, default=0.8,
-                    help="real time: accept Command k until this long after the start of tick k (default 0.8)")
-    ap.add_argument("--command-timeout", type=float, default=0.25,
-                    help="lockstep: wall seconds to wait for a command before the tick counts as missed (default 0.25)")
-    args = ap.parse_args(argv)
-    stop = StopFlag()
-    ctx = NodeContext(args, receiver="Plant")
-    if not 0 < args.command_deadline_ms * 1e-3 < ctx.config.timing.sample_time_s:
-        raise NodeError(f"--command-deadline-ms must be > 0 and shorter than the sample time "
-                        f"({ctx.config.timing.sample_time_s * 1e3:g} ms), got {args.command_deadline_ms:g}")
-    try:
-        if not 0 < args.command_timeout < 1e3:
-            raise NodeError(f"--command-timeout must be > 0 s, got {args.command_timeout:g}")
-        node = PlantNode(ctx, args.mode, args.duration, args.command_deadline_ms * 1e-3, args.command_timeout, stop)
-        sched = set_realtime_priority(args.rt_priority)
-        print(f"plant_emulator: bus {ctx.bus_config.get('interface')} {ctx.bus_config.get('channel')} ({ctx.bus_choice}), "
-              f"mode {args.mode}, {sched}", flush=True)
-        node.run(args.start_timeout)
-    finally:
-        ctx.close()
-    print(f"plant_emulator: {node.status}{': ' + node.reason if node.reason else ''}", flush=True)
-    return 0 if node.status == "completed" else 1
+    return PlantNode.main(argv)

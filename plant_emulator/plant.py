@@ -19,12 +19,13 @@ from collections import deque
 from dataclasses import dataclass
 from typing import Sequence
 
-from delta_hil.daq import DAC, Encoder
-from delta_hil.kinematics import Geometry, UnreachablePoseError
-from delta_hil.params import Config
+from delta_hil.core.daq import DAC, Encoder
+from delta_hil.core.dynamics import DeltaDynamics
+from delta_hil.core.kinematics import Geometry, UnreachablePoseError
+from delta_hil.core.params import Config
+from delta_hil.core.run import RunStatus
 
 from .drive import Amplifier, Drive
-from delta_hil.dynamics import DeltaDynamics
 
 __all__ = ["Plant", "PlantState", "PlantDiverged"]
 
@@ -147,6 +148,19 @@ class Plant:
         self._project(check_drift=not self.stop_hit)
         self.counts = self._read_counters()
         return self.counts
+
+    def step_checked(self, codes: Sequence[int]) -> tuple[RunStatus, str] | None:
+        """:meth:`step_codes`, and how the run ends if this sample ends it: the one rule ``delta-hil sim`` and the
+        plant node share. ``diverged``: the integration left every physical assembly; ``limit``: an arm at a
+        mechanical stop while the amplifiers are on and the command is not 0 V (an arm that falls onto its stop at
+        0 V, after a watchdog trip or a controller fault, is the safe state, not a limit)."""
+        try:
+            self.step_codes(codes)
+        except PlantDiverged as exc:
+            return RunStatus.DIVERGED, str(exc)
+        if self.stop_hit and self.enabled and any(codes):
+            return RunStatus.LIMIT, f"driven into a mechanical stop at t = {self.t:.3f} s: {self.stop_hit}"
+        return None
 
     def _stops(self) -> str:
         """Mechanical stops at safety.joint_min_deg / joint_max_deg: inelastic, the joint rests there.

@@ -1,7 +1,7 @@
 """Shared fixtures: parameter sets used across the tests."""
 import pytest
 
-from delta_hil.params import Config
+from delta_hil.core.params import Config
 
 
 @pytest.fixture
@@ -25,7 +25,7 @@ def pytest_collection_modifyitems(config, items):
     """vcan tests skip where vcan0 is not up; with DELTA_HIL_REQUIRE_VCAN=1 (inside the VM) they must run."""
     import os
 
-    from delta_hil.buses import vcan_is_up
+    from delta_hil.core.buses import vcan_is_up
 
     if vcan_is_up("vcan0"):
         return

@@ -7,9 +7,9 @@ import time
 import can
 import pytest
 
-from delta_hil.checker import CheckOptions, PassiveChecker
-from delta_hil.cli import main
-from delta_hil.protocol import Codec, load_database
+from delta_hil.app.checker import CheckOptions, PassiveChecker
+from delta_hil.app.cli import main
+from delta_hil.core.protocol import Codec, load_database
 
 
 def conversation(ticks=200, skip_counter_at=None, bad_crc_at=None, status_every=10, cycle_ms=1.0):
@@ -117,7 +117,7 @@ def test_a_replayed_log_passes_when_heard_live(tmp_path, capsys):
     out = tmp_path / "rt"
     assert main(["run", "--duration", "1.5", "--out", str(out), "--no-plots"]) == 0
     channel = "239.255.74.1:45411"
-    listener = subprocess.Popen([sys.executable, "-m", "delta_hil.cli", "check", "--listen", "30", "--until-finished", "--no-timing",
+    listener = subprocess.Popen([sys.executable, "-m", "delta_hil", "check", "--listen", "30", "--until-finished", "--no-timing",
                                  "-i", "udp_loopback", "-c", channel, "--json", str(tmp_path / "live.json")],
                                 stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     time.sleep(3.0)

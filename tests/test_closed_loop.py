@@ -5,10 +5,10 @@ import math
 import numpy as np
 import pytest
 
-from controller.laws import Controller
-from delta_hil.cli import main
-from delta_hil.experiment import simulate, summarise
-from delta_hil.params import Config
+from controller.loop import Controller
+from delta_hil.app.cli import main
+from delta_hil.app.experiment import simulate, summarise
+from delta_hil.core.params import Config
 from plant_emulator.plant import Plant
 
 

@@ -5,9 +5,9 @@ import numpy as np
 import pytest
 from scipy.integrate import solve_ivp
 
-from delta_hil.daq import DAC, Encoder
-from delta_hil.kinematics import inverse_kinematics
-from delta_hil.params import Config, DAQParams, DriveParams
+from delta_hil.core.daq import DAC, Encoder
+from delta_hil.core.kinematics import inverse_kinematics
+from delta_hil.core.params import Config, DAQParams, DriveParams
 from plant_emulator.drive import Amplifier, Drive
 from plant_emulator.plant import Plant
 

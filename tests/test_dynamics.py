@@ -2,8 +2,8 @@
 import numpy as np
 import pytest
 
-from delta_hil.kinematics import forward_kinematics, inverse_kinematics
-from delta_hil.params import RobotParams
+from delta_hil.core.kinematics import forward_kinematics, inverse_kinematics
+from delta_hil.core.params import RobotParams
 from plant_emulator.dynamics import DeltaDynamics
 from plant_emulator.plant import Plant
 

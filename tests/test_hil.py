@@ -12,11 +12,12 @@ import can
 import numpy as np
 import pytest
 
-from delta_hil import buses
-from delta_hil.cli import main
-from delta_hil.experiment import read_rows, simulate
-from delta_hil.params import load_config
-from delta_hil.protocol import DBC_PATH, load_database
+from delta_hil.core import buses
+from delta_hil.app.cli import main
+from delta_hil.app.experiment import simulate
+from delta_hil.core.telemetry import read_rows
+from delta_hil.core.params import load_config
+from delta_hil.core.protocol import DBC_PATH, load_database
 
 GROUP_HEX = "014AFFEF"  # 239.255.74.1 as /proc/net/igmp prints it
 

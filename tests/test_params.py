@@ -2,7 +2,7 @@ import math
 
 import pytest
 
-from delta_hil.params import Config, ConfigError, DriveParams, RobotParams, load_config
+from delta_hil.core.params import Config, ConfigError, DriveParams, RobotParams, load_config
 
 
 def test_defaults_are_the_papers_values(cfg):

@@ -3,7 +3,7 @@ import can
 import cantools
 import pytest
 
-from delta_hil.protocol import (
+from delta_hil.core.protocol import (
     Codec, ProtocolError, frame_bits_worst_case, load_database, worst_case_bus_load,
 )
 

@@ -5,15 +5,15 @@ import subprocess
 import sys
 import threading
 import time
-import types
 
 import can
 import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from delta_hil.cli import main
-from delta_hil.protocol import Codec, load_database
+from delta_hil.app.cli import main
+from delta_hil.core.protocol import Codec, load_database
+from delta_hil.core.ticks import CommandGate, FeedbackAssembler
 
 LOCKSTEP = ["--mode", "lockstep", "--no-plots", "--command-timeout", "0.02"]
 
@@ -63,11 +63,11 @@ def test_a_fresh_command_stream_does_not_re_enable_only_an_explicit_enable_does(
             while time.time() < end:
                 f = bus.recv(0.5)
                 got = codec.decode(f) if f is not None else None
-                if got and got[0] == "PlantStatus" and got[1]["Watchdog"] == 1 and "trip" not in seen:
+                if got and got[0] == "PlantStatus" and got[1]["Watchdog"] == "tripped" and "trip" not in seen:
                     seen["trip"] = got[1]["SimTime"]
                 if got and got[0] == "PlantStatus" and "trip" in seen and got[1]["SimTime"] >= seen["trip"] + 0.3:
                     for _ in range(3):  # the first may fail the alive-counter check of a new sender
-                        bus.send(codec.encode("PlantControl", {"Request": 1}))
+                        bus.send(codec.encode("PlantControl", {"Request": "enable"}))
                     seen["enable"] = got[1]["SimTime"]
                     return
 
@@ -121,9 +121,13 @@ def test_delayed_commands_miss_their_deadline_in_real_time(tmp_path):
 
 def test_sigterm_to_the_launcher_aborts_cleanly_with_a_readable_log(tmp_path):
     out = tmp_path / "term"
-    proc = subprocess.Popen([sys.executable, "-m", "delta_hil.cli", "run", "--duration", "30", "--out", str(out), "--no-plots"],
+    proc = subprocess.Popen([sys.executable, "-m", "delta_hil", "run", "--duration", "30", "--out", str(out), "--no-plots"],
                             stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
-    time.sleep(6.0)
+    rows = out / "plant.rows"  # wait for the run itself (start-up time depends on the machine), then 1 s more
+    deadline = time.monotonic() + 120
+    while time.monotonic() < deadline and not (rows.exists() and rows.stat().st_size > 0):
+        time.sleep(0.1)
+    time.sleep(1.0)
     proc.send_signal(signal.SIGTERM)
     assert proc.wait(timeout=30) == 1
     r = json.loads((out / "report.json").read_text())
@@ -131,7 +135,7 @@ def test_sigterm_to_the_launcher_aborts_cleanly_with_a_readable_log(tmp_path):
     assert json.loads((out / "plant.json").read_text())["status"] == "aborted"
     assert json.loads((out / "controller.json").read_text())["status"] == "aborted"
     frames = list(can.BLFReader(str(out / "bus.blf")))
-    assert len(frames) > 1000
+    assert len(frames) > 300  # the run went on for a while before the SIGTERM, and its frames are in the log
     left = subprocess.run(["pgrep", "-f", str(out)], capture_output=True, text=True).stdout.strip()
     assert not left  # no node left behind
 
@@ -187,61 +191,34 @@ def test_any_frames_on_the_receive_path_never_crash_and_are_counted(garbage):
 
 @settings(max_examples=200, deadline=None)
 @given(st.lists(frames, max_size=30), st.integers(0, 5000))
-def test_plant_node_takes_only_a_valid_command_for_its_tick_through_garbage(garbage, tick):
-    """The plant node's receive path: nothing but Command k (valid E2E, right tick) becomes DAC codes."""
-    from plant_emulator.node import PlantNode
-
-    tx = Codec()
-    late = tx.encode("Command", {"Tick": (tick - 1) % 1024, "V1": 5.0, "V2": 5.0, "V3": 5.0})
+def test_only_a_valid_command_for_its_tick_becomes_dac_codes_through_garbage(garbage, tick):
+    """The plant's receive path (Codec, then CommandGate): nothing but Command k (valid E2E, right tick) gives codes."""
+    tx, rx = Codec(), Codec()
     lsb = 10 / 8192
+    late = tx.encode("Command", {"Tick": (tick - 1) % 1024, "V1": 5.0, "V2": 5.0, "V3": 5.0})
     good = tx.encode("Command", {"Tick": tick % 1024, "V1": 819 * lsb, "V2": -1638 * lsb, "V3": 410 * lsb})
-
     foreign = [f for f in garbage if f.is_extended_id or f.arbitration_id not in (0x100, 0x120, 0x301)]
-
-    class FakeCtx:
-        codec = Codec()
-
-        def __init__(self):
-            self.queue = foreign + [late, good]
-
-        def recv(self, timeout, spin_s=0.0):
-            return self.queue.pop(0) if self.queue else None
-
-    node = PlantNode.__new__(PlantNode)
-    node.ctx, node.stop, node.spin, node.lsb = FakeCtx(), "", 0.0, lsb
-    node.late_commands, node.controller_mode = 0, None
-    codes = node._wait_for_command(tick, time.perf_counter() + 5.0)
-    assert codes == (819, -1638, 410) and node.late_commands == 1
-    stats = node.ctx.codec.stats
-    assert sum(stats.accepted.values()) + sum(stats.rejected.values()) == len(foreign) + 2  # every frame accounted for
+    gate, applied = CommandGate(lsb), []
+    for frame in [*foreign, late, good]:
+        got = rx.decode(frame)
+        if got and got[0] == "Command" and (codes := gate.accept(got[1], tick)) is not None:
+            applied.append(codes)
+    assert applied == [(819, -1638, 410)] and gate.late == 1
+    assert sum(rx.stats.accepted.values()) + sum(rx.stats.rejected.values()) == len(foreign) + 2  # every frame accounted for
 
 
 @settings(max_examples=200, deadline=None)
-@given(st.lists(frames, max_size=30), st.integers(0, 65535), st.integers(0, 2**24 - 1))
-def test_controller_node_pairs_feedback_correctly_through_garbage(garbage, tick, count):
-    """The controller node's receive path: foreign garbage before a valid feedback pair changes nothing."""
-    from controller.node import ControllerNode
-
-    tx = Codec()
+@given(st.lists(frames, max_size=30), st.integers(0, 65535), st.integers(0, 2**24 - 1), st.integers(-40, 40))
+def test_feedback_pairs_correctly_through_garbage(garbage, tick, count, offset):
+    """The controller's receive path (Codec, then FeedbackAssembler): foreign garbage before a valid feedback pair
+    changes nothing, and the 16-bit tick resolves to the full tick nearest the one expected."""
+    tx, rx = Codec(), Codec()
     valid = [tx.encode("Feedback1", {"Tick": tick, "Count1": count}), tx.encode("Feedback2", {"Count2": 7, "Count3": count})]
-
-    class FakeCtx:
-        codec = Codec()
-        faults = None
-
-        def __init__(self):
-            foreign = [f for f in garbage if f.is_extended_id or f.arbitration_id not in (0x110, 0x111, 0x300)]
-            self.queue = foreign + valid
-
-        def recv(self, timeout, spin_s=0.0):
-            return self.queue.pop(0) if self.queue else None
-
-    node = ControllerNode.__new__(ControllerNode)
-    node.ctx, node.stop = FakeCtx(), ""
-    node._fb1, node._fb2, node.plant_status, node.realtime = {}, {}, None, False
-    node.feedback_ids, node.e2e_in_row, node.e2e_limit = {0x110, 0x111}, {}, 10**9
-
-    node.ctl = types.SimpleNamespace(tick=tick, Ts=1e-3, fault=None)
-    k, counts = node._feedback(1.0)
-    assert (k % 65536, counts) == (tick, (count, 7, count)) and k == tick
-    assert not node._fb1 and not node._fb2
+    foreign = [f for f in garbage if f.is_extended_id or f.arbitration_id not in (0x110, 0x111, 0x300)]
+    asm, done = FeedbackAssembler(), []
+    expected = 65536 * 3 + tick + offset  # the controller's own tick count, a few ticks off
+    for frame in [*foreign, *valid]:
+        got = rx.decode(frame)
+        if got and (pair := asm.feed(got[0], got[1], frame.data[1] & 0x0F, expected)) is not None:
+            done.append(pair)
+    assert done == [(65536 * 3 + tick, (count, 7, count))] and asm.pending == 0

@@ -2,8 +2,8 @@
 import numpy as np
 import pytest
 
-from controller.laws import Controller
-from delta_hil.params import Config
+from controller.loop import Controller
+from delta_hil.core.params import Config
 
 
 def run_chain(cfg: Config, seconds: float, psi=lambda t, om: 0.0) -> tuple[np.ndarray, np.ndarray, Controller]:

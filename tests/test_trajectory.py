@@ -3,8 +3,8 @@ import numpy as np
 import pytest
 
 from controller.trajectory import CartesianPath, JointReference, blend
-from delta_hil.kinematics import inverse_kinematics
-from delta_hil.params import TrajectoryParams
+from delta_hil.core.kinematics import inverse_kinematics
+from delta_hil.core.params import TrajectoryParams
 
 PATH = CartesianPath(TrajectoryParams())
 JOINTS = JointReference(PATH)

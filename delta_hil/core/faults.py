@@ -30,6 +30,8 @@ from typing import Any
 import can
 from cantools.autosar.end_to_end import apply_profile2_crc
 
+from .protocol import is_e2e
+
 __all__ = ["FaultSpec", "parse_fault", "FaultInjector", "FRAME_KINDS", "NODE_KINDS"]
 
 FRAME_KINDS = ("drop", "delay", "duplicate", "reorder", "bitflip", "freeze_counter")
@@ -185,17 +187,18 @@ class FaultInjector:
             self._record(t, spec, f"delayed {d:.3f} ms")
             return []
         data = bytearray(f.data)
-        base = self.codec._data_id.get(name)
+        msg = self.codec.db.get_message_by_name(name)
+        e2e = is_e2e(msg)
         if k == "bitflip":
             bit = self.rng.randrange(8 * len(data))
             data[bit // 8] ^= 1 << (bit % 8)
-            if spec.fix_crc and base is not None:
-                data = apply_profile2_crc(bytes(data), (base + (data[1] & 0x0F)) & 0xFF)
+            if spec.fix_crc and e2e:
+                data = apply_profile2_crc(bytes(data), msg)
             self._record(t, spec, f"bit {bit} flipped{', CRC fixed' if spec.fix_crc else ''}")
-        elif k == "freeze_counter" and base is not None:
+        elif k == "freeze_counter" and e2e:
             c = self.frozen.setdefault(name, data[1] & 0x0F)
             data[1] = (data[1] & 0xF0) | c
-            data = apply_profile2_crc(bytes(data), (base + c) & 0xFF)
+            data = apply_profile2_crc(bytes(data), msg)
             self._record(t, spec, f"alive counter frozen at {c}")
         return [can.Message(arbitration_id=f.arbitration_id, data=bytes(data), is_extended_id=f.is_extended_id, dlc=f.dlc)]
 

@@ -1,4 +1,13 @@
-"""What both CAN nodes share: command line, bus opening, stop signals, result files."""
+"""The node runtime both CAN nodes subclass: options, bus, stop signals, handshake, status cadence, results.
+
+A node is a model wired to a bus and a clock. :class:`Node` holds what the two
+nodes share: the command line (:func:`node_parser`: configuration, run folder,
+run specification and python-can's bus options), the stop flag (SIGINT,
+SIGTERM), the handshake (announce at the DBC cycle of its status message, after
+draining what queued while it set up), the status cadence (the DBC cycle time
+in samples), the results file (``<node>.json`` with a :class:`RunStatus`) and
+``main()`` with its exit codes (0 completed, 1 otherwise, 2 bad usage).
+"""
 from __future__ import annotations
 
 import argparse
@@ -7,17 +16,21 @@ import os
 import signal
 import sys
 import time
+from collections.abc import Callable, Sequence
 from pathlib import Path
-from typing import Any, Callable, Sequence
+from typing import Any, ClassVar, TypeVar
 
 import can
 
 from .buses import BusError, add_bus_options, open_bus, resolve_bus
-from .faults import FaultInjector, parse_fault
+from .faults import FaultInjector
 from .params import Config, ConfigError, load_config
 from .protocol import Codec, ProtocolError, load_database
+from .run import RunSpec, RunSpecError, RunStatus, add_run_options, spec_from_args
 
-__all__ = ["NodeError", "node_parser", "NodeContext", "run_node", "StopFlag", "set_realtime_priority"]
+__all__ = ["NodeError", "node_parser", "NodeContext", "Node", "StopFlag", "set_realtime_priority"]
+
+T = TypeVar("T")
 
 
 class NodeError(Exception):
@@ -25,23 +38,18 @@ class NodeError(Exception):
 
 
 class _Parser(argparse.ArgumentParser):
-    def error(self, message: str) -> None:
+    def error(self, message: str) -> None:  # type: ignore[override]
         raise NodeError(message)
 
 
 def node_parser(prog: str, description: str) -> argparse.ArgumentParser:
-    """Options every node takes: configuration, run folder, duration, DBC and the bus."""
+    """Options every node takes: configuration, run folder, duration, the run options (or ``--spec``) and the bus."""
     ap = _Parser(prog=prog, description=description)
     ap.add_argument("--config", help="TOML configuration file (the same for both nodes)")
     ap.add_argument("--out", default=".", help="folder for this node's results (default: current)")
     ap.add_argument("--duration", type=float, help="simulated seconds (default: the whole experiment)")
-    ap.add_argument("--dbc", help="protocol DBC file (default: the project's dbc/delta_hil.dbc)")
-    ap.add_argument("--start-timeout", type=float, default=30.0, help="seconds to wait for the other node (default 30)")
-    ap.add_argument("--fault", action="append", default=[], metavar="SPEC",
-                    help="inject a fault (repeatable), e.g. drop:msg=Command,p=0.1,at=2; see delta_hil.faults")
-    ap.add_argument("--fault-seed", type=int, default=0, help="seed of the fault injection (default 0)")
-    ap.add_argument("--rt-priority", type=int, default=0,
-                    help="run under SCHED_FIFO with this priority (1-99; 0 = normal scheduling, the default)")
+    ap.add_argument("--spec", help="run specification (run.json, written by delta-hil run); options given here override it")
+    add_run_options(ap)
     add_bus_options(ap)
     return ap
 
@@ -62,24 +70,24 @@ class StopFlag:
 
 
 class NodeContext:
-    """Configuration, codec, bus and output folder of one node."""
+    """Configuration, run specification, codec, bus and output folder of one node."""
 
     def __init__(self, args: argparse.Namespace, receiver: str) -> None:
         self.args = args
         self.config: Config = load_config(args.config)
-        if args.duration is not None and not (0 < args.duration < 1e6):
-            raise NodeError(f"--duration must be > 0 s, got {args.duration}")
-        self.codec = Codec(load_database(args.dbc))
+        base = RunSpec.load(args.spec) if args.spec else RunSpec()
+        self.spec = spec_from_args(args, base)
+        self.codec = Codec(load_database(self.spec.dbc))
+        senders = {m.name: m.senders[0] for m in self.codec.db.messages if m.senders}
+        specs = self.spec.validate(self.config, senders)
         self._check_dac_matches_protocol()
         self.out = Path(args.out)
         self.out.mkdir(parents=True, exist_ok=True)
-        senders = {m.name: m.senders[0] for m in self.codec.db.messages if m.senders}
-        specs = [parse_fault(text, senders) for text in args.fault]
         self.node = receiver.lower()
-        self.faults = FaultInjector(specs, self.node, self.codec, args.fault_seed, self.out / f"faults-{self.node}.jsonl")
-        self.bus_config, self.bus_choice = resolve_bus(args)
+        self.bus_config, self.bus_choice = resolve_bus(args, from_spec=self.spec.bus)
         # kernel-side (SocketCAN) or user-space filters: only the IDs this node consumes
         self.bus: can.BusABC = open_bus(self.bus_config, self.codec.can_filters(receiver))
+        self.faults = FaultInjector(specs, self.node, self.codec, self.spec.fault_seed, self.out / f"faults-{self.node}.jsonl")
 
     def _check_dac_matches_protocol(self) -> None:
         sig = self.codec.db.get_message_by_name("Command").get_signal_by_name("V1")
@@ -186,11 +194,93 @@ def set_realtime_priority(priority: int) -> str:
     return f"SCHED_FIFO priority {priority}"
 
 
-def run_node(body: Callable[[Sequence[str] | None], int], argv: Sequence[str] | None = None) -> int:
-    """Run a node's main; bad usage or environment gives one line on stderr and status 2."""
-    prog = Path(sys.argv[0]).name
-    try:
-        return body(argv)
-    except (NodeError, ConfigError, ProtocolError, BusError, ValueError) as exc:
-        print(f"{prog}: error: {exc}", file=sys.stderr)
-        return 2
+class Node:
+    """The lifecycle both nodes share; a subclass sets the class attributes and implements :meth:`run`."""
+
+    #: DBC node name (receive filters) and the program name in messages
+    receiver: ClassVar[str] = ""
+    prog: ClassVar[str] = ""
+    description: ClassVar[str] = ""
+    #: the status message it announces itself with, on its DBC cycle
+    status_message: ClassVar[str] = ""
+
+    def __init__(self, ctx: NodeContext, stop: StopFlag) -> None:
+        self.ctx, self.stop = ctx, stop
+        self.spec = ctx.spec
+        self.Ts = ctx.config.timing.sample_time_s
+        self.status_every = ctx.codec.cycle_ticks(self.status_message, self.Ts)
+        self.status, self.reason = RunStatus.COMPLETED, ""
+
+    # -- to implement ----------------------------------------------------------
+    def run(self) -> None:
+        """Handshake, the ticks, then :meth:`finish`."""
+        raise NotImplementedError
+
+    def results(self) -> dict[str, Any]:
+        """What this node adds to its results file."""
+        return {}
+
+    @classmethod
+    def add_options(cls, ap: argparse.ArgumentParser) -> None:
+        """Options of this node only."""
+
+    # -- shared ----------------------------------------------------------------
+    def status_due(self, k: int) -> bool:
+        """True on the last tick of each status cycle."""
+        return k % self.status_every == self.status_every - 1
+
+    def handshake(self, announce: Callable[[int], None], poll: Callable[[float], T | None],
+                  waiting: Callable[[], bool] = lambda: True) -> T | None:
+        """Drain what queued while this node set up, then announce itself (``announce(n)``) once per DBC cycle of
+        its status message and ``poll(seconds)`` the bus between announcements, until ``poll`` returns something,
+        ``waiting()`` turns false, a stop signal arrives or the start timeout passes."""
+        self.ctx.drain()
+        period = self.status_every * self.Ts
+        now = time.perf_counter()
+        until, next_announce, n = now + self.spec.start_timeout_s, now, 0
+        while not self.stop and waiting() and (now := time.perf_counter()) < until:
+            if now >= next_announce:
+                announce(n)
+                n += 1
+                next_announce += period
+            got = poll(max(0.0, min(next_announce, until) - time.perf_counter()))
+            if got is not None:
+                return got
+        return None
+
+    def end(self, status: RunStatus, reason: str) -> None:
+        """Record how this node's run ended (the first ending that is not "completed" stays)."""
+        if self.status == RunStatus.COMPLETED:
+            self.status, self.reason = status, reason
+
+    def write_results(self, data: dict[str, Any]) -> None:
+        """``<node>.json``: status, reason, what the node adds, the bus and the receive statistics."""
+        self.ctx.write_json(f"{self.ctx.node}.json", {"status": str(self.status), "reason": self.reason, **data})
+
+    @classmethod
+    def main(cls, argv: Sequence[str] | None = None) -> int:
+        """Parse, build, run; exit 0 completed, 1 otherwise, 2 bad usage or environment (one line on stderr)."""
+        try:
+            ap = node_parser(cls.prog, cls.description)
+            cls.add_options(ap)
+            args = ap.parse_args(argv)
+            stop = StopFlag()
+            ctx = NodeContext(args, receiver=cls.receiver)
+        except (NodeError, ConfigError, ProtocolError, BusError, RunSpecError, ValueError) as exc:
+            print(f"{cls.prog}: error: {exc}", file=sys.stderr)
+            return 2
+        try:
+            try:
+                node = cls(ctx, stop)
+            except (NodeError, ConfigError, ProtocolError, ValueError) as exc:
+                print(f"{cls.prog}: error: {exc}", file=sys.stderr)
+                return 2
+            rt = ctx.spec.rt_priority if ctx.spec.mode == "realtime" else 0
+            sched = set_realtime_priority(rt)
+            print(f"{cls.prog}: bus {ctx.bus_config.get('interface')} {ctx.bus_config.get('channel')} ({ctx.bus_choice}), "
+                  f"mode {ctx.spec.mode}, {sched}", flush=True)
+            node.run()
+        finally:
+            ctx.close()
+        print(f"{cls.prog}: {node.status}{': ' + node.reason if node.reason else ''}", flush=True)
+        return 0 if node.status == RunStatus.COMPLETED else 1

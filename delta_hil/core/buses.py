@@ -22,7 +22,7 @@ import can.util
 
 from .loopback import DEFAULT_GROUP
 
-__all__ = ["BusError", "add_bus_options", "resolve_bus", "open_bus", "bus_argv", "vcan_is_up"]
+__all__ = ["BusError", "add_bus_options", "resolve_bus", "open_bus", "vcan_is_up"]
 
 BITRATE = 1_000_000
 
@@ -55,12 +55,16 @@ def _python_can_config() -> dict[str, Any] | None:
     return {k: v for k, v in cfg.items() if k in ("interface", "channel", "bitrate", "fd", "data_bitrate")}
 
 
-def resolve_bus(args: argparse.Namespace, fresh_loopback_port: bool = False) -> tuple[dict[str, Any], str]:
-    """(python-can bus configuration, how it was chosen) from the command line and python-can config."""
+def resolve_bus(args: argparse.Namespace, fresh_loopback_port: bool = False,
+                from_spec: dict[str, Any] | None = None) -> tuple[dict[str, Any], str]:
+    """(python-can bus configuration, how it was chosen) from the command line, a run specification's
+    ``bus`` (what the launcher chose for both nodes) and python-can's configuration, in that order."""
     explicit = {k: getattr(args, k) for k in ("interface", "channel", "bitrate", "fd", "data_bitrate", "timing") if k in args}
     explicit.update(getattr(args, "bus_kwargs", {}) or {})
     if "interface" in explicit:
         return explicit, "as given on the command line"
+    if from_spec:
+        return {**from_spec, **explicit}, "from the run specification"
     if args.bus == "auto" and "channel" not in explicit:
         if os.environ.get("CAN_INTERFACE") or _has_config_file():
             cfg = _python_can_config()
@@ -88,22 +92,3 @@ def open_bus(config: dict[str, Any], can_filters: list[dict[str, int]] | None = 
     except Exception as exc:
         msg = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
         raise BusError(f"cannot open CAN bus interface={config.get('interface')!r} channel={config.get('channel')!r}: {msg}") from None
-
-
-def bus_argv(config: dict[str, Any]) -> list[str]:
-    """Command-line arguments that reproduce ``config`` for a child node."""
-    argv: list[str] = []
-    extra = {}
-    for k, v in config.items():
-        if k in ("interface", "channel", "bitrate"):
-            argv += [f"--{k}", str(v)]
-        elif k == "fd":
-            if v:
-                argv.append("--fd")
-        elif k == "data_bitrate":
-            argv += ["--data-bitrate", str(v)]
-        elif k != "timing":
-            extra[k] = v
-    if extra:
-        argv += ["--bus-kwargs", *(f"{k}={v}" for k, v in extra.items())]
-    return argv

@@ -19,16 +19,22 @@ import can
 import numpy as np
 from cantools.autosar.end_to_end import check_profile2_crc
 from cantools.database.can import Database
+from cantools.database.namedsignalvalue import NamedSignalValue
 
-from .protocol import e2e_data_id
+from delta_hil.core.protocol import is_e2e
+from delta_hil.core.ticks import FeedbackAssembler
 
 __all__ = ["CheckOptions", "Check", "PassiveChecker", "Report", "listen", "check_plant", "check_controller"]
 
 #: allowed transitions of each status frame's Mode (a mode may always repeat)
-TRANSITIONS = {
-    "PlantStatus": {0: {1, 2, 3, 4}, 1: {2, 3, 4}, 2: set(), 3: {4}, 4: set()},
-    "ControllerStatus": {0: {1, 2, 3, 4}, 1: {2, 3, 4}, 2: {3, 4}, 3: {4}, 4: set()},
+TRANSITIONS: dict[str, dict[str, set[str]]] = {
+    "PlantStatus": {"waiting": {"running", "finished", "fault", "aborted"}, "running": {"finished", "fault", "aborted"},
+                    "finished": set(), "fault": {"aborted"}, "aborted": set()},
+    "ControllerStatus": {"starting": {"ready", "running", "fault", "finished"}, "ready": {"running", "fault", "finished"},
+                         "running": {"fault", "finished"}, "fault": {"finished"}, "finished": set()},
 }
+#: PlantStatus modes that end a run
+RUN_OVER = ("finished", "fault", "aborted")
 
 
 @dataclass
@@ -94,7 +100,7 @@ class PassiveChecker:
         self.fb_time: dict[int, float] = {}  # tick mod 1024 -> time of its Feedback1
         self.fb_tick: int | None = None
         self.cmd_latency: list[float] = []
-        self.mode: dict[str, int] = {}
+        self.mode: dict[str, str] = {}
         self.sim_time: float | None = None
         self.lockstep = False
 
@@ -130,10 +136,9 @@ class PassiveChecker:
             self._flag("DLC", f"{msg.name} {where} has DLC {f.dlc}, the DBC says {msg.length}")
             return
         self.times[msg.name].append(t)
-        base = e2e_data_id(msg)
-        if base is not None:
+        if is_e2e(msg):
             c = data[1] & 0x0F
-            if not check_profile2_crc(data, (base + c) & 0xFF):
+            if not check_profile2_crc(data, msg):
                 self._flag("E2E CRC", f"{msg.name} {where}: bad CRC")
                 return
             last = self.counter.get(msg.name)
@@ -141,9 +146,10 @@ class PassiveChecker:
             if last is not None and c != (last + 1) % 16:
                 self._flag("alive counters", f"{msg.name} {where}: counter {last} -> {c} "
                            f"({'repeated' if c == last else 'skipped'})")
-        values = msg.decode(data, decode_choices=False, scaling=True)
+        values = msg.decode(data, decode_choices=True, scaling=True)
         for s in msg.signals:
             v = values[s.name]
+            v = v.value if isinstance(v, NamedSignalValue) else v
             if (s.minimum is not None and v < s.minimum - 1e-9) or (s.maximum is not None and v > s.maximum + 1e-9):
                 self._flag("signal ranges", f"{msg.name}.{s.name} = {v} {s.unit or ''} outside [{s.minimum}, {s.maximum}] {where}")
         self._semantics(msg.name, values, t, where)
@@ -165,13 +171,13 @@ class PassiveChecker:
             else:
                 self.cmd_latency.append(t - t_fb)
         elif name in TRANSITIONS:
-            mode = int(v["Mode"])
+            mode = str(v["Mode"])
             last = self.mode.get(name)
             if last is not None and mode != last and mode not in TRANSITIONS[name].get(last, set()):
                 self._flag("status modes", f"{name} mode {last} -> {mode} {where} is not a valid transition")
             self.mode[name] = mode
             if name == "PlantStatus":
-                self.lockstep = self.lockstep or int(v["TimingMode"]) == 0
+                self.lockstep = self.lockstep or v["TimingMode"] == "lockstep"
                 st = float(v["SimTime"])
                 if self.sim_time is not None and st < self.sim_time - 1e-9:
                     self._flag("status modes", f"PlantStatus SimTime {self.sim_time} -> {st} {where} goes backwards")
@@ -272,7 +278,7 @@ def listen(bus: can.BusABC, seconds: float, checker: PassiveChecker, until_finis
         frame = bus.recv(timeout=min(remaining, 0.2))
         if frame is not None:
             checker.feed(frame)
-            if until_finished and checker.mode.get("PlantStatus") in (2, 3, 4):
+            if until_finished and checker.mode.get("PlantStatus") in RUN_OVER:
                 break
     return checker
 
@@ -315,9 +321,10 @@ def check_plant(bus: can.BusABC, codec, cfg, seconds: float = 2.0, hold_volts: f
     passive = PassiveChecker(codec.db, options, judge={"Plant"})
     peer, checks = _Peer(bus, codec, passive), []
     lsb = cfg.daq.dac_lsb_v
+    status_every = codec.cycle_ticks("ControllerStatus", cfg.timing.sample_time_s)
     code = round(hold_volts / lsb)
-    status = {"Mode": 1, "Law": 0, "FaultCode": 0, "RxErrors": 0, "LastTick": 0}
-    fb: dict[int, int] = {}
+    status = {"Mode": "ready", "Law": "gpi-smith", "FaultCode": "none", "RxErrors": 0, "LastTick": 0}
+    feedback = FeedbackAssembler()
     state: dict[str, Any] = {"watchdog": None, "sim": 0.0, "last_tick": None, "trip_sim": None}
 
     def pump(until: float, answer: bool) -> None:
@@ -327,22 +334,23 @@ def check_plant(bus: can.BusABC, codec, cfg, seconds: float = 2.0, hold_volts: f
                 continue
             name, v, frame = got
             if name == "PlantStatus":
-                state["watchdog"], state["sim"] = int(v["Watchdog"]), float(v["SimTime"])
-                if state["watchdog"] == 1 and state["trip_sim"] is None:
+                state["watchdog"], state["sim"] = str(v["Watchdog"]), float(v["SimTime"])
+                if state["watchdog"] == "tripped" and state["trip_sim"] is None:
                     state["trip_sim"] = state["sim"]  # the first report of the trip
-            elif name == "Feedback1":
-                fb[frame.data[1] & 0x0F] = int(v["Tick"])
-            elif name == "Feedback2" and answer and (frame.data[1] & 0x0F) in fb:
-                tick = fb.pop(frame.data[1] & 0x0F)
+            elif name in ("Feedback1", "Feedback2"):
+                done = feedback.feed(name, v, frame.data[1] & 0x0F, state["last_tick"] or 0)
+                if done is None or not answer:
+                    continue
+                tick = done[0]
                 peer.send("Command", {"Tick": tick % 1024, "V1": code * lsb, "V2": code * lsb, "V3": code * lsb})
                 state["last_tick"] = tick
-                if tick % 10 == 9:
-                    peer.send("ControllerStatus", {**status, "Mode": 2, "LastTick": tick})
+                if tick % status_every == status_every - 1:
+                    peer.send("ControllerStatus", {**status, "Mode": "running", "LastTick": tick % 65536})
 
     start = time.monotonic()
     while state["last_tick"] is None and time.monotonic() - start < 30.0:  # handshake: ready + enable
         peer.send("ControllerStatus", status)
-        peer.send("PlantControl", {"Request": 1})
+        peer.send("PlantControl", {"Request": "enable"})
         pump(time.monotonic() + 0.1, answer=True)
     if state["last_tick"] is None:
         checks.append(Check("handshake", "fail", "no feedback within 30 s of ControllerStatus ready + PlantControl enable"))
@@ -353,9 +361,9 @@ def check_plant(bus: can.BusABC, codec, cfg, seconds: float = 2.0, hold_volts: f
     # commands stop: the watchdog must trip within its time (the silence is deliberate: not judged as timing)
     peer.record = False
     stop_tick, t_stop = state["last_tick"], time.monotonic()
-    while state["watchdog"] != 1 and time.monotonic() - t_stop < 20.0:
+    while state["watchdog"] != "tripped" and time.monotonic() - t_stop < 20.0:
         pump(time.monotonic() + 0.05, answer=False)
-    if state["watchdog"] == 1 and armed_before == 0:
+    if state["watchdog"] == "tripped" and armed_before == "armed":
         reaction = state["trip_sim"] - (stop_tick + 1) * cfg.timing.sample_time_s
         ok = reaction <= cfg.safety.watchdog_s + 0.011  # + one status period (10 ms) of reporting delay
         checks.append(Check("watchdog trips", "pass" if ok else "fail",
@@ -366,17 +374,17 @@ def check_plant(bus: can.BusABC, codec, cfg, seconds: float = 2.0, hold_volts: f
                             f"(Watchdog signal {state['watchdog']})"))
         return Report(checks + passive.report().checks, passive.frames, time.monotonic() - start)
     pump(time.monotonic() + 0.3, answer=True)  # a fresh command stream
-    checks.append(Check("no re-arm by commands", "pass" if state["watchdog"] == 1 else "fail",
-                        "still tripped after 0.3 s of fresh commands" if state["watchdog"] == 1 else
+    checks.append(Check("no re-arm by commands", "pass" if state["watchdog"] == "tripped" else "fail",
+                        "still tripped after 0.3 s of fresh commands" if state["watchdog"] == "tripped" else
                         "the watchdog re-armed on a fresh command stream, without PlantControl enable"))
-    peer.send("PlantControl", {"Request": 1})
+    peer.send("PlantControl", {"Request": "enable"})
     t_en = time.monotonic()
-    while state["watchdog"] != 0 and time.monotonic() - t_en < 5.0:
+    while state["watchdog"] != "armed" and time.monotonic() - t_en < 5.0:
         pump(time.monotonic() + 0.05, answer=True)
-    checks.append(Check("re-arm on enable", "pass" if state["watchdog"] == 0 else "fail",
-                        "armed again after PlantControl enable" if state["watchdog"] == 0 else "still not armed 5 s after enable"))
-    peer.send("PlantControl", {"Request": 2})
-    peer.send("ControllerStatus", {**status, "Mode": 4})
+    checks.append(Check("re-arm on enable", "pass" if state["watchdog"] == "armed" else "fail",
+                        "armed again after PlantControl enable" if state["watchdog"] == "armed" else "still not armed 5 s after enable"))
+    peer.send("PlantControl", {"Request": "disable"})
+    peer.send("ControllerStatus", {**status, "Mode": "finished"})
     return Report(checks + passive.report().checks, passive.frames, time.monotonic() - start)
 
 
@@ -389,7 +397,8 @@ def check_controller(bus: can.BusABC, codec, cfg, seconds: float = 2.0, scenario
     peer, checks = _Peer(bus, codec, passive), []
     Ts, rail = cfg.timing.sample_time_s, cfg.amplifier.rail_v
     counts = [cfg.daq.counter_preload] * 3
-    seen = {"enable": False, "mode": None, "fault": 0, "cmd": {}, "volts": 0.0}
+    seen: dict[str, Any] = {"enable": False, "mode": None, "fault": "none", "cmd": {}, "volts": 0.0}
+    status_every = codec.cycle_ticks("PlantStatus", Ts)
 
     def handle(timeout_until: float) -> None:
         while (rem := timeout_until - time.perf_counter()) > 0:
@@ -397,17 +406,19 @@ def check_controller(bus: can.BusABC, codec, cfg, seconds: float = 2.0, scenario
             if got is None:
                 continue
             name, v, _ = got
-            if name == "PlantControl" and int(v["Request"]) == 1:
+            if name == "PlantControl" and v["Request"] == "enable":
                 seen["enable"] = True
             elif name == "ControllerStatus":
-                seen["mode"], seen["fault"] = int(v["Mode"]), int(v["FaultCode"])
+                seen["mode"], seen["fault"] = str(v["Mode"]), str(v["FaultCode"])
             elif name == "Command":
                 seen["cmd"][int(v["Tick"])] = (time.perf_counter(), max(abs(v["V1"]), abs(v["V2"]), abs(v["V3"])))
                 seen["volts"] = max(seen["volts"], abs(v["V1"]), abs(v["V2"]), abs(v["V3"]))
 
     start = time.perf_counter()
-    while not (seen["enable"] and seen["mode"] in (1, 2)) and time.perf_counter() - start < 30.0:
-        peer.send("PlantStatus", {"Mode": 0, "TimingMode": 1, "Watchdog": 0, "Faults": 0, "SimTime": 0.0, "MissedCommands": 0})
+    plant_status = {"Mode": "waiting", "TimingMode": "realtime", "Watchdog": "armed", "Faults": 0, "SimTime": 0.0,
+                    "MissedCommands": 0}
+    while not (seen["enable"] and seen["mode"] in ("ready", "running")) and time.perf_counter() - start < 30.0:
+        peer.send("PlantStatus", plant_status)
         handle(time.perf_counter() + 0.1)
     if not seen["enable"]:
         checks.append(Check("handshake", "fail", "no ControllerStatus ready + PlantControl enable within 30 s"))
@@ -427,8 +438,8 @@ def check_controller(bus: can.BusABC, codec, cfg, seconds: float = 2.0, scenario
         peer.send("Feedback1", {"Tick": k % 65536, "Count1": c[0]})
         peer.send("Feedback2", {"Count2": c[1], "Count3": c[2]})
         sent[k % 1024] = time.perf_counter()
-        if k % 10 == 9:
-            peer.send("PlantStatus", {"Mode": 1, "TimingMode": 1, "Watchdog": 0, "Faults": 0, "SimTime": k * Ts, "MissedCommands": 0})
+        if k % status_every == status_every - 1:
+            peer.send("PlantStatus", {**plant_status, "Mode": "running", "SimTime": k * Ts})
     handle(time.perf_counter() + 0.05)
     answered = [seen["cmd"][k][0] - sent[k] for k in sent if k in seen["cmd"]]
     lat = np.array(answered)
@@ -443,7 +454,7 @@ def check_controller(bus: can.BusABC, codec, cfg, seconds: float = 2.0, scenario
     checks.append(Check("commands within rails", "pass" if seen["volts"] <= rail + 1e-9 else "fail",
                         f"largest |V| {seen['volts']:.3f} V (rails +-{rail:g} V)"))
     if scenario == "implausible":
-        ok = seen["mode"] == 3
+        ok = seen["mode"] == "fault"
         late_cmds = [seen["cmd"][k % 1024][1] for k in range(jump_at + 12, n) if k % 1024 in seen["cmd"]]
         zero = bool(late_cmds) and max(late_cmds) == 0.0
         checks.append(Check("fault on implausible feedback", "pass" if ok and zero else "fail",
@@ -453,10 +464,10 @@ def check_controller(bus: can.BusABC, codec, cfg, seconds: float = 2.0, scenario
         peer.record = False  # the silence is deliberate
         t_stop = time.perf_counter()
         limit = cfg.safety.feedback_timeout_s + 2.0
-        while seen["mode"] != 3 and time.perf_counter() - t_stop < limit:
+        while seen["mode"] != "fault" and time.perf_counter() - t_stop < limit:
             handle(time.perf_counter() + 0.1)
-        checks.append(Check("fault when feedback stops", "pass" if seen["mode"] == 3 else "fail",
-                            f"fault reported {time.perf_counter() - t_stop:.2f} s after the feedback stopped" if seen["mode"] == 3
+        checks.append(Check("fault when feedback stops", "pass" if seen["mode"] == "fault" else "fail",
+                            f"fault reported {time.perf_counter() - t_stop:.2f} s after the feedback stopped" if seen["mode"] == "fault"
                             else f"no fault state reported within {limit:g} s (mode {seen['mode']})"))
-    peer.send("PlantStatus", {"Mode": 2, "TimingMode": 1, "Watchdog": 0, "Faults": 0, "SimTime": n * Ts, "MissedCommands": 0})
+    peer.send("PlantStatus", {**plant_status, "Mode": "finished", "SimTime": n * Ts})
     return Report(checks + passive.report().checks, passive.frames, time.perf_counter() - start)

@@ -1,7 +1,9 @@
 """``delta-hil run``: the plant emulator and the controller as two OS processes on one bus.
 
-The launcher writes the effective configuration to ``RUN/config.toml`` (both
-nodes load it), records the whole bus with python-can's logger (BLF by
+The launcher opens the bus first (so a bus that cannot be opened leaves no run
+folder behind), then writes the effective configuration to ``RUN/config.toml``
+and the run specification to ``RUN/run.json`` (both nodes load them: the
+launcher passes the files, not a rebuilt command line), records the whole bus with python-can's logger (BLF by
 default; ASC, candump ``.log`` or CSV by the file extension of ``--log``),
 shows progress from the plant's status frames, stops both nodes cleanly on
 completion, error or Ctrl-C (SIGINT, then SIGTERM, then SIGKILL after grace
@@ -18,6 +20,7 @@ import subprocess
 import sys
 import threading
 import time
+from dataclasses import replace
 from collections import Counter
 from pathlib import Path
 from typing import Any
@@ -25,11 +28,15 @@ from typing import Any
 import can
 import numpy as np
 
-from .buses import bus_argv, open_bus, resolve_bus
-from .experiment import RunResult, Telemetry, summarise, write_run
-from .params import Config, dump_config
-from .faults import parse_fault
-from .protocol import Codec, frame_bits_worst_case, load_database
+from delta_hil.core.buses import BusError, open_bus
+from delta_hil.core.faults import FaultSpec
+from delta_hil.core.params import Config, dump_config
+from delta_hil.core.protocol import Codec, frame_bits_worst_case, load_database
+from delta_hil.core.run import RunSpec, RunStatus
+from delta_hil.core.telemetry import Telemetry
+
+from .experiment import RunResult, summarise, write_run
+from .runfolder import RunFolder
 
 __all__ = ["launch"]
 
@@ -149,46 +156,41 @@ def _percentiles_us(x: np.ndarray) -> dict[str, float] | None:
             "max": round(float(np.max(x)) * 1e6, 1)}
 
 
-def launch(cfg: Config, args, out: Path, plots: bool = True) -> tuple[dict[str, Any], list[Path]]:
-    """Run one HIL experiment; returns the report and the files written."""
-    out.mkdir(parents=True, exist_ok=True)
-    (out / "config.toml").write_text(dump_config(cfg))
-    codec = Codec(load_database(args.dbc))
-    bus_config, choice = resolve_bus(args, fresh_loopback_port=True)
-    print(f"bus: {bus_config.get('interface')} {bus_config.get('channel')} ({choice})", flush=True)
-    duration = args.duration if args.duration is not None else cfg.trajectory.default_duration_s
-    log_path = out / (args.log or "bus.blf")
-    rt = args.rt_priority if args.mode == "realtime" else 0  # lockstep polls: under SCHED_FIFO it starves the recorder
-    common = ["--config", str(out / "config.toml"), "--out", str(out), "--duration", repr(duration),
-              "--start-timeout", repr(args.start_timeout), "--rt-priority", str(rt), *bus_argv(bus_config)]
-    if args.dbc:
-        common += ["--dbc", args.dbc]
-    senders = {m.name: m.senders[0] for m in codec.db.messages if m.senders}
-    specs = [parse_fault(text, senders) for text in args.fault]  # ValueError: one line, exit 2
-    for text in args.fault:
-        common += ["--fault", text]
-    common += ["--fault-seed", str(args.fault_seed)]
+def launch(cfg: Config, spec: RunSpec, faults: list[FaultSpec], folder: RunFolder, log_name: str, bus_choice: str,
+           plots: bool = True) -> tuple[dict[str, Any], list[Path]]:
+    """Run one HIL experiment with a validated configuration and run specification (``spec.bus`` resolved);
+    returns the report and the files written."""
+    codec = Codec(load_database(spec.dbc))
+    bus_config = spec.bus
+    for k, v in bus_config.items():
+        if not isinstance(v, str | int | float | bool):
+            raise BusError(f"bus option {k}={v!r} cannot be passed to the nodes (only plain values); "
+                           "start the nodes by hand with it")
     tap_bus = open_bus({**bus_config, **({"receive_buffer_bytes": 8 << 20} if bus_config.get("interface") == "udp_loopback" else {})})
+    out = folder.create()
+    (out / "config.toml").write_text(dump_config(cfg))
+    rt = spec.rt_priority if spec.mode == "realtime" else 0  # lockstep polls: under SCHED_FIFO it starves the recorder
+    spec = replace(spec, rt_priority=rt)
+    (out / "run.json").write_text(spec.to_json())
+    duration = spec.duration_s if spec.duration_s is not None else cfg.trajectory.default_duration_s
+    log_path = out / log_name
+    common = ["--spec", str(out / "run.json"), "--config", str(out / "config.toml"), "--out", str(out)]
     tap = _Tap(codec)
     recorder = _Recorder(tap_bus, [can.Logger(str(log_path)), tap])
     recorder.start()
     procs: dict[str, subprocess.Popen] = {}
     ids = [m.frame_id for m in codec.db.messages]
-    floods = [_Flood(spec, bus_config, tap, args.fault_seed, out / "faults-flood.jsonl", ids) for spec in specs if spec.kind == "flood"]
+    floods = [_Flood(f, bus_config, tap, spec.fault_seed, out / "faults-flood.jsonl", ids) for f in faults if f.kind == "flood"]
     aborted = ""
     t_start = time.perf_counter()
     previous = signal.signal(signal.SIGTERM, _terminate)
     try:
         for flood in floods:
             flood.start()
-        for name, module, extra in (
-            ("controller", "controller", []),
-            ("plant", "plant_emulator", ["--mode", args.mode, "--command-deadline-ms", repr(args.command_deadline_ms),
-                                         "--command-timeout", repr(args.command_timeout)]),
-        ):
-            log = open(out / f"{name}.log", "w")
-            procs[name] = subprocess.Popen([sys.executable, "-m", module, *common, *extra], stdout=log, stderr=subprocess.STDOUT,
-                                           stdin=subprocess.DEVNULL)
+        for name, module in (("controller", "controller"), ("plant", "plant_emulator")):
+            with open(out / f"{name}.log", "w") as log:
+                procs[name] = subprocess.Popen([sys.executable, "-m", module, *common], stdout=log, stderr=subprocess.STDOUT,
+                                               stdin=subprocess.DEVNULL)
         aborted = _supervise(procs, tap, duration)
     except KeyboardInterrupt:
         aborted = "interrupted (Ctrl-C)"
@@ -203,8 +205,8 @@ def launch(cfg: Config, args, out: Path, plots: bool = True) -> tuple[dict[str, 
         recorder.stop()  # drains, then flushes and closes the log
         tap_bus.shutdown()
     wall = time.perf_counter() - t_start
-    result, report = _collect(cfg, out, duration, procs, tap, bus_config, choice, log_path, aborted, wall)
-    report["faults"] = _fault_report(specs, out)
+    result, report = _collect(cfg, out, duration, procs, tap, bus_config, bus_choice, log_path, aborted, wall)
+    report["faults"] = _fault_report(faults, out)
     return report, write_run(out, result, report, plots=plots) + [log_path]
 
 
@@ -278,7 +280,7 @@ def _read_json(path: Path) -> dict[str, Any]:
         return {}
 
 
-def _collect(cfg: Config, out: Path, duration: float, procs, tap: _Tap, bus_config, choice, log_path: Path,
+def _collect(cfg: Config, out: Path, duration: float, procs, tap: _Tap, bus_config, choice: str, log_path: Path,
              aborted: str, wall: float) -> tuple[RunResult, dict[str, Any]]:
     """Merge the nodes' results into one RunResult and its report."""
     plant, ctl = _read_json(out / "plant.json"), _read_json(out / "controller.json")
@@ -289,16 +291,16 @@ def _collect(cfg: Config, out: Path, duration: float, procs, tap: _Tap, bus_conf
             tel.merge(out / part)
     n = min(plant.get("ticks", 0), tel.ticks)
     tel.n = n
-    status = plant.get("status", "fault")
+    status = RunStatus(plant.get("status", "fault"))
     reason = plant.get("reason", "")
-    if ctl.get("status") not in (None, "completed") and status == "completed":
-        status, reason = ctl["status"], f"controller: {ctl.get('reason')}"
+    if ctl.get("status") not in (None, "completed") and status == RunStatus.COMPLETED:
+        status, reason = RunStatus(ctl["status"]), f"controller: {ctl.get('reason')}"
     if aborted:
-        status, reason = "aborted", aborted
+        status, reason = RunStatus.ABORTED, aborted
     if not plant:
-        status, reason = "fault", f"the plant wrote no results (status {procs.get('plant') and procs['plant'].returncode}); see plant.log"
+        status, reason = RunStatus.FAULT, f"the plant wrote no results (status {procs.get('plant') and procs['plant'].returncode}); see plant.log"
     window_lo = cfg.trajectory.constant_speed_s if cfg.trajectory.kind == "paper" and n * Ts > cfg.trajectory.constant_speed_s else 0.0
-    result = RunResult(cfg, tel, status=status, reason=reason, ended_at_s=None if status == "completed" else n * Ts, wall_s=wall)
+    result = RunResult(cfg, tel, status=status, reason=reason, ended_at_s=None if status == RunStatus.COMPLETED else n * Ts, wall_s=wall)
     result.extra.update(b0=ctl.get("b0", [math.nan] * 3), max_constraint_drift_m=plant.get("max_constraint_drift_m"),
                         window_s=[window_lo, n * Ts])
     report = summarise(result, mode=plant.get("mode", "unknown"))

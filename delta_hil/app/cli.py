@@ -7,19 +7,22 @@ from __future__ import annotations
 import argparse
 import json
 import sys
-import time
+from collections.abc import Sequence
+from dataclasses import replace
 from pathlib import Path
-from typing import Sequence
 
 import can
 import numpy as np
 
+from controller.laws import law_names, resolve_law
 from controller.observer import HurwitzError
+from delta_hil.core.buses import BusError, add_bus_options, open_bus, resolve_bus
+from delta_hil.core.kinematics import UnreachablePoseError
+from delta_hil.core.params import Config, ConfigError, load_config
+from delta_hil.core.protocol import Codec, ProtocolError, load_database
+from delta_hil.core.run import RunSpec, RunSpecError, RunStatus, add_run_options, spec_from_args
 
-from .buses import BusError
-from .kinematics import UnreachablePoseError
-from .params import Config, ConfigError, load_config
-from .protocol import ProtocolError
+from .runfolder import RunFolder, RunFolderError, check_log_name
 
 __all__ = ["main"]
 
@@ -69,13 +72,15 @@ def _positive(text: str) -> float:
 def _add_experiment_options(ap: argparse.ArgumentParser) -> None:
     """Options shared by ``sim`` and ``run``; they override the configuration file."""
     ap.add_argument("--config", help="TOML configuration file (both nodes load the same one)")
-    ap.add_argument("--controller", choices=["gpi-smith", "adrc", "pd"], help="control law (default gpi-smith)")
+    ap.add_argument("--controller", metavar="LAW",
+                    help=f"control law: {', '.join(law_names())} or package.module:Class (default gpi-smith)")
     ap.add_argument("--delay-ms", type=float, help="input delay in ms, a whole number of samples (default 10)")
     ap.add_argument("--preview", action=argparse.BooleanOptionalAction, default=None,
                     help="feed theta*(t+T) to the forward loop (default off, the paper's form)")
     ap.add_argument("--b0", choices=["paper", "effective"], help="input gain b0 (default paper)")
     ap.add_argument("--duration", type=_positive, help="simulated seconds (default: the whole experiment, 15 s)")
-    ap.add_argument("--out", help="run folder (default runs/<command>-<time>)")
+    ap.add_argument("--out", help="run folder, new or empty (default runs/<command>-<time>)")
+    ap.add_argument("--overwrite", action="store_true", help="empty the --out run folder first")
     ap.add_argument("--no-plots", action="store_true", help="skip the PNG figures")
 
 
@@ -93,17 +98,19 @@ def experiment_config(args: argparse.Namespace) -> Config:
     if args.delay_ms is not None:
         over["timing"] = {"delay_s": args.delay_ms * 1e-3}
     try:
-        return cfg.replace(**over) if over else cfg
+        cfg = cfg.replace(**over) if over else cfg
     except ConfigError as exc:
         if args.delay_ms is not None and "timing.delay_s" in str(exc):
-            raise UsageError(f"--delay-ms must be >= 0 and a whole number of {cfg.timing.sample_time_s * 1e3:g} ms samples, got {args.delay_ms:g}") from None
+            raise UsageError(f"--delay-ms must be >= 0 and a whole number of {cfg.timing.sample_time_s * 1e3:g} ms samples, "
+                             f"got {args.delay_ms:g}") from None
         raise
-
-
-def _out_dir(args: argparse.Namespace, command: str) -> Path:
-    if args.out:
-        return Path(args.out)
-    return Path("runs") / f"{command}-{time.strftime('%Y%m%d-%H%M%S')}"
+    try:
+        resolve_law(cfg.controller.law)
+    except ConfigError as exc:
+        if args.controller is None:
+            raise
+        raise UsageError(str(exc).replace("controller.law", "--controller", 1)) from None
+    return cfg
 
 
 def print_summary(report: dict, files: list[Path]) -> None:
@@ -135,11 +142,12 @@ def _sim(args: argparse.Namespace) -> int:
     from .experiment import simulate, summarise, write_run
 
     cfg = experiment_config(args)
+    folder = RunFolder(args.out, "sim", args.overwrite)
     result = simulate(cfg, args.duration)
     report = summarise(result, mode="in-process")
-    files = write_run(_out_dir(args, "sim"), result, report, plots=not args.no_plots)
+    files = write_run(folder.create(), result, report, plots=not args.no_plots)
     print_summary(report, files)
-    return 0 if result.status == "completed" else 1
+    return 0 if result.status == RunStatus.COMPLETED else 1
 
 
 def _run(args: argparse.Namespace) -> int:
@@ -147,33 +155,21 @@ def _run(args: argparse.Namespace) -> int:
     from .launcher import launch
 
     cfg = experiment_config(args)
-    if args.log and Path(args.log).suffix.lower() not in (".blf", ".asc", ".log", ".csv", ".trc", ".mf4"):
-        raise UsageError(f"--log must end in .blf, .asc, .log (candump), .csv, .trc or .mf4, got {args.log!r}")
-    if not 0 < args.command_timeout < 1e3:
-        raise UsageError(f"--command-timeout must be > 0 s, got {args.command_timeout:g}")
-    if not 0 <= args.rt_priority <= 99:
-        raise UsageError(f"--rt-priority must be 0 (off) or 1..99, got {args.rt_priority}")
-    if not 0 < args.command_deadline_ms * 1e-3 < cfg.timing.sample_time_s:
-        raise UsageError(f"--command-deadline-ms must be > 0 and below the sample time, got {args.command_deadline_ms:g}")
-    from .faults import parse_fault
-    from .protocol import load_database
-
-    senders = {m.name: m.senders[0] for m in load_database(args.dbc).messages if m.senders}
-    for text in args.fault:
-        try:
-            parse_fault(text, senders)
-        except ValueError as exc:
-            raise UsageError(str(exc)) from None
-    report, files = launch(cfg, args, _out_dir(args, "run"), plots=not args.no_plots)
+    spec = spec_from_args(args, RunSpec(rt_priority=10))
+    db = load_database(spec.dbc)
+    faults = spec.validate(cfg, {m.name: m.senders[0] for m in db.messages if m.senders})
+    log_name = check_log_name(args.log)
+    folder = RunFolder(args.out, "run", args.overwrite)
+    bus_config, choice = resolve_bus(args, fresh_loopback_port=True)
+    print(f"bus: {bus_config.get('interface')} {bus_config.get('channel')} ({choice})", flush=True)
+    report, files = launch(cfg, replace(spec, bus=bus_config), faults, folder, log_name, choice, plots=not args.no_plots)
     print_summary(report, files)
-    return 0 if report["status"] == "completed" else 1
+    return 0 if report["status"] == RunStatus.COMPLETED else 1
 
 
 def _check(args: argparse.Namespace) -> int:
     """Protocol conformance check: passive (live or from a log) or active against one node."""
-    from .buses import open_bus, resolve_bus
     from .checker import CheckOptions, PassiveChecker, check_controller, check_plant, listen
-    from .protocol import Codec, load_database
 
     modes = [m for m in (args.listen is not None, args.log is not None, args.node is not None) if m]
     if len(modes) != 1:
@@ -231,23 +227,8 @@ def build_parser() -> argparse.ArgumentParser:
     sim.set_defaults(func=_sim)
     run = sub.add_parser("run", help="HIL run: plant and controller as two processes over CAN")
     _add_experiment_options(run)
-    run.add_argument("--mode", choices=["realtime", "lockstep"], default="realtime",
-                     help="realtime: 1 kHz wall clock (default); lockstep: the plant waits for each command")
     run.add_argument("--log", help="bus log file name in the run folder (default bus.blf; .asc, .log, .csv by extension)")
-    run.add_argument("--command-deadline-ms", type=float, default=0.8,
-                     help="realtime: a command later than this after its tick started is a miss (default 0.8)")
-    run.add_argument("--start-timeout", type=float, default=30.0, help="seconds the nodes wait for each other (default 30)")
-    run.add_argument("--command-timeout", type=float, default=0.25,
-                     help="lockstep: wall seconds the plant waits for a command before the tick counts as missed (default 0.25)")
-    run.add_argument("--dbc", help="protocol DBC file (default: dbc/delta_hil.dbc)")
-    run.add_argument("--fault", action="append", default=[], metavar="SPEC",
-                     help="inject a fault, repeatable: drop|delay|duplicate|reorder|bitflip|freeze_counter:msg=NAME,..., "
-                          "stall|kill:node=controller,..., flood:rate=N (see delta_hil.faults)")
-    run.add_argument("--fault-seed", type=int, default=0, help="seed of the fault injection (default 0)")
-    run.add_argument("--rt-priority", type=int, default=10,
-                     help="realtime: run both nodes under SCHED_FIFO with this priority where permitted (default 10; 0 = off)")
-    from .buses import add_bus_options
-
+    add_run_options(run)
     add_bus_options(run)
     run.set_defaults(func=_run)
     check = sub.add_parser("check", help="protocol conformance check of a node, passive or active")
@@ -278,7 +259,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     try:
         args = build_parser().parse_args(argv)
         return args.func(args)
-    except (UsageError, ConfigError, BusError, ProtocolError, UnreachablePoseError, HurwitzError) as exc:
+    except (UsageError, ConfigError, BusError, ProtocolError, UnreachablePoseError, HurwitzError, RunSpecError,
+            RunFolderError) as exc:
         print(f"delta-hil: error: {exc}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:

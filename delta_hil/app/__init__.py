@@ -1,0 +1,1 @@
+"""The application on top of the nodes: command line, launcher, in-process simulator, checker, plots."""

@@ -1,0 +1,146 @@
+"""One closed-loop experiment: telemetry, figures of merit, the run folder.
+
+``simulate`` runs the controller and the plant in one process, tick by tick,
+exactly as the two CAN nodes exchange data: the controller sees only the
+encoder counters, the plant only the DAC codes. Tick k: the plant's counters
+after k samples go to the controller, whose DAC codes for tick k go back into
+the plant at the sample boundary.
+"""
+from __future__ import annotations
+
+import json
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from controller.loop import Controller
+from delta_hil.core.params import Config
+from delta_hil.core.run import RunStatus
+from delta_hil.core.telemetry import Telemetry
+from plant_emulator.plant import Plant
+
+__all__ = ["RunResult", "simulate", "summarise", "write_run", "DIVERGED_ERROR_DEG"]
+
+#: a joint tracking error beyond this ends the run as "diverged" (the real arms would hit their stops)
+DIVERGED_ERROR_DEG = 45.0
+
+
+@dataclass
+class RunResult:
+    """What a run produced: telemetry, how it ended, and timing."""
+
+    config: Config
+    telemetry: Telemetry
+    status: RunStatus = RunStatus.COMPLETED
+    reason: str = ""
+    ended_at_s: float | None = None
+    wall_s: float = 0.0
+    extra: dict[str, Any] = field(default_factory=dict)
+
+
+def _check_divergence(telemetry: Telemetry, k: int) -> str:
+    err = np.degrees(np.abs(telemetry.data["theta_true"][k] - telemetry.data["theta_ref"][k]))
+    if np.max(err) > DIVERGED_ERROR_DEG:
+        return f"joint tracking error {np.max(err):.1f} deg exceeds {DIVERGED_ERROR_DEG} deg"
+    return ""
+
+
+def simulate(config: Config, duration_s: float | None = None) -> RunResult:
+    """In-process closed loop (``delta-hil sim``); ends by the plant's own rule (:meth:`Plant.step_checked`), a
+    controller fault, or a tracking error past :data:`DIVERGED_ERROR_DEG` (a rule of the simulator: the plant
+    node does not know the reference)."""
+    t0 = time.perf_counter()
+    ctl = Controller(config, duration_s)
+    plant = Plant(config)
+    ticks = int(round(ctl.duration_s / ctl.Ts))
+    tel = Telemetry(ticks, ctl.Ts)
+    result = RunResult(config, tel)
+    t_loop = time.perf_counter()
+    for k in range(ticks):
+        codes = ctl.step_counts(plant.counts)
+        signals = ctl.signals(k)
+        signals["theta_true"], signals["p_true"] = plant.theta, plant.p
+        tel.record(k, signals)
+        ended: tuple[RunStatus, str] | None = None
+        if ctl.fault:
+            ended = RunStatus.FAULT, ctl.fault
+        elif why := _check_divergence(tel, k):
+            ended = RunStatus.DIVERGED, why
+        else:
+            ended = plant.step_checked(codes)
+        if ended is not None:
+            result.status, result.reason = ended
+            result.ended_at_s = k * ctl.Ts
+            break
+    result.wall_s = time.perf_counter() - t0
+    result.extra["loop_wall_s"] = time.perf_counter() - t_loop
+    result.extra["b0"] = list(ctl.b0)
+    result.extra["max_constraint_drift_m"] = plant.max_drift_m
+    result.extra["window_s"] = _window(ctl, ticks * ctl.Ts)
+    return result
+
+
+def _window(ctl, duration_s: float) -> list[float]:
+    """Time window of the figures of merit: the constant-speed circle (paper), else the whole run."""
+    if ctl.config.trajectory.kind == "paper" and duration_s > ctl.path.constant_speed_s:
+        return [ctl.path.constant_speed_s, duration_s]
+    return [0.0, duration_s]
+
+
+def summarise(result: RunResult, mode: str = "in-process") -> dict[str, Any]:
+    """report.json content; the shape is open for the HIL figures (bus, timing)."""
+    cfg, tel = result.config, result.telemetry
+    t = tel.t
+    lo, hi = result.extra["window_s"]
+    # rows both sides recorded (a node killed mid-run leaves the rest of its columns empty)
+    complete = np.all(np.isfinite(tel["theta_true"]), axis=1) & np.all(np.isfinite(tel["theta_ref"]), axis=1)
+    sel = (t >= lo - 1e-9) & (t <= hi + 1e-9) & complete
+    report: dict[str, Any] = {
+        "status": str(result.status),
+        "mode": mode,
+        "controller": cfg.controller.law,
+        "preview": cfg.controller.preview,
+        "b0": cfg.controller.b0,
+        "b0_rad_s2_per_v": result.extra["b0"],
+        "delay_ms": cfg.timing.delay_samples * cfg.timing.sample_time_s * 1e3,
+        "duration_s": round(tel.n * tel.Ts, 9),
+        "ticks": tel.n,
+        "wall_s": round(result.wall_s, 3),
+    }
+    if result.status != "completed":
+        report["ended_at_s"] = result.ended_at_s
+        report["reason"] = result.reason
+    if np.any(sel):
+        je = np.degrees(tel["theta_true"][sel] - tel["theta_ref"][sel])
+        ce = np.linalg.norm(tel["p_true"][sel] - tel["p_ref"][sel], axis=1) * 1e3
+        report["tracking"] = {
+            "window_s": [lo, hi],
+            "joint_rms_deg": np.sqrt(np.mean(je**2, axis=0)).round(4).tolist(),
+            "joint_max_deg": round(float(np.max(np.abs(je))), 4),
+            "cartesian_rms_mm": round(float(np.sqrt(np.mean(ce**2))), 4),
+            "cartesian_max_mm": round(float(np.max(ce)), 4),
+        }
+    v = tel["v_cmd"][np.all(np.isfinite(tel["v_cmd"]), axis=1)]
+    report["voltage"] = {
+        "max_abs_v": np.max(np.abs(v), axis=0).round(3).tolist() if len(v) else [0.0] * 3,
+        "saturated_fraction": round(float(np.mean(np.any(np.abs(v) > cfg.amplifier.rail_v, axis=1))), 5) if len(v) else 0.0,
+    }
+    report["plant"] = {"max_constraint_drift_m": result.extra["max_constraint_drift_m"]}
+    report["config"] = cfg.to_dict()
+    return report
+
+
+def write_run(out: Path, result: RunResult, report: dict[str, Any], plots: bool = True) -> list[Path]:
+    """Write report.json, telemetry.csv and the figures into ``out``; returns the files written."""
+    out.mkdir(parents=True, exist_ok=True)
+    files = [out / "report.json", out / "telemetry.csv"]
+    files[0].write_text(json.dumps(report, indent=2) + "\n")
+    result.telemetry.write_csv(files[1])
+    if plots and result.telemetry.n > 1:
+        from .plots import plot_run  # matplotlib only when figures are wanted
+
+        files += plot_run(result.telemetry, out, report)
+    return files

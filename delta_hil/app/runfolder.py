@@ -1,0 +1,85 @@
+"""Run folders: every file in one belongs to one run.
+
+A run writes into a new folder (``runs/<command>-<time>``, or ``--out DIR``).
+An ``--out`` that already holds anything is refused with one line; with
+``--overwrite`` a folder that looks like a run folder (it holds a
+``report.json``, ``config.toml`` or ``run.json``) is emptied first, anything
+else is still refused. The folder is checked before anything runs and created
+only once the configuration, the run options and the bus have been validated,
+so a refused run leaves nothing behind.
+"""
+from __future__ import annotations
+
+import os
+import shutil
+import time
+from pathlib import Path
+
+__all__ = ["RunFolderError", "RunFolder", "LOG_SUFFIXES", "check_log_name"]
+
+#: bus log formats python-can writes, by file extension
+LOG_SUFFIXES = (".blf", ".asc", ".log", ".csv", ".trc", ".mf4")
+_RUN_MARKERS = ("report.json", "config.toml", "run.json")
+
+
+class RunFolderError(ValueError):
+    """A bad ``--out`` or ``--log``: one line, exit status 2."""
+
+
+def check_log_name(name: str | None) -> str:
+    """The bus log's file name inside the run folder (default ``bus.blf``)."""
+    if name is None:
+        return "bus.blf"
+    p = Path(name)
+    if p.name != name or name in ("", ".", ".."):
+        raise RunFolderError(f"--log must be a file name inside the run folder (e.g. bus.asc), got {name!r}")
+    if p.suffix.lower() not in LOG_SUFFIXES:
+        raise RunFolderError(f"--log must end in .blf, .asc, .log (candump), .csv, .trc or .mf4, got {name!r}")
+    return name
+
+
+class RunFolder:
+    """A run folder, checked now and created by :meth:`create`."""
+
+    def __init__(self, out: str | None, command: str, overwrite: bool = False) -> None:
+        if out:
+            self.path = Path(out)
+        else:
+            base = Path("runs") / f"{command}-{time.strftime('%Y%m%d-%H%M%S')}"
+            self.path, n = base, 1
+            while self.path.exists():
+                n += 1
+                self.path = base.with_name(f"{base.name}-{n}")
+        self.overwrite = overwrite
+        self._check()
+
+    def _check(self) -> None:
+        p = self.path
+        if p.exists() and not p.is_dir():
+            raise RunFolderError(f"--out {p} exists and is not a folder")
+        if p.is_dir() and any(p.iterdir()):
+            if not self.overwrite:
+                raise RunFolderError(f"--out {p} is not empty: give a new folder, or --overwrite to empty a run folder")
+            if not any((p / m).exists() for m in _RUN_MARKERS):
+                raise RunFolderError(f"--out {p} holds files but no run (no {', '.join(_RUN_MARKERS)}): "
+                                     "--overwrite empties only run folders")
+        existing = p
+        while not existing.exists():
+            existing = existing.parent
+        if not existing.is_dir() or not os.access(existing, os.W_OK | os.X_OK):
+            raise RunFolderError(f"--out {p}: cannot create it, {existing} is not a writable folder")
+
+    def create(self) -> Path:
+        """Make the folder (emptied with ``--overwrite``); returns its path."""
+        p = self.path
+        if p.is_dir() and self.overwrite:
+            for child in p.iterdir():
+                if child.is_dir() and not child.is_symlink():
+                    shutil.rmtree(child)
+                else:
+                    child.unlink()
+        try:
+            p.mkdir(parents=True, exist_ok=True)
+        except OSError as exc:
+            raise RunFolderError(f"--out {p}: cannot create it: {exc.strerror}") from None
+        return p

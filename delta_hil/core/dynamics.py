@@ -1,0 +1,100 @@
+"""Rigid-body Delta mechanics: the paper's (11)-(12) with Tsai's mass lumping.
+
+Shared by the plant (which integrates it) and the controller (whose nominal
+model, for the effective b0 and the PD baseline's gravity feed-forward, is the
+same rigid-body model); ``plant_emulator.dynamics`` re-exports it.
+
+Reduced to the joint coordinates (``../shared/notes/model.md``)::
+
+    (I 1 + m_t J^T J) theta_ddot = tau - G_a cos(theta) + J^T (f_p - m_t (J_dot theta_dot + g e_z))
+
+with m_t = m_p + 3 m_b, I = (m_a/3 + m_b) a^2 + ``rotor_inertia`` (the drive's
+reflected N^2 J_m; 0 here unless the caller adds it), G_a = (m_a/2 + m_b) g a.
+Torques are link-side [N m], the external force f_p acts on the platform [N].
+"""
+from __future__ import annotations
+
+import math
+from typing import Sequence
+
+import numpy as np
+
+from .kinematics import Geometry, _vec3, solve3
+from .params import RobotParams
+
+__all__ = ["DeltaDynamics"]
+
+
+class DeltaDynamics:
+    """Reduced rigid-body model of the Delta robot in (theta, theta_dot)."""
+
+    def __init__(self, robot_params: RobotParams | None = None, rotor_inertia: float = 0.0) -> None:
+        self.robot = robot_params or RobotParams()
+        if not (math.isfinite(rotor_inertia) and rotor_inertia >= 0.0):
+            raise ValueError(f"rotor_inertia must be >= 0 kg m^2, got {rotor_inertia}")
+        self.geometry = Geometry(self.robot)
+        self.m_t = self.robot.m_t
+        self.inertia = self.robot.I_a + rotor_inertia
+        self.G_a = self.robot.G_a
+        self.g = self.robot.g
+
+    # -- the plant's path: plain floats, p given -----------------------------
+    def rhs(self, theta: Sequence[float], theta_dot: Sequence[float], p: Sequence[float],
+            tau: Sequence[float], f_ext: Sequence[float] = (0.0, 0.0, 0.0)):
+        """(theta_ddot, p_dot, p_ddot) as float tuples, for a pose p consistent with theta."""
+        J, pd, jdw = self.geometry.velocity_terms(theta, theta_dot, p)
+        mt, G = self.m_t, self.G_a
+        fx, fy, fz = f_ext[0] - mt * jdw[0], f_ext[1] - mt * jdw[1], f_ext[2] - mt * (jdw[2] + self.g)
+        (a0, a1, a2), (b0, b1, b2), (c0, c1, c2) = J
+        rhs = (
+            tau[0] - G * math.cos(theta[0]) + a0 * fx + b0 * fy + c0 * fz,
+            tau[1] - G * math.cos(theta[1]) + a1 * fx + b1 * fy + c1 * fz,
+            tau[2] - G * math.cos(theta[2]) + a2 * fx + b2 * fy + c2 * fz,
+        )
+        tdd = solve3(self._mass(J), rhs)
+        t0, t1, t2 = tdd
+        pdd = (a0 * t0 + a1 * t1 + a2 * t2 + jdw[0], b0 * t0 + b1 * t1 + b2 * t2 + jdw[1], c0 * t0 + c1 * t1 + c2 * t2 + jdw[2])
+        return tdd, pd, pdd
+
+    def _mass(self, J):
+        """I 1 + m_t J^T J (symmetric, unrolled)."""
+        mt, I = self.m_t, self.inertia
+        (a0, a1, a2), (b0, b1, b2), (c0, c1, c2) = J
+        m01 = mt * (a0 * a1 + b0 * b1 + c0 * c1)
+        m02 = mt * (a0 * a2 + b0 * b2 + c0 * c2)
+        m12 = mt * (a1 * a2 + b1 * b2 + c1 * c2)
+        return (
+            (I + mt * (a0 * a0 + b0 * b0 + c0 * c0), m01, m02),
+            (m01, I + mt * (a1 * a1 + b1 * b1 + c1 * c1), m12),
+            (m02, m12, I + mt * (a2 * a2 + b2 * b2 + c2 * c2)),
+        )
+
+    # -- public, numpy -------------------------------------------------------
+    def accelerations(self, theta, theta_dot, tau, f_ext=(0.0, 0.0, 0.0)) -> tuple[np.ndarray, np.ndarray]:
+        """Joint accelerations [rad/s^2] and platform acceleration [m/s^2]."""
+        th = _vec3(theta, "theta")
+        p = self.geometry.fk(th)
+        tdd, _, pdd = self.rhs(th, _vec3(theta_dot, "theta_dot"), p, _vec3(tau, "tau"), _vec3(f_ext, "f_ext"))
+        return np.array(tdd), np.array(pdd)
+
+    def mass_matrix(self, theta) -> np.ndarray:
+        """Joint-space inertia I 1 + m_t J^T J [kg m^2]."""
+        th = _vec3(theta, "theta")
+        J, _, _ = self.geometry.velocity_terms(th, (0.0, 0.0, 0.0), self.geometry.fk(th))
+        return np.array(self._mass(J))
+
+    def gravity_torque(self, theta) -> np.ndarray:
+        """Link torques that hold the robot still at theta [N m]."""
+        th = _vec3(theta, "theta")
+        J, _, _ = self.geometry.velocity_terms(th, (0.0, 0.0, 0.0), self.geometry.fk(th))
+        mtg = self.m_t * self.g
+        return np.array([self.G_a * math.cos(th[c]) + mtg * J[2][c] for c in range(3)])
+
+    def energy(self, theta, theta_dot) -> float:
+        """Kinetic plus potential energy of the lumped masses [J] (zero at theta = 0, z = 0)."""
+        th, w = _vec3(theta, "theta"), _vec3(theta_dot, "theta_dot")
+        p = self.geometry.fk(th)
+        J, pd, _ = self.geometry.velocity_terms(th, w, p)
+        kin = 0.5 * self.inertia * sum(v * v for v in w) + 0.5 * self.m_t * sum(v * v for v in pd)
+        pot = self.G_a * sum(math.sin(t) for t in th) + self.m_t * self.g * p[2]
+        return kin + pot

@@ -1,0 +1,411 @@
+"""Parameters of the rig and the controller: dataclasses with the paper's values.
+
+Every field carries its unit and a validity rule in its metadata. Values the
+paper does not publish are marked *assumed* (see ``../shared/notes/model.md``);
+they are defaults a user with the real rig is expected to replace.
+
+A configuration file is TOML with one table per section, e.g.::
+
+    [drive]
+    L = 1.5e-3
+    [timing]
+    delay_s = 0.02
+
+Unknown sections or keys, wrong types and physically impossible values raise
+:class:`ConfigError` naming the key.
+"""
+from __future__ import annotations
+
+import dataclasses
+import math
+import tomllib
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Callable
+
+__all__ = [
+    "ConfigError",
+    "RobotParams",
+    "DriveParams",
+    "AmplifierParams",
+    "DAQParams",
+    "TimingParams",
+    "ControllerParams",
+    "TrajectoryParams",
+    "SafetyParams",
+    "Config",
+    "load_config",
+    "dump_config",
+]
+
+
+class ConfigError(ValueError):
+    """A configuration value is missing, of the wrong type or impossible."""
+
+
+# --- field helpers -----------------------------------------------------------
+
+_RULES: dict[str, tuple[Callable[[Any], bool], str]] = {
+    "positive": (lambda v: v > 0, "> 0"),
+    "nonnegative": (lambda v: v >= 0, ">= 0"),
+    "efficiency": (lambda v: 0 < v <= 1, "in (0, 1]"),
+    "any": (lambda v: True, "finite"),
+}
+
+
+def _f(default: Any, unit: str, rule: str = "positive", doc: str = "", choices: tuple = ()) -> Any:
+    """A dataclass field with unit, validity rule and (for strings) allowed choices."""
+    meta = {"unit": unit, "rule": rule, "doc": doc, "choices": choices}
+    if isinstance(default, (list, tuple)):
+        return field(default_factory=lambda: tuple(default), metadata=meta)
+    return field(default=default, metadata=meta)
+
+
+def _check_value(section: str, f: dataclasses.Field, value: Any) -> Any:
+    """Coerce ``value`` to the field's type or raise ConfigError naming the key."""
+    key = f"{section}.{f.name}"
+    unit = f.metadata.get("unit", "")
+    rule_name = f.metadata.get("rule", "any")
+    check, text = _RULES[rule_name]
+    default = f.default if f.default is not dataclasses.MISSING else f.default_factory()  # type: ignore[misc]
+    if isinstance(default, bool):
+        if not isinstance(value, bool):
+            raise ConfigError(f"{key} must be true or false, got {value!r}")
+        return value
+    if isinstance(default, str):
+        choices = f.metadata.get("choices", ())
+        if not isinstance(value, str) or (choices and value not in choices):
+            raise ConfigError(f"{key} must be one of {', '.join(choices)}, got {value!r}")
+        return value
+    if isinstance(default, tuple):
+        if not isinstance(value, (list, tuple)) or (default and len(value) != len(default)):
+            raise ConfigError(f"{key} must be a list of {len(default) or 'any number of'} numbers [{unit}], got {value!r}")
+        return tuple(_check_number(key, v, float, check, text, unit) for v in value)
+    kind = int if isinstance(default, int) else float
+    return _check_number(key, value, kind, check, text, unit)
+
+
+def _check_number(key: str, value: Any, kind: type, check: Callable, text: str, unit: str) -> Any:
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or (kind is int and not isinstance(value, int)):
+        raise ConfigError(f"{key} must be {'an integer' if kind is int else 'a number'} [{unit}], got {value!r}")
+    value = kind(value)
+    if not math.isfinite(value) or not check(value):
+        raise ConfigError(f"{key} must be {text} [{unit}], got {value!r}")
+    return value
+
+
+class _Section:
+    """Mixin: validates every field on construction and cross-field rules in ``_validate``."""
+
+    _name = ""
+
+    def __post_init__(self) -> None:
+        for f in dataclasses.fields(self):  # type: ignore[arg-type]
+            object.__setattr__(self, f.name, _check_value(self._name, f, getattr(self, f.name)))
+        self._validate()
+
+    def _validate(self) -> None:
+        """Cross-field checks; override where a section has them."""
+
+    def _fail(self, key: str, message: str) -> None:
+        raise ConfigError(f"{self._name}.{key} {message}")
+
+
+# --- sections ----------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class RobotParams(_Section):
+    """Delta geometry and masses (paper, section 4). z up, base centre at the origin."""
+
+    _name = "robot"
+    a: float = _f(0.25, "m", doc="upper (actuated) arm length")
+    b: float = _f(0.50, "m", doc="lower arm (parallelogram) length")
+    r: float = _f(0.10, "m", doc="base radius (centre to shoulder axis)")
+    h: float = _f(0.045, "m", doc="platform radius (centre to lower joint)")
+    m_a: float = _f(0.168, "kg", doc="upper arm mass")
+    m_b: float = _f(0.3, "kg", doc="one parallelogram bar mass")
+    m_p: float = _f(0.215, "kg", "nonnegative", doc="platform mass")
+    g: float = _f(9.81, "m/s^2", "nonnegative", doc="gravity")
+    arm_angles_deg: tuple = _f((0.0, 120.0, 240.0), "deg", "any", doc="arm azimuths phi_i")
+
+    def _validate(self) -> None:
+        if self.b <= abs(self.r - self.h):
+            self._fail("b", f"must be > |r - h| = {abs(self.r - self.h)} m for any assembly, got {self.b}")
+
+    @property
+    def phi(self) -> tuple[float, float, float]:
+        """Arm azimuths in rad."""
+        return tuple(math.radians(v) for v in self.arm_angles_deg)  # type: ignore[return-value]
+
+    @property
+    def m_t(self) -> float:
+        """Lumped moving mass, Tsai: platform plus half of each of the six bars [kg]."""
+        return self.m_p + 3.0 * self.m_b
+
+    @property
+    def I_a(self) -> float:
+        """Lumped link-side arm inertia without rotor, (m_a/3 + m_b) a^2 [kg m^2]."""
+        return (self.m_a / 3.0 + self.m_b) * self.a**2
+
+    @property
+    def G_a(self) -> float:
+        """Gravity torque amplitude of one arm, (m_a/2 + m_b) g a [N m]."""
+        return (self.m_a / 2.0 + self.m_b) * self.g * self.a
+
+
+@dataclass(frozen=True)
+class DriveParams(_Section):
+    """NISCA NC5475B geared DC motor and its gear train (per joint, identical)."""
+
+    _name = "drive"
+    K1: float = _f(0.0724, "N m/A", doc="motor torque constant")
+    Ra: float = _f(2.983, "ohm", doc="armature resistance")
+    L: float = _f(1.0e-3, "H", doc="armature inductance (assumed)")
+    K2: float = _f(0.0687, "V s/rad", "nonnegative", doc="back-EMF constant (motor side)")
+    J_m: float = _f(1.0e-5, "kg m^2", "nonnegative", doc="rotor inertia, motor side (assumed)")
+    N: float = _f(16.0, "1", doc="gear ratio (motor turns per link turn)")
+    eta: float = _f(0.9, "1", "efficiency", doc="gear efficiency, applied to motor torque (assumed)")
+    coulomb: float = _f(0.03, "N m", "nonnegative", doc="Coulomb friction, link side (assumed)")
+    stribeck_peak: float = _f(0.05, "N m", "nonnegative", doc="breakaway friction at zero speed, link side (assumed)")
+    stribeck_velocity: float = _f(0.05, "rad/s", doc="Stribeck velocity (assumed)")
+    viscous: float = _f(0.01, "N m s/rad", "nonnegative", doc="viscous friction, link side (assumed)")
+    smoothing_velocity: float = _f(0.01, "rad/s", doc="tanh width of the friction sign (assumed)")
+    ripple_amplitude: float = _f(0.01, "N m", "nonnegative", doc="gear-mesh torque ripple amplitude (assumed)")
+    ripple_cycles_per_rev: float = _f(64.0, "1/rev", "nonnegative", doc="ripple periods per link revolution (assumed)")
+
+    def _validate(self) -> None:
+        if self.stribeck_peak < self.coulomb:
+            self._fail("stribeck_peak", f"must be >= coulomb = {self.coulomb} N m, got {self.stribeck_peak}")
+
+    @property
+    def torque_per_volt(self) -> float:
+        """Static link torque per armature volt at standstill, eta N K1 / Ra [N m/V]."""
+        return self.eta * self.N * self.K1 / self.Ra
+
+
+@dataclass(frozen=True)
+class AmplifierParams(_Section):
+    """Sanyo STK4050II power amplifier (gain and rails assumed)."""
+
+    _name = "amplifier"
+    gain: float = _f(1.0, "V/V", doc="voltage gain from DAC output to armature")
+    rail_v: float = _f(10.0, "V", doc="output limit, symmetric")
+
+
+@dataclass(frozen=True)
+class DAQParams(_Section):
+    """Sensoray 626: bipolar DAC and quadrature encoder counters."""
+
+    _name = "daq"
+    dac_bits: int = _f(14, "bit", doc="DAC resolution, two's complement codes")
+    dac_range_v: float = _f(10.0, "V", doc="DAC full scale: codes span [-range, +range)")
+    encoder_lines: int = _f(2000, "lines/rev", doc="encoder lines per revolution of its shaft")
+    decoding: int = _f(4, "1", doc="quadrature decoding factor: 1, 2 or 4")
+    counter_bits: int = _f(24, "bit", doc="encoder counter width (wraps around)")
+    encoder_location: str = _f("output", "", "any", doc="shaft the encoder is on", choices=("output", "motor"))
+    counter_preload: int = _f(0, "count", "nonnegative", doc="counter value at the start pose")
+
+    def _validate(self) -> None:
+        if not 2 <= self.dac_bits <= 16:
+            self._fail("dac_bits", f"must be in 2..16, got {self.dac_bits}")
+        if self.decoding not in (1, 2, 4):
+            self._fail("decoding", f"must be 1, 2 or 4, got {self.decoding}")
+        if not 8 <= self.counter_bits <= 32:
+            self._fail("counter_bits", f"must be in 8..32, got {self.counter_bits}")
+        if self.counter_preload >= 2**self.counter_bits:
+            self._fail("counter_preload", f"must be < 2^counter_bits, got {self.counter_preload}")
+
+    @property
+    def dac_lsb_v(self) -> float:
+        """DAC volts per code [V]."""
+        return self.dac_range_v / 2 ** (self.dac_bits - 1)
+
+    @property
+    def dac_code_range(self) -> tuple[int, int]:
+        """Lowest and highest DAC code."""
+        return -(2 ** (self.dac_bits - 1)), 2 ** (self.dac_bits - 1) - 1
+
+
+@dataclass(frozen=True)
+class TimingParams(_Section):
+    """Sample time, input delay and plant integration."""
+
+    _name = "timing"
+    sample_time_s: float = _f(1.0e-3, "s", doc="control and plant sample time")
+    delay_s: float = _f(10.0e-3, "s", "nonnegative", doc="input delay (whole samples)")
+    substeps: int = _f(1, "1", doc="integrator steps per sample (exponential RK4, exact electrics)")
+
+    def _validate(self) -> None:
+        n = self.delay_s / self.sample_time_s
+        if abs(n - round(n)) > 1e-6:
+            self._fail("delay_s", f"must be a whole number of samples of {self.sample_time_s} s, got {self.delay_s}")
+
+    @property
+    def delay_samples(self) -> int:
+        """Input delay in samples."""
+        return int(round(self.delay_s / self.sample_time_s))
+
+
+@dataclass(frozen=True)
+class ControllerParams(_Section):
+    """Controller settings; defaults are the paper's gains (section 4)."""
+
+    _name = "controller"
+    law: str = _f("gpi-smith", "", "any", doc="control law: a registered name (gpi-smith, adrc, pd, or a delta_hil.laws entry point) or package.module:Class; checked when the controller is built")
+    zeta_o: tuple = _f((5.0, 5.0, 5.0), "1", doc="observer damping per joint")
+    omega_o: tuple = _f((20.0, 22.0, 20.0), "rad/s", doc="observer natural frequency per joint")
+    zeta_c: tuple = _f((2.0, 2.0, 2.0), "1", doc="controller damping per joint")
+    omega_c: tuple = _f((13.0, 13.0, 13.0), "rad/s", doc="controller natural frequency per joint")
+    model_order: int = _f(5, "1", doc="observer internal-model order p")
+    observer_poly: str = _f("pairs", "", "any", doc="observer polynomial: (s^2 + 2 zeta_o omega_o s + omega_o^2)^k or (s + omega_o)^m",
+                            choices=("pairs", "real"))
+    observer_coefficients: tuple = _f((), "1", "any", doc="explicit lambda_{N-1}..lambda_0 (monic, leading 1 omitted); overrides observer_poly")
+    b0: str = _f("paper", "", "any", doc="input gain: paper's simplified inertia or full model at start", choices=("paper", "effective"))
+    preview: bool = _f(False, "", "any", doc="feed theta*(t+T) to the forward loop")
+    discretisation: str = _f("zoh", "", "any", doc="observer discretisation", choices=("zoh", "euler"))
+    velocity_filter_hz: float = _f(40.0, "Hz", doc="PD baseline: dirty-derivative bandwidth")
+
+
+@dataclass(frozen=True)
+class TrajectoryParams(_Section):
+    """The paper's experiment: hold, line, smoothly started circle (timing assumed)."""
+
+    _name = "trajectory"
+    kind: str = _f("paper", "", "any", doc="trajectory", choices=("paper", "hold", "point"))
+    start_m: tuple = _f((0.0, 0.0, -0.4), "m", "any", doc="start pose, also the rig's initial pose")
+    target_m: tuple = _f((0.2, 0.0, -0.4), "m", "any", doc="end of the line / point-to-point target")
+    hold_s: float = _f(1.0, "s", "nonnegative", doc="initial hold")
+    line_s: float = _f(2.0, "s", doc="line (or point-to-point) duration")
+    radius_m: float = _f(0.2, "m", doc="circle radius, centred on the z axis")
+    period_s: float = _f(4.0, "s", doc="circle period at constant speed")
+    ramp_s: float = _f(2.0, "s", doc="time to ramp the circle's angular speed from 0")
+    turns: float = _f(2.5, "1", doc="turns at constant speed; sets the default duration (15 s)")
+
+    @property
+    def constant_speed_s(self) -> float:
+        """Start of the constant-speed circle [s] (paper kind)."""
+        return self.hold_s + self.line_s + self.ramp_s
+
+    @property
+    def default_duration_s(self) -> float:
+        """Duration that covers the whole planned experiment [s]."""
+        if self.kind == "paper":
+            return self.constant_speed_s + self.turns * self.period_s
+        return self.hold_s + (self.line_s if self.kind == "point" else 0.0) + 1.0
+
+
+@dataclass(frozen=True)
+class SafetyParams(_Section):
+    """Watchdogs, plausibility and limits (assumed values; set them from the real rig)."""
+
+    _name = "safety"
+    watchdog_s: float = _f(0.02, "s", "nonnegative", doc="plant: no valid command for this long (simulated time) -> 0 V; 0 disables")
+    joint_min_deg: float = _f(-60.0, "deg", "any", doc="lowest joint angle (the arms' lower stops)")
+    joint_max_deg: float = _f(90.0, "deg", "any", doc="highest joint angle (upper stops)")
+    max_joint_speed_rad_s: float = _f(50.0, "rad/s", doc="controller: a counter step faster than this in one sample is implausible")
+    e2e_fault_after: int = _f(5, "frames", doc="controller: this many rejected feedback frames in a row -> fault")
+    feedback_timeout_s: float = _f(2.0, "s", doc="controller: no feedback for this long (wall time) once running -> fault")
+
+    def _validate(self) -> None:
+        if self.joint_min_deg >= self.joint_max_deg:
+            self._fail("joint_min_deg", f"must be below joint_max_deg = {self.joint_max_deg}, got {self.joint_min_deg}")
+
+
+_SECTIONS = {
+    "robot": RobotParams,
+    "drive": DriveParams,
+    "amplifier": AmplifierParams,
+    "daq": DAQParams,
+    "timing": TimingParams,
+    "controller": ControllerParams,
+    "trajectory": TrajectoryParams,
+    "safety": SafetyParams,
+}
+
+
+@dataclass(frozen=True)
+class Config:
+    """All parameters of one experiment; both nodes load the same one."""
+
+    robot: RobotParams = field(default_factory=RobotParams)
+    drive: DriveParams = field(default_factory=DriveParams)
+    amplifier: AmplifierParams = field(default_factory=AmplifierParams)
+    daq: DAQParams = field(default_factory=DAQParams)
+    timing: TimingParams = field(default_factory=TimingParams)
+    controller: ControllerParams = field(default_factory=ControllerParams)
+    trajectory: TrajectoryParams = field(default_factory=TrajectoryParams)
+    safety: SafetyParams = field(default_factory=SafetyParams)
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> "Config":
+        """Build from nested dicts (as TOML gives); unknown keys raise ConfigError."""
+        if not isinstance(data, dict):
+            raise ConfigError(f"configuration must be a table of sections, got {type(data).__name__}")
+        sections = {}
+        for name, values in data.items():
+            if name not in _SECTIONS:
+                raise ConfigError(f"unknown section [{name}]; accepted: {', '.join(_SECTIONS)}")
+            if not isinstance(values, dict):
+                raise ConfigError(f"[{name}] must be a table, got {values!r}")
+            sec = _SECTIONS[name]
+            known = {f.name for f in dataclasses.fields(sec)}
+            for key in values:
+                if key not in known:
+                    raise ConfigError(f"unknown key {name}.{key}; accepted: {', '.join(sorted(known))}")
+            sections[name] = sec(**values)
+        return cls(**sections)
+
+    def replace(self, **sections: dict[str, Any]) -> "Config":
+        """A copy with some fields of some sections changed, e.g. ``timing={"delay_s": 0.02}``."""
+        changed = {}
+        for name, values in sections.items():
+            if name not in _SECTIONS:
+                raise ConfigError(f"unknown section [{name}]; accepted: {', '.join(_SECTIONS)}")
+            current = dataclasses.asdict(getattr(self, name))
+            unknown = set(values) - set(current)
+            if unknown:
+                raise ConfigError(f"unknown key {name}.{sorted(unknown)[0]}; accepted: {', '.join(sorted(current))}")
+            current.update(values)
+            changed[name] = _SECTIONS[name](**current)
+        return dataclasses.replace(self, **changed)
+
+    def to_dict(self) -> dict[str, dict[str, Any]]:
+        """Plain nested dict (tuples as lists), suitable for JSON or TOML."""
+        return {name: {k: list(v) if isinstance(v, tuple) else v for k, v in dataclasses.asdict(getattr(self, name)).items()} for name in _SECTIONS}
+
+
+def _toml_value(v: Any) -> str:
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if isinstance(v, str):
+        return '"' + v.replace("\\", "\\\\").replace('"', '\\"') + '"'
+    if isinstance(v, (list, tuple)):
+        return "[" + ", ".join(_toml_value(x) for x in v) + "]"
+    return repr(v)
+
+
+def dump_config(cfg: Config) -> str:
+    """The configuration as TOML text that :func:`load_config` reads back to an equal Config."""
+    lines = []
+    for name, values in cfg.to_dict().items():
+        lines.append(f"[{name}]")
+        lines += [f"{k} = {_toml_value(v)}" for k, v in values.items()]
+        lines.append("")
+    return "\n".join(lines)
+
+
+def load_config(path: str | Path | None) -> Config:
+    """Load a TOML configuration file; ``None`` gives the defaults."""
+    if path is None:
+        return Config()
+    p = Path(path)
+    try:
+        data = tomllib.loads(p.read_text())
+    except FileNotFoundError:
+        raise ConfigError(f"configuration file {p} does not exist") from None
+    except (OSError, UnicodeDecodeError) as exc:
+        raise ConfigError(f"configuration file {p} cannot be read: {exc}") from None
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(f"configuration file {p} is not valid TOML: {exc}") from None
+    return Config.from_dict(data)

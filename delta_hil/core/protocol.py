@@ -1,0 +1,233 @@
+"""The CAN protocol: the DBC in ``dbc/`` is the model; frames are encoded and decoded only through it.
+
+End-to-end protection: AUTOSAR E2E profile 2 (cantools' ``autosar.end_to_end``)
+on the control frames (Command, Feedback1, Feedback2). Profile 2 was chosen over
+profile 5 because it costs 12 bits of an 8-byte classic frame (CRC8-H2F in
+byte 0, 4-bit alive counter in byte 1) where profile 5 costs 24 (CRC16 + 8-bit
+counter), and the per-tick data (3 x 24-bit counters, 3 x 14-bit DAC codes and
+a tick number) would no longer fit two plus one frames; CRC8-H2F keeps a Hamming
+distance of 4 over the 56 protected bits. The data ID changes with the counter
+(profile 2's DataIDList): ``E2EDataID`` of the message (a DBC attribute) plus
+the counter value, so no two frames of different messages share one. The list
+is attached to each cantools message once, when the database loads
+(``message.autosar.e2e``), and cantools' profile-2 helpers are called with the
+message. Enumerations (modes, requests, fault codes, the law) are the DBC's
+value tables: frames are encoded and decoded by choice name.
+
+The DBC ships inside the package (``importlib.resources``, resource
+``delta_hil.dbc/delta_hil.dbc``, which is the source tree's ``dbc/`` folder);
+``DELTA_HIL_DBC`` or ``--dbc`` point to another file.
+
+Receivers check, in this order and counting each rejection by reason: error
+frame, remote frame, extended or unknown ID, DLC, E2E CRC, alive counter. As
+profile 2's MaxDeltaCounter, the counter may advance by 1 to ``max_delta_counter``
+(3 by default): a gap is frames lost on the way, counted under ``lost`` but the
+frame that arrives is good data; a repeated counter (a duplicate or stale frame)
+or a larger jump (a reordered or long-lost stream) is rejected. The first frame
+of a stream is accepted. (The conformance checker is stricter: any gap is a
+finding there.)
+"""
+from __future__ import annotations
+
+import os
+from collections import Counter
+from dataclasses import dataclass, field
+from importlib.resources import files
+from pathlib import Path
+from typing import Any
+
+import can
+import cantools
+from cantools.autosar.end_to_end import apply_profile2_crc, check_profile2_crc
+from cantools.database.can import Database, Message
+from cantools.database.can.formats.arxml import AutosarEnd2EndProperties, AutosarMessageSpecifics
+
+__all__ = [
+    "DBC_PATH",
+    "ProtocolError",
+    "load_database",
+    "is_e2e",
+    "choices",
+    "Codec",
+    "RxStats",
+    "frame_bits_worst_case",
+    "worst_case_bus_load",
+]
+
+#: the protocol's DBC file as installed with the package (override with the DELTA_HIL_DBC environment variable or --dbc)
+DBC_PATH = Path(str(files("delta_hil.dbc").joinpath("delta_hil.dbc")))
+
+#: the messages the nodes need
+MESSAGES = ("Command", "Feedback1", "Feedback2", "PlantControl", "PlantStatus", "ControllerStatus")
+
+
+class ProtocolError(ValueError):
+    """The DBC is missing or corrupt, or a value cannot be encoded."""
+
+
+def load_database(path: str | Path | None = None) -> Database:
+    """Load and check the protocol DBC (strict: overlapping signals or bad sizes are refused).
+
+    Messages with the attribute ``E2EProfile = "P02"`` get their profile-2 data ID
+    list (``E2EDataID`` + counter, 16 entries) as ``message.autosar.e2e``.
+    """
+    p = Path(path or os.environ.get("DELTA_HIL_DBC") or DBC_PATH)
+    try:
+        db = cantools.database.load_file(str(p), database_format="dbc", strict=True)
+    except FileNotFoundError:
+        raise ProtocolError(f"DBC file {p} does not exist") from None
+    except Exception as exc:  # cantools raises several parser errors
+        raise ProtocolError(f"DBC file {p} is not a valid DBC: {str(exc).splitlines()[0]}") from None
+    for name in MESSAGES:
+        try:
+            db.get_message_by_name(name)
+        except KeyError:
+            raise ProtocolError(f"DBC file {p} lacks message {name}") from None
+    for msg in db.messages:
+        attrs = msg.dbc.attributes if msg.dbc else {}
+        if "E2EProfile" in attrs and attrs["E2EProfile"].value == "P02":
+            e2e = AutosarEnd2EndProperties()
+            e2e.category, e2e.payload_length = "Profile2", msg.length
+            e2e.data_ids = [(int(attrs["E2EDataID"].value) + c) & 0xFF for c in range(16)]
+            msg.autosar = AutosarMessageSpecifics()
+            msg.autosar.e2e = e2e
+    return db
+
+
+def is_e2e(msg: Message) -> bool:
+    """True when the message carries E2E profile 2 (see :func:`load_database`)."""
+    return msg.autosar is not None and msg.autosar.e2e is not None
+
+
+def choices(db: Database, message: str, signal: str) -> tuple[str, ...]:
+    """The names of a signal's value table, in the order of their values."""
+    table = db.get_message_by_name(message).get_signal_by_name(signal).choices or {}
+    return tuple(str(table[v]) for v in sorted(table))
+
+
+@dataclass
+class RxStats:
+    """Frames sent (put on the bus by the node) and accepted per message name, rejected frames per reason."""
+
+    accepted: Counter = field(default_factory=Counter)
+    rejected: Counter = field(default_factory=Counter)
+    sent: Counter = field(default_factory=Counter)
+    lost: Counter = field(default_factory=Counter)
+
+    @property
+    def e2e_errors(self) -> int:
+        return self.rejected["crc"] + self.rejected["counter"]
+
+    def as_dict(self) -> dict[str, Any]:
+        return {"sent": dict(self.sent), "accepted": dict(self.accepted),
+                "rejected": {r: n for r, n in self.rejected.items() if n}, "lost": dict(self.lost)}
+
+
+class Codec:
+    """Encode and decode this protocol's frames through the DBC, with E2E on the control frames.
+
+    One Codec per node: it owns the node's transmit alive counters and its
+    receive counters and statistics.
+    """
+
+    def __init__(self, db: Database | None = None, max_delta_counter: int = 3) -> None:
+        self.db = db or load_database()
+        self.max_delta = max_delta_counter
+        self.by_id = {m.frame_id: m for m in self.db.messages}
+        self._e2e = {m.name: is_e2e(m) for m in self.db.messages}
+        self._tx_counter: dict[str, int] = {}
+        self._rx_counter: dict[str, int] = {}
+        self.stats = RxStats()
+
+    # -- transmit ----------------------------------------------------------
+    def encode(self, name: str, signals: dict[str, Any], counter: int | None = None, strict: bool = True) -> can.Message:
+        """A frame of message ``name``; E2E messages get the next alive counter and their CRC.
+
+        Enumerated signals take their DBC choice names (``{"Mode": "ready"}``).
+        ``strict=False`` skips cantools' range check, for the per-tick frames whose values
+        are in range by construction (DAC codes, 24-bit counters) and must be cheap.
+        """
+        msg = self.db.get_message_by_name(name)
+        e2e = self._e2e[name]
+        if e2e:
+            c = (self._tx_counter.get(name, -1) + 1) % 16 if counter is None else counter
+            self._tx_counter[name] = c
+            signals = {**signals, "CRC": 0, "Counter": c}
+        try:
+            data = msg.encode(signals, scaling=True, padding=False, strict=strict)
+        except Exception as exc:
+            raise ProtocolError(f"cannot encode {name}: {exc}") from None
+        if e2e:
+            data = apply_profile2_crc(data, msg)
+        return can.Message(arbitration_id=msg.frame_id, is_extended_id=False, data=data, dlc=msg.length)
+
+    # -- receive -----------------------------------------------------------
+    def decode(self, frame: can.Message) -> tuple[str, dict[str, Any]] | None:
+        """(message name, physical signal values, enumerations as their DBC choice) of a valid frame;
+        None (and counted) otherwise."""
+        reason = self._check(frame)
+        if reason is not None:
+            self.stats.rejected[reason] += 1
+            return None
+        msg = self.by_id[frame.arbitration_id]
+        values = msg.decode(bytes(frame.data), decode_choices=True, scaling=True)
+        self.stats.accepted[msg.name] += 1
+        return msg.name, values
+
+    def _check(self, frame: can.Message) -> str | None:
+        if frame.is_error_frame:
+            return "error_frame"
+        if frame.is_remote_frame:
+            return "remote_frame"
+        msg = self.by_id.get(frame.arbitration_id)
+        if frame.is_extended_id or msg is None:
+            return "unknown_id"
+        if frame.dlc != msg.length or len(frame.data) != msg.length or frame.is_fd:
+            return "dlc"
+        if self._e2e[msg.name]:
+            data = bytes(frame.data)
+            c = data[1] & 0x0F
+            if not check_profile2_crc(data, msg):
+                return "crc"
+            last = self._rx_counter.get(msg.name)
+            self._rx_counter[msg.name] = c
+            if last is not None:
+                delta = (c - last) % 16
+                if delta == 0 or delta > self.max_delta:
+                    return "counter"
+                if delta > 1:
+                    self.stats.lost[msg.name] += delta - 1
+        return None
+
+    def cycle_ticks(self, name: str, sample_time_s: float) -> int:
+        """The DBC cycle time of message ``name`` in whole samples (at least 1)."""
+        cycle = self.db.get_message_by_name(name).cycle_time
+        if not cycle:
+            raise ProtocolError(f"the DBC gives {name} no cycle time (GenMsgCycleTime)")
+        return max(1, round(cycle * 1e-3 / sample_time_s))
+
+    def can_filters(self, receiver: str) -> list[dict[str, int]]:
+        """python-can ``can_filters`` that pass exactly the messages ``receiver`` consumes."""
+        return [{"can_id": m.frame_id, "can_mask": 0x7FF, "extended": False}
+                for m in self.db.messages if receiver in m.receivers]
+
+
+def frame_bits_worst_case(data_bytes: int, extended: bool = False) -> int:
+    """Bits on the wire of a classic CAN frame with worst-case bit stuffing, including the 3-bit interframe space.
+
+    Standard frame: 47 + 8 n + floor((34 + 8 n - 1) / 4); extended: 67 + 8 n + floor((54 + 8 n - 1) / 4)
+    (Davis, Burns, Bril, Lukkien 2007).
+    """
+    if extended:
+        return 67 + 8 * data_bytes + (54 + 8 * data_bytes - 1) // 4
+    return 47 + 8 * data_bytes + (34 + 8 * data_bytes - 1) // 4
+
+
+def worst_case_bus_load(db: Database, bitrate: int = 1_000_000) -> tuple[float, list[tuple[str, float]]]:
+    """Worst-case load [%] of the DBC's periodic messages at ``bitrate``, total and per message."""
+    rows = []
+    for m in db.messages:
+        if m.cycle_time:
+            bits_per_s = frame_bits_worst_case(m.length, m.is_extended_frame) * 1000.0 / m.cycle_time
+            rows.append((m.name, 100.0 * bits_per_s / bitrate))
+    return sum(r[1] for r in rows), rows
