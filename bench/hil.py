@@ -15,7 +15,7 @@ from delta_hil.app.cli import main as delta_hil
 
 
 def run(mode: str, duration: float, out: Path) -> dict:
-    code = delta_hil(["run", "--mode", mode, "--duration", str(duration), "--out", str(out), "--no-plots"])
+    code = delta_hil(["run", "--mode", mode, "--duration", str(duration), "--out", str(out), "--no-plots", "--overwrite"])
     report = json.loads((out / "report.json").read_text())
     if code != 0:
         print(f"{mode}: {report['status']}: {report.get('reason')}")

@@ -62,7 +62,7 @@ def main() -> None:
     for i, (spec, mode, what) in enumerate(SCENARIOS):
         out = Path(args.out) / f"{i:02d}"
         with contextlib.redirect_stdout(io.StringIO()):
-            delta_hil(["run", "--mode", mode, "--duration", "2", "--out", str(out), "--no-plots", "--command-timeout", "0.02",
+            delta_hil(["run", "--mode", mode, "--duration", "2", "--out", str(out), "--no-plots", "--overwrite", "--command-timeout", "0.02",
                        "--fault", spec])
         r = json.loads((out / "report.json").read_text())
         trips = r["watchdog"]["trips"]

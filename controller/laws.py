@@ -117,7 +117,8 @@ class GPISmith(ControlLaw):
             a = c.b0[j] * v_applied[j] + self._psi_pred[j]
             self.theta_f[j] += Ts * self.omega_f[j] + hs * a
             self.omega_f[j] += Ts * a
-        self.hist_f[(k + 1) % (c.d + 1)] = (tuple(self.theta_f), tuple(self.omega_f))
+        tf, wf = self.theta_f, self.omega_f
+        self.hist_f[(k + 1) % (c.d + 1)] = ((tf[0], tf[1], tf[2]), (wf[0], wf[1], wf[2]))
 
 
 class ADRC(ControlLaw):

@@ -75,7 +75,7 @@ class Controller:
         self.rail = cfg.amplifier.rail_v
         # observer
         n, p = 2, cp.model_order
-        self.observer = GPIObserver(n, p, self.b0, self._poles(n + 1 + p), Ts, cp.discretisation)
+        self.observer = GPIObserver(n, p, self.b0, [r.tolist() for r in self._poles(n + 1 + p)], Ts, cp.discretisation)
         self.weights_list = (taylor_weights(p, 0.0).tolist(), taylor_weights(p, self.T).tolist())
         # reference, sampled ahead for the whole run (+ the preview horizon)
         self.path = CartesianPath(cfg.trajectory)
@@ -165,6 +165,7 @@ class Controller:
             self.v_cmd = self.v_applied = (0.0, 0.0, 0.0)
             self.codes = (0, 0, 0)
             return self.codes
+        assert theta is not None  # a missing measurement latched the fault above
         theta = self.theta_meas = (float(theta[0]), float(theta[1]), float(theta[2]))
         Ts, d = self.Ts, self.d
         if k:  # output integral (Remark 1), trapezoidal
@@ -172,13 +173,13 @@ class Controller:
             self.y0 = [self.y0[j] + half * (theta[j] + self.theta_prev[j]) for j in range(3)]
         xs = self.observer.x.tolist()
         N = self.observer.size
-        est = Estimate(tuple(xs[j * N + 1] for j in range(3)), tuple(xs[j * N + 2] for j in range(3)),
-                       tuple(xs[j * N + 3:(j + 1) * N] for j in range(3)))
+        est = Estimate((xs[1], xs[N + 1], xs[2 * N + 1]), (xs[2], xs[N + 2], xs[2 * N + 2]),
+                       (xs[3:N], xs[N + 3:2 * N], xs[2 * N + 3:3 * N]))
         v, psi_pred = self.strategy.volts(k, theta, est)
         self.theta_prev = theta
         self.theta_hat, self.omega_hat = est.theta, est.omega
         self.psi_now = (est.z[0][0], est.z[1][0], est.z[2][0])
-        self.psi_pred, self.v_cmd = tuple(psi_pred), tuple(v)
+        self.psi_pred, self.v_cmd = (psi_pred[0], psi_pred[1], psi_pred[2]), (v[0], v[1], v[2])
         codes, v_app = self._output(v)
         self.strategy.applied(k, v_app)
         self.hist_v[k % (d + 1)] = v_app

@@ -26,7 +26,7 @@ sampled in phase, biases psi_hat by hundreds of rad/s^2.)
 from __future__ import annotations
 
 import math
-from typing import Sequence
+from collections.abc import Sequence
 
 import numpy as np
 from scipy.linalg import block_diag
@@ -70,7 +70,7 @@ def poles_from_coefficients(coeffs: Sequence[float]) -> np.ndarray:
         raise HurwitzError(f"polynomial coefficients must be a finite list, got {coeffs!r}")
     if c[0] != 1.0:
         raise HurwitzError(f"polynomial must be monic (leading coefficient 1), got {c[0]}")
-    return check_hurwitz(np.roots(c).astype(complex))
+    return check_hurwitz(np.roots(c).astype(complex).tolist())
 
 
 def check_hurwitz(poles: Sequence[complex], degree: int | None = None) -> np.ndarray:
@@ -149,7 +149,7 @@ class GPIObserver:
         C = np.zeros((1, N))
         C[0, 0] = 1.0
         blocks, gus, gys = [], [], []
-        for b0, r, zr in zip(self.b0, self.poles, mapped):
+        for b0, zr in zip(self.b0, mapped):
             B = np.zeros((N, 1))
             B[n, 0] = b0
             Ad, Bd, *_ = cont2discrete((A, B, C, np.zeros((1, 1))), Ts, method=method)

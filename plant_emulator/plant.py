@@ -16,8 +16,8 @@ from __future__ import annotations
 
 import math
 from collections import deque
+from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Sequence
 
 from delta_hil.core.daq import DAC, Encoder
 from delta_hil.core.dynamics import DeltaDynamics
@@ -71,7 +71,8 @@ def _axpy(a: float, x, b: float, y) -> tuple[float, float, float]:
 
 def _rk4_sum(x, s: float, k1, k2, k3, k4) -> tuple[float, float, float]:
     """x + s (k1 + 2 k2 + 2 k3 + k4) for 3-tuples."""
-    return tuple(x[j] + s * (k1[j] + 2.0 * (k2[j] + k3[j]) + k4[j]) for j in (0, 1, 2))  # type: ignore[return-value]
+    return (x[0] + s * (k1[0] + 2.0 * (k2[0] + k3[0]) + k4[0]), x[1] + s * (k1[1] + 2.0 * (k2[1] + k3[1]) + k4[1]),
+            x[2] + s * (k1[2] + 2.0 * (k2[2] + k3[2]) + k4[2]))
 
 
 class Plant:
@@ -176,7 +177,7 @@ class Plant:
                     hit.append(f"joint {j + 1} at {math.degrees(th[j]):g} deg ({w[j]:+.2f} rad/s)")
                     w[j] = 0.0
         if hit:
-            self.theta, self.omega = tuple(th), tuple(w)
+            self.theta, self.omega = (th[0], th[1], th[2]), (w[0], w[1], w[2])
         return ", ".join(hit)
 
     def step_volts(self, volts: Sequence[float]) -> tuple[int, int, int]:

@@ -17,10 +17,6 @@ def ideal_cfg() -> Config:
     )
 
 
-def pytest_configure(config):
-    config.addinivalue_line("markers", "vcan: needs a real SocketCAN vcan0 (run inside tools/vcan-vm)")
-
-
 def pytest_collection_modifyitems(config, items):
     """vcan tests skip where vcan0 is not up; with DELTA_HIL_REQUIRE_VCAN=1 (inside the VM) they must run."""
     import os

@@ -94,6 +94,8 @@ def test_each_violation_is_detected_and_named(defect, check, words):
     assert c[check].status == "fail" and words in c[check].detail, c[check]
 
 
+@pytest.mark.hil
+@pytest.mark.slow
 def test_our_own_runs_pass_the_passive_check_in_both_modes(tmp_path, capsys):
     for mode in ("lockstep", "realtime"):
         out = tmp_path / mode
@@ -109,6 +111,8 @@ def test_our_own_runs_pass_the_passive_check_in_both_modes(tmp_path, capsys):
         assert judged["cycle Feedback1"] == ("skip" if mode == "lockstep" else "pass")
 
 
+@pytest.mark.hil
+@pytest.mark.slow
 def test_a_replayed_log_passes_when_heard_live(tmp_path, capsys):
     """The recorded log of a real-time run, replayed through python-can's player, passes a live passive check.
 
@@ -133,6 +137,8 @@ def _node(module, channel, out, *extra):
                              "--duration", "60", *extra], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
 
 
+@pytest.mark.hil
+@pytest.mark.slow
 @pytest.mark.parametrize("scenario", ["stop", "implausible"])
 def test_active_check_passes_against_our_controller(tmp_path, scenario):
     """Functional checks only (--no-timing): the cycle checks are covered above, and a test machine's
@@ -150,6 +156,8 @@ def test_active_check_passes_against_our_controller(tmp_path, scenario):
     assert checks["fault when feedback stops" if scenario == "stop" else "fault on implausible feedback"] == "pass"
 
 
+@pytest.mark.hil
+@pytest.mark.slow
 def test_active_check_passes_against_our_plant_and_fails_without_its_watchdog(tmp_path):
     for watchdog, expect in ((0.02, 0), (0.0, 1)):
         channel = f"239.255.74.1:{45430 + int(watchdog == 0)}"

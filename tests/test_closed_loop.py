@@ -92,6 +92,7 @@ def test_observer_is_fed_the_limited_command_the_plant_applies():
     assert np.allclose(np.array(applied_ctl)[: -d], np.array(applied_plant)[d:])
 
 
+@pytest.mark.slow
 def test_sim_command_writes_the_run_folder(tmp_path, capsys):
     out = tmp_path / "run"
     assert main(["sim", "--duration", "2", "--out", str(out), "--controller", "adrc", "--delay-ms", "5"]) == 0

@@ -24,6 +24,8 @@ def run(tmp_path, name, *argv):
     return code, json.loads((out / "report.json").read_text()), out
 
 
+@pytest.mark.hil
+@pytest.mark.slow
 def test_killed_controller_plant_reaches_the_safe_state_within_its_watchdog_time(tmp_path):
     code, r, out = run(tmp_path, "kill", "--duration", "2", *LOCKSTEP, "--fault", "kill:node=controller,at=1.0")
     assert code == 1 and r["status"] == "safe_state" and "watchdog tripped" in r["reason"]
@@ -40,6 +42,8 @@ def test_killed_controller_plant_reaches_the_safe_state_within_its_watchdog_time
     assert any(v["Watchdog"] == "tripped" for v in status)  # and reported in the status frame
 
 
+@pytest.mark.hil
+@pytest.mark.slow
 def test_dropped_commands_trip_the_watchdog_and_partial_drops_do_not(tmp_path):
     code, r, _ = run(tmp_path, "drop-all", "--duration", "1.5", *LOCKSTEP, "--fault", "drop:msg=Command,p=1,at=1.0")
     assert r["status"] == "safe_state"
@@ -50,6 +54,8 @@ def test_dropped_commands_trip_the_watchdog_and_partial_drops_do_not(tmp_path):
     assert r["faults"]["injected"][0]["events"] == r["timing"]["missed_commands"]
 
 
+@pytest.mark.hil
+@pytest.mark.slow
 def test_a_fresh_command_stream_does_not_re_enable_only_an_explicit_enable_does(tmp_path):
     """Real time: the controller stalls 100 ms, trips the watchdog, then resumes; the plant stays at 0 V
     until a PlantControl 'enable' (sent here by a test node) re-arms it."""
@@ -84,6 +90,8 @@ def test_a_fresh_command_stream_does_not_re_enable_only_an_explicit_enable_does(
     assert "watchdog" in r["controller_node"]["fault"]  # the controller noticed and went to 0 V itself
 
 
+@pytest.mark.hil
+@pytest.mark.slow
 def test_frozen_alive_counter_and_corrupted_feedback_put_the_controller_in_its_fault_state(tmp_path):
     _, r, _ = run(tmp_path, "freeze", "--duration", "1.5", *LOCKSTEP, "--fault", "freeze_counter:msg=Feedback1,at=1.0")
     assert "E2E" in r["controller_node"]["fault"]
@@ -96,6 +104,8 @@ def test_frozen_alive_counter_and_corrupted_feedback_put_the_controller_in_its_f
     assert "implausible encoder step" in r["controller_node"]["fault"]
 
 
+@pytest.mark.hil
+@pytest.mark.slow
 def test_duplicates_reordering_and_a_flood_are_rejected_counted_and_survived(tmp_path):
     code, r, _ = run(tmp_path, "dup", "--duration", "1.5", *LOCKSTEP, "--fault", "duplicate:msg=Command,p=0.1",
                      "--fault", "reorder:msg=Command,p=0.02", "--fault", "flood:rate=1000,at=0.5,for=0.5")
@@ -108,17 +118,23 @@ def test_duplicates_reordering_and_a_flood_are_rejected_counted_and_survived(tmp
     assert {"dlc", "crc"} <= (set(plant) | set(ctl))
 
 
+@pytest.mark.hil
+@pytest.mark.slow
 def test_reordered_feedback_is_a_missing_measurement_and_the_controller_fails_safe(tmp_path):
     _, r, _ = run(tmp_path, "reorder-fb", "--duration", "1.5", *LOCKSTEP, "--fault", "reorder:msg=Feedback2,p=0.02")
     assert "feedback missing" in r["controller_node"]["fault"] and r["status"] == "fault"
 
 
+@pytest.mark.hil
+@pytest.mark.slow
 def test_delayed_commands_miss_their_deadline_in_real_time(tmp_path):
     code, r, _ = run(tmp_path, "delay", "--duration", "1.5", "--no-plots", "--fault", "delay:msg=Command,ms=2,at=1.0")
     assert r["status"] == "safe_state"  # every command after 1 s is 2 ms late: missed, then the watchdog
     assert r["watchdog"]["trips"][0]["tripped_at_s"] == pytest.approx(1.02, abs=0.002)
 
 
+@pytest.mark.hil
+@pytest.mark.slow
 def test_sigterm_to_the_launcher_aborts_cleanly_with_a_readable_log(tmp_path):
     out = tmp_path / "term"
     proc = subprocess.Popen([sys.executable, "-m", "delta_hil", "run", "--duration", "30", "--out", str(out), "--no-plots"],
@@ -156,6 +172,8 @@ def test_references_outside_the_workspace_or_limits_and_a_missing_dbc_are_one_li
     assert words in err and "\n" not in err and "Traceback" not in err
 
 
+@pytest.mark.hil
+@pytest.mark.slow
 @pytest.mark.parametrize("spec, words", [
     ("explode:msg=Command", "unknown kind"), ("drop:msg=Nope", "msg must be one of"), ("drop:msg=Command,p=2", "p must be in"),
     ("delay:msg=Command", "needs ms"), ("stall:node=plantx,ms=5", "node must be"), ("drop:msg=Command,q=1", "unknown key"),

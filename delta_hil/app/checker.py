@@ -12,8 +12,9 @@ from __future__ import annotations
 
 import time
 from collections import defaultdict
+from collections.abc import Iterable
 from dataclasses import dataclass, field
-from typing import Any, Iterable
+from typing import Any, cast
 
 import can
 import numpy as np
@@ -85,7 +86,7 @@ class PassiveChecker:
     """Feed frames with :meth:`feed` (timestamps in seconds), then :meth:`report`."""
 
     def __init__(self, db: Database, options: CheckOptions | None = None, judge: set[str] | None = None,
-                 reactive: set[str] = frozenset()) -> None:
+                 reactive: frozenset[str] = frozenset()) -> None:
         """``judge``: the DBC nodes whose timing is judged (active mode: the node under test); default all.
         ``reactive``: messages whose pace the checker itself sets (their cycle is not judged)."""
         self.db, self.opt = db, options or CheckOptions()
@@ -110,7 +111,7 @@ class PassiveChecker:
         else:
             self.violations[check].append("")
 
-    def feed_all(self, frames: Iterable[can.Message]) -> "PassiveChecker":
+    def feed_all(self, frames: Iterable[can.Message]) -> PassiveChecker:
         for f in frames:
             self.feed(f)
         return self
@@ -146,10 +147,10 @@ class PassiveChecker:
             if last is not None and c != (last + 1) % 16:
                 self._flag("alive counters", f"{msg.name} {where}: counter {last} -> {c} "
                            f"({'repeated' if c == last else 'skipped'})")
-        values = msg.decode(data, decode_choices=True, scaling=True)
+        values = cast(dict[str, Any], msg.decode(data, decode_choices=True, scaling=True))
         for s in msg.signals:
             v = values[s.name]
-            v = v.value if isinstance(v, NamedSignalValue) else v
+            v = v.value if isinstance(v, NamedSignalValue) else float(v)
             if (s.minimum is not None and v < s.minimum - 1e-9) or (s.maximum is not None and v > s.maximum + 1e-9):
                 self._flag("signal ranges", f"{msg.name}.{s.name} = {v} {s.unit or ''} outside [{s.minimum}, {s.maximum}] {where}")
         self._semantics(msg.name, values, t, where)
@@ -197,7 +198,11 @@ class PassiveChecker:
         )]
         checks.append(self._command_check())
         checks += self._cycle_checks()
-        return Report(checks, self.frames, (self.last - self.first) if self.frames else 0.0)
+        return Report(checks, self.frames, self._span())
+
+    def _span(self) -> float:
+        """Seconds from the first frame to the last."""
+        return self.last - self.first if self.first is not None and self.last is not None else 0.0
 
     def _from_violations(self, name: str, what: str) -> Check:
         found = self.violations.get(name, [])
@@ -233,7 +238,7 @@ class PassiveChecker:
 
     def _cycle_checks(self) -> list[Check]:
         out = []
-        span = (self.last - self.first) if self.frames else 0.0
+        span = self._span()
         for m in self.db.messages:
             if not m.cycle_time or (self.judge is not None and not set(m.senders) & self.judge):
                 continue
@@ -393,7 +398,7 @@ def check_controller(bus: can.BusABC, codec, cfg, seconds: float = 2.0, scenario
     """Play a plant at rest against a controller: command timing, E2E and rails, then its fault state
     when feedback stops (``scenario="stop"``) or jumps implausibly (``"implausible"``)."""
     opt = options or CheckOptions()
-    passive = PassiveChecker(codec.db, opt, judge={"Controller"}, reactive={"Command"})
+    passive = PassiveChecker(codec.db, opt, judge={"Controller"}, reactive=frozenset({"Command"}))
     peer, checks = _Peer(bus, codec, passive), []
     Ts, rail = cfg.timing.sample_time_s, cfg.amplifier.rail_v
     counts = [cfg.daq.counter_preload] * 3
@@ -453,7 +458,7 @@ def check_controller(bus: can.BusABC, codec, cfg, seconds: float = 2.0, scenario
                          "p99_us": round(float(np.percentile(lat, 99)) * 1e6, 1) if lat.size else None}))
     checks.append(Check("commands within rails", "pass" if seen["volts"] <= rail + 1e-9 else "fail",
                         f"largest |V| {seen['volts']:.3f} V (rails +-{rail:g} V)"))
-    if scenario == "implausible":
+    if jump_at is not None:
         ok = seen["mode"] == "fault"
         late_cmds = [seen["cmd"][k % 1024][1] for k in range(jump_at + 12, n) if k % 1024 in seen["cmd"]]
         zero = bool(late_cmds) and max(late_cmds) == 0.0

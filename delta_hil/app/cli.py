@@ -10,6 +10,7 @@ import sys
 from collections.abc import Sequence
 from dataclasses import replace
 from pathlib import Path
+from typing import NoReturn
 
 import can
 import numpy as np
@@ -32,7 +33,7 @@ class UsageError(Exception):
 
 
 class _Parser(argparse.ArgumentParser):
-    def error(self, message: str) -> None:  # argparse prints usage and exits 2; keep it to one line
+    def error(self, message: str) -> NoReturn:  # argparse prints usage and exits 2; keep it to one line
         raise UsageError(message)
 
 

@@ -20,8 +20,8 @@ import subprocess
 import sys
 import threading
 import time
-from dataclasses import replace
 from collections import Counter
+from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
@@ -51,7 +51,8 @@ class _Tap(can.Listener):
         self.frames: Counter = Counter()
         self.bits = 0
         self.sim_time = 0.0
-        self.first = self.last = None
+        self.first: float | None = None
+        self.last: float | None = None
 
     def on_message_received(self, msg: can.Message) -> None:
         now = time.perf_counter()
@@ -62,7 +63,8 @@ class _Tap(can.Listener):
         self.bits += frame_bits_worst_case(len(msg.data), msg.is_extended_id)
         if msg.arbitration_id == self.status_id and len(msg.data) == 8:
             try:
-                self.sim_time = float(self.codec.db.decode_message(msg.arbitration_id, bytes(msg.data))["SimTime"])
+                values = self.codec.db.decode_message(msg.arbitration_id, bytes(msg.data))
+                self.sim_time = float(values["SimTime"])  # type: ignore[call-overload, arg-type]
             except Exception:
                 pass
 
@@ -109,7 +111,7 @@ class _Flood(threading.Thread):
     random standard or extended IDs, which the filters keep away.
     """
 
-    def __init__(self, spec, bus_config: dict, tap: "_Tap", seed: int, log_path: Path, ids: list[int]) -> None:
+    def __init__(self, spec, bus_config: dict, tap: _Tap, seed: int, log_path: Path, ids: list[int]) -> None:
         super().__init__(name="flood", daemon=True)
         self.spec, self.bus_config, self.tap, self.log_path, self.ids = spec, bus_config, tap, log_path, ids
         self.rng = random.Random(f"{seed}:flood")

@@ -15,7 +15,7 @@ Torques are link-side [N m], the external force f_p acts on the platform [N].
 from __future__ import annotations
 
 import math
-from typing import Sequence
+from collections.abc import Sequence
 
 import numpy as np
 

@@ -10,12 +10,15 @@ of the plant); the module functions take and return numpy arrays.
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from functools import lru_cache
-from typing import Sequence
 
 import numpy as np
 
 from .params import RobotParams
+
+#: a 3-vector: a tuple, a list or a numpy array
+Vector = Sequence[float] | np.ndarray
 
 __all__ = [
     "UnreachablePoseError",
@@ -34,7 +37,7 @@ class UnreachablePoseError(ValueError):
     """The pose (IK) or the joint angles (FK) have no assembly of the robot."""
 
 
-def solve3(m: Sequence[Sequence[float]], rhs: Sequence[float]) -> Vec3:
+def solve3(m: Sequence[Sequence[float]], rhs: Vector) -> Vec3:
     """Solve the 3x3 system m x = rhs by Cramer's rule (plain floats, no allocation of arrays)."""
     (a, b, c), (d, e, f), (g, h, i) = m
     A = e * i - f * h
@@ -62,7 +65,7 @@ class Geometry:
         self.sphi = tuple(math.sin(v) for v in rp.phi)
 
     # -- positions -----------------------------------------------------------
-    def ik(self, p: Sequence[float]) -> Vec3:
+    def ik(self, p: Vector) -> Vec3:
         """Joint angles [rad] of the elbow-out branch for platform centre p [m]."""
         px, py, pz = (float(v) for v in p)
         a, b = self.a, self.b
@@ -77,7 +80,7 @@ class Geometry:
             out.append(math.atan2(pz, cx) + math.acos(k / rho))
         return tuple(out)  # type: ignore[return-value]
 
-    def fk(self, theta: Sequence[float]) -> Vec3:
+    def fk(self, theta: Vector) -> Vec3:
         """Platform centre [m], the lower-z intersection of the three spheres."""
         a, b, rh = self.a, self.b, self.r - self.h
         S = []
@@ -110,7 +113,7 @@ class Geometry:
         return (p0[0] + t * d[0], p0[1] + t * d[1], p0[2] + t * d[2])
 
     # -- velocities ----------------------------------------------------------
-    def arm_vectors(self, theta: Sequence[float], p: Sequence[float]):
+    def arm_vectors(self, theta: Vector, p: Vector):
         """Lower-arm vectors s_i, elbow tangents B_i' and curvatures B_i'' (rows, m)."""
         a, hr = self.a, self.h - self.r
         px, py, pz = p
@@ -124,7 +127,7 @@ class Geometry:
             bpp_rows.append((-a * c * ux, -a * c * uy, -a * s))
         return s_rows, bp_rows, bpp_rows
 
-    def velocity_terms(self, theta: Sequence[float], theta_dot: Sequence[float], p: Sequence[float]):
+    def velocity_terms(self, theta: Vector, theta_dot: Vector, p: Vector):
         """J (rows), p_dot and J_dot theta_dot for the pose (theta, p).
 
         J = J_x^-1 J_theta with J_x = [s_i^T], J_theta = diag(s_i . B_i'),

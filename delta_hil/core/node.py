@@ -18,7 +18,7 @@ import sys
 import time
 from collections.abc import Callable, Sequence
 from pathlib import Path
-from typing import Any, ClassVar, TypeVar
+from typing import Any, ClassVar, NoReturn, TypeVar
 
 import can
 
@@ -38,7 +38,7 @@ class NodeError(Exception):
 
 
 class _Parser(argparse.ArgumentParser):
-    def error(self, message: str) -> None:  # type: ignore[override]
+    def error(self, message: str) -> NoReturn:
         raise NodeError(message)
 
 
@@ -92,6 +92,8 @@ class NodeContext:
     def _check_dac_matches_protocol(self) -> None:
         sig = self.codec.db.get_message_by_name("Command").get_signal_by_name("V1")
         lsb, (lo, hi) = self.config.daq.dac_lsb_v, self.config.daq.dac_code_range
+        if sig.minimum is None or sig.maximum is None:
+            raise NodeError("the DBC's Command.V1 has no range; it must span the DAC's codes")
         if abs(sig.scale - lsb) > 1e-12 or round(sig.minimum / sig.scale) != lo or round(sig.maximum / sig.scale) != hi:
             raise NodeError(f"the DBC's Command.V1 ({sig.scale} V per code, [{sig.minimum}, {sig.maximum}] V) does not match "
                             f"daq.dac_bits / daq.dac_range_v ({lsb} V per code, codes {lo}..{hi})")

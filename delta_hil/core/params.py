@@ -19,9 +19,10 @@ from __future__ import annotations
 import dataclasses
 import math
 import tomllib
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any
 
 __all__ = [
     "ConfigError",
@@ -67,7 +68,7 @@ def _check_value(section: str, f: dataclasses.Field, value: Any) -> Any:
     unit = f.metadata.get("unit", "")
     rule_name = f.metadata.get("rule", "any")
     check, text = _RULES[rule_name]
-    default = f.default if f.default is not dataclasses.MISSING else f.default_factory()  # type: ignore[misc]
+    default = f.default if f.default is not dataclasses.MISSING else f.default_factory()  # type: ignore[operator]
     if isinstance(default, bool):
         if not isinstance(value, bool):
             raise ConfigError(f"{key} must be true or false, got {value!r}")
@@ -252,7 +253,8 @@ class ControllerParams(_Section):
     """Controller settings; defaults are the paper's gains (section 4)."""
 
     _name = "controller"
-    law: str = _f("gpi-smith", "", "any", doc="control law: a registered name (gpi-smith, adrc, pd, or a delta_hil.laws entry point) or package.module:Class; checked when the controller is built")
+    law: str = _f("gpi-smith", "", "any", doc="control law: a registered name (gpi-smith, adrc, pd, a delta_hil.laws entry point) "
+                                               "or package.module:Class; checked when the controller is built")
     zeta_o: tuple = _f((5.0, 5.0, 5.0), "1", doc="observer damping per joint")
     omega_o: tuple = _f((20.0, 22.0, 20.0), "rad/s", doc="observer natural frequency per joint")
     zeta_c: tuple = _f((2.0, 2.0, 2.0), "1", doc="controller damping per joint")
@@ -338,7 +340,7 @@ class Config:
     safety: SafetyParams = field(default_factory=SafetyParams)
 
     @classmethod
-    def from_dict(cls, data: dict[str, Any]) -> "Config":
+    def from_dict(cls, data: dict[str, Any]) -> Config:
         """Build from nested dicts (as TOML gives); unknown keys raise ConfigError."""
         if not isinstance(data, dict):
             raise ConfigError(f"configuration must be a table of sections, got {type(data).__name__}")
@@ -356,7 +358,7 @@ class Config:
             sections[name] = sec(**values)
         return cls(**sections)
 
-    def replace(self, **sections: dict[str, Any]) -> "Config":
+    def replace(self, **sections: dict[str, Any]) -> Config:
         """A copy with some fields of some sections changed, e.g. ``timing={"delay_s": 0.02}``."""
         changed = {}
         for name, values in sections.items():

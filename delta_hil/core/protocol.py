@@ -34,7 +34,7 @@ from collections import Counter
 from dataclasses import dataclass, field
 from importlib.resources import files
 from pathlib import Path
-from typing import Any
+from typing import Any, cast
 
 import can
 import cantools
@@ -73,7 +73,7 @@ def load_database(path: str | Path | None = None) -> Database:
     """
     p = Path(path or os.environ.get("DELTA_HIL_DBC") or DBC_PATH)
     try:
-        db = cantools.database.load_file(str(p), database_format="dbc", strict=True)
+        db = cast(Database, cantools.database.load_file(str(p), database_format="dbc", strict=True))
     except FileNotFoundError:
         raise ProtocolError(f"DBC file {p} does not exist") from None
     except Exception as exc:  # cantools raises several parser errors
@@ -101,7 +101,7 @@ def is_e2e(msg: Message) -> bool:
 
 def choices(db: Database, message: str, signal: str) -> tuple[str, ...]:
     """The names of a signal's value table, in the order of their values."""
-    table = db.get_message_by_name(message).get_signal_by_name(signal).choices or {}
+    table: dict[int, Any] = dict(db.get_message_by_name(message).get_signal_by_name(signal).choices or {})
     return tuple(str(table[v]) for v in sorted(table))
 
 
@@ -158,7 +158,7 @@ class Codec:
         except Exception as exc:
             raise ProtocolError(f"cannot encode {name}: {exc}") from None
         if e2e:
-            data = apply_profile2_crc(data, msg)
+            data = bytes(apply_profile2_crc(data, msg) or data)
         return can.Message(arbitration_id=msg.frame_id, is_extended_id=False, data=data, dlc=msg.length)
 
     # -- receive -----------------------------------------------------------
@@ -170,7 +170,7 @@ class Codec:
             self.stats.rejected[reason] += 1
             return None
         msg = self.by_id[frame.arbitration_id]
-        values = msg.decode(bytes(frame.data), decode_choices=True, scaling=True)
+        values = cast(dict[str, Any], msg.decode(bytes(frame.data), decode_choices=True, scaling=True))
         self.stats.accepted[msg.name] += 1
         return msg.name, values
 

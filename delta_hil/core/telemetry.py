@@ -64,7 +64,7 @@ class Telemetry:
         if k >= self.n:
             self.n = k + 1
 
-    def stream(self, path: Path, groups: tuple[str, ...], flush_every: int = 100) -> "RowStream":
+    def stream(self, path: Path, groups: tuple[str, ...], flush_every: int = 100) -> RowStream:
         """Append these groups' rows to ``path`` as they are recorded (see :class:`RowStream`)."""
         return RowStream(self, path, groups, flush_every)
 

@@ -1,0 +1,86 @@
+"""Laws as strategies: the registry, a user's law from a package of its own, in sim and over the loopback bus."""
+import json
+import sys
+from pathlib import Path
+
+import can
+import numpy as np
+import pytest
+
+from controller.laws import BUILTIN_LAWS, ControlLaw, law_names, resolve_law
+from delta_hil.app.cli import main
+from delta_hil.core.params import ConfigError
+from delta_hil.core.protocol import Codec, choices, load_database
+from delta_hil.core.telemetry import read_rows
+
+ROOT = Path(__file__).resolve().parents[1]
+EXAMPLE = ROOT / "examples" / "my_adrc.py"
+
+
+@pytest.fixture
+def user_law(tmp_path, monkeypatch):
+    """examples/my_adrc.py installed as the distribution 'my-laws' (package my_laws, entry point my-adrc)."""
+    site = tmp_path / "site"
+    (site / "my_laws").mkdir(parents=True)
+    (site / "my_laws" / "__init__.py").write_text(EXAMPLE.read_text())
+    dist = site / "my_laws-0.1.dist-info"
+    dist.mkdir()
+    (dist / "METADATA").write_text("Metadata-Version: 2.1\nName: my-laws\nVersion: 0.1\n")
+    (dist / "entry_points.txt").write_text("[delta_hil.laws]\nmy-adrc = my_laws:MyADRC\n")
+    monkeypatch.syspath_prepend(str(site))
+    monkeypatch.setenv("PYTHONPATH", str(site))  # the node processes see it too
+    yield site
+    sys.modules.pop("my_laws", None)
+
+
+def test_the_registry_supplies_the_names_and_the_dbc_table_has_each():
+    table = choices(load_database(), "ControllerStatus", "Law")
+    assert list(BUILTIN_LAWS) == ["gpi-smith", "adrc", "pd"] and law_names()[:3] == ["gpi-smith", "adrc", "pd"]
+    for name, cls in BUILTIN_LAWS.items():
+        assert resolve_law(name) is cls and cls.dbc_name in table
+    assert ControlLaw.dbc_name == "custom" and "custom" in table
+
+
+@pytest.mark.parametrize("spec, words", [
+    ("lqr", "unknown law 'lqr'"), ("no_such_module:Law", "cannot load"), ("json:dumps", "not a subclass"),
+])
+def test_bad_laws_are_refused_naming_what_is_accepted(spec, words):
+    with pytest.raises(ConfigError, match=words) as err:
+        resolve_law(spec)
+    assert "controller.law" in str(err.value)
+
+
+def test_the_readme_shows_the_example_law_verbatim():
+    code = EXAMPLE.read_text()
+    body = code[code.index("from controller.laws"):]
+    assert body.strip() in (ROOT / "README.md").read_text()
+    assert len(body.strip().splitlines()) <= 30
+
+
+@pytest.mark.slow
+def test_a_user_law_registered_by_entry_point_equals_the_builtin_it_reimplements(user_law, tmp_path):
+    """examples/my_adrc.py is ADRC written again from the paper's equations, outside the package: run through the
+    entry point it must give the built-in adrc's DAC codes tick for tick (a second formulation of the same law)."""
+    assert "my-adrc" in law_names()
+    for law in ("my-adrc", "adrc"):
+        assert main(["sim", "--controller", law, "--duration", "6", "--out", str(tmp_path / law), "--no-plots"]) == 0
+    mine, builtin = (np.genfromtxt(tmp_path / law / "telemetry.csv", delimiter=",", names=True) for law in ("my-adrc", "adrc"))
+    for j in (1, 2, 3):
+        assert np.array_equal(mine[f"dac_code_{j}_code"], builtin[f"dac_code_{j}_code"])
+    assert json.loads((tmp_path / "my-adrc" / "report.json").read_text())["controller"] == "my-adrc"
+
+
+@pytest.mark.hil
+@pytest.mark.slow
+def test_a_user_law_runs_over_the_loopback_bus_and_equals_sim(user_law, tmp_path):
+    args = ["--controller", "my_laws:MyADRC", "--duration", "1", "--no-plots"]
+    assert main(["sim", *args, "--out", str(tmp_path / "sim")]) == 0
+    assert main(["run", *args, "--mode", "lockstep", "--bus", "loopback", "--out", str(tmp_path / "hil")]) == 0
+    sim = np.genfromtxt(tmp_path / "sim" / "telemetry.csv", delimiter=",", names=True)
+    _, hil = read_rows(tmp_path / "hil" / "controller.rows")
+    codes_sim = np.column_stack([sim[f"dac_code_{j}_code"] for j in (1, 2, 3)])
+    assert np.array_equal(hil["dac_code"], codes_sim)  # tick for tick, the same DAC codes
+    codec = Codec()
+    laws = {str(got[1]["Law"]) for f in can.BLFReader(str(tmp_path / "hil" / "bus.blf"))
+            if (got := codec.decode(f)) and got[0] == "ControllerStatus"}
+    assert laws == {"custom"}

@@ -1,0 +1,71 @@
+"""The code's own rules: imports only downward (import-linter), ruff and mypy clean, the DBC inside the wheel."""
+import shutil
+import subprocess
+import sys
+import zipfile
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+PACKAGES = ("delta_hil", "controller", "plant_emulator", "dbc")
+
+
+def _tool(name: str) -> str:
+    return str(Path(sys.executable).with_name(name))
+
+
+def _copy_tree(dst: Path) -> Path:
+    for pkg in PACKAGES:
+        shutil.copytree(ROOT / pkg, dst / pkg, ignore=shutil.ignore_patterns("__pycache__"))
+    for name in ("pyproject.toml", "README.md"):
+        shutil.copy(ROOT / name, dst / name)
+    return dst
+
+
+def _lint_imports(cwd: Path) -> subprocess.CompletedProcess:
+    return subprocess.run([_tool("lint-imports"), "--no-cache"], cwd=cwd, capture_output=True, text=True,
+                          env={"PYTHONPATH": str(cwd), "PATH": "/usr/bin:/bin"}, timeout=120)
+
+
+def test_the_layer_contract_holds():
+    r = _lint_imports(ROOT)
+    assert r.returncode == 0, r.stdout + r.stderr
+    assert "1 kept, 0 broken" in r.stdout
+
+
+@pytest.mark.parametrize("module, upward", [
+    ("delta_hil/core/clock.py", "from delta_hil.app import cli"),  # core importing the application
+    ("delta_hil/core/protocol.py", "import controller.laws"),  # core importing a node
+    ("controller/observer.py", "import plant_emulator.plant"),  # one node importing the other
+    ("plant_emulator/drive.py", "from delta_hil.app.experiment import simulate"),  # a node importing the application
+])
+def test_the_contract_fails_on_a_deliberate_upward_import(tmp_path, module, upward):
+    tree = _copy_tree(tmp_path)
+    path = tree / module
+    path.write_text(path.read_text() + f"\n{upward}  # noqa: E402,F401\n")
+    r = _lint_imports(tree)
+    assert r.returncode == 1 and "BROKEN" in r.stdout, r.stdout + r.stderr
+    assert module.replace("/", ".").removesuffix(".py") in r.stdout  # the report names the offending module
+
+
+@pytest.mark.slow
+def test_ruff_and_mypy_are_clean():
+    ruff = subprocess.run([_tool("ruff"), "check"], cwd=ROOT, capture_output=True, text=True, timeout=300)
+    assert ruff.returncode == 0, ruff.stdout + ruff.stderr
+    mypy = subprocess.run([_tool("mypy")], cwd=ROOT, capture_output=True, text=True, timeout=600)
+    assert mypy.returncode == 0, mypy.stdout + mypy.stderr
+
+
+@pytest.mark.slow
+def test_the_wheel_ships_the_dbc_and_the_type_marker(tmp_path):
+    """A normal install must find the protocol: the wheel holds dbc/delta_hil.dbc as delta_hil/dbc/delta_hil.dbc."""
+    subprocess.run([sys.executable, "-m", "pip", "wheel", "--no-deps", "--no-build-isolation", "-q", "-w", str(tmp_path),
+                    str(_copy_tree(tmp_path / "src"))], check=True, capture_output=True, timeout=600)
+    wheel = next(tmp_path.glob("delta_hil-*.whl"))
+    names = set(zipfile.ZipFile(wheel).namelist())
+    assert "delta_hil/dbc/delta_hil.dbc" in names and "delta_hil/py.typed" in names
+    shipped = zipfile.ZipFile(wheel).read("delta_hil/dbc/delta_hil.dbc")
+    assert shipped == (ROOT / "dbc" / "delta_hil.dbc").read_bytes()  # the file people edit is the file that ships
+    entry_points = next(n for n in names if n.endswith("entry_points.txt"))
+    assert "udp_loopback = delta_hil.core.loopback:LoopbackBus" in zipfile.ZipFile(wheel).read(entry_points).decode()
