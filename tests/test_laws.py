@@ -52,9 +52,10 @@ def test_bad_laws_are_refused_naming_what_is_accepted(spec, words):
 
 def test_the_readme_shows_the_example_law_verbatim():
     code = EXAMPLE.read_text()
-    body = code[code.index("from controller.laws"):]
-    assert body.strip() in (ROOT / "README.md").read_text()
-    assert len(body.strip().splitlines()) <= 30
+    body = code[code.index("from controller.laws"):].strip().splitlines()
+    as_code_block = "\n".join(("    " + line) if line else "" for line in body)
+    assert as_code_block in (ROOT / "README.md").read_text()
+    assert len(body) <= 30
 
 
 @pytest.mark.slow
