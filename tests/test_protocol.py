@@ -4,7 +4,7 @@ import cantools
 import pytest
 
 from delta_hil.core.protocol import (
-    Codec, ProtocolError, frame_bits_worst_case, load_database, worst_case_bus_load,
+    Codec, ProtocolError, choices, frame_bits_worst_case, load_database, worst_case_bus_load,
 )
 
 
@@ -90,9 +90,10 @@ def test_foreign_and_malformed_frames_are_rejected_by_reason():
 
 def test_status_frames_are_e2e_protected_too(pair):
     tx, rx = pair
-    name, v = rx.decode(tx.encode("PlantStatus", {"Mode": 1, "TimingMode": 1, "Watchdog": 0, "Faults": 0,
+    name, v = rx.decode(tx.encode("PlantStatus", {"Mode": "running", "TimingMode": "realtime", "Watchdog": "armed", "Faults": 0,
                                                    "SimTime": 12.345, "MissedCommands": 3}))
     assert name == "PlantStatus" and v["SimTime"] == pytest.approx(12.345) and v["MissedCommands"] == 3
+    assert v["Mode"] == "running" and v["Watchdog"] == "armed" and v["Watchdog"].value == 0  # choices by name, from the DBC
     spoof = can.Message(arbitration_id=0x300, data=bytes([0, 1, 0, 1, 0, 0, 0, 0]), is_extended_id=False)
     assert rx.decode(spoof) is None and rx.stats.rejected["crc"] == 1  # a garbage "watchdog tripped" is refused
 
@@ -121,3 +122,33 @@ def test_missing_or_corrupt_dbc_is_one_clear_error(tmp_path):
     with pytest.raises(ProtocolError, match="not a valid DBC|lacks message"):
         load_database(bad)
     assert cantools.database.load_file(str(load_database.__globals__["DBC_PATH"]))
+
+
+def test_e2e_data_ids_are_attached_to_the_messages_and_match_profile_2_by_hand(pair):
+    """The data ID list on each cantools message is E2EDataID + counter (profile 2's DataIDList), and the CRC the
+    codec writes equals CRC8-H2F (poly 0x2F, init 0xFF, xor-out 0xFF) over bytes 1..7 and the data ID, by hand."""
+    tx, _ = pair
+    db = tx.db
+    for m in db.messages:
+        base = int(m.dbc.attributes["E2EDataID"].value)
+        assert m.autosar.e2e.data_ids == [(base + c) & 0xFF for c in range(16)]
+
+    def crc8_h2f(data: bytes) -> int:
+        crc = 0xFF
+        for byte in data:
+            crc ^= byte
+            for _ in range(8):
+                crc = ((crc << 1) ^ 0x2F) & 0xFF if crc & 0x80 else (crc << 1) & 0xFF
+        return crc ^ 0xFF
+
+    for k in range(20):
+        f = tx.encode("Command", {"Tick": k, "V1": 0.5, "V2": -0.5, "V3": 0.0})
+        data = bytes(f.data)
+        assert data[0] == crc8_h2f(data[1:] + bytes([(16 + (data[1] & 0x0F)) & 0xFF]))
+
+
+def test_value_tables_come_from_the_dbc():
+    db = load_database()
+    assert choices(db, "ControllerStatus", "Law") == ("gpi-smith", "adrc", "pd", "custom")
+    assert choices(db, "ControllerStatus", "FaultCode") == ("none", "feedback_missing", "measurement_invalid", "e2e", "plant_lost")
+    assert choices(db, "PlantStatus", "Watchdog") == ("armed", "tripped", "disabled")
