@@ -21,7 +21,9 @@ from __future__ import annotations
 import time
 from collections.abc import Sequence
 
-from delta_hil.core.node import Node, NodeContext, StopFlag
+import numpy as np
+
+from delta_hil.core.node import Node, NodeContext, StopFlag, arrival
 from delta_hil.core.run import RunStatus
 from delta_hil.core.telemetry import Telemetry
 from delta_hil.core.ticks import FeedbackAssembler
@@ -59,6 +61,16 @@ class ControllerNode(Node):
         self.e2e_in_row: dict[int, int] = {}  # per feedback ID: rejected frames in a row
         self.e2e_limit = ctx.config.safety.e2e_fault_after
         self.law_dbc_name = self.ctl.strategy.dbc_name
+        # per tick, for the attribution of misses (wall clock, time.time(), shared with the plant's records)
+        self.t_feedback_rx = np.full(self.ticks, np.nan)  # the feedback pair complete at the socket (receive timestamp)
+        self.t_wake = np.full(self.ticks, np.nan)  # ... read by the controller
+        self.t_sent = np.full(self.ticks, np.nan)  # Command k computed, about to be encoded and handed to the bus
+        # a pair older than this when read is a backlog (the controller itself was stopped): the plant's watchdog has
+        # tripped by then, so the controller skips to the newest feedback and faults with the reason
+        self.backlog_s = max(ctx.config.safety.watchdog_s, 10 * self.Ts)
+        self.skipped_backlog = 0
+        self.stalled = False  # this process was stopped long enough for its feedback to go stale
+        self._rx_time = 0.0
 
     def _send_status(self, mode: str) -> None:
         self.ctx.send("ControllerStatus", {
@@ -68,15 +80,26 @@ class ControllerNode(Node):
         }, self.ctl.tick * self.ctl.Ts)
 
     def _feedback(self, timeout: float) -> tuple[int, tuple[int, int, int]] | None:
-        """The next complete feedback (full tick number, raw counters), or None on timeout."""
+        """The next complete feedback (full tick number, raw counters), or None on timeout.
+
+        In real time a pair that waited at the socket longer than ``backlog_s`` is skipped while newer frames are
+        queued behind it (after a stop of this process): the controller answers the current tick, not the past."""
         until = time.perf_counter() + timeout
+        stale: tuple[int, tuple[int, int, int]] | None = None
         while not self.stop:
-            remaining = until - time.perf_counter()
-            if remaining <= 0:
+            remaining = 0.0 if stale else until - time.perf_counter()
+            if remaining < 0:
                 return None
-            frame = self.ctx.recv(remaining, 0.0 if self.realtime else SPIN_S)  # polling in real time only adds jitter
+            frame = self.ctx.recv(remaining, 0.0 if self.realtime or stale else SPIN_S)  # polling in real time adds jitter
             if frame is None:
+                if stale:
+                    return stale  # the newest there is
                 continue  # a timeout, or a wake-up to send a delayed frame (fault injection)
+            if self.realtime and self.ctl.tick and (age := time.time() - arrival(frame)) > self.backlog_s:
+                self.stalled = True
+                self.ctl.trip("feedback_missing", f"the controller itself stalled: frames waited {age * 1e3:.0f} ms at its "
+                                                  f"socket (more than {self.backlog_s * 1e3:g} ms) at tick {self.ctl.tick}; "
+                                                  "resynchronised to the newest feedback")
             e2e_before = self.ctx.codec.stats.e2e_errors
             got = self.ctx.codec.decode(frame)
             if got is None:
@@ -98,6 +121,12 @@ class ControllerNode(Node):
             self.e2e_in_row[frame.arbitration_id] = 0
             done = self.assembler.feed(name, v, frame.data[1] & 0x0F, self.ctl.tick)
             if done is not None:
+                self._rx_time = rx = arrival(frame)
+                if self.realtime and time.time() - rx > self.backlog_s:
+                    if stale:
+                        self.skipped_backlog += 1
+                    stale = done
+                    continue
                 return done
         return None
 
@@ -122,17 +151,20 @@ class ControllerNode(Node):
             k, counts = got
             if k < ctl.tick:
                 self.stale += 1  # a repeated or late feedback
-            elif k - ctl.tick > MAX_TICK_GAP:  # a tick number no frame loss explains: the frame is not trusted
+            elif k - ctl.tick > MAX_TICK_GAP and not self.stalled:  # neither frame loss nor our own stall explains it
                 self.stale += 1
                 ctl.trip("measurement_invalid", f"implausible feedback tick {k} while expecting {ctl.tick}")
             else:
                 while ctl.tick < k:  # feedback ticks skipped: missing measurements
                     ctl.step_counts(None)
                 self.ctx.node_fault(k * ctl.Ts)
+                t_wake = time.time()
                 codes = ctl.step_counts(counts)
+                t_sent = time.time()  # the law is done; encoding and sending count as transport
                 self.ctx.send("Command", {"Tick": k % 1024, "V1": codes[0] * self.lsb, "V2": codes[1] * self.lsb,
                                           "V3": codes[2] * self.lsb}, k * ctl.Ts, strict=False)
                 if k < self.ticks:
+                    self.t_feedback_rx[k], self.t_wake[k], self.t_sent[k] = self._rx_time, t_wake, t_sent
                     self.telemetry.record(k, ctl.signals(k))
                     self.rows.write(k)
                 if self.status_due(k):
@@ -156,7 +188,11 @@ class ControllerNode(Node):
             self.ctx.send("PlantControl", {"Request": "disable"})
         self._send_status("finished" if self.status == RunStatus.COMPLETED else "fault")
         self.rows.close()
-        self.write_results({"ticks": self.ctl.tick, "fault": self.ctl.fault, "fault_code": self.ctl.fault_code,
+        n = min(self.ctl.tick, self.ticks)
+        np.savez(self.ctx.out / "controller_timing.npz", t_feedback_rx=self.t_feedback_rx[:n], t_wake=self.t_wake[:n],
+                 t_sent=self.t_sent[:n])
+        self.write_results({"ticks": self.ctl.tick, "skipped_backlog": self.skipped_backlog, "fault": self.ctl.fault,
+                            "fault_code": self.ctl.fault_code,
                             "stale_feedback": self.stale, "b0": list(self.ctl.b0), "law": self.ctl.law,
                             "faults_injected": self.ctx.faults.events})
 

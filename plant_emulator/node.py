@@ -30,10 +30,11 @@ import time
 from collections.abc import Sequence
 from typing import Any
 
+import can
 import numpy as np
 
 from delta_hil.core.clock import TickClock
-from delta_hil.core.node import Node, NodeContext, StopFlag
+from delta_hil.core.node import Node, NodeContext, StopFlag, arrival
 from delta_hil.core.run import RunStatus
 from delta_hil.core.telemetry import Telemetry
 from delta_hil.core.ticks import CommandGate
@@ -65,9 +66,14 @@ class PlantNode(Node):
         self.gate = CommandGate(cfg.daq.dac_lsb_v)
         self.telemetry = Telemetry(self.ticks, self.Ts)
         self.rows = self.telemetry.stream(ctx.out / "plant.rows", Telemetry.PLANT_GROUPS)
-        self.lateness = np.full(self.ticks, np.nan)
-        self.latency = np.full(self.ticks, np.nan)
+        # per tick, for the attribution of misses (wall clock, time.time(), shared with the controller's records)
+        self.lateness = np.full(self.ticks, np.nan)  # wake-up lateness [s]
+        self.latency = np.full(self.ticks, np.nan)  # feedback sent to command read [s]
+        self.t_feedback = np.full(self.ticks, np.nan)  # feedback k about to be handed to the bus
+        self.t_cmd_rx = np.full(self.ticks, np.nan)  # Command k arrived (the frame's receive timestamp), on time or late
+        self.t_cmd_read = np.full(self.ticks, np.nan)  # Command k read by the plant
         self.missed = np.zeros(self.ticks, dtype=bool)
+        self.overruns: list[tuple[int, float]] = []  # (tick, how late the plant itself woke [s])
         self.faults = 0
         self.last_codes = (0, 0, 0)
         self.controller_mode: str | None = None
@@ -102,8 +108,10 @@ class PlantNode(Node):
     def _receive(self, timeout: float) -> tuple[str, dict[str, Any]] | None:
         """One decoded frame (name, values) or None on timeout; tracks the controller's status."""
         frame = self.ctx.recv(max(0.0, timeout), self.spin)
-        if frame is None:
-            return None
+        return None if frame is None else self._handle(frame)
+
+    def _handle(self, frame: can.Message) -> tuple[str, dict[str, Any]]:
+        """Decode a frame; serve ControllerStatus and PlantControl; ("rejected", {}) for a frame that is not valid."""
         got = self.ctx.codec.decode(frame)
         if got and got[0] == "ControllerStatus":
             self.controller_mode = str(got[1]["Mode"])
@@ -124,18 +132,38 @@ class PlantNode(Node):
         elif request == "disable":
             self.plant.disable()
 
-    def _wait_for_command(self, k: int, until: float) -> tuple[int, int, int] | None:
-        """Codes of Command k if it arrives before perf_counter() reaches ``until``."""
+    def _wait_for_command(self, k: int, until: float, until_wall: float) -> tuple[int, int, int] | None:
+        """Codes of Command k if it arrives before perf_counter() reaches ``until``.
+
+        Past ``until`` the frames already queued are still read once: a Command k whose receive timestamp is before
+        the deadline (``until_wall``, wall clock) was on time, and only the plant was late to read it."""
+        late_read = False
         while not self.stop:
             remaining = until - time.perf_counter()
             if remaining <= 0:
-                return None
-            got = self._receive(min(remaining, 0.1))
+                if late_read:
+                    return None
+                late_read, remaining = True, 0.0
+            frame = self.ctx.recv(min(remaining, 0.1), 0.0 if late_read else self.spin)
+            if frame is None:
+                if late_read:
+                    return None
+                continue
+            got = self._handle(frame)
             if got is None or got[0] != "Command":
                 continue
+            rx = arrival(frame)
             codes = self.gate.accept(got[1], k)
-            if codes is not None:
-                return codes
+            if codes is None:
+                j = k - ((k - int(got[1]["Tick"])) % 1024)  # the tick this late answer was for
+                if 0 <= j < self.ticks and np.isnan(self.t_cmd_rx[j]):
+                    self.t_cmd_rx[j] = rx
+                continue
+            self.t_cmd_rx[k], self.t_cmd_read[k] = rx, time.time()
+            if late_read and rx > until_wall:
+                self.gate.late += 1
+                return None
+            return codes
         return None
 
     def _check_watchdog(self, k: int) -> None:
@@ -166,22 +194,34 @@ class PlantNode(Node):
                 self.end(RunStatus.ABORTED, self.stop.reason)
                 break
             deadline = self.clock.deadline(k)
-            self.lateness[k] = self.clock.wait_until(deadline)
+            self.lateness[k] = late = self.clock.wait_until(deadline)
+            if realtime and late > self.Ts:  # the plant itself stalled: simulated time slips, the controller is not blamed
+                self.overruns.append((k, late))
+                self.clock.reanchor(k)
+                deadline = self.clock.deadline(k)
             self.ctx.node_fault(k * self.Ts)
+            self.t_feedback[k] = time.time()  # handed to the bus (the transport is measured from here)
             self._send_feedback(k)
             t_fb = time.perf_counter()
+            t_fb_wall = time.time()
             self.telemetry.record(k, {"theta_true": self.plant.theta, "p_true": self.plant.p})
             self.rows.write(k)
             if self.watchdog == "tripped" and not realtime:
                 until = t_fb  # safe state in lockstep: nobody to wait for; still serve PlantControl
             elif realtime:  # measured from the feedback actually sent: a late plant must not blame the controller
                 until = max(deadline, t_fb) + self.spec.command_deadline_s
-            else:
+            elif self.spec.command_timeout_s is not None:  # lockstep with a wall-clock miss (fault studies)
                 until = t_fb + self.spec.command_timeout_s
-            codes = self._wait_for_command(k, until)
+            else:  # lockstep: wait; only a silent controller ends the run
+                until = t_fb + self.spec.liveness_timeout_s
+            codes = self._wait_for_command(k, until, t_fb_wall + (until - t_fb))
             if codes is None:
                 if self.stop:
                     self.end(RunStatus.ABORTED, self.stop.reason)
+                    break
+                if not realtime and self.spec.command_timeout_s is None and self.watchdog != "tripped":
+                    self.end(RunStatus.FAULT, f"the controller sent no command for tick {k} within the lockstep liveness "
+                                              f"limit of {self.spec.liveness_timeout_s:g} s (wall clock)")
                     break
                 self.missed[k] = True
                 self.faults |= FAULT_COMMAND_MISSED
@@ -220,11 +260,15 @@ class PlantNode(Node):
         wall = self.clock.elapsed()
         self.rows.close()
         np.savez(self.ctx.out / "plant_timing.npz", lateness_s=self.lateness[:k], latency_s=self.latency[:k],
-                 missed=self.missed[:k])
+                 missed=self.missed[:k], t_feedback=self.t_feedback[:k], t_cmd_rx=self.t_cmd_rx[:k],
+                 t_cmd_read=self.t_cmd_read[:k], overrun_tick=np.array([o[0] for o in self.overruns], dtype=int),
+                 overrun_s=np.array([o[1] for o in self.overruns]), command_deadline_s=self.spec.command_deadline_s)
         self.write_results({
             "mode": self.mode, "ticks": int(k),
             "ticks_planned": self.ticks, "wall_s": wall, "missed_commands": int(self.missed[:k].sum()),
             "late_commands": self.late_commands, "max_constraint_drift_m": self.plant.max_drift_m,
+            "plant_overruns": {"count": len(self.overruns), "total_s": round(sum(o[1] for o in self.overruns), 6),
+                               "max_s": round(max((o[1] for o in self.overruns), default=0.0), 6)},
             "watchdog": {"state": self.watchdog, "timeout_s": self.watchdog_ticks * self.Ts, "trips": self.trips,
                          "enable_requests": self.enable_requests},
             "faults_injected": self.ctx.faults.events,

@@ -25,14 +25,15 @@ from delta_hil.core.protocol import Codec, load_database
 pytestmark = pytest.mark.vcan
 
 SECONDS = 4.0
-SLOW = ["--start-timeout", "600", "--no-plots", "--mode", "lockstep", "--command-timeout", "5"]  # the guest is ~10x slower
+SLOW = ["--start-timeout", "600", "--no-plots", "--mode", "lockstep"]  # default lockstep options: the guest is ~10x slower
 CANDUMP = re.compile(r"^\((?P<t>[\d.]+)\)\s+(?P<ch>\S+)\s+(?P<id>[0-9A-F]+)#(?P<rest>\S*)")
 
 
 @pytest.fixture(scope="module")
 def vcan_run(tmp_path_factory):
-    out = tmp_path_factory.mktemp("vcan")
-    dump = open(out / "candump.log", "w")
+    base = tmp_path_factory.mktemp("vcan")
+    out = base / "run"  # a new run folder; the capture lies beside it
+    dump = open(base / "candump.log", "w")
     reader = subprocess.Popen(["candump", "-L", "vcan0"], stdout=dump, stderr=subprocess.DEVNULL)
     time.sleep(0.5)
     try:
@@ -67,7 +68,7 @@ def test_candump_capture_decodes_and_every_frame_is_in_the_dbc(vcan_run):
     db = load_database()
     checker = Codec(db)  # an independent receiver: E2E CRCs and alive counters must all hold
     seen = {}
-    for line in (out / "candump.log").read_text().splitlines():
+    for line in (out.parent / "candump.log").read_text().splitlines():
         m = CANDUMP.match(line)
         assert m and m["ch"] == "vcan0", line
         assert len(m["id"]) == 3, f"extended frame on the bus: {line}"
@@ -144,6 +145,6 @@ def test_passive_check_of_the_vcan0_conformance_run_passes(vcan_run, tmp_path):
     """The checker over what candump heard on vcan0 during the run (lockstep: timing not judged)."""
     code, out = vcan_run
     assert code == 0
-    assert main(["check", "--log", str(out / "candump.log"), "--json", str(tmp_path / "check.json")]) == 0
+    assert main(["check", "--log", str(out.parent / "candump.log"), "--json", str(tmp_path / "check.json")]) == 0
     result = json.loads((tmp_path / "check.json").read_text())
     assert result["passed"] and result["frames"] >= 3 * int(SECONDS * 1000)

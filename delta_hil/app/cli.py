@@ -24,6 +24,7 @@ from delta_hil.core.protocol import Codec, ProtocolError, load_database
 from delta_hil.core.run import RunSpec, RunSpecError, RunStatus, add_run_options, spec_from_args
 
 from .runfolder import RunFolder, RunFolderError, check_log_name
+from .timing import dominant_cause
 
 __all__ = ["main"]
 
@@ -114,6 +115,40 @@ def experiment_config(args: argparse.Namespace) -> Config:
     return cfg
 
 
+#: the README's real-time target for missed commands
+MISSED_TARGET = 0.005
+
+
+def _timing_rows(report: dict) -> list[tuple[str, str]]:
+    """The timing figures of a HIL run as aligned rows, each beside its target where it has one."""
+    t = report.get("timing")
+    if not t:
+        return []
+
+    def pct(d: dict | None) -> str:
+        return "-" if not d else f"p50 {d['p50']:.0f} / p99 {d['p99']:.0f} / max {d['max']:.0f} us"
+
+    ticks = t.get("ticks") or 0
+    missed = t.get("missed_commands") or 0
+    share = missed / ticks if ticks else 0.0
+    rows = [("missed commands", f"{missed} of {ticks} ({100 * share:.2f} %; target <= {100 * MISSED_TARGET:g} %: "
+                                f"{'met' if share <= MISSED_TARGET else 'NOT MET'})")]
+    by = t.get("misses_by_cause")
+    if by and missed:
+        cause = dominant_cause(by)
+        rows.append(("misses by cause", ", ".join(f"{c} {n}" for c, n in by.items()) + f" (dominant: {cause})"))
+    over = t.get("plant_overruns")
+    if over and over.get("count"):
+        rows.append(("plant overruns", f"{over['count']} (the plant itself woke late, {over['total_ms']:.1f} ms in all, "
+                                       f"max {over['max_ms']:.1f} ms: its schedule slipped, not counted as misses)"))
+    if t.get("tick_lateness_us"):
+        rows.append(("tick lateness", pct(t["tick_lateness_us"])))
+    rows.append(("feedback->command", pct(t.get("feedback_to_command_us"))))
+    if t.get("realtime_factor") is not None:
+        rows.append(("realtime factor", f"{t['realtime_factor']:.3f} (simulated over wall time)"))
+    return rows
+
+
 def print_summary(report: dict, files: list[Path]) -> None:
     """Short summary table of a run on stdout."""
     rows = [("status", report["status"] + (f" at {report['ended_at_s']:.3f} s: {report['reason']}" if "reason" in report else "")),
@@ -129,8 +164,7 @@ def print_summary(report: dict, files: list[Path]) -> None:
                  ("Cartesian RMS", f"{tr['cartesian_rms_mm']:.3f} mm (max {tr['cartesian_max_mm']:.3f})")]
     v = report["voltage"]
     rows += [("|V| max", " / ".join(f"{x:.2f}" for x in v["max_abs_v"]) + f" V, saturated {100 * v['saturated_fraction']:.2f} % of ticks")]
-    for key, val in report.get("timing", {}).items():
-        rows.append((key, str(val)))
+    rows += _timing_rows(report)
     width = max(len(r[0]) for r in rows)
     for k, val in rows:
         print(f"{k:<{width}}  {val}")

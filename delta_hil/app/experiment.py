@@ -110,6 +110,8 @@ def summarise(result: RunResult, mode: str = "in-process") -> dict[str, Any]:
         "ticks": tel.n,
         "wall_s": round(result.wall_s, 3),
     }
+    if "loop_wall_s" in result.extra:  # the tick loop alone, without building the models
+        report["loop_wall_s"] = round(result.extra["loop_wall_s"], 3)
     if result.status != "completed":
         report["ended_at_s"] = result.ended_at_s
         report["reason"] = result.reason

@@ -37,6 +37,7 @@ from delta_hil.core.telemetry import Telemetry
 
 from .experiment import RunResult, summarise, write_run
 from .runfolder import RunFolder
+from .timing import attribute, plot_timing
 
 __all__ = ["launch"]
 
@@ -207,9 +208,10 @@ def launch(cfg: Config, spec: RunSpec, faults: list[FaultSpec], folder: RunFolde
         recorder.stop()  # drains, then flushes and closes the log
         tap_bus.shutdown()
     wall = time.perf_counter() - t_start
-    result, report = _collect(cfg, out, duration, procs, tap, bus_config, bus_choice, log_path, aborted, wall)
+    extra: list[Path] = []
+    result, report = _collect(cfg, out, duration, procs, tap, bus_config, bus_choice, log_path, aborted, wall, extra)
     report["faults"] = _fault_report(faults, out)
-    return report, write_run(out, result, report, plots=plots) + [log_path]
+    return report, write_run(out, result, report, plots=plots) + extra + [log_path]
 
 
 class _Terminated(Exception):
@@ -283,8 +285,8 @@ def _read_json(path: Path) -> dict[str, Any]:
 
 
 def _collect(cfg: Config, out: Path, duration: float, procs, tap: _Tap, bus_config, choice: str, log_path: Path,
-             aborted: str, wall: float) -> tuple[RunResult, dict[str, Any]]:
-    """Merge the nodes' results into one RunResult and its report."""
+             aborted: str, wall: float, files: list[Path]) -> tuple[RunResult, dict[str, Any]]:
+    """Merge the nodes' results into one RunResult and its report; figures it draws are added to ``files``."""
     plant, ctl = _read_json(out / "plant.json"), _read_json(out / "controller.json")
     Ts = cfg.timing.sample_time_s
     tel = Telemetry(int(round(duration / Ts)), Ts)
@@ -312,11 +314,23 @@ def _collect(cfg: Config, out: Path, duration: float, procs, tap: _Tap, bus_conf
                               "realtime_factor": round(n * Ts / plant["wall_s"], 3) if plant.get("wall_s") else None}
     if timing_file.exists():
         with np.load(timing_file) as f:
-            if report["mode"] == "realtime":
-                timing["tick_lateness_us"] = _percentiles_us(f["lateness_s"])
-            else:
-                timing["tick_lateness_us"] = None
-            timing["feedback_to_command_us"] = _percentiles_us(f["latency_s"])
+            plant_timing = {key: f[key] for key in f.files}
+        ctl_file = out / "controller_timing.npz"
+        ctl_timing = None
+        if ctl_file.exists():
+            with np.load(ctl_file) as f:
+                ctl_timing = {key: f[key] for key in f.files}
+        timing["tick_lateness_us"] = _percentiles_us(plant_timing["lateness_s"]) if report["mode"] == "realtime" else None
+        timing["feedback_to_command_us"] = _percentiles_us(plant_timing["latency_s"])
+        if "t_feedback" in plant_timing:
+            found = attribute(plant_timing, ctl_timing)
+            timing.update({key: found[key] for key in ("misses_by_cause", "plant_overruns", "components_us")})
+            if report["mode"] == "realtime" and plant_timing["missed"].size:
+                try:
+                    files.append(plot_timing(out / "timing.png", plant_timing, found,
+                                             f"{report['status']}: {plant.get('missed_commands', 0)} missed commands"))
+                except Exception as exc:  # a figure must not lose the run's report
+                    timing["plot_error"] = str(exc)
     seconds = (tap.last - tap.first) if tap.first and tap.last else 0.0
     report["bus"] = {
         "interface": bus_config.get("interface"), "channel": str(bus_config.get("channel")), "choice": choice,
@@ -327,6 +341,7 @@ def _collect(cfg: Config, out: Path, duration: float, procs, tap: _Tap, bus_conf
     }
     report["timing"] = timing
     report["watchdog"] = plant.get("watchdog")
+    report["realtime"] = {"plant": plant.get("realtime"), "controller": ctl.get("realtime")}
     report["controller_node"] = {"status": ctl.get("status"), "reason": ctl.get("reason"), "fault": ctl.get("fault"),
                                  "exit_status": procs["controller"].returncode if "controller" in procs else None}
     return result, report

@@ -24,6 +24,10 @@ class TickClock:
         """Tick 0 is now."""
         self.t0 = time.perf_counter()
 
+    def reanchor(self, k: int) -> None:
+        """Tick k is now: after a stall of this process its schedule slips instead of running ticks back to back."""
+        self.t0 = time.perf_counter() - k * self.period
+
     def deadline(self, k: int) -> float:
         """perf_counter time of tick k [s]."""
         return self.t0 + k * self.period

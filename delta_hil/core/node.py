@@ -26,11 +26,23 @@ from .buses import BusError, add_bus_options, open_bus, resolve_bus
 from .faults import FaultInjector
 from .params import Config, ConfigError, load_config
 from .protocol import Codec, ProtocolError, load_database
+from .rt import RealtimeSetup, enter_realtime, leave_realtime
 from .run import RunSpec, RunSpecError, RunStatus, add_run_options, spec_from_args
 
-__all__ = ["NodeError", "node_parser", "NodeContext", "Node", "StopFlag", "set_realtime_priority"]
+__all__ = ["NodeError", "node_parser", "NodeContext", "Node", "StopFlag", "arrival"]
 
 T = TypeVar("T")
+
+
+#: a receive timestamp further than this from the host's clock is not on it (a hardware clock of the interface)
+_CLOCK_SANITY_S = 1.0
+
+
+def arrival(frame: can.Message) -> float:
+    """When a frame arrived, on the host's wall clock (``time.time()``): its receive timestamp where the interface
+    gives one on the host's clock (SocketCAN and udp_loopback: the kernel's), else now."""
+    now = time.time()
+    return frame.timestamp if abs(frame.timestamp - now) < _CLOCK_SANITY_S else now
 
 
 class NodeError(Exception):
@@ -179,23 +191,6 @@ class NodeContext:
             pass
 
 
-def set_realtime_priority(priority: int) -> str:
-    """Switch this process to SCHED_FIFO ``priority``; returns what happened, in words.
-
-    Linux throttles real-time tasks to 95 % of each second by default
-    (kernel.sched_rt_runtime_us), so a runaway loop cannot lock the machine.
-    """
-    if priority == 0:
-        return "normal scheduling"
-    if not 1 <= priority <= 99:
-        raise NodeError(f"--rt-priority must be 0 (off) or 1..99, got {priority}")
-    try:
-        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
-    except (PermissionError, AttributeError, OSError) as exc:
-        return f"normal scheduling (SCHED_FIFO {priority} refused: {exc})"
-    return f"SCHED_FIFO priority {priority}"
-
-
 class Node:
     """The lifecycle both nodes share; a subclass sets the class attributes and implements :meth:`run`."""
 
@@ -212,6 +207,7 @@ class Node:
         self.Ts = ctx.config.timing.sample_time_s
         self.status_every = ctx.codec.cycle_ticks(self.status_message, self.Ts)
         self.status, self.reason = RunStatus.COMPLETED, ""
+        self.realtime_setup = RealtimeSetup()
 
     # -- to implement ----------------------------------------------------------
     def run(self) -> None:
@@ -257,7 +253,8 @@ class Node:
 
     def write_results(self, data: dict[str, Any]) -> None:
         """``<node>.json``: status, reason, what the node adds, the bus and the receive statistics."""
-        self.ctx.write_json(f"{self.ctx.node}.json", {"status": str(self.status), "reason": self.reason, **data})
+        self.ctx.write_json(f"{self.ctx.node}.json", {"status": str(self.status), "reason": self.reason,
+                                                      "realtime": self.realtime_setup.as_dict(), **data})
 
     @classmethod
     def main(cls, argv: Sequence[str] | None = None) -> int:
@@ -277,11 +274,14 @@ class Node:
             except (NodeError, ConfigError, ProtocolError, ValueError) as exc:
                 print(f"{cls.prog}: error: {exc}", file=sys.stderr)
                 return 2
-            rt = ctx.spec.rt_priority if ctx.spec.mode == "realtime" else 0
-            sched = set_realtime_priority(rt)
+            realtime = ctx.spec.mode == "realtime"
+            node.realtime_setup = enter_realtime(ctx.node, realtime, ctx.spec.rt_priority if realtime else 0)
             print(f"{cls.prog}: bus {ctx.bus_config.get('interface')} {ctx.bus_config.get('channel')} ({ctx.bus_choice}), "
-                  f"mode {ctx.spec.mode}, {sched}", flush=True)
-            node.run()
+                  f"mode {ctx.spec.mode}, {node.realtime_setup.summary()}", flush=True)
+            try:
+                node.run()
+            finally:
+                leave_realtime()
         finally:
             ctx.close()
         print(f"{cls.prog}: {node.status}{': ' + node.reason if node.reason else ''}", flush=True)

@@ -47,7 +47,8 @@ class RunSpec:
     mode: str = "realtime"  # "realtime": 1 kHz wall clock; "lockstep": the plant waits for each command
     duration_s: float | None = None  # simulated seconds; None: the whole experiment
     command_deadline_s: float = 0.8e-3  # realtime: Command k accepted until this long into tick k
-    command_timeout_s: float = 0.25  # lockstep: wall seconds to wait for a command before the tick is missed
+    command_timeout_s: float | None = None  # lockstep: wall seconds after which a command counts as missed; None: wait
+    liveness_timeout_s: float = 10.0  # lockstep: a node silent this long (wall seconds) ends the run as a fault
     start_timeout_s: float = 30.0  # wall seconds each node waits for the other
     rt_priority: int = 0  # SCHED_FIFO priority in real time (0: normal scheduling)
     faults: tuple[str, ...] = ()  # --fault specs (see delta_hil.core.faults)
@@ -66,8 +67,10 @@ class RunSpec:
         if not 0 < self.command_deadline_s < Ts:
             raise RunSpecError(f"--command-deadline-ms must be > 0 and below the sample time ({Ts * 1e3:g} ms), "
                                f"got {self.command_deadline_s * 1e3:g}")
-        if not 0 < self.command_timeout_s < 1e3:
+        if self.command_timeout_s is not None and not 0 < self.command_timeout_s < 1e3:
             raise RunSpecError(f"--command-timeout must be > 0 s and below 1000 s, got {self.command_timeout_s:g}")
+        if not 0 < self.liveness_timeout_s < 1e5:
+            raise RunSpecError(f"--liveness-timeout must be > 0 s and below 100000 s, got {self.liveness_timeout_s:g}")
         if not 0 < self.start_timeout_s < 1e5:
             raise RunSpecError(f"--start-timeout must be > 0 s and below 100000 s, got {self.start_timeout_s:g}")
         if not 0 <= self.rt_priority <= 99:
@@ -101,7 +104,10 @@ _OPTIONS: list[tuple[str, str, type, float, str]] = [
     ("--command-deadline-ms", "command_deadline_s", float, 1e-3,
      "realtime: a command later than this after its tick started is a miss (default 0.8)"),
     ("--command-timeout", "command_timeout_s", float, 1.0,
-     "lockstep: wall seconds the plant waits for a command before the tick counts as missed (default 0.25)"),
+     "lockstep: wall seconds after which a command counts as missed, as a late one in real time (default: none, the plant "
+     "waits; for fault studies)"),
+    ("--liveness-timeout", "liveness_timeout_s", float, 1.0,
+     "lockstep: a controller silent this many wall seconds ends the run as a fault naming it (default 10)"),
     ("--start-timeout", "start_timeout_s", float, 1.0, "seconds the nodes wait for each other (default 30)"),
     ("--rt-priority", "rt_priority", int, 1.0,
      "realtime: SCHED_FIFO priority of the nodes where permitted (0 = off; default 10 for delta-hil run, 0 for a node)"),

@@ -9,6 +9,8 @@ from __future__ import annotations
 import csv
 import json
 import math
+import queue
+import threading
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -113,24 +115,48 @@ def read_rows(path: Path) -> tuple[np.ndarray, dict[str, np.ndarray]]:
 
 
 class RowStream:
-    """A node's telemetry on disk while it runs: float64 rows (tick, then the groups), flushed every
-    ``flush_every`` ticks, so a node killed with SIGKILL loses at most that many ticks of its data.
-    The column layout is in ``<file>.json`` beside it."""
+    """A node's telemetry on disk while it runs: float64 rows (tick, then the groups).
+
+    Disk I/O stays off the tick path: :meth:`write` only notes how far the rows
+    are recorded and, every ``flush_every`` ticks, hands that range to a writer
+    thread, which copies the rows out of the telemetry arrays, writes and
+    flushes them. A node killed with SIGKILL loses at most the last
+    ``flush_every`` ticks (plus what the writer had not flushed yet). Rows are
+    written in tick order from the first recorded one; a tick that was never
+    recorded is a row of NaN. The column layout is in ``<file>.json`` beside it.
+    """
 
     def __init__(self, tel: Telemetry, path: Path, groups: tuple[str, ...], flush_every: int) -> None:
         self.tel, self.groups, self.flush_every = tel, groups, flush_every
         _header(path).write_text(json.dumps({"groups": [[g, tel.data[g].shape[1]] for g in groups],
                                                          "Ts": tel.Ts}))
         self._fh = open(path, "wb")
-        self._pending = 0
+        self._start: int | None = None  # first row not yet handed to the writer
+        self._end = 0  # one past the last recorded row
+        self._queue: queue.SimpleQueue[tuple[int, int] | None] = queue.SimpleQueue()
+        self._writer = threading.Thread(target=self._run, name=f"rows-{path.name}", daemon=True)
+        self._writer.start()
 
     def write(self, k: int) -> None:
-        """Append row k (after it was recorded)."""
-        np.concatenate([[float(k)]] + [self.tel.data[g][k] for g in self.groups]).astype("<f8").tofile(self._fh)
-        self._pending += 1
-        if self._pending >= self.flush_every:
+        """Row k is recorded (rows are recorded in increasing tick order)."""
+        if self._start is None:
+            self._start = k
+        self._end = k + 1
+        if self._end - self._start >= self.flush_every:
+            self._queue.put((self._start, self._end))
+            self._start = self._end
+
+    def _run(self) -> None:
+        while (job := self._queue.get()) is not None:
+            a, b = job
+            block = np.column_stack([np.arange(a, b, dtype="<f8")] + [self.tel.data[g][a:b] for g in self.groups])
+            block.astype("<f8").tofile(self._fh)
             self._fh.flush()
-            self._pending = 0
 
     def close(self) -> None:
+        """Write what is left, then close the file."""
+        if self._start is not None and self._end > self._start:
+            self._queue.put((self._start, self._end))
+        self._queue.put(None)
+        self._writer.join()
         self._fh.close()

@@ -1,0 +1,104 @@
+"""Real-time discipline for a node's tick loop: scheduling, CPU, memory, garbage collector.
+
+Each step is tried where it is permitted and reported in words (the node's log
+and its results file, then ``report.json`` ``realtime``), never assumed:
+
+- SCHED_FIFO at the requested priority (Linux keeps 5 % of each second for
+  other tasks: ``kernel.sched_rt_runtime_us``);
+- the node pinned to a CPU of its own, when the machine has a core per node
+  (plant on the first allowed CPU, controller on the second);
+- ``mlockall(MCL_CURRENT | MCL_FUTURE)``: no page faults on the tick path;
+- the cyclic garbage collector: everything built before the loop (the
+  reference table, the observer, the codec, python-can's machinery) is moved
+  to the permanent generation with ``gc.freeze()`` and the collector is off
+  for the loop (``gc.disable()``). Measured on the default run: full
+  collections of 30-120 ms in the controller, walking the hundred thousand
+  objects of the reference table. The loop creates no reference cycles that
+  matter (frames, tuples and floats are freed by reference counting); the
+  collector is switched back on when the loop ends.
+"""
+from __future__ import annotations
+
+import ctypes
+import ctypes.util
+import gc
+import os
+from dataclasses import dataclass
+
+__all__ = ["RealtimeSetup", "enter_realtime", "leave_realtime"]
+
+_MCL_CURRENT, _MCL_FUTURE = 1, 2
+#: the CPU index each node asks for (among the CPUs this process may use)
+CPU_SLOT = {"plant": 0, "controller": 1}
+
+
+@dataclass
+class RealtimeSetup:
+    """What was done for the loop, in words, per step."""
+
+    scheduling: str = "normal scheduling"
+    cpu: str = "not pinned"
+    memory: str = "not locked"
+    gc: str = "on"
+
+    def as_dict(self) -> dict[str, str]:
+        return {"scheduling": self.scheduling, "cpu": self.cpu, "memory": self.memory, "gc": self.gc}
+
+    def summary(self) -> str:
+        return f"{self.scheduling}; {self.cpu}; memory {self.memory}; gc {self.gc}"
+
+
+def _scheduling(priority: int) -> str:
+    if priority == 0:
+        return "normal scheduling"
+    try:
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
+    except (PermissionError, AttributeError, OSError) as exc:
+        return f"normal scheduling (SCHED_FIFO {priority} refused: {exc})"
+    return f"SCHED_FIFO priority {priority}"
+
+
+def _pin(node: str, nodes: int = 2) -> str:
+    try:
+        allowed = sorted(os.sched_getaffinity(0))
+    except (AttributeError, OSError) as exc:
+        return f"not pinned ({exc})"
+    if len(allowed) < nodes:
+        return f"not pinned ({len(allowed)} CPU for {nodes} nodes)"
+    cpu = allowed[CPU_SLOT.get(node, 0) % len(allowed)]
+    try:
+        os.sched_setaffinity(0, {cpu})
+    except OSError as exc:
+        return f"not pinned (CPU {cpu} refused: {exc})"
+    return f"pinned to CPU {cpu}"
+
+
+def _lock_memory() -> str:
+    name = ctypes.util.find_library("c")
+    if not name:
+        return "not locked (no libc found)"
+    libc = ctypes.CDLL(name, use_errno=True)
+    if libc.mlockall(_MCL_CURRENT | _MCL_FUTURE) != 0:
+        return f"not locked (mlockall: {os.strerror(ctypes.get_errno())})"
+    return "locked (mlockall)"
+
+
+def enter_realtime(node: str, realtime: bool, priority: int, pin: bool = True, lock: bool = True) -> RealtimeSetup:
+    """Prepare this process for its tick loop; lockstep (``realtime=False``) only freezes the collector."""
+    setup = RealtimeSetup()
+    if realtime:
+        setup.scheduling = _scheduling(priority)
+        if pin:
+            setup.cpu = _pin(node)
+        if lock:
+            setup.memory = _lock_memory()
+    gc.collect()
+    gc.freeze()
+    gc.disable()
+    setup.gc = f"frozen ({gc.get_freeze_count()} objects) and off for the loop"
+    return setup
+
+
+def leave_realtime() -> None:
+    """The loop is over: the collector back on (the frozen objects stay out of its way)."""
+    gc.enable()

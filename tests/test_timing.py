@@ -1,0 +1,107 @@
+"""The real-time engine's mechanisms: whose fault a miss was, the plant's own overruns, recovery, lockstep liveness.
+
+These check mechanisms with injected stalls, never the machine's speed: the
+margins are wide and the stalls long against this machine's jitter.
+"""
+import json
+
+import numpy as np
+import pytest
+
+from delta_hil.app.cli import main
+from delta_hil.app.timing import attribute, dominant_cause
+from delta_hil.core.telemetry import read_rows
+
+
+def _timings(n=10, deadline=0.8e-3):
+    """A clean chain: feedback at 1 ms steps, 50 us to the controller, 20 us to wake, 20 us to compute, 50 us back."""
+    fb = 1000.0 + np.arange(n) * 1e-3
+    ctl = {"t_feedback_rx": fb + 50e-6, "t_wake": fb + 70e-6, "t_sent": fb + 90e-6}
+    plant = {"missed": np.zeros(n, dtype=bool), "t_feedback": fb, "t_cmd_rx": fb + 140e-6, "t_cmd_read": fb + 150e-6,
+             "command_deadline_s": np.array(deadline), "overrun_s": np.zeros(0)}
+    return plant, ctl
+
+
+def test_each_miss_is_blamed_on_the_part_of_the_chain_that_made_it_late():
+    plant, ctl = _timings()
+    plant["missed"][[1, 2, 3, 4, 5]] = True
+    ctl["t_wake"][1] += 2e-3  # controller woke 2 ms late
+    ctl["t_sent"][1] += 2e-3
+    plant["t_cmd_rx"][1] += 2e-3
+    plant["t_cmd_read"][1] += 2e-3
+    ctl["t_sent"][2] = np.nan  # never answered
+    plant["t_cmd_rx"][3] += 1.5e-3  # the command took 1.5 ms on the way
+    plant["t_cmd_read"][3] += 1.5e-3
+    plant["t_cmd_read"][4] += 1.0e-3  # on time at the socket, the plant read it late
+    plant["t_cmd_rx"][5] = plant["t_cmd_read"][5] = np.nan  # sent, never arrived
+    found = attribute(plant, ctl)
+    assert found["misses_by_cause"] == {"controller": 2, "plant": 1, "bus": 2}
+    assert list(found["_causes"][1:6]) == ["controller", "controller", "bus", "plant", "bus"]
+    parts = found["components_us"]
+    assert parts["feedback_transport"]["p50"] == pytest.approx(50.0, abs=0.5)
+    assert parts["plant_pickup"]["p50"] == pytest.approx(10.0, abs=0.5)
+    assert dominant_cause(found["misses_by_cause"]) in ("controller", "bus") and dominant_cause({"controller": 0}) is None
+
+
+def _run(tmp_path, name, *argv):
+    out = tmp_path / name
+    code = main(["run", "--out", str(out), "--no-plots", *argv])
+    return code, json.loads((out / "report.json").read_text()), out
+
+
+@pytest.mark.hil
+@pytest.mark.slow
+def test_a_plant_overrun_slips_its_schedule_and_trips_nothing(tmp_path):
+    """The plant stalls 100 ms (five watchdog times): its schedule re-anchors, no command counts as missed for it
+    and the watchdog stays armed, because simulated time did not advance while it stood still."""
+    code, r, _ = _run(tmp_path, "plant-stall", "--duration", "2", "--fault", "stall:node=plant,at=1.0,ms=100")
+    t = r["timing"]
+    assert r["watchdog"]["trips"] == [] and r["status"] == "completed" and code == 0
+    assert t["plant_overruns"]["count"] >= 1 and t["plant_overruns"]["max_ms"] >= 90
+    assert t["missed_commands"] < 50  # wide: the stall alone would be 100 misses under the old policy
+
+
+@pytest.mark.hil
+@pytest.mark.slow
+def test_a_stalled_controller_still_trips_the_watchdog_and_the_misses_are_its_own(tmp_path):
+    code, r, out = _run(tmp_path, "ctl-stall", "--duration", "2", "--fault", "stall:node=controller,at=1.0,ms=100")
+    assert code == 1 and r["status"] == "safe_state" and len(r["watchdog"]["trips"]) == 1
+    by = r["timing"]["misses_by_cause"]
+    assert dominant_cause(by) == "controller" and by["controller"] >= 20  # at least the watchdog's 20 ticks
+    assert (out / "timing.png").stat().st_size > 10_000
+
+
+@pytest.mark.hil
+@pytest.mark.slow
+def test_a_controller_back_from_a_long_stop_resynchronises_and_faults_with_the_reason(tmp_path):
+    """Stopped for 0.5 s (25 watchdog times): the queued feedback is stale, so the controller answers the current
+    tick again instead of staying silent, in its 0 V fault state, and says why."""
+    code, r, out = _run(tmp_path, "ctl-stop", "--duration", "2.5", "--fault", "stall:node=controller,at=1.0,ms=500")
+    ctl = json.loads((out / "controller.json").read_text())
+    assert r["status"] == "safe_state" and ctl["status"] == "fault" and ctl["fault_code"] == "feedback_missing"
+    assert "stalled" in ctl["fault"] and "resynchronised" in ctl["fault"]
+    assert ctl["ticks"] >= 2400  # it answered to the end of the run, not only up to the stop
+    assert ctl["stale_feedback"] < 50
+
+
+@pytest.mark.hil
+@pytest.mark.slow
+def test_lockstep_with_a_slow_controller_still_equals_sim(tmp_path):
+    """A controller that stops for 0.6 s in the middle (longer than the old 0.25 s command wait): lockstep waits."""
+    code, r, out = _run(tmp_path, "slow", "--duration", "1", "--mode", "lockstep",
+                        "--fault", "stall:node=controller,at=0.5,ms=600")
+    assert code == 0 and r["timing"]["missed_commands"] == 0
+    assert main(["sim", "--duration", "1", "--out", str(tmp_path / "sim"), "--no-plots"]) == 0
+    sim = np.genfromtxt(tmp_path / "sim" / "telemetry.csv", delimiter=",", names=True)
+    codes = read_rows(out / "controller.rows")[1]["dac_code"]
+    assert np.array_equal(codes, np.column_stack([sim[f"dac_code_{j}_code"] for j in (1, 2, 3)]))
+
+
+@pytest.mark.hil
+@pytest.mark.slow
+def test_lockstep_ends_as_a_fault_naming_a_silent_controller(tmp_path):
+    code, r, _ = _run(tmp_path, "dead", "--duration", "3", "--mode", "lockstep", "--liveness-timeout", "1",
+                      "--fault", "kill:node=controller,at=0.5")
+    assert code == 1 and r["status"] == "fault"
+    assert "controller sent no command" in r["reason"] and "liveness" in r["reason"]
+    assert r["timing"]["missed_commands"] == 0  # a silent node is a fault, never "missed ticks"
