@@ -87,7 +87,7 @@ def test_a_fresh_command_stream_does_not_re_enable_only_an_explicit_enable_does(
     assert "enable" in seen and trip["reenabled_at_s"] >= seen["enable"] - 0.02  # not before the explicit enable,
     assert trip["reenabled_at_s"] - trip["tripped_at_s"] > 0.25  # although commands resumed ~80 ms after the trip
     assert r["watchdog"]["state"] == "armed"
-    assert "watchdog" in r["controller_node"]["fault"]  # the controller noticed and went to 0 V itself
+    assert "itself stalled" in r["controller_node"]["fault"]  # the controller noticed its own stall and went to 0 V
 
 
 @pytest.mark.hil
