@@ -29,10 +29,10 @@ import math
 from collections.abc import Sequence
 
 import numpy as np
-from scipy.linalg import block_diag
-from scipy.signal import cont2discrete
+from scipy.linalg import block_diag, expm
 
 __all__ = [
+    "discretise",
     "HurwitzError",
     "poles_pairs",
     "poles_real",
@@ -117,6 +117,23 @@ def _observer_gain(Phi: np.ndarray, poly: np.ndarray, Ts: float) -> np.ndarray:
     return Ls / scale
 
 
+def discretise(A: np.ndarray, B: np.ndarray, Ts: float, method: str = "zoh") -> tuple[np.ndarray, np.ndarray]:
+    """(Ad, Bd) of x' = A x + B u sampled at Ts: exact for a held input ("zoh", the matrix exponential of
+    [[A, B], [0, 0]] Ts) or forward Euler ("euler": I + A Ts, B Ts).
+
+    The same computation as ``scipy.signal.cont2discrete`` (a test checks it bit for bit); importing
+    ``scipy.signal`` alone cost 0.86 s of the controller's start-up.
+    """
+    n, m = A.shape[0], B.shape[1]
+    if method == "zoh":
+        em = np.vstack((np.hstack((A, B)), np.zeros((m, n + m))))
+        ms = expm(Ts * em)[:n, :]
+        return ms[:, :n], ms[:, n:]
+    if method == "euler":
+        return np.eye(n) + Ts * A, Ts * B
+    raise ValueError(f"discretisation must be 'zoh' or 'euler', got {method!r}")
+
+
 class GPIObserver:
     """Bank of GPI observers, one per channel, updated together with one matrix product.
 
@@ -152,7 +169,7 @@ class GPIObserver:
         for b0, zr in zip(self.b0, mapped):
             B = np.zeros((N, 1))
             B[n, 0] = b0
-            Ad, Bd, *_ = cont2discrete((A, B, C, np.zeros((1, 1))), Ts, method=method)
+            Ad, Bd = discretise(A, B, Ts, method)
             # y0 is the controller's trapezoidal integral of the sampled output, so model exactly
             # that: y0_{k+1} = y0_k + Ts/2 (y_k + y_{k+1}), with y_{k+1} from the model's next row
             Ad[0] = Ts / 2 * (Ad[1] + np.eye(N)[1])

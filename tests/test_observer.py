@@ -6,7 +6,7 @@ import pytest
 from scipy.special import comb
 
 from controller.observer import (
-    GPIObserver, HurwitzError, poles_from_coefficients, poles_pairs, poles_real, taylor_weights,
+    GPIObserver, HurwitzError, discretise, poles_from_coefficients, poles_pairs, poles_real, taylor_weights,
 )
 
 TS = 1e-3
@@ -101,3 +101,17 @@ def test_observer_estimates_polynomial_disturbances_on_the_pure_chain(kind):
     assert z[0] == pytest.approx(derivs[0], abs=1e-6 * 80)
     assert obs.output(0)[0] == pytest.approx(th, abs=1e-9)
     assert obs.predict(taylor_weights(5, T))[0] == pytest.approx(psi(t + T), abs=1e-5 * 80)
+
+
+@pytest.mark.parametrize("method", ["zoh", "euler"])
+@pytest.mark.parametrize("N", [3, 8, 12])
+def test_discretisation_equals_scipy_signal_bit_for_bit(method, N):
+    """discretise() replaces scipy.signal.cont2discrete (whose import alone cost 0.86 s of start-up): same numbers."""
+    from scipy.signal import cont2discrete
+
+    rng = np.random.default_rng(N)
+    for A in (np.eye(N, k=1), rng.normal(size=(N, N))):
+        B = rng.normal(size=(N, 1))
+        Ad, Bd, *_ = cont2discrete((A, B, np.eye(1, N), np.zeros((1, 1))), 1e-3, method=method)
+        ad, bd = discretise(A, B, 1e-3, method)
+        assert np.array_equal(ad, Ad) and np.array_equal(bd, Bd)

@@ -144,6 +144,8 @@ def _timing_rows(report: dict) -> list[tuple[str, str]]:
     if t.get("tick_lateness_us"):
         rows.append(("tick lateness", pct(t["tick_lateness_us"])))
     rows.append(("feedback->command", pct(t.get("feedback_to_command_us"))))
+    if t.get("startup_s") is not None:
+        rows.append(("start-up", f"{t['startup_s']:.2f} s from the launch to the first tick"))
     if t.get("realtime_factor") is not None:
         rows.append(("realtime factor", f"{t['realtime_factor']:.3f} (simulated over wall time)"))
     return rows

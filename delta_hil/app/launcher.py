@@ -163,6 +163,7 @@ def launch(cfg: Config, spec: RunSpec, faults: list[FaultSpec], folder: RunFolde
            plots: bool = True) -> tuple[dict[str, Any], list[Path]]:
     """Run one HIL experiment with a validated configuration and run specification (``spec.bus`` resolved);
     returns the report and the files written."""
+    t_launch = time.time()
     codec = Codec(load_database(spec.dbc))
     bus_config = spec.bus
     for k, v in bus_config.items():
@@ -210,6 +211,8 @@ def launch(cfg: Config, spec: RunSpec, faults: list[FaultSpec], folder: RunFolde
     wall = time.perf_counter() - t_start
     extra: list[Path] = []
     result, report = _collect(cfg, out, duration, procs, tap, bus_config, bus_choice, log_path, aborted, wall, extra)
+    first = report["timing"].pop("_first_tick_wall", None)
+    report["timing"]["startup_s"] = round(first - t_launch, 3) if first else None
     report["faults"] = _fault_report(faults, out)
     return report, write_run(out, result, report, plots=plots) + extra + [log_path]
 
@@ -322,6 +325,8 @@ def _collect(cfg: Config, out: Path, duration: float, procs, tap: _Tap, bus_conf
                 ctl_timing = {key: f[key] for key in f.files}
         timing["tick_lateness_us"] = _percentiles_us(plant_timing["lateness_s"]) if report["mode"] == "realtime" else None
         timing["feedback_to_command_us"] = _percentiles_us(plant_timing["latency_s"])
+        if plant_timing.get("t_feedback") is not None and plant_timing["t_feedback"].size:
+            timing["_first_tick_wall"] = float(plant_timing["t_feedback"][0])
         if "t_feedback" in plant_timing:
             found = attribute(plant_timing, ctl_timing)
             timing.update({key: found[key] for key in ("misses_by_cause", "plant_overruns", "components_us")})

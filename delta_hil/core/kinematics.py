@@ -112,6 +112,48 @@ class Geometry:
         t = t1 if p0[2] + t1 * d[2] <= p0[2] + t2 * d[2] else t2
         return (p0[0] + t * d[0], p0[1] + t * d[1], p0[2] + t * d[2])
 
+    # -- many poses at once (a reference table) ---------------------------------
+    def ik_many(self, p: np.ndarray) -> np.ndarray:
+        """:meth:`ik` of n poses at once: p (n, 3) [m] -> theta (n, 3) [rad]."""
+        p = np.asarray(p, dtype=float)
+        px, py, pz = p[:, 0], p[:, 1], p[:, 2]
+        a, b = self.a, self.b
+        out = np.empty_like(p)
+        for i in range(3):
+            cx = px * self.cphi[i] + py * self.sphi[i] + self.h - self.r
+            cy = -px * self.sphi[i] + py * self.cphi[i]
+            rho = np.hypot(cx, pz)
+            k = (cx * cx + cy * cy + pz * pz + a * a - b * b) / (2.0 * a)
+            bad = ~((rho > 0.0) & (np.abs(k) <= rho))
+            if bad.any():
+                j = int(np.argmax(bad))
+                raise UnreachablePoseError(f"pose ({px[j]:.4f}, {py[j]:.4f}, {pz[j]:.4f}) m is outside the workspace (arm {i + 1})")
+            out[:, i] = np.arctan2(pz, cx) + np.arccos(k / rho)
+        return out
+
+    def joint_rates_many(self, theta: np.ndarray, p: np.ndarray, p_dot: np.ndarray,
+                         p_ddot: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """theta_dot = J^-1 p_dot and theta_ddot = J^-1 (p_ddot - J_dot theta_dot) for n poses at once ((n, 3) each),
+        the formulation of :meth:`velocity_terms` on arrays."""
+        a, hr = self.a, self.h - self.r
+        c, s = np.cos(theta), np.sin(theta)  # (n, 3)
+        u = np.array([self.cphi, self.sphi, (0.0, 0.0, 0.0)]).T  # (3 arms, xyz)
+        ez = np.array([0.0, 0.0, 1.0])
+        k = hr - a * c
+        S = p[:, None, :] + k[:, :, None] * u[None] - (a * s)[:, :, None] * ez  # lower arms s_i (n, 3, 3)
+        Bp = -(a * s)[:, :, None] * u[None] + (a * c)[:, :, None] * ez  # B_i'
+        Bpp = -(a * c)[:, :, None] * u[None] - (a * s)[:, :, None] * ez  # B_i''
+        jt = np.einsum("nij,nij->ni", S, Bp)  # J_theta diagonal
+        Sinv = np.linalg.inv(S)
+        J = Sinv * jt[:, None, :]
+        th_d = np.linalg.solve(J, p_dot[:, :, None])[:, :, 0]
+        pd = np.einsum("nij,nj->ni", J, th_d)
+        sd = pd[:, None, :] - Bp * th_d[:, :, None]  # s_i_dot
+        q = np.einsum("nij,nij->ni", S, Bpp) * th_d**2 - np.einsum("nij,nij->ni", sd, sd)
+        jdw = np.einsum("nij,nj->ni", Sinv, q)
+        th_dd = np.linalg.solve(J, (p_ddot - jdw)[:, :, None])[:, :, 0]
+        return th_d, th_dd
+
     # -- velocities ----------------------------------------------------------
     def arm_vectors(self, theta: Vector, p: Vector):
         """Lower-arm vectors s_i, elbow tangents B_i' and curvatures B_i'' (rows, m)."""
