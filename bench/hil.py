@@ -76,13 +76,13 @@ def main() -> None:
     lock_speed = lock["timing"]["realtime_factor"]
     p99_target = f"<= 1.5x baseline ({1.5 * bare_p99:.0f} us)" + (" and <= 300 us" if bare_p99 <= 200 else "")
     print(f"\nbaseline: bare 1 kHz loop ({bare['setup']}): lateness p50 / p99 / max "
-          f"{bare['p50'] * 1e6:.0f} / {bare_p99:.0f} / {bare['max'] * 1e6:.0f} us; "
+          f"{bare['p50'] * 1e6:.1f} / {bare_p99:.1f} / {bare['max'] * 1e6:.0f} us; "
           f"in-process sim {sim_speed:.2f}x real time")
     print("\n| figure | measured | baseline, ratio | target |\n|---|---|---|---|")
     print(f"| real-time runs completed, watchdog trips | {completed} of {len(rts)}, {trips} trips | - | all, 0 |")
     print(f"| real time: missed commands (worst run) | {100 * missed.max():.2f} % (by cause: "
           f"{', '.join(f'{c} {n}' for c, n in by_cause.items()) or 'none'}) | - | <= 0.5 % |")
-    print(f"| real time: tick lateness p99 (worst run) | {p99.max():.0f} us | bare loop {bare_p99:.0f} us, "
+    print(f"| real time: tick lateness p99 (worst run) | {p99.max():.1f} us | bare loop {bare_p99:.1f} us, "
           f"{p99.max() / max(bare_p99, 1e-9):.2f}x | {p99_target} |")
     f = rts[-1]["timing"]["feedback_to_command_us"]
     print(f"| real time: feedback to command p50 / p99 / max (last run) | {f['p50']:.0f} / {f['p99']:.0f} / {f['max']:.0f} us "
