@@ -37,7 +37,7 @@ from delta_hil.core.telemetry import Telemetry
 
 from .experiment import RunResult, summarise, write_run
 from .runfolder import RunFolder
-from .timing import attribute, plot_timing
+from .timing import attribute, percentiles_us, plot_timing
 
 __all__ = ["launch"]
 
@@ -149,14 +149,6 @@ class _Flood(threading.Thread):
     def stop(self) -> None:
         self._stop_event.set()
         self.join(timeout=5.0)
-
-
-def _percentiles_us(x: np.ndarray) -> dict[str, float] | None:
-    x = x[np.isfinite(x)]
-    if x.size == 0:
-        return None
-    return {"p50": round(float(np.percentile(x, 50)) * 1e6, 1), "p99": round(float(np.percentile(x, 99)) * 1e6, 1),
-            "max": round(float(np.max(x)) * 1e6, 1)}
 
 
 def launch(cfg: Config, spec: RunSpec, faults: list[FaultSpec], folder: RunFolder, log_name: str, bus_choice: str,
@@ -323,8 +315,8 @@ def _collect(cfg: Config, out: Path, duration: float, procs, tap: _Tap, bus_conf
         if ctl_file.exists():
             with np.load(ctl_file) as f:
                 ctl_timing = {key: f[key] for key in f.files}
-        timing["tick_lateness_us"] = _percentiles_us(plant_timing["lateness_s"]) if report["mode"] == "realtime" else None
-        timing["feedback_to_command_us"] = _percentiles_us(plant_timing["latency_s"])
+        timing["tick_lateness_us"] = percentiles_us(plant_timing["lateness_s"]) if report["mode"] == "realtime" else None
+        timing["feedback_to_command_us"] = percentiles_us(plant_timing["latency_s"])
         if plant_timing.get("t_feedback") is not None and plant_timing["t_feedback"].size:
             timing["_first_tick_wall"] = float(plant_timing["t_feedback"][0])
         if "t_feedback" in plant_timing:

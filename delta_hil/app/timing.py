@@ -28,7 +28,7 @@ from typing import Any
 
 import numpy as np
 
-__all__ = ["CAUSES", "COMPONENTS", "attribute", "plot_timing", "dominant_cause"]
+__all__ = ["CAUSES", "COMPONENTS", "attribute", "plot_timing", "dominant_cause", "percentiles_us"]
 
 CAUSES = ("controller", "plant", "bus")
 COMPONENTS = ("feedback_transport", "controller_wake", "controller_compute", "command_transport", "plant_pickup")
@@ -42,7 +42,8 @@ def _pad(x: np.ndarray | None, n: int) -> np.ndarray:
     return out
 
 
-def _percentiles_us(x: np.ndarray) -> dict[str, float] | None:
+def percentiles_us(x: np.ndarray) -> dict[str, float] | None:
+    """p50, p99 and max of the finite values of x [s], in us (None when there are none)."""
     x = x[np.isfinite(x)]
     if x.size == 0:
         return None
@@ -79,7 +80,7 @@ def attribute(plant: Mapping[str, np.ndarray], ctl: Mapping[str, np.ndarray] | N
     overrun_s = np.asarray(plant.get("overrun_s", np.zeros(0)))
     return {
         "misses_by_cause": {c: int(np.sum(causes == c)) for c in CAUSES},
-        "components_us": {name: _percentiles_us(ch[name]) for name in COMPONENTS},
+        "components_us": {name: percentiles_us(ch[name]) for name in COMPONENTS},
         "plant_overruns": {"count": int(overrun_s.size), "total_ms": round(float(overrun_s.sum()) * 1e3, 3),
                            "max_ms": round(float(overrun_s.max()) * 1e3, 3) if overrun_s.size else 0.0},
         "_causes": causes,
