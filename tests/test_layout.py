@@ -69,3 +69,18 @@ def test_the_wheel_ships_the_dbc_and_the_type_marker(tmp_path):
     assert shipped == (ROOT / "dbc" / "delta_hil.dbc").read_bytes()  # the file people edit is the file that ships
     entry_points = next(n for n in names if n.endswith("entry_points.txt"))
     assert "udp_loopback = delta_hil.core.loopback:LoopbackBus" in zipfile.ZipFile(wheel).read(entry_points).decode()
+
+
+def test_a_source_tree_that_is_not_installed_finds_its_own_dbc(tmp_path):
+    """``python -m controller`` inside a checkout imports the tree, not the installed package: no resource package
+    ``delta_hil.dbc`` there, so the protocol is the tree's own dbc/ file (site processing off: no editable finder)."""
+    tree = _copy_tree(tmp_path)
+    shutil.rmtree(tree / "dbc")
+    (tree / "dbc").mkdir()
+    shutil.copy(ROOT / "dbc" / "delta_hil.dbc", tree / "dbc" / "delta_hil.dbc")  # the file only, not a package
+    site = next(p for p in sys.path if p.endswith("site-packages"))
+    code = "from delta_hil.core.protocol import DBC_PATH, load_database; load_database(); print(DBC_PATH)"
+    r = subprocess.run([sys.executable, "-S", "-c", code], cwd=tree, capture_output=True, text=True, timeout=120,
+                       env={"PYTHONPATH": f"{tree}:{site}", "PATH": "/usr/bin:/bin"})
+    assert r.returncode == 0, r.stderr
+    assert Path(r.stdout.strip()) == tree / "dbc" / "delta_hil.dbc"

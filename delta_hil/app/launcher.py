@@ -185,7 +185,8 @@ def launch(cfg: Config, spec: RunSpec, faults: list[FaultSpec], folder: RunFolde
             flood.start()
         for name, module in (("controller", "controller"), ("plant", "plant_emulator")):
             with open(out / f"{name}.log", "w") as log:
-                procs[name] = subprocess.Popen([sys.executable, "-m", module, *common], stdout=log, stderr=subprocess.STDOUT,
+                # -P: the nodes import what this interpreter imports, not a source tree in the current folder
+                procs[name] = subprocess.Popen([sys.executable, "-P", "-m", module, *common], stdout=log, stderr=subprocess.STDOUT,
                                                stdin=subprocess.DEVNULL)
         aborted = _supervise(procs, tap, duration)
     except KeyboardInterrupt:

@@ -54,8 +54,17 @@ __all__ = [
     "worst_case_bus_load",
 ]
 
+def _packaged_dbc() -> Path:
+    """The DBC as installed (resource package ``delta_hil.dbc``), or, imported from a source tree that is not
+    installed (``python -m controller`` inside a checkout), that tree's own ``dbc/delta_hil.dbc``."""
+    try:
+        return Path(str(files("delta_hil.dbc").joinpath("delta_hil.dbc")))
+    except ModuleNotFoundError:
+        return Path(__file__).resolve().parents[2] / "dbc" / "delta_hil.dbc"
+
+
 #: the protocol's DBC file as installed with the package (override with the DELTA_HIL_DBC environment variable or --dbc)
-DBC_PATH = Path(str(files("delta_hil.dbc").joinpath("delta_hil.dbc")))
+DBC_PATH = _packaged_dbc()
 
 #: the messages the nodes need
 MESSAGES = ("Command", "Feedback1", "Feedback2", "PlantControl", "PlantStatus", "ControllerStatus")
