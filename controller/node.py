@@ -95,7 +95,10 @@ class ControllerNode(Node):
                 if stale:
                     return stale  # the newest there is
                 continue  # a timeout, or a wake-up to send a delayed frame (fault injection)
-            if self.realtime and self.ctl.tick and (age := time.time() - arrival(frame)) > self.backlog_s:
+            rx = arrival(frame)
+            age = time.time() - rx
+            old = self.realtime and age > self.backlog_s  # it waited at the socket: this process was stopped
+            if old and self.ctl.tick:
                 self.stalled = True
                 self.ctl.trip("feedback_missing", f"the controller itself stalled: frames waited {age * 1e3:.0f} ms at its "
                                                   f"socket (more than {self.backlog_s * 1e3:g} ms) at tick {self.ctl.tick}; "
@@ -121,8 +124,8 @@ class ControllerNode(Node):
             self.e2e_in_row[frame.arbitration_id] = 0
             done = self.assembler.feed(name, v, frame.data[1] & 0x0F, self.ctl.tick)
             if done is not None:
-                self._rx_time = rx = arrival(frame)
-                if self.realtime and time.time() - rx > self.backlog_s:
+                self._rx_time = rx
+                if old:
                     if stale:
                         self.skipped_backlog += 1
                     stale = done

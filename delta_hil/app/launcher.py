@@ -203,9 +203,7 @@ def launch(cfg: Config, spec: RunSpec, faults: list[FaultSpec], folder: RunFolde
         tap_bus.shutdown()
     wall = time.perf_counter() - t_start
     extra: list[Path] = []
-    result, report = _collect(cfg, out, duration, procs, tap, bus_config, bus_choice, log_path, aborted, wall, extra)
-    first = report["timing"].pop("_first_tick_wall", None)
-    report["timing"]["startup_s"] = round(first - t_launch, 3) if first else None
+    result, report = _collect(cfg, out, duration, procs, tap, bus_config, bus_choice, log_path, aborted, wall, t_launch, extra)
     report["faults"] = _fault_report(faults, out)
     return report, write_run(out, result, report, plots=plots) + extra + [log_path]
 
@@ -281,8 +279,9 @@ def _read_json(path: Path) -> dict[str, Any]:
 
 
 def _collect(cfg: Config, out: Path, duration: float, procs, tap: _Tap, bus_config, choice: str, log_path: Path,
-             aborted: str, wall: float, files: list[Path]) -> tuple[RunResult, dict[str, Any]]:
-    """Merge the nodes' results into one RunResult and its report; figures it draws are added to ``files``."""
+             aborted: str, wall: float, t_launch: float, files: list[Path]) -> tuple[RunResult, dict[str, Any]]:
+    """Merge the nodes' results into one RunResult and its report (``t_launch``: wall clock when the launch began);
+    figures it draws are added to ``files``."""
     plant, ctl = _read_json(out / "plant.json"), _read_json(out / "controller.json")
     Ts = cfg.timing.sample_time_s
     tel = Telemetry(int(round(duration / Ts)), Ts)
@@ -307,7 +306,8 @@ def _collect(cfg: Config, out: Path, duration: float, procs, tap: _Tap, bus_conf
     timing_file = out / "plant_timing.npz"
     timing: dict[str, Any] = {"ticks": n, "missed_commands": plant.get("missed_commands"),
                               "late_commands": plant.get("late_commands"),
-                              "realtime_factor": round(n * Ts / plant["wall_s"], 3) if plant.get("wall_s") else None}
+                              "realtime_factor": round(n * Ts / plant["wall_s"], 3) if plant.get("wall_s") else None,
+                              "startup_s": None}
     if timing_file.exists():
         with np.load(timing_file) as f:
             plant_timing = {key: f[key] for key in f.files}
@@ -318,8 +318,8 @@ def _collect(cfg: Config, out: Path, duration: float, procs, tap: _Tap, bus_conf
                 ctl_timing = {key: f[key] for key in f.files}
         timing["tick_lateness_us"] = percentiles_us(plant_timing["lateness_s"]) if report["mode"] == "realtime" else None
         timing["feedback_to_command_us"] = percentiles_us(plant_timing["latency_s"])
-        if plant_timing.get("t_feedback") is not None and plant_timing["t_feedback"].size:
-            timing["_first_tick_wall"] = float(plant_timing["t_feedback"][0])
+        if "t_feedback" in plant_timing and plant_timing["t_feedback"].size:
+            timing["startup_s"] = round(float(plant_timing["t_feedback"][0]) - t_launch, 3)
         if "t_feedback" in plant_timing:
             found = attribute(plant_timing, ctl_timing)
             timing.update({key: found[key] for key in ("misses_by_cause", "plant_overruns", "components_us")})

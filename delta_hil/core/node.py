@@ -211,16 +211,8 @@ class Node:
 
     # -- to implement ----------------------------------------------------------
     def run(self) -> None:
-        """Handshake, the ticks, then :meth:`finish`."""
+        """Handshake, the ticks, then the results file (:meth:`write_results`)."""
         raise NotImplementedError
-
-    def results(self) -> dict[str, Any]:
-        """What this node adds to its results file."""
-        return {}
-
-    @classmethod
-    def add_options(cls, ap: argparse.ArgumentParser) -> None:
-        """Options of this node only."""
 
     # -- shared ----------------------------------------------------------------
     def status_due(self, k: int) -> bool:
@@ -261,7 +253,6 @@ class Node:
         """Parse, build, run; exit 0 completed, 1 otherwise, 2 bad usage or environment (one line on stderr)."""
         try:
             ap = node_parser(cls.prog, cls.description)
-            cls.add_options(ap)
             args = ap.parse_args(argv)
             stop = StopFlag()
             ctx = NodeContext(args, receiver=cls.receiver)
