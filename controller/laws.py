@@ -28,8 +28,6 @@ import math
 from importlib.metadata import entry_points
 from typing import TYPE_CHECKING, ClassVar, NamedTuple
 
-import numpy as np
-
 from delta_hil.core.dynamics import DeltaDynamics
 from delta_hil.core.params import ConfigError
 
@@ -95,8 +93,7 @@ class GPISmith(ControlLaw):
     def volts(self, k: int, theta: Triple, est: Estimate) -> tuple[list[float], list[float]]:
         c = self.ctl
         d, wp = c.d, c.weights_list[1]
-        rows = c.reference.rows
-        ref = rows[c.reference.index(k + d)] if c.preview else rows[c.reference.index(k)]
+        ref = c.reference.row(k + d if c.preview else k)
         th_f_old, om_f_old = self.hist_f[(k - d) % (d + 1)]
         v, pred = [], []
         for j in range(3):
@@ -128,7 +125,7 @@ class ADRC(ControlLaw):
 
     def volts(self, k: int, theta: Triple, est: Estimate) -> tuple[list[float], list[float]]:
         c = self.ctl
-        r = c.reference.rows[c.reference.index(k)]
+        r = c.reference.row(k)
         v, pred = [], []
         for j in range(3):
             pn = est.z[j][0]
@@ -146,9 +143,8 @@ class PD(ControlLaw):
     def __init__(self, ctl: Controller) -> None:
         super().__init__(ctl)
         cfg = ctl.config
-        dyn = DeltaDynamics(cfg.robot)
-        volts_per_nm = cfg.drive.Ra / (cfg.drive.N * cfg.drive.K1)  # nominal motor model, eq. (15)
-        self.gravity_volts = (np.array([dyn.gravity_torque(th) for th in ctl.reference.theta]) * volts_per_nm).tolist()
+        self.dynamics = DeltaDynamics(cfg.robot)
+        self.volts_per_nm = cfg.drive.Ra / (cfg.drive.N * cfg.drive.K1)  # nominal motor model, eq. (15)
         self.alpha = 1.0 - math.exp(-2.0 * math.pi * cfg.controller.velocity_filter_hz * ctl.Ts)
 
     def reset(self) -> None:
@@ -156,8 +152,8 @@ class PD(ControlLaw):
 
     def volts(self, k: int, theta: Triple, est: Estimate) -> tuple[list[float], list[float]]:
         c = self.ctl
-        i = c.reference.index(k)
-        r, g, prev = c.reference.rows[i], self.gravity_volts[i], c.theta_prev
+        r, prev = c.reference.row(k), c.theta_prev
+        g = self.dynamics.gravity_torque(r[0]) * self.volts_per_nm  # at the reference pose, per tick (about 40 us)
         v, pred = [], []
         for j in range(3):
             if k:

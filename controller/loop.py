@@ -77,24 +77,32 @@ class Controller:
         n, p = 2, cp.model_order
         self.observer = GPIObserver(n, p, self.b0, [r.tolist() for r in self._poles(n + 1 + p)], Ts, cp.discretisation)
         self.weights_list = (taylor_weights(p, 0.0).tolist(), taylor_weights(p, self.T).tolist())
-        # reference, sampled ahead for the whole run (+ the preview horizon)
+        # reference, sampled ahead in chunks (+ the preview horizon)
         self.path = CartesianPath(cfg.trajectory)
         self.duration_s = duration_s if duration_s is not None else self.path.default_duration_s
         ticks = int(round(self.duration_s / Ts)) + self.d + 2
         self.reference = ReferenceTable(JointReference(self.path, cfg.robot), Ts, ticks)
-        self.theta_start = self.reference.rows[0][0]
+        self.theta_start = self.reference.row(0)[0]
         sp = cfg.safety
         self.limits = (math.radians(sp.joint_min_deg), math.radians(sp.joint_max_deg))
         self.max_step = sp.max_joint_speed_rad_s * Ts
-        lo, hi = self.limits
-        bad = np.argwhere((self.reference.theta < lo) | (self.reference.theta > hi))
-        if bad.size:
-            k, j = bad[0]
-            raise ConfigError(f"the reference leaves the joint limits: joint {j + 1} at "
-                              f"{math.degrees(self.reference.theta[k, j]):.1f} deg at t = {k * Ts:.3f} s "
-                              f"(safety.joint_min_deg / joint_max_deg = {sp.joint_min_deg:g} / {sp.joint_max_deg:g})")
+        self._check_reference(ticks)
         self.strategy: ControlLaw = law_class(self)
         self.reset()
+
+    def _check_reference(self, ticks: int) -> None:
+        """ConfigError when the reference leaves the joint limits anywhere in the run: checked up to where the path
+        starts repeating itself plus one period (:attr:`CartesianPath.repeats_s`), which covers a run of any length."""
+        t0, period = self.path.repeats_s
+        theta = self.reference.sample(0, min(ticks, int(math.ceil((t0 + period) / self.Ts)) + 2))[0]
+        lo, hi = self.limits
+        bad = np.argwhere((theta < lo) | (theta > hi))
+        if bad.size:
+            k, j = bad[0]
+            sp = self.config.safety
+            raise ConfigError(f"the reference leaves the joint limits: joint {j + 1} at {math.degrees(theta[k, j]):.1f} deg "
+                              f"at t = {k * self.Ts:.3f} s (safety.joint_min_deg / joint_max_deg = "
+                              f"{sp.joint_min_deg:g} / {sp.joint_max_deg:g})")
 
     def _poles(self, degree: int) -> list[np.ndarray]:
         """Designed observer poles per joint from the configuration."""
@@ -191,9 +199,8 @@ class Controller:
 
     def signals(self, k: int) -> dict[str, tuple[float, ...]]:
         """The controller's telemetry groups for tick k, after its step (SI units)."""
-        r = self.reference
-        i = r.index(k)
-        return {"theta_ref": r.theta[i], "p_ref": r.p[i], "dac_code": self.codes, "theta_meas": self.theta_meas,
+        r = self.reference.row(k)
+        return {"theta_ref": r[0], "p_ref": r[3], "dac_code": self.codes, "theta_meas": self.theta_meas,
                 "theta_hat": self.theta_hat, "omega_hat": self.omega_hat, "psi_now": self.psi_now,
                 "psi_pred": self.psi_pred, "v_cmd": self.v_cmd, "v_applied": self.v_applied}
 

@@ -13,19 +13,17 @@ their E2E check, on an implausible encoder step or a joint past its limits, and
 when the plant reports its watchdog tripped; it stops when feedback stops for
 ``safety.feedback_timeout_s``. It enables the plant's amplifiers (PlantControl)
 when it is ready, and never re-enables them by itself after a trip. Results in ``--out``:
-``controller.rows`` (its telemetry per tick, streamed: a SIGKILL loses at most
-the last 100 ticks) and ``controller.json``.
+``controller.rows`` (its telemetry and timing per tick, streamed through a ring
+buffer: a SIGKILL loses at most the last 1.2 s) and ``controller.json``.
 """
 from __future__ import annotations
 
 import time
 from collections.abc import Sequence
 
-import numpy as np
-
 from delta_hil.core.node import Node, NodeContext, StopFlag, arrival
 from delta_hil.core.run import RunStatus
-from delta_hil.core.telemetry import Telemetry
+from delta_hil.core.telemetry import CONTROLLER_TIMING, GROUPS, PLANT_GROUPS, RowStream
 from delta_hil.core.ticks import FeedbackAssembler
 
 from .loop import Controller
@@ -50,9 +48,11 @@ class ControllerNode(Node):
         self.ticks = int(round(self.ctl.duration_s / self.ctl.Ts))
         self.lsb = ctx.config.daq.dac_lsb_v
         self.feedback_timeout = ctx.config.safety.feedback_timeout_s
-        self.telemetry = Telemetry(self.ticks, self.ctl.Ts)
-        self.rows = self.telemetry.stream(ctx.out / "controller.rows",
-                                          tuple(g for g in self.telemetry.data if g not in Telemetry.PLANT_GROUPS))
+        # per tick: its telemetry groups, and for the attribution of misses (wall clock, time.time(), shared with the
+        # plant's records): the feedback pair complete at the socket (receive timestamp), read by the controller,
+        # Command k computed and about to be encoded and handed to the bus
+        groups = tuple(g for g, *_ in GROUPS if g not in PLANT_GROUPS) + CONTROLLER_TIMING
+        self.rows = RowStream(ctx.out / "controller.rows", groups, self.Ts)
         self.assembler = FeedbackAssembler()
         self.stale = 0
         self.plant_status: str | None = None
@@ -61,10 +61,6 @@ class ControllerNode(Node):
         self.e2e_in_row: dict[int, int] = {}  # per feedback ID: rejected frames in a row
         self.e2e_limit = ctx.config.safety.e2e_fault_after
         self.law_dbc_name = self.ctl.strategy.dbc_name
-        # per tick, for the attribution of misses (wall clock, time.time(), shared with the plant's records)
-        self.t_feedback_rx = np.full(self.ticks, np.nan)  # the feedback pair complete at the socket (receive timestamp)
-        self.t_wake = np.full(self.ticks, np.nan)  # ... read by the controller
-        self.t_sent = np.full(self.ticks, np.nan)  # Command k computed, about to be encoded and handed to the bus
         # a pair older than this when read is a backlog (the controller itself was stopped): the plant's watchdog has
         # tripped by then, so the controller skips to the newest feedback and faults with the reason
         self.backlog_s = max(ctx.config.safety.watchdog_s, 10 * self.Ts)
@@ -167,9 +163,8 @@ class ControllerNode(Node):
                 self.ctx.send("Command", {"Tick": k % 1024, "V1": codes[0] * self.lsb, "V2": codes[1] * self.lsb,
                                           "V3": codes[2] * self.lsb}, k * ctl.Ts, strict=False)
                 if k < self.ticks:
-                    self.t_feedback_rx[k], self.t_wake[k], self.t_sent[k] = self._rx_time, t_wake, t_sent
-                    self.telemetry.record(k, ctl.signals(k))
-                    self.rows.write(k)
+                    self.rows.record(k, ctl.signals(k))
+                    self.rows.record(k, {"t_feedback_rx": self._rx_time, "t_wake": t_wake, "t_sent": t_sent})
                 if self.status_due(k):
                     self._send_status("fault" if ctl.fault else "running")
                 if ctl.tick >= self.ticks:
@@ -191,10 +186,8 @@ class ControllerNode(Node):
             self.ctx.send("PlantControl", {"Request": "disable"})
         self._send_status("finished" if self.status == RunStatus.COMPLETED else "fault")
         self.rows.close()
-        n = min(self.ctl.tick, self.ticks)
-        np.savez(self.ctx.out / "controller_timing.npz", t_feedback_rx=self.t_feedback_rx[:n], t_wake=self.t_wake[:n],
-                 t_sent=self.t_sent[:n])
         self.write_results({"ticks": self.ctl.tick, "skipped_backlog": self.skipped_backlog, "fault": self.ctl.fault,
+                            "reference_waits": self.ctl.reference.waits,
                             "fault_code": self.ctl.fault_code,
                             "stale_feedback": self.stale, "b0": list(self.ctl.b0), "law": self.ctl.law,
                             "faults_injected": self.ctx.faults.events})

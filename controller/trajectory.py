@@ -13,6 +13,8 @@ The paper's line ends where the circle starts: (radius, 0, z_start).
 from __future__ import annotations
 
 import math
+import queue
+import threading
 from dataclasses import dataclass
 
 import numpy as np
@@ -21,6 +23,8 @@ from delta_hil.core.kinematics import Geometry, solve3
 from delta_hil.core.params import RobotParams, TrajectoryParams
 
 __all__ = ["blend", "blend_many", "CartesianPath", "JointReference", "ReferenceTable"]
+
+Triple = tuple[float, float, float]
 
 # s(tau) and its integral and derivatives, as power-series coefficients (ascending powers)
 _S_ARR = np.array([0, 0, 0, 0, 0, 126, -420, 540, -315, 70], dtype=float)
@@ -71,6 +75,17 @@ class CartesianPath:
     def default_duration_s(self) -> float:
         """Duration that covers the whole planned experiment [s]."""
         return self.params.default_duration_s
+
+    @property
+    def repeats_s(self) -> tuple[float, float]:
+        """(t0, period) [s]: from t0 on the path repeats itself with this period (0: it stays where it is).
+
+        The paper's circle is periodic once at constant speed; the hold and the point-to-point move rest at their
+        end. Checking the path on [0, t0 + period] checks it for a run of any length."""
+        tp = self.params
+        if tp.kind == "paper":
+            return self.constant_speed_s, tp.period_s
+        return (tp.hold_s + tp.line_s if tp.kind == "point" else 0.0), 0.0
 
     def line_end(self) -> np.ndarray:
         tp = self.params
@@ -154,20 +169,66 @@ class JointReference:
 
 
 class ReferenceTable:
-    """The joint references sampled once per tick ahead of the run (the 1 ms path only indexes).
+    """The joint references per tick, sampled ahead in chunks (the 1 ms path only looks rows up).
 
-    Row k holds the reference at t = k Ts; rows past the end repeat the last one.
+    Row k holds the reference at t = k Ts; rows past ``ticks`` repeat the last
+    one. Memory does not grow with the run: a chunk of ``chunk`` rows is
+    sampled (vectorised, :meth:`JointReference.sample`) by a worker thread
+    while the loop is still in the chunk before, and chunks behind the loop are
+    dropped. The rows equal a whole-run table bit for bit (the sampling is
+    elementwise in t). A row whose chunk is not ready yet is sampled on the
+    spot and counted in :attr:`waits` (it costs the tick about a millisecond).
     """
 
-    def __init__(self, ref: JointReference, Ts: float, ticks: int) -> None:
-        self.Ts = Ts
-        self.theta, self.theta_dot, self.theta_ddot, self.p = ref.sample(np.arange(ticks) * Ts)
-        #: (theta*, theta*_dot, theta*_ddot) per tick as float tuples, for the 1 ms path
-        self.rows = [(tuple(a), tuple(b), tuple(c)) for a, b, c in zip(self.theta.tolist(), self.theta_dot.tolist(), self.theta_ddot.tolist())]
+    def __init__(self, ref: JointReference, Ts: float, ticks: int, chunk: int = 4096) -> None:
+        self.ref, self.Ts, self.ticks, self.chunk = ref, Ts, max(1, ticks), chunk
+        self.waits = 0
+        self._chunks: dict[int, list[tuple[Triple, Triple, Triple, Triple]]] = {}
+        self._current = -1  # the chunk the loop reads now
+        self._lock = threading.Lock()
+        self._wanted: queue.SimpleQueue[int] = queue.SimpleQueue()
+        self._fill(0)
+        self._worker = threading.Thread(target=self._work, name="reference", daemon=True)
+        self._worker.start()
 
     def __len__(self) -> int:
-        return len(self.theta)
+        return self.ticks
 
-    def index(self, k: int) -> int:
-        """Row for tick k, clamped to the table (the reference holds its last value)."""
-        return k if k < len(self.theta) else len(self.theta) - 1
+    def sample(self, a: int, b: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """Rows a..b-1 as (n, 3) arrays theta*, theta*_dot, theta*_ddot [rad, /s, /s^2] and p* [m] (rows past the
+        table repeat its last one)."""
+        k = np.minimum(np.arange(a, b), self.ticks - 1)
+        return self.ref.sample(k * self.Ts)
+
+    def _fill(self, c: int) -> None:
+        th, thd, thdd, p = self.sample(c * self.chunk, min(self.ticks, (c + 1) * self.chunk))
+        rows = list(zip(map(tuple, th.tolist()), map(tuple, thd.tolist()), map(tuple, thdd.tolist()), map(tuple, p.tolist())))
+        with self._lock:
+            self._chunks[c] = rows
+
+    def _work(self) -> None:
+        while True:
+            c = self._wanted.get()
+            if c not in self._chunks:
+                self._fill(c)
+
+    def _rows(self, c: int) -> list[tuple[Triple, Triple, Triple, Triple]]:
+        if c != self._current:  # the loop entered chunk c: drop what is behind it, ask for the next one
+            self._current = c
+            with self._lock:
+                for old in [i for i in self._chunks if i < c - 1]:
+                    del self._chunks[old]
+            if (c + 1) * self.chunk < self.ticks:
+                self._wanted.put(c + 1)
+        rows = self._chunks.get(c)
+        if rows is None:
+            self.waits += 1
+            self._fill(c)
+            rows = self._chunks[c]
+        return rows
+
+    def row(self, k: int) -> tuple[Triple, Triple, Triple, Triple]:
+        """(theta*, theta*_dot, theta*_ddot, p*) at tick k as float tuples [rad, rad/s, rad/s^2, m]."""
+        k = k if k < self.ticks else self.ticks - 1
+        c = k // self.chunk
+        return self._rows(c)[k - c * self.chunk]

@@ -10,7 +10,7 @@ class MyADRC(ControlLaw):
 
     def volts(self, k: int, theta: tuple[float, float, float], est: Estimate) -> tuple[list[float], list[float]]:
         c = self.ctl  # the controller: gains k0, k1, b0 per joint, the reference table, the delay d
-        ref = c.reference.rows[c.reference.index(k)]  # (theta*, theta*', theta*'') at tick k [rad, rad/s, rad/s^2]
+        ref = c.reference.row(k)  # (theta*, theta*', theta*'', p*) at tick k [rad, rad/s, rad/s^2, m]
         volts, psi = [], []
         for j in range(3):
             e = est.theta[j] - ref[0][j]  # observer's angle minus the reference

@@ -20,23 +20,25 @@ not move again until an explicit PlantControl "enable"; a fresh command stream
 is not enough. Once tripped in lockstep the plant stops waiting for commands.
 SIGINT/SIGTERM: 0 V, status "aborted", results written.
 
-Results in ``--out``: ``plant.rows`` (true joint angles and platform position per
-tick, streamed; see :class:`delta_hil.core.telemetry.RowStream`), ``plant_timing.npz`` (per-tick lateness, feedback-to-command latency,
-misses) and ``plant.json`` (status, counts, figures).
+Results in ``--out``: ``plant.rows`` (per tick: true joint angles and platform
+position, wake-up lateness, feedback-to-command latency, when feedback went out
+and the command arrived and was read, missed; streamed through a ring buffer,
+see :class:`delta_hil.core.telemetry.RowStream`) and ``plant.json`` (status,
+counts, figures).
 """
 from __future__ import annotations
 
+import math
 import time
 from collections.abc import Sequence
 from typing import Any
 
 import can
-import numpy as np
 
 from delta_hil.core.clock import TickClock
 from delta_hil.core.node import Node, NodeContext, StopFlag, arrival
 from delta_hil.core.run import RunStatus
-from delta_hil.core.telemetry import Telemetry
+from delta_hil.core.telemetry import PLANT_GROUPS, PLANT_TIMING, RowStream
 from delta_hil.core.ticks import CommandGate
 
 from .plant import Plant
@@ -47,6 +49,7 @@ FAULT_COMMAND_MISSED, FAULT_DIVERGED, FAULT_REJECTED, FAULT_WATCHDOG = 1, 2, 4, 
 SPIN_S = 0.5e-3  # lockstep: poll this long before blocking (a blocking wake-up costs ~60 us per round trip)
 #: the final PlantStatus for each way a run ends
 FINAL_MODE = {RunStatus.COMPLETED: "finished", RunStatus.ABORTED: "aborted"}
+OVERRUNS_KEPT = 1000  # overruns listed one by one in plant.json (all are counted)
 
 
 class PlantNode(Node):
@@ -64,16 +67,13 @@ class PlantNode(Node):
         self.ticks = int(round(duration_s / self.Ts))
         self.clock = TickClock(self.Ts, realtime=(self.mode == "realtime"))
         self.gate = CommandGate(cfg.daq.dac_lsb_v)
-        self.telemetry = Telemetry(self.ticks, self.Ts)
-        self.rows = self.telemetry.stream(ctx.out / "plant.rows", Telemetry.PLANT_GROUPS)
-        # per tick, for the attribution of misses (wall clock, time.time(), shared with the controller's records)
-        self.lateness = np.full(self.ticks, np.nan)  # wake-up lateness [s]
-        self.latency = np.full(self.ticks, np.nan)  # feedback sent to command read [s]
-        self.t_feedback = np.full(self.ticks, np.nan)  # feedback k about to be handed to the bus
-        self.t_cmd_rx = np.full(self.ticks, np.nan)  # Command k arrived (the frame's receive timestamp), on time or late
-        self.t_cmd_read = np.full(self.ticks, np.nan)  # Command k read by the plant
-        self.missed = np.zeros(self.ticks, dtype=bool)
-        self.overruns: list[tuple[int, float]] = []  # (tick, how late the plant itself woke [s])
+        # per tick: the true state, and for the attribution of misses (wall clock, time.time(), shared with the
+        # controller's records): wake-up lateness [s], feedback sent to command read [s], feedback k handed to the
+        # bus, Command k arrived (its receive timestamp, on time or late) and read, missed (1) or not (0)
+        self.rows = RowStream(ctx.out / "plant.rows", PLANT_GROUPS + PLANT_TIMING, self.Ts)
+        self.missed = 0
+        self.overruns: list[tuple[int, float]] = []  # the first OVERRUNS_KEPT (tick, how late the plant itself woke [s])
+        self.overrun_count, self.overrun_total, self.overrun_max = 0, 0.0, 0.0
         self.faults = 0
         self.last_codes = (0, 0, 0)
         self.controller_mode: str | None = None
@@ -102,7 +102,7 @@ class PlantNode(Node):
         self.ctx.send("PlantStatus", {
             "Mode": mode, "TimingMode": self.mode, "Watchdog": self.watchdog,
             "Faults": self.faults | (FAULT_REJECTED if sum(self.ctx.codec.stats.rejected.values()) else 0),
-            "SimTime": round(k * self.Ts, 3) % 16777.216, "MissedCommands": min(16383, int(self.missed.sum())),
+            "SimTime": round(k * self.Ts, 3) % 16777.216, "MissedCommands": min(16383, self.missed),
         }, k * self.Ts)
 
     def _receive(self, timeout: float) -> tuple[str, dict[str, Any]] | None:
@@ -156,10 +156,11 @@ class PlantNode(Node):
             codes = self.gate.accept(got[1], k)
             if codes is None:
                 j = k - ((k - int(got[1]["Tick"])) % 1024)  # the tick this late answer was for
-                if 0 <= j < self.ticks and np.isnan(self.t_cmd_rx[j]):
-                    self.t_cmd_rx[j] = rx
+                seen = self.rows.get(j, "t_cmd_rx")
+                if seen is not None and math.isnan(seen):
+                    self.rows.update(j, "t_cmd_rx", rx)
                 continue
-            self.t_cmd_rx[k], self.t_cmd_read[k] = rx, time.time()
+            self.rows.record(k, {"t_cmd_rx": rx, "t_cmd_read": time.time()})
             if late_read and rx > until_wall:
                 self.gate.late += 1
                 return None
@@ -194,18 +195,18 @@ class PlantNode(Node):
                 self.end(RunStatus.ABORTED, self.stop.reason)
                 break
             deadline = self.clock.deadline(k)
-            self.lateness[k] = late = self.clock.wait_until(deadline)
+            late = self.clock.wait_until(deadline)
             if realtime and late > self.Ts:  # the plant itself stalled: simulated time slips, the controller is not blamed
-                self.overruns.append((k, late))
+                self._overrun(k, late)
                 self.clock.reanchor(k)
                 deadline = self.clock.deadline(k)
             self.ctx.node_fault(k * self.Ts)
-            self.t_feedback[k] = time.time()  # handed to the bus (the transport is measured from here)
+            t_handed = time.time()  # feedback handed to the bus (the transport is measured from here)
             self._send_feedback(k)
             t_fb = time.perf_counter()
             t_fb_wall = time.time()
-            self.telemetry.record(k, {"theta_true": self.plant.theta, "p_true": self.plant.p})
-            self.rows.write(k)
+            self.rows.record(k, {"theta_true": self.plant.theta, "p_true": self.plant.p, "lateness_s": late,
+                                 "t_feedback": t_handed, "missed": 0.0})
             if self.watchdog == "tripped" and not realtime:
                 until = t_fb  # safe state in lockstep: nobody to wait for; still serve PlantControl
             elif realtime:  # measured from the feedback actually sent: a late plant must not blame the controller
@@ -223,11 +224,12 @@ class PlantNode(Node):
                     self.end(RunStatus.FAULT, f"the controller sent no command for tick {k} within the lockstep liveness "
                                               f"limit of {self.spec.liveness_timeout_s:g} s (wall clock)")
                     break
-                self.missed[k] = True
+                self.missed += 1
+                self.rows.record(k, {"missed": 1.0})
                 self.faults |= FAULT_COMMAND_MISSED
                 codes = self.last_codes
             else:
-                self.latency[k] = time.perf_counter() - t_fb
+                self.rows.record(k, {"latency_s": time.perf_counter() - t_fb})
                 self.last_valid = k
             self._check_watchdog(k)
             ended = self.plant.step_checked(codes)
@@ -246,6 +248,13 @@ class PlantNode(Node):
                                            f"t = {trip['last_valid_command_s']:.3f} s; not re-enabled")
         self._finish(k)
 
+    def _overrun(self, k: int, late: float) -> None:
+        self.overrun_count += 1
+        self.overrun_total += late
+        self.overrun_max = max(self.overrun_max, late)
+        if len(self.overruns) < OVERRUNS_KEPT:
+            self.overruns.append((k, late))
+
     def _controller_ready(self, timeout: float) -> bool | None:
         self._receive(timeout)
         return True if self.controller_mode in ("ready", "running") and self.plant.enabled else None
@@ -259,16 +268,13 @@ class PlantNode(Node):
             time.sleep(self.status_every * self.Ts)
         wall = self.clock.elapsed()
         self.rows.close()
-        np.savez(self.ctx.out / "plant_timing.npz", lateness_s=self.lateness[:k], latency_s=self.latency[:k],
-                 missed=self.missed[:k], t_feedback=self.t_feedback[:k], t_cmd_rx=self.t_cmd_rx[:k],
-                 t_cmd_read=self.t_cmd_read[:k], overrun_tick=np.array([o[0] for o in self.overruns], dtype=int),
-                 overrun_s=np.array([o[1] for o in self.overruns]), command_deadline_s=self.spec.command_deadline_s)
         self.write_results({
             "mode": self.mode, "ticks": int(k),
-            "ticks_planned": self.ticks, "wall_s": wall, "missed_commands": int(self.missed[:k].sum()),
+            "ticks_planned": self.ticks, "wall_s": wall, "missed_commands": self.missed,
             "late_commands": self.late_commands, "max_constraint_drift_m": self.plant.max_drift_m,
-            "plant_overruns": {"count": len(self.overruns), "total_s": round(sum(o[1] for o in self.overruns), 6),
-                               "max_s": round(max((o[1] for o in self.overruns), default=0.0), 6)},
+            "command_deadline_s": self.spec.command_deadline_s,
+            "plant_overruns": {"count": self.overrun_count, "total_s": round(self.overrun_total, 6),
+                               "max_s": round(self.overrun_max, 6), "first": [[t, round(s, 6)] for t, s in self.overruns]},
             "watchdog": {"state": self.watchdog, "timeout_s": self.watchdog_ticks * self.Ts, "trips": self.trips,
                          "enable_requests": self.enable_requests},
             "faults_injected": self.ctx.faults.events,

@@ -39,7 +39,7 @@ def test_smith_with_preview_tracks_without_lag():
     base = Config().replace(trajectory={"hold_s": 0.2, "line_s": 1.0, "ramp_s": 1.0}, timing={"delay_s": 0.02})
     th_plain, _, ctl = run_chain(base, 4.0)
     th_prev, _, _ = run_chain(base.replace(controller={"preview": True}), 4.0)
-    ref = ctl.reference.theta[: len(th_plain)]
+    ref = ctl.reference.sample(0, len(th_plain))[0]
     lag = np.max(np.abs(th_plain - ref))
     assert lag > 0.01  # the paper's form follows theta*(t - T)
     assert np.max(np.abs(th_plain[20:] - ref[:-20])) < 0.02 * lag

@@ -9,22 +9,22 @@ import numpy as np
 import pytest
 
 from delta_hil.app.cli import main
-from delta_hil.app.timing import attribute, dominant_cause
+from delta_hil.app.timing import Attribution, Distribution, attribute, dominant_cause
 from delta_hil.core.telemetry import read_rows
 
 
-def _timings(n=10, deadline=0.8e-3):
+def _timings(n=10):
     """A clean chain: feedback at 1 ms steps, 50 us to the controller, 20 us to wake, 20 us to compute, 50 us back."""
     fb = 1000.0 + np.arange(n) * 1e-3
     ctl = {"t_feedback_rx": fb + 50e-6, "t_wake": fb + 70e-6, "t_sent": fb + 90e-6}
-    plant = {"missed": np.zeros(n, dtype=bool), "t_feedback": fb, "t_cmd_rx": fb + 140e-6, "t_cmd_read": fb + 150e-6,
-             "command_deadline_s": np.array(deadline), "overrun_s": np.zeros(0)}
+    plant = {"missed": np.zeros(n), "t_feedback": fb, "t_cmd_rx": fb + 140e-6, "t_cmd_read": fb + 150e-6,
+             "lateness_s": np.full(n, 5e-6), "latency_s": np.full(n, 150e-6)}
     return plant, ctl
 
 
 def test_each_miss_is_blamed_on_the_part_of_the_chain_that_made_it_late():
     plant, ctl = _timings()
-    plant["missed"][[1, 2, 3, 4, 5]] = True
+    plant["missed"][[1, 2, 3, 4, 5]] = 1.0
     ctl["t_wake"][1] += 2e-3  # controller woke 2 ms late
     ctl["t_sent"][1] += 2e-3
     plant["t_cmd_rx"][1] += 2e-3
@@ -34,13 +34,34 @@ def test_each_miss_is_blamed_on_the_part_of_the_chain_that_made_it_late():
     plant["t_cmd_read"][3] += 1.5e-3
     plant["t_cmd_read"][4] += 1.0e-3  # on time at the socket, the plant read it late
     plant["t_cmd_rx"][5] = plant["t_cmd_read"][5] = np.nan  # sent, never arrived
-    found = attribute(plant, ctl)
+    found, acc = attribute(plant, ctl, 0.8e-3)
     assert found["misses_by_cause"] == {"controller": 2, "plant": 1, "bus": 2}
-    assert list(found["_causes"][1:6]) == ["controller", "controller", "bus", "plant", "bus"]
+    blamed = {int(k): c for c, ticks in acc.miss_ticks.items() for part in ticks for k in part}
+    assert [blamed[k] for k in range(1, 6)] == ["controller", "controller", "bus", "plant", "bus"]
     parts = found["components_us"]
     assert parts["feedback_transport"]["p50"] == pytest.approx(50.0, abs=0.5)
     assert parts["plant_pickup"]["p50"] == pytest.approx(10.0, abs=0.5)
     assert dominant_cause(found["misses_by_cause"]) in ("controller", "bus") and dominant_cause({"controller": 0}) is None
+
+
+def test_the_attribution_of_a_run_in_chunks_equals_one_chunk_and_its_percentiles_are_exact_to_the_bin():
+    rng = np.random.default_rng(7)
+    plant, ctl = _timings(5000)
+    ctl["t_wake"] += rng.lognormal(np.log(30e-6), 0.8, 5000)
+    ctl["t_sent"] = ctl["t_wake"] + 20e-6
+    plant["missed"][rng.random(5000) < 0.05] = 1.0
+    whole, _ = attribute(plant, ctl, 0.2e-3)
+    acc = Attribution(5000, 0.2e-3)
+    for a in range(0, 5000, 777):
+        acc.add(a, {k: v[a:a + 777] for k, v in {**plant, **ctl}.items()})
+    assert acc.result() == whole and sum(whole["misses_by_cause"].values()) == int(plant["missed"].sum())
+    wake = ctl["t_wake"] - ctl["t_feedback_rx"]
+    d = Distribution()
+    d.add(wake)
+    for q in (50, 99):  # the nearest-rank order statistic, within the bin's half-width
+        exact = np.sort(wake)[int(np.ceil(q / 100 * len(wake))) - 1]
+        assert d.percentile(q) == pytest.approx(exact, rel=6e-4)
+    assert d.percentile(100) == wake.max() and d.n == 5000
 
 
 def _run(tmp_path, name, *argv):

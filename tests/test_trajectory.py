@@ -71,3 +71,36 @@ def test_hold_and_point_to_point():
     assert np.allclose(ptp(0.2)[0], [0, 0, -0.4])
     assert np.allclose(ptp(1.5)[0], [0.05, 0.1, -0.45]) and np.allclose(ptp(2.0)[1], 0)
     assert ptp.default_duration_s == pytest.approx(2.5)
+
+
+@pytest.mark.parametrize("kind", ["paper", "hold", "point"])
+def test_the_path_repeats_itself_from_where_it_says(kind):
+    """CartesianPath.repeats_s is what lets the joint-limit check of a run of any length stop at t0 + period."""
+    path = CartesianPath(TrajectoryParams(kind=kind))
+    t0, period = path.repeats_s
+    ts = t0 + np.linspace(0.0, 3 * max(period, 1.0), 37)
+    ref = JointReference(path)
+    later = ts + (period if period else 7.3)
+    for a, b in zip(ref.sample(ts), ref.sample(later)):
+        assert np.allclose(a, b, rtol=0, atol=1e-9)
+    if kind == "paper":  # and not earlier: the ramp is still speeding up a little before t0
+        early = t0 - 0.5
+        assert not np.allclose(ref(early)[1], ref(early + period)[1], atol=1e-6)
+
+
+def test_the_reference_table_in_chunks_is_the_whole_run_table():
+    """Rows equal one vectorised sample of the whole run (to rounding: batched sampling rounds by batch), rows past
+    the end repeat the last, chunks behind the loop are dropped, and the same chunking gives the same rows twice."""
+    from controller.trajectory import ReferenceTable
+
+    n, Ts = 9000, 1e-3
+    whole = JOINTS.sample(np.arange(n) * Ts)
+    table = ReferenceTable(JOINTS, Ts, n, chunk=1000)
+    rows = [table.row(k) for k in range(n + 5)]
+    for i, col in enumerate(whole):
+        got = np.array([r[i] for r in rows])
+        assert np.allclose(got[:n], col, rtol=1e-12, atol=1e-12)
+        assert np.array_equal(got[n:], np.repeat(got[n - 1:n], 5, axis=0))
+    assert len(table._chunks) <= 2  # memory does not grow with the run
+    again = ReferenceTable(JOINTS, Ts, n, chunk=1000)
+    assert all(again.row(k) == rows[k] for k in range(0, n, 7))  # deterministic: lockstep and sim see the same rows

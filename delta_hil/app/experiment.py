@@ -19,7 +19,7 @@ import numpy as np
 from controller.loop import Controller
 from delta_hil.core.params import Config
 from delta_hil.core.run import RunStatus
-from delta_hil.core.telemetry import Telemetry
+from delta_hil.core.telemetry import Telemetry, TelemetrySource, write_csv
 from plant_emulator.plant import Plant
 
 __all__ = ["RunResult", "simulate", "summarise", "write_run", "DIVERGED_ERROR_DEG"]
@@ -33,7 +33,7 @@ class RunResult:
     """What a run produced: telemetry, how it ended, and timing."""
 
     config: Config
-    telemetry: Telemetry
+    telemetry: TelemetrySource
     status: RunStatus = RunStatus.COMPLETED
     reason: str = ""
     ended_at_s: float | None = None
@@ -91,13 +91,10 @@ def _window(ctl, duration_s: float) -> list[float]:
 
 
 def summarise(result: RunResult, mode: str = "in-process") -> dict[str, Any]:
-    """report.json content; the shape is open for the HIL figures (bus, timing)."""
+    """report.json content, accumulated chunk by chunk (a long run is never in memory at once); the shape is open
+    for the HIL figures (bus, timing)."""
     cfg, tel = result.config, result.telemetry
-    t = tel.t
     lo, hi = result.extra["window_s"]
-    # rows both sides recorded (a node killed mid-run leaves the rest of its columns empty)
-    complete = np.all(np.isfinite(tel["theta_true"]), axis=1) & np.all(np.isfinite(tel["theta_ref"]), axis=1)
-    sel = (t >= lo - 1e-9) & (t <= hi + 1e-9) & complete
     report: dict[str, Any] = {
         "status": str(result.status),
         "mode": mode,
@@ -115,20 +112,35 @@ def summarise(result: RunResult, mode: str = "in-process") -> dict[str, Any]:
     if result.status != "completed":
         report["ended_at_s"] = result.ended_at_s
         report["reason"] = result.reason
-    if np.any(sel):
-        je = np.degrees(tel["theta_true"][sel] - tel["theta_ref"][sel])
-        ce = np.linalg.norm(tel["p_true"][sel] - tel["p_ref"][sel], axis=1) * 1e3
+    n_err, je2, je_max, ce2, ce_max = 0, np.zeros(3), 0.0, 0.0, 0.0
+    n_v, v_max, saturated = 0, np.zeros(3), 0
+    for part in tel.chunks():
+        t = part.t
+        # rows both sides recorded (a node killed mid-run leaves the rest of its columns empty)
+        complete = np.all(np.isfinite(part["theta_true"]), axis=1) & np.all(np.isfinite(part["theta_ref"]), axis=1)
+        sel = (t >= lo - 1e-9) & (t <= hi + 1e-9) & complete
+        if np.any(sel):
+            je = np.degrees(part["theta_true"][sel] - part["theta_ref"][sel])
+            ce = np.linalg.norm(part["p_true"][sel] - part["p_ref"][sel], axis=1) * 1e3
+            n_err += int(sel.sum())
+            je2 += np.sum(je**2, axis=0)
+            je_max, ce2, ce_max = max(je_max, float(np.max(np.abs(je)))), ce2 + float(np.sum(ce**2)), max(ce_max, float(np.max(ce)))
+        v = part["v_cmd"][np.all(np.isfinite(part["v_cmd"]), axis=1)]
+        if len(v):
+            n_v += len(v)
+            v_max = np.maximum(v_max, np.max(np.abs(v), axis=0))
+            saturated += int(np.sum(np.any(np.abs(v) > cfg.amplifier.rail_v, axis=1)))
+    if n_err:
         report["tracking"] = {
             "window_s": [lo, hi],
-            "joint_rms_deg": np.sqrt(np.mean(je**2, axis=0)).round(4).tolist(),
-            "joint_max_deg": round(float(np.max(np.abs(je))), 4),
-            "cartesian_rms_mm": round(float(np.sqrt(np.mean(ce**2))), 4),
-            "cartesian_max_mm": round(float(np.max(ce)), 4),
+            "joint_rms_deg": np.sqrt(je2 / n_err).round(4).tolist(),
+            "joint_max_deg": round(je_max, 4),
+            "cartesian_rms_mm": round(float(np.sqrt(ce2 / n_err)), 4),
+            "cartesian_max_mm": round(ce_max, 4),
         }
-    v = tel["v_cmd"][np.all(np.isfinite(tel["v_cmd"]), axis=1)]
     report["voltage"] = {
-        "max_abs_v": np.max(np.abs(v), axis=0).round(3).tolist() if len(v) else [0.0] * 3,
-        "saturated_fraction": round(float(np.mean(np.any(np.abs(v) > cfg.amplifier.rail_v, axis=1))), 5) if len(v) else 0.0,
+        "max_abs_v": v_max.round(3).tolist(),
+        "saturated_fraction": round(saturated / n_v, 5) if n_v else 0.0,
     }
     report["plant"] = {"max_constraint_drift_m": result.extra["max_constraint_drift_m"]}
     report["config"] = cfg.to_dict()
@@ -140,7 +152,7 @@ def write_run(out: Path, result: RunResult, report: dict[str, Any], plots: bool 
     out.mkdir(parents=True, exist_ok=True)
     files = [out / "report.json", out / "telemetry.csv"]
     files[0].write_text(json.dumps(report, indent=2) + "\n")
-    result.telemetry.write_csv(files[1])
+    write_csv(result.telemetry, files[1])
     if plots and result.telemetry.n > 1:
         from .plots import plot_run  # matplotlib only when figures are wanted
 

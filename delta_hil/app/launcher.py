@@ -26,18 +26,17 @@ from pathlib import Path
 from typing import Any
 
 import can
-import numpy as np
 
 from delta_hil.core.buses import BusError, open_bus
 from delta_hil.core.faults import FaultSpec
 from delta_hil.core.params import Config, dump_config
 from delta_hil.core.protocol import Codec, frame_bits_worst_case, load_database
 from delta_hil.core.run import RunSpec, RunStatus
-from delta_hil.core.telemetry import Telemetry
+from delta_hil.core.telemetry import CONTROLLER_TIMING, PLANT_TIMING, RunRows
 
 from .experiment import RunResult, summarise, write_run
 from .runfolder import RunFolder
-from .timing import attribute, percentiles_us, plot_timing
+from .timing import Attribution, plot_timing
 
 __all__ = ["launch"]
 
@@ -284,12 +283,9 @@ def _collect(cfg: Config, out: Path, duration: float, procs, tap: _Tap, bus_conf
     figures it draws are added to ``files``."""
     plant, ctl = _read_json(out / "plant.json"), _read_json(out / "controller.json")
     Ts = cfg.timing.sample_time_s
-    tel = Telemetry(int(round(duration / Ts)), Ts)
-    for part in ("controller.rows", "plant.rows"):
-        if (out / part).exists() and (out / f"{part}.json").exists():
-            tel.merge(out / part)
-    n = min(plant.get("ticks", 0), tel.ticks)
-    tel.n = n
+    # the ticks the plant ran; without its results, what its streamed rows hold
+    rows = RunRows([out / "controller.rows", out / "plant.rows"], Ts, plant.get("ticks", int(round(duration / Ts))))
+    n = rows.n
     status = RunStatus(plant.get("status", "fault"))
     reason = plant.get("reason", "")
     if ctl.get("status") not in (None, "completed") and status == RunStatus.COMPLETED:
@@ -299,36 +295,30 @@ def _collect(cfg: Config, out: Path, duration: float, procs, tap: _Tap, bus_conf
     if not plant:
         status, reason = RunStatus.FAULT, f"the plant wrote no results (status {procs.get('plant') and procs['plant'].returncode}); see plant.log"
     window_lo = cfg.trajectory.constant_speed_s if cfg.trajectory.kind == "paper" and n * Ts > cfg.trajectory.constant_speed_s else 0.0
-    result = RunResult(cfg, tel, status=status, reason=reason, ended_at_s=None if status == RunStatus.COMPLETED else n * Ts, wall_s=wall)
+    result = RunResult(cfg, rows, status=status, reason=reason, ended_at_s=None if status == RunStatus.COMPLETED else n * Ts, wall_s=wall)
     result.extra.update(b0=ctl.get("b0", [math.nan] * 3), max_constraint_drift_m=plant.get("max_constraint_drift_m"),
                         window_s=[window_lo, n * Ts])
     report = summarise(result, mode=plant.get("mode", "unknown"))
-    timing_file = out / "plant_timing.npz"
     timing: dict[str, Any] = {"ticks": n, "missed_commands": plant.get("missed_commands"),
                               "late_commands": plant.get("late_commands"),
                               "realtime_factor": round(n * Ts / plant["wall_s"], 3) if plant.get("wall_s") else None,
                               "startup_s": None}
-    if timing_file.exists():
-        with np.load(timing_file) as f:
-            plant_timing = {key: f[key] for key in f.files}
-        ctl_file = out / "controller_timing.npz"
-        ctl_timing = None
-        if ctl_file.exists():
-            with np.load(ctl_file) as f:
-                ctl_timing = {key: f[key] for key in f.files}
-        timing["tick_lateness_us"] = percentiles_us(plant_timing["lateness_s"]) if report["mode"] == "realtime" else None
-        timing["feedback_to_command_us"] = percentiles_us(plant_timing["latency_s"])
-        if "t_feedback" in plant_timing and plant_timing["t_feedback"].size:
-            timing["startup_s"] = round(float(plant_timing["t_feedback"][0]) - t_launch, 3)
-        if "t_feedback" in plant_timing:
-            found = attribute(plant_timing, ctl_timing)
-            timing.update({key: found[key] for key in ("misses_by_cause", "plant_overruns", "components_us")})
-            if report["mode"] == "realtime" and plant_timing["missed"].size:
-                try:
-                    files.append(plot_timing(out / "timing.png", plant_timing, found,
-                                             f"{report['status']}: {plant.get('missed_commands', 0)} missed commands"))
-                except Exception as exc:  # a figure must not lose the run's report
-                    timing["plot_error"] = str(exc)
+    if "t_feedback" in rows.groups:
+        acc = Attribution(n, float(plant.get("command_deadline_s", cfg.timing.sample_time_s)))
+        for part in rows.chunks():
+            acc.add(part.k0, {name: part[name] for name in (*PLANT_TIMING, *CONTROLLER_TIMING) if name in part.data})
+            if timing["startup_s"] is None and part.n and math.isfinite(part["t_feedback"][0, 0]):
+                timing["startup_s"] = round(float(part["t_feedback"][0, 0]) - t_launch, 3)
+        timing["tick_lateness_us"] = acc.parts["lateness"].summary_us() if report["mode"] == "realtime" else None
+        timing["feedback_to_command_us"] = acc.parts["latency"].summary_us()
+        timing.update(acc.result(plant.get("plant_overruns")))
+        if report["mode"] == "realtime" and n:
+            overruns = [t for t, _ in plant.get("plant_overruns", {}).get("first", [])]
+            try:
+                files.append(plot_timing(out / "timing.png", acc, Ts, overruns,
+                                         f"{report['status']}: {plant.get('missed_commands', 0)} missed commands"))
+            except Exception as exc:  # a figure must not lose the run's report
+                timing["plot_error"] = str(exc)
     seconds = (tap.last - tap.first) if tap.first and tap.last else 0.0
     report["bus"] = {
         "interface": bus_config.get("interface"), "channel": str(bus_config.get("channel")), "choice": choice,

@@ -10,6 +10,8 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
+from delta_hil.core.telemetry import TelemetrySource  # noqa: E402
+
 __all__ = ["plot_run", "plot_delay_study"]
 
 
@@ -29,8 +31,13 @@ def _three(t, series, labels, ylabel, title, path, styles=("-", "--")) -> Path:
     return path
 
 
-def plot_run(tel, out: Path, report: dict[str, Any]) -> list[Path]:
+#: rows a figure draws at most: a longer run is thinned to every m-th tick (fig. 8 zooms in at full resolution)
+MAX_POINTS = 20_000
+
+
+def plot_run(source: TelemetrySource, out: Path, report: dict[str, Any]) -> list[Path]:
     """Write fig4..fig8 PNGs into ``out``."""
+    tel = source.decimated(MAX_POINTS)
     t = tel.t
     deg = np.degrees(1.0)
     name = f"{report['controller']}{' +preview' if report.get('preview') else ''}, b0 {report.get('b0')}, T = {report['delay_ms']:g} ms"
@@ -47,9 +54,9 @@ def plot_run(tel, out: Path, report: dict[str, Any]) -> list[Path]:
                out / "fig7_disturbance.png"),
     ]
     lo = report.get("tracking", {}).get("window_s", [t[0], t[-1]])[0]
-    sel = (t >= lo) & (t <= lo + 0.5)
-    if np.count_nonzero(sel) > 2:
-        files.append(_three(t[sel], [(r"$\hat\psi(t)$", tel["psi_now"][sel]), (r"$\hat\psi(t+T)$", tel["psi_pred"][sel])],
+    zoom = source.window(int(round(lo / source.Ts)), int(round((lo + 0.5) / source.Ts)) + 1)
+    if zoom.n > 2:
+        files.append(_three(zoom.t, [(r"$\hat\psi(t)$", zoom["psi_now"]), (r"$\hat\psi(t+T)$", zoom["psi_pred"])],
                             [r"$\psi_1$", r"$\psi_2$", r"$\psi_3$"], "rad/s²", "Fig. 8: zoom on the disturbance prediction",
                             out / "fig8_disturbance_zoom.png"))
     fig, ax = plt.subplots(figsize=(6, 6))

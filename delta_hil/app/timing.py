@@ -19,72 +19,157 @@ the feedback the plant actually sent). Each miss is blamed on one cause:
 ``plant`` when the command was at the plant's socket in time and the plant
 read it late. The plant's own overruns (it woke more than a tick late) are
 not misses: its schedule slips (see the plant node).
+
+The run is read in chunks (:class:`Attribution` accumulates them), so the
+distributions are kept as :class:`Distribution` histograms, not as samples.
 """
 from __future__ import annotations
 
-from collections.abc import Mapping
+import math
+from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-__all__ = ["CAUSES", "COMPONENTS", "attribute", "plot_timing", "dominant_cause", "percentiles_us"]
+__all__ = ["CAUSES", "COMPONENTS", "Distribution", "Attribution", "attribute", "plot_timing", "dominant_cause",
+           "percentiles_us"]
 
 CAUSES = ("controller", "plant", "bus")
 COMPONENTS = ("feedback_transport", "controller_wake", "controller_compute", "command_transport", "plant_pickup")
+#: miss ticks kept per cause for the figure (all are counted)
+MISSES_DRAWN = 100_000
+#: points per curve of timing.png: a long run is reduced to the largest value of each bucket of ticks
+PLOT_BUCKETS = 20_000
 
 
-def _pad(x: np.ndarray | None, n: int) -> np.ndarray:
-    out = np.full(n, np.nan)
-    if x is not None:
-        m = min(n, len(x))
-        out[:m] = x[:m]
-    return out
+class Distribution:
+    """Durations [s] in logarithmic bins of 0.1 % from 0.1 us to 100 s, with the exact count, minimum and maximum.
+
+    Memory does not grow with the samples; a percentile is the geometric centre of its bin, within 0.05 % of the
+    exact order statistic (values at or below 0.1 us share the first bin).
+    """
+
+    LO, HI, RATIO = 1e-7, 100.0, 1.001
+
+    def __init__(self) -> None:
+        self.bins = int(math.ceil(math.log(self.HI / self.LO) / math.log(self.RATIO))) + 1
+        self.counts = np.zeros(self.bins, dtype=np.int64)
+        self.n, self.min, self.max = 0, math.inf, -math.inf
+
+    def add(self, x: np.ndarray) -> None:
+        """Count the finite values of x [s]."""
+        x = np.asarray(x, dtype=float)
+        x = x[np.isfinite(x)]
+        if not x.size:
+            return
+        self.n += x.size
+        self.min, self.max = min(self.min, float(x.min())), max(self.max, float(x.max()))
+        idx = np.floor(np.log(np.maximum(x, self.LO) / self.LO) / math.log(self.RATIO)).astype(np.int64)
+        self.counts += np.bincount(np.clip(idx, 0, self.bins - 1), minlength=self.bins)
+
+    def percentile(self, q: float) -> float:
+        """The q-th percentile [s] (q in 0..100), clipped to the exact minimum and maximum."""
+        rank = min(self.n - 1, max(0, int(math.ceil(q / 100.0 * self.n)) - 1))
+        i = int(np.searchsorted(np.cumsum(self.counts), rank, side="right"))
+        centre = self.LO * self.RATIO ** (i + 0.5)
+        return min(self.max, max(self.min, centre))
+
+    def summary_us(self) -> dict[str, float] | None:
+        """p50, p99 and max in us (None without samples)."""
+        if not self.n:
+            return None
+        return {"p50": round(self.percentile(50) * 1e6, 1), "p99": round(self.percentile(99) * 1e6, 1),
+                "max": round(self.max * 1e6, 1)}
 
 
 def percentiles_us(x: np.ndarray) -> dict[str, float] | None:
-    """p50, p99 and max of the finite values of x [s], in us (None when there are none)."""
-    x = x[np.isfinite(x)]
-    if x.size == 0:
-        return None
-    return {"p50": round(float(np.percentile(x, 50)) * 1e6, 1), "p99": round(float(np.percentile(x, 99)) * 1e6, 1),
-            "max": round(float(np.max(x)) * 1e6, 1)}
+    """p50, p99 and max of the finite values of x [s], in us (None when there are none), through :class:`Distribution`."""
+    d = Distribution()
+    d.add(x)
+    return d.summary_us()
 
 
-def _chain(plant: Mapping[str, np.ndarray], ctl: Mapping[str, np.ndarray] | None) -> dict[str, np.ndarray]:
-    n = len(plant["missed"])
-    c = ctl or {}
-    fb, rx, read = plant["t_feedback"], plant["t_cmd_rx"], plant["t_cmd_read"]
-    c_rx, c_wake, c_sent = (_pad(c.get(name), n) for name in ("t_feedback_rx", "t_wake", "t_sent"))
-    return {"feedback_transport": c_rx - fb, "controller_wake": c_wake - c_rx, "controller_compute": c_sent - c_wake,
-            "command_transport": rx - c_sent, "plant_pickup": read - rx, "_sent": c_sent, "_rx": rx, "_fb": fb}
+def _bucket_max(x: np.ndarray, size: int) -> np.ndarray:
+    """The largest finite value of each run of ``size`` samples (NaN where a bucket has none)."""
+    n = len(x) // size * size
+    if size == 1 or n == 0:
+        return np.asarray(x, dtype=float)
+    b = np.asarray(x[:n], dtype=float).reshape(-1, size)
+    has = np.isfinite(b).any(axis=1)
+    out = np.full(len(b), np.nan)
+    out[has] = np.nanmax(b[has], axis=1)
+    return out
 
 
-def attribute(plant: Mapping[str, np.ndarray], ctl: Mapping[str, np.ndarray] | None) -> dict[str, Any]:
-    """``misses_by_cause``, the per-tick distributions of the chain's parts and the plant's overruns."""
-    missed = np.asarray(plant["missed"], dtype=bool)
-    deadline = float(plant["command_deadline_s"])
-    ch = _chain(plant, ctl)
-    causes = np.full(len(missed), "", dtype=object)
-    for k in np.flatnonzero(missed):
-        if not np.isfinite(ch["_sent"][k]):
-            causes[k] = "controller"  # it never answered tick k (stopped, dead, or skipped it)
-        elif not np.isfinite(ch["_rx"][k]):
-            causes[k] = "bus"  # answered, never arrived
-        elif ch["_rx"][k] <= ch["_fb"][k] + deadline:
-            causes[k] = "plant"  # on time at the plant's socket, read late
-        else:
-            bus = np.nansum([ch["feedback_transport"][k], ch["command_transport"][k]])
-            own = np.nansum([ch["controller_wake"][k], ch["controller_compute"][k]])
-            causes[k] = "bus" if bus > own else "controller"
-    overrun_s = np.asarray(plant.get("overrun_s", np.zeros(0)))
-    return {
-        "misses_by_cause": {c: int(np.sum(causes == c)) for c in CAUSES},
-        "components_us": {name: percentiles_us(ch[name]) for name in COMPONENTS},
-        "plant_overruns": {"count": int(overrun_s.size), "total_ms": round(float(overrun_s.sum()) * 1e3, 3),
-                           "max_ms": round(float(overrun_s.max()) * 1e3, 3) if overrun_s.size else 0.0},
-        "_causes": causes,
-    }
+class Attribution:
+    """Misses by cause and the distributions of the chain's parts, accumulated over chunks of ticks.
+
+    ``ticks`` (the run's length) sets the bucket size of the figure's curves; ``deadline_s`` is the plant's
+    command deadline.
+    """
+
+    def __init__(self, ticks: int, deadline_s: float) -> None:
+        self.deadline = deadline_s
+        self.bucket = max(1, math.ceil(ticks / PLOT_BUCKETS))
+        self.by_cause = dict.fromkeys(CAUSES, 0)
+        self.parts = {name: Distribution() for name in (*COMPONENTS, "lateness", "latency")}
+        self.miss_ticks: dict[str, list[np.ndarray]] = {c: [] for c in CAUSES}
+        self.curves: dict[str, list[np.ndarray]] = {"lateness": [], "latency": []}
+        self._drawn = 0
+
+    def add(self, k0: int, cols: Mapping[str, np.ndarray]) -> None:
+        """Ticks k0 .. k0 + n - 1: the plant's timing columns and the controller's (NaN where it recorded nothing)."""
+        col = {name: np.asarray(v, dtype=float).reshape(-1) for name, v in cols.items()}
+        n = len(col["missed"])
+        nan = np.full(n, np.nan)
+        fb, rx, read = col["t_feedback"], col["t_cmd_rx"], col["t_cmd_read"]
+        c_rx, c_wake, c_sent = (col.get(name, nan) for name in ("t_feedback_rx", "t_wake", "t_sent"))
+        chain = {"feedback_transport": c_rx - fb, "controller_wake": c_wake - c_rx, "controller_compute": c_sent - c_wake,
+                 "command_transport": rx - c_sent, "plant_pickup": read - rx}
+        for name, x in chain.items():
+            self.parts[name].add(x)
+        self.parts["lateness"].add(col["lateness_s"])
+        self.parts["latency"].add(col["latency_s"])
+        missed = col["missed"] == 1.0
+        causes = np.full(n, "", dtype=object)
+        never_sent, never_arrived = missed & ~np.isfinite(c_sent), missed & np.isfinite(c_sent) & ~np.isfinite(rx)
+        timed = missed & ~never_sent & ~never_arrived
+        on_time = timed & (rx <= fb + self.deadline)
+        bus = np.nansum(np.column_stack([chain["feedback_transport"], chain["command_transport"]]), axis=1)
+        own = np.nansum(np.column_stack([chain["controller_wake"], chain["controller_compute"]]), axis=1)
+        late = timed & ~on_time
+        causes[never_sent] = "controller"  # it never answered tick k (stopped, dead, or skipped it)
+        causes[never_arrived] = "bus"  # answered, never arrived
+        causes[on_time] = "plant"  # on time at the plant's socket, read late
+        causes[late & (bus > own)] = "bus"
+        causes[late & ~(bus > own)] = "controller"
+        for c in CAUSES:
+            ticks = k0 + np.flatnonzero(causes == c)
+            self.by_cause[c] += len(ticks)
+            if self._drawn < MISSES_DRAWN and len(ticks):
+                self.miss_ticks[c].append(ticks[: MISSES_DRAWN - self._drawn])
+                self._drawn += min(len(ticks), MISSES_DRAWN - self._drawn)
+        for name, x in (("lateness", col["lateness_s"]), ("latency", col["latency_s"])):
+            self.curves[name].append(_bucket_max(x, self.bucket))
+
+    def result(self, overruns: Mapping[str, Any] | None = None) -> dict[str, Any]:
+        """``misses_by_cause``, ``components_us`` and ``plant_overruns`` (from the plant's results) for report.json."""
+        o = overruns or {}
+        return {
+            "misses_by_cause": dict(self.by_cause),
+            "components_us": {name: self.parts[name].summary_us() for name in COMPONENTS},
+            "plant_overruns": {"count": int(o.get("count", 0)), "total_ms": round(float(o.get("total_s", 0.0)) * 1e3, 3),
+                               "max_ms": round(float(o.get("max_s", 0.0)) * 1e3, 3)},
+        }
+
+
+def attribute(plant: Mapping[str, np.ndarray], ctl: Mapping[str, np.ndarray] | None, deadline_s: float,
+              overruns: Mapping[str, Any] | None = None) -> tuple[dict[str, Any], Attribution]:
+    """:class:`Attribution` of whole-run arrays in one chunk (report part, accumulator)."""
+    acc = Attribution(len(plant["missed"]), deadline_s)
+    acc.add(0, {**plant, **(ctl or {})})
+    return acc.result(overruns), acc
 
 
 def dominant_cause(by_cause: Mapping[str, int]) -> str | None:
@@ -95,37 +180,46 @@ def dominant_cause(by_cause: Mapping[str, int]) -> str | None:
     return max(by_cause, key=lambda c: by_cause[c])
 
 
-def plot_timing(path: Path, plant: Mapping[str, np.ndarray], attribution: Mapping[str, Any], title: str) -> Path:
-    """timing.png: wake-up lateness and feedback-to-command latency over time with the misses by cause, and histograms."""
+def plot_timing(path: Path, acc: Attribution, Ts: float, overrun_ticks: Sequence[int], title: str) -> Path:
+    """timing.png: wake-up lateness and feedback-to-command latency over time (the largest of each bucket of ticks
+    in a long run) with the misses by cause and the plant's overruns, and their histograms."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    n = len(plant["missed"])
-    t = np.arange(n) * 1e-3
-    late_us, lat_us = np.asarray(plant["lateness_s"]) * 1e6, np.asarray(plant["latency_s"]) * 1e6
+    late_us, lat_us = (np.concatenate(acc.curves[n]) * 1e6 if acc.curves[n] else np.zeros(0) for n in ("lateness", "latency"))
+    t = np.arange(len(late_us)) * acc.bucket * Ts
+    per = "" if acc.bucket == 1 else f" (largest per {acc.bucket * Ts * 1e3:g} ms)"
     fig, ax = plt.subplots(2, 2, figsize=(12, 7), gridspec_kw={"width_ratios": [3, 1]})
     ax[0, 0].plot(t, late_us, lw=0.5, color="tab:blue")
-    ax[0, 0].set_ylabel("plant wake-up lateness [us]")
-    ax[1, 0].plot(t, lat_us, lw=0.5, color="tab:gray")
-    ax[1, 0].axhline(float(plant["command_deadline_s"]) * 1e6, color="k", ls="--", lw=0.8, label="deadline")
-    causes = attribution["_causes"]
+    ax[0, 0].set_ylabel(f"plant wake-up lateness [us]{per}", fontsize=8)
+    ax[1, 0].plot(t[: len(lat_us)], lat_us, lw=0.5, color="tab:gray")
+    deadline_us = acc.deadline * 1e6
+    ax[1, 0].axhline(deadline_us, color="k", ls="--", lw=0.8, label="deadline")
     for cause, color in zip(CAUSES, ("tab:red", "tab:orange", "tab:purple")):
-        sel = causes == cause
-        if sel.any():
-            y = np.full(sel.sum(), float(plant["command_deadline_s"]) * 1e6)
-            ax[1, 0].plot(t[sel], y, "|", ms=12, color=color, label=f"missed: {cause} ({int(sel.sum())})")
-    overruns = np.asarray(plant.get("overrun_tick", np.zeros(0, dtype=int)), dtype=int)
-    for k in overruns:
-        ax[0, 0].axvline(k * 1e-3, color="tab:orange", lw=0.8, alpha=0.6)
-    ax[1, 0].set_ylabel("feedback to command [us]")
+        if acc.miss_ticks[cause]:
+            ticks = np.concatenate(acc.miss_ticks[cause])
+            ax[1, 0].plot(ticks * Ts, np.full(len(ticks), deadline_us), "|", ms=12, color=color,
+                          label=f"missed: {cause} ({acc.by_cause[cause]})")
+    for k in overrun_ticks:
+        ax[0, 0].axvline(k * Ts, color="tab:orange", lw=0.8, alpha=0.6)
+    ax[1, 0].set_ylabel(f"feedback to command [us]{per}", fontsize=8)
     ax[1, 0].set_xlabel("simulated time [s]")
     ax[1, 0].legend(loc="upper right", fontsize=8)
-    for row, data in ((0, late_us), (1, lat_us)):
-        d = data[np.isfinite(data)]
-        if d.size:
-            ax[row, 1].hist(d, bins=60, log=True, color="tab:blue" if row == 0 else "tab:gray")
+    for row, name in ((0, "lateness"), (1, "latency")):
+        d = acc.parts[name]
+        if d.n:
+            edges = d.LO * d.RATIO ** np.arange(d.bins + 1) * 1e6
+            used = np.flatnonzero(d.counts)
+            lo, hi = used[0], used[-1] + 1
+            step = max(1, (hi - lo) // 60)  # about 60 bars
+            starts = np.arange(lo, hi, step)
+            counts = np.add.reduceat(d.counts[lo:hi], starts - lo)
+            left, right = edges[starts], edges[np.minimum(starts + step, hi)]
+            ax[row, 1].bar(left, counts, width=right - left, align="edge", log=True,
+                           color="tab:blue" if row == 0 else "tab:gray")
+            ax[row, 1].set_xscale("log")
         ax[row, 1].set_xlabel("us")
     fig.suptitle(title)
     fig.tight_layout()

@@ -15,7 +15,10 @@ and its results file, then ``report.json`` ``realtime``), never assumed:
   collections of 30-120 ms in the controller, walking the hundred thousand
   objects of the reference table. The loop creates no reference cycles that
   matter (frames, tuples and floats are freed by reference counting); the
-  collector is switched back on when the loop ends.
+  collector is switched back on when the loop ends;
+- the interpreter's thread switch interval cut from 5 ms to 0.1 ms: the
+  helper threads (the row writer, the controller's reference sampler) hold the
+  GIL at most that long when the tick thread wakes up.
 """
 from __future__ import annotations
 
@@ -23,6 +26,7 @@ import ctypes
 import ctypes.util
 import gc
 import os
+import sys
 from dataclasses import dataclass
 
 __all__ = ["RealtimeSetup", "enter_realtime", "leave_realtime"]
@@ -30,6 +34,9 @@ __all__ = ["RealtimeSetup", "enter_realtime", "leave_realtime"]
 _MCL_CURRENT, _MCL_FUTURE = 1, 2
 #: the CPU index each node asks for (among the CPUs this process may use)
 CPU_SLOT = {"plant": 0, "controller": 1}
+#: the thread switch interval in the loop [s] (CPython's default is 5 ms)
+SWITCH_INTERVAL_S = 1e-4
+_DEFAULT_SWITCH_S = sys.getswitchinterval()
 
 
 @dataclass
@@ -40,12 +47,13 @@ class RealtimeSetup:
     cpu: str = "not pinned"
     memory: str = "not locked"
     gc: str = "on"
+    threads: str = "switch interval 5 ms"
 
     def as_dict(self) -> dict[str, str]:
-        return {"scheduling": self.scheduling, "cpu": self.cpu, "memory": self.memory, "gc": self.gc}
+        return {"scheduling": self.scheduling, "cpu": self.cpu, "memory": self.memory, "gc": self.gc, "threads": self.threads}
 
     def summary(self) -> str:
-        return f"{self.scheduling}; {self.cpu}; memory {self.memory}; gc {self.gc}"
+        return f"{self.scheduling}; {self.cpu}; memory {self.memory}; gc {self.gc}; threads {self.threads}"
 
 
 def _scheduling(priority: int) -> str:
@@ -96,9 +104,13 @@ def enter_realtime(node: str, realtime: bool, priority: int, pin: bool = True, l
     gc.freeze()
     gc.disable()
     setup.gc = f"frozen ({gc.get_freeze_count()} objects) and off for the loop"
+    if realtime:
+        sys.setswitchinterval(SWITCH_INTERVAL_S)
+    setup.threads = f"switch interval {sys.getswitchinterval() * 1e3:g} ms"
     return setup
 
 
 def leave_realtime() -> None:
-    """The loop is over: the collector back on (the frozen objects stay out of its way)."""
+    """The loop is over: the collector back on (the frozen objects stay out of its way), the default switch interval."""
     gc.enable()
+    sys.setswitchinterval(_DEFAULT_SWITCH_S)

@@ -1,8 +1,12 @@
 """The telemetry schema both nodes write: per-tick signal groups, the row files they stream, reading them back.
 
-Each node records only the groups it knows (the plant its true state, the
-controller its view); :meth:`Telemetry.merge` joins the row files of both.
-Values are SI inside; ``write_csv`` converts to the units in the column names.
+Each node records only the groups it knows (the plant its true state and its
+timing, the controller its view and its timing) into a :class:`RowStream`;
+:class:`RunRows` joins the row files of a run and reads them back in chunks
+of ticks, so neither the nodes nor the report grow with the length of a run.
+:class:`Telemetry` is the same data in memory (``delta-hil sim``, one chunk).
+Values are SI inside; :func:`write_csv` converts to the units in the column
+names.
 """
 from __future__ import annotations
 
@@ -11,15 +15,16 @@ import json
 import math
 import queue
 import threading
-from collections.abc import Mapping, Sequence
-from dataclasses import dataclass, field
+from collections.abc import Iterator, Mapping, Sequence
 from pathlib import Path
+from typing import Protocol
 
 import numpy as np
 
-__all__ = ["Telemetry", "RowStream", "read_rows", "GROUPS"]
+__all__ = ["Telemetry", "TelemetrySource", "RowStream", "RunRows", "read_rows", "write_csv", "GROUPS",
+           "PLANT_GROUPS", "PLANT_TIMING", "CONTROLLER_TIMING", "CHUNK_TICKS"]
 
-# column groups: (name, unit, SI-to-unit factor, width)
+# column groups of telemetry.csv: (name, unit, SI-to-unit factor, width)
 GROUPS = [
     ("theta_ref", "deg", math.degrees(1.0), 3),
     ("theta_true", "deg", math.degrees(1.0), 3),
@@ -34,29 +39,52 @@ GROUPS = [
     ("p_true", "mm", 1e3, 3),
     ("p_ref", "mm", 1e3, 3),
 ]
+#: the groups the rig knows (the controller knows the others)
+PLANT_GROUPS = ("theta_true", "p_true")
+#: per-tick timing the nodes stream beside their telemetry (wall clock ``time.time()`` [s]; see delta_hil.app.timing)
+PLANT_TIMING = ("lateness_s", "latency_s", "t_feedback", "t_cmd_rx", "t_cmd_read", "missed")
+CONTROLLER_TIMING = ("t_feedback_rx", "t_wake", "t_sent")
+_WIDTH = {name: w for name, _, _, w in GROUPS}
+#: ticks per chunk when a run is read back (65536 rows of a node: 4 to 20 MB)
+CHUNK_TICKS = 65536
 
 
-@dataclass
-class Telemetry:
-    """Per-tick signals in SI units, preallocated; ``columns()`` converts to the CSV's units."""
+def width(group: str) -> int:
+    """Columns of a group: 3 for the telemetry groups, 1 for a timing column."""
+    return _WIDTH.get(group, 1)
 
-    ticks: int
+
+class TelemetrySource(Protocol):
+    """Telemetry of a run, in memory or on disk: read in chunks of ticks, a window, or thinned out for figures."""
+
     Ts: float
-    data: dict[str, np.ndarray] = field(init=False)
-    n: int = 0
 
-    def __post_init__(self) -> None:
-        self.data = {name: np.full((self.ticks, w), np.nan) for name, _, _, w in GROUPS}
+    @property
+    def n(self) -> int: ...
+
+    def chunks(self, size: int = CHUNK_TICKS) -> Iterator[Telemetry]: ...
+
+    def window(self, a: int, b: int) -> Telemetry: ...
+
+    def decimated(self, max_rows: int) -> Telemetry: ...
+
+
+class Telemetry:
+    """Per-tick signals in SI units for ticks k0 .. k0 + ticks - 1, in memory (NaN where nothing was recorded)."""
+
+    def __init__(self, ticks: int, Ts: float, k0: int = 0, groups: Sequence[str] = tuple(_WIDTH)) -> None:
+        self.ticks, self.Ts, self.k0 = ticks, Ts, k0
+        self.t0 = k0 * Ts  # time of the first row [s]
+        self.data: dict[str, np.ndarray] = {g: np.full((ticks, width(g)), np.nan) for g in groups}
+        self.n = 0
 
     @property
     def t(self) -> np.ndarray:
-        return np.arange(self.n) * self.Ts
+        """Simulated time of each recorded row [s]."""
+        return self.t0 + np.arange(self.n) * self.Ts
 
     def __getitem__(self, name: str) -> np.ndarray:
         return self.data[name][: self.n]
-
-    #: the groups the rig knows (the controller knows the others)
-    PLANT_GROUPS = ("theta_true", "p_true")
 
     def record(self, k: int, signals: Mapping[str, Sequence[float]]) -> None:
         """Row k of the named groups (SI units); the other groups keep what they had."""
@@ -66,97 +94,215 @@ class Telemetry:
         if k >= self.n:
             self.n = k + 1
 
-    def stream(self, path: Path, groups: tuple[str, ...], flush_every: int = 100) -> RowStream:
-        """Append these groups' rows to ``path`` as they are recorded (see :class:`RowStream`)."""
-        return RowStream(self, path, groups, flush_every)
+    def _rows(self, idx: np.ndarray | slice, k0: int) -> Telemetry:
+        part = Telemetry(0, self.Ts, k0, ())
+        part.data = {g: a[: self.n][idx] for g, a in self.data.items()}
+        part.ticks = part.n = len(next(iter(part.data.values()))) if part.data else 0
+        return part
 
-    def merge(self, path: Path) -> None:
-        """Fill groups from a file written by :class:`RowStream` (see :func:`read_rows`)."""
-        ticks, groups = read_rows(path)
-        keep = (ticks >= 0) & (ticks < self.ticks)
+    def chunks(self, size: int = CHUNK_TICKS) -> Iterator[Telemetry]:
+        """Consecutive views of at most ``size`` rows."""
+        for a in range(0, self.n, size):
+            yield self._rows(slice(a, a + size), self.k0 + a)
+
+    def window(self, a: int, b: int) -> Telemetry:
+        """Ticks a .. b-1 (clipped to what was recorded)."""
+        lo, hi = max(0, a - self.k0), max(0, min(self.n, b - self.k0))
+        return self._rows(slice(lo, max(lo, hi)), self.k0 + lo)
+
+    def decimated(self, max_rows: int) -> Telemetry:
+        """Every m-th row, m the smallest step that leaves at most ``max_rows`` (the figures of a long run)."""
+        step = max(1, math.ceil(self.n / max_rows))
+        part = self._rows(slice(0, None, step), self.k0)
+        part.Ts, part.t0 = self.Ts * step, self.t0
+        return part
+
+    def merge_rows(self, ticks: np.ndarray, groups: Mapping[str, np.ndarray]) -> None:
+        """Fill the groups this telemetry has from rows of a row file (tick numbers, rows per group)."""
+        i = ticks - self.k0
+        keep = (i >= 0) & (i < self.ticks)
         for g, rows in groups.items():
             if g in self.data:
-                self.data[g][ticks[keep]] = rows[keep]
+                self.data[g][i[keep]] = rows[keep]
         if keep.any():
-            self.n = max(self.n, int(ticks[keep].max()) + 1)
+            self.n = max(self.n, int(i[keep].max()) + 1)
 
-    def header(self) -> list[str]:
-        cols = ["t_s"]
-        for name, unit, _, w in GROUPS:
-            axes = "xyz" if name.startswith("p_") else "123"
-            cols += [f"{name}_{axes[j]}_{unit}" for j in range(w)]
-        return cols
 
-    def write_csv(self, path: Path) -> None:
-        """Write telemetry.csv (deg, mm, V; t in s)."""
-        table = np.column_stack([self.t] + [self[name] * f for name, _, f, _ in GROUPS])
-        with open(path, "w", newline="") as fh:
-            w = csv.writer(fh)
-            w.writerow(self.header())
+def header() -> list[str]:
+    """The columns of telemetry.csv (units in the names)."""
+    cols = ["t_s"]
+    for name, unit, _, w in GROUPS:
+        axes = "xyz" if name.startswith("p_") else "123"
+        cols += [f"{name}_{axes[j]}_{unit}" for j in range(w)]
+    return cols
+
+
+def write_csv(source: TelemetrySource, path: Path) -> None:
+    """Write telemetry.csv (deg, mm, V; t in s), chunk by chunk."""
+    with open(path, "w", newline="") as fh:
+        w = csv.writer(fh)
+        w.writerow(header())
+        for part in source.chunks():
+            table = np.column_stack([part.t] + [part[name] * f for name, _, f, _ in GROUPS])
             w.writerows((f"{v:.9g}" for v in row) for row in table)
 
 
-def _header(path: Path) -> Path:
+def _header_path(path: Path) -> Path:
     """The column layout beside a row file: plant.rows -> plant.rows.json."""
     return path.with_name(path.name + ".json")
 
 
-def read_rows(path: Path) -> tuple[np.ndarray, dict[str, np.ndarray]]:
-    """(tick numbers, rows per group) of a :class:`RowStream` file; a torn last row is ignored."""
-    header = json.loads(_header(Path(path)).read_text())
-    width = 1 + sum(w for _, w in header["groups"])
-    flat = np.fromfile(path, dtype="<f8")
-    rows = flat[: flat.size // width * width].reshape(-1, width)
+def _layout(path: Path) -> tuple[list[tuple[str, int]], int]:
+    groups = [(g, int(w)) for g, w in json.loads(_header_path(Path(path)).read_text())["groups"]]
+    return groups, 1 + sum(w for _, w in groups)
+
+
+def read_rows(path: Path, start: int = 0, count: int | None = None) -> tuple[np.ndarray, dict[str, np.ndarray]]:
+    """(tick numbers, rows per group) of rows start .. start+count-1 of a :class:`RowStream` file (all by default);
+    a torn last row is ignored."""
+    groups, cols = _layout(path)
+    with open(path, "rb") as fh:
+        fh.seek(start * cols * 8)
+        flat = np.fromfile(fh, dtype="<f8", count=-1 if count is None else count * cols)
+    rows = flat[: flat.size // cols * cols].reshape(-1, cols)
     out, col = {}, 1
-    for g, w in header["groups"]:
+    for g, w in groups:
         out[g] = rows[:, col:col + w]
         col += w
     return rows[:, 0].astype(int), out
 
 
 class RowStream:
-    """A node's telemetry on disk while it runs: float64 rows (tick, then the groups).
+    """A node's per-tick records on disk while it runs: float64 rows (tick, then the groups), through a ring buffer.
 
-    Disk I/O stays off the tick path: :meth:`write` only notes how far the rows
-    are recorded and, every ``flush_every`` ticks, hands that range to a writer
-    thread, which copies the rows out of the telemetry arrays, writes and
-    flushes them. A node killed with SIGKILL loses at most the last
-    ``flush_every`` ticks (plus what the writer had not flushed yet). Rows are
-    written in tick order from the first recorded one; a tick that was never
-    recorded is a row of NaN. The column layout is in ``<file>.json`` beside it.
+    Memory does not grow with the run and disk I/O stays off the tick path:
+    :meth:`record` writes into a ring of ``lag + 2 block`` rows; once a row is
+    ``lag`` ticks old, blocks of ``block`` rows are copied out of the ring and
+    handed to a writer thread, which writes and flushes them. Until then a row
+    can still be completed (:meth:`update`: the plant notes a command that
+    arrived late for an earlier tick; the protocol's 10-bit tick makes 1024 ticks
+    the most an answer can lag). Rows are written in tick order from the first
+    recorded one; a tick that was never recorded is a row of NaN. A node killed
+    with SIGKILL loses at most the last ``lag + block`` ticks (about 1.2 s). The
+    column layout is in ``<file>.json`` beside it.
     """
 
-    def __init__(self, tel: Telemetry, path: Path, groups: tuple[str, ...], flush_every: int) -> None:
-        self.tel, self.groups, self.flush_every = tel, groups, flush_every
-        _header(path).write_text(json.dumps({"groups": [[g, tel.data[g].shape[1]] for g in groups],
-                                                         "Ts": tel.Ts}))
+    def __init__(self, path: Path, groups: Sequence[str], Ts: float, lag: int = 1024, block: int = 128) -> None:
+        self.lag, self.block = lag, block
+        self.cols: dict[str, slice] = {}
+        col = 1
+        for g in groups:
+            self.cols[g] = slice(col, col + width(g))
+            col += width(g)
+        self.cap = lag + 2 * block
+        self.ring = np.full((self.cap, col), np.nan)
+        _header_path(path).write_text(json.dumps({"groups": [[g, width(g)] for g in groups], "Ts": Ts}))
         self._fh = open(path, "wb")
         self._start: int | None = None  # first row not yet handed to the writer
         self._end = 0  # one past the last recorded row
-        self._queue: queue.SimpleQueue[tuple[int, int] | None] = queue.SimpleQueue()
+        self._queue: queue.SimpleQueue[np.ndarray | None] = queue.SimpleQueue()
         self._writer = threading.Thread(target=self._run, name=f"rows-{path.name}", daemon=True)
         self._writer.start()
 
-    def write(self, k: int) -> None:
-        """Row k is recorded (rows are recorded in increasing tick order)."""
+    def record(self, k: int, signals: Mapping[str, Sequence[float] | float]) -> None:
+        """Row k of the named groups (SI units; rows are recorded in increasing tick order)."""
         if self._start is None:
             self._start = k
-        self._end = k + 1
-        if self._end - self._start >= self.flush_every:
-            self._queue.put((self._start, self._end))
-            self._start = self._end
+        while k - self._start >= self.cap:  # a jump past the ring (ticks skipped): write out what lies between
+            self._flush(self._start + self.block)
+        row, cols = self.ring[k % self.cap], self.cols
+        for name, values in signals.items():
+            row[cols[name]] = values
+        if k >= self._end:
+            self._end = k + 1
+            if self._end - self._start >= self.lag + self.block:
+                self._flush(self._start + self.block)
+
+    def get(self, k: int, name: str) -> float | None:
+        """The first value of group ``name`` in row k, while the row is still in the ring (None once written)."""
+        if self._start is None or not self._start <= k < self._start + self.cap:
+            return None
+        return float(self.ring[k % self.cap, self.cols[name].start])
+
+    def update(self, k: int, name: str, value: float) -> bool:
+        """Set a value of an earlier row still in the ring; False when that row was already written."""
+        if self._start is None or not self._start <= k < self._end:
+            return False
+        self.ring[k % self.cap, self.cols[name]] = value
+        return True
+
+    def _flush(self, upto: int) -> None:
+        assert self._start is not None
+        idx = np.arange(self._start, upto) % self.cap
+        block = self.ring[idx]  # a copy: the writer owns it
+        block[:, 0] = np.arange(self._start, upto)
+        self.ring[idx] = np.nan
+        self._queue.put(block)
+        self._start = upto
 
     def _run(self) -> None:
-        while (job := self._queue.get()) is not None:
-            a, b = job
-            block = np.column_stack([np.arange(a, b, dtype="<f8")] + [self.tel.data[g][a:b] for g in self.groups])
-            block.astype("<f8").tofile(self._fh)
+        while (block := self._queue.get()) is not None:
+            block.astype("<f8", copy=False).tofile(self._fh)
             self._fh.flush()
 
     def close(self) -> None:
         """Write what is left, then close the file."""
         if self._start is not None and self._end > self._start:
-            self._queue.put((self._start, self._end))
+            self._flush(self._end)
         self._queue.put(None)
         self._writer.join()
         self._fh.close()
+
+
+class RunRows:
+    """The row files of one run (``plant.rows``, ``controller.rows``) joined by tick and read back in chunks.
+
+    ``ticks`` caps the rows read (the ticks the plant ran); files that are missing or torn give NaN rows.
+    """
+
+    def __init__(self, paths: Sequence[Path], Ts: float, ticks: int) -> None:
+        self.Ts = Ts
+        self.files: list[tuple[Path, int, int, list[str]]] = []  # (path, first tick, rows, groups)
+        seen = 0
+        for path in paths:
+            if not (Path(path).exists() and _header_path(Path(path)).exists()):
+                continue
+            groups, cols = _layout(path)
+            rows = Path(path).stat().st_size // (8 * cols)
+            first = read_rows(path, 0, 1)[0]
+            if rows and first.size:
+                self.files.append((Path(path), int(first[0]), rows, [g for g, _ in groups]))
+                seen = max(seen, int(first[0]) + rows)
+        self._n = max(0, min(ticks, seen))
+
+    @property
+    def n(self) -> int:
+        return self._n
+
+    @property
+    def groups(self) -> list[str]:
+        return list(dict.fromkeys(g for *_, gs in self.files for g in gs))
+
+    def window(self, a: int, b: int) -> Telemetry:
+        """Ticks a .. b-1 of every file, joined (clipped to the run)."""
+        a, b = max(0, a), min(self.n, b)
+        part = Telemetry(max(0, b - a), self.Ts, a, list(dict.fromkeys([*_WIDTH, *self.groups])))
+        for path, first, rows, _ in self.files:
+            lo, hi = max(0, a - first), min(rows, b - first)
+            if hi > lo:
+                ticks, groups = read_rows(path, lo, hi - lo)
+                part.merge_rows(ticks, groups)
+        part.n = part.ticks
+        return part
+
+    def chunks(self, size: int = CHUNK_TICKS) -> Iterator[Telemetry]:
+        for a in range(0, self.n, size):
+            yield self.window(a, a + size)
+
+    def decimated(self, max_rows: int) -> Telemetry:
+        step = max(1, math.ceil(self.n / max_rows))
+        parts = [{g: a[::step] for g, a in c.data.items()} for c in self.chunks(max(1, CHUNK_TICKS // step) * step)]
+        out = Telemetry(0, self.Ts * step, 0, ())
+        out.data = {g: np.concatenate([p[g] for p in parts]) for g in parts[0]} if parts else {}
+        out.ticks = out.n = len(next(iter(out.data.values()))) if out.data else 0
+        return out
