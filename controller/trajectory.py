@@ -21,6 +21,7 @@ import numpy as np
 
 from delta_hil.core.kinematics import Geometry, solve3
 from delta_hil.core.params import RobotParams, TrajectoryParams
+from delta_hil.core.rt import follow_main_thread
 
 __all__ = ["blend", "blend_many", "CartesianPath", "JointReference", "ReferenceTable"]
 
@@ -209,6 +210,7 @@ class ReferenceTable:
     def _work(self) -> None:
         while True:
             c = self._wanted.get()
+            follow_main_thread()  # normal priority, on the tick thread's CPU (see delta_hil.core.rt)
             if c not in self._chunks:
                 self._fill(c)
 

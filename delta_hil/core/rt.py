@@ -7,7 +7,11 @@ and its results file, then ``report.json`` ``realtime``), never assumed:
   other tasks: ``kernel.sched_rt_runtime_us``);
 - the node pinned to a CPU of its own, when the machine has a core per node
   (plant on the first allowed CPU, controller on the second);
-- ``mlockall(MCL_CURRENT | MCL_FUTURE)``: no page faults on the tick path;
+- ``mlockall(MCL_CURRENT | MCL_FUTURE | MCL_ONFAULT)``: what the process has
+  touched stays in memory (no page faults on the tick path), and what it only
+  reserved is not forced in: without ``MCL_ONFAULT`` the BLAS libraries'
+  reserved buffers and every thread's 8 MB stack become resident (measured:
+  the controller at 400 MB instead of about 100 MB);
 - the cyclic garbage collector: everything built before the loop (the
   reference table, the observer, the codec, python-can's machinery) is moved
   to the permanent generation with ``gc.freeze()`` and the collector is off
@@ -16,9 +20,13 @@ and its results file, then ``report.json`` ``realtime``), never assumed:
   objects of the reference table. The loop creates no reference cycles that
   matter (frames, tuples and floats are freed by reference counting); the
   collector is switched back on when the loop ends;
-- the interpreter's thread switch interval cut from 5 ms to 0.1 ms: the
-  helper threads (the row writer, the controller's reference sampler) hold the
-  GIL at most that long when the tick thread wakes up.
+- the interpreter's thread switch interval cut from 5 ms to 0.1 ms, and the
+  helper threads (the row writer, the controller's reference sampler) run at
+  normal priority on the tick thread's CPU (:func:`follow_main_thread`): a
+  helper holding the GIL is never starved on the other node's CPU, and hands
+  the GIL back within 0.1 ms when the tick thread wakes up. (A helper that
+  inherited SCHED_FIFO at the tick thread's priority could not be preempted
+  by it: it would keep the GIL until it blocked.)
 """
 from __future__ import annotations
 
@@ -29,9 +37,9 @@ import os
 import sys
 from dataclasses import dataclass
 
-__all__ = ["RealtimeSetup", "enter_realtime", "leave_realtime"]
+__all__ = ["RealtimeSetup", "enter_realtime", "leave_realtime", "follow_main_thread"]
 
-_MCL_CURRENT, _MCL_FUTURE = 1, 2
+_MCL_CURRENT, _MCL_FUTURE, _MCL_ONFAULT = 1, 2, 4
 #: the CPU index each node asks for (among the CPUs this process may use)
 CPU_SLOT = {"plant": 0, "controller": 1}
 #: the thread switch interval in the loop [s] (CPython's default is 5 ms)
@@ -86,9 +94,18 @@ def _lock_memory() -> str:
     if not name:
         return "not locked (no libc found)"
     libc = ctypes.CDLL(name, use_errno=True)
-    if libc.mlockall(_MCL_CURRENT | _MCL_FUTURE) != 0:
+    if libc.mlockall(_MCL_CURRENT | _MCL_FUTURE | _MCL_ONFAULT) != 0:
         return f"not locked (mlockall: {os.strerror(ctypes.get_errno())})"
-    return "locked (mlockall)"
+    return "locked on fault (mlockall)"
+
+
+def follow_main_thread() -> None:
+    """For a helper thread, before each job: normal scheduling, and the CPU set of the process's main thread."""
+    try:
+        os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
+        os.sched_setaffinity(0, os.sched_getaffinity(os.getpid()))
+    except (AttributeError, OSError):
+        pass
 
 
 def enter_realtime(node: str, realtime: bool, priority: int, pin: bool = True, lock: bool = True) -> RealtimeSetup:

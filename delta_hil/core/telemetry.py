@@ -21,6 +21,8 @@ from typing import Protocol
 
 import numpy as np
 
+from .rt import follow_main_thread
+
 __all__ = ["Telemetry", "TelemetrySource", "RowStream", "RunRows", "read_rows", "write_csv", "GROUPS",
            "PLANT_GROUPS", "PLANT_TIMING", "CONTROLLER_TIMING", "CHUNK_TICKS"]
 
@@ -45,8 +47,8 @@ PLANT_GROUPS = ("theta_true", "p_true")
 PLANT_TIMING = ("lateness_s", "latency_s", "t_feedback", "t_cmd_rx", "t_cmd_read", "missed")
 CONTROLLER_TIMING = ("t_feedback_rx", "t_wake", "t_sent")
 _WIDTH = {name: w for name, _, _, w in GROUPS}
-#: ticks per chunk when a run is read back (65536 rows of a node: 4 to 20 MB)
-CHUNK_TICKS = 65536
+#: ticks per chunk when a run is read back (16384 rows of both nodes: about 6 MB)
+CHUNK_TICKS = 16384
 
 
 def width(group: str) -> int:
@@ -242,6 +244,7 @@ class RowStream:
 
     def _run(self) -> None:
         while (block := self._queue.get()) is not None:
+            follow_main_thread()
             block.astype("<f8", copy=False).tofile(self._fh)
             self._fh.flush()
 
