@@ -1,6 +1,7 @@
 """The DBC protocol: loads, fits, covers the rig's values; E2E produced, checked and counted."""
 import can
 import cantools
+import numpy as np
 import pytest
 
 from delta_hil.core.protocol import (
@@ -145,6 +146,28 @@ def test_e2e_data_ids_are_attached_to_the_messages_and_match_profile_2_by_hand(p
         f = tx.encode("Command", {"Tick": k, "V1": 0.5, "V2": -0.5, "V3": 0.0})
         data = bytes(f.data)
         assert data[0] == crc8_h2f(data[1:] + bytes([(16 + (data[1] & 0x0F)) & 0xFF]))
+
+
+def test_the_fast_profile_2_crc_equals_cantools_bit_for_bit(pair):
+    """profile2_crc (anycrc's C engine) against cantools' compute_profile2_crc / check_profile2_crc (crccheck), on
+    every counter of every E2E message and random payloads, and a frame the codec writes passes cantools' check."""
+    from cantools.autosar.end_to_end import check_profile2_crc, compute_profile2_crc
+
+    from delta_hil.core.protocol import is_e2e, profile2_crc
+
+    tx, _ = pair
+    rng = np.random.default_rng(3)
+    e2e = [m for m in tx.db.messages if is_e2e(m)]
+    assert {m.name for m in e2e} >= {"Command", "Feedback1", "Feedback2"}
+    for m in e2e:
+        for counter in range(16):
+            for _ in range(40):
+                payload = bytearray(rng.integers(0, 256, m.length, dtype=np.uint8).tobytes())
+                payload[1] = (payload[1] & 0xF0) | counter
+                assert profile2_crc(bytes(payload), m) == compute_profile2_crc(bytes(payload), m)
+    for k in range(40):
+        f = tx.encode("Command", {"Tick": k, "V1": 0.5 * k / 40, "V2": -0.5, "V3": 0.0})
+        assert check_profile2_crc(bytes(f.data), tx.db.get_message_by_name("Command"))
 
 
 def test_value_tables_come_from_the_dbc():

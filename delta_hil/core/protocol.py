@@ -11,8 +11,15 @@ distance of 4 over the 56 protected bits. The data ID changes with the counter
 the counter value, so no two frames of different messages share one. The list
 is attached to each cantools message once, when the database loads
 (``message.autosar.e2e``), and cantools' profile-2 helpers are called with the
-message. Enumerations (modes, requests, fault codes, the law) are the DBC's
-value tables: frames are encoded and decoded by choice name.
+message's list and layout. The CRC itself (CRC8-H2F, the AUTOSAR CRC-8 of
+polynomial 0x2F) is computed by anycrc's table-driven C code instead of
+cantools' path through crccheck, which computes it bit by bit in Python:
+measured 19-27 us per frame against 1.2 us, six frames a tick, the largest
+single cost of the lockstep hot path. :func:`profile2_crc` is cantools'
+``compute_profile2_crc`` with that engine (same protected bytes, same data ID
+per counter) and a test checks it against cantools bit for bit on every
+counter of every E2E message. Enumerations (modes, requests, fault codes, the
+law) are the DBC's value tables: frames are encoded and decoded by choice name.
 
 The DBC ships inside the package (``importlib.resources``, resource
 ``delta_hil.dbc/delta_hil.dbc``, which is the source tree's ``dbc/`` folder);
@@ -36,9 +43,9 @@ from importlib.resources import files
 from pathlib import Path
 from typing import Any, cast
 
+import anycrc
 import can
 import cantools
-from cantools.autosar.end_to_end import apply_profile2_crc, check_profile2_crc
 from cantools.database.can import Database, Message
 from cantools.database.can.formats.arxml import AutosarEnd2EndProperties, AutosarMessageSpecifics
 
@@ -47,6 +54,7 @@ __all__ = [
     "ProtocolError",
     "load_database",
     "is_e2e",
+    "profile2_crc",
     "choices",
     "Codec",
     "RxStats",
@@ -108,6 +116,18 @@ def is_e2e(msg: Message) -> bool:
     return msg.autosar is not None and msg.autosar.e2e is not None
 
 
+#: CRC8-H2F (AUTOSAR CRC-8: polynomial 0x2F, initial and final XOR 0xFF), table-driven in C
+_CRC8_H2F = anycrc.Model("CRC8-AUTOSAR")
+
+
+def profile2_crc(payload: bytes, msg: Message) -> int:
+    """The E2E profile-2 CRC of an encoded payload (byte 0 excluded, the counter's data ID appended), as cantools'
+    ``compute_profile2_crc(payload, msg)`` computes it."""
+    e2e = msg.autosar.e2e if msg.autosar else None
+    assert e2e is not None and e2e.data_ids is not None, f"{msg.name} carries no E2E profile 2"
+    return int(_CRC8_H2F.calc(payload[1:e2e.payload_length] + bytes((e2e.data_ids[payload[1] & 0x0F],))))
+
+
 def choices(db: Database, message: str, signal: str) -> tuple[str, ...]:
     """The names of a signal's value table, in the order of their values."""
     table: dict[int, Any] = dict(db.get_message_by_name(message).get_signal_by_name(signal).choices or {})
@@ -167,7 +187,7 @@ class Codec:
         except Exception as exc:
             raise ProtocolError(f"cannot encode {name}: {exc}") from None
         if e2e:
-            data = bytes(apply_profile2_crc(data, msg) or data)
+            data = bytes((profile2_crc(data, msg),)) + data[1:]
         return can.Message(arbitration_id=msg.frame_id, is_extended_id=False, data=data, dlc=msg.length)
 
     # -- receive -----------------------------------------------------------
@@ -196,7 +216,7 @@ class Codec:
         if self._e2e[msg.name]:
             data = bytes(frame.data)
             c = data[1] & 0x0F
-            if not check_profile2_crc(data, msg):
+            if profile2_crc(data, msg) != data[0]:
                 return "crc"
             last = self._rx_counter.get(msg.name)
             self._rx_counter[msg.name] = c
