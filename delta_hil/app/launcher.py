@@ -30,6 +30,7 @@ import can
 
 from delta_hil.core.buses import BusError, open_bus
 from delta_hil.core.faults import FaultSpec
+from delta_hil.core.node import max_rss_mb
 from delta_hil.core.params import Config, dump_config
 from delta_hil.core.protocol import Codec, frame_bits_worst_case, load_database
 from delta_hil.core.run import RunSpec, RunStatus
@@ -336,6 +337,8 @@ def _collect(cfg: Config, out: Path, duration: float, procs, tap: _Tap, bus_conf
     report["timing"] = timing
     report["watchdog"] = plant.get("watchdog")
     report["realtime"] = {"plant": plant.get("realtime"), "controller": ctl.get("realtime")}
+    report["memory"] = {"plant_max_rss_mb": plant.get("max_rss_mb"), "controller_max_rss_mb": ctl.get("max_rss_mb"),
+                        "launcher_max_rss_mb": max_rss_mb()}  # the launcher's before it writes the CSV and figures
     report["controller_node"] = {"status": ctl.get("status"), "reason": ctl.get("reason"), "fault": ctl.get("fault"),
                                  "exit_status": procs["controller"].returncode if "controller" in procs else None}
     return result, report

@@ -13,6 +13,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import resource
 import signal
 import sys
 import time
@@ -29,7 +30,7 @@ from .protocol import Codec, ProtocolError, load_database
 from .rt import RealtimeSetup, enter_realtime, leave_realtime
 from .run import RunSpec, RunSpecError, RunStatus, add_run_options, spec_from_args
 
-__all__ = ["NodeError", "node_parser", "NodeContext", "Node", "StopFlag", "arrival"]
+__all__ = ["NodeError", "node_parser", "NodeContext", "Node", "StopFlag", "arrival", "max_rss_mb"]
 
 T = TypeVar("T")
 
@@ -43,6 +44,11 @@ def arrival(frame: can.Message) -> float:
     gives one on the host's clock (SocketCAN and udp_loopback: the kernel's), else now."""
     now = time.time()
     return frame.timestamp if abs(frame.timestamp - now) < _CLOCK_SANITY_S else now
+
+
+def max_rss_mb() -> float:
+    """The peak resident memory of this process so far [MB] (Linux reports ru_maxrss in kB)."""
+    return round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, 1)
 
 
 class NodeError(Exception):
@@ -246,7 +252,8 @@ class Node:
     def write_results(self, data: dict[str, Any]) -> None:
         """``<node>.json``: status, reason, what the node adds, the bus and the receive statistics."""
         self.ctx.write_json(f"{self.ctx.node}.json", {"status": str(self.status), "reason": self.reason,
-                                                      "realtime": self.realtime_setup.as_dict(), **data})
+                                                      "realtime": self.realtime_setup.as_dict(),
+                                                      "max_rss_mb": max_rss_mb(), **data})
 
     @classmethod
     def main(cls, argv: Sequence[str] | None = None) -> int:
