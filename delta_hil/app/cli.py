@@ -288,12 +288,25 @@ def build_parser() -> argparse.ArgumentParser:
     check.add_argument("--no-timing", action="store_true", help="do not judge wall-clock timing (replays, slow machines)")
     add_bus_options(check)
     check.set_defaults(func=_check)
+    bus = sub.add_parser("bus", help="run an emulated CAN bus (bit timing, arbitration, errors) for python-can clients",
+                         add_help=False)
+    bus.set_defaults(func=_bus, bus_args=[])
     return ap
+
+
+def _bus(args: argparse.Namespace) -> int:
+    """``delta-hil bus ...``: the emulated bus process (its own options; ``delta-hil bus --help``)."""
+    from delta_hil.core.emulated import main as bus_main
+
+    return bus_main(args.bus_args)
 
 
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point; returns the exit status."""
     try:
+        argv = list(sys.argv[1:] if argv is None else argv)
+        if argv[:1] == ["bus"]:  # the bus process parses its own options
+            return _bus(argparse.Namespace(bus_args=argv[1:]))
         args = build_parser().parse_args(argv)
         return args.func(args)
     except (UsageError, ConfigError, BusError, ProtocolError, UnreachablePoseError, HurwitzError, RunSpecError,

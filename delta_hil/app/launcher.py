@@ -32,7 +32,7 @@ from delta_hil.core.buses import BusError, open_bus
 from delta_hil.core.faults import FaultSpec
 from delta_hil.core.node import max_rss_mb
 from delta_hil.core.params import Config, dump_config
-from delta_hil.core.protocol import Codec, frame_bits_worst_case, load_database
+from delta_hil.core.protocol import Codec, frame_bits_worst_case, load_database, worst_case_bus_load
 from delta_hil.core.run import RunSpec, RunStatus
 from delta_hil.core.telemetry import CONTROLLER_TIMING, PLANT_TIMING, RunRows
 
@@ -168,8 +168,14 @@ def launch(cfg: Config, spec: RunSpec, faults: list[FaultSpec], folder: RunFolde
         if not isinstance(v, str | int | float | bool):
             raise BusError(f"bus option {k}={v!r} cannot be passed to the nodes (only plain values); "
                            "start the nodes by hand with it")
-    tap_bus = open_bus({**bus_config, **({"receive_buffer_bytes": 8 << 20} if bus_config.get("interface") == "udp_loopback" else {})})
+    _check_load(codec, bus_config)
     out = folder.create()
+    wire = _start_wire(bus_config, spec, out)
+    try:
+        tap_bus = open_bus(bus_config, **_TAP_OPTIONS.get(str(bus_config.get("interface")), {}))
+    except BusError:
+        _stop_wire(wire)
+        raise
     (out / "config.toml").write_text(dump_config(cfg))
     rt = spec.rt_priority if spec.mode == "realtime" else 0  # lockstep polls: under SCHED_FIFO it starves the recorder
     spec = replace(spec, rt_priority=rt)
@@ -207,11 +213,60 @@ def launch(cfg: Config, spec: RunSpec, faults: list[FaultSpec], folder: RunFolde
         time.sleep(0.05)
         recorder.stop()  # drains, then flushes and closes the log
         tap_bus.shutdown()
+        _stop_wire(wire)
     wall = time.perf_counter() - t_start
     extra: list[Path] = []
     result, report = _collect(cfg, out, duration, procs, tap, bus_config, bus_choice, log_path, aborted, wall, t_launch, extra)
     report["faults"] = _fault_report(faults, out)
     return report, write_run(out, result, report, plots=plots) + extra + [log_path]
+
+
+#: the recorder's bus options per interface: room to drain in batches; on the emulated wire it is a node named
+#: "recorder" that acknowledges frames, as a logging adapter does unless it is set to listen only
+_TAP_OPTIONS: dict[str, dict[str, Any]] = {"udp_loopback": {"receive_buffer_bytes": 8 << 20},
+                                           "emulated": {"node": "recorder"}}
+
+
+def _check_load(codec: Codec, bus_config: dict[str, Any]) -> None:
+    """Refuse a bitrate that cannot carry the DBC's worst-case load (one line with the load)."""
+    bitrate = bus_config.get("bitrate")
+    if bitrate:
+        load, _ = worst_case_bus_load(codec.db, int(bitrate))
+        if load >= 100.0:
+            raise BusError(f"the DBC's worst-case bus load is {load:.0f} % at {int(bitrate)} bit/s; "
+                           "it needs a bitrate that carries it (at least "
+                           f"{int(bitrate) * load / 100:.0f} bit/s)")
+
+
+def _start_wire(bus_config: dict[str, Any], spec: RunSpec, out: Path) -> subprocess.Popen | None:
+    """The emulated CAN wire of a ``--bus emulated`` run (its own process; None for other buses): virtual time in
+    lockstep, the wall clock in real time; its timeline and report go into the run folder."""
+    if bus_config.get("interface") != "emulated" or not str(bus_config.get("channel", "")).startswith("run-"):
+        return None  # -i emulated -c NAME: a bus somebody started (delta-hil bus)
+    mode = "realtime" if spec.mode == "realtime" else "virtual"
+    cmd = [sys.executable, "-P", "-m", "delta_hil.core.emulated", "-c", str(bus_config["channel"]), "-b",
+           str(bus_config.get("bitrate") or 1_000_000), "--mode", mode, "--timeline", str(out / "bus_timeline.csv"),
+           "--report", str(out / "bus_wire.json")]
+    with open(out / "bus.log", "w") as log:
+        proc = subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL)
+    deadline = time.perf_counter() + 10.0
+    while time.perf_counter() < deadline and proc.poll() is None:
+        try:
+            open_bus(bus_config, node="startup-probe", listen_only=True).shutdown()
+            return proc
+        except BusError:
+            time.sleep(0.05)
+    proc.kill()
+    raise BusError(f"the emulated CAN bus did not start (see {out / 'bus.log'})")
+
+
+def _stop_wire(proc: subprocess.Popen | None) -> None:
+    if proc is not None and proc.poll() is None:
+        proc.terminate()
+        try:
+            proc.wait(timeout=10.0)
+        except subprocess.TimeoutExpired:
+            proc.kill()
 
 
 class _Terminated(Exception):
@@ -327,6 +382,7 @@ def _collect(cfg: Config, out: Path, duration: float, procs, tap: _Tap, bus_conf
             except Exception as exc:  # a figure must not lose the run's report
                 timing["plot_error"] = str(exc)
     seconds = (tap.last - tap.first) if tap.first and tap.last else 0.0
+    wire = _read_json(out / "bus_wire.json")
     report["bus"] = {
         "interface": bus_config.get("interface"), "channel": str(bus_config.get("channel")), "choice": choice,
         "frames": dict(tap.frames), "log": log_path.name,
@@ -334,6 +390,9 @@ def _collect(cfg: Config, out: Path, duration: float, procs, tap: _Tap, bus_conf
         "rejected": {"plant": plant.get("rx", {}).get("rejected", {}), "controller": ctl.get("rx", {}).get("rejected", {})},
         "load_pct": round(100.0 * tap.bits / (seconds * 1_000_000), 2) if seconds > 0 else None,
     }
+    if wire:  # the emulated wire measured the real load, per-node error counters and states
+        report["bus"]["load_pct"] = wire.get("load_pct")
+        report["bus"]["wire"] = wire
     report["timing"] = timing
     report["watchdog"] = plant.get("watchdog")
     report["realtime"] = {"plant": plant.get("realtime"), "controller": ctl.get("realtime")}

@@ -6,7 +6,9 @@ The bus options are python-can's own (``can.cli.add_bus_arguments``:
 ``CAN_CHANNEL`` / ``CAN_BITRATE`` environment variables, ``~/can.conf``, ...)
 applies as in its tools. Without any of those, ``--bus auto`` (the default)
 takes SocketCAN ``vcan0`` when it exists and is up, else the loopback-only
-``udp_loopback`` bus; ``--bus loopback`` forces the latter.
+``udp_loopback`` bus; ``--bus loopback`` forces the latter and ``--bus
+emulated`` asks for an emulated CAN wire of its own for the run
+(:mod:`delta_hil.core.emulated`, at ``--bitrate``, default 1 Mbit/s).
 """
 from __future__ import annotations
 
@@ -34,8 +36,9 @@ class BusError(RuntimeError):
 def add_bus_options(ap: argparse.ArgumentParser) -> None:
     """python-can's bus options plus ``--bus {auto,loopback}``."""
     can.cli.add_bus_arguments(ap)
-    ap.add_argument("--bus", choices=["auto", "loopback"], default="auto",
-                    help="without --interface or python-can configuration: auto = vcan0 if up, else the loopback bus")
+    ap.add_argument("--bus", choices=["auto", "loopback", "emulated"], default="auto",
+                    help="without --interface or python-can configuration: auto = vcan0 if up, else the loopback bus; "
+                         "emulated = a CAN wire with bit timing, arbitration and error confinement, started for the run")
 
 
 def vcan_is_up(name: str = "vcan0") -> bool:
@@ -72,6 +75,10 @@ def resolve_bus(args: argparse.Namespace, fresh_loopback_port: bool = False,
                 return {**cfg, **explicit}, "from python-can's configuration"
         if vcan_is_up("vcan0"):
             return {"interface": "socketcan", "channel": "vcan0", **explicit}, "auto: SocketCAN vcan0 is up"
+    if args.bus == "emulated":
+        channel = explicit.pop("channel", None) or f"run-{os.getpid()}-{random.randint(0, 99999)}"
+        return {"interface": "emulated", "channel": channel, "bitrate": explicit.pop("bitrate", None) or BITRATE,
+                **explicit}, "forced by --bus emulated: an emulated CAN wire for this run"
     channel = explicit.pop("channel", None)
     if channel is None:
         port = random.randint(40000, 59999) if fresh_loopback_port else 43114
@@ -84,9 +91,10 @@ def _has_config_file() -> bool:
     return any(Path(p).expanduser().exists() for p in can.util.CONFIG_FILES if p)
 
 
-def open_bus(config: dict[str, Any], can_filters: list[dict[str, int]] | None = None) -> can.BusABC:
-    """Open the bus; BusError with one line on failure."""
-    kw = {k: v for k, v in config.items() if v is not None}
+def open_bus(config: dict[str, Any], can_filters: list[dict[str, int]] | None = None, **extra: Any) -> can.BusABC:
+    """Open the bus (``extra``: interface-specific options such as the emulated bus's ``node``); BusError with one
+    line on failure."""
+    kw = {k: v for k, v in {**config, **extra}.items() if v is not None}
     try:
         return can.Bus(**kw, can_filters=can_filters)
     except Exception as exc:

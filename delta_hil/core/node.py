@@ -104,7 +104,8 @@ class NodeContext:
         self.node = receiver.lower()
         self.bus_config, self.bus_choice = resolve_bus(args, from_spec=self.spec.bus)
         # kernel-side (SocketCAN) or user-space filters: only the IDs this node consumes
-        self.bus: can.BusABC = open_bus(self.bus_config, self.codec.can_filters(receiver))
+        named = {"node": self.node} if self.bus_config.get("interface") == "emulated" else {}  # its name on the wire
+        self.bus: can.BusABC = open_bus(self.bus_config, self.codec.can_filters(receiver), **named)
         self.faults = FaultInjector(specs, self.node, self.codec, self.spec.fault_seed, self.out / f"faults-{self.node}.jsonl")
 
     def _check_dac_matches_protocol(self) -> None:
@@ -156,6 +157,7 @@ class NodeContext:
         skips the range check for the per-tick frames (see :meth:`Codec.encode`).
         """
         frame = self.codec.encode(name, signals, strict=strict)
+        frame.timestamp = t  # the simulated send time: the emulated bus's lockstep clock reads it, others ignore it
         frames = self.faults.outgoing(frame, name, t, time.perf_counter()) if self.faults else (frame,)
         for f in frames:
             self._put(f)

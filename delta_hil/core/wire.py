@@ -37,7 +37,10 @@ confirm, arbitration lost, bus error, bus status):
 Error events are reported in SocketCAN's error-frame layout
 (``linux/can/error.h``: class bits in the ID, controller status in data[1],
 protocol error type and location in data[2..3], the counters in data[6..7])
-so one handler serves this bus and a real one. Times are seconds on whatever
+so one handler serves this bus and a real one; bus errors (one per failed
+attempt: ACK, bit, stuff) are marked ``info["bus_error"]``, reported only to
+clients that ask, as Linux reports them only with ``berr-reporting on``,
+while state changes (warning, passive, bus-off, restarted) always are. Times are seconds on whatever
 clock the caller advances (wall clock in real time, simulated time in
 lockstep); the model itself knows no clock.
 """
@@ -175,7 +178,8 @@ class NodeState:
     stub_idle: float = 0.0  # a disconnected node's own wire stub is idle from here on
     flags: int = 0  # the controller-status bits last reported
     stats: dict = field(default_factory=lambda: {"tx": 0, "rx": 0, "tx_errors": 0, "rx_errors": 0, "ack_errors": 0,
-                                                  "arbitration_lost": 0, "bus_off": 0, "refused": 0})
+                                                  "arbitration_lost": 0, "bus_off": 0, "refused": 0,
+                                                  "rx_overflow": 0})
 
     @property
     def acks(self) -> bool:
@@ -213,6 +217,7 @@ class Wire:
         self.bit_time = 1.0 / bitrate
         self.tx_queue, self.restart_s = tx_queue, restart_ms * 1e-3
         self.nodes: dict[str, NodeState] = {}
+        self.left: dict[str, NodeState] = {}  # nodes that detached
         self.idle_at = 0.0  # the bus is idle from here on (after the last frame's interframe space)
         self.current: tuple[WireFrame, float, float, str] | None = None  # (frame, start, end, outcome)
         self.bit_errors: list[BitErrors] = []
@@ -228,7 +233,9 @@ class Wire:
         return self.nodes[name]
 
     def detach(self, name: str) -> None:
-        self.nodes.pop(name, None)
+        """The node leaves the wire (its counters stay in :meth:`counters`)."""
+        if name in self.nodes:
+            self.left[name] = self.nodes.pop(name)
 
     def submit(self, frame: WireFrame) -> bool:
         """Queue a frame of ``frame.node`` (its ``ready`` time set); False when the node's queue is full."""
@@ -281,6 +288,14 @@ class Wire:
                 return events
             self._step(nxt, events)
 
+    def finish_current(self) -> list[WireEvent]:
+        """Complete the frame on the wire now (its outcome was decided when it started): its events carry its end
+        time, and the next arbitration still waits for that time. Lets a caller hand deliveries out early."""
+        events: list[WireEvent] = []
+        if self.current:
+            self._finish(events)
+        return events
+
     def _step(self, now: float, events: list[WireEvent]) -> None:
         for ld in self.loads:
             if ld["next"] <= now and ld["next"] < ld["until"]:
@@ -318,7 +333,7 @@ class Wire:
         if tx.state != "passive":  # the error-passive transmitter's ACK-error exception
             tx.tec += 8
         events.append(WireEvent("error", t, frame, (tx.name,), ERR.ACK | ERR.PROT | ERR.BUSERROR | ERR.CNT,
-                                self._error_data(tx, prot=ERR.PROT_TX, loc=ERR.PROT_LOC_ACK)))
+                                self._error_data(tx, prot=ERR.PROT_TX, loc=ERR.PROT_LOC_ACK), {"bus_error": True}))
 
     def _arbitrate(self, start: float, events: list[WireEvent]) -> None:
         ready = [n for n in self._transmitting() if n.connected and n.queue[0].ready <= start]
@@ -371,12 +386,12 @@ class Wire:
             tx.stats["tx_errors"] += 1
             tx.tec += 8
             events.append(WireEvent("error", end, frame, (tx.name,), ERR.PROT | ERR.BUSERROR | ERR.CNT,
-                                    self._error_data(tx, prot=ERR.PROT_BIT | ERR.PROT_TX)))
+                                    self._error_data(tx, prot=ERR.PROT_BIT | ERR.PROT_TX), {"bus_error": True}))
             for n in listeners:
                 n.stats["rx_errors"] += 1
                 n.rec += 1
                 events.append(WireEvent("error", end, frame, (n.name,), ERR.PROT | ERR.BUSERROR | ERR.CNT,
-                                        self._error_data(n, prot=ERR.PROT_STUFF)))
+                                        self._error_data(n, prot=ERR.PROT_STUFF), {"bus_error": True}))
         for n in (tx, *(listeners if outcome == "bit_error" else ())):
             self._status(n, end, events)
 
@@ -405,5 +420,6 @@ class Wire:
 
     def counters(self) -> dict[str, dict]:
         """Per node: state, counters and statistics."""
-        return {n.name: {"state": n.state, "tec": n.tec, "rec": n.rec, **n.stats} for n in self.nodes.values()}
+        return {n.name: {"state": n.state, "tec": n.tec, "rec": n.rec, "attached": n.name in self.nodes, **n.stats}
+                for n in (*self.left.values(), *self.nodes.values())}
 

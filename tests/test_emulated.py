@@ -1,0 +1,111 @@
+"""The emulated CAN bus as python-can clients meet it: queue limits, error frames and states, timing, tools."""
+import errno
+import json
+import os
+import subprocess
+import sys
+import time
+
+import can
+import pytest
+
+from delta_hil.core.wire import ERR, frame_bits
+
+
+@pytest.fixture
+def bus_name(tmp_path):
+    """A bus process of its own (real time, 1 Mbit/s); its report is read after it stops."""
+    name = f"test-{os.getpid()}-{time.monotonic_ns() % 10**9}"
+    report = tmp_path / "bus.json"
+    proc = subprocess.Popen([sys.executable, "-m", "delta_hil.core.emulated", "-c", name, "--report", str(report),
+                             "--timeline", str(tmp_path / "timeline.csv")], stdout=subprocess.DEVNULL)
+    for _ in range(200):
+        try:
+            can.Bus(interface="emulated", channel=name, listen_only=True).shutdown()
+            break
+        except can.CanInitializationError:
+            time.sleep(0.05)
+    yield name
+    proc.terminate()
+    proc.wait(timeout=10)
+    assert json.loads(report.read_text())["channel"] == name
+
+
+def _frame(can_id=0x100, n=8):
+    return can.Message(arbitration_id=can_id, is_extended_id=False, data=bytes(range(n)))
+
+
+def test_a_client_without_a_bus_gets_one_clear_line():
+    with pytest.raises(can.CanInitializationError, match="no emulated CAN bus 'nobody-here' is running"):
+        can.Bus(interface="emulated", channel="nobody-here")
+
+
+def test_frames_arrive_at_their_end_of_frame_with_its_timestamp(bus_name):
+    a = can.Bus(interface="emulated", channel=bus_name, node="a")
+    b = can.Bus(interface="emulated", channel=bus_name, node="b")
+    try:
+        for k in range(20):
+            sent = time.time()
+            a.send(_frame(0x100 + k))
+            got = b.recv(2.0)
+            now = time.time()
+            assert got is not None and got.arbitration_id == 0x100 + k and bytes(got.data) == bytes(range(8))
+            wire = frame_bits(0x100 + k, dlc=8, data=bytes(range(8))) * 1e-6
+            assert got.timestamp >= sent + wire - 1e-4 * 0  # never before its bits could have crossed the wire
+            assert now >= got.timestamp  # held until its end of frame
+        assert a.state == can.BusState.ACTIVE
+    finally:
+        a.shutdown()
+        b.shutdown()
+
+
+def test_a_lone_sender_fills_its_queue_gets_enobufs_and_goes_error_passive(bus_name):
+    alone = can.Bus(interface="emulated", channel=bus_name, node="alone", berr_reporting=True)
+    try:
+        for _ in range(10):
+            alone.send(_frame())
+        with pytest.raises(can.CanOperationError) as exc:
+            alone.send(_frame())  # the 11th, no timeout: at once, like SocketCAN's ENOBUFS
+        assert exc.value.error_code == errno.ENOBUFS
+        t0 = time.perf_counter()
+        with pytest.raises(can.CanOperationError):
+            alone.send(_frame(), timeout=0.2)  # waits its timeout for a free slot, then gives up
+        assert time.perf_counter() - t0 >= 0.19
+        errors, until = [], time.time() + 0.3  # with berr-reporting on, an error frame for every failed attempt
+        while time.time() < until and (m := alone.recv(0.1)) is not None:
+            errors.append(m)
+        assert len(errors) > 100 and all(m.is_error_frame for m in errors)
+        assert any(m.arbitration_id & ERR.ACK and m.data[3] == ERR.PROT_LOC_ACK for m in errors)
+        assert any(m.arbitration_id & ERR.CRTL and m.data[1] & ERR.CRTL_TX_PASSIVE for m in errors)
+        assert not any(m.arbitration_id & ERR.BUSOFF for m in errors)  # error-passive, never bus-off
+        assert alone.state == can.BusState.PASSIVE
+        peer = can.Bus(interface="emulated", channel=bus_name, node="peer")  # an acknowledging node joins
+        try:
+            got = [peer.recv(1.0) for _ in range(10)]
+            assert all(g is not None and not g.is_error_frame for g in got)
+        finally:
+            peer.shutdown()
+    finally:
+        alone.shutdown()
+
+
+def test_python_cans_own_logger_attaches_and_sees_every_frame(bus_name, tmp_path):
+    log = tmp_path / "log.asc"
+    logger = subprocess.Popen([sys.executable, "-m", "can.logger", "-i", "emulated", "-c", bus_name, "-f", str(log)],
+                              stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    a = can.Bus(interface="emulated", channel=bus_name, node="a")
+    try:
+        deadline = time.time() + 20
+        while time.time() < deadline and not log.exists():
+            time.sleep(0.1)
+        time.sleep(1.0)  # the logger is connected once it has opened its file
+        for k in range(50):
+            a.send(_frame(0x200 + k % 4), timeout=1.0)
+            time.sleep(0.002)
+        time.sleep(0.5)
+    finally:
+        a.shutdown()
+        logger.send_signal(2)
+        logger.wait(timeout=10)
+    frames = [line for line in log.read_text().splitlines() if " Rx " in line and "d 8" in line]
+    assert len(frames) == 50
