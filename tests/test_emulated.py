@@ -109,3 +109,38 @@ def test_python_cans_own_logger_attaches_and_sees_every_frame(bus_name, tmp_path
         logger.wait(timeout=10)
     frames = [line for line in log.read_text().splitlines() if " Rx " in line and "d 8" in line]
     assert len(frames) == 50
+
+
+def test_a_bitrate_that_cannot_carry_the_dbc_is_refused_with_the_load(tmp_path, capsys):
+    from delta_hil.app.cli import main
+
+    assert main(["run", "--bus", "emulated", "--bitrate", "250000", "--out", str(tmp_path / "r"), "--duration", "1"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.count("\n") == 0 and "worst-case bus load is 173 % at 250000 bit/s" in err
+    assert not (tmp_path / "r").exists()
+
+
+@pytest.mark.hil
+@pytest.mark.slow
+def test_lockstep_over_the_emulated_wire_equals_sim_and_its_load_is_the_sum_of_its_frames(tmp_path):
+    import numpy as np
+
+    from delta_hil.app.cli import main
+    from delta_hil.core.protocol import frame_bits_worst_case, load_database, worst_case_bus_load
+    from delta_hil.core.telemetry import read_rows
+
+    out = tmp_path / "emu"
+    assert main(["run", "--bus", "emulated", "--mode", "lockstep", "--duration", "1", "--out", str(out), "--no-plots"]) == 0
+    assert main(["sim", "--duration", "1", "--out", str(tmp_path / "sim"), "--no-plots"]) == 0
+    sim = np.genfromtxt(tmp_path / "sim" / "telemetry.csv", delimiter=",", names=True)
+    codes = read_rows(out / "controller.rows")[1]["dac_code"]
+    assert np.array_equal(codes, np.column_stack([sim[f"dac_code_{j}_code"] for j in (1, 2, 3)]))
+    wire = json.loads((out / "report.json").read_text())["bus"]["wire"]
+    rows = np.genfromtxt(out / "bus_timeline.csv", delimiter=",", names=True, dtype=None, encoding="utf-8")
+    assert wire["load_pct"] == pytest.approx(100 * rows["bits"].sum() * 1e-6 / wire["elapsed_s"], rel=1e-3)
+    assert wire["nodes"]["plant"]["tx"] >= 2000 and wire["nodes"]["controller"]["tx"] >= 1000
+    assert all(n["state"] == "active" and n["tx_errors"] == 0 for n in wire["nodes"].values())
+    db = load_database()
+    unstuffed = sum((47 + 8 * m.length) * 1e3 / m.cycle_time for m in db.messages if m.cycle_time) / 1e4
+    assert 0.95 * unstuffed <= wire["load_pct"] <= worst_case_bus_load(db)[0]  # within the stuffing bounds
+    assert frame_bits_worst_case(8) >= rows["bits"].max()
