@@ -99,11 +99,12 @@ def crc15(value: int, length: int) -> int:
     return int(_CRC15.calc(value.to_bytes((length + 7) // 8, "big")))
 
 
-def stuff_count(value: int, length: int) -> int:
-    """Stuff bits of a bit stream: after five equal bits a complementary one is inserted (and counts in the next run)."""
-    count, run, last = 0, 0, -1
-    for i in range(length - 1, -1, -1):
-        b = (value >> i) & 1
+def _stuff_step(state: tuple[int, int], bits: int, n: int) -> tuple[int, tuple[int, int]]:
+    """Stuff bits among the n bits given (most significant first), from state (last bit, run length)."""
+    last, run = state
+    count = 0
+    for i in range(n - 1, -1, -1):
+        b = (bits >> i) & 1
         if b == last:
             run += 1
         else:
@@ -111,6 +112,21 @@ def stuff_count(value: int, length: int) -> int:
         if run == 5:
             count += 1
             last, run = 1 - b, 1  # the stuff bit
+    return count, (last, run)
+
+
+#: per state (last bit, run length) and byte: (stuff bits, state after): frames are stuffed a byte at a time
+_STATES = [(-1, 0)] + [(b, r) for b in (0, 1) for r in range(1, 5)]
+_STUFF = {st: [_stuff_step(st, byte, 8) for byte in range(256)] for st in _STATES}
+
+
+def stuff_count(value: int, length: int) -> int:
+    """Stuff bits of a bit stream: after five equal bits a complementary one is inserted (and counts in the next run)."""
+    head = length % 8
+    count, state = _stuff_step((-1, 0), value >> (length - head), head)
+    for byte in (value & ((1 << (length - head)) - 1)).to_bytes((length - head) // 8, "big"):
+        n, state = _STUFF[state][byte]
+        count += n
     return count
 
 
@@ -257,10 +273,11 @@ class Wire:
         return [n for n in self.nodes.values() if n.queue and n.state != "bus_off"]
 
     def _arbitration_instant(self) -> float | None:
-        heads = [n.queue[0].ready for n in self._transmitting() if n.connected]
-        if not heads:
+        first = min((n.queue[0].ready for n in self.nodes.values() if n.queue and n.connected and n.state != "bus_off"),
+                    default=None)
+        if first is None:
             return None
-        t = max(self.idle_at, min(heads))
+        t = max(self.idle_at, first)
         for a, b in self.stuck:
             if a <= t < b:
                 t = b
@@ -268,16 +285,18 @@ class Wire:
 
     def next_event(self) -> float | None:
         """When something happens next without new input (None: nothing pending)."""
-        times = [self.current[2]] if self.current else []
-        if not self.current:
-            t = self._arbitration_instant()
-            if t is not None:
-                times.append(t)
-        times += [n.bus_off_at + self.restart_s + RECOVERY_BITS * self.bit_time for n in self.nodes.values()
-                  if n.state == "bus_off" and self.restart_s > 0]
-        times += [ld["next"] for ld in self.loads if ld["next"] < ld["until"]]
-        times += [max(n.queue[0].ready, n.stub_idle) for n in self._transmitting() if not n.connected]
-        return min(times) if times else None
+        t = self.current[2] if self.current else self._arbitration_instant()
+        for n in self.nodes.values():
+            if n.state == "bus_off" and self.restart_s > 0:
+                r = n.bus_off_at + self.restart_s + RECOVERY_BITS * self.bit_time
+                t = r if t is None else min(t, r)
+            elif n.queue and not n.connected:
+                r = max(n.queue[0].ready, n.stub_idle)
+                t = r if t is None else min(t, r)
+        for ld in self.loads:
+            if ld["next"] < ld["until"]:
+                t = ld["next"] if t is None else min(t, ld["next"])
+        return t
 
     def advance(self, t: float) -> list[WireEvent]:
         """Everything that happens up to time t, in order."""
