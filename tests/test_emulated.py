@@ -144,3 +144,37 @@ def test_lockstep_over_the_emulated_wire_equals_sim_and_its_load_is_the_sum_of_i
     unstuffed = sum((47 + 8 * m.length) * 1e3 / m.cycle_time for m in db.messages if m.cycle_time) / 1e4
     assert 0.95 * unstuffed <= wire["load_pct"] <= worst_case_bus_load(db)[0]  # within the stuffing bounds
     assert frame_bits_worst_case(8) >= rows["bits"].max()
+
+
+def test_faults_on_the_wire_need_its_own_emulated_bus(tmp_path, capsys):
+    from delta_hil.app.cli import main
+
+    assert main(["run", "--bus", "loopback", "--fault", "biterror:p=0.1", "--out", str(tmp_path / "r"), "--duration", "1"]) == 2
+    assert "faults on the wire need the run's own emulated bus (--bus emulated)" in capsys.readouterr().err
+    assert main(["run", "--bus", "emulated", "--fault", "biterror:msg=Command", "--out", str(tmp_path / "r")]) == 2
+    assert "biterror needs exactly one of p=FRACTION or burst=N" in capsys.readouterr().err
+    assert not (tmp_path / "r").exists()
+
+
+@pytest.mark.hil
+@pytest.mark.slow
+def test_bit_errors_and_background_load_on_the_wire_delay_frames_but_lose_nothing(tmp_path):
+    """Lockstep: a burst of bit errors on Command and 2000 background frames per second. Each hit Command is
+    retransmitted (the error counters move and recover), so the run still equals sim, tick for tick."""
+    import numpy as np
+
+    from delta_hil.app.cli import main
+    from delta_hil.core.telemetry import read_rows
+
+    out = tmp_path / "faulty"
+    assert main(["run", "--bus", "emulated", "--mode", "lockstep", "--duration", "1", "--out", str(out), "--no-plots",
+                 "--fault", "biterror:burst=20,msg=Command,at=0.3", "--fault", "busload:rate=2000,at=0.5"]) == 0
+    assert main(["sim", "--duration", "1", "--out", str(tmp_path / "sim"), "--no-plots"]) == 0
+    sim = np.genfromtxt(tmp_path / "sim" / "telemetry.csv", delimiter=",", names=True)
+    codes = read_rows(out / "controller.rows")[1]["dac_code"]
+    assert np.array_equal(codes, np.column_stack([sim[f"dac_code_{j}_code"] for j in (1, 2, 3)]))
+    nodes = json.loads((out / "report.json").read_text())["bus"]["wire"]["nodes"]
+    assert nodes["controller"]["tx_errors"] == 20 and nodes["plant"]["rx_errors"] == 20 and nodes["controller"]["tec"] == 0
+    assert 900 <= nodes["load-0"]["tx"] <= 1100  # 2000/s for the last half second (virtual time)
+    log = [json.loads(line) for line in (out / "faults-bus.jsonl").read_text().splitlines()]
+    assert [e["detail"] for e in log] == ["started", "started"] and log[0]["t_s"] == pytest.approx(0.3, abs=2e-3)

@@ -29,7 +29,7 @@ from typing import Any
 import can
 
 from delta_hil.core.buses import BusError, open_bus
-from delta_hil.core.faults import FaultSpec
+from delta_hil.core.faults import WIRE_KINDS, FaultSpec
 from delta_hil.core.node import max_rss_mb
 from delta_hil.core.params import Config, dump_config
 from delta_hil.core.protocol import Codec, frame_bits_worst_case, load_database, worst_case_bus_load
@@ -169,8 +169,11 @@ def launch(cfg: Config, spec: RunSpec, faults: list[FaultSpec], folder: RunFolde
             raise BusError(f"bus option {k}={v!r} cannot be passed to the nodes (only plain values); "
                            "start the nodes by hand with it")
     _check_load(codec, bus_config)
+    on_wire = [f for f in faults if f.kind in WIRE_KINDS]
+    if on_wire and not _own_wire(bus_config):
+        raise BusError(f"--fault {on_wire[0].text}: faults on the wire need the run's own emulated bus (--bus emulated)")
     out = folder.create()
-    wire = _start_wire(bus_config, spec, out)
+    wire = _start_wire(bus_config, spec, out, on_wire, codec)
     try:
         tap_bus = open_bus(bus_config, **_TAP_OPTIONS.get(str(bus_config.get("interface")), {}))
     except BusError:
@@ -238,15 +241,28 @@ def _check_load(codec: Codec, bus_config: dict[str, Any]) -> None:
                            f"{int(bitrate) * load / 100:.0f} bit/s)")
 
 
-def _start_wire(bus_config: dict[str, Any], spec: RunSpec, out: Path) -> subprocess.Popen | None:
+def _own_wire(bus_config: dict[str, Any]) -> bool:
+    """An emulated bus the launcher starts for the run (``--bus emulated``)."""
+    return bus_config.get("interface") == "emulated" and str(bus_config.get("channel", "")).startswith("run-")
+
+
+def _start_wire(bus_config: dict[str, Any], spec: RunSpec, out: Path, faults: list[FaultSpec],
+                codec: Codec) -> subprocess.Popen | None:
     """The emulated CAN wire of a ``--bus emulated`` run (its own process; None for other buses): virtual time in
-    lockstep, the wall clock in real time; its timeline and report go into the run folder."""
-    if bus_config.get("interface") != "emulated" or not str(bus_config.get("channel", "")).startswith("run-"):
+    lockstep, the wall clock in real time; its timeline, report and the wire's faults go into the run folder."""
+    if not _own_wire(bus_config):
         return None  # -i emulated -c NAME: a bus somebody started (delta-hil bus)
+    wire_faults = [{"kind": f.kind, "text": f.text, "at": f.at, "until": f.at + f.duration if math.isfinite(f.duration) else 1e18,
+                    "p": f.p if f.kind == "biterror" else 0.0, "burst": f.extra.get("burst", 0),
+                    "ids": [codec.db.get_message_by_name(f.msg).frame_id] if f.msg else [],
+                    "nodes": [f.node] if f.node else [], "node": f.node, "rate": f.rate,
+                    "id": f.extra.get("id"), "dlc": f.extra.get("dlc")} for f in faults]
+    (out / "wire_faults.json").write_text(json.dumps(wire_faults, indent=2) + "\n")
     mode = "realtime" if spec.mode == "realtime" else "virtual"
     cmd = [sys.executable, "-P", "-m", "delta_hil.core.emulated", "-c", str(bus_config["channel"]), "-b",
            str(bus_config.get("bitrate") or 1_000_000), "--mode", mode, "--timeline", str(out / "bus_timeline.csv"),
-           "--report", str(out / "bus_wire.json")]
+           "--report", str(out / "bus_wire.json"), "--faults", str(out / "wire_faults.json"),
+           "--fault-log", str(out / "faults-bus.jsonl")]
     with open(out / "bus.log", "w") as log:
         proc = subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL)
     deadline = time.perf_counter() + 10.0

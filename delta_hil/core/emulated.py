@@ -141,6 +141,8 @@ class EmulatedBus(can.BusABC):
                 packet = self._sock.recv(64, socket.MSG_DONTWAIT)
             except BlockingIOError:
                 return True
+            except OSError as exc:
+                raise can.CanOperationError(f"the emulated bus process has gone ({exc.strerror})") from None
             if not packet:
                 raise can.CanOperationError("the emulated bus process has gone")
             msg = self._handle(packet)
@@ -187,7 +189,10 @@ class EmulatedBus(can.BusABC):
         if msg.is_fd or msg.is_error_frame:
             raise can.CanOperationError("the emulated bus carries classic data and remote frames only")
         flags = (_EXT if msg.is_extended_id else 0) | (_RTR if msg.is_remote_frame else 0)
-        self._sock.sendall(_pack(b"T", msg.timestamp or 0.0, msg.arbitration_id, flags, msg.dlc, bytes(msg.data)))
+        try:
+            self._sock.sendall(_pack(b"T", msg.timestamp or 0.0, msg.arbitration_id, flags, msg.dlc, bytes(msg.data)))
+        except OSError as exc:
+            raise can.CanOperationError(f"the emulated bus process has gone ({exc.strerror})") from None
         self._pending += 1
 
     def _recv_internal(self, timeout: float | None) -> tuple[can.Message | None, bool]:
@@ -212,12 +217,19 @@ class BusServer:
 
     def __init__(self, channel: str = DEFAULT_CHANNEL, bitrate: int = 1_000_000, tx_queue: int = 10,
                  restart_ms: float = 100.0, mode: str = "realtime", timeline: Path | None = None,
-                 bit_errors: list[BitErrors] | None = None, seed: int = 0) -> None:
+                 faults: list[dict[str, Any]] | None = None, fault_log: Path | None = None, seed: int = 0) -> None:
         if mode not in ("realtime", "virtual"):
             raise ValueError(f"mode must be realtime or virtual, got {mode!r}")
         self.channel, self.mode = channel, mode
         self.wire = Wire(bitrate, tx_queue, restart_ms, seed)
-        self.wire.bit_errors.extend(bit_errors or [])
+        self.faults = [dict(f, active=False) for f in faults or []]
+        for f in self.faults:
+            if f["kind"] == "biterror":
+                f["obj"] = BitErrors(f.get("p", 0.0), f.get("burst", 0), frozenset(f.get("ids", ())),
+                                     frozenset(f.get("nodes", ())), enabled=False)
+                self.wire.bit_errors.append(f["obj"])
+        self.fault_log = open(fault_log, "a", buffering=1) if fault_log and self.faults else None  # noqa: SIM115
+        self.sim_time = 0.0  # the latest simulated time a sender stamped a frame with
         self.bitrate = bitrate
         self.listen = socket.socket(socket.AF_UNIX, socket.SOCK_SEQPACKET)
         try:
@@ -279,6 +291,7 @@ class BusServer:
                                               "mode": self.mode}).encode())
         elif kind == b"T" and c.name:
             t, can_id, flags, dlc, data = _FRAME.unpack(packet[1:])
+            self.sim_time = max(self.sim_time, t)
             ready = self._now() if self.mode == "realtime" else max(t, c.clock)
             frame = WireFrame(c.name, can_id, bool(flags & _EXT), bool(flags & _RTR), dlc,
                               b"" if flags & _RTR else data[:dlc], ready=ready)
@@ -305,8 +318,8 @@ class BusServer:
                 packet = _pack(b"R", e.t, f.can_id, (_EXT if f.extended else 0) | (_RTR if f.remote else 0), f.dlc, f.data)
                 for name in e.to:
                     self._send(name, packet)
-                    if self.mode == "virtual":
-                        self.by_name[name].clock = max(self.by_name[name].clock, e.t) if name in self.by_name else 0.0
+                    if self.mode == "virtual" and name in self.by_name:
+                        self.by_name[name].clock = max(self.by_name[name].clock, e.t)
                 if self.mode == "realtime":
                     late = now - e.t
                     self.lat_n += 1
@@ -330,8 +343,31 @@ class BusServer:
                                     f"{f.dlc},{i['bits']},{i['attempt']},{i['outcome']},{i['contenders']}\n")
 
     # -- the loop ------------------------------------------------------------
+    def _apply_faults(self) -> None:
+        """Start and end the wire's faults at the simulated time the senders stamp their frames with."""
+        t, now = self.sim_time, (time.time() if self.mode == "realtime" else self.wire.idle_at)
+        for f in self.faults:
+            active = f["at"] <= t < f["until"]
+            if f["kind"] == "disconnect" and f["node"] in self.wire.nodes:
+                self.wire.nodes[f["node"]].connected = not active
+            if active == f["active"]:
+                continue
+            f["active"] = active
+            if f["kind"] == "biterror":
+                f["obj"].enabled = active
+            elif f["kind"] == "busload" and active:
+                self.wire.add_load(f["id"], f["dlc"], 1.0 / f["rate"], at=now)
+                f["load"] = self.wire.loads[-1]
+            elif f["kind"] == "busload":
+                f["load"]["until"] = now
+            if self.fault_log:
+                self.fault_log.write(json.dumps({"t_s": round(t, 6), "node": "bus", "fault": f["text"],
+                                                 "detail": "started" if active else "ended"}) + "\n")
+
     def _advance(self) -> float:
         """Run the wire; returns how long select may wait for clients [s]."""
+        if self.faults:
+            self._apply_faults()
         if self.mode == "realtime":  # a frame's events go out when it starts; clients hold them to its end
             self._dispatch(self.wire.advance(time.time()) + self.wire.finish_current())
             nxt = self.wire.next_event()
@@ -380,6 +416,8 @@ class BusServer:
         self.listen.close()
         if self.timeline:
             self.timeline.close()
+        if self.fault_log:
+            self.fault_log.close()
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -392,11 +430,15 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--mode", choices=("realtime", "virtual"), default="realtime")
     ap.add_argument("--timeline", help="CSV file: one row per transmission attempt")
     ap.add_argument("--report", help="JSON file written at the end: load, per-node counters and states, latency")
+    ap.add_argument("--faults", help="JSON file: the wire's faults (written by delta-hil run from its --fault options)")
+    ap.add_argument("--fault-log", help="JSON-lines file: when each wire fault started and ended")
     args = ap.parse_args(argv)
     try:
+        faults = json.loads(Path(args.faults).read_text()) if args.faults else []
         server = BusServer(args.channel, args.bitrate, args.tx_queue, args.restart_ms, args.mode,
-                           Path(args.timeline) if args.timeline else None)
-    except (OSError, ValueError) as exc:
+                           Path(args.timeline) if args.timeline else None, faults,
+                           Path(args.fault_log) if args.fault_log else None)
+    except (OSError, ValueError, KeyError) as exc:
         print(f"delta-hil bus: error: {exc}", file=sys.stderr)
         return 2
     for sig in (signal.SIGINT, signal.SIGTERM):

@@ -12,10 +12,19 @@ A fault is given as ``KIND[:key=value,...]`` (``delta-hil run --fault``, repeata
     kill:node=controller              SIGKILL of the node's process
     flood:rate=2000,for=1             random frames from a third node (the launcher), rate per second
 
+On the emulated CAN wire only (``--bus emulated``; the bus process applies them)::
+
+    biterror:p=0.01,msg=Command       bit errors on a fraction p of the transmissions (error frame, retransmission,
+                                      counters move); burst=N: the next N; msg= and node= narrow it (default: all)
+    disconnect:node=controller        the node's wire is cut: nobody hears or acknowledges it, it hears nothing
+    busload:rate=2000,id=0x7F0        background frames per second from a node of their own (dlc=8 by default)
+
 Every fault takes ``at=SECONDS`` (simulated time it starts, default 0) and
 ``for=SECONDS`` (how long it lasts, default: to the end). Frame faults act in
 the sending node (the message's DBC sender), just before its frame reaches
-the bus; each injected event goes to ``faults-<node>.jsonl`` in the run folder.
+the bus; each injected event goes to ``faults-<node>.jsonl`` in the run folder
+(``faults-bus.jsonl`` for the wire's: when each started and ended, in the
+simulated time the senders stamp their frames with).
 The random choices come from ``--fault-seed`` and the fault's position, so a
 run can be repeated exactly (in lockstep).
 """
@@ -32,15 +41,16 @@ from cantools.autosar.end_to_end import apply_profile2_crc
 
 from .protocol import is_e2e
 
-__all__ = ["FaultSpec", "parse_fault", "FaultInjector", "FRAME_KINDS", "NODE_KINDS"]
+__all__ = ["FaultSpec", "parse_fault", "FaultInjector", "FRAME_KINDS", "NODE_KINDS", "WIRE_KINDS"]
 
 FRAME_KINDS = ("drop", "delay", "duplicate", "reorder", "bitflip", "freeze_counter")
 NODE_KINDS = ("stall", "kill")
-KINDS = FRAME_KINDS + NODE_KINDS + ("flood",)
+WIRE_KINDS = ("biterror", "disconnect", "busload")
+KINDS = FRAME_KINDS + NODE_KINDS + ("flood",) + WIRE_KINDS
 _KEYS = {
     "drop": {"msg", "p"}, "delay": {"msg", "ms"}, "duplicate": {"msg", "p"}, "reorder": {"msg", "p"},
     "bitflip": {"msg", "p", "fix_crc"}, "freeze_counter": {"msg"}, "stall": {"node", "ms"}, "kill": {"node"},
-    "flood": {"rate"},
+    "flood": {"rate"}, "biterror": {"p", "burst", "msg", "node"}, "disconnect": {"node"}, "busload": {"rate", "id", "dlc"},
 }
 
 
@@ -94,12 +104,12 @@ def parse_fault(text: str, messages: dict[str, str]) -> FaultSpec:
         if key not in allowed:
             raise ValueError(f"--fault {text!r}: unknown key {key!r} for {kind}; accepted: {', '.join(sorted(allowed))}")
     args: dict[str, Any] = {"kind": kind, "text": text}
-    if "msg" in _KEYS[kind]:
+    if "msg" in _KEYS[kind] and (kind != "biterror" or "msg" in kv):
         name = kv.get("msg")
         if name not in messages:
             raise ValueError(f"--fault {text!r}: msg must be one of {', '.join(messages)}, got {name!r}")
         args["msg"], args["node"] = name, messages[name].lower()
-    if "node" in _KEYS[kind]:
+    if "node" in _KEYS[kind] and (kind != "biterror" or "node" in kv):
         node = kv.get("node", "controller")
         if node not in ("controller", "plant"):
             raise ValueError(f"--fault {text!r}: node must be controller or plant, got {node!r}")
@@ -118,6 +128,21 @@ def parse_fault(text: str, messages: dict[str, str]) -> FaultSpec:
         args["fix_crc"] = kv["fix_crc"] == "1"
     if "rate" in kv:
         args["rate"] = _number("rate", kv["rate"], text, 1.0, 1e5)
+    if kind == "biterror":
+        if ("p" in kv) == ("burst" in kv):
+            raise ValueError(f"--fault {text!r}: biterror needs exactly one of p=FRACTION or burst=N")
+        if "burst" in kv:
+            args["extra"], args["p"] = {"burst": int(_number("burst", kv["burst"], text, 1, 1e6))}, 0.0
+    if kind == "busload":
+        if "rate" not in kv:
+            raise ValueError(f"--fault {text!r}: busload needs rate=FRAMES_PER_SECOND")
+        try:
+            can_id = int(kv.get("id", "0x7F0"), 0)
+        except ValueError:
+            raise ValueError(f"--fault {text!r}: id must be an 11-bit CAN ID such as 0x7F0, got {kv['id']!r}") from None
+        if not 0 <= can_id <= 0x7FF:
+            raise ValueError(f"--fault {text!r}: id must be an 11-bit CAN ID (0..0x7FF), got {kv['id']!r}")
+        args["extra"] = {"id": can_id, "dlc": int(_number("dlc", kv.get("dlc", "8"), text, 0, 8))}
     if "at" in kv:
         args["at"] = _number("at", kv["at"], text, 0.0, 1e6)
     if "for" in kv:

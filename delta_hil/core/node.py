@@ -107,6 +107,7 @@ class NodeContext:
         named = {"node": self.node} if self.bus_config.get("interface") == "emulated" else {}  # its name on the wire
         self.bus: can.BusABC = open_bus(self.bus_config, self.codec.can_filters(receiver), **named)
         self.faults = FaultInjector(specs, self.node, self.codec, self.spec.fault_seed, self.out / f"faults-{self.node}.jsonl")
+        self.last_bus_error = ""  # the interface's last receive error, reported in the results
 
     def _check_dac_matches_protocol(self) -> None:
         sig = self.codec.db.get_message_by_name("Command").get_signal_by_name("V1")
@@ -131,14 +132,23 @@ class NodeContext:
         if spin_s > 0.0:
             end = time.perf_counter() + min(spin_s, timeout)
             while True:
-                frame = self.bus.recv(timeout=0.0)
+                try:
+                    frame = self.bus.recv(timeout=0.0)
+                except can.CanError:
+                    break  # the blocking read below counts it
                 if frame is not None:
                     return frame
                 now = time.perf_counter()
                 if now >= end:
                     timeout -= spin_s
                     break
-        return self.bus.recv(timeout=max(0.0, timeout))
+        try:
+            return self.bus.recv(timeout=max(0.0, timeout))
+        except can.CanError as exc:  # the interface failed: silence for this node (its watchdog or timeout decides)
+            self.codec.stats.rejected["rx_error"] += 1
+            self.last_bus_error = str(exc)
+            time.sleep(max(0.0, min(timeout, 0.01)))
+            return None
 
     def drain(self) -> int:
         """Discard the frames queued while this node was still setting up; returns how many.
@@ -146,7 +156,7 @@ class NodeContext:
         Status frames keep arriving while a slow node builds its model, and a full socket
         queue would drop the first frames of the run that follow."""
         n = 0
-        while self.bus.recv(timeout=0.0) is not None:
+        while self.recv(0.0) is not None:
             n += 1
         return n
 
@@ -187,7 +197,8 @@ class NodeContext:
 
     def write_json(self, name: str, data: dict[str, Any]) -> None:
         """Write this node's result file, adding the bus it used and its receive statistics."""
-        data = {**data, "bus": {"choice": self.bus_choice, **{k: str(v) for k, v in self.bus_config.items()}},
+        data = {**data, "bus": {"choice": self.bus_choice, **{k: str(v) for k, v in self.bus_config.items()},
+                                "last_error": self.last_bus_error},
                 "rx": self.codec.stats.as_dict()}
         (self.out / name).write_text(json.dumps(data, indent=2) + "\n")
 

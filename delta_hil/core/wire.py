@@ -213,9 +213,10 @@ class BitErrors:
     nodes: frozenset[str] = frozenset()
     at: float = 0.0
     until: float = math.inf
+    enabled: bool = True  # switched by a caller whose clock is not the wire's (the bus process: simulated time)
 
     def hits(self, frame: WireFrame, t: float, rng: random.Random) -> bool:
-        if not (self.at <= t < self.until) or (self.ids and frame.can_id not in self.ids) or \
+        if not self.enabled or not (self.at <= t < self.until) or (self.ids and frame.can_id not in self.ids) or \
                 (self.nodes and frame.node not in self.nodes):
             return False
         if self.burst > 0:
