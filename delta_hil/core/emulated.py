@@ -52,7 +52,9 @@ from pathlib import Path
 from typing import Any
 
 import can
+import numpy as np
 
+from .stats import Distribution
 from .wire import BitErrors, Wire, WireEvent, WireFrame
 
 __all__ = ["EmulatedBus", "BusServer", "address", "main"]
@@ -247,9 +249,10 @@ class BusServer:
             self.timeline.write("start_s,end_s,node,id,extended,remote,dlc,bits,attempt,outcome,contenders\n")
         self.stopping = False
         self.frames = 0
-        self.latency: list[float] = []  # delivery time minus end of frame [s] (real time), a bounded sample
-        self.late_max = 0.0
-        self.lat_n = 0
+        self.latency = Distribution()  # a frame's time from reaching the bus to its end of frame [s]
+        self.arbitration = Distribution()  # ... to winning arbitration (queueing behind others included) [s]
+        self._lat: list[float] = []  # samples not yet in the distributions (added in blocks: cheap per frame)
+        self._arb: list[float] = []
         self.t0 = self._now()
 
     def _now(self) -> float:
@@ -310,22 +313,20 @@ class BusServer:
                 node.stats["rx_overflow"] += 1
 
     def _dispatch(self, events: list[WireEvent]) -> None:
-        now = time.time()
         for e in events:
             f = e.frame
+            if e.kind == "timeline" and f is not None and e.info["outcome"] == "ok":
+                self._arb.append(e.t - f.ready)
             if e.kind == "deliver" and f is not None:
                 self.frames += 1
+                self._lat.append(e.t - f.ready)
+                if len(self._lat) >= 4096:
+                    self._flush_stats()
                 packet = _pack(b"R", e.t, f.can_id, (_EXT if f.extended else 0) | (_RTR if f.remote else 0), f.dlc, f.data)
                 for name in e.to:
                     self._send(name, packet)
                     if self.mode == "virtual" and name in self.by_name:
                         self.by_name[name].clock = max(self.by_name[name].clock, e.t)
-                if self.mode == "realtime":
-                    late = now - e.t
-                    self.lat_n += 1
-                    self.late_max = max(self.late_max, late)
-                    if len(self.latency) < 200_000:
-                        self.latency.append(late)
             elif e.kind == "confirm" and f is not None:
                 self._send(f.node, b"C" + _FRAME.pack(e.t, 0, 0, 0, bytes(8)))
                 if self.mode == "virtual" and f.node in self.by_name:
@@ -337,7 +338,7 @@ class BusServer:
             elif e.kind == "state":
                 for name in e.to:
                     self._send(name, b"S" + json.dumps(e.info).encode())
-            elif e.kind == "timeline" and self.timeline and f is not None:
+            if e.kind == "timeline" and self.timeline and f is not None:
                 i = e.info
                 self.timeline.write(f"{e.t:.9f},{i['end']:.9f},{f.node},{f.can_id},{int(f.extended)},{int(f.remote)},"
                                     f"{f.dlc},{i['bits']},{i['attempt']},{i['outcome']},{i['contenders']}\n")
@@ -399,15 +400,19 @@ class BusServer:
     def stop(self) -> None:
         self.stopping = True
 
+    def _flush_stats(self) -> None:
+        self.latency.add(np.array(self._lat))
+        self.arbitration.add(np.array(self._arb))
+        self._lat, self._arb = [], []
+
     def report(self) -> dict[str, Any]:
-        """What the bus measured: load, per-node counters and states, delivery lateness (real time)."""
+        """What the bus measured: load, per-node counters and states, each frame's time on the way."""
+        self._flush_stats()
         elapsed = (time.time() - self.t0) if self.mode == "realtime" else self.wire.idle_at
-        lat = sorted(self.latency)
-        pct = (lambda q: round(lat[min(len(lat) - 1, int(q / 100 * len(lat)))] * 1e6, 1)) if lat else (lambda q: None)
         return {"channel": self.channel, "bitrate": self.bitrate, "mode": self.mode, "frames": self.frames,
                 "wire_busy_s": round(self.wire.busy_s, 6), "elapsed_s": round(elapsed, 6),
                 "load_pct": round(100.0 * self.wire.busy_s / elapsed, 2) if elapsed > 0 else None,
-                "delivery_late_us": {"p50": pct(50), "p99": pct(99), "max": round(self.late_max * 1e6, 1) if lat else None},
+                "frame_latency_us": self.latency.summary_us(), "arbitration_delay_us": self.arbitration.summary_us(),
                 "nodes": self.wire.counters()}
 
     def close(self) -> None:
