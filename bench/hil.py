@@ -92,6 +92,12 @@ def main() -> None:
     cl, cr = lock["tracking"]["cartesian_rms_mm"], rts[-1]["tracking"]["cartesian_rms_mm"]
     print(f"| tracking, real time vs lockstep | Cartesian RMS {cr:.3f} vs {cl:.3f} mm ({100 * (cr / cl - 1):+.1f} %) | - | within 10 % |")
     print(f"| bus load measured in real time | {rts[-1]['bus']['load_pct']:.1f} % | - | <= 60 % |")
+    peaks = {n: max((r.get("memory") or {}).get(f"{n}_max_rss_mb") or 0.0 for r in rts) for n in ("plant", "controller")}
+    print(f"| peak resident memory (worst run) | plant {peaks['plant']:.0f} MB, controller {peaks['controller']:.0f} MB | - "
+          f"| < 200 MB each |")
+    starts = [r["timing"]["startup_s"] for r in rts if r["timing"].get("startup_s") is not None]
+    if starts:
+        print(f"| start-up, launch to first tick | {min(starts):.2f}-{max(starts):.2f} s | - | < 2 s |")
 
 
 if __name__ == "__main__":

@@ -176,15 +176,22 @@ class ReferenceTable:
     one. Memory does not grow with the run: a chunk of ``chunk`` rows is
     sampled (vectorised, :meth:`JointReference.sample`) by a worker thread
     while the loop is still in the chunk before, and chunks behind the loop are
-    dropped. The rows equal a whole-run table bit for bit (the sampling is
-    elementwise in t). A row whose chunk is not ready yet is sampled on the
-    spot and counted in :attr:`waits` (it costs the tick about a millisecond).
+    dropped. A chunk is kept as arrays (the worker runs numpy only, so it holds
+    the interpreter little while the tick thread runs) and a row becomes float
+    tuples when it is read. The rows are those of one vectorised sample of the
+    chunk's times (in batches of :attr:`BATCH`), and the same every time:
+    rounding may differ from a whole-run sample in the last bits, as batched
+    solves round by batch. A row
+    whose chunk is not ready yet is sampled on the spot and counted in
+    :attr:`waits` (it costs that tick about a millisecond). The default chunk
+    (16384 ticks, about 16 s) holds the paper's whole experiment: the worker
+    only works during a run longer than that.
     """
 
-    def __init__(self, ref: JointReference, Ts: float, ticks: int, chunk: int = 4096) -> None:
+    def __init__(self, ref: JointReference, Ts: float, ticks: int, chunk: int = 16384) -> None:
         self.ref, self.Ts, self.ticks, self.chunk = ref, Ts, max(1, ticks), chunk
         self.waits = 0
-        self._chunks: dict[int, list[tuple[Triple, Triple, Triple, Triple]]] = {}
+        self._chunks: dict[int, tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]] = {}
         self._current = -1  # the chunk the loop reads now
         self._lock = threading.Lock()
         self._wanted: queue.SimpleQueue[int] = queue.SimpleQueue()
@@ -195,17 +202,20 @@ class ReferenceTable:
     def __len__(self) -> int:
         return self.ticks
 
+    #: rows sampled in one vectorised call: its temporaries (about 1.3 kB a row) stay a few MB whatever the chunk
+    BATCH = 2048
+
     def sample(self, a: int, b: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """Rows a..b-1 as (n, 3) arrays theta*, theta*_dot, theta*_ddot [rad, /s, /s^2] and p* [m] (rows past the
-        table repeat its last one)."""
+        table repeat its last one), sampled :attr:`BATCH` rows at a time."""
         k = np.minimum(np.arange(a, b), self.ticks - 1)
-        return self.ref.sample(k * self.Ts)
+        parts = [self.ref.sample(k[i:i + self.BATCH] * self.Ts) for i in range(0, max(1, len(k)), self.BATCH)]
+        return tuple(np.concatenate([p[j] for p in parts]) for j in range(4))  # type: ignore[return-value]
 
     def _fill(self, c: int) -> None:
-        th, thd, thdd, p = self.sample(c * self.chunk, min(self.ticks, (c + 1) * self.chunk))
-        rows = list(zip(map(tuple, th.tolist()), map(tuple, thd.tolist()), map(tuple, thdd.tolist()), map(tuple, p.tolist())))
+        arrays = self.sample(c * self.chunk, min(self.ticks, (c + 1) * self.chunk))
         with self._lock:
-            self._chunks[c] = rows
+            self._chunks[c] = arrays
 
     def _work(self) -> None:
         while True:
@@ -214,7 +224,7 @@ class ReferenceTable:
             if c not in self._chunks:
                 self._fill(c)
 
-    def _rows(self, c: int) -> list[tuple[Triple, Triple, Triple, Triple]]:
+    def _arrays(self, c: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         if c != self._current:  # the loop entered chunk c: drop what is behind it, ask for the next one
             self._current = c
             with self._lock:
@@ -222,15 +232,17 @@ class ReferenceTable:
                     del self._chunks[old]
             if (c + 1) * self.chunk < self.ticks:
                 self._wanted.put(c + 1)
-        rows = self._chunks.get(c)
-        if rows is None:
+        arrays = self._chunks.get(c)
+        if arrays is None:
             self.waits += 1
             self._fill(c)
-            rows = self._chunks[c]
-        return rows
+            arrays = self._chunks[c]
+        return arrays
 
     def row(self, k: int) -> tuple[Triple, Triple, Triple, Triple]:
         """(theta*, theta*_dot, theta*_ddot, p*) at tick k as float tuples [rad, rad/s, rad/s^2, m]."""
         k = k if k < self.ticks else self.ticks - 1
         c = k // self.chunk
-        return self._rows(c)[k - c * self.chunk]
+        th, thd, thdd, p = self._arrays(c)
+        i = k - c * self.chunk
+        return tuple(th[i].tolist()), tuple(thd[i].tolist()), tuple(thdd[i].tolist()), tuple(p[i].tolist())

@@ -106,19 +106,21 @@ def test_reading_rows_from_an_offset(tmp_path, cut):
 @pytest.mark.hil
 @pytest.mark.slow
 def test_the_nodes_memory_does_not_grow_with_the_run(tmp_path):
-    """The short soak (bench/soak.py runs the hour): 28 s more of the same run leave each node's peak resident memory
-    where it was; with whole-run tables it grew by about 10 MB (plant) and 25 MB (controller)."""
+    """The short soak (bench/soak.py runs the hour): 38 s more of the same run move each node's peak resident memory
+    by less than 8 MB; whole-run tables would add about 13 MB (plant) and 30 MB (controller), from their sizes. What remains
+    is bounded, not growing: the controller's two reference chunks of 16384 ticks (about 6 MB once a run is
+    longer than one chunk)."""
     import json
 
     from delta_hil.app.cli import main
 
     peaks = {}
-    for seconds in (2, 30):
+    for seconds in (2, 40):
         out = tmp_path / f"run{seconds}"
         assert main(["run", "--mode", "lockstep", "--duration", str(seconds), "--out", str(out), "--no-plots"]) == 0
         report = json.loads((out / "report.json").read_text())
         assert report["ticks"] == seconds * 1000
         peaks[seconds] = report["memory"]
     for node in ("plant", "controller"):
-        grew = peaks[30][f"{node}_max_rss_mb"] - peaks[2][f"{node}_max_rss_mb"]
-        assert grew < 5.0, f"{node}: {peaks}"
+        grew = peaks[40][f"{node}_max_rss_mb"] - peaks[2][f"{node}_max_rss_mb"]
+        assert grew < 8.0, f"{node}: {peaks}"

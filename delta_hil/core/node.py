@@ -47,7 +47,14 @@ def arrival(frame: can.Message) -> float:
 
 
 def max_rss_mb() -> float:
-    """The peak resident memory of this process so far [MB] (Linux reports ru_maxrss in kB)."""
+    """The peak resident memory of this program so far [MB]: ``VmHWM`` of /proc/self/status, which starts anew at
+    exec (``ru_maxrss`` does not: a node would report its launcher's peak at the fork), else ``ru_maxrss``."""
+    try:
+        for line in Path("/proc/self/status").read_text().splitlines():
+            if line.startswith("VmHWM:"):
+                return round(int(line.split()[1]) / 1024, 1)
+    except (OSError, ValueError, IndexError):
+        pass
     return round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, 1)
 
 
