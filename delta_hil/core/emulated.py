@@ -25,8 +25,10 @@ share one bus with bit timing, arbitration, ACK, error counters and bus-off.
 - Two clocks (``--mode``): ``realtime``, the wall clock (``time.time()``, the
   clock the nodes timestamp with); a frame is handed to its receivers when it
   wins arbitration (its outcome is known then) and each client holds it until
-  its end of frame has passed, so the delivery time depends on the receiving
-  process's own wake-up, not on the bus process's. ``virtual`` (lockstep): no waiting; a frame is ready at the
+  its end of frame has passed (spinning for the last 0.2 ms), so the delivery
+  time depends on the receiving process's own wake-up, not on the bus
+  process's. A frame is queued at the time its client sent it (the host's
+  clock), not when the bus process read it. ``virtual`` (lockstep): no waiting; a frame is ready at the
   later of the simulated time its sender gave it (``msg.timestamp``) and the
   end of the last frame that sender received, so a lockstep log shows when
   each frame would have been on the wire. Frames reach the wire in the order
@@ -54,12 +56,15 @@ from typing import Any
 import can
 import numpy as np
 
+from .rt import enter_realtime
 from .stats import Distribution
 from .wire import BitErrors, Wire, WireEvent, WireFrame
 
 __all__ = ["EmulatedBus", "BusServer", "address", "main"]
 
 _FRAME = struct.Struct("<dIBB8s")  # time [s], CAN ID, flags, DLC, data
+_SENT = struct.Struct("<d")  # a transmit request's wall-clock send time [s], after the frame
+SPIN_S = 200e-6  # a held frame due sooner than this is waited for by spinning (a timed sleep wakes 50-100 us late)
 _EXT, _RTR, _ERR = 1, 2, 4
 _STATES = {"active": can.BusState.ACTIVE, "passive": can.BusState.PASSIVE, "bus_off": can.BusState.ERROR}
 DEFAULT_CHANNEL = "hil0"
@@ -173,9 +178,13 @@ class EmulatedBus(can.BusABC):
             now = time.time()
             if now >= end:
                 return None
-            left = min(wait, end - now, 0.5)
-            if self._read(left) is False and wait <= left:
-                continue  # the held frame is due now
+            if wait <= SPIN_S and wait <= end - now:  # due in a moment: spin to it
+                due = now + wait
+                while time.time() < due:
+                    pass
+                continue
+            left = min(wait - SPIN_S if wait < math.inf else wait, end - now, 0.5)
+            self._read(left)
 
     def send(self, msg: can.Message, timeout: float | None = None) -> None:
         self._read(0.0)  # take in confirmations; frames wait for recv()
@@ -192,7 +201,8 @@ class EmulatedBus(can.BusABC):
             raise can.CanOperationError("the emulated bus carries classic data and remote frames only")
         flags = (_EXT if msg.is_extended_id else 0) | (_RTR if msg.is_remote_frame else 0)
         try:
-            self._sock.sendall(_pack(b"T", msg.timestamp or 0.0, msg.arbitration_id, flags, msg.dlc, bytes(msg.data)))
+            self._sock.sendall(_pack(b"T", msg.timestamp or 0.0, msg.arbitration_id, flags, msg.dlc, bytes(msg.data))
+                               + _SENT.pack(time.time()))
         except OSError as exc:
             raise can.CanOperationError(f"the emulated bus process has gone ({exc.strerror})") from None
         self._pending += 1
@@ -293,9 +303,14 @@ class BusServer:
             c.sock.sendall(b"W" + json.dumps({"node": c.name, "bitrate": self.bitrate, "tx_queue": self.wire.tx_queue,
                                               "mode": self.mode}).encode())
         elif kind == b"T" and c.name:
-            t, can_id, flags, dlc, data = _FRAME.unpack(packet[1:])
+            t, can_id, flags, dlc, data = _FRAME.unpack_from(packet, 1)
             self.sim_time = max(self.sim_time, t)
-            ready = self._now() if self.mode == "realtime" else max(t, c.clock)
+            if self.mode == "realtime":  # queued when the client sent it (same host clock), not when this process woke
+                sent = _SENT.unpack_from(packet, 1 + _FRAME.size)[0] if len(packet) >= 1 + _FRAME.size + _SENT.size else 0.0
+                now = time.time()
+                ready = min(now, sent) if sent > 0 else now
+            else:
+                ready = max(t, c.clock)
             frame = WireFrame(c.name, can_id, bool(flags & _EXT), bool(flags & _RTR), dlc,
                               b"" if flags & _RTR else data[:dlc], ready=ready)
             if not self.wire.submit(frame):  # the client counts its own queue; a full one here is its mistake
@@ -437,6 +452,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--report", help="JSON file written at the end: load, per-node counters and states, latency")
     ap.add_argument("--faults", help="JSON file: the wire's faults (written by delta-hil run from its --fault options)")
     ap.add_argument("--fault-log", help="JSON-lines file: when each wire fault started and ended")
+    ap.add_argument("--rt-priority", type=int, default=0,
+                    help="real time: SCHED_FIFO priority (above the nodes': a starved bus delays every frame; 0 = off)")
     args = ap.parse_args(argv)
     try:
         faults = json.loads(Path(args.faults).read_text()) if args.faults else []
@@ -448,8 +465,9 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: server.stop())
+    setup = enter_realtime("bus", args.rt_priority > 0, args.rt_priority, pin=False)
     print(f"delta-hil bus: emulated CAN {args.channel!r} at {args.bitrate} bit/s ({args.mode}); "
-          f"python-can: interface='emulated', channel={args.channel!r}", flush=True)
+          f"python-can: interface='emulated', channel={args.channel!r}; {setup.summary()}", flush=True)
     try:
         server.serve()
     finally:
