@@ -15,6 +15,7 @@ from __future__ import annotations
 import math
 import queue
 import threading
+import weakref
 from dataclasses import dataclass
 
 import numpy as np
@@ -196,8 +197,7 @@ class ReferenceTable:
         self._lock = threading.Lock()
         self._wanted: queue.SimpleQueue[int] = queue.SimpleQueue()
         self._fill(0)
-        self._worker = threading.Thread(target=self._work, name="reference", daemon=True)
-        self._worker.start()
+        self._worker: threading.Thread | None = None  # started when a run needs a second chunk
 
     def __len__(self) -> int:
         return self.ticks
@@ -217,12 +217,6 @@ class ReferenceTable:
         with self._lock:
             self._chunks[c] = arrays
 
-    def _work(self) -> None:
-        while True:
-            c = self._wanted.get()
-            follow_main_thread()  # normal priority, on the tick thread's CPU (see delta_hil.core.rt)
-            if c not in self._chunks:
-                self._fill(c)
 
     def _arrays(self, c: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         if c != self._current:  # the loop entered chunk c: drop what is behind it, ask for the next one
@@ -231,6 +225,10 @@ class ReferenceTable:
                 for old in [i for i in self._chunks if i < c - 1]:
                     del self._chunks[old]
             if (c + 1) * self.chunk < self.ticks:
+                if self._worker is None:
+                    self._worker = threading.Thread(target=_sample_ahead, args=(weakref.ref(self), self._wanted),
+                                                    name="reference", daemon=True)
+                    self._worker.start()
                 self._wanted.put(c + 1)
         arrays = self._chunks.get(c)
         if arrays is None:
@@ -246,3 +244,21 @@ class ReferenceTable:
         th, thd, thdd, p = self._arrays(c)
         i = k - c * self.chunk
         return tuple(th[i].tolist()), tuple(thd[i].tolist()), tuple(thdd[i].tolist()), tuple(p[i].tolist())
+
+
+def _sample_ahead(table: weakref.ref[ReferenceTable], wanted: queue.SimpleQueue[int]) -> None:
+    """The worker of a :class:`ReferenceTable`: samples the chunks it is asked for; ends with the table."""
+    while True:
+        try:
+            c = wanted.get(timeout=1.0)
+        except queue.Empty:
+            if table() is None:
+                return
+            continue
+        t = table()
+        if t is None:
+            return
+        follow_main_thread()  # normal priority, on the tick thread's CPU (see delta_hil.core.rt)
+        if c not in t._chunks:
+            t._fill(c)
+        del t

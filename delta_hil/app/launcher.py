@@ -16,6 +16,7 @@ import json
 import math
 import os
 import random
+import shutil
 import signal
 import subprocess
 import sys
@@ -172,13 +173,19 @@ def launch(cfg: Config, spec: RunSpec, faults: list[FaultSpec], folder: RunFolde
     on_wire = [f for f in faults if f.kind in WIRE_KINDS]
     if on_wire and not _own_wire(bus_config):
         raise BusError(f"--fault {on_wire[0].text}: faults on the wire need the run's own emulated bus (--bus emulated)")
+    tap_options = _TAP_OPTIONS.get(str(bus_config.get("interface")), {})
+    wire = None
+    if not _own_wire(bus_config):  # a bus that cannot be opened leaves no run folder behind
+        tap_bus = open_bus(bus_config, **tap_options)
     out = folder.create()
-    wire = _start_wire(bus_config, spec, out, on_wire, codec)
-    try:
-        tap_bus = open_bus(bus_config, **_TAP_OPTIONS.get(str(bus_config.get("interface")), {}))
-    except BusError:
-        _stop_wire(wire)
-        raise
+    if _own_wire(bus_config):  # the run's own wire writes into the run folder: remove it again if the wire fails
+        try:
+            wire = _start_wire(bus_config, spec, out, on_wire, codec)
+            tap_bus = open_bus(bus_config, **tap_options)
+        except BusError:
+            _stop_wire(wire)
+            shutil.rmtree(out, ignore_errors=True)
+            raise
     (out / "config.toml").write_text(dump_config(cfg))
     rt = spec.rt_priority if spec.mode == "realtime" else 0  # lockstep polls: under SCHED_FIFO it starves the recorder
     spec = replace(spec, rt_priority=rt)

@@ -109,7 +109,8 @@ def follow_main_thread() -> None:
 
 
 def enter_realtime(node: str, realtime: bool, priority: int, pin: bool = True, lock: bool = True) -> RealtimeSetup:
-    """Prepare this process for its tick loop; lockstep (``realtime=False``) only freezes the collector."""
+    """Prepare this process for its tick loop; lockstep (``realtime=False``) only freezes the collector and sets
+    the switch interval."""
     setup = RealtimeSetup()
     if realtime:
         setup.scheduling = _scheduling(priority)
@@ -121,8 +122,7 @@ def enter_realtime(node: str, realtime: bool, priority: int, pin: bool = True, l
     gc.freeze()
     gc.disable()
     setup.gc = f"frozen ({gc.get_freeze_count()} objects) and off for the loop"
-    if realtime:
-        sys.setswitchinterval(SWITCH_INTERVAL_S)
+    sys.setswitchinterval(SWITCH_INTERVAL_S)  # lockstep too: its polling loop must not keep the row writer waiting
     setup.threads = f"switch interval {sys.getswitchinterval() * 1e3:g} ms"
     return setup
 
