@@ -44,9 +44,11 @@ from .timing import Attribution, plot_timing
 __all__ = ["launch"]
 
 
-#: the nodes' environment: one BLAS thread each (OpenBLAS starts a thread per core that spins after every call,
-#: on the other node's CPU, and reserves a 32-64 MB buffer per thread); a value the user set is kept
-NODE_ENV = {**os.environ, "OPENBLAS_NUM_THREADS": os.environ.get("OPENBLAS_NUM_THREADS", "1")}
+def _node_env() -> dict[str, str]:
+    """The nodes' environment, as it is when they start: one BLAS thread each (OpenBLAS starts a thread per core that
+    spins after every call, on the other node's CPU, and reserves a 32-64 MB buffer per thread); a value the user
+    set is kept."""
+    return {**os.environ, "OPENBLAS_NUM_THREADS": os.environ.get("OPENBLAS_NUM_THREADS", "1")}
 
 
 class _Tap(can.Listener):
@@ -209,7 +211,7 @@ def launch(cfg: Config, spec: RunSpec, faults: list[FaultSpec], folder: RunFolde
             with open(out / f"{name}.log", "w") as log:
                 # -P: the nodes import what this interpreter imports, not a source tree in the current folder
                 procs[name] = subprocess.Popen([sys.executable, "-P", "-m", module, *common], stdout=log, stderr=subprocess.STDOUT,
-                                               stdin=subprocess.DEVNULL, env=NODE_ENV)
+                                               stdin=subprocess.DEVNULL, env=_node_env())
         aborted = _supervise(procs, tap, duration)
     except KeyboardInterrupt:
         aborted = "interrupted (Ctrl-C)"
