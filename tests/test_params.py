@@ -66,3 +66,12 @@ def test_direct_construction_is_validated():
         RobotParams(g=True)
     with pytest.raises(ConfigError, match="unknown key timing.dt"):
         Config().replace(timing={"dt": 1})
+
+
+@pytest.mark.parametrize("watchdog", [0.0004, 0.0205])
+def test_a_watchdog_that_is_not_a_whole_number_of_samples_is_refused_naming_the_key(watchdog):
+    """0.4 ms used to round to 0 ticks and disable the watchdog without a word."""
+    with pytest.raises(ConfigError, match=r"safety\.watchdog_s must be 0 \(off\) or a positive whole number of samples"):
+        Config().replace(safety={"watchdog_s": watchdog})
+    assert Config().replace(safety={"watchdog_s": 0.0}).safety.watchdog_s == 0.0
+    assert Config().replace(safety={"watchdog_s": 0.003}).safety.watchdog_s == 0.003

@@ -339,6 +339,14 @@ class Config:
     trajectory: TrajectoryParams = field(default_factory=TrajectoryParams)
     safety: SafetyParams = field(default_factory=SafetyParams)
 
+    def __post_init__(self) -> None:
+        """Checks across sections: the plant's watchdog counts whole samples."""
+        Ts, w = self.timing.sample_time_s, self.safety.watchdog_s
+        n = w / Ts
+        if w and (n < 1 - 1e-9 or abs(n - round(n)) > 1e-6):
+            raise ConfigError(f"safety.watchdog_s must be 0 (off) or a positive whole number of samples of "
+                              f"timing.sample_time_s = {Ts:g} s, got {w:g}")
+
     @classmethod
     def from_dict(cls, data: dict[str, Any]) -> Config:
         """Build from nested dicts (as TOML gives); unknown keys raise ConfigError."""
