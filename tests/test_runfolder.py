@@ -57,3 +57,14 @@ def test_the_run_spec_round_trips_and_refuses_unknown_keys(tmp_path, cfg):
     path.write_text(json.dumps({**json.loads(spec.to_json()), "mdoe": "x"}))
     with pytest.raises(RunSpecError, match="unknown keys mdoe"):
         RunSpec.load(path)
+
+
+@pytest.mark.parametrize("argv, words", [
+    (["sim", "--duration", "0.0001"], "--duration must be at least one sample (1 ms), got 0.0001 s"),
+    (["sim", "--duration", "1", "--delay-ms", "2000"], "the input delay (2000 ms) must be shorter than the run (1 s)"),
+    (["run", "--duration", "0.0005"], "--duration must be at least one sample"),
+])
+def test_a_run_that_cannot_produce_a_figure_is_refused(argv, words, tmp_path, capsys):
+    assert main([*argv, "--out", str(tmp_path / "r")]) == 2
+    err = capsys.readouterr().err.strip()
+    assert words in err and "\n" not in err and not (tmp_path / "r").exists()

@@ -112,6 +112,13 @@ def experiment_config(args: argparse.Namespace) -> Config:
         if args.controller is None:
             raise
         raise UsageError(str(exc).replace("controller.law", "--controller", 1)) from None
+    Ts = cfg.timing.sample_time_s
+    duration = args.duration if args.duration is not None else cfg.trajectory.default_duration_s
+    if duration < Ts - 1e-12:  # it would run 0 ticks and call that "completed"
+        raise UsageError(f"--duration must be at least one sample ({Ts * 1e3:g} ms), got {duration:g} s")
+    if cfg.timing.delay_samples * Ts >= duration:  # only the FIFO's 0 V would ever reach the rig
+        raise UsageError(f"the input delay ({cfg.timing.delay_samples * Ts * 1e3:g} ms) must be shorter than the run "
+                         f"({duration:g} s): no command would reach the rig")
     return cfg
 
 
