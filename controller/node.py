@@ -14,7 +14,7 @@ when the plant reports its watchdog tripped; it stops when feedback stops for
 ``safety.feedback_timeout_s``. It enables the plant's amplifiers (PlantControl)
 when it is ready, and never re-enables them by itself after a trip. Results in ``--out``:
 ``controller.rows`` (its telemetry and timing per tick, streamed through a ring
-buffer: a SIGKILL loses at most the last 1.2 s) and ``controller.json``.
+buffer: a SIGKILL loses at most the last 0.15 s) and ``controller.json``.
 """
 from __future__ import annotations
 

@@ -106,21 +106,40 @@ def test_reading_rows_from_an_offset(tmp_path, cut):
 @pytest.mark.hil
 @pytest.mark.slow
 def test_the_nodes_memory_does_not_grow_with_the_run(tmp_path):
-    """The short soak (bench/soak.py runs the hour): 38 s more of the same run move each node's peak resident memory
-    by less than 8 MB; whole-run tables would add about 13 MB (plant) and 30 MB (controller), from their sizes. What remains
-    is bounded, not growing: the controller's two reference chunks of 16384 ticks (about 6 MB once a run is
-    longer than one chunk)."""
+    """The short soak (bench/soak.py runs the hour): 20 s more of a run that is already longer than one reference
+    chunk (16384 ticks) move each node's peak resident memory by less than 4 MB; whole-run tables would add about
+    7 MB (plant) and 20 MB (controller), from their sizes."""
     import json
 
     from delta_hil.app.cli import main
 
     peaks = {}
-    for seconds in (2, 40):
+    for seconds in (20, 40):
         out = tmp_path / f"run{seconds}"
         assert main(["run", "--mode", "lockstep", "--duration", str(seconds), "--out", str(out), "--no-plots"]) == 0
         report = json.loads((out / "report.json").read_text())
         assert report["ticks"] == seconds * 1000
         peaks[seconds] = report["memory"]
     for node in ("plant", "controller"):
-        grew = peaks[40][f"{node}_max_rss_mb"] - peaks[2][f"{node}_max_rss_mb"]
-        assert grew < 8.0, f"{node}: {peaks}"
+        grew = peaks[40][f"{node}_max_rss_mb"] - peaks[20][f"{node}_max_rss_mb"]
+        assert grew < 4.0, f"{node}: {peaks}"
+
+
+@pytest.mark.hil
+@pytest.mark.slow
+def test_a_killed_plants_streamed_rows_become_the_report_and_the_telemetry(tmp_path):
+    """SIGKILL of the plant at t = 2 s: no plant.json, but its streamed rows are read back. The report ends at the
+    last row the plant wrote (at most 0.15 s before the kill), and telemetry.csv holds every one of them."""
+    import json
+
+    from delta_hil.app.cli import main
+
+    out = tmp_path / "killed"
+    assert main(["run", "--mode", "lockstep", "--duration", "4", "--out", str(out), "--no-plots",
+                 "--fault", "kill:node=plant,at=2.0"]) == 1
+    r = json.loads((out / "report.json").read_text())
+    assert r["status"] == "fault" and "the plant wrote no results" in r["reason"]
+    assert 1850 <= r["ticks"] <= 2000 and r["ended_at_s"] == pytest.approx(r["ticks"] * 1e-3)
+    rows = (out / "telemetry.csv").read_text().splitlines()
+    assert len(rows) == r["ticks"] + 1
+    assert "tracking" in r  # figures over the rows both nodes recorded

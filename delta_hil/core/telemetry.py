@@ -182,14 +182,15 @@ class RowStream:
     ``lag`` ticks old, blocks of ``block`` rows are copied out of the ring and
     handed to a writer thread, which writes and flushes them. Until then a row
     can still be completed (:meth:`update`: the plant notes a command that
-    arrived late for an earlier tick; the protocol's 10-bit tick makes 1024 ticks
-    the most an answer can lag). Rows are written in tick order from the first
-    recorded one; a tick that was never recorded is a row of NaN. A node killed
-    with SIGKILL loses at most the last ``lag + block`` ticks (about 1.2 s). The
-    column layout is in ``<file>.json`` beside it.
+    arrived late for an earlier tick; an answer more than ``lag`` ticks late is
+    counted by the plant but its arrival time is not in the row). Rows are
+    written in tick order from the first recorded one; a tick that was never
+    recorded is a row of NaN. A node killed with SIGKILL loses at most the last
+    ``lag + block`` ticks (0.15 s at 1 kHz). The column layout is in
+    ``<file>.json`` beside it.
     """
 
-    def __init__(self, path: Path, groups: Sequence[str], Ts: float, lag: int = 1024, block: int = 128) -> None:
+    def __init__(self, path: Path, groups: Sequence[str], Ts: float, lag: int = 100, block: int = 50) -> None:
         self.lag, self.block = lag, block
         self.cols: dict[str, slice] = {}
         col = 1
