@@ -17,6 +17,7 @@ import queue
 import threading
 import weakref
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
@@ -198,6 +199,7 @@ class ReferenceTable:
         self._wanted: queue.SimpleQueue[int] = queue.SimpleQueue()
         self._fill(0)
         self._worker: threading.Thread | None = None  # started when a run needs a second chunk
+        self._last: tuple[int, Any] = (-1, None)  # (tick, row) last read
 
     def __len__(self) -> int:
         return self.ticks
@@ -238,12 +240,17 @@ class ReferenceTable:
         return arrays
 
     def row(self, k: int) -> tuple[Triple, Triple, Triple, Triple]:
-        """(theta*, theta*_dot, theta*_ddot, p*) at tick k as float tuples [rad, rad/s, rad/s^2, m]."""
+        """(theta*, theta*_dot, theta*_ddot, p*) at tick k as float tuples [rad, rad/s, rad/s^2, m] (the last row read
+        is kept: the law and the telemetry read the same tick)."""
         k = k if k < self.ticks else self.ticks - 1
+        if k == self._last[0]:
+            return self._last[1]
         c = k // self.chunk
         th, thd, thdd, p = self._arrays(c)
         i = k - c * self.chunk
-        return tuple(th[i].tolist()), tuple(thd[i].tolist()), tuple(thdd[i].tolist()), tuple(p[i].tolist())
+        row = tuple(th[i].tolist()), tuple(thd[i].tolist()), tuple(thdd[i].tolist()), tuple(p[i].tolist())
+        self._last = (k, row)
+        return row
 
 
 def _sample_ahead(table: weakref.ref[ReferenceTable], wanted: queue.SimpleQueue[int]) -> None:

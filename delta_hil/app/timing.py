@@ -34,8 +34,7 @@ import numpy as np
 
 from delta_hil.core.stats import Distribution
 
-__all__ = ["CAUSES", "COMPONENTS", "Distribution", "Attribution", "attribute", "plot_timing", "dominant_cause",
-           "percentiles_us"]
+__all__ = ["CAUSES", "COMPONENTS", "Distribution", "Attribution", "attribute", "plot_timing", "dominant_cause"]
 
 CAUSES = ("controller", "plant", "bus")
 COMPONENTS = ("feedback_transport", "controller_wake", "controller_compute", "command_transport", "plant_pickup")
@@ -43,13 +42,6 @@ COMPONENTS = ("feedback_transport", "controller_wake", "controller_compute", "co
 MISSES_DRAWN = 100_000
 #: points per curve of timing.png: a long run is reduced to the largest value of each bucket of ticks
 PLOT_BUCKETS = 20_000
-
-
-def percentiles_us(x: np.ndarray) -> dict[str, float] | None:
-    """p50, p99 and max of the finite values of x [s], in us (None when there are none), through :class:`Distribution`."""
-    d = Distribution()
-    d.add(x)
-    return d.summary_us()
 
 
 def _bucket_max(x: np.ndarray, size: int) -> np.ndarray:

@@ -263,10 +263,7 @@ class BusServer:
         self.arbitration = Distribution()  # ... to winning arbitration (queueing behind others included) [s]
         self._lat: list[float] = []  # samples not yet in the distributions (added in blocks: cheap per frame)
         self._arb: list[float] = []
-        self.t0 = self._now()
-
-    def _now(self) -> float:
-        return time.time() if self.mode == "realtime" else 0.0
+        self.t0 = time.time()  # the start of a real-time run's elapsed time
 
     # -- clients ------------------------------------------------------------
     def _accept(self) -> None:

@@ -37,9 +37,8 @@ from pathlib import Path
 from typing import Any
 
 import can
-from cantools.autosar.end_to_end import apply_profile2_crc
 
-from .protocol import is_e2e
+from .protocol import is_e2e, profile2_crc
 
 __all__ = ["FaultSpec", "parse_fault", "FaultInjector", "FRAME_KINDS", "NODE_KINDS", "WIRE_KINDS"]
 
@@ -218,12 +217,12 @@ class FaultInjector:
             bit = self.rng.randrange(8 * len(data))
             data[bit // 8] ^= 1 << (bit % 8)
             if spec.fix_crc and e2e:
-                data = apply_profile2_crc(bytes(data), msg) or data
+                data[0] = profile2_crc(bytes(data), msg)
             self._record(t, spec, f"bit {bit} flipped{', CRC fixed' if spec.fix_crc else ''}")
         elif k == "freeze_counter" and e2e:
             c = self.frozen.setdefault(name, data[1] & 0x0F)
             data[1] = (data[1] & 0xF0) | c
-            data = apply_profile2_crc(bytes(data), msg) or data
+            data[0] = profile2_crc(bytes(data), msg)
             self._record(t, spec, f"alive counter frozen at {c}")
         return [can.Message(arbitration_id=f.arbitration_id, data=bytes(data), is_extended_id=f.is_extended_id, dlc=f.dlc)]
 
