@@ -113,6 +113,7 @@ class Plant:
         self.enabled = True
         self.stop_hit = ""
         self.counts = self._read_counters()
+        self._ahead: tuple[tuple, tuple] | None = None  # (inputs, result) of integrate_ahead
 
     def disable(self) -> None:
         """Safe state: the amplifiers' enable line drops, 0 V from now on, the delay FIFO is flushed."""
@@ -140,15 +141,63 @@ class Plant:
             self.fifo.append(codes)
             codes = self.fifo.popleft()
         self.codes_applied = codes
-        amp, dac = self.amplifier, self.dac
-        self.v_applied = (amp(dac.volts(codes[0])), amp(dac.volts(codes[1])), amp(dac.volts(codes[2])))
-        for _ in range(self.substeps):
-            self._integrate(self.v_applied)
+        self.v_applied = self._armature_volts(codes)
+        inputs = (self.theta, self.omega, self.current, self.p, codes)
+        ahead, self._ahead = self._ahead, None
+        result, error = ahead[1] if ahead is not None and ahead[0] == inputs else self._sample(inputs)
         self.tick += 1
-        self.stop_hit = self._stops()
-        self._project(check_drift=not self.stop_hit)
+        self.theta, self.omega, self.current, self.p, p_dot, self.stop_hit, drift = result
+        if p_dot is not None:
+            self.p_dot = p_dot
+        if drift is not None:
+            self.last_drift_m = drift
+            self.max_drift_m = max(self.max_drift_m, drift)
+        if error is not None:
+            raise error
         self.counts = self._read_counters()
         return self.counts
+
+    def integrate_ahead(self) -> None:
+        """Compute the coming sample now, with the code at the head of the delay FIFO, and keep the result for
+        :meth:`step_codes`, which takes it only when its inputs (state and applied code) are still the same.
+
+        With an input delay of at least one sample the command written at a sample boundary does not act in that
+        sample, so the plant node computes the sample while it waits for the command (lockstep: the plant's
+        integration overlaps the controller's tick instead of following it). It is the same computation on the
+        same inputs, so the result is bit for bit what :meth:`step_codes` computes by itself; a disable in between
+        (the FIFO flushed) changes the applied code and the sample is computed anew. Without delay the command
+        acts at once and there is nothing to compute ahead."""
+        if not self.delay_samples:
+            return
+        inputs = (self.theta, self.omega, self.current, self.p, self.fifo[0])
+        self._ahead = (inputs, self._sample(inputs))
+
+    def _armature_volts(self, codes: tuple[int, int, int]) -> tuple[float, float, float]:
+        amp, dac = self.amplifier, self.dac
+        return amp(dac.volts(codes[0])), amp(dac.volts(codes[1])), amp(dac.volts(codes[2]))
+
+    def _sample(self, inputs: tuple) -> tuple[tuple, PlantDiverged | None]:
+        """One sample from (theta, omega, i, p, applied codes), without touching the plant: the new
+        (theta, omega, i, p, p_dot, stops hit, constraint drift) and the divergence, if the sample diverged
+        (p_dot and drift None where they could not be computed)."""
+        th, w, i, p, codes = inputs
+        v = self._armature_volts(codes)
+        for _ in range(self.substeps):
+            th, w, i, p = self._integrate(th, w, i, p, v)
+        th, w, hit = self._stops(th, w)
+        t = (self.tick + 1) * self.dt
+        if not all(math.isfinite(x) for x in th + w + i):
+            return (th, w, i, p, None, hit, None), PlantDiverged(f"non-finite state at t = {t:.3f} s")
+        try:  # reset p to FK(theta), check the drift (not after a stop moved theta), refresh p_dot
+            p_fk = self.geometry.fk(th)
+            _, p_dot, _ = self.geometry.velocity_terms(th, w, p_fk)
+        except UnreachablePoseError as exc:
+            return (th, w, i, p, None, hit, None), PlantDiverged(f"no assembly at t = {t:.3f} s: {exc}")
+        drift = max(abs(p_fk[j] - p[j]) for j in range(3)) if not hit else 0.0
+        if drift > self.DRIFT_LIMIT_M:
+            return (th, w, i, p, p_dot, hit, drift), PlantDiverged(
+                f"constraint drift {drift:.2e} m at t = {t:.3f} s (assembly branch lost)")
+        return (th, w, i, p_fk, p_dot, hit, drift), None
 
     def step_checked(self, codes: Sequence[int]) -> tuple[RunStatus, str] | None:
         """:meth:`step_codes`, and how the run ends if this sample ends it: the one rule ``delta-hil sim`` and the
@@ -163,22 +212,24 @@ class Plant:
             return RunStatus.LIMIT, f"driven into a mechanical stop at t = {self.t:.3f} s: {self.stop_hit}"
         return None
 
-    def _stops(self) -> str:
+    def _stops(self, th: tuple[float, float, float], w: tuple[float, float, float]) -> tuple[tuple, tuple, str]:
         """Mechanical stops at safety.joint_min_deg / joint_max_deg: inelastic, the joint rests there.
 
-        Returns what hit (empty when nothing did)."""
+        Returns (theta, omega, what hit: empty when nothing did)."""
         lo, hi = self.limits
-        th, w = list(self.theta), list(self.omega)
+        if lo <= th[0] <= hi and lo <= th[1] <= hi and lo <= th[2] <= hi:
+            return th, w, ""
+        tl, wl = list(th), list(w)
         hit = []
         for j in range(3):
-            if th[j] < lo or th[j] > hi:
-                th[j] = min(hi, max(lo, th[j]))
-                if (th[j] == lo and w[j] < 0) or (th[j] == hi and w[j] > 0):
-                    hit.append(f"joint {j + 1} at {math.degrees(th[j]):g} deg ({w[j]:+.2f} rad/s)")
-                    w[j] = 0.0
-        if hit:
-            self.theta, self.omega = (th[0], th[1], th[2]), (w[0], w[1], w[2])
-        return ", ".join(hit)
+            if tl[j] < lo or tl[j] > hi:
+                tl[j] = min(hi, max(lo, tl[j]))
+                if (tl[j] == lo and wl[j] < 0) or (tl[j] == hi and wl[j] > 0):
+                    hit.append(f"joint {j + 1} at {math.degrees(tl[j]):g} deg ({wl[j]:+.2f} rad/s)")
+                    wl[j] = 0.0
+        if not hit:
+            return th, w, ""
+        return (tl[0], tl[1], tl[2]), (wl[0], wl[1], wl[2]), ", ".join(hit)
 
     def step_volts(self, volts: Sequence[float]) -> tuple[int, int, int]:
         """As :meth:`step_codes` with DAC output volts rounded to the nearest code (out of range raises)."""
@@ -193,12 +244,12 @@ class Plant:
         di = (drive.current_forcing(v[0], w[0]), drive.current_forcing(v[1], w[1]), drive.current_forcing(v[2], w[2]))
         return w, tdd, di, pd
 
-    def _integrate(self, v) -> None:
-        """One ETDRK4 step of length h: exact for di/dt = -(Ra/L) i, classical RK4 elsewhere."""
+    def _integrate(self, th, w, i, p, v) -> tuple:
+        """One ETDRK4 step of length h from (theta, omega, i, p): exact for di/dt = -(Ra/L) i, classical RK4
+        elsewhere; returns the new (theta, omega, i, p)."""
         h = self._h
         hh = 0.5 * h
         E, E2, Q, f1, f2, f3 = self._etd
-        th, w, i, p = self.theta, self.omega, self.current, self.p
         k1 = self._deriv(th, w, i, p, v)
         a_i = _axpy(E2, i, Q, k1[2])
         k2 = self._deriv(_axpy(1.0, th, hh, k1[0]), _axpy(1.0, w, hh, k1[1]), a_i, _axpy(1.0, p, hh, k1[3]), v)
@@ -207,32 +258,13 @@ class Plant:
         c_i = _axpy(E2, a_i, Q, _axpy(2.0, k3[2], -1.0, k1[2]))
         k4 = self._deriv(_axpy(1.0, th, h, k3[0]), _axpy(1.0, w, h, k3[1]), c_i, _axpy(1.0, p, h, k3[3]), v)
         s = h / 6.0
-        self.theta = _rk4_sum(th, s, k1[0], k2[0], k3[0], k4[0])
-        self.omega = _rk4_sum(w, s, k1[1], k2[1], k3[1], k4[1])
-        self.p = _rk4_sum(p, s, k1[3], k2[3], k3[3], k4[3])
         a, b, c, d = k1[2], k2[2], k3[2], k4[2]
         f2 *= 2.0
-        self.current = (E * i[0] + f1 * a[0] + f2 * (b[0] + c[0]) + f3 * d[0],
-                        E * i[1] + f1 * a[1] + f2 * (b[1] + c[1]) + f3 * d[1],
-                        E * i[2] + f1 * a[2] + f2 * (b[2] + c[2]) + f3 * d[2])
-
-    def _project(self, check_drift: bool = True) -> None:
-        """Reset p to FK(theta), check the drift (not after a stop moved theta), refresh p_dot."""
-        th = self.theta
-        if not all(math.isfinite(x) for x in th + self.omega + self.current):
-            raise PlantDiverged(f"non-finite state at t = {self.t:.3f} s")
-        try:
-            p_fk = self.geometry.fk(th)
-            _, self.p_dot, _ = self.geometry.velocity_terms(th, self.omega, p_fk)
-        except UnreachablePoseError as exc:
-            raise PlantDiverged(f"no assembly at t = {self.t:.3f} s: {exc}") from None
-        drift = max(abs(p_fk[j] - self.p[j]) for j in range(3)) if check_drift else 0.0
-        self.last_drift_m = drift
-        if drift > self.max_drift_m:
-            self.max_drift_m = drift
-        if drift > self.DRIFT_LIMIT_M:
-            raise PlantDiverged(f"constraint drift {drift:.2e} m at t = {self.t:.3f} s (assembly branch lost)")
-        self.p = p_fk
+        return (_rk4_sum(th, s, k1[0], k2[0], k3[0], k4[0]), _rk4_sum(w, s, k1[1], k2[1], k3[1], k4[1]),
+                (E * i[0] + f1 * a[0] + f2 * (b[0] + c[0]) + f3 * d[0],
+                 E * i[1] + f1 * a[1] + f2 * (b[1] + c[1]) + f3 * d[1],
+                 E * i[2] + f1 * a[2] + f2 * (b[2] + c[2]) + f3 * d[2]),
+                _rk4_sum(p, s, k1[3], k2[3], k3[3], k4[3]))
 
     def _read_counters(self) -> tuple[int, int, int]:
         enc, th, t0 = self.encoder, self.theta, self.theta0
