@@ -133,7 +133,7 @@ class LoopbackBus(UdpMulticastBus):
     def _recv_internal(self, timeout: float | None) -> tuple[can.Message | None, bool]:
         end = None if timeout is None else time.perf_counter() + timeout
         while True:
-            result = self._multicast.recv(timeout if end is None else max(0.0, end - time.perf_counter()))
+            result = self._read() or self._wait_and_read(end)
             if not result:
                 return None, False
             data, sender, timestamp = result
@@ -148,6 +148,30 @@ class LoopbackBus(UdpMulticastBus):
         if msg.is_fd and self._can_protocol is not CanProtocol.CAN_FD:
             return None, False
         return msg, False
+
+    def _read(self) -> tuple[bytes, Any, float] | None:
+        """One queued datagram (data, sender, kernel receive time) without waiting, or None.
+
+        python-can's handler selects before every read; a node woken for a frame and the recorder draining a
+        batch find it queued, and the select is a third of the cost of a frame here (measured: the receive
+        path was the largest part of the controller's CPU time in lockstep, and the recorder's)."""
+        m = self._multicast
+        try:
+            data, ancillary, _flags, sender = m._socket.recvmsg(m.max_buffer, m.received_ancillary_buffer_size,
+                                                                 socket.MSG_DONTWAIT)
+        except (BlockingIOError, InterruptedError):
+            return None
+        except OSError as exc:
+            raise can.CanOperationError(f"failed to receive via socket: {exc}") from exc
+        if m.timestamp_nanosecond and len(ancillary) == 1 and ancillary[0][1] == SO_TIMESTAMPNS:
+            seconds, nanoseconds = struct.unpack(m.received_timestamp_struct, ancillary[0][2])
+            return data, sender, seconds + nanoseconds * 1e-9
+        return data, sender, time.time()
+
+    def _wait_and_read(self, end: float | None) -> tuple[bytes, Any, float] | None:
+        """Wait until ``end`` (perf_counter; None: forever) through python-can's handler."""
+        timeout = None if end is None else max(0.0, end - time.perf_counter())
+        return self._multicast.recv(timeout) if timeout != 0.0 else None
 
     def shutdown(self) -> None:
         super().shutdown()
