@@ -26,7 +26,7 @@ BARE_LOOP = """
 import json, sys, numpy as np
 from delta_hil.core.clock import TickClock
 from delta_hil.core.rt import enter_realtime
-setup = enter_realtime("plant", True, 10)
+setup = enter_realtime("plant", 10)
 n = int(float(sys.argv[1]) * 1000)
 clock, late = TickClock(1e-3, realtime=True), np.empty(n)
 clock.start()
@@ -74,7 +74,7 @@ def main() -> None:
             by_cause[c] = by_cause.get(c, 0) + n
     bare_p99 = bare["p99"] * 1e6
     lock_speed = lock["timing"]["realtime_factor"]
-    p99_target = f"<= 1.5x baseline ({1.5 * bare_p99:.0f} us)" + (" and <= 300 us" if bare_p99 <= 200 else "")
+    p99_target = f"<= 1.5x baseline ({1.5 * bare_p99:.1f} us)" + (" and <= 300 us" if bare_p99 <= 200 else "")
     print(f"\nbaseline: bare 1 kHz loop ({bare['setup']}): lateness p50 / p99 / max "
           f"{bare['p50'] * 1e6:.1f} / {bare_p99:.1f} / {bare['max'] * 1e6:.0f} us; "
           f"in-process sim {sim_speed:.2f}x real time")

@@ -32,7 +32,6 @@ __all__ = ["ControllerNode", "main"]
 
 #: PlantStatus modes that end the run, and what the controller calls them
 PLANT_DONE = ("finished", "fault", "aborted")
-SPIN_S = 0.5e-3  # lockstep: poll this long before blocking
 MAX_TICK_GAP = 50  # feedback ticks that may be missing at once before the tick number itself is suspect
 
 
@@ -86,7 +85,7 @@ class ControllerNode(Node):
             remaining = 0.0 if stale else until - time.perf_counter()
             if remaining < 0:
                 return None
-            frame = self.ctx.recv(remaining, 0.0 if self.realtime or stale else SPIN_S)  # polling in real time adds jitter
+            frame = self.ctx.recv(remaining)
             if frame is None:
                 if stale:
                     return stale  # the newest there is

@@ -4,9 +4,12 @@ Tick k: publish Feedback1/Feedback2 (the counters after k samples), wait for
 Command k, apply it to the delay FIFO at the sample boundary and advance one
 sample, as the Sensoray loop read, computed and wrote within one 1 ms sample.
 
-- ``--mode lockstep``: wait for Command k up to ``--command-timeout`` of wall
-  time (then the tick counts as missed, as in real time). Deterministic and as
-  fast as the processes go.
+- ``--mode lockstep``: wait for Command k; only a controller silent for
+  ``--liveness-timeout`` wall seconds ends the run (a fault naming it), or, with
+  ``--command-timeout``, the tick counts as missed after that many wall seconds
+  (fault studies). Deterministic and as fast as the processes go: both nodes
+  block on their socket (see :mod:`delta_hil.core.rt` for why that is faster
+  than polling here).
 - ``--mode realtime``: tick k starts at t0 + k Ts (absolute deadlines, sleep then
   spin); Command k is accepted until ``--command-deadline-ms`` after the start of
   the tick (after the feedback was sent, if the plant itself ran late and is
@@ -46,7 +49,6 @@ from .plant import Plant
 __all__ = ["PlantNode", "main"]
 
 FAULT_COMMAND_MISSED, FAULT_DIVERGED, FAULT_REJECTED, FAULT_WATCHDOG = 1, 2, 4, 8  # PlantStatus.Faults bit flags
-SPIN_S = 0.5e-3  # lockstep: poll this long before blocking (a blocking wake-up costs ~60 us per round trip)
 #: the final PlantStatus for each way a run ends
 FINAL_MODE = {RunStatus.COMPLETED: "finished", RunStatus.ABORTED: "aborted"}
 OVERRUNS_KEPT = 1000  # overruns listed one by one in plant.json (all are counted)
@@ -83,9 +85,6 @@ class PlantNode(Node):
         self.trips: list[dict[str, Any]] = []
         self.enable_requests = 0
         self.plant.disable()
-        # lockstep polls for the command; in real time polling starves the controller of a core (measured:
-        # misses rose from ~0.5 % to 4-7 %), so the plant blocks
-        self.spin = 0.0 if self.mode == "realtime" else SPIN_S
 
     @property
     def late_commands(self) -> int:
@@ -107,7 +106,7 @@ class PlantNode(Node):
 
     def _receive(self, timeout: float) -> tuple[str, dict[str, Any]] | None:
         """One decoded frame (name, values) or None on timeout; tracks the controller's status."""
-        frame = self.ctx.recv(max(0.0, timeout), self.spin)
+        frame = self.ctx.recv(max(0.0, timeout))
         return None if frame is None else self._handle(frame)
 
     def _handle(self, frame: can.Message) -> tuple[str, dict[str, Any]]:
@@ -144,7 +143,7 @@ class PlantNode(Node):
                 if late_read:
                     return None
                 late_read, remaining = True, 0.0
-            frame = self.ctx.recv(min(remaining, 0.1), 0.0 if late_read else self.spin)
+            frame = self.ctx.recv(min(remaining, 0.1))
             if frame is None:
                 if late_read:
                     return None
@@ -215,6 +214,7 @@ class PlantNode(Node):
                 until = t_fb + self.spec.command_timeout_s
             else:  # lockstep: wait; only a silent controller ends the run
                 until = t_fb + self.spec.liveness_timeout_s
+            self.plant.integrate_ahead()  # while the controller computes Command k (it acts D samples later)
             codes = self._wait_for_command(k, until, t_fb_wall + (until - t_fb))
             if codes is None:
                 if self.stop:

@@ -138,6 +138,7 @@ def test_the_run_reports_bus_and_timing_figures(lockstep_run):
     assert frames["Feedback1"] == frames["Feedback2"] == frames["Command"] == 4000
     assert frames["PlantStatus"] >= 400 and frames["ControllerStatus"] >= 400 and "unknown" not in frames
     assert r["bus"]["e2e_errors"] == 0 and r["bus"]["interface"] == "udp_loopback"
+    assert r["bus"]["not_in_log"] == {}  # every frame the nodes put on the bus is in the log
     t = r["timing"]
     assert t["ticks"] == 4000 and t["missed_commands"] == 0 and t["realtime_factor"] > 0  # its speed is a bench figure
     assert 0 < t["feedback_to_command_us"]["p50"] <= t["feedback_to_command_us"]["p99"] <= t["feedback_to_command_us"]["max"]

@@ -4,6 +4,9 @@ These check mechanisms with injected stalls, never the machine's speed: the
 margins are wide and the stalls long against this machine's jitter.
 """
 import json
+import os
+import subprocess
+import sys
 
 import numpy as np
 import pytest
@@ -126,3 +129,32 @@ def test_lockstep_ends_as_a_fault_naming_a_silent_controller(tmp_path):
     assert code == 1 and r["status"] == "fault"
     assert "controller sent no command" in r["reason"] and "liveness" in r["reason"]
     assert r["timing"]["missed_commands"] == 0  # a silent node is a fault, never "missed ticks"
+
+
+RT_PROBE = """
+import json, os, sys
+from delta_hil.core.rt import enter_realtime
+os.sched_setaffinity(0, {sorted(os.sched_getaffinity(0))[0]} if sys.argv[1] == "one" else os.sched_getaffinity(0))
+setup = enter_realtime("controller", 10, lockstep=sys.argv[2] == "lockstep", lock=False)
+print(json.dumps({"setup": setup.as_dict(), "policy": os.sched_getscheduler(0)}))
+"""
+
+
+@pytest.mark.parametrize("cpus", ["one", "all"])
+def test_lockstep_takes_sched_fifo_only_with_a_cpu_per_node(cpus):
+    """In lockstep a FIFO node never waits for the clock: two of them on one CPU would starve the recorder. Real time
+    asks for FIFO either way (it may be refused where not permitted, which the setup says)."""
+    if cpus == "all" and len(os.sched_getaffinity(0)) < 2:
+        pytest.skip("one CPU here")
+    got = {}
+    for mode in ("lockstep", "realtime"):
+        out = subprocess.run([sys.executable, "-c", RT_PROBE, cpus, mode], capture_output=True, text=True, check=True)
+        got[mode] = json.loads(out.stdout)
+    lock, real = got["lockstep"], got["realtime"]
+    if cpus == "one":
+        assert lock["setup"]["scheduling"].startswith("normal scheduling (SCHED_FIFO 10 not used in lockstep")
+        assert lock["policy"] == os.SCHED_OTHER and lock["setup"]["cpu"].startswith("not pinned")
+    else:
+        assert lock["setup"]["scheduling"] == real["setup"]["scheduling"]  # the same as real time: FIFO, or refused
+        assert lock["setup"]["cpu"] == "pinned to CPU %d" % sorted(os.sched_getaffinity(0))[1]
+    assert real["setup"]["scheduling"].startswith(("SCHED_FIFO priority 10", "normal scheduling (SCHED_FIFO 10 refused"))

@@ -174,6 +174,12 @@ def print_summary(report: dict, files: list[Path]) -> None:
     v = report["voltage"]
     rows += [("|V| max", " / ".join(f"{x:.2f}" for x in v["max_abs_v"]) + f" V, saturated {100 * v['saturated_fraction']:.2f} % of ticks")]
     rows += _timing_rows(report)
+    bus = report.get("bus") or {}
+    if bus.get("not_in_log"):
+        rows.append(("bus log", "INCOMPLETE: sent but not recorded: " + ", ".join(f"{n} {m}" for m, n in bus["not_in_log"].items())))
+    recorder_error = ((report.get("realtime") or {}).get("recorder") or {}).get("error")
+    if recorder_error:
+        rows.append(("bus log", recorder_error))
     width = max(len(r[0]) for r in rows)
     for k, val in rows:
         print(f"{k:<{width}}  {val}")

@@ -23,7 +23,6 @@ import sys
 import threading
 import time
 from collections import Counter
-from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
@@ -80,20 +79,33 @@ class _Tap(can.Listener):
 
 
 class _Recorder(threading.Thread):
-    """Drains the bus every few milliseconds into the listeners.
+    """Drains the bus every ``period_s`` into the listeners, at SCHED_FIFO ``priority`` (0: normal scheduling).
 
     Waking once per frame (as can.Notifier does) makes the launcher compete with
     both nodes for the two cores three times per tick; draining in batches keeps
     it out of their way. Kernel receive timestamps keep the log's times exact.
+
+    Real time: normal scheduling every 5 ms; the nodes wait for the clock most of each sample and leave it the
+    CPU. Lockstep: the nodes use most of both CPUs (measured 75-85 % each) and the recorder at normal
+    scheduling got a quarter of what it needed: the bus log lost a quarter of the frames. There it runs above
+    the nodes, every 50 ms (fewer, larger batches cost less per frame: measured 1.88x real time at 1 ms,
+    2.01x at 50 ms): a slower run, never a log with gaps.
     """
 
-    def __init__(self, bus: can.BusABC, listeners: list[can.Listener], period_s: float = 0.005) -> None:
+    def __init__(self, bus: can.BusABC, listeners: list[can.Listener], period_s: float = 0.005, priority: int = 0) -> None:
         super().__init__(name="bus-recorder", daemon=True)
-        self.bus, self.listeners, self.period = bus, listeners, period_s
+        self.bus, self.listeners, self.period, self.priority = bus, listeners, period_s, priority
         self._stop_event = threading.Event()
         self.error: str = ""
+        self.scheduling = "normal scheduling"
 
     def run(self) -> None:
+        if self.priority:
+            try:  # this thread only (Linux schedules threads)
+                os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(self.priority))
+                self.scheduling = f"SCHED_FIFO priority {self.priority}"
+            except (AttributeError, OSError) as exc:
+                self.scheduling = f"normal scheduling (SCHED_FIFO {self.priority} refused: {exc})"
         try:
             while not self._stop_event.wait(self.period):
                 self._drain()
@@ -189,14 +201,15 @@ def launch(cfg: Config, spec: RunSpec, faults: list[FaultSpec], folder: RunFolde
             shutil.rmtree(out, ignore_errors=True)
             raise
     (out / "config.toml").write_text(dump_config(cfg))
-    rt = spec.rt_priority if spec.mode == "realtime" else 0  # lockstep polls: under SCHED_FIFO it starves the recorder
-    spec = replace(spec, rt_priority=rt)
     (out / "run.json").write_text(spec.to_json())
     duration = spec.duration_s if spec.duration_s is not None else cfg.trajectory.default_duration_s
     log_path = out / log_name
     common = ["--spec", str(out / "run.json"), "--config", str(out / "config.toml"), "--out", str(out)]
     tap = _Tap(codec)
-    recorder = _Recorder(tap_bus, [can.Logger(str(log_path)), tap])
+    if spec.mode == "realtime":
+        recorder = _Recorder(tap_bus, [can.Logger(str(log_path)), tap])
+    else:
+        recorder = _Recorder(tap_bus, [can.Logger(str(log_path)), tap], 0.05, min(99, spec.rt_priority + 1) if spec.rt_priority else 0)
     recorder.start()
     procs: dict[str, subprocess.Popen] = {}
     ids = [m.frame_id for m in codec.db.messages]
@@ -230,6 +243,7 @@ def launch(cfg: Config, spec: RunSpec, faults: list[FaultSpec], folder: RunFolde
     extra: list[Path] = []
     result, report = _collect(cfg, out, duration, procs, tap, bus_config, bus_choice, log_path, aborted, wall, t_launch, extra)
     report["faults"] = _fault_report(faults, out)
+    report["realtime"]["recorder"] = {"scheduling": recorder.scheduling, "period_s": recorder.period, "error": recorder.error}
     return report, write_run(out, result, report, plots=plots) + extra + [log_path]
 
 
@@ -315,6 +329,15 @@ def _fault_report(specs, out: Path) -> dict[str, Any]:
                 continue
     return {"injected": [dict(s.as_dict(), events=events.get(s.text, 0)) for s in specs],
             "logs": sorted(p.name for p in out.glob("faults-*.jsonl"))}
+
+
+def _not_in_log(recorded: Counter, *nodes: dict[str, Any]) -> dict[str, int]:
+    """Frames per message that the nodes put on the bus and the bus log lacks (the recorder fell behind, or the
+    bus never carried them: on the emulated wire, frames queued at a node that went bus-off)."""
+    sent: Counter = Counter()
+    for node in nodes:
+        sent.update(node.get("rx", {}).get("sent", {}))
+    return {name: n - recorded.get(name, 0) for name, n in sorted(sent.items()) if n > recorded.get(name, 0)}
 
 
 def _supervise(procs: dict[str, subprocess.Popen], tap: _Tap, duration: float) -> str:
@@ -416,6 +439,7 @@ def _collect(cfg: Config, out: Path, duration: float, procs, tap: _Tap, bus_conf
         "e2e_errors": sum(int(side.get("rx", {}).get("rejected", {}).get(r, 0)) for side in (plant, ctl) for r in ("crc", "counter")),
         "rejected": {"plant": plant.get("rx", {}).get("rejected", {}), "controller": ctl.get("rx", {}).get("rejected", {})},
         "load_pct": round(100.0 * tap.bits / (seconds * 1_000_000), 2) if seconds > 0 else None,
+        "not_in_log": _not_in_log(tap.frames, plant, ctl),
     }
     if wire:  # the emulated wire measured the real load, per-node error counters and states
         report["bus"]["load_pct"] = wire.get("load_pct")

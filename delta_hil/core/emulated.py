@@ -462,7 +462,7 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: server.stop())
-    setup = enter_realtime("bus", args.rt_priority > 0, args.rt_priority, pin=False)
+    setup = enter_realtime("bus", args.rt_priority, pin=False, lock=args.rt_priority > 0)
     print(f"delta-hil bus: emulated CAN {args.channel!r} at {args.bitrate} bit/s ({args.mode}); "
           f"python-can: interface='emulated', channel={args.channel!r}; {setup.summary()}", flush=True)
     try:

@@ -125,30 +125,14 @@ class NodeContext:
             raise NodeError(f"the DBC's Command.V1 ({sig.scale} V per code, [{sig.minimum}, {sig.maximum}] V) does not match "
                             f"daq.dac_bits / daq.dac_range_v ({lsb} V per code, codes {lo}..{hi})")
 
-    def recv(self, timeout: float, spin_s: float = 0.0) -> can.Message | None:
-        """Next frame within ``timeout`` s; polls without sleeping for the first ``spin_s`` s.
-
-        Lockstep polls: a blocking wake-up costs 60 us or more per frame here. Frames
-        the fault injection delayed are sent when due, in here.
-        """
+    def recv(self, timeout: float) -> can.Message | None:
+        """Next frame within ``timeout`` s, blocking on the interface; frames the fault injection delayed are sent
+        when due, in here."""
         if self.faults.pending:
             self._send_due()
             nxt = self.faults.next_due()
             if nxt is not None:
                 timeout = min(timeout, max(0.0, nxt - time.perf_counter()))
-        if spin_s > 0.0:
-            end = time.perf_counter() + min(spin_s, timeout)
-            while True:
-                try:
-                    frame = self.bus.recv(timeout=0.0)
-                except can.CanError:
-                    break  # the blocking read below counts it
-                if frame is not None:
-                    return frame
-                now = time.perf_counter()
-                if now >= end:
-                    timeout -= spin_s
-                    break
         try:
             return self.bus.recv(timeout=max(0.0, timeout))
         except can.CanError as exc:  # the interface failed: silence for this node (its watchdog or timeout decides)
@@ -292,8 +276,7 @@ class Node:
             except (NodeError, ConfigError, ProtocolError, ValueError) as exc:
                 print(f"{cls.prog}: error: {exc}", file=sys.stderr)
                 return 2
-            realtime = ctx.spec.mode == "realtime"
-            node.realtime_setup = enter_realtime(ctx.node, realtime, ctx.spec.rt_priority if realtime else 0)
+            node.realtime_setup = enter_realtime(ctx.node, ctx.spec.rt_priority, lockstep=ctx.spec.mode != "realtime")
             print(f"{cls.prog}: bus {ctx.bus_config.get('interface')} {ctx.bus_config.get('channel')} ({ctx.bus_choice}), "
                   f"mode {ctx.spec.mode}, {node.realtime_setup.summary()}", flush=True)
             try:

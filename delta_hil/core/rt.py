@@ -27,6 +27,15 @@ and its results file, then ``report.json`` ``realtime``), never assumed:
   the GIL back within 0.1 ms when the tick thread wakes up. (A helper that
   inherited SCHED_FIFO at the tick thread's priority could not be preempted
   by it: it would keep the GIL until it blocked.)
+
+Lockstep takes the same steps, with SCHED_FIFO only where each node has a CPU
+of its own, and the nodes block on their sockets instead of polling. Measured
+on the 2-core VM (15 s lockstep runs beside ``delta-hil sim`` at about 5.0x):
+polling for 0.5 ms before blocking at normal scheduling ran at 1.53x, with a
+sixth of the ticks over 1 ms (the bus recorder preempting a polling node);
+pinned and polling 1.79x; SCHED_FIFO, pinned and blocking 1.93x with no tick
+over 1 ms: a node that waits gives its CPU to the recorder and the helper
+threads, and takes it back the moment its frame arrives.
 """
 from __future__ import annotations
 
@@ -74,19 +83,20 @@ def _scheduling(priority: int) -> str:
     return f"SCHED_FIFO priority {priority}"
 
 
-def _pin(node: str, nodes: int = 2) -> str:
+def _pin(node: str, nodes: int = 2) -> tuple[bool, str]:
+    """(pinned to a CPU of its own, what was done)."""
     try:
         allowed = sorted(os.sched_getaffinity(0))
     except (AttributeError, OSError) as exc:
-        return f"not pinned ({exc})"
+        return False, f"not pinned ({exc})"
     if len(allowed) < nodes:
-        return f"not pinned ({len(allowed)} CPU for {nodes} nodes)"
+        return False, f"not pinned ({len(allowed)} CPU for {nodes} nodes)"
     cpu = allowed[CPU_SLOT.get(node, 0) % len(allowed)]
     try:
         os.sched_setaffinity(0, {cpu})
     except OSError as exc:
-        return f"not pinned (CPU {cpu} refused: {exc})"
-    return f"pinned to CPU {cpu}"
+        return False, f"not pinned (CPU {cpu} refused: {exc})"
+    return True, f"pinned to CPU {cpu}"
 
 
 def _lock_memory() -> str:
@@ -108,21 +118,29 @@ def follow_main_thread() -> None:
         pass
 
 
-def enter_realtime(node: str, realtime: bool, priority: int, pin: bool = True, lock: bool = True) -> RealtimeSetup:
-    """Prepare this process for its tick loop; lockstep (``realtime=False``) only freezes the collector and sets
-    the switch interval."""
+def enter_realtime(node: str, priority: int, lockstep: bool = False, pin: bool = True, lock: bool = True) -> RealtimeSetup:
+    """Prepare this process for its tick loop: pin, SCHED_FIFO at ``priority`` (0: normal scheduling), lock memory,
+    freeze the collector, shorten the switch interval.
+
+    Lockstep gets the same discipline (it is what makes it fast: a node that waits for a frame blocks, and its
+    CPU serves the recorder and the helper threads until the frame wakes it), but SCHED_FIFO only when each node
+    has a CPU of its own: in lockstep a node never waits for the wall clock, so two FIFO nodes sharing one CPU
+    would leave every other process only the kernel's 5 % (``kernel.sched_rt_runtime_us``)."""
     setup = RealtimeSetup()
-    if realtime:
+    own_cpu = False
+    if pin:
+        own_cpu, setup.cpu = _pin(node)
+    if lockstep and priority and not own_cpu:
+        setup.scheduling = f"normal scheduling (SCHED_FIFO {priority} not used in lockstep without a CPU per node)"
+    else:
         setup.scheduling = _scheduling(priority)
-        if pin:
-            setup.cpu = _pin(node)
-        if lock:
-            setup.memory = _lock_memory()
+    if lock:
+        setup.memory = _lock_memory()
     gc.collect()
     gc.freeze()
     gc.disable()
     setup.gc = f"frozen ({gc.get_freeze_count()} objects) and off for the loop"
-    sys.setswitchinterval(SWITCH_INTERVAL_S)  # lockstep too: its polling loop must not keep the row writer waiting
+    sys.setswitchinterval(SWITCH_INTERVAL_S)
     setup.threads = f"switch interval {sys.getswitchinterval() * 1e3:g} ms"
     return setup
 

@@ -50,7 +50,7 @@ class RunSpec:
     command_timeout_s: float | None = None  # lockstep: wall seconds after which a command counts as missed; None: wait
     liveness_timeout_s: float = 10.0  # lockstep: a node silent this long (wall seconds) ends the run as a fault
     start_timeout_s: float = 30.0  # wall seconds each node waits for the other
-    rt_priority: int = 0  # SCHED_FIFO priority in real time (0: normal scheduling)
+    rt_priority: int = 0  # SCHED_FIFO priority of the nodes' loops, both modes (0: normal scheduling)
     faults: tuple[str, ...] = ()  # --fault specs (see delta_hil.core.faults)
     fault_seed: int = 0
     dbc: str | None = None  # protocol DBC file; None: the packaged one
@@ -110,7 +110,8 @@ _OPTIONS: list[tuple[str, str, type, float, str]] = [
      "lockstep: a controller silent this many wall seconds ends the run as a fault naming it (default 10)"),
     ("--start-timeout", "start_timeout_s", float, 1.0, "seconds the nodes wait for each other (default 30)"),
     ("--rt-priority", "rt_priority", int, 1.0,
-     "realtime: SCHED_FIFO priority of the nodes where permitted (0 = off; default 10 for delta-hil run, 0 for a node)"),
+     "SCHED_FIFO priority of the nodes where permitted, both modes (lockstep only with a CPU per node; 0 = off; "
+     "default 10 for delta-hil run, 0 for a node)"),
     ("--fault-seed", "fault_seed", int, 1.0, "seed of the fault injection (default 0)"),
     ("--dbc", "dbc", str, 1.0, "protocol DBC file (default: the packaged dbc/delta_hil.dbc)"),
 ]
