@@ -135,7 +135,8 @@ def test_delayed_commands_miss_their_deadline_in_real_time(tmp_path):
 
 @pytest.mark.hil
 @pytest.mark.slow
-def test_sigterm_to_the_launcher_aborts_cleanly_with_a_readable_log(tmp_path):
+@pytest.mark.parametrize(("sig", "status", "words"), [(signal.SIGTERM, 143, "SIGTERM"), (signal.SIGINT, 130, "Ctrl-C")])
+def test_a_signal_to_the_launcher_aborts_cleanly_with_a_readable_log_and_the_shells_exit_status(tmp_path, sig, status, words):
     out = tmp_path / "term"
     proc = subprocess.Popen([sys.executable, "-m", "delta_hil", "run", "--duration", "30", "--out", str(out), "--no-plots"],
                             stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
@@ -144,10 +145,10 @@ def test_sigterm_to_the_launcher_aborts_cleanly_with_a_readable_log(tmp_path):
     while time.monotonic() < deadline and not (rows.exists() and rows.stat().st_size > 0):
         time.sleep(0.1)
     time.sleep(1.0)
-    proc.send_signal(signal.SIGTERM)
-    assert proc.wait(timeout=30) == 1
+    proc.send_signal(sig)
+    assert proc.wait(timeout=30) == status  # 128 + the signal's number
     r = json.loads((out / "report.json").read_text())
-    assert r["status"] == "aborted" and "SIGTERM" in r["reason"]
+    assert r["status"] == "aborted" and words in r["reason"] and r["stopped_by"] == sig.name
     assert json.loads((out / "plant.json").read_text())["status"] == "aborted"
     assert json.loads((out / "controller.json").read_text())["status"] == "aborted"
     frames = list(can.BLFReader(str(out / "bus.blf")))
@@ -240,3 +241,28 @@ def test_feedback_pairs_correctly_through_garbage(garbage, tick, count, offset):
         if got and (pair := asm.feed(got[0], got[1], frame.data[1] & 0x0F, expected)) is not None:
             done.append(pair)
     assert done == [(65536 * 3 + tick, (count, 7, count))] and asm.pending == 0
+
+
+@pytest.mark.hil
+@pytest.mark.slow
+def test_nodes_whose_launcher_was_killed_stop_with_the_amplifiers_off(tmp_path):
+    """SIGKILL to the launcher: its nodes get SIGHUP from the kernel (PR_SET_PDEATHSIG) and end as aborted,
+    amplifiers off and results written, instead of running on under SCHED_FIFO to the end of the run."""
+    out = tmp_path / "orphans"
+    proc = subprocess.Popen([sys.executable, "-m", "delta_hil", "run", "--duration", "60", "--out", str(out), "--no-plots"],
+                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    rows = out / "plant.rows"
+    deadline = time.monotonic() + 120
+    while time.monotonic() < deadline and not (rows.exists() and rows.stat().st_size > 0):
+        time.sleep(0.1)
+    time.sleep(1.0)
+    proc.kill()
+    proc.wait(timeout=10)
+    deadline = time.monotonic() + 20  # "within a second" on a quiet machine; the margin is for a loaded one
+    while time.monotonic() < deadline and subprocess.run(["pgrep", "-f", str(out)], capture_output=True).returncode == 0:
+        time.sleep(0.1)
+    assert subprocess.run(["pgrep", "-f", str(out)], capture_output=True).returncode == 1  # no node left behind
+    for node in ("plant", "controller"):
+        result = json.loads((out / f"{node}.json").read_text())
+        assert result["status"] == "aborted" and "launcher is gone" in result["reason"], node
+    assert json.loads((out / "plant.json").read_text())["ticks"] < 30000  # it did not run to the end

@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import signal
 import sys
 from collections.abc import Sequence
 from dataclasses import replace
@@ -214,6 +215,8 @@ def _run(args: argparse.Namespace) -> int:
     print(f"bus: {bus_config.get('interface')} {bus_config.get('channel')} ({choice})", flush=True)
     report, files = launch(cfg, replace(spec, bus=bus_config), faults, folder, log_name, choice, plots=not args.no_plots)
     print_summary(report, files)
+    if "stopped_by" in report:  # Ctrl-C 130, SIGTERM 143: what shells and CI expect of an interrupted command
+        return 128 + int(signal.Signals[report["stopped_by"]])
     return 0 if report["status"] == RunStatus.COMPLETED else 1
 
 

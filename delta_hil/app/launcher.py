@@ -33,6 +33,7 @@ from delta_hil.core.faults import WIRE_KINDS, FaultSpec
 from delta_hil.core.node import max_rss_mb
 from delta_hil.core.params import Config, dump_config
 from delta_hil.core.protocol import Codec, frame_bits_worst_case, load_database, worst_case_bus_load
+from delta_hil.core.rt import LAUNCHER_PID_ENV
 from delta_hil.core.run import RunSpec, RunStatus
 from delta_hil.core.telemetry import CONTROLLER_TIMING, PLANT_TIMING, RunRows
 
@@ -47,7 +48,8 @@ def _node_env() -> dict[str, str]:
     """The nodes' environment, as it is when they start: one BLAS thread each (OpenBLAS starts a thread per core that
     spins after every call, on the other node's CPU, and reserves a 32-64 MB buffer per thread); a value the user
     set is kept."""
-    return {**os.environ, "OPENBLAS_NUM_THREADS": os.environ.get("OPENBLAS_NUM_THREADS", "1")}
+    return {**os.environ, "OPENBLAS_NUM_THREADS": os.environ.get("OPENBLAS_NUM_THREADS", "1"),
+            LAUNCHER_PID_ENV: str(os.getpid())}
 
 
 class _Tap(can.Listener):
@@ -214,7 +216,7 @@ def launch(cfg: Config, spec: RunSpec, faults: list[FaultSpec], folder: RunFolde
     procs: dict[str, subprocess.Popen] = {}
     ids = [m.frame_id for m in codec.db.messages]
     floods = [_Flood(f, bus_config, tap, spec.fault_seed, out / "faults-flood.jsonl", ids) for f in faults if f.kind == "flood"]
-    aborted = ""
+    aborted, stopped_by = "", None
     t_start = time.perf_counter()
     previous = signal.signal(signal.SIGTERM, _terminate)
     try:
@@ -227,9 +229,9 @@ def launch(cfg: Config, spec: RunSpec, faults: list[FaultSpec], folder: RunFolde
                                                stdin=subprocess.DEVNULL, env=_node_env())
         aborted = _supervise(procs, tap, duration)
     except KeyboardInterrupt:
-        aborted = "interrupted (Ctrl-C)"
+        aborted, stopped_by = "interrupted (Ctrl-C)", signal.SIGINT
     except _Terminated:
-        aborted = "terminated (SIGTERM)"
+        aborted, stopped_by = "terminated (SIGTERM)", signal.SIGTERM
     finally:
         signal.signal(signal.SIGTERM, previous)
         for flood in floods:
@@ -243,6 +245,8 @@ def launch(cfg: Config, spec: RunSpec, faults: list[FaultSpec], folder: RunFolde
     extra: list[Path] = []
     result, report = _collect(cfg, out, duration, procs, tap, bus_config, bus_choice, log_path, aborted, wall, t_launch, extra)
     report["faults"] = _fault_report(faults, out)
+    if stopped_by is not None:
+        report["stopped_by"] = stopped_by.name  # the command line exits 128 + its number, as shells do
     report["realtime"]["recorder"] = {"scheduling": recorder.scheduling, "period_s": recorder.period, "error": recorder.error}
     return report, write_run(out, result, report, plots=plots) + extra + [log_path]
 
@@ -289,7 +293,7 @@ def _start_wire(bus_config: dict[str, Any], spec: RunSpec, out: Path, faults: li
     if mode == "realtime" and spec.rt_priority:  # above the nodes: a bus process starved by their spinning delays every frame
         cmd += ["--rt-priority", str(min(99, spec.rt_priority + 1))]
     with open(out / "bus.log", "w") as log:
-        proc = subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL)
+        proc = subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL, env=_node_env())
     deadline = time.perf_counter() + 10.0
     while time.perf_counter() < deadline and proc.poll() is None:
         try:

@@ -56,7 +56,7 @@ from typing import Any
 import can
 import numpy as np
 
-from .rt import enter_realtime
+from .rt import enter_realtime, stop_with_launcher
 from .stats import Distribution
 from .wire import BitErrors, Wire, WireEvent, WireFrame
 
@@ -460,8 +460,11 @@ def main(argv: list[str] | None = None) -> int:
     except (OSError, ValueError, KeyError) as exc:
         print(f"delta-hil bus: error: {exc}", file=sys.stderr)
         return 2
-    for sig in (signal.SIGINT, signal.SIGTERM):
+    for sig in (signal.SIGINT, signal.SIGTERM, signal.SIGHUP):
         signal.signal(sig, lambda *_: server.stop())
+    launcher = stop_with_launcher(signal.SIGHUP)  # the run's own bus ends with its launcher
+    if launcher is not None and os.getppid() != launcher:
+        server.stop()
     setup = enter_realtime("bus", args.rt_priority, pin=False, lock=args.rt_priority > 0)
     print(f"delta-hil bus: emulated CAN {args.channel!r} at {args.bitrate} bit/s ({args.mode}); "
           f"python-can: interface='emulated', channel={args.channel!r}; {setup.summary()}", flush=True)

@@ -27,7 +27,7 @@ from .buses import BusError, add_bus_options, open_bus, resolve_bus
 from .faults import FaultInjector
 from .params import Config, ConfigError, load_config
 from .protocol import Codec, ProtocolError, load_database
-from .rt import RealtimeSetup, enter_realtime, leave_realtime
+from .rt import RealtimeSetup, enter_realtime, leave_realtime, stop_with_launcher
 from .run import RunSpec, RunSpecError, RunStatus, add_run_options, spec_from_args
 
 __all__ = ["NodeError", "node_parser", "NodeContext", "Node", "StopFlag", "arrival", "max_rss_mb"]
@@ -79,16 +79,26 @@ def node_parser(prog: str, description: str) -> argparse.ArgumentParser:
     return ap
 
 
+GONE = "stopped: the launcher is gone (SIGHUP)"
+
+
 class StopFlag:
-    """Set by SIGINT or SIGTERM; the loops poll it and shut down cleanly."""
+    """Set by SIGINT, SIGTERM or SIGHUP; the loops poll it and shut down cleanly.
+
+    A node started by ``delta-hil run`` gets SIGHUP from the kernel when its launcher dies (``PR_SET_PDEATHSIG``:
+    a SIGKILLed launcher would otherwise leave both nodes running under SCHED_FIFO to the end of the run); it
+    then ends as on a stop signal, amplifiers off first, results written, with that reason."""
 
     def __init__(self) -> None:
         self.reason = ""
-        for sig in (signal.SIGINT, signal.SIGTERM):
+        for sig in (signal.SIGINT, signal.SIGTERM, signal.SIGHUP):
             signal.signal(sig, self._handler)
+        launcher = stop_with_launcher(signal.SIGHUP)
+        if launcher is not None and os.getppid() != launcher:  # it died before the request took effect
+            self.reason = GONE
 
     def _handler(self, signum: int, _frame: Any) -> None:
-        self.reason = f"stopped by {signal.Signals(signum).name}"
+        self.reason = GONE if signum == signal.SIGHUP else f"stopped by {signal.Signals(signum).name}"
 
     def __bool__(self) -> bool:
         return bool(self.reason)

@@ -46,7 +46,8 @@ import os
 import sys
 from dataclasses import dataclass
 
-__all__ = ["RealtimeSetup", "enter_realtime", "leave_realtime", "follow_main_thread"]
+__all__ = ["RealtimeSetup", "enter_realtime", "leave_realtime", "follow_main_thread", "stop_with_launcher",
+           "LAUNCHER_PID_ENV"]
 
 _MCL_CURRENT, _MCL_FUTURE, _MCL_ONFAULT = 1, 2, 4
 #: the CPU index each node asks for (among the CPUs this process may use)
@@ -107,6 +108,27 @@ def _lock_memory() -> str:
     if libc.mlockall(_MCL_CURRENT | _MCL_FUTURE | _MCL_ONFAULT) != 0:
         return f"not locked (mlockall: {os.strerror(ctypes.get_errno())})"
     return "locked on fault (mlockall)"
+
+
+#: set by ``delta-hil run`` for the processes it starts: its process id
+LAUNCHER_PID_ENV = "DELTA_HIL_LAUNCHER_PID"
+_PR_SET_PDEATHSIG = 1
+
+
+def stop_with_launcher(signum: int) -> int | None:
+    """In a process started by ``delta-hil run``: ask the kernel for signal ``signum`` when the launcher dies
+    (``PR_SET_PDEATHSIG``: a SIGKILLed launcher would otherwise leave its nodes running under SCHED_FIFO to the
+    end of the run). The kernel sends it when the launcher's *thread* that started this process ends, so the
+    launcher starts its processes from its main thread. Returns the launcher's process id (None when not started
+    by one); the caller compares it with ``os.getppid()`` in case the launcher died before the request took
+    effect."""
+    launcher = os.environ.get(LAUNCHER_PID_ENV, "")
+    if not launcher.isdigit():
+        return None
+    name = ctypes.util.find_library("c")
+    if name:
+        ctypes.CDLL(name, use_errno=True).prctl(_PR_SET_PDEATHSIG, int(signum), 0, 0, 0)
+    return int(launcher)
 
 
 def follow_main_thread() -> None:
