@@ -290,7 +290,7 @@ def _start_wire(bus_config: dict[str, Any], spec: RunSpec, out: Path, faults: li
            str(bus_config.get("bitrate") or 1_000_000), "--mode", mode, "--timeline", str(out / "bus_timeline.csv"),
            "--report", str(out / "bus_wire.json"), "--faults", str(out / "wire_faults.json"),
            "--fault-log", str(out / "faults-bus.jsonl")]
-    if mode == "realtime" and spec.rt_priority:  # above the nodes: a bus process starved by their spinning delays every frame
+    if spec.rt_priority:  # above the nodes in both modes: starved by them it delays every frame (lockstep 0.99x -> 1.09x)
         cmd += ["--rt-priority", str(min(99, spec.rt_priority + 1))]
     with open(out / "bus.log", "w") as log:
         proc = subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL, env=_node_env())

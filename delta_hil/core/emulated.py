@@ -450,7 +450,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--faults", help="JSON file: the wire's faults (written by delta-hil run from its --fault options)")
     ap.add_argument("--fault-log", help="JSON-lines file: when each wire fault started and ended")
     ap.add_argument("--rt-priority", type=int, default=0,
-                    help="real time: SCHED_FIFO priority (above the nodes': a starved bus delays every frame; 0 = off)")
+                    help="SCHED_FIFO priority (above the nodes': a starved bus delays every frame; 0 = off)")
     args = ap.parse_args(argv)
     try:
         faults = json.loads(Path(args.faults).read_text()) if args.faults else []
