@@ -31,6 +31,7 @@ SCENARIOS = [
     ("bitflip:msg=Feedback1,p=1,fix_crc=1,at=1.0,for=0.01", "lockstep", "Feedback1 corrupted with a valid CRC at 1 s"),
     ("freeze_counter:msg=Feedback1,at=1.0", "lockstep", "Feedback1 alive counter frozen from 1 s"),
     ("flood:rate=2000,at=0.5,for=1", "lockstep", "2000 random frames/s for 1 s from a third node"),
+    ("forge:v=5.3,at=1,for=2", "lockstep", "a second sender of Command from 1 s: valid CRC, counter one ahead, 5.3 V"),
 ]
 
 
@@ -44,6 +45,9 @@ def reaction(r: dict) -> str:
     trips = r["watchdog"]["trips"]
     if trips:
         parts.append("plant watchdog tripped, 0 V" + (" until re-enabled" if trips[-1].get("reenabled_at_s") is None else ""))
+    seen = (r.get("id_conflict") or {}).get("plant")  # the controller's is its fault, above
+    if seen:
+        parts.append(f"plant: ID conflict at {seen['at_s']:.3f} s ({seen['reason'].split(':')[0]}), 0 V to the end")
     rej = {**{f"plant {k}": v for k, v in r["bus"]["rejected"]["plant"].items()},
            **{f"controller {k}": v for k, v in r["bus"]["rejected"]["controller"].items()}}
     if rej:

@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import time
 from collections.abc import Sequence
+from typing import Any
 
 from delta_hil.core.node import Node, NodeContext, StopFlag, arrival
 from delta_hil.core.run import RunStatus
@@ -65,6 +66,7 @@ class ControllerNode(Node):
         self.backlog_s = max(ctx.config.safety.watchdog_s, 10 * self.Ts)
         self.skipped_backlog = 0
         self.stalled = False  # this process was stopped long enough for its feedback to go stale
+        self.conflict: dict[str, Any] | None = None  # an ID conflict seen: when (simulated) and what
         self._rx_time = 0.0
 
     def _send_status(self, mode: str) -> None:
@@ -128,6 +130,13 @@ class ControllerNode(Node):
                 return done
         return None
 
+    def _conflict(self, k: int) -> None:
+        """A second sender on the bus: the 0 V fault (the first fault's text stays), and PlantControl "disable" so
+        the amplifiers go off even while forged commands keep arriving at the plant."""
+        self.conflict = {"at_s": k * self.Ts, "reason": self.ctx.conflict}
+        self.ctl.trip("id_conflict", f"ID conflict at t = {k * self.Ts:.3f} s: {self.ctx.conflict}")
+        self.ctx.send("PlantControl", {"Request": "disable"})
+
     def _announce(self, n: int) -> None:
         self._send_status("ready")  # on its DBC cycle
         if n % 10 == 0:
@@ -156,6 +165,8 @@ class ControllerNode(Node):
                 while ctl.tick < k:  # feedback ticks skipped: missing measurements
                     ctl.step_counts(None)
                 self.ctx.node_fault(k * ctl.Ts)
+                if self.ctx.conflict and not self.conflict:
+                    self._conflict(k)
                 t_wake = time.time()
                 codes = ctl.step_counts(counts)
                 t_sent = time.time()  # the law is done; encoding and sending count as transport
@@ -189,7 +200,7 @@ class ControllerNode(Node):
                             "reference_waits": self.ctl.reference.waits,
                             "fault_code": self.ctl.fault_code,
                             "stale_feedback": self.stale, "b0": list(self.ctl.b0), "law": self.ctl.law,
-                            "faults_injected": self.ctx.faults.events})
+                            "faults_injected": self.ctx.faults.events, "id_conflict": self.conflict})
 
 
 def main(argv: Sequence[str] | None = None) -> int:

@@ -48,7 +48,7 @@ from .plant import Plant
 
 __all__ = ["PlantNode", "main"]
 
-FAULT_COMMAND_MISSED, FAULT_DIVERGED, FAULT_REJECTED, FAULT_WATCHDOG = 1, 2, 4, 8  # PlantStatus.Faults bit flags
+FAULT_COMMAND_MISSED, FAULT_DIVERGED, FAULT_REJECTED, FAULT_WATCHDOG, FAULT_CONFLICT = 1, 2, 4, 8, 16  # PlantStatus.Faults
 #: the final PlantStatus for each way a run ends
 FINAL_MODE = {RunStatus.COMPLETED: "finished", RunStatus.ABORTED: "aborted"}
 OVERRUNS_KEPT = 1000  # overruns listed one by one in plant.json (all are counted)
@@ -83,6 +83,7 @@ class PlantNode(Node):
         self.watchdog = "armed" if self.watchdog_ticks else "disabled"
         self.last_valid = 0  # tick of the last valid command (or of the last enable)
         self.trips: list[dict[str, Any]] = []
+        self.conflict: dict[str, Any] | None = None  # an ID conflict seen: 0 V to the end of the run
         self.enable_requests = 0
         self.plant.disable()
 
@@ -122,7 +123,7 @@ class PlantNode(Node):
         """PlantControl: "enable" switches the amplifiers on (and re-arms a tripped watchdog), "disable" off."""
         if request == "enable":
             self.enable_requests += 1
-            if not self.plant.enabled:
+            if not self.plant.enabled and self.conflict is None:  # after a conflict an "enable" may be the forger's
                 self.plant.enable()
                 self.last_valid = self.plant.tick
                 if self.watchdog == "tripped":
@@ -165,6 +166,15 @@ class PlantNode(Node):
                 return None
             return codes
         return None
+
+    def _check_conflict(self, k: int) -> None:
+        """A second sender on the bus (a frame of an ID only the plant sends, or two interleaved Command streams):
+        the amplifiers off at once and for the rest of the run; no PlantControl "enable" re-arms them."""
+        if self.conflict is None and self.ctx.conflict:
+            self.plant.disable()
+            self.faults |= FAULT_CONFLICT
+            self.conflict = {"at_s": k * self.Ts, "reason": self.ctx.conflict}
+            self._send_status("running", k)
 
     def _check_watchdog(self, k: int) -> None:
         """Trip when no valid command has arrived for safety.watchdog_s of simulated time."""
@@ -231,6 +241,7 @@ class PlantNode(Node):
             else:
                 self.rows.record(k, {"latency_s": time.perf_counter() - t_fb})
                 self.last_valid = k
+            self._check_conflict(k)
             self._check_watchdog(k)
             ended = self.plant.step_checked(codes)
             if ended is not None:
@@ -242,6 +253,9 @@ class PlantNode(Node):
                 self._send_status("running", k)
         else:
             k = self.ticks
+        if self.status == RunStatus.COMPLETED and self.conflict is not None:
+            self.end(RunStatus.SAFE_STATE, f"ID conflict at t = {self.conflict['at_s']:.3f} s: {self.conflict['reason']}; "
+                                           "amplifiers off to the end of the run")
         if self.status == RunStatus.COMPLETED and self.watchdog == "tripped":
             trip = self.trips[-1]
             self.end(RunStatus.SAFE_STATE, f"watchdog tripped at t = {trip['tripped_at_s']:.3f} s: no valid command since "
@@ -277,7 +291,7 @@ class PlantNode(Node):
                                "max_s": round(self.overrun_max, 6), "first": [[t, round(s, 6)] for t, s in self.overruns]},
             "watchdog": {"state": self.watchdog, "timeout_s": self.watchdog_ticks * self.Ts, "trips": self.trips,
                          "enable_requests": self.enable_requests},
-            "faults_injected": self.ctx.faults.events,
+            "faults_injected": self.ctx.faults.events, "id_conflict": self.conflict,
         })
 
 

@@ -173,5 +173,34 @@ def test_the_fast_profile_2_crc_equals_cantools_bit_for_bit(pair):
 def test_value_tables_come_from_the_dbc():
     db = load_database()
     assert choices(db, "ControllerStatus", "Law") == ("gpi-smith", "adrc", "pd", "custom")
-    assert choices(db, "ControllerStatus", "FaultCode") == ("none", "feedback_missing", "measurement_invalid", "e2e", "plant_lost")
+    assert choices(db, "ControllerStatus", "FaultCode") == ("none", "feedback_missing", "measurement_invalid", "e2e", "plant_lost",
+                                                            "id_conflict")
     assert choices(db, "PlantStatus", "Watchdog") == ("armed", "tripped", "disabled")
+
+
+def test_two_interleaved_streams_are_a_second_sender_but_a_duplicate_or_a_long_gap_is_not():
+    """The forged-command case: a second sender whose counter runs one ahead of the genuine stream. Each genuine
+    frame then repeats the counter of the forged one before it, with other data."""
+    genuine, forger = Codec(), Codec()
+    forged = [forger.encode("Command", {"Tick": k, "V1": 5.3, "V2": 5.3, "V3": 5.3}, counter=(k + 1) % 16) for k in range(8)]
+    rx = Codec()
+    for k in range(8):
+        rx.decode(genuine.encode("Command", {"Tick": k, "V1": 0.1, "V2": 0.0, "V3": 0.0}, counter=k % 16))
+        rx.decode(forged[k])
+    assert rx.stats.rejected["interleaved"] >= 3 and "two senders of Command (0x100)" in rx.conflict
+    assert rx.stats.e2e_errors == rx.stats.rejected["interleaved"]
+
+    # one stream: a duplicate (the same bytes) is "counter"; a gap of exactly 15 frames brings the counter round to
+    # the last one seen, with other data: one "interleaved", and no conflict
+    alone = Codec()
+    frames = [genuine.encode("Command", {"Tick": k, "V1": 0.1, "V2": 0.0, "V3": 0.0}) for k in range(40)]
+    for f in frames[:5] + [frames[4]] + frames[5:10] + frames[25:40]:
+        alone.decode(f)
+    assert alone.stats.rejected["counter"] == 1 and alone.stats.rejected["interleaved"] == 1 and not alone.conflict
+
+
+def test_a_frozen_alive_counter_is_a_counter_failure_not_a_second_sender():
+    tx, rx = Codec(), Codec()
+    for k in range(20):
+        rx.decode(tx.encode("Command", {"Tick": k, "V1": 0.01 * k, "V2": 0.0, "V3": 0.0}, counter=3 if k >= 5 else k))
+    assert rx.stats.rejected["counter"] >= 13 and rx.stats.rejected["interleaved"] <= 1 and not rx.conflict

@@ -106,16 +106,58 @@ def test_frozen_alive_counter_and_corrupted_feedback_put_the_controller_in_its_f
 
 @pytest.mark.hil
 @pytest.mark.slow
-def test_duplicates_reordering_and_a_flood_are_rejected_counted_and_survived(tmp_path):
+def test_duplicates_and_reordering_are_rejected_counted_and_survived(tmp_path):
     code, r, _ = run(tmp_path, "dup", "--duration", "1.5", *LOCKSTEP, "--fault", "duplicate:msg=Command,p=0.1",
-                     "--fault", "reorder:msg=Command,p=0.02", "--fault", "flood:rate=1000,at=0.5,for=0.5")
+                     "--fault", "reorder:msg=Command,p=0.02")
     assert code == 0 and r["status"] == "completed" and r["watchdog"]["state"] == "armed"
-    plant, ctl = r["bus"]["rejected"]["plant"], r["bus"]["rejected"]["controller"]
+    plant = r["bus"]["rejected"]["plant"]
     assert plant.get("counter", 0) >= 100  # the repeated counters of the duplicates, the late reordered frames
-    # the flood's frames on the protocol's IDs reach the nodes and are rejected by reason (its foreign IDs
-    # never do: the receive filters keep them away)
-    assert sum(plant.values()) + sum(ctl.values()) - plant["counter"] > 150
-    assert {"dlc", "crc"} <= (set(plant) | set(ctl))
+    assert "interleaved" not in plant  # a duplicate carries the same bytes: no second sender
+
+
+@pytest.mark.hil
+@pytest.mark.slow
+def test_a_flood_on_the_protocols_ids_is_rejected_by_reason_and_found_to_be_a_second_sender(tmp_path):
+    code, r, out = run(tmp_path, "flood", "--duration", "1.5", *LOCKSTEP, "--fault", "flood:rate=1000,at=0.5,for=0.5")
+    plant, ctl = r["bus"]["rejected"]["plant"], r["bus"]["rejected"]["controller"]
+    # its frames on the protocol's IDs reach the nodes and are rejected by reason (its foreign IDs never do: the
+    # receive filters keep them away); those on an ID a node sends itself are a second sender on the bus
+    assert {"dlc", "crc"} <= (set(plant) | set(ctl)) and plant.get("own_id", 0) + ctl.get("own_id", 0) > 0
+    assert code == 1 and r["status"] in ("safe_state", "fault") and "second sender" in r["reason"]
+    p = json.loads((out / "plant.json").read_text())
+    assert 0.5 <= p["id_conflict"]["at_s"] < 1.1  # named, with its time, once the flood began
+
+
+@pytest.mark.hil
+@pytest.mark.slow
+def test_a_second_sender_of_command_ends_in_the_safe_state_with_the_conflict_named(tmp_path):
+    """The issue's case: well-formed Commands from a third node (valid CRC, counter one ahead, the right tick) at
+    5.3 V for 2 s. Before, the plant applied them (status completed, RMS 138 mm)."""
+    code, r, out = run(tmp_path, "forge", "--duration", "3", *LOCKSTEP, "--fault", "forge:v=5.3,at=1,for=2")
+    assert code == 1 and r["status"] in ("safe_state", "fault")
+    ctl = json.loads((out / "controller.json").read_text())
+    plant = json.loads((out / "plant.json").read_text())
+    assert ctl["fault_code"] == "id_conflict" and "second sender of Command (0x100)" in ctl["id_conflict"]["reason"]
+    assert "two senders of Command (0x100)" in plant["id_conflict"]["reason"]  # the plant's own finding
+    # the first forged frame on the bus (the log), and the plant's tick then (the last feedback before it)
+    db, tick, first = load_database(), None, None
+    for frame in can.BLFReader(str(out / "bus.blf")):
+        name = db.get_message_by_frame_id(frame.arbitration_id).name
+        values = db.decode_message(frame.arbitration_id, bytes(frame.data))
+        if name == "Feedback1":
+            tick = values["Tick"]
+        elif name == "Command" and all(abs(values[f"V{j}"] - 5.3) < 1e-3 for j in (1, 2, 3)):
+            first = tick
+            break
+    assert first is not None and first >= 1000
+    # found and acted on within the 10 ms input delay: the controller's PlantControl "disable" flushes the plant's
+    # delay FIFO, so no forged command that reached the FIFO ever reached the motors
+    found = min(ctl["id_conflict"]["at_s"], plant["id_conflict"]["at_s"])
+    assert 0.0 <= found - first * 1e-3 < 0.010
+    # and the conformance checker finds the second sender in the log
+    assert main(["check", "--log", str(out / "bus.blf"), "--no-timing", "--json", str(out / "check.json")]) == 1
+    checks = {c["name"]: c for c in json.loads((out / "check.json").read_text())["checks"]}
+    assert checks["single sender"]["status"] == "fail" and "Command" in checks["single sender"]["examples"][0]
 
 
 @pytest.mark.hil

@@ -98,6 +98,7 @@ class PassiveChecker:
         self.violations: dict[str, list[str]] = defaultdict(list)
         self.times: dict[str, list[float]] = defaultdict(list)
         self.counter: dict[str, int] = {}
+        self.last_data: dict[str, tuple[bytes, bool]] = {}  # per E2E message: the last frame and whether it advanced
         self.fb_time: dict[int, float] = {}  # tick mod 1024 -> time of its Feedback1
         self.fb_tick: int | None = None
         self.cmd_latency: list[float] = []
@@ -143,8 +144,13 @@ class PassiveChecker:
                 self._flag("E2E CRC", f"{msg.name} {where}: bad CRC")
                 return
             last = self.counter.get(msg.name)
+            before, advanced = self.last_data.get(msg.name, (b"", False))
             self.counter[msg.name] = c
-            if last is not None and c != (last + 1) % 16:
+            self.last_data[msg.name] = (data, last is None or c == (last + 1) % 16)
+            if last is not None and c == last and data != before and advanced:  # no duplicate, no frozen counter
+                self._flag("single sender", f"{msg.name} {where}: counter {c} repeated with other data right after "
+                                            "it advanced: a second stream of this ID")
+            elif last is not None and c != (last + 1) % 16:
                 self._flag("alive counters", f"{msg.name} {where}: counter {last} -> {c} "
                            f"({'repeated' if c == last else 'skipped'})")
         values = cast(dict[str, Any], msg.decode(data, decode_choices=True, scaling=True))
@@ -193,6 +199,7 @@ class PassiveChecker:
             ("signal ranges", "every signal within its DBC range"),
             ("E2E CRC", "every profile-2 CRC valid"),
             ("alive counters", "every alive counter advances by exactly one"),
+            ("single sender", "one sender per ID: no second E2E stream interleaved with the first"),
             ("ticks", "feedback ticks advance by one, never backwards"),
             ("status modes", "status modes change only forwards; SimTime never goes back"),
         )]

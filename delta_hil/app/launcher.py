@@ -24,7 +24,7 @@ import threading
 import time
 from collections import Counter
 from pathlib import Path
-from typing import Any
+from typing import Any, cast
 
 import can
 
@@ -127,51 +127,105 @@ class _Recorder(threading.Thread):
             listener.stop()
 
 
-class _Flood(threading.Thread):
-    """A third node that floods the bus with random frames (the ``flood`` fault).
+class _ThirdNode(threading.Thread):
+    """A third node of the launcher's for a fault (``flood``, ``forge``): its own bus, from the fault's simulated
+    start time (followed through the plant's status frames) for its duration in wall seconds."""
 
-    Half of them use the protocol's own IDs with random DLC and data, so they pass
-    the nodes' receive filters and exercise their rejection paths; the rest have
-    random standard or extended IDs, which the filters keep away.
-    """
-
-    def __init__(self, spec, bus_config: dict, tap: _Tap, seed: int, log_path: Path, ids: list[int]) -> None:
-        super().__init__(name="flood", daemon=True)
-        self.spec, self.bus_config, self.tap, self.log_path, self.ids = spec, bus_config, tap, log_path, ids
-        self.rng = random.Random(f"{seed}:flood")
+    def __init__(self, spec: FaultSpec, bus_config: dict, tap: _Tap, log_path: Path) -> None:
+        super().__init__(name=spec.kind, daemon=True)
+        self.spec, self.bus_config, self.tap, self.log_path = spec, bus_config, tap, log_path
         self._stop_event = threading.Event()
         self.sent = 0
 
     def run(self) -> None:
-        bus = open_bus(self.bus_config)
+        bus = open_bus(self.bus_config, **self.bus_options())
         try:
             while not self._stop_event.is_set() and self.tap.sim_time < self.spec.at:
                 time.sleep(0.01)
-            t0, period = time.perf_counter(), 1.0 / self.spec.rate
+            t0 = time.perf_counter()
             while not self._stop_event.is_set() and time.perf_counter() - t0 < self.spec.duration:
-                rng = self.rng
-                ours = rng.random() < 0.5
-                ext = not ours and rng.random() < 0.3
-                dlc = rng.randrange(9)
-                can_id = rng.choice(self.ids) if ours else rng.randrange(1 << (29 if ext else 11))
-                msg = can.Message(arbitration_id=can_id, is_extended_id=ext,
-                                  is_remote_frame=rng.random() < 0.05, dlc=dlc, data=bytes(rng.randrange(256) for _ in range(dlc)))
-                if msg.is_remote_frame:
-                    msg.data = bytearray()
-                try:
-                    bus.send(msg)
-                    self.sent += 1
-                except can.CanError:
-                    pass
-                time.sleep(max(0.0, t0 + self.sent * period - time.perf_counter()))
+                self.act(bus, t0)
         finally:
             bus.shutdown()
             with open(self.log_path, "a") as fh:
-                fh.write(json.dumps({"node": "flood", "fault": self.spec.text, "detail": f"{self.sent} random frames sent"}) + "\n")
+                fh.write(json.dumps({"node": self.spec.kind, "fault": self.spec.text, "detail": self.detail()}) + "\n")
+
+    def bus_options(self) -> dict[str, Any]:
+        return {}
+
+    def act(self, bus: can.BusABC, t0: float) -> None:
+        raise NotImplementedError
+
+    def detail(self) -> str:
+        raise NotImplementedError
+
+    def put(self, bus: can.BusABC, msg: can.Message) -> None:
+        try:
+            bus.send(msg)
+            self.sent += 1
+        except can.CanError:
+            pass
 
     def stop(self) -> None:
         self._stop_event.set()
         self.join(timeout=5.0)
+
+
+class _Flood(_ThirdNode):
+    """Floods the bus with random frames (the ``flood`` fault).
+
+    Half of them use the protocol's own IDs with random DLC and data, so they pass
+    the nodes' receive filters and exercise their rejection paths (and, on the IDs a
+    node sends itself, its ID conflict detection); the rest have random standard or
+    extended IDs, which the filters keep away.
+    """
+
+    def __init__(self, spec: FaultSpec, bus_config: dict, tap: _Tap, seed: int, log_path: Path, ids: list[int]) -> None:
+        super().__init__(spec, bus_config, tap, log_path)
+        self.ids = ids
+        self.rng = random.Random(f"{seed}:flood")
+
+    def act(self, bus: can.BusABC, t0: float) -> None:
+        rng = self.rng
+        ours = rng.random() < 0.5
+        ext = not ours and rng.random() < 0.3
+        dlc = rng.randrange(9)
+        can_id = rng.choice(self.ids) if ours else rng.randrange(1 << (29 if ext else 11))
+        msg = can.Message(arbitration_id=can_id, is_extended_id=ext,
+                          is_remote_frame=rng.random() < 0.05, dlc=dlc, data=bytes(rng.randrange(256) for _ in range(dlc)))
+        if msg.is_remote_frame:
+            msg.data = bytearray()
+        self.put(bus, msg)
+        time.sleep(max(0.0, t0 + self.sent / self.spec.rate - time.perf_counter()))
+
+    def detail(self) -> str:
+        return f"{self.sent} random frames sent"
+
+
+class _Forge(_ThirdNode):
+    """A second sender of Command (the ``forge`` fault): for each genuine Command it hears, a well-formed one with
+    a valid CRC, the alive counter one ahead and the same tick, at ``v`` volts on every joint: the ID collision a
+    misconfigured second controller or an attacker makes. The plant must not apply them."""
+
+    def __init__(self, spec: FaultSpec, bus_config: dict, tap: _Tap, log_path: Path, codec: Codec) -> None:
+        super().__init__(spec, bus_config, tap, log_path)
+        self.codec = Codec(codec.db)
+        self.command = codec.db.get_message_by_name("Command")
+
+    def bus_options(self) -> dict[str, Any]:
+        return {"can_filters": [{"can_id": self.command.frame_id, "can_mask": 0x7FF, "extended": False}]}
+
+    def act(self, bus: can.BusABC, t0: float) -> None:
+        frame = bus.recv(0.05)
+        if frame is None or frame.arbitration_id != self.command.frame_id or len(frame.data) != self.command.length:
+            return
+        tick = cast(dict[str, Any], self.command.decode(bytes(frame.data)))["Tick"]
+        v = self.spec.extra["v"]
+        self.put(bus, self.codec.encode("Command", {"Tick": tick, "V1": v, "V2": v, "V3": v}, counter=((frame.data[1] & 0x0F) + 1) % 16))
+
+    def detail(self) -> str:
+        return f"{self.sent} forged Command frames sent"
+
 
 
 def launch(cfg: Config, spec: RunSpec, faults: list[FaultSpec], folder: RunFolder, log_name: str, bus_choice: str,
@@ -215,7 +269,9 @@ def launch(cfg: Config, spec: RunSpec, faults: list[FaultSpec], folder: RunFolde
     recorder.start()
     procs: dict[str, subprocess.Popen] = {}
     ids = [m.frame_id for m in codec.db.messages]
-    floods = [_Flood(f, bus_config, tap, spec.fault_seed, out / "faults-flood.jsonl", ids) for f in faults if f.kind == "flood"]
+    floods: list[_ThirdNode] = [_Flood(f, bus_config, tap, spec.fault_seed, out / "faults-flood.jsonl", ids)
+                                for f in faults if f.kind == "flood"]
+    floods += [_Forge(f, bus_config, tap, out / "faults-forge.jsonl", codec) for f in faults if f.kind == "forge"]
     aborted, stopped_by = "", None
     t_start = time.perf_counter()
     previous = signal.signal(signal.SIGTERM, _terminate)
@@ -450,6 +506,7 @@ def _collect(cfg: Config, out: Path, duration: float, procs, tap: _Tap, bus_conf
         report["bus"]["wire"] = wire
     report["timing"] = timing
     report["watchdog"] = plant.get("watchdog")
+    report["id_conflict"] = {"plant": plant.get("id_conflict"), "controller": ctl.get("id_conflict")}
     report["realtime"] = {"plant": plant.get("realtime"), "controller": ctl.get("realtime")}
     report["memory"] = {"plant_max_rss_mb": plant.get("max_rss_mb"), "controller_max_rss_mb": ctl.get("max_rss_mb"),
                         "launcher_max_rss_mb": max_rss_mb()}  # the launcher's before it writes the CSV and figures

@@ -11,6 +11,8 @@ A fault is given as ``KIND[:key=value,...]`` (``delta-hil run --fault``, repeata
     stall:node=controller,ms=50       the node stops for a while (no frames in or out)
     kill:node=controller              SIGKILL of the node's process
     flood:rate=2000,for=1             random frames from a third node (the launcher), rate per second
+    forge:v=5.3,at=1,for=2            a second sender of Command (the launcher): for each genuine Command one with
+                                      a valid CRC, the counter one ahead and the same tick, at v volts (-10 .. 9.99)
 
 On the emulated CAN wire only (``--bus emulated``; the bus process applies them)::
 
@@ -45,11 +47,11 @@ __all__ = ["FaultSpec", "parse_fault", "FaultInjector", "FRAME_KINDS", "NODE_KIN
 FRAME_KINDS = ("drop", "delay", "duplicate", "reorder", "bitflip", "freeze_counter")
 NODE_KINDS = ("stall", "kill")
 WIRE_KINDS = ("biterror", "disconnect", "busload")
-KINDS = FRAME_KINDS + NODE_KINDS + ("flood",) + WIRE_KINDS
+KINDS = FRAME_KINDS + NODE_KINDS + ("flood", "forge") + WIRE_KINDS
 _KEYS = {
     "drop": {"msg", "p"}, "delay": {"msg", "ms"}, "duplicate": {"msg", "p"}, "reorder": {"msg", "p"},
     "bitflip": {"msg", "p", "fix_crc"}, "freeze_counter": {"msg"}, "stall": {"node", "ms"}, "kill": {"node"},
-    "flood": {"rate"}, "biterror": {"p", "burst", "msg", "node"}, "disconnect": {"node"}, "busload": {"rate", "id", "dlc"},
+    "flood": {"rate"}, "forge": {"v"}, "biterror": {"p", "burst", "msg", "node"}, "disconnect": {"node"}, "busload": {"rate", "id", "dlc"},
 }
 
 
@@ -132,6 +134,8 @@ def parse_fault(text: str, messages: dict[str, str]) -> FaultSpec:
             raise ValueError(f"--fault {text!r}: biterror needs exactly one of p=FRACTION or burst=N")
         if "burst" in kv:
             args["extra"], args["p"] = {"burst": int(_number("burst", kv["burst"], text, 1, 1e6))}, 0.0
+    if kind == "forge":
+        args["extra"] = {"v": _number("v", kv.get("v", "0"), text, -10.0, 9.998)}
     if kind == "busload":
         if "rate" not in kv:
             raise ValueError(f"--fault {text!r}: busload needs rate=FRAMES_PER_SECOND")

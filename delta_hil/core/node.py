@@ -120,9 +120,13 @@ class NodeContext:
         self.out.mkdir(parents=True, exist_ok=True)
         self.node = receiver.lower()
         self.bus_config, self.bus_choice = resolve_bus(args, from_spec=self.spec.bus)
-        # kernel-side (SocketCAN) or user-space filters: only the IDs this node consumes
+        # kernel-side (SocketCAN) or user-space filters: the IDs this node consumes, and the IDs it sends: no
+        # interface hands a node its own frames back, so one that arrives is from a second sender on the bus
+        self.own_ids = {m.frame_id: m.name for m in self.codec.db.messages if receiver in m.senders}
         named = {"node": self.node} if self.bus_config.get("interface") == "emulated" else {}  # its name on the wire
-        self.bus: can.BusABC = open_bus(self.bus_config, self.codec.can_filters(receiver), **named)
+        filters = self.codec.can_filters(receiver) + [{"can_id": i, "can_mask": 0x7FF, "extended": False} for i in self.own_ids]
+        self.bus: can.BusABC = open_bus(self.bus_config, filters, **named)
+        self.own_id_conflict = ""
         self.faults = FaultInjector(specs, self.node, self.codec, self.spec.fault_seed, self.out / f"faults-{self.node}.jsonl")
         self.last_bus_error = ""  # the interface's last receive error, reported in the results
 
@@ -143,13 +147,27 @@ class NodeContext:
             nxt = self.faults.next_due()
             if nxt is not None:
                 timeout = min(timeout, max(0.0, nxt - time.perf_counter()))
+        end = time.perf_counter() + timeout
         try:
-            return self.bus.recv(timeout=max(0.0, timeout))
+            while True:
+                frame = self.bus.recv(timeout=max(0.0, end - time.perf_counter()))
+                if frame is None or frame.is_error_frame or frame.is_extended_id or frame.arbitration_id not in self.own_ids:
+                    return frame
+                self.codec.stats.rejected["own_id"] += 1
+                if not self.own_id_conflict:
+                    name = self.own_ids[frame.arbitration_id]
+                    self.own_id_conflict = f"a second sender of {name} (0x{frame.arbitration_id:03X}), an ID only this node sends"
         except can.CanError as exc:  # the interface failed: silence for this node (its watchdog or timeout decides)
             self.codec.stats.rejected["rx_error"] += 1
             self.last_bus_error = str(exc)
             time.sleep(max(0.0, min(timeout, 0.01)))
             return None
+
+    @property
+    def conflict(self) -> str:
+        """The first sign of an ID conflict: a frame of an ID only this node sends, or two interleaved E2E streams of
+        a message it receives ('' while there is none)."""
+        return self.own_id_conflict or self.codec.conflict
 
     def drain(self) -> int:
         """Discard the frames queued while this node was still setting up; returns how many.

@@ -32,12 +32,16 @@ profile 2's MaxDeltaCounter, the counter may advance by 1 to ``max_delta_counter
 frame that arrives is good data; a repeated counter (a duplicate or stale frame)
 or a larger jump (a reordered or long-lost stream) is rejected. The first frame
 of a stream is accepted. (The conformance checker is stricter: any gap is a
-finding there.)
+finding there.) A valid frame that repeats the counter of the frame before but
+carries other data, right after an accepted frame, is neither a duplicate nor
+a frozen counter: it is rejected as ``interleaved``, and three of them within
+16 frames of the message set :attr:`Codec.conflict`, a second sender of that
+message on the bus (the nodes go to their safe state).
 """
 from __future__ import annotations
 
 import os
-from collections import Counter
+from collections import Counter, deque
 from dataclasses import dataclass, field
 from importlib.resources import files
 from pathlib import Path
@@ -145,7 +149,7 @@ class RxStats:
 
     @property
     def e2e_errors(self) -> int:
-        return self.rejected["crc"] + self.rejected["counter"]
+        return self.rejected["crc"] + self.rejected["counter"] + self.rejected["interleaved"]
 
     def as_dict(self) -> dict[str, Any]:
         return {"sent": dict(self.sent), "accepted": dict(self.accepted),
@@ -166,7 +170,12 @@ class Codec:
         self._e2e = {m.name: is_e2e(m) for m in self.db.messages}
         self._tx_counter: dict[str, int] = {}
         self._rx_counter: dict[str, int] = {}
+        self._rx_data: dict[str, bytes] = {}  # the last frame seen per E2E message
+        self._rx_ok: dict[str, bool] = {}  # ... and whether it was accepted
+        self._rx_frames: Counter = Counter()  # per E2E message: frames with a valid CRC
+        self._interleaved: dict[str, deque[int]] = {}  # ... and the numbers of those that were "interleaved"
         self.stats = RxStats()
+        self.conflict = ""  # the first sign of a second sender of a message this codec receives
 
     # -- transmit ----------------------------------------------------------
     def encode(self, name: str, signals: dict[str, Any], counter: int | None = None, strict: bool = True) -> can.Message:
@@ -218,15 +227,32 @@ class Codec:
             c = data[1] & 0x0F
             if profile2_crc(data, msg) != data[0]:
                 return "crc"
-            last = self._rx_counter.get(msg.name)
-            self._rx_counter[msg.name] = c
+            self._rx_frames[msg.name] += 1
+            last, last_data = self._rx_counter.get(msg.name), self._rx_data.get(msg.name)
+            last_ok = self._rx_ok.get(msg.name, False)
+            self._rx_counter[msg.name], self._rx_data[msg.name], self._rx_ok[msg.name] = c, data, False
             if last is not None:
                 delta = (c - last) % 16
+                if delta == 0 and data != last_data and last_ok:
+                    return self._interleaving(msg)
                 if delta == 0 or delta > self.max_delta:
                     return "counter"
                 if delta > 1:
                     self.stats.lost[msg.name] += delta - 1
+            self._rx_ok[msg.name] = True
         return None
+
+    def _interleaving(self, msg: Message) -> str:
+        """A valid frame with the counter of the accepted frame before it but other data: not a duplicate (a repeated
+        frame carries the same bytes) nor a frozen counter (its repeats follow repeats) but a second stream whose
+        counter runs one ahead. Three within 16 frames of the message are a second sender (one can be a stream that
+        lost exactly 15 frames, its counter come round again, or the first frame of a frozen counter)."""
+        seen = self._interleaved.setdefault(msg.name, deque(maxlen=3))
+        seen.append(self._rx_frames[msg.name])
+        if len(seen) == 3 and seen[-1] - seen[0] < 16 and not self.conflict:
+            self.conflict = (f"two senders of {msg.name} (0x{msg.frame_id:03X}): valid frames repeating the counter "
+                             "of the frame before with other data, 3 within 16 frames")
+        return "interleaved"
 
     def cycle_ticks(self, name: str, sample_time_s: float) -> int:
         """The DBC cycle time of message ``name`` in whole samples (at least 1)."""
