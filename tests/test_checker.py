@@ -183,3 +183,27 @@ def test_check_usage_errors_exit_2(capsys, tmp_path):
                  "--json", str(tmp_path / "x.json")]) == 2
     err = capsys.readouterr().err
     assert "exactly one of" in err and "does not exist" in err and "+-2 V" in err
+
+
+@pytest.mark.hil
+@pytest.mark.slow
+def test_an_empty_unreadable_or_cut_log_and_a_silent_bus_fail(tmp_path):
+    garbage = tmp_path / "garbage.asc"
+    garbage.write_text("not\na log\n")
+    assert main(["check", "--log", str(garbage), "--json", str(tmp_path / "g.json")]) == 1
+    g = json.loads((tmp_path / "g.json").read_text())
+    assert not g["passed"] and g["frames"] == 0
+    assert main(["check", "--listen", "1", "--bus", "loopback", "-c", "239.255.74.1:45441", "--json", str(tmp_path / "s.json")]) == 1
+    assert json.loads((tmp_path / "s.json").read_text())["frames"] == 0
+    out = tmp_path / "run"  # a whole run passes; the same log cut before its final status frames does not
+    assert main(["run", "--mode", "lockstep", "--duration", "1", "--out", str(out), "--no-plots"]) == 0
+    frames = list(can.BLFReader(str(out / "bus.blf")))
+    cut = tmp_path / "cut.asc"
+    with can.ASCWriter(str(cut)) as w:
+        for f in frames[: len(frames) // 2]:
+            w.on_message_received(f)
+    for log, code in ((out / "bus.blf", 0), (cut, 1)):
+        assert main(["check", "--log", str(log), "--no-timing", "--json", str(tmp_path / "c.json")]) == code
+        complete = {c["name"]: c for c in json.loads((tmp_path / "c.json").read_text())["checks"]}["complete log"]
+        assert complete["status"] == ("pass" if code == 0 else "fail")
+    assert "incomplete log" in complete["detail"] and "running" in complete["detail"]

@@ -203,11 +203,21 @@ def test_a_short_real_time_run_has_plausible_timing(tmp_path):
     (["run", "--log", "bus.txt"], "--log"),
     (["run", "--mode", "fast"], "--mode"),
     (["run", "--command-deadline-ms", "2"], "--command-deadline-ms"),
+    (["run", "--start-timeout", "-1"], "--start-timeout"),
+    (["run", "--duration", "1e9"], "below 1e6 s"),
+    (["sim", "--duration", "900000"], "keeps every tick in memory"),  # 260 GB: more than this machine has
 ])
 def test_bad_run_options_give_one_line_and_exit_2(argv, words, capsys, tmp_path):
     assert main([*argv, "--out", str(tmp_path / "x")]) == 2
     err = capsys.readouterr().err.strip()
     assert words in err and "\n" not in err and "Traceback" not in err
+
+
+@pytest.mark.parametrize("value", ["nan", "-1", "0", "inf"])
+def test_demo_refuses_a_duration_that_is_not_a_positive_number(value, capsys):
+    assert main(["demo", "--duration", value]) == 2
+    err = capsys.readouterr().err.strip()
+    assert "--duration" in err and "\n" not in err and "Traceback" not in err
 
 
 def test_nodes_reject_bad_usage_with_exit_2(tmp_path):

@@ -68,7 +68,8 @@ class Report:
 
     @property
     def passed(self) -> bool:
-        return all(c.status != "fail" for c in self.checks)
+        """No check failed, and there was traffic to check: silence or an empty log passes nothing."""
+        return self.frames > 0 and all(c.status != "fail" for c in self.checks)
 
     def as_dict(self) -> dict[str, Any]:
         return {"passed": self.passed, "frames": self.frames, "seconds": round(self.seconds, 6),
@@ -76,9 +77,11 @@ class Report:
 
     def table(self) -> str:
         width = max(len(c.name) for c in self.checks)
+        width = max(width, len("verdict"))
         lines = [f"{'check':<{width}}  result  detail"]
         lines += [f"{c.name:<{width}}  {c.status.upper():<6}  {c.detail}" for c in self.checks]
-        lines.append(f"{'':<{width}}  {'PASS' if self.passed else 'FAIL':<6}  {self.frames} frames over {self.seconds:.3f} s")
+        lines.append(f"{'verdict':<{width}}  {'PASS' if self.passed else 'FAIL':<6}  {self.frames} frames over {self.seconds:.3f} s"
+                     + ("" if self.frames else ": no traffic to check (an empty or unreadable log, or a silent bus)"))
         return "\n".join(lines)
 
 
@@ -191,6 +194,15 @@ class PassiveChecker:
                 self.sim_time = st
 
     # -- report ------------------------------------------------------------
+    def complete_run(self) -> Check:
+        """A log of a whole run ends with the plant's final status (finished, fault or aborted): one that stops
+        before it was cut short (a killed launcher, a full disk) and says nothing of how the run ended."""
+        last = self.mode.get("PlantStatus")
+        if last in RUN_OVER:
+            return Check("complete log", "pass", f"the log ends after the plant's final status ({last})")
+        seen = f"the last PlantStatus says {last!r} at SimTime {self.sim_time:g} s" if last else "no PlantStatus at all"
+        return Check("complete log", "fail", f"incomplete log: it stops before the run's final status frames ({seen})")
+
     def report(self) -> Report:
         checks = [self._from_violations(name, what) for name, what in (
             ("known IDs", "every ID is in the DBC, standard or extended as defined"),

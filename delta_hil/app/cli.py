@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import signal
 import sys
 from collections.abc import Sequence
@@ -23,6 +24,7 @@ from delta_hil.core.kinematics import UnreachablePoseError
 from delta_hil.core.params import Config, ConfigError, load_config
 from delta_hil.core.protocol import Codec, ProtocolError, load_database
 from delta_hil.core.run import RunSpec, RunSpecError, RunStatus, add_run_options, spec_from_args
+from delta_hil.core.telemetry import GROUPS
 
 from .runfolder import RunFolder, RunFolderError, check_log_name
 from .timing import dominant_cause
@@ -68,7 +70,7 @@ def _positive(text: str) -> float:
     except ValueError:
         raise argparse.ArgumentTypeError(f"expected a number of seconds, got {text!r}") from None
     if not (v > 0 and v < 1e6):
-        raise argparse.ArgumentTypeError(f"must be > 0 s, got {text}")
+        raise argparse.ArgumentTypeError(f"must be > 0 s and below 1e6 s (11.6 days), got {text}")
     return v
 
 
@@ -193,12 +195,27 @@ def _sim(args: argparse.Namespace) -> int:
     from .experiment import simulate, summarise, write_run
 
     cfg = experiment_config(args)
+    _check_sim_memory(args.duration if args.duration is not None else cfg.trajectory.default_duration_s, cfg.timing.sample_time_s)
     folder = RunFolder(args.out, "sim", args.overwrite)
     result = simulate(cfg, args.duration)
     report = summarise(result, mode="in-process")
     files = write_run(folder.create(), result, report, plots=not args.no_plots)
     print_summary(report, files)
     return 0 if result.status == RunStatus.COMPLETED else 1
+
+
+def _check_sim_memory(duration_s: float, Ts: float) -> None:
+    """``sim`` keeps every tick in memory (``run`` streams them): refuse a run that would need more than half of
+    the memory available now, with the figures."""
+    need = int(round(duration_s / Ts)) * 8 * sum(w for *_, w in GROUPS)  # simulate()'s Telemetry: every group
+    try:
+        free = os.sysconf("SC_AVPHYS_PAGES") * os.sysconf("SC_PAGE_SIZE")
+    except (ValueError, OSError, AttributeError):
+        return
+    if need > free / 2:
+        raise UsageError(f"--duration {duration_s:g} s: sim keeps every tick in memory ({need / duration_s / 1e6:.2f} MB per "
+                         f"simulated second, {need / 1e9:.1f} GB in all) and {free / 1e9:.1f} GB are available; use "
+                         "`run --mode lockstep` (the same result, its memory does not grow with the run) or a shorter --duration")
 
 
 def _run(args: argparse.Namespace) -> int:
@@ -242,7 +259,9 @@ def _check(args: argparse.Namespace) -> int:
             frames = list(can.LogReader(str(path)))
         except Exception as exc:
             raise UsageError(f"--log {path} cannot be read as a python-can log (.blf, .asc, .log, .csv): {exc}") from None
-        report = PassiveChecker(db, opt).feed_all(frames).report()
+        checker = PassiveChecker(db, opt).feed_all(frames)
+        report = checker.report()
+        report.checks.append(checker.complete_run())  # a log file is a whole run
     else:
         config, why = resolve_bus(args)
         print(f"bus: {config.get('interface')} {config.get('channel')} ({why})", flush=True)
@@ -273,7 +292,7 @@ def build_parser() -> argparse.ArgumentParser:
     sub = ap.add_subparsers(dest="command", required=True, parser_class=_Parser)
     demo = sub.add_parser("demo", help="physics demo of the virtual rig (no controller)")
     demo.add_argument("--config", help="TOML configuration file")
-    demo.add_argument("--duration", type=float, default=0.5, help="simulated seconds (default 0.5)")
+    demo.add_argument("--duration", type=_positive, default=0.5, help="simulated seconds (default 0.5)")
     demo.set_defaults(func=_demo)
     sim = sub.add_parser("sim", help="in-process closed loop (controller and plant, no bus)")
     _add_experiment_options(sim)
