@@ -1,3 +1,4 @@
+import dataclasses
 import math
 
 import pytest
@@ -39,6 +40,7 @@ def test_toml_round_trip(tmp_path):
         ("[drive]\neta = 1.5\n", "drive.eta"),
         ("[trajectory]\nstart_m = [0, 0]\n", "trajectory.start_m"),
         ("[drive]\nRa = nan\n", "drive.Ra"),
+        ("[drive]\nRa = inf\n", "drive.Ra"),
     ],
 )
 def test_bad_values_name_the_key(tmp_path, text, key):
@@ -48,6 +50,30 @@ def test_bad_values_name_the_key(tmp_path, text, key):
         load_config(path)
     assert key in str(info.value)
     assert "\n" not in str(info.value)
+
+
+@pytest.mark.parametrize("text, key, span", [
+    ("[robot]\nm_p = 1e308\n", "robot.m_p", "[0, 100] kg"),  # made the dynamics singular, without the key
+    ("[timing]\nsample_time_s = 1e-9\n", "timing.sample_time_s", "[1e-05, 0.1] s"),  # a run that never ended
+    ("[drive]\nL = 1e-30\n", "drive.L", "[1e-07, 10] H"),
+    ("[controller]\nomega_o = [20, 1e9, 20]\n", "controller.omega_o", "[0.001, 10000] rad/s"),
+])
+def test_a_value_no_rig_has_is_refused_naming_the_key_and_the_span(tmp_path, text, key, span):
+    path = tmp_path / "absurd.toml"
+    path.write_text(text)
+    with pytest.raises(ConfigError) as info:
+        load_config(path)
+    assert key in str(info.value) and span in str(info.value) and "\n" not in str(info.value)
+
+
+def test_every_default_lies_inside_its_span():
+    for section in dataclasses.fields(Config()):
+        values = getattr(Config(), section.name)
+        for f in dataclasses.fields(values):
+            span = f.metadata.get("span")
+            if span is not None:
+                v = getattr(values, f.name)
+                assert all(span[0] <= x <= span[1] for x in (v if isinstance(v, tuple) else (v,))), f"{section.name}.{f.name}"
 
 
 def test_unreadable_files(tmp_path):

@@ -11,8 +11,10 @@ A configuration file is TOML with one table per section, e.g.::
     [timing]
     delay_s = 0.02
 
-Unknown sections or keys, wrong types and physically impossible values raise
-:class:`ConfigError` naming the key.
+Unknown sections or keys, wrong types, physically impossible values and values
+outside the span the model accepts (each number's ``span``: a 1e308 kg
+platform, a 1 ns sample time) raise :class:`ConfigError` naming the key and
+what is accepted.
 """
 from __future__ import annotations
 
@@ -54,9 +56,12 @@ _RULES: dict[str, tuple[Callable[[Any], bool], str]] = {
 }
 
 
-def _f(default: Any, unit: str, rule: str = "positive", doc: str = "", choices: tuple = ()) -> Any:
-    """A dataclass field with unit, validity rule and (for strings) allowed choices."""
-    meta = {"unit": unit, "rule": rule, "doc": doc, "choices": choices}
+def _f(default: Any, unit: str, rule: str = "positive", doc: str = "", choices: tuple = (),
+       span: tuple[float, float] | None = None) -> Any:
+    """A dataclass field with unit, validity rule, (for strings) allowed choices and (for numbers) the span of
+    values the model accepts: a value outside it is not a rig (a 1e308 kg platform makes the dynamics singular, a
+    1 ns sample time a run that never ends), and is refused naming the key and the span."""
+    meta = {"unit": unit, "rule": rule, "doc": doc, "choices": choices, "span": span}
     if isinstance(default, (list, tuple)):
         return field(default_factory=lambda: tuple(default), metadata=meta)
     return field(default=default, metadata=meta)
@@ -81,17 +86,20 @@ def _check_value(section: str, f: dataclasses.Field, value: Any) -> Any:
     if isinstance(default, tuple):
         if not isinstance(value, (list, tuple)) or (default and len(value) != len(default)):
             raise ConfigError(f"{key} must be a list of {len(default) or 'any number of'} numbers [{unit}], got {value!r}")
-        return tuple(_check_number(key, v, float, check, text, unit) for v in value)
+        return tuple(_check_number(key, v, float, check, text, unit, f.metadata.get("span")) for v in value)
     kind = int if isinstance(default, int) else float
-    return _check_number(key, value, kind, check, text, unit)
+    return _check_number(key, value, kind, check, text, unit, f.metadata.get("span"))
 
 
-def _check_number(key: str, value: Any, kind: type, check: Callable, text: str, unit: str) -> Any:
+def _check_number(key: str, value: Any, kind: type, check: Callable, text: str, unit: str,
+                  span: tuple[float, float] | None = None) -> Any:
     if isinstance(value, bool) or not isinstance(value, (int, float)) or (kind is int and not isinstance(value, int)):
         raise ConfigError(f"{key} must be {'an integer' if kind is int else 'a number'} [{unit}], got {value!r}")
     value = kind(value)
     if not math.isfinite(value) or not check(value):
-        raise ConfigError(f"{key} must be {text} [{unit}], got {value!r}")
+        raise ConfigError(f"{key} must be a finite number {text} [{unit}], got {value!r}")
+    if span is not None and not span[0] <= value <= span[1]:
+        raise ConfigError(f"{key} must be in [{span[0]:g}, {span[1]:g}] {unit} (the span this model accepts), got {value!r}")
     return value
 
 
@@ -120,14 +128,14 @@ class RobotParams(_Section):
     """Delta geometry and masses (paper, section 4). z up, base centre at the origin."""
 
     _name = "robot"
-    a: float = _f(0.25, "m", doc="upper (actuated) arm length")
-    b: float = _f(0.50, "m", doc="lower arm (parallelogram) length")
-    r: float = _f(0.10, "m", doc="base radius (centre to shoulder axis)")
-    h: float = _f(0.045, "m", doc="platform radius (centre to lower joint)")
-    m_a: float = _f(0.168, "kg", doc="upper arm mass")
-    m_b: float = _f(0.3, "kg", doc="one parallelogram bar mass")
-    m_p: float = _f(0.215, "kg", "nonnegative", doc="platform mass")
-    g: float = _f(9.81, "m/s^2", "nonnegative", doc="gravity")
+    a: float = _f(0.25, "m", doc="upper (actuated) arm length", span=(1e-3, 10))
+    b: float = _f(0.50, "m", doc="lower arm (parallelogram) length", span=(1e-3, 10))
+    r: float = _f(0.10, "m", doc="base radius (centre to shoulder axis)", span=(1e-3, 10))
+    h: float = _f(0.045, "m", doc="platform radius (centre to lower joint)", span=(1e-3, 10))
+    m_a: float = _f(0.168, "kg", doc="upper arm mass", span=(1e-4, 100))
+    m_b: float = _f(0.3, "kg", doc="one parallelogram bar mass", span=(1e-4, 100))
+    m_p: float = _f(0.215, "kg", "nonnegative", doc="platform mass", span=(0, 100))
+    g: float = _f(9.81, "m/s^2", "nonnegative", doc="gravity", span=(0, 100))
     arm_angles_deg: tuple = _f((0.0, 120.0, 240.0), "deg", "any", doc="arm azimuths phi_i")
 
     def _validate(self) -> None:
@@ -160,20 +168,20 @@ class DriveParams(_Section):
     """NISCA NC5475B geared DC motor and its gear train (per joint, identical)."""
 
     _name = "drive"
-    K1: float = _f(0.0724, "N m/A", doc="motor torque constant")
-    Ra: float = _f(2.983, "ohm", doc="armature resistance")
-    L: float = _f(1.0e-3, "H", doc="armature inductance (assumed)")
-    K2: float = _f(0.0687, "V s/rad", "nonnegative", doc="back-EMF constant (motor side)")
-    J_m: float = _f(1.0e-5, "kg m^2", "nonnegative", doc="rotor inertia, motor side (assumed)")
-    N: float = _f(16.0, "1", doc="gear ratio (motor turns per link turn)")
+    K1: float = _f(0.0724, "N m/A", doc="motor torque constant", span=(1e-4, 10))
+    Ra: float = _f(2.983, "ohm", doc="armature resistance", span=(1e-3, 1000))
+    L: float = _f(1.0e-3, "H", doc="armature inductance (assumed)", span=(1e-7, 10))
+    K2: float = _f(0.0687, "V s/rad", "nonnegative", doc="back-EMF constant (motor side)", span=(0, 10))
+    J_m: float = _f(1.0e-5, "kg m^2", "nonnegative", doc="rotor inertia, motor side (assumed)", span=(0, 1))
+    N: float = _f(16.0, "1", doc="gear ratio (motor turns per link turn)", span=(1e-2, 1e4))
     eta: float = _f(0.9, "1", "efficiency", doc="gear efficiency, applied to motor torque (assumed)")
-    coulomb: float = _f(0.03, "N m", "nonnegative", doc="Coulomb friction, link side (assumed)")
-    stribeck_peak: float = _f(0.05, "N m", "nonnegative", doc="breakaway friction at zero speed, link side (assumed)")
-    stribeck_velocity: float = _f(0.05, "rad/s", doc="Stribeck velocity (assumed)")
-    viscous: float = _f(0.01, "N m s/rad", "nonnegative", doc="viscous friction, link side (assumed)")
-    smoothing_velocity: float = _f(0.01, "rad/s", doc="tanh width of the friction sign (assumed)")
-    ripple_amplitude: float = _f(0.01, "N m", "nonnegative", doc="gear-mesh torque ripple amplitude (assumed)")
-    ripple_cycles_per_rev: float = _f(64.0, "1/rev", "nonnegative", doc="ripple periods per link revolution (assumed)")
+    coulomb: float = _f(0.03, "N m", "nonnegative", doc="Coulomb friction, link side (assumed)", span=(0, 100))
+    stribeck_peak: float = _f(0.05, "N m", "nonnegative", doc="breakaway friction at zero speed, link side (assumed)", span=(0, 100))
+    stribeck_velocity: float = _f(0.05, "rad/s", doc="Stribeck velocity (assumed)", span=(1e-6, 100))
+    viscous: float = _f(0.01, "N m s/rad", "nonnegative", doc="viscous friction, link side (assumed)", span=(0, 100))
+    smoothing_velocity: float = _f(0.01, "rad/s", doc="tanh width of the friction sign (assumed)", span=(1e-6, 100))
+    ripple_amplitude: float = _f(0.01, "N m", "nonnegative", doc="gear-mesh torque ripple amplitude (assumed)", span=(0, 100))
+    ripple_cycles_per_rev: float = _f(64.0, "1/rev", "nonnegative", doc="ripple periods per link revolution (assumed)", span=(0, 1e4))
 
     def _validate(self) -> None:
         if self.stribeck_peak < self.coulomb:
@@ -190,8 +198,8 @@ class AmplifierParams(_Section):
     """Sanyo STK4050II power amplifier (gain and rails assumed)."""
 
     _name = "amplifier"
-    gain: float = _f(1.0, "V/V", doc="voltage gain from DAC output to armature")
-    rail_v: float = _f(10.0, "V", doc="output limit, symmetric")
+    gain: float = _f(1.0, "V/V", doc="voltage gain from DAC output to armature", span=(1e-3, 100))
+    rail_v: float = _f(10.0, "V", doc="output limit, symmetric", span=(0.1, 1000))
 
 
 @dataclass(frozen=True)
@@ -200,8 +208,8 @@ class DAQParams(_Section):
 
     _name = "daq"
     dac_bits: int = _f(14, "bit", doc="DAC resolution, two's complement codes")
-    dac_range_v: float = _f(10.0, "V", doc="DAC full scale: codes span [-range, +range)")
-    encoder_lines: int = _f(2000, "lines/rev", doc="encoder lines per revolution of its shaft")
+    dac_range_v: float = _f(10.0, "V", doc="DAC full scale: codes span [-range, +range, span=(0.1, 100))")
+    encoder_lines: int = _f(2000, "lines/rev", doc="encoder lines per revolution of its shaft", span=(1, 1e6))
     decoding: int = _f(4, "1", doc="quadrature decoding factor: 1, 2 or 4")
     counter_bits: int = _f(24, "bit", doc="encoder counter width (wraps around)")
     encoder_location: str = _f("output", "", "any", doc="shaft the encoder is on", choices=("output", "motor"))
@@ -233,9 +241,9 @@ class TimingParams(_Section):
     """Sample time, input delay and plant integration."""
 
     _name = "timing"
-    sample_time_s: float = _f(1.0e-3, "s", doc="control and plant sample time")
-    delay_s: float = _f(10.0e-3, "s", "nonnegative", doc="input delay (whole samples)")
-    substeps: int = _f(1, "1", doc="integrator steps per sample (exponential RK4, exact electrics)")
+    sample_time_s: float = _f(1.0e-3, "s", doc="control and plant sample time", span=(1e-5, 0.1))
+    delay_s: float = _f(10.0e-3, "s", "nonnegative", doc="input delay (whole samples)", span=(0, 10))
+    substeps: int = _f(1, "1", doc="integrator steps per sample (exponential RK4, exact electrics)", span=(1, 1000))
 
     def _validate(self) -> None:
         n = self.delay_s / self.sample_time_s
@@ -255,18 +263,18 @@ class ControllerParams(_Section):
     _name = "controller"
     law: str = _f("gpi-smith", "", "any", doc="control law: a registered name (gpi-smith, adrc, pd, a delta_hil.laws entry point) "
                                                "or package.module:Class; checked when the controller is built")
-    zeta_o: tuple = _f((5.0, 5.0, 5.0), "1", doc="observer damping per joint")
-    omega_o: tuple = _f((20.0, 22.0, 20.0), "rad/s", doc="observer natural frequency per joint")
-    zeta_c: tuple = _f((2.0, 2.0, 2.0), "1", doc="controller damping per joint")
-    omega_c: tuple = _f((13.0, 13.0, 13.0), "rad/s", doc="controller natural frequency per joint")
-    model_order: int = _f(5, "1", doc="observer internal-model order p")
+    zeta_o: tuple = _f((5.0, 5.0, 5.0), "1", doc="observer damping per joint", span=(1e-3, 1000))
+    omega_o: tuple = _f((20.0, 22.0, 20.0), "rad/s", doc="observer natural frequency per joint", span=(1e-3, 1e4))
+    zeta_c: tuple = _f((2.0, 2.0, 2.0), "1", doc="controller damping per joint", span=(1e-3, 1000))
+    omega_c: tuple = _f((13.0, 13.0, 13.0), "rad/s", doc="controller natural frequency per joint", span=(1e-3, 1e4))
+    model_order: int = _f(5, "1", doc="observer internal-model order p", span=(1, 12))
     observer_poly: str = _f("pairs", "", "any", doc="observer polynomial: (s^2 + 2 zeta_o omega_o s + omega_o^2)^k or (s + omega_o)^m",
                             choices=("pairs", "real"))
     observer_coefficients: tuple = _f((), "1", "any", doc="explicit lambda_{N-1}..lambda_0 (monic, leading 1 omitted); overrides observer_poly")
     b0: str = _f("paper", "", "any", doc="input gain: paper's simplified inertia or full model at start", choices=("paper", "effective"))
     preview: bool = _f(False, "", "any", doc="feed theta*(t+T) to the forward loop")
     discretisation: str = _f("zoh", "", "any", doc="observer discretisation", choices=("zoh", "euler"))
-    velocity_filter_hz: float = _f(40.0, "Hz", doc="PD baseline: dirty-derivative bandwidth")
+    velocity_filter_hz: float = _f(40.0, "Hz", doc="PD baseline: dirty-derivative bandwidth", span=(1e-3, 1e5))
 
 
 @dataclass(frozen=True)
@@ -302,12 +310,13 @@ class SafetyParams(_Section):
     """Watchdogs, plausibility and limits (assumed values; set them from the real rig)."""
 
     _name = "safety"
-    watchdog_s: float = _f(0.02, "s", "nonnegative", doc="plant: no valid command for this long (simulated time) -> 0 V; 0 disables")
+    watchdog_s: float = _f(0.02, "s", "nonnegative", doc="plant: no valid command for this long (simulated time) -> 0 V; 0 disables", span=(0, 10))
     joint_min_deg: float = _f(-60.0, "deg", "any", doc="lowest joint angle (the arms' lower stops)")
     joint_max_deg: float = _f(90.0, "deg", "any", doc="highest joint angle (upper stops)")
-    max_joint_speed_rad_s: float = _f(50.0, "rad/s", doc="controller: a counter step faster than this in one sample is implausible")
-    e2e_fault_after: int = _f(5, "frames", doc="controller: this many rejected feedback frames in a row -> fault")
-    feedback_timeout_s: float = _f(2.0, "s", doc="controller: no feedback for this long (wall time) once running -> fault")
+    max_joint_speed_rad_s: float = _f(50.0, "rad/s", doc="controller: a counter step faster than this in one sample is implausible",
+                                   span=(1e-3, 1e4))
+    e2e_fault_after: int = _f(5, "frames", doc="controller: this many rejected feedback frames in a row -> fault", span=(1, 1e6))
+    feedback_timeout_s: float = _f(2.0, "s", doc="controller: no feedback for this long (wall time) once running -> fault", span=(1e-3, 1e5))
 
     def _validate(self) -> None:
         if self.joint_min_deg >= self.joint_max_deg:
