@@ -28,6 +28,7 @@ SCENARIOS = [
     ("reorder:msg=Command,p=0.02", "lockstep", "2 % of Commands swapped with the next"),
     ("reorder:msg=Feedback2,p=0.02", "lockstep", "2 % of Feedback2 swapped with the next"),
     ("bitflip:msg=Command,p=0.02", "lockstep", "one bit flipped in 2 % of Commands"),
+    ("bitflip:msg=Command,p=0.02,fix_crc=1", "lockstep", "2 % of Commands corrupted with a valid CRC"),
     ("bitflip:msg=Feedback1,p=1,fix_crc=1,at=1.0,for=0.01", "lockstep", "Feedback1 corrupted with a valid CRC at 1 s"),
     ("freeze_counter:msg=Feedback1,at=1.0", "lockstep", "Feedback1 alive counter frozen from 1 s"),
     ("flood:rate=2000,at=0.5,for=1", "lockstep", "2000 random frames/s for 1 s from a third node"),

@@ -51,7 +51,8 @@ __all__ = ["PlantNode", "main"]
 FAULT_COMMAND_MISSED, FAULT_DIVERGED, FAULT_REJECTED, FAULT_WATCHDOG, FAULT_CONFLICT = 1, 2, 4, 8, 16  # PlantStatus.Faults
 #: the final PlantStatus for each way a run ends
 FINAL_MODE = {RunStatus.COMPLETED: "finished", RunStatus.ABORTED: "aborted"}
-OVERRUNS_KEPT = 1000  # overruns listed one by one in plant.json (all are counted)
+OVERRUNS_KEPT = 1000  # overruns (and implausible commands) listed one by one in plant.json (all are counted)
+IMPLAUSIBLE = (-1, -1, -1)  # _wait_for_command's answer for a command that came in time but is implausible
 
 
 class PlantNode(Node):
@@ -84,6 +85,12 @@ class PlantNode(Node):
         self.last_valid = 0  # tick of the last valid command (or of the last enable)
         self.trips: list[dict[str, Any]] = []
         self.conflict: dict[str, Any] | None = None  # an ID conflict seen: 0 V to the end of the run
+        lsb = cfg.daq.dac_lsb_v
+        self.max_step_codes = cfg.safety.max_command_step_v / lsb if cfg.safety.max_command_step_v else math.inf
+        self.max_codes = cfg.safety.max_command_v / lsb
+        self.implausible: list[dict[str, Any]] = []  # the first OVERRUNS_KEPT implausible commands (all are counted)
+        self.implausible_count = 0
+        self.last_received = (0, 0, 0)  # the last command that passed E2E and the tick check, plausible or not
         self.enable_requests = 0
         self.plant.disable()
 
@@ -164,8 +171,39 @@ class PlantNode(Node):
             if late_read and rx > until_wall:
                 self.gate.late += 1
                 return None
+            why = self._implausible(codes)
+            self.last_received = codes
+            if why:
+                self._reject_command(k, codes, why)
+                return IMPLAUSIBLE
             return codes
         return None
+
+    def _implausible(self, codes: tuple[int, int, int]) -> str:
+        """Why a command that passed E2E cannot be what the controller meant ('' when it is plausible): a joint
+        above ``safety.max_command_v``, or a jump of more than ``safety.max_command_step_v`` in one sample from both
+        the last applied command and the last one received (a single corrupted frame whose CRC was recomputed
+        jumps away from both; a stream that moved on, after a corrupted frame that was small enough to pass,
+        agrees with its own previous frame). 0 V on all joints, the safe state a faulting controller sends, is
+        always plausible."""
+        if not any(codes):
+            return ""
+        lsb, step = self.ctx.config.daq.dac_lsb_v, self.max_step_codes
+        for j in range(3):
+            if abs(codes[j]) > self.max_codes:
+                return f"joint {j + 1} at {codes[j] * lsb:+.3f} V (safety.max_command_v {self.max_codes * lsb:g} V)"
+        applied, received = self.last_codes, self.last_received
+        if any(abs(c - a) > step for c, a in zip(codes, applied)) and any(abs(c - r) > step for c, r in zip(codes, received)):
+            j = max(range(3), key=lambda i: abs(codes[i] - applied[i]))
+            return (f"joint {j + 1} {applied[j] * lsb:+.3f} -> {codes[j] * lsb:+.3f} V in one sample "
+                    f"(safety.max_command_step_v {step * lsb:g} V)")
+        return ""
+
+    def _reject_command(self, k: int, codes: tuple[int, int, int], why: str) -> None:
+        self.ctx.codec.stats.rejected["implausible"] += 1
+        self.implausible_count += 1
+        if len(self.implausible) < OVERRUNS_KEPT:
+            self.implausible.append({"tick": k, "reason": why})
 
     def _check_conflict(self, k: int) -> None:
         """A second sender on the bus (a frame of an ID only the plant sends, or two interleaved Command streams):
@@ -226,7 +264,9 @@ class PlantNode(Node):
                 until = t_fb + self.spec.liveness_timeout_s
             self.plant.integrate_ahead()  # while the controller computes Command k (it acts D samples later)
             codes = self._wait_for_command(k, until, t_fb_wall + (until - t_fb))
-            if codes is None:
+            if codes is IMPLAUSIBLE:  # it came in time: not a miss, but not applied either (the watchdog counts on)
+                codes = self.last_codes
+            elif codes is None:
                 if self.stop:
                     self.end(RunStatus.ABORTED, self.stop.reason)
                     break
@@ -292,6 +332,7 @@ class PlantNode(Node):
             "watchdog": {"state": self.watchdog, "timeout_s": self.watchdog_ticks * self.Ts, "trips": self.trips,
                          "enable_requests": self.enable_requests},
             "faults_injected": self.ctx.faults.events, "id_conflict": self.conflict,
+            "implausible_commands": {"count": self.implausible_count, "first": self.implausible},
         })
 
 

@@ -308,3 +308,24 @@ def test_nodes_whose_launcher_was_killed_stop_with_the_amplifiers_off(tmp_path):
         result = json.loads((out / f"{node}.json").read_text())
         assert result["status"] == "aborted" and "launcher is gone" in result["reason"], node
     assert json.loads((out / "plant.json").read_text())["ticks"] < 30000  # it did not run to the end
+
+
+@pytest.mark.hil
+@pytest.mark.slow
+def test_a_command_corrupted_with_a_valid_crc_is_held_not_applied(tmp_path):
+    """bitflip with the E2E CRC recomputed: the plant's plausibility check rejects the jumps (the three top bits of
+    a 14-bit code are 2.5 V and more), holds the last command, and the run tracks as a clean one; with the check
+    off the same corrupted commands are applied."""
+    flip = ["--duration", "6", *LOCKSTEP, "--fault", "bitflip:msg=Command,p=0.02,fix_crc=1"]
+    code, r, out = run(tmp_path, "checked", *flip)
+    assert code == 0 and r["status"] == "completed"
+    held = json.loads((out / "plant.json").read_text())["implausible_commands"]
+    assert held["count"] >= 5 and r["bus"]["rejected"]["plant"]["implausible"] == held["count"]
+    assert "in one sample (safety.max_command_step_v 2.5 V)" in held["first"][0]["reason"]
+    off = tmp_path / "off.toml"
+    off.write_text("[safety]\nmax_command_step_v = 0\n")
+    _, unchecked, _ = run(tmp_path, "unchecked", *flip, "--config", str(off))
+    assert main(["sim", "--duration", "6", "--out", str(tmp_path / "sim"), "--no-plots"]) == 0
+    clean = json.loads((tmp_path / "sim" / "report.json").read_text())["tracking"]
+    assert r["tracking"]["cartesian_rms_mm"] <= 1.05 * clean["cartesian_rms_mm"]
+    assert r["tracking"]["cartesian_max_mm"] < unchecked["tracking"]["cartesian_max_mm"]

@@ -315,6 +315,12 @@ class SafetyParams(_Section):
     joint_max_deg: float = _f(90.0, "deg", "any", doc="highest joint angle (upper stops)")
     max_joint_speed_rad_s: float = _f(50.0, "rad/s", doc="controller: a counter step faster than this in one sample is implausible",
                                    span=(1e-3, 1e4))
+    max_command_step_v: float = _f(2.5, "V", "nonnegative", doc="plant: a command that moves a joint's voltage by more than "
+                                   "this from the last applied one in one sample is implausible (held, counted); 0 V is always "
+                                   "accepted; 0 disables. 2.5 V = 2^11 DAC codes: any flip of the three top bits of a 14-bit "
+                                   "code; the largest step of the shipped runs is 1.15 V", span=(0, 100))
+    max_command_v: float = _f(10.0, "V", doc="plant: a command above this on any joint is implausible (the DAC's full "
+                              "scale by default: never; set the rig's safe limit)", span=(1e-3, 100))
     e2e_fault_after: int = _f(5, "frames", doc="controller: this many rejected feedback frames in a row -> fault", span=(1, 1e6))
     feedback_timeout_s: float = _f(2.0, "s", doc="controller: no feedback for this long (wall time) once running -> fault", span=(1e-3, 1e5))
 
