@@ -87,8 +87,11 @@ def test_a_plant_overrun_slips_its_schedule_and_trips_nothing(tmp_path):
 
 @pytest.mark.hil
 @pytest.mark.slow
-def test_a_stalled_controller_still_trips_the_watchdog_and_the_misses_are_its_own(tmp_path):
+def test_a_stalled_controller_still_trips_the_watchdog_and_the_misses_are_its_own(tmp_path, capsys):
     code, r, out = _run(tmp_path, "ctl-stall", "--duration", "2", "--fault", "stall:node=controller,at=1.0,ms=100")
+    said = capsys.readouterr().out  # warned while the run went, before its results were collected
+    live = said[: said.index("collecting the run")]
+    assert "warning: the plant's watchdog tripped by t = 1.0" in live and "missed commands by t = 1.0" in live
     assert code == 1 and r["status"] == "safe_state" and len(r["watchdog"]["trips"]) == 1
     by = r["timing"]["misses_by_cause"]
     assert dominant_cause(by) == "controller" and by["controller"] >= 20  # at least the watchdog's 20 ticks

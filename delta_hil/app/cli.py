@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import os
 import signal
 import sys
@@ -27,7 +28,7 @@ from delta_hil.core.run import RunSpec, RunSpecError, RunStatus, add_run_options
 from delta_hil.core.telemetry import GROUPS
 
 from .runfolder import RunFolder, RunFolderError, check_log_name
-from .timing import dominant_cause
+from .timing import MISSED_TARGET, dominant_cause
 
 __all__ = ["main"]
 
@@ -125,8 +126,6 @@ def experiment_config(args: argparse.Namespace) -> Config:
     return cfg
 
 
-#: the README's real-time target for missed commands
-MISSED_TARGET = 0.005
 
 
 def _timing_rows(report: dict) -> list[tuple[str, str]]:
@@ -163,14 +162,20 @@ def _timing_rows(report: dict) -> list[tuple[str, str]]:
 
 def print_summary(report: dict, files: list[Path]) -> None:
     """Short summary table of a run on stdout."""
-    rows = [("status", report["status"] + (f" at {report['ended_at_s']:.3f} s: {report['reason']}" if "reason" in report else "")),
+    status = report["status"]
+    if "reason" in report:  # the reason carries the event's own time; the run's end is said apart
+        status += f": {report['reason']} (the run ended at {report['ended_at_s']:.3f} s)"
+    b0 = report["b0_rad_s2_per_v"][0]
+    rows = [("status", status),
             ("controller", f"{report['controller']}{' + preview' if report['preview'] else ''}, b0 {report['b0']} "
-                           f"({report['b0_rad_s2_per_v'][0]:.3g} rad/s^2/V)"),
+                           + (f"({b0:.3g} rad/s^2/V)" if math.isfinite(b0) else "(not known: the controller wrote no results)")),
             ("delay", f"{report['delay_ms']:g} ms"),
             ("simulated", f"{report['duration_s']:g} s, {report['ticks']} ticks in {report['wall_s']:.2f} s wall")]
     tr = report.get("tracking")
     if tr:
         what = "constant-speed circle" if tr["window_s"][0] > 0 else "whole run"
+        if report["status"] != "completed":
+            what += "; the run did not complete: figures of what ran, not of the experiment"
         rows += [("window", f"{tr['window_s'][0]:g} .. {tr['window_s'][1]:g} s ({what})"),
                  ("joint RMS", " / ".join(f"{v:.3f}" for v in tr["joint_rms_deg"]) + f" deg (max {tr['joint_max_deg']:.3f})"),
                  ("Cartesian RMS", f"{tr['cartesian_rms_mm']:.3f} mm (max {tr['cartesian_max_mm']:.3f})")]
@@ -279,7 +284,7 @@ def _check(args: argparse.Namespace) -> int:
         finally:
             bus.shutdown()
     print(report.table())
-    out = Path(args.json)
+    out = Path(args.json) if args.json else Path(args.log).with_name("check.json") if args.log else Path("check.json")
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps(report.as_dict(), indent=2) + "\n")
     print(f"written {out}")
@@ -314,7 +319,8 @@ def build_parser() -> argparse.ArgumentParser:
                        help="active controller: end by stopping the feedback, or by an implausible counter jump")
     check.add_argument("--config", help="the rig's configuration (rails, watchdog time, DAC)")
     check.add_argument("--dbc", help="protocol DBC file (default: dbc/delta_hil.dbc)")
-    check.add_argument("--json", default="check.json", help="where to write every figure (default check.json)")
+    check.add_argument("--json", help="where to write every figure (default: check.json beside the --log, else in the "
+                                      "current folder)")
     check.add_argument("--cycle-tolerance-pct", type=float, default=10.0, help="mean cycle time tolerance (default 10 %%)")
     check.add_argument("--jitter-fraction", type=float, default=0.5, help="p99 of the late interval error, fraction of the cycle (default 0.5)")
     check.add_argument("--gap-factor", type=float, default=3.0, help="an interval of more cycles than this is a gap (default 3)")

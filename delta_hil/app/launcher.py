@@ -27,6 +27,7 @@ from pathlib import Path
 from typing import Any, cast
 
 import can
+from tqdm import tqdm
 
 from delta_hil.core.buses import BusError, open_bus
 from delta_hil.core.faults import WIRE_KINDS, FaultSpec
@@ -39,7 +40,7 @@ from delta_hil.core.telemetry import CONTROLLER_TIMING, PLANT_TIMING, RunRows
 
 from .experiment import RunResult, summarise, write_run
 from .runfolder import RunFolder
-from .timing import Attribution, plot_timing
+from .timing import MISSED_TARGET, Attribution, plot_timing
 
 __all__ = ["launch"]
 
@@ -53,12 +54,15 @@ def _node_env() -> dict[str, str]:
 
 
 class _Tap(can.Listener):
-    """Counts frames per message and follows the plant's simulated time (runs in the recorder thread)."""
+    """Counts frames per message and follows the plant's simulated time, missed commands and watchdog and the
+    controller's mode from their status frames (runs in the recorder thread)."""
 
     def __init__(self, codec: Codec) -> None:
         self.codec = codec
         self.ids = {m.frame_id: m.name for m in codec.db.messages}
         self.status_id = codec.db.get_message_by_name("PlantStatus").frame_id
+        self.controller_id = codec.db.get_message_by_name("ControllerStatus").frame_id
+        self.missed, self.watchdog, self.controller = 0, "", ""
         self.frames: Counter = Counter()
         self.bits = 0
         self.sim_time = 0.0
@@ -72,12 +76,15 @@ class _Tap(can.Listener):
         name = self.ids.get(msg.arbitration_id, "unknown") if not msg.is_error_frame else "error_frame"
         self.frames[name] += 1
         self.bits += frame_bits_worst_case(len(msg.data), msg.is_extended_id)
-        if msg.arbitration_id == self.status_id and len(msg.data) == 8:
+        if msg.arbitration_id in (self.status_id, self.controller_id) and len(msg.data) == 8:
             try:
-                values = self.codec.db.decode_message(msg.arbitration_id, bytes(msg.data))
-                self.sim_time = float(values["SimTime"])  # type: ignore[call-overload, arg-type]
+                values = cast(dict[str, Any], self.codec.db.decode_message(msg.arbitration_id, bytes(msg.data)))
             except Exception:
-                pass
+                return
+            if msg.arbitration_id == self.status_id:
+                self.sim_time, self.missed, self.watchdog = float(values["SimTime"]), int(values["MissedCommands"]), str(values["Watchdog"])
+            else:
+                self.controller = f"{values['Mode']} ({values['FaultCode']})" if str(values["Mode"]) == "fault" else str(values["Mode"])
 
 
 class _Recorder(threading.Thread):
@@ -278,12 +285,13 @@ def launch(cfg: Config, spec: RunSpec, faults: list[FaultSpec], folder: RunFolde
     try:
         for flood in floods:
             flood.start()
+        print(f"  starting the controller and the plant ({spec.mode}, {duration:g} s simulated) in {out}", flush=True)
         for name, module in (("controller", "controller"), ("plant", "plant_emulator")):
             with open(out / f"{name}.log", "w") as log:
                 # -P: the nodes import what this interpreter imports, not a source tree in the current folder
                 procs[name] = subprocess.Popen([sys.executable, "-P", "-m", module, *common], stdout=log, stderr=subprocess.STDOUT,
                                                stdin=subprocess.DEVNULL, env=_node_env())
-        aborted = _supervise(procs, tap, duration)
+        aborted = _supervise(procs, tap, duration, cfg.timing.sample_time_s)
     except KeyboardInterrupt:
         aborted, stopped_by = "interrupted (Ctrl-C)", signal.SIGINT
     except _Terminated:
@@ -298,6 +306,7 @@ def launch(cfg: Config, spec: RunSpec, faults: list[FaultSpec], folder: RunFolde
         tap_bus.shutdown()
         _stop_wire(wire)
     wall = time.perf_counter() - t_start
+    print("  collecting the run: report.json, telemetry.csv" + (", figures" if plots else ""), flush=True)
     extra: list[Path] = []
     result, report = _collect(cfg, out, duration, procs, tap, bus_config, bus_choice, log_path, aborted, wall, t_launch, extra)
     report["faults"] = _fault_report(faults, out)
@@ -400,27 +409,69 @@ def _not_in_log(recorded: Counter, *nodes: dict[str, Any]) -> dict[str, int]:
     return {name: n - recorded.get(name, 0) for name, n in sorted(sent.items()) if n > recorded.get(name, 0)}
 
 
-def _supervise(procs: dict[str, subprocess.Popen], tap: _Tap, duration: float) -> str:
+def _supervise(procs: dict[str, subprocess.Popen], tap: _Tap, duration: float, Ts: float) -> str:
     """Wait for both nodes, printing progress; returns why the run was cut short ('' if it was not).
 
     A dead controller is the plant's business (its watchdog takes it to the safe state and
     it finishes the run); a dead plant ends the run after the controller had 3 s to notice.
     """
-    last_print = 0.0
-    while True:
-        codes = {n: p.poll() for n, p in procs.items()}
-        if all(c is not None for c in codes.values()):
-            return ""
-        if codes["plant"] not in (None, 0) and codes["controller"] is None:
-            try:
-                procs["controller"].wait(timeout=3.0)
-            except subprocess.TimeoutExpired:
-                return f"plant exited with status {codes['plant']}"
-        now = time.perf_counter()
-        if now - last_print > 1.0 and sys.stdout.isatty() or now - last_print > 5.0:
-            print(f"  t = {tap.sim_time:6.2f} s / {duration:g} s", flush=True)
-            last_print = now
-        time.sleep(0.05)
+    progress = _Progress(duration, Ts)
+    try:
+        while True:
+            codes = {n: p.poll() for n, p in procs.items()}
+            if all(c is not None for c in codes.values()):
+                return ""
+            if codes["plant"] not in (None, 0) and codes["controller"] is None:
+                try:
+                    procs["controller"].wait(timeout=3.0)
+                except subprocess.TimeoutExpired:
+                    return f"plant exited with status {codes['plant']}"
+            progress.update(tap)
+            time.sleep(0.05)
+    finally:
+        progress.close()
+
+
+class _Progress:
+    """What the user sees while a run goes: on a terminal a tqdm bar of simulated seconds with the elapsed and
+    remaining wall time, else a plain line every 5 s; and a warning line, once each, when the missed commands pass
+    the target, the plant's watchdog trips or the controller faults, at the simulated time they did."""
+
+    def __init__(self, duration: float, Ts: float) -> None:
+        self.duration, self.Ts = duration, Ts
+        self.bar = tqdm(total=duration, unit="s", file=sys.stdout, dynamic_ncols=True, leave=False,
+                        bar_format="  t = {n:.2f} / {total:g} s |{bar}| {elapsed} elapsed, {remaining} to go{postfix}") \
+            if sys.stdout.isatty() else None
+        self.last_line = time.perf_counter()
+        self.warned: set[str] = set()
+
+    def update(self, tap: _Tap) -> None:
+        t = min(self.duration, tap.sim_time)
+        if self.bar is not None:
+            self.bar.n = t
+            self.bar.set_postfix_str(f", {tap.missed} missed", refresh=False)
+            self.bar.refresh()
+        elif time.perf_counter() - self.last_line > 5.0:
+            print(f"  t = {t:6.2f} s / {self.duration:g} s, {tap.missed} missed commands", flush=True)
+            self.last_line = time.perf_counter()
+        ticks = tap.sim_time / self.Ts
+        if ticks > 100 and tap.missed > MISSED_TARGET * ticks:
+            self._warn("misses", f"{tap.missed} missed commands by t = {tap.sim_time:.2f} s: above the "
+                                 f"{100 * MISSED_TARGET:g} % target")
+        if tap.watchdog == "tripped":
+            self._warn("watchdog", f"the plant's watchdog tripped by t = {tap.sim_time:.2f} s: amplifiers off")
+        if tap.controller.startswith("fault"):
+            self._warn("controller", f"the controller is in its fault state by t = {tap.sim_time:.2f} s: {tap.controller}")
+
+    def _warn(self, key: str, text: str) -> None:
+        if key in self.warned:
+            return
+        self.warned.add(key)
+        (self.bar.write if self.bar is not None else print)(f"  warning: {text}")
+
+    def close(self) -> None:
+        if self.bar is not None:
+            self.bar.close()
 
 
 def _stop_all(procs: dict[str, subprocess.Popen]) -> None:

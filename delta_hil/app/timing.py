@@ -34,7 +34,10 @@ import numpy as np
 
 from delta_hil.core.stats import Distribution
 
-__all__ = ["CAUSES", "COMPONENTS", "Distribution", "Attribution", "attribute", "plot_timing", "dominant_cause"]
+#: the README's real-time target for missed commands (a share of the ticks)
+MISSED_TARGET = 0.005
+
+__all__ = ["MISSED_TARGET", "CAUSES", "COMPONENTS", "Distribution", "Attribution", "attribute", "plot_timing", "dominant_cause"]
 
 CAUSES = ("controller", "plant", "bus")
 COMPONENTS = ("feedback_transport", "controller_wake", "controller_compute", "command_transport", "plant_pickup")
