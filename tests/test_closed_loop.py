@@ -121,3 +121,14 @@ def test_bad_command_lines_give_one_line_and_exit_2(argv, words, capsys):
     assert main(argv) == 2
     err = capsys.readouterr().err.strip()
     assert words in err and "\n" not in err and "Traceback" not in err
+
+
+def test_every_time_plot_marks_the_trips_a_conflict_and_an_early_end():
+    from delta_hil.app.plots import run_events
+
+    report = {"status": "safe_state", "ended_at_s": 3.0, "duration_s": 3.0,
+              "watchdog": {"trips": [{"tripped_at_s": 1.02}, {"tripped_at_s": 2.5}]},
+              "id_conflict": {"plant": {"at_s": 1.5, "reason": "x"}, "controller": None}}
+    assert run_events(report) == [(1.02, "watchdog trip"), (2.5, "watchdog trip"), (1.5, "ID conflict")]  # went on to its end
+    stopped = {"status": "aborted", "ended_at_s": 0.8, "duration_s": 3.0}
+    assert run_events(stopped) == [(0.8, "aborted")] and run_events({"status": "completed"}) == []

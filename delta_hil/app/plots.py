@@ -12,23 +12,59 @@ import numpy as np  # noqa: E402
 
 from delta_hil.core.telemetry import TelemetrySource  # noqa: E402
 
-__all__ = ["plot_run", "plot_delay_study"]
+__all__ = ["plot_run", "plot_delay_study", "run_events"]
 
 
-def _three(t, series, labels, ylabel, title, path, styles=("-", "--")) -> Path:
-    fig, axes = plt.subplots(3, 1, sharex=True, figsize=(9, 7))
-    for j, ax in enumerate(axes):
+#: how the two series of a panel are drawn: the reference dashed under the robot; for the voltages the commanded
+#: thin and dark over the applied one (the same curve T later) drawn wide and light, so both stay visible
+TRACK = ({"ls": "--", "lw": 1.0}, {"ls": "-", "lw": 1.0})
+VOLTS = ({"ls": "-", "lw": 0.8, "color": "k"}, {"ls": "-", "lw": 3.0, "alpha": 0.35, "color": "C1"})
+PAIR = ({"ls": "-", "lw": 1.0}, {"ls": "--", "lw": 1.0})
+
+
+def _three(t, series, labels, ylabel, title, path, styles=PAIR, error=None, events=()) -> Path:
+    """Three panels (one per joint or axis) of two series, an optional fourth with the three tracking errors
+    (``error`` = (array, unit)), and a dotted red line with its label at each event (trip, conflict, end)."""
+    rows = 4 if error is not None else 3
+    fig, axes = plt.subplots(rows, 1, sharex=True, figsize=(9, 7 if rows == 3 else 8.5),
+                             gridspec_kw={"height_ratios": [1.0, 1.0, 1.0, 0.9][:rows]})
+    for j, ax in enumerate(axes[:3]):
         for (name, y), style in zip(series, styles):
-            ax.plot(t, y[:, j], style, lw=1.0, label=name)
+            ax.plot(t, y[:, j], label=name, **style)
         ax.set_ylabel(f"{labels[j]} [{ylabel}]")
+    if error is not None:
+        e, unit = error
+        for j in range(3):
+            axes[3].plot(t, e[:, j], lw=0.8, label=labels[j])
+        axes[3].set_ylabel(f"error [{unit}]")
+        axes[3].legend(loc="upper right", fontsize=7, ncol=3)
+    for ax in axes:
         ax.grid(True, alpha=0.3)
+        for te, _ in events:
+            ax.axvline(te, color="r", ls=":", lw=1.2)
+    for te, what in events:
+        axes[0].annotate(what, (te, 1.0), xycoords=("data", "axes fraction"), color="r", fontsize=7,
+                         rotation=90, ha="right", va="top")
     axes[0].legend(loc="upper right", fontsize=8)
-    axes[0].set_title(title)
+    axes[0].set_title(title, fontsize=10)
     axes[-1].set_xlabel("t [s]")
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
     return path
+
+
+def run_events(report: dict[str, Any]) -> list[tuple[float, str]]:
+    """The moments a reader must see on every time plot: watchdog trips, an ID conflict, and the end of a run that
+    did not complete."""
+    events = [(float(trip["tripped_at_s"]), "watchdog trip") for trip in (report.get("watchdog") or {}).get("trips", [])]
+    conflict = (report.get("id_conflict") or {}).get("plant")
+    if conflict:
+        events.append((float(conflict["at_s"]), "ID conflict"))
+    end = report.get("ended_at_s")
+    if report.get("status", "completed") != "completed" and end is not None and end < float(report.get("duration_s", 0.0)):
+        events.append((float(end), str(report["status"])))  # it stopped early (a run in safe state goes on to its end)
+    return events
 
 
 #: rows a figure draws at most: a longer run is thinned to every m-th tick (fig. 8 zooms in at full resolution)
@@ -40,25 +76,30 @@ def plot_run(source: TelemetrySource, out: Path, report: dict[str, Any]) -> list
     tel = source.decimated(MAX_POINTS)
     t = tel.t
     deg = np.degrees(1.0)
-    name = f"{report['controller']}{' +preview' if report.get('preview') else ''}, b0 {report.get('b0')}, T = {report['delay_ms']:g} ms"
+    status = report.get("status", "completed")
+    name = (f"{report['controller']}{' +preview' if report.get('preview') else ''}, b0 {report.get('b0')}, "
+            f"T = {report['delay_ms']:g} ms; {status}")
+    events = run_events(report)
+    p_err = (tel["p_true"] - tel["p_ref"]) * 1e3
+    th_err = (tel["theta_true"] - tel["theta_ref"]) * deg
     files = [
         _three(t, [("reference", tel["p_ref"] * 1e3), ("robot", tel["p_true"] * 1e3)], "xyz", "mm",
-               f"Fig. 4: Cartesian tracking ({name})", out / "fig4_cartesian.png", ("--", "-")),
+               f"Fig. 4: Cartesian tracking ({name})", out / "fig4_cartesian.png", TRACK, (p_err, "mm"), events),
         _three(t, [("reference", tel["theta_ref"] * deg), ("robot", tel["theta_true"] * deg)],
                [r"$\theta_1$", r"$\theta_2$", r"$\theta_3$"], "deg", f"Fig. 5: joint tracking ({name})",
-               out / "fig5_joints.png", ("--", "-")),
+               out / "fig5_joints.png", TRACK, (th_err, "deg"), events),
         _three(t, [("commanded", tel["v_cmd"]), ("applied (after T)", tel["v_applied"])], ["V1", "V2", "V3"], "V",
-               f"Fig. 6: control voltages ({name})", out / "fig6_voltages.png"),
+               f"Fig. 6: control voltages ({name})", out / "fig6_voltages.png", VOLTS, events=events),
         _three(t, [(r"$\hat\psi(t)$", tel["psi_now"]), (r"$\hat\psi(t+T)$", tel["psi_pred"])],
                [r"$\psi_1$", r"$\psi_2$", r"$\psi_3$"], "rad/s²", f"Fig. 7: disturbance prediction ({name})",
-               out / "fig7_disturbance.png"),
+               out / "fig7_disturbance.png", events=events),
     ]
     lo = report.get("tracking", {}).get("window_s", [t[0], t[-1]])[0]
     zoom = source.window(int(round(lo / source.Ts)), int(round((lo + 0.5) / source.Ts)) + 1)
     if zoom.n > 2:
         files.append(_three(zoom.t, [(r"$\hat\psi(t)$", zoom["psi_now"]), (r"$\hat\psi(t+T)$", zoom["psi_pred"])],
-                            [r"$\psi_1$", r"$\psi_2$", r"$\psi_3$"], "rad/s²", "Fig. 8: zoom on the disturbance prediction",
-                            out / "fig8_disturbance_zoom.png"))
+                            [r"$\psi_1$", r"$\psi_2$", r"$\psi_3$"], "rad/s²",
+                            f"Fig. 8: zoom on the disturbance prediction ({status})", out / "fig8_disturbance_zoom.png"))
     fig, ax = plt.subplots(figsize=(6, 6))
     ax.plot(tel["p_ref"][:, 0] * 1e3, tel["p_ref"][:, 1] * 1e3, "--", lw=1, label="reference")
     ax.plot(tel["p_true"][:, 0] * 1e3, tel["p_true"][:, 1] * 1e3, "-", lw=1, label="robot")
@@ -67,7 +108,7 @@ def plot_run(source: TelemetrySource, out: Path, report: dict[str, Any]) -> list
     ax.set_ylabel("y [mm]")
     ax.grid(True, alpha=0.3)
     ax.legend()
-    ax.set_title("Platform path, top view")
+    ax.set_title(f"Platform path, top view ({status})")
     fig.tight_layout()
     files.append(out / "xy_path.png")
     fig.savefig(files[-1], dpi=110)
