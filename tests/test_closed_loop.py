@@ -8,6 +8,7 @@ import pytest
 from controller.loop import Controller
 from delta_hil.app.cli import main
 from delta_hil.app.experiment import simulate, summarise
+from delta_hil.app.plots import run_events
 from delta_hil.core.params import Config
 from plant_emulator.plant import Plant
 
@@ -124,8 +125,6 @@ def test_bad_command_lines_give_one_line_and_exit_2(argv, words, capsys):
 
 
 def test_every_time_plot_marks_the_trips_a_conflict_and_an_early_end():
-    from delta_hil.app.plots import run_events
-
     report = {"status": "safe_state", "ended_at_s": 3.0, "duration_s": 3.0,
               "watchdog": {"trips": [{"tripped_at_s": 1.02}, {"tripped_at_s": 2.5}]},
               "id_conflict": {"plant": {"at_s": 1.5, "reason": "x"}, "controller": None}}
