@@ -192,7 +192,10 @@ def print_summary(report: dict, files: list[Path]) -> None:
     for k, val in rows:
         print(f"{k:<{width}}  {val}")
     if files:
-        print(f"{'written':<{width}}  {files[0].parent}/ ({', '.join(f.name for f in files)})")
+        folder = files[0].parent
+        count = sum(1 for p in folder.iterdir() if p.is_file())
+        more = f"; {count} files in all, with the nodes' logs, results and row files" if count > len(files) else ""
+        print(f"{'written':<{width}}  {folder}/ ({', '.join(f.name for f in files)}{more})")
 
 
 def _sim(args: argparse.Namespace) -> int:
