@@ -394,8 +394,15 @@ def check_plant(bus: can.BusABC, codec, cfg, seconds: float = 2.0, hold_volts: f
                             f"tripped, reported {reaction * 1e3:.0f} ms (simulated) after the last command "
                             f"(limit {cfg.safety.watchdog_s * 1e3:g} ms + one status period)", {"reaction_s": round(reaction, 6)}))
     else:
-        checks.append(Check("watchdog trips", "fail", f"the watchdog did not trip within 20 s of the commands stopping "
-                            f"(Watchdog signal {state['watchdog']})"))
+        if armed_before == "tripped":
+            why = (f"the watchdog had tripped already while the checker was still commanding (first reported at SimTime "
+                   f"{state['trip_sim']:g} s): the checker's commands reached the plant too late for its deadline (a loaded "
+                   "machine); check again on a quiet one, or with the plant in lockstep (--mode lockstep --command-timeout 0.1)")
+        elif armed_before == "disabled":
+            why = "the plant reports its watchdog disabled (safety.watchdog_s = 0)"
+        else:
+            why = f"the watchdog did not trip within 20 s of the commands stopping (Watchdog signal {state['watchdog']})"
+        checks.append(Check("watchdog trips", "fail", why))
         return Report(checks + passive.report().checks, passive.frames, time.monotonic() - start)
     pump(time.monotonic() + 0.3, answer=True)  # a fresh command stream
     checks.append(Check("no re-arm by commands", "pass" if state["watchdog"] == "tripped" else "fail",
