@@ -29,7 +29,7 @@ from .trajectory import CartesianPath, JointReference, ReferenceTable
 __all__ = ["Controller", "input_gain", "FAULT_CODES"]
 
 #: the DBC's ControllerStatus.FaultCode choices a fault is reported with
-FAULT_CODES = ("feedback_missing", "measurement_invalid", "e2e", "plant_lost", "id_conflict")
+FAULT_CODES = ("feedback_missing", "measurement_invalid", "e2e", "plant_lost", "id_conflict", "bus_error")
 
 
 def input_gain(cfg: Config, kind: str) -> np.ndarray:

@@ -67,6 +67,7 @@ class ControllerNode(Node):
         self.skipped_backlog = 0
         self.stalled = False  # this process was stopped long enough for its feedback to go stale
         self.conflict: dict[str, Any] | None = None  # an ID conflict seen: when (simulated) and what
+        self.bus_off = False
         self._rx_time = 0.0
 
     def _send_status(self, mode: str) -> None:
@@ -84,6 +85,8 @@ class ControllerNode(Node):
         until = time.perf_counter() + timeout
         stale: tuple[int, tuple[int, int, int]] | None = None
         while not self.stop:
+            if self.ctx.health.errors["bus_off"] and not self.bus_off:
+                self._bus_off()
             remaining = 0.0 if stale else until - time.perf_counter()
             if remaining < 0:
                 return None
@@ -130,6 +133,13 @@ class ControllerNode(Node):
                 return done
         return None
 
+    def _bus_off(self) -> None:
+        """Its CAN interface went bus-off (it sent frames the bus did not accept, 32 errors or more): frames it
+        sends may not arrive, whatever it answers after the recovery; the 0 V fault with the reason."""
+        first = next((e["t_s"] for e in self.ctx.health.events if e["error"] == "bus_off"), self.ctl.tick * self.Ts)
+        self.bus_off = True
+        self.ctl.trip("bus_error", f"the controller's CAN interface went bus-off at t = {first:.3f} s")
+
     def _conflict(self, k: int) -> None:
         """A second sender on the bus: the 0 V fault (the first fault's text stays), and PlantControl "disable" so
         the amplifiers go off even while forged commands keep arriving at the plant."""
@@ -165,6 +175,7 @@ class ControllerNode(Node):
                 while ctl.tick < k:  # feedback ticks skipped: missing measurements
                     ctl.step_counts(None)
                 self.ctx.node_fault(k * ctl.Ts)
+                self.ctx.sim_time = k * ctl.Ts
                 if self.ctx.conflict and not self.conflict:
                     self._conflict(k)
                 t_wake = time.time()

@@ -248,6 +248,7 @@ class PlantNode(Node):
                 self.clock.reanchor(k)
                 deadline = self.clock.deadline(k)
             self.ctx.node_fault(k * self.Ts)
+            self.ctx.sim_time = k * self.Ts
             t_handed = time.time()  # feedback handed to the bus (the transport is measured from here)
             self._send_feedback(k)
             t_fb = time.perf_counter()

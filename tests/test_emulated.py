@@ -178,3 +178,23 @@ def test_bit_errors_and_background_load_on_the_wire_delay_frames_but_lose_nothin
     assert 900 <= nodes["load-0"]["tx"] <= 1100  # 2000/s for the last half second (virtual time)
     log = [json.loads(line) for line in (out / "faults-bus.jsonl").read_text().splitlines()]
     assert [e["detail"] for e in log] == ["started", "started"] and log[0]["t_s"] == pytest.approx(0.3, abs=2e-3)
+
+
+@pytest.mark.hil
+@pytest.mark.slow
+def test_a_controller_whose_interface_goes_bus_off_faults_with_the_reason(tmp_path):
+    """40 bit errors in a row on the controller's frames: its transmit error counter passes 255 and its interface
+    goes bus-off (recovering after restart-ms). It reads the error frames (SocketCAN's layout, through the ID
+    filters as on SocketCAN), and goes to its 0 V fault with the reason and the time."""
+    from delta_hil.app.cli import main
+
+    out = tmp_path / "busoff"
+    code = main(["run", "--bus", "emulated", "--mode", "lockstep", "--duration", "2", "--out", str(out), "--no-plots",
+                 "--fault", "biterror:burst=40,node=controller,at=1"])
+    r = json.loads((out / "report.json").read_text())
+    assert code == 1 and r["controller_node"]["fault"].startswith("the controller's CAN interface went bus-off at t = ")
+    health = r["bus"]["health"]["controller"]
+    kinds = [e["error"] for e in health["first_events"]]
+    assert kinds.index("error_warning") < kinds.index("error_passive") < kinds.index("bus_off") < kinds.index("restarted")
+    assert health["error_frames"]["bus_off"] == 1 and r["bus"]["wire"]["nodes"]["controller"]["bus_off"] == 1
+    assert all(abs(e["t_s"] - 1.0) < 0.01 for e in health["first_events"])  # stamped with the node's simulated time

@@ -210,6 +210,10 @@ class EmulatedBus(can.BusABC):
     def _recv_internal(self, timeout: float | None) -> tuple[can.Message | None, bool]:
         return self._poll(timeout), False
 
+    def _matches_filters(self, msg: can.Message) -> bool:
+        """Error frames pass whatever the ID filters say, as on SocketCAN (its error mask decides, not the filters)."""
+        return msg.is_error_frame or super()._matches_filters(msg)
+
     def shutdown(self) -> None:
         super().shutdown()
         self._sock.close()

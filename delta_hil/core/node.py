@@ -11,12 +11,14 @@ in samples), the results file (``<node>.json`` with a :class:`RunStatus`) and
 from __future__ import annotations
 
 import argparse
+import errno
 import json
 import os
 import resource
 import signal
 import sys
 import time
+from collections import Counter
 from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any, ClassVar, NoReturn, TypeVar
@@ -104,6 +106,54 @@ class StopFlag:
         return bool(self.reason)
 
 
+#: SocketCAN error-frame classes (linux/can/error.h: can_id bits; data[1] the controller's state) by what they mean
+_ERR_CLASSES = ((0x40, "bus_off"), (0x100, "restarted"), (0x20, "ack_error"), (0x08, "protocol_error"),
+                (0x02, "arbitration_lost"), (0x01, "tx_timeout"))
+_ERR_CRTL, _CRTL_PASSIVE, _CRTL_WARNING, _CRTL_ACTIVE = 0x04, 0x30, 0x0C, 0x40
+EVENTS_KEPT = 100
+
+
+class BusHealth:
+    """What a node's interface said about the bus: failed sends by kind, error frames by class with the simulated
+    time of the first ``EVENTS_KEPT``, and the controller's error state (active, warning, passive, bus_off)."""
+
+    def __init__(self) -> None:
+        self.tx_errors: Counter = Counter()
+        self.errors: Counter = Counter()
+        self.events: list[dict[str, Any]] = []
+        self.state = "active"
+
+    def send_failed(self, exc: can.CanError) -> None:
+        code = getattr(exc, "error_code", None) or getattr(exc, "errno", None)
+        text = str(exc).lower()
+        kind = ("no_buffer" if code == errno.ENOBUFS or "no buffer space" in text else
+                "timeout" if "timed out" in text or "timeout" in text else "other")
+        self.tx_errors[kind] += 1
+
+    def error_frame(self, frame: can.Message, t: float) -> None:
+        """Count an error frame and follow the state it reports."""
+        cls, data = frame.arbitration_id, bytes(frame.data)
+        kinds = [name for bit, name in _ERR_CLASSES if cls & bit]
+        if cls & _ERR_CRTL and len(data) > 1:
+            state = ("passive" if data[1] & _CRTL_PASSIVE else "warning" if data[1] & _CRTL_WARNING else
+                     "active" if data[1] & _CRTL_ACTIVE else None)
+            if state:
+                kinds.append(f"error_{state}")
+                self.state = state
+        if cls & 0x40:
+            self.state = "bus_off"
+        elif cls & 0x100:
+            self.state = "active"
+        for kind in kinds or ["other"]:
+            self.errors[kind] += 1
+            if len(self.events) < EVENTS_KEPT:
+                self.events.append({"t_s": round(t, 6), "error": kind})
+
+    def as_dict(self) -> dict[str, Any]:
+        return {"tx_errors": dict(self.tx_errors), "error_frames": dict(self.errors), "state": self.state,
+                "first_events": self.events}
+
+
 class NodeContext:
     """Configuration, run specification, codec, bus and output folder of one node."""
 
@@ -127,6 +177,8 @@ class NodeContext:
         filters = self.codec.can_filters(receiver) + [{"can_id": i, "can_mask": 0x7FF, "extended": False} for i in self.own_ids]
         self.bus: can.BusABC = open_bus(self.bus_config, filters, **named)
         self.own_id_conflict = ""
+        self.health = BusHealth()
+        self.sim_time = 0.0  # the node's simulated time, set by its loop: when the bus events happened
         self.faults = FaultInjector(specs, self.node, self.codec, self.spec.fault_seed, self.out / f"faults-{self.node}.jsonl")
         self.last_bus_error = ""  # the interface's last receive error, reported in the results
 
@@ -151,6 +203,8 @@ class NodeContext:
         try:
             while True:
                 frame = self.bus.recv(timeout=max(0.0, end - time.perf_counter()))
+                if frame is not None and frame.is_error_frame:
+                    self.health.error_frame(frame, self.sim_time)  # and the node's decode counts it rejected
                 if frame is None or frame.is_error_frame or frame.is_extended_id or frame.arbitration_id not in self.own_ids:
                     return frame
                 self.codec.stats.rejected["own_id"] += 1
@@ -198,8 +252,9 @@ class NodeContext:
     def _put(self, frame: can.Message) -> None:
         try:
             self.bus.send(frame, timeout=0.01)
-        except can.CanError:
+        except can.CanError as exc:  # ENOBUFS, no ACK, bus-off: the frame is lost, counted by kind; the node goes on
             self.codec.stats.rejected["tx_error"] += 1
+            self.health.send_failed(exc)
             return
         msg = self.codec.by_id.get(frame.arbitration_id)
         self.codec.stats.sent[msg.name if msg else "unknown"] += 1
@@ -217,7 +272,7 @@ class NodeContext:
     def write_json(self, name: str, data: dict[str, Any]) -> None:
         """Write this node's result file, adding the bus it used and its receive statistics."""
         data = {**data, "bus": {"choice": self.bus_choice, **{k: str(v) for k, v in self.bus_config.items()},
-                                "last_error": self.last_bus_error},
+                                "last_error": self.last_bus_error, **self.health.as_dict()},
                 "rx": self.codec.stats.as_dict()}
         (self.out / name).write_text(json.dumps(data, indent=2) + "\n")
 
