@@ -148,3 +148,9 @@ def test_passive_check_of_the_vcan0_conformance_run_passes(vcan_run, tmp_path):
     assert main(["check", "--log", str(out.parent / "candump.log"), "--json", str(tmp_path / "check.json")]) == 0
     result = json.loads((tmp_path / "check.json").read_text())
     assert result["passed"] and result["frames"] >= 3 * int(SECONDS * 1000)
+
+
+def test_doctor_reads_vcan0_and_says_it_has_no_wire(capsys):
+    assert main(["doctor", "-c", "vcan0"]) == 0
+    out = capsys.readouterr().out
+    assert "virtual CAN interface: no wire" in out and "txqueuelen" in out and "vcan0: ready" in out

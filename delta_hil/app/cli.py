@@ -332,10 +332,35 @@ def build_parser() -> argparse.ArgumentParser:
     check.add_argument("--no-timing", action="store_true", help="do not judge wall-clock timing (replays, slow machines)")
     add_bus_options(check)
     check.set_defaults(func=_check)
+    doctor = sub.add_parser("doctor", help="is a SocketCAN interface set up for this protocol? what to fix, line by line")
+    doctor.add_argument("-c", "--channel", required=True, help="the SocketCAN interface (can0, vcan0, ...)")
+    doctor.add_argument("-i", "--interface", default="socketcan", help="python-can interface (only socketcan is read)")
+    doctor.add_argument("--dbc", help="protocol DBC file (default: the packaged one)")
+    doctor.set_defaults(func=_doctor)
     bus = sub.add_parser("bus", help="run an emulated CAN bus (bit timing, arbitration, errors) for python-can clients",
                          add_help=False)
     bus.set_defaults(func=_bus, bus_args=[])
     return ap
+
+
+def _doctor(args: argparse.Namespace) -> int:
+    """``delta-hil doctor -c can0``: the link's settings against the DBC; exit 1 when something must be fixed."""
+    from .doctor import LinkError, diagnose, read_link
+
+    if args.interface != "socketcan":
+        raise UsageError(f"doctor reads SocketCAN links only (-i socketcan), got -i {args.interface}: for a vendor "
+                         "interface use its own tool, then `delta-hil check --listen` on it")
+    try:
+        link = read_link(args.channel)
+    except LinkError as exc:
+        raise UsageError(str(exc)) from None
+    found = diagnose(link, load_database(args.dbc))
+    for f in found:
+        print(f"{f.level.upper():<4}  {f.what}" + (f"\n      fix: {f.fix}" if f.fix and f.level != "ok" else ""))
+    failed = any(f.level == "fail" for f in found)
+    print(f"{args.channel}: " + ("must be fixed before a run" if failed else "ready" +
+                                 (" (see the warnings)" if any(f.level == "warn" for f in found) else "")))
+    return 1 if failed else 0
 
 
 def _bus(args: argparse.Namespace) -> int:
