@@ -18,16 +18,21 @@ def ideal_cfg() -> Config:
 
 
 def pytest_collection_modifyitems(config, items):
-    """vcan tests skip where vcan0 is not up; with DELTA_HIL_REQUIRE_VCAN=1 (inside the VM) they must run."""
+    """vcan (sja1000) tests skip where vcan0 (can0 and can1) are not up; with DELTA_HIL_REQUIRE_VCAN=1
+    (DELTA_HIL_REQUIRE_SJA1000=1), inside the VM, they must run."""
     import os
+    from pathlib import Path
 
     from delta_hil.core.buses import vcan_is_up
 
-    if vcan_is_up("vcan0"):
-        return
-    if os.environ.get("DELTA_HIL_REQUIRE_VCAN") == "1":
-        raise pytest.UsageError("DELTA_HIL_REQUIRE_VCAN=1 but vcan0 is not up")
-    mark = pytest.mark.skip(reason="no SocketCAN vcan0 here (run them with tools/vcan-vm)")
-    for item in items:
-        if "vcan" in item.keywords:
-            item.add_marker(mark)
+    need = {"vcan": (vcan_is_up("vcan0"), "DELTA_HIL_REQUIRE_VCAN", "no SocketCAN vcan0 here (run them with tools/vcan-vm)"),
+            "sja1000": (all(Path(f"/sys/class/net/{i}/type").exists() for i in ("can0", "can1")), "DELTA_HIL_REQUIRE_SJA1000",
+                        "no CAN controllers can0 and can1 here (run them with tools/vcan-vm --sja1000)")}
+    for marker, (up, required, why) in need.items():
+        if up:
+            continue
+        if os.environ.get(required) == "1":
+            raise pytest.UsageError(f"{required}=1 but the interfaces of the {marker} tests are not up")
+        for item in items:
+            if marker in item.keywords:
+                item.add_marker(pytest.mark.skip(reason=why))
