@@ -329,3 +329,15 @@ def test_a_command_corrupted_with_a_valid_crc_is_held_not_applied(tmp_path):
     clean = json.loads((tmp_path / "sim" / "report.json").read_text())["tracking"]
     assert r["tracking"]["cartesian_rms_mm"] <= 1.05 * clean["cartesian_rms_mm"]
     assert r["tracking"]["cartesian_max_mm"] < unchecked["tracking"]["cartesian_max_mm"]
+
+
+@pytest.mark.hil
+@pytest.mark.slow
+def test_a_dead_controller_is_never_completed_even_without_a_watchdog(tmp_path):
+    """The issue's case: watchdog off, the controller killed at 1 s (lockstep): the plant held the last command to
+    the end and said "completed", exit 0. A controller that died or wrote no results is a fault."""
+    off = tmp_path / "nowatchdog.toml"
+    off.write_text("[safety]\nwatchdog_s = 0\n")
+    code, r, _ = run(tmp_path, "dead", "--duration", "2", *LOCKSTEP, "--config", str(off), "--fault", "kill:node=controller,at=1.0")
+    assert code == 1 and r["status"] == "fault"
+    assert "the controller exited with status -9 and wrote no results" in r["reason"]

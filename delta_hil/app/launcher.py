@@ -513,6 +513,10 @@ def _collect(cfg: Config, out: Path, duration: float, procs, tap: _Tap, bus_conf
     reason = plant.get("reason", "")
     if ctl.get("status") not in (None, "completed") and status == RunStatus.COMPLETED:
         status, reason = RunStatus(ctl["status"]), f"controller: {ctl.get('reason')}"
+    ctl_exit = procs["controller"].returncode if "controller" in procs else None
+    if status == RunStatus.COMPLETED and (not ctl or ctl_exit not in (0, None)):  # a dead controller is never "completed"
+        status, reason = RunStatus.FAULT, (f"the controller exited with status {ctl_exit}" + ("" if ctl else " and wrote no results")
+                                           + "; see controller.log")
     if aborted:
         status, reason = RunStatus.ABORTED, aborted
     if not plant:
