@@ -114,14 +114,18 @@ def test_bus_auto_picks_vcan0(monkeypatch):
 
 
 def test_malformed_frames_are_rejected_and_counted_and_the_run_goes_on(tmp_path):
+    """Remote frames (on a node's own ID too: another node asking for it is no second sender) and error frames are
+    rejected and counted; the run goes on. (A data frame of a wrong DLC on a protocol ID is on the ID one of the two
+    nodes sends: a second sender, which ends the run in the safe state, see test_reliability.py; the DLC check
+    itself is tested in test_protocol.py.)"""
     out = tmp_path / "hostile"
     done = threading.Event()
 
     def inject():
         with can.Bus(interface="socketcan", channel="vcan0") as bus:
             while not done.wait(0.3):
-                subprocess.run(["cansend", "vcan0", "100#0102"], check=False)  # Command with a wrong DLC
-                subprocess.run(["cansend", "vcan0", "110#R"], check=False)  # remote frame on a feedback ID
+                subprocess.run(["cansend", "vcan0", "110#R"], check=False)  # remote frame on a feedback ID (the plant's)
+                subprocess.run(["cansend", "vcan0", "100#R"], check=False)  # ... and on Command (the controller's)
                 # an error frame of class CAN_ERR_BUSERROR (an error frame with no class bit reaches no socket)
                 bus.send(can.Message(arbitration_id=0x80, is_error_frame=True, data=bytes(8)))
 
@@ -135,8 +139,7 @@ def test_malformed_frames_are_rejected_and_counted_and_the_run_goes_on(tmp_path)
     report = json.loads((out / "report.json").read_text())
     assert code == 0 and report["status"] == "completed" and report["ticks"] == 2000
     rejected = report["bus"]["rejected"]
-    assert rejected["plant"].get("dlc", 0) >= 1
-    assert rejected["controller"].get("remote_frame", 0) >= 1
+    assert rejected["controller"].get("remote_frame", 0) >= 1 and rejected["plant"].get("remote_frame", 0) >= 1
     assert rejected["plant"].get("error_frame", 0) + rejected["controller"].get("error_frame", 0) >= 1
     assert report["bus"]["e2e_errors"] == 0
 

@@ -205,8 +205,9 @@ class NodeContext:
                 frame = self.bus.recv(timeout=max(0.0, end - time.perf_counter()))
                 if frame is not None and frame.is_error_frame:
                     self.health.error_frame(frame, self.sim_time)  # and the node's decode counts it rejected
-                if frame is None or frame.is_error_frame or frame.is_extended_id or frame.arbitration_id not in self.own_ids:
-                    return frame
+                if (frame is None or frame.is_error_frame or frame.is_remote_frame or frame.is_extended_id
+                        or frame.arbitration_id not in self.own_ids):
+                    return frame  # a remote frame on an own ID is another node asking for it, not sending it
                 self.codec.stats.rejected["own_id"] += 1
                 if not self.own_id_conflict:
                     name = self.own_ids[frame.arbitration_id]
