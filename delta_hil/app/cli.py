@@ -134,8 +134,11 @@ def _timing_rows(report: dict) -> list[tuple[str, str]]:
     if not t:
         return []
 
+    def us(x: float) -> str:  # a tenth of a microsecond below 10 us: the spin loop's own lateness is 0.1-0.2 us
+        return f"{x:.1f}" if abs(x) < 10 else f"{x:.0f}"
+
     def pct(d: dict | None) -> str:
-        return "-" if not d else f"p50 {d['p50']:.0f} / p99 {d['p99']:.0f} / max {d['max']:.0f} us"
+        return "-" if not d else f"p50 {us(d['p50'])} / p99 {us(d['p99'])} / max {us(d['max'])} us"
 
     ticks = t.get("ticks") or 0
     missed = t.get("missed_commands") or 0
