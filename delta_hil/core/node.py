@@ -31,6 +31,7 @@ from .params import Config, ConfigError, load_config
 from .protocol import Codec, ProtocolError, load_database
 from .rt import RealtimeSetup, enter_realtime, leave_realtime, stop_with_launcher
 from .run import RunSpec, RunSpecError, RunStatus, add_run_options, spec_from_args
+from .wire import ERR
 
 __all__ = ["NodeError", "node_parser", "NodeContext", "Node", "StopFlag", "arrival", "max_rss_mb"]
 
@@ -107,9 +108,10 @@ class StopFlag:
 
 
 #: SocketCAN error-frame classes (linux/can/error.h: can_id bits; data[1] the controller's state) by what they mean
-_ERR_CLASSES = ((0x40, "bus_off"), (0x100, "restarted"), (0x20, "ack_error"), (0x08, "protocol_error"),
-                (0x02, "arbitration_lost"), (0x01, "tx_timeout"))
-_ERR_CRTL, _CRTL_PASSIVE, _CRTL_WARNING, _CRTL_ACTIVE = 0x04, 0x30, 0x0C, 0x40
+_ERR_CLASSES = ((ERR.BUSOFF, "bus_off"), (ERR.RESTARTED, "restarted"), (ERR.ACK, "ack_error"), (ERR.PROT, "protocol_error"),
+                (ERR.LOSTARB, "arbitration_lost"), (ERR.TX_TIMEOUT, "tx_timeout"))
+_CRTL_PASSIVE = ERR.CRTL_RX_PASSIVE | ERR.CRTL_TX_PASSIVE
+_CRTL_WARNING = ERR.CRTL_RX_WARNING | ERR.CRTL_TX_WARNING
 EVENTS_KEPT = 100
 
 
@@ -134,15 +136,15 @@ class BusHealth:
         """Count an error frame and follow the state it reports."""
         cls, data = frame.arbitration_id, bytes(frame.data)
         kinds = [name for bit, name in _ERR_CLASSES if cls & bit]
-        if cls & _ERR_CRTL and len(data) > 1:
+        if cls & ERR.CRTL and len(data) > 1:
             state = ("passive" if data[1] & _CRTL_PASSIVE else "warning" if data[1] & _CRTL_WARNING else
-                     "active" if data[1] & _CRTL_ACTIVE else None)
+                     "active" if data[1] & ERR.CRTL_ACTIVE else None)
             if state:
                 kinds.append(f"error_{state}")
                 self.state = state
-        if cls & 0x40:
+        if cls & ERR.BUSOFF:
             self.state = "bus_off"
-        elif cls & 0x100:
+        elif cls & ERR.RESTARTED:
             self.state = "active"
         for kind in kinds or ["other"]:
             self.errors[kind] += 1
