@@ -20,7 +20,10 @@ PlantControl "enable". When no valid command has arrived for
 ``safety.watchdog_s`` of simulated time (20 ms), the watchdog trips: 0 V at
 once (the FIFO is flushed), Watchdog "tripped" in PlantStatus, and the rig does
 not move again until an explicit PlantControl "enable"; a fresh command stream
-is not enough. Once tripped in lockstep the plant stops waiting for commands.
+is not enough. Once tripped in lockstep the plant stops waiting for commands,
+unless ``--command-timeout`` is given: then every tick, tripped or not, waits
+up to that long, so a controller (or ``delta-hil check``) that answers again
+keeps simulated time in step with it.
 SIGINT/SIGTERM: 0 V, status "aborted", results written.
 
 Results in ``--out``: ``plant.rows`` (per tick: true joint angles and platform
@@ -255,12 +258,12 @@ class PlantNode(Node):
             t_fb_wall = time.time()
             self.rows.record(k, {"theta_true": self.plant.theta, "p_true": self.plant.p, "lateness_s": late,
                                  "t_feedback": t_handed, "missed": 0.0})
-            if self.watchdog == "tripped" and not realtime:
-                until = t_fb  # safe state in lockstep: nobody to wait for; still serve PlantControl
-            elif realtime:  # measured from the feedback actually sent: a late plant must not blame the controller
+            if realtime:  # measured from the feedback actually sent: a late plant must not blame the controller
                 until = max(deadline, t_fb) + self.spec.command_deadline_s
-            elif self.spec.command_timeout_s is not None:  # lockstep with a wall-clock miss (fault studies)
+            elif self.spec.command_timeout_s is not None:  # lockstep with a wall-clock miss (fault studies), tripped or not
                 until = t_fb + self.spec.command_timeout_s
+            elif self.watchdog == "tripped":
+                until = t_fb  # safe state in lockstep: nobody to wait for; still serve PlantControl
             else:  # lockstep: wait; only a silent controller ends the run
                 until = t_fb + self.spec.liveness_timeout_s
             self.plant.integrate_ahead()  # while the controller computes Command k (it acts D samples later)

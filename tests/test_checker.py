@@ -160,11 +160,15 @@ def test_active_check_passes_against_our_controller(tmp_path, scenario):
 @pytest.mark.hil
 @pytest.mark.slow
 def test_active_check_passes_against_our_plant_and_fails_without_its_watchdog(tmp_path):
+    """The plant in lockstep with a wall-clock command timeout: the checker's commands gate its ticks, so a
+    loaded machine delays the check but cannot trip the watchdog while the checker is still commanding
+    (that would take 20 answers in a row each later than 0.1 s); the deliberate silence trips it in 20 ticks."""
     for watchdog, expect in ((0.02, 0), (0.0, 1)):
         channel = f"239.255.74.1:{45430 + int(watchdog == 0)}"
         cfg = tmp_path / f"wd{watchdog}.toml"
         cfg.write_text(f"[safety]\nwatchdog_s = {watchdog}\n")
-        node = _node("plant_emulator", channel, tmp_path / str(watchdog), "--config", str(cfg), "--rt-priority", "10")
+        node = _node("plant_emulator", channel, tmp_path / str(watchdog), "--config", str(cfg),
+                     "--mode", "lockstep", "--command-timeout", "0.1")
         try:
             code = main(["check", "--node", "plant", "--bus", "loopback", "--channel", channel, "--config", str(cfg),
                          "--no-timing", "--json", str(tmp_path / "plant.json")])

@@ -385,8 +385,8 @@ def check_plant(bus: can.BusABC, codec, cfg, seconds: float = 2.0, hold_volts: f
     # commands stop: the watchdog must trip within its time (the silence is deliberate: not judged as timing)
     peer.record = False
     stop_tick, t_stop = state["last_tick"], time.monotonic()
-    while state["watchdog"] != "tripped" and time.monotonic() - t_stop < 20.0:
-        pump(time.monotonic() + 0.05, answer=False)
+    while state["watchdog"] not in ("tripped", "disabled") and time.monotonic() - t_stop < 20.0:
+        pump(time.monotonic() + 0.05, answer=False)  # a disabled watchdog will not trip: no need to wait it out
     if state["watchdog"] == "tripped" and armed_before == "armed":
         reaction = state["trip_sim"] - (stop_tick + 1) * cfg.timing.sample_time_s
         ok = reaction <= cfg.safety.watchdog_s + 0.011  # + one status period (10 ms) of reporting delay

@@ -20,7 +20,7 @@ import numpy as np
 
 from controller.laws import law_names, resolve_law
 from controller.observer import HurwitzError
-from delta_hil.core.buses import BusError, add_bus_options, open_bus, resolve_bus
+from delta_hil.core.buses import BusError, add_bus_options, open_bus, resolve_bus, tap_options
 from delta_hil.core.kinematics import UnreachablePoseError
 from delta_hil.core.params import Config, ConfigError, load_config
 from delta_hil.core.protocol import Codec, ProtocolError, load_database
@@ -276,7 +276,7 @@ def _check(args: argparse.Namespace) -> int:
     else:
         config, why = resolve_bus(args)
         print(f"bus: {config.get('interface')} {config.get('channel')} ({why})", flush=True)
-        bus = open_bus(config)
+        bus = open_bus(config, **tap_options(config.get("interface"), "checker"))
         try:
             if args.listen is not None:
                 report = listen(bus, args.listen, PassiveChecker(db, opt), until_finished=args.until_finished).report()

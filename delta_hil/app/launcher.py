@@ -29,7 +29,7 @@ from typing import Any, cast
 import can
 from tqdm import tqdm
 
-from delta_hil.core.buses import BusError, open_bus
+from delta_hil.core.buses import BusError, open_bus, tap_options
 from delta_hil.core.faults import WIRE_KINDS, FaultSpec
 from delta_hil.core.node import max_rss_mb
 from delta_hil.core.params import Config, dump_config
@@ -250,15 +250,15 @@ def launch(cfg: Config, spec: RunSpec, faults: list[FaultSpec], folder: RunFolde
     on_wire = [f for f in faults if f.kind in WIRE_KINDS]
     if on_wire and not _own_wire(bus_config):
         raise BusError(f"--fault {on_wire[0].text}: faults on the wire need the run's own emulated bus (--bus emulated)")
-    tap_options = _TAP_OPTIONS.get(str(bus_config.get("interface")), {})
+    recorder_options = tap_options(bus_config.get("interface"), "recorder")
     wire = None
     if not _own_wire(bus_config):  # a bus that cannot be opened leaves no run folder behind
-        tap_bus = open_bus(bus_config, **tap_options)
+        tap_bus = open_bus(bus_config, **recorder_options)
     out = folder.create()
     if _own_wire(bus_config):  # the run's own wire writes into the run folder: remove it again if the wire fails
         try:
             wire = _start_wire(bus_config, spec, out, on_wire, codec)
-            tap_bus = open_bus(bus_config, **tap_options)
+            tap_bus = open_bus(bus_config, **recorder_options)
         except BusError:
             _stop_wire(wire)
             shutil.rmtree(out, ignore_errors=True)
@@ -314,12 +314,6 @@ def launch(cfg: Config, spec: RunSpec, faults: list[FaultSpec], folder: RunFolde
         report["stopped_by"] = stopped_by.name  # the command line exits 128 + its number, as shells do
     report["realtime"]["recorder"] = {"scheduling": recorder.scheduling, "period_s": recorder.period, "error": recorder.error}
     return report, write_run(out, result, report, plots=plots) + extra + [log_path]
-
-
-#: the recorder's bus options per interface: room to drain in batches; on the emulated wire it is a node named
-#: "recorder" that acknowledges frames, as a logging adapter does unless it is set to listen only
-_TAP_OPTIONS: dict[str, dict[str, Any]] = {"udp_loopback": {"receive_buffer_bytes": 8 << 20},
-                                           "emulated": {"node": "recorder"}}
 
 
 def _check_load(codec: Codec, bus_config: dict[str, Any]) -> None:

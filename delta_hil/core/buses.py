@@ -24,7 +24,7 @@ import can.util
 
 from .loopback import DEFAULT_GROUP
 
-__all__ = ["BusError", "add_bus_options", "resolve_bus", "open_bus", "vcan_is_up"]
+__all__ = ["BusError", "add_bus_options", "resolve_bus", "open_bus", "tap_options", "vcan_is_up"]
 
 BITRATE = 1_000_000
 
@@ -89,6 +89,14 @@ def resolve_bus(args: argparse.Namespace, fresh_loopback_port: bool = False,
 
 def _has_config_file() -> bool:
     return any(Path(p).expanduser().exists() for p in can.util.CONFIG_FILES if p)
+
+
+def tap_options(interface: Any, name: str) -> dict[str, Any]:
+    """Bus options for a process that must see every frame but reads them in batches (the run's recorder, the
+    checker): on ``udp_loopback`` room in the socket to catch up after a stall (8 MiB, capped by
+    ``net.core.rmem_max``; the default 208 KiB holds about 0.1 s of the run's traffic), on the emulated wire a
+    node of its own named ``name`` that acknowledges frames, as a logging adapter does unless set to listen only."""
+    return {"udp_loopback": {"receive_buffer_bytes": 8 << 20}, "emulated": {"node": name}}.get(str(interface), {})
 
 
 def open_bus(config: dict[str, Any], can_filters: list[dict[str, int]] | None = None, **extra: Any) -> can.BusABC:
