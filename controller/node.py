@@ -23,6 +23,7 @@ from collections.abc import Sequence
 from typing import Any
 
 from delta_hil.core.node import Node, NodeContext, StopFlag, arrival
+from delta_hil.core.protocol import signal_wrap
 from delta_hil.core.run import RunStatus
 from delta_hil.core.telemetry import CONTROLLER_TIMING, GROUPS, PLANT_GROUPS, RowStream
 from delta_hil.core.ticks import FeedbackAssembler
@@ -61,6 +62,7 @@ class ControllerNode(Node):
         self.e2e_in_row: dict[int, int] = {}  # per feedback ID: rejected frames in a row
         self.e2e_limit = ctx.config.safety.e2e_fault_after
         self.law_dbc_name = self.ctl.strategy.dbc_name
+        self.tick_wrap = signal_wrap(ctx.codec.db, "Command", "Tick")
         # a pair older than this when read is a backlog (the controller itself was stopped): the plant's watchdog has
         # tripped by then, so the controller skips to the newest feedback and faults with the reason
         self.backlog_s = max(ctx.config.safety.watchdog_s, 10 * self.Ts)
@@ -181,7 +183,7 @@ class ControllerNode(Node):
                 t_wake = time.time()
                 codes = ctl.step_counts(counts)
                 t_sent = time.time()  # the law is done; encoding and sending count as transport
-                self.ctx.send("Command", {"Tick": k % 1024, "V1": codes[0] * self.lsb, "V2": codes[1] * self.lsb,
+                self.ctx.send("Command", {"Tick": k % self.tick_wrap, "V1": codes[0] * self.lsb, "V2": codes[1] * self.lsb,
                                           "V3": codes[2] * self.lsb}, k * ctl.Ts, strict=False)
                 if k < self.ticks:
                     self.rows.record(k, ctl.signals(k))

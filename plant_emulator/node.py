@@ -43,6 +43,7 @@ import can
 
 from delta_hil.core.clock import TickClock
 from delta_hil.core.node import Node, NodeContext, StopFlag, arrival
+from delta_hil.core.protocol import signal_wrap
 from delta_hil.core.run import RunStatus
 from delta_hil.core.telemetry import PLANT_GROUPS, PLANT_TIMING, RowStream
 from delta_hil.core.ticks import CommandGate
@@ -72,7 +73,7 @@ class PlantNode(Node):
         duration_s = spec.duration_s if spec.duration_s is not None else cfg.trajectory.default_duration_s
         self.ticks = int(round(duration_s / self.Ts))
         self.clock = TickClock(self.Ts, realtime=(self.mode == "realtime"))
-        self.gate = CommandGate(cfg.daq.dac_lsb_v)
+        self.gate = CommandGate(cfg.daq.dac_lsb_v, signal_wrap(ctx.codec.db, "Command", "Tick"))
         # per tick: the true state, and for the attribution of misses (wall clock, time.time(), shared with the
         # controller's records): wake-up lateness [s], feedback sent to command read [s], feedback k handed to the
         # bus, Command k arrived (its receive timestamp, on time or late) and read, missed (1) or not (0)
@@ -165,7 +166,7 @@ class PlantNode(Node):
             rx = arrival(frame)
             codes = self.gate.accept(got[1], k)
             if codes is None:
-                j = k - ((k - int(got[1]["Tick"])) % 1024)  # the tick this late answer was for
+                j = k - ((k - int(got[1]["Tick"])) % self.gate.wrap)  # the tick this late answer was for
                 seen = self.rows.get(j, "t_cmd_rx")
                 if seen is not None and math.isnan(seen):
                     self.rows.update(j, "t_cmd_rx", rx)

@@ -1,5 +1,7 @@
 import dataclasses
 import math
+import subprocess
+import sys
 
 import pytest
 
@@ -101,3 +103,26 @@ def test_a_watchdog_that_is_not_a_whole_number_of_samples_is_refused_naming_the_
         Config().replace(safety={"watchdog_s": watchdog})
     assert Config().replace(safety={"watchdog_s": 0.0}).safety.watchdog_s == 0.0
     assert Config().replace(safety={"watchdog_s": 0.003}).safety.watchdog_s == 0.003
+
+
+def test_a_watchdog_as_long_as_the_command_tick_wrap_is_refused_by_the_run_and_by_the_plant(tmp_path, capsys):
+    """Command k carries k mod 2**len(Command.Tick) (the DBC's 10 bits: 1024 samples). A command held on the way for a
+    whole wrap would pass for the current tick unless the watchdog, shorter than the wrap, has tripped first."""
+    from delta_hil.app.cli import main
+    from delta_hil.core.protocol import ProtocolError, check_config_against_dbc, load_database, signal_wrap
+    db = load_database()
+    wrap = signal_wrap(db, "Command", "Tick")
+    assert wrap == 1 << db.get_message_by_name("Command").get_signal_by_name("Tick").length == 1024
+    Ts = Config().timing.sample_time_s
+    check_config_against_dbc(Config().replace(safety={"watchdog_s": (wrap - 1) * Ts}), db)  # the longest accepted
+    with pytest.raises(ProtocolError, match=r"safety\.watchdog_s = 1\.024 s is not below the Command tick's wrap"):
+        check_config_against_dbc(Config().replace(safety={"watchdog_s": wrap * Ts}), db)
+    cfg = tmp_path / "wd.toml"
+    cfg.write_text("[safety]\nwatchdog_s = 2.0\n")
+    assert main(["run", "--config", str(cfg), "--duration", "1", "--out", str(tmp_path / "run")]) == 2
+    assert not (tmp_path / "run").exists()  # refused before anything started
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "accepted: 0 (off) to 1.023 s" in err[0]
+    node = subprocess.run([sys.executable, "-m", "plant_emulator", "--bus", "loopback", "--config", str(cfg),
+                           "--out", str(tmp_path / "p")], capture_output=True, text=True, timeout=60)
+    assert node.returncode == 2 and "Command tick's wrap" in node.stderr and "Traceback" not in node.stderr

@@ -12,7 +12,7 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from delta_hil.app.cli import main
-from delta_hil.core.protocol import Codec, load_database
+from delta_hil.core.protocol import Codec, load_database, signal_wrap
 from delta_hil.core.ticks import CommandGate, FeedbackAssembler
 
 LOCKSTEP = ["--mode", "lockstep", "--no-plots", "--command-timeout", "0.02"]
@@ -259,7 +259,7 @@ def test_only_a_valid_command_for_its_tick_becomes_dac_codes_through_garbage(gar
     late = tx.encode("Command", {"Tick": (tick - 1) % 1024, "V1": 5.0, "V2": 5.0, "V3": 5.0})
     good = tx.encode("Command", {"Tick": tick % 1024, "V1": 819 * lsb, "V2": -1638 * lsb, "V3": 410 * lsb})
     foreign = [f for f in garbage if f.is_extended_id or f.arbitration_id not in (0x100, 0x120, 0x301)]
-    gate, applied = CommandGate(lsb), []
+    gate, applied = CommandGate(lsb, signal_wrap(rx.db, "Command", "Tick")), []
     for frame in [*foreign, late, good]:
         got = rx.decode(frame)
         if got and got[0] == "Command" and (codes := gate.accept(got[1], tick)) is not None:

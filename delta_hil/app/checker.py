@@ -22,7 +22,7 @@ from cantools.autosar.end_to_end import check_profile2_crc
 from cantools.database.can import Database
 from cantools.database.namedsignalvalue import NamedSignalValue
 
-from delta_hil.core.protocol import is_e2e
+from delta_hil.core.protocol import is_e2e, signal_wrap
 from delta_hil.core.ticks import FeedbackAssembler
 
 __all__ = ["CheckOptions", "Check", "PassiveChecker", "Report", "listen", "check_plant", "check_controller"]
@@ -102,7 +102,8 @@ class PassiveChecker:
         self.times: dict[str, list[float]] = defaultdict(list)
         self.counter: dict[str, int] = {}
         self.last_data: dict[str, tuple[bytes, bool]] = {}  # per E2E message: the last frame and whether it advanced
-        self.fb_time: dict[int, float] = {}  # tick mod 1024 -> time of its Feedback1
+        self.tick_wrap = signal_wrap(db, "Command", "Tick")  # Command carries the feedback tick modulo this
+        self.fb_time: dict[int, float] = {}  # tick mod tick_wrap -> time of its Feedback1
         self.fb_tick: int | None = None
         self.cmd_latency: list[float] = []
         self.mode: dict[str, str] = {}
@@ -172,7 +173,7 @@ class PassiveChecker:
                 self._flag("ticks", f"Feedback1 tick {self.fb_tick} -> {tick} {where}"
                            + (" goes backwards" if backwards else " skips"))
             self.fb_tick = tick
-            self.fb_time[tick % 1024] = t
+            self.fb_time[tick % self.tick_wrap] = t
         elif name == "Command":
             k = int(v["Tick"])
             t_fb = self.fb_time.pop(k, None)
@@ -347,6 +348,7 @@ def check_plant(bus: can.BusABC, codec, cfg, seconds: float = 2.0, hold_volts: f
     lsb = cfg.daq.dac_lsb_v
     status_every = codec.cycle_ticks("ControllerStatus", cfg.timing.sample_time_s)
     code = round(hold_volts / lsb)
+    wrap = signal_wrap(codec.db, "Command", "Tick")
     status = {"Mode": "ready", "Law": "gpi-smith", "FaultCode": "none", "RxErrors": 0, "LastTick": 0}
     feedback = FeedbackAssembler()
     state: dict[str, Any] = {"watchdog": None, "sim": 0.0, "last_tick": None, "trip_sim": None}
@@ -366,7 +368,7 @@ def check_plant(bus: can.BusABC, codec, cfg, seconds: float = 2.0, hold_volts: f
                 if done is None or not answer:
                     continue
                 tick = done[0]
-                peer.send("Command", {"Tick": tick % 1024, "V1": code * lsb, "V2": code * lsb, "V3": code * lsb})
+                peer.send("Command", {"Tick": tick % wrap, "V1": code * lsb, "V2": code * lsb, "V3": code * lsb})
                 state["last_tick"] = tick
                 if tick % status_every == status_every - 1:
                     peer.send("ControllerStatus", {**status, "Mode": "running", "LastTick": tick % 65536})
@@ -430,6 +432,7 @@ def check_controller(bus: can.BusABC, codec, cfg, seconds: float = 2.0, scenario
     counts = [cfg.daq.counter_preload] * 3
     seen: dict[str, Any] = {"enable": False, "mode": None, "fault": "none", "cmd": {}, "volts": 0.0}
     status_every = codec.cycle_ticks("PlantStatus", Ts)
+    wrap = signal_wrap(codec.db, "Command", "Tick")
 
     def handle(timeout_until: float) -> None:
         while (rem := timeout_until - time.perf_counter()) > 0:
@@ -468,14 +471,14 @@ def check_controller(bus: can.BusABC, codec, cfg, seconds: float = 2.0, scenario
             c[0] = (c[0] + 4000) % (1 << 24)  # half a revolution in one sample
         peer.send("Feedback1", {"Tick": k % 65536, "Count1": c[0]})
         peer.send("Feedback2", {"Count2": c[1], "Count3": c[2]})
-        sent[k % 1024] = time.perf_counter()
+        sent[k % wrap] = time.perf_counter()
         if k % status_every == status_every - 1:
             peer.send("PlantStatus", {**plant_status, "Mode": "running", "SimTime": k * Ts})
     handle(time.perf_counter() + 0.05)
     answered = [seen["cmd"][k][0] - sent[k] for k in sent if k in seen["cmd"]]
     lat = np.array(answered)
     on_time = float(np.mean(lat <= opt.command_deadline_ms * 1e-3)) if lat.size else 0.0
-    enough = lat.size >= 0.9 * min(n, 1024)
+    enough = lat.size >= 0.9 * min(n, wrap)
     timely = on_time >= 0.95 or not opt.timing
     checks.append(Check("command timing", "pass" if enough and timely else "fail",
                         f"{lat.size} answers, {100 * on_time:.1f} % within {opt.command_deadline_ms:g} ms"
@@ -486,7 +489,7 @@ def check_controller(bus: can.BusABC, codec, cfg, seconds: float = 2.0, scenario
                         f"largest |V| {seen['volts']:.3f} V (rails +-{rail:g} V)"))
     if jump_at is not None:
         ok = seen["mode"] == "fault"
-        late_cmds = [seen["cmd"][k % 1024][1] for k in range(jump_at + 12, n) if k % 1024 in seen["cmd"]]
+        late_cmds = [seen["cmd"][k % wrap][1] for k in range(jump_at + 12, n) if k % wrap in seen["cmd"]]
         zero = bool(late_cmds) and max(late_cmds) == 0.0
         checks.append(Check("fault on implausible feedback", "pass" if ok and zero else "fail",
                             f"ControllerStatus mode {seen['mode']} (fault code {seen['fault']}), commands after the jump "

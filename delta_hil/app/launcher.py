@@ -33,7 +33,7 @@ from delta_hil.core.buses import BusError, open_bus, tap_options
 from delta_hil.core.faults import WIRE_KINDS, FaultSpec
 from delta_hil.core.node import max_rss_mb
 from delta_hil.core.params import Config, dump_config
-from delta_hil.core.protocol import Codec, frame_bits_worst_case, load_database, worst_case_bus_load
+from delta_hil.core.protocol import Codec, check_config_against_dbc, frame_bits_worst_case, load_database, worst_case_bus_load
 from delta_hil.core.rt import LAUNCHER_PID_ENV
 from delta_hil.core.run import RunSpec, RunStatus
 from delta_hil.core.telemetry import CONTROLLER_TIMING, PLANT_TIMING, RunRows
@@ -247,6 +247,7 @@ def launch(cfg: Config, spec: RunSpec, faults: list[FaultSpec], folder: RunFolde
             raise BusError(f"bus option {k}={v!r} cannot be passed to the nodes (only plain values); "
                            "start the nodes by hand with it")
     _check_load(codec, bus_config)
+    check_config_against_dbc(cfg, codec.db)
     on_wire = [f for f in faults if f.kind in WIRE_KINDS]
     if on_wire and not _own_wire(bus_config):
         raise BusError(f"--fault {on_wire[0].text}: faults on the wire need the run's own emulated bus (--bus emulated)")

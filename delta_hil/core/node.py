@@ -28,7 +28,7 @@ import can
 from .buses import BusError, add_bus_options, open_bus, resolve_bus
 from .faults import FaultInjector
 from .params import Config, ConfigError, load_config
-from .protocol import Codec, ProtocolError, load_database
+from .protocol import Codec, ProtocolError, check_config_against_dbc, load_database
 from .rt import RealtimeSetup, enter_realtime, leave_realtime, stop_with_launcher
 from .run import RunSpec, RunSpecError, RunStatus, add_run_options, spec_from_args
 from .wire import ERR
@@ -167,7 +167,7 @@ class NodeContext:
         self.codec = Codec(load_database(self.spec.dbc))
         senders = {m.name: m.senders[0] for m in self.codec.db.messages if m.senders}
         specs = self.spec.validate(self.config, senders)
-        self._check_dac_matches_protocol()
+        self._check_config_matches_protocol()
         self.out = Path(args.out)
         self.out.mkdir(parents=True, exist_ok=True)
         self.node = receiver.lower()
@@ -184,14 +184,11 @@ class NodeContext:
         self.faults = FaultInjector(specs, self.node, self.codec, self.spec.fault_seed, self.out / f"faults-{self.node}.jsonl")
         self.last_bus_error = ""  # the interface's last receive error, reported in the results
 
-    def _check_dac_matches_protocol(self) -> None:
-        sig = self.codec.db.get_message_by_name("Command").get_signal_by_name("V1")
-        lsb, (lo, hi) = self.config.daq.dac_lsb_v, self.config.daq.dac_code_range
-        if sig.minimum is None or sig.maximum is None:
-            raise NodeError("the DBC's Command.V1 has no range; it must span the DAC's codes")
-        if abs(sig.scale - lsb) > 1e-12 or round(sig.minimum / sig.scale) != lo or round(sig.maximum / sig.scale) != hi:
-            raise NodeError(f"the DBC's Command.V1 ({sig.scale} V per code, [{sig.minimum}, {sig.maximum}] V) does not match "
-                            f"daq.dac_bits / daq.dac_range_v ({lsb} V per code, codes {lo}..{hi})")
+    def _check_config_matches_protocol(self) -> None:
+        try:
+            check_config_against_dbc(self.config, self.codec.db)
+        except ProtocolError as exc:
+            raise NodeError(str(exc)) from None
 
     def recv(self, timeout: float) -> can.Message | None:
         """Next frame within ``timeout`` s, blocking on the interface; frames the fault injection delayed are sent

@@ -60,6 +60,8 @@ __all__ = [
     "is_e2e",
     "profile2_crc",
     "choices",
+    "signal_wrap",
+    "check_config_against_dbc",
     "Codec",
     "RxStats",
     "frame_bits_worst_case",
@@ -136,6 +138,31 @@ def choices(db: Database, message: str, signal: str) -> tuple[str, ...]:
     """The names of a signal's value table, in the order of their values."""
     table: dict[int, Any] = dict(db.get_message_by_name(message).get_signal_by_name(signal).choices or {})
     return tuple(str(table[v]) for v in sorted(table))
+
+
+def signal_wrap(db: Database, message: str, signal: str) -> int:
+    """Where an unsigned counter signal wraps: 2 ** its DBC length (Command.Tick: 1024)."""
+    return 1 << db.get_message_by_name(message).get_signal_by_name(signal).length
+
+
+def check_config_against_dbc(config: Any, db: Database) -> None:
+    """ProtocolError (one line) when the configuration (a :class:`delta_hil.core.params.Config`) does not fit the DBC:
+    Command.V1 must span the DAC's codes at its LSB, and the plant's watchdog must be shorter than the Command tick's
+    wrap (Command k carries k modulo the wrap, so a command held on the way for a whole wrap, in a stopped TX queue
+    or a gateway's buffer, would pass for the current tick; a watchdog shorter than that has tripped by then, and a
+    tripped plant applies nothing until PlantControl "enable")."""
+    sig = db.get_message_by_name("Command").get_signal_by_name("V1")
+    lsb, (lo, hi) = config.daq.dac_lsb_v, config.daq.dac_code_range
+    if sig.minimum is None or sig.maximum is None:
+        raise ProtocolError("the DBC's Command.V1 has no range; it must span the DAC's codes")
+    if abs(sig.scale - lsb) > 1e-12 or round(sig.minimum / sig.scale) != lo or round(sig.maximum / sig.scale) != hi:
+        raise ProtocolError(f"the DBC's Command.V1 ({sig.scale} V per code, [{sig.minimum}, {sig.maximum}] V) does not "
+                            f"match daq.dac_bits / daq.dac_range_v ({lsb} V per code, codes {lo}..{hi})")
+    wrap, Ts = signal_wrap(db, "Command", "Tick"), config.timing.sample_time_s
+    if round(config.safety.watchdog_s / Ts) >= wrap:
+        raise ProtocolError(f"safety.watchdog_s = {config.safety.watchdog_s:g} s is not below the Command tick's wrap of "
+                            f"{wrap} samples ({wrap * Ts:g} s): a command held that long on the way would pass for the "
+                            f"current tick; accepted: 0 (off) to {(wrap - 1) * Ts:g} s")
 
 
 @dataclass

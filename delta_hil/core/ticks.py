@@ -60,9 +60,10 @@ class CommandGate:
     answer to another tick (late, or a burst of stale frames), which it counts.
     """
 
-    def __init__(self, lsb_v: float, tick_bits: int = 10) -> None:
+    def __init__(self, lsb_v: float, wrap: int) -> None:
         self.lsb = lsb_v
-        self.mask = (1 << tick_bits) - 1
+        self.wrap = wrap  # the Command tick's modulus (Codec.wrap("Command", "Tick"))
+        self.mask = wrap - 1
         self.late = 0
 
     def accept(self, values: Mapping[str, Any], k: int) -> Counts | None:
