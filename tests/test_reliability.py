@@ -341,3 +341,27 @@ def test_a_dead_controller_is_never_completed_even_without_a_watchdog(tmp_path):
     code, r, _ = run(tmp_path, "dead", "--duration", "2", *LOCKSTEP, "--config", str(off), "--fault", "kill:node=controller,at=1.0")
     assert code == 1 and r["status"] == "fault"
     assert "the controller exited with status -9 and wrote no results" in r["reason"]
+
+
+def test_failed_sends_and_receives_are_counted_by_kind_and_timed_when_they_start():
+    """python-can's socketcan raises CanOperationError(text, errno) for a failed sendto/recv (ENOBUFS: a full TX
+    queue; ENETDOWN: `ip link set can1 down`); a failure that goes on is one event, a new episode another."""
+    import errno
+
+    from delta_hil.core.node import BusHealth
+    health = BusHealth()
+    full = can.CanOperationError("Failed to transmit: [Errno 105] No buffer space available", errno.ENOBUFS)
+    down = can.CanOperationError("Failed to transmit: [Errno 100] Network is down", errno.ENETDOWN)
+    for t in (0.300, 0.301, 0.302):
+        health.send_failed(full, t)
+    health.sent()
+    health.send_failed(full, 0.500)
+    health.send_failed(down, 0.600)
+    health.receive_failed(can.CanOperationError("Failed to receive: Network is down", errno.ENETDOWN), 0.600)
+    health.send_failed(can.CanOperationError("Transmit buffer full"), 0.7)  # python-can: no room within the timeout
+    health.send_failed(can.CanOperationError("Failed to transmit: [Errno 22] Invalid argument", errno.EINVAL), 0.8)
+    d = health.as_dict()
+    assert d["tx_errors"] == {"no_buffer": 4, "down": 1, "timeout": 1, "other": 1} and d["rx_errors"] == {"down": 1}
+    assert [(e["t_s"], e["error"]) for e in d["first_events"]] == [
+        (0.3, "tx_no_buffer"), (0.5, "tx_no_buffer"), (0.6, "tx_down"), (0.6, "rx_down"), (0.7, "tx_timeout"),
+        (0.8, "tx_other")]

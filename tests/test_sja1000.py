@@ -64,3 +64,91 @@ def test_doctor_finds_a_real_controller_ready_and_then_down(capsys):
         assert "can0 is down" in capsys.readouterr().out
     finally:
         subprocess.run(["ip", "link", "set", "can0", "up"], check=True)
+
+
+HELD = 10  # frames the held TX queue takes: Linux's default txqueuelen
+
+
+def _tc(*args: str) -> None:
+    subprocess.run(["tc", "qdisc", *args], check=True)
+
+
+def _watch(bus, codec, done, timeout=600.0):
+    """PlantStatus values read on can0 until ``done(values)`` holds."""
+    end = time.monotonic() + timeout
+    while time.monotonic() < end:
+        frame = bus.recv(1.0)
+        got = codec.decode(frame) if frame is not None else None
+        if got and got[0] == "PlantStatus" and done(got[1]):
+            return got[1]
+    raise AssertionError("the plant's status never showed what the test waits for")
+
+
+def test_a_held_tx_queue_bursts_stale_commands_that_the_plant_refuses_and_can1_down_is_silence(tmp_path):
+    """What a bus does to a controller's frames (can-utils #562, cannelloni #88), on the real driver:
+
+    1. can1's TX queue held as a controller's is while nobody ACKs or it is bus-off (a ``plug`` qdisc of HELD
+       frames, Linux's default txqueuelen): the controller's sends then fail with ENOBUFS, the plant hears no
+       command and its watchdog trips; released, the held frames reach the plant as one burst of Commands for
+       ticks long gone, and every one is refused by its tick.
+    2. can1 taken down and brought back: the controller's receive fails (ENETDOWN) and it hears nothing (a send
+       would fail the same way); Linux drops the queue of a device going down, so nothing old follows when it is back.
+    Neither crashes a node, and the plant, tripped, applies nothing to the end of the run (no enable follows)."""
+    import can
+
+    from delta_hil.core.protocol import Codec, load_database
+    cfg = tmp_path / "rig.toml"
+    cfg.write_text("[safety]\nfeedback_timeout_s = 60.0\n")  # the controller outlives the deliberate silences
+    codec = Codec(load_database())
+    status_id = codec.db.get_message_by_name("PlantStatus").frame_id
+    observer = can.Bus(interface="socketcan", channel="can0", can_filters=[{"can_id": status_id, "can_mask": 0x7FF}])
+    subprocess.run(["modprobe", "sch_plug"], check=True)
+    plant = controller = None
+    try:
+        plant = subprocess.Popen([sys.executable, "-m", "plant_emulator", "-i", "socketcan", "-c", "can0", "--mode",
+                                  "lockstep", "--command-timeout", "0.05", "--duration", "1.0", "--start-timeout", "600",
+                                  "--config", str(cfg), "--out", str(tmp_path / "plant")],
+                                 stdout=open(tmp_path / "plant.log", "w"), stderr=subprocess.STDOUT)
+        controller = subprocess.Popen([sys.executable, "-m", "controller", "-i", "socketcan", "-c", "can1",
+                                       "--start-timeout", "600", "--config", str(cfg), "--out", str(tmp_path / "controller")],
+                                      stdout=open(tmp_path / "controller.log", "w"), stderr=subprocess.STDOUT)
+        _watch(observer, codec, lambda v: v["SimTime"] >= 0.2)
+        _tc("add", "dev", "can1", "root", "plug", "limit", str(16 * HELD))  # a CAN frame is 16 bytes (CAN_MTU)
+        t_held = time.time()
+        tripped = _watch(observer, codec, lambda v: str(v["Watchdog"]) == "tripped")
+        t_release = time.time()
+        _tc("change", "dev", "can1", "root", "plug", "release_indefinite")
+        _watch(observer, codec, lambda v: v["SimTime"] >= tripped["SimTime"] + 0.05)
+        subprocess.run(["ip", "link", "set", "can1", "down"], check=True)
+        down = _watch(observer, codec, lambda v: True)
+        _watch(observer, codec, lambda v: v["SimTime"] >= down["SimTime"] + 0.03)
+        subprocess.run(["ip", "link", "set", "can1", "up"], check=True)
+        assert plant.wait(timeout=1200) == 1 and controller.wait(timeout=120) == 1  # safe state / fault, no crash
+    finally:
+        for p in (plant, controller):
+            if p is not None and p.poll() is None:
+                p.kill()
+        subprocess.run(["tc", "qdisc", "del", "dev", "can1", "root"], check=False, stderr=subprocess.DEVNULL)
+        subprocess.run(["ip", "link", "set", "can1", "up"], check=False)
+        observer.shutdown()
+    p = json.loads((tmp_path / "plant" / "plant.json").read_text())
+    c = json.loads((tmp_path / "controller" / "controller.json").read_text())
+    ticks, rows = read_rows(tmp_path / "plant" / "plant.rows")
+    rx, sent = rows["t_cmd_rx"][:, 0], rows["t_feedback"][:, 0]
+    # answers that arrived after the release to feedback the plant had given up on (its 50 ms) before it
+    burst = (rx > t_release) & (sent < t_release - 0.1)
+    assert burst.sum() >= HELD // 2, (int(burst.sum()), p["late_commands"])  # the held Commands (ControllerStatus too)
+    assert np.ptp(rx[burst]) < 0.1 * (t_release - t_held)  # at once: sent over the hold, arrived in a tenth of it
+    assert np.all(rows["missed"][burst, 0] == 1.0) and p["late_commands"] >= burst.sum()  # refused by tick, all
+    assert p["watchdog"]["state"] == "tripped" and len(p["watchdog"]["trips"]) == 1 and p["status"] == "safe_state"
+    assert "reenabled_at_s" not in p["watchdog"]["trips"][0]  # nothing re-armed it: 0 V to the end
+    health = c["bus"]
+    # ENOBUFS on the held queue; can1 down wakes its receive with ENETDOWN (a deaf lockstep controller sends
+    # nothing, so a send may or may not meet the down interface too)
+    assert health["tx_errors"].get("no_buffer", 0) >= 1 and health["rx_errors"].get("down", 0) >= 1, health
+    kinds = [e["error"] for e in health["first_events"]]
+    assert "tx_no_buffer" in kinds and "rx_down" in kinds, kinds
+    assert c["status"] == "fault" and "plant watchdog tripped" in c["reason"], c["reason"]
+    print(f"held {t_release - t_held:.2f} s wall; burst of {int(burst.sum())} Commands over {np.ptp(rx[burst]) * 1e3:.2f} ms, "
+          f"late (refused by tick) {p['late_commands']}, trip at {p['watchdog']['trips'][0]['tripped_at_s']:.3f} s; "
+          f"controller tx_errors {health['tx_errors']}, rx_errors {health['rx_errors']}, first events {health['first_events'][:4]}")

@@ -115,22 +115,50 @@ _CRTL_WARNING = ERR.CRTL_RX_WARNING | ERR.CRTL_TX_WARNING
 EVENTS_KEPT = 100
 
 
+def _failure_kind(exc: can.CanError) -> str:
+    """What a failed send or receive means: ``no_buffer`` (ENOBUFS: the TX queue is full), ``down`` (ENETDOWN,
+    ENODEV, ENXIO: the interface is down or gone), ``timeout`` (also python-can socketcan's "Transmit buffer full":
+    no room within the send's timeout), or ``other``."""
+    code = getattr(exc, "error_code", None) or getattr(exc, "errno", None)
+    text = str(exc).lower()
+    return ("no_buffer" if code == errno.ENOBUFS or "no buffer space" in text else
+            "down" if code in (errno.ENETDOWN, errno.ENODEV, errno.ENXIO) or "network is down" in text else
+            "timeout" if "timed out" in text or "timeout" in text or "transmit buffer full" in text else "other")
+
+
 class BusHealth:
-    """What a node's interface said about the bus: failed sends by kind, error frames by class with the simulated
-    time of the first ``EVENTS_KEPT``, and the controller's error state (active, warning, passive, bus_off)."""
+    """What a node's interface said about the bus: failed sends and receives by kind, error frames by class, the
+    simulated time of the first ``EVENTS_KEPT`` of these (a failure kind only when it starts, not at every tick it
+    goes on), and the controller's error state (active, warning, passive, bus_off)."""
 
     def __init__(self) -> None:
         self.tx_errors: Counter = Counter()
+        self.rx_errors: Counter = Counter()
         self.errors: Counter = Counter()
         self.events: list[dict[str, Any]] = []
         self.state = "active"
+        self._failing: set[str] = set()  # "tx:down", ...: failures going on, timed once when they start
 
-    def send_failed(self, exc: can.CanError) -> None:
-        code = getattr(exc, "error_code", None) or getattr(exc, "errno", None)
-        text = str(exc).lower()
-        kind = ("no_buffer" if code == errno.ENOBUFS or "no buffer space" in text else
-                "timeout" if "timed out" in text or "timeout" in text else "other")
-        self.tx_errors[kind] += 1
+    def send_failed(self, exc: can.CanError, t: float) -> None:
+        self._failed("tx", self.tx_errors, _failure_kind(exc), t)
+
+    def receive_failed(self, exc: can.CanError, t: float) -> None:
+        self._failed("rx", self.rx_errors, _failure_kind(exc), t)
+
+    def sent(self) -> None:
+        """A send went through: tx failures that follow are a new episode."""
+        if self._failing:
+            self._failing = {f for f in self._failing if not f.startswith("tx:")}
+
+    def _failed(self, way: str, counts: Counter, kind: str, t: float) -> None:
+        counts[kind] += 1
+        if f"{way}:{kind}" not in self._failing:
+            self._failing.add(f"{way}:{kind}")
+            self._event(t, f"{way}_{kind}")
+
+    def _event(self, t: float, what: str) -> None:
+        if len(self.events) < EVENTS_KEPT:
+            self.events.append({"t_s": round(t, 6), "error": what})
 
     def error_frame(self, frame: can.Message, t: float) -> None:
         """Count an error frame and follow the state it reports."""
@@ -148,12 +176,11 @@ class BusHealth:
             self.state = "active"
         for kind in kinds or ["other"]:
             self.errors[kind] += 1
-            if len(self.events) < EVENTS_KEPT:
-                self.events.append({"t_s": round(t, 6), "error": kind})
+            self._event(t, kind)
 
     def as_dict(self) -> dict[str, Any]:
-        return {"tx_errors": dict(self.tx_errors), "error_frames": dict(self.errors), "state": self.state,
-                "first_events": self.events}
+        return {"tx_errors": dict(self.tx_errors), "rx_errors": dict(self.rx_errors), "error_frames": dict(self.errors),
+                "state": self.state, "first_events": self.events}
 
 
 class NodeContext:
@@ -213,6 +240,7 @@ class NodeContext:
                     self.own_id_conflict = f"a second sender of {name} (0x{frame.arbitration_id:03X}), an ID only this node sends"
         except can.CanError as exc:  # the interface failed: silence for this node (its watchdog or timeout decides)
             self.codec.stats.rejected["rx_error"] += 1
+            self.health.receive_failed(exc, self.sim_time)
             self.last_bus_error = str(exc)
             time.sleep(max(0.0, min(timeout, 0.01)))
             return None
@@ -254,8 +282,9 @@ class NodeContext:
             self.bus.send(frame, timeout=0.01)
         except can.CanError as exc:  # ENOBUFS, no ACK, bus-off: the frame is lost, counted by kind; the node goes on
             self.codec.stats.rejected["tx_error"] += 1
-            self.health.send_failed(exc)
+            self.health.send_failed(exc, self.sim_time)
             return
+        self.health.sent()
         msg = self.codec.by_id.get(frame.arbitration_id)
         self.codec.stats.sent[msg.name if msg else "unknown"] += 1
 
