@@ -69,7 +69,8 @@ class ControllerNode(Node):
         self.skipped_backlog = 0
         self.stalled = False  # this process was stopped long enough for its feedback to go stale
         self.conflict: dict[str, Any] | None = None  # an ID conflict seen: when (simulated) and what
-        self.bus_off = False
+        self.bus_fault = False  # the bus_error fault taken (bus-off, or error-passive too long)
+        self.error_passive_limit = ctx.config.safety.error_passive_fault_s
         self._rx_time = 0.0
 
     def _send_status(self, mode: str) -> None:
@@ -87,8 +88,7 @@ class ControllerNode(Node):
         until = time.perf_counter() + timeout
         stale: tuple[int, tuple[int, int, int]] | None = None
         while not self.stop:
-            if self.ctx.health.errors["bus_off"] and not self.bus_off:
-                self._bus_off()
+            self._check_bus()
             remaining = 0.0 if stale else until - time.perf_counter()
             if remaining < 0:
                 return None
@@ -135,12 +135,23 @@ class ControllerNode(Node):
                 return done
         return None
 
-    def _bus_off(self) -> None:
-        """Its CAN interface went bus-off (it sent frames the bus did not accept, 32 errors or more): frames it
-        sends may not arrive, whatever it answers after the recovery; the 0 V fault with the reason."""
-        first = next((e["t_s"] for e in self.ctx.health.events if e["error"] == "bus_off"), self.ctl.tick * self.Ts)
-        self.bus_off = True
-        self.ctl.trip("bus_error", f"the controller's CAN interface went bus-off at t = {first:.3f} s")
+    def _check_bus(self) -> None:
+        """The 0 V fault (``bus_error``) with the reason when its CAN interface went bus-off (it sent frames the bus
+        did not accept, 32 errors or more: frames it sends may not arrive, whatever it answers after the recovery),
+        or stayed error-passive (128 or more) for ``safety.error_passive_fault_s`` of its ticks."""
+        health, now = self.ctx.health, self.ctl.tick * self.Ts
+        if self.bus_fault:
+            return
+        if health.errors["bus_off"]:
+            first = next((e["t_s"] for e in health.events if e["error"] == "bus_off"), now)
+            self.bus_fault = True
+            self.ctl.trip("bus_error", f"the controller's CAN interface went bus-off at t = {first:.3f} s")
+        elif (health.passive_since is not None and self.error_passive_limit
+              and now - health.passive_since >= self.error_passive_limit - 1e-9):
+            self.bus_fault = True
+            self.ctl.trip("bus_error", f"the controller's CAN interface error-passive since t = "
+                                       f"{health.passive_since:.3f} s (safety.error_passive_fault_s = "
+                                       f"{self.error_passive_limit:g} s)")
 
     def _conflict(self, k: int) -> None:
         """A second sender on the bus: the 0 V fault (the first fault's text stays), and PlantControl "disable" so

@@ -7,6 +7,7 @@ import sys
 import time
 
 import can
+import numpy as np
 import pytest
 
 from delta_hil.core.wire import ERR, frame_bits
@@ -198,3 +199,29 @@ def test_a_controller_whose_interface_goes_bus_off_faults_with_the_reason(tmp_pa
     assert kinds.index("error_warning") < kinds.index("error_passive") < kinds.index("bus_off") < kinds.index("restarted")
     assert health["error_frames"]["bus_off"] == 1 and r["bus"]["wire"]["nodes"]["controller"]["bus_off"] == 1
     assert all(abs(e["t_s"] - 1.0) < 0.01 for e in health["first_events"])  # stamped with the node's simulated time
+
+
+@pytest.mark.hil
+@pytest.mark.slow
+def test_a_controller_whose_interface_stays_error_passive_faults_after_the_limit(tmp_path):
+    """Bit errors on 15 % of the controller's transmissions: +8 per error, -1 per success (ISO 11898-1) climbs to
+    error-passive long before bus-off. Frames still get through, so the controller still runs its ticks; after
+    safety.error_passive_fault_s of them in error-passive it goes to its 0 V fault naming when it went passive."""
+    from delta_hil.app.cli import main
+    from delta_hil.core.telemetry import read_rows
+
+    cfg = tmp_path / "passive.toml"
+    cfg.write_text("[safety]\nerror_passive_fault_s = 0.05\n")
+    out = tmp_path / "passive"
+    code = main(["run", "--bus", "emulated", "--mode", "lockstep", "--duration", "1.5", "--out", str(out), "--no-plots",
+                 "--config", str(cfg), "--fault", "biterror:p=0.15,node=controller"])
+    r = json.loads((out / "report.json").read_text())
+    fault = r["controller_node"]["fault"]
+    assert code == 1 and fault.startswith("the controller's CAN interface error-passive since t = "), fault
+    since = float(fault.split("since t = ")[1].split(" s")[0])
+    passive = [e["t_s"] for e in r["bus"]["health"]["controller"]["first_events"] if e["error"] == "error_passive"]
+    assert any(abs(t - since) < 1e-6 for t in passive)  # the time of an error-passive error frame it read
+    codes = read_rows(out / "controller.rows")[1]["dac_code"]
+    running = np.flatnonzero(np.any(codes != 0, axis=1))
+    zero_from = (running[-1] + 1) * 1e-3  # 0 V from the fault to the end
+    assert since + 0.05 - 1e-3 <= zero_from <= since + 0.05 + 2e-3, (since, zero_from)

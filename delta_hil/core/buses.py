@@ -96,7 +96,8 @@ def tap_options(interface: Any, name: str) -> dict[str, Any]:
     checker): on ``udp_loopback`` room in the socket to catch up after a stall (8 MiB, capped by
     ``net.core.rmem_max``; the default 208 KiB holds about 0.1 s of the run's traffic), on the emulated wire a
     node of its own named ``name`` that acknowledges frames, as a logging adapter does unless set to listen only."""
-    return {"udp_loopback": {"receive_buffer_bytes": 8 << 20}, "emulated": {"node": name}}.get(str(interface), {})
+    options: dict[str, dict[str, Any]] = {"udp_loopback": {"receive_buffer_bytes": 8 << 20}, "emulated": {"node": name}}
+    return options.get(str(interface), {})
 
 
 def open_bus(config: dict[str, Any], can_filters: list[dict[str, int]] | None = None, **extra: Any) -> can.BusABC:

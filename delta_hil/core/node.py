@@ -137,6 +137,7 @@ class BusHealth:
         self.errors: Counter = Counter()
         self.events: list[dict[str, Any]] = []
         self.state = "active"
+        self.passive_since: float | None = None  # simulated time the interface went error-passive (None: it is not)
         self._failing: set[str] = set()  # "tx:down", ...: failures going on, timed once when they start
 
     def send_failed(self, exc: can.CanError, t: float) -> None:
@@ -174,6 +175,10 @@ class BusHealth:
             self.state = "bus_off"
         elif cls & ERR.RESTARTED:
             self.state = "active"
+        if self.state != "passive":
+            self.passive_since = None
+        elif self.passive_since is None:
+            self.passive_since = t
         for kind in kinds or ["other"]:
             self.errors[kind] += 1
             self._event(t, kind)

@@ -323,6 +323,9 @@ class SafetyParams(_Section):
                               "scale by default: never; set the rig's safe limit)", span=(1e-3, 100))
     e2e_fault_after: int = _f(5, "frames", doc="controller: this many rejected feedback frames in a row -> fault", span=(1, 1e6))
     feedback_timeout_s: float = _f(2.0, "s", doc="controller: no feedback for this long (wall time) once running -> fault", span=(1e-3, 1e5))
+    error_passive_fault_s: float = _f(0.1, "s", "nonnegative", doc="controller: its CAN interface error-passive for this "
+                                      "long (simulated time: its own ticks, so a deaf controller is left to "
+                                      "feedback_timeout_s) -> fault (bus_error); 0 disables", span=(0, 1e5))
 
     def _validate(self) -> None:
         if self.joint_min_deg >= self.joint_max_deg:
