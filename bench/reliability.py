@@ -33,7 +33,14 @@ SCENARIOS = [
     ("freeze_counter:msg=Feedback1,at=1.0", "lockstep", "Feedback1 alive counter frozen from 1 s"),
     ("flood:rate=2000,at=0.5,for=1", "lockstep", "2000 random frames/s for 1 s from a third node"),
     ("forge:v=5.3,at=1,for=2", "lockstep", "a second sender of Command from 1 s: valid CRC, counter one ahead, 5.3 V"),
+    # on the emulated 1 Mbit/s wire (the bus process applies these)
+    ("disconnect:node=controller,at=1.0", "lockstep", "the controller's wire cut at 1 s: no ACK, it hears nothing"),
+    ("disconnect:node=controller,at=1.0,for=0.05", "lockstep", "the controller's wire cut for 50 ms, then back"),
+    ("biterror:burst=40,node=controller,at=1.0", "lockstep", "40 bit errors in a row on the controller's frames: bus-off"),
+    ("biterror:p=0.15,node=controller", "lockstep", "bit errors on 15 % of the controller's frames: error-passive"),
+    ("busload:rate=2000", "realtime", "2000 background 8-byte frames/s from a third node (a quarter of the wire more)"),
 ]
+WIRE = {"biterror", "disconnect", "busload"}  # fault kinds that need the run's own emulated bus
 
 
 def reaction(r: dict) -> str:
@@ -53,6 +60,14 @@ def reaction(r: dict) -> str:
            **{f"controller {k}": v for k, v in r["bus"]["rejected"]["controller"].items()}}
     if rej:
         parts.append("rejected " + ", ".join(f"{v} {k}" for k, v in sorted(rej.items())))
+    for node, health in r["bus"].get("health", {}).items():
+        said = {**{f"tx {k}": v for k, v in (health.get("tx_errors") or {}).items()},
+                **{f"rx {k}": v for k, v in (health.get("rx_errors") or {}).items()},
+                **{k: v for k, v in (health.get("error_frames") or {}).items() if k in ("error_passive", "bus_off", "ack_error")}}
+        if said:
+            parts.append(f"{node} interface: " + ", ".join(f"{v} {k}" for k, v in sorted(said.items())))
+    if r["timing"].get("late_commands"):
+        parts.append(f"{r['timing']['late_commands']} Commands for past ticks refused")
     if r["timing"]["missed_commands"]:
         parts.append(f"{r['timing']['missed_commands']} missed ticks held the last command")
     return "; ".join(parts) or "nothing to do"
@@ -66,13 +81,14 @@ def main() -> None:
     print("|---|---|---|---|---|---|")
     for i, (spec, mode, what) in enumerate(SCENARIOS):
         out = Path(args.out) / f"{i:02d}"
+        bus = "emulated" if spec.split(":")[0] in WIRE else "loopback"
         with contextlib.redirect_stdout(io.StringIO()):
-            delta_hil(["run", "--mode", mode, "--duration", "2", "--out", str(out), "--no-plots", "--overwrite", "--command-timeout", "0.02",
-                       "--fault", spec])
+            delta_hil(["run", "--mode", mode, "--bus", bus, "--duration", "2", "--out", str(out), "--no-plots", "--overwrite",
+                       "--command-timeout", "0.02", "--fault", spec])
         r = json.loads((out / "report.json").read_text())
         trips = r["watchdog"]["trips"]
         safe = f"{1e3 * trips[0]['reaction_s']:.0f} ms" if trips else "-"
-        print(f"| `{spec}` ({what}) | {mode} | {reaction(r)} | {safe} | {r['status']} | {lost_anything(r, out)} |", flush=True)
+        print(f"| `{spec}` ({what}) | {mode}{', emulated wire' if bus == 'emulated' else ''} | {reaction(r)} | {safe} | {r['status']} | {lost_anything(r, out)} |", flush=True)
 
 
 def lost_anything(r: dict, out: Path) -> str:
