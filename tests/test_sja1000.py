@@ -10,6 +10,7 @@ import signal
 import subprocess
 import sys
 import time
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -152,3 +153,89 @@ def test_a_held_tx_queue_bursts_stale_commands_that_the_plant_refuses_and_can1_d
     print(f"held {t_release - t_held:.2f} s wall; burst of {int(burst.sum())} Commands over {np.ptp(rx[burst]) * 1e3:.2f} ms, "
           f"late (refused by tick) {p['late_commands']}, trip at {p['watchdog']['trips'][0]['tripped_at_s']:.3f} s; "
           f"controller tx_errors {health['tx_errors']}, rx_errors {health['rx_errors']}, first events {health['first_events'][:4]}")
+
+
+def _sh(fix: str) -> None:
+    """Run a fix line the doctor printed (as root in the guest: without its sudo)."""
+    for part in fix.split(";"):
+        subprocess.run(part.replace("sudo ", "").split(), check=True)
+
+
+def test_the_first_real_rig_run_checklist_step_by_step(tmp_path, capsys):
+    """docs/buses.md "Checklist for a first real-rig run", followed as a user would on can1, the plant emulator on
+    can0 standing in for the rig's I/O node (in real time on a rig; lockstep here: the guest is ten times slower)."""
+    import can
+
+    from delta_hil.core.protocol import Codec, load_database
+    checklist = (Path(__file__).parents[1] / "docs" / "buses.md").read_text().split("Checklist for a first real-rig run")[1]
+    for step in ("delta-hil doctor -c can0", "candump -L can0", "Start only `python -m controller`",
+                 "unknown keys are refused", '`trajectory.kind = "hold"` first, then `"point"`', "PlantControl \"enable\""):
+        assert step in " ".join(checklist.split()), step  # the test follows what the checklist says
+    # 1. the interface: left at the wrong bitrate, the doctor says so with the fix; after the fix it is ready
+    subprocess.run(["ip", "link", "set", "can1", "down"], check=True)
+    subprocess.run(["ip", "link", "set", "can1", "type", "can", "bitrate", "125000"], check=True)
+    subprocess.run(["ip", "link", "set", "can1", "up"], check=True)
+    try:
+        assert main(["doctor", "-c", "can1"]) == 1
+        out = capsys.readouterr().out
+        line = next(x for x in out.splitlines() if "bitrate 125000 bit/s" in x)
+        assert "more than the wire carries" in line, out
+        fix = out.split("bitrate 125000 bit/s")[1].split("sudo ", 1)[1].splitlines()[0]
+        _sh("sudo " + fix)
+        assert main(["doctor", "-c", "can1"]) == 0, capsys.readouterr().out
+    finally:
+        subprocess.run(["ip", "link", "set", "can1", "down"], check=False)
+        subprocess.run(["ip", "link", "set", "can1", "up", "type", "can", "bitrate", "1000000", "restart-ms", "100"], check=False)
+    # 2. the IDs: nothing on the bus sends the protocol's IDs before we start
+    ids = {m.frame_id for m in load_database().messages}
+    with can.Bus(interface="socketcan", channel="can1") as bus:
+        end, seen = time.monotonic() + 1.0, []
+        while time.monotonic() < end:
+            frame = bus.recv(0.1)
+            if frame is not None and frame.arbitration_id in ids:
+                seen.append(frame)
+    assert not seen
+    # 4. the configuration: a typo is refused with one line, the rig's file is accepted
+    bad = tmp_path / "typo.toml"
+    bad.write_text("[trajectory]\nknd = \"hold\"\n")
+    typo = subprocess.run([sys.executable, "-m", "controller", "-i", "socketcan", "-c", "can1", "--config", str(bad),
+                           "--out", str(tmp_path / "typo")], capture_output=True, text=True, timeout=120)
+    assert typo.returncode == 2 and "trajectory.knd" in typo.stderr and "Traceback" not in typo.stderr
+    # 3 + 5. only the controller on the rig's bus; first motion: hold, then point, then the paper's trajectory
+    for kind, seconds in (("hold", 0.3), ("point", 0.5), ("paper", 0.5)):
+        rig = tmp_path / f"rig-{kind}.toml"
+        rig.write_text(f"[trajectory]\nkind = \"{kind}\"\nhold_s = 0.1\nline_s = 0.3\n")
+        plant = _rig(tmp_path / kind / "plant", seconds)
+        ctl = subprocess.run([sys.executable, "-m", "controller", "-i", "socketcan", "-c", "can1", "-b", "1000000",
+                              "--config", str(rig), "--duration", str(seconds), "--start-timeout", "600",
+                              "--out", str(tmp_path / kind / "controller")], capture_output=True, text=True, timeout=1200)
+        assert ctl.returncode == 0 and plant.wait(timeout=120) == 0, (kind, ctl.stderr[-500:])
+        c = json.loads((tmp_path / kind / "controller" / "controller.json").read_text())
+        assert c["status"] == "completed" and c["bus"]["state"] == "active" and not c["bus"]["tx_errors"]
+    # 6. the watchdog: the controller killed mid-run, the rig stops by itself and stays off without an enable
+    plant = _rig(tmp_path / "kill" / "plant", 1.0)
+    ctl = subprocess.Popen([sys.executable, "-m", "controller", "-i", "socketcan", "-c", "can1", "--duration", "1.0",
+                            "--start-timeout", "600", "--out", str(tmp_path / "kill" / "controller")],
+                           stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    codec = Codec(load_database())
+    with can.Bus(interface="socketcan", channel="can1") as bus:  # the controller's Commands, by SocketCAN's local echo
+        end = time.monotonic() + 600
+        while time.monotonic() < end:
+            frame = bus.recv(1.0)
+            got = codec.decode(frame) if frame is not None else None
+            if got and got[0] == "Command" and got[1]["Tick"] >= 100:  # 0.1 s into the run
+                break
+    ctl.kill()
+    ctl.wait()
+    assert plant.wait(timeout=600) == 1
+    p = json.loads((tmp_path / "kill" / "plant" / "plant.json").read_text())
+    trip = p["watchdog"]["trips"][0]
+    assert p["status"] == "safe_state" and trip["reaction_s"] == pytest.approx(0.02) and "reenabled_at_s" not in trip
+
+
+def _rig(out, seconds):
+    """The rig's I/O node on can0: the plant emulator (a 50 ms wall-clock command wait: a dead controller is a miss)."""
+    out.parent.mkdir(parents=True, exist_ok=True)
+    return subprocess.Popen([sys.executable, "-m", "plant_emulator", "-i", "socketcan", "-c", "can0", "--mode", "lockstep",
+                             "--command-timeout", "0.05", "--duration", str(seconds), "--start-timeout", "600",
+                             "--out", str(out)], stdout=open(out.parent / "plant.log", "w"), stderr=subprocess.STDOUT)
