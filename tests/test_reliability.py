@@ -365,3 +365,44 @@ def test_failed_sends_and_receives_are_counted_by_kind_and_timed_when_they_start
     assert [(e["t_s"], e["error"]) for e in d["first_events"]] == [
         (0.3, "tx_no_buffer"), (0.5, "tx_no_buffer"), (0.6, "tx_down"), (0.6, "rx_down"), (0.7, "tx_timeout"),
         (0.8, "tx_other")]
+
+
+class _QueueBus(can.BusABC):
+    """A bus whose TX queue is full for the first ``full`` sends (ENOBUFS, as python-can's socketcan raises it)."""
+
+    def __init__(self, full: int, error: int = 105) -> None:
+        super().__init__(channel="test")
+        self.full, self.error, self.attempts, self.sent = full, error, 0, []
+
+    def send(self, msg, timeout=None):
+        self.attempts += 1
+        if self.attempts <= self.full:
+            raise can.CanOperationError("Failed to transmit: No buffer space available" if self.error == 105 else
+                                        "Failed to transmit: Network is down", self.error)
+        self.sent.append(msg)
+
+    def _recv_internal(self, timeout):
+        return None, False
+
+
+def test_a_full_queue_is_retried_within_one_sample_and_only_when_the_failure_is_new():
+    """The frame goes out when room comes within its useful time; a queue that stays full costs one sample once,
+    then each send fails at once (the node's loop goes on); a down interface is never retried."""
+    import errno
+
+    from delta_hil.core.node import BusHealth, send_while_useful
+    frame = can.Message(arbitration_id=0x100, data=bytes(8), is_extended_id=False)
+    bus, health = _QueueBus(full=3), BusHealth()
+    assert send_while_useful(bus, frame, health, 1.0, 0.5) and bus.sent == [frame] and bus.attempts == 4
+    assert health.tx_retries == 3 and not health.tx_errors  # room came in time: not a failure
+    bus, health = _QueueBus(full=10**9), BusHealth()
+    assert not send_while_useful(bus, frame, health, 0.001, 0.5)  # full for the whole sample: lost, counted
+    first = bus.attempts
+    assert first >= 2 and health.tx_errors == {"no_buffer": 1}
+    assert not send_while_useful(bus, frame, health, 1.0, 0.501) and bus.attempts == first + 1  # still full: at once
+    assert health.tx_errors == {"no_buffer": 2} and [e["error"] for e in health.events] == ["tx_no_buffer"]
+    bus, health = _QueueBus(full=1, error=errno.ENETDOWN), BusHealth()
+    assert not send_while_useful(bus, frame, health, 1.0, 0.5) and bus.attempts == 1 and health.tx_errors == {"down": 1}
+    bus_after = _QueueBus(full=0)
+    assert send_while_useful(bus_after, frame, health, 1.0, 0.6)  # the episode ends with a send that went through
+    assert not health.failing("tx")

@@ -551,7 +551,8 @@ def _collect(cfg: Config, out: Path, duration: float, procs, tap: _Tap, bus_conf
         "load_pct": round(100.0 * tap.bits / (seconds * 1_000_000), 2) if seconds > 0 else None,
         "not_in_log": _not_in_log(tap.frames, plant, ctl),
         # what each node's interface said: failed sends by kind, error frames by class, its last error state
-        "health": {name: {k: side.get("bus", {}).get(k) for k in ("tx_errors", "rx_errors", "error_frames", "state", "first_events")}
+        "health": {name: {k: side.get("bus", {}).get(k) for k in ("tx_errors", "tx_retries", "rx_errors", "error_frames", "state",
+                                                                     "first_events")}
                    for name, side in (("plant", plant), ("controller", ctl))},
     }
     if wire:  # the emulated wire measured the real load, per-node error counters and states

@@ -33,7 +33,8 @@ from .rt import RealtimeSetup, enter_realtime, leave_realtime, stop_with_launche
 from .run import RunSpec, RunSpecError, RunStatus, add_run_options, spec_from_args
 from .wire import ERR
 
-__all__ = ["NodeError", "node_parser", "NodeContext", "Node", "StopFlag", "arrival", "max_rss_mb"]
+__all__ = ["NodeError", "node_parser", "NodeContext", "Node", "StopFlag", "BusHealth", "send_while_useful", "arrival",
+           "max_rss_mb"]
 
 T = TypeVar("T")
 
@@ -133,6 +134,7 @@ class BusHealth:
 
     def __init__(self) -> None:
         self.tx_errors: Counter = Counter()
+        self.tx_retries = 0  # sends retried because the TX queue was full (see send_while_useful)
         self.rx_errors: Counter = Counter()
         self.errors: Counter = Counter()
         self.events: list[dict[str, Any]] = []
@@ -145,6 +147,10 @@ class BusHealth:
 
     def receive_failed(self, exc: can.CanError, t: float) -> None:
         self._failed("rx", self.rx_errors, _failure_kind(exc), t)
+
+    def failing(self, way: str) -> bool:
+        """A failure of sends (``"tx"``) or receives (``"rx"``) is going on."""
+        return any(f.startswith(f"{way}:") for f in self._failing)
 
     def sent(self) -> None:
         """A send went through: tx failures that follow are a new episode."""
@@ -184,8 +190,36 @@ class BusHealth:
             self._event(t, kind)
 
     def as_dict(self) -> dict[str, Any]:
-        return {"tx_errors": dict(self.tx_errors), "rx_errors": dict(self.rx_errors), "error_frames": dict(self.errors),
+        return {"tx_errors": dict(self.tx_errors), "tx_retries": self.tx_retries, "rx_errors": dict(self.rx_errors),
+                "error_frames": dict(self.errors),
                 "state": self.state, "first_events": self.events}
+
+
+RETRY_PAUSE_S = 100e-6  #: between attempts to send a frame the TX queue had no room for
+
+
+def send_while_useful(bus: can.BusABC, frame: can.Message, health: BusHealth, useful_s: float, t: float) -> bool:
+    """Send ``frame``; True when it went out.
+
+    A full TX queue (ENOBUFS, python-can's "Transmit buffer full") is retried for at most ``useful_s`` (one
+    sample: the next tick brings a fresh frame of each per-tick message, and a status frame's next cycle is its
+    retry), and only when the queue was not already failing: in a lasting outage each send fails at once and the
+    node's loop goes on. Any other failure (the interface down, bus-off, no ACK) is not retried. A failed send is
+    counted in ``health`` by kind at simulated time ``t``."""
+    end = time.perf_counter() + useful_s
+    retry = not health.failing("tx")
+    while True:
+        try:
+            bus.send(frame, timeout=max(0.0, end - time.perf_counter()) if retry else None)
+        except can.CanError as exc:
+            if retry and _failure_kind(exc) in ("no_buffer", "timeout") and time.perf_counter() + RETRY_PAUSE_S < end:
+                health.tx_retries += 1
+                time.sleep(RETRY_PAUSE_S)
+                continue
+            health.send_failed(exc, t)
+            return False
+        health.sent()
+        return True
 
 
 class NodeContext:
@@ -283,13 +317,8 @@ class NodeContext:
             self._put(f)
 
     def _put(self, frame: can.Message) -> None:
-        try:
-            self.bus.send(frame, timeout=0.01)
-        except can.CanError as exc:  # ENOBUFS, no ACK, bus-off: the frame is lost, counted by kind; the node goes on
-            self.codec.stats.rejected["tx_error"] += 1
-            self.health.send_failed(exc, self.sim_time)
-            return
-        self.health.sent()
+        if not send_while_useful(self.bus, frame, self.health, self.config.timing.sample_time_s, self.sim_time):
+            self.codec.stats.rejected["tx_error"] += 1  # lost, counted by kind in health; the node goes on
         msg = self.codec.by_id.get(frame.arbitration_id)
         self.codec.stats.sent[msg.name if msg else "unknown"] += 1
 
