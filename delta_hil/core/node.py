@@ -118,12 +118,12 @@ EVENTS_KEPT = 100
 
 def _failure_kind(exc: can.CanError) -> str:
     """What a failed send or receive means: ``no_buffer`` (ENOBUFS: the TX queue is full), ``down`` (ENETDOWN,
-    ENODEV, ENXIO: the interface is down or gone), ``timeout`` (also python-can socketcan's "Transmit buffer full":
+    ENODEV, ENXIO, the emulated bus process gone: the interface is down or gone), ``timeout`` (also python-can socketcan's "Transmit buffer full":
     no room within the send's timeout), or ``other``."""
     code = getattr(exc, "error_code", None) or getattr(exc, "errno", None)
     text = str(exc).lower()
     return ("no_buffer" if code == errno.ENOBUFS or "no buffer space" in text else
-            "down" if code in (errno.ENETDOWN, errno.ENODEV, errno.ENXIO) or "network is down" in text else
+            "down" if code in (errno.ENETDOWN, errno.ENODEV, errno.ENXIO) or "network is down" in text or "has gone" in text else
             "timeout" if "timed out" in text or "timeout" in text or "transmit buffer full" in text else "other")
 
 
