@@ -284,13 +284,23 @@ class BusServer:
             self.wire.detach(c.name)
 
     def _read(self, c: _Client) -> None:
-        try:
-            packet = c.sock.recv(4096)
-        except OSError:
-            packet = b""
-        if not packet:
-            self._drop(c)
-            return
+        """Take in every packet the client has queued (a node's Feedback1 and Feedback2 come back to back: taken
+        in together, they reach the wire and their receivers in one pass)."""
+        flags = 0
+        while True:
+            try:
+                packet = c.sock.recv(4096, flags)
+            except BlockingIOError:
+                return
+            except OSError:
+                packet = b""
+            if not packet:
+                self._drop(c)
+                return
+            self._packet(c, packet)
+            flags = socket.MSG_DONTWAIT
+
+    def _packet(self, c: _Client, packet: bytes) -> None:
         kind = packet[:1]
         if kind == b"H":
             hello = json.loads(packet[1:])
