@@ -13,7 +13,7 @@ import sys
 from collections.abc import Sequence
 from dataclasses import replace
 from pathlib import Path
-from typing import NoReturn
+from typing import Any, NoReturn
 
 import can
 import numpy as np
@@ -22,7 +22,7 @@ from controller.laws import law_names, resolve_law
 from controller.observer import HurwitzError
 from delta_hil.core.buses import BusError, add_bus_options, open_bus, resolve_bus, tap_options
 from delta_hil.core.kinematics import UnreachablePoseError
-from delta_hil.core.params import Config, ConfigError, load_config
+from delta_hil.core.params import Config, ConfigError, load_config, load_plant_overlay, plant_config
 from delta_hil.core.protocol import Codec, ProtocolError, load_database
 from delta_hil.core.run import RunSpec, RunSpecError, RunStatus, add_run_options, spec_from_args
 from delta_hil.core.telemetry import GROUPS
@@ -78,6 +78,9 @@ def _positive(text: str) -> float:
 def _add_experiment_options(ap: argparse.ArgumentParser) -> None:
     """Options shared by ``sim`` and ``run``; they override the configuration file."""
     ap.add_argument("--config", help="TOML configuration file (both nodes load the same one)")
+    ap.add_argument("--plant-config", metavar="FILE",
+                    help="TOML overlay for the plant alone: a rig that differs from the controller's nominal model "
+                         "([robot], [drive], [amplifier], timing.delay_s: its real delay)")
     ap.add_argument("--controller", metavar="LAW",
                     help=f"control law: {', '.join(law_names())} or package.module:Class (default gpi-smith)")
     ap.add_argument("--delay-ms", type=float, help="input delay in ms, a whole number of samples (default 10)")
@@ -124,6 +127,19 @@ def experiment_config(args: argparse.Namespace) -> Config:
         raise UsageError(f"the input delay ({cfg.timing.delay_samples * Ts * 1e3:g} ms) must be shorter than the run "
                          f"({duration:g} s): no command would reach the rig")
     return cfg
+
+
+def plant_overlay_of(args: argparse.Namespace, cfg: Config) -> dict[str, dict[str, Any]] | None:
+    """``--plant-config``: the overlay for the plant alone, checked against ``cfg`` (None without the option)."""
+    if args.plant_config is None:
+        return None
+    overlay = load_plant_overlay(args.plant_config, cfg)
+    rig = plant_config(cfg, overlay)
+    duration = args.duration if args.duration is not None else cfg.trajectory.default_duration_s
+    if rig.timing.delay_samples * rig.timing.sample_time_s >= duration:
+        raise UsageError(f"the plant's input delay ({rig.timing.delay_s * 1e3:g} ms, --plant-config) must be shorter "
+                         f"than the run ({duration:g} s): no command would reach the rig")
+    return overlay
 
 
 
@@ -207,8 +223,9 @@ def _sim(args: argparse.Namespace) -> int:
 
     cfg = experiment_config(args)
     _check_sim_memory(args.duration if args.duration is not None else cfg.trajectory.default_duration_s, cfg.timing.sample_time_s)
+    overlay = plant_overlay_of(args, cfg)
     folder = RunFolder(args.out, "sim", args.overwrite)
-    result = simulate(cfg, args.duration)
+    result = simulate(cfg, args.duration, overlay)
     report = summarise(result, mode="in-process")
     files = write_run(folder.create(), result, report, plots=not args.no_plots)
     print_summary(report, files)
@@ -241,7 +258,9 @@ def _run(args: argparse.Namespace) -> int:
     folder = RunFolder(args.out, "run", args.overwrite)
     bus_config, choice = resolve_bus(args, fresh_loopback_port=True)
     print(f"bus: {bus_config.get('interface')} {bus_config.get('channel')} ({choice})", flush=True)
-    report, files = launch(cfg, replace(spec, bus=bus_config), faults, folder, log_name, choice, plots=not args.no_plots)
+    overlay = plant_overlay_of(args, cfg)
+    report, files = launch(cfg, replace(spec, bus=bus_config), faults, folder, log_name, choice, plots=not args.no_plots,
+                           plant_overlay=overlay)
     print_summary(report, files)
     if "stopped_by" in report:  # Ctrl-C 130, SIGTERM 143: what shells and CI expect of an interrupted command
         return 128 + int(signal.Signals[report["stopped_by"]])

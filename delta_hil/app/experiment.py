@@ -17,7 +17,7 @@ from typing import Any
 import numpy as np
 
 from controller.loop import Controller
-from delta_hil.core.params import Config
+from delta_hil.core.params import Config, plant_config
 from delta_hil.core.run import RunStatus
 from delta_hil.core.telemetry import Telemetry, TelemetrySource, write_csv
 from plant_emulator.plant import Plant
@@ -32,13 +32,14 @@ DIVERGED_ERROR_DEG = 45.0
 class RunResult:
     """What a run produced: telemetry, how it ended, and timing."""
 
-    config: Config
+    config: Config  # the controller's (and, without a plant overlay, the plant's)
     telemetry: TelemetrySource
     status: RunStatus = RunStatus.COMPLETED
     reason: str = ""
     ended_at_s: float | None = None
     wall_s: float = 0.0
     extra: dict[str, Any] = field(default_factory=dict)
+    plant_overlay: dict[str, dict[str, Any]] | None = None  # what the plant's configuration changed (--plant-config)
 
 
 def _check_divergence(telemetry: Telemetry, k: int) -> str:
@@ -48,16 +49,18 @@ def _check_divergence(telemetry: Telemetry, k: int) -> str:
     return ""
 
 
-def simulate(config: Config, duration_s: float | None = None) -> RunResult:
+def simulate(config: Config, duration_s: float | None = None,
+             plant_overlay: dict[str, dict[str, Any]] | None = None) -> RunResult:
     """In-process closed loop (``delta-hil sim``); ends by the plant's own rule (:meth:`Plant.step_checked`), a
     controller fault, or a tracking error past :data:`DIVERGED_ERROR_DEG` (a rule of the simulator: the plant
-    node does not know the reference)."""
+    node does not know the reference). ``plant_overlay`` (``--plant-config``): what the rig has that the controller's
+    nominal model (``config``) does not know (its masses, friction, real delay, ...; see :func:`plant_config`)."""
     t0 = time.perf_counter()
     ctl = Controller(config, duration_s)
-    plant = Plant(config)
+    plant = Plant(plant_config(config, plant_overlay))
     ticks = int(round(ctl.duration_s / ctl.Ts))
     tel = Telemetry(ticks, ctl.Ts)
-    result = RunResult(config, tel)
+    result = RunResult(config, tel, plant_overlay=plant_overlay or None)
     t_loop = time.perf_counter()
     for k in range(ticks):
         codes = ctl.step_counts(plant.counts)
@@ -144,6 +147,10 @@ def summarise(result: RunResult, mode: str = "in-process") -> dict[str, Any]:
     }
     report["plant"] = {"max_constraint_drift_m": result.extra["max_constraint_drift_m"]}
     report["config"] = cfg.to_dict()
+    if result.plant_overlay:  # the plant is not the controller's nominal model: what differs, and the real delay
+        plant_cfg = plant_config(cfg, result.plant_overlay)
+        report["plant_config"] = {"overlay": result.plant_overlay, "config": plant_cfg.to_dict(),
+                                  "delay_ms": plant_cfg.timing.delay_samples * plant_cfg.timing.sample_time_s * 1e3}
     return report
 
 

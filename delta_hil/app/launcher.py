@@ -32,7 +32,7 @@ from tqdm import tqdm
 from delta_hil.core.buses import BusError, open_bus, tap_options
 from delta_hil.core.faults import WIRE_KINDS, FaultSpec
 from delta_hil.core.node import max_rss_mb
-from delta_hil.core.params import Config, dump_config
+from delta_hil.core.params import Config, dump_config, plant_config
 from delta_hil.core.protocol import Codec, check_config_against_dbc, frame_bits_worst_case, load_database, worst_case_bus_load
 from delta_hil.core.rt import LAUNCHER_PID_ENV
 from delta_hil.core.run import RunSpec, RunStatus
@@ -236,9 +236,10 @@ class _Forge(_ThirdNode):
 
 
 def launch(cfg: Config, spec: RunSpec, faults: list[FaultSpec], folder: RunFolder, log_name: str, bus_choice: str,
-           plots: bool = True) -> tuple[dict[str, Any], list[Path]]:
+           plots: bool = True, plant_overlay: dict[str, dict[str, Any]] | None = None) -> tuple[dict[str, Any], list[Path]]:
     """Run one HIL experiment with a validated configuration and run specification (``spec.bus`` resolved);
-    returns the report and the files written."""
+    returns the report and the files written. ``plant_overlay`` (``--plant-config``): the plant node gets the
+    configuration with it applied (``RUN/plant_config.toml``), the controller keeps ``cfg`` as its nominal model."""
     t_launch = time.time()
     codec = Codec(load_database(spec.dbc))
     bus_config = spec.bus
@@ -248,6 +249,8 @@ def launch(cfg: Config, spec: RunSpec, faults: list[FaultSpec], folder: RunFolde
                            "start the nodes by hand with it")
     _check_load(codec, bus_config)
     check_config_against_dbc(cfg, codec.db)
+    rig = plant_config(cfg, plant_overlay)
+    check_config_against_dbc(rig, codec.db)
     on_wire = [f for f in faults if f.kind in WIRE_KINDS]
     if on_wire and not _own_wire(bus_config):
         raise BusError(f"--fault {on_wire[0].text}: faults on the wire need the run's own emulated bus (--bus emulated)")
@@ -265,10 +268,13 @@ def launch(cfg: Config, spec: RunSpec, faults: list[FaultSpec], folder: RunFolde
             shutil.rmtree(out, ignore_errors=True)
             raise
     (out / "config.toml").write_text(dump_config(cfg))
+    if plant_overlay:
+        (out / "plant_config.toml").write_text(dump_config(rig))
     (out / "run.json").write_text(spec.to_json())
     duration = spec.duration_s if spec.duration_s is not None else cfg.trajectory.default_duration_s
     log_path = out / log_name
-    common = ["--spec", str(out / "run.json"), "--config", str(out / "config.toml"), "--out", str(out)]
+    common = ["--spec", str(out / "run.json"), "--out", str(out)]
+    configs = {"controller": out / "config.toml", "plant": out / ("plant_config.toml" if plant_overlay else "config.toml")}
     tap = _Tap(codec)
     if spec.mode == "realtime":
         recorder = _Recorder(tap_bus, [can.Logger(str(log_path)), tap])
@@ -290,7 +296,8 @@ def launch(cfg: Config, spec: RunSpec, faults: list[FaultSpec], folder: RunFolde
         for name, module in (("controller", "controller"), ("plant", "plant_emulator")):
             with open(out / f"{name}.log", "w") as log:
                 # -P: the nodes import what this interpreter imports, not a source tree in the current folder
-                procs[name] = subprocess.Popen([sys.executable, "-P", "-m", module, *common], stdout=log, stderr=subprocess.STDOUT,
+                procs[name] = subprocess.Popen([sys.executable, "-P", "-m", module, *common, "--config", str(configs[name])],
+                                               stdout=log, stderr=subprocess.STDOUT,
                                                stdin=subprocess.DEVNULL, env=_node_env())
         aborted = _supervise(procs, tap, duration, cfg.timing.sample_time_s)
     except KeyboardInterrupt:
@@ -309,7 +316,8 @@ def launch(cfg: Config, spec: RunSpec, faults: list[FaultSpec], folder: RunFolde
     wall = time.perf_counter() - t_start
     print("  collecting the run: report.json, telemetry.csv" + (", figures" if plots else ""), flush=True)
     extra: list[Path] = []
-    result, report = _collect(cfg, out, duration, procs, tap, bus_config, bus_choice, log_path, aborted, wall, t_launch, extra)
+    result, report = _collect(cfg, out, duration, procs, tap, bus_config, bus_choice, log_path, aborted, wall, t_launch, extra,
+                              plant_overlay)
     report["faults"] = _fault_report(faults, out)
     if stopped_by is not None:
         report["stopped_by"] = stopped_by.name  # the command line exits 128 + its number, as shells do
@@ -496,7 +504,8 @@ def _read_json(path: Path) -> dict[str, Any]:
 
 
 def _collect(cfg: Config, out: Path, duration: float, procs, tap: _Tap, bus_config, choice: str, log_path: Path,
-             aborted: str, wall: float, t_launch: float, files: list[Path]) -> tuple[RunResult, dict[str, Any]]:
+             aborted: str, wall: float, t_launch: float, files: list[Path],
+             plant_overlay: dict[str, dict[str, Any]] | None = None) -> tuple[RunResult, dict[str, Any]]:
     """Merge the nodes' results into one RunResult and its report (``t_launch``: wall clock when the launch began);
     figures it draws are added to ``files``."""
     plant, ctl = _read_json(out / "plant.json"), _read_json(out / "controller.json")
@@ -517,7 +526,8 @@ def _collect(cfg: Config, out: Path, duration: float, procs, tap: _Tap, bus_conf
     if not plant:
         status, reason = RunStatus.FAULT, f"the plant wrote no results (status {procs.get('plant') and procs['plant'].returncode}); see plant.log"
     window_lo = cfg.trajectory.constant_speed_s if cfg.trajectory.kind == "paper" and n * Ts > cfg.trajectory.constant_speed_s else 0.0
-    result = RunResult(cfg, rows, status=status, reason=reason, ended_at_s=None if status == RunStatus.COMPLETED else n * Ts, wall_s=wall)
+    result = RunResult(cfg, rows, status=status, reason=reason, ended_at_s=None if status == RunStatus.COMPLETED else n * Ts, wall_s=wall,
+                       plant_overlay=plant_overlay or None)
     result.extra.update(b0=ctl.get("b0", [math.nan] * 3), max_constraint_drift_m=plant.get("max_constraint_drift_m"),
                         window_s=[window_lo, n * Ts])
     report = summarise(result, mode=plant.get("mode", "unknown"))

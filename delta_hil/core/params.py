@@ -28,6 +28,9 @@ from typing import Any
 
 __all__ = [
     "ConfigError",
+    "PLANT_OVERLAY",
+    "load_plant_overlay",
+    "plant_config",
     "RobotParams",
     "DriveParams",
     "AmplifierParams",
@@ -423,17 +426,53 @@ def dump_config(cfg: Config) -> str:
     return "\n".join(lines)
 
 
+def _read_toml(path: str | Path, what: str) -> dict[str, Any]:
+    p = Path(path)
+    try:
+        return tomllib.loads(p.read_text())
+    except FileNotFoundError:
+        raise ConfigError(f"{what} {p} does not exist") from None
+    except (OSError, UnicodeDecodeError) as exc:
+        raise ConfigError(f"{what} {p} cannot be read: {exc}") from None
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(f"{what} {p} is not valid TOML: {exc}") from None
+
+
 def load_config(path: str | Path | None) -> Config:
     """Load a TOML configuration file; ``None`` gives the defaults."""
     if path is None:
         return Config()
-    p = Path(path)
+    return Config.from_dict(_read_toml(path, "configuration file"))
+
+
+#: what a plant overlay may change (section: keys, None for all): the rig's physics and its real input delay. The
+#: sample time, the DAQ (it must match the DBC), the safety settings and the controller's sections are one for both.
+PLANT_OVERLAY: dict[str, tuple[str, ...] | None] = {"robot": None, "drive": None, "amplifier": None,
+                                                     "timing": ("delay_s", "substeps")}
+
+
+def plant_config(base: Config, overlay: dict[str, dict[str, Any]] | None) -> Config:
+    """The plant's configuration in a model-mismatch run: ``base`` (the controller's nominal model) with
+    ``overlay`` applied (None or empty: ``base``). ConfigError (one line) for a section or key the plant may not
+    change (:data:`PLANT_OVERLAY`), an unknown key or a value out of range."""
+    if not overlay:
+        return base
+    for name, values in overlay.items():
+        if name not in PLANT_OVERLAY or not isinstance(values, dict):
+            raise ConfigError(f"[{name}] cannot differ between plant and controller; "
+                              f"accepted: {', '.join(f'[{s}]' for s in PLANT_OVERLAY)}")
+        keys = PLANT_OVERLAY[name]
+        if keys is not None and (bad := sorted(set(values) - set(keys))):
+            raise ConfigError(f"{name}.{bad[0]} cannot differ between plant and controller; "
+                              f"accepted in [{name}]: {', '.join(keys)}")
+    return base.replace(**overlay)
+
+
+def load_plant_overlay(path: str | Path, base: Config) -> dict[str, dict[str, Any]]:
+    """A ``--plant-config`` TOML file: the overlay, checked against ``base`` (see :func:`plant_config`)."""
+    data = _read_toml(path, "plant configuration file")
     try:
-        data = tomllib.loads(p.read_text())
-    except FileNotFoundError:
-        raise ConfigError(f"configuration file {p} does not exist") from None
-    except (OSError, UnicodeDecodeError) as exc:
-        raise ConfigError(f"configuration file {p} cannot be read: {exc}") from None
-    except tomllib.TOMLDecodeError as exc:
-        raise ConfigError(f"configuration file {p} is not valid TOML: {exc}") from None
-    return Config.from_dict(data)
+        plant_config(base, data)
+    except ConfigError as exc:
+        raise ConfigError(f"plant configuration {path}: {exc}") from None
+    return data
