@@ -34,7 +34,7 @@ from delta_hil.core.params import ConfigError
 if TYPE_CHECKING:
     from .loop import Controller
 
-__all__ = ["ControlLaw", "Estimate", "GPISmith", "ADRC", "PD", "BUILTIN_LAWS", "ENTRY_POINT_GROUP",
+__all__ = ["ControlLaw", "Estimate", "GPISmith", "ADRC", "PD", "GPIPredictor", "BUILTIN_LAWS", "ENTRY_POINT_GROUP",
            "law_names", "resolve_law"]
 
 ENTRY_POINT_GROUP = "delta_hil.laws"
@@ -164,8 +164,10 @@ class PD(ControlLaw):
         return v, pred
 
 
+from .predictor import GPIPredictor  # noqa: E402 - it builds on ControlLaw, above
+
 #: the laws of this package, by name
-BUILTIN_LAWS: dict[str, type[ControlLaw]] = {cls.name: cls for cls in (GPISmith, ADRC, PD)}
+BUILTIN_LAWS: dict[str, type[ControlLaw]] = {cls.name: cls for cls in (GPISmith, ADRC, PD, GPIPredictor)}
 
 
 def _entry_point_laws() -> dict[str, object]:

@@ -139,13 +139,15 @@ class GPIObserver:
 
     Parameters: chain order ``n``, internal-model order ``p``, input gains ``b0``
     (one per channel), designed continuous poles ``poles`` (one array of
-    n + 1 + p per channel, see :func:`poles_pairs`), sample time ``Ts`` [s] and
-    ``method`` ("zoh" or "euler"). Update form: predictor,
+    n + 1 + p per channel, see :func:`poles_pairs`), sample time ``Ts`` [s],
+    ``method`` ("zoh" or "euler") and an optional modelled ``damping`` a per
+    channel [1/s]: y^(n) = -a y^(n-1) + b0 v + psi (the back-EMF and viscous
+    friction a controller knows). Update form: predictor,
     x_{k+1} = Phi x_k + Gamma v_k + L (y0_k - x0_k).
     """
 
     def __init__(self, n: int, p: int, b0: Sequence[float], poles: Sequence[Sequence[complex]], Ts: float,
-                 method: str = "zoh") -> None:
+                 method: str = "zoh", damping: Sequence[float] | None = None) -> None:
         if n < 1 or p < 1:
             raise ValueError(f"chain order n and model order p must be >= 1, got n={n}, p={p}")
         if method not in ("zoh", "euler"):
@@ -166,10 +168,13 @@ class GPIObserver:
         C = np.zeros((1, N))
         C[0, 0] = 1.0
         blocks, gus, gys = [], [], []
-        for b0, zr in zip(self.b0, mapped):
+        self.damping = np.zeros(m) if damping is None else np.asarray(damping, dtype=float)
+        for b0, zr, a in zip(self.b0, mapped, self.damping):
             B = np.zeros((N, 1))
             B[n, 0] = b0
-            Ad, Bd = discretise(A, B, Ts, method)
+            Aj = A.copy()
+            Aj[n, n] = -a
+            Ad, Bd = discretise(Aj, B, Ts, method)
             # y0 is the controller's trapezoidal integral of the sampled output, so model exactly
             # that: y0_{k+1} = y0_k + Ts/2 (y_k + y_{k+1}), with y_{k+1} from the model's next row
             Ad[0] = Ts / 2 * (Ad[1] + np.eye(N)[1])

@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import math
 
+from delta_hil.core.dynamics import friction_torque
 from delta_hil.core.params import AmplifierParams, DriveParams
 
 __all__ = ["Drive", "Amplifier"]
@@ -36,9 +37,7 @@ class Drive:
 
     def friction(self, omega: float) -> float:
         """Coulomb + Stribeck + viscous friction torque opposing omega [N m]."""
-        p = self.params
-        x = omega / p.stribeck_velocity
-        return (p.coulomb + (p.stribeck_peak - p.coulomb) * math.exp(-x * x)) * math.tanh(omega / p.smoothing_velocity) + p.viscous * omega
+        return friction_torque(self.params, omega)
 
     def ripple(self, theta: float) -> float:
         """Gear-mesh ripple torque at link angle theta [N m]."""

@@ -94,7 +94,8 @@ class PlantNode(Node):
         self.max_codes = cfg.safety.max_command_v / lsb
         self.implausible: list[dict[str, Any]] = []  # the first OVERRUNS_KEPT implausible commands (all are counted)
         self.implausible_count = 0
-        self.last_received = (0, 0, 0)  # the last command that passed E2E and the tick check, plausible or not
+        # the last command that passed E2E and the tick check, plausible or not (None before the first)
+        self.last_received: tuple[int, int, int] | None = None
         self.enable_requests = 0
         self.plant.disable()
 
@@ -189,7 +190,8 @@ class PlantNode(Node):
         the last applied command and the last one received (a single corrupted frame whose CRC was recomputed
         jumps away from both; a stream that moved on, after a corrupted frame that was small enough to pass,
         agrees with its own previous frame). 0 V on all joints, the safe state a faulting controller sends, is
-        always plausible."""
+        always plausible; the run's first command is held to ``safety.max_command_v`` only (a law that starts
+        with its gravity feed-forward steps from the FIFO's 0 V to the holding voltage at once)."""
         if not any(codes):
             return ""
         lsb, step = self.ctx.config.daq.dac_lsb_v, self.max_step_codes
@@ -197,6 +199,8 @@ class PlantNode(Node):
             if abs(codes[j]) > self.max_codes:
                 return f"joint {j + 1} at {codes[j] * lsb:+.3f} V (safety.max_command_v {self.max_codes * lsb:g} V)"
         applied, received = self.last_codes, self.last_received
+        if received is None:
+            return ""
         if any(abs(c - a) > step for c, a in zip(codes, applied)) and any(abs(c - r) > step for c, r in zip(codes, received)):
             j = max(range(3), key=lambda i: abs(codes[i] - applied[i]))
             return (f"joint {j + 1} {applied[j] * lsb:+.3f} -> {codes[j] * lsb:+.3f} V in one sample "

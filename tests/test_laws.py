@@ -35,7 +35,7 @@ def user_law(tmp_path, monkeypatch):
 
 def test_the_registry_supplies_the_names_and_the_dbc_table_has_each():
     table = choices(load_database(), "ControllerStatus", "Law")
-    assert list(BUILTIN_LAWS) == ["gpi-smith", "adrc", "pd"] and law_names()[:3] == ["gpi-smith", "adrc", "pd"]
+    assert list(BUILTIN_LAWS) == ["gpi-smith", "adrc", "pd", "gpi-predictor"] and law_names()[:4] == list(BUILTIN_LAWS)
     for name, cls in BUILTIN_LAWS.items():
         assert resolve_law(name) is cls and cls.dbc_name in table
     assert ControlLaw.dbc_name == "custom" and "custom" in table

@@ -172,7 +172,7 @@ def test_the_fast_profile_2_crc_equals_cantools_bit_for_bit(pair):
 
 def test_value_tables_come_from_the_dbc():
     db = load_database()
-    assert choices(db, "ControllerStatus", "Law") == ("gpi-smith", "adrc", "pd", "custom")
+    assert choices(db, "ControllerStatus", "Law") == ("gpi-smith", "adrc", "pd", "custom", "gpi-predictor")
     assert choices(db, "ControllerStatus", "FaultCode") == ("none", "feedback_missing", "measurement_invalid", "e2e", "plant_lost",
                                                             "id_conflict", "bus_error")
     assert choices(db, "PlantStatus", "Watchdog") == ("armed", "tripped", "disabled")

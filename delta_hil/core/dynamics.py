@@ -20,9 +20,17 @@ from collections.abc import Sequence
 import numpy as np
 
 from .kinematics import Geometry, _vec3, solve3
-from .params import RobotParams
+from .params import DriveParams, RobotParams
 
-__all__ = ["DeltaDynamics"]
+__all__ = ["DeltaDynamics", "friction_torque"]
+
+
+def friction_torque(p: DriveParams, omega: float) -> float:
+    """Coulomb + Stribeck + viscous friction torque opposing the link speed omega [N m] (the plant's model; a
+    controller uses it with its nominal parameters as feed-forward)."""
+    x = omega / p.stribeck_velocity
+    return (p.coulomb + (p.stribeck_peak - p.coulomb) * math.exp(-x * x)) * math.tanh(omega / p.smoothing_velocity) \
+        + p.viscous * omega
 
 
 class DeltaDynamics:
@@ -43,18 +51,28 @@ class DeltaDynamics:
             tau: Sequence[float], f_ext: Sequence[float] = (0.0, 0.0, 0.0)):
         """(theta_ddot, p_dot, p_ddot) as float tuples, for a pose p consistent with theta."""
         J, pd, jdw = self.geometry.velocity_terms(theta, theta_dot, p)
+        tdd = solve3(self._mass(J), self._torques(theta, J, jdw, tau, f_ext))
+        t0, t1, t2 = tdd
+        (a0, a1, a2), (b0, b1, b2), (c0, c1, c2) = J
+        pdd = (a0 * t0 + a1 * t1 + a2 * t2 + jdw[0], b0 * t0 + b1 * t1 + b2 * t2 + jdw[1], c0 * t0 + c1 * t1 + c2 * t2 + jdw[2])
+        return tdd, pd, pdd
+
+    def _torques(self, theta, J, jdw, tau, f_ext):
+        """M theta_ddot [N m]: the motors' tau, the arms' gravity, and the platform's gravity, inertial force of
+        J_dot theta_dot and external force through J^T."""
         mt, G = self.m_t, self.G_a
         fx, fy, fz = f_ext[0] - mt * jdw[0], f_ext[1] - mt * jdw[1], f_ext[2] - mt * (jdw[2] + self.g)
         (a0, a1, a2), (b0, b1, b2), (c0, c1, c2) = J
-        rhs = (
-            tau[0] - G * math.cos(theta[0]) + a0 * fx + b0 * fy + c0 * fz,
-            tau[1] - G * math.cos(theta[1]) + a1 * fx + b1 * fy + c1 * fz,
-            tau[2] - G * math.cos(theta[2]) + a2 * fx + b2 * fy + c2 * fz,
-        )
-        tdd = solve3(self._mass(J), rhs)
-        t0, t1, t2 = tdd
-        pdd = (a0 * t0 + a1 * t1 + a2 * t2 + jdw[0], b0 * t0 + b1 * t1 + b2 * t2 + jdw[1], c0 * t0 + c1 * t1 + c2 * t2 + jdw[2])
-        return tdd, pd, pdd
+        return (tau[0] - G * math.cos(theta[0]) + a0 * fx + b0 * fy + c0 * fz,
+                tau[1] - G * math.cos(theta[1]) + a1 * fx + b1 * fy + c1 * fz,
+                tau[2] - G * math.cos(theta[2]) + a2 * fx + b2 * fy + c2 * fz)
+
+    def bias(self, theta: Sequence[float], theta_dot: Sequence[float], p: Sequence[float]):
+        """(M, tau_bias) at (theta, theta_dot) with p consistent with theta: the mass matrix [kg m^2] and the motor
+        torques that cancel gravity and the velocity terms [N m], so that M theta_ddot = tau - tau_bias."""
+        J, _, jdw = self.geometry.velocity_terms(theta, theta_dot, p)
+        q = self._torques(theta, J, jdw, (0.0, 0.0, 0.0), (0.0, 0.0, 0.0))
+        return self._mass(J), (-q[0], -q[1], -q[2])
 
     def _mass(self, J):
         """I 1 + m_t J^T J (symmetric, unrolled)."""

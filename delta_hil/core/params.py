@@ -37,6 +37,7 @@ __all__ = [
     "DAQParams",
     "TimingParams",
     "ControllerParams",
+    "PredictorParams",
     "TrajectoryParams",
     "SafetyParams",
     "Config",
@@ -281,6 +282,25 @@ class ControllerParams(_Section):
 
 
 @dataclass(frozen=True)
+class PredictorParams(_Section):
+    """The ``gpi-predictor`` law (../docs/laws.md): decoupling input map, model feed-forward, a damped GPI observer
+    and a prediction re-anchored on its estimate over the inputs already sent. Defaults: the measured design."""
+
+    _name = "predictor"
+    input_map: str = _f("matrix-reference", "", "any", doc="v from u: the nominal mass matrix along the reference "
+                        "(M(theta*) at the previewed tick), at the start pose (M(theta_0)), or the scalar effective b0",
+                        choices=("matrix-reference", "matrix-start", "scalar"))
+    feedforward: bool = _f(True, "", "any", doc="model feed-forward: gravity, velocity terms, nominal friction and back-EMF "
+                           "along the reference")
+    damping: bool = _f(True, "", "any", doc="model the back-EMF and viscous damping in observer and predictor")
+    observer_omega: float = _f(60.0, "rad/s", doc="observer poles (s + observer_omega)^(3 + model_order); the study's 50 "
+                               "missed the 20 ms joint target by 0.0001 deg, 60 measured better at every delay", span=(1e-3, 1e4))
+    model_order: int = _f(2, "1", doc="observer internal-model order p", span=(1, 8))
+    omega_c: float = _f(8.0, "rad/s", doc="closed-loop natural frequency (k0 = omega_c^2)", span=(1e-3, 1e4))
+    zeta_c: float = _f(1.0, "1", doc="closed-loop damping (k1 = 2 zeta_c omega_c)", span=(1e-3, 1000))
+
+
+@dataclass(frozen=True)
 class TrajectoryParams(_Section):
     """The paper's experiment: hold, line, smoothly started circle (timing assumed)."""
 
@@ -342,6 +362,7 @@ _SECTIONS = {
     "daq": DAQParams,
     "timing": TimingParams,
     "controller": ControllerParams,
+    "predictor": PredictorParams,
     "trajectory": TrajectoryParams,
     "safety": SafetyParams,
 }
@@ -357,6 +378,7 @@ class Config:
     daq: DAQParams = field(default_factory=DAQParams)
     timing: TimingParams = field(default_factory=TimingParams)
     controller: ControllerParams = field(default_factory=ControllerParams)
+    predictor: PredictorParams = field(default_factory=PredictorParams)
     trajectory: TrajectoryParams = field(default_factory=TrajectoryParams)
     safety: SafetyParams = field(default_factory=SafetyParams)
 

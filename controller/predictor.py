@@ -1,0 +1,177 @@
+"""``gpi-predictor``: a law that holds sub-millimetre tracking up to 100 ms of input delay on this rig.
+
+The design of ../shared/notes/delay-robust-control.md (why the paper's scheme
+stops near 20 ms: the part of psi driven by the other joints' commands cannot
+be predicted), per tick k with the delay d samples, every reference quantity
+taken at tick k + d (preview), kt = eta N K1 / Ra and M the nominal mass
+matrix with the reflected rotor inertia N^2 J_m:
+
+1. input map (decoupling and model feed-forward):
+   v = K2 N w* + [M(theta*) u + tau_bias(theta*, w*) + tau_fric(w*)] / kt,
+   so the nominal model's joint accelerations at the reference are u;
+2. what was applied, from the volts after the rails and the DAC:
+   u_app = M^-1 (kt (v_app - K2 N w*) - tau_bias - tau_fric), kept for the
+   tick it acts at (the first d: the FIFO's zero volts, so the arms' sag is known);
+3. a GPI observer per joint with the damping modelled:
+   w' = -a_i (w - w*) + u_app + z1, z1..zp a polynomial model of the rest,
+   a = diag of A = (kt K2 N + viscous) M^-1(theta_0), poles (s + omega_o)^(3 + p)
+   (omega_o = 60 rad/s, p = 2);
+4. the observer updated with the newest measurement first, then the state
+   predicted from k + 1 to k + d over the d - 1 inputs already sent, through
+   theta' = w, w' = -A (w - w*) + u + psi_rest with the full 3x3 A and
+   psi_rest = z1 + (A - diag a)(w_hat - w*) held (exact ZOH kernels, one
+   matrix product per tick);
+5. u = theta*'' - psi_p - k1 (w_p - w*) - k0 (theta_p - theta*) at k + d,
+   psi_p = psi_rest - A (w_p - w*).
+
+Options (``[predictor]`` in the configuration): the input map
+(``matrix-reference``, ``matrix-start``, ``scalar`` with the effective b0),
+``feedforward`` and ``damping`` on or off, the observer's poles and order, the
+gains. The controller uses only its encoder counts, its own commands, the
+nominal model of its configuration and the known delay.
+"""
+from __future__ import annotations
+
+import numpy as np
+
+from delta_hil.core.dynamics import DeltaDynamics, friction_torque
+
+from .laws import ControlLaw, Estimate, Triple
+from .observer import GPIObserver, discretise, poles_real
+
+__all__ = ["GPIPredictor"]
+
+
+class GPIPredictor(ControlLaw):
+    """Decoupling input map, model feed-forward, damped GPI observer, prediction re-anchored on its estimate."""
+
+    name = dbc_name = "gpi-predictor"
+
+    def __init__(self, ctl) -> None:
+        super().__init__(ctl)
+        cfg, dp, pp = ctl.config, ctl.config.drive, ctl.config.predictor
+        self.options = pp
+        self.dyn = DeltaDynamics(cfg.robot, rotor_inertia=dp.N**2 * dp.J_m)
+        self.kt = dp.eta * dp.N * dp.K1 / dp.Ra  # link torque per armature volt at standstill [N m/V]
+        self.emf = dp.K2 * dp.N  # back-EMF volts per link rad/s
+        self.drive = dp
+        p0 = self._pose(0)
+        M0 = np.array(self.dyn.bias(p0[0], (0.0, 0.0, 0.0), p0[3])[0])
+        self.M0 = tuple(tuple(r) for r in M0)
+        self.A = (self.kt * self.emf + dp.viscous) * np.linalg.inv(M0) if pp.damping else np.zeros((3, 3))
+        a = np.diag(self.A).copy()
+        self.a = tuple(a.tolist())
+        self.A_off = self.A - np.diag(a)  # the coupling the observer's per-joint model leaves to psi
+        Ts, d = ctl.Ts, ctl.d
+        size = 3 + pp.model_order
+        poles = poles_real(pp.observer_omega, size).tolist()
+        self.observer = GPIObserver(2, pp.model_order, [1.0, 1.0, 1.0], [poles] * 3, Ts, "zoh", damping=a.tolist())
+        self._obs_in = np.zeros(6)
+        # prediction over H = d - 1 samples of x = [theta, w], x' = F x + G (u + A w* + psi_rest)
+        F = np.zeros((6, 6))
+        F[:3, 3:] = np.eye(3)
+        F[3:, 3:] = -self.A
+        G = np.zeros((6, 3))
+        G[3:, :] = np.eye(3)
+        Phi, Gam = discretise(F, G, Ts)
+        self.H = H = max(0, d - 1)
+        self.PhiH = np.linalg.matrix_power(Phi, H)
+        kernels = [np.linalg.matrix_power(Phi, H - 1 - i) @ Gam for i in range(H)]
+        self.K = np.hstack(kernels) if H else np.zeros((6, 0))  # (6, 3H): inputs in time order
+        self.S = sum(kernels, np.zeros((6, 3)))  # the held psi_rest over the horizon
+        self.k1, self.k0 = 2.0 * pp.zeta_c * pp.omega_c, pp.omega_c**2
+        if pp.input_map == "scalar":
+            b0 = ctl.b0 if ctl.config.controller.b0 == "effective" else self._effective_b0(M0)
+            self.M_scalar = tuple(tuple(self.kt / b0[i] if i == j else 0.0 for j in range(3)) for i in range(3))
+
+    def _effective_b0(self, M0: np.ndarray) -> list[float]:
+        return (self.kt * np.diag(np.linalg.inv(M0))).tolist()
+
+    def _pose(self, k: int):
+        return self.ctl.reference.row(k)
+
+    # -- the input map along the reference -------------------------------------
+    def _map(self, k: int) -> tuple[tuple, tuple, Triple, Triple]:
+        """(M, M^-1, volts offset, w*) of the input map at tick k: v = offset + M u / kt."""
+        th, w, _, p = self._pose(k)
+        opt = self.options
+        M, bias = self.dyn.bias(th, w, p)
+        if opt.input_map == "matrix-start":
+            M = self.M0
+        elif opt.input_map == "scalar":
+            M = self.M_scalar
+        Mi = np.linalg.inv(np.array(M))
+        if opt.feedforward:
+            dp, kt = self.drive, self.kt
+            off = tuple(self.emf * w[j] + (bias[j] + friction_torque(dp, w[j])) / kt for j in range(3))
+        else:
+            off = (0.0, 0.0, 0.0)
+        return M, tuple(tuple(r) for r in Mi.tolist()), off, w
+
+    def _u_applied(self, k: int, v: Triple) -> tuple[float, float, float]:
+        """The acceleration the nominal model gives for the volts ``v`` applied at tick k."""
+        M, Mi, off, _ = self._maps[k % self.R]
+        kt = self.kt
+        t = [kt * (v[j] - off[j]) for j in range(3)]
+        return (Mi[0][0] * t[0] + Mi[0][1] * t[1] + Mi[0][2] * t[2],
+                Mi[1][0] * t[0] + Mi[1][1] * t[1] + Mi[1][2] * t[2],
+                Mi[2][0] * t[0] + Mi[2][1] * t[1] + Mi[2][2] * t[2])
+
+    def reset(self) -> None:
+        c = self.ctl
+        d = c.d
+        self.R = R = d + 1
+        self.observer.reset(c.theta_start)
+        self._maps: list = [None] * R  # the input map of ticks k .. k+d
+        self._u = [(0.0, 0.0, 0.0)] * R  # u_app of ticks k .. k+d (by tick mod R)
+        self._w = np.zeros((2 * R, 3))  # u_app + A w* of those ticks, twice: the horizon is one slice
+        for j in range(d):  # the FIFO starts with zero volts: what they do, as the nominal model sees it
+            self._maps[j] = self._map(j)
+            self._store(j, self._u_applied(j, (0.0, 0.0, 0.0)))
+        self.predicted = np.concatenate((np.asarray(c.theta_start), np.zeros(3)))
+
+    def _store(self, k: int, u: Triple) -> None:
+        i = k % self.R
+        self._u[i] = u
+        w = self._maps[i][3]
+        row = np.asarray(u) + self.A @ np.asarray(w)
+        self._w[i] = row
+        self._w[i + self.R] = row
+
+    def _update_observer(self, k: int) -> None:
+        """The observer from tick k to k + 1: the input applied over [k, k + 1] and the output integral y0_k."""
+        u, w = self._u[k % self.R], self._maps[k % self.R][3]
+        inp, a, y0 = self._obs_in, self.a, self.ctl.y0
+        inp[0], inp[1], inp[2] = u[0] + a[0] * w[0], u[1] + a[1] * w[1], u[2] + a[2] * w[2]
+        inp[3], inp[4], inp[5] = y0[0], y0[1], y0[2]
+        self.observer.update(inp)
+
+    def volts(self, k: int, theta: Triple, est: Estimate) -> tuple[list[float], list[float]]:
+        c, d = self.ctl, self.ctl.d
+        if d:
+            self._update_observer(k)  # the newest measurement first; the prediction starts at k + 1
+        x = self.observer.states
+        th_hat, w_hat, z1 = x[:, 1], x[:, 2], x[:, 3]
+        w_now = np.asarray(c.reference.row(k + 1 if d else k)[1])  # where the estimate is: tick k + 1 (k without delay)
+        psi_rest = z1 + self.A_off @ (w_hat - w_now)
+        if self.H:
+            s = (k + 1) % self.R
+            pred = self.PhiH @ np.concatenate((th_hat, w_hat)) + self.K @ self._w[s:s + self.H].ravel() + self.S @ psi_rest
+        else:
+            pred = np.concatenate((th_hat, w_hat))
+        self.predicted = pred  # [theta, w] the law expects at tick k + d
+        self._maps[(k + d) % self.R] = m = self._map(k + d)
+        M, _, off, _ = m
+        th_r, w_r, a_r, _ = c.reference.row(k + d)
+        psi_p = psi_rest - self.A @ (pred[3:] - np.asarray(w_r))
+        u = [a_r[j] - psi_p[j] - self.k1 * (pred[3 + j] - w_r[j]) - self.k0 * (pred[j] - th_r[j]) for j in range(3)]
+        kt = self.kt
+        v = [off[j] + (M[j][0] * u[0] + M[j][1] * u[1] + M[j][2] * u[2]) / kt for j in range(3)]
+        return v, psi_p.tolist()
+
+    def applied(self, k: int, v_applied: Triple) -> None:
+        d = self.ctl.d
+        self._store(k + d, self._u_applied(k + d, v_applied))
+        if not d:  # no delay: the command just computed acts over [k, k + 1]
+            self._update_observer(k)
+
