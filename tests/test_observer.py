@@ -115,3 +115,28 @@ def test_discretisation_equals_scipy_signal_bit_for_bit(method, N):
         Ad, Bd, *_ = cont2discrete((A, B, np.eye(1, N), np.zeros((1, 1))), 1e-3, method=method)
         ad, bd = discretise(A, B, 1e-3, method)
         assert np.array_equal(ad, Ad) and np.array_equal(bd, Bd)
+
+
+def test_a_damped_observer_is_exact_on_the_damped_chain_with_a_constant_disturbance():
+    """theta'' = -a theta' + b0 v + psi with psi constant (degree 0 < p): integrated exactly in closed form over each
+    held sample, the damped observer's estimates converge to the state and psi; the undamped one does not."""
+    a, b0, psi, Ts = 5.2, 1.0, -40.0, TS
+    damped = GPIObserver(2, 2, [b0], [poles_real(60.0, 5)], Ts, damping=[a])
+    plain = GPIObserver(2, 2, [b0], [poles_real(60.0, 5)], Ts)
+    for obs in (damped, plain):
+        obs.reset([0.2])
+    y0, th, om = 0.0, 0.2, 0.0
+    for k in range(4000):
+        v = 3.0 * math.sin(2.0 * k * Ts)
+        for obs in (damped, plain):
+            obs.update(np.array([v, y0]))
+        f = b0 * v + psi  # theta'' = -a om + f over the sample: om(s) = f/a + (om - f/a) e^(-a s)
+        e = math.exp(-a * Ts)
+        om_next = f / a + (om - f / a) * e
+        th_next = th + f / a * Ts + (om - f / a) * (1.0 - e) / a
+        # y0: the controller's trapezoid of the samples
+        y0 += 0.5 * Ts * (th + th_next)
+        th, om = th_next, om_next
+    assert damped.output(0)[0] == pytest.approx(th, abs=1e-9) and damped.output(1)[0] == pytest.approx(om, abs=1e-7)
+    assert damped.z[0][0] == pytest.approx(psi, abs=1e-6 * abs(psi))
+    assert abs(plain.z[0][0] - psi) > 1e-3 * abs(psi)  # the damping is then part of what it must estimate
