@@ -1,6 +1,6 @@
 """Median and p99 wall time of one controller tick for all three joints.
 
-    python bench/controller_step.py [--controller gpi-smith|adrc|pd] [--seconds S]
+    python bench/controller_step.py [--controller gpi-smith|adrc|pd|gpi-predictor] [--delay-ms T] [--seconds S]
 
 One tick = counter unwrapping, reference lookup, observer, predictor, law,
 rail limiting and DAC quantisation. The controller drives the virtual rig
@@ -15,6 +15,7 @@ import time
 
 import numpy as np
 
+from controller.laws import BUILTIN_LAWS
 from controller.loop import Controller
 from delta_hil.app.experiment import simulate
 from delta_hil.core.params import Config
@@ -23,10 +24,11 @@ from plant_emulator.plant import Plant
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--controller", default="gpi-smith", choices=["gpi-smith", "adrc", "pd"])
+    ap.add_argument("--controller", default="gpi-smith", choices=list(BUILTIN_LAWS))
+    ap.add_argument("--delay-ms", type=float, default=10.0)
     ap.add_argument("--seconds", type=float, default=15.0)
     args = ap.parse_args()
-    cfg = Config().replace(controller={"law": args.controller})
+    cfg = Config().replace(controller={"law": args.controller}, timing={"delay_s": args.delay_ms * 1e-3})
     ctl, plant = Controller(cfg, args.seconds), Plant(cfg)
     n = int(args.seconds / cfg.timing.sample_time_s)
     times = np.empty(n)
@@ -37,7 +39,7 @@ def main() -> None:
         times[k] = time.perf_counter() - t0
         counts = plant.step_codes(codes)
     us = times[100:] * 1e6
-    print(f"controller tick ({args.controller}) over {us.size} ticks: median {np.median(us):.1f} us, "
+    print(f"controller tick ({args.controller}, T = {args.delay_ms:g} ms) over {us.size} ticks: median {np.median(us):.1f} us, "
           f"p99 {np.percentile(us, 99):.1f} us, max {us.max():.1f} us")
     result = simulate(cfg)
     print(f"delta-hil sim, default {result.telemetry.n * cfg.timing.sample_time_s:g} s experiment: "

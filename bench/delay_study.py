@@ -3,7 +3,8 @@
     python bench/delay_study.py [--out DIR] [--delays 0,10,20,50,100] [--jobs 2]
 
 Variants: gpi-smith (paper form, paper b0), gpi-smith with preview and
-effective b0, adrc (paper b0) and pd. Prints a Markdown table (the one in
+effective b0, adrc (paper b0), pd, gpi-predictor and its ablation (each row
+one ``[predictor]`` option changed). Prints a Markdown table (the one in
 README) and writes DIR/delay_study.json and DIR/delay_study.png.
 """
 from __future__ import annotations
@@ -17,17 +18,24 @@ from delta_hil.app.experiment import simulate, summarise
 from delta_hil.core.params import Config
 from delta_hil.app.plots import plot_delay_study
 
-VARIANTS = {
-    "gpi-smith (paper)": {"law": "gpi-smith"},
-    "gpi-smith + preview + effective b0": {"law": "gpi-smith", "preview": True, "b0": "effective"},
-    "adrc (no predictor)": {"law": "adrc"},
-    "pd + gravity ff": {"law": "pd"},
+PREDICTOR = {"controller": {"law": "gpi-predictor"}}
+#: per variant, the configuration sections it changes
+VARIANTS: dict[str, dict[str, dict]] = {
+    "gpi-smith (paper)": {"controller": {"law": "gpi-smith"}},
+    "gpi-smith + preview + effective b0": {"controller": {"law": "gpi-smith", "preview": True, "b0": "effective"}},
+    "adrc (no predictor)": {"controller": {"law": "adrc"}},
+    "pd + gravity ff": {"controller": {"law": "pd"}},
+    "**gpi-predictor**": PREDICTOR,
+    "gpi-predictor, input map M(theta_0)": {**PREDICTOR, "predictor": {"input_map": "matrix-start"}},
+    "gpi-predictor, scalar effective b0": {**PREDICTOR, "predictor": {"input_map": "scalar"}},
+    "gpi-predictor without feed-forward": {**PREDICTOR, "predictor": {"feedforward": False}},
+    "gpi-predictor without the damping": {**PREDICTOR, "predictor": {"damping": False}},
 }
 
 
 def one(args: tuple[str, float]) -> dict:
     variant, delay_ms = args
-    cfg = Config().replace(controller=VARIANTS[variant], timing={"delay_s": delay_ms * 1e-3})
+    cfg = Config().replace(**VARIANTS[variant], timing={"delay_s": delay_ms * 1e-3})
     rep = summarise(simulate(cfg))
     tr = rep.get("tracking", {})
     return {"variant": variant, "delay_ms": delay_ms, "status": rep["status"], "ended_at_s": rep.get("ended_at_s"),

@@ -31,10 +31,12 @@ from typing import TYPE_CHECKING, ClassVar, NamedTuple
 from delta_hil.core.dynamics import DeltaDynamics
 from delta_hil.core.params import ConfigError
 
+from .observer import GPIObserver
+
 if TYPE_CHECKING:
     from .loop import Controller
 
-__all__ = ["ControlLaw", "Estimate", "GPISmith", "ADRC", "PD", "GPIPredictor", "BUILTIN_LAWS", "ENTRY_POINT_GROUP",
+__all__ = ["ControlLaw", "Estimate", "estimate_of", "GPISmith", "ADRC", "PD", "GPIPredictor", "BUILTIN_LAWS", "ENTRY_POINT_GROUP",
            "law_names", "resolve_law"]
 
 ENTRY_POINT_GROUP = "delta_hil.laws"
@@ -50,6 +52,13 @@ class Estimate(NamedTuple):
     z: tuple[list[float], list[float], list[float]]
 
 
+def estimate_of(observer: GPIObserver) -> Estimate:
+    """A GPI observer bank's state as an :class:`Estimate` (plain floats)."""
+    xs, N = observer.x.tolist(), observer.size
+    return Estimate((xs[1], xs[N + 1], xs[2 * N + 1]), (xs[2], xs[N + 2], xs[2 * N + 2]),
+                    (xs[3:N], xs[N + 3:2 * N], xs[2 * N + 3:3 * N]))
+
+
 class ControlLaw:
     """One control law for the three joints. Subclass it, set ``name``, implement :meth:`volts`.
 
@@ -63,6 +72,8 @@ class ControlLaw:
     name: ClassVar[str] = ""
     #: its entry in the DBC's ControllerStatus.Law value table
     dbc_name: ClassVar[str] = "custom"
+    #: True: the law runs an observer of its own (:meth:`estimate`); the loop's shared GPI observer is then not run
+    own_observer: ClassVar[bool] = False
 
     def __init__(self, ctl: Controller) -> None:
         self.ctl = ctl
@@ -76,6 +87,10 @@ class ControlLaw:
 
     def applied(self, k: int, v_applied: Triple) -> None:
         """The volts the plant will really apply for tick k (after the rails and the DAC)."""
+
+    def estimate(self) -> Estimate:
+        """The estimate of a law with ``own_observer`` (for :meth:`volts` and the telemetry)."""
+        raise NotImplementedError
 
 
 class GPISmith(ControlLaw):

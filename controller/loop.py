@@ -22,7 +22,7 @@ from delta_hil.core.dynamics import DeltaDynamics
 from delta_hil.core.kinematics import inverse_kinematics
 from delta_hil.core.params import Config, ConfigError
 
-from .laws import ControlLaw, Estimate, resolve_law
+from .laws import ControlLaw, estimate_of, resolve_law
 from .observer import GPIObserver, poles_from_coefficients, poles_pairs, poles_real, taylor_weights
 from .trajectory import CartesianPath, JointReference, ReferenceTable
 
@@ -179,22 +179,23 @@ class Controller:
         if k:  # output integral (Remark 1), trapezoidal
             half = 0.5 * Ts
             self.y0 = [self.y0[j] + half * (theta[j] + self.theta_prev[j]) for j in range(3)]
-        xs = self.observer.x.tolist()
-        N = self.observer.size
-        est = Estimate((xs[1], xs[N + 1], xs[2 * N + 1]), (xs[2], xs[N + 2], xs[2 * N + 2]),
-                       (xs[3:N], xs[N + 3:2 * N], xs[2 * N + 3:3 * N]))
-        v, psi_pred = self.strategy.volts(k, theta, est)
+        law = self.strategy
+        est = law.estimate() if law.own_observer else estimate_of(self.observer)
+        v, psi_pred = law.volts(k, theta, est)
+        if law.own_observer:  # its estimate after the law's own update, for the telemetry
+            est = law.estimate()
         self.theta_prev = theta
         self.theta_hat, self.omega_hat = est.theta, est.omega
         self.psi_now = (est.z[0][0], est.z[1][0], est.z[2][0])
         self.psi_pred, self.v_cmd = (psi_pred[0], psi_pred[1], psi_pred[2]), (v[0], v[1], v[2])
         codes, v_app = self._output(v)
-        self.strategy.applied(k, v_app)
+        law.applied(k, v_app)
         self.hist_v[k % (d + 1)] = v_app
-        inp = self._obs_in
-        inp[0:3] = self.hist_v[(k - d) % (d + 1)]
-        inp[3:6] = self.y0
-        self.observer.update(inp)
+        if not law.own_observer:
+            inp = self._obs_in
+            inp[0:3] = self.hist_v[(k - d) % (d + 1)]
+            inp[3:6] = self.y0
+            self.observer.update(inp)
         return codes
 
     def signals(self, k: int) -> dict[str, tuple[float, ...]]:

@@ -35,6 +35,7 @@ from __future__ import annotations
 import numpy as np
 
 from delta_hil.core.dynamics import DeltaDynamics, friction_torque
+from delta_hil.core.kinematics import solve3
 
 from .laws import ControlLaw, Estimate, Triple
 from .observer import GPIObserver, discretise, poles_real
@@ -46,6 +47,7 @@ class GPIPredictor(ControlLaw):
     """Decoupling input map, model feed-forward, damped GPI observer, prediction re-anchored on its estimate."""
 
     name = dbc_name = "gpi-predictor"
+    own_observer = True
 
     def __init__(self, ctl) -> None:
         super().__init__(ctl)
@@ -62,6 +64,7 @@ class GPIPredictor(ControlLaw):
         a = np.diag(self.A).copy()
         self.a = tuple(a.tolist())
         self.A_off = self.A - np.diag(a)  # the coupling the observer's per-joint model leaves to psi
+        self._A = tuple(tuple(r) for r in self.A.tolist())
         Ts, d = ctl.Ts, ctl.d
         size = 3 + pp.model_order
         poles = poles_real(pp.observer_omega, size).tolist()
@@ -78,7 +81,10 @@ class GPIPredictor(ControlLaw):
         self.PhiH = np.linalg.matrix_power(Phi, H)
         kernels = [np.linalg.matrix_power(Phi, H - 1 - i) @ Gam for i in range(H)]
         self.K = np.hstack(kernels) if H else np.zeros((6, 0))  # (6, 3H): inputs in time order
-        self.S = sum(kernels, np.zeros((6, 3)))  # the held psi_rest over the horizon
+        # the state at k + 1 and the held psi_rest, in one product: [Phi^H | sum of the kernels] (6 x 9)
+        self.PS = np.hstack((self.PhiH, sum(kernels, np.zeros((6, 3)))))
+        self._A_off = tuple(tuple(r) for r in self.A_off.tolist())
+        self._start = np.zeros(9)
         self.k1, self.k0 = 2.0 * pp.zeta_c * pp.omega_c, pp.omega_c**2
         if pp.input_map == "scalar":
             b0 = ctl.b0 if ctl.config.controller.b0 == "effective" else self._effective_b0(M0)
@@ -91,8 +97,8 @@ class GPIPredictor(ControlLaw):
         return self.ctl.reference.row(k)
 
     # -- the input map along the reference -------------------------------------
-    def _map(self, k: int) -> tuple[tuple, tuple, Triple, Triple]:
-        """(M, M^-1, volts offset, w*) of the input map at tick k: v = offset + M u / kt."""
+    def _map(self, k: int) -> tuple[tuple, Triple, Triple]:
+        """(M, volts offset, w*) of the input map at tick k: v = offset + M u / kt (plain floats)."""
         th, w, _, p = self._pose(k)
         opt = self.options
         M, bias = self.dyn.bias(th, w, p)
@@ -100,22 +106,20 @@ class GPIPredictor(ControlLaw):
             M = self.M0
         elif opt.input_map == "scalar":
             M = self.M_scalar
-        Mi = np.linalg.inv(np.array(M))
         if opt.feedforward:
-            dp, kt = self.drive, self.kt
-            off = tuple(self.emf * w[j] + (bias[j] + friction_torque(dp, w[j])) / kt for j in range(3))
+            dp, kt, emf = self.drive, self.kt, self.emf
+            off = (emf * w[0] + (bias[0] + friction_torque(dp, w[0])) / kt,
+                   emf * w[1] + (bias[1] + friction_torque(dp, w[1])) / kt,
+                   emf * w[2] + (bias[2] + friction_torque(dp, w[2])) / kt)
         else:
             off = (0.0, 0.0, 0.0)
-        return M, tuple(tuple(r) for r in Mi.tolist()), off, w
+        return M, off, w
 
-    def _u_applied(self, k: int, v: Triple) -> tuple[float, float, float]:
+    def _u_applied(self, k: int, v: Triple) -> Triple:
         """The acceleration the nominal model gives for the volts ``v`` applied at tick k."""
-        M, Mi, off, _ = self._maps[k % self.R]
+        M, off, _ = self._maps[k % self.R]
         kt = self.kt
-        t = [kt * (v[j] - off[j]) for j in range(3)]
-        return (Mi[0][0] * t[0] + Mi[0][1] * t[1] + Mi[0][2] * t[2],
-                Mi[1][0] * t[0] + Mi[1][1] * t[1] + Mi[1][2] * t[2],
-                Mi[2][0] * t[0] + Mi[2][1] * t[1] + Mi[2][2] * t[2])
+        return solve3(M, (kt * (v[0] - off[0]), kt * (v[1] - off[1]), kt * (v[2] - off[2])))
 
     def reset(self) -> None:
         c = self.ctl
@@ -128,46 +132,60 @@ class GPIPredictor(ControlLaw):
         for j in range(d):  # the FIFO starts with zero volts: what they do, as the nominal model sees it
             self._maps[j] = self._map(j)
             self._store(j, self._u_applied(j, (0.0, 0.0, 0.0)))
-        self.predicted = np.concatenate((np.asarray(c.theta_start), np.zeros(3)))
+        self.predicted = [*c.theta_start, 0.0, 0.0, 0.0]
 
     def _store(self, k: int, u: Triple) -> None:
         i = k % self.R
         self._u[i] = u
-        w = self._maps[i][3]
-        row = np.asarray(u) + self.A @ np.asarray(w)
+        w, A = self._maps[i][2], self._A
+        row = (u[0] + A[0][0] * w[0] + A[0][1] * w[1] + A[0][2] * w[2],
+               u[1] + A[1][0] * w[0] + A[1][1] * w[1] + A[1][2] * w[2],
+               u[2] + A[2][0] * w[0] + A[2][1] * w[1] + A[2][2] * w[2])
         self._w[i] = row
         self._w[i + self.R] = row
 
     def _update_observer(self, k: int) -> None:
         """The observer from tick k to k + 1: the input applied over [k, k + 1] and the output integral y0_k."""
-        u, w = self._u[k % self.R], self._maps[k % self.R][3]
+        u, w = self._u[k % self.R], self._maps[k % self.R][2]
         inp, a, y0 = self._obs_in, self.a, self.ctl.y0
         inp[0], inp[1], inp[2] = u[0] + a[0] * w[0], u[1] + a[1] * w[1], u[2] + a[2] * w[2]
         inp[3], inp[4], inp[5] = y0[0], y0[1], y0[2]
         self.observer.update(inp)
 
+    def estimate(self) -> Estimate:
+        xs, N = self.observer.x.tolist(), self.observer.size
+        return Estimate((xs[1], xs[N + 1], xs[2 * N + 1]), (xs[2], xs[N + 2], xs[2 * N + 2]),
+                        (xs[3:N], xs[N + 3:2 * N], xs[2 * N + 3:3 * N]))
+
     def volts(self, k: int, theta: Triple, est: Estimate) -> tuple[list[float], list[float]]:
         c, d = self.ctl, self.ctl.d
         if d:
             self._update_observer(k)  # the newest measurement first; the prediction starts at k + 1
-        x = self.observer.states
-        th_hat, w_hat, z1 = x[:, 1], x[:, 2], x[:, 3]
-        w_now = np.asarray(c.reference.row(k + 1 if d else k)[1])  # where the estimate is: tick k + 1 (k without delay)
-        psi_rest = z1 + self.A_off @ (w_hat - w_now)
+        xs, N = self.observer.x.tolist(), self.observer.size
+        th_hat, w_hat = (xs[1], xs[N + 1], xs[2 * N + 1]), (xs[2], xs[N + 2], xs[2 * N + 2])
+        w_now = c.reference.row(k + 1 if d else k)[1]  # where the estimate is: tick k + 1 (k without delay)
+        e0, e1, e2 = w_hat[0] - w_now[0], w_hat[1] - w_now[1], w_hat[2] - w_now[2]
+        Ao = self._A_off
+        psi_rest = (xs[3] + Ao[0][0] * e0 + Ao[0][1] * e1 + Ao[0][2] * e2,
+                    xs[N + 3] + Ao[1][0] * e0 + Ao[1][1] * e1 + Ao[1][2] * e2,
+                    xs[2 * N + 3] + Ao[2][0] * e0 + Ao[2][1] * e1 + Ao[2][2] * e2)
         if self.H:
+            start = self._start
+            start[0:3], start[3:6], start[6:9] = th_hat, w_hat, psi_rest
             s = (k + 1) % self.R
-            pred = self.PhiH @ np.concatenate((th_hat, w_hat)) + self.K @ self._w[s:s + self.H].ravel() + self.S @ psi_rest
+            pred = (self.PS @ start + self.K @ self._w[s:s + self.H].ravel()).tolist()
         else:
-            pred = np.concatenate((th_hat, w_hat))
+            pred = [*th_hat, *w_hat]
         self.predicted = pred  # [theta, w] the law expects at tick k + d
         self._maps[(k + d) % self.R] = m = self._map(k + d)
-        M, _, off, _ = m
+        M, off, _ = m
         th_r, w_r, a_r, _ = c.reference.row(k + d)
-        psi_p = psi_rest - self.A @ (pred[3:] - np.asarray(w_r))
-        u = [a_r[j] - psi_p[j] - self.k1 * (pred[3 + j] - w_r[j]) - self.k0 * (pred[j] - th_r[j]) for j in range(3)]
-        kt = self.kt
+        A, k0, k1, kt = self._A, self.k0, self.k1, self.kt
+        f0, f1, f2 = pred[3] - w_r[0], pred[4] - w_r[1], pred[5] - w_r[2]
+        psi_p = [psi_rest[j] - (A[j][0] * f0 + A[j][1] * f1 + A[j][2] * f2) for j in range(3)]
+        u = [a_r[j] - psi_p[j] - k1 * (pred[3 + j] - w_r[j]) - k0 * (pred[j] - th_r[j]) for j in range(3)]
         v = [off[j] + (M[j][0] * u[0] + M[j][1] * u[1] + M[j][2] * u[2]) / kt for j in range(3)]
-        return v, psi_p.tolist()
+        return v, psi_p
 
     def applied(self, k: int, v_applied: Triple) -> None:
         d = self.ctl.d

@@ -28,7 +28,7 @@ def test_the_input_map_gives_the_nominal_model_the_commanded_accelerations():
     rng = np.random.default_rng(3)
     for k in (0, 900, 1700, 2600):  # hold, line, circle start, circle
         th, w, _, _ = ctl.reference.row(k)
-        M, _, off, _ = law._map(k)
+        M, off, _ = law._map(k)
         u = rng.normal(0.0, 20.0, 3)
         v = np.asarray(off) + np.asarray(M) @ u / kt
         tau = [kt * (v[j] - emf * w[j]) - friction_torque(LAW.drive, w[j]) for j in range(3)]
@@ -52,7 +52,7 @@ def test_on_a_perfect_model_the_prediction_is_the_true_future_state(delay_ms):
     for k in range(3000):
         true.append(th.copy())
         ctl.step(th)
-        predicted[k + d] = ctl.strategy.predicted[:3].copy()
+        predicted[k + d] = np.array(ctl.strategy.predicted[:3])
         fifo.append(np.array(ctl.v_applied))
         v = fifo.pop(0)
         r_th, r_w, _, r_p = ctl.reference.row(k)
