@@ -37,7 +37,7 @@ import numpy as np
 from delta_hil.core.dynamics import DeltaDynamics, friction_torque
 from delta_hil.core.kinematics import solve3
 
-from .laws import ControlLaw, Estimate, Triple
+from .laws import ControlLaw, Estimate, Triple, estimate_of
 from .observer import GPIObserver, discretise, poles_real
 
 __all__ = ["GPIPredictor"]
@@ -153,9 +153,7 @@ class GPIPredictor(ControlLaw):
         self.observer.update(inp)
 
     def estimate(self) -> Estimate:
-        xs, N = self.observer.x.tolist(), self.observer.size
-        return Estimate((xs[1], xs[N + 1], xs[2 * N + 1]), (xs[2], xs[N + 2], xs[2 * N + 2]),
-                        (xs[3:N], xs[N + 3:2 * N], xs[2 * N + 3:3 * N]))
+        return estimate_of(self.observer)
 
     def volts(self, k: int, theta: Triple, est: Estimate) -> tuple[list[float], list[float]]:
         c, d = self.ctl, self.ctl.d
