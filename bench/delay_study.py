@@ -30,6 +30,7 @@ VARIANTS: dict[str, dict[str, dict]] = {
     "gpi-predictor, scalar effective b0": {**PREDICTOR, "predictor": {"input_map": "scalar"}},
     "gpi-predictor without feed-forward": {**PREDICTOR, "predictor": {"feedforward": False}},
     "gpi-predictor without the damping": {**PREDICTOR, "predictor": {"damping": False}},
+    "gpi-predictor, Smith forward model": {**PREDICTOR, "predictor": {"form": "smith"}},
 }
 
 

@@ -17,7 +17,9 @@ matrix with the reflected rotor inertia N^2 J_m:
    a = diag of A = (kt K2 N + viscous) M^-1(theta_0), poles (s + omega_o)^(3 + p)
    (omega_o = 60 rad/s, p = 2);
 4. the observer updated with the newest measurement first, then the state
-   predicted from k + 1 to k + d over the d - 1 inputs already sent, through
+   predicted from k + 1 to k + d over the d - 1 inputs already sent (or, with
+   ``form = "smith"``, a forward model run with the commands plus the
+   estimate's error against it at k + 1: equal on a perfect model), through
    theta' = w, w' = -A (w - w*) + u + psi_rest with the full 3x3 A and
    psi_rest = z1 + (A - diag a)(w_hat - w*) held (exact ZOH kernels, one
    matrix product per tick);
@@ -79,6 +81,7 @@ class GPIPredictor(ControlLaw):
         Phi, Gam = discretise(F, G, Ts)
         self.H = H = max(0, d - 1)
         self.PhiH = np.linalg.matrix_power(Phi, H)
+        self.Phi, self.Gam = Phi, Gam  # one sample of the model (the Smith form's forward model)
         kernels = [np.linalg.matrix_power(Phi, H - 1 - i) @ Gam for i in range(H)]
         self.K = np.hstack(kernels) if H else np.zeros((6, 0))  # (6, 3H): inputs in time order
         # the state at k + 1 and the held psi_rest, in one product: [Phi^H | sum of the kernels] (6 x 9)
@@ -129,9 +132,13 @@ class GPIPredictor(ControlLaw):
         self._maps: list = [None] * R  # the input map of ticks k .. k+d
         self._u = [(0.0, 0.0, 0.0)] * R  # u_app of ticks k .. k+d (by tick mod R)
         self._w = np.zeros((2 * R, 3))  # u_app + A w* of those ticks, twice: the horizon is one slice
+        # Smith form: the forward model's state at ticks k+1 .. k+d (by tick mod R), run with the commands
+        self._fwd = [np.concatenate((np.asarray(c.theta_start), np.zeros(3)))] * R
         for j in range(d):  # the FIFO starts with zero volts: what they do, as the nominal model sees it
             self._maps[j] = self._map(j)
             self._store(j, self._u_applied(j, (0.0, 0.0, 0.0)))
+            self._fwd[(j + 1) % R] = self.Phi @ self._fwd[j % R] + self.Gam @ self._w[j % R]
+        self._psi_rest: Triple = (0.0, 0.0, 0.0)
         self.predicted = [*c.theta_start, 0.0, 0.0, 0.0]
 
     def _store(self, k: int, u: Triple) -> None:
@@ -167,7 +174,10 @@ class GPIPredictor(ControlLaw):
         psi_rest = (xs[3] + Ao[0][0] * e0 + Ao[0][1] * e1 + Ao[0][2] * e2,
                     xs[N + 3] + Ao[1][0] * e0 + Ao[1][1] * e1 + Ao[1][2] * e2,
                     xs[2 * N + 3] + Ao[2][0] * e0 + Ao[2][1] * e1 + Ao[2][2] * e2)
-        if self.H:
+        if self.options.form == "smith" and d:  # forward model at k + d, plus the estimate's error against it at k + 1
+            f_now, f_ahead = self._fwd[(k + 1) % self.R], self._fwd[(k + d) % self.R]
+            pred = [f_ahead[i] + (th_hat[i] if i < 3 else w_hat[i - 3]) - f_now[i] for i in range(6)]
+        elif self.H:
             start = self._start
             start[0:3], start[3:6], start[6:9] = th_hat, w_hat, psi_rest
             s = (k + 1) % self.R
@@ -175,6 +185,7 @@ class GPIPredictor(ControlLaw):
         else:
             pred = [*th_hat, *w_hat]
         self.predicted = pred  # [theta, w] the law expects at tick k + d
+        self._psi_rest = psi_rest
         self._maps[(k + d) % self.R] = m = self._map(k + d)
         M, off, _ = m
         th_r, w_r, a_r, _ = c.reference.row(k + d)
@@ -188,6 +199,9 @@ class GPIPredictor(ControlLaw):
     def applied(self, k: int, v_applied: Triple) -> None:
         d = self.ctl.d
         self._store(k + d, self._u_applied(k + d, v_applied))
+        if self.options.form == "smith" and d:  # the forward model one sample on, with this command and psi_rest held
+            i = (k + d) % self.R
+            self._fwd[(k + d + 1) % self.R] = self.Phi @ self._fwd[i] + self.Gam @ (self._w[i] + np.asarray(self._psi_rest))
         if not d:  # no delay: the command just computed acts over [k, k + 1]
             self._update_observer(k)
 

@@ -36,13 +36,15 @@ def test_the_input_map_gives_the_nominal_model_the_commanded_accelerations():
         assert np.max(np.abs(acc - u)) < 1e-9 * max(1.0, np.max(np.abs(u)))
 
 
+@pytest.mark.parametrize("form", ["reanchored", "smith"])
 @pytest.mark.parametrize("delay_ms", [0, 10, 37])
-def test_on_a_perfect_model_the_prediction_is_the_true_future_state(delay_ms):
+def test_on_a_perfect_model_the_prediction_is_the_true_future_state(delay_ms, form):
     """The plant is the law's own model without damping: theta'' = u_app, u_app what the nominal model makes of the
     volts the DAC really sent (exact ZOH). The observer then knows the state exactly and the re-anchored
-    prediction over the d - 1 inputs already sent is the state d samples later, to rounding; with T = 0 the
-    command just computed is what the observer must be fed for that to hold."""
-    cfg = LAW.replace(timing={"delay_s": delay_ms * 1e-3}, predictor={"damping": False}, trajectory=SHORT)
+    prediction over the d - 1 inputs already sent is the state d samples later, to rounding, and so is the Smith
+    form's forward model corrected by the estimate; with T = 0 the command just computed is what the observer
+    must be fed for that to hold."""
+    cfg = LAW.replace(timing={"delay_s": delay_ms * 1e-3}, predictor={"damping": False, "form": form}, trajectory=SHORT)
     ctl = Controller(cfg, 3.0)
     d, Ts = ctl.d, ctl.Ts
     dyn, kt, emf = _nominal(cfg)

@@ -293,6 +293,9 @@ class PredictorParams(_Section):
     feedforward: bool = _f(True, "", "any", doc="model feed-forward: gravity, velocity terms, nominal friction and back-EMF "
                            "along the reference")
     damping: bool = _f(True, "", "any", doc="model the back-EMF and viscous damping in observer and predictor")
+    form: str = _f("reanchored", "", "any", doc="prediction: re-anchored on the observer's estimate over the inputs "
+                   "already sent, or a Smith forward model run with the commands and corrected by the estimate's "
+                   "error against it (equal on a perfect model)", choices=("reanchored", "smith"))
     observer_omega: float = _f(60.0, "rad/s", doc="observer poles (s + observer_omega)^(3 + model_order); the study's 50 "
                                "missed the 20 ms joint target by 0.0001 deg, 60 measured better at every delay", span=(1e-3, 1e4))
     model_order: int = _f(2, "1", doc="observer internal-model order p", span=(1, 8))
