@@ -59,14 +59,15 @@ class GPIPredictor(ControlLaw):
         self.kt = dp.eta * dp.N * dp.K1 / dp.Ra  # link torque per armature volt at standstill [N m/V]
         self.emf = dp.K2 * dp.N  # back-EMF volts per link rad/s
         self.drive = dp
-        p0 = self._pose(0)
+        p0 = ctl.reference.row(0)
         M0 = np.array(self.dyn.bias(p0[0], (0.0, 0.0, 0.0), p0[3])[0])
         self.M0 = tuple(tuple(r) for r in M0)
         self.A = (self.kt * self.emf + dp.viscous) * np.linalg.inv(M0) if pp.damping else np.zeros((3, 3))
         a = np.diag(self.A).copy()
         self.a = tuple(a.tolist())
-        self.A_off = self.A - np.diag(a)  # the coupling the observer's per-joint model leaves to psi
         self._A = tuple(tuple(r) for r in self.A.tolist())
+        # the coupling the observer's per-joint model leaves to psi
+        self._A_off = tuple(tuple(r) for r in (self.A - np.diag(a)).tolist())
         Ts, d = ctl.Ts, ctl.d
         size = 3 + pp.model_order
         poles = poles_real(pp.observer_omega, size).tolist()
@@ -80,29 +81,21 @@ class GPIPredictor(ControlLaw):
         G[3:, :] = np.eye(3)
         Phi, Gam = discretise(F, G, Ts)
         self.H = H = max(0, d - 1)
-        self.PhiH = np.linalg.matrix_power(Phi, H)
         self.Phi, self.Gam = Phi, Gam  # one sample of the model (the Smith form's forward model)
         kernels = [np.linalg.matrix_power(Phi, H - 1 - i) @ Gam for i in range(H)]
         self.K = np.hstack(kernels) if H else np.zeros((6, 0))  # (6, 3H): inputs in time order
         # the state at k + 1 and the held psi_rest, in one product: [Phi^H | sum of the kernels] (6 x 9)
-        self.PS = np.hstack((self.PhiH, sum(kernels, np.zeros((6, 3)))))
-        self._A_off = tuple(tuple(r) for r in self.A_off.tolist())
+        self.PS = np.hstack((np.linalg.matrix_power(Phi, H), sum(kernels, np.zeros((6, 3)))))
         self._start = np.zeros(9)
         self.k1, self.k0 = 2.0 * pp.zeta_c * pp.omega_c, pp.omega_c**2
-        if pp.input_map == "scalar":
-            b0 = ctl.b0 if ctl.config.controller.b0 == "effective" else self._effective_b0(M0)
+        if pp.input_map == "scalar":  # the effective b0 (input_gain's "effective"): kt M^-1(theta_0)_ii
+            b0 = self.kt * np.diag(np.linalg.inv(M0))
             self.M_scalar = tuple(tuple(self.kt / b0[i] if i == j else 0.0 for j in range(3)) for i in range(3))
-
-    def _effective_b0(self, M0: np.ndarray) -> list[float]:
-        return (self.kt * np.diag(np.linalg.inv(M0))).tolist()
-
-    def _pose(self, k: int):
-        return self.ctl.reference.row(k)
 
     # -- the input map along the reference -------------------------------------
     def _map(self, k: int) -> tuple[tuple, Triple, Triple]:
         """(M, volts offset, w*) of the input map at tick k: v = offset + M u / kt (plain floats)."""
-        th, w, _, p = self._pose(k)
+        th, w, _, p = self.ctl.reference.row(k)
         opt = self.options
         M, bias = self.dyn.bias(th, w, p)
         if opt.input_map == "matrix-start":

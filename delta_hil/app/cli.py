@@ -120,13 +120,24 @@ def experiment_config(args: argparse.Namespace) -> Config:
             raise
         raise UsageError(str(exc).replace("controller.law", "--controller", 1)) from None
     Ts = cfg.timing.sample_time_s
-    duration = args.duration if args.duration is not None else cfg.trajectory.default_duration_s
+    duration = _duration(args, cfg)
     if duration < Ts - 1e-12:  # it would run 0 ticks and call that "completed"
         raise UsageError(f"--duration must be at least one sample ({Ts * 1e3:g} ms), got {duration:g} s")
-    if cfg.timing.delay_samples * Ts >= duration:  # only the FIFO's 0 V would ever reach the rig
-        raise UsageError(f"the input delay ({cfg.timing.delay_samples * Ts * 1e3:g} ms) must be shorter than the run "
-                         f"({duration:g} s): no command would reach the rig")
+    _check_delay(cfg, duration, "the input delay")
     return cfg
+
+
+def _duration(args: argparse.Namespace, cfg: Config) -> float:
+    """The run's simulated seconds: ``--duration``, else the whole experiment."""
+    return args.duration if args.duration is not None else cfg.trajectory.default_duration_s
+
+
+def _check_delay(cfg: Config, duration: float, what: str) -> None:
+    """A delay as long as the run: only the FIFO's 0 V would ever reach the rig (one line)."""
+    t = cfg.timing
+    if t.delay_samples * t.sample_time_s >= duration:
+        raise UsageError(f"{what} ({t.delay_samples * t.sample_time_s * 1e3:g} ms) must be shorter than the run "
+                         f"({duration:g} s): no command would reach the rig")
 
 
 def plant_overlay_of(args: argparse.Namespace, cfg: Config) -> dict[str, dict[str, Any]] | None:
@@ -134,11 +145,7 @@ def plant_overlay_of(args: argparse.Namespace, cfg: Config) -> dict[str, dict[st
     if args.plant_config is None:
         return None
     overlay = load_plant_overlay(args.plant_config, cfg)
-    rig = plant_config(cfg, overlay)
-    duration = args.duration if args.duration is not None else cfg.trajectory.default_duration_s
-    if rig.timing.delay_samples * rig.timing.sample_time_s >= duration:
-        raise UsageError(f"the plant's input delay ({rig.timing.delay_s * 1e3:g} ms, --plant-config) must be shorter "
-                         f"than the run ({duration:g} s): no command would reach the rig")
+    _check_delay(plant_config(cfg, overlay), _duration(args, cfg), "the plant's input delay (--plant-config)")
     return overlay
 
 
@@ -222,7 +229,7 @@ def _sim(args: argparse.Namespace) -> int:
     from .experiment import simulate, summarise, write_run
 
     cfg = experiment_config(args)
-    _check_sim_memory(args.duration if args.duration is not None else cfg.trajectory.default_duration_s, cfg.timing.sample_time_s)
+    _check_sim_memory(_duration(args, cfg), cfg.timing.sample_time_s)
     overlay = plant_overlay_of(args, cfg)
     folder = RunFolder(args.out, "sim", args.overwrite)
     result = simulate(cfg, args.duration, overlay)
