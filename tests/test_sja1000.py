@@ -92,8 +92,8 @@ def test_a_held_tx_queue_bursts_stale_commands_that_the_plant_refuses_and_can1_d
        frames, Linux's default txqueuelen): the controller's sends then fail with ENOBUFS, the plant hears no
        command and its watchdog trips; released, the held frames reach the plant as one burst of Commands for
        ticks long gone, and every one is refused by its tick.
-    2. can1 taken down and brought back: the controller's receive fails (ENETDOWN) and it hears nothing (a send
-       would fail the same way); Linux drops the queue of a device going down, so nothing old follows when it is back.
+    2. can1 taken down and brought back: the controller's next receive or send fails (ENETDOWN) and it hears
+       nothing; Linux drops the queue of a device going down, so nothing old follows when it is back.
     Neither crashes a node, and the plant, tripped, applies nothing to the end of the run (no enable follows)."""
     import can
 
@@ -146,11 +146,12 @@ def test_a_held_tx_queue_bursts_stale_commands_that_the_plant_refuses_and_can1_d
     assert p["watchdog"]["state"] == "tripped" and len(p["watchdog"]["trips"]) == 1 and p["status"] == "safe_state"
     assert "reenabled_at_s" not in p["watchdog"]["trips"][0]  # nothing re-armed it: 0 V to the end
     health = c["bus"]
-    # ENOBUFS on the held queue; can1 down wakes its receive with ENETDOWN (a deaf lockstep controller sends
-    # nothing, so a send may or may not meet the down interface too)
-    assert health["tx_errors"].get("no_buffer", 0) >= 1 and health["rx_errors"].get("down", 0) >= 1, health
+    # ENOBUFS on the held queue; can1 down sets the socket's error (ENETDOWN), which the next receive or send
+    # reports, whichever comes first (both seen in CI runs): the node meets it once and goes on
+    down = health["rx_errors"].get("down", 0) + health["tx_errors"].get("down", 0)
+    assert health["tx_errors"].get("no_buffer", 0) >= 1 and down >= 1, health
     kinds = [e["error"] for e in health["first_events"]]
-    assert "tx_no_buffer" in kinds and "rx_down" in kinds, kinds
+    assert "tx_no_buffer" in kinds and ("rx_down" in kinds or "tx_down" in kinds), kinds
     assert c["status"] == "fault" and "plant watchdog tripped" in c["reason"], c["reason"]
     print(f"held {t_release - t_held:.2f} s wall; burst of {int(burst.sum())} Commands over {np.ptp(rx[burst]) * 1e3:.2f} ms, "
           f"late (refused by tick) {p['late_commands']}, trip at {p['watchdog']['trips'][0]['tripped_at_s']:.3f} s; "
