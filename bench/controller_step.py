@@ -3,7 +3,8 @@
     python bench/controller_step.py [--controller gpi-smith|adrc|pd|gpi-predictor] [--delay-ms T] [--seconds S]
 
 One tick = counter unwrapping, reference lookup, observer, predictor, law,
-rail limiting and DAC quantisation. The controller drives the virtual rig
+rail limiting and DAC quantisation, with the collector frozen and off as in
+the controller node (``delta_hil.core.rt``). The controller drives the virtual rig
 through the paper's experiment; only the controller's call is timed. Also
 prints the wall time of ``delta-hil sim`` for the default experiment (loop and
 set-up, no files written).
@@ -19,6 +20,7 @@ from controller.laws import BUILTIN_LAWS
 from controller.loop import Controller
 from delta_hil.app.experiment import simulate
 from delta_hil.core.params import Config
+from delta_hil.core.rt import enter_realtime, leave_realtime
 from plant_emulator.plant import Plant
 
 
@@ -33,11 +35,13 @@ def main() -> None:
     n = int(args.seconds / cfg.timing.sample_time_s)
     times = np.empty(n)
     counts = plant.counts
+    enter_realtime("controller", 0, pin=False, lock=False)  # the node's collector discipline: frozen and off
     for k in range(n):
         t0 = time.perf_counter()
         codes = ctl.step_counts(counts)
         times[k] = time.perf_counter() - t0
         counts = plant.step_codes(codes)
+    leave_realtime()
     us = times[100:] * 1e6
     print(f"controller tick ({args.controller}, T = {args.delay_ms:g} ms) over {us.size} ticks: median {np.median(us):.1f} us, "
           f"p99 {np.percentile(us, 99):.1f} us, max {us.max():.1f} us")

@@ -29,9 +29,12 @@ from importlib.metadata import entry_points
 from typing import TYPE_CHECKING, ClassVar, NamedTuple
 
 from delta_hil.core.dynamics import DeltaDynamics
-from delta_hil.core.params import ConfigError
+import numpy as np
+
+from delta_hil.core.params import Config, ConfigError
 
 from .observer import GPIObserver
+from .trajectory import Columns
 
 if TYPE_CHECKING:
     from .loop import Controller
@@ -78,11 +81,18 @@ class ControlLaw:
     def __init__(self, ctl: Controller) -> None:
         self.ctl = ctl
 
+    @classmethod
+    def reference_columns(cls, config: Config) -> Columns | None:
+        """What the law derives from the reference alone, per row, computed ahead with the reference table
+        (read per tick with ``controller.reference.columns(k)``), or None."""
+        return None
+
     def reset(self) -> None:
         """At rest at the start pose (internal models, filters)."""
 
-    def volts(self, k: int, theta: Triple, est: Estimate) -> tuple[list[float], list[float]]:
-        """Armature volts per joint for tick k (before the rails), and the psi_hat each joint used [rad/s^2]."""
+    def volts(self, k: int, theta: Triple, est: Estimate | None) -> tuple[list[float], list[float]]:
+        """Armature volts per joint for tick k (before the rails), and the psi_hat each joint used [rad/s^2];
+        ``est`` is the shared observer's estimate (None for a law with ``own_observer``)."""
         raise NotImplementedError
 
     def applied(self, k: int, v_applied: Triple) -> None:
@@ -157,18 +167,21 @@ class PD(ControlLaw):
 
     def __init__(self, ctl: Controller) -> None:
         super().__init__(ctl)
-        cfg = ctl.config
-        self.dynamics = DeltaDynamics(cfg.robot)
-        self.volts_per_nm = cfg.drive.Ra / (cfg.drive.N * cfg.drive.K1)  # nominal motor model, eq. (15)
-        self.alpha = 1.0 - math.exp(-2.0 * math.pi * cfg.controller.velocity_filter_hz * ctl.Ts)
+        self.alpha = 1.0 - math.exp(-2.0 * math.pi * ctl.config.controller.velocity_filter_hz * ctl.Ts)
+
+    @classmethod
+    def reference_columns(cls, config: Config) -> Columns:
+        """The gravity feed-forward along the reference [V]: the nominal rigid-body model's holding torques at the
+        reference pose through the nominal motor model, eq. (15)."""
+        dyn, volts_per_nm = DeltaDynamics(config.robot), config.drive.Ra / (config.drive.N * config.drive.K1)
+        return lambda th, _w, _a, p: dyn.bias_many(th, np.zeros_like(th), p)[1] * volts_per_nm
 
     def reset(self) -> None:
         self.velocity = [0.0, 0.0, 0.0]
 
     def volts(self, k: int, theta: Triple, est: Estimate) -> tuple[list[float], list[float]]:
         c = self.ctl
-        r, prev = c.reference.row(k), c.theta_prev
-        g = self.dynamics.gravity_torque(r[0]) * self.volts_per_nm  # at the reference pose, per tick (about 40 us)
+        r, prev, g = c.reference.row(k), c.theta_prev, c.reference.columns(k)
         v, pred = [], []
         for j in range(3):
             if k:

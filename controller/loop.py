@@ -81,7 +81,8 @@ class Controller:
         self.path = CartesianPath(cfg.trajectory)
         self.duration_s = duration_s if duration_s is not None else self.path.default_duration_s
         ticks = int(round(self.duration_s / Ts)) + self.d + 2
-        self.reference = ReferenceTable(JointReference(self.path, cfg.robot), Ts, ticks)
+        self.reference = ReferenceTable(JointReference(self.path, cfg.robot), Ts, ticks,
+                                        columns=law_class.reference_columns(cfg))
         self.theta_start = self.reference.row(0)[0]
         sp = cfg.safety
         self.limits = (math.radians(sp.joint_min_deg), math.radians(sp.joint_max_deg))
@@ -180,10 +181,8 @@ class Controller:
             half = 0.5 * Ts
             self.y0 = [self.y0[j] + half * (theta[j] + self.theta_prev[j]) for j in range(3)]
         law = self.strategy
-        est = law.estimate() if law.own_observer else estimate_of(self.observer)
-        v, psi_pred = law.volts(k, theta, est)
-        if law.own_observer:  # its estimate after the law's own update, for the telemetry
-            est = law.estimate()
+        v, psi_pred = law.volts(k, theta, None if law.own_observer else estimate_of(self.observer))
+        est = law.estimate() if law.own_observer else estimate_of(self.observer)  # (a law's own: after its update)
         self.theta_prev = theta
         self.theta_hat, self.omega_hat = est.theta, est.omega
         self.psi_now = (est.z[0][0], est.z[1][0], est.z[2][0])

@@ -37,10 +37,11 @@ from __future__ import annotations
 import numpy as np
 
 from delta_hil.core.dynamics import DeltaDynamics, friction_torque
-from delta_hil.core.kinematics import solve3
+from delta_hil.core.params import Config
 
 from .laws import ControlLaw, Estimate, Triple, estimate_of
 from .observer import GPIObserver, discretise, poles_real
+from .trajectory import Columns
 
 __all__ = ["GPIPredictor"]
 
@@ -55,14 +56,9 @@ class GPIPredictor(ControlLaw):
         super().__init__(ctl)
         cfg, dp, pp = ctl.config, ctl.config.drive, ctl.config.predictor
         self.options = pp
-        self.dyn = DeltaDynamics(cfg.robot, rotor_inertia=dp.N**2 * dp.J_m)
         self.kt = dp.eta * dp.N * dp.K1 / dp.Ra  # link torque per armature volt at standstill [N m/V]
-        self.emf = dp.K2 * dp.N  # back-EMF volts per link rad/s
-        self.drive = dp
-        p0 = ctl.reference.row(0)
-        M0 = np.array(self.dyn.bias(p0[0], (0.0, 0.0, 0.0), p0[3])[0])
-        self.M0 = tuple(tuple(r) for r in M0)
-        self.A = (self.kt * self.emf + dp.viscous) * np.linalg.inv(M0) if pp.damping else np.zeros((3, 3))
+        M0 = np.reshape(ctl.reference.columns(0)[0:9], (3, 3))  # M(theta_0), the start pose
+        self.A = (self.kt * dp.K2 * dp.N + dp.viscous) * np.linalg.inv(M0) if pp.damping else np.zeros((3, 3))
         a = np.diag(self.A).copy()
         self.a = tuple(a.tolist())
         self._A = tuple(tuple(r) for r in self.A.tolist())
@@ -88,34 +84,42 @@ class GPIPredictor(ControlLaw):
         self.PS = np.hstack((np.linalg.matrix_power(Phi, H), sum(kernels, np.zeros((6, 3)))))
         self._start = np.zeros(9)
         self.k1, self.k0 = 2.0 * pp.zeta_c * pp.omega_c, pp.omega_c**2
-        if pp.input_map == "scalar":  # the effective b0 (input_gain's "effective"): kt M^-1(theta_0)_ii
-            b0 = self.kt * np.diag(np.linalg.inv(M0))
-            self.M_scalar = tuple(tuple(self.kt / b0[i] if i == j else 0.0 for j in range(3)) for i in range(3))
+        # a constant input map, as (M, M^-1) rows: M(theta_0), or the effective b0 (input_gain's "effective",
+        # kt M^-1(theta_0)_ii) as a diagonal M; None: M(theta*) from the reference columns
+        Mc = {"matrix-start": M0, "scalar": np.diag(1.0 / np.diag(np.linalg.inv(M0)))}.get(pp.input_map)
+        self._M_const = None if Mc is None else (Mc.tolist(), np.linalg.inv(Mc).tolist())
 
     # -- the input map along the reference -------------------------------------
-    def _map(self, k: int) -> tuple[tuple, Triple, Triple]:
-        """(M, volts offset, w*) of the input map at tick k: v = offset + M u / kt (plain floats)."""
-        th, w, _, p = self.ctl.reference.row(k)
-        opt = self.options
-        M, bias = self.dyn.bias(th, w, p)
-        if opt.input_map == "matrix-start":
-            M = self.M0
-        elif opt.input_map == "scalar":
-            M = self.M_scalar
-        if opt.feedforward:
-            dp, kt, emf = self.drive, self.kt, self.emf
-            off = (emf * w[0] + (bias[0] + friction_torque(dp, w[0])) / kt,
-                   emf * w[1] + (bias[1] + friction_torque(dp, w[1])) / kt,
-                   emf * w[2] + (bias[2] + friction_torque(dp, w[2])) / kt)
+    @classmethod
+    def reference_columns(cls, config: Config) -> Columns:
+        """Per reference row: M(theta*) and M(theta*)^-1 (9 each, by rows) [kg m^2, 1/(kg m^2)] and the volts offset
+        K2 N w* + (tau_bias(theta*, w*) + tau_fric(w*)) / kt (3) [V] of the nominal model (0 without feed-forward)."""
+        dp, ff = config.drive, config.predictor.feedforward
+        dyn = DeltaDynamics(config.robot, rotor_inertia=dp.N**2 * dp.J_m)
+        kt, emf = dp.eta * dp.N * dp.K1 / dp.Ra, dp.K2 * dp.N
+
+        def columns(th: np.ndarray, w: np.ndarray, _a: np.ndarray, p: np.ndarray) -> np.ndarray:
+            M, bias = dyn.bias_many(th, w, p)
+            off = emf * w + (bias + friction_torque(dp, w, np)) / kt if ff else np.zeros_like(w)
+            return np.hstack((M.reshape(-1, 9), np.linalg.inv(M).reshape(-1, 9), off))
+        return columns
+
+    def _map(self, k: int) -> tuple[tuple, tuple, list[float], Triple]:
+        """(M, M^-1, volts offset, w*) of the input map at tick k, v = offset + M u / kt (plain floats)."""
+        c = self.ctl.reference.columns(k)
+        if self._M_const is None:
+            M, Mi = (c[0:3], c[3:6], c[6:9]), (c[9:12], c[12:15], c[15:18])
         else:
-            off = (0.0, 0.0, 0.0)
-        return M, off, w
+            M, Mi = self._M_const
+        return M, Mi, c[18:21], self.ctl.reference.row(k)[1]
 
     def _u_applied(self, k: int, v: Triple) -> Triple:
         """The acceleration the nominal model gives for the volts ``v`` applied at tick k."""
-        M, off, _ = self._maps[k % self.R]
+        _, (m0, m1, m2), off, _ = self._maps[k % self.R]
         kt = self.kt
-        return solve3(M, (kt * (v[0] - off[0]), kt * (v[1] - off[1]), kt * (v[2] - off[2])))
+        t0, t1, t2 = kt * (v[0] - off[0]), kt * (v[1] - off[1]), kt * (v[2] - off[2])
+        return (m0[0] * t0 + m0[1] * t1 + m0[2] * t2, m1[0] * t0 + m1[1] * t1 + m1[2] * t2,
+                m2[0] * t0 + m2[1] * t1 + m2[2] * t2)
 
     def reset(self) -> None:
         c = self.ctl
@@ -137,7 +141,7 @@ class GPIPredictor(ControlLaw):
     def _store(self, k: int, u: Triple) -> None:
         i = k % self.R
         self._u[i] = u
-        w, A = self._maps[i][2], self._A
+        w, A = self._maps[i][3], self._A
         row = (u[0] + A[0][0] * w[0] + A[0][1] * w[1] + A[0][2] * w[2],
                u[1] + A[1][0] * w[0] + A[1][1] * w[1] + A[1][2] * w[2],
                u[2] + A[2][0] * w[0] + A[2][1] * w[1] + A[2][2] * w[2])
@@ -146,7 +150,7 @@ class GPIPredictor(ControlLaw):
 
     def _update_observer(self, k: int) -> None:
         """The observer from tick k to k + 1: the input applied over [k, k + 1] and the output integral y0_k."""
-        u, w = self._u[k % self.R], self._maps[k % self.R][2]
+        u, w = self._u[k % self.R], self._maps[k % self.R][3]
         inp, a, y0 = self._obs_in, self.a, self.ctl.y0
         inp[0], inp[1], inp[2] = u[0] + a[0] * w[0], u[1] + a[1] * w[1], u[2] + a[2] * w[2]
         inp[3], inp[4], inp[5] = y0[0], y0[1], y0[2]
@@ -155,7 +159,7 @@ class GPIPredictor(ControlLaw):
     def estimate(self) -> Estimate:
         return estimate_of(self.observer)
 
-    def volts(self, k: int, theta: Triple, est: Estimate) -> tuple[list[float], list[float]]:
+    def volts(self, k: int, theta: Triple, est: Estimate | None) -> tuple[list[float], list[float]]:
         c, d = self.ctl, self.ctl.d
         if d:
             self._update_observer(k)  # the newest measurement first; the prediction starts at k + 1
@@ -180,7 +184,7 @@ class GPIPredictor(ControlLaw):
         self.predicted = pred  # [theta, w] the law expects at tick k + d
         self._psi_rest = psi_rest
         self._maps[(k + d) % self.R] = m = self._map(k + d)
-        M, off, _ = m
+        M, _, off, _ = m
         th_r, w_r, a_r, _ = c.reference.row(k + d)
         A, k0, k1, kt = self._A, self.k0, self.k1, self.kt
         f0, f1, f2 = pred[3] - w_r[0], pred[4] - w_r[1], pred[5] - w_r[2]

@@ -17,6 +17,7 @@ import queue
 import threading
 import weakref
 from dataclasses import dataclass
+from collections.abc import Callable
 from typing import Any
 
 import numpy as np
@@ -28,6 +29,8 @@ from delta_hil.core.rt import follow_main_thread
 __all__ = ["blend", "blend_many", "CartesianPath", "JointReference", "ReferenceTable"]
 
 Triple = tuple[float, float, float]
+#: extra columns per reference row, computed with the rows: (theta*, theta*_dot, theta*_ddot, p*) (n, 3) -> (n, m)
+Columns = Callable[[np.ndarray, np.ndarray, np.ndarray, np.ndarray], np.ndarray]
 
 # s(tau) and its integral and derivatives, as power-series coefficients (ascending powers)
 _S_ARR = np.array([0, 0, 0, 0, 0, 126, -420, 540, -315, 70], dtype=float)
@@ -188,18 +191,24 @@ class ReferenceTable:
     :attr:`waits` (it costs that tick about a millisecond). The default chunk
     (16384 ticks, about 16 s) holds the paper's whole experiment: the worker
     only works during a run longer than that.
+
+    ``columns`` (optional, :data:`Columns`) adds what a law derives from the
+    reference alone (an input map along it, say) to every row, computed with
+    the chunk in the same vectorised way and read with :meth:`columns`.
     """
 
-    def __init__(self, ref: JointReference, Ts: float, ticks: int, chunk: int = 16384) -> None:
+    def __init__(self, ref: JointReference, Ts: float, ticks: int, chunk: int = 16384,
+                 columns: Columns | None = None) -> None:
         self.ref, self.Ts, self.ticks, self.chunk = ref, Ts, max(1, ticks), chunk
+        self._columns = columns
         self.waits = 0
-        self._chunks: dict[int, tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]] = {}
+        self._chunks: dict[int, tuple[np.ndarray, ...]] = {}
         self._current = -1  # the chunk the loop reads now
         self._lock = threading.Lock()
         self._wanted: queue.SimpleQueue[int] = queue.SimpleQueue()
         self._fill(0)
         self._worker: threading.Thread | None = None  # started when a run needs a second chunk
-        self._last: tuple[int, Any] = (-1, None)  # (tick, row) last read
+        self._rows: dict[int, tuple[Any, Any]] = {}  # the last few rows read, as (row, columns) (a law reads ahead)
 
     def __len__(self) -> int:
         return self.ticks
@@ -207,20 +216,23 @@ class ReferenceTable:
     #: rows sampled in one vectorised call: its temporaries (about 1.3 kB a row) stay a few MB whatever the chunk
     BATCH = 2048
 
-    def sample(self, a: int, b: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    def sample(self, a: int, b: int, columns: bool = False) -> tuple[np.ndarray, ...]:
         """Rows a..b-1 as (n, 3) arrays theta*, theta*_dot, theta*_ddot [rad, /s, /s^2] and p* [m] (rows past the
-        table repeat its last one), sampled :attr:`BATCH` rows at a time."""
+        table repeat its last one), with ``columns`` the table's columns (n, m) after them, sampled :attr:`BATCH`
+        rows at a time."""
         k = np.minimum(np.arange(a, b), self.ticks - 1)
-        parts = [self.ref.sample(k[i:i + self.BATCH] * self.Ts) for i in range(0, max(1, len(k)), self.BATCH)]
-        return tuple(np.concatenate([p[j] for p in parts]) for j in range(4))  # type: ignore[return-value]
+        parts = []
+        for i in range(0, max(1, len(k)), self.BATCH):
+            part = self.ref.sample(k[i:i + self.BATCH] * self.Ts)
+            parts.append((*part, self._columns(*part)) if columns and self._columns else part)
+        return tuple(np.concatenate([p[j] for p in parts]) for j in range(len(parts[0])))
 
     def _fill(self, c: int) -> None:
-        arrays = self.sample(c * self.chunk, min(self.ticks, (c + 1) * self.chunk))
+        arrays = self.sample(c * self.chunk, min(self.ticks, (c + 1) * self.chunk), columns=True)
         with self._lock:
             self._chunks[c] = arrays
 
-
-    def _arrays(self, c: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    def _arrays(self, c: int) -> tuple[np.ndarray, ...]:
         if c != self._current:  # the loop entered chunk c: drop what is behind it, ask for the next one
             self._current = c
             with self._lock:
@@ -239,18 +251,33 @@ class ReferenceTable:
             arrays = self._chunks[c]
         return arrays
 
-    def row(self, k: int) -> tuple[Triple, Triple, Triple, Triple]:
-        """(theta*, theta*_dot, theta*_ddot, p*) at tick k as float tuples [rad, rad/s, rad/s^2, m] (the last row read
-        is kept: the law and the telemetry read the same tick)."""
+    def _read(self, k: int) -> tuple[Any, Any]:
         k = k if k < self.ticks else self.ticks - 1
-        if k == self._last[0]:
-            return self._last[1]
+        hit = self._rows.get(k)
+        if hit is not None:
+            return hit
         c = k // self.chunk
-        th, thd, thdd, p = self._arrays(c)
+        arrays = self._arrays(c)
         i = k - c * self.chunk
-        row = tuple(th[i].tolist()), tuple(thd[i].tolist()), tuple(thdd[i].tolist()), tuple(p[i].tolist())
-        self._last = (k, row)
-        return row
+        th, thd, thdd, p = arrays[:4]
+        hit = ((tuple(th[i].tolist()), tuple(thd[i].tolist()), tuple(thdd[i].tolist()), tuple(p[i].tolist())),
+               arrays[4][i].tolist() if len(arrays) > 4 else None)
+        if len(self._rows) >= 4:
+            self._rows.clear()
+        self._rows[k] = hit
+        return hit
+
+    def row(self, k: int) -> tuple[Triple, Triple, Triple, Triple]:
+        """(theta*, theta*_dot, theta*_ddot, p*) at tick k as float tuples [rad, rad/s, rad/s^2, m] (the last few
+        rows read are kept: the law and the telemetry read the same ticks)."""
+        return self._read(k)[0]
+
+    def columns(self, k: int) -> list[float]:
+        """The table's extra columns at tick k (plain floats; the caller must not change them)."""
+        cols = self._read(k)[1]
+        if cols is None:
+            raise ValueError("this reference table has no columns (ReferenceTable(..., columns=...))")
+        return cols
 
 
 def _sample_ahead(table: weakref.ref[ReferenceTable], wanted: queue.SimpleQueue[int]) -> None:

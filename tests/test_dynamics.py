@@ -3,7 +3,8 @@ import numpy as np
 import pytest
 
 from delta_hil.core.kinematics import forward_kinematics, inverse_kinematics
-from delta_hil.core.params import RobotParams
+from delta_hil.core.dynamics import friction_torque
+from delta_hil.core.params import DriveParams, RobotParams
 from plant_emulator.dynamics import DeltaDynamics
 from plant_emulator.plant import Plant
 
@@ -56,6 +57,25 @@ def test_reduced_model_equals_kkt_on_random_states():
             scale = max(1.0, np.max(np.abs(tdd_k)))
             assert np.max(np.abs(tdd - tdd_k)) < 1e-9 * scale
             assert np.max(np.abs(pdd - pdd_k)) < 1e-9 * max(1.0, np.max(np.abs(pdd_k)))
+
+
+def test_bias_on_arrays_gives_the_kkt_accelerations():
+    """M and tau_bias of many states at once (the reference table's input map): M^-1 (tau - tau_bias) is the KKT
+    formulation's theta_ddot, and the friction model on arrays equals it per speed."""
+    rng = np.random.default_rng(11)
+    rp = RobotParams()
+    dyn = DeltaDynamics(rp, rotor_inertia=2.56e-3)
+    p = np.column_stack([rng.uniform(-0.2, 0.2, 40), rng.uniform(-0.2, 0.2, 40), rng.uniform(-0.55, -0.3, 40)])
+    th = np.array([inverse_kinematics(x) for x in p])
+    w, tau = rng.uniform(-3, 3, (40, 3)), rng.uniform(-3, 3, (40, 3))
+    M, bias = dyn.bias_many(th, w, p)
+    for n in range(40):
+        tdd_k, _ = kkt_accelerations(rp, th[n], w[n], tau[n], np.zeros(3), 2.56e-3)
+        tdd = np.linalg.solve(M[n], tau[n] - bias[n])
+        assert np.max(np.abs(tdd - tdd_k)) < 1e-9 * max(1.0, np.max(np.abs(tdd_k)))
+    dp = DriveParams()
+    omega = np.linspace(-3.0, 3.0, 61)
+    assert np.allclose(friction_torque(dp, omega, np), [friction_torque(dp, x) for x in omega], rtol=1e-14, atol=1e-15)
 
 
 def test_static_holding_torque_at_home():

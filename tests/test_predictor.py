@@ -28,7 +28,7 @@ def test_the_input_map_gives_the_nominal_model_the_commanded_accelerations():
     rng = np.random.default_rng(3)
     for k in (0, 900, 1700, 2600):  # hold, line, circle start, circle
         th, w, _, _ = ctl.reference.row(k)
-        M, off, _ = law._map(k)
+        M, _, off, _ = law._map(k)
         u = rng.normal(0.0, 20.0, 3)
         v = np.asarray(off) + np.asarray(M) @ u / kt
         tau = [kt * (v[j] - emf * w[j]) - friction_torque(LAW.drive, w[j]) for j in range(3)]

@@ -104,3 +104,22 @@ def test_the_reference_table_in_chunks_is_the_whole_run_table():
     assert len(table._chunks) <= 2  # memory does not grow with the run
     again = ReferenceTable(JOINTS, Ts, n, chunk=1000)
     assert all(again.row(k) == rows[k] for k in range(0, n, 7))  # deterministic: lockstep and sim see the same rows
+
+
+def test_the_reference_table_carries_a_laws_columns_row_by_row():
+    """A law's columns (here the gravity feed-forward of the pd law) read per tick, across chunks sampled by the
+    worker, equal the scalar nominal model at each row's reference pose, and a table without columns says so."""
+    from controller.laws import PD
+    from controller.trajectory import ReferenceTable
+    from delta_hil.core.dynamics import DeltaDynamics
+    from delta_hil.core.params import Config
+
+    cfg = Config()
+    dyn, volts_per_nm = DeltaDynamics(cfg.robot), cfg.drive.Ra / (cfg.drive.N * cfg.drive.K1)
+    n, Ts = 5000, 1e-3
+    table = ReferenceTable(JOINTS, Ts, n, chunk=700, columns=PD.reference_columns(cfg))
+    for k in range(0, n + 3, 37):
+        th = table.row(k)[0]
+        assert np.allclose(table.columns(k), dyn.gravity_torque(th) * volts_per_nm, rtol=1e-12, atol=1e-12)
+    with pytest.raises(ValueError, match="no columns"):
+        ReferenceTable(JOINTS, Ts, 10).columns(0)

@@ -25,11 +25,11 @@ from .params import DriveParams, RobotParams
 __all__ = ["DeltaDynamics", "friction_torque"]
 
 
-def friction_torque(p: DriveParams, omega: float) -> float:
+def friction_torque(p: DriveParams, omega, xp=math):
     """Coulomb + Stribeck + viscous friction torque opposing the link speed omega [N m] (the plant's model; a
-    controller uses it with its nominal parameters as feed-forward)."""
+    controller uses it with its nominal parameters as feed-forward); ``xp=numpy`` for an array of speeds."""
     x = omega / p.stribeck_velocity
-    return (p.coulomb + (p.stribeck_peak - p.coulomb) * math.exp(-x * x)) * math.tanh(omega / p.smoothing_velocity) \
+    return (p.coulomb + (p.stribeck_peak - p.coulomb) * xp.exp(-x * x)) * xp.tanh(omega / p.smoothing_velocity) \
         + p.viscous * omega
 
 
@@ -73,6 +73,13 @@ class DeltaDynamics:
         J, _, jdw = self.geometry.velocity_terms(theta, theta_dot, p)
         q = self._torques(theta, J, jdw, (0.0, 0.0, 0.0), (0.0, 0.0, 0.0))
         return self._mass(J), (-q[0], -q[1], -q[2])
+
+    def bias_many(self, theta: np.ndarray, theta_dot: np.ndarray, p: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """:meth:`bias` of n states at once ((n, 3) each): M (n, 3, 3) [kg m^2] and tau_bias (n, 3) [N m]."""
+        J, _, jdw = self.geometry.velocity_terms_many(theta, theta_dot, p)
+        M = self.inertia * np.eye(3) + self.m_t * np.einsum("nki,nkj->nij", J, J)
+        f = jdw + np.array([0.0, 0.0, self.g])  # -(platform force) / m_t
+        return M, self.G_a * np.cos(theta) + self.m_t * np.einsum("nki,nk->ni", J, f)
 
     def _mass(self, J):
         """I 1 + m_t J^T J (symmetric, unrolled)."""

@@ -131,26 +131,41 @@ class Geometry:
             out[:, i] = np.arctan2(pz, cx) + np.arccos(k / rho)
         return out
 
-    def joint_rates_many(self, theta: np.ndarray, p: np.ndarray, p_dot: np.ndarray,
-                         p_ddot: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """theta_dot = J^-1 p_dot and theta_ddot = J^-1 (p_ddot - J_dot theta_dot) for n poses at once ((n, 3) each),
-        the formulation of :meth:`velocity_terms` on arrays."""
+    def _arms_many(self, theta: np.ndarray, p: np.ndarray):
+        """The lower arms s_i, elbow tangents B_i' and curvatures B_i'' of n poses (n, 3, 3 each), J_x^-1 and J."""
         a, hr = self.a, self.h - self.r
         c, s = np.cos(theta), np.sin(theta)  # (n, 3)
         u = np.array([self.cphi, self.sphi, (0.0, 0.0, 0.0)]).T  # (3 arms, xyz)
         ez = np.array([0.0, 0.0, 1.0])
-        k = hr - a * c
-        S = p[:, None, :] + k[:, :, None] * u[None] - (a * s)[:, :, None] * ez  # lower arms s_i (n, 3, 3)
-        Bp = -(a * s)[:, :, None] * u[None] + (a * c)[:, :, None] * ez  # B_i'
-        Bpp = -(a * c)[:, :, None] * u[None] - (a * s)[:, :, None] * ez  # B_i''
-        jt = np.einsum("nij,nij->ni", S, Bp)  # J_theta diagonal
+        S = p[:, None, :] + (hr - a * c)[:, :, None] * u[None] - (a * s)[:, :, None] * ez
+        Bp = -(a * s)[:, :, None] * u[None] + (a * c)[:, :, None] * ez
+        Bpp = -(a * c)[:, :, None] * u[None] - (a * s)[:, :, None] * ez
         Sinv = np.linalg.inv(S)
-        J = Sinv * jt[:, None, :]
+        J = Sinv * np.einsum("nij,nij->ni", S, Bp)[:, None, :]  # J_x^-1 J_theta
+        return S, Bp, Bpp, Sinv, J
+
+    @staticmethod
+    def _jdw_many(arms, theta_dot: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """p_dot and J_dot theta_dot (n, 3) of the poses ``arms`` (:meth:`_arms_many`) at the joint rates theta_dot."""
+        S, Bp, Bpp, Sinv, J = arms
+        pd = np.einsum("nij,nj->ni", J, theta_dot)
+        sd = pd[:, None, :] - Bp * theta_dot[:, :, None]  # s_i_dot
+        q = np.einsum("nij,nij->ni", S, Bpp) * theta_dot**2 - np.einsum("nij,nij->ni", sd, sd)
+        return pd, np.einsum("nij,nj->ni", Sinv, q)
+
+    def velocity_terms_many(self, theta: np.ndarray, theta_dot: np.ndarray, p: np.ndarray):
+        """:meth:`velocity_terms` of n poses at once ((n, 3) each): J (n, 3, 3), p_dot and J_dot theta_dot (n, 3)."""
+        arms = self._arms_many(theta, p)
+        return (arms[4], *self._jdw_many(arms, theta_dot))
+
+    def joint_rates_many(self, theta: np.ndarray, p: np.ndarray, p_dot: np.ndarray,
+                         p_ddot: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """theta_dot = J^-1 p_dot and theta_ddot = J^-1 (p_ddot - J_dot theta_dot) for n poses at once ((n, 3) each),
+        the formulation of :meth:`velocity_terms` on arrays."""
+        arms = self._arms_many(theta, p)
+        J = arms[4]
         th_d = np.linalg.solve(J, p_dot[:, :, None])[:, :, 0]
-        pd = np.einsum("nij,nj->ni", J, th_d)
-        sd = pd[:, None, :] - Bp * th_d[:, :, None]  # s_i_dot
-        q = np.einsum("nij,nij->ni", S, Bpp) * th_d**2 - np.einsum("nij,nij->ni", sd, sd)
-        jdw = np.einsum("nij,nj->ni", Sinv, q)
+        _, jdw = self._jdw_many(arms, th_d)
         th_dd = np.linalg.solve(J, (p_ddot - jdw)[:, :, None])[:, :, 0]
         return th_d, th_dd
 
