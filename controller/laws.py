@@ -23,6 +23,7 @@ distribution. Its ``dbc_name`` is the value it reports in ControllerStatus.Law
 """
 from __future__ import annotations
 
+import dataclasses
 import importlib
 import math
 from importlib.metadata import entry_points
@@ -40,7 +41,7 @@ if TYPE_CHECKING:
     from .loop import Controller
 
 __all__ = ["ControlLaw", "Estimate", "estimate_of", "GPISmith", "ADRC", "PD", "GPIPredictor", "BUILTIN_LAWS", "ENTRY_POINT_GROUP",
-           "law_names", "resolve_law"]
+           "law_names", "resolve_law", "check_settings"]
 
 ENTRY_POINT_GROUP = "delta_hil.laws"
 Triple = tuple[float, float, float]
@@ -77,6 +78,10 @@ class ControlLaw:
     dbc_name: ClassVar[str] = "custom"
     #: True: the law runs an observer of its own (:meth:`estimate`); the loop's shared GPI observer is then not run
     own_observer: ClassVar[bool] = False
+    #: settings the law does not read ("section.key", or "section.*" for a whole section), with what to use instead:
+    #: a configuration that changes one from its default is refused (:func:`check_settings`), never silently ignored
+    ignores: ClassVar[tuple[str, ...]] = ()
+    ignores_hint: ClassVar[str] = ""
 
     def __init__(self, ctl: Controller) -> None:
         self.ctl = ctl
@@ -107,6 +112,8 @@ class GPISmith(ControlLaw):
     """The paper's law: GPI observer, Taylor prediction of psi over T and a Smith predictor."""
 
     name = dbc_name = "gpi-smith"
+    ignores = ("predictor.*",)
+    ignores_hint = "[predictor] is read by gpi-predictor only"
 
     def reset(self) -> None:
         c = self.ctl
@@ -147,6 +154,8 @@ class ADRC(ControlLaw):
     """The same observer and law on the estimated state: no predictor, no Smith structure."""
 
     name = dbc_name = "adrc"
+    ignores = ("predictor.*", "controller.preview")
+    ignores_hint = "adrc has no predictor; [predictor] is read by gpi-predictor only"
 
     def volts(self, k: int, theta: Triple, est: Estimate) -> tuple[list[float], list[float]]:
         c = self.ctl
@@ -164,6 +173,8 @@ class PD(ControlLaw):
     """PD on the measured error, dirty-derivative velocity, gravity feed-forward from the nominal model."""
 
     name = dbc_name = "pd"
+    ignores = ("predictor.*", "controller.preview")
+    ignores_hint = "pd has no predictor; [predictor] is read by gpi-predictor only"
 
     def __init__(self, ctl: Controller) -> None:
         super().__init__(ctl)
@@ -196,6 +207,18 @@ from .predictor import GPIPredictor  # noqa: E402 - it builds on ControlLaw, abo
 
 #: the laws of this package, by name
 BUILTIN_LAWS: dict[str, type[ControlLaw]] = {cls.name: cls for cls in (GPISmith, ADRC, PD, GPIPredictor)}
+
+
+def check_settings(law: type[ControlLaw], config: Config) -> None:
+    """ConfigError (one line) when the configuration changes a setting the law does not read (:attr:`ControlLaw.ignores`)."""
+    default = Config()
+    for item in law.ignores:
+        section, _, key = item.partition(".")
+        now, then = getattr(config, section), getattr(default, section)
+        for name in ([f.name for f in dataclasses.fields(now)] if key == "*" else [key]):
+            if getattr(now, name) != getattr(then, name):
+                raise ConfigError(f"{section}.{name} = {getattr(now, name)!r} does not apply to --controller {law.name} "
+                                  f"(it is not read){'; ' + law.ignores_hint if law.ignores_hint else ''}")
 
 
 def _entry_point_laws() -> dict[str, object]:

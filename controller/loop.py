@@ -22,7 +22,7 @@ from delta_hil.core.dynamics import DeltaDynamics
 from delta_hil.core.kinematics import inverse_kinematics
 from delta_hil.core.params import Config, ConfigError
 
-from .laws import ControlLaw, estimate_of, resolve_law
+from .laws import ControlLaw, check_settings, estimate_of, resolve_law
 from .observer import GPIObserver, poles_from_coefficients, poles_pairs, poles_real, taylor_weights
 from .trajectory import CartesianPath, JointReference, ReferenceTable
 
@@ -61,6 +61,7 @@ class Controller:
         self.config = cfg = config or Config()
         cp = cfg.controller
         law_class = resolve_law(cp.law)
+        check_settings(law_class, cfg)
         self.law = cp.law
         self.Ts = Ts = cfg.timing.sample_time_s
         self.d = cfg.timing.delay_samples

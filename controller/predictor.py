@@ -51,6 +51,11 @@ class GPIPredictor(ControlLaw):
 
     name = dbc_name = "gpi-predictor"
     own_observer = True
+    ignores = ("controller.b0", "controller.preview", "controller.zeta_o", "controller.omega_o", "controller.zeta_c",
+               "controller.omega_c", "controller.model_order", "controller.observer_poly",
+               "controller.observer_coefficients", "controller.discretisation", "controller.velocity_filter_hz")
+    ignores_hint = ("its input map, observer and gains are in [predictor] (input_map, observer_omega, model_order, "
+                    "omega_c, zeta_c), and it always previews the reference")
 
     def __init__(self, ctl) -> None:
         super().__init__(ctl)

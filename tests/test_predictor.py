@@ -93,3 +93,40 @@ def test_over_the_loopback_bus_in_lockstep_it_equals_sim_tick_for_tick(tmp_path)
     cfg = LAW.replace(timing={"delay_s": 0.05})
     assert np.array_equal(codes, simulate(cfg, 2.0).telemetry.data["dac_code"])
     assert json.loads((out / "report.json").read_text())["controller"] == "gpi-predictor"
+
+
+def test_an_ablation_row_from_the_command_line_is_the_configured_one(tmp_path):
+    """``--set predictor.KEY=VALUE`` gives the run of that configuration: the same DAC codes as ``simulate`` of it."""
+    out = tmp_path / "row"
+    assert main(["sim", "--controller", "gpi-predictor", "--delay-ms", "20", "--duration", "1", "--no-plots",
+                 "--set", "predictor.input_map=scalar", "--set", "predictor.feedforward=false", "--out", str(out)]) == 0
+    report = json.loads((out / "report.json").read_text())
+    assert report["config"]["predictor"]["input_map"] == "scalar" and report["config"]["predictor"]["feedforward"] is False
+    cfg = LAW.replace(timing={"delay_s": 0.02}, predictor={"input_map": "scalar", "feedforward": False})
+    default = simulate(LAW.replace(timing={"delay_s": 0.02}), 1.0).telemetry.data["dac_code"]
+    row = simulate(cfg, 1.0).telemetry.data["dac_code"]
+    written = np.loadtxt(out / "telemetry.csv", delimiter=",", skiprows=1,
+                         usecols=[_column(out, f"dac_code_{j}_code") for j in (1, 2, 3)])
+    assert np.array_equal(written, row)
+    assert not np.array_equal(row, default)  # the options did change the law
+
+
+def _column(out, name: str) -> int:
+    return (out / "telemetry.csv").read_text().split("\n", 1)[0].split(",").index(name)
+
+
+@pytest.mark.parametrize("argv, words", [
+    (["--controller", "gpi-predictor", "--b0", "effective"], "controller.b0 = 'effective' does not apply to --controller gpi-predictor"),
+    (["--controller", "gpi-predictor", "--preview"], "controller.preview = True does not apply"),
+    (["--controller", "gpi-predictor", "--set", "controller.omega_c=[9,9,9]"], "its input map, observer and gains are in [predictor]"),
+    (["--controller", "gpi-smith", "--set", "predictor.damping=false"], "predictor.damping = False does not apply to --controller gpi-smith"),
+    (["--controller", "adrc", "--preview"], "adrc has no predictor"),
+    (["--set", "predictor.form=ahead"], "predictor.form must be one of reanchored, smith"),
+    (["--set", "predictor.omega_c"], "a setting is section.key=value"),
+    (["--set", "nosuch.key=1"], "unknown section [nosuch]"),
+])
+def test_settings_a_law_does_not_read_and_bad_settings_are_refused_with_one_line(argv, words, capsys, tmp_path):
+    assert main(["sim", "--duration", "0.2", "--no-plots", "--out", str(tmp_path / "x"), *argv]) == 2
+    err = capsys.readouterr().err.strip()
+    assert words in err and "\n" not in err and "Traceback" not in err
+    assert not (tmp_path / "x").exists()

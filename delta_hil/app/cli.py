@@ -18,11 +18,11 @@ from typing import Any, NoReturn
 import can
 import numpy as np
 
-from controller.laws import law_names, resolve_law
+from controller.laws import check_settings, law_names, resolve_law
 from controller.observer import HurwitzError
 from delta_hil.core.buses import BusError, add_bus_options, open_bus, resolve_bus, tap_options
 from delta_hil.core.kinematics import UnreachablePoseError
-from delta_hil.core.params import Config, ConfigError, load_config, load_plant_overlay, plant_config
+from delta_hil.core.params import Config, ConfigError, load_config, load_plant_overlay, nest, parse_setting, plant_config
 from delta_hil.core.protocol import Codec, ProtocolError, load_database
 from delta_hil.core.run import RunSpec, RunSpecError, RunStatus, add_run_options, spec_from_args
 from delta_hil.core.telemetry import GROUPS
@@ -87,6 +87,9 @@ def _add_experiment_options(ap: argparse.ArgumentParser) -> None:
     ap.add_argument("--preview", action=argparse.BooleanOptionalAction, default=None,
                     help="feed theta*(t+T) to the forward loop (default off, the paper's form)")
     ap.add_argument("--b0", choices=["paper", "effective"], help="input gain b0 (default paper)")
+    ap.add_argument("--set", action="append", default=[], metavar="SECTION.KEY=VALUE",
+                    help="change one configuration setting after --config, e.g. predictor.input_map=scalar or "
+                         "controller.omega_c=[10,10,10] (TOML values; repeatable; the flags above win)")
     ap.add_argument("--duration", type=_positive, help="simulated seconds (default: the whole experiment, 15 s)")
     ap.add_argument("--out", help="run folder, new or empty (default runs/<command>-<time>)")
     ap.add_argument("--overwrite", action="store_true", help="empty the --out run folder first")
@@ -96,6 +99,11 @@ def _add_experiment_options(ap: argparse.ArgumentParser) -> None:
 def experiment_config(args: argparse.Namespace) -> Config:
     """The configuration file with the command-line overrides applied."""
     cfg = load_config(args.config)
+    if args.set:
+        try:
+            cfg = cfg.replace(**nest(dict(parse_setting(s) for s in args.set)))
+        except ConfigError as exc:
+            raise UsageError(f"--set: {exc}") from None
     ctl: dict = {}
     if args.controller is not None:
         ctl["law"] = args.controller
@@ -114,11 +122,12 @@ def experiment_config(args: argparse.Namespace) -> Config:
                              f"got {args.delay_ms:g}") from None
         raise
     try:
-        resolve_law(cfg.controller.law)
+        law = resolve_law(cfg.controller.law)
     except ConfigError as exc:
         if args.controller is None:
             raise
         raise UsageError(str(exc).replace("controller.law", "--controller", 1)) from None
+    check_settings(law, cfg)
     Ts = cfg.timing.sample_time_s
     duration = _duration(args, cfg)
     if duration < Ts - 1e-12:  # it would run 0 ticks and call that "completed"
@@ -191,10 +200,15 @@ def print_summary(report: dict, files: list[Path]) -> None:
     status = report["status"]
     if "reason" in report:  # the reason carries the event's own time; the run's end is said apart
         status += f": {report['reason']} (the run ended at {report['ended_at_s']:.3f} s)"
-    b0 = report["b0_rad_s2_per_v"][0]
+    law = f"{report['controller']}{' + preview' if report['preview'] else ''}"
+    if report["b0"] is not None:
+        b0 = report["b0_rad_s2_per_v"][0]
+        law += f", b0 {report['b0']} " + (f"({b0:.3g} rad/s^2/V)" if math.isfinite(b0) else
+                                          "(not known: the controller wrote no results)")
+    elif report["controller"] == "gpi-predictor":
+        law += f", input map {report['config']['predictor']['input_map']}"
     rows = [("status", status),
-            ("controller", f"{report['controller']}{' + preview' if report['preview'] else ''}, b0 {report['b0']} "
-                           + (f"({b0:.3g} rad/s^2/V)" if math.isfinite(b0) else "(not known: the controller wrote no results)")),
+            ("controller", law),
             ("delay", f"{report['delay_ms']:g} ms"),
             ("simulated", f"{report['duration_s']:g} s, {report['ticks']} ticks in {report['wall_s']:.2f} s wall")]
     tr = report.get("tracking")
@@ -414,6 +428,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     except KeyboardInterrupt:
         print("delta-hil: interrupted", file=sys.stderr)
         return 130
+    except BrokenPipeError:  # stdout's reader went away (``| head``): the run's files are written, nothing to say
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())  # so the exit's flush does not fail again
+        return 141
 
 
 if __name__ == "__main__":

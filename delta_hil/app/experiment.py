@@ -16,6 +16,7 @@ from typing import Any
 
 import numpy as np
 
+from controller.laws import resolve_law
 from controller.loop import Controller
 from delta_hil.core.params import Config, plant_config
 from delta_hil.core.run import RunStatus
@@ -98,13 +99,14 @@ def summarise(result: RunResult, mode: str = "in-process") -> dict[str, Any]:
     for the HIL figures (bus, timing)."""
     cfg, tel = result.config, result.telemetry
     lo, hi = result.extra["window_s"]
+    ignored = resolve_law(cfg.controller.law).ignores  # what the law does not read is null, not a default
     report: dict[str, Any] = {
         "status": str(result.status),
         "mode": mode,
         "controller": cfg.controller.law,
-        "preview": cfg.controller.preview,
-        "b0": cfg.controller.b0,
-        "b0_rad_s2_per_v": result.extra["b0"],
+        "preview": None if "controller.preview" in ignored else cfg.controller.preview,
+        "b0": None if "controller.b0" in ignored else cfg.controller.b0,
+        "b0_rad_s2_per_v": None if "controller.b0" in ignored else result.extra["b0"],
         "delay_ms": cfg.timing.delay_samples * cfg.timing.sample_time_s * 1e3,
         "duration_s": round(tel.n * tel.Ts, 9),
         "ticks": tel.n,

@@ -463,6 +463,33 @@ def _read_toml(path: str | Path, what: str) -> dict[str, Any]:
         raise ConfigError(f"{what} {p} is not valid TOML: {exc}") from None
 
 
+def parse_setting(text: str) -> tuple[str, Any]:
+    """``"section.key=value"`` -> ("section.key", value), the value in TOML syntax (``0.02``, ``true``,
+    ``[1, 2, 3]``, ``"x"``; a bare word such as ``scalar`` is a string). ConfigError (one line) otherwise."""
+    name, eq, raw = text.partition("=")
+    name, raw = name.strip(), raw.strip()
+    if not eq or name.count(".") != 1 or not all(name.split(".")) or not raw:
+        raise ConfigError(f"a setting is section.key=value (e.g. predictor.input_map=scalar), got {text!r}")
+    try:
+        value = tomllib.loads(f"v = {raw}")["v"]
+    except tomllib.TOMLDecodeError:
+        if not raw.replace("-", "").replace("_", "").isalnum():
+            raise ConfigError(f"{name}: {raw!r} is not a TOML value (a number, true/false, [a, b], or a word)") from None
+        value = raw
+    return name, value
+
+
+def nest(settings: dict[str, Any]) -> dict[str, dict[str, Any]]:
+    """``{"section.key": value}`` -> ``{"section": {"key": value}}`` (for :meth:`Config.replace`)."""
+    out: dict[str, dict[str, Any]] = {}
+    for name, value in settings.items():
+        section, _, key = name.partition(".")
+        if not section or not key:
+            raise ConfigError(f"a setting is named section.key (e.g. timing.delay_s), got {name!r}")
+        out.setdefault(section, {})[key] = value
+    return out
+
+
 def load_config(path: str | Path | None) -> Config:
     """Load a TOML configuration file; ``None`` gives the defaults."""
     if path is None:
