@@ -194,13 +194,15 @@ class ReferenceTable:
 
     ``columns`` (optional, :data:`Columns`) adds what a law derives from the
     reference alone (an input map along it, say) to every row, computed with
-    the chunk in the same vectorised way and read with :meth:`columns`.
+    the chunk in the same vectorised way and read with :meth:`columns`. The
+    last ``keep`` rows read are kept as floats (a law that reads tick k + d
+    and later k + 1 needs d + 2).
     """
 
     def __init__(self, ref: JointReference, Ts: float, ticks: int, chunk: int = 16384,
-                 columns: Columns | None = None) -> None:
+                 columns: Columns | None = None, keep: int = 4) -> None:
         self.ref, self.Ts, self.ticks, self.chunk = ref, Ts, max(1, ticks), chunk
-        self._columns = columns
+        self._columns, self._keep = columns, max(1, keep)
         self.waits = 0
         self._chunks: dict[int, tuple[np.ndarray, ...]] = {}
         self._current = -1  # the chunk the loop reads now
@@ -208,7 +210,7 @@ class ReferenceTable:
         self._wanted: queue.SimpleQueue[int] = queue.SimpleQueue()
         self._fill(0)
         self._worker: threading.Thread | None = None  # started when a run needs a second chunk
-        self._rows: dict[int, tuple[Any, Any]] = {}  # the last few rows read, as (row, columns) (a law reads ahead)
+        self._rows: dict[int, tuple[Any, Any]] = {}  # the last ``keep`` rows read, as (row, columns): a law reads ahead
 
     def __len__(self) -> int:
         return self.ticks
@@ -262,14 +264,13 @@ class ReferenceTable:
         th, thd, thdd, p = arrays[:4]
         hit = ((tuple(th[i].tolist()), tuple(thd[i].tolist()), tuple(thdd[i].tolist()), tuple(p[i].tolist())),
                arrays[4][i].tolist() if len(arrays) > 4 else None)
-        if len(self._rows) >= 4:
-            self._rows.clear()
+        if len(self._rows) >= self._keep:
+            del self._rows[next(iter(self._rows))]  # the oldest read
         self._rows[k] = hit
         return hit
 
     def row(self, k: int) -> tuple[Triple, Triple, Triple, Triple]:
-        """(theta*, theta*_dot, theta*_ddot, p*) at tick k as float tuples [rad, rad/s, rad/s^2, m] (the last few
-        rows read are kept: the law and the telemetry read the same ticks)."""
+        """(theta*, theta*_dot, theta*_ddot, p*) at tick k as float tuples [rad, rad/s, rad/s^2, m]."""
         return self._read(k)[0]
 
     def columns(self, k: int) -> list[float]:
