@@ -39,14 +39,17 @@ class Drive:
         """Coulomb + Stribeck + viscous friction torque opposing omega [N m]."""
         return friction_torque(self.params, omega)
 
-    def ripple(self, theta: float) -> float:
-        """Gear-mesh ripple torque at link angle theta [N m]."""
-        p = self.params
-        return p.ripple_amplitude * math.sin(p.ripple_cycles_per_rev * theta) if p.ripple_amplitude else 0.0
-
-    def torque(self, current: float, theta: float, omega: float) -> float:
-        """Link-side torque delivered to the mechanics [N m]."""
-        return self.torque_per_amp * current - self.friction(omega) - self.ripple(theta)
+    def torques(self, i, theta, omega) -> tuple[float, float, float]:
+        """Link-side torques delivered to the mechanics by the three joints [N m]: eta N K1 i minus friction and the
+        gear-mesh ripple A sin(cycles theta) (3-tuples in: the plant's call per integration stage)."""
+        p, kt = self.params, self.torque_per_amp
+        A, n = p.ripple_amplitude, p.ripple_cycles_per_rev
+        f = friction_torque
+        if A:
+            sin = math.sin
+            return (kt * i[0] - f(p, omega[0]) - A * sin(n * theta[0]), kt * i[1] - f(p, omega[1]) - A * sin(n * theta[1]),
+                    kt * i[2] - f(p, omega[2]) - A * sin(n * theta[2]))
+        return kt * i[0] - f(p, omega[0]), kt * i[1] - f(p, omega[1]), kt * i[2] - f(p, omega[2])
 
     # closed forms used for checks and for feed-forward
     def holding_voltage(self, tau: float) -> float:

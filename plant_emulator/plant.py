@@ -239,8 +239,7 @@ class Plant:
 
     def _deriv(self, th, w, i, p, v):
         drive = self.drive
-        tau = (drive.torque(i[0], th[0], w[0]), drive.torque(i[1], th[1], w[1]), drive.torque(i[2], th[2], w[2]))
-        tdd, pd, _ = self.dynamics.rhs(th, w, p, tau)
+        tdd, pd, _ = self.dynamics.rhs(th, w, p, drive.torques(i, th, w))
         di = (drive.current_forcing(v[0], w[0]), drive.current_forcing(v[1], w[1]), drive.current_forcing(v[2], w[2]))
         return w, tdd, di, pd
 

@@ -47,7 +47,7 @@ def test_free_motor_reaches_no_load_speed():
 
     def f(t, x):
         i, w = x
-        return [d.electrical_pole * i + d.current_forcing(6.0, w), d.torque(i, 0.0, w) / J]
+        return [d.electrical_pole * i + d.current_forcing(6.0, w), d.torques((i, 0.0, 0.0), (0.0, 0.0, 0.0), (w, 0.0, 0.0))[0] / J]
 
     sol = solve_ivp(f, (0, 2.0), [0.0, 0.0], method="LSODA", rtol=1e-10, atol=1e-12)
     p = d.params

@@ -9,6 +9,7 @@ the plant at the sample boundary.
 from __future__ import annotations
 
 import json
+import math
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -23,7 +24,7 @@ from delta_hil.core.run import RunStatus
 from delta_hil.core.telemetry import Telemetry, TelemetrySource, write_csv
 from plant_emulator.plant import Plant
 
-__all__ = ["RunResult", "simulate", "summarise", "write_run", "DIVERGED_ERROR_DEG"]
+__all__ = ["RunResult", "simulate", "summarise", "write_run", "DIVERGED_ERROR_DEG", "FIGURE_GROUPS"]
 
 #: a joint tracking error beyond this ends the run as "diverged" (the real arms would hit their stops)
 DIVERGED_ERROR_DEG = 45.0
@@ -43,35 +44,39 @@ class RunResult:
     plant_overlay: dict[str, dict[str, Any]] | None = None  # what the plant's configuration changed (--plant-config)
 
 
-def _check_divergence(telemetry: Telemetry, k: int) -> str:
-    err = np.degrees(np.abs(telemetry.data["theta_true"][k] - telemetry.data["theta_ref"][k]))
-    if np.max(err) > DIVERGED_ERROR_DEG:
-        return f"joint tracking error {np.max(err):.1f} deg exceeds {DIVERGED_ERROR_DEG} deg"
-    return ""
+def _divergence(theta: tuple[float, float, float], ref: tuple[float, float, float]) -> str:
+    """Why the run has diverged (a joint's tracking error past :data:`DIVERGED_ERROR_DEG`), or "" (floats: per tick)."""
+    err = math.degrees(max(abs(theta[0] - ref[0]), abs(theta[1] - ref[1]), abs(theta[2] - ref[2])))
+    return f"joint tracking error {err:.1f} deg exceeds {DIVERGED_ERROR_DEG} deg" if err > DIVERGED_ERROR_DEG else ""
+
+
+#: the telemetry groups the figures of merit (:func:`summarise`) read: all a sweep point records
+FIGURE_GROUPS = ("theta_ref", "theta_true", "p_ref", "p_true", "v_cmd")
 
 
 def simulate(config: Config, duration_s: float | None = None,
-             plant_overlay: dict[str, dict[str, Any]] | None = None) -> RunResult:
+             plant_overlay: dict[str, dict[str, Any]] | None = None, groups: tuple[str, ...] | None = None) -> RunResult:
     """In-process closed loop (``delta-hil sim``); ends by the plant's own rule (:meth:`Plant.step_checked`), a
     controller fault, or a tracking error past :data:`DIVERGED_ERROR_DEG` (a rule of the simulator: the plant
     node does not know the reference). ``plant_overlay`` (``--plant-config``): what the rig has that the controller's
-    nominal model (``config``) does not know (its masses, friction, real delay, ...; see :func:`plant_config`)."""
+    nominal model (``config``) does not know (its masses, friction, real delay, ...; see :func:`plant_config`).
+    ``groups``: the telemetry groups to keep (default all; :data:`FIGURE_GROUPS` for the figures alone)."""
     t0 = time.perf_counter()
     ctl = Controller(config, duration_s)
     plant = Plant(plant_config(config, plant_overlay))
     ticks = int(round(ctl.duration_s / ctl.Ts))
-    tel = Telemetry(ticks, ctl.Ts)
+    tel = Telemetry(ticks, ctl.Ts) if groups is None else Telemetry(ticks, ctl.Ts, groups=groups)
     result = RunResult(config, tel, plant_overlay=plant_overlay or None)
     t_loop = time.perf_counter()
     for k in range(ticks):
         codes = ctl.step_counts(plant.counts)
         signals = ctl.signals(k)
         signals["theta_true"], signals["p_true"] = plant.theta, plant.p
-        tel.record(k, signals)
+        tel.record(k, signals if groups is None else {g: signals[g] for g in groups})
         ended: tuple[RunStatus, str] | None = None
         if ctl.fault:
             ended = RunStatus.FAULT, ctl.fault
-        elif why := _check_divergence(tel, k):
+        elif why := _divergence(plant.theta, signals["theta_ref"]):
             ended = RunStatus.DIVERGED, why
         else:
             ended = plant.step_checked(codes)
