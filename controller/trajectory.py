@@ -220,14 +220,26 @@ class ReferenceTable:
 
     def sample(self, a: int, b: int, columns: bool = False) -> tuple[np.ndarray, ...]:
         """Rows a..b-1 as (n, 3) arrays theta*, theta*_dot, theta*_ddot [rad, /s, /s^2] and p* [m] (rows past the
-        table repeat its last one), with ``columns`` the table's columns (n, m) after them, sampled :attr:`BATCH`
-        rows at a time."""
-        k = np.minimum(np.arange(a, b), self.ticks - 1)
-        parts = []
-        for i in range(0, max(1, len(k)), self.BATCH):
-            part = self.ref.sample(k[i:i + self.BATCH] * self.Ts)
-            parts.append((*part, self._columns(*part)) if columns and self._columns else part)
-        return tuple(np.concatenate([p[j] for p in parts]) for j in range(len(parts[0])))
+        table repeat its last one; read-only), with ``columns`` the table's columns (n, m) after them, sampled
+        :attr:`BATCH` rows at a time. The rows are kept for the next table of the same path, robot and sample
+        time in this process (:data:`_SAMPLED`: a sweep's runs share them)."""
+        key = (self.ref.path.params, self.ref.geometry.robot, self.Ts, a, b, self.ticks)
+        with _SAMPLED_LOCK:
+            rows = _SAMPLED.get(key)
+        if rows is None:
+            k = np.minimum(np.arange(a, b), self.ticks - 1)
+            parts = [self.ref.sample(k[i:i + self.BATCH] * self.Ts) for i in range(0, max(1, len(k)), self.BATCH)]
+            rows = tuple(np.concatenate([p[j] for p in parts]) for j in range(4))
+            for arr in rows:
+                arr.flags.writeable = False
+            with _SAMPLED_LOCK:
+                _SAMPLED[key] = rows
+                while len(_SAMPLED) > _SAMPLED_KEEP:
+                    del _SAMPLED[next(iter(_SAMPLED))]
+        if not (columns and self._columns):
+            return rows
+        cols = [self._columns(*(r[i:i + self.BATCH] for r in rows)) for i in range(0, max(1, len(rows[0])), self.BATCH)]
+        return (*rows, np.concatenate(cols))
 
     def _fill(self, c: int) -> None:
         arrays = self.sample(c * self.chunk, min(self.ticks, (c + 1) * self.chunk), columns=True)
@@ -279,6 +291,12 @@ class ReferenceTable:
         if cols is None:
             raise ValueError("this reference table has no columns (ReferenceTable(..., columns=...))")
         return cols
+
+
+#: sampled reference rows by (trajectory, robot, sample time, rows, table length), the last few (about 1.5 MB each)
+_SAMPLED: dict[tuple, tuple[np.ndarray, ...]] = {}
+_SAMPLED_KEEP = 8
+_SAMPLED_LOCK = threading.Lock()
 
 
 def _sample_ahead(table: weakref.ref[ReferenceTable], wanted: queue.SimpleQueue[int]) -> None:
