@@ -29,9 +29,9 @@ import math
 from importlib.metadata import entry_points
 from typing import TYPE_CHECKING, ClassVar, NamedTuple
 
-from delta_hil.core.dynamics import DeltaDynamics
 import numpy as np
 
+from delta_hil.core.dynamics import DeltaDynamics
 from delta_hil.core.params import Config, ConfigError
 
 from .observer import GPIObserver
@@ -122,7 +122,8 @@ class GPISmith(ControlLaw):
         self.hist_f = [(th0, (0.0, 0.0, 0.0))] * (c.d + 1)  # forward model (theta_f, omega_f) at ticks k-d..k
         self._psi_pred: list[float] = [0.0, 0.0, 0.0]
 
-    def volts(self, k: int, theta: Triple, est: Estimate) -> tuple[list[float], list[float]]:
+    def volts(self, k: int, theta: Triple, est: Estimate | None) -> tuple[list[float], list[float]]:
+        assert est is not None  # the shared observer's: this law has none of its own
         c = self.ctl
         d, wp = c.d, c.weights_list[1]
         ref = c.reference.row(k + d if c.preview else k)
@@ -157,7 +158,8 @@ class ADRC(ControlLaw):
     ignores = ("predictor.*", "controller.preview")
     ignores_hint = "adrc has no predictor; [predictor] is read by gpi-predictor only"
 
-    def volts(self, k: int, theta: Triple, est: Estimate) -> tuple[list[float], list[float]]:
+    def volts(self, k: int, theta: Triple, est: Estimate | None) -> tuple[list[float], list[float]]:
+        assert est is not None  # the shared observer's: this law has none of its own
         c = self.ctl
         r = c.reference.row(k)
         v, pred = [], []
@@ -190,7 +192,8 @@ class PD(ControlLaw):
     def reset(self) -> None:
         self.velocity = [0.0, 0.0, 0.0]
 
-    def volts(self, k: int, theta: Triple, est: Estimate) -> tuple[list[float], list[float]]:
+    def volts(self, k: int, theta: Triple, est: Estimate | None) -> tuple[list[float], list[float]]:
+        assert est is not None  # the shared observer's: this law has none of its own
         c = self.ctl
         r, prev, g = c.reference.row(k), c.theta_prev, c.reference.columns(k)
         v, pred = [], []

@@ -59,7 +59,7 @@ class GPIPredictor(ControlLaw):
 
     def __init__(self, ctl) -> None:
         super().__init__(ctl)
-        cfg, dp, pp = ctl.config, ctl.config.drive, ctl.config.predictor
+        dp, pp = ctl.config.drive, ctl.config.predictor
         self.options = pp
         self.kt = dp.eta * dp.N * dp.K1 / dp.Ra  # link torque per armature volt at standstill [N m/V]
         M0 = np.reshape(ctl.reference.columns(0)[0:9], (3, 3))  # M(theta_0), the start pose

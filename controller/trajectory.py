@@ -16,8 +16,8 @@ import math
 import queue
 import threading
 import weakref
-from dataclasses import dataclass
 from collections.abc import Callable
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np

@@ -11,6 +11,7 @@ from __future__ import annotations
 import json
 import math
 import time
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -44,7 +45,7 @@ class RunResult:
     plant_overlay: dict[str, dict[str, Any]] | None = None  # what the plant's configuration changed (--plant-config)
 
 
-def _divergence(theta: tuple[float, float, float], ref: tuple[float, float, float]) -> str:
+def _divergence(theta: Sequence[float], ref: Sequence[float]) -> str:
     """Why the run has diverged (a joint's tracking error past :data:`DIVERGED_ERROR_DEG`), or "" (floats: per tick)."""
     err = math.degrees(max(abs(theta[0] - ref[0]), abs(theta[1] - ref[1]), abs(theta[2] - ref[2])))
     return f"joint tracking error {err:.1f} deg exceeds {DIVERGED_ERROR_DEG} deg" if err > DIVERGED_ERROR_DEG else ""

@@ -12,7 +12,7 @@ import numpy as np  # noqa: E402
 
 from delta_hil.core.telemetry import TelemetrySource  # noqa: E402
 
-__all__ = ["plot_run", "plot_delay_study", "run_events"]
+__all__ = ["plot_run", "plot_sweep", "run_events"]
 
 
 #: how the two series of a panel are drawn: the reference dashed under the robot; for the voltages the commanded
@@ -116,22 +116,78 @@ def plot_run(source: TelemetrySource, out: Path, report: dict[str, Any]) -> list
     return files
 
 
-def plot_delay_study(rows: list[dict[str, Any]], path: Path) -> Path:
-    """Cartesian RMS against delay, one line per controller variant (log scale)."""
-    fig, ax = plt.subplots(figsize=(7, 4.5))
-    for label in dict.fromkeys(r["variant"] for r in rows):
-        pts = [(r["delay_ms"], r["cartesian_rms_mm"]) for r in rows if r["variant"] == label and r["cartesian_rms_mm"] is not None]
-        (line,) = ax.plot(*zip(*pts), "o-", label=label) if pts else ax.plot([], [], "o-", label=label)
-        for r in rows:
-            if r["variant"] == label and r["status"] != "completed":
-                ax.plot(r["delay_ms"], max(p[1] for p in pts) if pts else 1.0, "x", ms=10, color=line.get_color())
-    ax.set_yscale("log")
-    ax.set_xlabel("input delay T [ms]")
-    ax.set_ylabel("Cartesian RMS error [mm]")
-    ax.grid(True, which="both", alpha=0.3)
-    ax.legend(fontsize=8)
-    ax.set_title("Delay study (constant-speed circle; x = diverged)")
+def _number(v: str) -> float | None:
+    try:
+        return float(v)
+    except ValueError:
+        return None
+
+
+def plot_sweep(rows: list[dict[str, str]], spec: Any, path: Path) -> Path:
+    """The figure that suits a sweep's axes (rows as read from results.csv): box plots of the kept figures for
+    random sampling (Monte Carlo), a heat map over two numeric axes, else lines over the first numeric axis, one
+    per combination of the other axes (x: a run that did not complete). Log scale where the figure spans more than
+    a decade."""
+    figure = spec.table.get("figure") or spec.figures[0]
+    names = [a.name for a in spec.axes]
+    numeric = [n for n in names if all(_number(r[n]) is not None for r in rows) and
+               not next(a for a in spec.axes if a.name == n).bundles]
+    done = [r for r in rows if r["status"] == "completed" and r[figure] != ""]
+    failed = len(rows) - len(done)
+    if spec.sampling == "random":
+        figs = [f for f in spec.figures if any(r[f] != "" for r in done)][:6]
+        fig, axes = plt.subplots(1, max(1, len(figs)), figsize=(2.6 * max(1, len(figs)) + 1, 4.2), squeeze=False)
+        for ax, f in zip(axes[0], figs):
+            ax.boxplot([float(r[f]) for r in done if r[f] != ""], widths=0.6)
+            ax.set_title(f, fontsize=9)
+            ax.set_xticks([])
+            ax.grid(True, axis="y", alpha=0.3)
+        fig.suptitle(f"{len(rows)} runs ({failed} not completed): {', '.join(names)} drawn at random", fontsize=10)
+    elif len(numeric) >= 2:
+        xs, ys = (sorted({float(r[n]) for r in rows}) for n in numeric[:2])
+        grid = np.full((len(ys), len(xs)), np.nan)
+        for yi, y in enumerate(ys):
+            for xi, x in enumerate(xs):
+                vals = [float(r[figure]) for r in done if float(r[numeric[0]]) == x and float(r[numeric[1]]) == y]
+                grid[yi, xi] = np.mean(vals) if vals else np.nan
+        fig, ax = plt.subplots(figsize=(7, 5))
+        im = ax.imshow(grid, origin="lower", aspect="auto", cmap="viridis",
+                       norm=matplotlib.colors.LogNorm() if _decades(grid) > 1 else None)
+        ax.set_xticks(range(len(xs)), [f"{x:g}" for x in xs], rotation=45)
+        ax.set_yticks(range(len(ys)), [f"{y:g}" for y in ys])
+        ax.set_xlabel(numeric[0])
+        ax.set_ylabel(numeric[1])
+        fig.colorbar(im, label=f"{figure} (mean; blank: not completed)")
+        ax.set_title(f"{len(rows)} runs, {failed} not completed", fontsize=10)
+    else:
+        x_axis = numeric[0] if numeric else names[0]
+        others = [n for n in names if n != x_axis]
+        fig, ax = plt.subplots(figsize=(8, 4.8))
+        labels = list(dict.fromkeys(r[x_axis] for r in rows))
+        pos = {v: (float(v) if numeric else float(i)) for i, v in enumerate(labels)}
+        top = max((float(r[figure]) for r in done), default=1.0)
+        for combo in list(dict.fromkeys(tuple(r[o] for o in others) for r in rows))[:12]:
+            mine = [r for r in rows if tuple(r[o] for o in others) == combo]
+            pts = sorted((pos[r[x_axis]], float(r[figure])) for r in mine if r in done)
+            (line,) = ax.plot(*zip(*pts), "o-", label=", ".join(combo) or figure) if pts else ax.plot([], [], "o-", label=", ".join(combo))
+            for r in mine:
+                if r not in done:
+                    ax.plot(pos[r[x_axis]], top, "x", ms=10, color=line.get_color())
+        if not numeric:
+            ax.set_xticks(range(len(labels)), labels, rotation=20, ha="right")
+        if _decades(np.array([float(r[figure]) for r in done])) > 1:
+            ax.set_yscale("log")
+        ax.set_xlabel(x_axis)
+        ax.set_ylabel(figure)
+        ax.grid(True, which="both", alpha=0.3)
+        ax.legend(fontsize=7)
+        ax.set_title(f"{len(rows)} runs (x: not completed, drawn at the top)", fontsize=10)
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
     return path
+
+
+def _decades(values: np.ndarray) -> float:
+    v = values[np.isfinite(values) & (values > 0)]
+    return float(np.log10(v.max() / v.min())) if v.size else 0.0
