@@ -46,7 +46,6 @@ import math
 import os
 import sys
 import time
-import tomllib
 from collections.abc import Callable, Iterator
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import dataclass, field
@@ -57,7 +56,7 @@ from typing import Any
 import numpy as np
 
 from controller.laws import check_settings, resolve_law
-from delta_hil.core.params import Config, ConfigError, dump_config, load_config, load_plant_overlay, nest, plant_config
+from delta_hil.core.params import Config, ConfigError, dump_config, load_config, load_plant_overlay, nest, plant_config, read_toml
 
 from .experiment import FIGURE_GROUPS, simulate, summarise
 
@@ -216,14 +215,10 @@ def load_spec(path: str | Path) -> SweepSpec:
     empty axes, a distribution in a grid, a point whose configuration is impossible."""
     p = Path(path)
     try:
-        text = p.read_text()
-        data = tomllib.loads(text)
-    except FileNotFoundError:
-        raise SweepError(f"sweep spec {p} does not exist") from None
-    except (OSError, UnicodeDecodeError) as exc:
-        raise SweepError(f"sweep spec {p} cannot be read: {exc}") from None
-    except tomllib.TOMLDecodeError as exc:
-        raise SweepError(f"sweep spec {p} is not valid TOML: {exc}") from None
+        data = read_toml(p, "sweep spec")
+    except ConfigError as exc:
+        raise SweepError(str(exc)) from None
+    text = p.read_text()
     if bad := sorted(set(data) - {"sweep", "settings", "axes"}):
         raise SweepError(f"sweep spec: unknown table [{bad[0]}]; accepted: [sweep], [settings], [axes]")
     sw = data.get("sweep", {})

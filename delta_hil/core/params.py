@@ -31,6 +31,9 @@ __all__ = [
     "PLANT_OVERLAY",
     "load_plant_overlay",
     "plant_config",
+    "parse_setting",
+    "nest",
+    "read_toml",
     "RobotParams",
     "DriveParams",
     "AmplifierParams",
@@ -451,7 +454,8 @@ def dump_config(cfg: Config) -> str:
     return "\n".join(lines)
 
 
-def _read_toml(path: str | Path, what: str) -> dict[str, Any]:
+def read_toml(path: str | Path, what: str) -> dict[str, Any]:
+    """A TOML file as a dict; ConfigError (one line naming ``what`` and the file) when it is missing or invalid."""
     p = Path(path)
     try:
         return tomllib.loads(p.read_text())
@@ -494,7 +498,7 @@ def load_config(path: str | Path | None) -> Config:
     """Load a TOML configuration file; ``None`` gives the defaults."""
     if path is None:
         return Config()
-    return Config.from_dict(_read_toml(path, "configuration file"))
+    return Config.from_dict(read_toml(path, "configuration file"))
 
 
 #: what a plant overlay may change (section: keys, None for all): the rig's physics and its real input delay. The
@@ -522,7 +526,7 @@ def plant_config(base: Config, overlay: dict[str, dict[str, Any]] | None) -> Con
 
 def load_plant_overlay(path: str | Path, base: Config) -> dict[str, dict[str, Any]]:
     """A ``--plant-config`` TOML file: the overlay, checked against ``base`` (see :func:`plant_config`)."""
-    data = _read_toml(path, "plant configuration file")
+    data = read_toml(path, "plant configuration file")
     try:
         plant_config(base, data)
     except ConfigError as exc:
