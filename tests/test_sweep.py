@@ -170,6 +170,16 @@ def test_points_grid_ranges_and_seeded_random_draws(tmp_path):
     a = load_spec(_spec(tmp_path, random_text.format(seed=1), "a.toml")).points()
     assert a == load_spec(_spec(tmp_path, random_text.format(seed=1), "b.toml")).points()  # resumable: the same points
     assert a != load_spec(_spec(tmp_path, random_text.format(seed=2), "c.toml")).points()
+    assert {p["plant.timing.delay_s"] for p in a} == {-0.001, 0.0, 0.001}
+    named = load_spec(_spec(tmp_path, """
+        [sweep]
+        sampling = "random"
+        samples = 50
+        [axes.rig]
+        "nominal" = {}
+        "heavy" = { "plant.robot.m_p" = { factor = 1.5 } }
+        """, "e.toml")).points()
+    assert {p["rig"] for p in named} == {"nominal", "heavy"}  # a bundle axis draws one of its names
     m = np.array([p["plant.robot.m_p"] for p in a])
     assert 1.0 <= m.min() and m.max() <= 1.5 and abs(m.mean() - 1.25) < 0.05
     spec = load_spec(_spec(tmp_path, random_text.format(seed=1), "d.toml"))

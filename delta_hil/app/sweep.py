@@ -111,7 +111,7 @@ class Axis:
 
     def draw(self, rng: np.random.Generator) -> Any:
         """A random value (random sampling)."""
-        kind, args = self.distribution or ("choice", self.values)
+        kind, args = self.distribution or ("choice", tuple(self.bundles) or self.values)
         if kind == "uniform":
             return float(rng.uniform(*args))
         if kind == "normal":
