@@ -134,14 +134,24 @@ def plot_sweep(rows: list[dict[str, str]], spec: Any, path: Path) -> Path:
                not next(a for a in spec.axes if a.name == n).bundles]
     done = [r for r in rows if r["status"] == "completed" and r[figure] != ""]
     failed = len(rows) - len(done)
-    if spec.sampling == "random":
+    if spec.sampling == "random":  # the spread of each figure; under it, the first figure against each numeric axis
         figs = [f for f in spec.figures if any(r[f] != "" for r in done)][:6]
-        fig, axes = plt.subplots(1, max(1, len(figs)), figsize=(2.6 * max(1, len(figs)) + 1, 4.2), squeeze=False)
+        cols = max(1, len(figs), min(6, len(numeric)))
+        fig, axes = plt.subplots(2 if numeric else 1, cols, figsize=(2.6 * cols + 1, 7.6 if numeric else 4.2), squeeze=False)
         for ax, f in zip(axes[0], figs):
             ax.boxplot([float(r[f]) for r in done if r[f] != ""], widths=0.6)
             ax.set_title(f, fontsize=9)
             ax.set_xticks([])
             ax.grid(True, axis="y", alpha=0.3)
+        for ax, n in zip(axes[1] if numeric else (), numeric[:6]):
+            x, y = [float(r[n]) for r in done], [float(r[figure]) for r in done]
+            ax.plot(x, y, ".", ms=3, alpha=0.5)
+            ax.set_xlabel(n, fontsize=8)
+            ax.set_ylabel(figure, fontsize=8)
+            ax.set_title(f"r = {np.corrcoef(x, y)[0, 1]:.2f}" if len(set(x)) > 1 and len(set(y)) > 1 else "", fontsize=9)
+            ax.grid(True, alpha=0.3)
+        for ax in [*axes[0][len(figs):], *(axes[1][len(numeric):] if numeric else ())]:
+            ax.set_visible(False)
         fig.suptitle(f"{len(rows)} runs ({failed} not completed): {', '.join(names)} drawn at random", fontsize=10)
     elif len(numeric) >= 2:
         xs, ys = (sorted({float(r[n]) for r in rows}) for n in numeric[:2])
