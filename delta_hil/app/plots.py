@@ -144,11 +144,12 @@ def plot_sweep(rows: list[dict[str, str]], spec: Any, path: Path) -> Path:
             ax.set_xticks([])
             ax.grid(True, axis="y", alpha=0.3)
         for ax, n in zip(axes[1] if numeric else (), numeric[:6]):
-            x, y = [float(r[n]) for r in done], [float(r[figure]) for r in done]
-            ax.plot(x, y, ".", ms=3, alpha=0.5)
+            drawn, fig_values = [float(r[n]) for r in done], [float(r[figure]) for r in done]
+            ax.plot(drawn, fig_values, ".", ms=3, alpha=0.5)
             ax.set_xlabel(n, fontsize=8)
             ax.set_ylabel(figure, fontsize=8)
-            ax.set_title(f"r = {np.corrcoef(x, y)[0, 1]:.2f}" if len(set(x)) > 1 and len(set(y)) > 1 else "", fontsize=9)
+            varied = len(set(drawn)) > 1 and len(set(fig_values)) > 1
+            ax.set_title(f"r = {np.corrcoef(drawn, fig_values)[0, 1]:.2f}" if varied else "", fontsize=9)
             ax.grid(True, alpha=0.3)
         for ax in [*axes[0][len(figs):], *(axes[1][len(numeric):] if numeric else ())]:
             ax.set_visible(False)
