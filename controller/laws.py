@@ -67,7 +67,8 @@ class ControlLaw:
     """One control law for the three joints. Subclass it, set ``name``, implement :meth:`volts`.
 
     The controller builds the law once (``law = Class(controller)``) after its
-    configuration, gains (``k0``, ``k1``, ``b0`` per joint), observer and
+    configuration, gains (``k0``, ``k1``, ``b0`` per joint), shared observer
+    (``controller.observer``; None for a law with ``own_observer``) and
     reference table exist, calls :meth:`reset` at the start of every run, and
     per tick :meth:`volts` then :meth:`applied`. The 1 ms path: no I/O, little allocation.
     """

@@ -74,9 +74,10 @@ class Controller:
         self.encoder = Encoder(cfg.daq, cfg.drive.N)
         self.gain = cfg.amplifier.gain
         self.rail = cfg.amplifier.rail_v
-        # observer
+        # the shared observer (none for a law that runs its own)
         n, p = 2, cp.model_order
-        self.observer = GPIObserver(n, p, self.b0, [r.tolist() for r in self._poles(n + 1 + p)], Ts, cp.discretisation)
+        self.observer: GPIObserver | None = None if law_class.own_observer else \
+            GPIObserver(n, p, self.b0, [r.tolist() for r in self._poles(n + 1 + p)], Ts, cp.discretisation)
         self.weights_list = (taylor_weights(p, 0.0).tolist(), taylor_weights(p, self.T).tolist())
         # reference, sampled ahead in chunks (+ the preview horizon)
         self.path = CartesianPath(cfg.trajectory)
@@ -124,7 +125,8 @@ class Controller:
         self.tick = 0
         self.fault: str | None = None
         self.fault_code = "none"
-        self.observer.reset(th0)
+        if self.observer is not None:
+            self.observer.reset(th0)
         self._obs_in = np.zeros(6)  # [v(t - T), y0] fed to the observer
         self.y0 = [0.0, 0.0, 0.0]
         self.theta_prev = th0
@@ -182,8 +184,9 @@ class Controller:
             half = 0.5 * Ts
             self.y0 = [self.y0[j] + half * (theta[j] + self.theta_prev[j]) for j in range(3)]
         law = self.strategy
-        v, psi_pred = law.volts(k, theta, None if law.own_observer else estimate_of(self.observer))
-        est = law.estimate() if law.own_observer else estimate_of(self.observer)  # (a law's own: after its update)
+        obs = self.observer
+        v, psi_pred = law.volts(k, theta, None if obs is None else estimate_of(obs))
+        est = law.estimate() if obs is None else estimate_of(obs)  # (a law's own: after its update)
         self.theta_prev = theta
         self.theta_hat, self.omega_hat = est.theta, est.omega
         self.psi_now = (est.z[0][0], est.z[1][0], est.z[2][0])
@@ -191,11 +194,11 @@ class Controller:
         codes, v_app = self._output(v)
         law.applied(k, v_app)
         self.hist_v[k % (d + 1)] = v_app
-        if not law.own_observer:
+        if obs is not None:
             inp = self._obs_in
             inp[0:3] = self.hist_v[(k - d) % (d + 1)]
             inp[3:6] = self.y0
-            self.observer.update(inp)
+            obs.update(inp)
         return codes
 
     def signals(self, k: int) -> dict[str, tuple[float, ...]]:
