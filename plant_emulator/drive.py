@@ -44,12 +44,9 @@ class Drive:
         gear-mesh ripple A sin(cycles theta) (3-tuples in: the plant's call per integration stage)."""
         p, kt = self.params, self.torque_per_amp
         A, n = p.ripple_amplitude, p.ripple_cycles_per_rev
-        f = friction_torque
-        if A:
-            sin = math.sin
-            return (kt * i[0] - f(p, omega[0]) - A * sin(n * theta[0]), kt * i[1] - f(p, omega[1]) - A * sin(n * theta[1]),
-                    kt * i[2] - f(p, omega[2]) - A * sin(n * theta[2]))
-        return kt * i[0] - f(p, omega[0]), kt * i[1] - f(p, omega[1]), kt * i[2] - f(p, omega[2])
+        f, sin = friction_torque, math.sin
+        return (kt * i[0] - f(p, omega[0]) - A * sin(n * theta[0]), kt * i[1] - f(p, omega[1]) - A * sin(n * theta[1]),
+                kt * i[2] - f(p, omega[2]) - A * sin(n * theta[2]))
 
     # closed forms used for checks and for feed-forward
     def holding_voltage(self, tau: float) -> float:

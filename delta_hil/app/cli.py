@@ -27,6 +27,7 @@ from delta_hil.core.protocol import Codec, ProtocolError, load_database
 from delta_hil.core.run import RunSpec, RunSpecError, RunStatus, add_run_options, spec_from_args
 from delta_hil.core.telemetry import GROUPS
 
+from .experiment import check_delay
 from .runfolder import RunFolder, RunFolderError, check_log_name
 from .sweep import SweepError
 from .timing import MISSED_TARGET, dominant_cause
@@ -133,7 +134,7 @@ def experiment_config(args: argparse.Namespace) -> Config:
     duration = _duration(args, cfg)
     if duration < Ts - 1e-12:  # it would run 0 ticks and call that "completed"
         raise UsageError(f"--duration must be at least one sample ({Ts * 1e3:g} ms), got {duration:g} s")
-    _check_delay(cfg, duration, "the input delay")
+    check_delay(cfg, duration, "the input delay")
     return cfg
 
 
@@ -142,20 +143,12 @@ def _duration(args: argparse.Namespace, cfg: Config) -> float:
     return args.duration if args.duration is not None else cfg.trajectory.default_duration_s
 
 
-def _check_delay(cfg: Config, duration: float, what: str) -> None:
-    """A delay as long as the run: only the FIFO's 0 V would ever reach the rig (one line)."""
-    t = cfg.timing
-    if t.delay_samples * t.sample_time_s >= duration:
-        raise UsageError(f"{what} ({t.delay_samples * t.sample_time_s * 1e3:g} ms) must be shorter than the run "
-                         f"({duration:g} s): no command would reach the rig")
-
-
 def plant_overlay_of(args: argparse.Namespace, cfg: Config) -> dict[str, dict[str, Any]] | None:
     """``--plant-config``: the overlay for the plant alone, checked against ``cfg`` (None without the option)."""
     if args.plant_config is None:
         return None
     overlay = load_plant_overlay(args.plant_config, cfg)
-    _check_delay(plant_config(cfg, overlay), _duration(args, cfg), "the plant's input delay (--plant-config)")
+    check_delay(plant_config(cfg, overlay), _duration(args, cfg), "the plant's input delay (--plant-config)")
     return overlay
 
 
@@ -206,8 +199,6 @@ def print_summary(report: dict, files: list[Path]) -> None:
         b0 = report["b0_rad_s2_per_v"][0]
         law += f", b0 {report['b0']} " + (f"({b0:.3g} rad/s^2/V)" if math.isfinite(b0) else
                                           "(not known: the controller wrote no results)")
-    elif report["controller"] == "gpi-predictor":
-        law += f", input map {report['config']['predictor']['input_map']}"
     rows = [("status", status),
             ("controller", law),
             ("delay", f"{report['delay_ms']:g} ms"),

@@ -20,12 +20,12 @@ import numpy as np
 
 from controller.laws import resolve_law
 from controller.loop import Controller
-from delta_hil.core.params import Config, plant_config
+from delta_hil.core.params import Config, ConfigError, plant_config
 from delta_hil.core.run import RunStatus
 from delta_hil.core.telemetry import Telemetry, TelemetrySource, write_csv
 from plant_emulator.plant import Plant
 
-__all__ = ["RunResult", "simulate", "summarise", "write_run", "DIVERGED_ERROR_DEG", "FIGURE_GROUPS"]
+__all__ = ["RunResult", "simulate", "summarise", "write_run", "DIVERGED_ERROR_DEG", "FIGURE_GROUPS", "check_delay"]
 
 #: a joint tracking error beyond this ends the run as "diverged" (the real arms would hit their stops)
 DIVERGED_ERROR_DEG = 45.0
@@ -49,6 +49,15 @@ def _divergence(theta: Sequence[float], ref: Sequence[float]) -> str:
     """Why the run has diverged (a joint's tracking error past :data:`DIVERGED_ERROR_DEG`), or "" (floats: per tick)."""
     err = math.degrees(max(abs(theta[0] - ref[0]), abs(theta[1] - ref[1]), abs(theta[2] - ref[2])))
     return f"joint tracking error {err:.1f} deg exceeds {DIVERGED_ERROR_DEG} deg" if err > DIVERGED_ERROR_DEG else ""
+
+
+def check_delay(cfg: Config, duration_s: float, what: str) -> None:
+    """ConfigError (one line) when the delay of ``cfg`` is not shorter than the run: only the FIFO's 0 V would
+    ever reach the rig. ``what`` names the delay ("the input delay", "the plant's input delay")."""
+    t = cfg.timing
+    if t.delay_samples * t.sample_time_s >= duration_s:
+        raise ConfigError(f"{what} ({t.delay_samples * t.sample_time_s * 1e3:g} ms) must be shorter than the run "
+                          f"({duration_s:g} s): no command would reach the rig")
 
 
 #: the telemetry groups the figures of merit (:func:`summarise`) read: all a sweep point records

@@ -46,9 +46,10 @@ import math
 import os
 import sys
 import time
+from collections import Counter
 from collections.abc import Callable, Iterator
 from concurrent.futures import ProcessPoolExecutor, as_completed
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from multiprocessing import get_context
 from pathlib import Path
 from typing import Any
@@ -58,7 +59,7 @@ import numpy as np
 from controller.laws import check_settings, resolve_law
 from delta_hil.core.params import Config, ConfigError, dump_config, load_config, load_plant_overlay, nest, plant_config, read_toml
 
-from .experiment import FIGURE_GROUPS, simulate, summarise
+from .experiment import FIGURE_GROUPS, check_delay, simulate, summarise
 
 __all__ = ["SweepError", "SweepSpec", "Axis", "FIGURES", "load_spec", "run_sweep", "run_task", "format_table", "format_summary"]
 
@@ -162,20 +163,24 @@ class SweepSpec:
         cfg_keys = {k: v for k, v in own.items() if not k.startswith("plant.")}
         plant_keys = {k[len("plant."):]: v for k, v in own.items() if k.startswith("plant.")}
         cfg = self.base.replace(**nest({k: _apply(k, self.base, v) for k, v in cfg_keys.items()})) if cfg_keys else self.base
-        overlay = {s: dict(v) for s, v in (self.base_overlay or {}).items()}
+        overlay = self.base_overlay
         if plant_keys:
             before = plant_config(cfg, overlay)
-            for section, values in nest({k: _apply(k, before, v) for k, v in plant_keys.items()}).items():
-                overlay.setdefault(section, {}).update(values)
-        plant_config(cfg, overlay)  # checks what the plant may change and the values
+            overlay = _merged(overlay, nest({k: _apply(k, before, v) for k, v in plant_keys.items()}))
+        rig = plant_config(cfg, overlay)  # checks what the plant may change and the values
         check_settings(resolve_law(cfg.controller.law), cfg)
         duration = self.duration_s or cfg.trajectory.default_duration_s
-        t = cfg.timing
-        for c, what in ((cfg, "the input delay"), (plant_config(cfg, overlay), "the plant's delay")):
-            if c.timing.delay_samples * t.sample_time_s >= duration:
-                raise ConfigError(f"{what} ({c.timing.delay_samples * t.sample_time_s * 1e3:g} ms) must be shorter "
-                                  f"than the run ({duration:g} s)")
+        check_delay(cfg, duration, "the input delay")
+        check_delay(rig, duration, "the plant's input delay")
         return cfg, overlay or None
+
+
+def _merged(overlay: dict[str, dict[str, Any]] | None, more: dict[str, dict[str, Any]]) -> dict[str, dict[str, Any]]:
+    """A plant overlay with ``more`` laid over it (a new dict; the sections copied)."""
+    out = {s: dict(v) for s, v in (overlay or {}).items()}
+    for section, values in more.items():
+        out.setdefault(section, {}).update(values)
+    return out
 
 
 def _relative_spec(axis: str, key: str, v: Any) -> tuple[Any, str | None]:
@@ -273,9 +278,7 @@ def _settings(table: dict[str, Any], base: Config, overlay: dict | None) -> tupl
     plant = {k[len("plant."):]: v for k, v in table.items() if k.startswith("plant.")}
     base = base.replace(**nest(own)) if own else base
     if plant:
-        overlay = {s: dict(v) for s, v in (overlay or {}).items()}
-        for section, values in nest(plant).items():
-            overlay.setdefault(section, {}).update(values)
+        overlay = _merged(overlay, nest(plant))
         plant_config(base, overlay)
     return base, overlay
 
@@ -306,7 +309,7 @@ def _axis(name: str, v: Any, sampling: str) -> Axis:
         keys = v.pop("keys")
         if not (isinstance(keys, list) and keys and all(isinstance(k, str) for k in keys)):
             raise SweepError(f"axis {name}: keys must be a non-empty list of settings, got {keys!r}")
-        return _replace_name(_axis(",".join(keys), v, sampling), name)
+        return replace(_axis(",".join(keys), v, sampling), name=name)
     if "." not in name:  # named bundles
         if not isinstance(v, dict) or not v or not all(isinstance(b, dict) for b in v.values()):
             raise SweepError(f"axis {name}: an axis without a dotted key is a table of named bundles of settings "
@@ -340,12 +343,6 @@ def _axis(name: str, v: Any, sampling: str) -> Axis:
     if distribution is None and not values:
         raise SweepError(f"axis {name} is empty; give at least one value")
     return Axis(name, keys, values, distribution=distribution, relative=relative)
-
-
-def _replace_name(axis: Axis, name: str) -> Axis:
-    from dataclasses import replace
-
-    return replace(axis, name=name)
 
 
 def _values(name: str, form: str, args: Any, sampling: str) -> tuple[tuple, tuple[str, tuple] | None]:
@@ -448,7 +445,6 @@ def _lockstep(cfg: Config, overlay: dict | None, job: Job, seed: int) -> dict[st
     import argparse
     import contextlib
     import tempfile
-    from dataclasses import replace
 
     from delta_hil.core.buses import resolve_bus
     from delta_hil.core.protocol import load_database
@@ -692,7 +688,7 @@ def _parquet(csv_path: Path) -> Path | None:
 def format_summary(rows: list[dict[str, str]], spec: SweepSpec) -> str:
     """Per kept figure over the completed runs: p5, median, p95 and max (a Markdown table), and the statuses."""
     done = [r for r in rows if r["status"] == "completed"]
-    statuses = ", ".join(f"{n} {s}" for s, n in sorted(_count(r["status"] for r in rows).items()))
+    statuses = ", ".join(f"{n} {s}" for s, n in sorted(Counter(r["status"] for r in rows).items()))
     lines = ["| figure | runs | p5 | median | p95 | max |", "|---|---|---|---|---|---|"]
     for f in spec.figures:
         v = np.array([float(r[f]) for r in done if r[f] != ""])
@@ -700,13 +696,6 @@ def format_summary(rows: list[dict[str, str]], spec: SweepSpec) -> str:
             p5, p50, p95 = np.percentile(v, [5, 50, 95])
             lines.append(f"| {f} | {v.size} | {p5:.4g} | {p50:.4g} | {p95:.4g} | {v.max():.4g} |")
     return "\n".join(lines) + f"\n\n{len(rows)} runs: {statuses}"
-
-
-def _count(items: Iterator[str] | list[str]) -> dict[str, int]:
-    out: dict[str, int] = {}
-    for x in items:
-        out[x] = out.get(x, 0) + 1
-    return out
 
 
 def format_table(rows: list[dict[str, str]], spec: SweepSpec) -> str:
