@@ -13,40 +13,41 @@ inertia N^2 J_m belongs to the mechanics' joint inertia, see ``rotor_inertia``.
 """
 from __future__ import annotations
 
-import math
+from types import ModuleType
 
-from delta_hil.core.dynamics import friction_torque
+from delta_hil.core.compiled import kernel as _kernel
 from delta_hil.core.params import AmplifierParams, DriveParams
 
 __all__ = ["Drive", "Amplifier"]
 
 
 class Drive:
-    """Motor + gearbox + friction model of one joint (all joints share the parameters)."""
+    """Motor + gearbox + friction model of one joint (all joints share the parameters): the kernel's
+    :class:`delta_hil.core.kernel.Motors` (``kernel`` chooses its build) and the closed forms around it."""
 
-    def __init__(self, params: DriveParams | None = None) -> None:
+    def __init__(self, params: DriveParams | None = None, kernel: ModuleType | None = None) -> None:
         self.params = p = params or DriveParams()
         self.electrical_pole = -p.Ra / p.L
         self.emf_per_rad_s = p.K2 * p.N
         self.torque_per_amp = p.eta * p.N * p.K1
         self.rotor_inertia = p.N**2 * p.J_m
+        self.motors = (kernel or _kernel).Motors(self.torque_per_amp, self.emf_per_rad_s, p.L, p.coulomb, p.stribeck_peak,
+                                                 p.stribeck_velocity, p.smoothing_velocity, p.viscous,
+                                                 p.ripple_amplitude, p.ripple_cycles_per_rev)
 
     def current_forcing(self, v: float, omega: float) -> float:
         """Non-stiff part of di/dt, (v - K2 N omega)/L [A/s]; the stiff part is electrical_pole * i."""
-        return (v - self.emf_per_rad_s * omega) / self.params.L
+        return self.motors.current_forcing(v, omega)
 
     def friction(self, omega: float) -> float:
         """Coulomb + Stribeck + viscous friction torque opposing omega [N m]."""
-        return friction_torque(self.params, omega)
+        return self.motors.friction(omega)
 
     def torques(self, i, theta, omega) -> tuple[float, float, float]:
         """Link-side torques delivered to the mechanics by the three joints [N m]: eta N K1 i minus friction and the
-        gear-mesh ripple A sin(cycles theta) (3-tuples in: the plant's call per integration stage)."""
-        p, kt = self.params, self.torque_per_amp
-        A, n = p.ripple_amplitude, p.ripple_cycles_per_rev
-        f, sin = friction_torque, math.sin
-        return (kt * i[0] - f(p, omega[0]) - A * sin(n * theta[0]), kt * i[1] - f(p, omega[1]) - A * sin(n * theta[1]),
-                kt * i[2] - f(p, omega[2]) - A * sin(n * theta[2]))
+        gear-mesh ripple A sin(cycles theta)."""
+        m = self.motors
+        return m.torque(i[0], theta[0], omega[0]), m.torque(i[1], theta[1], omega[1]), m.torque(i[2], theta[2], omega[2])
 
     # closed forms used for checks and for feed-forward
     def holding_voltage(self, tau: float) -> float:

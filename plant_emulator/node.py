@@ -271,7 +271,6 @@ class PlantNode(Node):
                 until = t_fb  # safe state in lockstep: nobody to wait for; still serve PlantControl
             else:  # lockstep: wait; only a silent controller ends the run
                 until = t_fb + self.spec.liveness_timeout_s
-            self.plant.integrate_ahead()  # while the controller computes Command k (it acts D samples later)
             codes = self._wait_for_command(k, until, t_fb_wall + (until - t_fb))
             if codes is IMPLAUSIBLE:  # it came in time: not a miss, but not applied either (the watchdog counts on)
                 codes = self.last_codes

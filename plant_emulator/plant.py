@@ -3,7 +3,11 @@
 One call of :meth:`Plant.step_codes` is one sample of the Sensoray loop: the
 three DAC codes written at the sample boundary enter the input-delay FIFO, the
 codes leaving it drive the amplifiers during the sample, and the encoder
-counters at the end of the sample are returned.
+counters at the end of the sample are returned. The sample itself is one call
+of the numeric kernel (:class:`delta_hil.core.kernel.Rig`, compiled at install;
+:mod:`delta_hil.core.compiled`); this class checks the inputs, names what went
+wrong and presents the state as float tuples. :func:`step_plants` advances many
+rigs, each with its own parameters, in one call.
 
 Integration: the state is (theta, omega, i, p) per joint. The armature current
 is stiff (L/Ra = 0.34 ms) but linear, so each (sub)step uses the exponential
@@ -15,19 +19,22 @@ difference is the constraint drift, which is checked.
 from __future__ import annotations
 
 import math
-from collections import deque
 from collections.abc import Sequence
 from dataclasses import dataclass
+from types import ModuleType
 
+import numpy as np
+
+from delta_hil.core.compiled import kernel as _kernel
 from delta_hil.core.daq import DAC, Encoder
 from delta_hil.core.dynamics import DeltaDynamics
-from delta_hil.core.kinematics import Geometry, UnreachablePoseError
+from delta_hil.core.kinematics import Geometry, unreachable
 from delta_hil.core.params import Config
 from delta_hil.core.run import RunStatus
 
 from .drive import Amplifier, Drive
 
-__all__ = ["Plant", "PlantState", "PlantDiverged"]
+__all__ = ["Plant", "PlantState", "PlantDiverged", "step_plants"]
 
 
 class PlantDiverged(RuntimeError):
@@ -64,65 +71,143 @@ def _etd_coefficients(c: float, h: float) -> tuple[float, float, float, float, f
     return E, E2, Q, f1, f2, f3
 
 
-def _axpy(a: float, x, b: float, y) -> tuple[float, float, float]:
-    """a x + b y for 3-tuples."""
-    return (a * x[0] + b * y[0], a * x[1] + b * y[1], a * x[2] + b * y[2])
-
-
-def _rk4_sum(x, s: float, k1, k2, k3, k4) -> tuple[float, float, float]:
-    """x + s (k1 + 2 k2 + 2 k3 + k4) for 3-tuples."""
-    return (x[0] + s * (k1[0] + 2.0 * (k2[0] + k3[0]) + k4[0]), x[1] + s * (k1[1] + 2.0 * (k2[1] + k3[1]) + k4[1]),
-            x[2] + s * (k1[2] + 2.0 * (k2[2] + k3[2]) + k4[2]))
-
-
 class Plant:
     """The full rig, advanced one sample per call."""
 
     DRIFT_LIMIT_M = 1e-6  # constraint drift per sample beyond which the state is not trusted
 
-    def __init__(self, config: Config | None = None, start_m: Sequence[float] | None = None) -> None:
+    def __init__(self, config: Config | None = None, start_m: Sequence[float] | None = None,
+                 kernel: ModuleType | None = None) -> None:
         self.config = cfg = config or Config()
-        self.drive = Drive(cfg.drive)
+        self.kernel = k = kernel or _kernel
+        self.drive = Drive(cfg.drive, k)
         self.amplifier = Amplifier(cfg.amplifier)
         self.dac = DAC(cfg.daq)
         self.encoder = Encoder(cfg.daq, cfg.drive.N)
-        self.dynamics = DeltaDynamics(cfg.robot, rotor_inertia=self.drive.rotor_inertia)
+        self.dynamics = DeltaDynamics(cfg.robot, rotor_inertia=self.drive.rotor_inertia, kernel=k)
         self.geometry: Geometry = self.dynamics.geometry
         self.dt = cfg.timing.sample_time_s
         self.substeps = cfg.timing.substeps
         self.delay_samples = cfg.timing.delay_samples
-        self._h = self.dt / self.substeps
-        self._etd = _etd_coefficients(self.drive.electrical_pole, self._h)
+        h = self.dt / self.substeps
         self.limits = (math.radians(cfg.safety.joint_min_deg), math.radians(cfg.safety.joint_max_deg))
+        self.rig = k.Rig(self.dynamics.body, self.drive.motors, self.delay_samples, h, self.substeps,
+                         _etd_coefficients(self.drive.electrical_pole, h), self.dac.lsb, cfg.amplifier.gain,
+                         cfg.amplifier.rail_v, self.limits, self.encoder.counts_per_rad, cfg.daq.counter_preload,
+                         self.encoder.modulus, self.DRIFT_LIMIT_M)
+        self._x, self._n = self.rig.xs, self.rig.ns  # the kernel's state arrays (shared, not copies)
+        X, N = k.X_INDEX, k.N_INDEX
+        self._th, self._w, self._i, self._p, self._pd, self._va = (X[name] for name in (
+            "theta", "omega", "current", "p", "p_dot", "v_applied"))
+        self._last, self._max, self._hw = X["last_drift"], X["max_drift"], X["hit_omega"]
+        self._counts, self._codes, self._hit, self._tick, self._enabled = (N[name] for name in (
+            "counts", "codes", "hit", "tick", "enabled"))
+        self._status_drift, self._status_non_finite = k.STATUS["drift"], k.STATUS["non_finite"]
         self.reset(start_m if start_m is not None else cfg.trajectory.start_m)
 
     def reset(self, start_m: Sequence[float]) -> None:
-        """At rest at pose start_m [m], zero current, FIFO full of zero codes, counters preloaded."""
+        """At rest at pose start_m [m], zero current, FIFO full of zero codes, counters preloaded, enabled."""
         self.theta0 = self.geometry.ik(start_m)
-        self.theta = self.theta0
-        self.omega = (0.0, 0.0, 0.0)
-        self.current = (0.0, 0.0, 0.0)
-        self.p = self.geometry.fk(self.theta)
-        self.p_dot = (0.0, 0.0, 0.0)
-        self.tick = 0
-        self.fifo: deque[tuple[int, int, int]] = deque([(0, 0, 0)] * self.delay_samples)
-        self.codes_applied = (0, 0, 0)
-        self.v_applied = (0.0, 0.0, 0.0)
-        self.max_drift_m = 0.0
-        self.last_drift_m = 0.0
-        self.enabled = True
-        self.stop_hit = ""
-        self.counts = self._read_counters()
-        self._ahead: tuple[tuple, tuple] | None = None  # (inputs, result) of integrate_ahead
+        status = self.rig.reset(self.theta0)
+        if status:
+            raise unreachable(status, self.theta0)
+
+    def preset(self, codes: Sequence[int] | None = None, current: Sequence[float] | None = None,
+               omega: Sequence[float] | None = None) -> None:
+        """Start from another state than rest: the whole delay FIFO holding the DAC codes ``codes`` (as if they had
+        been written for the last delay samples), the armature currents ``current`` [A], the joint rates ``omega``
+        [rad/s] (p_dot follows at the next sample)."""
+        if codes is not None:
+            c = [self.dac.check(v) for v in codes]
+            if len(c) != 3:
+                raise ValueError(f"expected 3 DAC codes, got {len(c)}")
+            self.rig.fifo[:] = type(self.rig.fifo)("q", c * self.delay_samples)
+        for name, values in (("current", current), ("omega", omega)):
+            if values is not None:
+                v = [float(x) for x in values]
+                if len(v) != 3 or not all(math.isfinite(x) for x in v):
+                    raise ValueError(f"{name} must be 3 finite numbers, got {values!r}")
+                i = self.kernel.X_INDEX[name]
+                self._x[i:i + 3] = type(self._x)("d", v)
 
     def disable(self) -> None:
         """Safe state: the amplifiers' enable line drops, 0 V from now on, the delay FIFO is flushed."""
-        self.enabled = False
-        self.fifo = deque([(0, 0, 0)] * self.delay_samples)
+        self._n[self._enabled] = 0
+        self.rig.flush()
 
     def enable(self) -> None:
         """Leave the safe state: codes written from now on reach the motors (after the delay)."""
-        self.enabled = True
+        self._n[self._enabled] = 1
+
+    # -- the state as float tuples (SI) ------------------------------------------
+    @property
+    def theta(self) -> tuple[float, float, float]:
+        """True joint angles [rad]."""
+        return self.rig.vec(self._th)
+
+    @property
+    def omega(self) -> tuple[float, float, float]:
+        """True joint rates [rad/s]."""
+        return self.rig.vec(self._w)
+
+    @property
+    def current(self) -> tuple[float, float, float]:
+        """Armature currents [A]."""
+        return self.rig.vec(self._i)
+
+    @property
+    def p(self) -> tuple[float, float, float]:
+        """Platform centre [m]."""
+        return self.rig.vec(self._p)
+
+    @property
+    def p_dot(self) -> tuple[float, float, float]:
+        """Platform velocity [m/s]."""
+        return self.rig.vec(self._pd)
+
+    @property
+    def v_applied(self) -> tuple[float, float, float]:
+        """Armature volts applied during the last sample [V]."""
+        return self.rig.vec(self._va)
+
+    @property
+    def codes_applied(self) -> tuple[int, int, int]:
+        """DAC codes that left the FIFO and drove the last sample."""
+        return self.rig.ivec(self._codes)
+
+    @property
+    def counts(self) -> tuple[int, int, int]:
+        """Encoder counters after the last sample (wrapped, as the Sensoray 626 reads them)."""
+        return self.rig.ivec(self._counts)
+
+    @property
+    def tick(self) -> int:
+        """Samples done."""
+        return self._n[self._tick]
+
+    @property
+    def enabled(self) -> bool:
+        """The amplifiers' enable line."""
+        return bool(self._n[self._enabled])
+
+    @property
+    def last_drift_m(self) -> float:
+        """Constraint drift of the last sample [m] (0 after a stop moved theta)."""
+        return self._x[self._last]
+
+    @property
+    def max_drift_m(self) -> float:
+        """Largest constraint drift of the run [m]."""
+        return self._x[self._max]
+
+    @property
+    def stop_hit(self) -> str:
+        """Which joints hit a mechanical stop in the last sample (speed before the stop), or ""."""
+        n, h = self._n, self._hit
+        if not (n[h] or n[h + 1] or n[h + 2]):
+            return ""
+        th, w = self.theta, self.rig.vec(self._hw)
+        return ", ".join(f"joint {j + 1} at {math.degrees(th[j]):g} deg ({w[j]:+.2f} rad/s)" for j in range(3) if n[h + j])
 
     @property
     def t(self) -> float:
@@ -134,102 +219,42 @@ class Plant:
         """Write three DAC codes at the sample boundary, advance one sample, return the counters."""
         if len(codes) != 3:
             raise ValueError(f"expected 3 DAC codes, got {len(codes)}")
-        codes = (self.dac.check(codes[0]), self.dac.check(codes[1]), self.dac.check(codes[2]))
-        if not self.enabled:
-            codes = (0, 0, 0)
-        if self.delay_samples:
-            self.fifo.append(codes)
-            codes = self.fifo.popleft()
-        self.codes_applied = codes
-        self.v_applied = self._armature_volts(codes)
-        inputs = (self.theta, self.omega, self.current, self.p, codes)
-        ahead, self._ahead = self._ahead, None
-        result, error = ahead[1] if ahead is not None and ahead[0] == inputs else self._sample(inputs)
-        self.tick += 1
-        self.theta, self.omega, self.current, self.p, p_dot, self.stop_hit, drift = result
-        if p_dot is not None:
-            self.p_dot = p_dot
-        if drift is not None:
-            self.last_drift_m = drift
-            self.max_drift_m = max(self.max_drift_m, drift)
-        if error is not None:
-            raise error
-        self.counts = self._read_counters()
-        return self.counts
+        c0, c1, c2 = codes
+        lo, hi = self.dac.lo, self.dac.hi
+        if not (type(c0) is int and type(c1) is int and type(c2) is int and lo <= c0 <= hi and lo <= c1 <= hi and lo <= c2 <= hi):
+            check = self.dac.check  # the slow path names what is wrong, and takes other integer types
+            c0, c1, c2 = check(c0), check(c1), check(c2)
+        status = self.rig.step(c0, c1, c2)
+        if status:
+            raise self.diverged(status)
+        return self.rig.ivec(self._counts)
 
-    def integrate_ahead(self) -> None:
-        """Compute the coming sample now, with the code at the head of the delay FIFO, and keep the result for
-        :meth:`step_codes`, which takes it only when its inputs (state and applied code) are still the same.
+    def diverged(self, status: int) -> PlantDiverged:
+        """The error for a sample that ended with the kernel's ``status`` (not OK)."""
+        t = self.t
+        if status == self._status_non_finite:
+            return PlantDiverged(f"non-finite state at t = {t:.3f} s")
+        if status == self._status_drift:
+            return PlantDiverged(f"constraint drift {self.last_drift_m:.2e} m at t = {t:.3f} s (assembly branch lost)")
+        return PlantDiverged(f"no assembly at t = {t:.3f} s: {unreachable(status, self.theta)}")
 
-        With an input delay of at least one sample the command written at a sample boundary does not act in that
-        sample, so the plant node computes the sample while it waits for the command (lockstep: the plant's
-        integration overlaps the controller's tick instead of following it). It is the same computation on the
-        same inputs, so the result is bit for bit what :meth:`step_codes` computes by itself; a disable in between
-        (the FIFO flushed) changes the applied code and the sample is computed anew. Without delay the command
-        acts at once and there is nothing to compute ahead."""
-        if not self.delay_samples:
-            return
-        inputs = (self.theta, self.omega, self.current, self.p, self.fifo[0])
-        self._ahead = (inputs, self._sample(inputs))
-
-    def _armature_volts(self, codes: tuple[int, int, int]) -> tuple[float, float, float]:
-        amp, dac = self.amplifier, self.dac
-        return amp(dac.volts(codes[0])), amp(dac.volts(codes[1])), amp(dac.volts(codes[2]))
-
-    def _sample(self, inputs: tuple) -> tuple[tuple, PlantDiverged | None]:
-        """One sample from (theta, omega, i, p, applied codes), without touching the plant: the new
-        (theta, omega, i, p, p_dot, stops hit, constraint drift) and the divergence, if the sample diverged
-        (p_dot and drift None where they could not be computed)."""
-        th, w, i, p, codes = inputs
-        v = self._armature_volts(codes)
-        for _ in range(self.substeps):
-            th, w, i, p = self._integrate(th, w, i, p, v)
-        th, w, hit = self._stops(th, w)
-        t = (self.tick + 1) * self.dt
-        if not all(math.isfinite(x) for x in th + w + i):
-            return (th, w, i, p, None, hit, None), PlantDiverged(f"non-finite state at t = {t:.3f} s")
-        try:  # reset p to FK(theta), check the drift (not after a stop moved theta), refresh p_dot
-            p_fk = self.geometry.fk(th)
-            _, p_dot, _ = self.geometry.velocity_terms(th, w, p_fk)
-        except UnreachablePoseError as exc:
-            return (th, w, i, p, None, hit, None), PlantDiverged(f"no assembly at t = {t:.3f} s: {exc}")
-        drift = max(abs(p_fk[j] - p[j]) for j in range(3)) if not hit else 0.0
-        if drift > self.DRIFT_LIMIT_M:
-            return (th, w, i, p, p_dot, hit, drift), PlantDiverged(
-                f"constraint drift {drift:.2e} m at t = {t:.3f} s (assembly branch lost)")
-        return (th, w, i, p_fk, p_dot, hit, drift), None
+    def ended(self, codes: Sequence[int]) -> tuple[RunStatus, str] | None:
+        """How the run ends after a sample that went fine with the DAC codes written, if it does: ``limit``, an arm
+        at a mechanical stop while the amplifiers are on and the command is not 0 V (an arm that falls onto its stop
+        at 0 V, after a watchdog trip or a controller fault, is the safe state, not a limit)."""
+        if self._n[self._hit] or self._n[self._hit + 1] or self._n[self._hit + 2]:
+            if self.enabled and any(codes):
+                return RunStatus.LIMIT, f"driven into a mechanical stop at t = {self.t:.3f} s: {self.stop_hit}"
+        return None
 
     def step_checked(self, codes: Sequence[int]) -> tuple[RunStatus, str] | None:
         """:meth:`step_codes`, and how the run ends if this sample ends it: the one rule ``delta-hil sim`` and the
-        plant node share. ``diverged``: the integration left every physical assembly; ``limit``: an arm at a
-        mechanical stop while the amplifiers are on and the command is not 0 V (an arm that falls onto its stop at
-        0 V, after a watchdog trip or a controller fault, is the safe state, not a limit)."""
+        plant node share. ``diverged``: the integration left every physical assembly; ``limit``: see :meth:`ended`."""
         try:
             self.step_codes(codes)
         except PlantDiverged as exc:
             return RunStatus.DIVERGED, str(exc)
-        if self.stop_hit and self.enabled and any(codes):
-            return RunStatus.LIMIT, f"driven into a mechanical stop at t = {self.t:.3f} s: {self.stop_hit}"
-        return None
-
-    def _stops(self, th: tuple[float, float, float], w: tuple[float, float, float]) -> tuple[tuple, tuple, str]:
-        """Mechanical stops at safety.joint_min_deg / joint_max_deg: inelastic, the joint rests there.
-
-        Returns (theta, omega, what hit: empty when nothing did)."""
-        lo, hi = self.limits
-        if lo <= th[0] <= hi and lo <= th[1] <= hi and lo <= th[2] <= hi:
-            return th, w, ""
-        tl, wl = list(th), list(w)
-        hit = []
-        for j in range(3):
-            if tl[j] < lo or tl[j] > hi:
-                tl[j] = min(hi, max(lo, tl[j]))
-                if (tl[j] == lo and wl[j] < 0) or (tl[j] == hi and wl[j] > 0):
-                    hit.append(f"joint {j + 1} at {math.degrees(tl[j]):g} deg ({wl[j]:+.2f} rad/s)")
-                    wl[j] = 0.0
-        if not hit:
-            return th, w, ""
-        return (tl[0], tl[1], tl[2]), (wl[0], wl[1], wl[2]), ", ".join(hit)
+        return self.ended(codes)
 
     def step_volts(self, volts: Sequence[float]) -> tuple[int, int, int]:
         """As :meth:`step_codes` with DAC output volts rounded to the nearest code (out of range raises)."""
@@ -237,43 +262,19 @@ class Plant:
             raise ValueError(f"expected 3 voltages, got {len(volts)}")
         return self.step_codes([self.dac.code(float(v)) for v in volts])
 
-    def _deriv(self, th, w, i, p, v):
-        drive = self.drive
-        tdd, pd, _ = self.dynamics.rhs(th, w, p, drive.torques(i, th, w))
-        di = (drive.current_forcing(v[0], w[0]), drive.current_forcing(v[1], w[1]), drive.current_forcing(v[2], w[2]))
-        return w, tdd, di, pd
-
-    def _integrate(self, th, w, i, p, v) -> tuple:
-        """One ETDRK4 step of length h from (theta, omega, i, p): exact for di/dt = -(Ra/L) i, classical RK4
-        elsewhere; returns the new (theta, omega, i, p)."""
-        h = self._h
-        hh = 0.5 * h
-        E, E2, Q, f1, f2, f3 = self._etd
-        k1 = self._deriv(th, w, i, p, v)
-        a_i = _axpy(E2, i, Q, k1[2])
-        k2 = self._deriv(_axpy(1.0, th, hh, k1[0]), _axpy(1.0, w, hh, k1[1]), a_i, _axpy(1.0, p, hh, k1[3]), v)
-        k3 = self._deriv(_axpy(1.0, th, hh, k2[0]), _axpy(1.0, w, hh, k2[1]), _axpy(E2, i, Q, k2[2]),
-                         _axpy(1.0, p, hh, k2[3]), v)
-        c_i = _axpy(E2, a_i, Q, _axpy(2.0, k3[2], -1.0, k1[2]))
-        k4 = self._deriv(_axpy(1.0, th, h, k3[0]), _axpy(1.0, w, h, k3[1]), c_i, _axpy(1.0, p, h, k3[3]), v)
-        s = h / 6.0
-        a, b, c, d = k1[2], k2[2], k3[2], k4[2]
-        f2 *= 2.0
-        return (_rk4_sum(th, s, k1[0], k2[0], k3[0], k4[0]), _rk4_sum(w, s, k1[1], k2[1], k3[1], k4[1]),
-                (E * i[0] + f1 * a[0] + f2 * (b[0] + c[0]) + f3 * d[0],
-                 E * i[1] + f1 * a[1] + f2 * (b[1] + c[1]) + f3 * d[1],
-                 E * i[2] + f1 * a[2] + f2 * (b[2] + c[2]) + f3 * d[2]),
-                _rk4_sum(p, s, k1[3], k2[3], k3[3], k4[3]))
-
-    def _read_counters(self) -> tuple[int, int, int]:
-        enc, th, t0 = self.encoder, self.theta, self.theta0
-        return (enc.count(th[0], t0[0]), enc.count(th[1], t0[1]), enc.count(th[2], t0[2]))
-
     # -- logging -----------------------------------------------------------
     def state(self) -> PlantState:
         """The true state after the last sample."""
         return PlantState(
             t=self.t, tick=self.tick, theta=self.theta, theta_dot=self.omega, current=self.current,
             p=self.p, p_dot=self.p_dot, v_applied=self.v_applied, codes_applied=self.codes_applied,
-            fifo=tuple(self.fifo), counts=self.counts, constraint_drift_m=self.last_drift_m,
+            fifo=self.rig.fifo_rows(), counts=self.counts, constraint_drift_m=self.last_drift_m,
         )
+
+
+def step_plants(plants: Sequence[Plant], codes: np.ndarray, status: np.ndarray) -> int:
+    """One sample of every plant in one kernel call: plant r takes the DAC codes ``codes[r]`` ((n, 3) int64, valid
+    codes: nothing is checked here); ``status`` (n, int32) holds each plant's kernel status, and a plant whose status
+    is not 0 already is not advanced (a diverged rig stays as it ended, the others go on). Returns how many plants are
+    not fine; :meth:`Plant.diverged` names a status, :meth:`Plant.ended` the stops. All plants must share one kernel."""
+    return plants[0].kernel.step_many([p.rig for p in plants], codes.reshape(-1), status)

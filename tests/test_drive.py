@@ -21,9 +21,7 @@ def test_holding_voltage_closed_form_and_locked_current(cfg):
     d = cfg.drive
     assert v == pytest.approx(d.Ra * tau[0] / (d.eta * d.N * d.K1))
     assert v == pytest.approx(1.86 * 2.983 / (0.9 * 16 * 0.0724), rel=0.01)
-    plant.fifo.clear()
-    plant.fifo.extend([(plant.dac.code(v),) * 3] * plant.delay_samples)
-    plant.current = (v / d.Ra,) * 3
+    plant.preset(codes=(plant.dac.code(v),) * 3, current=(v / d.Ra,) * 3)
     for _ in range(500):
         counts = plant.step_volts([v] * 3)
     assert counts == (0, 0, 0)
@@ -148,38 +146,7 @@ def test_true_state_snapshot():
     assert s.theta == pytest.approx(tuple(inverse_kinematics(s.p)), abs=1e-9)
 
 
-def test_a_sample_computed_ahead_is_the_sample_computed_in_step():
-    """integrate_ahead (the plant node computes sample k while Command k travels) must change nothing: the same
-    states bit for bit as plain step_codes, over random codes that drive the arms into their stops, with disables
-    between the computation ahead and the step (the FIFO flushed: the sample is computed anew)."""
-    rng = np.random.default_rng(3)
-    plain, ahead = Plant(), Plant()
-    stops = disables = 0
-    for k in range(3000):
-        codes = tuple(int(c) for c in rng.integers(-8191, 8192, 3))
-        ahead.integrate_ahead()
-        if k % 97 == 5 or k == 1500:
-            for p in (plain, ahead):
-                p.disable()
-                if k != 1500:
-                    p.enable()
-            disables += 1
-        if k == 1600:
-            plain.enable()
-            ahead.enable()
-        plain.step_codes(codes)
-        ahead.step_codes(codes)
-        assert ahead.state() == plain.state(), f"sample {k}"
-        assert ahead.stop_hit == plain.stop_hit and ahead.max_drift_m == plain.max_drift_m
-        stops += bool(plain.stop_hit)
-    assert stops > 100 and disables > 20  # the cases that matter were met
-
-
-def test_without_input_delay_the_command_acts_in_its_own_sample_even_after_integrate_ahead():
-    cfg = Config().replace(timing={"delay_s": 0.0})
-    plain, ahead = Plant(cfg), Plant(cfg)
-    for _ in range(20):
-        ahead.integrate_ahead()  # nothing to compute ahead: the code written now is the code applied now
-        plain.step_codes((4000, -4000, 2000))
-        ahead.step_codes((4000, -4000, 2000))
-    assert ahead.state() == plain.state() and plain.codes_applied == (4000, -4000, 2000)
+def test_without_input_delay_the_command_acts_in_its_own_sample():
+    plant = Plant(Config().replace(timing={"delay_s": 0.0}))
+    plant.step_codes((4000, -4000, 2000))
+    assert plant.codes_applied == (4000, -4000, 2000) and plant.state().fifo == ()

@@ -94,9 +94,7 @@ def test_energy_is_conserved_in_free_motion(ideal_cfg):
     tau0 = dyn.gravity_torque(inverse_kinematics(start))
     codes = [plant.dac.code(v) for v in tau0 / plant.drive.torque_per_amp * ideal_cfg.drive.Ra]
     v = np.array([plant.dac.volts(c) for c in codes])
-    plant.fifo = type(plant.fifo)([tuple(codes)] * plant.delay_samples)
-    plant.current = tuple(v / ideal_cfg.drive.Ra)  # steady state: with K2 = 0 it stays constant
-    plant.omega = (0.4, -0.3, 0.2)
+    plant.preset(codes=codes, current=v / ideal_cfg.drive.Ra, omega=(0.4, -0.3, 0.2))  # with K2 = 0 the current stays
     tau = plant.drive.torque_per_amp * np.array(plant.current)
 
     def energy():

@@ -20,6 +20,7 @@ import numpy as np
 
 from controller.laws import check_settings, law_names, resolve_law
 from controller.observer import HurwitzError
+from delta_hil.core import compiled
 from delta_hil.core.buses import BusError, add_bus_options, open_bus, resolve_bus, tap_options
 from delta_hil.core.kinematics import UnreachablePoseError
 from delta_hil.core.params import Config, ConfigError, load_config, load_plant_overlay, nest, parse_setting, plant_config
@@ -458,6 +459,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         if argv[:1] == ["bus"]:  # the bus process parses its own options
             return _bus(argparse.Namespace(bus_args=argv[1:]))
         args = build_parser().parse_args(argv)
+        if notice := compiled.notice():  # the run goes on, interpreted: say so once
+            print(notice, file=sys.stderr)
         return args.func(args)
     except (UsageError, ConfigError, BusError, ProtocolError, UnreachablePoseError, HurwitzError, RunSpecError,
             RunFolderError, SweepError) as exc:

@@ -16,62 +16,59 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
+from types import ModuleType
 
 import numpy as np
 
-from .kinematics import Geometry, _vec3, solve3
+from .compiled import kernel as _kernel
+from .kinematics import Geometry, _vec3, unreachable
 from .params import DriveParams, RobotParams
 
 __all__ = ["DeltaDynamics", "friction_torque"]
 
 
 def friction_torque(p: DriveParams, omega, xp=math):
-    """Coulomb + Stribeck + viscous friction torque opposing the link speed omega [N m] (the plant's model; a
-    controller uses it with its nominal parameters as feed-forward); ``xp=numpy`` for an array of speeds."""
+    """Coulomb + Stribeck + viscous friction torque opposing the link speed omega [N m]: the plant's model
+    (:meth:`delta_hil.core.kernel.Motors.friction`, a test holds the two equal) on arrays, ``xp=numpy``, for a
+    controller's feed-forward along a reference."""
     x = omega / p.stribeck_velocity
     return (p.coulomb + (p.stribeck_peak - p.coulomb) * xp.exp(-x * x)) * xp.tanh(omega / p.smoothing_velocity) \
         + p.viscous * omega
 
 
 class DeltaDynamics:
-    """Reduced rigid-body model of the Delta robot in (theta, theta_dot)."""
+    """Reduced rigid-body model of the Delta robot in (theta, theta_dot): :class:`delta_hil.core.kernel.Body`
+    (``kernel`` chooses its build) with tuple arguments and exceptions."""
 
-    def __init__(self, robot_params: RobotParams | None = None, rotor_inertia: float = 0.0) -> None:
+    def __init__(self, robot_params: RobotParams | None = None, rotor_inertia: float = 0.0,
+                 kernel: ModuleType | None = None) -> None:
         self.robot = robot_params or RobotParams()
         if not (math.isfinite(rotor_inertia) and rotor_inertia >= 0.0):
             raise ValueError(f"rotor_inertia must be >= 0 kg m^2, got {rotor_inertia}")
-        self.geometry = Geometry(self.robot)
+        self.geometry = Geometry(self.robot, kernel)
         self.m_t = self.robot.m_t
         self.inertia = self.robot.I_a + rotor_inertia
         self.G_a = self.robot.G_a
         self.g = self.robot.g
+        self.body = (kernel or _kernel).Body(self.geometry.arms, self.m_t, self.inertia, self.G_a, self.g)
 
     # -- the plant's path: plain floats, p given -----------------------------
     def rhs(self, theta: Sequence[float], theta_dot: Sequence[float], p: Sequence[float],
             tau: Sequence[float], f_ext: Sequence[float] = (0.0, 0.0, 0.0)):
         """(theta_ddot, p_dot, p_ddot) as float tuples, for a pose p consistent with theta."""
-        J, pd, jdw = self.geometry.velocity_terms(theta, theta_dot, p)
-        tdd = solve3(self._mass(J), self._torques(theta, J, jdw, tau, f_ext))
-        t0, t1, t2 = tdd
-        (a0, a1, a2), (b0, b1, b2), (c0, c1, c2) = J
-        pdd = (a0 * t0 + a1 * t1 + a2 * t2 + jdw[0], b0 * t0 + b1 * t1 + b2 * t2 + jdw[1], c0 * t0 + c1 * t1 + c2 * t2 + jdw[2])
-        return tdd, pd, pdd
-
-    def _torques(self, theta, J, jdw, tau, f_ext):
-        """M theta_ddot [N m]: the motors' tau, the arms' gravity, and the platform's gravity, inertial force of
-        J_dot theta_dot and external force through J^T."""
-        mt, G = self.m_t, self.G_a
-        fx, fy, fz = f_ext[0] - mt * jdw[0], f_ext[1] - mt * jdw[1], f_ext[2] - mt * (jdw[2] + self.g)
-        (a0, a1, a2), (b0, b1, b2), (c0, c1, c2) = J
-        return (tau[0] - G * math.cos(theta[0]) + a0 * fx + b0 * fy + c0 * fz,
-                tau[1] - G * math.cos(theta[1]) + a1 * fx + b1 * fy + c1 * fz,
-                tau[2] - G * math.cos(theta[2]) + a2 * fx + b2 * fy + c2 * fz)
+        r = self.body.rhs(theta[0], theta[1], theta[2], theta_dot[0], theta_dot[1], theta_dot[2], p[0], p[1], p[2],
+                          tau[0], tau[1], tau[2], f_ext[0], f_ext[1], f_ext[2])
+        if r[0]:
+            raise unreachable(r[0], theta)
+        return (r[1], r[2], r[3]), (r[4], r[5], r[6]), (r[7], r[8], r[9])
 
     def bias(self, theta: Sequence[float], theta_dot: Sequence[float], p: Sequence[float]):
         """(M, tau_bias) at (theta, theta_dot) with p consistent with theta: the mass matrix [kg m^2] and the motor
         torques that cancel gravity and the velocity terms [N m], so that M theta_ddot = tau - tau_bias."""
         J, _, jdw = self.geometry.velocity_terms(theta, theta_dot, p)
-        q = self._torques(theta, J, jdw, (0.0, 0.0, 0.0), (0.0, 0.0, 0.0))
+        (a0, a1, a2), (b0, b1, b2), (c0, c1, c2) = J
+        q = self.body.torques(theta[0], theta[1], theta[2], a0, a1, a2, b0, b1, b2, c0, c1, c2, jdw[0], jdw[1], jdw[2],
+                              0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
         return self._mass(J), (-q[0], -q[1], -q[2])
 
     def bias_many(self, theta: np.ndarray, theta_dot: np.ndarray, p: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -82,17 +79,10 @@ class DeltaDynamics:
         return M, self.G_a * np.cos(theta) + self.m_t * np.einsum("nki,nk->ni", J, f)
 
     def _mass(self, J):
-        """I 1 + m_t J^T J (symmetric, unrolled)."""
-        mt, I = self.m_t, self.inertia
+        """I 1 + m_t J^T J (rows)."""
         (a0, a1, a2), (b0, b1, b2), (c0, c1, c2) = J
-        m01 = mt * (a0 * a1 + b0 * b1 + c0 * c1)
-        m02 = mt * (a0 * a2 + b0 * b2 + c0 * c2)
-        m12 = mt * (a1 * a2 + b1 * b2 + c1 * c2)
-        return (
-            (I + mt * (a0 * a0 + b0 * b0 + c0 * c0), m01, m02),
-            (m01, I + mt * (a1 * a1 + b1 * b1 + c1 * c1), m12),
-            (m02, m12, I + mt * (a2 * a2 + b2 * b2 + c2 * c2)),
-        )
+        m00, m11, m22, m01, m02, m12 = self.body.mass(a0, a1, a2, b0, b1, b2, c0, c1, c2)
+        return (m00, m01, m02), (m01, m11, m12), (m02, m12, m22)
 
     # -- public, numpy -------------------------------------------------------
     def accelerations(self, theta, theta_dot, tau, f_ext=(0.0, 0.0, 0.0)) -> tuple[np.ndarray, np.ndarray]:

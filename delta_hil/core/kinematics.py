@@ -12,9 +12,11 @@ from __future__ import annotations
 import math
 from collections.abc import Sequence
 from functools import lru_cache
+from types import ModuleType
 
 import numpy as np
 
+from .compiled import kernel as _kernel
 from .params import RobotParams
 
 #: a 3-vector: a tuple, a list or a numpy array
@@ -28,6 +30,7 @@ __all__ = [
     "jacobian",
     "jacobian_dot_theta_dot",
     "solve3",
+    "unreachable",
 ]
 
 Vec3 = tuple[float, float, float]
@@ -40,29 +43,42 @@ class UnreachablePoseError(ValueError):
 def solve3(m: Sequence[Sequence[float]], rhs: Vector) -> Vec3:
     """Solve the 3x3 system m x = rhs by Cramer's rule (plain floats, no allocation of arrays)."""
     (a, b, c), (d, e, f), (g, h, i) = m
-    A = e * i - f * h
-    B = f * g - d * i
-    C = d * h - e * g
-    det = a * A + b * B + c * C
-    if det == 0.0 or not math.isfinite(det):
-        raise UnreachablePoseError("singular configuration (the 3x3 system has no unique solution)")
-    x, y, z = rhs
-    return (
-        (x * A + y * (c * h - b * i) + z * (b * f - c * e)) / det,
-        (x * B + y * (a * i - c * g) + z * (c * d - a * f)) / det,
-        (x * C + y * (b * g - a * h) + z * (a * e - b * d)) / det,
-    )
+    st, x, y, z = _kernel.solve3(a, b, c, d, e, f, g, h, i, rhs[0], rhs[1], rhs[2])
+    if st:
+        raise UnreachablePoseError(_STATUS_TEXT[st])
+    return x, y, z
+
+
+_STATUS_TEXT = {
+    _kernel.STATUS["singular"]: "singular configuration: the lower arms cannot carry the platform (J_x singular)",
+    _kernel.STATUS["not_solvable"]: "singular configuration (the 3x3 system has no unique solution)",
+    _kernel.STATUS["collinear"]: "sphere centres are collinear",
+    _kernel.STATUS["no_assembly"]: "have no assembly",
+}
+
+
+def unreachable(status: int, theta: Vector) -> UnreachablePoseError:
+    """The error for a kernel status that says the joint angles theta [rad] have no assembly."""
+    text = _STATUS_TEXT[status]
+    deg = tuple(round(math.degrees(t), 3) for t in theta)
+    if status == _kernel.STATUS["collinear"]:
+        return UnreachablePoseError(f"joint angles {deg} deg: {text}")
+    if status == _kernel.STATUS["no_assembly"]:
+        return UnreachablePoseError(f"joint angles {deg} deg {text}")
+    return UnreachablePoseError(text)
 
 
 class Geometry:
-    """Precomputed geometry of one robot; scalar-tuple kinematics."""
+    """Precomputed geometry of one robot; scalar-tuple kinematics (FK and the velocity terms are the kernel's,
+    :class:`delta_hil.core.kernel.Arms`; ``kernel`` chooses its build, default :data:`delta_hil.core.compiled.kernel`)."""
 
-    def __init__(self, robot: RobotParams | None = None) -> None:
+    def __init__(self, robot: RobotParams | None = None, kernel: ModuleType | None = None) -> None:
         self.robot = robot or RobotParams()
         rp = self.robot
         self.a, self.b, self.r, self.h = rp.a, rp.b, rp.r, rp.h
         self.cphi = tuple(math.cos(v) for v in rp.phi)
         self.sphi = tuple(math.sin(v) for v in rp.phi)
+        self.arms = (kernel or _kernel).Arms(rp.a, rp.b, rp.r, rp.h, self.cphi, self.sphi)
 
     # -- positions -----------------------------------------------------------
     def ik(self, p: Vector) -> Vec3:
@@ -82,35 +98,10 @@ class Geometry:
 
     def fk(self, theta: Vector) -> Vec3:
         """Platform centre [m], the lower-z intersection of the three spheres."""
-        a, b, rh = self.a, self.b, self.r - self.h
-        S = []
-        for i in range(3):
-            c, s = math.cos(theta[i]), math.sin(theta[i])
-            k = rh + a * c
-            S.append((k * self.cphi[i], k * self.sphi[i], a * s))
-        (x1, y1, z1), (x2, y2, z2), (x3, y3, z3) = S
-        n2 = (x2 - x1, y2 - y1, z2 - z1)
-        n3 = (x3 - x1, y3 - y1, z3 - z1)
-        q1 = x1 * x1 + y1 * y1 + z1 * z1
-        c2 = 0.5 * (x2 * x2 + y2 * y2 + z2 * z2 - q1)
-        c3 = 0.5 * (x3 * x3 + y3 * y3 + z3 * z3 - q1)
-        d = _cross(n2, n3)
-        dd = d[0] * d[0] + d[1] * d[1] + d[2] * d[2]
-        if dd < 1e-18:
-            raise UnreachablePoseError(f"joint angles {tuple(round(math.degrees(t), 3) for t in theta)} deg: sphere centres are collinear")
-        u = _cross(n3, d)
-        v = _cross(d, n2)
-        p0 = tuple((c2 * u[j] + c3 * v[j]) / dd for j in range(3))
-        w = (p0[0] - x1, p0[1] - y1, p0[2] - z1)
-        bq = d[0] * w[0] + d[1] * w[1] + d[2] * w[2]
-        cq = w[0] * w[0] + w[1] * w[1] + w[2] * w[2] - b * b
-        disc = bq * bq - dd * cq
-        if disc < 0.0:
-            raise UnreachablePoseError(f"joint angles {tuple(round(math.degrees(t), 3) for t in theta)} deg have no assembly")
-        sq = math.sqrt(disc)
-        t1, t2 = (-bq - sq) / dd, (-bq + sq) / dd
-        t = t1 if p0[2] + t1 * d[2] <= p0[2] + t2 * d[2] else t2
-        return (p0[0] + t * d[0], p0[1] + t * d[1], p0[2] + t * d[2])
+        st, x, y, z = self.arms.fk(theta[0], theta[1], theta[2])
+        if st:
+            raise unreachable(st, theta)
+        return x, y, z
 
     # -- many poses at once (a reference table) ---------------------------------
     def ik_many(self, p: np.ndarray) -> np.ndarray:
@@ -170,63 +161,16 @@ class Geometry:
         return th_d, th_dd
 
     # -- velocities ----------------------------------------------------------
-    def arm_vectors(self, theta: Vector, p: Vector):
-        """Lower-arm vectors s_i, elbow tangents B_i' and curvatures B_i'' (rows, m)."""
-        a, hr = self.a, self.h - self.r
-        px, py, pz = p
-        s_rows, bp_rows, bpp_rows = [], [], []
-        for i in range(3):
-            c, s = math.cos(theta[i]), math.sin(theta[i])
-            ux, uy = self.cphi[i], self.sphi[i]
-            k = hr - a * c
-            s_rows.append((px + k * ux, py + k * uy, pz - a * s))
-            bp_rows.append((-a * s * ux, -a * s * uy, a * c))
-            bpp_rows.append((-a * c * ux, -a * c * uy, -a * s))
-        return s_rows, bp_rows, bpp_rows
-
     def velocity_terms(self, theta: Vector, theta_dot: Vector, p: Vector):
         """J (rows), p_dot and J_dot theta_dot for the pose (theta, p).
 
         J = J_x^-1 J_theta with J_x = [s_i^T], J_theta = diag(s_i . B_i'),
         J_dot theta_dot = J_x^-1 [s_i . B_i'' theta_dot_i^2 - |s_i_dot|^2].
-        Unrolled over the three arms: this runs four times per plant sample.
         """
-        (s0, s1, s2), (b0, b1, b2), (c0, c1, c2) = self.arm_vectors(theta, p)
-        w0, w1, w2 = theta_dot
-        j0 = s0[0] * b0[0] + s0[1] * b0[1] + s0[2] * b0[2]
-        j1 = s1[0] * b1[0] + s1[1] * b1[1] + s1[2] * b1[2]
-        j2 = s2[0] * b2[0] + s2[1] * b2[1] + s2[2] * b2[2]
-        (i00, i01, i02), (i10, i11, i12), (i20, i21, i22) = _inverse3((s0, s1, s2))
-        J = ((i00 * j0, i01 * j1, i02 * j2), (i10 * j0, i11 * j1, i12 * j2), (i20 * j0, i21 * j1, i22 * j2))
-        u0, u1, u2 = j0 * w0, j1 * w1, j2 * w2
-        px = i00 * u0 + i01 * u1 + i02 * u2
-        py = i10 * u0 + i11 * u1 + i12 * u2
-        pz = i20 * u0 + i21 * u1 + i22 * u2
-        dx, dy, dz = px - b0[0] * w0, py - b0[1] * w0, pz - b0[2] * w0
-        q0 = (s0[0] * c0[0] + s0[1] * c0[1] + s0[2] * c0[2]) * w0 * w0 - (dx * dx + dy * dy + dz * dz)
-        dx, dy, dz = px - b1[0] * w1, py - b1[1] * w1, pz - b1[2] * w1
-        q1 = (s1[0] * c1[0] + s1[1] * c1[1] + s1[2] * c1[2]) * w1 * w1 - (dx * dx + dy * dy + dz * dz)
-        dx, dy, dz = px - b2[0] * w2, py - b2[1] * w2, pz - b2[2] * w2
-        q2 = (s2[0] * c2[0] + s2[1] * c2[1] + s2[2] * c2[2]) * w2 * w2 - (dx * dx + dy * dy + dz * dz)
-        jdw = (i00 * q0 + i01 * q1 + i02 * q2, i10 * q0 + i11 * q1 + i12 * q2, i20 * q0 + i21 * q1 + i22 * q2)
-        return J, (px, py, pz), jdw
-
-
-def _cross(u: Sequence[float], v: Sequence[float]) -> Vec3:
-    return (u[1] * v[2] - u[2] * v[1], u[2] * v[0] - u[0] * v[2], u[0] * v[1] - u[1] * v[0])
-
-
-def _inverse3(m):
-    (a, b, c), (d, e, f), (g, h, i) = m
-    A, B, C = e * i - f * h, f * g - d * i, d * h - e * g
-    det = a * A + b * B + c * C
-    if abs(det) < 1e-15:
-        raise UnreachablePoseError("singular configuration: the lower arms cannot carry the platform (J_x singular)")
-    return (
-        (A / det, (c * h - b * i) / det, (b * f - c * e) / det),
-        (B / det, (a * i - c * g) / det, (c * d - a * f) / det),
-        (C / det, (b * g - a * h) / det, (a * e - b * d) / det),
-    )
+        r = self.arms.velocity_terms(theta[0], theta[1], theta[2], theta_dot[0], theta_dot[1], theta_dot[2], p[0], p[1], p[2])
+        if r[0]:
+            raise unreachable(r[0], theta)
+        return ((r[1], r[2], r[3]), (r[4], r[5], r[6]), (r[7], r[8], r[9])), (r[10], r[11], r[12]), (r[13], r[14], r[15])
 
 
 @lru_cache(maxsize=16)

@@ -25,6 +25,7 @@ from typing import Any, ClassVar, NoReturn, TypeVar
 
 import can
 
+from . import compiled
 from .buses import BusError, add_bus_options, open_bus, resolve_bus
 from .faults import FaultInjector
 from .params import Config, ConfigError, load_config
@@ -425,6 +426,8 @@ class Node:
             node.realtime_setup = enter_realtime(ctx.node, ctx.spec.rt_priority, lockstep=ctx.spec.mode != "realtime")
             print(f"{cls.prog}: bus {ctx.bus_config.get('interface')} {ctx.bus_config.get('channel')} ({ctx.bus_choice}), "
                   f"mode {ctx.spec.mode}, {node.realtime_setup.summary()}", flush=True)
+            if notice := compiled.notice():
+                print(notice, flush=True)
             try:
                 node.run()
             finally:

@@ -1,0 +1,183 @@
+"""The numeric kernel: the compiled build gives the interpreted source's floats, a batch of rigs gives each rig's own
+run, and a kernel that cannot be loaded is a one-line notice, not a failure.
+
+The interpreted source is the reference (:func:`delta_hil.core.compiled.load`): the same file, run by CPython. Where
+the compiled build is missing these tests fail, unless DELTA_HIL_COMPILED=0 says it is meant to be."""
+from __future__ import annotations
+
+import dataclasses
+import os
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from delta_hil.core import compiled
+from delta_hil.core.params import Config
+from plant_emulator.plant import Plant, step_plants
+
+INTERPRETED = compiled.load(False)
+
+
+@pytest.fixture(scope="module")
+def built():
+    """The compiled kernel; a missing build is a failure (the README's install compiles it)."""
+    if not compiled.compiled:
+        if os.environ.get(compiled.ENV) == "0":
+            pytest.skip(f"{compiled.ENV}=0: the compiled kernel is not used in this run")
+        pytest.fail(f"the compiled kernel is missing ({compiled.why_interpreted}); pip install -e . builds it")
+    return compiled.kernel
+
+
+def _random_drive(seed: int, n: int):
+    """Random DAC codes over the full range (the arms hit their stops), with disables and re-enables between."""
+    rng = np.random.default_rng(seed)
+    for k in range(n):
+        yield k, tuple(int(c) for c in rng.integers(-8191, 8192, 3)), k % 97 == 5
+
+
+def test_compiled_rig_is_the_interpreted_rig_bit_for_bit(built):
+    """3000 random samples that drive the joints into their stops again and again, with the FIFO flushed by
+    disables: the same state (every float), the same counters, stops and endings in both builds."""
+    a, b = Plant(kernel=built), Plant(kernel=INTERPRETED)
+    assert type(a.rig).__module__ != type(b.rig).__module__
+    stops = limits = 0
+    for k, codes, flush in _random_drive(3, 3000):
+        if flush:
+            for p in (a, b):
+                p.disable()
+                p.enable()
+        ended = a.step_checked(codes)
+        assert ended == b.step_checked(codes), f"sample {k}"
+        assert dataclasses.astuple(a.state()) == dataclasses.astuple(b.state()), f"sample {k}"
+        assert a.stop_hit == b.stop_hit and a.max_drift_m == b.max_drift_m
+        stops += bool(a.stop_hit)
+        limits += ended is not None
+    assert stops > 100 and limits > 100  # the stops' branch was met, many times
+
+
+def test_the_kernels_model_functions_agree_on_random_states(built):
+    """FK, the velocity terms, the rigid-body rhs and the drives, one by one, on random states: equal floats."""
+    from delta_hil.core.dynamics import DeltaDynamics
+    from plant_emulator.drive import Drive
+
+    rng = np.random.default_rng(0)
+    dc, di = DeltaDynamics(kernel=built), DeltaDynamics(kernel=INTERPRETED)
+    mc, mi = Drive(kernel=built), Drive(kernel=INTERPRETED)
+    checked = 0
+    for _ in range(500):
+        th, w, tau = tuple(rng.uniform(-0.6, 0.9, 3)), tuple(rng.normal(0, 3, 3)), tuple(rng.normal(0, 2, 3))
+        p = di.geometry.fk(th)
+        assert dc.geometry.fk(th) == p
+        assert dc.geometry.velocity_terms(th, w, p) == di.geometry.velocity_terms(th, w, p)
+        assert dc.rhs(th, w, p, tau, (0.1, -0.2, 0.3)) == di.rhs(th, w, p, tau, (0.1, -0.2, 0.3))
+        assert dc.bias(th, w, p) == di.bias(th, w, p)
+        assert mc.torques((0.3, -0.1, 0.2), th, w) == mi.torques((0.3, -0.1, 0.2), th, w)
+        checked += 1
+    assert checked == 500
+
+
+def _rig_config(k: int) -> Config:
+    """Rig k of a batch: its own payload, friction, inductance and real delay."""
+    return Config().replace(robot={"m_p": 0.215 * (1.0 + 0.1 * k)},
+                            drive={"coulomb": 0.03 * (0.5 + 0.3 * k), "viscous": 0.01 * (1 + k), "L": 1e-3 * (0.7 + 0.2 * k)},
+                            timing={"delay_s": (8 + 2 * k) * 1e-3})
+
+
+class Fragile(Plant):
+    """A rig whose constraint-drift limit is tight enough for a kick to end it (the default is 1e-6 m)."""
+
+    DRIFT_LIMIT_M = 1e-11
+
+
+@pytest.mark.parametrize("kernel", ["compiled", "interpreted"])
+def test_a_batch_of_rigs_is_each_rig_run_alone(kernel, request):
+    """Four rigs with their own parameters in one kernel call per sample: each ends in exactly the state it has when
+    stepped alone; a rig that diverges mid-batch keeps its status and state and leaves the others untouched."""
+    k = request.getfixturevalue("built") if kernel == "compiled" else INTERPRETED
+    n = 4
+    batch = [(Fragile if r == 2 else Plant)(_rig_config(r), kernel=k) for r in range(n)]
+    alone = [Plant(_rig_config(r), kernel=k) for r in range(n)]
+    status = np.zeros(n, dtype=np.int32)
+    rng = np.random.default_rng(7)
+    broke = None
+    for s in range(1500):
+        codes = rng.integers(2500, 5500, (n, 3)).astype(np.int64)  # about the 4.8 V that hold the arms up
+        if s == 700:  # rig 2 is thrown at 30 rad/s: its drift check must end it, and it alone
+            batch[2].preset(omega=(30.0, -30.0, 30.0))
+        bad = step_plants(batch, codes, status)
+        if bad and broke is None:
+            broke = s
+        for r in range(n):
+            if r == 2 and s >= 700:
+                continue
+            alone[r].step_codes(tuple(int(c) for c in codes[r]))
+            assert dataclasses.astuple(batch[r].state()) == dataclasses.astuple(alone[r].state()), f"rig {r}, sample {s}"
+    assert broke == 700 and status[2] != 0 and list(status[[0, 1, 3]]) == [0, 0, 0]
+    assert status[2] == k.STATUS["drift"]
+    assert "constraint drift" in str(batch[2].diverged(int(status[2]))) and "at t = 0.701 s" in str(batch[2].diverged(int(status[2])))
+    assert batch[2].tick == 701  # not advanced after it diverged
+    assert {p.delay_samples for p in batch} == {8, 10, 12, 14}
+
+
+def test_preset_refuses_what_it_cannot_hold():
+    plant = Plant()
+    for kwargs, match in [({"codes": (1, 2)}, "3 DAC codes"), ({"codes": (0, 0, 9000)}, "outside"),
+                          ({"current": (1.0, 2.0)}, "3 finite"), ({"omega": (0.0, float("inf"), 0.0)}, "3 finite")]:
+        with pytest.raises(ValueError, match=match):
+            plant.preset(**kwargs)
+
+
+BLOCK = """
+import sys
+class Block:  # the extension cannot be loaded, as on a platform it was not built for
+    def find_spec(self, name, path=None, target=None):
+        if name == "delta_hil.core.kernel" and path is not None:
+            raise ImportError("blocked by the test")
+sys.meta_path.insert(0, Block())
+"""
+
+
+def _python(code: str, env: dict[str, str] | None = None) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300,
+                          env={**os.environ, **(env or {})})
+
+
+def test_a_kernel_that_cannot_be_loaded_is_one_line_and_the_run_goes_on(tmp_path):
+    """No traceback: ``delta-hil sim`` says in one line that it runs interpreted and how to fix it, and completes."""
+    run = _python(BLOCK + f"from delta_hil.app.cli import main; sys.exit(main(['sim', '--duration', '0.3', '--no-plots', "
+                          f"'--out', {str(tmp_path / 'run')!r}]))", {compiled.ENV: "1"})
+    assert run.returncode == 0, run.stderr
+    lines = run.stderr.strip().splitlines()
+    assert len(lines) == 1 and "compiled kernel is not available (ImportError: blocked by the test)" in lines[0]
+    assert "running it interpreted" in lines[0] and f"{compiled.ENV}=0" in lines[0] and "Traceback" not in run.stderr
+    assert (tmp_path / "run" / "report.json").exists()
+
+
+def test_the_environment_variable_chooses_the_interpreted_kernel_quietly():
+    run = _python("from delta_hil.core import compiled; print(compiled.compiled, repr(compiled.notice()), compiled.why_interpreted)",
+                  {compiled.ENV: "0"})
+    assert run.stdout.split() == ["False", "''", f"{compiled.ENV}=0"], run.stdout + run.stderr
+
+
+#: a rig that differs from the controller's model (--plant-config): payload, friction, inductance, real delay
+RIG = {"robot": {"m_p": 0.215 * 1.4}, "drive": {"coulomb": 0.05, "viscous": 0.015, "L": 1.3e-3}, "timing": {"delay_s": 0.011}}
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("overlay", [None, RIG], ids=["nominal", "plant-config"])
+@pytest.mark.parametrize("law", ["gpi-smith", "adrc", "pd", "gpi-predictor"])
+def test_the_15_s_experiment_gives_the_same_dac_codes_compiled_and_interpreted(built, law, overlay):
+    """The paper's whole experiment, every built-in law, with and without a rig that differs from the model: the
+    rig on the compiled kernel and on the interpreted source give the same DAC codes tick for tick, and the same
+    figures."""
+    from delta_hil.app.experiment import simulate, summarise
+
+    cfg = Config().replace(controller={"law": law})
+    runs = [simulate(cfg, None, overlay, kernel=k) for k in (built, INTERPRETED)]
+    assert runs[0].telemetry.n == 15000 and str(runs[0].status) == "completed"
+    assert np.array_equal(runs[0].telemetry.data["dac_code"], runs[1].telemetry.data["dac_code"])
+    assert np.array_equal(runs[0].telemetry.data["theta_true"], runs[1].telemetry.data["theta_true"])
+    a, b = (summarise(r) for r in runs)
+    assert a["tracking"] == b["tracking"] and a["voltage"] == b["voltage"]
