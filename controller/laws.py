@@ -8,6 +8,9 @@ shared loop of :class:`controller.loop.Controller`.
 
 Built in:
 
+The built-in laws that use the shared observer run inside the tick kernel
+(:mod:`controller.tick`, compiled); their classes here name them.
+
 - ``gpi-smith`` (paper, eqs. 9/23): forward model theta_f_ddot = b0 v(t) + psi_hat(t+T),
   e_rr = theta_hat - theta_f(t-T), e_f = theta_f - theta*, and
   v = (theta*_ddot - psi_hat(t+T) - k1 (e_f + e_rr)' - k0 (e_f + e_rr)) / b0.
@@ -25,7 +28,6 @@ from __future__ import annotations
 
 import dataclasses
 import importlib
-import math
 from importlib.metadata import entry_points
 from typing import TYPE_CHECKING, ClassVar, NamedTuple
 
@@ -79,6 +81,9 @@ class ControlLaw:
     dbc_name: ClassVar[str] = "custom"
     #: True: the law runs an observer of its own (:meth:`estimate`); the loop's shared GPI observer is then not run
     own_observer: ClassVar[bool] = False
+    #: the tick kernel's own implementation of the law (:data:`controller.tick.LAWS`), used unless a subclass
+    #: defines :meth:`volts`; "python": the law's :meth:`volts` and :meth:`applied` are called each tick
+    kernel: ClassVar[str] = "python"
     #: settings the law does not read ("section.key", or "section.*" for a whole section), with what to use instead:
     #: a configuration that changes one from its default is refused (:func:`check_settings`), never silently ignored
     ignores: ClassVar[tuple[str, ...]] = ()
@@ -110,78 +115,30 @@ class ControlLaw:
 
 
 class GPISmith(ControlLaw):
-    """The paper's law: GPI observer, Taylor prediction of psi over T and a Smith predictor."""
+    """The paper's law: GPI observer, Taylor prediction of psi over T and a Smith predictor (eqs. 9/23; the
+    arithmetic is :meth:`controller.tick.Loop._gpi_smith`)."""
 
-    name = dbc_name = "gpi-smith"
+    name = dbc_name = kernel = "gpi-smith"
     ignores = ("predictor.*",)
     ignores_hint = "[predictor] is read by gpi-predictor only"
 
-    def reset(self) -> None:
-        c = self.ctl
-        th0 = c.theta_start
-        self.theta_f, self.omega_f = list(th0), [0.0, 0.0, 0.0]
-        self.hist_f = [(th0, (0.0, 0.0, 0.0))] * (c.d + 1)  # forward model (theta_f, omega_f) at ticks k-d..k
-        self._psi_pred: list[float] = [0.0, 0.0, 0.0]
-
-    def volts(self, k: int, theta: Triple, est: Estimate | None) -> tuple[list[float], list[float]]:
-        assert est is not None  # the shared observer's: this law has none of its own
-        c = self.ctl
-        d, wp = c.d, c.weights_list[1]
-        ref = c.reference.row(k + d if c.preview else k)
-        th_f_old, om_f_old = self.hist_f[(k - d) % (d + 1)]
-        v, pred = [], []
-        for j in range(3):
-            pp = sum(zi * wi for zi, wi in zip(est.z[j], wp))
-            e = self.theta_f[j] - ref[0][j] + est.theta[j] - th_f_old[j]  # e_f + e_rr
-            ed = self.omega_f[j] - ref[1][j] + est.omega[j] - om_f_old[j]
-            v.append((ref[2][j] - pp - c.k1[j] * ed - c.k0[j] * e) / c.b0[j])
-            pred.append(pp)
-        self._psi_pred = pred
-        return v, pred
-
-    def applied(self, k: int, v_applied: Triple) -> None:
-        """Forward model: exact ZOH of theta_f_ddot = b0 v + psi_hat(t+T)."""
-        c = self.ctl
-        Ts = c.Ts
-        hs = 0.5 * Ts * Ts
-        for j in range(3):
-            a = c.b0[j] * v_applied[j] + self._psi_pred[j]
-            self.theta_f[j] += Ts * self.omega_f[j] + hs * a
-            self.omega_f[j] += Ts * a
-        tf, wf = self.theta_f, self.omega_f
-        self.hist_f[(k + 1) % (c.d + 1)] = ((tf[0], tf[1], tf[2]), (wf[0], wf[1], wf[2]))
-
 
 class ADRC(ControlLaw):
-    """The same observer and law on the estimated state: no predictor, no Smith structure."""
+    """The same observer and law on the estimated state: no predictor, no Smith structure
+    (:meth:`controller.tick.Loop._adrc`)."""
 
-    name = dbc_name = "adrc"
+    name = dbc_name = kernel = "adrc"
     ignores = ("predictor.*", "controller.preview")
     ignores_hint = "adrc has no predictor; [predictor] is read by gpi-predictor only"
 
-    def volts(self, k: int, theta: Triple, est: Estimate | None) -> tuple[list[float], list[float]]:
-        assert est is not None  # the shared observer's: this law has none of its own
-        c = self.ctl
-        r = c.reference.row(k)
-        v, pred = [], []
-        for j in range(3):
-            pn = est.z[j][0]
-            e, ed = est.theta[j] - r[0][j], est.omega[j] - r[1][j]
-            v.append((r[2][j] - pn - c.k1[j] * ed - c.k0[j] * e) / c.b0[j])
-            pred.append(pn)
-        return v, pred
-
 
 class PD(ControlLaw):
-    """PD on the measured error, dirty-derivative velocity, gravity feed-forward from the nominal model."""
+    """PD on the measured error, dirty-derivative velocity (``controller.velocity_filter_hz``), gravity feed-forward
+    from the nominal model (:meth:`controller.tick.Loop._pd`)."""
 
-    name = dbc_name = "pd"
+    name = dbc_name = kernel = "pd"
     ignores = ("predictor.*", "controller.preview")
     ignores_hint = "pd has no predictor; [predictor] is read by gpi-predictor only"
-
-    def __init__(self, ctl: Controller) -> None:
-        super().__init__(ctl)
-        self.alpha = 1.0 - math.exp(-2.0 * math.pi * ctl.config.controller.velocity_filter_hz * ctl.Ts)
 
     @classmethod
     def reference_columns(cls, config: Config) -> Columns:
@@ -189,22 +146,6 @@ class PD(ControlLaw):
         reference pose through the nominal motor model, eq. (15)."""
         dyn, volts_per_nm = DeltaDynamics(config.robot), config.drive.Ra / (config.drive.N * config.drive.K1)
         return lambda th, _w, _a, p: dyn.bias_many(th, np.zeros_like(th), p)[1] * volts_per_nm
-
-    def reset(self) -> None:
-        self.velocity = [0.0, 0.0, 0.0]
-
-    def volts(self, k: int, theta: Triple, est: Estimate | None) -> tuple[list[float], list[float]]:
-        assert est is not None  # the shared observer's: this law has none of its own
-        c = self.ctl
-        r, prev, g = c.reference.row(k), c.theta_prev, c.reference.columns(k)
-        v, pred = [], []
-        for j in range(3):
-            if k:
-                self.velocity[j] += self.alpha * ((theta[j] - prev[j]) / c.Ts - self.velocity[j])
-            e, ed = theta[j] - r[0][j], self.velocity[j] - r[1][j]
-            v.append(g[j] + (r[2][j] - c.k1[j] * ed - c.k0[j] * e) / c.b0[j])
-            pred.append(est.z[j][0])
-        return v, pred
 
 
 from .predictor import GPIPredictor  # noqa: E402 - it builds on ControlLaw, above

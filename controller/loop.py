@@ -9,6 +9,12 @@ integrates the output for the GPI observer (Remark 1), asks its
 to the amplifier rails, quantises them to DAC codes and feeds the observer the
 voltage the plant really receives (after rails and DAC, delayed by T from its
 own history), so saturation cannot wind it up. Internally it works in volts.
+
+The arithmetic is the tick kernel's (:class:`controller.tick.Loop`, compiled at
+install): a built-in law that uses the shared observer runs inside it, one call
+a tick; any other law is called here between the kernel's measurement and output.
+A law that raises, or commands volts that are not three finite numbers, is the
+controller's fault (``law_error``: 0 V, the reason names the law and the tick).
 """
 from __future__ import annotations
 
@@ -22,14 +28,17 @@ from delta_hil.core.dynamics import DeltaDynamics
 from delta_hil.core.kinematics import inverse_kinematics
 from delta_hil.core.params import Config, ConfigError
 
-from .laws import ControlLaw, check_settings, estimate_of, resolve_law
+from .fast import tick
+from .laws import ControlLaw, Estimate, check_settings, estimate_of, resolve_law
 from .observer import GPIObserver, poles_from_coefficients, poles_pairs, poles_real, taylor_weights
 from .trajectory import CartesianPath, JointReference, ReferenceTable
 
 __all__ = ["Controller", "input_gain", "FAULT_CODES"]
 
 #: the DBC's ControllerStatus.FaultCode choices a fault is reported with
-FAULT_CODES = ("feedback_missing", "measurement_invalid", "e2e", "plant_lost", "id_conflict", "bus_error")
+FAULT_CODES = ("feedback_missing", "measurement_invalid", "e2e", "plant_lost", "id_conflict", "bus_error", "law_error")
+_ZERO = (0.0, 0.0, 0.0)
+_X, _N, _ST = tick.X_INDEX, tick.N_INDEX, tick.STATUS
 
 
 def input_gain(cfg: Config, kind: str) -> np.ndarray:
@@ -91,6 +100,19 @@ class Controller:
         self.max_step = sp.max_joint_speed_rad_s * Ts
         self._check_reference(ticks)
         self.strategy: ControlLaw = law_class(self)
+        # the law runs inside the tick kernel when it is a built-in one the kernel has and not overridden in Python
+        self._kernel_law = tick.LAWS[law_class.kernel] if law_class.volts is ControlLaw.volts else tick.LAWS["python"]
+        self._preview_row = self._kernel_law == tick.LAWS["gpi-smith"] and self.preview
+        self._pd = self._kernel_law == tick.LAWS["pd"]
+        alpha = 1.0 - math.exp(-2.0 * math.pi * cp.velocity_filter_hz * Ts)  # pd's dirty derivative
+        #: the Taylor weights of psi_hat(t + T) that gpi-smith's kernel reads (shared with it, not copied)
+        self.prediction_weights = np.array(self.weights_list[1], dtype=float)
+        self.loop = tick.Loop(self._kernel_law, self.d, Ts, self.limits, self.max_step, self.gain, self.rail,
+                              self.dac.lsb, (self.dac.lo, self.dac.hi), self.encoder.counts_per_rad,
+                              cfg.daq.counter_preload, self.encoder.modulus, self.theta_start, tuple(self.k0),
+                              tuple(self.k1), tuple(self.b0), alpha,
+                              None if self.observer is None else self.observer.kernel_arrays, self.prediction_weights)
+        self._xs, self._ns = self.loop.xs, self.loop.ns
         self.reset()
 
     def _check_reference(self, ticks: int) -> None:
@@ -120,25 +142,12 @@ class Controller:
 
     def reset(self) -> None:
         """At rest at the start pose; clears the fault, histories and the output integral."""
-        th0 = self.theta_start
-        zero = (0.0, 0.0, 0.0)
-        self.tick = 0
         self.fault: str | None = None
         self.fault_code = "none"
         if self.observer is not None:
-            self.observer.reset(th0)
-        self._obs_in = np.zeros(6)  # [v(t - T), y0] fed to the observer
-        self.y0 = [0.0, 0.0, 0.0]
-        self.theta_prev = th0
-        self.count_total = [self.config.daq.counter_preload] * 3
-        self.hist_v = [zero] * (self.d + 1)  # applied volts at ticks k-d..k
+            self.observer.reset(self.theta_start)
+        self.loop.reset()
         self.strategy.reset()
-        # last tick's signals (float tuples), for telemetry
-        self.theta_meas = th0
-        self.theta_hat, self.omega_hat = th0, zero
-        self.psi_now = self.psi_pred = zero
-        self.v_cmd = self.v_applied = zero
-        self.codes = (0, 0, 0)
 
     def trip(self, code: str, text: str) -> None:
         """Latch a fault (0 V from now on) with its DBC FaultCode and its text; the first one stays."""
@@ -146,60 +155,101 @@ class Controller:
             if code not in FAULT_CODES:
                 raise ValueError(f"fault code must be one of {', '.join(FAULT_CODES)}, got {code!r}")
             self.fault, self.fault_code = text, code
+            self.loop.trip(_ST["faulted"])
+
+    # -- the loop's state (SI units) ----------------------------------------------
+    @property
+    def tick(self) -> int:
+        """Ticks done."""
+        return self._ns[_N["tick"]]
+
+    def _vec(self, name: str) -> tuple[float, float, float]:
+        return self.loop.vec(_X[name])
+
+    theta_meas = property(lambda self: self._vec("theta_meas"), doc="the last valid measured joint angles [rad]")
+    theta_prev = property(lambda self: self._vec("theta_prev"), doc="the previous tick's measured angles [rad] (during a law's volts)")
+    y0 = property(lambda self: self._vec("y0"), doc="the output integral of Remark 1 [rad s]")
+    theta_hat = property(lambda self: self._vec("theta_hat"), doc="the estimated joint angles at the start of the tick [rad]")
+    omega_hat = property(lambda self: self._vec("omega_hat"), doc="the estimated joint rates [rad/s]")
+    psi_now = property(lambda self: self._vec("psi_now"), doc="psi_hat, the estimated lumped disturbance [rad/s^2]")
+    psi_pred = property(lambda self: self._vec("psi_pred"), doc="the psi_hat the law used [rad/s^2]")
+    v_cmd = property(lambda self: self._vec("v_cmd"), doc="the law's volts, before the rails [V]")
+    v_applied = property(lambda self: self._vec("v_applied"), doc="the volts the plant will apply (rails, DAC) [V]")
+    codes = property(lambda self: self.loop.codes(), doc="the last tick's DAC codes")
+    observer_input = property(lambda self: tuple(self.loop.inputs),
+                              doc="the shared observer's last input: the volts applied d ticks before, and y0")
 
     # -- measurement ---------------------------------------------------------
     def angles_from_counts(self, counts: Sequence[int]) -> tuple[float, float, float]:
         """Unwrap the counters against the previous tick and convert to link angles [rad]."""
-        unwrap, tot = self.encoder.unwrap, self.count_total
-        tot[0], tot[1], tot[2] = unwrap(counts[0], tot[0]), unwrap(counts[1], tot[1]), unwrap(counts[2], tot[2])
-        off, scale, th0 = self.config.daq.counter_preload, 1.0 / self.encoder.counts_per_rad, self.theta_start
-        return (th0[0] + (tot[0] - off) * scale, th0[1] + (tot[1] - off) * scale, th0[2] + (tot[2] - off) * scale)
+        return self.loop.angles(counts[0], counts[1], counts[2])
 
     def step_counts(self, counts: Sequence[int] | None) -> tuple[int, int, int]:
         """One tick from raw encoder counters (None: feedback missing)."""
-        return self.step(None if counts is None else self.angles_from_counts(counts))
+        return self.step(None if counts is None else self.loop.angles(counts[0], counts[1], counts[2]))
 
     # -- one tick -----------------------------------------------------------
     def step(self, theta: Sequence[float] | None) -> tuple[int, int, int]:
         """One tick from measured joint angles [rad]; returns the three DAC codes."""
-        k = self.tick
-        self.tick += 1
-        if self.fault is None:
+        k, loop = self.tick, self.loop
+        if theta is None or len(theta) != 3:
             if theta is None:
                 self.trip("feedback_missing", f"feedback missing at tick {k}")
-            elif len(theta) != 3 or not (math.isfinite(theta[0]) and math.isfinite(theta[1]) and math.isfinite(theta[2])):
-                self.trip("measurement_invalid", f"non-finite or malformed measurement at tick {k}: {tuple(theta)!r}")
             else:
-                why = self._implausible(k, theta)
-                if why:
-                    self.trip("measurement_invalid", why)
-        if self.fault is not None:
-            self.v_cmd = self.v_applied = (0.0, 0.0, 0.0)
-            self.codes = (0, 0, 0)
-            return self.codes
-        assert theta is not None  # a missing measurement latched the fault above
-        theta = self.theta_meas = (float(theta[0]), float(theta[1]), float(theta[2]))
-        Ts, d = self.Ts, self.d
-        if k:  # output integral (Remark 1), trapezoidal
-            half = 0.5 * Ts
-            self.y0 = [self.y0[j] + half * (theta[j] + self.theta_prev[j]) for j in range(3)]
-        law = self.strategy
-        obs = self.observer
-        v, psi_pred = law.volts(k, theta, None if obs is None else estimate_of(obs))
-        est = law.estimate() if obs is None else estimate_of(obs)  # (a law's own: after its update)
-        self.theta_prev = theta
-        self.theta_hat, self.omega_hat = est.theta, est.omega
-        self.psi_now = (est.z[0][0], est.z[1][0], est.z[2][0])
-        self.psi_pred, self.v_cmd = (psi_pred[0], psi_pred[1], psi_pred[2]), (v[0], v[1], v[2])
-        codes, v_app = self._output(v)
-        law.applied(k, v_app)
-        self.hist_v[k % (d + 1)] = v_app
-        if obs is not None:
-            inp = self._obs_in
-            inp[0:3] = self.hist_v[(k - d) % (d + 1)]
-            inp[3:6] = self.y0
-            obs.update(inp)
-        return codes
+                self.trip("measurement_invalid", f"non-finite or malformed measurement at tick {k}: {tuple(theta)!r}")
+            loop.measure(0.0, 0.0, 0.0)  # the tick passes at 0 V
+            return loop.codes()
+        t0, t1, t2 = float(theta[0]), float(theta[1]), float(theta[2])
+        if self._kernel_law:
+            r = self.reference.row(k + self.d if self._preview_row else k)
+            (r0, r1, r2), (w0, w1, w2), (a0, a1, a2) = r[0], r[1], r[2]
+            g0, g1, g2 = self.reference.columns(k) if self._pd else _ZERO
+            status = loop.tick(t0, t1, t2, r0, r1, r2, w0, w1, w2, a0, a1, a2, g0, g1, g2)
+        else:
+            status = loop.measure(t0, t1, t2)
+            if status == _ST["ok"]:
+                status = self._python_law(k, (t0, t1, t2))
+        if status != _ST["ok"] and status != _ST["faulted"]:
+            self._latched(k, status, theta)
+        return loop.codes()
+
+    def _python_law(self, k: int, theta: tuple[float, float, float]) -> int:
+        """Tick k of a law that runs in Python: its volts, then the kernel's output; a law that raises or returns
+        what is not three finite volts latches ``law_error``."""
+        law, obs, loop = self.strategy, self.observer, self.loop
+        try:
+            volts, used = law.volts(k, theta, None if obs is None else estimate_of(obs))
+            v, psi = tuple(float(x) for x in volts), tuple(float(x) for x in used)
+            if len(v) != 3 or len(psi) != 3:
+                raise ValueError(f"it returned {len(v)} volts and {len(psi)} psi values (3 each are needed)")
+            if obs is None:  # a law's own estimate, for the telemetry (after its update)
+                est: Estimate = law.estimate()
+                xs = self._xs
+                for name, values in (("theta_hat", est.theta), ("omega_hat", est.omega), ("psi_now", [z[0] for z in est.z])):
+                    i = _X[name]
+                    xs[i], xs[i + 1], xs[i + 2] = values
+        except Exception as exc:  # a law is user code: whatever it raises is its fault, not the run's end
+            loop.output(math.nan, 0.0, 0.0, 0.0, 0.0, 0.0)  # latches the fault at 0 V
+            self.trip("law_error", f"--controller {self.law} failed at tick {k}: {type(exc).__name__}: {exc}")
+            return _ST["faulted"]
+        status = loop.output(v[0], v[1], v[2], psi[0], psi[1], psi[2])
+        if status == _ST["ok"]:
+            law.applied(k, self.v_applied)
+            loop.advance()
+        return status
+
+    def _latched(self, k: int, status: int, theta: Sequence[float]) -> None:
+        """The words of a fault the kernel latched at tick k."""
+        j, bad = self._ns[_N["bad_joint"]], self._xs[_X["bad"]]
+        if status == _ST["non_finite"]:
+            self.trip("measurement_invalid", f"non-finite or malformed measurement at tick {k}: {tuple(theta)!r}")
+        elif status == _ST["step"]:
+            self.trip("measurement_invalid", f"implausible encoder step on joint {j + 1} at tick {k}: {math.degrees(bad):.2f} "
+                                             f"deg in one sample (more than {self.config.safety.max_joint_speed_rad_s:g} rad/s)")
+        elif status == _ST["limit"]:
+            self.trip("measurement_invalid", f"joint {j + 1} measured at {math.degrees(bad):.1f} deg, outside its limits, at tick {k}")
+        else:
+            self.trip("law_error", f"--controller {self.law} commanded volts that are not finite at tick {k}: {self.v_cmd!r}")
 
     def signals(self, k: int) -> dict[str, tuple[float, ...]]:
         """The controller's telemetry groups for tick k, after its step (SI units)."""
@@ -207,28 +257,3 @@ class Controller:
         return {"theta_ref": r[0], "p_ref": r[3], "dac_code": self.codes, "theta_meas": self.theta_meas,
                 "theta_hat": self.theta_hat, "omega_hat": self.omega_hat, "psi_now": self.psi_now,
                 "psi_pred": self.psi_pred, "v_cmd": self.v_cmd, "v_applied": self.v_applied}
-
-    def _implausible(self, k: int, theta: Sequence[float]) -> str | None:
-        """Why a finite measurement cannot be trusted (a jump or a joint past its stops), or None."""
-        lo, hi = self.limits
-        for j in range(3):
-            step = abs(theta[j] - self.theta_prev[j])
-            if k and step > self.max_step:
-                return (f"implausible encoder step on joint {j + 1} at tick {k}: {math.degrees(step):.2f} deg in one "
-                        f"sample (more than {self.config.safety.max_joint_speed_rad_s:g} rad/s)")
-            if not lo <= theta[j] <= hi:
-                return f"joint {j + 1} measured at {math.degrees(theta[j]):.1f} deg, outside its limits, at tick {k}"
-        return None
-
-    def _output(self, v: Sequence[float]) -> tuple[tuple[int, int, int], tuple[float, float, float]]:
-        """Limit to the amplifier rails, quantise to DAC codes; the voltage the plant will apply."""
-        dac, g, rail = self.dac, self.gain, self.rail
-        codes = []
-        for vj in v:
-            vj = rail if vj > rail else -rail if vj < -rail else vj
-            c = round(vj / g / dac.lsb)
-            codes.append(dac.hi if c > dac.hi else dac.lo if c < dac.lo else c)
-        self.codes = (codes[0], codes[1], codes[2])
-        va = [g * dac.volts(c) for c in codes]
-        self.v_applied = tuple(rail if x > rail else -rail if x < -rail else x for x in va)  # type: ignore[assignment]
-        return self.codes, self.v_applied

@@ -25,11 +25,14 @@ sampled in phase, biases psi_hat by hundreds of rad/s^2.)
 """
 from __future__ import annotations
 
+import array
 import math
 from collections.abc import Sequence
 
 import numpy as np
 from scipy.linalg import block_diag, expm
+
+from .fast import tick as _tick
 
 __all__ = [
     "discretise",
@@ -187,8 +190,14 @@ class GPIObserver:
         self.Phi = block_diag(*blocks)
         self.Gamma_u = block_diag(*gus)
         self.Gamma_y = block_diag(*gys)
-        self._Gamma = np.hstack([self.Gamma_u, self.Gamma_y])
-        self.x = np.zeros(m * N)
+        # what the tick kernel reads: the blocks by rows, and the state, as flat float arrays; x is a numpy view of
+        # the state (the kernel updates it in place)
+        self.kernel_arrays = (array.array("d", np.concatenate([b.ravel() for b in blocks]).tolist()),
+                              array.array("d", np.concatenate([g.ravel() for g in gus]).tolist()),
+                              array.array("d", np.concatenate([g.ravel() for g in gys]).tolist()),
+                              array.array("d", [0.0] * (m * N)), array.array("d", [0.0] * N), N)
+        self.x = np.frombuffer(self.kernel_arrays[3], dtype=float)
+        self._inputs = array.array("d", [0.0] * (2 * m))
 
     def reset(self, y: Sequence[float]) -> None:
         """Start from rest at output y: y0 = 0, y = y, all derivatives and z = 0."""
@@ -218,4 +227,6 @@ class GPIObserver:
 
         v(t - T) is the input the plant really received [V], y0 the integral of the measured output.
         """
-        self.x = self.Phi @ self.x + self._Gamma @ inputs
+        phi, gu, gy, x, work, size = self.kernel_arrays
+        self._inputs[:] = array.array("d", [float(v) for v in inputs])
+        _tick.observer_step(phi, gu, gy, x, self._inputs, work, self.channels, size)

@@ -43,7 +43,7 @@ def test_the_predictor_matters(monkeypatch):
 
     def no_prediction(self, *a, **k):
         init(self, *a, **k)
-        self.weights_list = (self.weights_list[0], self.weights_list[0])
+        self.prediction_weights[:] = self.weights_list[0]  # the weights of psi_hat(t + 0)
 
     monkeypatch.setattr(Controller, "__init__", no_prediction)
     rep = run(law="gpi-smith")
@@ -86,7 +86,7 @@ def test_observer_is_fed_the_limited_command_the_plant_applies():
         plant.step_codes(codes)
         applied_plant.append(plant.v_applied)
         # what the observer is fed this tick: the controller's own history, delayed by T
-        fed = ctl._obs_in[:3]
+        fed = ctl.observer_input[:3]
         assert np.allclose(fed, applied_plant[-1])
     assert np.max(np.abs(cmd)) > 4.0  # the law asked for more
     assert np.max(np.abs(applied_ctl)) <= 4.0 + 1e-9

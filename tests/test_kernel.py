@@ -131,9 +131,9 @@ def test_preset_refuses_what_it_cannot_hold():
 
 BLOCK = """
 import sys
-class Block:  # the extension cannot be loaded, as on a platform it was not built for
+class Block:  # the extensions cannot be loaded, as on a platform they were not built for
     def find_spec(self, name, path=None, target=None):
-        if name == "delta_hil.core.kernel" and path is not None:
+        if name in ("delta_hil.core.kernel", "controller.tick"):
             raise ImportError("blocked by the test")
 sys.meta_path.insert(0, Block())
 """
@@ -150,7 +150,8 @@ def test_a_kernel_that_cannot_be_loaded_is_one_line_and_the_run_goes_on(tmp_path
                           f"'--out', {str(tmp_path / 'run')!r}]))", {compiled.ENV: "1"})
     assert run.returncode == 0, run.stderr
     lines = run.stderr.strip().splitlines()
-    assert len(lines) == 1 and "compiled kernel is not available (ImportError: blocked by the test)" in lines[0]
+    assert len(lines) == 1 and ("compiled kernel is not available (delta_hil.core.kernel: ImportError: blocked by the test; "
+                                "controller.tick: ImportError: blocked by the test)") in lines[0]
     assert "running it interpreted" in lines[0] and f"{compiled.ENV}=0" in lines[0] and "Traceback" not in run.stderr
     assert (tmp_path / "run" / "report.json").exists()
 
@@ -165,19 +166,43 @@ def test_the_environment_variable_chooses_the_interpreted_kernel_quietly():
 RIG = {"robot": {"m_p": 0.215 * 1.4}, "drive": {"coulomb": 0.05, "viscous": 0.015, "L": 1.3e-3}, "timing": {"delay_s": 0.011}}
 
 
+INTERPRETED_RUN = """
+import json, sys
+import numpy as np
+from delta_hil.app.experiment import simulate, summarise
+from delta_hil.core.params import Config
+from delta_hil.core import compiled
+from controller.fast import tick
+assert not compiled.compiled and not tick.COMPILED
+law, overlay, out = sys.argv[1], json.loads(sys.argv[2]), sys.argv[3]
+run = simulate(Config().replace(controller={"law": law}), None, overlay)
+rep = summarise(run)
+np.savez(out, dac=run.telemetry.data["dac_code"], theta=run.telemetry.data["theta_true"])
+print(json.dumps({"tracking": rep["tracking"], "voltage": rep["voltage"]}))
+"""
+
+
 @pytest.mark.slow
 @pytest.mark.parametrize("overlay", [None, RIG], ids=["nominal", "plant-config"])
 @pytest.mark.parametrize("law", ["gpi-smith", "adrc", "pd", "gpi-predictor"])
-def test_the_15_s_experiment_gives_the_same_dac_codes_compiled_and_interpreted(built, law, overlay):
+def test_the_15_s_experiment_gives_the_same_dac_codes_compiled_and_interpreted(built, law, overlay, tmp_path):
     """The paper's whole experiment, every built-in law, with and without a rig that differs from the model: the
-    rig on the compiled kernel and on the interpreted source give the same DAC codes tick for tick, and the same
-    figures."""
+    compiled kernels (rig and controller tick, this process) and their interpreted sources (DELTA_HIL_COMPILED=0,
+    another process) give the same DAC codes tick for tick, the same true motion and the same figures."""
+    import json
+
+    from controller.fast import tick
     from delta_hil.app.experiment import simulate, summarise
 
-    cfg = Config().replace(controller={"law": law})
-    runs = [simulate(cfg, None, overlay, kernel=k) for k in (built, INTERPRETED)]
-    assert runs[0].telemetry.n == 15000 and str(runs[0].status) == "completed"
-    assert np.array_equal(runs[0].telemetry.data["dac_code"], runs[1].telemetry.data["dac_code"])
-    assert np.array_equal(runs[0].telemetry.data["theta_true"], runs[1].telemetry.data["theta_true"])
-    a, b = (summarise(r) for r in runs)
-    assert a["tracking"] == b["tracking"] and a["voltage"] == b["voltage"]
+    assert tick.COMPILED
+    ran = subprocess.run(
+        [sys.executable, "-c", INTERPRETED_RUN, law, json.dumps(overlay), str(tmp_path / "run.npz")],
+        capture_output=True, text=True, timeout=600, env={**os.environ, compiled.ENV: "0"})
+    assert ran.returncode == 0, ran.stderr
+    other = np.load(tmp_path / "run.npz")
+    run = simulate(Config().replace(controller={"law": law}), None, overlay)
+    assert run.telemetry.n == 15000 and str(run.status) == "completed"
+    assert np.array_equal(run.telemetry.data["dac_code"], other["dac"])
+    assert np.array_equal(run.telemetry.data["theta_true"], other["theta"])
+    rep = summarise(run)
+    assert json.loads(ran.stdout) == {"tracking": rep["tracking"], "voltage": rep["voltage"]}

@@ -9,7 +9,7 @@ import pytest
 
 from controller.laws import BUILTIN_LAWS, ControlLaw, law_names, resolve_law
 from delta_hil.app.cli import main
-from delta_hil.core.params import ConfigError
+from delta_hil.core.params import Config, ConfigError
 from delta_hil.core.protocol import Codec, choices, load_database
 from delta_hil.core.telemetry import read_rows
 
@@ -85,3 +85,35 @@ def test_a_user_law_runs_over_the_loopback_bus_and_equals_sim(user_law, tmp_path
     laws = {str(got[1]["Law"]) for f in can.BLFReader(str(tmp_path / "hil" / "bus.blf"))
             if (got := codec.decode(f)) and got[0] == "ControllerStatus"}
     assert laws == {"custom"}
+
+
+class _Broken(ControlLaw):
+    """A user's law that fails at tick 50 in the way ``how`` says."""
+
+    name = "broken"
+    how = "raise"
+
+    def volts(self, k, theta, est):
+        if k < 50:
+            return [0.0, 0.0, 0.0], [0.0, 0.0, 0.0]
+        if self.how == "raise":
+            raise RuntimeError("division by zero in my law")
+        if self.how == "nan":
+            return [float("nan"), 0.0, 0.0], [0.0, 0.0, 0.0]
+        return [1.0, 2.0], [0.0, 0.0]
+
+
+@pytest.mark.parametrize("how, words", [("raise", "RuntimeError: division by zero in my law"),
+                                        ("nan", "commanded volts that are not finite at tick 50"),
+                                        ("shape", "returned 2 volts and 2 psi values")])
+def test_a_law_that_fails_is_the_controllers_fault_not_a_crash(how, words, monkeypatch):
+    """The run ends as a controller fault at the tick it failed, 0 V from then on, with the law and tick named."""
+    from delta_hil.app.experiment import simulate
+
+    monkeypatch.setattr(_Broken, "how", how)
+    monkeypatch.setitem(BUILTIN_LAWS, "broken", _Broken)
+    run = simulate(Config().replace(controller={"law": "broken"}), 0.2)
+    assert str(run.status) == "fault" and run.ended_at_s == pytest.approx(0.05)
+    assert words in run.reason and "tick 50" in run.reason and "broken" in run.reason
+    codes = run.telemetry.data["dac_code"]
+    assert np.all(codes[50] == 0)

@@ -14,7 +14,6 @@ import time
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from types import ModuleType
 from typing import Any
 
 import numpy as np
@@ -66,17 +65,15 @@ FIGURE_GROUPS = ("theta_ref", "theta_true", "p_ref", "p_true", "v_cmd")
 
 
 def simulate(config: Config, duration_s: float | None = None,
-             plant_overlay: dict[str, dict[str, Any]] | None = None, groups: tuple[str, ...] | None = None,
-             kernel: ModuleType | None = None) -> RunResult:
+             plant_overlay: dict[str, dict[str, Any]] | None = None, groups: tuple[str, ...] | None = None) -> RunResult:
     """In-process closed loop (``delta-hil sim``); ends by the plant's own rule (:meth:`Plant.step_checked`), a
     controller fault, or a tracking error past :data:`DIVERGED_ERROR_DEG` (a rule of the simulator: the plant
     node does not know the reference). ``plant_overlay`` (``--plant-config``): what the rig has that the controller's
     nominal model (``config``) does not know (its masses, friction, real delay, ...; see :func:`plant_config`).
-    ``groups``: the telemetry groups to keep (default all; :data:`FIGURE_GROUPS` for the figures alone); ``kernel``: the
-    rig's build of the numeric kernel (default :data:`delta_hil.core.compiled.kernel`)."""
+    ``groups``: the telemetry groups to keep (default all; :data:`FIGURE_GROUPS` for the figures alone)."""
     t0 = time.perf_counter()
     ctl = Controller(config, duration_s)
-    plant = Plant(plant_config(config, plant_overlay), kernel=kernel)
+    plant = Plant(plant_config(config, plant_overlay))
     ticks = int(round(ctl.duration_s / ctl.Ts))
     tel = Telemetry(ticks, ctl.Ts) if groups is None else Telemetry(ticks, ctl.Ts, groups=groups)
     result = RunResult(config, tel, plant_overlay=plant_overlay or None)

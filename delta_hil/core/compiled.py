@@ -1,10 +1,13 @@
-"""Which build of the numeric kernel (:mod:`delta_hil.core.kernel`) runs: compiled, or the same source interpreted.
+"""Which build of the numeric kernels runs: compiled, or the same source interpreted.
 
-``pip install`` compiles ``kernel.py`` into an extension module beside it; Python's
-import finds the extension first. The interpreted source is used instead
+The kernels are ``.py`` files written in Cython's pure Python mode:
+:mod:`delta_hil.core.kernel` (the rig's sample and the models it is made of) and
+``controller.tick`` (the controller's tick). ``pip install`` compiles each into
+an extension module beside its source, which Python's import finds first. The
+interpreted source is used instead
 
 - when ``DELTA_HIL_COMPILED=0`` is set (debugging, or as a reference: the tests
-  run both and compare them sample for sample), or
+  run both and compare them tick for tick), or
 - when the extension is missing or does not load (no C compiler at install
   time, another platform, a stale build). :func:`notice` then gives the one line
   a run prints about it.
@@ -20,46 +23,57 @@ import os
 from pathlib import Path
 from types import ModuleType
 
-__all__ = ["ENV", "kernel", "load", "compiled", "why_interpreted", "notice"]
+__all__ = ["ENV", "load", "choose", "interpreted", "notice", "kernel", "compiled", "why_interpreted"]
 
-#: set to 0 to run the interpreted kernel
+#: set to 0 to run the interpreted kernels
 ENV = "DELTA_HIL_COMPILED"
-_SOURCE = Path(__file__).with_name("kernel.py")
+#: why each kernel chosen in this process runs interpreted ("" where it is compiled), by module name
+interpreted: dict[str, str] = {}
 
 
-def load(compiled: bool) -> ModuleType:
-    """The compiled kernel (ImportError when it is missing) or the interpreted source of the same file."""
+def load(compiled: bool, name: str = "delta_hil.core.kernel") -> ModuleType:
+    """The compiled module ``name`` (ImportError when it is missing) or the interpreted source of the same file."""
     if compiled:
-        module = importlib.import_module("delta_hil.core.kernel")
+        module = importlib.import_module(name)
         if not module.COMPILED:
-            raise ImportError(f"no compiled kernel beside {_SOURCE} (the source was imported)")
+            raise ImportError(f"no compiled {name} beside {module.__file__} (the source was imported)")
         return module
-    spec = importlib.util.spec_from_file_location("delta_hil.core._kernel_interpreted", _SOURCE)
+    package, _, leaf = name.rpartition(".")
+    source = Path(importlib.import_module(package).__path__[0]) / f"{leaf}.py"  # beside the extension, never through it
+    spec = importlib.util.spec_from_file_location(f"{name}_interpreted", source)
     assert spec is not None and spec.loader is not None
     module = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(module)
     return module
 
 
-def _choose() -> tuple[ModuleType, str]:
+def choose(name: str) -> ModuleType:
+    """The build of kernel ``name`` this process uses: compiled unless ``DELTA_HIL_COMPILED=0`` or it cannot load
+    (recorded in :data:`interpreted`)."""
     if os.environ.get(ENV, "").strip() == "0":
-        return load(False), f"{ENV}=0"
-    try:
-        return load(True), ""
-    except Exception as exc:  # any failure to load an extension module: the source still runs
-        return load(False), f"{type(exc).__name__}: {exc}"
-
-
-#: the kernel every model uses in this process
-kernel, why_interpreted = _choose()
-#: True when :data:`kernel` is the compiled extension
-compiled: bool = kernel.COMPILED
+        module, why = load(False, name), f"{ENV}=0"
+    else:
+        try:
+            module, why = load(True, name), ""
+        except Exception as exc:  # any failure to load an extension module: the source still runs
+            module, why = load(False, name), f"{type(exc).__name__}: {exc}"
+    interpreted[name] = why
+    return module
 
 
 def notice() -> str:
-    """One line for a run's log when the kernel runs interpreted for a reason other than the user's choice, else ""."""
-    if compiled or why_interpreted.startswith(ENV):
+    """One line for a run's log when a kernel runs interpreted for a reason other than the user's choice, else ""."""
+    failed = {name: why for name, why in interpreted.items() if why and not why.startswith(ENV)}
+    if not failed:
         return ""
-    return (f"delta-hil: the compiled kernel is not available ({why_interpreted}); running it interpreted, about 30x "
-            f"slower per rig sample (reinstall with a C compiler: pip install --force-reinstall --no-deps .; "
-            f"{ENV}=0 chooses this and silences the line)")
+    what = "; ".join(f"{name}: {why}" for name, why in failed.items())
+    return (f"delta-hil: the compiled kernel is not available ({what}); running it interpreted, about 20x slower "
+            f"a tick (reinstall with a C compiler: pip install --force-reinstall --no-deps .; {ENV}=0 chooses this "
+            f"and silences the line)")
+
+
+#: the rig's kernel every model uses in this process
+kernel = choose("delta_hil.core.kernel")
+#: True when :data:`kernel` is the compiled extension
+compiled: bool = kernel.COMPILED
+why_interpreted = interpreted["delta_hil.core.kernel"]
