@@ -37,8 +37,8 @@ __all__ = ["Controller", "input_gain", "FAULT_CODES"]
 
 #: the DBC's ControllerStatus.FaultCode choices a fault is reported with
 FAULT_CODES = ("feedback_missing", "measurement_invalid", "e2e", "plant_lost", "id_conflict", "bus_error", "law_error")
-_ZERO = (0.0, 0.0, 0.0)
 _X, _N, _ST = tick.X_INDEX, tick.N_INDEX, tick.STATUS
+_OK, _FAULTED, _TICK = _ST["ok"], _ST["faulted"], _N["tick"]
 
 
 def input_gain(cfg: Config, kind: str) -> np.ndarray:
@@ -99,11 +99,14 @@ class Controller:
         self.limits = (math.radians(sp.joint_min_deg), math.radians(sp.joint_max_deg))
         self.max_step = sp.max_joint_speed_rad_s * Ts
         self._check_reference(ticks)
-        self.strategy: ControlLaw = law_class(self)
         # the law runs inside the tick kernel when it is a built-in one the kernel has and not overridden in Python
         self._kernel_law = tick.LAWS[law_class.kernel] if law_class.volts is ControlLaw.volts else tick.LAWS["python"]
-        self._preview_row = self._kernel_law == tick.LAWS["gpi-smith"] and self.preview
-        self._pd = self._kernel_law == tick.LAWS["pd"]
+        # what a kernel law reads per tick: the reference row k + ahead, the columns of it (pd's feed-forward,
+        # gpi-predictor's input map), gpi-predictor's reference rate where its estimate is
+        predictor = self._kernel_law == tick.LAWS["gpi-predictor"]
+        self._row_ahead = self.d if predictor or (self._kernel_law == tick.LAWS["gpi-smith"] and self.preview) else 0
+        self._cols = predictor or self._kernel_law == tick.LAWS["pd"]
+        self._rate_ahead = (1 if self.d else 0) if predictor else None
         alpha = 1.0 - math.exp(-2.0 * math.pi * cp.velocity_filter_hz * Ts)  # pd's dirty derivative
         #: the Taylor weights of psi_hat(t + T) that gpi-smith's kernel reads (shared with it, not copied)
         self.prediction_weights = np.array(self.weights_list[1], dtype=float)
@@ -113,6 +116,7 @@ class Controller:
                               tuple(self.k1), tuple(self.b0), alpha,
                               None if self.observer is None else self.observer.kernel_arrays, self.prediction_weights)
         self._xs, self._ns = self.loop.xs, self.loop.ns
+        self.strategy: ControlLaw = law_class(self)
         self.reset()
 
     def _check_reference(self, ticks: int) -> None:
@@ -163,6 +167,10 @@ class Controller:
         """Ticks done."""
         return self._ns[_N["tick"]]
 
+    def loop_index(self, name: str) -> int:
+        """Where ``name`` (:data:`controller.tick.X_INDEX`) starts in the loop's float state ``loop.xs``."""
+        return _X[name]
+
     def _vec(self, name: str) -> tuple[float, float, float]:
         return self.loop.vec(_X[name])
 
@@ -186,31 +194,36 @@ class Controller:
 
     def step_counts(self, counts: Sequence[int] | None) -> tuple[int, int, int]:
         """One tick from raw encoder counters (None: feedback missing)."""
-        return self.step(None if counts is None else self.loop.angles(counts[0], counts[1], counts[2]))
+        if counts is None:
+            return self.step(None)
+        t0, t1, t2 = self.loop.angles(counts[0], counts[1], counts[2])
+        return self._step(t0, t1, t2)
 
     # -- one tick -----------------------------------------------------------
     def step(self, theta: Sequence[float] | None) -> tuple[int, int, int]:
         """One tick from measured joint angles [rad]; returns the three DAC codes."""
-        k, loop = self.tick, self.loop
         if theta is None or len(theta) != 3:
+            k = self.tick
             if theta is None:
                 self.trip("feedback_missing", f"feedback missing at tick {k}")
             else:
                 self.trip("measurement_invalid", f"non-finite or malformed measurement at tick {k}: {tuple(theta)!r}")
-            loop.measure(0.0, 0.0, 0.0)  # the tick passes at 0 V
-            return loop.codes()
-        t0, t1, t2 = float(theta[0]), float(theta[1]), float(theta[2])
+            self.loop.measure(0.0, 0.0, 0.0)  # the tick passes at 0 V
+            return self.loop.codes()
+        return self._step(float(theta[0]), float(theta[1]), float(theta[2]))
+
+    def _step(self, t0: float, t1: float, t2: float) -> tuple[int, int, int]:
+        k, loop = self._ns[_TICK], self.loop
         if self._kernel_law:
-            r = self.reference.row(k + self.d if self._preview_row else k)
-            (r0, r1, r2), (w0, w1, w2), (a0, a1, a2) = r[0], r[1], r[2]
-            g0, g1, g2 = self.reference.columns(k) if self._pd else _ZERO
-            status = loop.tick(t0, t1, t2, r0, r1, r2, w0, w1, w2, a0, a1, a2, g0, g1, g2)
+            ref, i = self.reference, k + self._row_ahead
+            status = loop.tick(t0, t1, t2, ref.row(i), ref.columns(i) if self._cols else None,
+                               None if self._rate_ahead is None else ref.row(k + self._rate_ahead)[1])
         else:
             status = loop.measure(t0, t1, t2)
-            if status == _ST["ok"]:
+            if status == _OK:
                 status = self._python_law(k, (t0, t1, t2))
-        if status != _ST["ok"] and status != _ST["faulted"]:
-            self._latched(k, status, theta)
+        if status != _OK and status != _FAULTED:
+            self._latched(k, status, (t0, t1, t2))
         return loop.codes()
 
     def _python_law(self, k: int, theta: tuple[float, float, float]) -> int:
@@ -231,9 +244,9 @@ class Controller:
         except Exception as exc:  # a law is user code: whatever it raises is its fault, not the run's end
             loop.output(math.nan, 0.0, 0.0, 0.0, 0.0, 0.0)  # latches the fault at 0 V
             self.trip("law_error", f"--controller {self.law} failed at tick {k}: {type(exc).__name__}: {exc}")
-            return _ST["faulted"]
+            return _FAULTED
         status = loop.output(v[0], v[1], v[2], psi[0], psi[1], psi[2])
-        if status == _ST["ok"]:
+        if status == _OK:
             law.applied(k, self.v_applied)
             loop.advance()
         return status

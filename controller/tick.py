@@ -33,8 +33,9 @@ PYTHON = cython.declare(cython.int, 0)
 GPI_SMITH = cython.declare(cython.int, 1)
 ADRC = cython.declare(cython.int, 2)
 PD = cython.declare(cython.int, 3)
+PREDICTOR = cython.declare(cython.int, 4)
 #: the laws by name
-LAWS: dict[str, int] = {"python": PYTHON, "gpi-smith": GPI_SMITH, "adrc": ADRC, "pd": PD}
+LAWS: dict[str, int] = {"python": PYTHON, "gpi-smith": GPI_SMITH, "adrc": ADRC, "pd": PD, "gpi-predictor": PREDICTOR}
 
 # how a tick went: OK, or the measurement check that failed (the fault latches: 0 V from then on)
 OK = cython.declare(cython.int, 0)
@@ -63,7 +64,12 @@ TH_F = cython.declare(cython.Py_ssize_t, 27)
 OM_F = cython.declare(cython.Py_ssize_t, 30)
 VEL = cython.declare(cython.Py_ssize_t, 33)
 BAD = cython.declare(cython.Py_ssize_t, 36)
-N_X = cython.declare(cython.Py_ssize_t, 37)
+SCRATCH = cython.declare(cython.Py_ssize_t, 37)  # a law's reference row (9) and its volts and psi (6), within a tick
+AHEAD = cython.declare(cython.Py_ssize_t, 52)  # gpi-predictor: the reference rate where its estimate is
+REST = cython.declare(cython.Py_ssize_t, 55)  # gpi-predictor: psi_rest
+PRED = cython.declare(cython.Py_ssize_t, 58)  # gpi-predictor: the [theta, w] it expects at tick k + d
+START = cython.declare(cython.Py_ssize_t, 64)  # gpi-predictor: [theta_hat, w_hat, psi_rest] (9)
+N_X = cython.declare(cython.Py_ssize_t, 73)
 # the integer state, by index into Loop.n: DAC codes, unwrapped counter totals, ticks done, the latched fault's
 # status, the joint a failed check names
 CODES = cython.declare(cython.Py_ssize_t, 0)
@@ -75,7 +81,7 @@ N_N = cython.declare(cython.Py_ssize_t, 9)
 #: where each part of the state starts in Loop.xs (floats) and Loop.ns (integers)
 X_INDEX: dict[str, int] = {"theta_meas": THETA, "theta_prev": PREV, "y0": Y0, "theta_hat": HAT, "omega_hat": OMEGA_HAT,
                            "psi_now": PSI_NOW, "psi_pred": PSI_PRED, "v_cmd": V_CMD, "v_applied": V_APP,
-                           "theta_f": TH_F, "omega_f": OM_F, "velocity": VEL, "bad": BAD}
+                           "theta_f": TH_F, "omega_f": OM_F, "velocity": VEL, "bad": BAD, "predicted": PRED}
 N_INDEX: dict[str, int] = {"codes": CODES, "totals": TOTALS, "tick": TICK, "fault": FAULT, "bad_joint": BAD_JOINT}
 
 
@@ -93,7 +99,7 @@ def _round(x: cython.double) -> cython.longlong:
     d: cython.double = x - r
     if d > 0.5 or (d == 0.5 and r - 2.0 * floor(0.5 * r) != 0.0):
         r += 1.0
-    return cython.cast(cython.longlong, r)
+    return int(r)
 
 
 @cython.ccall
@@ -157,18 +163,23 @@ class Loop:
     scale: cython.double  # rad per count
     preload: cython.longlong
     modulus: cython.longlong
-    th0_0: cython.double
-    th0_1: cython.double
-    th0_2: cython.double
-    k0_0: cython.double
-    k0_1: cython.double
-    k0_2: cython.double
-    k1_0: cython.double
-    k1_1: cython.double
-    k1_2: cython.double
-    b0_0: cython.double
-    b0_1: cython.double
-    b0_2: cython.double
+    th0: cython.double[:]  # the start pose [rad]
+    cols: cython.double[:]  # the reference columns of the row a law reads (21 at most)
+    # gpi-predictor
+    pc: cython.double[:]  # its constants (set_predictor)
+    m_const: cython.double[:]
+    maps: cython.double[:]  # the input map of ticks k .. k + d by tick mod d + 1: M (9), M^-1 (9), offset (3), w* (3)
+    u_ring: cython.double[:]  # the applied accelerations of ticks k .. k + d
+    wbuf: cython.double[:]  # those plus A w*, twice over (the horizon is one slice)
+    fwd: cython.double[:]  # the Smith form's forward model of ticks k + 1 .. k + d (6 each)
+    work6: cython.double[:]
+    const_map: cython.bint
+    smith: cython.bint
+    H: cython.Py_ssize_t
+    kt: cython.double
+    pk0: cython.double
+    pk1: cython.double
+    gains: cython.double[:]  # k0 (3), k1 (3), b0 (3) per joint
     alpha: cython.double
 
     def __init__(self, law: cython.int, d: cython.Py_ssize_t, Ts: cython.double, limits: tuple[float, float],
@@ -182,10 +193,9 @@ class Loop:
         self.gain, self.rail, self.lsb = gain, rail, lsb
         self.code_lo, self.code_hi = code_range
         self.scale, self.preload, self.modulus = 1.0 / counts_per_rad, preload, modulus
-        self.th0_0, self.th0_1, self.th0_2 = theta_start
-        self.k0_0, self.k0_1, self.k0_2 = k0
-        self.k1_0, self.k1_1, self.k1_2 = k1
-        self.b0_0, self.b0_1, self.b0_2 = b0
+        self.th0 = array.array("d", theta_start)
+        self.cols = array.array("d", [0.0] * 21)
+        self.gains = array.array("d", list(k0) + list(k1) + list(b0))
         self.alpha = alpha
         self.xs = array.array("d", [0.0] * N_X)
         self.ns = array.array("q", [0] * N_N)
@@ -209,8 +219,7 @@ class Loop:
             self.n[i] = 0
         for i in range(3 * (self.d + 1)):
             self.hist_v[i] = 0.0
-        th = cython.declare(cython.double[3])
-        th[0], th[1], th[2] = self.th0_0, self.th0_1, self.th0_2
+        th: cython.double[:] = self.th0
         for i in range(3):
             self.x[THETA + i] = th[i]
             self.x[PREV + i] = th[i]
@@ -235,8 +244,9 @@ class Loop:
         n[TOTALS + 1] += delta - self.modulus if delta >= half else delta
         delta = (c2 - n[TOTALS + 2]) % self.modulus
         n[TOTALS + 2] += delta - self.modulus if delta >= half else delta
-        return (self.th0_0 + (n[TOTALS] - self.preload) * self.scale, self.th0_1 + (n[TOTALS + 1] - self.preload) * self.scale,
-                self.th0_2 + (n[TOTALS + 2] - self.preload) * self.scale)
+        th: cython.double[:] = self.th0
+        return (th[0] + (n[TOTALS] - self.preload) * self.scale, th[1] + (n[TOTALS + 1] - self.preload) * self.scale,
+                th[2] + (n[TOTALS + 2] - self.preload) * self.scale)
 
     @cython.ccall
     def measure(self, t0: cython.double, t1: cython.double, t2: cython.double) -> cython.int:
@@ -275,13 +285,12 @@ class Loop:
         x: cython.double[:] = self.x
         if not (_finite(t0) and _finite(t1) and _finite(t2)):
             return NON_FINITE
-        th = cython.declare(cython.double[3])
-        th[0], th[1], th[2] = t0, t1, t2
+        x[SCRATCH], x[SCRATCH + 1], x[SCRATCH + 2] = t0, t1, t2
         j: cython.Py_ssize_t
         t: cython.double
         step: cython.double
         for j in range(3):
-            t = th[j]
+            t = x[SCRATCH + j]
             step = abs(t - x[PREV + j])
             if k and step > self.max_step:
                 self.n[BAD_JOINT], x[BAD] = j, step
@@ -349,6 +358,8 @@ class Loop:
         R: cython.Py_ssize_t = self.d + 1
         if self.law == GPI_SMITH:
             self._forward(k)
+        elif self.law == PREDICTOR:
+            self._predictor_applied()
         i: cython.Py_ssize_t = 3 * (k % R)
         self.hist_v[i], self.hist_v[i + 1], self.hist_v[i + 2] = x[V_APP], x[V_APP + 1], x[V_APP + 2]
         if self.has_observer:
@@ -360,51 +371,60 @@ class Loop:
 
     # -- the built-in laws -----------------------------------------------------
     @cython.ccall
-    def tick(self, t0: cython.double, t1: cython.double, t2: cython.double,
-             r0: cython.double, r1: cython.double, r2: cython.double, w0: cython.double, w1: cython.double,
-             w2: cython.double, a0: cython.double, a1: cython.double, a2: cython.double,
-             g0: cython.double, g1: cython.double, g2: cython.double) -> cython.int:
-        """A whole tick of the built-in law: :meth:`measure`, the law, :meth:`output`, :meth:`advance`. The reference
-        row (angle r, rate w, acceleration a) is the one the law reads (tick k + d with preview for gpi-smith, else
-        k); g is pd's gravity feed-forward at tick k [V]. Returns the status of :meth:`measure` or :meth:`output`."""
+    def tick(self, t0: cython.double, t1: cython.double, t2: cython.double, row: tuple, cols: object,
+             ahead: object) -> cython.int:
+        """A whole tick of the built-in law: :meth:`measure`, the law, :meth:`output`, :meth:`advance`. ``row``: the
+        reference row the law reads ((angle, rate, acceleration, ...) triples; tick k + d for gpi-predictor and for
+        gpi-smith with preview, else k); ``cols``: the table's columns of that row (pd's gravity feed-forward [V],
+        gpi-predictor's input map), or None; ``ahead``: gpi-predictor's reference rate where its estimate is (tick
+        k + 1, k without delay), or None. Returns the status of :meth:`measure` or :meth:`output`."""
         st: cython.int = self.measure(t0, t1, t2)
         if st != OK:
             return st
+        self._load(row, cols, ahead)
         if self.law == GPI_SMITH:
-            st = self._gpi_smith(r0, r1, r2, w0, w1, w2, a0, a1, a2)
+            st = self._gpi_smith()
         elif self.law == ADRC:
-            st = self._adrc(r0, r1, r2, w0, w1, w2, a0, a1, a2)
+            st = self._adrc()
+        elif self.law == PD:
+            st = self._pd()
         else:
-            st = self._pd(r0, r1, r2, w0, w1, w2, a0, a1, a2, g0, g1, g2)
+            st = self._predictor()
         if st == OK:
             self.advance()
         return st
 
     @cython.cfunc
-    def _joint(self, j: cython.Py_ssize_t, e: cython.double, ed: cython.double, a: cython.double, psi: cython.double) -> cython.double:
-        """(a - psi - k1 e' - k0 e) / b0 for joint j."""
-        k0: cython.double = self.k0_0 if j == 0 else self.k0_1 if j == 1 else self.k0_2
-        k1: cython.double = self.k1_0 if j == 0 else self.k1_1 if j == 1 else self.k1_2
-        b0: cython.double = self.b0_0 if j == 0 else self.b0_1 if j == 1 else self.b0_2
-        return (a - psi - k1 * ed - k0 * e) / b0
+    def _load(self, row: tuple, cols: object, ahead: object) -> cython.void:
+        """The reference row into the scratch slots (angle, rate, acceleration), its columns into ``cols``."""
+        x: cython.double[:] = self.x
+        i: cython.Py_ssize_t
+        part: tuple
+        for i in range(3):
+            part = row[i]
+            x[SCRATCH + 3 * i], x[SCRATCH + 3 * i + 1], x[SCRATCH + 3 * i + 2] = part[0], part[1], part[2]
+        if cols is not None:
+            for i in range(len(cols)):
+                self.cols[i] = cols[i]
+        if ahead is not None:
+            x[AHEAD], x[AHEAD + 1], x[AHEAD + 2] = ahead[0], ahead[1], ahead[2]
 
     @cython.cfunc
-    def _gpi_smith(self, r0: cython.double, r1: cython.double, r2: cython.double, w0: cython.double,
-                   w1: cython.double, w2: cython.double, a0: cython.double, a1: cython.double, a2: cython.double) -> cython.int:
+    def _joint(self, j: cython.Py_ssize_t, e: cython.double, ed: cython.double, a: cython.double, psi: cython.double) -> cython.double:
+        """(a - psi - k1 e' - k0 e) / b0 for joint j."""
+        g: cython.double[:] = self.gains
+        return (a - psi - g[3 + j] * ed - g[j] * e) / g[6 + j]
+
+    @cython.cfunc
+    def _gpi_smith(self) -> cython.int:
         """The paper's law (eqs. 9/23): psi_hat(t + T) by Taylor, e = e_f + e_rr against the forward model."""
         x: cython.double[:] = self.x
         xo: cython.double[:] = self.xo
         s: cython.Py_ssize_t = self.size
         k: cython.Py_ssize_t = self.n[TICK] - 1
         old: cython.Py_ssize_t = 6 * ((k - self.d) % (self.d + 1))
-        ref_r = cython.declare(cython.double[3])
-        ref_w = cython.declare(cython.double[3])
-        ref_a = cython.declare(cython.double[3])
-        v = cython.declare(cython.double[3])
-        pp = cython.declare(cython.double[3])
-        ref_r[0], ref_r[1], ref_r[2] = r0, r1, r2
-        ref_w[0], ref_w[1], ref_w[2] = w0, w1, w2
-        ref_a[0], ref_a[1], ref_a[2] = a0, a1, a2
+        R: cython.Py_ssize_t = SCRATCH  # the reference row: angle, rate, acceleration
+        V: cython.Py_ssize_t = SCRATCH + 9  # the volts and psi_hat of each joint
         j: cython.Py_ssize_t
         i: cython.Py_ssize_t
         p: cython.double
@@ -414,11 +434,11 @@ class Loop:
             p = 0.0
             for i in range(s - 3):
                 p += xo[j * s + 3 + i] * self.weights[i]
-            e = x[TH_F + j] - ref_r[j] + x[HAT + j] - self.hist_f[old + j]
-            ed = x[OM_F + j] - ref_w[j] + x[OMEGA_HAT + j] - self.hist_f[old + 3 + j]
-            v[j] = self._joint(j, e, ed, ref_a[j], p)
-            pp[j] = p
-        return self.output(v[0], v[1], v[2], pp[0], pp[1], pp[2])
+            e = x[TH_F + j] - x[R + j] + x[HAT + j] - self.hist_f[old + j]
+            ed = x[OM_F + j] - x[R + 3 + j] + x[OMEGA_HAT + j] - self.hist_f[old + 3 + j]
+            x[V + j] = self._joint(j, e, ed, x[R + 6 + j], p)
+            x[V + 3 + j] = p
+        return self.output(x[V], x[V + 1], x[V + 2], x[V + 3], x[V + 4], x[V + 5])
 
     @cython.cfunc
     def _forward(self, k: cython.Py_ssize_t) -> cython.void:
@@ -426,12 +446,11 @@ class Loop:
         x: cython.double[:] = self.x
         Ts: cython.double = self.Ts
         hs: cython.double = 0.5 * Ts * Ts
-        b0 = cython.declare(cython.double[3])
-        b0[0], b0[1], b0[2] = self.b0_0, self.b0_1, self.b0_2
+        g: cython.double[:] = self.gains
         j: cython.Py_ssize_t
         a: cython.double
         for j in range(3):
-            a = b0[j] * x[V_APP + j] + x[PSI_PRED + j]
+            a = g[6 + j] * x[V_APP + j] + x[PSI_PRED + j]
             x[TH_F + j] = x[TH_F + j] + (Ts * x[OM_F + j] + hs * a)
             x[OM_F + j] = x[OM_F + j] + Ts * a
         i: cython.Py_ssize_t = 6 * ((k + 1) % (self.d + 1))
@@ -439,30 +458,218 @@ class Loop:
         self.hist_f[i + 3], self.hist_f[i + 4], self.hist_f[i + 5] = x[OM_F], x[OM_F + 1], x[OM_F + 2]
 
     @cython.cfunc
-    def _adrc(self, r0: cython.double, r1: cython.double, r2: cython.double, w0: cython.double,
-              w1: cython.double, w2: cython.double, a0: cython.double, a1: cython.double, a2: cython.double) -> cython.int:
+    def _adrc(self) -> cython.int:
         """The same observer and law on the estimated state: no predictor, no Smith structure."""
         x: cython.double[:] = self.x
-        return self.output(self._joint(0, x[HAT] - r0, x[OMEGA_HAT] - w0, a0, x[PSI_NOW]),
-                    self._joint(1, x[HAT + 1] - r1, x[OMEGA_HAT + 1] - w1, a1, x[PSI_NOW + 1]),
-                    self._joint(2, x[HAT + 2] - r2, x[OMEGA_HAT + 2] - w2, a2, x[PSI_NOW + 2]),
-                    x[PSI_NOW], x[PSI_NOW + 1], x[PSI_NOW + 2])
+        R: cython.Py_ssize_t = SCRATCH
+        return self.output(self._joint(0, x[HAT] - x[R], x[OMEGA_HAT] - x[R + 3], x[R + 6], x[PSI_NOW]),
+                           self._joint(1, x[HAT + 1] - x[R + 1], x[OMEGA_HAT + 1] - x[R + 4], x[R + 7], x[PSI_NOW + 1]),
+                           self._joint(2, x[HAT + 2] - x[R + 2], x[OMEGA_HAT + 2] - x[R + 5], x[R + 8], x[PSI_NOW + 2]),
+                           x[PSI_NOW], x[PSI_NOW + 1], x[PSI_NOW + 2])
 
     @cython.cfunc
-    def _pd(self, r0: cython.double, r1: cython.double, r2: cython.double, w0: cython.double, w1: cython.double,
-            w2: cython.double, a0: cython.double, a1: cython.double, a2: cython.double,
-            g0: cython.double, g1: cython.double, g2: cython.double) -> cython.int:
-        """PD on the measured error, dirty-derivative velocity, plus the gravity feed-forward g [V]."""
+    def _pd(self) -> cython.int:
+        """PD on the measured error, dirty-derivative velocity, plus the gravity feed-forward (the columns) [V]."""
         x: cython.double[:] = self.x
+        g: cython.double[:] = self.cols
+        R: cython.Py_ssize_t = SCRATCH
         k: cython.longlong = self.n[TICK] - 1
         j: cython.Py_ssize_t
         if k:
             for j in range(3):
                 x[VEL + j] = x[VEL + j] + self.alpha * ((x[THETA + j] - x[PREV + j]) / self.Ts - x[VEL + j])
-        return self.output(g0 + self._joint(0, x[THETA] - r0, x[VEL] - w0, a0, 0.0),
-                    g1 + self._joint(1, x[THETA + 1] - r1, x[VEL + 1] - w1, a1, 0.0),
-                    g2 + self._joint(2, x[THETA + 2] - r2, x[VEL + 2] - w2, a2, 0.0),
-                    x[PSI_NOW], x[PSI_NOW + 1], x[PSI_NOW + 2])
+        return self.output(g[0] + self._joint(0, x[THETA] - x[R], x[VEL] - x[R + 3], x[R + 6], 0.0),
+                           g[1] + self._joint(1, x[THETA + 1] - x[R + 1], x[VEL + 1] - x[R + 4], x[R + 7], 0.0),
+                           g[2] + self._joint(2, x[THETA + 2] - x[R + 2], x[VEL + 2] - x[R + 5], x[R + 8], 0.0),
+                           x[PSI_NOW], x[PSI_NOW + 1], x[PSI_NOW + 2])
+
+    # -- gpi-predictor (controller.predictor; the design and its steps are described there) ---------------------
+    @cython.ccall
+    def set_predictor(self, consts: object, observer: tuple, smith: cython.bint, H: cython.Py_ssize_t,
+                      kt: cython.double, k0: cython.double, k1: cython.double, m_const: object) -> cython.void:
+        """gpi-predictor's constants: ``consts`` = A (9), a (3), A_off (9), Phi (36), Gamma (18), PS (54), K (18 H) by
+        rows; its own observer's arrays; the Smith form or the re-anchored one; the horizon H = d - 1; kt [N m/V];
+        its gains; ``m_const``: a constant input map (M, M^-1: 18 floats) or None (the reference columns')."""
+        self.pc = consts
+        self.phi, self.gu, self.gy, self.xo, self.work, self.size = observer
+        self.smith, self.H, self.kt, self.pk0, self.pk1 = smith, H, kt, k0, k1
+        self.const_map = m_const is not None
+        if m_const is not None:
+            self.m_const = m_const
+        R: cython.Py_ssize_t = self.d + 1
+        self.maps = array.array("d", [0.0] * (24 * R))
+        self.u_ring = array.array("d", [0.0] * (3 * R))
+        self.wbuf = array.array("d", [0.0] * (6 * R))
+        self.fwd = array.array("d", [0.0] * (6 * R))
+        self.work6 = array.array("d", [0.0] * 6)
+
+    @cython.ccall
+    def predictor_reset(self) -> cython.void:
+        """At rest: no applied accelerations, the forward model at the start pose (then :meth:`predictor_prime`)."""
+        i: cython.Py_ssize_t
+        R: cython.Py_ssize_t = self.d + 1
+        for i in range(3 * R):
+            self.u_ring[i] = 0.0
+        for i in range(6 * R):
+            self.wbuf[i] = 0.0
+            self.fwd[i] = self.th0[i % 6] if i % 6 < 3 else 0.0
+        for i in range(9):
+            self.x[PRED + i] = 0.0
+        for i in range(3):
+            self.x[PRED + i] = self.th0[i]
+
+    @cython.ccall
+    def predictor_prime(self, j: cython.Py_ssize_t, row: tuple, cols: object) -> cython.void:
+        """Tick j < d of the start: the FIFO's zero volts act then; their input map from the reference row j and its
+        columns, what they do as the nominal model sees it, and the forward model one sample on."""
+        self._load(row, cols, None)
+        self._map(j)
+        self._store(j, 0.0, 0.0, 0.0)
+        R: cython.Py_ssize_t = self.d + 1
+        self._phi_gam(6 * ((j + 1) % R), 6 * (j % R), 0.0, 0.0, 0.0)
+
+    @cython.cfunc
+    def _map(self, k: cython.Py_ssize_t) -> cython.void:
+        """The input map of tick k into its ring slot: M, M^-1 (constant or the loaded columns), the volts offset, w*."""
+        o: cython.Py_ssize_t = 24 * (k % (self.d + 1))
+        i: cython.Py_ssize_t
+        for i in range(18):
+            self.maps[o + i] = self.m_const[i] if self.const_map else self.cols[i]
+        for i in range(3):
+            self.maps[o + 18 + i] = self.cols[18 + i]
+            self.maps[o + 21 + i] = self.x[SCRATCH + 3 + i]
+
+    @cython.cfunc
+    def _store(self, k: cython.Py_ssize_t, v0: cython.double, v1: cython.double, v2: cython.double) -> cython.void:
+        """The acceleration the nominal model gives for the volts v applied at tick k, and it plus A w* (twice)."""
+        R: cython.Py_ssize_t = self.d + 1
+        i: cython.Py_ssize_t = k % R
+        m: cython.Py_ssize_t = 24 * i
+        c: cython.double[:] = self.pc
+        kt: cython.double = self.kt
+        t0: cython.double = kt * (v0 - self.maps[m + 18])
+        t1: cython.double = kt * (v1 - self.maps[m + 19])
+        t2: cython.double = kt * (v2 - self.maps[m + 20])
+        j: cython.Py_ssize_t
+        u: cython.double
+        w0: cython.double = self.maps[m + 21]
+        w1: cython.double = self.maps[m + 22]
+        w2: cython.double = self.maps[m + 23]
+        for j in range(3):
+            u = self.maps[m + 9 + 3 * j] * t0 + self.maps[m + 10 + 3 * j] * t1 + self.maps[m + 11 + 3 * j] * t2
+            self.u_ring[3 * i + j] = u
+            u = u + c[3 * j] * w0 + c[3 * j + 1] * w1 + c[3 * j + 2] * w2  # + A w*
+            self.wbuf[3 * i + j] = u
+            self.wbuf[3 * (i + R) + j] = u
+
+    @cython.cfunc
+    def _phi_gam(self, to: cython.Py_ssize_t, frm: cython.Py_ssize_t, p0: cython.double, p1: cython.double,
+                 p2: cython.double) -> cython.void:
+        """fwd[to] = Phi fwd[frm] + Gamma (wbuf of that tick + psi_rest p): the model over one sample."""
+        c: cython.double[:] = self.pc
+        w: cython.Py_ssize_t = frm // 2  # the slot's index in wbuf (3 a slot, fwd has 6)
+        r: cython.Py_ssize_t
+        q: cython.Py_ssize_t
+        s: cython.double
+        g: cython.double
+        u0: cython.double = self.wbuf[w] + p0
+        u1: cython.double = self.wbuf[w + 1] + p1
+        u2: cython.double = self.wbuf[w + 2] + p2
+        for r in range(6):
+            s = 0.0
+            for q in range(6):
+                s += c[21 + 6 * r + q] * self.fwd[frm + q]
+            g = c[57 + 3 * r] * u0 + c[58 + 3 * r] * u1 + c[59 + 3 * r] * u2
+            self.work6[r] = s + g
+        for r in range(6):
+            self.fwd[to + r] = self.work6[r]
+
+    @cython.cfunc
+    def _predictor_observer(self, k: cython.Py_ssize_t) -> cython.void:
+        """The law's own observer from tick k to k + 1: the input applied over [k, k + 1] (plus a w*) and y0_k."""
+        i: cython.Py_ssize_t = k % (self.d + 1)
+        c: cython.double[:] = self.pc
+        inp: cython.double[:] = self.obs_in
+        j: cython.Py_ssize_t
+        for j in range(3):
+            inp[j] = self.u_ring[3 * i + j] + c[9 + j] * self.maps[24 * i + 21 + j]
+            inp[3 + j] = self.x[Y0 + j]
+        observer_step(self.phi, self.gu, self.gy, self.xo, inp, self.work, 3, self.size)
+
+    @cython.cfunc
+    def _predictor(self) -> cython.int:
+        """gpi-predictor's volts for tick k: its observer with the newest measurement, the state predicted to
+        k + d, the decoupling input map with model feed-forward."""
+        x: cython.double[:] = self.x
+        c: cython.double[:] = self.pc
+        xo: cython.double[:] = self.xo
+        d: cython.Py_ssize_t = self.d
+        R: cython.Py_ssize_t = d + 1
+        N: cython.Py_ssize_t = self.size
+        k: cython.Py_ssize_t = self.n[TICK] - 1
+        j: cython.Py_ssize_t
+        i: cython.Py_ssize_t
+        if d:
+            self._predictor_observer(k)  # the newest measurement first; the prediction starts at k + 1
+        for j in range(3):  # the estimate, for the telemetry: after its update
+            x[HAT + j], x[OMEGA_HAT + j], x[PSI_NOW + j] = xo[j * N + 1], xo[j * N + 2], xo[j * N + 3]
+        e0: cython.double = x[OMEGA_HAT] - x[AHEAD]
+        e1: cython.double = x[OMEGA_HAT + 1] - x[AHEAD + 1]
+        e2: cython.double = x[OMEGA_HAT + 2] - x[AHEAD + 2]
+        for j in range(3):  # psi_rest = z1 + (A - diag a)(w_hat - w*)
+            x[REST + j] = xo[j * N + 3] + c[12 + 3 * j] * e0 + c[13 + 3 * j] * e1 + c[14 + 3 * j] * e2
+        s: cython.double
+        q: cython.Py_ssize_t
+        if self.smith and d:  # the forward model at k + d, plus the estimate's error against it at k + 1
+            now: cython.Py_ssize_t = 6 * ((k + 1) % R)
+            far: cython.Py_ssize_t = 6 * ((k + d) % R)
+            for i in range(6):
+                x[PRED + i] = self.fwd[far + i] + (x[HAT + i] if i < 3 else x[OMEGA_HAT + i - 3]) - self.fwd[now + i]
+        elif self.H:  # [Phi^H | sum of the kernels] [theta_hat, w_hat, psi_rest] + K (the inputs already sent)
+            for i in range(3):
+                x[START + i], x[START + 3 + i], x[START + 6 + i] = x[HAT + i], x[OMEGA_HAT + i], x[REST + i]
+            w: cython.Py_ssize_t = 3 * ((k + 1) % R)
+            for i in range(6):
+                s = 0.0
+                for q in range(9):
+                    s += c[75 + 9 * i + q] * x[START + q]
+                g: cython.double = 0.0
+                for q in range(3 * self.H):
+                    g += c[129 + 3 * self.H * i + q] * self.wbuf[w + q]
+                x[PRED + i] = s + g
+        else:
+            for i in range(3):
+                x[PRED + i], x[PRED + 3 + i] = x[HAT + i], x[OMEGA_HAT + i]
+        self._map(k + d)
+        m: cython.Py_ssize_t = 24 * ((k + d) % R)
+        Rw: cython.Py_ssize_t = SCRATCH  # the reference row of k + d: angle, rate, acceleration
+        f0: cython.double = x[PRED + 3] - x[Rw + 3]
+        f1: cython.double = x[PRED + 4] - x[Rw + 4]
+        f2: cython.double = x[PRED + 5] - x[Rw + 5]
+        U: cython.Py_ssize_t = SCRATCH + 9  # u (3), psi_p (3)
+        for j in range(3):
+            x[U + 3 + j] = x[REST + j] - (c[3 * j] * f0 + c[3 * j + 1] * f1 + c[3 * j + 2] * f2)
+            x[U + j] = (x[Rw + 6 + j] - x[U + 3 + j] - self.pk1 * (x[PRED + 3 + j] - x[Rw + 3 + j])
+                        - self.pk0 * (x[PRED + j] - x[Rw + j]))
+        kt: cython.double = self.kt
+        v0: cython.double = self.maps[m + 18] + (self.maps[m] * x[U] + self.maps[m + 1] * x[U + 1] + self.maps[m + 2] * x[U + 2]) / kt
+        v1: cython.double = self.maps[m + 19] + (self.maps[m + 3] * x[U] + self.maps[m + 4] * x[U + 1] + self.maps[m + 5] * x[U + 2]) / kt
+        v2: cython.double = self.maps[m + 20] + (self.maps[m + 6] * x[U] + self.maps[m + 7] * x[U + 1] + self.maps[m + 8] * x[U + 2]) / kt
+        return self.output(v0, v1, v2, x[U + 3], x[U + 4], x[U + 5])
+
+    @cython.cfunc
+    def _predictor_applied(self) -> cython.void:
+        """After tick k's command: what it will do at k + d, the forward model one sample on (Smith form), and
+        without delay the observer over [k, k + 1]."""
+        x: cython.double[:] = self.x
+        d: cython.Py_ssize_t = self.d
+        k: cython.Py_ssize_t = self.n[TICK] - 1
+        R: cython.Py_ssize_t = d + 1
+        self._store(k + d, x[V_APP], x[V_APP + 1], x[V_APP + 2])
+        if self.smith and d:
+            self._phi_gam(6 * ((k + d + 1) % R), 6 * ((k + d) % R), x[REST], x[REST + 1], x[REST + 2])
+        if not d:
+            self._predictor_observer(k)
 
     @cython.ccall
     def vec(self, i: cython.Py_ssize_t) -> tuple[cython.double, cython.double, cython.double]:

@@ -24,11 +24,12 @@ def test_the_input_map_gives_the_nominal_model_the_commanded_accelerations():
     """v = K2 N w* + (M u + tau_bias + tau_fric) / kt, applied to the nominal rigid-body model at the reference state
     (its forward dynamics, not the law's bias terms), accelerates the joints by exactly u."""
     ctl = Controller(LAW, 3.0)
-    law, (dyn, kt, emf) = ctl.strategy, _nominal(LAW)
+    dyn, kt, emf = _nominal(LAW)
     rng = np.random.default_rng(3)
     for k in (0, 900, 1700, 2600):  # hold, line, circle start, circle
         th, w, _, _ = ctl.reference.row(k)
-        M, _, off, _ = law._map(k)
+        cols = ctl.reference.columns(k)  # what the law's kernel reads: M (9), M^-1 (9), the volts offset (3)
+        M, off = np.reshape(cols[0:9], (3, 3)), cols[18:21]
         u = rng.normal(0.0, 20.0, 3)
         v = np.asarray(off) + np.asarray(M) @ u / kt
         tau = [kt * (v[j] - emf * w[j]) - friction_torque(LAW.drive, w[j]) for j in range(3)]

@@ -70,7 +70,7 @@ def _round(x: cython.double) -> cython.longlong:
     d: cython.double = x - r
     if d > 0.5 or (d == 0.5 and r - 2.0 * floor(0.5 * r) != 0.0):
         r += 1.0
-    return cython.cast(cython.longlong, r)
+    return int(r)
 
 
 @cython.ccall
