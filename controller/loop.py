@@ -116,6 +116,12 @@ class Controller:
                               tuple(self.k1), tuple(self.b0), alpha,
                               None if self.observer is None else self.observer.kernel_arrays, self.prediction_weights)
         self._xs, self._ns = self.loop.xs, self.loop.ns
+        #: the reference rows of the whole run, when the table is one chunk: the kernel then reads them itself
+        self.table = self.reference.whole() if self._kernel_law else None
+        if self.table is not None:
+            th, w, a, _, cols = self.table
+            self.loop.attach_reference(th, w, a, cols if self._cols else None, self.reference.ticks, self._row_ahead,
+                                       -1 if self._rate_ahead is None else self._rate_ahead)
         self.strategy: ControlLaw = law_class(self)
         self.reset()
 
@@ -214,7 +220,9 @@ class Controller:
 
     def _step(self, t0: float, t1: float, t2: float) -> tuple[int, int, int]:
         k, loop = self._ns[_TICK], self.loop
-        if self._kernel_law:
+        if self.table is not None:
+            status = loop.tick_table(t0, t1, t2)
+        elif self._kernel_law:
             ref, i = self.reference, k + self._row_ahead
             status = loop.tick(t0, t1, t2, ref.row(i), ref.columns(i) if self._cols else None,
                                None if self._rate_ahead is None else ref.row(k + self._rate_ahead)[1])

@@ -165,6 +165,15 @@ class Loop:
     modulus: cython.longlong
     th0: cython.double[:]  # the start pose [rad]
     cols: cython.double[:]  # the reference columns of the row a law reads (21 at most)
+    # the reference table's arrays, when the whole run is one chunk of it (attach_reference)
+    ref_th: cython.double[:, :]
+    ref_w: cython.double[:, :]
+    ref_a: cython.double[:, :]
+    ref_c: cython.double[:, :]
+    ref_rows: cython.Py_ssize_t
+    ref_ahead: cython.Py_ssize_t
+    ref_rate: cython.Py_ssize_t  # -1: the law reads no rate ahead
+    ref_cols: cython.bint
     # gpi-predictor
     pc: cython.double[:]  # its constants (set_predictor)
     m_const: cython.double[:]
@@ -382,6 +391,50 @@ class Loop:
         if st != OK:
             return st
         self._load(row, cols, ahead)
+        return self._law()
+
+    @cython.ccall
+    def attach_reference(self, th: cython.double[:, :], w: cython.double[:, :], a: cython.double[:, :], cols: object,
+                         rows: cython.Py_ssize_t, ahead: cython.Py_ssize_t, rate: cython.Py_ssize_t) -> cython.void:
+        """The reference rows of the whole run as arrays (n, 3) [rad, rad/s, rad/s^2] and their columns (n, m) or None,
+        rows past ``rows`` repeating the last: :meth:`tick_table` then reads row k + ``ahead``, the columns of it, and
+        the rate of row k + ``rate`` (-1: none), as :meth:`tick` is given them."""
+        self.ref_th, self.ref_w, self.ref_a, self.ref_rows = th, w, a, rows
+        self.ref_ahead, self.ref_rate, self.ref_cols = ahead, rate, cols is not None
+        if cols is not None:
+            self.ref_c = cols
+
+    @cython.ccall
+    def tick_table(self, t0: cython.double, t1: cython.double, t2: cython.double) -> cython.int:
+        """:meth:`tick` with the reference read from the attached arrays (:meth:`attach_reference`)."""
+        x: cython.double[:] = self.x
+        last: cython.Py_ssize_t = self.ref_rows - 1
+        k: cython.Py_ssize_t = self.n[TICK]
+        i: cython.Py_ssize_t = min(k + self.ref_ahead, last)
+        j: cython.Py_ssize_t
+        st: cython.int = self.measure(t0, t1, t2)
+        if st != OK:
+            return st
+        for j in range(3):
+            x[SCRATCH + j], x[SCRATCH + 3 + j], x[SCRATCH + 6 + j] = self.ref_th[i, j], self.ref_w[i, j], self.ref_a[i, j]
+        if self.ref_cols:
+            for j in range(self.ref_c.shape[1]):
+                self.cols[j] = self.ref_c[i, j]
+        if self.ref_rate >= 0:
+            i = min(k + self.ref_rate, last)
+            x[AHEAD], x[AHEAD + 1], x[AHEAD + 2] = self.ref_w[i, 0], self.ref_w[i, 1], self.ref_w[i, 2]
+        return self._law()
+
+    @cython.ccall
+    def tick_counts(self, c0: cython.longlong, c1: cython.longlong, c2: cython.longlong) -> cython.int:
+        """:meth:`tick_table` from the raw encoder counters (:meth:`angles`)."""
+        t0, t1, t2 = self.angles(c0, c1, c2)
+        return self.tick_table(t0, t1, t2)
+
+    @cython.cfunc
+    def _law(self) -> cython.int:
+        """The built-in law on the loaded reference, then :meth:`advance`."""
+        st: cython.int
         if self.law == GPI_SMITH:
             st = self._gpi_smith()
         elif self.law == ADRC:

@@ -281,6 +281,14 @@ class ReferenceTable:
         self._rows[k] = hit
         return hit
 
+    def whole(self) -> tuple[np.ndarray, ...] | None:
+        """Every row of a table that is one chunk (a run up to :attr:`chunk` ticks): theta*, theta*_dot, theta*_ddot,
+        p* (n, 3) and the columns (n, m) or None, as writable copies; None for a longer table."""
+        if self.ticks > self.chunk:
+            return None
+        arrays = self._arrays(0)
+        return (*(np.array(a) for a in arrays[:4]), np.array(arrays[4]) if len(arrays) > 4 else None)
+
     def row(self, k: int) -> tuple[Triple, Triple, Triple, Triple]:
         """(theta*, theta*_dot, theta*_ddot, p*) at tick k as float tuples [rad, rad/s, rad/s^2, m]."""
         return self._read(k)[0]
