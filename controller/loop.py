@@ -119,8 +119,8 @@ class Controller:
         #: the reference rows of the whole run, when the table is one chunk: the kernel then reads them itself
         self.table = self.reference.whole() if self._kernel_law else None
         if self.table is not None:
-            th, w, a, _, cols = self.table
-            self.loop.attach_reference(th, w, a, cols if self._cols else None, self.reference.ticks, self._row_ahead,
+            t = self.table
+            self.loop.attach_reference(t.theta, t.rate, t.accel, t.columns if self._cols else None, self.reference.ticks, self._row_ahead,
                                        -1 if self._rate_ahead is None else self._rate_ahead)
         self.strategy: ControlLaw = law_class(self)
         self.reset()

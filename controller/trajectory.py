@@ -18,7 +18,7 @@ import threading
 import weakref
 from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, NamedTuple
 
 import numpy as np
 
@@ -174,6 +174,17 @@ class JointReference:
         return th, thd, thdd, p
 
 
+class Rows(NamedTuple):
+    """Reference rows as arrays: theta*, theta*_dot, theta*_ddot, p* (n, 3) [rad, rad/s, rad/s^2, m] and the table's
+    columns (n, m), or None."""
+
+    theta: np.ndarray
+    rate: np.ndarray
+    accel: np.ndarray
+    p: np.ndarray
+    columns: np.ndarray | None
+
+
 class ReferenceTable:
     """The joint references per tick, sampled ahead in chunks (the 1 ms path only looks rows up).
 
@@ -281,13 +292,14 @@ class ReferenceTable:
         self._rows[k] = hit
         return hit
 
-    def whole(self) -> tuple[np.ndarray, ...] | None:
-        """Every row of a table that is one chunk (a run up to :attr:`chunk` ticks): theta*, theta*_dot, theta*_ddot,
-        p* (n, 3) and the columns (n, m) or None, as writable copies; None for a longer table."""
+    def whole(self) -> Rows | None:
+        """Every row of a table that is one chunk (a run up to :attr:`chunk` ticks), as writable copies; None for a
+        longer table."""
         if self.ticks > self.chunk:
             return None
         arrays = self._arrays(0)
-        return (*(np.array(a) for a in arrays[:4]), np.array(arrays[4]) if len(arrays) > 4 else None)
+        th, rate, accel, p = (np.array(a) for a in arrays[:4])
+        return Rows(th, rate, accel, p, np.array(arrays[4]) if len(arrays) > 4 else None)
 
     def row(self, k: int) -> tuple[Triple, Triple, Triple, Triple]:
         """(theta*, theta*_dot, theta*_ddot, p*) at tick k as float tuples [rad, rad/s, rad/s^2, m]."""

@@ -206,3 +206,38 @@ def test_the_15_s_experiment_gives_the_same_dac_codes_compiled_and_interpreted(b
     assert np.array_equal(run.telemetry.data["theta_true"], other["theta"])
     rep = summarise(run)
     assert json.loads(ran.stdout) == {"tracking": rep["tracking"], "voltage": rep["voltage"]}
+
+
+def _python_loop(cfg: Config, duration: float | None, overlay: dict | None):
+    """The same run through the simulator's Python loop (the loop a law in Python runs through)."""
+    from controller.loop import Controller
+    from delta_hil.app import experiment
+    from delta_hil.core.params import plant_config
+    from delta_hil.core.telemetry import Telemetry
+
+    ctl, plant = Controller(cfg, duration), Plant(plant_config(cfg, overlay))
+    ticks = int(round(ctl.duration_s / ctl.Ts))
+    result = experiment.RunResult(cfg, Telemetry(ticks, ctl.Ts))
+    experiment._run_python(ctl, plant, ticks, result.telemetry, result, None)
+    return result
+
+
+@pytest.mark.parametrize("case, cfg, duration, overlay, status", [
+    ("paper", Config(), None, None, "completed"),
+    ("predictor on a rig unlike its model", Config().replace(controller={"law": "gpi-predictor"}, timing={"delay_s": 0.05}),
+     None, {**RIG, "timing": {"delay_s": 0.051}}, "completed"),
+    ("pd", Config().replace(controller={"law": "pd"}), 3.0, None, "completed"),
+    ("a fault: encoder steps faster than the limit", Config().replace(safety={"max_joint_speed_rad_s": 0.05}), 2.0, None, "fault"),
+    ("diverged: 4 V rails cannot hold the arms", Config().replace(amplifier={"rail_v": 4.0}), 3.0, None, "diverged"),
+])
+def test_the_compiled_closed_loop_is_the_python_loop(built, case, cfg, duration, overlay, status):
+    """simulate's compiled loop (one call a run) and its Python loop: every telemetry group of every row, how the
+    run ended, when, and in which words."""
+    from delta_hil.app.experiment import simulate
+
+    fast, slow = simulate(cfg, duration, overlay), _python_loop(cfg, duration, overlay)
+    assert str(fast.status) == status == str(slow.status), (fast.reason, slow.reason)
+    assert (fast.reason, fast.ended_at_s) == (slow.reason, slow.ended_at_s)
+    assert fast.telemetry.n == slow.telemetry.n
+    for g, rows in slow.telemetry.data.items():
+        assert np.array_equal(fast.telemetry.data[g], rows, equal_nan=True), g

@@ -20,6 +20,7 @@ import numpy as np
 
 from controller.laws import resolve_law
 from controller.loop import Controller
+from delta_hil.core.compiled import choose
 from delta_hil.core.params import Config, ConfigError, plant_config
 from delta_hil.core.run import RunStatus
 from delta_hil.core.telemetry import Telemetry, TelemetrySource, write_csv
@@ -29,6 +30,8 @@ __all__ = ["RunResult", "simulate", "summarise", "write_run", "DIVERGED_ERROR_DE
 
 #: a joint tracking error beyond this ends the run as "diverged" (the real arms would hit their stops)
 DIVERGED_ERROR_DEG = 45.0
+#: the compiled closed loop (one call a run) and where each telemetry group comes from in it
+_closedloop = choose("delta_hil.app.closedloop")
 
 
 @dataclass
@@ -78,6 +81,21 @@ def simulate(config: Config, duration_s: float | None = None,
     tel = Telemetry(ticks, ctl.Ts) if groups is None else Telemetry(ticks, ctl.Ts, groups=groups)
     result = RunResult(config, tel, plant_overlay=plant_overlay or None)
     t_loop = time.perf_counter()
+    if ctl.table is not None:  # a built-in law and a run within one reference chunk: the compiled loop
+        _run_compiled(ctl, plant, ticks, tel, result)
+    else:
+        _run_python(ctl, plant, ticks, tel, result, groups)
+    result.wall_s = time.perf_counter() - t0
+    result.extra["loop_wall_s"] = time.perf_counter() - t_loop
+    result.extra["b0"] = list(ctl.b0)
+    result.extra["max_constraint_drift_m"] = plant.max_drift_m
+    result.extra["window_s"] = _window(ctl, ticks * ctl.Ts)
+    return result
+
+
+def _run_python(ctl: Controller, plant: Plant, ticks: int, tel: Telemetry, result: RunResult,
+                groups: tuple[str, ...] | None) -> None:
+    """The closed loop tick by tick in Python (a law in Python, a run longer than one reference chunk)."""
     for k in range(ticks):
         codes = ctl.step_counts(plant.counts)
         signals = ctl.signals(k)
@@ -93,13 +111,53 @@ def simulate(config: Config, duration_s: float | None = None,
         if ended is not None:
             result.status, result.reason = ended
             result.ended_at_s = k * ctl.Ts
-            break
-    result.wall_s = time.perf_counter() - t0
-    result.extra["loop_wall_s"] = time.perf_counter() - t_loop
-    result.extra["b0"] = list(ctl.b0)
-    result.extra["max_constraint_drift_m"] = plant.max_drift_m
-    result.extra["window_s"] = _window(ctl, ticks * ctl.Ts)
-    return result
+            return
+
+
+def _sources() -> dict[str, tuple[int, str]]:
+    """Where each telemetry group is in the compiled loop: (source, name of its index there)."""
+    S = _closedloop.SOURCES
+    loop = {g: (S["loop_x"], g) for g in ("theta_meas", "theta_hat", "omega_hat", "psi_now", "psi_pred", "v_cmd",
+                                           "v_applied")}
+    return {**loop, "dac_code": (S["loop_n"], "codes"), "theta_true": (S["rig_x"], "theta"), "p_true": (S["rig_x"], "p"),
+            "theta_ref": (S["ref_theta"], ""), "p_ref": (S["ref_p"], "")}
+
+
+def _run_compiled(ctl: Controller, plant: Plant, ticks: int, tel: Telemetry, result: RunResult) -> None:
+    """The closed loop as one compiled call (:mod:`delta_hil.app.closedloop`); the same rows, endings and words as
+    :func:`_run_python` (a test runs both)."""
+    from controller.fast import tick
+    from delta_hil.core.compiled import kernel
+
+    assert ctl.table is not None
+    names, S = list(tel.data), _closedloop.SOURCES
+    where = _sources()
+    index = {S["loop_x"]: tick.X_INDEX, S["loop_n"]: tick.N_INDEX, S["rig_x"]: kernel.X_INDEX}
+    sources = np.array([where[g][0] for g in names], dtype=np.int_)
+    offsets = np.array([index[where[g][0]][where[g][1]] if where[g][1] else 0 for g in names], dtype=np.int_)
+    out = np.empty((ticks, 3 * len(names)))
+    X, N = kernel.X_INDEX, kernel.N_INDEX
+    th_ref, p_ref = ctl.table.theta, ctl.table.p
+    k, how, status = _closedloop.run(ctl.loop, plant.rig, ticks, th_ref, p_ref, ctl.reference.ticks, sources, offsets,
+                                     out, (X["theta"], X["p"], N["counts"], N["hit"], N["enabled"], tick.N_INDEX["codes"],
+                                           tick.N_INDEX["fault"]), DIVERGED_ERROR_DEG)
+    for i, g in enumerate(names):
+        tel.data[g][:k + 1] = out[:k + 1, 3 * i:3 * i + 3]
+    tel.n = k + 1
+    E = _closedloop.ENDINGS
+    ended: tuple[RunStatus, str] | None = None
+    if how == E["fault"]:
+        ctl._latched(k, status, (math.nan,) * 3)
+        ended = RunStatus.FAULT, str(ctl.fault)
+    elif how == E["diverged"]:
+        ended = RunStatus.DIVERGED, _divergence(plant.theta, tuple(th_ref[min(k, len(th_ref) - 1)].tolist()))
+    elif how == E["plant"]:
+        ended = RunStatus.DIVERGED, str(plant.diverged(status))
+    elif how == E["limit"]:
+        ended = plant.ended(ctl.codes)
+    if ended is not None:
+        result.status, result.reason = ended
+        result.ended_at_s = k * ctl.Ts
 
 
 def _window(ctl, duration_s: float) -> list[float]:
