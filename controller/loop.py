@@ -93,7 +93,8 @@ class Controller:
         self.duration_s = duration_s if duration_s is not None else self.path.default_duration_s
         ticks = int(round(self.duration_s / Ts)) + self.d + 2
         self.reference = ReferenceTable(JointReference(self.path, cfg.robot), Ts, ticks,
-                                        columns=law_class.reference_columns(cfg), keep=self.d + 3)
+                                        columns=law_class.reference_columns(cfg), keep=self.d + 3,
+                                        columns_key=(law_class, cfg))
         self.theta_start = self.reference.row(0)[0]
         sp = cfg.safety
         self.limits = (math.radians(sp.joint_min_deg), math.radians(sp.joint_max_deg))

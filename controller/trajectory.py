@@ -16,7 +16,7 @@ import math
 import queue
 import threading
 import weakref
-from collections.abc import Callable
+from collections.abc import Callable, Hashable
 from dataclasses import dataclass
 from typing import Any, NamedTuple
 
@@ -205,15 +205,17 @@ class ReferenceTable:
 
     ``columns`` (optional, :data:`Columns`) adds what a law derives from the
     reference alone (an input map along it, say) to every row, computed with
-    the chunk in the same vectorised way and read with :meth:`columns`. The
+    the chunk in the same vectorised way and read with :meth:`columns`; with
+    ``columns_key`` (a hashable value that fixes what the columns are: the law
+    and its configuration) they are kept with the rows for the next table. The
     last ``keep`` rows read are kept as floats (a law that reads tick k + d
     and later k + 1 needs d + 2).
     """
 
     def __init__(self, ref: JointReference, Ts: float, ticks: int, chunk: int = 16384,
-                 columns: Columns | None = None, keep: int = 4) -> None:
+                 columns: Columns | None = None, keep: int = 4, columns_key: Hashable | None = None) -> None:
         self.ref, self.Ts, self.ticks, self.chunk = ref, Ts, max(1, ticks), chunk
-        self._columns, self._keep = columns, max(1, keep)
+        self._columns, self._keep, self._columns_key = columns, max(1, keep), columns_key
         self.waits = 0
         self._chunks: dict[int, tuple[np.ndarray, ...]] = {}
         self._current = -1  # the chunk the loop reads now
@@ -249,8 +251,21 @@ class ReferenceTable:
                     del _SAMPLED[next(iter(_SAMPLED))]
         if not (columns and self._columns):
             return rows
-        cols = [self._columns(*(r[i:i + self.BATCH] for r in rows)) for i in range(0, max(1, len(rows[0])), self.BATCH)]
-        return (*rows, np.concatenate(cols))
+        ckey = None if self._columns_key is None else (*key, self._columns_key)
+        with _SAMPLED_LOCK:
+            cols = None if ckey is None else _SAMPLED.get(ckey)
+        if cols is None:
+            cols = np.concatenate([self._columns(*(r[i:i + self.BATCH] for r in rows))
+                                   for i in range(0, max(1, len(rows[0])), self.BATCH)])
+            if ckey is not None:
+                cols.flags.writeable = False
+                with _SAMPLED_LOCK:
+                    _SAMPLED[ckey] = (cols,)
+                    while len(_SAMPLED) > _SAMPLED_KEEP:
+                        del _SAMPLED[next(iter(_SAMPLED))]
+        else:
+            cols = cols[0]
+        return (*rows, cols)
 
     def _fill(self, c: int) -> None:
         arrays = self.sample(c * self.chunk, min(self.ticks, (c + 1) * self.chunk), columns=True)

@@ -87,7 +87,7 @@ TAIL = ("status", "reason", "ended_at_s", "wall_s")
 DISTRIBUTIONS = ("uniform", "normal", "choice")
 KINDS = ("sim", "lockstep")
 #: wall seconds a run takes per simulated second, roughly (only to size the tasks)
-WALL_PER_SIM_S = {"sim": 0.25, "lockstep": 1.0}
+WALL_PER_SIM_S = {"sim": 0.01, "lockstep": 1.0}
 #: a task runs several short runs, so that the scheduler's overhead (about 1 ms a task in Dask) stays negligible
 TASK_S = 2.0
 
