@@ -237,35 +237,20 @@ class ReferenceTable:
         :attr:`BATCH` rows at a time. The rows are kept for the next table of the same path, robot and sample
         time in this process (:data:`_SAMPLED`: a sweep's runs share them)."""
         key = (self.ref.path.params, self.ref.geometry.robot, self.Ts, a, b, self.ticks)
-        with _SAMPLED_LOCK:
-            rows = _SAMPLED.get(key)
-        if rows is None:
+
+        def rows_now() -> tuple[np.ndarray, ...]:
             k = np.minimum(np.arange(a, b), self.ticks - 1)
             parts = [self.ref.sample(k[i:i + self.BATCH] * self.Ts) for i in range(0, max(1, len(k)), self.BATCH)]
-            rows = tuple(np.concatenate([p[j] for p in parts]) for j in range(4))
-            for arr in rows:
-                arr.flags.writeable = False
-            with _SAMPLED_LOCK:
-                _SAMPLED[key] = rows
-                while len(_SAMPLED) > _SAMPLED_KEEP:
-                    del _SAMPLED[next(iter(_SAMPLED))]
+            return tuple(np.concatenate([p[j] for p in parts]) for j in range(4))
+        rows = _cached(key, rows_now)
         if not (columns and self._columns):
             return rows
-        ckey = None if self._columns_key is None else (*key, self._columns_key)
-        with _SAMPLED_LOCK:
-            cols = None if ckey is None else _SAMPLED.get(ckey)
-        if cols is None:
-            cols = np.concatenate([self._columns(*(r[i:i + self.BATCH] for r in rows))
-                                   for i in range(0, max(1, len(rows[0])), self.BATCH)])
-            if ckey is not None:
-                cols.flags.writeable = False
-                with _SAMPLED_LOCK:
-                    _SAMPLED[ckey] = (cols,)
-                    while len(_SAMPLED) > _SAMPLED_KEEP:
-                        del _SAMPLED[next(iter(_SAMPLED))]
-        else:
-            cols = cols[0]
-        return (*rows, cols)
+        fn = self._columns
+
+        def columns_now() -> tuple[np.ndarray, ...]:
+            return (np.concatenate([fn(*(r[i:i + self.BATCH] for r in rows)) for i in range(0, max(1, len(rows[0])), self.BATCH)]),)
+        cols = columns_now() if self._columns_key is None else _cached((*key, self._columns_key), columns_now)
+        return (*rows, cols[0])
 
     def _fill(self, c: int) -> None:
         arrays = self.sample(c * self.chunk, min(self.ticks, (c + 1) * self.chunk), columns=True)
@@ -328,10 +313,26 @@ class ReferenceTable:
         return cols
 
 
-#: sampled reference rows by (trajectory, robot, sample time, rows, table length), the last few (about 1.5 MB each)
+#: sampled reference rows by (trajectory, robot, sample time, rows, table length), and their columns by that and the
+#: table's columns_key, the last few (about 1.5 MB each)
 _SAMPLED: dict[tuple, tuple[np.ndarray, ...]] = {}
 _SAMPLED_KEEP = 8
 _SAMPLED_LOCK = threading.Lock()
+
+
+def _cached(key: tuple, compute: Callable[[], tuple[np.ndarray, ...]]) -> tuple[np.ndarray, ...]:
+    """The arrays :data:`_SAMPLED` holds for ``key``, else ``compute()``'s, kept there read-only (the last few)."""
+    with _SAMPLED_LOCK:
+        arrays = _SAMPLED.get(key)
+    if arrays is None:
+        arrays = compute()
+        for arr in arrays:
+            arr.flags.writeable = False
+        with _SAMPLED_LOCK:
+            _SAMPLED[key] = arrays
+            while len(_SAMPLED) > _SAMPLED_KEEP:
+                del _SAMPLED[next(iter(_SAMPLED))]
+    return arrays
 
 
 def _sample_ahead(table: weakref.ref[ReferenceTable], wanted: queue.SimpleQueue[int]) -> None:
