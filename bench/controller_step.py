@@ -3,7 +3,8 @@
     python bench/controller_step.py [--controller gpi-smith|adrc|pd|gpi-predictor] [--delay-ms T] [--seconds S]
 
 One tick = counter unwrapping, reference lookup, observer, predictor, law,
-rail limiting and DAC quantisation, with the collector frozen and off as in
+rail limiting and DAC quantisation (one call of the compiled tick kernel, or its
+interpreted source with DELTA_HIL_COMPILED=0), with the collector frozen and off as in
 the controller node (``delta_hil.core.rt``). The controller drives the virtual rig
 through the paper's experiment; only the controller's call is timed. Also
 prints the wall time of ``delta-hil sim`` for the default experiment (loop and
@@ -29,6 +30,7 @@ def main() -> None:
     ap.add_argument("--controller", default="gpi-smith", choices=list(BUILTIN_LAWS))
     ap.add_argument("--delay-ms", type=float, default=10.0)
     ap.add_argument("--seconds", type=float, default=15.0)
+    ap.add_argument("--no-sim", action="store_true", help="only the tick, not the sim run after it")
     args = ap.parse_args()
     cfg = Config().replace(controller={"law": args.controller}, timing={"delay_s": args.delay_ms * 1e-3})
     ctl, plant = Controller(cfg, args.seconds), Plant(cfg)
@@ -45,6 +47,8 @@ def main() -> None:
     us = times[100:] * 1e6
     print(f"controller tick ({args.controller}, T = {args.delay_ms:g} ms) over {us.size} ticks: median {np.median(us):.1f} us, "
           f"p99 {np.percentile(us, 99):.1f} us, max {us.max():.1f} us")
+    if args.no_sim:
+        return
     result = simulate(cfg)
     print(f"delta-hil sim, default {result.telemetry.n * cfg.timing.sample_time_s:g} s experiment: "
           f"{result.wall_s:.2f} s wall ({result.extra['loop_wall_s']:.2f} s loop, the rest set-up)")

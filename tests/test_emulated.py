@@ -225,3 +225,84 @@ def test_a_controller_whose_interface_stays_error_passive_faults_after_the_limit
     running = np.flatnonzero(np.any(codes != 0, axis=1))
     zero_from = (running[-1] + 1) * 1e-3  # 0 V from the fault to the end
     assert since + 0.05 - 1e-3 <= zero_from <= since + 0.05 + 2e-3, (since, zero_from)
+
+
+def test_own_frames_are_echoed_when_sent_to_a_client_that_asks(bus_name):
+    """receive_own_messages=True, as SocketCAN's CAN_RAW_RECV_OWN_MSGS: the sender gets its frame back at its end
+    of frame, marked is_rx=False, and the other node gets it once; without it, nothing comes back."""
+    a = can.Bus(interface="emulated", channel=bus_name, node="a", receive_own_messages=True)
+    b = can.Bus(interface="emulated", channel=bus_name, node="b")
+    try:
+        sent = time.time()
+        a.send(_frame(0x123, 5))
+        echo, got = a.recv(2.0), b.recv(2.0)
+        assert echo is not None and got is not None
+        assert (echo.arbitration_id, bytes(echo.data), echo.is_rx) == (0x123, bytes(range(5)), False)
+        assert got.is_rx and got.timestamp == echo.timestamp >= sent + frame_bits(0x123, dlc=5, data=bytes(range(5))) * 1e-6
+        b.send(_frame(0x124))
+        assert b.recv(0.2) is None and a.recv(2.0).arbitration_id == 0x124  # b did not ask for its own frames
+    finally:
+        a.shutdown()
+        b.shutdown()
+
+
+def _python_can_tests(tmp_path_factory):
+    """python-can's own test package, from the sdist of the installed version on PyPI (imported as ``pycan_tests``:
+    the standard library has a package ``test``); pytest.skip when it cannot be had here."""
+    import importlib.util
+    import tarfile
+
+    version = can.__version__
+    folder = tmp_path_factory.mktemp("python-can-sdist")
+    got = subprocess.run([sys.executable, "-m", "pip", "download", "--no-binary", ":all:", "--no-deps", "-q", "-d",
+                          str(folder), f"python-can=={version}"], capture_output=True, text=True, timeout=300)
+    archives = list(folder.glob("python_can-*.tar.gz"))
+    if got.returncode or not archives:
+        pytest.skip(f"python-can {version}'s sdist (its tests) could not be downloaded: {got.stderr.strip()[-200:]}")
+    with tarfile.open(archives[0]) as tar:
+        tar.extractall(folder, filter="data")
+    root = folder / f"python_can-{version}" / "test"
+    spec = importlib.util.spec_from_file_location("pycan_tests", root / "__init__.py", submodule_search_locations=[str(root)])
+    assert spec is not None and spec.loader is not None
+    package = importlib.util.module_from_spec(spec)
+    sys.modules["pycan_tests"] = package
+    spec.loader.exec_module(package)
+    return importlib.import_module("pycan_tests.back2back_test")
+
+
+@pytest.mark.slow
+def test_python_cans_own_back_to_back_tests_pass_on_the_emulated_bus(tmp_path_factory, tmp_path):
+    """python-can's Back2BackTestCase (two buses on one channel: standard, extended, remote and short frames,
+    own-message echo, timestamps, fileno, periodic sends), run unchanged on the emulated bus at its bitrate;
+    CAN FD aside (the emulated bus is classic CAN)."""
+    import unittest
+
+    b2b = _python_can_tests(tmp_path_factory)
+    name = f"b2b-{os.getpid()}"
+    proc = subprocess.Popen([sys.executable, "-m", "delta_hil.core.emulated", "-c", name, "-b", "500000"],
+                            stdout=subprocess.DEVNULL)
+    try:
+        for _ in range(200):
+            try:
+                can.Bus(interface="emulated", channel=name, listen_only=True).shutdown()
+                break
+            except can.CanInitializationError:
+                time.sleep(0.05)
+
+        class OnTheEmulatedBus(b2b.Back2BackTestCase):
+            INTERFACE_1 = INTERFACE_2 = "emulated"
+            CHANNEL_1 = CHANNEL_2 = name
+            BITRATE = 500000
+
+        fd = {"test_fd_message", "test_fd_message_with_brs"}
+        names = [n for n in unittest.TestLoader().getTestCaseNames(OnTheEmulatedBus) if n not in fd]
+        suite = unittest.TestSuite(OnTheEmulatedBus(n) for n in names)
+        result = unittest.TextTestRunner(stream=open(tmp_path / "b2b.txt", "w"), verbosity=2).run(suite)
+        problems = [f"{t.id().rsplit('.', 1)[-1]}: {why.strip().splitlines()[-1]}" for t, why in result.failures + result.errors]
+        assert not problems, problems
+        assert result.testsRun >= 14, result.testsRun
+        # only python-can's own skips: its TODO cases, and its timing test where the environment says CI
+        assert all(why.startswith("TODO") or "timing sensitive" in why for _, why in result.skipped), result.skipped
+    finally:
+        proc.terminate()
+        proc.wait(timeout=10)

@@ -17,6 +17,9 @@ share one bus with bit timing, arbitration, ACK, error counters and bus-off.
 - Received frames carry the time of their end of frame. Error events arrive
   as python-can error frames in SocketCAN's layout (see
   :mod:`delta_hil.core.wire`); ``bus.state`` follows the node's error state.
+- ``receive_own_messages=True``: each frame the client sent comes back to it
+  when the wire has sent it (end of frame, ``is_rx=False``), as SocketCAN's
+  ``CAN_RAW_RECV_OWN_MSGS``.
 - ``listen_only=True`` (the recorder, a logger): it receives everything and
   never acknowledges, as a controller in listen-only mode.
   ``berr_reporting=True``: also one error frame per failed attempt (ACK, bit,
@@ -92,8 +95,7 @@ class EmulatedBus(can.BusABC):
                  berr_reporting: bool = False, bitrate: int | None = None, receive_own_messages: bool = False,
                  **kwargs: Any) -> None:
         channel = str(channel or DEFAULT_CHANNEL)
-        if receive_own_messages:
-            raise can.CanInterfaceNotImplementedError("the emulated bus does not echo a node's own frames")
+        self._own = _flag(receive_own_messages)  # echo each own frame when it has been sent, as CAN_RAW_RECV_OWN_MSGS
         self._sock = socket.socket(socket.AF_UNIX, socket.SOCK_SEQPACKET)
         try:
             self._sock.connect(address(channel))
@@ -134,7 +136,15 @@ class EmulatedBus(can.BusABC):
                                is_remote_frame=bool(flags & _RTR), is_error_frame=bool(flags & _ERR), dlc=dlc,
                                data=b"" if flags & _RTR else data[:dlc], channel=self.channel_info, check=False)
         if kind == b"C":
-            self._confirms.append(_FRAME.unpack(packet[1:])[0] if len(packet) > 1 else 0.0)
+            if len(packet) == 1:  # refused by the wire (a full queue): a slot freed, nothing sent
+                self._confirms.append(0.0)
+                return None
+            t, can_id, flags, dlc, data = _FRAME.unpack(packet[1:])
+            self._confirms.append(t)
+            if self._own:  # the frame as sent, at its end of frame, marked as not received from others
+                return can.Message(timestamp=t, arbitration_id=can_id, is_extended_id=bool(flags & _EXT),
+                                   is_remote_frame=bool(flags & _RTR), dlc=dlc, data=b"" if flags & _RTR else data[:dlc],
+                                   channel=self.channel_info, is_rx=False, check=False)
         elif kind == b"S":
             self._state = _STATES[json.loads(packet[1:])["state"]]
         return None
@@ -353,8 +363,9 @@ class BusServer:
                     self._send(name, packet)
                     if self.mode == "virtual" and name in self.by_name:
                         self.by_name[name].clock = max(self.by_name[name].clock, e.t)
-            elif e.kind == "confirm" and f is not None:
-                self._send(f.node, b"C" + _FRAME.pack(e.t, 0, 0, 0, bytes(8)))
+            elif e.kind == "confirm" and f is not None:  # the frame itself: a client may echo it (receive_own_messages)
+                self._send(f.node, _pack(b"C", e.t, f.can_id, (_EXT if f.extended else 0) | (_RTR if f.remote else 0),
+                                         f.dlc, f.data))
                 if self.mode == "virtual" and f.node in self.by_name:
                     self.by_name[f.node].clock = max(self.by_name[f.node].clock, e.t)
             elif e.kind == "error":
