@@ -66,7 +66,7 @@ def main() -> None:
         rows.append((f"`delta-hil sim` {law} T = {delay * 1e3:g} ms, 15 s loop (x real time)",
                      f"{fast['loop_s']:.3f} s ({15 / fast['loop_s']:.0f}x)", f"{slow['loop_s']:.2f} s ({15 / slow['loop_s']:.1f}x)",
                      ">= 50x"))
-        rows.append((f"`delta-hil sim` {law}: set-up, imports, peak RSS",
+        rows.append((f"`delta-hil sim` {law}: set-up of a repeated run, imports, peak RSS",
                      f"{fast['set_up_s']:.3f} s, {fast['import_s']:.2f} s, {fast['rss_mb']:.0f} MB",
                      f"{slow['set_up_s']:.3f} s, {slow['import_s']:.2f} s, {slow['rss_mb']:.0f} MB", "<= 200 MB"))
     print("| figure | compiled | interpreted (same sitting) | target |")

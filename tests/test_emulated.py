@@ -13,19 +13,24 @@ import pytest
 from delta_hil.core.wire import ERR, frame_bits
 
 
-@pytest.fixture
-def bus_name(tmp_path):
-    """A bus process of its own (real time, 1 Mbit/s); its report is read after it stops."""
-    name = f"test-{os.getpid()}-{time.monotonic_ns() % 10**9}"
-    report = tmp_path / "bus.json"
-    proc = subprocess.Popen([sys.executable, "-m", "delta_hil.core.emulated", "-c", name, "--report", str(report),
-                             "--timeline", str(tmp_path / "timeline.csv")], stdout=subprocess.DEVNULL)
+def _start_bus(name: str, *options: str) -> subprocess.Popen:
+    """A bus process on channel ``name``, once a client can join it."""
+    proc = subprocess.Popen([sys.executable, "-m", "delta_hil.core.emulated", "-c", name, *options], stdout=subprocess.DEVNULL)
     for _ in range(200):
         try:
             can.Bus(interface="emulated", channel=name, listen_only=True).shutdown()
             break
         except can.CanInitializationError:
             time.sleep(0.05)
+    return proc
+
+
+@pytest.fixture
+def bus_name(tmp_path):
+    """A bus process of its own (real time, 1 Mbit/s); its report is read after it stops."""
+    name = f"test-{os.getpid()}-{time.monotonic_ns() % 10**9}"
+    report = tmp_path / "bus.json"
+    proc = _start_bus(name, "--report", str(report), "--timeline", str(tmp_path / "timeline.csv"))
     yield name
     proc.terminate()
     proc.wait(timeout=10)
@@ -279,16 +284,8 @@ def test_python_cans_own_back_to_back_tests_pass_on_the_emulated_bus(tmp_path_fa
 
     b2b = _python_can_tests(tmp_path_factory)
     name = f"b2b-{os.getpid()}"
-    proc = subprocess.Popen([sys.executable, "-m", "delta_hil.core.emulated", "-c", name, "-b", "500000"],
-                            stdout=subprocess.DEVNULL)
+    proc = _start_bus(name, "-b", "500000")
     try:
-        for _ in range(200):
-            try:
-                can.Bus(interface="emulated", channel=name, listen_only=True).shutdown()
-                break
-            except can.CanInitializationError:
-                time.sleep(0.05)
-
         class OnTheEmulatedBus(b2b.Back2BackTestCase):
             INTERFACE_1 = INTERFACE_2 = "emulated"
             CHANNEL_1 = CHANNEL_2 = name

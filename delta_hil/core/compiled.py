@@ -67,8 +67,8 @@ def notice() -> str:
     if not failed:
         return ""
     what = "; ".join(f"{name}: {why}" for name, why in failed.items())
-    return (f"delta-hil: the compiled kernel is not available ({what}); running it interpreted, about 20x slower "
-            f"a tick (reinstall with a C compiler: pip install --force-reinstall --no-deps .; {ENV}=0 chooses this "
+    return (f"delta-hil: the compiled kernel is not available ({what}); running it interpreted, 25-100x slower a "
+            f"sample and a tick (reinstall with a C compiler: pip install --force-reinstall --no-deps .; {ENV}=0 chooses this "
             f"and silences the line)")
 
 

@@ -50,6 +50,9 @@ Mass = cython.typedef(tuple[cython.double, cython.double, cython.double, cython.
 # status, theta'', the current's forcing and p' (the plant's stage), or theta'', p', p'' (rhs)
 Stage = cython.typedef(tuple[cython.int, cython.double, cython.double, cython.double, cython.double, cython.double,
                              cython.double, cython.double, cython.double, cython.double])
+# one arm: lower-arm vector s (3), elbow tangent B' (3), s . B', s . B''
+ArmTerms = cython.typedef(tuple[cython.double, cython.double, cython.double, cython.double, cython.double, cython.double,
+                                cython.double, cython.double])
 # status, J (rows), p_dot, J_dot theta_dot
 VelocityTerms = cython.typedef(tuple[cython.int, cython.double, cython.double, cython.double, cython.double, cython.double,
                                      cython.double, cython.double, cython.double, cython.double, cython.double, cython.double,
@@ -164,6 +167,25 @@ class Arms:
         t: cython.double = ta if p0z + ta * dz <= p0z + tb * dz else tb
         return OK, p0x + t * dx, p0y + t * dy, p0z + t * dz
 
+    @cython.cfunc
+    @cython.inline
+    def _arm(self, t: cython.double, cu: cython.double, su: cython.double, px: cython.double, py: cython.double,
+             pz: cython.double) -> ArmTerms:
+        """One arm at angle t and azimuth (cu, su) = (cos, sin) phi: its lower-arm vector s, elbow tangent B', s . B'
+        and s . B'' (the curvature)."""
+        a: cython.double = self.a
+        c: cython.double = cos(t)
+        s: cython.double = sin(t)
+        k: cython.double = -self.rh - a * c
+        sx: cython.double = px + k * cu
+        sy: cython.double = py + k * su
+        sz: cython.double = pz - a * s
+        bx: cython.double = -a * s * cu
+        by: cython.double = -a * s * su
+        bz: cython.double = a * c
+        return (sx, sy, sz, bx, by, bz, sx * bx + sy * by + sz * bz,
+                sx * (-a * c * cu) + sy * (-a * c * su) + sz * (-a * s))
+
     @cython.ccall
     def velocity_terms(self, t0: cython.double, t1: cython.double, t2: cython.double,
                        w0: cython.double, w1: cython.double, w2: cython.double,
@@ -172,48 +194,30 @@ class Arms:
 
         J = J_x^-1 J_theta with J_x = [s_i^T] (lower-arm vectors s_i), J_theta = diag(s_i . B_i'),
         J_dot theta_dot = J_x^-1 [s_i . B_i'' w_i^2 - |s_i_dot|^2], s_i_dot = p_dot - B_i' w_i."""
-        a: cython.double = self.a
-        hr: cython.double = -self.rh
-        # arm i: lower-arm vector s, elbow tangent B' (b) and curvature B'' (c)
-        c: cython.double = cos(t0)
-        s: cython.double = sin(t0)
-        k: cython.double = hr - a * c
-        s0x: cython.double = px + k * self.c0
-        s0y: cython.double = py + k * self.s0
-        s0z: cython.double = pz - a * s
-        b0x: cython.double = -a * s * self.c0
-        b0y: cython.double = -a * s * self.s0
-        b0z: cython.double = a * c
-        c0x: cython.double = -a * c * self.c0
-        c0y: cython.double = -a * c * self.s0
-        c0z: cython.double = -a * s
-        c = cos(t1)
-        s = sin(t1)
-        k = hr - a * c
-        s1x: cython.double = px + k * self.c1
-        s1y: cython.double = py + k * self.s1
-        s1z: cython.double = pz - a * s
-        b1x: cython.double = -a * s * self.c1
-        b1y: cython.double = -a * s * self.s1
-        b1z: cython.double = a * c
-        c1x: cython.double = -a * c * self.c1
-        c1y: cython.double = -a * c * self.s1
-        c1z: cython.double = -a * s
-        c = cos(t2)
-        s = sin(t2)
-        k = hr - a * c
-        s2x: cython.double = px + k * self.c2
-        s2y: cython.double = py + k * self.s2
-        s2z: cython.double = pz - a * s
-        b2x: cython.double = -a * s * self.c2
-        b2y: cython.double = -a * s * self.s2
-        b2z: cython.double = a * c
-        c2x: cython.double = -a * c * self.c2
-        c2y: cython.double = -a * c * self.s2
-        c2z: cython.double = -a * s
-        j0: cython.double = s0x * b0x + s0y * b0y + s0z * b0z
-        j1: cython.double = s1x * b1x + s1y * b1y + s1z * b1z
-        j2: cython.double = s2x * b2x + s2y * b2y + s2z * b2z
+        r0: ArmTerms = self._arm(t0, self.c0, self.s0, px, py, pz)
+        r1: ArmTerms = self._arm(t1, self.c1, self.s1, px, py, pz)
+        r2: ArmTerms = self._arm(t2, self.c2, self.s2, px, py, pz)
+        s0x: cython.double = r0[0]
+        s0y: cython.double = r0[1]
+        s0z: cython.double = r0[2]
+        b0x: cython.double = r0[3]
+        b0y: cython.double = r0[4]
+        b0z: cython.double = r0[5]
+        j0: cython.double = r0[6]
+        s1x: cython.double = r1[0]
+        s1y: cython.double = r1[1]
+        s1z: cython.double = r1[2]
+        b1x: cython.double = r1[3]
+        b1y: cython.double = r1[4]
+        b1z: cython.double = r1[5]
+        j1: cython.double = r1[6]
+        s2x: cython.double = r2[0]
+        s2y: cython.double = r2[1]
+        s2z: cython.double = r2[2]
+        b2x: cython.double = r2[3]
+        b2y: cython.double = r2[4]
+        b2z: cython.double = r2[5]
+        j2: cython.double = r2[6]
         # J_x^-1 by cofactors
         A: cython.double = s1y * s2z - s1z * s2y
         B: cython.double = s1z * s2x - s1x * s2z
@@ -239,11 +243,11 @@ class Arms:
         dx: cython.double = vx - b0x * w0
         dy: cython.double = vy - b0y * w0
         dz: cython.double = vz - b0z * w0
-        q0: cython.double = (s0x * c0x + s0y * c0y + s0z * c0z) * w0 * w0 - (dx * dx + dy * dy + dz * dz)
+        q0: cython.double = r0[7] * w0 * w0 - (dx * dx + dy * dy + dz * dz)
         dx, dy, dz = vx - b1x * w1, vy - b1y * w1, vz - b1z * w1
-        q1: cython.double = (s1x * c1x + s1y * c1y + s1z * c1z) * w1 * w1 - (dx * dx + dy * dy + dz * dz)
+        q1: cython.double = r1[7] * w1 * w1 - (dx * dx + dy * dy + dz * dz)
         dx, dy, dz = vx - b2x * w2, vy - b2y * w2, vz - b2z * w2
-        q2: cython.double = (s2x * c2x + s2y * c2y + s2z * c2z) * w2 * w2 - (dx * dx + dy * dy + dz * dz)
+        q2: cython.double = r2[7] * w2 * w2 - (dx * dx + dy * dy + dz * dz)
         return (OK, i00 * j0, i01 * j1, i02 * j2, i10 * j0, i11 * j1, i12 * j2, i20 * j0, i21 * j1, i22 * j2, vx, vy, vz,
                 i00 * q0 + i01 * q1 + i02 * q2, i10 * q0 + i11 * q1 + i12 * q2, i20 * q0 + i21 * q1 + i22 * q2)
 
