@@ -241,3 +241,22 @@ def test_the_compiled_closed_loop_is_the_python_loop(built, case, cfg, duration,
     assert fast.telemetry.n == slow.telemetry.n
     for g, rows in slow.telemetry.data.items():
         assert np.array_equal(fast.telemetry.data[g], rows, equal_nan=True), g
+
+
+@pytest.mark.parametrize("law", ["gpi-smith", "adrc", "pd", "gpi-predictor"])
+def test_a_kernel_law_given_row_tuples_is_the_kernel_law_reading_the_table(law):
+    """A run longer than one reference chunk hands the kernel its rows tick by tick (Loop.tick) instead of the
+    table's arrays (Loop.tick_table): the same DAC codes. Preview on, so gpi-smith reads row k + d too."""
+    from controller.loop import Controller
+
+    cfg = Config().replace(controller={"law": law, "preview": law == "gpi-smith"})
+    table, rows = Controller(cfg, 3.0), Controller(cfg, 3.0)
+    assert table.table is not None
+    rows.table = None  # as for a long run: Controller._step hands the kernel the row tuples
+    plants = Plant(cfg), Plant(cfg)
+    for k in range(3000):
+        a, b = table.step_counts(plants[0].counts), rows.step_counts(plants[1].counts)
+        assert a == b, f"tick {k}"
+        plants[0].step_codes(a)
+        plants[1].step_codes(b)
+    assert table.v_cmd == rows.v_cmd and max(abs(v) for v in table.v_cmd) > 1.0  # it was driving the rig
