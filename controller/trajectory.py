@@ -255,7 +255,8 @@ class ReferenceTable:
     def _fill(self, c: int) -> None:
         arrays = self.sample(c * self.chunk, min(self.ticks, (c + 1) * self.chunk), columns=True)
         with self._lock:
-            self._chunks[c] = arrays
+            if c >= self._current - 1:  # a worker that finished after the loop passed chunk c keeps nothing behind it
+                self._chunks[c] = arrays
 
     def _arrays(self, c: int) -> tuple[np.ndarray, ...]:
         if c != self._current:  # the loop entered chunk c: drop what is behind it, ask for the next one

@@ -106,6 +106,20 @@ def test_the_reference_table_in_chunks_is_the_whole_run_table():
     assert all(again.row(k) == rows[k] for k in range(0, n, 7))  # deterministic: lockstep and sim see the same rows
 
 
+def test_a_chunk_a_late_worker_delivers_behind_the_loop_is_not_kept():
+    """The race CI met once: the worker sampling chunk c finishes after the loop filled c itself and moved on; what
+    it delivers then must not stay in memory behind the loop."""
+    from controller.trajectory import ReferenceTable
+
+    table = ReferenceTable(JOINTS, 1e-3, 9000, chunk=1000)
+    for k in range(0, 5000, 7):
+        table.row(k)
+    assert sorted(table._chunks) == [3, 4]
+    table._fill(1)  # what the late worker does
+    table._fill(5)  # a chunk ahead is still welcome
+    assert sorted(table._chunks) == [3, 4, 5]
+
+
 def test_the_reference_table_carries_a_laws_columns_row_by_row():
     """A law's columns (here the gravity feed-forward of the pd law) read per tick, across chunks sampled by the
     worker, equal the scalar nominal model at each row's reference pose, and a table without columns says so."""
