@@ -38,7 +38,7 @@ __all__ = ["Controller", "input_gain", "FAULT_CODES"]
 #: the DBC's ControllerStatus.FaultCode choices a fault is reported with
 FAULT_CODES = ("feedback_missing", "measurement_invalid", "e2e", "plant_lost", "id_conflict", "bus_error", "law_error")
 _X, _N, _ST = tick.X_INDEX, tick.N_INDEX, tick.STATUS
-_OK, _FAULTED, _TICK = _ST["ok"], _ST["faulted"], _N["tick"]
+_OK, _FAULTED, _OUTPUT, _TICK = _ST["ok"], _ST["faulted"], _ST["output"], _N["tick"]
 
 
 def input_gain(cfg: Config, kind: str) -> np.ndarray:
@@ -251,7 +251,7 @@ class Controller:
                     i = _X[name]
                     xs[i], xs[i + 1], xs[i + 2] = values
         except Exception as exc:  # a law is user code: whatever it raises is its fault, not the run's end
-            loop.output(math.nan, 0.0, 0.0, 0.0, 0.0, 0.0)  # latches the fault at 0 V
+            loop.fail(_OUTPUT)  # 0 V from this tick on
             self.trip("law_error", f"--controller {self.law} failed at tick {k}: {type(exc).__name__}: {exc}")
             return _FAULTED
         status = loop.output(v[0], v[1], v[2], psi[0], psi[1], psi[2])

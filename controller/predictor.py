@@ -1,8 +1,8 @@
 """``gpi-predictor``: a law that holds sub-millimetre tracking up to 100 ms of input delay on this rig.
 
-The design of ../shared/notes/delay-robust-control.md (why the paper's scheme
-stops near 20 ms: the part of psi driven by the other joints' commands cannot
-be predicted), per tick k with the delay d samples, every reference quantity
+The design of docs/model.md ("Why the paper's scheme stops near 20 ms on this
+rig": the part of psi driven by the other joints' commands cannot be
+predicted), per tick k with the delay d samples, every reference quantity
 taken at tick k + d (preview), kt = eta N K1 / Ra and M the nominal mass
 matrix with the reflected rotor inertia N^2 J_m:
 

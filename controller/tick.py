@@ -317,6 +317,12 @@ class Loop:
         self.n[FAULT] = status
         return True
 
+    @cython.ccall
+    def fail(self, status: cython.int) -> cython.void:
+        """Latch ``status`` now, in the middle of a tick (a law in Python that failed): this tick's output is 0 V."""
+        self.n[FAULT] = status
+        self._zero()
+
     @cython.cfunc
     def _zero(self) -> cython.void:
         i: cython.Py_ssize_t
@@ -349,9 +355,7 @@ class Loop:
         x[PSI_PRED], x[PSI_PRED + 1], x[PSI_PRED + 2] = p0, p1, p2
         x[PREV], x[PREV + 1], x[PREV + 2] = x[THETA], x[THETA + 1], x[THETA + 2]
         if not (_finite(v0) and _finite(v1) and _finite(v2)):
-            self.n[FAULT] = OUTPUT
-            self.n[CODES], self.n[CODES + 1], self.n[CODES + 2] = 0, 0, 0
-            x[V_APP], x[V_APP + 1], x[V_APP + 2] = 0.0, 0.0, 0.0
+            self.fail(OUTPUT)
             return OUTPUT
         self._code(0, v0)
         self._code(1, v1)

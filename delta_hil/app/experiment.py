@@ -18,9 +18,10 @@ from typing import Any
 
 import numpy as np
 
+from controller.fast import tick
 from controller.laws import resolve_law
 from controller.loop import Controller
-from delta_hil.core.compiled import choose
+from delta_hil.core.compiled import choose, kernel
 from delta_hil.core.params import Config, ConfigError, plant_config
 from delta_hil.core.run import RunStatus
 from delta_hil.core.telemetry import Telemetry, TelemetrySource, write_csv
@@ -126,9 +127,6 @@ def _sources() -> dict[str, tuple[int, str]]:
 def _run_compiled(ctl: Controller, plant: Plant, ticks: int, tel: Telemetry, result: RunResult) -> None:
     """The closed loop as one compiled call (:mod:`delta_hil.app.closedloop`); the same rows, endings and words as
     :func:`_run_python` (a test runs both)."""
-    from controller.fast import tick
-    from delta_hil.core.compiled import kernel
-
     assert ctl.table is not None
     names, S = list(tel.data), _closedloop.SOURCES
     where = _sources()

@@ -4,7 +4,7 @@ Shared by the plant (which integrates it) and the controller (whose nominal
 model, for the effective b0 and the PD baseline's gravity feed-forward, is the
 same rigid-body model); ``plant_emulator.dynamics`` re-exports it.
 
-Reduced to the joint coordinates (``../shared/notes/model.md``)::
+Reduced to the joint coordinates (docs/model.md, "Rigid-body dynamics")::
 
     (I 1 + m_t J^T J) theta_ddot = tau - G_a cos(theta) + J^T (f_p - m_t (J_dot theta_dot + g e_z))
 

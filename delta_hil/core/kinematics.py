@@ -1,6 +1,6 @@
 """Delta kinematics: closed-form IK, sphere-intersection FK, Jacobian and J_dot theta_dot.
 
-Conventions (``../shared/notes/model.md``): world frame z up, origin at the base
+Conventions (docs/model.md, "Frames and geometry"): world frame z up, origin at the base
 centre; arm i at azimuth phi_i with u_i = (cos phi_i, sin phi_i, 0); theta_i from
 the horizontal, positive upward. Lengths in m, angles in rad.
 

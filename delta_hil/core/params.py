@@ -1,8 +1,8 @@
 """Parameters of the rig and the controller: dataclasses with the paper's values.
 
 Every field carries its unit and a validity rule in its metadata. Values the
-paper does not publish are marked *assumed* (see ``../shared/notes/model.md``);
-they are defaults a user with the real rig is expected to replace.
+paper does not publish are marked *assumed* (docs/model.md, "Frames,
+equations and the paper's typos"); they are defaults a user with the real rig is expected to replace.
 
 A configuration file is TOML with one table per section, e.g.::
 
