@@ -1,4 +1,4 @@
-"""The compiled kernels beside their interpreted sources, in one sitting: rig sample, controller tick, sim, start-up.
+"""The compiled kernels beside their interpreted sources, in one sitting: rig sample, controller tick, wire, sim.
 
     python bench/kernels.py [--seconds 5]
 
@@ -39,6 +39,30 @@ print(json.dumps({"loop_s": sorted(loops)[1], "set_up_s": r.wall_s - r.extra["lo
 """
 
 
+WIRE = """
+import json, random, time
+from delta_hil.core.compiled import choose
+wire = choose("delta_hil.core.wire")
+w = wire.Wire(timeline=True)  # as in a run: the bus process writes its timeline
+for name, listen in (("plant", False), ("controller", False), ("recorder", True)):
+    w.attach(name, listen)
+rng = random.Random(1)
+cycle = [("plant", 0x110), ("plant", 0x111), ("controller", 0x100)]  # one millisecond's feedback and command
+payloads = [bytes(rng.randrange(256) for _ in range(8)) for _ in range(256)]
+blocks, t = [], 0.0
+for b in range(40):
+    t0 = time.perf_counter()
+    for k in range(500):
+        t += 1e-3
+        for i, (node, can_id) in enumerate(cycle):
+            w.submit(wire.WireFrame(node, can_id, False, False, 8, payloads[(k + i) & 255], t))
+        events = w.advance(t + 0.9e-3)
+    blocks.append((time.perf_counter() - t0) / (3 * 500))
+blocks.sort()
+print(json.dumps({"us": blocks[len(blocks) // 2] * 1e6, "compiled": wire.COMPILED}))
+"""
+
+
 def _run(argv: list[str], compiled: bool) -> str:
     env = {**os.environ, "DELTA_HIL_COMPILED": "1" if compiled else "0"}
     return subprocess.run(argv, capture_output=True, text=True, check=True, env=env).stdout
@@ -60,6 +84,10 @@ def main() -> None:
         both = [_median(_run([sys.executable, str(HERE / "controller_step.py"), "--controller", law, "--seconds",
                               str(args.seconds), "--no-sim"], c)) for c in (True, False)]
         rows.append((f"controller tick, {law} (T = 10 ms), median", f"{both[0]:.1f} us", f"{both[1]:.1f} us", "<= 5 us"))
+    fast, slow = (json.loads(_run([sys.executable, "-c", WIRE], c)) for c in (True, False))
+    assert fast["compiled"] and not slow["compiled"]
+    rows.append(("wire model, one frame (build, queue, arbitrate, deliver; 3 nodes, timeline on), median",
+                 f"{fast['us']:.2f} us", f"{slow['us']:.1f} us", "<= 2 us"))
     for law, delay in (("gpi-smith", 0.01), ("gpi-predictor", 0.05)):
         fast, slow = (json.loads(_run([sys.executable, "-c", SIM, law, str(delay)], c)) for c in (True, False))
         assert fast["compiled"] and not slow["compiled"] and fast["mm"] == slow["mm"]

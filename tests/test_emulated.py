@@ -1,5 +1,6 @@
 """The emulated CAN bus as python-can clients meet it: queue limits, error frames and states, timing, tools."""
 import errno
+import math
 import json
 import os
 import subprocess
@@ -303,3 +304,134 @@ def test_python_cans_own_back_to_back_tests_pass_on_the_emulated_bus(tmp_path_fa
     finally:
         proc.terminate()
         proc.wait(timeout=10)
+
+
+def _raw(name: str) -> "socket.socket":
+    """A connection to the bus process that speaks its packets by hand, as a foreign or broken client would."""
+    import socket
+
+    from delta_hil.core.hub import address
+    sock = socket.socket(socket.AF_UNIX, socket.SOCK_SEQPACKET)
+    sock.connect(address(name))
+    sock.settimeout(2.0)
+    return sock
+
+
+def _transmit(t: float, can_id: int, flags: int = 0, dlc: int = 8, sent: float = 0.0) -> bytes:
+    from delta_hil.core.hub import SENT, record
+    return record(b"T", t, can_id, flags, dlc, bytes(dlc)) + SENT.pack(sent)
+
+
+def _exchange_works(name: str) -> None:
+    a = can.Bus(interface="emulated", channel=name, node="a")
+    b = can.Bus(interface="emulated", channel=name, node="b")
+    try:
+        a.send(_frame(0x123), timeout=1.0)
+        got = b.recv(2.0)
+        assert got is not None and got.arbitration_id == 0x123
+    finally:
+        a.shutdown()
+        b.shutdown()
+
+
+@pytest.mark.parametrize("packet, why", [
+    (b"Hx", "a hello that is not"), (b"H[1]", "a hello that is not"), (b"H{}", "a hello that is not"),
+    (b'H{"node": "a", "listen_only": "yes"}', "a hello that is not"),
+    (b'H{"node": "' + b"n" * 5000 + b'"}', "a hello of"), (b'H{"node": "a,b"}', "node name"),
+    (b"T" + bytes(30), "before the hello"), (b"Z", "before the hello"),
+])
+def test_a_client_that_breaks_the_protocol_is_told_why_and_closed_and_the_bus_serves_on(bus_name, packet, why):
+    sock = _raw(bus_name)
+    sock.send(packet)
+    reply = sock.recv(8192)
+    assert reply[:1] == b"E" and why in reply.decode(), reply
+    assert sock.recv(8192) == b""  # closed
+    sock.close()
+    _exchange_works(bus_name)
+
+
+def test_after_its_hello_a_short_packet_or_a_second_hello_closes_only_that_connection(bus_name):
+    for extra, why in ((b"T" + bytes(5), "a transmit packet of 6 bytes"), (b'H{"node": "again"}', "a second hello")):
+        sock = _raw(bus_name)
+        sock.send(b'H{"node": "raw"}')
+        assert sock.recv(8192)[:1] == b"W"
+        sock.send(extra)
+        reply = sock.recv(8192)
+        assert reply[:1] == b"E" and why in reply.decode(), reply
+        sock.close()
+    _exchange_works(bus_name)
+
+
+def test_frames_the_wire_cannot_carry_are_refused_and_counted_and_the_client_stays(tmp_path):
+    name = f"test-refuse-{os.getpid()}"
+    report = tmp_path / "bus.json"
+    proc = _start_bus(name, "--mode", "virtual", "--report", str(report))
+    try:
+        peer = can.Bus(interface="emulated", channel=name, node="peer")
+        sock = _raw(name)
+        sock.send(b'H{"node": "raw"}')
+        assert sock.recv(8192)[:1] == b"W"
+        from delta_hil.core.hub import RECORD
+        bad = [_transmit(0.0, 0x18FF50E5), _transmit(math.nan, 0x100), _transmit(math.inf, 0x100),
+               _transmit(-1.0, 0x100), _transmit(0.0, 0x100, dlc=9)]
+        sock.send(b"".join(bad))  # several transmit requests in one packet, as a lockstep client may send them
+        refused = b""
+        while len(refused) < RECORD * len(bad):
+            refused += sock.recv(8192)
+        assert [refused[k * RECORD:k * RECORD + 1] for k in range(len(bad))] == [b"c"] * len(bad)
+        sock.send(_transmit(0.001, 0x100))  # the same connection still sends
+        got = peer.recv(2.0)
+        assert got is not None and got.arbitration_id == 0x100
+        with pytest.raises(can.CanOperationError, match="does not fit an 11-bit identifier"):
+            peer.send(can.Message(arbitration_id=0x18FF50E5, is_extended_id=False, data=bytes(8), check=False))
+        with pytest.raises(can.CanOperationError, match="finite and >= 0"):
+            peer.send(can.Message(arbitration_id=0x100, is_extended_id=False, data=bytes(8), timestamp=math.nan))
+        sock.close()
+        peer.shutdown()
+    finally:
+        proc.terminate()
+        proc.wait(timeout=10)
+    rejected = json.loads(report.read_text())["nodes"]["raw"]["rejected"]
+    assert sum(rejected.values()) == len(bad) and any("11-bit" in why for why in rejected), rejected
+
+
+def test_a_client_that_never_reads_does_not_stall_the_bus_it_loses_frames_counted(tmp_path):
+    name = f"test-deaf-{os.getpid()}"
+    report = tmp_path / "bus.json"
+    proc = _start_bus(name, "--report", str(report))
+    try:
+        deaf = _raw(name)
+        deaf.send(b'H{"node": "deaf"}')
+        assert deaf.recv(8192)[:1] == b"W"  # and it never reads again
+        a = can.Bus(interface="emulated", channel=name, node="a")
+        b = can.Bus(interface="emulated", channel=name, node="b")
+        got = 0
+        for k in range(3000):  # far more than a socket buffer holds for the deaf client
+            a.send(_frame(0x100 + k % 16), timeout=1.0)
+            got += b.recv(1.0) is not None
+        assert got == 3000
+        for bus in (a, b):
+            bus.shutdown()
+        deaf.close()
+        proc.terminate()
+        assert proc.wait(timeout=5) == 0  # SIGTERM is obeyed: the bus never blocks on a client
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert json.loads(report.read_text())["nodes"]["deaf"]["rx_overflow"] > 0
+
+
+def test_a_send_time_from_another_clock_is_replaced_by_the_bus_reading_time(bus_name):
+    sock = _raw(bus_name)
+    sock.send(b'H{"node": "raw"}')
+    assert sock.recv(8192)[:1] == b"W"
+    peer = can.Bus(interface="emulated", channel=bus_name, node="peer")
+    try:
+        before = time.time()
+        sock.send(_transmit(0.0, 0x155, sent=1.0))  # 1970: decades of retries if the wire believed it
+        got = peer.recv(2.0)
+        assert got is not None and got.arbitration_id == 0x155 and got.timestamp >= before
+        _exchange_works(bus_name)
+    finally:
+        peer.shutdown()
+        sock.close()

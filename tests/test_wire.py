@@ -123,3 +123,80 @@ def test_a_disconnected_node_is_heard_by_nobody_and_background_load_shares_the_w
     loads = [e for e in events if e.kind == "deliver"]
     assert len(loads) == 100 and all("b" not in e.to for e in loads)  # the 101st, queued at 0.1 s, is still on the wire
     assert wire.busy_s == pytest.approx(100 * frame_bits(0x7F0, dlc=8, data=bytes(8)) * 1e-6)
+
+
+@pytest.fixture(params=[True, False], ids=["compiled", "interpreted"])
+def build(request):
+    """The wire module as compiled at install, and the same source interpreted."""
+    from delta_hil.core.compiled import load
+    return load(request.param, "delta_hil.core.wire")
+
+
+def _frame_string(can_id, extended, remote, dlc, data):
+    if extended:
+        s = "0" + f"{can_id >> 18:011b}" + "11" + f"{can_id & 0x3FFFF:018b}" + str(int(remote)) + "00"
+    else:
+        s = "0" + f"{can_id:011b}" + str(int(remote)) + "00"
+    return s + f"{dlc:04b}" + ("" if remote else "".join(f"{b:08b}" for b in data))
+
+
+def test_crc15_equals_anycrc_and_frame_lengths_the_reference_in_both_builds(build):
+    import anycrc
+    engine = anycrc.Model("CRC15-CAN")
+    rng = random.Random(11)
+    for _ in range(500):
+        ext, remote, dlc = rng.random() < 0.4, rng.random() < 0.1, rng.randrange(9)
+        can_id = rng.randrange(1 << (29 if ext else 11))
+        data = bytes(rng.randrange(256) for _ in range(0 if remote else dlc))
+        bits = _frame_string(can_id, ext, remote, dlc, data)
+        value = int(bits, 2)  # leading zero bits do not change a CRC that starts from 0
+        assert build.crc15(can_id, ext, remote, dlc, data) == engine.calc(value.to_bytes((len(bits) + 7) // 8, "big"))
+        assert build.frame_bits(can_id, ext, remote, dlc, data) == _reference_bits(can_id, ext, remote, dlc, data)
+
+
+def _scenario(wire_module, seed):
+    """A busy, faulty wire: four nodes (one listen-only), random frames, bit errors, a disconnect, background load."""
+    rng = random.Random(seed)
+    wire = wire_module.Wire(seed=seed)
+    for name in ("a", "b", "c"):
+        wire.attach(name)
+    wire.attach("log", listen_only=True)
+    wire.bit_errors.append(wire_module.BitErrors(p=0.05))
+    wire.add_load(0x7F0, 8, 2.5e-4, at=0.01, until=0.03)
+    trace, t = [], 0.0
+    for step in range(400):
+        t += rng.uniform(0, 2e-4)
+        node = rng.choice("abc")
+        ext = rng.random() < 0.3
+        can_id = rng.randrange(1 << (29 if ext else 11))
+        dlc = rng.randrange(9)
+        wire.submit(wire_module.WireFrame(node, can_id, ext, False, dlc, bytes(rng.randrange(256) for _ in range(dlc)), t))
+        wire.nodes["c"].connected = not (0.02 <= t < 0.03)
+        for e in wire.advance(t):
+            f = e.frame
+            trace.append((e.kind, e.t, e.to, e.error_id, e.error_data, e.bus_error, e.info,
+                          None if f is None else (f.node, f.can_id, f.extended, f.dlc, f.data, f.attempts),
+                          (e.end, e.bits, e.outcome, e.attempt, e.contenders, e.stub) if e.kind == "timeline" else None))
+    return trace, wire.counters(), wire.busy_s, wire.frames_ok
+
+
+def test_the_compiled_wire_gives_the_interpreted_wires_events_bit_errors_and_counters():
+    from delta_hil.core.compiled import load
+    fast, slow = (_scenario(load(c, "delta_hil.core.wire"), 3) for c in (True, False))
+    assert fast == slow
+    kinds = {e[0] for e in fast[0]}
+    assert {"deliver", "confirm", "error", "timeline"} <= kinds and fast[3] > 100  # the scenario exercised them
+
+
+def test_lockstep_run_takes_every_instant_while_a_client_frame_waits_and_not_for_background_load_alone(build):
+    wire = build.Wire()
+    wire.attach("a")
+    wire.attach("b")
+    wire.add_load(0x7F0, 8, 1e-3)
+    assert not wire.busy() and wire.run(64) == []  # the load alone does not run the clock on
+    wire.submit(build.WireFrame("a", 0x100, dlc=8, data=bytes(8), ready=0.005))
+    events = wire.run(64)
+    delivered = [e.frame.can_id for e in events if e.kind == "deliver"]
+    # the load's frames of 0, 1 .. 4 ms went first; at 5 ms both were ready and 0x100 won; the load's frame lost
+    # arbitration and was on the wire when 0x100 was done, so it went out; then only load is left: the run ends
+    assert delivered == [0x7F0] * 5 + [0x100, 0x7F0] and not wire.busy()

@@ -95,8 +95,9 @@ def tap_options(interface: Any, name: str) -> dict[str, Any]:
     """Bus options for a process that must see every frame but reads them in batches (the run's recorder, the
     checker): on ``udp_loopback`` room in the socket to catch up after a stall (8 MiB, capped by
     ``net.core.rmem_max``; the default 208 KiB holds about 0.1 s of the run's traffic), on the emulated wire a
-    node of its own named ``name`` that acknowledges frames, as a logging adapter does unless set to listen only."""
-    options: dict[str, dict[str, Any]] = {"udp_loopback": {"receive_buffer_bytes": 8 << 20}, "emulated": {"node": name}}
+    node of its own named ``name`` that acknowledges frames, as a logging adapter does unless set to listen only,
+    and takes them in batches of up to 5 ms (fewer wake-ups of the bus process on the nodes' critical path)."""
+    options: dict[str, dict[str, Any]] = {"udp_loopback": {"receive_buffer_bytes": 8 << 20}, "emulated": {"node": name, "rx_batch_ms": 5}}
     return options.get(str(interface), {})
 
 

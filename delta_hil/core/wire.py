@@ -38,32 +38,59 @@ Error events are reported in SocketCAN's error-frame layout
 (``linux/can/error.h``: class bits in the ID, controller status in data[1],
 protocol error type and location in data[2..3], the counters in data[6..7])
 so one handler serves this bus and a real one; bus errors (one per failed
-attempt: ACK, bit, stuff) are marked ``info["bus_error"]``, reported only to
+attempt: ACK, bit, stuff) are marked ``bus_error``, reported only to
 clients that ask, as Linux reports them only with ``berr-reporting on``,
 while state changes (warning, passive, bus-off, restarted) always are. Times are seconds on whatever
 clock the caller advances (wall clock in real time, simulated time in
 lockstep); the model itself knows no clock.
+
+Written in Cython's pure Python mode, as :mod:`delta_hil.core.kernel`:
+``pip install`` compiles this file (the frame's bit stream, CRC-15 and
+stuffing, arbitration and fault confinement in C, no interpreter per frame);
+the same file runs interpreted with ``DELTA_HIL_COMPILED=0`` or where the
+extension is missing (:mod:`delta_hil.core.compiled`). The CRC-15 is the
+standard's shift register, one bit at a time, fed with the stuffing in the
+same pass (a library call per frame would cost more than the whole frame's
+model); the tests check it against anycrc's CRC15-CAN and a second, separately
+written bit-string formulation.
 """
 from __future__ import annotations
 
+import array
 import math
 import random
 from collections import deque
-from dataclasses import dataclass, field
 
-import anycrc
+import cython
 
-__all__ = ["frame_bits", "stuff_count", "arbitration_key", "WireFrame", "WireEvent", "NodeState", "Wire",
-           "BitErrors", "ERR", "ERROR_FLAG_BITS"]
+__all__ = ["frame_bits", "crc15", "arbitration_key", "WireFrame", "WireEvent", "NodeState", "Wire", "BitErrors", "Load",
+           "ERR", "ERROR_FLAG_BITS", "TAIL_BITS", "RECOVERY_BITS", "COMPILED"]
 
-#: CRC-15 of classic CAN (polynomial 0x4599, initial value 0): leading zero bits do not change it
-_CRC15 = anycrc.Model("CRC15-CAN")
+#: True in the extension module, False where this source is interpreted
+COMPILED: bool = cython.compiled
+
 #: bits after the CRC field: CRC delimiter, ACK slot, ACK delimiter, EOF, interframe space
 TAIL_BITS = 1 + 1 + 1 + 7 + 3
 #: an error flag (6), its echo is not counted, the error delimiter (8) and the interframe space (3)
 ERROR_FLAG_BITS = 6 + 8 + 3
 #: recessive bit times a bus-off node must see before it is error-active again
 RECOVERY_BITS = 128 * 11
+_TAIL = cython.declare(cython.int, TAIL_BITS)  # the same as C constants
+_FLAG = cython.declare(cython.int, ERROR_FLAG_BITS)
+_RECOVERY = cython.declare(cython.int, RECOVERY_BITS)
+INF = cython.declare(cython.double, math.inf)
+#: CAN's CRC-15 generator x^15 + x^14 + x^10 + x^8 + x^7 + x^4 + x^3 + 1, without its x^15 term
+CRC15_POLY = cython.declare(cython.uint, 0x4599)
+
+# a node's error state and a transmission's outcome: C constants, named for Python below
+ACTIVE = cython.declare(cython.int, 0)
+PASSIVE = cython.declare(cython.int, 1)
+BUS_OFF = cython.declare(cython.int, 2)
+STATES = ("active", "passive", "bus_off")
+OK = cython.declare(cython.int, 0)
+BIT_ERROR = cython.declare(cython.int, 1)
+ACK_ERROR = cython.declare(cython.int, 2)
+OUTCOMES = ("ok", "bit_error", "ack_error")
 
 
 class ERR:
@@ -79,63 +106,149 @@ class ERR:
     DLC = 8
 
 
-def _bits(can_id: int, extended: bool, remote: bool, dlc: int, data: bytes) -> tuple[int, int]:
-    """The frame's bits SOF .. end of data as (value, length), most significant first (dominant = 0)."""
-    if extended:
-        fields = [(0, 1), (can_id >> 18, 11), (1, 1), (1, 1), (can_id & 0x3FFFF, 18), (int(remote), 1), (0, 1), (0, 1)]
-    else:
-        fields = [(0, 1), (can_id, 11), (int(remote), 1), (0, 1), (0, 1)]
-    fields.append((dlc, 4))
+# the error-frame bits the wire uses, as C constants
+_E_CRTL = cython.declare(cython.int, ERR.CRTL)
+_E_PROT = cython.declare(cython.int, ERR.PROT)
+_E_ACK = cython.declare(cython.int, ERR.ACK)
+_E_BUSOFF = cython.declare(cython.int, ERR.BUSOFF)
+_E_BUSERROR = cython.declare(cython.int, ERR.BUSERROR)
+_E_RESTARTED = cython.declare(cython.int, ERR.RESTARTED)
+_E_CNT = cython.declare(cython.int, ERR.CNT)
+_C_RX_WARNING = cython.declare(cython.int, ERR.CRTL_RX_WARNING)
+_C_TX_WARNING = cython.declare(cython.int, ERR.CRTL_TX_WARNING)
+_C_RX_PASSIVE = cython.declare(cython.int, ERR.CRTL_RX_PASSIVE)
+_C_TX_PASSIVE = cython.declare(cython.int, ERR.CRTL_TX_PASSIVE)
+_C_ACTIVE = cython.declare(cython.int, ERR.CRTL_ACTIVE)
+_P_BIT = cython.declare(cython.int, ERR.PROT_BIT)
+_P_STUFF = cython.declare(cython.int, ERR.PROT_STUFF)
+_P_TX = cython.declare(cython.int, ERR.PROT_TX)
+_P_LOC_ACK = cython.declare(cython.int, ERR.PROT_LOC_ACK)
+
+
+@cython.cclass
+class _Stream:
+    """A frame's bits fed most significant first: its length, its stuff bits and (while ``crc_on``) its CRC-15.
+    :meth:`feed` goes bit by bit (the standard's rules); :meth:`feed_byte` takes 8 bits at once through tables
+    that :meth:`feed` built."""
+
+    crc: cython.uint
+    last: cython.int  # the last bit on the wire (-1 before SOF)
+    run: cython.int  # how many equal bits end the stream (stuff bits included)
+    stuffed: cython.int
+    length: cython.int
+    crc_on: cython.bint
+
+    def __init__(self, state: cython.int = 0) -> None:
+        self.crc, self.stuffed, self.length, self.crc_on = 0, 0, 0, True
+        self.last, self.run = (-1, 0) if state == 0 else ((state - 1) // 4, (state - 1) % 4 + 1)
+
+    @cython.cfunc
+    @cython.inline
+    def state(self) -> cython.int:
+        """(last, run) as one of 9 numbers: 0 before SOF, else 1 + 4 last + run - 1."""
+        return 0 if self.last < 0 else 1 + 4 * self.last + self.run - 1
+
+    @cython.cfunc
+    def feed(self, value: cython.ulonglong, n: cython.int) -> cython.void:
+        i: cython.int
+        b: cython.int
+        for i in range(n - 1, -1, -1):
+            b = (value >> i) & 1
+            if self.crc_on:  # ISO 11898-1's CRC shift register
+                top: cython.int = (self.crc >> 14) & 1
+                self.crc = (self.crc << 1) & 0x7FFF
+                if b != top:
+                    self.crc ^= CRC15_POLY
+            if b == self.last:  # after five equal bits a complementary stuff bit, which counts in the next run
+                self.run += 1
+            else:
+                self.last, self.run = b, 1
+            if self.run == 5:
+                self.stuffed += 1
+                self.last, self.run = 1 - b, 1
+        self.length += n
+
+    @cython.cfunc
+    def feed_byte(self, byte: cython.uint) -> cython.void:
+        if self.crc_on:
+            self.crc = ((self.crc << 8) & 0x7FFF) ^ _CRC_TABLE[((self.crc >> 7) ^ byte) & 0xFF]
+        e: cython.uint = _STUFF_TABLE[self.state() * 256 + byte]
+        self.stuffed += e & 0xF
+        nxt: cython.int = e >> 4
+        self.last, self.run = (-1, 0) if nxt == 0 else ((nxt - 1) // 4, (nxt - 1) % 4 + 1)
+        self.length += 8
+
+
+def _tables() -> tuple[array.array, array.array]:
+    """Per byte: the CRC register after it from zero; per stuffing state and byte: stuff bits | state after << 4."""
+    crc, stuff = array.array("H", [0] * 256), array.array("H", [0] * (9 * 256))
+    for byte in range(256):
+        s = _Stream()
+        s.feed(byte, 8)
+        crc[byte] = s.crc
+        for state in range(9):
+            s = _Stream(state)
+            s.crc_on = False
+            s.feed(byte, 8)
+            stuff[state * 256 + byte] = s.stuffed | (s.state() << 4)
+    return crc, stuff
+
+
+_CRC_TABLE_A, _STUFF_TABLE_A = _tables()
+_CRC_TABLE = cython.declare(cython.ushort[:], _CRC_TABLE_A)
+_STUFF_TABLE = cython.declare(cython.ushort[:], _STUFF_TABLE_A)
+
+
+@cython.cfunc
+def _stream(can_id: cython.ulonglong, extended: cython.bint, remote: cython.bint, dlc: cython.int,
+            data: bytes) -> _Stream:
+    """The frame SOF .. end of data fed into a stream (its CRC computed, not yet appended)."""
+    s: _Stream = _Stream()
+    i: cython.Py_ssize_t
+    s.feed(0, 1)  # SOF
+    if extended:  # base ID, SRR and IDE (recessive), ID extension, RTR, r1, r0
+        s.feed(can_id >> 18, 11)
+        s.feed(3, 2)
+        s.feed(can_id & 0x3FFFF, 18)
+        s.feed(remote, 1)
+        s.feed(0, 2)
+    else:  # ID, RTR, IDE (dominant), r0
+        s.feed(can_id, 11)
+        s.feed(remote, 1)
+        s.feed(0, 2)
+    s.feed(dlc, 4)
     if not remote:
-        fields.append((int.from_bytes(data, "big"), 8 * len(data)))
-    value, length = 0, 0
-    for v, n in fields:
-        value, length = (value << n) | v, length + n
-    return value, length
+        for i in range(len(data)):
+            s.feed_byte(data[i])
+    return s
 
 
-def crc15(value: int, length: int) -> int:
-    """CAN's CRC-15 of a bit stream (value, length)."""
-    return int(_CRC15.calc(value.to_bytes((length + 7) // 8, "big")))
+@cython.ccall
+def crc15(can_id: cython.ulonglong, extended: cython.bint = False, remote: cython.bint = False, dlc: cython.int = 0,
+          data: bytes = b"") -> cython.uint:
+    """The CRC-15 of a classic frame's bits SOF .. end of data."""
+    return _stream(can_id, extended, remote, dlc, data).crc
 
 
-def _stuff_step(state: tuple[int, int], bits: int, n: int) -> tuple[int, tuple[int, int]]:
-    """Stuff bits among the n bits given (most significant first), from state (last bit, run length)."""
-    last, run = state
-    count = 0
-    for i in range(n - 1, -1, -1):
-        b = (bits >> i) & 1
-        if b == last:
-            run += 1
-        else:
-            last, run = b, 1
-        if run == 5:
-            count += 1
-            last, run = 1 - b, 1  # the stuff bit
-    return count, (last, run)
-
-
-#: per state (last bit, run length) and byte: (stuff bits, state after): frames are stuffed a byte at a time
-_STATES = [(-1, 0)] + [(b, r) for b in (0, 1) for r in range(1, 5)]
-_STUFF = {st: [_stuff_step(st, byte, 8) for byte in range(256)] for st in _STATES}
-
-
-def stuff_count(value: int, length: int) -> int:
-    """Stuff bits of a bit stream: after five equal bits a complementary one is inserted (and counts in the next run)."""
-    head = length % 8
-    count, state = _stuff_step((-1, 0), value >> (length - head), head)
-    for byte in (value & ((1 << (length - head)) - 1)).to_bytes((length - head) // 8, "big"):
-        n, state = _STUFF[state][byte]
-        count += n
-    return count
-
-
-def frame_bits(can_id: int, extended: bool = False, remote: bool = False, dlc: int = 0, data: bytes = b"") -> int:
+@cython.ccall
+def frame_bits(can_id: cython.ulonglong, extended: cython.bint = False, remote: cython.bint = False,
+               dlc: cython.int = 0, data: bytes = b"") -> cython.int:
     """Bits a classic frame occupies the bus for, interframe space included: stuffed SOF .. CRC, then 13 fixed bits."""
-    value, length = _bits(can_id, extended, remote, dlc, data)
-    crc = crc15(value, length)
-    value, length = (value << 15) | crc, length + 15
-    return length + stuff_count(value, length) + TAIL_BITS
+    s: _Stream = _stream(can_id, extended, remote, dlc, data)
+    crc: cython.uint = s.crc
+    s.crc_on = False
+    s.feed_byte(crc >> 7)
+    s.feed(crc & 0x7F, 7)
+    return s.length + s.stuffed + _TAIL
+
+
+@cython.cfunc
+@cython.inline
+def _key(can_id: cython.ulonglong, extended: cython.bint, remote: cython.bint) -> cython.ulonglong:
+    """:func:`arbitration_key` as one integer: the same order."""
+    if extended:
+        return ((can_id >> 18) << 21) | (1 << 20) | (1 << 19) | ((can_id & 0x3FFFF) << 1) | remote
+    return (can_id << 21) | (cython.cast(cython.ulonglong, remote) << 20)
 
 
 def arbitration_key(can_id: int, extended: bool, remote: bool) -> tuple[int, ...]:
@@ -147,75 +260,158 @@ def arbitration_key(can_id: int, extended: bool, remote: bool) -> tuple[int, ...
     return can_id, int(remote), 0, 0, 0
 
 
-@dataclass
+@cython.cclass
 class WireFrame:
-    """A frame waiting in a node's queue or on the wire."""
+    """A frame waiting in a node's queue or on the wire. ValueError when the ID does not fit its format, the DLC is
+    not 0-8 or a data frame's data is not DLC bytes long."""
 
-    node: str
-    can_id: int
-    extended: bool = False
-    remote: bool = False
-    dlc: int = 0
-    data: bytes = b""
-    ready: float = 0.0  # when it reached the node's queue [s]
-    attempts: int = 0
-    bits: int = 0
+    node = cython.declare(str, visibility="readonly")
+    can_id = cython.declare(cython.ulonglong, visibility="readonly")
+    extended = cython.declare(cython.bint, visibility="readonly")
+    remote = cython.declare(cython.bint, visibility="readonly")
+    dlc = cython.declare(cython.int, visibility="readonly")
+    data = cython.declare(bytes, visibility="readonly")
+    ready = cython.declare(cython.double, visibility="public")  # when it reached the node's queue [s]
+    attempts = cython.declare(cython.int, visibility="readonly")
+    bits = cython.declare(cython.int, visibility="readonly")  # on the wire when sent without error
+    won = cython.declare(cython.double, visibility="readonly")  # when its last attempt started [s]
+    key: cython.ulonglong
+    owner: NodeState  # the node whose queue it is in
 
-    def __post_init__(self) -> None:
-        self.bits = frame_bits(self.can_id, self.extended, self.remote, self.dlc, self.data)
+    def __init__(self, node: str, can_id: cython.longlong, extended: cython.bint = False, remote: cython.bint = False,
+                 dlc: cython.int = 0, data: bytes = b"", ready: cython.double = 0.0) -> None:
+        if not 0 <= can_id < ((1 << 29) if extended else (1 << 11)):
+            raise ValueError(f"CAN ID {can_id:#x} does not fit {'a 29' if extended else 'an 11'}-bit identifier")
+        if not 0 <= dlc <= 8 or (not remote and len(data) != dlc) or (remote and len(data) > 0):
+            raise ValueError(f"a classic {'remote' if remote else 'data'} frame has DLC 0-8 and "
+                             f"{'no data' if remote else 'DLC bytes of data'}; got DLC {dlc}, {len(data)} bytes")
+        self.node, self.can_id, self.extended, self.remote, self.dlc = node, can_id, extended, remote, dlc
+        self.data, self.ready, self.attempts, self.won = data, ready, 0, 0.0
+        self.bits = frame_bits(can_id, extended, remote, dlc, self.data)
+        self.key, self.owner = _key(can_id, extended, remote), None
 
 
-@dataclass
+@cython.cclass
 class WireEvent:
     """What happened on the wire: ``deliver`` (to ``to``), ``confirm`` (to the sender), ``error`` (a SocketCAN error
-    frame for ``to``), ``state`` (a node's new state), ``timeline`` (one transmission attempt)."""
+    frame for ``to``; ``bus_error`` for one failed attempt), ``state`` (a node's new state), ``timeline`` (one
+    transmission attempt, when the wire records them)."""
 
-    kind: str
-    t: float
-    frame: WireFrame | None = None
-    to: tuple[str, ...] = ()
-    error_id: int = 0
-    error_data: bytes = b""
-    info: dict = field(default_factory=dict)
+    kind = cython.declare(str, visibility="readonly")
+    t = cython.declare(cython.double, visibility="readonly")
+    frame = cython.declare(object, visibility="readonly")  # a WireFrame or None
+    to = cython.declare(tuple, visibility="readonly")
+    error_id = cython.declare(cython.int, visibility="readonly")
+    error_data = cython.declare(bytes, visibility="readonly")
+    bus_error = cython.declare(cython.bint, visibility="readonly")
+    info = cython.declare(object, visibility="readonly")  # a state event's dict (state, tec, rec), else None
+    # a timeline event: when the attempt ends [s], its bits on the wire, its outcome, which attempt of the frame it
+    # is, how many frames contended, whether it went out on a disconnected node's own stub of wire
+    end = cython.declare(cython.double, visibility="readonly")
+    bits = cython.declare(cython.int, visibility="readonly")
+    outcome = cython.declare(str, visibility="readonly")
+    attempt = cython.declare(cython.int, visibility="readonly")
+    contenders = cython.declare(cython.int, visibility="readonly")
+    stub = cython.declare(cython.bint, visibility="readonly")
 
 
-@dataclass
+@cython.cfunc
+def _event(kind: str, t: cython.double, frame: object, to: tuple, error_id: cython.int, error_data: bytes,
+           bus_error: cython.bint, info: object) -> WireEvent:
+    e: WireEvent = WireEvent.__new__(WireEvent)
+    e.kind, e.t, e.frame, e.to, e.error_id, e.error_data, e.bus_error = kind, t, frame, to, error_id, error_data, bus_error
+    e.info = info
+    return e
+
+
+@cython.cfunc
+def _attempt(t: cython.double, frame: WireFrame, end: cython.double, bits: cython.int, outcome: cython.int,
+             contenders: cython.int, stub: cython.bint) -> WireEvent:
+    e: WireEvent = _event("timeline", t, frame, (), 0, b"", False, None)
+    e.end, e.bits, e.outcome, e.attempt, e.contenders, e.stub = end, bits, OUTCOMES[outcome], frame.attempts, contenders, stub
+    return e
+
+
+@cython.cclass
 class NodeState:
-    """One controller on the bus: its queue, error counters and state."""
+    """One controller on the bus: its queue, error counters, state and statistics."""
 
-    name: str
-    listen_only: bool = False
-    connected: bool = True
-    queue: deque = field(default_factory=deque)
-    tec: int = 0
-    rec: int = 0
-    state: str = "active"  # active, passive, bus_off
-    bus_off_at: float = 0.0
-    stub_idle: float = 0.0  # a disconnected node's own wire stub is idle from here on
-    flags: int = 0  # the controller-status bits last reported
-    stats: dict = field(default_factory=lambda: {"tx": 0, "rx": 0, "tx_errors": 0, "rx_errors": 0, "ack_errors": 0,
-                                                  "arbitration_lost": 0, "bus_off": 0, "refused": 0,
-                                                  "rx_overflow": 0})
+    name = cython.declare(str, visibility="readonly")
+    listen_only = cython.declare(cython.bint, visibility="readonly")
+    connected = cython.declare(cython.bint, visibility="public")
+    queue = cython.declare(object, visibility="readonly")  # deque of WireFrame
+    head: WireFrame  # queue[0], or None when the queue is empty
+    only: tuple  # (name,): the receivers of an event for this node alone
+    attached: cython.bint  # False once it left the wire
+    load: cython.bint  # a background sender of the wire's own, not a client
+    tec = cython.declare(cython.int, visibility="readonly")
+    rec = cython.declare(cython.int, visibility="readonly")
+    bus_off_at = cython.declare(cython.double, visibility="readonly")
+    stub_idle: cython.double  # a disconnected node's own wire stub is idle from here on
+    flags: cython.int  # the controller-status bits last reported
+    code: cython.int  # ACTIVE, PASSIVE or BUS_OFF
+    n_tx: cython.longlong
+    n_rx: cython.longlong
+    n_tx_errors: cython.longlong
+    n_rx_errors: cython.longlong
+    n_ack_errors: cython.longlong
+    n_arbitration_lost: cython.longlong
+    n_bus_off: cython.longlong
+    n_refused: cython.longlong
+    n_rx_overflow: cython.longlong
+
+    def __init__(self, name: str, listen_only: bool = False) -> None:
+        self.name, self.listen_only, self.connected, self.queue = name, listen_only, True, deque()
+        self.head, self.attached, self.only, self.load = None, True, (name,), False
+        self.tec, self.rec, self.bus_off_at, self.stub_idle, self.flags, self.code = 0, 0, 0.0, 0.0, 0, ACTIVE
+        self.n_tx = self.n_rx = self.n_tx_errors = self.n_rx_errors = self.n_ack_errors = 0
+        self.n_arbitration_lost = self.n_bus_off = self.n_refused = self.n_rx_overflow = 0
+
+    @property
+    def state(self) -> str:
+        """``active``, ``passive`` or ``bus_off``."""
+        return STATES[self.code]
+
+    @property
+    def stats(self) -> dict[str, int]:
+        return {"tx": self.n_tx, "rx": self.n_rx, "tx_errors": self.n_tx_errors, "rx_errors": self.n_rx_errors,
+                "ack_errors": self.n_ack_errors, "arbitration_lost": self.n_arbitration_lost,
+                "bus_off": self.n_bus_off, "refused": self.n_refused, "rx_overflow": self.n_rx_overflow}
+
+    def overflowed(self) -> None:
+        """A frame for this node was lost because its client did not read (a controller's full RX FIFO)."""
+        self.n_rx_overflow += 1
 
     @property
     def acks(self) -> bool:
-        return self.connected and not self.listen_only and self.state != "bus_off"
+        return self.connected and not self.listen_only and self.code != BUS_OFF
+
+    @cython.cfunc
+    @cython.inline
+    def hears(self) -> cython.bint:
+        return self.connected and self.code != BUS_OFF
 
 
-@dataclass
+@cython.cclass
 class BitErrors:
     """Bit errors on the wire: probability ``p`` per transmission or the next ``burst`` transmissions, on frames of
     ``ids`` and senders ``nodes`` (all when empty), between ``at`` and ``until`` [s]."""
 
-    p: float = 0.0
-    burst: int = 0
-    ids: frozenset[int] = frozenset()
-    nodes: frozenset[str] = frozenset()
-    at: float = 0.0
-    until: float = math.inf
-    enabled: bool = True  # switched by a caller whose clock is not the wire's (the bus process: simulated time)
+    p = cython.declare(cython.double, visibility="public")
+    burst = cython.declare(cython.int, visibility="public")
+    ids = cython.declare(frozenset, visibility="public")
+    nodes = cython.declare(frozenset, visibility="public")
+    at = cython.declare(cython.double, visibility="public")
+    until = cython.declare(cython.double, visibility="public")
+    enabled = cython.declare(cython.bint, visibility="public")  # switched by a caller whose clock is not the wire's
 
-    def hits(self, frame: WireFrame, t: float, rng: random.Random) -> bool:
+    def __init__(self, p: float = 0.0, burst: int = 0, ids: frozenset[int] = frozenset(),
+                 nodes: frozenset[str] = frozenset(), at: float = 0.0, until: float = math.inf,
+                 enabled: bool = True) -> None:
+        self.p, self.burst, self.ids, self.nodes, self.at, self.until, self.enabled = p, burst, ids, nodes, at, until, enabled
+
+    @cython.ccall
+    def hits(self, frame: WireFrame, t: cython.double, rng: object) -> cython.bint:
         if not self.enabled or not (self.at <= t < self.until) or (self.ids and frame.can_id not in self.ids) or \
                 (self.nodes and frame.node not in self.nodes):
             return False
@@ -225,221 +421,372 @@ class BitErrors:
         return self.p > 0 and rng.random() < self.p
 
 
-class Wire:
-    """The bus: nodes, their queues, the frame on the wire; advanced by :meth:`advance` to a time, event by event."""
+@cython.cclass
+class Load:
+    """A background sender (a virtual node): a ``dlc``-byte frame of ``can_id`` every ``period`` s from ``next`` on,
+    until ``until``."""
 
-    def __init__(self, bitrate: int = 1_000_000, tx_queue: int = 10, restart_ms: float = 100.0, seed: int = 0) -> None:
-        if bitrate <= 0 or tx_queue < 1 or restart_ms < 0:
+    node = cython.declare(str, visibility="readonly")
+    can_id = cython.declare(cython.int, visibility="readonly")
+    dlc = cython.declare(cython.int, visibility="readonly")
+    period = cython.declare(cython.double, visibility="readonly")
+    next = cython.declare(cython.double, visibility="readonly")
+    until = cython.declare(cython.double, visibility="public")
+
+    def __init__(self, node: str, can_id: int, dlc: int, period: float, at: float, until: float) -> None:
+        self.node, self.can_id, self.dlc, self.period, self.next, self.until = node, can_id, dlc, period, at, until
+
+
+@cython.cclass
+class Wire:
+    """The bus: nodes, their queues, the frame on the wire; advanced by :meth:`advance` to a time, event by event.
+    ``timeline``: also one ``timeline`` event per transmission attempt."""
+
+    bit_time = cython.declare(cython.double, visibility="readonly")
+    tx_queue = cython.declare(cython.int, visibility="readonly")
+    restart_s = cython.declare(cython.double, visibility="readonly")
+    nodes = cython.declare(dict, visibility="readonly")
+    left = cython.declare(dict, visibility="readonly")  # nodes that detached
+    idle_at = cython.declare(cython.double, visibility="readonly")  # idle from here on (after the interframe space)
+    bit_errors = cython.declare(list, visibility="readonly")
+    stuck = cython.declare(list, visibility="readonly")  # stuck-dominant intervals (start, end) [s]
+    loads = cython.declare(list, visibility="readonly")  # background senders
+    rng = cython.declare(object, visibility="readonly")
+    busy_s = cython.declare(cython.double, visibility="readonly")  # every attempt's wire time, error flags included
+    frames_ok = cython.declare(cython.longlong, visibility="readonly")
+    timeline = cython.declare(cython.bint, visibility="public")
+    order: list  # the nodes in the order they attached
+    cur: WireFrame  # the frame on the wire, or None
+    cur_start: cython.double
+    cur_end: cython.double
+    cur_outcome: cython.int
+
+    def __init__(self, bitrate: int = 1_000_000, tx_queue: int = 10, restart_ms: float = 100.0, seed: int = 0,
+                 timeline: bool = True) -> None:
+        if not (bitrate > 0 and tx_queue >= 1 and restart_ms >= 0 and math.isfinite(restart_ms)):
             raise ValueError(f"bitrate must be > 0, tx_queue >= 1, restart_ms >= 0; got {bitrate}, {tx_queue}, {restart_ms}")
         self.bit_time = 1.0 / bitrate
-        self.tx_queue, self.restart_s = tx_queue, restart_ms * 1e-3
-        self.nodes: dict[str, NodeState] = {}
-        self.left: dict[str, NodeState] = {}  # nodes that detached
-        self.idle_at = 0.0  # the bus is idle from here on (after the last frame's interframe space)
-        self.current: tuple[WireFrame, float, float, str] | None = None  # (frame, start, end, outcome)
-        self.bit_errors: list[BitErrors] = []
-        self.stuck: list[tuple[float, float]] = []  # stuck-dominant intervals
-        self.loads: list[dict] = []  # background senders
+        self.tx_queue, self.restart_s, self.timeline = tx_queue, restart_ms * 1e-3, timeline
+        self.nodes, self.left, self.order = {}, {}, []
+        self.idle_at, self.busy_s, self.frames_ok = 0.0, 0.0, 0
+        self.cur, self.cur_start, self.cur_end, self.cur_outcome = None, 0.0, 0.0, OK
+        self.bit_errors, self.stuck, self.loads = [], [], []
         self.rng = random.Random(seed)
-        self.busy_s = 0.0  # wire time of every transmission attempt, error flags included
-        self.frames_ok = 0
+
+    @property
+    def current(self) -> tuple[WireFrame, float, float, str] | None:
+        """The frame on the wire: (frame, start, end, outcome), or None."""
+        return None if self.cur is None else (self.cur, self.cur_start, self.cur_end, OUTCOMES[self.cur_outcome])
 
     # -- nodes ------------------------------------------------------------
     def attach(self, name: str, listen_only: bool = False) -> NodeState:
-        self.nodes[name] = NodeState(name, listen_only)
-        return self.nodes[name]
+        self.detach(name)
+        node = NodeState(name, listen_only)
+        self.nodes[name] = node
+        self.order.append(node)
+        return node
 
     def detach(self, name: str) -> None:
         """The node leaves the wire (its counters stay in :meth:`counters`)."""
+        node: NodeState
         if name in self.nodes:
-            self.left[name] = self.nodes.pop(name)
+            node = self.nodes.pop(name)
+            node.attached = False
+            self.order.remove(node)
+            self.left[name] = node
 
-    def submit(self, frame: WireFrame) -> bool:
+    @cython.ccall
+    def submit(self, frame: WireFrame) -> cython.bint:
         """Queue a frame of ``frame.node`` (its ``ready`` time set); False when the node's queue is full."""
-        node = self.nodes[frame.node]
+        node: NodeState = self.nodes[frame.node]
         if len(node.queue) >= self.tx_queue:
-            node.stats["refused"] += 1
+            node.n_refused += 1
             return False
         node.queue.append(frame)
+        if node.head is None:
+            node.head = frame
+        frame.owner = node
         return True
 
-    def add_load(self, can_id: int, dlc: int, period_s: float, at: float = 0.0, until: float = math.inf) -> None:
+    def add_load(self, can_id: int, dlc: int, period_s: float, at: float = 0.0, until: float = math.inf) -> Load:
         """A background sender: a ``dlc``-byte frame of ``can_id`` every ``period_s`` from ``at`` to ``until``."""
-        name = f"load-{len(self.loads)}"
-        self.attach(name)
-        self.loads.append({"node": name, "id": can_id, "dlc": dlc, "period": period_s, "next": at, "until": until})
+        load = Load(f"load-{len(self.loads)}", can_id, dlc, period_s, at, until)
+        node: NodeState = self.attach(load.node)
+        node.load = True
+        self.loads.append(load)
+        return load
 
     # -- time -------------------------------------------------------------
-    def _transmitting(self) -> list[NodeState]:
-        return [n for n in self.nodes.values() if n.queue and n.state != "bus_off"]
-
-    def _arbitration_instant(self) -> float | None:
-        first = min((n.queue[0].ready for n in self.nodes.values() if n.queue and n.connected and n.state != "bus_off"),
-                    default=None)
-        if first is None:
-            return None
-        t = max(self.idle_at, first)
+    @cython.cfunc
+    def _stuck_until(self, t: cython.double) -> cython.double:
+        """t, or the end of the stuck-dominant interval t lies in."""
+        a: cython.double
+        b: cython.double
         for a, b in self.stuck:
             if a <= t < b:
                 t = b
         return t
 
-    def next_event(self) -> float | None:
-        """When something happens next without new input (None: nothing pending)."""
-        t = self.current[2] if self.current else self._arbitration_instant()
-        for n in self.nodes.values():
-            if n.state == "bus_off" and self.restart_s > 0:
-                r = n.bus_off_at + self.restart_s + RECOVERY_BITS * self.bit_time
-                t = r if t is None else min(t, r)
-            elif n.queue and not n.connected:
-                r = max(n.queue[0].ready, n.stub_idle)
-                t = r if t is None else min(t, r)
+    @cython.cfunc
+    def _arbitration_at(self) -> cython.double:
+        """When the next arbitration starts (inf: no frame waits)."""
+        n: NodeState
+        f: WireFrame
+        first: cython.double = INF
+        for n in self.order:
+            if n.head is not None and n.connected and n.code != BUS_OFF:
+                f = n.head
+                if f.ready < first:
+                    first = f.ready
+        if first == INF:
+            return first
+        return self._stuck_until(max(self.idle_at, first)) if self.stuck else max(self.idle_at, first)
+
+    @cython.cfunc
+    def _next(self) -> cython.double:
+        """When something happens next without new input (inf: nothing pending)."""
+        n: NodeState
+        f: WireFrame
+        ld: Load
+        t: cython.double = self.cur_end if self.cur is not None else self._arbitration_at()
+        for n in self.order:
+            if n.code == BUS_OFF:
+                if self.restart_s > 0:
+                    t = min(t, n.bus_off_at + self.restart_s + _RECOVERY * self.bit_time)
+            elif n.head is not None and not n.connected:
+                f = n.head
+                t = min(t, max(f.ready, n.stub_idle))
         for ld in self.loads:
-            if ld["next"] < ld["until"]:
-                t = ld["next"] if t is None else min(t, ld["next"])
+            if ld.next < ld.until:
+                t = min(t, ld.next)
         return t
 
-    def advance(self, t: float) -> list[WireEvent]:
-        """Everything that happens up to time t, in order."""
-        events: list[WireEvent] = []
+    def next_event(self) -> float | None:
+        """When something happens next without new input (None: nothing pending)."""
+        t: cython.double = self._next()
+        return None if t == INF else t
+
+    @cython.ccall
+    def advance(self, t: cython.double) -> list:
+        """Everything that happens up to time t, in order (a list of :class:`WireEvent`)."""
+        events: list = []
+        nxt: cython.double
         while True:
-            nxt = self.next_event()
-            if nxt is None or nxt > t:
+            nxt = self._next()
+            if nxt > t:  # inf included: nothing pending
                 return events
             self._step(nxt, events)
 
-    def finish_current(self) -> list[WireEvent]:
+    @cython.ccall
+    def busy(self) -> cython.bint:
+        """A frame is on the wire, or a node that is not background load has one queued."""
+        n: NodeState
+        if self.cur is not None:
+            return True
+        for n in self.order:
+            if n.head is not None and not n.load:
+                return True
+        return False
+
+    @cython.ccall
+    def run(self, limit: cython.int) -> list:
+        """Lockstep: up to ``limit`` event instants, as fast as they come, while a frame is on the wire or a node
+        that is not background load has one queued (background load alone does not run the clock on)."""
+        events: list = []
+        _i: cython.int
+        nxt: cython.double
+        for _i in range(limit):
+            if not self.busy():
+                return events
+            nxt = self._next()
+            if nxt == INF:
+                return events
+            while True:  # everything at that instant
+                self._step(nxt, events)
+                if self._next() > nxt:
+                    break
+        return events
+
+    def finish_current(self) -> list:
         """Complete the frame on the wire now (its outcome was decided when it started): its events carry its end
         time, and the next arbitration still waits for that time. Lets a caller hand deliveries out early."""
-        events: list[WireEvent] = []
-        if self.current:
+        events: list = []
+        if self.cur is not None:
             self._finish(events)
         return events
 
-    def _step(self, now: float, events: list[WireEvent]) -> None:
+    @cython.cfunc
+    def _step(self, now: cython.double, events: list) -> cython.void:
+        n: NodeState
+        f: WireFrame
+        ld: Load
         for ld in self.loads:
-            if ld["next"] <= now and ld["next"] < ld["until"]:
-                self.submit(WireFrame(ld["node"], ld["id"], dlc=ld["dlc"], data=bytes(ld["dlc"]), ready=ld["next"]))
-                ld["next"] += ld["period"]
-        for n in self.nodes.values():
-            if n.state == "bus_off" and self.restart_s > 0 and now >= n.bus_off_at + self.restart_s + RECOVERY_BITS * self.bit_time:
-                n.state, n.tec, n.rec = "active", 0, 0
-                self._status(n, now, events, ERR.RESTARTED)
-        for n in self._transmitting():
-            if not n.connected and max(n.queue[0].ready, n.stub_idle) <= now:
-                self._alone(n, max(n.queue[0].ready, n.stub_idle), events)
-        if self.current and self.current[2] <= now:
+            if ld.next <= now and ld.next < ld.until:
+                self.submit(WireFrame(ld.node, ld.can_id, dlc=ld.dlc, data=bytes(ld.dlc), ready=ld.next))
+                ld.next += ld.period
+        for n in self.order:
+            if n.code == BUS_OFF and self.restart_s > 0 and \
+                    now >= n.bus_off_at + self.restart_s + _RECOVERY * self.bit_time:
+                n.code, n.tec, n.rec = ACTIVE, 0, 0
+                self._status(n, now, events, _E_RESTARTED)
+        for n in self.order:
+            if n.head is not None and n.code != BUS_OFF and not n.connected:
+                f = n.head
+                if max(f.ready, n.stub_idle) <= now:
+                    self._alone(n, max(f.ready, n.stub_idle), events)
+        if self.cur is not None and self.cur_end <= now:
             self._finish(events)
             return
-        if self.current is None:
-            start = self._arbitration_instant()
-            if start is not None and start <= now:
+        if self.cur is None:
+            start: cython.double = self._arbitration_at()
+            if start <= now:
                 self._arbitrate(start, events)
 
-    def _alone(self, n: NodeState, start: float, events: list[WireEvent]) -> None:
+    @cython.cfunc
+    def _alone(self, n: NodeState, start: cython.double, events: list) -> cython.void:
         """A disconnected node transmits on its own stub of wire: nobody acknowledges, nobody hears it."""
-        frame = n.queue[0]
+        frame: WireFrame = n.head
         frame.attempts += 1
-        end = start + (frame.bits - TAIL_BITS + 2 + ERROR_FLAG_BITS) * self.bit_time
+        end: cython.double = start + (frame.bits - _TAIL + 2 + _FLAG) * self.bit_time
         n.stub_idle = end
-        events.append(WireEvent("timeline", start, frame, info={"end": end, "bits": frame.bits, "outcome": "ack_error",
-                                                                "attempt": frame.attempts, "contenders": 1, "stub": True}))
+        if self.timeline:
+            events.append(_attempt(start, frame, end, frame.bits, ACK_ERROR, 1, True))
         self._ack_error(n, frame, end, events)
-        self._status(n, end, events)
+        self._status(n, end, events, 0)
 
-    def _ack_error(self, tx: NodeState, frame: WireFrame, t: float, events: list[WireEvent]) -> None:
-        tx.stats["tx_errors"] += 1
-        tx.stats["ack_errors"] += 1
-        if tx.state != "passive":  # the error-passive transmitter's ACK-error exception
+    @cython.cfunc
+    def _ack_error(self, tx: NodeState, frame: WireFrame, t: cython.double, events: list) -> cython.void:
+        tx.n_tx_errors += 1
+        tx.n_ack_errors += 1
+        if tx.code != PASSIVE:  # the error-passive transmitter's ACK-error exception
             tx.tec += 8
-        events.append(WireEvent("error", t, frame, (tx.name,), ERR.ACK | ERR.PROT | ERR.BUSERROR | ERR.CNT,
-                                self._error_data(tx, prot=ERR.PROT_TX, loc=ERR.PROT_LOC_ACK), {"bus_error": True}))
+        events.append(_event("error", t, frame, tx.only, _E_ACK | _E_PROT | _E_BUSERROR | _E_CNT,
+                             _error_data(tx, _P_TX, _P_LOC_ACK, 0), True, None))
 
-    def _arbitrate(self, start: float, events: list[WireEvent]) -> None:
-        ready = [n for n in self._transmitting() if n.connected and n.queue[0].ready <= start]
-        winner = min(ready, key=lambda n: arbitration_key(n.queue[0].can_id, n.queue[0].extended, n.queue[0].remote))
-        for n in ready:
-            if n is not winner:
-                n.stats["arbitration_lost"] += 1
-        frame = winner.queue[0]
+    @cython.cfunc
+    def _arbitrate(self, start: cython.double, events: list) -> cython.void:
+        n: NodeState
+        winner: NodeState = None
+        f: WireFrame
+        contenders: cython.int = 0
+        for n in self.order:  # the connected nodes with a frame ready: the smallest key wins
+            if n.head is not None and n.code != BUS_OFF and n.connected:
+                f = n.head
+                if f.ready <= start:
+                    contenders += 1
+                    if winner is None or f.key < winner.head.key:
+                        winner = n
+        for n in self.order:
+            if n is not winner and n.head is not None and n.code != BUS_OFF and n.connected and n.head.ready <= start:
+                n.n_arbitration_lost += 1
+        frame: WireFrame = winner.head
         frame.attempts += 1
-        tb = self.bit_time
-        if any(a <= start < b for a, b in self.stuck):
-            outcome, bits = "bit_error", 1 + ERROR_FLAG_BITS
-        elif any(be.hits(frame, start, self.rng) for be in self.bit_errors):
-            outcome, bits = "bit_error", self.rng.randrange(1, frame.bits - TAIL_BITS) + ERROR_FLAG_BITS
-        elif not any(n.acks for n in self.nodes.values() if n is not winner):
-            outcome, bits = "ack_error", frame.bits - TAIL_BITS + 2 + ERROR_FLAG_BITS  # up to the ACK slot
+        frame.won = start
+        outcome: cython.int
+        bits: cython.int
+        if self.stuck and self._stuck_until(start) != start:
+            outcome, bits = BIT_ERROR, 1 + _FLAG
+        elif self.bit_errors and self._bit_error(frame, start):
+            outcome, bits = BIT_ERROR, self.rng.randrange(1, frame.bits - _TAIL) + _FLAG
+        elif not self._acknowledged(winner):
+            outcome, bits = ACK_ERROR, frame.bits - _TAIL + 2 + _FLAG  # up to the ACK slot
         else:
-            outcome, bits = "ok", frame.bits
-        self.current = (frame, start, start + bits * tb, outcome)
-        events.append(WireEvent("timeline", start, frame, info={
-            "end": start + bits * tb, "bits": bits, "outcome": outcome, "attempt": frame.attempts,
-            "contenders": len(ready)}))
+            outcome, bits = OK, frame.bits
+        self.cur, self.cur_start, self.cur_end, self.cur_outcome = frame, start, start + bits * self.bit_time, outcome
+        if self.timeline:
+            events.append(_attempt(start, frame, self.cur_end, bits, outcome, contenders, False))
 
-    def _finish(self, events: list[WireEvent]) -> None:
-        assert self.current is not None
-        frame, start, end, outcome = self.current
-        self.current = None
+    @cython.cfunc
+    def _bit_error(self, frame: WireFrame, t: cython.double) -> cython.bint:
+        be: BitErrors
+        for be in self.bit_errors:
+            if be.hits(frame, t, self.rng):
+                return True
+        return False
+
+    @cython.cfunc
+    def _acknowledged(self, tx: NodeState) -> cython.bint:
+        n: NodeState
+        for n in self.order:
+            if n is not tx and n.connected and not n.listen_only and n.code != BUS_OFF:
+                return True
+        return False
+
+    @cython.cfunc
+    def _finish(self, events: list) -> cython.void:
+        frame: WireFrame = self.cur
+        start: cython.double = self.cur_start
+        end: cython.double = self.cur_end
+        outcome: cython.int = self.cur_outcome
+        n: NodeState
+        self.cur = None
         self.idle_at = end
         self.busy_s += end - start
-        tx = self.nodes.get(frame.node)
-        if tx is None:  # its node left while the frame was on the wire
+        tx: NodeState = frame.owner
+        if not tx.attached:  # its node left while the frame was on the wire
             return
-        listeners = [n for n in self.nodes.values() if n is not tx and n.connected and n.state != "bus_off"]
-        if outcome == "ok":
+        listeners: list = [n for n in self.order if n is not tx and n.hears()]
+        if outcome == OK:
             tx.queue.popleft()
+            tx.head = tx.queue[0] if tx.queue else None
             self.frames_ok += 1
-            tx.stats["tx"] += 1
+            tx.n_tx += 1
             tx.tec = max(0, tx.tec - 1)
             for n in listeners:
-                n.stats["rx"] += 1
+                n.n_rx += 1
                 n.rec = n.rec - 1 if 0 < n.rec <= 127 else (127 if n.rec > 127 else 0)
-            events.append(WireEvent("deliver", end, frame, tuple(n.name for n in listeners)))
-            events.append(WireEvent("confirm", end, frame, (tx.name,)))
-            for n in (tx, *listeners):
-                self._status(n, end, events)
-            return
-        if outcome == "ack_error":
-            self._ack_error(tx, frame, end, events)
-        else:
-            tx.stats["tx_errors"] += 1
-            tx.tec += 8
-            events.append(WireEvent("error", end, frame, (tx.name,), ERR.PROT | ERR.BUSERROR | ERR.CNT,
-                                    self._error_data(tx, prot=ERR.PROT_BIT | ERR.PROT_TX), {"bus_error": True}))
+            events.append(_event("deliver", end, frame, tuple([n.name for n in listeners]), 0, b"", False, None))
+            events.append(_event("confirm", end, frame, tx.only, 0, b"", False, None))
+            self._status(tx, end, events, 0)
             for n in listeners:
-                n.stats["rx_errors"] += 1
-                n.rec += 1
-                events.append(WireEvent("error", end, frame, (n.name,), ERR.PROT | ERR.BUSERROR | ERR.CNT,
-                                        self._error_data(n, prot=ERR.PROT_STUFF), {"bus_error": True}))
-        for n in (tx, *(listeners if outcome == "bit_error" else ())):
-            self._status(n, end, events)
+                self._status(n, end, events, 0)
+            return
+        if outcome == ACK_ERROR:
+            self._ack_error(tx, frame, end, events)
+            self._status(tx, end, events, 0)
+            return
+        tx.n_tx_errors += 1
+        tx.tec += 8
+        events.append(_event("error", end, frame, tx.only, _E_PROT | _E_BUSERROR | _E_CNT,
+                             _error_data(tx, _P_BIT | _P_TX, 0, 0), True, None))
+        for n in listeners:
+            n.n_rx_errors += 1
+            n.rec += 1
+            events.append(_event("error", end, frame, n.only, _E_PROT | _E_BUSERROR | _E_CNT,
+                                 _error_data(n, _P_STUFF, 0, 0), True, None))
+        self._status(tx, end, events, 0)
+        for n in listeners:
+            self._status(n, end, events, 0)
 
     # -- fault confinement -------------------------------------------------
-    def _error_data(self, n: NodeState, prot: int = 0, loc: int = 0, crtl: int = 0) -> bytes:
-        return bytes([0, crtl, prot, loc, 0, 0, min(n.tec, 255), min(n.rec, 255)])
-
-    def _status(self, n: NodeState, t: float, events: list[WireEvent], extra: int = 0) -> None:
+    @cython.cfunc
+    def _status(self, n: NodeState, t: cython.double, events: list, extra: cython.int) -> cython.void:
         """Move a node between error-active, error-passive and bus-off; report changes as SocketCAN does."""
-        before = n.state
-        if n.tec > 255 and n.state != "bus_off":
-            n.state, n.bus_off_at = "bus_off", t
-            n.stats["bus_off"] += 1
-        elif n.state != "bus_off":
-            n.state = "passive" if n.tec >= 128 or n.rec >= 128 else "active"
-        flags = ((ERR.CRTL_TX_PASSIVE if n.tec >= 128 else ERR.CRTL_TX_WARNING if n.tec >= 96 else 0)
-                 | (ERR.CRTL_RX_PASSIVE if n.rec >= 128 else ERR.CRTL_RX_WARNING if n.rec >= 96 else 0))
-        if n.state == "bus_off" and before != "bus_off":
-            events.append(WireEvent("error", t, None, (n.name,), ERR.BUSOFF | ERR.CNT, self._error_data(n)))
+        before: cython.int = n.code
+        if n.tec > 255 and n.code != BUS_OFF:
+            n.code, n.bus_off_at = BUS_OFF, t
+            n.n_bus_off += 1
+        elif n.code != BUS_OFF:
+            n.code = PASSIVE if n.tec >= 128 or n.rec >= 128 else ACTIVE
+        flags: cython.int = ((_C_TX_PASSIVE if n.tec >= 128 else _C_TX_WARNING if n.tec >= 96 else 0)
+                             | (_C_RX_PASSIVE if n.rec >= 128 else _C_RX_WARNING if n.rec >= 96 else 0))
+        if n.code == BUS_OFF and before != BUS_OFF:
+            events.append(_event("error", t, None, n.only, _E_BUSOFF | _E_CNT, _error_data(n, 0, 0, 0), False, None))
         elif flags != n.flags or extra:
-            crtl = flags or (ERR.CRTL_ACTIVE if n.flags else 0)
-            events.append(WireEvent("error", t, None, (n.name,), ERR.CRTL | ERR.CNT | extra, self._error_data(n, crtl=crtl)))
+            crtl: cython.int = flags or (_C_ACTIVE if n.flags else 0)
+            events.append(_event("error", t, None, n.only, _E_CRTL | _E_CNT | extra, _error_data(n, 0, 0, crtl), False, None))
         n.flags = flags
-        if n.state != before:
-            events.append(WireEvent("state", t, None, (n.name,), info={"state": n.state, "tec": n.tec, "rec": n.rec}))
+        if n.code != before:
+            events.append(_event("state", t, None, n.only, 0, b"", False,
+                                 {"state": STATES[n.code], "tec": n.tec, "rec": n.rec}))
 
     def counters(self) -> dict[str, dict]:
         """Per node: state, counters and statistics."""
         return {n.name: {"state": n.state, "tec": n.tec, "rec": n.rec, "attached": n.name in self.nodes, **n.stats}
                 for n in (*self.left.values(), *self.nodes.values())}
 
+
+@cython.cfunc
+def _error_data(n: NodeState, prot: cython.int, loc: cython.int, crtl: cython.int) -> bytes:
+    """A SocketCAN error frame's data: controller status, protocol error type and location, the counters."""
+    return bytes([0, crtl, prot, loc, 0, 0, min(n.tec, 255), min(n.rec, 255)])

@@ -1,0 +1,493 @@
+"""The emulated bus process: its packets and its server (:class:`BusServer`), the wire's clients on one socket.
+
+:mod:`delta_hil.core.emulated` is the python-can side (the client, and the
+``delta-hil bus`` command that runs this server). The server owns a
+:class:`~delta_hil.core.wire.Wire`; each connection on its Unix socket in the
+abstract namespace is one node on the wire.
+
+Every byte a client sends is checked before it reaches the wire: a packet that
+breaks the protocol (a hello that is not the JSON object below, a second hello,
+a packet of an unknown kind or length) closes that connection with an ``E``
+packet saying why and a line on the bus's stderr; a well-formed frame the wire
+cannot carry (an ID that does not fit its format, a DLC above 8, a lockstep
+timestamp that is not finite or runs away) is refused with a ``c`` record and
+counted in the report under the client's node, and the client stays. The bus
+never waits for a client: it sends without blocking, and a client that does not
+read loses frames as a controller with a full receive FIFO (counted).
+
+Written in Cython's pure Python mode, as :mod:`delta_hil.core.wire`: compiled
+at install, the same file interpreted with ``DELTA_HIL_COMPILED=0``.
+"""
+from __future__ import annotations
+
+import json
+import math
+import select
+import socket
+import struct
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+import cython
+import numpy as np
+
+from .compiled import choose
+from .stats import Distribution
+
+_wire = choose("delta_hil.core.wire")  # compiled, or the same source interpreted
+BitErrors, Wire, WireFrame = _wire.BitErrors, _wire.Wire, _wire.WireFrame
+
+__all__ = ["BusServer", "address", "frame_error", "record", "DEFAULT_CHANNEL", "RECORD", "TRANSMIT", "FRAME", "SENT",
+           "RX_BUFFER", "EXT", "RTR", "ERR_FLAG", "STATE_NAMES", "COMPILED"]
+
+#: True in the extension module, False where this source is interpreted
+COMPILED: bool = cython.compiled
+
+# The packets on the bus process's socket (SOCK_SEQPACKET: one send, one packet). To the bus: ``H`` + a JSON hello
+# (once, first), ``T`` + a record + the sender's wall-clock send time (a frame to send). From the bus: ``W`` + a JSON
+# welcome (once), ``E`` + a line of text (why the bus closes this connection), and packets of one or more records
+# of RECORD bytes each: ``R`` a received frame, ``C`` the client's own frame sent (a transmit slot freed), ``c`` its
+# frame refused (a slot freed, nothing sent), ``S`` its error state changed (the state's number in the ID field).
+FRAME = struct.Struct("<dIBB8s")  # time [s], CAN ID, flags, DLC, data
+SENT = struct.Struct("<d")  # a transmit request's wall-clock send time [s], after the frame
+RECORD = 1 + FRAME.size
+TRANSMIT = RECORD + SENT.size
+HELLO_MAX = 1024  # bytes of a hello's JSON
+NAME_MAX = 64  # characters of a node's name
+BATCH = 128  # records in one packet from the bus (RECORD x BATCH stays under the clients' receive buffer)
+RX_BUFFER = 4096
+EXT, RTR, ERR_FLAG = 1, 2, 4  # a record's flags: extended ID, remote frame, error frame
+STATE_NAMES = ("active", "passive", "bus_off")
+DEFAULT_CHANNEL = "hil0"
+VIRTUAL_RETRIES = 64
+#: how long the bus holds a client's confirmations when no frame for it comes to take them along [s]
+CONFIRM_HOLD_S = 2e-3
+#: the longest a client may let the bus hold its records (``rx_batch_ms``: it reads in batches, as a logger) [ms]
+RX_BATCH_MAX_MS = 100
+#: real time: a send time older than this or in the future (another clock) is replaced by the bus's reading time
+SENT_WINDOW_S = 0.1
+#: lockstep: a frame stamped further than this ahead of the wire's time is refused (a clock that ran away)
+VIRTUAL_AHEAD_S = 10.0
+
+
+def address(channel: str) -> bytes:
+    """The bus process's socket: abstract namespace, never a file."""
+    return b"\0delta-hil/bus/" + str(channel).encode()
+
+
+def record(kind: bytes, t: float, can_id: int, flags: int, dlc: int, data: bytes) -> bytes:
+    return kind + FRAME.pack(t, can_id, flags, dlc, bytes(data).ljust(8, b"\0"))
+
+
+def frame_error(can_id: int, extended: bool, remote: bool, dlc: int, data_len: int) -> str:
+    """Why a classic frame cannot go on the wire ("" when it can)."""
+    if not 0 <= can_id < (1 << 29 if extended else 1 << 11):
+        return (f"arbitration_id {can_id:#x} does not fit {'a 29' if extended else 'an 11'}-bit identifier "
+                f"(accepted: 0..0x7FF, or 0..0x1FFFFFFF with is_extended_id=True)")
+    if not 0 <= dlc <= 8 or (not remote and data_len != dlc):
+        return f"a classic frame has DLC 0..8 and DLC bytes of data; got DLC {dlc} with {data_len} bytes"
+    return ""
+
+
+@cython.cclass
+class Client:
+    """One connection to the bus process: its node's name once it said hello, its clock (lockstep), the records
+    waiting to go to it, and what it sent that the bus refused."""
+
+    sock = cython.declare(object, visibility="readonly")
+    name = cython.declare(str, visibility="public")
+    clock = cython.declare(cython.double, visibility="public")  # lockstep: the end of the last frame it received [s]
+    berr = cython.declare(cython.bint, visibility="public")
+    out = cython.declare(list, visibility="public")
+    urgent = cython.declare(cython.bint, visibility="public")
+    held_since = cython.declare(cython.double, visibility="public")
+    own = cython.declare(cython.bint, visibility="public")
+    batch_s = cython.declare(cython.double, visibility="public")
+    refused = cython.declare(dict, visibility="readonly")
+
+    def __init__(self, sock: socket.socket) -> None:
+        self.sock, self.name, self.clock, self.berr = sock, "", 0.0, False
+        self.out = []  # records for this client, sent together when the wire's pass ends
+        self.urgent = False  # out holds a record the client waits for (a frame, a state, a refusal)
+        self.held_since = 0.0  # when the oldest record in out (confirmations only) was put there [wall s]
+        self.own = False  # it echoes its own frames (receive_own_messages): its confirmations are urgent
+        self.batch_s = 0.0  # it reads in batches: its records may wait this long (rx_batch_ms) [s]
+        self.refused = {}  # frames the bus did not put on the wire, by reason
+
+
+@cython.cclass
+class BusServer:
+    """The bus process: a :class:`Wire`, its clients, and what it measured."""
+
+    channel = cython.declare(str, visibility="readonly")
+    mode = cython.declare(str, visibility="readonly")
+    virtual: cython.bint
+    wire = cython.declare(object, visibility="readonly")
+    faults: list
+    fault_log: object
+    sim_time = cython.declare(cython.double, visibility="readonly")
+    bitrate = cython.declare(cython.longlong, visibility="readonly")
+    tx_queue: cython.int
+    listen = cython.declare(object, visibility="readonly")
+    fds: list
+    clients = cython.declare(dict, visibility="readonly")
+    by_name = cython.declare(dict, visibility="readonly")
+    left: dict
+    attempts: list
+    timeline: object
+    stopping = cython.declare(cython.bint, visibility="public")
+    frames = cython.declare(cython.longlong, visibility="readonly")
+    latency: object
+    arbitration: object
+    lat: list
+    arb: list
+    t0: cython.double
+
+    def __init__(self, channel: str = DEFAULT_CHANNEL, bitrate: int = 1_000_000, tx_queue: int = 10,
+                 restart_ms: float = 100.0, mode: str = "realtime", timeline: Path | None = None,
+                 faults: list[dict[str, Any]] | None = None, fault_log: Path | None = None, seed: int = 0) -> None:
+        if mode not in ("realtime", "virtual"):
+            raise ValueError(f"mode must be realtime or virtual, got {mode!r}")
+        self.channel, self.mode, self.virtual, self.tx_queue = channel, mode, mode == "virtual", tx_queue
+        self.wire = Wire(bitrate, tx_queue, restart_ms, seed, timeline=timeline is not None)
+        self.faults = [dict(f, active=False) for f in faults or []]
+        for f in self.faults:
+            if f["kind"] == "biterror":
+                f["obj"] = BitErrors(f.get("p", 0.0), f.get("burst", 0), frozenset(f.get("ids", ())),
+                                     frozenset(f.get("nodes", ())), enabled=False)
+                self.wire.bit_errors.append(f["obj"])
+        self.fault_log = open(fault_log, "a", buffering=1) if fault_log and self.faults else None  # noqa: SIM115
+        self.sim_time = 0.0  # the latest simulated time a sender stamped a frame with
+        self.bitrate = bitrate
+        self.listen = socket.socket(socket.AF_UNIX, socket.SOCK_SEQPACKET)
+        try:
+            self.listen.bind(address(channel))
+        except OSError:
+            self.listen.close()
+            raise OSError(f"an emulated CAN bus {channel!r} is already running") from None
+        self.listen.listen(64)
+        self.fds = [self.listen]  # for select(2): it sleeps to the microsecond (poll to 1 ms)
+        self.clients, self.by_name = {}, {}
+        self.left = {}  # clients that went (what the bus refused of them stays in the report)
+        self.attempts = []  # timeline events of this pass
+        self.timeline = open(timeline, "w") if timeline else None  # noqa: SIM115 - closed in close()
+        if self.timeline:
+            self.timeline.write("start_s,end_s,node,id,extended,remote,dlc,bits,attempt,outcome,contenders\n")
+        self.stopping = False
+        self.frames = 0
+        self.latency = Distribution()  # a frame's time from reaching the bus to its end of frame [s]
+        self.arbitration = Distribution()  # ... to winning arbitration (queueing behind others included) [s]
+        self.lat = []  # samples not yet in the distributions (added in blocks: cheap per frame)
+        self.arb = []
+        self.t0 = time.time()  # the start of a real-time run's elapsed time
+
+    # -- clients ------------------------------------------------------------
+    def _accept(self) -> None:
+        sock, _ = self.listen.accept()
+        self.clients[sock] = Client(sock)
+        self.fds.append(sock)
+
+    def _drop(self, c: Client, why: str = "") -> None:
+        """Close a connection (``why``: the protocol error it made, told to the client and printed)."""
+        if why:
+            print(f"delta-hil bus: closed the connection of {c.name or 'a client before its hello'}: {why}",
+                  file=sys.stderr, flush=True)
+            try:
+                c.sock.send(b"E" + why.encode()[:RX_BUFFER - 1], socket.MSG_DONTWAIT)
+            except OSError:
+                pass
+        if c.sock in self.clients:
+            self.fds.remove(c.sock)
+            del self.clients[c.sock]
+        c.sock.close()
+        if self.by_name.get(c.name) is c:
+            del self.by_name[c.name]
+            self.wire.detach(c.name)
+            self.left[c.name] = c
+
+    @cython.cfunc
+    def _read(self, c: Client) -> cython.void:
+        """Take in every packet the client has queued (a node's Feedback1 and Feedback2 come back to back: taken
+        in together, they reach the wire and their receivers in one pass)."""
+        flags: cython.int = 0
+        why: str
+        while c.sock in self.clients:
+            try:
+                packet = c.sock.recv(max(RX_BUFFER, TRANSMIT * self.tx_queue), flags)
+            except BlockingIOError:
+                return
+            except OSError:
+                packet = b""
+            if not packet:
+                self._drop(c)
+                return
+            why = self._packet(c, packet)
+            if why:
+                self._drop(c, why)
+                return
+            flags = socket.MSG_DONTWAIT
+
+    def _hello(self, c: Client, packet: bytes) -> str:
+        """A client's hello: attach its node to the wire. Returns the protocol error ("" when none)."""
+        if c.name:
+            return "a second hello on one connection (one connection is one node)"
+        if len(packet) > 1 + HELLO_MAX:
+            return f"a hello of {len(packet) - 1} bytes (accepted: a JSON object of at most {HELLO_MAX} bytes)"
+        try:
+            hello = json.loads(packet[1:])
+        except ValueError:
+            hello = None
+        keys = {"node": str, "listen_only": bool, "berr_reporting": bool, "receive_own_messages": bool,
+                "rx_batch_ms": (int, float)}
+        if not isinstance(hello, dict) or not isinstance(hello.get("node"), str) or \
+                any(k not in keys or not isinstance(v, keys[k]) for k, v in hello.items()) or \
+                not 0 <= hello.get("rx_batch_ms", 0) <= RX_BATCH_MAX_MS:
+            return ('a hello that is not {"node": NAME, "listen_only": BOOL, "berr_reporting": BOOL, '
+                    f'"receive_own_messages": BOOL, "rx_batch_ms": 0..{RX_BATCH_MAX_MS}}} '
+                    "(node required, the others optional)")
+        name = hello["node"]
+        if not name or len(name) > NAME_MAX or not name.isprintable() or "," in name:
+            return f"node name {name[:NAME_MAX]!r}: accepted 1-{NAME_MAX} printable characters without commas"
+        unique, n = name, 1
+        while unique in self.by_name:  # names are unique on the wire
+            n += 1
+            unique = f"{name}-{n}"
+        c.name, c.berr, c.own = unique, hello.get("berr_reporting", False), hello.get("receive_own_messages", False)
+        c.batch_s = hello.get("rx_batch_ms", 0) * 1e-3
+        self.by_name[c.name] = c
+        self.wire.attach(c.name, hello.get("listen_only", False))
+        try:
+            c.sock.send(b"W" + json.dumps({"node": c.name, "bitrate": self.bitrate, "tx_queue": self.tx_queue,
+                                           "mode": self.mode}).encode(), socket.MSG_DONTWAIT)
+        except OSError:
+            return "the welcome could not be sent"
+        return ""
+
+    @cython.cfunc
+    def _packet(self, c: Client, packet: bytes) -> str:
+        """One packet from a client. Returns the protocol error that closes its connection ("" when none); a
+        well-formed frame the wire cannot carry is refused (a ``c`` record) and counted, the client stays."""
+        kind = packet[:1]
+        if kind == b"H":
+            return self._hello(c, packet)
+        if kind != b"T" or not c.name:
+            return f"a packet {packet[:8]!r} {'before the hello' if not c.name else 'of an unknown kind'}"
+        at: cython.Py_ssize_t
+        n: cython.Py_ssize_t = len(packet)
+        step: cython.Py_ssize_t = TRANSMIT
+        ok: cython.bint = n % step == 0
+        for at in range(0, n, step):
+            ok = ok and packet[at] == packet[0]
+        if not ok:
+            return f"a transmit packet of {n} bytes (accepted: one or more requests of {TRANSMIT} bytes)"
+        for at in range(0, n, step):
+            self._transmit(c, packet, at)
+        return ""
+
+    @cython.cfunc
+    def _transmit(self, c: Client, packet: bytes, at: cython.Py_ssize_t) -> cython.void:
+        """One transmit request: onto the wire, or refused (a ``c`` record) and counted; the client stays."""
+        t: cython.double
+        ready: cython.double = 0.0
+        now: cython.double
+        sent: cython.double
+        t, can_id, flags, dlc, data = FRAME.unpack_from(packet, at + 1)
+        ext: cython.bint = flags & EXT
+        rtr: cython.bint = flags & RTR
+        why = frame_error(can_id, ext, rtr, dlc, dlc) or ("" if flags & ~(EXT | RTR) == 0 else
+                                                         "flags other than extended and remote")
+        if not self.virtual:  # queued when the client sent it (same host clock), not when this process woke
+            now = time.time()
+            sent = SENT.unpack_from(packet, at + RECORD)[0]
+            ready = sent if now - SENT_WINDOW_S <= sent <= now else now
+        elif not why:
+            if not (math.isfinite(t) and 0.0 <= t <= self.wire.idle_at + VIRTUAL_AHEAD_S):
+                why = f"timestamp {t} (accepted: 0 .. {VIRTUAL_AHEAD_S:g} s after the wire's time)"
+            ready = max(t, c.clock)
+        if why:
+            c.refused[why] = c.refused.get(why, 0) + 1
+            self._put(c, record(b"c", t if math.isfinite(t) else 0.0, can_id, flags, dlc, data), True)
+            return
+        self.sim_time = max(self.sim_time, t) if math.isfinite(t) else self.sim_time
+        if not self.wire.submit(WireFrame(c.name, can_id, ext, rtr, dlc, b"" if rtr else data[:dlc], ready)):
+            self._put(c, record(b"c", t, can_id, flags, dlc, data), True)  # the client counts its own queue
+
+    @cython.cfunc
+    def _flush(self) -> cython.double:
+        """Send each client the records of this pass, up to BATCH in a packet; a client that does not read loses
+        them, as a controller whose receive FIFO is full (counted), and the bus never waits for it.
+
+        Confirmations alone wait (a send would wake a client that waits for frames, not for them): they go with
+        the client's next frame, or when half its transmit queue's worth is held, or after CONFIRM_HOLD_S.
+        Returns how long the bus may sleep before held confirmations are due [s]."""
+        now: cython.double = time.time()
+        wait: cython.double = math.inf
+        hold: cython.double
+        full: cython.bint
+        c: Client
+        for c in [c for c in self.clients.values() if c.out]:
+            hold = c.batch_s or (0.0 if c.urgent else CONFIRM_HOLD_S)
+            full = len(c.out) >= (BATCH if c.batch_s else max(1, self.tx_queue // 2))
+            if now - c.held_since < hold and not full:
+                wait = min(wait, c.held_since + hold - now)
+                continue
+            c.urgent = False
+            while c.out:
+                chunk, c.out = c.out[:BATCH], c.out[BATCH:]
+                try:
+                    c.sock.send(b"".join(chunk), socket.MSG_DONTWAIT)
+                except BlockingIOError:
+                    node = self.wire.nodes.get(c.name)
+                    if node is not None:
+                        for _ in chunk:
+                            node.overflowed()
+                except OSError:
+                    self._drop(c)
+                    break
+        return wait
+
+    @cython.cfunc
+    def _put(self, c: Client, record: bytes, urgent: cython.bint) -> cython.void:
+        if not c.out:
+            c.held_since = time.time()
+        c.out.append(record)
+        c.urgent = c.urgent or urgent
+
+    @cython.cfunc
+    def _to(self, name: str, record: bytes) -> cython.void:
+        c: Client = self.by_name.get(name)
+        if c is not None:
+            self._put(c, record, True)
+
+    @cython.cfunc
+    def _dispatch(self, events: list) -> cython.void:
+        c: Client
+        t: cython.double
+        for e in events:
+            f = e.frame
+            t = e.t
+            if e.kind == "deliver" and f is not None:
+                self.frames += 1
+                self.lat.append(e.t - f.ready)
+                self.arb.append(f.won - f.ready)
+                if len(self.lat) >= 4096:
+                    self._flush_stats()
+                rec = record(b"R", e.t, f.can_id, (EXT if f.extended else 0) | (RTR if f.remote else 0), f.dlc, f.data)
+                for name in e.to:
+                    c = self.by_name.get(name)
+                    if c is not None:
+                        self._put(c, rec, True)
+                        if self.virtual:
+                            c.clock = max(c.clock, t)
+            elif e.kind == "confirm" and f is not None:  # the frame itself: a client may echo it (receive_own_messages)
+                c = self.by_name.get(f.node)
+                if c is not None:
+                    self._put(c, record(b"C", t, f.can_id, (EXT if f.extended else 0) | (RTR if f.remote else 0),
+                                        f.dlc, f.data), c.own)
+                    if self.virtual:
+                        c.clock = max(c.clock, t)
+            elif e.kind == "error":
+                for name in e.to:
+                    c = self.by_name.get(name)
+                    if c is not None and (not e.bus_error or c.berr):
+                        self._put(c, record(b"R", t, e.error_id, ERR_FLAG, 8, e.error_data), True)
+            elif e.kind == "state":
+                for name in e.to:
+                    self._to(name, record(b"S", t, STATE_NAMES.index(e.info["state"]), 0, 0, b""))
+            elif e.kind == "timeline" and self.timeline is not None:
+                self.attempts.append(e)  # written after the pass's records have gone out
+
+    @cython.cfunc
+    def _write_timeline(self) -> cython.void:
+        rows: list = []
+        if self.timeline is not None and self.attempts:
+            for e in self.attempts:
+                f = e.frame
+                rows.append(f"{e.t:.9f},{e.end:.9f},{f.node},{f.can_id},{int(f.extended)},{int(f.remote)},"
+                            f"{f.dlc},{e.bits},{e.attempt},{e.outcome},{e.contenders}\n")
+            self.timeline.write("".join(rows))
+        self.attempts = []
+
+    # -- the loop ------------------------------------------------------------
+    def _apply_faults(self) -> None:
+        """Start and end the wire's faults at the simulated time the senders stamp their frames with."""
+        t, now = self.sim_time, (time.time() if not self.virtual else self.wire.idle_at)
+        for f in self.faults:
+            active = f["at"] <= t < f["until"]
+            if f["kind"] == "disconnect" and f["node"] in self.wire.nodes:
+                self.wire.nodes[f["node"]].connected = not active
+            if active == f["active"]:
+                continue
+            f["active"] = active
+            if f["kind"] == "biterror":
+                f["obj"].enabled = active
+            elif f["kind"] == "busload" and active:
+                f["load"] = self.wire.add_load(f["id"], f["dlc"], 1.0 / f["rate"], at=now)
+            elif f["kind"] == "busload":
+                f["load"].until = now
+            if self.fault_log:
+                self.fault_log.write(json.dumps({"t_s": round(t, 6), "node": "bus", "fault": f["text"],
+                                                 "detail": "started" if active else "ended"}) + "\n")
+
+    @cython.cfunc
+    def _advance(self) -> cython.double:
+        """Run the wire; returns how long select may wait for clients [s]."""
+        if self.faults:
+            self._apply_faults()
+        if not self.virtual:  # a frame's events go out when it starts; clients hold them to its end
+            self._dispatch(self.wire.advance(time.time()) + self.wire.finish_current())
+            nxt = self.wire.next_event()
+            return 0.2 if nxt is None else min(0.2, max(0.0, nxt - time.time()))
+        # virtual time: as fast as the frames come, but a frame nobody acknowledges is retried only VIRTUAL_RETRIES
+        # times per millisecond of wall time, so a lone sender cannot run the clock away from its peers
+        self._dispatch(self.wire.run(VIRTUAL_RETRIES))
+        return 1e-3 if self.wire.busy() else 0.2
+
+    def serve(self, until: float = math.inf) -> None:
+        """Serve until :meth:`stop` (or SIGTERM/SIGINT through :func:`main`) or the wall clock reaches ``until``."""
+        timeout: cython.double
+        c: Client
+        while not self.stopping and time.time() < until:
+            timeout = self._advance()  # the wire's pass first, then its records go out
+            timeout = min(timeout, self._flush())
+            self._write_timeline()
+            for sock in select.select(self.fds, [], [], timeout)[0]:
+                if sock is self.listen:
+                    self._accept()
+                else:
+                    c = self.clients.get(sock)
+                    if c is not None:
+                        self._read(c)
+
+    def stop(self) -> None:
+        self.stopping = True
+
+    def _flush_stats(self) -> None:
+        self.latency.add(np.array(self.lat))
+        self.arbitration.add(np.array(self.arb))
+        self.lat, self.arb = [], []
+
+    def report(self) -> dict[str, Any]:
+        """What the bus measured: load, per-node counters and states, each frame's time on the way."""
+        self._flush_stats()
+        elapsed = (time.time() - self.t0) if not self.virtual else self.wire.idle_at
+        return {"channel": self.channel, "bitrate": self.bitrate, "mode": self.mode, "frames": self.frames,
+                "wire_busy_s": round(self.wire.busy_s, 6), "elapsed_s": round(elapsed, 6),
+                "load_pct": round(100.0 * self.wire.busy_s / elapsed, 2) if elapsed > 0 else None,
+                "frame_latency_us": self.latency.summary_us(), "arbitration_delay_us": self.arbitration.summary_us(),
+                "nodes": {name: {**counters, "rejected": dict(c.refused) if (c := self.by_name.get(name) or
+                                                                              self.left.get(name)) else {}}
+                          for name, counters in self.wire.counters().items()}}
+
+    def close(self) -> None:
+        for c in list(self.clients.values()):
+            c.sock.close()
+        self.listen.close()
+        if self.timeline:
+            self.timeline.close()
+        if self.fault_log:
+            self.fault_log.close()
+
+
