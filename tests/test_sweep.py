@@ -1,4 +1,5 @@
 """``delta-hil sweep``: points equal ``sim`` of their configuration on every engine, resume, failures as rows, refusals."""
+import os
 import csv
 import json
 import textwrap
@@ -270,3 +271,18 @@ def test_a_lockstep_sweep_over_the_loopback_bus_equals_the_sim_sweep(tmp_path):
     assert {r["status"] for r in rows["lockstep"]} == {"completed"}
     for s, h in zip(rows["sim"], rows["lockstep"]):
         assert all(s[f] == h[f] for f in FIGURES)
+
+
+def test_local_workers_get_single_threaded_blas_unless_the_user_chose(monkeypatch):
+    """A sweep's spawned workers inherit the environment the pool is made in: BLAS threads 1 (OpenBLAS's threads
+    would spin on the other cores), a value the user set stays, and this process's environment is restored."""
+    from concurrent.futures import ProcessPoolExecutor
+    from multiprocessing import get_context
+
+    from delta_hil.app.sweep import WORKER_ENV, _worker_env
+    monkeypatch.delenv("OPENBLAS_NUM_THREADS", raising=False)
+    monkeypatch.setenv("OMP_NUM_THREADS", "3")
+    with _worker_env(), ProcessPoolExecutor(1, mp_context=get_context("spawn")) as pool:
+        seen = pool.submit(os.getenv, "OPENBLAS_NUM_THREADS").result(), pool.submit(os.getenv, "OMP_NUM_THREADS").result()
+    assert seen == ("1", "3") and WORKER_ENV["OPENBLAS_NUM_THREADS"] == "1"
+    assert "OPENBLAS_NUM_THREADS" not in os.environ and os.environ["OMP_NUM_THREADS"] == "3"

@@ -38,6 +38,7 @@ runs end: a rerun skips the rows there, a crash loses only the runs in flight),
 """
 from __future__ import annotations
 
+import contextlib
 import csv
 import hashlib
 import itertools
@@ -625,10 +626,28 @@ def _engine(scheduler: str, workers: int):
     return _dask(scheduler) if scheduler else _local(workers)
 
 
+#: the environment of a local sweep's workers: BLAS single-threaded (one run per core is the parallelism; OpenBLAS's
+#: threads spin on the other cores after each of a run's small set-up solves: measured, 2 workers ran 120 points in
+#: 11.2 s with them and 6.6 s without, 1 worker in 10-11 s either way); a value the user set is kept
+WORKER_ENV = {"OPENBLAS_NUM_THREADS": "1", "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
+
+
+@contextlib.contextmanager
+def _worker_env() -> Iterator[None]:
+    """Spawned workers inherit :data:`WORKER_ENV` (this process's own BLAS, already loaded, is not changed)."""
+    added = {k: v for k, v in WORKER_ENV.items() if k not in os.environ}
+    os.environ.update(added)
+    try:
+        yield
+    finally:
+        for k in added:
+            os.environ.pop(k, None)
+
+
 def _local(workers: int):
     def run(tasks: list, job: Job, outcome: Outcome) -> Iterator[list[dict]]:
         # spawn: a worker starts clean (no copy of this process's threads), imports once and keeps its caches
-        with ProcessPoolExecutor(workers, mp_context=get_context("spawn")) as pool:
+        with _worker_env(), ProcessPoolExecutor(workers, mp_context=get_context("spawn")) as pool:
             futures = {pool.submit(run_task, t, job): len(t) for t in tasks}
             for fut in as_completed(futures):
                 try:
