@@ -62,8 +62,6 @@ EXT, RTR, ERR_FLAG = 1, 2, 4  # a record's flags: extended ID, remote frame, err
 STATE_NAMES = ("active", "passive", "bus_off")
 DEFAULT_CHANNEL = "hil0"
 VIRTUAL_RETRIES = 64
-#: how long the bus holds a client's confirmations when no frame for it comes to take them along [s]
-CONFIRM_HOLD_S = 2e-3
 #: the longest a client may let the bus hold its records (``rx_batch_ms``: it reads in batches, as a logger) [ms]
 RX_BATCH_MAX_MS = 100
 #: real time: a send time older than this or in the future (another clock) is replaced by the bus's reading time
@@ -101,18 +99,14 @@ class Client:
     clock = cython.declare(cython.double, visibility="public")  # lockstep: the end of the last frame it received [s]
     berr = cython.declare(cython.bint, visibility="public")
     out = cython.declare(list, visibility="public")
-    urgent = cython.declare(cython.bint, visibility="public")
     held_since = cython.declare(cython.double, visibility="public")
-    own = cython.declare(cython.bint, visibility="public")
     batch_s = cython.declare(cython.double, visibility="public")
     refused = cython.declare(dict, visibility="readonly")
 
     def __init__(self, sock: socket.socket) -> None:
         self.sock, self.name, self.clock, self.berr = sock, "", 0.0, False
         self.out = []  # records for this client, sent together when the wire's pass ends
-        self.urgent = False  # out holds a record the client waits for (a frame, a state, a refusal)
-        self.held_since = 0.0  # when the oldest record in out (confirmations only) was put there [wall s]
-        self.own = False  # it echoes its own frames (receive_own_messages): its confirmations are urgent
+        self.held_since = 0.0  # when the oldest record in out was put there [wall s]
         self.batch_s = 0.0  # it reads in batches: its records may wait this long (rx_batch_ms) [s]
         self.refused = {}  # frames the bus did not put on the wire, by reason
 
@@ -254,7 +248,7 @@ class BusServer:
         while unique in self.by_name:  # names are unique on the wire
             n += 1
             unique = f"{name}-{n}"
-        c.name, c.berr, c.own = unique, hello.get("berr_reporting", False), hello.get("receive_own_messages", False)
+        c.name, c.berr = unique, hello.get("berr_reporting", False)
         c.batch_s = hello.get("rx_batch_ms", 0) * 1e-3
         self.by_name[c.name] = c
         self.wire.attach(c.name, hello.get("listen_only", False))
@@ -308,32 +302,25 @@ class BusServer:
             ready = max(t, c.clock)
         if why:
             c.refused[why] = c.refused.get(why, 0) + 1
-            self._put(c, record(b"c", t if math.isfinite(t) else 0.0, can_id, flags, dlc, data), True)
+            self._put(c, record(b"c", t if math.isfinite(t) else 0.0, can_id, flags, dlc, data))
             return
         self.sim_time = max(self.sim_time, t) if math.isfinite(t) else self.sim_time
         if not self.wire.submit(WireFrame(c.name, can_id, ext, rtr, dlc, b"" if rtr else data[:dlc], ready)):
-            self._put(c, record(b"c", t, can_id, flags, dlc, data), True)  # the client counts its own queue
+            self._put(c, record(b"c", t, can_id, flags, dlc, data))  # the client counts its own queue
 
     @cython.cfunc
     def _flush(self) -> cython.double:
         """Send each client the records of this pass, up to BATCH in a packet; a client that does not read loses
         them, as a controller whose receive FIFO is full (counted), and the bus never waits for it.
-
-        Confirmations alone wait (a send would wake a client that waits for frames, not for them): they go with
-        the client's next frame, or when half its transmit queue's worth is held, or after CONFIRM_HOLD_S.
-        Returns how long the bus may sleep before held confirmations are due [s]."""
+        A client that reads in batches (``rx_batch_ms``) gets its records when they are that old or fill a packet.
+        Returns how long the bus may sleep before held records are due [s]."""
         now: cython.double = time.time()
         wait: cython.double = math.inf
-        hold: cython.double
-        full: cython.bint
         c: Client
         for c in [c for c in self.clients.values() if c.out]:
-            hold = c.batch_s or (0.0 if c.urgent else CONFIRM_HOLD_S)
-            full = len(c.out) >= (BATCH if c.batch_s else max(1, self.tx_queue // 2))
-            if now - c.held_since < hold and not full:
-                wait = min(wait, c.held_since + hold - now)
+            if now - c.held_since < c.batch_s and len(c.out) < BATCH:
+                wait = min(wait, c.held_since + c.batch_s - now)
                 continue
-            c.urgent = False
             while c.out:
                 chunk, c.out = c.out[:BATCH], c.out[BATCH:]
                 try:
@@ -349,17 +336,16 @@ class BusServer:
         return wait
 
     @cython.cfunc
-    def _put(self, c: Client, record: bytes, urgent: cython.bint) -> cython.void:
+    def _put(self, c: Client, record: bytes) -> cython.void:
         if not c.out:
             c.held_since = time.time()
         c.out.append(record)
-        c.urgent = c.urgent or urgent
 
     @cython.cfunc
     def _to(self, name: str, record: bytes) -> cython.void:
         c: Client = self.by_name.get(name)
         if c is not None:
-            self._put(c, record, True)
+            self._put(c, record)
 
     @cython.cfunc
     def _dispatch(self, events: list) -> cython.void:
@@ -378,21 +364,21 @@ class BusServer:
                 for name in e.to:
                     c = self.by_name.get(name)
                     if c is not None:
-                        self._put(c, rec, True)
+                        self._put(c, rec)
                         if self.virtual:
                             c.clock = max(c.clock, t)
             elif e.kind == "confirm" and f is not None:  # the frame itself: a client may echo it (receive_own_messages)
                 c = self.by_name.get(f.node)
                 if c is not None:
                     self._put(c, record(b"C", t, f.can_id, (EXT if f.extended else 0) | (RTR if f.remote else 0),
-                                        f.dlc, f.data), c.own)
+                                        f.dlc, f.data))
                     if self.virtual:
                         c.clock = max(c.clock, t)
             elif e.kind == "error":
                 for name in e.to:
                     c = self.by_name.get(name)
                     if c is not None and (not e.bus_error or c.berr):
-                        self._put(c, record(b"R", t, e.error_id, ERR_FLAG, 8, e.error_data), True)
+                        self._put(c, record(b"R", t, e.error_id, ERR_FLAG, 8, e.error_data))
             elif e.kind == "state":
                 for name in e.to:
                     self._to(name, record(b"S", t, STATE_NAMES.index(e.info["state"]), 0, 0, b""))

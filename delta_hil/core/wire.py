@@ -128,8 +128,8 @@ _P_LOC_ACK = cython.declare(cython.int, ERR.PROT_LOC_ACK)
 @cython.cclass
 class _Stream:
     """A frame's bits fed most significant first: its length, its stuff bits and (while ``crc_on``) its CRC-15.
-    :meth:`feed` goes bit by bit (the standard's rules); :meth:`feed_byte` takes 8 bits at once through tables
-    that :meth:`feed` built."""
+    :meth:`feed_bits` goes bit by bit (the standard's rules); :meth:`feed_byte` takes 8 bits at once through
+    tables that :meth:`feed_bits` built."""
 
     crc: cython.uint
     last: cython.int  # the last bit on the wire (-1 before SOF)
@@ -150,6 +150,16 @@ class _Stream:
 
     @cython.cfunc
     def feed(self, value: cython.ulonglong, n: cython.int) -> cython.void:
+        """n bits of value, most significant first: whole bytes through the tables once they exist."""
+        if _tables_built:
+            while n >= 8:
+                n -= 8
+                self.feed_byte((value >> n) & 0xFF)
+        self.feed_bits(value, n)
+
+    @cython.cfunc
+    def feed_bits(self, value: cython.ulonglong, n: cython.int) -> cython.void:
+        """n bits of value one at a time, by the standard's rules (the tables are built from this)."""
         i: cython.int
         b: cython.int
         for i in range(n - 1, -1, -1):
@@ -184,19 +194,21 @@ def _tables() -> tuple[array.array, array.array]:
     crc, stuff = array.array("H", [0] * 256), array.array("H", [0] * (9 * 256))
     for byte in range(256):
         s = _Stream()
-        s.feed(byte, 8)
+        s.feed_bits(byte, 8)
         crc[byte] = s.crc
         for state in range(9):
             s = _Stream(state)
             s.crc_on = False
-            s.feed(byte, 8)
+            s.feed_bits(byte, 8)
             stuff[state * 256 + byte] = s.stuffed | (s.state() << 4)
     return crc, stuff
 
 
+_tables_built = cython.declare(cython.bint, False)
 _CRC_TABLE_A, _STUFF_TABLE_A = _tables()
 _CRC_TABLE = cython.declare(cython.ushort[:], _CRC_TABLE_A)
 _STUFF_TABLE = cython.declare(cython.ushort[:], _STUFF_TABLE_A)
+_tables_built = True
 
 
 @cython.cfunc
@@ -237,8 +249,7 @@ def frame_bits(can_id: cython.ulonglong, extended: cython.bint = False, remote: 
     s: _Stream = _stream(can_id, extended, remote, dlc, data)
     crc: cython.uint = s.crc
     s.crc_on = False
-    s.feed_byte(crc >> 7)
-    s.feed(crc & 0x7F, 7)
+    s.feed(crc, 15)
     return s.length + s.stuffed + _TAIL
 
 
