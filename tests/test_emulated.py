@@ -435,3 +435,53 @@ def test_a_send_time_from_another_clock_is_replaced_by_the_bus_reading_time(bus_
     finally:
         peer.shutdown()
         sock.close()
+
+
+def test_a_run_refuses_an_own_wire_channel_another_bus_already_serves(tmp_path, capsys):
+    """Two runs given the same own-wire channel (-c run-...): the second would join the first one's bus."""
+    from delta_hil.app.cli import main
+
+    name = f"run-shared-{os.getpid()}"
+    proc = _start_bus(name)
+    try:
+        code = main(["run", "--bus", "emulated", "-c", name, "--duration", "1", "--out", str(tmp_path / "r"), "--no-plots"])
+    finally:
+        proc.terminate()
+        proc.wait(timeout=10)
+    assert code == 2 and f"the emulated bus channel '{name}' is already in use by another bus" in capsys.readouterr().err
+    assert not (tmp_path / "r").exists()
+
+
+@pytest.mark.hil
+@pytest.mark.slow
+def test_a_run_whose_bus_process_dies_names_it_as_the_reason_and_writes_its_results(tmp_path):
+    """SIGKILL to the run's own emulated bus mid-run: the run ends at once, its reason names the bus and the
+    signal (not the controller's misses), and the folder holds the report."""
+    import signal as signals
+    import threading
+
+    from delta_hil.app.cli import main
+
+    out = tmp_path / "killed"
+
+    def kill_the_bus() -> None:
+        marker = str(out / "bus_wire.json").encode()
+        for _ in range(400):
+            time.sleep(0.05)
+            for pid in os.listdir("/proc"):
+                try:
+                    cmd = open(f"/proc/{pid}/cmdline", "rb").read() if pid.isdigit() else b""
+                except OSError:
+                    continue
+                if marker in cmd and b"delta_hil.core.emulated" in cmd and (out / "controller.log").exists():
+                    time.sleep(1.0)  # the run is going
+                    os.kill(int(pid), signals.SIGKILL)
+                    return
+
+    killer = threading.Thread(target=kill_the_bus, daemon=True)
+    killer.start()
+    main(["run", "--bus", "emulated", "--duration", "20", "--out", str(out), "--no-plots"])
+    killer.join(timeout=1)
+    report = json.loads((out / "report.json").read_text())
+    assert "the emulated bus process died (signal 9)" in report["reason"], report.get("reason")
+    assert report["status"] != "completed"

@@ -299,7 +299,7 @@ def launch(cfg: Config, spec: RunSpec, faults: list[FaultSpec], folder: RunFolde
                 procs[name] = subprocess.Popen([sys.executable, "-P", "-m", module, *common, "--config", str(configs[name])],
                                                stdout=log, stderr=subprocess.STDOUT,
                                                stdin=subprocess.DEVNULL, env=_node_env())
-        aborted = _supervise(procs, tap, duration, cfg.timing.sample_time_s)
+        aborted = _supervise(procs, tap, duration, cfg.timing.sample_time_s, wire)
     except KeyboardInterrupt:
         aborted, stopped_by = "interrupted (Ctrl-C)", signal.SIGINT
     except _Terminated:
@@ -347,6 +347,13 @@ def _start_wire(bus_config: dict[str, Any], spec: RunSpec, out: Path, faults: li
     lockstep, the wall clock in real time; its timeline, report and the wire's faults go into the run folder."""
     if not _own_wire(bus_config):
         return None  # -i emulated -c NAME: a bus somebody started (delta-hil bus)
+    try:  # the run's own wire, on a channel another bus already serves, would join that bus and its run
+        open_bus(bus_config, node="startup-probe", listen_only=True).shutdown()
+    except BusError:
+        pass
+    else:
+        raise BusError(f"the emulated bus channel {bus_config['channel']!r} is already in use by another bus "
+                       "(another run's?); leave out -c for a channel of the run's own")
     wire_faults = [{"kind": f.kind, "text": f.text, "at": f.at, "until": f.at + f.duration if math.isfinite(f.duration) else 1e18,
                     "p": f.p if f.kind == "biterror" else 0.0, "burst": f.extra.get("burst", 0),
                     "ids": [codec.db.get_message_by_name(f.msg).frame_id] if f.msg else [],
@@ -366,9 +373,11 @@ def _start_wire(bus_config: dict[str, Any], spec: RunSpec, out: Path, faults: li
     while time.perf_counter() < deadline and proc.poll() is None:
         try:
             open_bus(bus_config, node="startup-probe", listen_only=True).shutdown()
-            return proc
         except BusError:
             time.sleep(0.05)
+            continue
+        if proc.poll() is None:  # the bus that answered is this run's
+            return proc
     proc.kill()
     raise BusError(f"the emulated CAN bus did not start (see {out / 'bus.log'})")
 
@@ -412,11 +421,13 @@ def _not_in_log(recorded: Counter, *nodes: dict[str, Any]) -> dict[str, int]:
     return {name: n - recorded.get(name, 0) for name, n in sorted(sent.items()) if n > recorded.get(name, 0)}
 
 
-def _supervise(procs: dict[str, subprocess.Popen], tap: _Tap, duration: float, Ts: float) -> str:
+def _supervise(procs: dict[str, subprocess.Popen], tap: _Tap, duration: float, Ts: float,
+               wire: subprocess.Popen | None = None) -> str:
     """Wait for both nodes, printing progress; returns why the run was cut short ('' if it was not).
 
     A dead controller is the plant's business (its watchdog takes it to the safe state and
     it finishes the run); a dead plant ends the run after the controller had 3 s to notice.
+    The run's own emulated bus (``wire``) dying ends the run at once: the nodes have no bus left.
     """
     progress = _Progress(duration, Ts)
     try:
@@ -424,6 +435,9 @@ def _supervise(procs: dict[str, subprocess.Popen], tap: _Tap, duration: float, T
             codes = {n: p.poll() for n, p in procs.items()}
             if all(c is not None for c in codes.values()):
                 return ""
+            if wire is not None and (code := wire.poll()) is not None:
+                how = f"signal {-code}" if code < 0 else f"exit status {code}"
+                return f"the emulated bus process died ({how}) at t = {tap.sim_time:.2f} s (see bus.log)"
             if codes["plant"] not in (None, 0) and codes["controller"] is None:
                 try:
                     procs["controller"].wait(timeout=3.0)
