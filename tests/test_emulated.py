@@ -485,3 +485,12 @@ def test_a_run_whose_bus_process_dies_names_it_as_the_reason_and_writes_its_resu
     report = json.loads((out / "report.json").read_text())
     assert "the emulated bus process died (signal 9)" in report["reason"], report.get("reason")
     assert report["status"] != "completed"
+
+
+@pytest.mark.parametrize("bitrate", ["-5", "0", "2000000"])
+def test_a_bitrate_outside_classic_can_is_refused_before_anything_starts(tmp_path, capsys, bitrate):
+    from delta_hil.app.cli import main
+
+    assert main(["run", "--bus", "emulated", "--bitrate", bitrate, "--out", str(tmp_path / "r"), "--duration", "1"]) == 2
+    assert f"--bitrate {bitrate}: accepted 1..1000000 bit/s" in capsys.readouterr().err
+    assert not (tmp_path / "r").exists()

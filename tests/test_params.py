@@ -126,3 +126,13 @@ def test_a_watchdog_as_long_as_the_command_tick_wrap_is_refused_by_the_run_and_b
     node = subprocess.run([sys.executable, "-m", "plant_emulator", "--bus", "loopback", "--config", str(cfg),
                            "--out", str(tmp_path / "p")], capture_output=True, text=True, timeout=60)
     assert node.returncode == 2 and "Command tick's wrap" in node.stderr and "Traceback" not in node.stderr
+
+
+def test_a_config_with_a_byte_order_mark_is_named_as_such(tmp_path):
+    from delta_hil.core.params import ConfigError, read_toml
+    path = tmp_path / "bom.toml"
+    path.write_bytes(b"\xef\xbb\xbf[controller]\nlaw = \"pd\"\n")
+    with pytest.raises(ConfigError, match="byte-order mark"):
+        read_toml(path, "configuration")
+    path.write_bytes(b"[controller]\nlaw = \"pd\"\n")
+    assert read_toml(path, "configuration") == {"controller": {"law": "pd"}}

@@ -27,6 +27,8 @@ from .loopback import DEFAULT_GROUP
 __all__ = ["BusError", "add_bus_options", "resolve_bus", "open_bus", "tap_options", "vcan_is_up"]
 
 BITRATE = 1_000_000
+#: the largest nominal bitrate (classic CAN, ISO 11898-1) and CAN FD data bitrate accepted [bit/s]
+MAX_BITRATE = {"bitrate": 1_000_000, "data_bitrate": 16_000_000}
 
 
 class BusError(RuntimeError):
@@ -64,6 +66,13 @@ def resolve_bus(args: argparse.Namespace, fresh_loopback_port: bool = False,
     ``bus`` (what the launcher chose for both nodes) and python-can's configuration, in that order."""
     explicit = {k: getattr(args, k) for k in ("interface", "channel", "bitrate", "fd", "data_bitrate", "timing") if k in args}
     explicit.update(getattr(args, "bus_kwargs", {}) or {})
+    for key in ("bitrate", "data_bitrate"):
+        value = explicit.get(key)
+        if isinstance(value, str) and value.strip().isdigit():  # from --bus-kwargs or a config file
+            value = explicit[key] = int(value)
+        if value is not None and not (type(value) is int and 0 < value <= MAX_BITRATE[key]):
+            raise BusError(f"--{key.replace('_', '-')} {value}: accepted 1..{MAX_BITRATE[key]} bit/s "
+                           f"({'classic CAN runs at most at 1 Mbit/s' if key == 'bitrate' else 'CAN FD data phase'})")
     if "interface" in explicit:
         return explicit, "as given on the command line"
     if from_spec:

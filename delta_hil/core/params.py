@@ -458,7 +458,11 @@ def read_toml(path: str | Path, what: str) -> dict[str, Any]:
     """A TOML file as a dict; ConfigError (one line naming ``what`` and the file) when it is missing or invalid."""
     p = Path(path)
     try:
-        return tomllib.loads(p.read_text())
+        text = p.read_text(encoding="utf-8")
+        if text.startswith("\ufeff"):
+            raise ConfigError(f"{what} {p} starts with a UTF-8 byte-order mark (BOM), which TOML does not allow: "
+                              "save it as UTF-8 without a BOM")
+        return tomllib.loads(text)
     except FileNotFoundError:
         raise ConfigError(f"{what} {p} does not exist") from None
     except (OSError, UnicodeDecodeError) as exc:
