@@ -221,6 +221,7 @@ class ControllerNode(Node):
         self._send_status("finished" if self.status == RunStatus.COMPLETED else "fault")
         self.rows.close()
         self.write_results({"ticks": self.ctl.tick, "skipped_backlog": self.skipped_backlog, "fault": self.ctl.fault,
+                            "rows_error": self.rows.error, "rows_lost": self.rows.rows_lost,
                             "reference_waits": self.ctl.reference.waits,
                             "fault_code": self.ctl.fault_code,
                             "stale_feedback": self.stale, "b0": list(self.ctl.b0), "law": self.ctl.law,

@@ -331,7 +331,7 @@ class PlantNode(Node):
         wall = self.clock.elapsed()
         self.rows.close()
         self.write_results({
-            "mode": self.mode, "ticks": int(k),
+            "mode": self.mode, "ticks": int(k), "rows_error": self.rows.error, "rows_lost": self.rows.rows_lost,
             "ticks_planned": self.ticks, "wall_s": wall, "missed_commands": self.missed,
             "late_commands": self.late_commands, "max_constraint_drift_m": self.plant.max_drift_m,
             "command_deadline_s": self.spec.command_deadline_s,

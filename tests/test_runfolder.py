@@ -68,3 +68,105 @@ def test_a_run_that_cannot_produce_a_figure_is_refused(argv, words, tmp_path, ca
     assert main([*argv, "--out", str(tmp_path / "r")]) == 2
     err = capsys.readouterr().err.strip()
     assert words in err and "\n" not in err and not (tmp_path / "r").exists()
+
+
+def test_a_run_that_would_not_fit_on_its_disk_is_refused_with_the_figures(tmp_path, monkeypatch, capsys):
+    import shutil as shutil_module
+
+    from delta_hil.app.cli import main
+
+    real = shutil_module.disk_usage
+    monkeypatch.setattr(shutil_module, "disk_usage", lambda p: real(p)._replace(free=5_000_000))
+    assert main(["sim", "--duration", "15", "--out", str(tmp_path / "s")]) == 2
+    err = capsys.readouterr().err
+    assert "a 15 s sim needs about 32 MB" in err and "and 5 MB are free there" in err
+    assert main(["run", "--duration", "999999", "--out", str(tmp_path / "r")]) == 2
+    assert "a 999999 s run needs about 2000018 MB" in capsys.readouterr().err
+    assert not (tmp_path / "s").exists() and not (tmp_path / "r").exists()
+
+
+def test_a_full_disk_while_writing_gives_a_report_that_says_so_and_no_torn_file(tmp_path, monkeypatch):
+    """telemetry.csv fails half way (ENOSPC): no telemetry.csv and no temporary file are left, report.json is
+    whole and its status says what was not written; when report.json itself cannot be written, one line."""
+    import errno
+
+    from delta_hil.app import experiment
+    from delta_hil.app.runfolder import WriteError
+    from delta_hil.core.params import Config
+
+    result = experiment.simulate(Config(), 0.2)
+    report = experiment.summarise(result)
+
+    def full(source, path):
+        path.write_text("t_s,theta")  # the part that fitted
+        raise OSError(errno.ENOSPC, "No space left on device")
+
+    monkeypatch.setattr(experiment, "write_csv", full)
+    files = experiment.write_run(tmp_path / "a", result, dict(report), plots=False)
+    written = json.loads((tmp_path / "a" / "report.json").read_text())
+    assert written["status"] == "write_error" and written["run_status"] == "completed"
+    assert written["reason"] == "not written: telemetry.csv (No space left on device)"
+    assert sorted(p.name for p in (tmp_path / "a").iterdir()) == ["report.json"] and files == [tmp_path / "a" / "report.json"]
+
+    def no_report(path, text):
+        raise OSError(errno.ENOSPC, "No space left on device")
+
+    monkeypatch.setattr(experiment, "write_atomic", no_report)
+    with pytest.raises(WriteError, match=r"report.json could not be written \(No space left on device\); telemetry.csv failed"):
+        experiment.write_run(tmp_path / "b", result, dict(report), plots=False)
+
+
+def test_write_atomic_leaves_the_old_file_when_the_new_one_does_not_fit(tmp_path, monkeypatch):
+    import errno
+    import os as os_module
+
+    from delta_hil.app.runfolder import write_atomic
+    target = tmp_path / "report.json"
+    write_atomic(target, "old")
+
+    def fail(fd):
+        raise OSError(errno.ENOSPC, "No space left on device")
+
+    monkeypatch.setattr(os_module, "fsync", fail)
+    with pytest.raises(OSError):
+        write_atomic(target, "new")
+    assert target.read_text() == "old" and sorted(p.name for p in tmp_path.iterdir()) == ["report.json"]
+
+
+@pytest.fixture
+def small_disk(tmp_path):
+    """A 1 MB tmpfs of the test's own (needs the right to mount: root in CI's VM and here; skipped elsewhere)."""
+    import subprocess
+    mnt = tmp_path / "disk"
+    mnt.mkdir()
+    if subprocess.run(["mount", "-t", "tmpfs", "-o", "size=1m", "tmpfs", str(mnt)], capture_output=True).returncode:
+        pytest.skip("cannot mount a tmpfs here")
+    yield mnt
+    subprocess.run(["umount", "-l", str(mnt)], check=False)
+
+
+@pytest.mark.hil
+@pytest.mark.slow
+def test_a_run_that_fills_its_disk_ends_with_one_line_and_no_torn_result_files(small_disk, monkeypatch, capsys):
+    """The issue's case: a 1 MB disk, the space check bypassed, a lockstep run. The nodes' row writers stop (the
+    run goes on to its end), no result file is left torn: each is whole or absent, and the command says in one
+    line what could not be written."""
+    from delta_hil.app.cli import main
+    from delta_hil.app.runfolder import RunFolder
+
+    monkeypatch.setattr(RunFolder, "check_space", lambda self, command, duration: None)
+    out = small_disk / "r"
+    code = main(["run", "--mode", "lockstep", "--duration", "3", "--out", str(out), "--no-plots"])
+    err = capsys.readouterr().err
+    assert code == 1 and "Traceback" not in err
+    for name in ("plant.json", "controller.json", "report.json"):
+        path = out / name
+        if path.exists():  # whole: it parses
+            data = json.loads(path.read_text())
+            if name == "report.json":
+                assert data["status"] == "write_error" and "No space left on device" in data["reason"]
+        else:
+            assert name != "plant.json" or "could not be written" in err or "No space" in err
+    if not (out / "report.json").exists():
+        assert "report.json could not be written (No space left on device)" in err
+    assert not list(out.glob(".*.tmp"))

@@ -143,3 +143,32 @@ def test_a_killed_plants_streamed_rows_become_the_report_and_the_telemetry(tmp_p
     rows = (out / "telemetry.csv").read_text().splitlines()
     assert len(rows) == r["ticks"] + 1
     assert "tracking" in r  # figures over the rows both nodes recorded
+
+
+def test_a_row_file_on_a_full_disk_stops_taking_rows_says_why_and_never_raises(tmp_path, monkeypatch):
+    """The writer thread meets ENOSPC: the node goes on, close() does not raise, error and rows_lost say it."""
+    import errno
+
+    from delta_hil.core.telemetry import RowStream
+    rows = RowStream(tmp_path / "plant.rows", ["theta_true"], 1e-3, lag=2, block=2)
+
+    class Full:
+        def write(self, data):
+            raise OSError(errno.ENOSPC, "No space left on device")
+
+        def flush(self):
+            raise OSError(errno.ENOSPC, "No space left on device")
+
+        def close(self):
+            raise OSError(errno.ENOSPC, "No space left on device")
+
+        def fileno(self):
+            raise OSError(errno.EBADF, "no file")
+
+    real = rows._fh
+    rows._fh = Full()
+    for k in range(40):
+        rows.record(k, {"theta_true": (0.1, 0.2, 0.3)})
+    rows.close()
+    real.close()
+    assert rows.error == "plant.rows: No space left on device" and rows.rows_lost == 40

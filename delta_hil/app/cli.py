@@ -29,7 +29,7 @@ from delta_hil.core.run import RunSpec, RunSpecError, RunStatus, add_run_options
 from delta_hil.core.telemetry import GROUPS
 
 from .experiment import check_delay
-from .runfolder import RunFolder, RunFolderError, check_log_name
+from .runfolder import RunFolder, RunFolderError, WriteError, check_log_name
 from .sweep import SweepError
 from .timing import MISSED_TARGET, dominant_cause
 
@@ -239,6 +239,7 @@ def _sim(args: argparse.Namespace) -> int:
     _check_sim_memory(_duration(args, cfg), cfg.timing.sample_time_s)
     overlay = plant_overlay_of(args, cfg)
     folder = RunFolder(args.out, "sim", args.overwrite)
+    folder.check_space("sim", _duration(args, cfg))
     result = simulate(cfg, args.duration, overlay)
     report = summarise(result, mode="in-process")
     files = write_run(folder.create(), result, report, plots=not args.no_plots)
@@ -270,6 +271,7 @@ def _run(args: argparse.Namespace) -> int:
     faults = spec.validate(cfg, {m.name: m.senders[0] for m in db.messages if m.senders})
     log_name = check_log_name(args.log)
     folder = RunFolder(args.out, "run", args.overwrite)
+    folder.check_space("run", _duration(args, cfg))
     bus_config, choice = resolve_bus(args, fresh_loopback_port=True)
     print(f"bus: {bus_config.get('interface')} {bus_config.get('channel')} ({choice})", flush=True)
     overlay = plant_overlay_of(args, cfg)
@@ -466,6 +468,9 @@ def main(argv: Sequence[str] | None = None) -> int:
             RunFolderError, SweepError) as exc:
         print(f"delta-hil: error: {exc}", file=sys.stderr)
         return 2
+    except WriteError as exc:  # the run happened; its results did not fit
+        print(f"delta-hil: error: {exc}", file=sys.stderr)
+        return 1
     except KeyboardInterrupt:
         print("delta-hil: interrupted", file=sys.stderr)
         return 130

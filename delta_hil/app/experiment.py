@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import json
 import math
+import os
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass, field
@@ -26,6 +27,8 @@ from delta_hil.core.params import Config, ConfigError, plant_config
 from delta_hil.core.run import RunStatus
 from delta_hil.core.telemetry import Telemetry, TelemetrySource, write_csv
 from plant_emulator.plant import Plant
+
+from .runfolder import WriteError, write_atomic
 
 __all__ = ["RunResult", "simulate", "summarise", "write_run", "DIVERGED_ERROR_DEG", "FIGURE_GROUPS", "check_delay"]
 
@@ -228,13 +231,35 @@ def summarise(result: RunResult, mode: str = "in-process") -> dict[str, Any]:
 
 
 def write_run(out: Path, result: RunResult, report: dict[str, Any], plots: bool = True) -> list[Path]:
-    """Write report.json, telemetry.csv and the figures into ``out``; returns the files written."""
+    """Write telemetry.csv, the figures and, last, report.json into ``out``; returns the files written.
+
+    Each file appears whole or not at all (written beside, then renamed). A file that cannot be written (a full
+    disk) is named in the report, whose status becomes ``write_error`` (the run's own status kept in
+    ``run_status``); WriteError (one line) when the report itself cannot be written."""
     out.mkdir(parents=True, exist_ok=True)
-    files = [out / "report.json", out / "telemetry.csv"]
-    files[0].write_text(json.dumps(report, indent=2) + "\n")
-    write_csv(result.telemetry, files[1])
-    if plots and result.telemetry.n > 1:
+    files: list[Path] = []
+    failed: dict[str, str] = {}
+    csv_path, tmp = out / "telemetry.csv", out / ".telemetry.csv.tmp"
+    try:
+        write_csv(result.telemetry, tmp)
+        os.replace(tmp, csv_path)
+        files.append(csv_path)
+    except OSError as exc:
+        tmp.unlink(missing_ok=True)
+        failed[csv_path.name] = exc.strerror or str(exc)
+    if plots and result.telemetry.n > 1 and not failed:
         from .plots import plot_run  # matplotlib only when figures are wanted
 
-        files += plot_run(result.telemetry, out, report)
-    return files
+        try:
+            files += plot_run(result.telemetry, out, report)
+        except OSError as exc:
+            failed["figures"] = exc.strerror or str(exc)
+    if failed:
+        report["run_status"], report["status"] = report.get("status"), "write_error"
+        report["reason"] = "not written: " + "; ".join(f"{name} ({why})" for name, why in failed.items())
+    try:
+        write_atomic(out / "report.json", json.dumps(report, indent=2) + "\n")
+    except OSError as exc:
+        raise WriteError(f"{out / 'report.json'} could not be written ({exc.strerror or exc}); "
+                         f"{', '.join(failed) or 'nothing else'} failed before it") from None
+    return [out / "report.json", *files]

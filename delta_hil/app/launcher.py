@@ -545,6 +545,10 @@ def _collect(cfg: Config, out: Path, duration: float, procs, tap: _Tap, bus_conf
     result.extra.update(b0=ctl.get("b0", [math.nan] * 3), max_constraint_drift_m=plant.get("max_constraint_drift_m"),
                         window_s=[window_lo, n * Ts])
     report = summarise(result, mode=plant.get("mode", "unknown"))
+    unwritten = [d["rows_error"] for d in (plant, ctl) if d.get("rows_error")]  # a node's row file hit a full disk
+    if unwritten:
+        report["run_status"], report["status"] = report["status"], "write_error"
+        report["reason"] = "not written: " + "; ".join(unwritten) + (f" (the run: {reason})" if reason else "")
     timing: dict[str, Any] = {"ticks": n, "missed_commands": plant.get("missed_commands"),
                               "late_commands": plant.get("late_commands"),
                               "realtime_factor": round(n * Ts / plant["wall_s"], 3) if plant.get("wall_s") else None,

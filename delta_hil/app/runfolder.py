@@ -15,7 +15,14 @@ import shutil
 import time
 from pathlib import Path
 
-__all__ = ["RunFolderError", "RunFolder", "LOG_SUFFIXES", "check_log_name"]
+from delta_hil.core.files import write_atomic
+
+__all__ = ["RunFolderError", "WriteError", "RunFolder", "LOG_SUFFIXES", "check_log_name", "write_atomic", "BYTES_PER_SIM_S"]
+
+#: what a run folder takes per simulated second, measured (2026-12-17, the 15 s experiment with its figures):
+#: ``sim`` 0.4 MB (telemetry.csv), ``run`` 1.0 MB (telemetry.csv, both nodes' row files, the bus log; the
+#: emulated bus's timeline too); :meth:`RunFolder.check_space` asks for twice that and 20 MB more
+BYTES_PER_SIM_S = {"sim": 0.4e6, "run": 1.0e6}
 
 #: bus log formats python-can writes, by file extension
 LOG_SUFFIXES = (".blf", ".asc", ".log", ".csv", ".trc", ".mf4")
@@ -24,6 +31,10 @@ _RUN_MARKERS = ("report.json", "config.toml", "run.json")
 
 class RunFolderError(ValueError):
     """A bad ``--out`` or ``--log``: one line, exit status 2."""
+
+
+class WriteError(RuntimeError):
+    """A run's results could not be written (a full disk): one line, exit status 1."""
 
 
 def check_log_name(name: str | None) -> str:
@@ -69,6 +80,19 @@ class RunFolder:
         if not existing.is_dir() or not os.access(existing, os.W_OK | os.X_OK):
             raise RunFolderError(f"--out {p}: cannot create it, {existing} is not a writable folder")
 
+    def check_space(self, command: str, duration_s: float) -> None:
+        """Refuse a run whose folder would not fit on its disk (twice the measured size per simulated second, and
+        20 MB for the figures), with the figures: a full disk mid-run loses the end of the run."""
+        need = 2 * BYTES_PER_SIM_S[command] * duration_s + 20e6
+        existing = self.path
+        while not existing.exists():
+            existing = existing.parent
+        free = shutil.disk_usage(existing).free
+        if free < need:
+            raise RunFolderError(f"--out {self.path}: a {duration_s:g} s {command} needs about {need / 1e6:.0f} MB "
+                                 f"({BYTES_PER_SIM_S[command] / 1e6:g} MB per simulated second, twice over, and 20 MB "
+                                 f"for the figures) and {free / 1e6:.0f} MB are free there")
+
     def create(self) -> Path:
         """Make the folder (emptied with ``--overwrite``); returns its path."""
         p = self.path
@@ -83,3 +107,4 @@ class RunFolder:
         except OSError as exc:
             raise RunFolderError(f"--out {p}: cannot create it: {exc.strerror}") from None
         return p
+

@@ -28,6 +28,7 @@ import can
 from . import compiled
 from .buses import BusError, add_bus_options, open_bus, resolve_bus
 from .faults import FaultInjector
+from .files import write_atomic
 from .params import Config, ConfigError, load_config
 from .protocol import Codec, ProtocolError, check_config_against_dbc, load_database
 from .rt import RealtimeSetup, enter_realtime, leave_realtime, stop_with_launcher
@@ -338,7 +339,10 @@ class NodeContext:
         data = {**data, "bus": {"choice": self.bus_choice, **{k: str(v) for k, v in self.bus_config.items()},
                                 "last_error": self.last_bus_error, **self.health.as_dict()},
                 "rx": self.codec.stats.as_dict()}
-        (self.out / name).write_text(json.dumps(data, indent=2) + "\n")
+        try:
+            write_atomic(self.out / name, json.dumps(data, indent=2) + "\n")
+        except OSError as exc:  # a full disk: the launcher reports the missing file; this node says why, once
+            print(f"{self.node}: error: {name} could not be written ({exc.strerror or exc})", file=sys.stderr, flush=True)
 
     def close(self) -> None:
         self.faults.close()

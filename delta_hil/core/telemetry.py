@@ -201,6 +201,9 @@ class RowStream:
         self.ring = np.full((self.cap, col), np.nan)
         _header_path(path).write_text(json.dumps({"groups": [[g, width(g)] for g in groups], "Ts": Ts}))
         self._fh = open(path, "wb")
+        self.path = Path(path)
+        self.error = ""  # why the file stopped taking rows ("" while it takes them)
+        self.rows_lost = 0  # rows dropped after that
         self._start: int | None = None  # first row not yet handed to the writer
         self._end = 0  # one past the last recorded row
         self._queue: queue.SimpleQueue[np.ndarray | None] = queue.SimpleQueue()
@@ -245,17 +248,27 @@ class RowStream:
 
     def _run(self) -> None:
         while (block := self._queue.get()) is not None:
+            if self.error:  # the file stopped taking rows: the rest is dropped, counted
+                self.rows_lost += len(block)
+                continue
             follow_main_thread()
-            block.astype("<f8", copy=False).tofile(self._fh)
-            self._fh.flush()
+            try:
+                block.astype("<f8", copy=False).tofile(self._fh)
+                self._fh.flush()
+            except OSError as exc:  # a full disk: the node goes on, its results say so
+                self.error = f"{self.path.name}: {exc.strerror or exc}"
+                self.rows_lost += len(block)
 
     def close(self) -> None:
-        """Write what is left, then close the file."""
+        """Write what is left, then close the file (a failure is kept in :attr:`error`, not raised)."""
         if self._start is not None and self._end > self._start:
             self._flush(self._end)
         self._queue.put(None)
         self._writer.join()
-        self._fh.close()
+        try:
+            self._fh.close()
+        except OSError as exc:
+            self.error = self.error or f"{self.path.name}: {exc.strerror or exc}"
 
 
 class RunRows:
