@@ -240,6 +240,16 @@ def test_the_table_pivots_rows_by_axes_with_statuses_and_saturation():
     ("[axes]\n\"controller.law\" = { values = [\"pd\"], relative = \"factor\" }\n", "needs a number acting on a number"),
     ("[axis]\n", "unknown table [axis]"),
     ("[axes]\n\"timing.delay_s\" = [0.2]\n[sweep]\nduration_s = 0.1\n", "must be shorter than the run"),
+    ("[axes]\n\"predictor.omega_c\" = { range = [1, nan, 1] }\n", "range needs finite numbers"),
+    ("[axes]\n\"predictor.omega_c\" = { linspace = [1, inf, 3] }\n", "linspace needs finite numbers"),
+    ("[sweep]\nsampling = \"random\"\nsamples = 1\n[axes]\n\"plant.robot.m_p\" = { uniform = [1, inf] }\n",
+     "uniform needs finite numbers"),
+    ("[axes]\n\"predictor.omega_c\" = { range = [0, 1, 1e-9] }\n", "gives 1,000,000,000 points; a sweep takes at most 1,000,000"),
+    ("[axes]\n\"predictor.omega_c\" = { linspace = [1, 2, 1000] }\n\"predictor.order\" = { linspace = [1, 2, 1001] }\n",
+     "the grid gives 1,001,000 points"),
+    ("[sweep]\nsampling = \"random\"\nsamples = 2000000\n[axes]\n\"plant.robot.m_p\" = { uniform = [1, 2] }\n",
+     "sweep.samples gives 2,000,000 points"),
+    ("[sweep]\nkind = \"lockstep\"\nfaults = [\"drop:msg=Nope,p=0.1\"]\n[axes]\n\"timing.delay_s\" = [0.0]\n", "sweep.faults:"),
 ])
 def test_bad_specs_are_refused_with_one_line_before_any_run(tmp_path, capsys, text, words):
     out = tmp_path / "out"
@@ -286,3 +296,38 @@ def test_local_workers_get_single_threaded_blas_unless_the_user_chose(monkeypatc
         seen = pool.submit(os.getenv, "OPENBLAS_NUM_THREADS").result(), pool.submit(os.getenv, "OMP_NUM_THREADS").result()
     assert seen == ("1", "3") and WORKER_ENV["OPENBLAS_NUM_THREADS"] == "1"
     assert "OPENBLAS_NUM_THREADS" not in os.environ and os.environ["OMP_NUM_THREADS"] == "3"
+
+
+def test_a_corrupted_results_csv_is_checked_row_by_row_against_the_spec_and_bad_rows_are_run_again(tmp_path, capsys):
+    spec = _spec(tmp_path)
+    out = tmp_path / "out"
+    run_sweep(load_spec(spec), out, workers=1, plots=False, progress=False)
+    good = _rows(out)
+    lines = (out / "results.csv").read_text().splitlines(keepends=True)
+    header, body = lines[0], lines[1:]
+    cols = header.strip().split(",")
+    bad_point = body[0].split(",")
+    bad_point[cols.index("point")] = "x"  # not a number
+    beyond = body[1].split(",")
+    beyond[cols.index("point")] = "999"  # a point the spec does not have
+    (out / "results.csv").write_text(header + ",".join(bad_point) + ",".join(beyond) + body[2] + body[2] + "".join(body[3:]))
+    again = run_sweep(load_spec(spec), out, workers=1, plots=False, progress=False)
+    err = capsys.readouterr().err
+    assert "1 row(s)" in err and "not a whole number" in err and "a point the spec does not have" in err
+    assert "a run listed twice" in err
+    assert again.finished == 3 and again.skipped == 5  # rows 0, 1 and the doubled 2 are run again
+    strip = [{k: v for k, v in r.items() if k != "wall_s"} for r in good]
+    assert [{k: v for k, v in r.items() if k != "wall_s"} for r in _rows(out)] == strip
+
+
+def test_a_sweep_that_cannot_start_says_so_in_one_line_and_leaves_no_folder(tmp_path, capsys):
+    spec = _spec(tmp_path)
+    out = tmp_path / "out"
+    assert main(["sweep", str(spec), "--out", str(out), "--no-progress", "--scheduler", "garbage://x"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert "Traceback" not in err and "\n" not in err and not out.exists(), err
+    blocker = tmp_path / "a-file"
+    blocker.write_text("")  # --out under a file: the folder cannot be made (for root too)
+    assert main(["sweep", str(spec), "--out", str(blocker / "o"), "--no-progress"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert f"--out {blocker / 'o'}: cannot write there" in err and "\n" not in err

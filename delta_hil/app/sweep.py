@@ -45,6 +45,7 @@ import itertools
 import json
 import math
 import os
+import shutil
 import sys
 import time
 from collections import Counter
@@ -59,6 +60,8 @@ import numpy as np
 
 from controller.laws import check_settings, resolve_law
 from delta_hil.core.params import Config, ConfigError, dump_config, load_config, load_plant_overlay, nest, plant_config, read_toml
+from delta_hil.core.protocol import load_database
+from delta_hil.core.run import RunSpec, RunSpecError
 
 from .experiment import FIGURE_GROUPS, check_delay, simulate, summarise
 
@@ -91,6 +94,9 @@ KINDS = ("sim", "lockstep")
 WALL_PER_SIM_S = {"sim": 0.01, "lockstep": 1.0}
 #: a task runs several short runs, so that the scheduler's overhead (about 1 ms a task in Dask) stays negligible
 TASK_S = 2.0
+#: the most points a sweep takes (grid combinations or random samples): about 2 days of the Monte Carlo's runs on
+#: this 2-core machine, and a results.csv of some 100 MB
+MAX_POINTS = 1_000_000
 
 
 @dataclass(frozen=True)
@@ -261,6 +267,16 @@ def load_spec(path: str | Path) -> SweepSpec:
     if bad := [f for f in figures if f not in FIGURES]:
         raise SweepError(f"sweep.figures: unknown figure {bad[0]!r}; accepted: {', '.join(FIGURES)}")
     axes = _axes(data.get("axes", {}), sampling)
+    if sampling == "grid":
+        _check_count("the grid", math.prod(len(a.bundles) if a.bundles else len(a.values) for a in axes))
+    else:
+        _check_count("sweep.samples", samples)
+    if faults:  # every run would be an error row: check them once, here
+        try:
+            RunSpec(mode="lockstep", faults=faults).validate(base, {m.name: m.senders[0] for m in load_database().messages
+                                                                   if m.senders})
+        except (RunSpecError, ConfigError) as exc:
+            raise SweepError(f"sweep.faults: {exc}") from None
     spec = SweepSpec(p, text, axes, base, overlay, kind, sampling, samples, seed, repeat, float(duration), figures,
                      faults, per_task, str(sw.get("scheduler", "")), _table(sw.get("table", {}), axes, figures))
     for i, point in enumerate(spec.points()):
@@ -352,14 +368,18 @@ def _values(name: str, form: str, args: Any, sampling: str) -> tuple[tuple, tupl
             raise SweepError(f"axis {name}: {form} must be a non-empty list, got {args!r}")
         return tuple(args), (("choice", tuple(args)) if form == "choice" else None)
     nums = args if isinstance(args, list) and all(isinstance(x, (int, float)) and not isinstance(x, bool) for x in args) else None
+    if nums is not None and not all(math.isfinite(x) for x in nums):
+        raise SweepError(f"axis {name}: {form} needs finite numbers, got {args!r}")
     if form == "range":
         if nums is None or len(nums) != 3 or not nums[2] > 0 or nums[1] < nums[0]:
             raise SweepError(f"axis {name}: range = [start, stop, step] with stop >= start and step > 0, got {args!r}")
         n = int(math.floor((nums[1] - nums[0]) / nums[2] + 1e-9)) + 1
+        _check_count(f"axis {name}: range {args!r}", n)
         return tuple(float(nums[0] + i * nums[2]) for i in range(n)), None
     if form == "linspace":
         if nums is None or len(nums) != 3 or int(nums[2]) != nums[2] or nums[2] < 1:
             raise SweepError(f"axis {name}: linspace = [start, stop, count] with a whole count >= 1, got {args!r}")
+        _check_count(f"axis {name}: linspace {args!r}", int(nums[2]))
         return tuple(float(x) for x in np.linspace(nums[0], nums[1], int(nums[2]))), None
     if form in ("uniform", "normal"):
         if sampling != "random":
@@ -369,6 +389,13 @@ def _values(name: str, form: str, args: Any, sampling: str) -> tuple[tuple, tupl
                              f"got {args!r}")
         return (), (form, tuple(float(x) for x in nums))
     raise SweepError(f"axis {name}: unknown form {form!r}; accepted: values, range, linspace, {', '.join(DISTRIBUTIONS)}")
+
+
+def _check_count(what: str, n: int) -> None:
+    """Refuse more than MAX_POINTS points (or values on one axis) before any is built, with the count."""
+    if n > MAX_POINTS:
+        raise SweepError(f"{what} gives {n:,} points; a sweep takes at most {MAX_POINTS:,} (split it into several "
+                         "specs, or sample it: sampling = \"random\")")
 
 
 def _check_key(where: str, key: str) -> None:
@@ -444,12 +471,9 @@ def _run_one(point: int, repeat: int, seed: int, cfg: Config, overlay: dict | No
 def _lockstep(cfg: Config, overlay: dict | None, job: Job, seed: int) -> dict[str, Any]:
     """A HIL run in lockstep over a loopback bus of its own; its report."""
     import argparse
-    import contextlib
     import tempfile
 
     from delta_hil.core.buses import resolve_bus
-    from delta_hil.core.protocol import load_database
-    from delta_hil.core.run import RunSpec
 
     from .launcher import launch
     from .runfolder import RunFolder
@@ -473,16 +497,18 @@ def run_seed(spec: SweepSpec, point: int, repeat: int) -> int:
 class Results:
     """``DIR/results.csv``: read what is there (a torn last line dropped), then append a row per finished run."""
 
-    def __init__(self, folder: Path, spec: SweepSpec) -> None:
+    def __init__(self, folder: Path, spec: SweepSpec, points: list[dict[str, Any]] | None = None) -> None:
         self.path, self.columns = folder / "results.csv", spec.columns
         self.rows: list[dict[str, str]] = []
+        self.redone: Counter[str] = Counter()  # rows of the file that are run again, by why
         if self.path.exists():
             with self.path.open(newline="") as f:
                 reader = csv.DictReader(f)
                 if reader.fieldnames != self.columns:
                     raise SweepError(f"{self.path} has other columns than this spec's: a different sweep; "
                                      "use another --out")
-                self.rows = [r for r in reader if None not in r.values() and None not in r and r["status"]]
+                rows = [r for r in reader if None not in r.values() and None not in r and r["status"]]
+            self.rows = self._checked(rows, spec, points if points is not None else spec.points())
         with self.path.open("w", newline="") as f:  # rewritten whole: a run cut short mid-line leaves nothing behind
             w = csv.DictWriter(f, self.columns)
             w.writeheader()
@@ -490,6 +516,28 @@ class Results:
         self.done = {(int(r["point"]), int(r["repeat"])) for r in self.rows}
         self._file = self.path.open("a", newline="")
         self._writer = csv.DictWriter(self._file, self.columns)
+
+    def _checked(self, rows: list[dict[str, str]], spec: SweepSpec, points: list[dict[str, Any]]) -> list[dict[str, str]]:
+        """The rows that belong to this spec's runs, once each (a hand-edited or corrupted file's others are run
+        again, counted in :attr:`redone`)."""
+        kept: dict[tuple[int, int], dict[str, str]] = {}
+        for r in rows:
+            try:
+                key = (int(r["point"]), int(r["repeat"]))
+            except ValueError:
+                self.redone["a point or repeat that is not a whole number"] += 1
+                continue
+            if not (0 <= key[0] < len(points) and 0 <= key[1] < spec.repeat):
+                self.redone["a point the spec does not have"] += 1
+            elif key in kept:
+                self.redone["a run listed twice"] += 1
+                del kept[key]  # which of the two is right cannot be told: both are run again
+            elif any(r.get(a.name) != _cell(json.dumps(v) if isinstance(v, (list, dict)) else v)
+                     for a, v in ((a, points[key[0]][a.name]) for a in spec.axes)):
+                self.redone["axis values other than the spec's point"] += 1
+            else:
+                kept[key] = r
+        return list(kept.values())
 
     def add(self, row: dict[str, Any]) -> None:
         """One finished run, on disk at once."""
@@ -558,7 +606,33 @@ def run_sweep(spec: SweepSpec, out: Path, workers: int | None = None, scheduler:
     """Run every point of ``spec`` not yet in ``out``: on a local process pool of ``workers`` (default: every core)
     or, with ``scheduler`` (a Dask scheduler address), on that cluster."""
     t0 = time.perf_counter()
-    out.mkdir(parents=True, exist_ok=True)
+    fresh = not out.exists()
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+        probe = out / ".write-test"
+        probe.write_text("")
+        probe.unlink()
+    except OSError as exc:
+        raise SweepError(f"--out {out}: cannot write there ({exc.strerror or exc})") from None
+    try:
+        return _run_sweep(spec, out, workers, scheduler, keep_runs, plots, progress, t0)
+    except SweepError:  # it could not start (a scheduler that is not there): a new folder goes again
+        if fresh and not _has_rows(out / "results.csv"):
+            shutil.rmtree(out, ignore_errors=True)
+        raise
+
+
+def _has_rows(path: Path) -> bool:
+    """A results.csv with a row below its header."""
+    try:
+        with path.open() as f:
+            return sum(1 for _ in f) > 1
+    except OSError:
+        return False
+
+
+def _run_sweep(spec: SweepSpec, out: Path, workers: int | None, scheduler: str, keep_runs: bool, plots: bool,
+               progress: bool, t0: float) -> Outcome:
     meta = out / "sweep.json"
     fp = fingerprint(spec)
     if meta.exists():
@@ -572,7 +646,9 @@ def run_sweep(spec: SweepSpec, out: Path, workers: int | None = None, scheduler:
     meta.write_text(json.dumps({"fingerprint": fp, "spec": str(spec.path), "points": len(points),
                                 "runs": len(points) * spec.repeat, "kind": spec.kind}, indent=2) + "\n")
     (out / "spec.toml").write_text(spec.text)
-    results = Results(out, spec)
+    results = Results(out, spec, points)
+    for why, n in results.redone.items():
+        print(f"delta-hil sweep: warning: {n} row(s) of {results.path} run again: {why}", file=sys.stderr)
     job = Job(spec.kind, spec.duration_s or None, spec.figures, spec.faults, keep_runs)
     items, axis_values = [], {}
     for i, point in enumerate(points):
@@ -667,7 +743,7 @@ def _dask(address: str):
             raise SweepError("--scheduler needs Dask distributed: pip install 'delta-hil[cluster]'") from None
         try:
             client = Client(address, timeout="10s")
-        except (OSError, TimeoutError) as exc:
+        except (OSError, TimeoutError, ValueError, TypeError) as exc:
             raise SweepError(f"cannot reach the Dask scheduler at {address}: {exc}") from None
         with client:
             try:
