@@ -72,6 +72,13 @@ class ControllerNode(Node):
         self.bus_fault = False  # the bus_error fault taken (bus-off, or error-passive too long)
         self.error_passive_limit = ctx.config.safety.error_passive_fault_s
         self._rx_time = 0.0
+        self._status_cycle = 0  # status cycles begun (ticks + 1 over the cycle) when ControllerStatus was last sent
+        self._status_wall = time.perf_counter()  # when it was last sent [wall s]
+
+    def _status_now(self) -> None:
+        """ControllerStatus "fault" or "running", and when it went (both clocks)."""
+        self._send_status("fault" if self.ctl.fault else "running")
+        self._status_wall = time.perf_counter()
 
     def _send_status(self, mode: str) -> None:
         self.ctx.send("ControllerStatus", {
@@ -87,11 +94,17 @@ class ControllerNode(Node):
         queued behind it (after a stop of this process): the controller answers the current tick, not the past."""
         until = time.perf_counter() + timeout
         stale: tuple[int, tuple[int, int, int]] | None = None
+        period = self.status_every * self.Ts
         while not self.stop:
             self._check_bus()
-            remaining = 0.0 if stale else until - time.perf_counter()
+            now = time.perf_counter()
+            remaining = 0.0 if stale else until - now
             if remaining < 0:
                 return None
+            if self.realtime and self.ctl.tick:  # feedback missing: the status goes on at its DBC cycle regardless
+                if now - self._status_wall >= period:
+                    self._status_now()
+                remaining = min(remaining, max(0.0, self._status_wall + period - now))
             frame = self.ctx.recv(remaining)
             if frame is None:
                 if stale:
@@ -199,8 +212,9 @@ class ControllerNode(Node):
                 if k < self.ticks:
                     self.rows.record(k, ctl.signals(k))
                     self.rows.record(k, {"t_feedback_rx": self._rx_time, "t_wake": t_wake, "t_sent": t_sent})
-                if self.status_due(k):
-                    self._send_status("fault" if ctl.fault else "running")
+                if (k + 1) // self.status_every > self._status_cycle:  # on the last tick of a cycle, or the first tick
+                    self._status_cycle = (k + 1) // self.status_every  # after one that feedback skipped
+                    self._status_now()
                 if ctl.tick >= self.ticks:
                     break
             got = self._feedback(self.feedback_timeout)

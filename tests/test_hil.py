@@ -224,3 +224,29 @@ def test_nodes_reject_bad_usage_with_exit_2(tmp_path):
     for module in ("plant_emulator", "controller"):
         p = subprocess.run([sys.executable, "-m", module, "--config", str(tmp_path / "none.toml")], capture_output=True, text=True)
         assert p.returncode == 2 and "does not exist" in p.stderr and "Traceback" not in p.stderr
+
+
+@pytest.mark.hil
+@pytest.mark.slow
+def test_while_feedback_is_missing_the_controller_keeps_its_status_cycle(tmp_path):
+    """Real time, Feedback1 dropped for 0.4 s: no feedback completes, yet ControllerStatus keeps coming on its DBC
+    cycle (the plant hears how the controller is within one cycle, not at the end)."""
+    import can
+
+    from delta_hil.app.cli import main
+    from delta_hil.core.protocol import load_database
+
+    out = tmp_path / "gap"
+    main(["run", "--duration", "3", "--out", str(out), "--no-plots", "--fault", "drop:msg=Feedback1,p=1,at=1,for=0.4"])
+    db = load_database()
+    status_id = db.get_message_by_name("ControllerStatus").frame_id
+    cycle = db.get_message_by_name("ControllerStatus").cycle_time * 1e-3
+    fb_id = db.get_message_by_name("Feedback1").frame_id
+    frames = list(can.LogReader(str(out / "bus.blf")))
+    fb = [f.timestamp for f in frames if f.arbitration_id == fb_id]
+    gaps = [(a, b) for a, b in zip(fb, fb[1:]) if b - a > 0.2]
+    assert len(gaps) == 1  # the dropped 0.4 s
+    a, b = gaps[0]
+    status = [f.timestamp for f in frames if f.arbitration_id == status_id and a < f.timestamp < b]
+    assert len(status) >= 0.6 * (b - a) / cycle  # about one a cycle through the gap (before: none)
+    assert max(y - x for x, y in zip([a, *status], [*status, b])) < 3 * cycle
