@@ -7,14 +7,19 @@ from delta_hil.core.protocol import frame_bits_worst_case
 from delta_hil.core.wire import ERR, RECOVERY_BITS, BitErrors, Wire, WireFrame, arbitration_key, frame_bits
 
 
-def _reference_bits(can_id, extended, remote, dlc, data):
-    """Written separately: the frame as a string of '0'/'1', CRC-15 bit by bit (ISO 11898-1's shift register),
-    stuffing by scanning the string."""
+def _frame_string(can_id, extended, remote, dlc, data):
+    """Written separately: the frame SOF .. end of data as a string of '0'/'1'."""
     if extended:
         s = "0" + f"{can_id >> 18:011b}" + "11" + f"{can_id & 0x3FFFF:018b}" + str(int(remote)) + "00"
     else:
         s = "0" + f"{can_id:011b}" + str(int(remote)) + "00"
-    s += f"{dlc:04b}" + ("" if remote else "".join(f"{b:08b}" for b in data))
+    return s + f"{dlc:04b}" + ("" if remote else "".join(f"{b:08b}" for b in data))
+
+
+def _reference_bits(can_id, extended, remote, dlc, data):
+    """The frame's length from its bit string: CRC-15 bit by bit (ISO 11898-1's shift register), stuffing by
+    scanning the string."""
+    s = _frame_string(can_id, extended, remote, dlc, data)
     crc = 0
     for bit in s:
         nxt = int(bit) ^ (crc >> 14)
@@ -34,17 +39,21 @@ def _reference_bits(can_id, extended, remote, dlc, data):
     return len(out) + 13  # CRC delimiter, ACK slot and delimiter, EOF, interframe space
 
 
+def _random_frames(seed, n, extended=0.3):
+    """n random classic frames (ID, extended, remote, DLC, data)."""
+    rng = random.Random(seed)
+    for _ in range(n):
+        ext, remote, dlc = rng.random() < extended, rng.random() < 0.1, rng.randrange(9)
+        yield rng.randrange(1 << (29 if ext else 11)), ext, remote, dlc, bytes(rng.randrange(256) for _ in range(0 if remote else dlc))
+
+
 def test_frame_lengths_by_hand():
     # ID 0, DLC 0: 34 dominant bits SOF..CRC (the CRC of zeros is zero) take 6 stuff bits: 34 + 6 + 13
     assert frame_bits(0, dlc=0) == 53 == _reference_bits(0, False, False, 0, b"")
 
 
 def test_frame_lengths_equal_a_second_formulation_and_stay_within_the_published_bounds():
-    rng = random.Random(5)
-    for _ in range(400):
-        ext, remote, dlc = rng.random() < 0.3, rng.random() < 0.1, rng.randrange(9)
-        can_id = rng.randrange(1 << (29 if ext else 11))
-        data = bytes(rng.randrange(256) for _ in range(0 if remote else dlc))
+    for can_id, ext, remote, dlc, data in _random_frames(5, 400):
         bits = frame_bits(can_id, ext, remote, dlc, data)
         assert bits == _reference_bits(can_id, ext, remote, dlc, data)
         payload = 0 if remote else dlc
@@ -132,22 +141,10 @@ def build(request):
     return load(request.param, "delta_hil.core.wire")
 
 
-def _frame_string(can_id, extended, remote, dlc, data):
-    if extended:
-        s = "0" + f"{can_id >> 18:011b}" + "11" + f"{can_id & 0x3FFFF:018b}" + str(int(remote)) + "00"
-    else:
-        s = "0" + f"{can_id:011b}" + str(int(remote)) + "00"
-    return s + f"{dlc:04b}" + ("" if remote else "".join(f"{b:08b}" for b in data))
-
-
 def test_crc15_equals_anycrc_and_frame_lengths_the_reference_in_both_builds(build):
     import anycrc
     engine = anycrc.Model("CRC15-CAN")
-    rng = random.Random(11)
-    for _ in range(500):
-        ext, remote, dlc = rng.random() < 0.4, rng.random() < 0.1, rng.randrange(9)
-        can_id = rng.randrange(1 << (29 if ext else 11))
-        data = bytes(rng.randrange(256) for _ in range(0 if remote else dlc))
+    for can_id, ext, remote, dlc, data in _random_frames(11, 500, extended=0.4):
         bits = _frame_string(can_id, ext, remote, dlc, data)
         value = int(bits, 2)  # leading zero bits do not change a CRC that starts from 0
         assert build.crc15(can_id, ext, remote, dlc, data) == engine.calc(value.to_bytes((len(bits) + 7) // 8, "big"))
@@ -164,7 +161,7 @@ def _scenario(wire_module, seed):
     wire.bit_errors.append(wire_module.BitErrors(p=0.05))
     wire.add_load(0x7F0, 8, 2.5e-4, at=0.01, until=0.03)
     trace, t = [], 0.0
-    for step in range(400):
+    for _ in range(400):
         t += rng.uniform(0, 2e-4)
         node = rng.choice("abc")
         ext = rng.random() < 0.3
