@@ -136,3 +136,9 @@ def test_a_config_with_a_byte_order_mark_is_named_as_such(tmp_path):
         read_toml(path, "configuration")
     path.write_bytes(b"[controller]\nlaw = \"pd\"\n")
     assert read_toml(path, "configuration") == {"controller": {"law": "pd"}}
+
+
+def test_a_free_text_setting_of_another_type_says_it_must_be_a_string():
+    from delta_hil.core.params import Config, ConfigError
+    with pytest.raises(ConfigError, match=r"^controller.law must be a string, got 1$"):
+        Config().replace(controller={"law": 1})

@@ -170,3 +170,20 @@ def test_a_run_that_fills_its_disk_ends_with_one_line_and_no_torn_result_files(s
     if not (out / "report.json").exists():
         assert "report.json could not be written (No space left on device)" in err
     assert not list(out.glob(".*.tmp"))
+
+
+def test_ctrl_c_while_the_command_is_still_importing_exits_130_with_one_line():
+    """A KeyboardInterrupt raised while delta-hil imports its application (made to happen there: a finder that
+    raises it for delta_hil.app.cli) ends with exit status 130 and one line, not a traceback."""
+    import subprocess
+    import sys
+    code = ("import sys\n"
+            "class Interrupt:\n"
+            "    def find_spec(self, name, path=None, target=None):\n"
+            "        if name == 'delta_hil.app.cli':\n"
+            "            raise KeyboardInterrupt\n"
+            "sys.meta_path.insert(0, Interrupt())\n"
+            "from delta_hil.app.entry import main\n"
+            "sys.exit(main(['--help']))\n")
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
+    assert done.returncode == 130 and done.stderr == "delta-hil: interrupted\n" and not done.stdout

@@ -259,6 +259,11 @@ def launch(cfg: Config, spec: RunSpec, faults: list[FaultSpec], folder: RunFolde
     if not _own_wire(bus_config):  # a bus that cannot be opened leaves no run folder behind
         tap_bus = open_bus(bus_config, **recorder_options)
     out = folder.create()
+    # the run's files first: a folder that is interrupted from here on is a run folder (--overwrite takes it)
+    (out / "config.toml").write_text(dump_config(cfg))
+    if plant_overlay:
+        (out / "plant_config.toml").write_text(dump_config(rig))
+    (out / "run.json").write_text(spec.to_json())
     if _own_wire(bus_config):  # the run's own wire writes into the run folder: remove it again if the wire fails
         try:
             wire = _start_wire(bus_config, spec, out, on_wire, codec)
@@ -267,10 +272,10 @@ def launch(cfg: Config, spec: RunSpec, faults: list[FaultSpec], folder: RunFolde
             _stop_wire(wire)
             shutil.rmtree(out, ignore_errors=True)
             raise
-    (out / "config.toml").write_text(dump_config(cfg))
-    if plant_overlay:
-        (out / "plant_config.toml").write_text(dump_config(rig))
-    (out / "run.json").write_text(spec.to_json())
+        except KeyboardInterrupt:  # Ctrl-C while the wire starts: nothing ran, nothing is kept
+            _stop_wire(wire)
+            shutil.rmtree(out, ignore_errors=True)
+            raise
     duration = spec.duration_s if spec.duration_s is not None else cfg.trajectory.default_duration_s
     log_path = out / log_name
     common = ["--spec", str(out / "run.json"), "--out", str(out)]

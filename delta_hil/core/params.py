@@ -87,8 +87,10 @@ def _check_value(section: str, f: dataclasses.Field, value: Any) -> Any:
         return value
     if isinstance(default, str):
         choices = f.metadata.get("choices", ())
-        if not isinstance(value, str) or (choices and value not in choices):
+        if choices and value not in choices:
             raise ConfigError(f"{key} must be one of {', '.join(choices)}, got {value!r}")
+        if not isinstance(value, str):  # a free text (a law's name, a path): what it names is checked where it is used
+            raise ConfigError(f"{key} must be a string, got {value!r}")
         return value
     if isinstance(default, tuple):
         if not isinstance(value, (list, tuple)) or (default and len(value) != len(default)):
