@@ -34,6 +34,8 @@ __all__ = ["ControllerNode", "main"]
 
 #: PlantStatus modes that end the run, and what the controller calls them
 PLANT_DONE = ("finished", "fault", "aborted")
+#: ControllerStatus Mode at the end of a run, by how it ended (a fault: "fault", with its FaultCode)
+FINAL_MODE = {RunStatus.COMPLETED: "finished", RunStatus.ABORTED: "aborted"}
 MAX_TICK_GAP = 50  # feedback ticks that may be missing at once before the tick number itself is suspect
 
 
@@ -74,6 +76,7 @@ class ControllerNode(Node):
         self._rx_time = 0.0
         self._status_cycle = 0  # status cycles begun (ticks + 1 over the cycle) when ControllerStatus was last sent
         self._status_wall = time.perf_counter()  # when it was last sent [wall s]
+        self._feedback_wall = self._status_wall  # when the last complete feedback was read [wall s]
 
     def _status_now(self) -> None:
         """ControllerStatus "fault" or "running", and when it went (both clocks)."""
@@ -101,10 +104,12 @@ class ControllerNode(Node):
             remaining = 0.0 if stale else until - now
             if remaining < 0:
                 return None
-            if self.realtime and self.ctl.tick:  # feedback missing: the status goes on at its DBC cycle regardless
-                if now - self._status_wall >= period:
+            if self.realtime and self.ctl.tick:  # no feedback for a status cycle: the status goes on at its cycle
+                due = max(self._status_wall, self._feedback_wall) + period
+                if now >= due:
                     self._status_now()
-                remaining = min(remaining, max(0.0, self._status_wall + period - now))
+                    due = self._status_wall + period
+                remaining = min(remaining, max(0.0, due - now))
             frame = self.ctx.recv(remaining)
             if frame is None:
                 if stale:
@@ -139,7 +144,7 @@ class ControllerNode(Node):
             self.e2e_in_row[frame.arbitration_id] = 0
             done = self.assembler.feed(name, v, frame.data[1] & 0x0F, self.ctl.tick)
             if done is not None:
-                self._rx_time = rx
+                self._rx_time, self._feedback_wall = rx, time.perf_counter()
                 if old:
                     if stale:
                         self.skipped_backlog += 1
@@ -184,9 +189,9 @@ class ControllerNode(Node):
             if self.stop:
                 self.end(RunStatus.ABORTED, self.stop.reason)
             elif self.plant_status:
-                self.end(RunStatus.FAULT, f"plant {self.plant_status} before the first tick")
+                self._fault("plant_lost", f"plant {self.plant_status} before the first tick")
             else:
-                self.end(RunStatus.FAULT, f"no feedback within {self.spec.start_timeout_s:g} s")
+                self._fault("feedback_missing", f"no feedback within {self.spec.start_timeout_s:g} s")
             self._finish()
             return
         ctl = self.ctl
@@ -226,13 +231,19 @@ class ControllerNode(Node):
             if self.plant_status:
                 self.end(RunStatus.ABORTED, f"plant {self.plant_status} at tick {ctl.tick}")
             else:
-                self.end(RunStatus.FAULT, f"feedback stopped for {self.feedback_timeout:g} s at tick {ctl.tick}")
+                self._fault("feedback_missing", f"feedback stopped for {self.feedback_timeout:g} s at tick {ctl.tick}")
         self._finish()
+
+    def _fault(self, code: str, reason: str) -> None:
+        """End the run in the fault state with its FaultCode (ControllerStatus says fault and why, never fault with
+        FaultCode none)."""
+        self.ctl.trip(code, reason)
+        self.end(RunStatus.FAULT, self.ctl.fault or reason)
 
     def _finish(self) -> None:
         if self.status == RunStatus.ABORTED:  # stopped by a signal: take the amplifiers off at once
             self.ctx.send("PlantControl", {"Request": "disable"})
-        self._send_status("finished" if self.status == RunStatus.COMPLETED else "fault")
+        self._send_status(FINAL_MODE.get(self.status, "fault"))
         self.rows.close()
         self.write_results({"ticks": self.ctl.tick, "skipped_backlog": self.skipped_backlog, "fault": self.ctl.fault,
                             "rows_error": self.rows.error, "rows_lost": self.rows.rows_lost,

@@ -1,6 +1,6 @@
 """``python -m delta_hil``: the ``delta-hil`` command line."""
 import sys
 
-from delta_hil.app.cli import main
+from delta_hil.app.entry import main
 
 sys.exit(main())

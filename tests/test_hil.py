@@ -250,3 +250,45 @@ def test_while_feedback_is_missing_the_controller_keeps_its_status_cycle(tmp_pat
     status = [f.timestamp for f in frames if f.arbitration_id == status_id and a < f.timestamp < b]
     assert len(status) >= 0.6 * (b - a) / cycle  # about one a cycle through the gap (before: none)
     assert max(y - x for x, y in zip([a, *status], [*status, b])) < 3 * cycle
+
+
+@pytest.mark.hil
+@pytest.mark.slow
+def test_each_end_of_a_run_has_one_consistent_controller_mode_and_fault_code(tmp_path):
+    """The last ControllerStatus: finished/none for a completed run; aborted/none when the plant ends the run first
+    (it was fault/none); fault/feedback_missing when feedback stops (it was fault/none)."""
+    import can
+
+    from delta_hil.app.cli import main
+    from delta_hil.core.protocol import Codec, load_database
+
+    def last_status(out):
+        codec = Codec(load_database())
+        got = [codec.decode(f) for f in can.LogReader(str(out / "bus.blf"))]
+        values = [v for g in got if g and g[0] == "ControllerStatus" for v in [g[1]]]
+        return str(values[-1]["Mode"]), str(values[-1]["FaultCode"])
+
+    done = tmp_path / "done"
+    assert main(["run", "--mode", "lockstep", "--duration", "0.5", "--out", str(done), "--no-plots"]) == 0
+    assert last_status(done) == ("finished", "none")
+    killed = tmp_path / "plant-killed"  # the plant gone: the controller's feedback stops
+    main(["run", "--duration", "3", "--out", str(killed), "--no-plots", "--fault", "kill:node=plant,at=0.5",
+          "--set", "safety.feedback_timeout_s=0.3"])
+    assert last_status(killed) == ("fault", "feedback_missing")
+    report = json.loads((killed / "report.json").read_text())
+    assert "feedback stopped for 0.3 s" in report["controller_node"]["fault"]
+    import signal
+    import subprocess
+    import sys
+    import time
+    stopped = tmp_path / "stopped"  # Ctrl-C: the run is aborted from outside
+    proc = subprocess.Popen([sys.executable, "-m", "delta_hil", "run", "--duration", "10", "--out", str(stopped),
+                             "--no-plots"], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    for _ in range(200):
+        time.sleep(0.05)
+        if (stopped / "controller.rows").exists() and (stopped / "controller.rows").stat().st_size > 0:
+            break
+    time.sleep(0.5)
+    proc.send_signal(signal.SIGINT)
+    assert proc.wait(timeout=60) == 130
+    assert last_status(stopped) == ("aborted", "none")

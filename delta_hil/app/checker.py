@@ -31,8 +31,9 @@ __all__ = ["CheckOptions", "Check", "PassiveChecker", "Report", "listen", "check
 TRANSITIONS: dict[str, dict[str, set[str]]] = {
     "PlantStatus": {"waiting": {"running", "finished", "fault", "aborted"}, "running": {"finished", "fault", "aborted"},
                     "finished": set(), "fault": {"aborted"}, "aborted": set()},
-    "ControllerStatus": {"starting": {"ready", "running", "fault", "finished"}, "ready": {"running", "fault", "finished"},
-                         "running": {"fault", "finished"}, "fault": {"finished"}, "finished": set()},
+    "ControllerStatus": {"starting": {"ready", "running", "fault", "finished", "aborted"},
+                         "ready": {"running", "fault", "finished", "aborted"}, "running": {"fault", "finished", "aborted"},
+                         "fault": {"finished", "aborted"}, "finished": set(), "aborted": set()},
 }
 #: PlantStatus modes that end a run
 RUN_OVER = ("finished", "fault", "aborted")
