@@ -134,12 +134,14 @@ def test_write_atomic_leaves_the_old_file_when_the_new_one_does_not_fit(tmp_path
 
 
 @pytest.fixture
-def small_disk(tmp_path):
-    """A 1 MB tmpfs of the test's own (needs the right to mount: root in CI's VM and here; skipped elsewhere)."""
+def small_disk(tmp_path, request):
+    """A small tmpfs of the test's own, of the size the test asks (needs the right to mount: root in CI and here;
+    skipped elsewhere)."""
     import subprocess
     mnt = tmp_path / "disk"
     mnt.mkdir()
-    if subprocess.run(["mount", "-t", "tmpfs", "-o", "size=1m", "tmpfs", str(mnt)], capture_output=True).returncode:
+    size = getattr(request, "param", "1m")
+    if subprocess.run(["mount", "-t", "tmpfs", "-o", f"size={size}", "tmpfs", str(mnt)], capture_output=True).returncode:
         pytest.skip("cannot mount a tmpfs here")
     yield mnt
     subprocess.run(["umount", "-l", str(mnt)], check=False)
@@ -147,8 +149,9 @@ def small_disk(tmp_path):
 
 @pytest.mark.hil
 @pytest.mark.slow
+@pytest.mark.parametrize("small_disk", ["1m", "1500k", "2m"], indirect=True)  # the disk fills at different files
 def test_a_run_that_fills_its_disk_ends_with_one_line_and_no_torn_result_files(small_disk, monkeypatch, capsys):
-    """The issue's case: a 1 MB disk, the space check bypassed, a lockstep run. The nodes' row writers stop (the
+    """The issue's case: a disk of 1-2 MB, the space check bypassed, a lockstep run. The nodes' row writers stop (the
     run goes on to its end), no result file is left torn: each is whole or absent, and the command says in one
     line what could not be written."""
     from delta_hil.app.cli import main

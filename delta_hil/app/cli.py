@@ -193,8 +193,10 @@ def _timing_rows(report: dict) -> list[tuple[str, str]]:
 def print_summary(report: dict, files: list[Path]) -> None:
     """Short summary table of a run on stdout."""
     status = report["status"]
-    if "reason" in report:  # the reason carries the event's own time; the run's end is said apart
-        status += f": {report['reason']} (the run ended at {report['ended_at_s']:.3f} s)"
+    if report.get("reason"):  # the reason carries the event's own time; the run's end is said apart
+        status += f": {report['reason']}"
+        if report.get("ended_at_s") is not None:
+            status += f" (the run ended at {report['ended_at_s']:.3f} s)"
     law = f"{report['controller']}{' + preview' if report['preview'] else ''}"
     if report["b0"] is not None:
         b0 = report["b0_rad_s2_per_v"][0]

@@ -230,6 +230,18 @@ def summarise(result: RunResult, mode: str = "in-process") -> dict[str, Any]:
     return report
 
 
+def unwritten(report: dict[str, Any], what: list[str]) -> None:
+    """Files of the run that a full disk cut short: the report's status becomes ``write_error`` (how the run itself
+    ended stays in ``run_status``) and its reason names them."""
+    if not what:
+        return
+    if report["status"] != "write_error":
+        report["run_status"], report["status"] = report["status"], "write_error"
+        report["reason"] = "not written: " + "; ".join(what) + (f" (the run: {report['reason']})" if report.get("reason") else "")
+    else:
+        report["reason"] = report["reason"].replace("not written: ", "not written: " + "; ".join(what) + "; ", 1)
+
+
 def write_run(out: Path, result: RunResult, report: dict[str, Any], plots: bool = True) -> list[Path]:
     """Write telemetry.csv, the figures and, last, report.json into ``out``; returns the files written.
 
@@ -254,9 +266,7 @@ def write_run(out: Path, result: RunResult, report: dict[str, Any], plots: bool 
             files += plot_run(result.telemetry, out, report)
         except OSError as exc:
             failed["figures"] = exc.strerror or str(exc)
-    if failed:
-        report["run_status"], report["status"] = report.get("status"), "write_error"
-        report["reason"] = "not written: " + "; ".join(f"{name} ({why})" for name, why in failed.items())
+    unwritten(report, [f"{name} ({why})" for name, why in failed.items()])
     try:
         write_atomic(out / "report.json", json.dumps(report, indent=2) + "\n")
     except OSError as exc:

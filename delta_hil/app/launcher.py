@@ -38,7 +38,7 @@ from delta_hil.core.rt import LAUNCHER_PID_ENV
 from delta_hil.core.run import RunSpec, RunStatus
 from delta_hil.core.telemetry import CONTROLLER_TIMING, PLANT_TIMING, RunRows
 
-from .experiment import RunResult, summarise, write_run
+from .experiment import RunResult, summarise, unwritten, write_run
 from .runfolder import RunFolder
 from .timing import MISSED_TARGET, Attribution, plot_timing
 
@@ -106,6 +106,7 @@ class _Recorder(threading.Thread):
         self.bus, self.listeners, self.period, self.priority = bus, listeners, period_s, priority
         self._stop_event = threading.Event()
         self.error: str = ""
+        self.write_error: str = ""  # the log could not be written to its end (a full disk)
         self.scheduling = "normal scheduling"
 
     def run(self) -> None:
@@ -128,10 +129,15 @@ class _Recorder(threading.Thread):
                 listener.on_message_received(msg)
 
     def stop(self) -> None:
+        """Drain, then stop the listeners (the log flushed and closed); a log that does not fit on the disk is
+        :attr:`write_error`, not an exception."""
         self._stop_event.set()
         self.join(timeout=5.0)
         for listener in self.listeners:
-            listener.stop()
+            try:
+                listener.stop()
+            except OSError as exc:
+                self.write_error = f"the bus log ({exc.strerror or exc})"
 
 
 class _ThirdNode(threading.Thread):
@@ -326,7 +332,9 @@ def launch(cfg: Config, spec: RunSpec, faults: list[FaultSpec], folder: RunFolde
     report["faults"] = _fault_report(faults, out)
     if stopped_by is not None:
         report["stopped_by"] = stopped_by.name  # the command line exits 128 + its number, as shells do
-    report["realtime"]["recorder"] = {"scheduling": recorder.scheduling, "period_s": recorder.period, "error": recorder.error}
+    report["realtime"]["recorder"] = {"scheduling": recorder.scheduling, "period_s": recorder.period,
+                                      "error": recorder.error or recorder.write_error}
+    unwritten(report, [recorder.write_error] if recorder.write_error else [])
     return report, write_run(out, result, report, plots=plots) + extra + [log_path]
 
 
@@ -550,10 +558,7 @@ def _collect(cfg: Config, out: Path, duration: float, procs, tap: _Tap, bus_conf
     result.extra.update(b0=ctl.get("b0", [math.nan] * 3), max_constraint_drift_m=plant.get("max_constraint_drift_m"),
                         window_s=[window_lo, n * Ts])
     report = summarise(result, mode=plant.get("mode", "unknown"))
-    unwritten = [d["rows_error"] for d in (plant, ctl) if d.get("rows_error")]  # a node's row file hit a full disk
-    if unwritten:
-        report["run_status"], report["status"] = report["status"], "write_error"
-        report["reason"] = "not written: " + "; ".join(unwritten) + (f" (the run: {reason})" if reason else "")
+    unwritten(report, [d["rows_error"] for d in (plant, ctl) if d.get("rows_error")])  # a row file hit a full disk
     timing: dict[str, Any] = {"ticks": n, "missed_commands": plant.get("missed_commands"),
                               "late_commands": plant.get("late_commands"),
                               "realtime_factor": round(n * Ts / plant["wall_s"], 3) if plant.get("wall_s") else None,
