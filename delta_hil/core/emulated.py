@@ -205,8 +205,7 @@ class EmulatedBus(can.BusABC):
             raise can.CanOperationError("Failed to transmit: No buffer space available", errno.ENOBUFS)
         if msg.is_fd or msg.is_error_frame:
             raise can.CanOperationError("the emulated bus carries classic data and remote frames only")
-        why = frame_error(msg.arbitration_id, msg.is_extended_id, msg.is_remote_frame, msg.dlc,
-                          msg.dlc if msg.is_remote_frame else len(msg.data))
+        why = frame_error(msg.arbitration_id, msg.is_extended_id, msg.is_remote_frame, msg.dlc, len(msg.data))
         stamp = msg.timestamp or 0.0
         if not why and not self._hold and not (math.isfinite(stamp) and stamp >= 0):
             why = f"a lockstep frame's timestamp is its simulated time, finite and >= 0 s; got {stamp}"

@@ -37,7 +37,7 @@ from .compiled import choose
 from .stats import Distribution
 
 _wire = choose("delta_hil.core.wire")  # compiled, or the same source interpreted
-BitErrors, Wire, WireFrame = _wire.BitErrors, _wire.Wire, _wire.WireFrame
+BitErrors, Wire, WireFrame, frame_error = _wire.BitErrors, _wire.Wire, _wire.WireFrame, _wire.frame_error
 
 __all__ = ["BusServer", "address", "frame_error", "record", "DEFAULT_CHANNEL", "RECORD", "TRANSMIT", "FRAME", "SENT",
            "RX_BUFFER", "EXT", "RTR", "ERR_FLAG", "STATE_NAMES", "COMPILED"]
@@ -77,16 +77,6 @@ def address(channel: str) -> bytes:
 
 def record(kind: bytes, t: float, can_id: int, flags: int, dlc: int, data: bytes) -> bytes:
     return kind + FRAME.pack(t, can_id, flags, dlc, bytes(data).ljust(8, b"\0"))
-
-
-def frame_error(can_id: int, extended: bool, remote: bool, dlc: int, data_len: int) -> str:
-    """Why a classic frame cannot go on the wire ("" when it can)."""
-    if not 0 <= can_id < (1 << 29 if extended else 1 << 11):
-        return (f"arbitration_id {can_id:#x} does not fit {'a 29' if extended else 'an 11'}-bit identifier "
-                f"(accepted: 0..0x7FF, or 0..0x1FFFFFFF with is_extended_id=True)")
-    if not 0 <= dlc <= 8 or (not remote and data_len != dlc):
-        return f"a classic frame has DLC 0..8 and DLC bytes of data; got DLC {dlc} with {data_len} bytes"
-    return ""
 
 
 @cython.cclass
@@ -290,7 +280,7 @@ class BusServer:
         t, can_id, flags, dlc, data = FRAME.unpack_from(packet, at + 1)
         ext: cython.bint = flags & EXT
         rtr: cython.bint = flags & RTR
-        why = frame_error(can_id, ext, rtr, dlc, dlc) or ("" if flags & ~(EXT | RTR) == 0 else
+        why = frame_error(can_id, ext, rtr, dlc, 0 if rtr else dlc) or ("" if flags & ~(EXT | RTR) == 0 else
                                                          "flags other than extended and remote")
         if not self.virtual:  # queued when the client sent it (same host clock), not when this process woke
             now = time.time()

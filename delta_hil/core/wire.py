@@ -63,7 +63,7 @@ from collections import deque
 
 import cython
 
-__all__ = ["frame_bits", "crc15", "arbitration_key", "WireFrame", "WireEvent", "NodeState", "Wire", "BitErrors", "Load",
+__all__ = ["frame_bits", "frame_error", "crc15", "arbitration_key", "WireFrame", "WireEvent", "NodeState", "Wire", "BitErrors", "Load",
            "ERR", "ERROR_FLAG_BITS", "TAIL_BITS", "RECOVERY_BITS", "COMPILED"]
 
 #: True in the extension module, False where this source is interpreted
@@ -150,11 +150,10 @@ class _Stream:
 
     @cython.cfunc
     def feed(self, value: cython.ulonglong, n: cython.int) -> cython.void:
-        """n bits of value, most significant first: whole bytes through the tables once they exist."""
-        if _tables_built:
-            while n >= 8:
-                n -= 8
-                self.feed_byte((value >> n) & 0xFF)
+        """n bits of value, most significant first: whole bytes through the tables."""
+        while n >= 8:
+            n -= 8
+            self.feed_byte((value >> n) & 0xFF)
         self.feed_bits(value, n)
 
     @cython.cfunc
@@ -204,11 +203,9 @@ def _tables() -> tuple[array.array, array.array]:
     return crc, stuff
 
 
-_tables_built = cython.declare(cython.bint, False)
 _CRC_TABLE_A, _STUFF_TABLE_A = _tables()
 _CRC_TABLE = cython.declare(cython.ushort[:], _CRC_TABLE_A)
 _STUFF_TABLE = cython.declare(cython.ushort[:], _STUFF_TABLE_A)
-_tables_built = True
 
 
 @cython.cfunc
@@ -271,10 +268,24 @@ def arbitration_key(can_id: int, extended: bool, remote: bool) -> tuple[int, ...
     return can_id, int(remote), 0, 0, 0
 
 
+@cython.ccall
+def frame_error(can_id: object, extended: cython.bint, remote: cython.bint, dlc: cython.longlong,
+                data_len: cython.Py_ssize_t) -> str:
+    """Why a classic frame cannot go on the wire ("" when it can): an ID that does not fit its format, a DLC
+    outside 0..8, a data frame without DLC bytes of data, a remote frame with data."""
+    if not 0 <= can_id < ((1 << 29) if extended else (1 << 11)):
+        return (f"arbitration_id {can_id:#x} does not fit {'a 29' if extended else 'an 11'}-bit identifier "
+                f"(accepted: 0..0x7FF, or 0..0x1FFFFFFF with is_extended_id=True)")
+    if not 0 <= dlc <= 8 or data_len != (0 if remote else dlc):
+        return (f"a classic {'remote' if remote else 'data'} frame has DLC 0..8 and "
+                f"{'no data' if remote else 'DLC bytes of data'}; got DLC {dlc} with {data_len} bytes")
+    return ""
+
+
 @cython.cclass
 class WireFrame:
-    """A frame waiting in a node's queue or on the wire. ValueError when the ID does not fit its format, the DLC is
-    not 0-8 or a data frame's data is not DLC bytes long."""
+    """A frame waiting in a node's queue or on the wire; ValueError (:func:`frame_error`'s words) when the wire
+    cannot carry it."""
 
     node = cython.declare(str, visibility="readonly")
     can_id = cython.declare(cython.ulonglong, visibility="readonly")
@@ -291,11 +302,9 @@ class WireFrame:
 
     def __init__(self, node: str, can_id: cython.longlong, extended: cython.bint = False, remote: cython.bint = False,
                  dlc: cython.int = 0, data: bytes = b"", ready: cython.double = 0.0) -> None:
-        if not 0 <= can_id < ((1 << 29) if extended else (1 << 11)):
-            raise ValueError(f"CAN ID {can_id:#x} does not fit {'a 29' if extended else 'an 11'}-bit identifier")
-        if not 0 <= dlc <= 8 or (not remote and len(data) != dlc) or (remote and len(data) > 0):
-            raise ValueError(f"a classic {'remote' if remote else 'data'} frame has DLC 0-8 and "
-                             f"{'no data' if remote else 'DLC bytes of data'}; got DLC {dlc}, {len(data)} bytes")
+        why: str = frame_error(can_id, extended, remote, dlc, len(data))
+        if why:
+            raise ValueError(why)
         self.node, self.can_id, self.extended, self.remote, self.dlc = node, can_id, extended, remote, dlc
         self.data, self.ready, self.attempts, self.won = data, ready, 0, 0.0
         self.bits = frame_bits(can_id, extended, remote, dlc, self.data)
