@@ -356,6 +356,7 @@ class Loop:
         x[PREV], x[PREV + 1], x[PREV + 2] = x[THETA], x[THETA + 1], x[THETA + 2]
         if not (_finite(v0) and _finite(v1) and _finite(v2)):
             self.fail(OUTPUT)
+            x[V_CMD], x[V_CMD + 1], x[V_CMD + 2] = v0, v1, v2  # the command stays on record: telemetry, the reason
             return OUTPUT
         self._code(0, v0)
         self._code(1, v1)

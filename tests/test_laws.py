@@ -98,8 +98,8 @@ class _Broken(ControlLaw):
             return [0.0, 0.0, 0.0], [0.0, 0.0, 0.0]
         if self.how == "raise":
             raise RuntimeError("division by zero in my law")
-        if self.how == "nan":
-            return [float("nan"), 0.0, 0.0], [0.0, 0.0, 0.0]
+        if self.how in ("nan", "inf"):
+            return [float(self.how), 0.0, 0.0], [0.0, 0.0, 0.0]
         return [1.0, 2.0], [0.0, 0.0]
 
 
@@ -117,3 +117,19 @@ def test_a_law_that_fails_is_the_controllers_fault_not_a_crash(how, words, monke
     assert words in run.reason and "tick 50" in run.reason and "broken" in run.reason
     codes = run.telemetry.data["dac_code"]
     assert np.all(codes[50] == 0)
+
+
+@pytest.mark.parametrize("how", ["nan", "inf"])
+def test_the_report_counts_a_non_finite_command_and_its_figures_stay_finite(how, monkeypatch):
+    """The tick a law returned NaN or inf is one of the report's ticks, named as non-finite, and its command is on
+    record; it was not clipped to the rail (0 V went out), and the maximum volts are those of the finite commands,
+    which a law at rest keeps at 0 V."""
+    from delta_hil.app.experiment import simulate, summarise
+
+    monkeypatch.setattr(_Broken, "how", how)
+    monkeypatch.setitem(BUILTIN_LAWS, "broken", _Broken)
+    run = simulate(Config().replace(controller={"law": "broken"}), 0.2)
+    v = summarise(run)["voltage"]
+    assert v["non_finite_ticks"] == 1 and v["max_abs_v"] == [0.0, 0.0, 0.0] and v["saturated_fraction"] == 0.0
+    assert str(run.telemetry.data["v_cmd"][50, 0]) == how and f"({how}, 0.0, 0.0)" in run.reason
+    assert np.all(run.telemetry.data["v_applied"][50] == 0)

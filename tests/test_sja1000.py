@@ -31,7 +31,13 @@ def _node(module, channel, out):
                             stdout=open(out.parent / f"{module}.log", "w"), stderr=subprocess.STDOUT)
 
 
+def _rx_overruns(device: str) -> int:
+    """Frames the controller's RX FIFO had no room for, as its driver counts them (sja1000: data overrun)."""
+    return int(Path(f"/sys/class/net/{device}/statistics/rx_over_errors").read_text())
+
+
 def test_plant_on_can0_and_controller_on_can1_equal_sim_and_the_capture_passes_the_checker(tmp_path):
+    overruns_before = _rx_overruns("can1")
     dump = open(tmp_path / "candump.log", "w")
     reader = subprocess.Popen(["candump", "-L", "can1"], stdout=dump, stderr=subprocess.DEVNULL)
     time.sleep(0.5)
@@ -51,8 +57,18 @@ def test_plant_on_can0_and_controller_on_can1_equal_sim_and_the_capture_passes_t
         bus = json.loads((tmp_path / node / f"{node}.json").read_text())["bus"]
         assert bus["state"] == "active" and not bus["tx_errors"] and bus["channel"] == ("can0" if node == "plant" else "can1")
     # candump on can1 saw both directions (the controller's own frames by SocketCAN's local echo)
-    assert main(["check", "--log", str(tmp_path / "candump.log"), "--no-timing", "--json", str(tmp_path / "check.json")]) == 0
-    assert json.loads((tmp_path / "check.json").read_text())["frames"] > 3 * SECONDS * 1000
+    verdict = main(["check", "--log", str(tmp_path / "candump.log"), "--no-timing", "--json", str(tmp_path / "check.json")])
+    report = json.loads((tmp_path / "check.json").read_text())
+    assert report["frames"] > 3 * SECONDS * 1000
+    if verdict != 0:
+        # QEMU's SJA1000 has no bit timing: the plant's Feedback1, Feedback2 and PlantStatus of one sample reach
+        # can1's 64-byte RX FIFO at once, and when the slow guest has not drained it the last of them is lost
+        # (data overrun, as a real SJA1000 loses frames behind a stalled driver). The driver counts each overrun;
+        # every gap in the capture must be one it counted, and nothing else may fail.
+        failed = {c["name"]: c for c in report["checks"] if c["status"] == "fail" and c["name"] != "verdict"}
+        overruns = _rx_overruns("can1") - overruns_before
+        assert set(failed) == {"alive counters"} and 0 < failed["alive counters"]["violations"] <= overruns, \
+            f"checker failures {sorted(failed)} with {overruns} RX overruns counted by can1's driver"
 
 
 def test_doctor_finds_a_real_controller_ready_and_then_down(capsys):

@@ -215,7 +215,8 @@ def print_summary(report: dict, files: list[Path]) -> None:
                  ("joint RMS", " / ".join(f"{v:.3f}" for v in tr["joint_rms_deg"]) + f" deg (max {tr['joint_max_deg']:.3f})"),
                  ("Cartesian RMS", f"{tr['cartesian_rms_mm']:.3f} mm (max {tr['cartesian_max_mm']:.3f})")]
     v = report["voltage"]
-    rows += [("|V| max", " / ".join(f"{x:.2f}" for x in v["max_abs_v"]) + f" V, saturated {100 * v['saturated_fraction']:.2f} % of ticks")]
+    rows += [("|V| max", " / ".join(f"{x:.2f}" for x in v["max_abs_v"]) + f" V, saturated {100 * v['saturated_fraction']:.2f} % of ticks"
+              + (f", {v['non_finite_ticks']} non-finite command(s)" if v.get("non_finite_ticks") else ""))]
     rows += _timing_rows(report)
     bus = report.get("bus") or {}
     if bus.get("not_in_log"):

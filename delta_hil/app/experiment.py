@@ -192,7 +192,7 @@ def summarise(result: RunResult, mode: str = "in-process") -> dict[str, Any]:
         report["ended_at_s"] = result.ended_at_s
         report["reason"] = result.reason
     n_err, je2, je_max, ce2, ce_max = 0, np.zeros(3), 0.0, 0.0, 0.0
-    n_v, v_max, saturated = 0, np.zeros(3), 0
+    n_v, v_max, saturated, non_finite = 0, np.zeros(3), 0, 0
     for part in tel.chunks():
         t = part.t
         # rows both sides recorded (a node killed mid-run leaves the rest of its columns empty)
@@ -204,9 +204,13 @@ def summarise(result: RunResult, mode: str = "in-process") -> dict[str, Any]:
             n_err += int(sel.sum())
             je2 += np.sum(je**2, axis=0)
             je_max, ce2, ce_max = max(je_max, float(np.max(np.abs(je)))), ce2 + float(np.sum(ce**2)), max(ce_max, float(np.max(ce)))
-        v = part["v_cmd"][np.all(np.isfinite(part["v_cmd"]), axis=1)]
+        # every tick the controller recorded counts, a non-finite command (a law's NaN or inf) as its own figure
+        ran = np.all(np.isfinite(part["theta_ref"]), axis=1)
+        finite = np.all(np.isfinite(part["v_cmd"]), axis=1)
+        v = part["v_cmd"][ran & finite]
+        n_v += int(ran.sum())
+        non_finite += int((ran & ~finite).sum())
         if len(v):
-            n_v += len(v)
             v_max = np.maximum(v_max, np.max(np.abs(v), axis=0))
             saturated += int(np.sum(np.any(np.abs(v) > cfg.amplifier.rail_v, axis=1)))
     if n_err:
@@ -220,6 +224,7 @@ def summarise(result: RunResult, mode: str = "in-process") -> dict[str, Any]:
     report["voltage"] = {
         "max_abs_v": v_max.round(3).tolist(),
         "saturated_fraction": round(saturated / n_v, 5) if n_v else 0.0,
+        "non_finite_ticks": non_finite,
     }
     report["plant"] = {"max_constraint_drift_m": result.extra["max_constraint_drift_m"]}
     report["config"] = cfg.to_dict()
