@@ -3,7 +3,9 @@
 It sees only what a rig gives it: encoder counter values once per tick
 (:meth:`Controller.step_counts`) or joint angles (:meth:`Controller.step`), and
 returns DAC codes. Per tick it checks the measurement (missing, non-finite,
-implausible step, joint limits: a fault latches 0 V until :meth:`Controller.reset`),
+implausible step, joint limits, and a joint whose command moved by
+``safety.stuck_effort_v`` without moving it for ``safety.stuck_time_s`` beyond the
+input delay: a stuck or disconnected encoder; a fault latches 0 V until :meth:`Controller.reset`),
 integrates the output for the GPI observer (Remark 1), asks its
 :class:`~controller.laws.ControlLaw` for three armature voltages, limits them
 to the amplifier rails, quantises them to DAC codes and feeds the observer the
@@ -36,7 +38,8 @@ from .trajectory import CartesianPath, JointReference, ReferenceTable
 __all__ = ["Controller", "input_gain", "FAULT_CODES"]
 
 #: the DBC's ControllerStatus.FaultCode choices a fault is reported with
-FAULT_CODES = ("feedback_missing", "measurement_invalid", "e2e", "plant_lost", "id_conflict", "bus_error", "law_error")
+FAULT_CODES = ("feedback_missing", "measurement_invalid", "e2e", "plant_lost", "id_conflict", "bus_error", "law_error",
+               "encoder_stuck")
 _X, _N, _ST = tick.X_INDEX, tick.N_INDEX, tick.STATUS
 _OK, _FAULTED, _OUTPUT, _TICK = _ST["ok"], _ST["faulted"], _ST["output"], _N["tick"]
 
@@ -116,6 +119,8 @@ class Controller:
                               cfg.daq.counter_preload, self.encoder.modulus, self.theta_start, tuple(self.k0),
                               tuple(self.k1), tuple(self.b0), alpha,
                               None if self.observer is None else self.observer.kernel_arrays, self.prediction_weights)
+        stuck_ticks = round(sp.stuck_time_s / Ts)
+        self.loop.set_stuck(sp.stuck_effort_v, sp.stuck_motion_rad, self.d + stuck_ticks if stuck_ticks else 0)
         self._xs, self._ns = self.loop.xs, self.loop.ns
         #: the reference rows of the whole run, when the table is one chunk: the kernel then reads them itself
         self.table = self.reference.whole() if self._kernel_law else None
@@ -270,6 +275,11 @@ class Controller:
                                              f"deg in one sample (more than {self.config.safety.max_joint_speed_rad_s:g} rad/s)")
         elif status == _ST["limit"]:
             self.trip("measurement_invalid", f"joint {j + 1} measured at {math.degrees(bad):.1f} deg, outside its limits, at tick {k}")
+        elif status == _ST["stuck"]:
+            sp = self.config.safety
+            self.trip("encoder_stuck", f"joint {j + 1} did not move by {sp.stuck_motion_rad:g} rad while its command stayed "
+                                       f"{bad:+.2f} V from the volts it last moved with, for {sp.stuck_time_s:g} s beyond the "
+                                       f"input delay, at tick {k}: its encoder is stuck or disconnected, or the joint is blocked")
         else:
             self.trip("law_error", f"--controller {self.law} commanded volts that are not finite at tick {k}: {self.v_cmd!r}")
 

@@ -44,9 +44,10 @@ STEP = cython.declare(cython.int, 2)  # an encoder step faster than the safety l
 LIMIT = cython.declare(cython.int, 3)  # a joint measured outside its limits
 FAULTED = cython.declare(cython.int, 4)  # a fault latched before this tick, or from outside the loop (trip)
 OUTPUT = cython.declare(cython.int, 5)  # the law's command is not finite
+STUCK = cython.declare(cython.int, 6)  # a joint's command moved without the motion it implies (set_stuck)
 #: the statuses by name
 STATUS: dict[str, int] = {"ok": OK, "non_finite": NON_FINITE, "step": STEP, "limit": LIMIT, "faulted": FAULTED,
-                          "output": OUTPUT}
+                          "output": OUTPUT, "stuck": STUCK}
 
 # the float state, by index into Loop.x (3 each): measured angles, the previous tick's, the output integral y0, the
 # estimate (angle, rate, psi_hat) at the start of the tick, psi_hat used, commanded and applied volts, the
@@ -69,20 +70,24 @@ AHEAD = cython.declare(cython.Py_ssize_t, 52)  # gpi-predictor: the reference ra
 REST = cython.declare(cython.Py_ssize_t, 55)  # gpi-predictor: psi_rest
 PRED = cython.declare(cython.Py_ssize_t, 58)  # gpi-predictor: the [theta, w] it expects at tick k + d
 START = cython.declare(cython.Py_ssize_t, 64)  # gpi-predictor: [theta_hat, w_hat, psi_rest] (9)
-N_X = cython.declare(cython.Py_ssize_t, 73)
+ANCHOR = cython.declare(cython.Py_ssize_t, 73)  # where each joint last moved: its angle (3), then the volts then (3)
+N_X = cython.declare(cython.Py_ssize_t, 79)
 # the integer state, by index into Loop.n: DAC codes, unwrapped counter totals, ticks done, the latched fault's
-# status, the joint a failed check names
+# status, the joint a failed check names, the ticks each joint's command has been away from its anchor's volts
 CODES = cython.declare(cython.Py_ssize_t, 0)
 TOTALS = cython.declare(cython.Py_ssize_t, 3)
 TICK = cython.declare(cython.Py_ssize_t, 6)
 FAULT = cython.declare(cython.Py_ssize_t, 7)
 BAD_JOINT = cython.declare(cython.Py_ssize_t, 8)
-N_N = cython.declare(cython.Py_ssize_t, 9)
+STILL = cython.declare(cython.Py_ssize_t, 9)
+N_N = cython.declare(cython.Py_ssize_t, 12)
 #: where each part of the state starts in Loop.xs (floats) and Loop.ns (integers)
 X_INDEX: dict[str, int] = {"theta_meas": THETA, "theta_prev": PREV, "y0": Y0, "theta_hat": HAT, "omega_hat": OMEGA_HAT,
                            "psi_now": PSI_NOW, "psi_pred": PSI_PRED, "v_cmd": V_CMD, "v_applied": V_APP,
-                           "theta_f": TH_F, "omega_f": OM_F, "velocity": VEL, "bad": BAD, "predicted": PRED}
-N_INDEX: dict[str, int] = {"codes": CODES, "totals": TOTALS, "tick": TICK, "fault": FAULT, "bad_joint": BAD_JOINT}
+                           "theta_f": TH_F, "omega_f": OM_F, "velocity": VEL, "bad": BAD, "predicted": PRED,
+                           "anchor": ANCHOR}
+N_INDEX: dict[str, int] = {"codes": CODES, "totals": TOTALS, "tick": TICK, "fault": FAULT, "bad_joint": BAD_JOINT,
+                           "still": STILL}
 
 
 @cython.cfunc
@@ -190,6 +195,10 @@ class Loop:
     pk1: cython.double
     gains: cython.double[:]  # k0 (3), k1 (3), b0 (3) per joint
     alpha: cython.double
+    # the stuck-encoder check (set_stuck; stuck_ticks 0: off)
+    stuck_effort: cython.double
+    stuck_motion: cython.double
+    stuck_ticks: cython.longlong
 
     def __init__(self, law: cython.int, d: cython.Py_ssize_t, Ts: cython.double, limits: tuple[float, float],
                  max_step: cython.double, gain: cython.double, rail: cython.double, lsb: cython.double,
@@ -234,12 +243,20 @@ class Loop:
             self.x[PREV + i] = th[i]
             self.x[HAT + i] = th[i]
             self.x[TH_F + i] = th[i]
+            self.x[ANCHOR + i] = th[i]
             self.n[TOTALS + i] = self.preload
         j: cython.Py_ssize_t
         for i in range(self.d + 1):
             for j in range(3):
                 self.hist_f[6 * i + j] = th[j]
                 self.hist_f[6 * i + 3 + j] = 0.0
+
+    @cython.ccall
+    def set_stuck(self, effort: cython.double, motion: cython.double, ticks: cython.longlong) -> cython.void:
+        """The stuck-encoder check: a joint whose applied volts have stayed at least ``effort`` [V] away from those
+        of the tick it last moved by more than ``motion`` [rad], for ``ticks`` ticks in a row, latches STUCK
+        (ticks 0: off)."""
+        self.stuck_effort, self.stuck_motion, self.stuck_ticks = effort, motion, ticks
 
     # -- measurement ---------------------------------------------------------
     @cython.ccall
@@ -290,7 +307,7 @@ class Loop:
 
     @cython.cfunc
     def _check(self, k: cython.longlong, t0: cython.double, t1: cython.double, t2: cython.double) -> cython.int:
-        """Why a measurement cannot be trusted (NON_FINITE, STEP, LIMIT; the joint and value kept), or OK."""
+        """Why a measurement cannot be trusted (NON_FINITE, STEP, LIMIT, STUCK; the joint and value kept), or OK."""
         x: cython.double[:] = self.x
         if not (_finite(t0) and _finite(t1) and _finite(t2)):
             return NON_FINITE
@@ -307,6 +324,27 @@ class Loop:
             if not self.lo <= t <= self.hi:
                 self.n[BAD_JOINT], x[BAD] = j, t
                 return LIMIT
+        if self.stuck_ticks > 0:
+            return self._stuck()
+        return OK
+
+    @cython.cfunc
+    def _stuck(self) -> cython.int:
+        """STUCK when a joint's command has moved (the volts applied last tick, against those of the tick the
+        joint last moved) for stuck_ticks ticks without the joint moving; the joint and the volts moved kept."""
+        x: cython.double[:] = self.x
+        n: cython.longlong[:] = self.n
+        j: cython.Py_ssize_t
+        for j in range(3):
+            if abs(x[SCRATCH + j] - x[ANCHOR + j]) > self.stuck_motion:
+                x[ANCHOR + j], x[ANCHOR + 3 + j], n[STILL + j] = x[SCRATCH + j], x[V_APP + j], 0
+            elif abs(x[V_APP + j] - x[ANCHOR + 3 + j]) >= self.stuck_effort:
+                n[STILL + j] += 1
+                if n[STILL + j] >= self.stuck_ticks:
+                    self.n[BAD_JOINT], x[BAD] = j, x[V_APP + j] - x[ANCHOR + 3 + j]
+                    return STUCK
+            else:
+                n[STILL + j] = 0
         return OK
 
     @cython.ccall

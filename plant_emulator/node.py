@@ -107,6 +107,8 @@ class PlantNode(Node):
     # -- frames ------------------------------------------------------------
     def _send_feedback(self, k: int) -> None:
         c, t = self.plant.counts, k * self.Ts
+        if self.ctx.faults.sensor_faults:
+            c = self.ctx.faults.counts(c, t)
         self.ctx.send("Feedback1", {"Tick": k % 65536, "Count1": c[0]}, t, strict=False)
         self.ctx.send("Feedback2", {"Count2": c[1], "Count3": c[2]}, t, strict=False)
 

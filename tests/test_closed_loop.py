@@ -131,3 +131,45 @@ def test_every_time_plot_marks_the_trips_a_conflict_and_an_early_end():
     assert run_events(report) == [(1.02, "watchdog trip"), (2.5, "watchdog trip"), (1.5, "ID conflict")]  # went on to its end
     stopped = {"status": "aborted", "ended_at_s": 0.8, "duration_s": 3.0}
     assert run_events(stopped) == [(0.8, "aborted")] and run_events({"status": "completed"}) == []
+
+
+def _run_with_joint1_counter_held_from(cfg: Config, frozen_at: int, ticks: int) -> tuple[Controller, int | None]:
+    """In-process closed loop whose joint-1 counter stops at tick ``frozen_at``; the controller and its trip tick."""
+    ctl, plant = Controller(cfg, ticks * cfg.timing.sample_time_s), Plant(cfg)
+    held = None
+    for k in range(ticks):
+        counts = plant.counts
+        if k >= frozen_at:
+            held = counts[0] if held is None else held
+            counts = (held, counts[1], counts[2])
+        plant.step_codes(ctl.step_counts(counts))
+        if ctl.fault is not None:
+            return ctl, k
+    return ctl, None
+
+
+def test_a_stuck_encoder_is_the_controllers_fault_no_sooner_than_its_time_and_soon_after():
+    """Joint 1's counter stops at 1.6 s, as the trajectory starts to move: the arm moves on, the controller sees it
+    still and its command winds away. The check cannot trip before the input delay plus safety.stuck_time_s after
+    the counter stopped (before that the joint moved), and it trips well before the arm is far off."""
+    cfg = Config()
+    ctl, k = _run_with_joint1_counter_held_from(cfg, 1600, 3000)
+    assert k is not None and ctl.fault_code == "encoder_stuck" and ctl.fault.startswith("joint 1 did not move")
+    assert 1600 + ctl.d + 100 - 1 <= k <= 1600 + 300 and ctl.codes == (0, 0, 0)
+    off, k_off = _run_with_joint1_counter_held_from(cfg.replace(safety={"stuck_time_s": 0.0}), 1600, 3000)
+    assert off.fault_code != "encoder_stuck"  # the check, and only the check, named it
+
+
+def test_the_stuck_encoder_defaults_sit_far_below_the_motion_the_rig_model_gives_their_effort():
+    """safety.stuck_effort_v more on joint 1, from rest at the start pose, for the input delay plus
+    safety.stuck_time_s: the rig's joint moves by five times safety.stuck_motion_rad and more against the same run
+    without it (a healthy joint cannot meet the check's condition)."""
+    cfg = Config()
+    sp, d = cfg.safety, round(cfg.timing.delay_s / cfg.timing.sample_time_s)
+    moved = []
+    for extra in (0.0, sp.stuck_effort_v):
+        plant = Plant(cfg)
+        for _ in range(d + round(sp.stuck_time_s / cfg.timing.sample_time_s)):
+            plant.step_volts([extra, 0.0, 0.0])
+        moved.append(plant.theta[0])
+    assert abs(moved[1] - moved[0]) > 5 * sp.stuck_motion_rad

@@ -174,7 +174,7 @@ def test_value_tables_come_from_the_dbc():
     db = load_database()
     assert choices(db, "ControllerStatus", "Law") == ("gpi-smith", "adrc", "pd", "custom", "gpi-predictor")
     assert choices(db, "ControllerStatus", "FaultCode") == ("none", "feedback_missing", "measurement_invalid", "e2e", "plant_lost",
-                                                            "id_conflict", "bus_error", "law_error")
+                                                            "id_conflict", "bus_error", "law_error", "encoder_stuck")
     from controller.loop import FAULT_CODES
 
     assert choices(db, "ControllerStatus", "FaultCode")[1:] == FAULT_CODES  # every fault the controller latches is in the DBC

@@ -406,3 +406,32 @@ def test_a_full_queue_is_retried_within_one_sample_and_only_when_the_failure_is_
     bus_after = _QueueBus(full=0)
     assert send_while_useful(bus_after, frame, health, 1.0, 0.6)  # the episode ends with a send that went through
     assert not health.failing("tx")
+
+
+@pytest.mark.hil
+@pytest.mark.slow
+def test_a_stuck_encoder_on_the_rig_is_the_controllers_fault_and_the_plant_hears_it_within_a_status_cycle(tmp_path):
+    """The rig's joint-1 encoder stops counting at 1.6 s (the arm moves on): the controller faults encoder_stuck,
+    no sooner than the input delay plus safety.stuck_time_s after it, and its ControllerStatus says so at its
+    10 ms cycle from then on."""
+    code, r, out = run(tmp_path, "stuck", "--duration", "2.5", *LOCKSTEP, "--fault", "encoder:joint=1,at=1.6")
+    assert code == 1 and r["status"] == "fault" and "joint 1 did not move" in r["controller_node"]["fault"]
+    db = load_database()
+    status = [(f.timestamp, db.decode_message(0x301, bytes(f.data))) for f in can.BLFReader(str(out / "bus.blf"))
+              if f.arbitration_id == 0x301]
+    faulted = [v["LastTick"] for _, v in status if str(v["Mode"]) == "fault"]
+    assert faulted and all(str(v["FaultCode"]) == "encoder_stuck" for _, v in status if str(v["Mode"]) == "fault")
+    assert 1.6 + 0.01 + 0.1 - 0.002 <= faulted[0] * 1e-3 <= 1.6 + 0.3
+    assert len(faulted) > 50 and max(b - a for a, b in zip(faulted, faulted[1:])) <= 10  # every status cycle
+    events = [json.loads(line) for line in (out / "faults-plant.jsonl").read_text().splitlines()]
+    assert events[0]["t_s"] == pytest.approx(1.6, abs=1e-3) and "stopped" in events[0]["detail"]
+
+
+@pytest.mark.parametrize("spec, words", [("encoder", "encoder needs joint=1, 2 or 3"),
+                                         ("encoder:joint=4", "joint must be in [1, 3], got 4"),
+                                         ("encoder:joint=1.5", "joint must be 1, 2 or 3, got '1.5'"),
+                                         ("encoder:joint=2,msg=Command", "unknown key 'msg' for encoder")])
+def test_a_bad_encoder_fault_is_one_line_before_anything_starts(spec, words, tmp_path, capsys):
+    assert main(["run", "--fault", spec, "--out", str(tmp_path / "r"), "--duration", "1"]) == 2
+    err = capsys.readouterr().err
+    assert words in err and "Traceback" not in err and not (tmp_path / "r").exists()

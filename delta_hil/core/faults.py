@@ -13,6 +13,8 @@ A fault is given as ``KIND[:key=value,...]`` (``delta-hil run --fault``, repeata
     flood:rate=2000,for=1             random frames from a third node (the launcher), rate per second
     forge:v=5.3,at=1,for=2            a second sender of Command (the launcher): for each genuine Command one with
                                       a valid CRC, the counter one ahead and the same tick, at v volts (-10 .. 9.99)
+    encoder:joint=2                   the rig's encoder of that joint (1-3) stops counting: its DAQ counter holds
+                                      the value it had (a disconnected cable, a broken encoder); the arm still moves
 
 On the emulated CAN wire only (``--bus emulated``; the bus process applies them)::
 
@@ -42,16 +44,18 @@ import can
 
 from .protocol import is_e2e, profile2_crc
 
-__all__ = ["FaultSpec", "parse_fault", "FaultInjector", "FRAME_KINDS", "NODE_KINDS", "WIRE_KINDS"]
+__all__ = ["FaultSpec", "parse_fault", "FaultInjector", "FRAME_KINDS", "NODE_KINDS", "SENSOR_KINDS", "WIRE_KINDS"]
 
 FRAME_KINDS = ("drop", "delay", "duplicate", "reorder", "bitflip", "freeze_counter")
 NODE_KINDS = ("stall", "kill")
+SENSOR_KINDS = ("encoder",)  #: faults of the rig's sensors, applied by the plant node
 WIRE_KINDS = ("biterror", "disconnect", "busload")
-KINDS = FRAME_KINDS + NODE_KINDS + ("flood", "forge") + WIRE_KINDS
+KINDS = FRAME_KINDS + NODE_KINDS + ("flood", "forge") + SENSOR_KINDS + WIRE_KINDS
 _KEYS = {
     "drop": {"msg", "p"}, "delay": {"msg", "ms"}, "duplicate": {"msg", "p"}, "reorder": {"msg", "p"},
     "bitflip": {"msg", "p", "fix_crc"}, "freeze_counter": {"msg"}, "stall": {"node", "ms"}, "kill": {"node"},
     "flood": {"rate"}, "forge": {"v"}, "biterror": {"p", "burst", "msg", "node"}, "disconnect": {"node"}, "busload": {"rate", "id", "dlc"},
+    "encoder": {"joint"},
 }
 
 
@@ -146,6 +150,13 @@ def parse_fault(text: str, messages: dict[str, str]) -> FaultSpec:
         if not 0 <= can_id <= 0x7FF:
             raise ValueError(f"--fault {text!r}: id must be an 11-bit CAN ID (0..0x7FF), got {kv['id']!r}")
         args["extra"] = {"id": can_id, "dlc": int(_number("dlc", kv.get("dlc", "8"), text, 0, 8))}
+    if kind == "encoder":
+        if "joint" not in kv:
+            raise ValueError(f"--fault {text!r}: encoder needs joint=1, 2 or 3")
+        joint = _number("joint", kv["joint"], text, 1, 3)
+        if joint != int(joint):
+            raise ValueError(f"--fault {text!r}: joint must be 1, 2 or 3, got {kv['joint']!r}")
+        args["node"], args["extra"] = "plant", {"joint": int(joint) - 1}
     if "at" in kv:
         args["at"] = _number("at", kv["at"], text, 0.0, 1e6)
     if "for" in kv:
@@ -161,17 +172,19 @@ class FaultInjector:
         self.codec = codec
         self.frame_faults = [s for s in specs if s.kind in FRAME_KINDS and s.node == node]
         self.node_faults = [s for s in specs if s.kind in NODE_KINDS and s.node == node]
+        self.sensor_faults = [s for s in specs if s.kind in SENSOR_KINDS and s.node == node]
+        self.held_counts: dict[int, int] = {}  # encoder: the count each stopped counter holds
         self.rng = random.Random(f"{seed}:{node}")
         self.pending: list[tuple[float, int, can.Message]] = []  # (due wall time, order, frame)
         self.held: dict[str, can.Message] = {}  # reorder: frame waiting for the sender's next one
         self.frozen: dict[str, int] = {}
         self.done_node_faults: set[int] = set()
         self.events = 0
-        self._log = open(log_path, "a", buffering=1) if log_path and (self.frame_faults or self.node_faults) else None
+        self._log = open(log_path, "a", buffering=1) if log_path and self else None
         self._order = 0
 
     def __bool__(self) -> bool:
-        return bool(self.frame_faults or self.node_faults)
+        return bool(self.frame_faults or self.node_faults or self.sensor_faults)
 
     def _record(self, t: float, spec: FaultSpec, detail: str) -> None:
         self.events += 1
@@ -229,6 +242,21 @@ class FaultInjector:
             data[0] = profile2_crc(bytes(data), msg)
             self._record(t, spec, f"alive counter frozen at {c}")
         return [can.Message(arbitration_id=f.arbitration_id, data=bytes(data), is_extended_id=f.is_extended_id, dlc=f.dlc)]
+
+    def counts(self, counts: tuple[int, int, int], t: float) -> tuple[int, int, int]:
+        """The rig's encoder counters at simulated time t as the DAQ reads them: a stopped one holds its value from
+        when its fault started (and counts on from the true value when it ends)."""
+        out = list(counts)
+        for spec in self.sensor_faults:
+            j = spec.extra["joint"]
+            if spec.active(t):
+                if j not in self.held_counts:
+                    self.held_counts[j] = out[j]
+                    self._record(t, spec, f"joint {j + 1}'s counter stopped at {out[j]}")
+                out[j] = self.held_counts[j]
+            elif self.held_counts.pop(j, None) is not None:
+                self._record(t, spec, f"joint {j + 1}'s counter counts again: {out[j]}")
+        return out[0], out[1], out[2]
 
     def due(self, now: float) -> list[can.Message]:
         """Delayed frames whose time has come, oldest first."""

@@ -352,6 +352,14 @@ class SafetyParams(_Section):
                                    "code; the largest step of the shipped runs is 1.15 V", span=(0, 100))
     max_command_v: float = _f(10.0, "V", doc="plant: a command above this on any joint is implausible (the DAC's full "
                               "scale by default: never; set the rig's safe limit)", span=(1e-3, 100))
+    stuck_effort_v: float = _f(2.0, "V", doc="controller: a joint's applied volts this far from those of the tick it last "
+                               "moved (by more than stuck_motion_rad) are an effort the model says must move it", span=(1e-3, 100))
+    stuck_motion_rad: float = _f(0.004, "rad", doc="controller: what counts as motion for the stuck-encoder check (about 5 "
+                                 "counts of the rig's 8000-count encoder; the rig model moves a joint from rest by about nine "
+                                 "times that in 0.1 s under 2 V more)", span=(1e-6, 1.0))
+    stuck_time_s: float = _f(0.1, "s", "nonnegative", doc="controller: that effort without that motion for this long beyond "
+                             "the input delay (simulated time) -> fault (encoder_stuck: the encoder stuck or disconnected, "
+                             "or the joint blocked); 0 disables", span=(0, 1e5))
     e2e_fault_after: int = _f(5, "frames", doc="controller: this many rejected feedback frames in a row -> fault", span=(1, 1e6))
     feedback_timeout_s: float = _f(2.0, "s", doc="controller: no feedback for this long (wall time) once running -> fault", span=(1e-3, 1e5))
     error_passive_fault_s: float = _f(0.1, "s", "nonnegative", doc="controller: its CAN interface error-passive for this "
