@@ -485,6 +485,10 @@ def test_a_run_whose_bus_process_dies_names_it_as_the_reason_and_writes_its_resu
     report = json.loads((out / "report.json").read_text())
     assert "the emulated bus process died (signal 9)" in report["reason"], report.get("reason")
     assert report["status"] != "completed"
+    # the sends that failed once it had gone are counted as failed, not as frames the log lacks: those are only
+    # the few in flight when it died
+    failed = sum(sum(h["tx_errors"].values()) for h in report["bus"]["health"].values())
+    assert failed > 0 and sum(report["bus"]["not_in_log"].values()) < failed
 
 
 @pytest.mark.parametrize("bitrate", ["-5", "0", "2000000"])

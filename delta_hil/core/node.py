@@ -320,7 +320,8 @@ class NodeContext:
 
     def _put(self, frame: can.Message) -> None:
         if not send_while_useful(self.bus, frame, self.health, self.config.timing.sample_time_s, self.sim_time):
-            self.codec.stats.rejected["tx_error"] += 1  # lost, counted by kind in health; the node goes on
+            self.codec.stats.rejected["tx_error"] += 1  # lost, counted by kind in health, not as sent; the node goes on
+            return
         msg = self.codec.by_id.get(frame.arbitration_id)
         self.codec.stats.sent[msg.name if msg else "unknown"] += 1
 
