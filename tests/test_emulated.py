@@ -395,7 +395,9 @@ def test_frames_the_wire_cannot_carry_are_refused_and_counted_and_the_client_sta
     assert sum(rejected.values()) == len(bad) and any("11-bit" in why for why in rejected), rejected
 
 
-def test_a_client_that_never_reads_does_not_stall_the_bus_it_loses_frames_counted(tmp_path):
+def test_a_client_that_never_reads_does_not_stall_the_bus_it_loses_frames_counted_then_it_is_dropped(tmp_path):
+    from delta_hil.core.hub import DEAF_DROP_S
+
     name = f"test-deaf-{os.getpid()}"
     report = tmp_path / "bus.json"
     proc = _start_bus(name, "--report", str(report))
@@ -410,6 +412,14 @@ def test_a_client_that_never_reads_does_not_stall_the_bus_it_loses_frames_counte
             a.send(_frame(0x100 + k % 16), timeout=1.0)
             got += b.recv(1.0) is not None
         assert got == 3000
+        end = time.monotonic() + DEAF_DROP_S + 0.5
+        while time.monotonic() < end:  # frames keep coming, the deaf client's queue stays full: it is dropped
+            a.send(_frame(0x100), timeout=1.0)
+            assert b.recv(1.0) is not None
+            time.sleep(0.01)
+        deaf.settimeout(5.0)
+        while deaf.recv(65536):  # what it had queued, then the end of the connection
+            pass
         for bus in (a, b):
             bus.shutdown()
         deaf.close()
@@ -418,7 +428,8 @@ def test_a_client_that_never_reads_does_not_stall_the_bus_it_loses_frames_counte
     finally:
         if proc.poll() is None:
             proc.kill()
-    assert json.loads(report.read_text())["nodes"]["deaf"]["rx_overflow"] > 0
+    deaf_report = json.loads(report.read_text())["nodes"]["deaf"]
+    assert deaf_report["rx_overflow"] > 0 and deaf_report["dropped"].startswith("it read nothing for 1.")
 
 
 def test_a_send_time_from_another_clock_is_replaced_by_the_bus_reading_time(bus_name):

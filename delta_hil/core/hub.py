@@ -13,7 +13,9 @@ cannot carry (an ID that does not fit its format, a DLC above 8, a lockstep
 timestamp that is not finite or runs away) is refused with a ``c`` record and
 counted in the report under the client's node, and the client stays. The bus
 never waits for a client: it sends without blocking, and a client that does not
-read loses frames as a controller with a full receive FIFO (counted).
+read loses frames as a controller with a full receive FIFO (counted); one whose
+receive queue stays full for DEAF_DROP_S (it reads nothing at all) is dropped,
+and its node leaves the wire.
 
 Written in Cython's pure Python mode, as :mod:`delta_hil.core.wire`: compiled
 at install, the same file interpreted with ``DELTA_HIL_COMPILED=0``.
@@ -40,7 +42,7 @@ _wire = choose("delta_hil.core.wire")  # compiled, or the same source interprete
 BitErrors, Wire, WireFrame, frame_error = _wire.BitErrors, _wire.Wire, _wire.WireFrame, _wire.frame_error
 
 __all__ = ["BusServer", "address", "frame_error", "record", "DEFAULT_CHANNEL", "RECORD", "TRANSMIT", "FRAME", "SENT",
-           "RX_BUFFER", "EXT", "RTR", "ERR_FLAG", "STATE_NAMES", "COMPILED"]
+           "RX_BUFFER", "EXT", "RTR", "ERR_FLAG", "STATE_NAMES", "COMPILED", "DEAF_DROP_S"]
 
 #: True in the extension module, False where this source is interpreted
 COMPILED: bool = cython.compiled
@@ -68,6 +70,8 @@ RX_BATCH_MAX_MS = 100
 SENT_WINDOW_S = 0.1
 #: lockstep: a frame stamped further than this ahead of the wire's time is refused (a clock that ran away)
 VIRTUAL_AHEAD_S = 10.0
+#: a client whose receive queue has stayed full this long (wall time: it reads nothing) is dropped [s]
+DEAF_DROP_S = 1.0
 
 
 def address(channel: str) -> bytes:
@@ -92,6 +96,8 @@ class Client:
     held_since = cython.declare(cython.double, visibility="public")
     batch_s = cython.declare(cython.double, visibility="public")
     refused = cython.declare(dict, visibility="readonly")
+    full_since = cython.declare(cython.double, visibility="public")
+    dropped = cython.declare(str, visibility="public")
 
     def __init__(self, sock: socket.socket) -> None:
         self.sock, self.name, self.clock, self.berr = sock, "", 0.0, False
@@ -99,6 +105,8 @@ class Client:
         self.held_since = 0.0  # when the oldest record in out was put there [wall s]
         self.batch_s = 0.0  # it reads in batches: its records may wait this long (rx_batch_ms) [s]
         self.refused = {}  # frames the bus did not put on the wire, by reason
+        self.full_since = 0.0  # when its receive queue was first found full, since it last took a packet [wall s]
+        self.dropped = ""  # why the bus closed this connection
 
 
 @cython.cclass
@@ -176,6 +184,7 @@ class BusServer:
     def _drop(self, c: Client, why: str = "") -> None:
         """Close a connection (``why``: the protocol error it made, told to the client and printed)."""
         if why:
+            c.dropped = why
             print(f"delta-hil bus: closed the connection of {c.name or 'a client before its hello'}: {why}",
                   file=sys.stderr, flush=True)
             try:
@@ -301,7 +310,8 @@ class BusServer:
     @cython.cfunc
     def _flush(self) -> cython.double:
         """Send each client the records of this pass, up to BATCH in a packet; a client that does not read loses
-        them, as a controller whose receive FIFO is full (counted), and the bus never waits for it.
+        them, as a controller whose receive FIFO is full (counted), and the bus never waits for it; after
+        DEAF_DROP_S of that it is dropped.
         A client that reads in batches (``rx_batch_ms``) gets its records when they are that old or fill a packet.
         Returns how long the bus may sleep before held records are due [s]."""
         now: cython.double = time.time()
@@ -315,11 +325,18 @@ class BusServer:
                 chunk, c.out = c.out[:BATCH], c.out[BATCH:]
                 try:
                     c.sock.send(b"".join(chunk), socket.MSG_DONTWAIT)
+                    c.full_since = 0.0
                 except BlockingIOError:
                     node = self.wire.nodes.get(c.name)
                     if node is not None:
                         for _ in chunk:
                             node.overflowed()
+                    if c.full_since == 0.0:
+                        c.full_since = now
+                    elif now - c.full_since >= DEAF_DROP_S:
+                        self._drop(c, f"it read nothing for {now - c.full_since:.1f} s (its receive queue full; "
+                                      f"a client must read within {DEAF_DROP_S:g} s)")
+                        break
                 except OSError:
                     self._drop(c)
                     break
@@ -453,9 +470,15 @@ class BusServer:
                 "wire_busy_s": round(self.wire.busy_s, 6), "elapsed_s": round(elapsed, 6),
                 "load_pct": round(100.0 * self.wire.busy_s / elapsed, 2) if elapsed > 0 else None,
                 "frame_latency_us": self.latency.summary_us(), "arbitration_delay_us": self.arbitration.summary_us(),
-                "nodes": {name: {**counters, "rejected": dict(c.refused) if (c := self.by_name.get(name) or
-                                                                              self.left.get(name)) else {}}
-                          for name, counters in self.wire.counters().items()}}
+                "nodes": {name: self._node_report(name, counters) for name, counters in self.wire.counters().items()}}
+
+    def _node_report(self, name: str, counters: dict[str, Any]) -> dict[str, Any]:
+        """A node's counters, what the bus refused of it, and why the bus dropped it (when it did)."""
+        c = self.by_name.get(name) or self.left.get(name)
+        out = {**counters, "rejected": dict(c.refused) if c is not None else {}}
+        if c is not None and c.dropped:
+            out["dropped"] = c.dropped
+        return out
 
     def close(self) -> None:
         for c in list(self.clients.values()):
