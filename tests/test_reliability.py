@@ -435,3 +435,24 @@ def test_a_bad_encoder_fault_is_one_line_before_anything_starts(spec, words, tmp
     assert main(["run", "--fault", spec, "--out", str(tmp_path / "r"), "--duration", "1"]) == 2
     err = capsys.readouterr().err
     assert words in err and "Traceback" not in err and not (tmp_path / "r").exists()
+
+
+@pytest.mark.hil
+@pytest.mark.slow
+@pytest.mark.parametrize("bus, after_s", [("loopback", 0.05), ("loopback", 0.3), ("loopback", 0.7), ("loopback", 1.2),
+                                          ("loopback", 2.0), ("emulated", 0.6), ("emulated", 1.0), ("emulated", 1.6)])
+def test_ctrl_c_at_any_moment_of_the_start_exits_130_and_leaves_no_folder_or_a_whole_aborted_run(tmp_path, bus, after_s):
+    """Ctrl-C while Python imports, the run folder is made, the bus and the nodes start, or the handshake runs
+    (which of these ``after_s`` meets depends on the machine; the outcome may not): one line, exit 130, and either
+    no folder or a run folder whose report says aborted; a new run takes the folder with --overwrite."""
+    out = tmp_path / "run"
+    proc = subprocess.Popen([sys.executable, "-m", "delta_hil", "run", "--bus", bus, "--duration", "5", "--out", str(out),
+                             "--no-plots"], stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    time.sleep(after_s)
+    proc.send_signal(signal.SIGINT)
+    err = proc.communicate(timeout=60)[1]
+    assert proc.returncode == 130 and "Traceback" not in err, err
+    if out.exists():
+        assert json.loads((out / "report.json").read_text())["status"] == "aborted"
+    assert not subprocess.run(["pgrep", "-f", str(out)], capture_output=True, text=True).stdout.strip()
+    assert main(["run", "--bus", bus, "--duration", "0.2", "--out", str(out), "--no-plots", "--overwrite"]) == 0

@@ -382,17 +382,20 @@ def _start_wire(bus_config: dict[str, Any], spec: RunSpec, out: Path, faults: li
         cmd += ["--rt-priority", str(min(99, spec.rt_priority + 1))]
     with open(out / "bus.log", "w") as log:
         proc = subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL, env=_node_env())
-    deadline = time.perf_counter() + 10.0
-    while time.perf_counter() < deadline and proc.poll() is None:
-        try:
-            open_bus(bus_config, node="startup-probe", listen_only=True).shutdown()
-        except BusError:
-            time.sleep(0.05)
-            continue
-        if proc.poll() is None:  # the bus that answered is this run's
-            return proc
-    proc.kill()
-    raise BusError(f"the emulated CAN bus did not start (see {out / 'bus.log'})")
+    try:  # until it answers; whatever ends the wait (Ctrl-C too) stops it: the caller has no handle on it yet
+        deadline = time.perf_counter() + 10.0
+        while time.perf_counter() < deadline and proc.poll() is None:
+            try:
+                open_bus(bus_config, node="startup-probe", listen_only=True).shutdown()
+            except BusError:
+                time.sleep(0.05)
+                continue
+            if proc.poll() is None:  # the bus that answered is this run's
+                return proc
+        raise BusError(f"the emulated CAN bus did not start (see {out / 'bus.log'})")
+    except BaseException:
+        _stop_wire(proc)
+        raise
 
 
 def _stop_wire(proc: subprocess.Popen | None) -> None:
@@ -551,7 +554,9 @@ def _collect(cfg: Config, out: Path, duration: float, procs, tap: _Tap, bus_conf
     if aborted:
         status, reason = RunStatus.ABORTED, aborted
     if not plant:
-        status, reason = RunStatus.FAULT, f"the plant wrote no results (status {procs.get('plant') and procs['plant'].returncode}); see plant.log"
+        code = procs.get("plant") and procs["plant"].returncode
+        status, reason = ((RunStatus.ABORTED, f"{aborted} while the plant was starting (it wrote no results)") if aborted else
+                          (RunStatus.FAULT, f"the plant wrote no results (status {code}); see plant.log"))
     window_lo = cfg.trajectory.constant_speed_s if cfg.trajectory.kind == "paper" and n * Ts > cfg.trajectory.constant_speed_s else 0.0
     result = RunResult(cfg, rows, status=status, reason=reason, ended_at_s=None if status == RunStatus.COMPLETED else n * Ts, wall_s=wall,
                        plant_overlay=plant_overlay or None)
