@@ -439,12 +439,13 @@ def test_a_bad_encoder_fault_is_one_line_before_anything_starts(spec, words, tmp
 
 @pytest.mark.hil
 @pytest.mark.slow
-@pytest.mark.parametrize("bus, after_s", [("loopback", 0.05), ("loopback", 0.3), ("loopback", 0.7), ("loopback", 1.2),
+@pytest.mark.parametrize("bus, after_s", [("loopback", 0.15), ("loopback", 0.3), ("loopback", 0.7), ("loopback", 1.2),
                                           ("loopback", 2.0), ("emulated", 0.6), ("emulated", 1.0), ("emulated", 1.6)])
 def test_ctrl_c_at_any_moment_of_the_start_exits_130_and_leaves_no_folder_or_a_whole_aborted_run(tmp_path, bus, after_s):
     """Ctrl-C while Python imports, the run folder is made, the bus and the nodes start, or the handshake runs
     (which of these ``after_s`` meets depends on the machine; the outcome may not): one line, exit 130, and either
-    no folder or a run folder whose report says aborted; a new run takes the folder with --overwrite."""
+    no folder or a run folder whose report says aborted; a new run takes the folder with --overwrite. (The
+    interpreter's own start, about the first 50 ms here, comes before any of delta-hil's code can catch it.)"""
     out = tmp_path / "run"
     proc = subprocess.Popen([sys.executable, "-m", "delta_hil", "run", "--bus", bus, "--duration", "5", "--out", str(out),
                              "--no-plots"], stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
