@@ -439,20 +439,26 @@ def test_a_bad_encoder_fault_is_one_line_before_anything_starts(spec, words, tmp
 
 @pytest.mark.hil
 @pytest.mark.slow
-@pytest.mark.parametrize("bus, after_s", [("loopback", 0.15), ("loopback", 0.3), ("loopback", 0.7), ("loopback", 1.2),
-                                          ("loopback", 2.0), ("emulated", 0.6), ("emulated", 1.0), ("emulated", 1.6)])
-def test_ctrl_c_at_any_moment_of_the_start_exits_130_and_leaves_no_folder_or_a_whole_aborted_run(tmp_path, bus, after_s):
-    """Ctrl-C while Python imports, the run folder is made, the bus and the nodes start, or the handshake runs
-    (which of these ``after_s`` meets depends on the machine; the outcome may not): one line, exit 130, and either
-    no folder or a run folder whose report says aborted; a new run takes the folder with --overwrite. (The
-    interpreter's own start, about the first 50 ms here, comes before any of delta-hil's code can catch it.)"""
+@pytest.mark.parametrize("sig, bus, after_s", [
+    (signal.SIGINT, "loopback", 0.15), (signal.SIGINT, "loopback", 0.3), (signal.SIGINT, "loopback", 0.7),
+    (signal.SIGINT, "loopback", 1.2), (signal.SIGINT, "loopback", 2.0), (signal.SIGINT, "emulated", 0.6),
+    (signal.SIGINT, "emulated", 1.0), (signal.SIGINT, "emulated", 1.6),
+    (signal.SIGTERM, "loopback", 0.15), (signal.SIGTERM, "loopback", 0.7), (signal.SIGTERM, "emulated", 0.8),
+    (signal.SIGTERM, "emulated", 1.3)])
+def test_a_signal_at_any_moment_of_the_start_exits_128_plus_it_and_leaves_no_folder_or_a_whole_aborted_run(
+        tmp_path, sig, bus, after_s):
+    """Ctrl-C or SIGTERM while Python imports, the run folder is made, the bus and the nodes start, or the handshake
+    runs (which of these ``after_s`` meets depends on the machine; the outcome may not): one line, exit 130 or 143,
+    and either no folder or a run folder whose report says aborted; a new run takes the folder with --overwrite; no
+    process is left. (The interpreter's own start, about the first 50 ms here, comes before any of delta-hil's
+    code can catch a signal.)"""
     out = tmp_path / "run"
     proc = subprocess.Popen([sys.executable, "-m", "delta_hil", "run", "--bus", bus, "--duration", "5", "--out", str(out),
                              "--no-plots"], stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
     time.sleep(after_s)
-    proc.send_signal(signal.SIGINT)
+    proc.send_signal(sig)
     err = proc.communicate(timeout=60)[1]
-    assert proc.returncode == 130 and "Traceback" not in err, err
+    assert proc.returncode == 128 + sig and "Traceback" not in err, err
     if out.exists():
         assert json.loads((out / "report.json").read_text())["status"] == "aborted"
     assert not subprocess.run(["pgrep", "-f", str(out)], capture_output=True, text=True).stdout.strip()

@@ -28,6 +28,7 @@ from delta_hil.core.protocol import Codec, ProtocolError, load_database
 from delta_hil.core.run import RunSpec, RunSpecError, RunStatus, add_run_options, spec_from_args
 from delta_hil.core.telemetry import GROUPS
 
+from .entry import Terminated
 from .experiment import check_delay
 from .runfolder import RunFolder, RunFolderError, WriteError, check_log_name
 from .sweep import SweepError
@@ -474,6 +475,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     except WriteError as exc:  # the run happened; its results did not fit
         print(f"delta-hil: error: {exc}", file=sys.stderr)
         return 1
+    except Terminated:
+        print("delta-hil: terminated (SIGTERM)", file=sys.stderr)
+        return 143
     except KeyboardInterrupt:
         print("delta-hil: interrupted", file=sys.stderr)
         return 130

@@ -38,6 +38,7 @@ from delta_hil.core.rt import LAUNCHER_PID_ENV
 from delta_hil.core.run import RunSpec, RunStatus
 from delta_hil.core.telemetry import CONTROLLER_TIMING, PLANT_TIMING, RunRows
 
+from .entry import Terminated, terminate
 from .experiment import RunResult, summarise, unwritten, write_run
 from .runfolder import RunFolder
 from .timing import MISSED_TARGET, Attribution, plot_timing
@@ -278,7 +279,7 @@ def launch(cfg: Config, spec: RunSpec, faults: list[FaultSpec], folder: RunFolde
             _stop_wire(wire)
             shutil.rmtree(out, ignore_errors=True)
             raise
-        except KeyboardInterrupt:  # Ctrl-C while the wire starts: nothing ran, nothing is kept
+        except KeyboardInterrupt:  # Ctrl-C or SIGTERM while the wire starts: nothing ran, nothing is kept
             _stop_wire(wire)
             shutil.rmtree(out, ignore_errors=True)
             raise
@@ -299,7 +300,7 @@ def launch(cfg: Config, spec: RunSpec, faults: list[FaultSpec], folder: RunFolde
     floods += [_Forge(f, bus_config, tap, out / "faults-forge.jsonl", codec) for f in faults if f.kind == "forge"]
     aborted, stopped_by = "", None
     t_start = time.perf_counter()
-    previous = signal.signal(signal.SIGTERM, _terminate)
+    previous = signal.signal(signal.SIGTERM, terminate)  # as the command line does (for a launch from Python)
     try:
         for flood in floods:
             flood.start()
@@ -311,10 +312,10 @@ def launch(cfg: Config, spec: RunSpec, faults: list[FaultSpec], folder: RunFolde
                                                stdout=log, stderr=subprocess.STDOUT,
                                                stdin=subprocess.DEVNULL, env=_node_env())
         aborted = _supervise(procs, tap, duration, cfg.timing.sample_time_s, wire)
+    except Terminated:
+        aborted, stopped_by = "terminated (SIGTERM)", signal.SIGTERM
     except KeyboardInterrupt:
         aborted, stopped_by = "interrupted (Ctrl-C)", signal.SIGINT
-    except _Terminated:
-        aborted, stopped_by = "terminated (SIGTERM)", signal.SIGTERM
     finally:
         signal.signal(signal.SIGTERM, previous)
         for flood in floods:
@@ -405,14 +406,6 @@ def _stop_wire(proc: subprocess.Popen | None) -> None:
             proc.wait(timeout=10.0)
         except subprocess.TimeoutExpired:
             proc.kill()
-
-
-class _Terminated(Exception):
-    """SIGTERM to the launcher."""
-
-
-def _terminate(_signum, _frame) -> None:
-    raise _Terminated()
 
 
 def _fault_report(specs, out: Path) -> dict[str, Any]:
