@@ -325,18 +325,19 @@ class Loop:
                 self.n[BAD_JOINT], x[BAD] = j, t
                 return LIMIT
         if self.stuck_ticks > 0:
-            return self._stuck()
+            return self._stuck(k)
         return OK
 
     @cython.cfunc
-    def _stuck(self) -> cython.int:
+    def _stuck(self, k: cython.longlong) -> cython.int:
         """STUCK when a joint's command has moved (the volts applied last tick, against those of the tick the
-        joint last moved) for stuck_ticks ticks without the joint moving; the joint and the volts moved kept."""
+        joint last moved, or of the first command: what holds the arm where it starts) for stuck_ticks ticks
+        without the joint moving; the joint and the volts moved kept."""
         x: cython.double[:] = self.x
         n: cython.longlong[:] = self.n
         j: cython.Py_ssize_t
         for j in range(3):
-            if abs(x[SCRATCH + j] - x[ANCHOR + j]) > self.stuck_motion:
+            if k <= 1 or abs(x[SCRATCH + j] - x[ANCHOR + j]) > self.stuck_motion:
                 x[ANCHOR + j], x[ANCHOR + 3 + j], n[STILL + j] = x[SCRATCH + j], x[V_APP + j], 0
             elif abs(x[V_APP + j] - x[ANCHOR + 3 + j]) >= self.stuck_effort:
                 n[STILL + j] += 1
