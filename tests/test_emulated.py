@@ -509,3 +509,17 @@ def test_a_bitrate_outside_classic_can_is_refused_before_anything_starts(tmp_pat
     assert main(["run", "--bus", "emulated", "--bitrate", bitrate, "--out", str(tmp_path / "r"), "--duration", "1"]) == 2
     assert f"--bitrate {bitrate}: accepted 1..1000000 bit/s" in capsys.readouterr().err
     assert not (tmp_path / "r").exists()
+
+
+def test_detect_available_configs_lists_the_buses_that_run_and_only_those(tmp_path):
+    name = f"test-detect-{os.getpid()}"
+    assert {"interface": "emulated", "channel": name} not in can.detect_available_configs(interfaces=["emulated"])
+    proc = _start_bus(name)
+    try:
+        with can.Bus(interface="emulated", channel=name, node="a"):  # a client's connection is not a second bus
+            found = [c for c in can.detect_available_configs(interfaces=["emulated"]) if c["channel"] == name]
+        assert found == [{"interface": "emulated", "channel": name}]
+    finally:
+        proc.terminate()
+        proc.wait(timeout=10)
+    assert {"interface": "emulated", "channel": name} not in can.detect_available_configs(interfaces=["emulated"])

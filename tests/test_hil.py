@@ -292,3 +292,19 @@ def test_each_end_of_a_run_has_one_consistent_controller_mode_and_fault_code(tmp
     proc.send_signal(signal.SIGINT)
     assert proc.wait(timeout=60) == 130
     assert last_status(stopped) == ("aborted", "none")
+
+
+@pytest.mark.hil
+@pytest.mark.slow
+def test_the_measured_bus_load_is_at_the_bitrate_the_bus_was_given(tmp_path):
+    """At 500 kbit/s the run's frames take twice the share of the wire they take at 1 Mbit/s: between the DBC's
+    cycle times without stuffing and its worst case, at that bitrate (it was computed at 1 Mbit/s whatever the bus)."""
+    from delta_hil.core.protocol import load_database, worst_case_bus_load
+
+    out = tmp_path / "half"
+    assert main(["run", "--bus", "loopback", "-b", "500000", "--duration", "2", "--out", str(out), "--no-plots"]) == 0
+    bus = json.loads((out / "report.json").read_text())["bus"]
+    db = load_database()
+    unstuffed = sum((47 + 8 * m.length) * 1e3 / m.cycle_time for m in db.messages if m.cycle_time) / 500000 * 100
+    assert bus["load_bitrate"] == 500000
+    assert 0.9 * unstuffed <= bus["load_pct"] <= 1.05 * worst_case_bus_load(db, 500000)[0]

@@ -1,5 +1,6 @@
 """Run folders you can trust: a new folder per run, nothing reused, nothing left behind by a refused run."""
 import json
+import os
 
 import pytest
 
@@ -190,3 +191,15 @@ def test_ctrl_c_while_the_command_is_still_importing_exits_130_with_one_line():
             "sys.exit(main(['--help']))\n")
     done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
     assert done.returncode == 130 and done.stderr == "delta-hil: interrupted\n" and not done.stdout
+
+
+def test_the_memory_sim_may_use_is_memavailable_not_memfree(tmp_path):
+    """A machine with a warm page cache has little MemFree and much MemAvailable: the latter is what a run can have."""
+    from delta_hil.app.cli import available_memory
+
+    info = tmp_path / "meminfo"
+    info.write_text("MemTotal:        8000000 kB\nMemFree:          100000 kB\nMemAvailable:    3000000 kB\nBuffers: 1 kB\n")
+    assert available_memory(str(info)) == 3000000 * 1024
+    info.write_text("MemTotal:        8000000 kB\nMemFree:          100000 kB\n")  # an old kernel: the free pages
+    free = available_memory(str(info))
+    assert isinstance(free, int) and 0 < free <= os.sysconf("SC_PHYS_PAGES") * os.sysconf("SC_PAGE_SIZE")

@@ -90,8 +90,7 @@ def test_a_plant_overrun_slips_its_schedule_and_trips_nothing(tmp_path):
 @pytest.mark.slow
 def test_a_stalled_controller_still_trips_the_watchdog_and_the_misses_are_its_own(tmp_path, capsys):
     code, r, out = _run(tmp_path, "ctl-stall", "--duration", "2", "--fault", "stall:node=controller,at=1.0,ms=100")
-    said = capsys.readouterr().out  # warned while the run went, before its results were collected
-    live = said[: said.index("collecting the run")]
+    live = capsys.readouterr().err  # warned on stderr while the run went (stdout has the results)
     trip = re.search(r"warning: the plant's watchdog tripped by t = ([\d.]+) s", live)
     assert trip and 1.0 <= float(trip.group(1)) <= 1.2 and "warning: " in live.replace(trip.group(0), "")  # and the misses
     assert code == 1 and r["status"] == "safe_state" and len(r["watchdog"]["trips"]) == 1

@@ -251,13 +251,29 @@ def _sim(args: argparse.Namespace) -> int:
     return 0 if result.status == RunStatus.COMPLETED else 1
 
 
+def available_memory(meminfo: str = "/proc/meminfo") -> int | None:
+    """Bytes the kernel says a new process can have without swapping (Linux's MemAvailable: free memory plus the
+    page cache it can drop; MemFree alone refuses runs on a machine with a warm cache); elsewhere the free pages;
+    None when neither is known."""
+    try:
+        with open(meminfo) as f:
+            for line in f:
+                if line.startswith("MemAvailable:"):
+                    return int(line.split()[1]) * 1024
+    except (OSError, ValueError, IndexError):
+        pass
+    try:
+        return os.sysconf("SC_AVPHYS_PAGES") * os.sysconf("SC_PAGE_SIZE")
+    except (ValueError, OSError, AttributeError):
+        return None
+
+
 def _check_sim_memory(duration_s: float, Ts: float) -> None:
     """``sim`` keeps every tick in memory (``run`` streams them): refuse a run that would need more than half of
     the memory available now, with the figures."""
     need = int(round(duration_s / Ts)) * 8 * sum(w for *_, w in GROUPS)  # simulate()'s Telemetry: every group
-    try:
-        free = os.sysconf("SC_AVPHYS_PAGES") * os.sysconf("SC_PAGE_SIZE")
-    except (ValueError, OSError, AttributeError):
+    free = available_memory()
+    if free is None:
         return
     if need > free / 2:
         raise UsageError(f"--duration {duration_s:g} s: sim keeps every tick in memory ({need / duration_s / 1e6:.2f} MB per "

@@ -29,7 +29,7 @@ from typing import Any, cast
 import can
 from tqdm import tqdm
 
-from delta_hil.core.buses import BusError, open_bus, tap_options
+from delta_hil.core.buses import BITRATE, BusError, open_bus, tap_options
 from delta_hil.core.faults import WIRE_KINDS, FaultSpec
 from delta_hil.core.node import max_rss_mb
 from delta_hil.core.params import Config, dump_config, plant_config
@@ -459,15 +459,16 @@ def _supervise(procs: dict[str, subprocess.Popen], tap: _Tap, duration: float, T
 
 
 class _Progress:
-    """What the user sees while a run goes: on a terminal a tqdm bar of simulated seconds with the elapsed and
-    remaining wall time, else a plain line every 5 s; and a warning line, once each, when the missed commands pass
-    the target, the plant's watchdog trips or the controller faults, at the simulated time they did."""
+    """What the user sees while a run goes, on stderr (stdout keeps the results, as a sweep does): on a terminal a
+    tqdm bar of simulated seconds with the elapsed and remaining wall time, else a plain line every 5 s; and a
+    warning line, once each, when the missed commands pass the target, the plant's watchdog trips or the controller
+    faults, at the simulated time they did."""
 
     def __init__(self, duration: float, Ts: float) -> None:
         self.duration, self.Ts = duration, Ts
-        self.bar = tqdm(total=duration, unit="s", file=sys.stdout, dynamic_ncols=True, leave=False,
+        self.bar = tqdm(total=duration, unit="s", file=sys.stderr, dynamic_ncols=True, leave=False,
                         bar_format="  t = {n:.2f} / {total:g} s |{bar}| {elapsed} elapsed, {remaining} to go{postfix}") \
-            if sys.stdout.isatty() else None
+            if sys.stderr.isatty() else None
         self.last_line = time.perf_counter()
         self.warned: set[str] = set()
 
@@ -478,7 +479,7 @@ class _Progress:
             self.bar.set_postfix_str(f", {tap.missed} missed", refresh=False)
             self.bar.refresh()
         elif time.perf_counter() - self.last_line > 5.0:
-            print(f"  t = {t:6.2f} s / {self.duration:g} s, {tap.missed} missed commands", flush=True)
+            print(f"  t = {t:6.2f} s / {self.duration:g} s, {tap.missed} missed commands", file=sys.stderr, flush=True)
             self.last_line = time.perf_counter()
         ticks = tap.sim_time / self.Ts
         if ticks > 100 and tap.missed > MISSED_TARGET * ticks:
@@ -493,7 +494,10 @@ class _Progress:
         if key in self.warned:
             return
         self.warned.add(key)
-        (self.bar.write if self.bar is not None else print)(f"  warning: {text}")
+        if self.bar is not None:
+            self.bar.write(f"  warning: {text}", file=sys.stderr)
+        else:
+            print(f"  warning: {text}", file=sys.stderr, flush=True)
 
     def close(self) -> None:
         if self.bar is not None:
@@ -578,13 +582,16 @@ def _collect(cfg: Config, out: Path, duration: float, procs, tap: _Tap, bus_conf
             except Exception as exc:  # a figure must not lose the run's report
                 timing["plot_error"] = str(exc)
     seconds = (tap.last - tap.first) if tap.first and tap.last else 0.0
+    load_bitrate = int(bus_config.get("bitrate") or BITRATE)
     wire = _read_json(out / "bus_wire.json")
     report["bus"] = {
         "interface": bus_config.get("interface"), "channel": str(bus_config.get("channel")), "choice": choice,
         "frames": dict(tap.frames), "log": log_path.name,
         "e2e_errors": sum(int(side.get("rx", {}).get("rejected", {}).get(r, 0)) for side in (plant, ctl) for r in ("crc", "counter")),
         "rejected": {"plant": plant.get("rx", {}).get("rejected", {}), "controller": ctl.get("rx", {}).get("rejected", {})},
-        "load_pct": round(100.0 * tap.bits / (seconds * 1_000_000), 2) if seconds > 0 else None,
+        # at the bus's bitrate (the DBC's 1 Mbit/s when the interface was given none)
+        "load_pct": round(100.0 * tap.bits / (seconds * load_bitrate), 2) if seconds > 0 else None,
+        "load_bitrate": load_bitrate,
         "not_in_log": _not_in_log(tap.frames, plant, ctl),
         # what each node's interface said: failed sends by kind, error frames by class, its last error state
         "health": {name: {k: side.get("bus", {}).get(k) for k in ("tx_errors", "tx_retries", "rx_errors", "error_frames", "state",

@@ -233,7 +233,15 @@ class EmulatedBus(can.BusABC):
 
     @staticmethod
     def _detect_available_configs() -> list[can.typechecking.AutoDetectedConfig]:
-        return [{"interface": "emulated", "channel": DEFAULT_CHANNEL}]
+        """The buses running now: every bus process listens on ``address(channel)`` in the abstract namespace, which
+        Linux lists in /proc/net/unix as ``@delta-hil/bus/CHANNEL`` (elsewhere: none found)."""
+        prefix = "@" + address("").decode()[1:]
+        try:
+            with open("/proc/net/unix") as f:
+                names = {line.split()[-1][len(prefix):] for line in f if line.split()[-1:] and line.split()[-1].startswith(prefix)}
+        except OSError:
+            return []
+        return [{"interface": "emulated", "channel": name} for name in sorted(names)]
 
 
 def main(argv: list[str] | None = None) -> int:
