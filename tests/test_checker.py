@@ -12,8 +12,9 @@ from delta_hil.app.cli import main
 from delta_hil.core.protocol import Codec, load_database
 
 
-def conversation(ticks=200, skip_counter_at=None, bad_crc_at=None, status_every=10, cycle_ms=1.0):
-    """A clean hand-made exchange, optionally with one defect; timestamps follow the DBC's cycles."""
+def conversation(ticks=200, skip_counter_at=None, bad_crc_at=None, status_every=10, cycle_ms=1.0, finished=False):
+    """A clean hand-made exchange, optionally with one defect; timestamps follow the DBC's cycles; ``finished``:
+    the plant's final status ends it, as it ends a run's log."""
     plant, ctl = Codec(), Codec()
     out = []
     for k in range(ticks):
@@ -34,6 +35,11 @@ def conversation(ticks=200, skip_counter_at=None, bad_crc_at=None, status_every=
             cs = ctl.encode("ControllerStatus", {"Mode": "running", "Law": "gpi-smith", "FaultCode": "none", "RxErrors": 0, "LastTick": k})
             ps.timestamp, cs.timestamp = t + 300e-6, t + 400e-6
             out += [ps, cs]
+    if finished:
+        end = plant.encode("PlantStatus", {"Mode": "finished", "TimingMode": "realtime", "Watchdog": "armed", "Faults": 0,
+                                           "SimTime": ticks * 1e-3, "MissedCommands": 0})
+        end.timestamp = ticks * cycle_ms * 1e-3
+        out.append(end)
     return sorted(out, key=lambda f: f.timestamp)
 
 
@@ -147,14 +153,18 @@ def test_active_check_passes_against_our_controller(tmp_path, scenario):
     channel = f"239.255.74.1:{45420 + (scenario == 'stop')}"
     node = _node("controller", channel, tmp_path, "--rt-priority", "10")
     try:
+        # 2.5 s: past the 1024 ticks the Command's 10-bit tick wraps at (the implausible jump comes after the wrap)
         code = main(["check", "--node", "controller", "--scenario", scenario, "--bus", "loopback", "--channel", channel,
-                     "--no-timing", "--json", str(tmp_path / "check.json")])
+                     "--seconds", "2.5", "--no-timing", "--json", str(tmp_path / "check.json")])
     finally:
         node.kill()
         node.wait()
-    checks = {c["name"]: c["status"] for c in json.loads((tmp_path / "check.json").read_text())["checks"]}
+    result = json.loads((tmp_path / "check.json").read_text())["checks"]
+    checks = {c["name"]: c["status"] for c in result}
     assert code == 0, checks
     assert checks["fault when feedback stops" if scenario == "stop" else "fault on implausible feedback"] == "pass"
+    answers = next(c for c in result if c["name"] == "command timing")["answers"]
+    assert answers > 1024 if scenario == "stop" else answers > 1250  # keyed by the full tick: not capped at 1024
 
 
 @pytest.mark.hil
@@ -211,3 +221,62 @@ def test_an_empty_unreadable_or_cut_log_and_a_silent_bus_fail(tmp_path):
         complete = {c["name"]: c for c in json.loads((tmp_path / "c.json").read_text())["checks"]}["complete log"]
         assert complete["status"] == ("pass" if code == 0 else "fail")
     assert "incomplete log" in complete["detail"] and "running" in complete["detail"]
+
+
+def test_plant_status_simtime_is_unwrapped_across_its_4_66_hour_wrap_and_a_real_step_back_still_fails():
+    """SimTime is 24 bits of 1 ms: it wraps after 16777.216 s. A valid log crosses that; a status going back is a
+    finding on either side of it."""
+    plant = Codec()
+
+    def status(t_frame, sim):
+        f = plant.encode("PlantStatus", {"Mode": "running", "TimingMode": "realtime", "Watchdog": "armed", "Faults": 0,
+                                         "SimTime": sim, "MissedCommands": 0})
+        f.timestamp = t_frame
+        return f
+
+    wrap = 16777.216
+    times = [wrap - 0.3, wrap - 0.2, wrap - 0.1, 0.0, 0.1, 0.2]
+    frames = [status(k * 0.1, sim) for k, sim in enumerate(times)]
+    _, c = checks_of(frames, timing=False)
+    assert c["status modes"].status == "pass", c["status modes"].detail
+    _, c = checks_of(frames + [status(0.7, 0.05)], timing=False)
+    assert c["status modes"].status == "fail" and "goes backwards" in c["status modes"].detail
+
+
+def _log(path, frames):
+    with can.Logger(str(path)) as log:
+        for f in frames:
+            log(f)
+    return path
+
+
+@pytest.mark.parametrize("defect", [None, 50])
+def test_check_json_to_stdout_and_junit_for_ci(tmp_path, capsys, defect):
+    """--json - puts the JSON alone on stdout (the table goes to stderr); --junit writes one test case per check
+    and one for the traffic, the failures with their detail."""
+    import xml.etree.ElementTree as ET
+
+    log = _log(tmp_path / "run.blf", conversation(skip_counter_at=defect, finished=True))
+    code = main(["check", "--log", str(log), "--no-timing", "--json", "-", "--junit", str(tmp_path / "junit.xml")])
+    out, err = capsys.readouterr()
+    result = json.loads(out)
+    assert code == (0 if defect is None else 1) and result["passed"] == (defect is None) and "verdict" in err
+    suite = ET.parse(tmp_path / "junit.xml").getroot()
+    cases = {c.get("name"): c for c in suite.iter("testcase")}
+    assert set(cases) == {c["name"] for c in result["checks"]} | {"traffic"}
+    failed = {name for name, c in cases.items() if c.find("failure") is not None}
+    assert failed == {c["name"] for c in result["checks"] if c["status"] == "fail"} == (set() if defect is None else {"alive counters"})
+    assert int(suite.get("failures")) == len(failed) and int(suite.get("tests")) == len(cases)
+    assert int(suite.get("skipped")) == sum(c["status"] == "skip" for c in result["checks"])
+    if defect is not None:
+        assert "skipped" in cases["alive counters"].find("failure").get("message")
+
+
+def test_version_names_the_package_and_the_protocol(capsys):
+    from delta_hil.core.protocol import load_database
+
+    with pytest.raises(SystemExit) as done:
+        main(["--version"])
+    assert done.value.code == 0
+    out = capsys.readouterr().out.strip()
+    assert out.startswith("delta-hil ") and out.endswith(f"({load_database().version})") and "protocol" in out

@@ -11,6 +11,7 @@ finding here (a receiver bridges up to two lost frames).
 from __future__ import annotations
 
 import time
+import xml.etree.ElementTree as ET
 from collections import defaultdict
 from collections.abc import Iterable
 from dataclasses import dataclass, field
@@ -23,7 +24,7 @@ from cantools.database.can import Database
 from cantools.database.namedsignalvalue import NamedSignalValue
 
 from delta_hil.core.protocol import is_e2e, signal_wrap
-from delta_hil.core.ticks import FeedbackAssembler
+from delta_hil.core.ticks import FeedbackAssembler, unwrap_tick
 
 __all__ = ["CheckOptions", "Check", "PassiveChecker", "Report", "listen", "check_plant", "check_controller"]
 
@@ -76,6 +77,25 @@ class Report:
         return {"passed": self.passed, "frames": self.frames, "seconds": round(self.seconds, 6),
                 "checks": [{"name": c.name, "status": c.status, "detail": c.detail, **c.figures} for c in self.checks]}
 
+    def junit(self, suite: str = "delta-hil check") -> str:
+        """The report as JUnit XML, as CI systems read it: one test case per check (a failure with its detail, a
+        skip with why), and one for the traffic itself (an empty log or a silent bus fails it)."""
+        cases = [*self.checks, Check("traffic", "pass" if self.frames else "fail",
+                                     f"{self.frames} frames over {self.seconds:.3f} s" if self.frames else
+                                     "no traffic to check (an empty or unreadable log, or a silent bus)")]
+        root = ET.Element("testsuite", name=suite, tests=str(len(cases)),
+                          failures=str(sum(c.status == "fail" for c in cases)),
+                          skipped=str(sum(c.status == "skip" for c in cases)), time=f"{self.seconds:.6f}")
+        for c in cases:
+            case = ET.SubElement(root, "testcase", classname=suite.replace(" ", "."), name=c.name)
+            if c.status == "fail":
+                ET.SubElement(case, "failure", message=c.detail).text = c.detail
+            elif c.status == "skip":
+                ET.SubElement(case, "skipped", message=c.detail)
+            else:
+                ET.SubElement(case, "system-out").text = c.detail
+        return ET.tostring(root, encoding="unicode", xml_declaration=True) + "\n"
+
     def table(self) -> str:
         width = max(len(c.name) for c in self.checks)
         width = max(width, len("verdict"))
@@ -108,7 +128,9 @@ class PassiveChecker:
         self.fb_tick: int | None = None
         self.cmd_latency: list[float] = []
         self.mode: dict[str, str] = {}
-        self.sim_time: float | None = None
+        self.sim_time: float | None = None  # PlantStatus.SimTime, unwrapped [s]
+        sim = db.get_message_by_name("PlantStatus").get_signal_by_name("SimTime")
+        self.sim_bits, self.sim_lsb = sim.length, float(sim.scale)  # it wraps at 2^bits LSB (4.66 h)
         self.lockstep = False
 
     def _flag(self, check: str, text: str) -> None:
@@ -190,10 +212,13 @@ class PassiveChecker:
             self.mode[name] = mode
             if name == "PlantStatus":
                 self.lockstep = self.lockstep or v["TimingMode"] == "lockstep"
-                st = float(v["SimTime"])
-                if self.sim_time is not None and st < self.sim_time - 1e-9:
-                    self._flag("status modes", f"PlantStatus SimTime {self.sim_time} -> {st} {where} goes backwards")
-                self.sim_time = st
+                raw = round(float(v["SimTime"]) / self.sim_lsb)
+                before = None if self.sim_time is None else round(self.sim_time / self.sim_lsb)
+                full = raw if before is None else unwrap_tick(raw, before, self.sim_bits)  # the nearest, across its wrap
+                if before is not None and full < before:
+                    self._flag("status modes", f"PlantStatus SimTime {self.sim_time:.3f} -> {full * self.sim_lsb:.3f} s "
+                                               f"{where} goes backwards")
+                self.sim_time = full * self.sim_lsb
 
     # -- report ------------------------------------------------------------
     def complete_run(self) -> Check:
@@ -431,9 +456,12 @@ def check_controller(bus: can.BusABC, codec, cfg, seconds: float = 2.0, scenario
     peer, checks = _Peer(bus, codec, passive), []
     Ts, rail = cfg.timing.sample_time_s, cfg.amplifier.rail_v
     counts = [cfg.daq.counter_preload] * 3
-    seen: dict[str, Any] = {"enable": False, "mode": None, "fault": "none", "cmd": {}, "volts": 0.0}
+    # the commands by the full tick they answer (Command.Tick is its low bits: unwrapped against the last tick sent)
+    seen: dict[str, Any] = {"enable": False, "mode": None, "fault": "none", "cmd": {}, "volts": 0.0, "k": 0}
     status_every = codec.cycle_ticks("PlantStatus", Ts)
-    wrap = signal_wrap(codec.db, "Command", "Tick")
+    bits = signal_wrap(codec.db, "Command", "Tick").bit_length() - 1
+    sim_wrap = signal_wrap(codec.db, "PlantStatus", "SimTime") * float(
+        codec.db.get_message_by_name("PlantStatus").get_signal_by_name("SimTime").scale)  # [s]
 
     def handle(timeout_until: float) -> None:
         while (rem := timeout_until - time.perf_counter()) > 0:
@@ -446,7 +474,8 @@ def check_controller(bus: can.BusABC, codec, cfg, seconds: float = 2.0, scenario
             elif name == "ControllerStatus":
                 seen["mode"], seen["fault"] = str(v["Mode"]), str(v["FaultCode"])
             elif name == "Command":
-                seen["cmd"][int(v["Tick"])] = (time.perf_counter(), max(abs(v["V1"]), abs(v["V2"]), abs(v["V3"])))
+                tick = unwrap_tick(int(v["Tick"]), seen["k"], bits)
+                seen["cmd"][tick] = (time.perf_counter(), max(abs(v["V1"]), abs(v["V2"]), abs(v["V3"])))
                 seen["volts"] = max(seen["volts"], abs(v["V1"]), abs(v["V2"]), abs(v["V3"]))
 
     start = time.perf_counter()
@@ -472,14 +501,14 @@ def check_controller(bus: can.BusABC, codec, cfg, seconds: float = 2.0, scenario
             c[0] = (c[0] + 4000) % (1 << 24)  # half a revolution in one sample
         peer.send("Feedback1", {"Tick": k % 65536, "Count1": c[0]})
         peer.send("Feedback2", {"Count2": c[1], "Count3": c[2]})
-        sent[k % wrap] = time.perf_counter()
+        sent[k], seen["k"] = time.perf_counter(), k
         if k % status_every == status_every - 1:
-            peer.send("PlantStatus", {**plant_status, "Mode": "running", "SimTime": k * Ts})
+            peer.send("PlantStatus", {**plant_status, "Mode": "running", "SimTime": round(k * Ts, 3) % sim_wrap})
     handle(time.perf_counter() + 0.05)
     answered = [seen["cmd"][k][0] - sent[k] for k in sent if k in seen["cmd"]]
     lat = np.array(answered)
     on_time = float(np.mean(lat <= opt.command_deadline_ms * 1e-3)) if lat.size else 0.0
-    enough = lat.size >= 0.9 * min(n, wrap)
+    enough = lat.size >= 0.9 * n
     timely = on_time >= 0.95 or not opt.timing
     checks.append(Check("command timing", "pass" if enough and timely else "fail",
                         f"{lat.size} answers, {100 * on_time:.1f} % within {opt.command_deadline_ms:g} ms"
@@ -490,7 +519,7 @@ def check_controller(bus: can.BusABC, codec, cfg, seconds: float = 2.0, scenario
                         f"largest |V| {seen['volts']:.3f} V (rails +-{rail:g} V)"))
     if jump_at is not None:
         ok = seen["mode"] == "fault"
-        late_cmds = [seen["cmd"][k % wrap][1] for k in range(jump_at + 12, n) if k % wrap in seen["cmd"]]
+        late_cmds = [seen["cmd"][k][1] for k in range(jump_at + 12, n) if k in seen["cmd"]]
         zero = bool(late_cmds) and max(late_cmds) == 0.0
         checks.append(Check("fault on implausible feedback", "pass" if ok and zero else "fail",
                             f"ControllerStatus mode {seen['mode']} (fault code {seen['fault']}), commands after the jump "
@@ -504,5 +533,5 @@ def check_controller(bus: can.BusABC, codec, cfg, seconds: float = 2.0, scenario
         checks.append(Check("fault when feedback stops", "pass" if seen["mode"] == "fault" else "fail",
                             f"fault reported {time.perf_counter() - t_stop:.2f} s after the feedback stopped" if seen["mode"] == "fault"
                             else f"no fault state reported within {limit:g} s (mode {seen['mode']})"))
-    peer.send("PlantStatus", {**plant_status, "Mode": "finished", "SimTime": n * Ts})
+    peer.send("PlantStatus", {**plant_status, "Mode": "finished", "SimTime": round(n * Ts, 3) % sim_wrap})
     return Report(checks + passive.report().checks, passive.frames, time.perf_counter() - start)

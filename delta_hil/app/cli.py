@@ -22,6 +22,7 @@ from controller.laws import check_settings, law_names, resolve_law
 from controller.observer import HurwitzError
 from delta_hil.core import compiled
 from delta_hil.core.buses import BusError, add_bus_options, open_bus, resolve_bus, tap_options
+from delta_hil.core.files import write_atomic
 from delta_hil.core.kinematics import UnreachablePoseError
 from delta_hil.core.params import Config, ConfigError, load_config, load_plant_overlay, nest, parse_setting, plant_config
 from delta_hil.core.protocol import Codec, ProtocolError, load_database
@@ -303,10 +304,20 @@ def _run(args: argparse.Namespace) -> int:
     return 0 if report["status"] == RunStatus.COMPLETED else 1
 
 
+def _write_result(option: str, path: Path, text: str) -> None:
+    """A result file, whole or not at all; a folder that cannot take it is one line (exit 2)."""
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        write_atomic(path, text)
+    except OSError as exc:
+        raise UsageError(f"{option} {path}: cannot be written ({exc.strerror or exc})") from None
+
+
 def _check(args: argparse.Namespace) -> int:
     """Protocol conformance check: passive (live or from a log) or active against one node."""
     from .checker import CheckOptions, PassiveChecker, check_controller, check_plant, listen
 
+    say = sys.stderr if args.json == "-" else sys.stdout  # with --json -, stdout is the JSON alone
     modes = [m for m in (args.listen is not None, args.log is not None, args.node is not None) if m]
     if len(modes) != 1:
         raise UsageError("give exactly one of --listen SECONDS, --log FILE or --node {plant,controller}")
@@ -330,7 +341,7 @@ def _check(args: argparse.Namespace) -> int:
         report.checks.append(checker.complete_run())  # a log file is a whole run
     else:
         config, why = resolve_bus(args)
-        print(f"bus: {config.get('interface')} {config.get('channel')} ({why})", flush=True)
+        print(f"bus: {config.get('interface')} {config.get('channel')} ({why})", file=say, flush=True)
         bus = open_bus(config, **tap_options(config.get("interface"), "checker"))
         try:
             if args.listen is not None:
@@ -344,17 +355,42 @@ def _check(args: argparse.Namespace) -> int:
                 report = check_controller(bus, Codec(db), cfg, args.seconds, args.scenario, opt)
         finally:
             bus.shutdown()
-    print(report.table())
-    out = Path(args.json) if args.json else Path(args.log).with_name("check.json") if args.log else Path("check.json")
-    out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(json.dumps(report.as_dict(), indent=2) + "\n")
-    print(f"written {out}")
+    print(report.table(), file=say)
+    if args.junit:
+        _write_result("--junit", Path(args.junit), report.junit())
+        print(f"written {args.junit}", file=say)
+    text = json.dumps(report.as_dict(), indent=2) + "\n"
+    if args.json == "-":
+        sys.stdout.write(text)
+    else:
+        out = Path(args.json) if args.json else Path(args.log).with_name("check.json") if args.log else Path("check.json")
+        _write_result("--json", out, text)
+        print(f"written {out}", file=say)
     return 0 if report.passed else 1
+
+
+class _Version(argparse.Action):
+    """``--version``: the package's version and the protocol's (the DBC's VERSION), read when asked."""
+
+    def __init__(self, option_strings: Sequence[str], dest: str, **kwargs: Any) -> None:
+        super().__init__(option_strings, dest, nargs=0, default=argparse.SUPPRESS, **kwargs)
+
+    def __call__(self, parser: argparse.ArgumentParser, namespace: argparse.Namespace, values: Any,
+                 option_string: str | None = None) -> None:
+        from importlib.metadata import PackageNotFoundError, version
+
+        try:
+            package = version("delta-hil")
+        except PackageNotFoundError:  # a source tree that was not installed
+            from delta_hil import __version__ as package
+        print(f"delta-hil {package} ({load_database().version})")
+        parser.exit()
 
 
 def build_parser() -> argparse.ArgumentParser:
     """The argument parser of ``delta-hil``."""
     ap = _Parser(prog="delta-hil", description="HIL stack for an input-delayed Delta robot.")
+    ap.add_argument("--version", action=_Version, help="the version of delta-hil and of its DBC protocol")
     sub = ap.add_subparsers(dest="command", required=True, parser_class=_Parser)
     demo = sub.add_parser("demo", help="physics demo of the virtual rig (no controller)")
     demo.add_argument("--config", help="TOML configuration file")
@@ -381,7 +417,8 @@ def build_parser() -> argparse.ArgumentParser:
     check.add_argument("--config", help="the rig's configuration (rails, watchdog time, DAC)")
     check.add_argument("--dbc", help="protocol DBC file (default: dbc/delta_hil.dbc)")
     check.add_argument("--json", help="where to write every figure (default: check.json beside the --log, else in the "
-                                      "current folder)")
+                                      "current folder; - for stdout, the table then on stderr)")
+    check.add_argument("--junit", metavar="FILE", help="also write the result as JUnit XML (one test case per check) for CI")
     check.add_argument("--cycle-tolerance-pct", type=float, default=10.0, help="mean cycle time tolerance (default 10 %%)")
     check.add_argument("--jitter-fraction", type=float, default=0.5, help="p99 of the late interval error, fraction of the cycle (default 0.5)")
     check.add_argument("--gap-factor", type=float, default=3.0, help="an interval of more cycles than this is a gap (default 3)")
