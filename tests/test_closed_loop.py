@@ -173,3 +173,12 @@ def test_the_stuck_encoder_defaults_sit_far_below_the_motion_the_rig_model_gives
             plant.step_volts([extra, 0.0, 0.0])
         moved.append(plant.theta[0])
     assert abs(moved[1] - moved[0]) > 5 * sp.stuck_motion_rad
+
+
+def test_sim_json_to_stdout_is_the_report_it_wrote(tmp_path, capsys):
+    import json
+
+    out = tmp_path / "sim"
+    assert main(["sim", "--duration", "0.3", "--out", str(out), "--no-plots", "--json", "-"]) == 0
+    printed = json.loads(capsys.readouterr().out)
+    assert printed == json.loads((out / "report.json").read_text()) and printed["ticks"] == 300

@@ -57,3 +57,15 @@ def test_doctor_refuses_what_it_cannot_read_with_one_line(capsys):
 def test_doctor_on_a_link_that_is_not_can_fails(capsys):
     assert main(["doctor", "-c", "lo"]) == 1
     assert "not a CAN interface" in capsys.readouterr().out
+
+
+@pytest.mark.skipif(shutil.which("ip") is None, reason="no ip command (iproute2)")
+def test_doctor_json_on_stdout_says_what_the_lines_say(capsys):
+    import json
+
+    assert main(["doctor", "-c", "lo"]) == 1
+    lines = capsys.readouterr().out
+    assert main(["doctor", "-c", "lo", "--json", "-"]) == 1
+    result = json.loads(capsys.readouterr().out)
+    assert result["channel"] == "lo" and result["ready"] is False
+    assert [f["level"] for f in result["findings"]] and all(f["what"] in lines for f in result["findings"])

@@ -308,3 +308,12 @@ def test_the_measured_bus_load_is_at_the_bitrate_the_bus_was_given(tmp_path):
     unstuffed = sum((47 + 8 * m.length) * 1e3 / m.cycle_time for m in db.messages if m.cycle_time) / 500000 * 100
     assert bus["load_bitrate"] == 500000
     assert 0.9 * unstuffed <= bus["load_pct"] <= 1.05 * worst_case_bus_load(db, 500000)[0]
+
+
+@pytest.mark.hil
+@pytest.mark.slow
+def test_run_json_to_stdout_is_the_report_alone_and_its_progress_goes_to_stderr(tmp_path, capsys):
+    out = tmp_path / "json"
+    assert main(["run", "--mode", "lockstep", "--duration", "0.3", "--out", str(out), "--no-plots", "--json", "-"]) == 0
+    said, err = capsys.readouterr()
+    assert json.loads(said) == json.loads((out / "report.json").read_text()) and "starting the controller" in err

@@ -5,6 +5,7 @@ Every command reports bad input as one line on stderr and exits with status 2.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import math
 import os
@@ -83,6 +84,8 @@ def _positive(text: str) -> float:
 def _add_experiment_options(ap: argparse.ArgumentParser) -> None:
     """Options shared by ``sim`` and ``run``; they override the configuration file."""
     ap.add_argument("--config", help="TOML configuration file (both nodes load the same one)")
+    ap.add_argument("--json", choices=["-"], help="-: the report (report.json's content) on stdout instead of the "
+                                                   "summary, everything else on stderr")
     ap.add_argument("--plant-config", metavar="FILE",
                     help="TOML overlay for the plant alone: a rig that differs from the controller's nominal model "
                          "([robot], [drive], [amplifier], timing.delay_s: its real delay)")
@@ -248,8 +251,16 @@ def _sim(args: argparse.Namespace) -> int:
     result = simulate(cfg, args.duration, overlay)
     report = summarise(result, mode="in-process")
     files = write_run(folder.create(), result, report, plots=not args.no_plots)
-    print_summary(report, files)
+    _results(args, report, files)
     return 0 if result.status == RunStatus.COMPLETED else 1
+
+
+def _results(args: argparse.Namespace, report: dict[str, Any], files: list[Path]) -> None:
+    """The run's summary table, or with ``--json -`` its report as JSON (the one thing on stdout)."""
+    if getattr(args, "json", None) == "-":
+        sys.stdout.write(json.dumps(report, indent=2) + "\n")
+    else:
+        print_summary(report, files)
 
 
 def available_memory(meminfo: str = "/proc/meminfo") -> int | None:
@@ -284,6 +295,15 @@ def _check_sim_memory(duration_s: float, Ts: float) -> None:
 
 def _run(args: argparse.Namespace) -> int:
     """HIL run: plant emulator and controller as two processes on one bus."""
+    with contextlib.redirect_stdout(sys.stderr) if args.json == "-" else contextlib.nullcontext():
+        report, files = _launch_run(args)
+    _results(args, report, files)
+    if "stopped_by" in report:  # Ctrl-C 130, SIGTERM 143: what shells and CI expect of an interrupted command
+        return 128 + int(signal.Signals[report["stopped_by"]])
+    return 0 if report["status"] == RunStatus.COMPLETED else 1
+
+
+def _launch_run(args: argparse.Namespace) -> tuple[dict[str, Any], list[Path]]:
     from .launcher import launch
 
     cfg = experiment_config(args)
@@ -296,12 +316,8 @@ def _run(args: argparse.Namespace) -> int:
     bus_config, choice = resolve_bus(args, fresh_loopback_port=True)
     print(f"bus: {bus_config.get('interface')} {bus_config.get('channel')} ({choice})", flush=True)
     overlay = plant_overlay_of(args, cfg)
-    report, files = launch(cfg, replace(spec, bus=bus_config), faults, folder, log_name, choice, plots=not args.no_plots,
-                           plant_overlay=overlay)
-    print_summary(report, files)
-    if "stopped_by" in report:  # Ctrl-C 130, SIGTERM 143: what shells and CI expect of an interrupted command
-        return 128 + int(signal.Signals[report["stopped_by"]])
-    return 0 if report["status"] == RunStatus.COMPLETED else 1
+    return launch(cfg, replace(spec, bus=bus_config), faults, folder, log_name, choice, plots=not args.no_plots,
+                  plant_overlay=overlay)
 
 
 def _write_result(option: str, path: Path, text: str) -> None:
@@ -431,6 +447,7 @@ def build_parser() -> argparse.ArgumentParser:
     doctor.add_argument("-c", "--channel", required=True, help="the SocketCAN interface (can0, vcan0, ...)")
     doctor.add_argument("-i", "--interface", default="socketcan", help="python-can interface (only socketcan is read)")
     doctor.add_argument("--dbc", help="protocol DBC file (default: the packaged one)")
+    doctor.add_argument("--json", choices=["-"], help="-: the findings as JSON on stdout instead of the lines")
     doctor.set_defaults(func=_doctor)
     sweep = sub.add_parser("sweep", help="many runs over axes of settings (grid or Monte Carlo), resumable, on "
                                          "this machine's cores or a Dask cluster")
@@ -461,9 +478,14 @@ def _doctor(args: argparse.Namespace) -> int:
     except LinkError as exc:
         raise UsageError(str(exc)) from None
     found = diagnose(link, load_database(args.dbc))
+    failed = any(f.level == "fail" for f in found)
+    if args.json == "-":
+        sys.stdout.write(json.dumps({"channel": args.channel, "ready": not failed,
+                                     "findings": [{"level": f.level, "what": f.what, "fix": f.fix} for f in found]},
+                                    indent=2) + "\n")
+        return 1 if failed else 0
     for f in found:
         print(f"{f.level.upper():<4}  {f.what}" + (f"\n      fix: {f.fix}" if f.fix and f.level != "ok" else ""))
-    failed = any(f.level == "fail" for f in found)
     print(f"{args.channel}: " + ("must be fixed before a run" if failed else "ready" +
                                  (" (see the warnings)" if any(f.level == "warn" for f in found) else "")))
     return 1 if failed else 0
