@@ -43,7 +43,7 @@ import can
 
 from delta_hil.core.clock import TickClock
 from delta_hil.core.node import Node, NodeContext, StopFlag, arrival
-from delta_hil.core.protocol import signal_wrap
+from delta_hil.core.protocol import signal_wrap, signal_wrap_value
 from delta_hil.core.run import RunStatus
 from delta_hil.core.telemetry import PLANT_GROUPS, PLANT_TIMING, RowStream
 from delta_hil.core.ticks import CommandGate
@@ -52,7 +52,10 @@ from .plant import Plant
 
 __all__ = ["PlantNode", "main"]
 
-FAULT_COMMAND_MISSED, FAULT_DIVERGED, FAULT_REJECTED, FAULT_WATCHDOG, FAULT_CONFLICT = 1, 2, 4, 8, 16  # PlantStatus.Faults
+FAULT_COMMAND_MISSED, FAULT_DIVERGED, FAULT_REJECTED, FAULT_WATCHDOG, FAULT_CONFLICT = 1, 2, 4, 8, 16  # PlantNode.faults
+#: PlantStatus's one-bit flag signal of each fault bit
+FAULT_SIGNALS = {"FaultCommandMissed": FAULT_COMMAND_MISSED, "FaultDiverged": FAULT_DIVERGED,
+                 "FaultRejected": FAULT_REJECTED, "FaultWatchdog": FAULT_WATCHDOG, "FaultConflict": FAULT_CONFLICT}
 #: the final PlantStatus for each way a run ends
 FINAL_MODE = {RunStatus.COMPLETED: "finished", RunStatus.ABORTED: "aborted"}
 OVERRUNS_KEPT = 1000  # overruns (and implausible commands) listed one by one in plant.json (all are counted)
@@ -82,6 +85,7 @@ class PlantNode(Node):
         self.overruns: list[tuple[int, float]] = []  # the first OVERRUNS_KEPT (tick, how late the plant itself woke [s])
         self.overrun_count, self.overrun_total, self.overrun_max = 0, 0.0, 0.0
         self.faults = 0
+        self.sim_wrap = signal_wrap_value(self.ctx.codec.db, "PlantStatus", "SimTime")  # [s]
         self.last_codes = (0, 0, 0)
         self.controller_mode: str | None = None
         self.watchdog_ticks = int(round(cfg.safety.watchdog_s / self.Ts))
@@ -113,10 +117,12 @@ class PlantNode(Node):
         self.ctx.send("Feedback2", {"Count2": c[1], "Count3": c[2]}, t, strict=False)
 
     def _send_status(self, mode: str, k: int) -> None:
+        faults = self.faults | (FAULT_REJECTED if sum(self.ctx.codec.stats.rejected.values()) else 0)
         self.ctx.send("PlantStatus", {
             "Mode": mode, "TimingMode": self.mode, "Watchdog": self.watchdog,
-            "Faults": self.faults | (FAULT_REJECTED if sum(self.ctx.codec.stats.rejected.values()) else 0),
-            "SimTime": round(k * self.Ts, 3) % 16777.216, "MissedCommands": min(16383, self.missed),
+            **{name: int(bool(faults & bit)) for name, bit in FAULT_SIGNALS.items()},
+            "Amplifiers": "enabled" if self.plant.enabled else "disabled",
+            "SimTime": round(k * self.Ts, 3) % self.sim_wrap, "MissedCommands": min(16383, self.missed),
         }, k * self.Ts)
 
     def _receive(self, timeout: float) -> tuple[str, dict[str, Any]] | None:

@@ -30,13 +30,15 @@ def conversation(ticks=200, skip_counter_at=None, bad_crc_at=None, status_every=
         cmd.timestamp = t + 200e-6
         out += [fb1, fb2, cmd]
         if status_every and k % status_every == 9:
-            ps = plant.encode("PlantStatus", {"Mode": "running", "TimingMode": "realtime", "Watchdog": "armed", "Faults": 0, "SimTime": k * 1e-3,
+            ps = plant.encode("PlantStatus", {"Mode": "running", "TimingMode": "realtime", "Watchdog": "armed", "FaultCommandMissed": 0, "FaultDiverged": 0, "FaultRejected": 0, "FaultWatchdog": 0,
+                                         "FaultConflict": 0, "Amplifiers": "enabled", "SimTime": k * 1e-3,
                                                 "MissedCommands": 0})
             cs = ctl.encode("ControllerStatus", {"Mode": "running", "Law": "gpi-smith", "FaultCode": "none", "RxErrors": 0, "LastTick": k})
             ps.timestamp, cs.timestamp = t + 300e-6, t + 400e-6
             out += [ps, cs]
     if finished:
-        end = plant.encode("PlantStatus", {"Mode": "finished", "TimingMode": "realtime", "Watchdog": "armed", "Faults": 0,
+        end = plant.encode("PlantStatus", {"Mode": "finished", "TimingMode": "realtime", "Watchdog": "armed", "FaultCommandMissed": 0, "FaultDiverged": 0, "FaultRejected": 0, "FaultWatchdog": 0,
+                                         "FaultConflict": 0, "Amplifiers": "enabled",
                                            "SimTime": ticks * 1e-3, "MissedCommands": 0})
         end.timestamp = ticks * cycle_ms * 1e-3
         out.append(end)
@@ -86,7 +88,8 @@ def test_each_violation_is_detected_and_named(defect, check, words):
         f.timestamp = frames[100].timestamp + 1e-6
         frames.insert(101, f)
     if defect == "range":  # Mode 7: the 3-bit field holds it, the DBC's range [0, 4] does not
-        f = Codec().encode("PlantStatus", {"Mode": 7, "TimingMode": "realtime", "Watchdog": "armed", "Faults": 0, "SimTime": 0.0,
+        f = Codec().encode("PlantStatus", {"Mode": 7, "TimingMode": "realtime", "Watchdog": "armed", "FaultCommandMissed": 0, "FaultDiverged": 0, "FaultRejected": 0, "FaultWatchdog": 0,
+                                         "FaultConflict": 0, "Amplifiers": "enabled", "SimTime": 0.0,
                                            "MissedCommands": 0}, strict=False)
     elif defect == "repeated":  # the same Feedback2 frame twice
         f = [x for x in frames if x.arbitration_id == 0x111][-1]
@@ -229,7 +232,8 @@ def test_plant_status_simtime_is_unwrapped_across_its_4_66_hour_wrap_and_a_real_
     plant = Codec()
 
     def status(t_frame, sim):
-        f = plant.encode("PlantStatus", {"Mode": "running", "TimingMode": "realtime", "Watchdog": "armed", "Faults": 0,
+        f = plant.encode("PlantStatus", {"Mode": "running", "TimingMode": "realtime", "Watchdog": "armed", "FaultCommandMissed": 0, "FaultDiverged": 0, "FaultRejected": 0, "FaultWatchdog": 0,
+                                         "FaultConflict": 0, "Amplifiers": "enabled",
                                          "SimTime": sim, "MissedCommands": 0})
         f.timestamp = t_frame
         return f

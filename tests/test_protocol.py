@@ -91,7 +91,8 @@ def test_foreign_and_malformed_frames_are_rejected_by_reason():
 
 def test_status_frames_are_e2e_protected_too(pair):
     tx, rx = pair
-    name, v = rx.decode(tx.encode("PlantStatus", {"Mode": "running", "TimingMode": "realtime", "Watchdog": "armed", "Faults": 0,
+    name, v = rx.decode(tx.encode("PlantStatus", {"Mode": "running", "TimingMode": "realtime", "Watchdog": "armed", "FaultCommandMissed": 0, "FaultDiverged": 0, "FaultRejected": 0, "FaultWatchdog": 0,
+                                         "FaultConflict": 0, "Amplifiers": "enabled",
                                                    "SimTime": 12.345, "MissedCommands": 3}))
     assert name == "PlantStatus" and v["SimTime"] == pytest.approx(12.345) and v["MissedCommands"] == 3
     assert v["Mode"] == "running" and v["Watchdog"] == "armed" and v["Watchdog"].value == 0  # choices by name, from the DBC

@@ -463,3 +463,23 @@ def test_a_signal_at_any_moment_of_the_start_exits_128_plus_it_and_leaves_no_fol
         assert json.loads((out / "report.json").read_text())["status"] == "aborted"
     assert not subprocess.run(["pgrep", "-f", str(out)], capture_output=True, text=True).stdout.strip()
     assert main(["run", "--bus", bus, "--duration", "0.2", "--out", str(out), "--no-plots", "--overwrite"]) == 0
+
+
+@pytest.mark.hil
+@pytest.mark.slow
+def test_plant_status_says_when_the_amplifiers_are_on_and_each_fault_flag_by_name(tmp_path):
+    """Amplifiers: disabled while waiting, enabled once the controller's enable is heard, disabled from the watchdog
+    trip on; FaultWatchdog and FaultCommandMissed set from then on (latched), FaultConflict never."""
+    _, r, out = run(tmp_path, "flags", "--duration", "1.5", *LOCKSTEP, "--fault", "drop:msg=Command,p=1,at=1.0")
+    trip = r["watchdog"]["trips"][0]["tripped_at_s"]
+    db = load_database()
+    status = [db.decode_message(0x300, bytes(f.data)) for f in can.BLFReader(str(out / "bus.blf")) if f.arbitration_id == 0x300]
+    waiting = [v for v in status if str(v["Mode"]) == "waiting"]
+    running = [v for v in status if str(v["Mode"]) == "running"]
+    assert waiting and all(str(v["Amplifiers"]) == "disabled" for v in waiting)
+    before = [v for v in running if v["SimTime"] < 0.99]
+    after = [v for v in running if v["SimTime"] >= trip]
+    assert before and all(str(v["Amplifiers"]) == "enabled" and str(v["FaultWatchdog"]) == "clear" for v in before)
+    assert after and all(str(v["Amplifiers"]) == "disabled" and str(v["FaultWatchdog"]) == "set"
+                         and str(v["FaultCommandMissed"]) == "set" for v in after)
+    assert all(str(v["FaultConflict"]) == "clear" for v in status)

@@ -23,7 +23,7 @@ from cantools.autosar.end_to_end import check_profile2_crc
 from cantools.database.can import Database
 from cantools.database.namedsignalvalue import NamedSignalValue
 
-from delta_hil.core.protocol import is_e2e, signal_wrap
+from delta_hil.core.protocol import is_e2e, signal_wrap, signal_wrap_value
 from delta_hil.core.ticks import FeedbackAssembler, unwrap_tick
 
 __all__ = ["CheckOptions", "Check", "PassiveChecker", "Report", "listen", "check_plant", "check_controller"]
@@ -460,8 +460,7 @@ def check_controller(bus: can.BusABC, codec, cfg, seconds: float = 2.0, scenario
     seen: dict[str, Any] = {"enable": False, "mode": None, "fault": "none", "cmd": {}, "volts": 0.0, "k": 0}
     status_every = codec.cycle_ticks("PlantStatus", Ts)
     bits = signal_wrap(codec.db, "Command", "Tick").bit_length() - 1
-    sim_wrap = signal_wrap(codec.db, "PlantStatus", "SimTime") * float(
-        codec.db.get_message_by_name("PlantStatus").get_signal_by_name("SimTime").scale)  # [s]
+    sim_wrap = signal_wrap_value(codec.db, "PlantStatus", "SimTime")  # [s]
 
     def handle(timeout_until: float) -> None:
         while (rem := timeout_until - time.perf_counter()) > 0:
@@ -479,8 +478,9 @@ def check_controller(bus: can.BusABC, codec, cfg, seconds: float = 2.0, scenario
                 seen["volts"] = max(seen["volts"], abs(v["V1"]), abs(v["V2"]), abs(v["V3"]))
 
     start = time.perf_counter()
-    plant_status = {"Mode": "waiting", "TimingMode": "realtime", "Watchdog": "armed", "Faults": 0, "SimTime": 0.0,
-                    "MissedCommands": 0}
+    plant_status = {"Mode": "waiting", "TimingMode": "realtime", "Watchdog": "armed", "FaultCommandMissed": 0,
+                    "FaultDiverged": 0, "FaultRejected": 0, "FaultWatchdog": 0, "FaultConflict": 0,
+                    "Amplifiers": "disabled", "SimTime": 0.0, "MissedCommands": 0}
     while not (seen["enable"] and seen["mode"] in ("ready", "running")) and time.perf_counter() - start < 30.0:
         peer.send("PlantStatus", plant_status)
         handle(time.perf_counter() + 0.1)
@@ -488,6 +488,7 @@ def check_controller(bus: can.BusABC, codec, cfg, seconds: float = 2.0, scenario
         checks.append(Check("handshake", "fail", "no ControllerStatus ready + PlantControl enable within 30 s"))
         return Report(checks + passive.report().checks, passive.frames, time.perf_counter() - start)
     checks.append(Check("handshake", "pass", "ControllerStatus ready and PlantControl enable seen"))
+    plant_status["Amplifiers"] = "enabled"  # as the plant confirms an enable
     n = int(round(seconds / Ts))
     sent: dict[int, float] = {}
     t0 = time.perf_counter()

@@ -60,7 +60,7 @@ __all__ = [
     "is_e2e",
     "profile2_crc",
     "choices",
-    "signal_wrap",
+    "signal_wrap", "signal_wrap_value",
     "check_config_against_dbc",
     "Codec",
     "RxStats",
@@ -143,6 +143,11 @@ def choices(db: Database, message: str, signal: str) -> tuple[str, ...]:
 def signal_wrap(db: Database, message: str, signal: str) -> int:
     """Where an unsigned counter signal wraps: 2 ** its DBC length (Command.Tick: 1024)."""
     return 1 << db.get_message_by_name(message).get_signal_by_name(signal).length
+
+
+def signal_wrap_value(db: Database, message: str, signal: str) -> float:
+    """The same in the signal's unit: 2 ** length x scale (PlantStatus.SimTime: 16777.216 s)."""
+    return signal_wrap(db, message, signal) * float(db.get_message_by_name(message).get_signal_by_name(signal).scale)
 
 
 def check_config_against_dbc(config: Any, db: Database) -> None:
