@@ -4,7 +4,8 @@ It knows nothing of the plant beyond the frames of the DBC, so the same node
 drives the virtual rig over ``udp_loopback`` or ``vcan0`` and a real robot over
 ``can0``. Per feedback tick k (Feedback1 and the Feedback2 with the same E2E
 counter) it runs one controller tick and answers with Command k. Before the
-first feedback it announces itself (ControllerStatus "ready" every 100 ms).
+first feedback it announces itself (ControllerStatus "ready" on its DBC cycle, 10 ms, and PlantControl
+"enable" with every tenth: the plant drops what queued before it was up).
 
 A skipped feedback tick is a missing measurement: the controller latches its
 0 V fault, as the controller does in process. It also faults (and keeps

@@ -284,3 +284,25 @@ def test_version_names_the_package_and_the_protocol(capsys):
     assert done.value.code == 0
     out = capsys.readouterr().out.strip()
     assert out.startswith("delta-hil ") and out.endswith(f"({load_database().version})") and "protocol" in out
+
+
+@pytest.mark.parametrize("after_fb2_us, status", [(700, "pass"), (850, "fail")])
+def test_the_command_deadline_runs_from_feedback2_the_frame_that_completes_the_tick(after_fb2_us, status):
+    """Feedback2 150 us after Feedback1 (a frame's time on the wire and the plant's gap): a Command 700 us after
+    Feedback2 (850 us after Feedback1) is on time, as the plant counts it; 850 us after Feedback2 is late."""
+    frames = conversation()
+    fb1_at = {}
+    for f in frames:
+        if f.arbitration_id == 0x110:
+            fb1_at[len(fb1_at)] = f.timestamp
+    k = {"fb2": 0, "cmd": 0}
+    for f in frames:
+        if f.arbitration_id == 0x111:
+            f.timestamp = fb1_at[k["fb2"]] + 150e-6
+            k["fb2"] += 1
+        elif f.arbitration_id == 0x100:
+            f.timestamp = fb1_at[k["cmd"]] + 150e-6 + after_fb2_us * 1e-6
+            k["cmd"] += 1
+    _, c = checks_of(sorted(frames, key=lambda f: f.timestamp))
+    assert c["command answers"].status == status, c["command answers"].detail
+    assert c["command answers"].figures["latency_us"]["p50"] == pytest.approx(after_fb2_us, abs=1)

@@ -47,7 +47,7 @@ class CheckOptions:
     cycle_tolerance_pct: float = 10.0  # mean interval vs GenMsgCycleTime
     jitter_fraction: float = 0.5  # p99 of how much later than the cycle time frames come, as a fraction of it
     gap_factor: float = 3.0  # an interval longer than this many cycles is a gap
-    command_deadline_ms: float = 0.8  # Command k must follow Feedback k within this
+    command_deadline_ms: float = 0.8  # Command k must follow Feedback2 of tick k within this
     late_tolerance_pct: float = 1.0  # share of commands that may miss the deadline (a real-time loop on a PC does)
     timing: bool = True  # False: skip wall-clock checks (lockstep runs, replays at another speed)
 
@@ -124,7 +124,10 @@ class PassiveChecker:
         self.counter: dict[str, int] = {}
         self.last_data: dict[str, tuple[bytes, bool]] = {}  # per E2E message: the last frame and whether it advanced
         self.tick_wrap = signal_wrap(db, "Command", "Tick")  # Command carries the feedback tick modulo this
-        self.fb_time: dict[int, float] = {}  # tick mod tick_wrap -> time of its Feedback1
+        # tick mod tick_wrap -> when its feedback was complete: its Feedback2 (the pair's second frame, the one the
+        # deadline runs from), or its Feedback1 until that comes
+        self.fb_time: dict[int, float] = {}
+        self.fb1: tuple[int, int] | None = None  # the last Feedback1's (alive counter, tick): its Feedback2 shares the counter
         self.fb_tick: int | None = None
         self.cmd_latency: list[float] = []
         self.mode: dict[str, str] = {}
@@ -197,6 +200,10 @@ class PassiveChecker:
                            + (" goes backwards" if backwards else " skips"))
             self.fb_tick = tick
             self.fb_time[tick % self.tick_wrap] = t
+            self.fb1 = (self.counter.get("Feedback1", -1), tick)
+        elif name == "Feedback2":
+            if self.fb1 is not None and self.fb1[0] == self.counter.get("Feedback2") and self.fb1[1] % self.tick_wrap in self.fb_time:
+                self.fb_time[self.fb1[1] % self.tick_wrap] = t
         elif name == "Command":
             k = int(v["Tick"])
             t_fb = self.fb_time.pop(k, None)
