@@ -150,3 +150,23 @@ def test_without_input_delay_the_command_acts_in_its_own_sample():
     plant = Plant(Config().replace(timing={"delay_s": 0.0}))
     plant.step_codes((4000, -4000, 2000))
     assert plant.codes_applied == (4000, -4000, 2000) and plant.state().fifo == ()
+
+
+@pytest.mark.parametrize("joint", [0, 1, 2])
+def test_a_positive_volt_raises_its_joint_and_counts_its_counter_up_as_docs_protocol_says(joint):
+    """The sign convention a third-party controller needs: +2 V on one joint, against 0 V, for 50 ms from the same
+    rest: that joint's angle ends higher and its raw counter ends higher (no wrap this close to the preload)."""
+    from plant_emulator.plant import Plant
+
+    from delta_hil.core.params import Config
+
+    cfg = Config()
+    end = {}
+    for v in (0.0, 2.0):
+        plant = Plant(cfg)
+        volts = [0.0, 0.0, 0.0]
+        volts[joint] = v
+        for _ in range(60):
+            plant.step_volts(volts)
+        end[v] = (plant.theta[joint], plant.counts[joint])
+    assert end[2.0][0] > end[0.0][0] + 0.01 and end[2.0][1] > end[0.0][1] + 10
