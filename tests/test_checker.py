@@ -306,3 +306,34 @@ def test_the_command_deadline_runs_from_feedback2_the_frame_that_completes_the_t
     _, c = checks_of(sorted(frames, key=lambda f: f.timestamp))
     assert c["command answers"].status == status, c["command answers"].detail
     assert c["command answers"].figures["latency_us"]["p50"] == pytest.approx(after_fb2_us, abs=1)
+
+
+def _stream(first_tick, ticks, plant, ctl):
+    """The frames of ticks [first_tick, first_tick + ticks) in time order, made as they are fed (not held)."""
+    for k in range(first_tick, first_tick + ticks):
+        t = k * 1e-3
+        for f, dt in ((plant.encode("Feedback1", {"Tick": k % 65536, "Count1": 100}), 0.0),
+                      (plant.encode("Feedback2", {"Count2": 100, "Count3": 100}), 20e-6),
+                      (ctl.encode("Command", {"Tick": k % 1024, "V1": 0.0, "V2": 0.0, "V3": 0.0}), 200e-6)):
+            f.timestamp = t + dt
+            yield f
+
+
+@pytest.mark.slow
+def test_the_passive_checker_does_not_grow_with_the_log():
+    """Memory after 16 s of per-tick traffic is what it was after 4 s, within the blocks of samples not yet counted
+    into their distributions (4096 floats each, at most): a list per message, as before, grew by 1.5 MB here; the
+    violations' examples are capped. A log of hours fits as one of seconds."""
+    import tracemalloc
+
+    plant, ctl = Codec(), Codec()
+    checker = PassiveChecker(load_database(), CheckOptions())
+    tracemalloc.start()
+    checker.feed_all(_stream(0, 4_000, plant, ctl))
+    after_4s = tracemalloc.get_traced_memory()[0]
+    checker.feed_all(_stream(4_000, 12_000, plant, ctl))
+    after_16s = tracemalloc.get_traced_memory()[0]
+    tracemalloc.stop()
+    assert checker.frames == 48_000 and after_16s - after_4s < 300_000, (after_4s, after_16s)
+    c = {x.name: x for x in checker.report().checks}
+    assert c["command answers"].figures["answered"] == 16_000 and c["cycle Feedback1"].figures["frames"] == 16_000

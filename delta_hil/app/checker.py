@@ -19,11 +19,10 @@ from typing import Any, cast
 
 import can
 import numpy as np
-from cantools.autosar.end_to_end import check_profile2_crc
 from cantools.database.can import Database
-from cantools.database.namedsignalvalue import NamedSignalValue
 
-from delta_hil.core.protocol import is_e2e, signal_wrap, signal_wrap_value
+from delta_hil.core.protocol import is_e2e, profile2_crc, signal_wrap, signal_wrap_value
+from delta_hil.core.stats import Distribution
 from delta_hil.core.ticks import FeedbackAssembler, unwrap_tick
 
 __all__ = ["CheckOptions", "Check", "PassiveChecker", "Report", "listen", "check_plant", "check_controller"]
@@ -106,6 +105,56 @@ class Report:
         return "\n".join(lines)
 
 
+EXAMPLES_KEPT = 20  #: violations of each check kept as examples (all of them are counted)
+_BLOCK = 4096  # samples gathered before they go into a distribution (one numpy call per block, not per frame)
+
+
+class _Samples:
+    """Durations [s] counted into a :class:`Distribution` in blocks: memory does not grow with a log's length."""
+
+    def __init__(self) -> None:
+        self.dist = Distribution()
+        self.block: list[float] = []
+        self.n = 0
+
+    def add(self, x: float) -> None:
+        self.block.append(x)
+        self.n += 1
+        if len(self.block) >= _BLOCK:
+            self.flush()
+
+    def flush(self) -> None:
+        if self.block:
+            self.dist.add(np.array(self.block))
+            self.block = []
+
+
+class _Arrivals:
+    """One message's arrival times, kept as figures (count, first and last, longest interval, intervals longer than
+    ``gap`` [s]) and the distribution of how much later than its ``cycle`` [s] each frame came after the one before."""
+
+    def __init__(self, cycle: float, gap: float) -> None:
+        self.cycle, self.gap = cycle, gap
+        self.n, self.first, self.last, self.longest, self.gaps = 0, 0.0, 0.0, 0.0, 0
+        self.late = _Samples()
+
+    def add(self, t: float) -> None:
+        if self.n:
+            dt = t - self.last
+            self.longest = max(self.longest, dt)
+            self.gaps += dt > self.gap
+            self.late.add(max(dt - self.cycle, 0.0))
+        else:
+            self.first = t
+        self.n += 1
+        self.last = t
+
+    @property
+    def mean(self) -> float:
+        """The mean interval [s] (at least two frames)."""
+        return (self.last - self.first) / (self.n - 1)
+
+
 class PassiveChecker:
     """Feed frames with :meth:`feed` (timestamps in seconds), then :meth:`report`."""
 
@@ -116,11 +165,20 @@ class PassiveChecker:
         self.db, self.opt = db, options or CheckOptions()
         self.judge, self.reactive = judge, reactive
         self.by_id = {m.frame_id: m for m in db.messages}
+        #: per message, its signals' DBC ranges (name, min, max, unit), and the value tables of the signals whose names
+        #: the semantic checks read
+        self.ranges = {m.name: [(s.name, -np.inf if s.minimum is None else s.minimum, np.inf if s.maximum is None else s.maximum,
+                                 s.unit or "") for s in m.signals] for m in db.messages}
+        self.named = {m.name: [(s.name, {int(k): str(v) for k, v in s.choices.items()}) for s in m.signals
+                               if s.choices and s.name in ("Mode", "TimingMode")] for m in db.messages}
         self.frames = 0
         self.first: float | None = None
         self.last: float | None = None
-        self.violations: dict[str, list[str]] = defaultdict(list)
-        self.times: dict[str, list[float]] = defaultdict(list)
+        self.violations: dict[str, list[str]] = defaultdict(list)  # the first EXAMPLES_KEPT of each check
+        self.violation_count: dict[str, int] = defaultdict(int)
+        self.arrivals = {m.name: _Arrivals(m.cycle_time * 1e-3 if m.cycle_time else 0.0,
+                                           self.opt.gap_factor * m.cycle_time * 1e-3 if m.cycle_time else np.inf)
+                         for m in db.messages}
         self.counter: dict[str, int] = {}
         self.last_data: dict[str, tuple[bytes, bool]] = {}  # per E2E message: the last frame and whether it advanced
         self.tick_wrap = signal_wrap(db, "Command", "Tick")  # Command carries the feedback tick modulo this
@@ -129,7 +187,8 @@ class PassiveChecker:
         self.fb_time: dict[int, float] = {}
         self.fb1: tuple[int, int] | None = None  # the last Feedback1's (alive counter, tick): its Feedback2 shares the counter
         self.fb_tick: int | None = None
-        self.cmd_latency: list[float] = []
+        self.cmd_latency = _Samples()
+        self.cmd_late = 0  # commands later than the deadline after their Feedback2
         self.mode: dict[str, str] = {}
         self.sim_time: float | None = None  # PlantStatus.SimTime, unwrapped [s]
         sim = db.get_message_by_name("PlantStatus").get_signal_by_name("SimTime")
@@ -137,10 +196,9 @@ class PassiveChecker:
         self.lockstep = False
 
     def _flag(self, check: str, text: str) -> None:
-        if len(self.violations[check]) < 20:  # keep the first ones as examples
+        self.violation_count[check] += 1
+        if len(self.violations[check]) < EXAMPLES_KEPT:
             self.violations[check].append(text)
-        else:
-            self.violations[check].append("")
 
     def feed_all(self, frames: Iterable[can.Message]) -> PassiveChecker:
         for f in frames:
@@ -167,10 +225,10 @@ class PassiveChecker:
         if f.dlc != msg.length or len(data) != msg.length:
             self._flag("DLC", f"{msg.name} {where} has DLC {f.dlc}, the DBC says {msg.length}")
             return
-        self.times[msg.name].append(t)
+        self.arrivals[msg.name].add(t)
         if is_e2e(msg):
             c = data[1] & 0x0F
-            if not check_profile2_crc(data, msg):
+            if profile2_crc(data, msg) != data[0]:  # cantools' check_profile2_crc, table-driven in C (a test compares them)
                 self._flag("E2E CRC", f"{msg.name} {where}: bad CRC")
                 return
             last = self.counter.get(msg.name)
@@ -183,12 +241,13 @@ class PassiveChecker:
             elif last is not None and c != (last + 1) % 16:
                 self._flag("alive counters", f"{msg.name} {where}: counter {last} -> {c} "
                            f"({'repeated' if c == last else 'skipped'})")
-        values = cast(dict[str, Any], msg.decode(data, decode_choices=True, scaling=True))
-        for s in msg.signals:
-            v = values[s.name]
-            v = v.value if isinstance(v, NamedSignalValue) else float(v)
-            if (s.minimum is not None and v < s.minimum - 1e-9) or (s.maximum is not None and v > s.maximum + 1e-9):
-                self._flag("signal ranges", f"{msg.name}.{s.name} = {v} {s.unit or ''} outside [{s.minimum}, {s.maximum}] {where}")
+        values = cast(dict[str, Any], msg.decode(data, decode_choices=False, scaling=True))  # numbers: ranges are numeric
+        for name, lo, hi, unit in self.ranges[msg.name]:
+            v = values[name]
+            if not lo - 1e-9 <= v <= hi + 1e-9:
+                self._flag("signal ranges", f"{msg.name}.{name} = {float(v)} {unit} outside [{lo}, {hi}] {where}")
+        for name, table in self.named[msg.name]:  # the value-table names the semantics read (modes)
+            values[name] = table.get(values[name], values[name])
         self._semantics(msg.name, values, t, where)
 
     def _semantics(self, name: str, v: dict[str, Any], t: float, where: str) -> None:
@@ -210,7 +269,8 @@ class PassiveChecker:
             if t_fb is None:
                 self._flag("command answers", f"Command for tick {k} {where} answers no pending feedback")
             else:
-                self.cmd_latency.append(t - t_fb)
+                self.cmd_latency.add(t - t_fb)
+                self.cmd_late += t - t_fb > self.opt.command_deadline_ms * 1e-3
         elif name in TRANSITIONS:
             mode = str(v["Mode"])
             last = self.mode.get(name)
@@ -258,35 +318,33 @@ class PassiveChecker:
         return self.last - self.first if self.first is not None and self.last is not None else 0.0
 
     def _from_violations(self, name: str, what: str) -> Check:
-        found = self.violations.get(name, [])
-        if not found:
+        count = self.violation_count.get(name, 0)
+        if not count:
             return Check(name, "pass", what, {"violations": 0})
-        examples = [x for x in found if x][:3]
-        return Check(name, "fail", f"{len(found)} violations, e.g. {examples[0]}", {"violations": len(found), "examples": examples})
+        examples = self.violations[name][:3]
+        return Check(name, "fail", f"{count} violations, e.g. {examples[0]}", {"violations": count, "examples": examples})
 
     def _command_check(self) -> Check:
         if self.judge is not None and "Controller" not in self.judge:
             return Check("command answers", "skip", "the commands are the checker's own")
-        found = self.violations.get("command answers", [])
-        lat = np.array(self.cmd_latency)
-        if not lat.size and not found:
+        unanswered = self.violation_count.get("command answers", 0)
+        self.cmd_latency.flush()
+        answered, late = self.cmd_latency.n, self.cmd_late
+        if not answered and not unanswered:
             return Check("command answers", "skip", "no Command/Feedback traffic seen")
-        figures: dict[str, Any] = {"answered": int(lat.size), "unanswered_commands": len(found)}
-        if lat.size:
-            figures.update(latency_us={"p50": round(float(np.percentile(lat, 50)) * 1e6, 1),
-                                       "p99": round(float(np.percentile(lat, 99)) * 1e6, 1),
-                                       "max": round(float(lat.max()) * 1e6, 1)})
-        late = int(np.sum(lat > self.opt.command_deadline_ms * 1e-3)) if lat.size else 0
-        figures["late"] = late
-        if found:
-            return Check("command answers", "fail", f"{len(found)} commands answer no feedback, e.g. {found[0]}", figures)
+        figures: dict[str, Any] = {"answered": answered, "unanswered_commands": unanswered, "late": late}
+        if answered:
+            figures["latency_us"] = self.cmd_latency.dist.summary_us()
+        if unanswered:
+            return Check("command answers", "fail", f"{unanswered} commands answer no feedback, e.g. "
+                         f"{self.violations['command answers'][0]}", figures)
         if not self.opt.timing or self.lockstep:
-            return Check("command answers", "pass", f"{lat.size} commands each answer a feedback tick (deadline not checked: "
+            return Check("command answers", "pass", f"{answered} commands each answer a feedback tick (deadline not checked: "
                          f"{'lockstep' if self.lockstep else 'timing off'})", figures)
-        if late > self.opt.late_tolerance_pct / 100 * lat.size:
-            return Check("command answers", "fail", f"{late} of {lat.size} commands later than "
+        if late > self.opt.late_tolerance_pct / 100 * answered:
+            return Check("command answers", "fail", f"{late} of {answered} commands later than "
                          f"{self.opt.command_deadline_ms:g} ms after their feedback (tolerance {self.opt.late_tolerance_pct:g} %)", figures)
-        return Check("command answers", "pass", f"{lat.size} commands, {late} later than {self.opt.command_deadline_ms:g} ms "
+        return Check("command answers", "pass", f"{answered} commands, {late} later than {self.opt.command_deadline_ms:g} ms "
                      f"(tolerance {self.opt.late_tolerance_pct:g} %; p99 {figures['latency_us']['p99']:.0f} us)", figures)
 
     def _cycle_checks(self) -> list[Check]:
@@ -299,21 +357,20 @@ class PassiveChecker:
                 out.append(Check(f"cycle {m.name}", "skip", "paced by the checker's own frames (see command timing)"))
                 continue
             name, cycle = f"cycle {m.name}", m.cycle_time * 1e-3
-            t = np.array(self.times.get(m.name, []))
-            if t.size < 2:
+            a = self.arrivals[m.name]
+            if a.n < 2:
                 if span > 5 * cycle and self.opt.timing and not self.lockstep:
-                    out.append(Check(name, "fail", f"{t.size} frames in {span:.3f} s, expected one every {m.cycle_time} ms",
-                                     {"frames": int(t.size)}))
+                    out.append(Check(name, "fail", f"{a.n} frames in {span:.3f} s, expected one every {m.cycle_time} ms",
+                                     {"frames": a.n}))
                 else:
-                    out.append(Check(name, "skip", f"{t.size} frames: too few to judge"))
+                    out.append(Check(name, "skip", f"{a.n} frames: too few to judge"))
                 continue
-            dt = np.diff(t)
             # jitter on the late side: a frame may come early (status frames are also sent on a change of mode,
             # a control frame after a late one catches up), but not late
-            mean, jitter = float(dt.mean()), float(np.percentile(np.maximum(dt - cycle, 0.0), 99))
-            gaps = int(np.sum(dt > self.opt.gap_factor * cycle))
-            fig = {"frames": int(t.size), "mean_ms": round(mean * 1e3, 4), "jitter_p99_ms": round(jitter * 1e3, 4),
-                   "gaps": gaps, "max_interval_ms": round(float(dt.max()) * 1e3, 3)}
+            a.late.flush()
+            mean, jitter, gaps, longest = a.mean, a.late.dist.percentile(99), a.gaps, a.longest
+            fig = {"frames": a.n, "mean_ms": round(mean * 1e3, 4), "jitter_p99_ms": round(jitter * 1e3, 4),
+                   "gaps": gaps, "max_interval_ms": round(longest * 1e3, 3)}
             if not self.opt.timing or self.lockstep:
                 out.append(Check(name, "skip", f"wall-clock timing not judged ({'lockstep' if self.lockstep else 'timing off'})", fig))
                 continue
@@ -323,7 +380,7 @@ class PassiveChecker:
             if jitter > self.opt.jitter_fraction * cycle:
                 problems.append(f"jitter p99 {jitter * 1e3:.3f} ms")
             if gaps:
-                problems.append(f"{gaps} gaps (longest {dt.max() * 1e3:.1f} ms)")
+                problems.append(f"{gaps} gaps (longest {longest * 1e3:.1f} ms)")
             out.append(Check(name, "fail" if problems else "pass",
                              "; ".join(problems) or f"mean {mean * 1e3:.3f} ms, jitter p99 {jitter * 1e3:.3f} ms, no gaps", fig))
         return out

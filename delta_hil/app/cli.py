@@ -331,7 +331,7 @@ def _write_result(option: str, path: Path, text: str) -> None:
 
 def _check(args: argparse.Namespace) -> int:
     """Protocol conformance check: passive (live or from a log) or active against one node."""
-    from .checker import CheckOptions, PassiveChecker, check_controller, check_plant, listen
+    from .checker import Check, CheckOptions, PassiveChecker, check_controller, check_plant, listen
 
     say = sys.stderr if args.json == "-" else sys.stdout  # with --json -, stdout is the JSON alone
     modes = [m for m in (args.listen is not None, args.log is not None, args.node is not None) if m]
@@ -349,12 +349,20 @@ def _check(args: argparse.Namespace) -> int:
         if not path.exists():
             raise UsageError(f"--log {path} does not exist")
         try:
-            frames = list(can.LogReader(str(path)))
+            reader = can.LogReader(str(path))
         except Exception as exc:
             raise UsageError(f"--log {path} cannot be read as a python-can log (.blf, .asc, .log, .csv): {exc}") from None
-        checker = PassiveChecker(db, opt).feed_all(frames)
+        checker = PassiveChecker(db, opt)
+        broken = ""
+        try:  # frame by frame: memory does not grow with the log
+            with reader:
+                checker.feed_all(reader)
+        except Exception as exc:  # a log damaged part way: what came before it is checked, and the damage is a finding
+            broken = f"unreadable after {checker.frames} frames: {type(exc).__name__}: {exc}"
         report = checker.report()
         report.checks.append(checker.complete_run())  # a log file is a whole run
+        if broken:
+            report.checks.append(Check("readable log", "fail", broken))
     else:
         config, why = resolve_bus(args)
         print(f"bus: {config.get('interface')} {config.get('channel')} ({why})", file=say, flush=True)

@@ -37,6 +37,8 @@ class Distribution:
         """The q-th percentile [s] (q in 0..100), clipped to the exact minimum and maximum."""
         rank = min(self.n - 1, max(0, int(math.ceil(q / 100.0 * self.n)) - 1))
         i = int(np.searchsorted(np.cumsum(self.counts), rank, side="right"))
+        if i == 0:  # the first bin holds everything at or below LO: its smallest value is the exact minimum
+            return self.min
         centre = self.LO * self.RATIO ** (i + 0.5)
         return min(self.max, max(self.min, centre))
 
