@@ -2,7 +2,9 @@
 
 It uses python-can, cantools and the DBC file, nothing of delta-hil, as a lab's
 own controller (or one on another platform) would. It holds each joint where it
-starts with a PID on the encoder counts, and it follows the protocol's rules:
+starts with a PID on the encoder counts (the arms sag about 11 deg in the first
+0.3 s while the integral takes up their weight, then come back), and it follows
+the protocol's rules:
 it announces itself and repeats its enable until the first feedback, answers
 every feedback pair with one Command, sends its status every 10 ticks, faults
 (0 V) on an implausible counter step or when the feedback stops, and ends when
