@@ -110,15 +110,16 @@ def test_our_own_runs_pass_the_passive_check_in_both_modes(tmp_path, capsys):
     for mode in ("lockstep", "realtime"):
         out = tmp_path / mode
         assert main(["run", "--mode", mode, "--duration", "2", "--out", str(out), "--no-plots"]) == 0
-        # wide timing tolerances: these 2-core VMs stall for up to ~25 ms now and then (hypervisor), which the
-        # defaults rightly report; the defaults' verdicts are tested on hand-made sequences above
-        wide = ["--gap-factor", "30", "--jitter-fraction", "5", "--late-tolerance-pct", "5"]
-        assert main(["check", "--log", str(out / "bus.blf"), *wide, "--json", str(out / "check.json")]) == 0, \
+        # every rule but wall-clock timing: a loaded test machine's stalls (this 2-core VM has slowed a real-time
+        # run to 1.35 ms a tick) are not the nodes' fault; the timing verdicts are tested on hand-made sequences above
+        assert main(["check", "--log", str(out / "bus.blf"), "--no-timing", "--json", str(out / "check.json")]) == 0, \
             capsys.readouterr().out
         result = json.loads((out / "check.json").read_text())
         assert result["passed"] and result["frames"] > 6000
-        judged = {c["name"]: c["status"] for c in result["checks"]}
-        assert judged["cycle Feedback1"] == ("skip" if mode == "lockstep" else "pass")
+        # with timing on, a real-time log's cycles are judged (whatever the verdict), a lockstep log's are not
+        main(["check", "--log", str(out / "bus.blf"), "--json", str(out / "timed.json")])
+        judged = {c["name"]: c["status"] for c in json.loads((out / "timed.json").read_text())["checks"]}
+        assert (judged["cycle Feedback1"] == "skip") == (mode == "lockstep")
 
 
 @pytest.mark.hil

@@ -484,8 +484,9 @@ def test_a_run_whose_bus_process_dies_names_it_as_the_reason_and_writes_its_resu
                     cmd = open(f"/proc/{pid}/cmdline", "rb").read() if pid.isdigit() else b""
                 except OSError:
                     continue
-                if marker in cmd and b"delta_hil.core.emulated" in cmd and (out / "controller.log").exists():
-                    time.sleep(1.0)  # the run is going
+                rows = out / "plant.rows"
+                if marker in cmd and b"delta_hil.core.emulated" in cmd and rows.exists() and rows.stat().st_size > 0:
+                    time.sleep(1.0)  # the run is going: its ticks are on the disk
                     os.kill(int(pid), signals.SIGKILL)
                     return
 
@@ -498,7 +499,7 @@ def test_a_run_whose_bus_process_dies_names_it_as_the_reason_and_writes_its_resu
     assert report["status"] != "completed"
     # the sends that failed once it had gone are counted as failed, not as frames the log lacks: those are only
     # the few in flight when it died
-    failed = sum(sum(h["tx_errors"].values()) for h in report["bus"]["health"].values())
+    failed = sum(sum((h["tx_errors"] or {}).values()) for h in report["bus"]["health"].values())
     assert failed > 0 and sum(report["bus"]["not_in_log"].values()) < failed
 
 
