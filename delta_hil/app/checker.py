@@ -106,27 +106,6 @@ class Report:
 
 
 EXAMPLES_KEPT = 20  #: violations of each check kept as examples (all of them are counted)
-_BLOCK = 4096  # samples gathered before they go into a distribution (one numpy call per block, not per frame)
-
-
-class _Samples:
-    """Durations [s] counted into a :class:`Distribution` in blocks: memory does not grow with a log's length."""
-
-    def __init__(self) -> None:
-        self.dist = Distribution()
-        self.block: list[float] = []
-        self.n = 0
-
-    def add(self, x: float) -> None:
-        self.block.append(x)
-        self.n += 1
-        if len(self.block) >= _BLOCK:
-            self.flush()
-
-    def flush(self) -> None:
-        if self.block:
-            self.dist.add(np.array(self.block))
-            self.block = []
 
 
 class _Arrivals:
@@ -136,14 +115,14 @@ class _Arrivals:
     def __init__(self, cycle: float, gap: float) -> None:
         self.cycle, self.gap = cycle, gap
         self.n, self.first, self.last, self.longest, self.gaps = 0, 0.0, 0.0, 0.0, 0
-        self.late = _Samples()
+        self.late = Distribution()
 
     def add(self, t: float) -> None:
         if self.n:
             dt = t - self.last
             self.longest = max(self.longest, dt)
             self.gaps += dt > self.gap
-            self.late.add(max(dt - self.cycle, 0.0))
+            self.late.push(max(dt - self.cycle, 0.0))
         else:
             self.first = t
         self.n += 1
@@ -187,7 +166,7 @@ class PassiveChecker:
         self.fb_time: dict[int, float] = {}
         self.fb1: tuple[int, int] | None = None  # the last Feedback1's (alive counter, tick): its Feedback2 shares the counter
         self.fb_tick: int | None = None
-        self.cmd_latency = _Samples()
+        self.cmd_latency = Distribution()
         self.cmd_late = 0  # commands later than the deadline after their Feedback2
         self.mode: dict[str, str] = {}
         self.sim_time: float | None = None  # PlantStatus.SimTime, unwrapped [s]
@@ -269,7 +248,7 @@ class PassiveChecker:
             if t_fb is None:
                 self._flag("command answers", f"Command for tick {k} {where} answers no pending feedback")
             else:
-                self.cmd_latency.add(t - t_fb)
+                self.cmd_latency.push(t - t_fb)
                 self.cmd_late += t - t_fb > self.opt.command_deadline_ms * 1e-3
         elif name in TRANSITIONS:
             mode = str(v["Mode"])
@@ -334,7 +313,7 @@ class PassiveChecker:
             return Check("command answers", "skip", "no Command/Feedback traffic seen")
         figures: dict[str, Any] = {"answered": answered, "unanswered_commands": unanswered, "late": late}
         if answered:
-            figures["latency_us"] = self.cmd_latency.dist.summary_us()
+            figures["latency_us"] = self.cmd_latency.summary_us()
         if unanswered:
             return Check("command answers", "fail", f"{unanswered} commands answer no feedback, e.g. "
                          f"{self.violations['command answers'][0]}", figures)
@@ -367,8 +346,7 @@ class PassiveChecker:
                 continue
             # jitter on the late side: a frame may come early (status frames are also sent on a change of mode,
             # a control frame after a late one catches up), but not late
-            a.late.flush()
-            mean, jitter, gaps, longest = a.mean, a.late.dist.percentile(99), a.gaps, a.longest
+            mean, jitter, gaps, longest = a.mean, a.late.percentile(99), a.gaps, a.longest
             fig = {"frames": a.n, "mean_ms": round(mean * 1e3, 4), "jitter_p99_ms": round(jitter * 1e3, 4),
                    "gaps": gaps, "max_interval_ms": round(longest * 1e3, 3)}
             if not self.opt.timing or self.lockstep:

@@ -33,7 +33,6 @@ from pathlib import Path
 from typing import Any
 
 import cython
-import numpy as np
 
 from .compiled import choose
 from .stats import Distribution
@@ -133,8 +132,6 @@ class BusServer:
     frames = cython.declare(cython.longlong, visibility="readonly")
     latency: object
     arbitration: object
-    lat: list
-    arb: list
     t0: cython.double
 
     def __init__(self, channel: str = DEFAULT_CHANNEL, bitrate: int = 1_000_000, tx_queue: int = 10,
@@ -171,8 +168,6 @@ class BusServer:
         self.frames = 0
         self.latency = Distribution()  # a frame's time from reaching the bus to its end of frame [s]
         self.arbitration = Distribution()  # ... to winning arbitration (queueing behind others included) [s]
-        self.lat = []  # samples not yet in the distributions (added in blocks: cheap per frame)
-        self.arb = []
         self.t0 = time.time()  # the start of a real-time run's elapsed time
 
     # -- clients ------------------------------------------------------------
@@ -363,10 +358,8 @@ class BusServer:
             t = e.t
             if e.kind == "deliver" and f is not None:
                 self.frames += 1
-                self.lat.append(e.t - f.ready)
-                self.arb.append(f.won - f.ready)
-                if len(self.lat) >= 4096:
-                    self._flush_stats()
+                self.latency.push(e.t - f.ready)
+                self.arbitration.push(f.won - f.ready)
                 rec = record(b"R", e.t, f.can_id, (EXT if f.extended else 0) | (RTR if f.remote else 0), f.dlc, f.data)
                 for name in e.to:
                     c = self.by_name.get(name)
@@ -457,14 +450,8 @@ class BusServer:
     def stop(self) -> None:
         self.stopping = True
 
-    def _flush_stats(self) -> None:
-        self.latency.add(np.array(self.lat))
-        self.arbitration.add(np.array(self.arb))
-        self.lat, self.arb = [], []
-
     def report(self) -> dict[str, Any]:
         """What the bus measured: load, per-node counters and states, each frame's time on the way."""
-        self._flush_stats()
         elapsed = (time.time() - self.t0) if not self.virtual else self.wire.idle_at
         return {"channel": self.channel, "bitrate": self.bitrate, "mode": self.mode, "frames": self.frames,
                 "wire_busy_s": round(self.wire.busy_s, 6), "elapsed_s": round(elapsed, 6),

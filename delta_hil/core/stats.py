@@ -16,11 +16,26 @@ class Distribution:
     """
 
     LO, HI, RATIO = 1e-7, 100.0, 1.001
+    BLOCK = 4096  #: values :meth:`push` gathers before binning them in one numpy call
 
     def __init__(self) -> None:
         self.bins = int(math.ceil(math.log(self.HI / self.LO) / math.log(self.RATIO))) + 1
         self.counts = np.zeros(self.bins, dtype=np.int64)
         self.n, self.min, self.max = 0, math.inf, -math.inf
+        self._pending: list[float] = []
+
+    def push(self, x: float) -> None:
+        """Count one value [s], cheaply: it waits with up to BLOCK others and they are binned together (``n``,
+        ``min`` and ``max`` count it after :meth:`flush`; the percentiles flush first)."""
+        self._pending.append(x)
+        if len(self._pending) >= self.BLOCK:
+            self.flush()
+
+    def flush(self) -> None:
+        """Bin the values :meth:`push` gathered."""
+        if self._pending:
+            block, self._pending = self._pending, []
+            self.add(np.array(block))
 
     def add(self, x: np.ndarray) -> None:
         """Count the finite values of x [s]."""
@@ -35,6 +50,7 @@ class Distribution:
 
     def percentile(self, q: float) -> float:
         """The q-th percentile [s] (q in 0..100), clipped to the exact minimum and maximum."""
+        self.flush()
         rank = min(self.n - 1, max(0, int(math.ceil(q / 100.0 * self.n)) - 1))
         i = int(np.searchsorted(np.cumsum(self.counts), rank, side="right"))
         if i == 0:  # the first bin holds everything at or below LO: its smallest value is the exact minimum
@@ -44,6 +60,7 @@ class Distribution:
 
     def summary_us(self) -> dict[str, float] | None:
         """p50, p99 and max in us (None without samples)."""
+        self.flush()
         if not self.n:
             return None
         return {"p50": round(self.percentile(50) * 1e6, 1), "p99": round(self.percentile(99) * 1e6, 1),
