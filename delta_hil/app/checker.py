@@ -520,9 +520,9 @@ def check_controller(bus: can.BusABC, codec, cfg, seconds: float = 2.0, scenario
                 seen["volts"] = max(seen["volts"], abs(v["V1"]), abs(v["V2"]), abs(v["V3"]))
 
     start = time.perf_counter()
-    plant_status = {"Mode": "waiting", "TimingMode": "realtime", "Watchdog": "armed", "FaultCommandMissed": 0,
-                    "FaultDiverged": 0, "FaultRejected": 0, "FaultWatchdog": 0, "FaultConflict": 0,
-                    "Amplifiers": "disabled", "SimTime": 0.0, "MissedCommands": 0}
+    flags = {s.name: 0 for s in codec.db.get_message_by_name("PlantStatus").signals if s.name.startswith("Fault")}  # all clear
+    plant_status = {"Mode": "waiting", "TimingMode": "realtime", "Watchdog": "armed", **flags, "Amplifiers": "disabled",
+                    "SimTime": 0.0, "MissedCommands": 0}
     while not (seen["enable"] and seen["mode"] in ("ready", "running")) and time.perf_counter() - start < 30.0:
         peer.send("PlantStatus", plant_status)
         handle(time.perf_counter() + 0.1)

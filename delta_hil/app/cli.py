@@ -257,7 +257,7 @@ def _sim(args: argparse.Namespace) -> int:
 
 def _results(args: argparse.Namespace, report: dict[str, Any], files: list[Path]) -> None:
     """The run's summary table, or with ``--json -`` its report as JSON (the one thing on stdout)."""
-    if getattr(args, "json", None) == "-":
+    if args.json == "-":
         sys.stdout.write(json.dumps(report, indent=2) + "\n")
     else:
         print_summary(report, files)
