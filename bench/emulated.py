@@ -3,7 +3,11 @@
     python bench/emulated.py [--frames 2000] [--duration 15] [--out runs/bench-emulated]
 
 In order: the bus process's added latency per frame (a sender at 1 kHz, a
-receiver; send() to recv() minus the frame's wire time, real time); lockstep
+receiver; send() to recv() minus the frame's wire time, real time); the round
+trip of a frame and its answer between two python-can clients over the
+emulated bus (lockstep) and over the loopback bus, beside the floor of a bus
+process: two processes exchanging the same packets over Unix sockets
+directly and through a bare relay process that only forwards them; lockstep
 HIL speed over the emulated bus beside the same run over the loopback bus;
 real-time HIL runs over the emulated bus at 1 Mbit/s and 500 kbit/s (load,
 misses, feedback-to-command latency beside the three frames' wire time).
@@ -15,6 +19,8 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import select
+import socket
 import subprocess
 import sys
 import time
@@ -24,6 +30,7 @@ import can
 import numpy as np
 
 from delta_hil.app.cli import main as delta_hil
+from delta_hil.core.hub import TRANSMIT
 from delta_hil.core.wire import frame_bits
 
 
@@ -59,6 +66,79 @@ def added_latency(frames: int) -> dict:
     return {"p50": float(np.percentile(x, 50)), "p99": float(np.percentile(x, 99)), "max": float(x.max()), "n": len(x)}
 
 
+def _connect(kind: str, name: str, node: str) -> can.BusABC:
+    """A client of the emulated bus ``name`` (waiting for it to come up) or of a loopback group."""
+    for _ in range(100):
+        try:
+            return (can.Bus(interface="emulated", channel=name, node=node) if kind == "emulated" else
+                    can.Bus(interface="udp_loopback", channel="239.255.74.9:43119"))
+        except can.CanInitializationError:
+            time.sleep(0.05)
+    raise SystemExit(f"no {kind} bus {name!r} came up")
+
+
+def round_trip(kind: str, n: int) -> float:
+    """Mean us for a frame from A to B and B's answer back to A, ``n`` times, over a python-can bus (``emulated``,
+    its bus process in lockstep mode; ``loopback``) or over bare Unix sockets (``direct``; ``relay``: through a
+    process that only forwards packets, the least a bus process can cost)."""
+    name, server, pids = f"bench-rt-{os.getpid()}", None, []
+    if kind == "emulated":
+        server = subprocess.Popen([sys.executable, "-m", "delta_hil.core.emulated", "-c", name, "--mode", "virtual"],
+                                  stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    if kind in ("direct", "relay"):
+        a, b = socket.socketpair(socket.AF_UNIX, socket.SOCK_SEQPACKET)
+        if kind == "relay":
+            (a, x), (y, b) = (a, b), socket.socketpair(socket.AF_UNIX, socket.SOCK_SEQPACKET)
+            if (pid := os.fork()) == 0:
+                a.close(), b.close()
+                while ready := select.select([x, y], [], [], 2.0)[0]:  # until A and B have gone (or 2 s idle)
+                    for s in ready:
+                        if not (packet := s.recv(4096)):
+                            os._exit(0)
+                        (y if s is x else x).send(packet)
+                os._exit(0)
+            pids.append(pid)
+            x.close(), y.close()
+        if (pid := os.fork()) == 0:
+            a.close()
+            while select.select([b], [], [], 2.0)[0] and (packet := b.recv(4096)):
+                b.send(packet)
+            os._exit(0)
+        pids.append(pid)
+        b.close()
+        packet = bytes(TRANSMIT)
+        t0 = time.perf_counter()
+        for _ in range(n):
+            a.send(packet)
+            select.select([a], [], [], 1.0)
+            a.recv(4096)
+        dt = time.perf_counter() - t0
+        a.close()
+    else:
+        if (pid := os.fork()) == 0:
+            echo = _connect(kind, name, "b")
+            while (m := echo.recv(2.0)) is not None:
+                if m.arbitration_id == 0x10:
+                    echo.send(can.Message(arbitration_id=0x20, data=m.data, is_extended_id=False, timestamp=m.timestamp))
+            os._exit(0)
+        pids.append(pid)
+        a = _connect(kind, name, "a")
+        time.sleep(0.5)  # the echo is up
+        t0 = time.perf_counter()
+        for k in range(n):
+            a.send(can.Message(arbitration_id=0x10, data=bytes(8), is_extended_id=False, timestamp=k * 1e-3))
+            while (m := a.recv(1.0)) is not None and m.arbitration_id != 0x20:
+                pass
+        dt = time.perf_counter() - t0
+        a.shutdown()
+    for pid in pids:
+        os.waitpid(pid, 0)
+    if server is not None:
+        server.terminate()
+        server.wait()
+    return dt / n * 1e6
+
+
 def run(argv: list[str], out: Path) -> dict:
     delta_hil([*argv, "--out", str(out), "--no-plots", "--overwrite"])
     return json.loads((out / "report.json").read_text())
@@ -68,14 +148,20 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--frames", type=int, default=2000)
     ap.add_argument("--duration", type=float, default=15.0)
+    ap.add_argument("--round-trips", type=int, default=5000)
     ap.add_argument("--out", default="runs/bench-emulated")
     args = ap.parse_args()
     base, d = Path(args.out), str(args.duration)
     lat = added_latency(args.frames)
+    rt = {kind: round_trip(kind, args.round_trips) for kind in ("emulated", "loopback", "relay", "direct")}
     loop = run(["run", "--mode", "lockstep", "--duration", d], base / "lockstep-loopback")
     emu = run(["run", "--mode", "lockstep", "--duration", d, "--bus", "emulated"], base / "lockstep-emulated")
     rows = [("added latency per frame beyond its wire time (real time)",
              f"p50 {lat['p50']:.0f} / p99 {lat['p99']:.0f} / max {lat['max']:.0f} us ({lat['n']} frames)", "p99 <= 100 us"),
+            ("round trip, frame and answer: emulated (lockstep) / loopback bus",
+             f"{rt['emulated']:.0f} / {rt['loopback']:.0f} us: the bus process adds {rt['emulated'] - rt['loopback']:.0f} us", ""),
+            ("... the floor: Unix sockets through a bare relay / direct",
+             f"{rt['relay']:.0f} / {rt['direct']:.0f} us: a process in between costs {rt['relay'] - rt['direct']:.0f} us", ""),
             ("lockstep speed: emulated / loopback",
              f"{emu['timing']['realtime_factor']:.2f}x / {loop['timing']['realtime_factor']:.2f}x = "
              f"{emu['timing']['realtime_factor'] / loop['timing']['realtime_factor']:.0%}", ">= 80 %")]
