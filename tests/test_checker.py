@@ -338,3 +338,24 @@ def test_the_passive_checker_does_not_grow_with_the_log():
     assert checker.frames == 48_000 and after_16s - after_4s < 300_000, (after_4s, after_16s)
     c = {x.name: x for x in checker.report().checks}
     assert c["command answers"].figures["answered"] == 16_000 and c["cycle Feedback1"].figures["frames"] == 16_000
+
+
+def test_the_range_check_skips_only_signals_whose_every_raw_value_is_in_range():
+    """Brute force through cantools: every raw value of each signal up to 14 bits, scaled by cantools; a signal the
+    checker does not range-check must never leave its DBC range, and one it checks must be able to."""
+    from delta_hil.app.checker import _always_in_range
+
+    db = load_database()
+    seen = 0
+    for msg in db.messages:
+        for s in msg.signals:
+            if s.length > 14:
+                continue
+            raws = range(-(1 << (s.length - 1)), 1 << (s.length - 1)) if s.is_signed else range(1 << s.length)
+            zero = {x.name: 0 for x in msg.signals}
+            values = [msg.decode(msg.encode({**zero, s.name: r}, scaling=False, strict=False), decode_choices=False)[s.name]
+                      for r in raws]
+            inside = s.minimum - 1e-9 <= min(values) and max(values) <= s.maximum + 1e-9
+            assert _always_in_range(s) == inside, (msg.name, s.name, min(values), max(values))
+            seen += 1
+    assert seen > 20

@@ -134,6 +134,19 @@ class _Arrivals:
         return (self.last - self.first) / (self.n - 1)
 
 
+#: the messages whose decoded signals :meth:`PassiveChecker._semantics` reads (the others it times and counts only)
+SEMANTIC_VALUES = frozenset({"Feedback1", "Command", *TRANSITIONS})
+
+
+def _always_in_range(s: Any) -> bool:
+    """Whether every raw value of integer signal ``s`` scales into its DBC range (no frame can break it)."""
+    if s.is_float or s.minimum is None or s.maximum is None:
+        return s.minimum is None and s.maximum is None
+    raw = (-(1 << (s.length - 1)), (1 << (s.length - 1)) - 1) if s.is_signed else (0, (1 << s.length) - 1)
+    ends = [s.offset + s.scale * r for r in raw]
+    return s.minimum - 1e-9 <= min(ends) and max(ends) <= s.maximum + 1e-9
+
+
 class PassiveChecker:
     """Feed frames with :meth:`feed` (timestamps in seconds), then :meth:`report`."""
 
@@ -144,10 +157,11 @@ class PassiveChecker:
         self.db, self.opt = db, options or CheckOptions()
         self.judge, self.reactive = judge, reactive
         self.by_id = {m.frame_id: m for m in db.messages}
-        #: per message, its signals' DBC ranges (name, min, max, unit), and the value tables of the signals whose names
-        #: the semantic checks read
+        #: per message, the DBC ranges (name, min, max, unit) of the signals whose raw values can fall outside them
+        #: (a signal whose every raw value lies in its range, as a 16-bit tick of 0..65535, cannot), and the value
+        #: tables of the signals whose names the semantic checks read
         self.ranges = {m.name: [(s.name, -np.inf if s.minimum is None else s.minimum, np.inf if s.maximum is None else s.maximum,
-                                 s.unit or "") for s in m.signals] for m in db.messages}
+                                 s.unit or "") for s in m.signals if not _always_in_range(s)] for m in db.messages}
         self.named = {m.name: [(s.name, {int(k): str(v) for k, v in s.choices.items()}) for s in m.signals
                                if s.choices and s.name in ("Mode", "TimingMode")] for m in db.messages}
         self.frames = 0
@@ -184,57 +198,63 @@ class PassiveChecker:
             self.feed(f)
         return self
 
+    def _where(self, f: can.Message) -> str:
+        """A frame's ID and time since the first frame, for a violation's text (written only for violations)."""
+        return f"0x{f.arbitration_id:X} at {float(f.timestamp) - (self.first or 0.0):.6f} s"
+
     def feed(self, f: can.Message) -> None:
         t = float(f.timestamp)
         self.frames += 1
         self.first = t if self.first is None else self.first
         self.last = t
-        where = f"0x{f.arbitration_id:X} at {t - self.first:.6f} s"
         if f.is_error_frame:
             self._flag("frame format", f"error frame at {t - self.first:.6f} s")
             return
         msg = self.by_id.get(f.arbitration_id)
         if msg is None or f.is_extended_id != msg.is_extended_frame:
-            self._flag("known IDs", f"frame {where} is not in the DBC" + (" (extended)" if f.is_extended_id else ""))
+            self._flag("known IDs", f"frame {self._where(f)} is not in the DBC" + (" (extended)" if f.is_extended_id else ""))
             return
         if f.is_remote_frame:
-            self._flag("frame format", f"remote frame {where} ({msg.name} defines none)")
+            self._flag("frame format", f"remote frame {self._where(f)} ({msg.name} defines none)")
             return
         data = bytes(f.data)
         if f.dlc != msg.length or len(data) != msg.length:
-            self._flag("DLC", f"{msg.name} {where} has DLC {f.dlc}, the DBC says {msg.length}")
+            self._flag("DLC", f"{msg.name} {self._where(f)} has DLC {f.dlc}, the DBC says {msg.length}")
             return
         self.arrivals[msg.name].add(t)
         if is_e2e(msg):
             c = data[1] & 0x0F
             if profile2_crc(data, msg) != data[0]:  # cantools' check_profile2_crc, table-driven in C (a test compares them)
-                self._flag("E2E CRC", f"{msg.name} {where}: bad CRC")
+                self._flag("E2E CRC", f"{msg.name} {self._where(f)}: bad CRC")
                 return
             last = self.counter.get(msg.name)
             before, advanced = self.last_data.get(msg.name, (b"", False))
             self.counter[msg.name] = c
             self.last_data[msg.name] = (data, last is None or c == (last + 1) % 16)
             if last is not None and c == last and data != before and advanced:  # no duplicate, no frozen counter
-                self._flag("single sender", f"{msg.name} {where}: counter {c} repeated with other data right after "
+                self._flag("single sender", f"{msg.name} {self._where(f)}: counter {c} repeated with other data right after "
                                             "it advanced: a second stream of this ID")
             elif last is not None and c != (last + 1) % 16:
-                self._flag("alive counters", f"{msg.name} {where}: counter {last} -> {c} "
+                self._flag("alive counters", f"{msg.name} {self._where(f)}: counter {last} -> {c} "
                            f"({'repeated' if c == last else 'skipped'})")
+        if not self.ranges[msg.name] and msg.name not in SEMANTIC_VALUES:
+            self._semantics(msg.name, {}, t, f)
+            return
         values = cast(dict[str, Any], msg.decode(data, decode_choices=False, scaling=True))  # numbers: ranges are numeric
         for name, lo, hi, unit in self.ranges[msg.name]:
             v = values[name]
             if not lo - 1e-9 <= v <= hi + 1e-9:
-                self._flag("signal ranges", f"{msg.name}.{name} = {float(v)} {unit} outside [{lo}, {hi}] {where}")
+                self._flag("signal ranges", f"{msg.name}.{name} = {float(v)} {unit} outside [{lo}, {hi}] {self._where(f)}")
         for name, table in self.named[msg.name]:  # the value-table names the semantics read (modes)
             values[name] = table.get(values[name], values[name])
-        self._semantics(msg.name, values, t, where)
+        self._semantics(msg.name, values, t, f)
 
-    def _semantics(self, name: str, v: dict[str, Any], t: float, where: str) -> None:
+    def _semantics(self, name: str, v: dict[str, Any], t: float, f: can.Message) -> None:
         if name == "Feedback1":
             tick = int(v["Tick"])
             if self.fb_tick is not None and tick != (self.fb_tick + 1) % 65536:
                 backwards = (tick - self.fb_tick) % 65536 > 32768 or tick == self.fb_tick
-                self._flag("ticks", f"Feedback1 tick {self.fb_tick} -> {tick} {where}"
+                self._flag("ticks", f"Feedback1 tick {self.fb_tick} -> {tick} {self._where(f)}"
                            + (" goes backwards" if backwards else " skips"))
             self.fb_tick = tick
             self.fb_time[tick % self.tick_wrap] = t
@@ -246,7 +266,7 @@ class PassiveChecker:
             k = int(v["Tick"])
             t_fb = self.fb_time.pop(k, None)
             if t_fb is None:
-                self._flag("command answers", f"Command for tick {k} {where} answers no pending feedback")
+                self._flag("command answers", f"Command for tick {k} {self._where(f)} answers no pending feedback")
             else:
                 self.cmd_latency.push(t - t_fb)
                 self.cmd_late += t - t_fb > self.opt.command_deadline_ms * 1e-3
@@ -254,7 +274,7 @@ class PassiveChecker:
             mode = str(v["Mode"])
             last = self.mode.get(name)
             if last is not None and mode != last and mode not in TRANSITIONS[name].get(last, set()):
-                self._flag("status modes", f"{name} mode {last} -> {mode} {where} is not a valid transition")
+                self._flag("status modes", f"{name} mode {last} -> {mode} {self._where(f)} is not a valid transition")
             self.mode[name] = mode
             if name == "PlantStatus":
                 self.lockstep = self.lockstep or v["TimingMode"] == "lockstep"
@@ -263,7 +283,7 @@ class PassiveChecker:
                 full = raw if before is None else unwrap_tick(raw, before, self.sim_bits)  # the nearest, across its wrap
                 if before is not None and full < before:
                     self._flag("status modes", f"PlantStatus SimTime {self.sim_time:.3f} -> {full * self.sim_lsb:.3f} s "
-                                               f"{where} goes backwards")
+                                               f"{self._where(f)} goes backwards")
                 self.sim_time = full * self.sim_lsb
 
     # -- report ------------------------------------------------------------
