@@ -17,7 +17,7 @@ import time
 
 import numpy as np
 
-from controller.laws import BUILTIN_LAWS
+from controller.registry import BUILTIN_LAWS
 from controller.loop import Controller
 from delta_hil.app.experiment import simulate
 from delta_hil.core.params import Config

@@ -6,7 +6,7 @@ armature voltages. Everything around it (measurement checks, the output
 integral, the rails, DAC quantisation, the observer's input history) is the
 shared loop of :class:`controller.loop.Controller`.
 
-Built in:
+Built in (``gpi-predictor``, the delay-robust law, is in :mod:`controller.predictor`):
 
 The built-in laws that use the shared observer run inside the tick kernel
 (:mod:`controller.tick`, compiled); their classes here name them.
@@ -21,20 +21,17 @@ The built-in laws that use the shared observer run inside the tick kernel
 A law of one's own: subclass :class:`ControlLaw`, then either name it as
 ``package.module:Class`` (``--controller`` or ``controller.law``) or register
 it under a short name through the ``delta_hil.laws`` entry-point group of its
-distribution. Its ``dbc_name`` is the value it reports in ControllerStatus.Law
+distribution (:mod:`controller.registry` finds it). Its ``dbc_name`` is the value it reports in ControllerStatus.Law
 (a choice of the DBC's table; ``custom`` for laws outside this package).
 """
 from __future__ import annotations
 
-import dataclasses
-import importlib
-from importlib.metadata import entry_points
 from typing import TYPE_CHECKING, ClassVar, NamedTuple
 
 import numpy as np
 
 from delta_hil.core.dynamics import DeltaDynamics
-from delta_hil.core.params import Config, ConfigError
+from delta_hil.core.params import Config
 
 from .observer import GPIObserver
 from .trajectory import Columns
@@ -42,10 +39,8 @@ from .trajectory import Columns
 if TYPE_CHECKING:
     from .loop import Controller
 
-__all__ = ["ControlLaw", "Estimate", "estimate_of", "GPISmith", "ADRC", "PD", "GPIPredictor", "BUILTIN_LAWS", "ENTRY_POINT_GROUP",
-           "law_names", "resolve_law", "check_settings"]
+__all__ = ["ControlLaw", "Estimate", "estimate_of", "GPISmith", "ADRC", "PD"]
 
-ENTRY_POINT_GROUP = "delta_hil.laws"
 Triple = tuple[float, float, float]
 
 
@@ -85,7 +80,7 @@ class ControlLaw:
     #: defines :meth:`volts`; "python": the law's :meth:`volts` and :meth:`applied` are called each tick
     kernel: ClassVar[str] = "python"
     #: settings the law does not read ("section.key", or "section.*" for a whole section), with what to use instead:
-    #: a configuration that changes one from its default is refused (:func:`check_settings`), never silently ignored
+    #: a configuration that changes one from its default is refused (:func:`controller.registry.check_settings`), never silently ignored
     ignores: ClassVar[tuple[str, ...]] = ()
     ignores_hint: ClassVar[str] = ""
 
@@ -146,52 +141,3 @@ class PD(ControlLaw):
         reference pose through the nominal motor model, eq. (15)."""
         dyn, volts_per_nm = DeltaDynamics(config.robot), config.drive.Ra / (config.drive.N * config.drive.K1)
         return lambda th, _w, _a, p: dyn.bias_many(th, np.zeros_like(th), p)[1] * volts_per_nm
-
-
-from .predictor import GPIPredictor  # noqa: E402 - it builds on ControlLaw, above
-
-#: the laws of this package, by name
-BUILTIN_LAWS: dict[str, type[ControlLaw]] = {cls.name: cls for cls in (GPISmith, ADRC, PD, GPIPredictor)}
-
-
-def check_settings(law: type[ControlLaw], config: Config) -> None:
-    """ConfigError (one line) when the configuration changes a setting the law does not read (:attr:`ControlLaw.ignores`)."""
-    default = Config()
-    for item in law.ignores:
-        section, _, key = item.partition(".")
-        now, then = getattr(config, section), getattr(default, section)
-        for name in ([f.name for f in dataclasses.fields(now)] if key == "*" else [key]):
-            if getattr(now, name) != getattr(then, name):
-                raise ConfigError(f"{section}.{name} = {getattr(now, name)!r} does not apply to --controller {law.name} "
-                                  f"(it is not read){'; ' + law.ignores_hint if law.ignores_hint else ''}")
-
-
-def _entry_point_laws() -> dict[str, object]:
-    return {ep.name: ep for ep in entry_points(group=ENTRY_POINT_GROUP) if ep.name not in BUILTIN_LAWS}
-
-
-def law_names() -> list[str]:
-    """Every registered name: the built-in laws, then those of installed ``delta_hil.laws`` entry points."""
-    return [*BUILTIN_LAWS, *sorted(_entry_point_laws())]
-
-
-def resolve_law(spec: str) -> type[ControlLaw]:
-    """The law class for a registered name or ``package.module:Class``; ConfigError naming what is accepted."""
-    if spec in BUILTIN_LAWS:
-        return BUILTIN_LAWS[spec]
-    accepted = f"accepted: {', '.join(law_names())}, or package.module:Class"
-    eps = _entry_point_laws()
-    if spec not in eps and ":" not in spec:
-        raise ConfigError(f"controller.law: unknown law {spec!r}; {accepted}")
-    try:
-        if spec in eps:
-            obj = eps[spec].load()  # type: ignore[attr-defined]
-        else:
-            module, _, attr = spec.partition(":")
-            obj = getattr(importlib.import_module(module), attr)
-    except (ImportError, AttributeError, ValueError) as exc:
-        raise ConfigError(f"controller.law: cannot load {spec!r} ({type(exc).__name__}: {exc}); {accepted}") from None
-    if not (isinstance(obj, type) and issubclass(obj, ControlLaw)):
-        raise ConfigError(f"controller.law: {spec!r} is not a subclass of controller.laws.ControlLaw")
-    return obj
-

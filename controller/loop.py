@@ -31,8 +31,9 @@ from delta_hil.core.kinematics import inverse_kinematics
 from delta_hil.core.params import Config, ConfigError
 
 from .fast import tick
-from .laws import ControlLaw, Estimate, check_settings, estimate_of, resolve_law
+from .laws import ControlLaw, Estimate, estimate_of
 from .observer import GPIObserver, poles_from_coefficients, poles_pairs, poles_real, taylor_weights
+from .registry import check_settings, resolve_law
 from .trajectory import CartesianPath, JointReference, ReferenceTable
 
 __all__ = ["Controller", "input_gain", "FAULT_CODES"]

@@ -7,7 +7,8 @@ import can
 import numpy as np
 import pytest
 
-from controller.laws import BUILTIN_LAWS, ControlLaw, law_names, resolve_law
+from controller.laws import ControlLaw
+from controller.registry import BUILTIN_LAWS, law_names, resolve_law
 from delta_hil.app.cli import main
 from delta_hil.core.params import Config, ConfigError
 from delta_hil.core.protocol import Codec, choices, load_database

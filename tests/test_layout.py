@@ -34,6 +34,23 @@ def test_the_layer_contract_holds():
     assert "1 kept, 0 broken" in r.stdout
 
 
+def test_every_module_imports_first_in_a_fresh_interpreter():
+    """No import cycle that only an order of imports hides: each module of the packages, imported alone in a
+    fresh interpreter (a law's module, as docs/laws.md has users import it, used to fail this way)."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    modules = sorted(".".join(p.relative_to(ROOT).with_suffix("").parts).removesuffix(".__init__")
+                     for pkg in PACKAGES for p in (ROOT / pkg).rglob("*.py") if p.name != "__main__.py")
+
+    def alone(module: str) -> str:
+        r = subprocess.run([sys.executable, "-c", f"import {module}"], capture_output=True, text=True, timeout=300)
+        return "" if r.returncode == 0 else f"{module}: {(r.stderr.strip().splitlines() or ['?'])[-1]}"
+
+    with ThreadPoolExecutor(4) as pool:
+        failed = [line for line in pool.map(alone, modules) if line]
+    assert len(modules) > 40 and not failed, failed
+
+
 @pytest.mark.parametrize("module, upward", [
     ("delta_hil/core/clock.py", "from delta_hil.app import cli"),  # core importing the application
     ("delta_hil/core/protocol.py", "import controller.laws"),  # core importing a node

@@ -19,8 +19,8 @@ from typing import Any, NoReturn
 import can
 import numpy as np
 
-from controller.laws import check_settings, law_names, resolve_law
 from controller.observer import HurwitzError
+from controller.registry import check_settings, law_names, resolve_law
 from delta_hil.core import compiled
 from delta_hil.core.buses import BusError, add_bus_options, open_bus, resolve_bus, tap_options
 from delta_hil.core.files import write_atomic

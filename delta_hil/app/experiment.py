@@ -20,8 +20,8 @@ from typing import Any
 import numpy as np
 
 from controller.fast import tick
-from controller.laws import resolve_law
 from controller.loop import Controller
+from controller.registry import resolve_law
 from delta_hil.core.compiled import choose, kernel
 from delta_hil.core.params import Config, ConfigError, plant_config
 from delta_hil.core.run import RunStatus

@@ -58,7 +58,7 @@ from typing import Any
 
 import numpy as np
 
-from controller.laws import check_settings, resolve_law
+from controller.registry import check_settings, resolve_law
 from delta_hil.core.params import Config, ConfigError, dump_config, load_config, load_plant_overlay, nest, plant_config, read_toml
 from delta_hil.core.protocol import load_database
 from delta_hil.core.run import RunSpec, RunSpecError
