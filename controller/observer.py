@@ -32,6 +32,8 @@ from collections.abc import Sequence
 import numpy as np
 from scipy.linalg import block_diag, expm
 
+from delta_hil.core.errors import InputError
+
 from .fast import tick as _tick
 
 __all__ = [
@@ -46,7 +48,7 @@ __all__ = [
 ]
 
 
-class HurwitzError(ValueError):
+class HurwitzError(InputError):
     """The characteristic polynomial is not Hurwitz (or not of the required degree)."""
 
 

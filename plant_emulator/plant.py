@@ -28,6 +28,7 @@ import numpy as np
 from delta_hil.core.compiled import kernel as _kernel
 from delta_hil.core.daq import DAC, Encoder
 from delta_hil.core.dynamics import DeltaDynamics
+from delta_hil.core.errors import DeltaHilError
 from delta_hil.core.kinematics import Geometry, unreachable
 from delta_hil.core.params import Config
 from delta_hil.core.run import RunStatus
@@ -37,7 +38,7 @@ from .drive import Amplifier, Drive
 __all__ = ["Plant", "PlantState", "PlantDiverged", "step_plants"]
 
 
-class PlantDiverged(RuntimeError):
+class PlantDiverged(DeltaHilError, RuntimeError):
     """The rig left every physical assembly (singularity, constraint drift or non-finite state)."""
 
 

@@ -101,3 +101,38 @@ def test_a_source_tree_that_is_not_installed_finds_its_own_dbc(tmp_path):
                        env={"PYTHONPATH": f"{tree}:{site}", "PATH": "/usr/bin:/bin"})
     assert r.returncode == 0, r.stderr
     assert Path(r.stdout.strip()) == tree / "dbc" / "delta_hil.dbc"
+
+
+def test_every_error_the_packages_define_is_in_one_tree():
+    """Each exception class defined in the packages derives from DeltaHilError (signals aside: those derive from
+    BaseException, not Exception), and the bad-input ones, which the command line reports as one line with exit
+    status 2, from InputError."""
+    import importlib
+    import inspect
+
+    from delta_hil.core.errors import DeltaHilError, InputError
+
+    modules = sorted(".".join(p.relative_to(ROOT).with_suffix("").parts).removesuffix(".__init__")
+                     for pkg in PACKAGES for p in (ROOT / pkg).rglob("*.py") if p.name != "__main__.py")
+    errors = {cls for m in modules for _, cls in inspect.getmembers(importlib.import_module(m), inspect.isclass)
+              if issubclass(cls, Exception) and cls.__module__ == m}
+    assert len(errors) >= 12 and all(issubclass(cls, DeltaHilError) for cls in errors), \
+        sorted(cls.__qualname__ for cls in errors if not issubclass(cls, DeltaHilError))
+    inputs = {cls.__name__ for cls in errors if issubclass(cls, InputError)}
+    assert {"UsageError", "ConfigError", "RunSpecError", "FaultSpecError", "BusError", "ProtocolError"} <= inputs
+    assert not {"WriteError", "PlantDiverged"} & inputs
+
+
+def test_a_bug_in_a_command_keeps_its_traceback_and_bad_input_is_one_line(monkeypatch, capsys):
+    """A ValueError that no bad input explains is not reported as bad usage (exit 2, no traceback): it propagates."""
+    from delta_hil.app import cli
+
+    def broken(_args):
+        raise ValueError("an index computed wrongly")
+
+    monkeypatch.setattr(cli, "_demo", broken)
+    with pytest.raises(ValueError, match="computed wrongly"):
+        cli.main(["demo"])
+    assert cli.main(["run", "--fault", "drop:msg=Nothing"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("delta-hil: error: --fault") and "Traceback" not in err[0]

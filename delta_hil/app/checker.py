@@ -21,6 +21,7 @@ import can
 import numpy as np
 from cantools.database.can import Database
 
+from delta_hil.core.errors import InputError
 from delta_hil.core.protocol import is_e2e, profile2_crc, signal_wrap, signal_wrap_value
 from delta_hil.core.stats import Distribution
 from delta_hil.core.ticks import FeedbackAssembler, unwrap_tick
@@ -430,7 +431,7 @@ def check_plant(bus: can.BusABC, codec, cfg, seconds: float = 2.0, hold_volts: f
     ``hold_volts`` is limited to +-2 V: enough to see the arms respond, too little to drive them hard.
     """
     if not -2.0 <= hold_volts <= 2.0:
-        raise ValueError(f"--hold-volts must be within +-2 V, got {hold_volts:g}")
+        raise InputError(f"--hold-volts must be within +-2 V, got {hold_volts:g}")
     passive = PassiveChecker(codec.db, options, judge={"Plant"})
     peer, checks = _Peer(bus, codec, passive), []
     lsb = cfg.daq.dac_lsb_v

@@ -14,38 +14,27 @@ import sys
 from collections.abc import Sequence
 from dataclasses import replace
 from pathlib import Path
-from typing import Any, NoReturn
+from typing import Any
 
 import can
 import numpy as np
 
-from controller.observer import HurwitzError
 from controller.registry import check_settings, law_names, resolve_law
 from delta_hil.core import compiled
-from delta_hil.core.buses import BusError, add_bus_options, open_bus, resolve_bus, tap_options
+from delta_hil.core.buses import add_bus_options, open_bus, resolve_bus, tap_options
+from delta_hil.core.errors import InputError, OneLineParser, UsageError
 from delta_hil.core.files import write_atomic
-from delta_hil.core.kinematics import UnreachablePoseError
 from delta_hil.core.params import Config, ConfigError, load_config, load_plant_overlay, nest, parse_setting, plant_config
-from delta_hil.core.protocol import Codec, ProtocolError, load_database
-from delta_hil.core.run import RunSpec, RunSpecError, RunStatus, add_run_options, spec_from_args
+from delta_hil.core.protocol import Codec, load_database
+from delta_hil.core.run import RunSpec, RunStatus, add_run_options, spec_from_args
 from delta_hil.core.telemetry import GROUPS
 
 from .entry import Terminated
 from .experiment import check_delay
-from .runfolder import RunFolder, RunFolderError, WriteError, check_log_name
-from .sweep import SweepError
+from .runfolder import RunFolder, WriteError, check_log_name
 from .timing import MISSED_TARGET, dominant_cause
 
 __all__ = ["main"]
-
-
-class UsageError(Exception):
-    """Bad command-line input: printed as one line, exit status 2."""
-
-
-class _Parser(argparse.ArgumentParser):
-    def error(self, message: str) -> NoReturn:  # argparse prints usage and exits 2; keep it to one line
-        raise UsageError(message)
 
 
 def _demo(args: argparse.Namespace) -> int:
@@ -371,10 +360,7 @@ def _check(args: argparse.Namespace) -> int:
             if args.listen is not None:
                 report = listen(bus, args.listen, PassiveChecker(db, opt), until_finished=args.until_finished).report()
             elif args.node == "plant":
-                try:
-                    report = check_plant(bus, Codec(db), cfg, args.seconds, args.hold_volts, opt)
-                except ValueError as exc:
-                    raise UsageError(str(exc)) from None
+                report = check_plant(bus, Codec(db), cfg, args.seconds, args.hold_volts, opt)
             else:
                 report = check_controller(bus, Codec(db), cfg, args.seconds, args.scenario, opt)
         finally:
@@ -413,9 +399,9 @@ class _Version(argparse.Action):
 
 def build_parser() -> argparse.ArgumentParser:
     """The argument parser of ``delta-hil``."""
-    ap = _Parser(prog="delta-hil", description="HIL stack for an input-delayed Delta robot.")
+    ap = OneLineParser(prog="delta-hil", description="HIL stack for an input-delayed Delta robot.")
     ap.add_argument("--version", action=_Version, help="the version of delta-hil and of its DBC protocol")
-    sub = ap.add_subparsers(dest="command", required=True, parser_class=_Parser)
+    sub = ap.add_subparsers(dest="command", required=True, parser_class=OneLineParser)
     demo = sub.add_parser("demo", help="physics demo of the virtual rig (no controller)")
     demo.add_argument("--config", help="TOML configuration file")
     demo.add_argument("--duration", type=_positive, default=0.5, help="simulated seconds (default 0.5)")
@@ -551,13 +537,12 @@ def main(argv: Sequence[str] | None = None) -> int:
         if notice := compiled.notice():  # the run goes on, interpreted: say so once
             print(notice, file=sys.stderr)
         return args.func(args)
-    except (UsageError, ConfigError, BusError, ProtocolError, UnreachablePoseError, HurwitzError, RunSpecError,
-            RunFolderError, SweepError) as exc:
-        print(f"delta-hil: error: {exc}", file=sys.stderr)
-        return 2
     except WriteError as exc:  # the run happened; its results did not fit
         print(f"delta-hil: error: {exc}", file=sys.stderr)
         return 1
+    except InputError as exc:  # bad input or environment, one line; anything else is a bug and keeps its traceback
+        print(f"delta-hil: error: {exc}", file=sys.stderr)
+        return 2
     except Terminated:
         print("delta-hil: terminated (SIGTERM)", file=sys.stderr)
         return 143

@@ -17,6 +17,7 @@ from typing import Any
 
 from cantools.database.can import Database
 
+from delta_hil.core.errors import DeltaHilError
 from delta_hil.core.protocol import worst_case_bus_load
 
 __all__ = ["Finding", "read_link", "diagnose", "LinkError"]
@@ -27,7 +28,7 @@ LOAD_LIMIT_PCT = 60.0
 STALL_MS = 30.0
 
 
-class LinkError(Exception):
+class LinkError(DeltaHilError):
     """The link cannot be read (no such interface, no ``ip``): one line."""
 
 

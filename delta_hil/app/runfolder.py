@@ -15,6 +15,7 @@ import shutil
 import time
 from pathlib import Path
 
+from delta_hil.core.errors import DeltaHilError, InputError
 from delta_hil.core.files import write_atomic
 
 __all__ = ["RunFolderError", "WriteError", "RunFolder", "LOG_SUFFIXES", "check_log_name", "write_atomic", "BYTES_PER_SIM_S"]
@@ -29,11 +30,11 @@ LOG_SUFFIXES = (".blf", ".asc", ".log", ".csv", ".trc", ".mf4")
 _RUN_MARKERS = ("report.json", "config.toml", "run.json")
 
 
-class RunFolderError(ValueError):
+class RunFolderError(InputError):
     """A bad ``--out`` or ``--log``: one line, exit status 2."""
 
 
-class WriteError(RuntimeError):
+class WriteError(DeltaHilError, RuntimeError):
     """A run's results could not be written (a full disk): one line, exit status 1."""
 
 

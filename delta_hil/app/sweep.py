@@ -59,6 +59,7 @@ from typing import Any
 import numpy as np
 
 from controller.registry import check_settings, resolve_law
+from delta_hil.core.errors import InputError
 from delta_hil.core.params import Config, ConfigError, dump_config, load_config, load_plant_overlay, nest, plant_config, read_toml
 from delta_hil.core.protocol import load_database
 from delta_hil.core.run import RunSpec, RunSpecError
@@ -68,7 +69,7 @@ from .experiment import FIGURE_GROUPS, check_delay, simulate, summarise
 __all__ = ["SweepError", "SweepSpec", "Axis", "FIGURES", "load_spec", "run_sweep", "run_task", "format_table", "format_summary"]
 
 
-class SweepError(ValueError):
+class SweepError(InputError):
     """A spec or a sweep folder cannot be used: one line naming what is wrong and what is accepted."""
 
 

@@ -22,6 +22,7 @@ import can
 import can.cli
 import can.util
 
+from .errors import InputError
 from .loopback import DEFAULT_GROUP
 
 __all__ = ["BusError", "add_bus_options", "resolve_bus", "open_bus", "tap_options", "vcan_is_up"]
@@ -31,7 +32,7 @@ BITRATE = 1_000_000
 MAX_BITRATE = {"bitrate": 1_000_000, "data_bitrate": 16_000_000}
 
 
-class BusError(RuntimeError):
+class BusError(InputError):
     """The requested bus cannot be opened: one line naming interface and channel."""
 
 

@@ -42,9 +42,10 @@ from typing import Any
 
 import can
 
+from .errors import InputError
 from .protocol import is_e2e, profile2_crc
 
-__all__ = ["FaultSpec", "parse_fault", "FaultInjector", "FRAME_KINDS", "NODE_KINDS", "SENSOR_KINDS", "WIRE_KINDS"]
+__all__ = ["FaultSpec", "FaultSpecError", "parse_fault", "FaultInjector", "FRAME_KINDS", "NODE_KINDS", "SENSOR_KINDS", "WIRE_KINDS"]
 
 FRAME_KINDS = ("drop", "delay", "duplicate", "reorder", "bitflip", "freeze_counter")
 NODE_KINDS = ("stall", "kill")
@@ -57,6 +58,10 @@ _KEYS = {
     "flood": {"rate"}, "forge": {"v"}, "biterror": {"p", "burst", "msg", "node"}, "disconnect": {"node"}, "busload": {"rate", "id", "dlc"},
     "encoder": {"joint"},
 }
+
+
+class FaultSpecError(InputError):
+    """A ``--fault`` text that cannot be used: one line naming the key and what is accepted."""
 
 
 @dataclass(frozen=True)
@@ -87,9 +92,9 @@ def _number(key: str, value: str, text: str, lo: float = 0.0, hi: float = float(
     try:
         v = float(value)
     except ValueError:
-        raise ValueError(f"--fault {text!r}: {key} must be a number, got {value!r}") from None
+        raise FaultSpecError(f"--fault {text!r}: {key} must be a number, got {value!r}") from None
     if not lo <= v <= hi:
-        raise ValueError(f"--fault {text!r}: {key} must be in [{lo:g}, {hi:g}], got {value}")
+        raise FaultSpecError(f"--fault {text!r}: {key} must be in [{lo:g}, {hi:g}], got {value}")
     return v
 
 
@@ -97,27 +102,27 @@ def parse_fault(text: str, messages: dict[str, str]) -> FaultSpec:
     """Parse one spec; ``messages`` maps message names to their sender node. ValueError names what is wrong."""
     kind, _, rest = text.partition(":")
     if kind not in KINDS:
-        raise ValueError(f"--fault {text!r}: unknown kind {kind!r}; accepted: {', '.join(KINDS)}")
+        raise FaultSpecError(f"--fault {text!r}: unknown kind {kind!r}; accepted: {', '.join(KINDS)}")
     kv: dict[str, str] = {}
     for item in filter(None, rest.split(",")):
         key, eq, value = item.partition("=")
         if not eq:
-            raise ValueError(f"--fault {text!r}: expected key=value, got {item!r}")
+            raise FaultSpecError(f"--fault {text!r}: expected key=value, got {item!r}")
         kv[key.strip()] = value.strip()
     allowed = _KEYS[kind] | {"at", "for"}
     for key in kv:
         if key not in allowed:
-            raise ValueError(f"--fault {text!r}: unknown key {key!r} for {kind}; accepted: {', '.join(sorted(allowed))}")
+            raise FaultSpecError(f"--fault {text!r}: unknown key {key!r} for {kind}; accepted: {', '.join(sorted(allowed))}")
     args: dict[str, Any] = {"kind": kind, "text": text}
     if "msg" in _KEYS[kind] and (kind != "biterror" or "msg" in kv):
         name = kv.get("msg")
         if name not in messages:
-            raise ValueError(f"--fault {text!r}: msg must be one of {', '.join(messages)}, got {name!r}")
+            raise FaultSpecError(f"--fault {text!r}: msg must be one of {', '.join(messages)}, got {name!r}")
         args["msg"], args["node"] = name, messages[name].lower()
     if "node" in _KEYS[kind] and (kind != "biterror" or "node" in kv):
         node = kv.get("node", "controller")
         if node not in ("controller", "plant"):
-            raise ValueError(f"--fault {text!r}: node must be controller or plant, got {node!r}")
+            raise FaultSpecError(f"--fault {text!r}: node must be controller or plant, got {node!r}")
         args["node"] = node
     if "p" in kv:
         args["p"] = _number("p", kv["p"], text, 0.0, 1.0)
@@ -126,36 +131,36 @@ def parse_fault(text: str, messages: dict[str, str]) -> FaultSpec:
         a = _number("ms", lo, text, 0.0, 1e5)
         args["ms"] = (a, _number("ms", hi, text, a, 1e5) if hi else a)
     elif kind in ("delay", "stall"):
-        raise ValueError(f"--fault {text!r}: {kind} needs ms=MILLISECONDS")
+        raise FaultSpecError(f"--fault {text!r}: {kind} needs ms=MILLISECONDS")
     if "fix_crc" in kv:
         if kv["fix_crc"] not in ("0", "1"):
-            raise ValueError(f"--fault {text!r}: fix_crc must be 0 or 1, got {kv['fix_crc']!r}")
+            raise FaultSpecError(f"--fault {text!r}: fix_crc must be 0 or 1, got {kv['fix_crc']!r}")
         args["fix_crc"] = kv["fix_crc"] == "1"
     if "rate" in kv:
         args["rate"] = _number("rate", kv["rate"], text, 1.0, 1e5)
     if kind == "biterror":
         if ("p" in kv) == ("burst" in kv):
-            raise ValueError(f"--fault {text!r}: biterror needs exactly one of p=FRACTION or burst=N")
+            raise FaultSpecError(f"--fault {text!r}: biterror needs exactly one of p=FRACTION or burst=N")
         if "burst" in kv:
             args["extra"], args["p"] = {"burst": int(_number("burst", kv["burst"], text, 1, 1e6))}, 0.0
     if kind == "forge":
         args["extra"] = {"v": _number("v", kv.get("v", "0"), text, -10.0, 9.998)}
     if kind == "busload":
         if "rate" not in kv:
-            raise ValueError(f"--fault {text!r}: busload needs rate=FRAMES_PER_SECOND")
+            raise FaultSpecError(f"--fault {text!r}: busload needs rate=FRAMES_PER_SECOND")
         try:
             can_id = int(kv.get("id", "0x7F0"), 0)
         except ValueError:
-            raise ValueError(f"--fault {text!r}: id must be an 11-bit CAN ID such as 0x7F0, got {kv['id']!r}") from None
+            raise FaultSpecError(f"--fault {text!r}: id must be an 11-bit CAN ID such as 0x7F0, got {kv['id']!r}") from None
         if not 0 <= can_id <= 0x7FF:
-            raise ValueError(f"--fault {text!r}: id must be an 11-bit CAN ID (0..0x7FF), got {kv['id']!r}")
+            raise FaultSpecError(f"--fault {text!r}: id must be an 11-bit CAN ID (0..0x7FF), got {kv['id']!r}")
         args["extra"] = {"id": can_id, "dlc": int(_number("dlc", kv.get("dlc", "8"), text, 0, 8))}
     if kind == "encoder":
         if "joint" not in kv:
-            raise ValueError(f"--fault {text!r}: encoder needs joint=1, 2 or 3")
+            raise FaultSpecError(f"--fault {text!r}: encoder needs joint=1, 2 or 3")
         joint = _number("joint", kv["joint"], text, 1, 3)
         if joint != int(joint):
-            raise ValueError(f"--fault {text!r}: joint must be 1, 2 or 3, got {kv['joint']!r}")
+            raise FaultSpecError(f"--fault {text!r}: joint must be 1, 2 or 3, got {kv['joint']!r}")
         args["node"], args["extra"] = "plant", {"joint": int(joint) - 1}
     if "at" in kv:
         args["at"] = _number("at", kv["at"], text, 0.0, 1e6)

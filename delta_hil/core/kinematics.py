@@ -17,6 +17,7 @@ from types import ModuleType
 import numpy as np
 
 from .compiled import kernel as _kernel
+from .errors import InputError
 from .params import RobotParams
 
 #: a 3-vector: a tuple, a list or a numpy array
@@ -36,7 +37,7 @@ __all__ = [
 Vec3 = tuple[float, float, float]
 
 
-class UnreachablePoseError(ValueError):
+class UnreachablePoseError(InputError):
     """The pose (IK) or the joint angles (FK) have no assembly of the robot."""
 
 

@@ -21,18 +21,19 @@ import time
 from collections import Counter
 from collections.abc import Callable, Sequence
 from pathlib import Path
-from typing import Any, ClassVar, NoReturn, TypeVar
+from typing import Any, ClassVar, TypeVar
 
 import can
 
 from . import compiled
-from .buses import BusError, add_bus_options, open_bus, resolve_bus
+from .buses import add_bus_options, open_bus, resolve_bus
+from .errors import InputError, OneLineParser
 from .faults import FaultInjector
 from .files import write_atomic
-from .params import Config, ConfigError, load_config
+from .params import Config, load_config
 from .protocol import Codec, ProtocolError, check_config_against_dbc, load_database
 from .rt import RealtimeSetup, enter_realtime, leave_realtime, stop_with_launcher
-from .run import RunSpec, RunSpecError, RunStatus, add_run_options, spec_from_args
+from .run import RunSpec, RunStatus, add_run_options, spec_from_args
 from .wire import ERR
 
 __all__ = ["NodeError", "node_parser", "NodeContext", "Node", "StopFlag", "BusHealth", "send_while_useful", "arrival",
@@ -64,18 +65,13 @@ def max_rss_mb() -> float:
     return round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, 1)
 
 
-class NodeError(Exception):
+class NodeError(InputError):
     """Bad usage or an environment problem: one line, exit status 2."""
-
-
-class _Parser(argparse.ArgumentParser):
-    def error(self, message: str) -> NoReturn:
-        raise NodeError(message)
 
 
 def node_parser(prog: str, description: str) -> argparse.ArgumentParser:
     """Options every node takes: configuration, run folder, duration, the run options (or ``--spec``) and the bus."""
-    ap = _Parser(prog=prog, description=description)
+    ap = OneLineParser(prog=prog, description=description)
     ap.add_argument("--config", help="TOML configuration file (the same for both nodes)")
     ap.add_argument("--out", default=".", help="folder for this node's results (default: current)")
     ap.add_argument("--duration", type=float, help="simulated seconds (default: the whole experiment)")
@@ -419,13 +415,13 @@ class Node:
             args = ap.parse_args(argv)
             stop = StopFlag()
             ctx = NodeContext(args, receiver=cls.receiver)
-        except (NodeError, ConfigError, ProtocolError, BusError, RunSpecError, ValueError) as exc:
+        except InputError as exc:  # one line; anything else is a bug and keeps its traceback
             print(f"{cls.prog}: error: {exc}", file=sys.stderr)
             return 2
         try:
             try:
                 node = cls(ctx, stop)
-            except (NodeError, ConfigError, ProtocolError, ValueError) as exc:
+            except InputError as exc:
                 print(f"{cls.prog}: error: {exc}", file=sys.stderr)
                 return 2
             node.realtime_setup = enter_realtime(ctx.node, ctx.spec.rt_priority, lockstep=ctx.spec.mode != "realtime")

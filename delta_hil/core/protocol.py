@@ -53,6 +53,8 @@ import cantools
 from cantools.database.can import Database, Message
 from cantools.database.can.formats.arxml import AutosarEnd2EndProperties, AutosarMessageSpecifics
 
+from .errors import InputError
+
 __all__ = [
     "DBC_PATH",
     "ProtocolError",
@@ -84,7 +86,7 @@ DBC_PATH = _packaged_dbc()
 MESSAGES = ("Command", "Feedback1", "Feedback2", "PlantControl", "PlantStatus", "ControllerStatus")
 
 
-class ProtocolError(ValueError):
+class ProtocolError(InputError):
     """The DBC is missing or corrupt, or a value cannot be encoded."""
 
 

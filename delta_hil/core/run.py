@@ -16,6 +16,7 @@ from enum import StrEnum
 from pathlib import Path
 from typing import Any
 
+from .errors import InputError
 from .faults import FaultSpec, parse_fault
 from .params import Config
 
@@ -36,7 +37,7 @@ class RunStatus(StrEnum):
     ABORTED = "aborted"  # stopped by a signal or the user
 
 
-class RunSpecError(ValueError):
+class RunSpecError(InputError):
     """A run option is out of range: one line naming the option and what is accepted."""
 
 

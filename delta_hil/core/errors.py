@@ -1,0 +1,41 @@
+"""The package's errors: one tree, so that a command tells bad input from a bug.
+
+    DeltaHilError                 everything this package raises on purpose
+    ├── InputError (ValueError)   bad input from a user, a file, the bus's set-up or the environment:
+    │   │                         one line naming what is wrong and what is accepted, exit status 2
+    │   ├── UsageError            a command line (``OneLineParser``)
+    │   ├── ConfigError, RunSpecError, RunFolderError, SweepError, FaultSpecError
+    │   ├── ProtocolError, BusError, NodeError
+    │   └── UnreachablePoseError, HurwitzError
+    ├── WriteError (RuntimeError) a run happened and its results could not be written: exit status 1
+    ├── PlantDiverged (RuntimeError)  the rig left every physical assembly: an outcome the runner reports
+    └── LinkError                 ``delta-hil doctor`` cannot read a link
+
+The command line and the nodes catch :class:`InputError` (and :class:`WriteError`) only: any other exception is
+a bug and keeps its traceback. Each class lives beside the code that raises it.
+"""
+from __future__ import annotations
+
+import argparse
+from typing import NoReturn
+
+__all__ = ["DeltaHilError", "InputError", "UsageError", "OneLineParser"]
+
+
+class DeltaHilError(Exception):
+    """The base of every error this package raises on purpose."""
+
+
+class InputError(DeltaHilError, ValueError):
+    """Bad input (a user's, a file's, the environment's): its text is the one line the user sees; exit status 2."""
+
+
+class UsageError(InputError):
+    """A command line that cannot be used."""
+
+
+class OneLineParser(argparse.ArgumentParser):
+    """argparse that raises :class:`UsageError` with its message instead of printing the usage and exiting."""
+
+    def error(self, message: str) -> NoReturn:
+        raise UsageError(message)
