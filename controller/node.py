@@ -24,7 +24,7 @@ from collections.abc import Sequence
 from typing import Any
 
 from delta_hil.core.node import Node, NodeContext, StopFlag, arrival
-from delta_hil.core.protocol import signal_wrap
+from delta_hil.core.protocol import alive_counter, signal_wrap
 from delta_hil.core.run import RunStatus
 from delta_hil.core.telemetry import CONTROLLER_TIMING, GROUPS, PLANT_GROUPS, RowStream
 from delta_hil.core.ticks import FeedbackAssembler
@@ -143,7 +143,7 @@ class ControllerNode(Node):
                     return None
                 continue
             self.e2e_in_row[frame.arbitration_id] = 0
-            done = self.assembler.feed(name, v, frame.data[1] & 0x0F, self.ctl.tick)
+            done = self.assembler.feed(name, v, alive_counter(frame.data), self.ctl.tick)
             if done is not None:
                 self._rx_time, self._feedback_wall = rx, time.perf_counter()
                 if old:

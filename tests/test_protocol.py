@@ -208,3 +208,18 @@ def test_a_frozen_alive_counter_is_a_counter_failure_not_a_second_sender():
     for k in range(20):
         rx.decode(tx.encode("Command", {"Tick": k, "V1": 0.01 * k, "V2": 0.0, "V3": 0.0}, counter=3 if k >= 5 else k))
     assert rx.stats.rejected["counter"] >= 13 and rx.stats.rejected["interleaved"] <= 1 and not rx.conflict
+
+
+def test_the_alive_counter_is_the_dbc_counter_signal_of_every_e2e_message():
+    """alive_counter reads the counter where cantools decodes each E2E message's Counter signal, on random payloads."""
+    from delta_hil.core.protocol import alive_counter, is_e2e
+
+    db = load_database()
+    rng = np.random.default_rng(5)
+    e2e = [m for m in db.messages if is_e2e(m)]
+    assert len(e2e) == len(db.messages) >= 6
+    for m in e2e:
+        for _ in range(200):
+            payload = rng.integers(0, 256, m.length, dtype=np.uint8).tobytes()
+            assert alive_counter(payload) == m.decode(payload, decode_choices=False, scaling=False,
+                                                      allow_truncated=True)["Counter"]

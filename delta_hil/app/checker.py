@@ -22,7 +22,7 @@ import numpy as np
 from cantools.database.can import Database
 
 from delta_hil.core.errors import InputError
-from delta_hil.core.protocol import is_e2e, profile2_crc, signal_wrap, signal_wrap_value
+from delta_hil.core.protocol import alive_counter, is_e2e, profile2_crc, signal_wrap, signal_wrap_value
 from delta_hil.core.stats import Distribution
 from delta_hil.core.ticks import FeedbackAssembler, unwrap_tick
 
@@ -224,7 +224,7 @@ class PassiveChecker:
             return
         self.arrivals[msg.name].add(t)
         if is_e2e(msg):
-            c = data[1] & 0x0F
+            c = alive_counter(data)
             if profile2_crc(data, msg) != data[0]:  # cantools' check_profile2_crc, table-driven in C (a test compares them)
                 self._flag("E2E CRC", f"{msg.name} {self._where(f)}: bad CRC")
                 return
@@ -453,7 +453,7 @@ def check_plant(bus: can.BusABC, codec, cfg, seconds: float = 2.0, hold_volts: f
                 if state["watchdog"] == "tripped" and state["trip_sim"] is None:
                     state["trip_sim"] = state["sim"]  # the first report of the trip
             elif name in ("Feedback1", "Feedback2"):
-                done = feedback.feed(name, v, frame.data[1] & 0x0F, state["last_tick"] or 0)
+                done = feedback.feed(name, v, alive_counter(frame.data), state["last_tick"] or 0)
                 if done is None or not answer:
                     continue
                 tick = done[0]

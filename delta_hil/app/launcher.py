@@ -33,7 +33,7 @@ from delta_hil.core.buses import BITRATE, BusError, open_bus, tap_options
 from delta_hil.core.faults import WIRE_KINDS, FaultSpec
 from delta_hil.core.node import max_rss_mb
 from delta_hil.core.params import Config, dump_config, plant_config
-from delta_hil.core.protocol import Codec, check_config_against_dbc, frame_bits_worst_case, load_database, worst_case_bus_load
+from delta_hil.core.protocol import Codec, alive_counter, check_config_against_dbc, frame_bits_worst_case, load_database, worst_case_bus_load
 from delta_hil.core.rt import LAUNCHER_PID_ENV
 from delta_hil.core.run import RunSpec, RunStatus
 from delta_hil.core.telemetry import CONTROLLER_TIMING, PLANT_TIMING, RunRows
@@ -235,7 +235,7 @@ class _Forge(_ThirdNode):
             return
         tick = cast(dict[str, Any], self.command.decode(bytes(frame.data)))["Tick"]
         v = self.spec.extra["v"]
-        self.put(bus, self.codec.encode("Command", {"Tick": tick, "V1": v, "V2": v, "V3": v}, counter=((frame.data[1] & 0x0F) + 1) % 16))
+        self.put(bus, self.codec.encode("Command", {"Tick": tick, "V1": v, "V2": v, "V3": v}, counter=(alive_counter(frame.data) + 1) % 16))
 
     def detail(self) -> str:
         return f"{self.sent} forged Command frames sent"

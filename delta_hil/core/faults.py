@@ -43,7 +43,7 @@ from typing import Any
 import can
 
 from .errors import InputError
-from .protocol import is_e2e, profile2_crc
+from .protocol import alive_counter, is_e2e, profile2_crc
 
 __all__ = ["FaultSpec", "FaultSpecError", "parse_fault", "FaultInjector", "FRAME_KINDS", "NODE_KINDS", "SENSOR_KINDS", "WIRE_KINDS"]
 
@@ -242,7 +242,7 @@ class FaultInjector:
                 data[0] = profile2_crc(bytes(data), msg)
             self._record(t, spec, f"bit {bit} flipped{', CRC fixed' if spec.fix_crc else ''}")
         elif k == "freeze_counter" and e2e:
-            c = self.frozen.setdefault(name, data[1] & 0x0F)
+            c = self.frozen.setdefault(name, alive_counter(data))
             data[1] = (data[1] & 0xF0) | c
             data[0] = profile2_crc(bytes(data), msg)
             self._record(t, spec, f"alive counter frozen at {c}")

@@ -55,7 +55,7 @@ from cantools.database.can.formats.arxml import AutosarEnd2EndProperties, Autosa
 
 from .errors import InputError
 
-__all__ = [
+__all__ = ["alive_counter",
     "DBC_PATH",
     "ProtocolError",
     "load_database",
@@ -124,6 +124,12 @@ def is_e2e(msg: Message) -> bool:
     return msg.autosar is not None and msg.autosar.e2e is not None
 
 
+def alive_counter(payload: bytes | bytearray) -> int:
+    """An E2E profile-2 frame's alive counter: the low nibble of byte 1, after the CRC (the DBC's ``Counter``
+    signal of every E2E message; a test checks it against cantools' decoding)."""
+    return payload[1] & 0x0F
+
+
 #: CRC8-H2F (AUTOSAR CRC-8: polynomial 0x2F, initial and final XOR 0xFF), table-driven in C
 _CRC8_H2F = anycrc.Model("CRC8-AUTOSAR")
 
@@ -133,7 +139,7 @@ def profile2_crc(payload: bytes, msg: Message) -> int:
     ``compute_profile2_crc(payload, msg)`` computes it."""
     e2e = msg.autosar.e2e if msg.autosar else None
     assert e2e is not None and e2e.data_ids is not None, f"{msg.name} carries no E2E profile 2"
-    return int(_CRC8_H2F.calc(payload[1:e2e.payload_length] + bytes((e2e.data_ids[payload[1] & 0x0F],))))
+    return int(_CRC8_H2F.calc(payload[1:e2e.payload_length] + bytes((e2e.data_ids[alive_counter(payload)],))))
 
 
 def choices(db: Database, message: str, signal: str) -> tuple[str, ...]:
@@ -258,7 +264,7 @@ class Codec:
             return "dlc"
         if self._e2e[msg.name]:
             data = bytes(frame.data)
-            c = data[1] & 0x0F
+            c = alive_counter(data)
             if profile2_crc(data, msg) != data[0]:
                 return "crc"
             self._rx_frames[msg.name] += 1
