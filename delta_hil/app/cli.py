@@ -25,7 +25,7 @@ from delta_hil.core.buses import add_bus_options, open_bus, resolve_bus, tap_opt
 from delta_hil.core.errors import InputError, OneLineParser, UsageError
 from delta_hil.core.files import write_atomic
 from delta_hil.core.params import Config, ConfigError, load_config, load_plant_overlay, nest, parse_setting, plant_config
-from delta_hil.core.protocol import Codec, load_database
+from delta_hil.core.protocol import Codec, load_database, senders
 from delta_hil.core.run import RunSpec, RunStatus, add_run_options, spec_from_args
 from delta_hil.core.telemetry import GROUPS
 
@@ -298,7 +298,7 @@ def _launch_run(args: argparse.Namespace) -> tuple[dict[str, Any], list[Path]]:
     cfg = experiment_config(args)
     spec = spec_from_args(args, RunSpec(rt_priority=10))
     db = load_database(spec.dbc)
-    faults = spec.validate(cfg, {m.name: m.senders[0] for m in db.messages if m.senders})
+    faults = spec.validate(cfg, senders(db))
     log_name = check_log_name(args.log)
     folder = RunFolder(args.out, "run", args.overwrite)
     folder.check_space("run", _duration(args, cfg))

@@ -30,7 +30,7 @@ from plant_emulator.plant import Plant
 
 from .runfolder import WriteError, write_atomic
 
-__all__ = ["RunResult", "simulate", "summarise", "write_run", "DIVERGED_ERROR_DEG", "FIGURE_GROUPS", "check_delay"]
+__all__ = ["RunResult", "simulate", "summarise", "write_run", "DIVERGED_ERROR_DEG", "FIGURE_GROUPS", "check_delay", "figures_window"]
 
 #: a joint tracking error beyond this ends the run as "diverged" (the real arms would hit their stops)
 DIVERGED_ERROR_DEG = 45.0
@@ -93,7 +93,7 @@ def simulate(config: Config, duration_s: float | None = None,
     result.extra["loop_wall_s"] = time.perf_counter() - t_loop
     result.extra["b0"] = list(ctl.b0)
     result.extra["max_constraint_drift_m"] = plant.max_drift_m
-    result.extra["window_s"] = _window(ctl, ticks * ctl.Ts)
+    result.extra["window_s"] = figures_window(ctl.config, ticks * ctl.Ts)
     return result
 
 
@@ -161,10 +161,11 @@ def _run_compiled(ctl: Controller, plant: Plant, ticks: int, tel: Telemetry, res
         result.ended_at_s = k * ctl.Ts
 
 
-def _window(ctl, duration_s: float) -> list[float]:
-    """Time window of the figures of merit: the constant-speed circle (paper), else the whole run."""
-    if ctl.config.trajectory.kind == "paper" and duration_s > ctl.path.constant_speed_s:
-        return [ctl.path.constant_speed_s, duration_s]
+def figures_window(cfg: Config, duration_s: float) -> list[float]:
+    """The time window of the figures of merit [s]: the constant-speed circle (the paper's trajectory, once the
+    run reaches it), else the whole run."""
+    if cfg.trajectory.kind == "paper" and duration_s > cfg.trajectory.constant_speed_s:
+        return [cfg.trajectory.constant_speed_s, duration_s]
     return [0.0, duration_s]
 
 

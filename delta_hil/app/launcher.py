@@ -39,7 +39,7 @@ from delta_hil.core.run import RunSpec, RunStatus
 from delta_hil.core.telemetry import CONTROLLER_TIMING, PLANT_TIMING, RunRows
 
 from .entry import Terminated, terminate
-from .experiment import RunResult, summarise, unwritten, write_run
+from .experiment import RunResult, figures_window, summarise, unwritten, write_run
 from .runfolder import RunFolder
 from .timing import MISSED_TARGET, Attribution, plot_timing
 
@@ -554,11 +554,10 @@ def _collect(cfg: Config, out: Path, duration: float, procs, tap: _Tap, bus_conf
         code = procs.get("plant") and procs["plant"].returncode
         status, reason = ((RunStatus.ABORTED, f"{aborted} while the plant was starting (it wrote no results)") if aborted else
                           (RunStatus.FAULT, f"the plant wrote no results (status {code}); see plant.log"))
-    window_lo = cfg.trajectory.constant_speed_s if cfg.trajectory.kind == "paper" and n * Ts > cfg.trajectory.constant_speed_s else 0.0
     result = RunResult(cfg, rows, status=status, reason=reason, ended_at_s=None if status == RunStatus.COMPLETED else n * Ts, wall_s=wall,
                        plant_overlay=plant_overlay or None)
     result.extra.update(b0=ctl.get("b0", [math.nan] * 3), max_constraint_drift_m=plant.get("max_constraint_drift_m"),
-                        window_s=[window_lo, n * Ts])
+                        window_s=figures_window(cfg, n * Ts))
     report = summarise(result, mode=plant.get("mode", "unknown"))
     unwritten(report, [d["rows_error"] for d in (plant, ctl) if d.get("rows_error")])  # a row file hit a full disk
     timing: dict[str, Any] = {"ticks": n, "missed_commands": plant.get("missed_commands"),

@@ -61,7 +61,7 @@ import numpy as np
 from controller.registry import check_settings, resolve_law
 from delta_hil.core.errors import InputError
 from delta_hil.core.params import Config, ConfigError, dump_config, load_config, load_plant_overlay, nest, plant_config, read_toml
-from delta_hil.core.protocol import load_database
+from delta_hil.core.protocol import load_database, senders
 from delta_hil.core.run import RunSpec, RunSpecError
 
 from .experiment import FIGURE_GROUPS, check_delay, simulate, summarise
@@ -274,8 +274,7 @@ def load_spec(path: str | Path) -> SweepSpec:
         _check_count("sweep.samples", samples)
     if faults:  # every run would be an error row: check them once, here
         try:
-            RunSpec(mode="lockstep", faults=faults).validate(base, {m.name: m.senders[0] for m in load_database().messages
-                                                                   if m.senders})
+            RunSpec(mode="lockstep", faults=faults).validate(base, senders(load_database()))
         except (RunSpecError, ConfigError) as exc:
             raise SweepError(f"sweep.faults: {exc}") from None
     spec = SweepSpec(p, text, axes, base, overlay, kind, sampling, samples, seed, repeat, float(duration), figures,
@@ -481,7 +480,7 @@ def _lockstep(cfg: Config, overlay: dict | None, job: Job, seed: int) -> dict[st
 
     spec = RunSpec(mode="lockstep", duration_s=job.duration_s, faults=job.faults, fault_seed=seed)
     db = load_database(spec.dbc)
-    faults = spec.validate(cfg, {m.name: m.senders[0] for m in db.messages if m.senders})
+    faults = spec.validate(cfg, senders(db))
     bus, choice = resolve_bus(argparse.Namespace(bus="loopback"), fresh_loopback_port=True)
     with tempfile.TemporaryDirectory(prefix="delta-hil-sweep-") as tmp, open(os.devnull, "w") as quiet, \
             contextlib.redirect_stdout(quiet):  # the launcher's progress lines: a sweep has its own display

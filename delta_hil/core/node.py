@@ -31,7 +31,7 @@ from .errors import InputError, OneLineParser
 from .faults import FaultInjector
 from .files import write_atomic
 from .params import Config, load_config
-from .protocol import Codec, ProtocolError, check_config_against_dbc, load_database
+from .protocol import Codec, ProtocolError, check_config_against_dbc, load_database, senders
 from .rt import RealtimeSetup, enter_realtime, leave_realtime, stop_with_launcher
 from .run import RunSpec, RunStatus, add_run_options, spec_from_args
 from .wire import ERR
@@ -229,8 +229,7 @@ class NodeContext:
         base = RunSpec.load(args.spec) if args.spec else RunSpec()
         self.spec = spec_from_args(args, base)
         self.codec = Codec(load_database(self.spec.dbc))
-        senders = {m.name: m.senders[0] for m in self.codec.db.messages if m.senders}
-        specs = self.spec.validate(self.config, senders)
+        specs = self.spec.validate(self.config, senders(self.codec.db))
         self._check_config_matches_protocol()
         self.out = Path(args.out)
         self.out.mkdir(parents=True, exist_ok=True)

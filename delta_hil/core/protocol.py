@@ -142,6 +142,11 @@ def profile2_crc(payload: bytes, msg: Message) -> int:
     return int(_CRC8_H2F.calc(payload[1:e2e.payload_length] + bytes((e2e.data_ids[alive_counter(payload)],))))
 
 
+def senders(db: Database) -> dict[str, str]:
+    """Each message's sending node by message name, as the DBC names them (the first sender of each)."""
+    return {m.name: m.senders[0] for m in db.messages if m.senders}
+
+
 def choices(db: Database, message: str, signal: str) -> tuple[str, ...]:
     """The names of a signal's value table, in the order of their values."""
     table: dict[int, Any] = dict(db.get_message_by_name(message).get_signal_by_name(signal).choices or {})
