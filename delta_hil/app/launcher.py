@@ -96,10 +96,9 @@ class _Recorder(threading.Thread):
     it out of their way. Kernel receive timestamps keep the log's times exact.
 
     Real time: normal scheduling every 5 ms; the nodes wait for the clock most of each sample and leave it the
-    CPU. Lockstep: the nodes use most of both CPUs (measured 75-85 % each) and the recorder at normal
-    scheduling got a quarter of what it needed: the bus log lost a quarter of the frames. There it runs above
-    the nodes, every 50 ms (fewer, larger batches cost less per frame: measured 1.88x real time at 1 ms,
-    2.01x at 50 ms): a slower run, never a log with gaps.
+    CPU. Lockstep: the nodes use most of both CPUs, and at normal scheduling the recorder fell behind and the
+    log lost frames; there it runs above the nodes, every 50 ms (fewer, larger batches cost less per frame): a
+    slower run, never a log with gaps (docs/timing.md, "Lockstep speed").
     """
 
     def __init__(self, bus: can.BusABC, listeners: list[can.Listener], period_s: float = 0.005, priority: int = 0) -> None:

@@ -95,8 +95,7 @@ KINDS = ("sim", "lockstep")
 WALL_PER_SIM_S = {"sim": 0.01, "lockstep": 1.0}
 #: a task runs several short runs, so that the scheduler's overhead (about 1 ms a task in Dask) stays negligible
 TASK_S = 2.0
-#: the most points a sweep takes (grid combinations or random samples): about 2 days of the Monte Carlo's runs on
-#: this 2-core machine, and a results.csv of some 100 MB
+#: the most points a sweep takes (grid combinations or random samples): a results.csv of some 100 MB
 MAX_POINTS = 1_000_000
 
 
@@ -703,8 +702,8 @@ def _engine(scheduler: str, workers: int):
 
 
 #: the environment of a local sweep's workers: BLAS single-threaded (one run per core is the parallelism; OpenBLAS's
-#: threads spin on the other cores after each of a run's small set-up solves: measured, 2 workers ran 120 points in
-#: 11.2 s with them and 6.6 s without, 1 worker in 10-11 s either way); a value the user set is kept
+#: threads spin on the other cores after each of a run's small set-up solves, docs/timing.md); a value the user
+#: set is kept
 WORKER_ENV = {"OPENBLAS_NUM_THREADS": "1", "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
 
 

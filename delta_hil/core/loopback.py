@@ -153,8 +153,7 @@ class LoopbackBus(UdpMulticastBus):
         """One queued datagram (data, sender, kernel receive time) without waiting, or None.
 
         python-can's handler selects before every read; a node woken for a frame and the recorder draining a
-        batch find it queued, and the select is a third of the cost of a frame here (measured: the receive
-        path was the largest part of the controller's CPU time in lockstep, and the recorder's)."""
+        batch find it queued, and the select costs as much as the read (docs/timing.md, "Lockstep speed")."""
         m = self._multicast
         try:
             data, ancillary, _flags, sender = m._socket.recvmsg(m.max_buffer, m.received_ancillary_buffer_size,

@@ -303,8 +303,8 @@ class PredictorParams(_Section):
     form: str = _f("reanchored", "", "any", doc="prediction: re-anchored on the observer's estimate over the inputs "
                    "already sent, or a Smith forward model run with the commands and corrected by the estimate's "
                    "error against it (equal on a perfect model)", choices=("reanchored", "smith"))
-    observer_omega: float = _f(60.0, "rad/s", doc="observer poles (s + observer_omega)^(3 + model_order); the study's 50 "
-                               "missed the 20 ms joint target by 0.0001 deg, 60 measured better at every delay", span=(1e-3, 1e4))
+    observer_omega: float = _f(60.0, "rad/s", doc="observer poles (s + observer_omega)^(3 + model_order); docs/model.md's "
+                               "delay study chose it", span=(1e-3, 1e4))
     model_order: int = _f(2, "1", doc="observer internal-model order p", span=(1, 8))
     omega_c: float = _f(8.0, "rad/s", doc="closed-loop natural frequency (k0 = omega_c^2)", span=(1e-3, 1e4))
     zeta_c: float = _f(1.0, "1", doc="closed-loop damping (k1 = 2 zeta_c omega_c)", span=(1e-3, 1000))

@@ -13,9 +13,8 @@ is attached to each cantools message once, when the database loads
 (``message.autosar.e2e``), and cantools' profile-2 helpers are called with the
 message's list and layout. The CRC itself (CRC8-H2F, the AUTOSAR CRC-8 of
 polynomial 0x2F) is computed by anycrc's table-driven C code instead of
-cantools' path through crccheck, which computes it bit by bit in Python:
-measured 19-27 us per frame against 1.2 us, six frames a tick, the largest
-single cost of the lockstep hot path. :func:`profile2_crc` is cantools'
+cantools' path through crccheck, which computes it bit by bit in Python
+(docs/timing.md has the figures). :func:`profile2_crc` is cantools'
 ``compute_profile2_crc`` with that engine (same protected bytes, same data ID
 per counter) and a test checks it against cantools bit for bit on every
 counter of every E2E message. Enumerations (modes, requests, fault codes, the

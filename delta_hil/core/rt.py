@@ -10,14 +10,12 @@ and its results file, then ``report.json`` ``realtime``), never assumed:
 - ``mlockall(MCL_CURRENT | MCL_FUTURE | MCL_ONFAULT)``: what the process has
   touched stays in memory (no page faults on the tick path), and what it only
   reserved is not forced in: without ``MCL_ONFAULT`` the BLAS libraries'
-  reserved buffers and every thread's 8 MB stack become resident (measured:
-  the controller at 400 MB instead of about 100 MB);
+  reserved buffers and every thread's 8 MB stack become resident;
 - the cyclic garbage collector: everything built before the loop (the
   reference table, the observer, the codec, python-can's machinery) is moved
   to the permanent generation with ``gc.freeze()`` and the collector is off
-  for the loop (``gc.disable()``). Measured on the default run: full
-  collections of 30-120 ms in the controller, walking the hundred thousand
-  objects of the reference table. The loop creates no reference cycles that
+  for the loop (``gc.disable()``): a full collection walks the hundred
+  thousand objects of the reference table, longer than the watchdog. The loop creates no reference cycles that
   matter (frames, tuples and floats are freed by reference counting); the
   collector is switched back on when the loop ends;
 - the interpreter's thread switch interval cut from 5 ms to 0.1 ms, and the
@@ -29,13 +27,10 @@ and its results file, then ``report.json`` ``realtime``), never assumed:
   by it: it would keep the GIL until it blocked.)
 
 Lockstep takes the same steps, with SCHED_FIFO only where each node has a CPU
-of its own, and the nodes block on their sockets instead of polling. Measured
-on the 2-core VM (15 s lockstep runs beside ``delta-hil sim`` at about 5.0x):
-polling for 0.5 ms before blocking at normal scheduling ran at 1.53x, with a
-sixth of the ticks over 1 ms (the bus recorder preempting a polling node);
-pinned and polling 1.79x; SCHED_FIFO, pinned and blocking 1.93x with no tick
-over 1 ms: a node that waits gives its CPU to the recorder and the helper
-threads, and takes it back the moment its frame arrives.
+of its own, and the nodes block on their sockets instead of polling: a node
+that waits gives its CPU to the recorder and the helper threads, and takes it
+back the moment its frame arrives (docs/timing.md, "Lockstep speed", has the
+measurements).
 """
 from __future__ import annotations
 
