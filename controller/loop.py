@@ -75,7 +75,7 @@ class Controller:
         cp = cfg.controller
         law_class = resolve_law(cp.law)
         check_settings(law_class, cfg)
-        self.law = cp.law
+        self.law_name = cp.law  # as configured: a registered name or package.module:Class
         self.Ts = Ts = cfg.timing.sample_time_s
         self.d = cfg.timing.delay_samples
         self.T = self.d * Ts
@@ -129,7 +129,7 @@ class Controller:
             t = self.table
             self.loop.attach_reference(t.theta, t.rate, t.accel, t.columns if self._cols else None, self.reference.ticks, self._row_ahead,
                                        -1 if self._rate_ahead is None else self._rate_ahead)
-        self.strategy: ControlLaw = law_class(self)
+        self.law: ControlLaw = law_class(self)
         self.reset()
 
     def _check_reference(self, ticks: int) -> None:
@@ -164,7 +164,7 @@ class Controller:
         if self.observer is not None:
             self.observer.reset(self.theta_start)
         self.loop.reset()
-        self.strategy.reset()
+        self.law.reset()
 
     def trip(self, code: str, text: str) -> None:
         """Latch a fault (0 V from now on) with its DBC FaultCode and its text; the first one stays."""
@@ -244,7 +244,7 @@ class Controller:
     def _python_law(self, k: int, theta: tuple[float, float, float]) -> int:
         """Tick k of a law that runs in Python: its volts, then the kernel's output; a law that raises or returns
         what is not three finite volts latches ``law_error``."""
-        law, obs, loop = self.strategy, self.observer, self.loop
+        law, obs, loop = self.law, self.observer, self.loop
         try:
             volts, used = law.volts(k, theta, None if obs is None else estimate_of(obs))
             v, psi = tuple(float(x) for x in volts), tuple(float(x) for x in used)
@@ -258,7 +258,7 @@ class Controller:
                     xs[i], xs[i + 1], xs[i + 2] = values
         except Exception as exc:  # a law is user code: whatever it raises is its fault, not the run's end
             loop.fail(_OUTPUT)  # 0 V from this tick on
-            self.trip("law_error", f"--controller {self.law} failed at tick {k}: {type(exc).__name__}: {exc}")
+            self.trip("law_error", f"--controller {self.law_name} failed at tick {k}: {type(exc).__name__}: {exc}")
             return _FAULTED
         status = loop.output(v[0], v[1], v[2], psi[0], psi[1], psi[2])
         if status == _OK:
@@ -282,7 +282,7 @@ class Controller:
                                        f"{bad:+.2f} V from the volts it last moved with, for {sp.stuck_time_s:g} s beyond the "
                                        f"input delay, at tick {k}: its encoder is stuck or disconnected, or the joint is blocked")
         else:
-            self.trip("law_error", f"--controller {self.law} commanded volts that are not finite at tick {k}: {self.v_cmd!r}")
+            self.trip("law_error", f"--controller {self.law_name} commanded volts that are not finite at tick {k}: {self.v_cmd!r}")
 
     def signals(self, k: int) -> dict[str, tuple[float, ...]]:
         """The controller's telemetry groups for tick k, after its step (SI units)."""

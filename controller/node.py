@@ -64,7 +64,7 @@ class ControllerNode(Node):
         self.feedback_ids = {ctx.codec.db.get_message_by_name(n).frame_id for n in ("Feedback1", "Feedback2")}
         self.e2e_in_row: dict[int, int] = {}  # per feedback ID: rejected frames in a row
         self.e2e_limit = ctx.config.safety.e2e_fault_after
-        self.law_dbc_name = self.ctl.strategy.dbc_name
+        self.law_dbc_name = self.ctl.law.dbc_name
         self.tick_wrap = signal_wrap(ctx.codec.db, "Command", "Tick")
         # a pair older than this when read is a backlog (the controller itself was stopped): the plant's watchdog has
         # tripped by then, so the controller skips to the newest feedback and faults with the reason
@@ -250,7 +250,7 @@ class ControllerNode(Node):
                             "rows_error": self.rows.error, "rows_lost": self.rows.rows_lost,
                             "reference_waits": self.ctl.reference.waits,
                             "fault_code": self.ctl.fault_code,
-                            "stale_feedback": self.stale, "b0": list(self.ctl.b0), "law": self.ctl.law,
+                            "stale_feedback": self.stale, "b0": list(self.ctl.b0), "law": self.ctl.law_name,
                             "faults_injected": self.ctx.faults.events, "id_conflict": self.conflict})
 
 

@@ -84,7 +84,7 @@ class PlantNode(Node):
         self.missed = 0
         self.overruns: list[tuple[int, float]] = []  # the first OVERRUNS_KEPT (tick, how late the plant itself woke [s])
         self.overrun_count, self.overrun_total, self.overrun_max = 0, 0.0, 0.0
-        self.faults = 0
+        self.fault_flags = 0  # the FAULT_* bits PlantStatus reports (the injected faults are ctx.faults)
         self.sim_wrap = signal_wrap_value(self.ctx.codec.db, "PlantStatus", "SimTime")  # [s]
         self.last_codes = (0, 0, 0)
         self.controller_mode: str | None = None
@@ -117,7 +117,7 @@ class PlantNode(Node):
         self.ctx.send("Feedback2", {"Count2": c[1], "Count3": c[2]}, t, strict=False)
 
     def _send_status(self, mode: str, k: int) -> None:
-        faults = self.faults | (FAULT_REJECTED if sum(self.ctx.codec.stats.rejected.values()) else 0)
+        faults = self.fault_flags | (FAULT_REJECTED if sum(self.ctx.codec.stats.rejected.values()) else 0)
         self.ctx.send("PlantStatus", {
             "Mode": mode, "TimingMode": self.mode, "Watchdog": self.watchdog,
             **{name: int(bool(faults & bit)) for name, bit in FAULT_SIGNALS.items()},
@@ -226,7 +226,7 @@ class PlantNode(Node):
         the amplifiers off at once and for the rest of the run; no PlantControl "enable" re-arms them."""
         if self.conflict is None and self.ctx.conflict:
             self.plant.disable()
-            self.faults |= FAULT_CONFLICT
+            self.fault_flags |= FAULT_CONFLICT
             self.conflict = {"at_s": k * self.Ts, "reason": self.ctx.conflict}
             self._send_status("running", k)
 
@@ -235,7 +235,7 @@ class PlantNode(Node):
         if self.watchdog == "armed" and self.plant.enabled and k - self.last_valid >= self.watchdog_ticks:
             self.plant.disable()
             self.watchdog = "tripped"
-            self.faults |= FAULT_WATCHDOG
+            self.fault_flags |= FAULT_WATCHDOG
             self.trips.append({"tripped_at_s": k * self.Ts, "last_valid_command_s": self.last_valid * self.Ts,
                                "reaction_s": (k - self.last_valid) * self.Ts})
             self._send_status("running", k)
@@ -292,7 +292,7 @@ class PlantNode(Node):
                     break
                 self.missed += 1
                 self.rows.record(k, {"missed": 1.0})
-                self.faults |= FAULT_COMMAND_MISSED
+                self.fault_flags |= FAULT_COMMAND_MISSED
                 codes = self.last_codes
             else:
                 self.rows.record(k, {"latency_s": time.perf_counter() - t_fb})
@@ -301,7 +301,7 @@ class PlantNode(Node):
             self._check_watchdog(k)
             ended = self.plant.step_checked(codes)
             if ended is not None:
-                self.faults |= FAULT_DIVERGED
+                self.fault_flags |= FAULT_DIVERGED
                 self.end(*ended)
                 break
             self.last_codes = codes

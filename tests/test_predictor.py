@@ -55,7 +55,7 @@ def test_on_a_perfect_model_the_prediction_is_the_true_future_state(delay_ms, fo
     for k in range(3000):
         true.append(th.copy())
         ctl.step(th)
-        predicted[k + d] = np.array(ctl.strategy.predicted[:3])
+        predicted[k + d] = np.array(ctl.law.predicted[:3])
         fifo.append(np.array(ctl.v_applied))
         v = fifo.pop(0)
         r_th, r_w, _, r_p = ctl.reference.row(k)

@@ -294,15 +294,15 @@ def launch(cfg: Config, spec: RunSpec, faults: list[FaultSpec], folder: RunFolde
     recorder.start()
     procs: dict[str, subprocess.Popen] = {}
     ids = [m.frame_id for m in codec.db.messages]
-    floods: list[_ThirdNode] = [_Flood(f, bus_config, tap, spec.fault_seed, out / "faults-flood.jsonl", ids)
-                                for f in faults if f.kind == "flood"]
-    floods += [_Forge(f, bus_config, tap, out / "faults-forge.jsonl", codec) for f in faults if f.kind == "forge"]
+    third_nodes: list[_ThirdNode] = [_Flood(f, bus_config, tap, spec.fault_seed, out / "faults-flood.jsonl", ids)
+                                     for f in faults if f.kind == "flood"]
+    third_nodes += [_Forge(f, bus_config, tap, out / "faults-forge.jsonl", codec) for f in faults if f.kind == "forge"]
     aborted, stopped_by = "", None
     t_start = time.perf_counter()
     previous = signal.signal(signal.SIGTERM, terminate)  # as the command line does (for a launch from Python)
     try:
-        for flood in floods:
-            flood.start()
+        for node in third_nodes:  # the floods and forgers: senders of their own on the run's bus
+            node.start()
         print(f"  starting the controller and the plant ({spec.mode}, {duration:g} s simulated) in {out}", flush=True)
         for name, module in (("controller", "controller"), ("plant", "plant_emulator")):
             with open(out / f"{name}.log", "w") as log:
@@ -317,8 +317,8 @@ def launch(cfg: Config, spec: RunSpec, faults: list[FaultSpec], folder: RunFolde
         aborted, stopped_by = "interrupted (Ctrl-C)", signal.SIGINT
     finally:
         signal.signal(signal.SIGTERM, previous)
-        for flood in floods:
-            flood.stop()
+        for node in third_nodes:
+            node.stop()
         _stop_all(procs)
         time.sleep(0.05)
         recorder.stop()  # drains, then flushes and closes the log
