@@ -469,10 +469,9 @@ def _run_one(point: int, repeat: int, seed: int, cfg: Config, overlay: dict | No
 
 def _lockstep(cfg: Config, overlay: dict | None, job: Job, seed: int) -> dict[str, Any]:
     """A HIL run in lockstep over a loopback bus of its own; its report."""
-    import argparse
     import tempfile
 
-    from delta_hil.core.buses import resolve_bus
+    from delta_hil.core.buses import choose_bus
 
     from .launcher import launch
     from .runfolder import RunFolder
@@ -480,7 +479,7 @@ def _lockstep(cfg: Config, overlay: dict | None, job: Job, seed: int) -> dict[st
     spec = RunSpec(mode="lockstep", duration_s=job.duration_s, faults=job.faults, fault_seed=seed)
     db = load_database(spec.dbc)
     faults = spec.validate(cfg, senders(db))
-    bus, choice = resolve_bus(argparse.Namespace(bus="loopback"), fresh_loopback_port=True)
+    bus, choice = choose_bus("loopback", fresh_loopback_port=True)
     with tempfile.TemporaryDirectory(prefix="delta-hil-sweep-") as tmp, open(os.devnull, "w") as quiet, \
             contextlib.redirect_stdout(quiet):  # the launcher's progress lines: a sweep has its own display
         report, _ = launch(cfg, replace(spec, bus=bus), faults, RunFolder(str(Path(tmp) / "run"), "run", False),

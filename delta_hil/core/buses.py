@@ -25,7 +25,7 @@ import can.util
 from .errors import InputError
 from .loopback import DEFAULT_GROUP
 
-__all__ = ["BusError", "add_bus_options", "resolve_bus", "open_bus", "tap_options", "vcan_is_up"]
+__all__ = ["BusError", "add_bus_options", "resolve_bus", "choose_bus", "open_bus", "tap_options", "vcan_is_up"]
 
 BITRATE = 1_000_000
 #: the largest nominal bitrate (classic CAN, ISO 11898-1) and CAN FD data bitrate accepted [bit/s]
@@ -63,10 +63,20 @@ def _python_can_config() -> dict[str, Any] | None:
 
 def resolve_bus(args: argparse.Namespace, fresh_loopback_port: bool = False,
                 from_spec: dict[str, Any] | None = None) -> tuple[dict[str, Any], str]:
-    """(python-can bus configuration, how it was chosen) from the command line, a run specification's
-    ``bus`` (what the launcher chose for both nodes) and python-can's configuration, in that order."""
-    explicit = {k: getattr(args, k) for k in ("interface", "channel", "bitrate", "fd", "data_bitrate", "timing") if k in args}
-    explicit.update(getattr(args, "bus_kwargs", {}) or {})
+    """:func:`choose_bus` from a command line of :func:`add_bus_options` (``--bus``, python-can's own options and
+    ``--bus-kwargs``)."""
+    given = {k: getattr(args, k) for k in ("interface", "channel", "bitrate", "fd", "data_bitrate", "timing") if k in args}
+    given.update(getattr(args, "bus_kwargs", {}) or {})
+    return choose_bus(getattr(args, "bus", "auto"), given, fresh_loopback_port, from_spec)
+
+
+def choose_bus(bus: str = "auto", given: dict[str, Any] | None = None, fresh_loopback_port: bool = False,
+               from_spec: dict[str, Any] | None = None) -> tuple[dict[str, Any], str]:
+    """(python-can bus configuration, how it was chosen) from what was ``given`` (python-can's arguments:
+    interface, channel, bitrate, ...), a run specification's ``bus`` (what the launcher chose for both nodes) and
+    python-can's configuration, in that order; ``bus`` (``auto``, ``loopback``, ``emulated``) decides when none
+    names an interface. ``fresh_loopback_port``: a loopback bus of its own (a random port), not the default one."""
+    explicit = dict(given or {})
     for key in ("bitrate", "data_bitrate"):
         value = explicit.get(key)
         if isinstance(value, str) and value.strip().isdigit():  # from --bus-kwargs or a config file
@@ -78,14 +88,14 @@ def resolve_bus(args: argparse.Namespace, fresh_loopback_port: bool = False,
         return explicit, "as given on the command line"
     if from_spec:
         return {**from_spec, **explicit}, "from the run specification"
-    if args.bus == "auto" and "channel" not in explicit:
+    if bus == "auto" and "channel" not in explicit:
         if os.environ.get("CAN_INTERFACE") or _has_config_file():
             cfg = _python_can_config()
             if cfg:
                 return {**cfg, **explicit}, "from python-can's configuration"
         if vcan_is_up("vcan0"):
             return {"interface": "socketcan", "channel": "vcan0", **explicit}, "auto: SocketCAN vcan0 is up"
-    if args.bus == "emulated":
+    if bus == "emulated":
         channel = explicit.pop("channel", None) or f"run-{os.getpid()}-{random.randint(0, 99999)}"
         return {"interface": "emulated", "channel": channel, "bitrate": explicit.pop("bitrate", None) or BITRATE,
                 **explicit}, "forced by --bus emulated: an emulated CAN wire for this run"
@@ -93,7 +103,7 @@ def resolve_bus(args: argparse.Namespace, fresh_loopback_port: bool = False,
     if channel is None:
         port = random.randint(40000, 59999) if fresh_loopback_port else 43114
         channel = f"{DEFAULT_GROUP}:{port}"
-    why = "forced by --bus loopback" if args.bus == "loopback" else "auto: no vcan0, loopback-only bus"
+    why = "forced by --bus loopback" if bus == "loopback" else "auto: no vcan0, loopback-only bus"
     return {"interface": "udp_loopback", "channel": channel, **explicit}, why
 
 
