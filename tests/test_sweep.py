@@ -289,7 +289,7 @@ def test_local_workers_get_single_threaded_blas_unless_the_user_chose(monkeypatc
     from concurrent.futures import ProcessPoolExecutor
     from multiprocessing import get_context
 
-    from delta_hil.app.sweep import WORKER_ENV, _worker_env
+    from delta_hil.app.sweep.engine import WORKER_ENV, _worker_env
     monkeypatch.delenv("OPENBLAS_NUM_THREADS", raising=False)
     monkeypatch.setenv("OMP_NUM_THREADS", "3")
     with _worker_env(), ProcessPoolExecutor(1, mp_context=get_context("spawn")) as pool:
