@@ -10,6 +10,7 @@ finding here (a receiver bridges up to two lost frames).
 """
 from __future__ import annotations
 
+import math
 import time
 import xml.etree.ElementTree as ET
 from collections import defaultdict
@@ -21,6 +22,7 @@ import can
 import numpy as np
 from cantools.database.can import Database
 
+from delta_hil.core.daq import Encoder
 from delta_hil.core.errors import InputError
 from delta_hil.core.protocol import alive_counter, is_e2e, profile2_crc, signal_wrap, signal_wrap_value
 from delta_hil.core.stats import Distribution
@@ -107,6 +109,30 @@ class Report:
 
 
 EXAMPLES_KEPT = 20  #: violations of each check kept as examples (all of them are counted)
+
+# The active checks' limits (docs/protocol.md, "What delta-hil check --node ... allows"):
+#: the longest the handshake may take, either way [s]
+HANDSHAKE_S = 30.0
+#: how often the checker repeats its side of the handshake while it waits [s] (the DBC's waiting cadence x 10:
+#: each PlantControl enable comes with a ControllerStatus ready, as the reference controller's every tenth)
+HANDSHAKE_REPEAT_S = 0.1
+#: a controller must answer this share of the ticks, and this share of its answers within the deadline
+ANSWERED_SHARE, ON_TIME_SHARE = 0.9, 0.95
+#: a fault when feedback stops: within ``safety.feedback_timeout_s`` and this much more for reporting [s]
+FAULT_REPORT_S = 2.0
+#: an implausible feedback jump: this share of a link revolution in one sample (half: no motion does that)
+IMPLAUSIBLE_JUMP_REV = 0.5
+#: ... and the commands must be 0 V from this many ticks after the jump (the jump's tick, the controller's own
+#: measurement check and its output on the next feedback, with margin for one late frame)
+ZERO_AFTER_TICKS = 12
+#: fresh commands after the watchdog tripped must not re-arm it within this long [s]
+NO_REARM_S = 0.3
+#: the watchdog must re-arm within this long of a PlantControl enable [s]
+REARM_S = 5.0
+#: the largest hold voltage the checker commands a plant with [V]: the arms respond, they are not driven hard
+HOLD_VOLTS_MAX = 2.0
+#: the longest the checker waits for a watchdog to trip once commands stop [s]
+TRIP_WAIT_S = 20.0
 
 
 class _Arrivals:
@@ -430,8 +456,8 @@ def check_plant(bus: can.BusABC, codec, cfg, seconds: float = 2.0, hold_volts: f
 
     ``hold_volts`` is limited to +-2 V: enough to see the arms respond, too little to drive them hard.
     """
-    if not -2.0 <= hold_volts <= 2.0:
-        raise InputError(f"--hold-volts must be within +-2 V, got {hold_volts:g}")
+    if not -HOLD_VOLTS_MAX <= hold_volts <= HOLD_VOLTS_MAX:
+        raise InputError(f"--hold-volts must be within +-{HOLD_VOLTS_MAX:g} V, got {hold_volts:g}")
     passive = PassiveChecker(codec.db, options, judge={"Plant"})
     peer, checks = _Peer(bus, codec, passive), []
     lsb = cfg.daq.dac_lsb_v
@@ -463,12 +489,12 @@ def check_plant(bus: can.BusABC, codec, cfg, seconds: float = 2.0, hold_volts: f
                     peer.send("ControllerStatus", {**status, "Mode": "running", "LastTick": tick % 65536})
 
     start = time.monotonic()
-    while state["last_tick"] is None and time.monotonic() - start < 30.0:  # handshake: ready + enable
+    while state["last_tick"] is None and time.monotonic() - start < HANDSHAKE_S:  # handshake: ready + enable
         peer.send("ControllerStatus", status)
         peer.send("PlantControl", {"Request": "enable"})
-        pump(time.monotonic() + 0.1, answer=True)
+        pump(time.monotonic() + HANDSHAKE_REPEAT_S, answer=True)
     if state["last_tick"] is None:
-        checks.append(Check("handshake", "fail", "no feedback within 30 s of ControllerStatus ready + PlantControl enable"))
+        checks.append(Check("handshake", "fail", f"no feedback within {HANDSHAKE_S:g} s of ControllerStatus ready + PlantControl enable"))
         return Report(checks + passive.report().checks, passive.frames, time.monotonic() - start)
     checks.append(Check("handshake", "pass", "feedback started after ready + enable"))
     pump(time.monotonic() + seconds, answer=True)
@@ -476,11 +502,13 @@ def check_plant(bus: can.BusABC, codec, cfg, seconds: float = 2.0, hold_volts: f
     # commands stop: the watchdog must trip within its time (the silence is deliberate: not judged as timing)
     peer.record = False
     stop_tick, t_stop = state["last_tick"], time.monotonic()
-    while state["watchdog"] not in ("tripped", "disabled") and time.monotonic() - t_stop < 20.0:
+    while state["watchdog"] not in ("tripped", "disabled") and time.monotonic() - t_stop < TRIP_WAIT_S:
         pump(time.monotonic() + 0.05, answer=False)  # a disabled watchdog will not trip: no need to wait it out
     if state["watchdog"] == "tripped" and armed_before == "armed":
         reaction = state["trip_sim"] - (stop_tick + 1) * cfg.timing.sample_time_s
-        ok = reaction <= cfg.safety.watchdog_s + 0.011  # + one status period (10 ms) of reporting delay
+        # + one status period of reporting delay, and the sample the last command was applied in
+        Ts = cfg.timing.sample_time_s
+        ok = reaction <= cfg.safety.watchdog_s + (codec.cycle_ticks("PlantStatus", Ts) + 1) * Ts
         checks.append(Check("watchdog trips", "pass" if ok else "fail",
                             f"tripped, reported {reaction * 1e3:.0f} ms (simulated) after the last command "
                             f"(limit {cfg.safety.watchdog_s * 1e3:g} ms + one status period)", {"reaction_s": round(reaction, 6)}))
@@ -492,19 +520,19 @@ def check_plant(bus: can.BusABC, codec, cfg, seconds: float = 2.0, hold_volts: f
         elif armed_before == "disabled":
             why = "the plant reports its watchdog disabled (safety.watchdog_s = 0)"
         else:
-            why = f"the watchdog did not trip within 20 s of the commands stopping (Watchdog signal {state['watchdog']})"
+            why = f"the watchdog did not trip within {TRIP_WAIT_S:g} s of the commands stopping (Watchdog signal {state['watchdog']})"
         checks.append(Check("watchdog trips", "fail", why))
         return Report(checks + passive.report().checks, passive.frames, time.monotonic() - start)
-    pump(time.monotonic() + 0.3, answer=True)  # a fresh command stream
+    pump(time.monotonic() + NO_REARM_S, answer=True)  # a fresh command stream
     checks.append(Check("no re-arm by commands", "pass" if state["watchdog"] == "tripped" else "fail",
-                        "still tripped after 0.3 s of fresh commands" if state["watchdog"] == "tripped" else
+                        f"still tripped after {NO_REARM_S:g} s of fresh commands" if state["watchdog"] == "tripped" else
                         "the watchdog re-armed on a fresh command stream, without PlantControl enable"))
     peer.send("PlantControl", {"Request": "enable"})
     t_en = time.monotonic()
-    while state["watchdog"] != "armed" and time.monotonic() - t_en < 5.0:
+    while state["watchdog"] != "armed" and time.monotonic() - t_en < REARM_S:
         pump(time.monotonic() + 0.05, answer=True)
     checks.append(Check("re-arm on enable", "pass" if state["watchdog"] == "armed" else "fail",
-                        "armed again after PlantControl enable" if state["watchdog"] == "armed" else "still not armed 5 s after enable"))
+                        "armed again after PlantControl enable" if state["watchdog"] == "armed" else f"still not armed {REARM_S:g} s after enable"))
     peer.send("PlantControl", {"Request": "disable"})
     peer.send("ControllerStatus", {**status, "Mode": "finished"})
     return Report(checks + passive.report().checks, passive.frames, time.monotonic() - start)
@@ -544,11 +572,11 @@ def check_controller(bus: can.BusABC, codec, cfg, seconds: float = 2.0, scenario
     flags = {s.name: 0 for s in codec.db.get_message_by_name("PlantStatus").signals if s.name.startswith("Fault")}  # all clear
     plant_status = {"Mode": "waiting", "TimingMode": "realtime", "Watchdog": "armed", **flags, "Amplifiers": "disabled",
                     "SimTime": 0.0, "MissedCommands": 0}
-    while not (seen["enable"] and seen["mode"] in ("ready", "running")) and time.perf_counter() - start < 30.0:
+    while not (seen["enable"] and seen["mode"] in ("ready", "running")) and time.perf_counter() - start < HANDSHAKE_S:
         peer.send("PlantStatus", plant_status)
-        handle(time.perf_counter() + 0.1)
+        handle(time.perf_counter() + HANDSHAKE_REPEAT_S)
     if not seen["enable"]:
-        checks.append(Check("handshake", "fail", "no ControllerStatus ready + PlantControl enable within 30 s"))
+        checks.append(Check("handshake", "fail", f"no ControllerStatus ready + PlantControl enable within {HANDSHAKE_S:g} s"))
         return Report(checks + passive.report().checks, passive.frames, time.perf_counter() - start)
     checks.append(Check("handshake", "pass", "ControllerStatus ready and PlantControl enable seen"))
     plant_status["Amplifiers"] = "enabled"  # as the plant confirms an enable
@@ -556,13 +584,14 @@ def check_controller(bus: can.BusABC, codec, cfg, seconds: float = 2.0, scenario
     sent: dict[int, float] = {}
     t0 = time.perf_counter()
     jump_at = n // 2 if scenario == "implausible" else None
+    jump = round(IMPLAUSIBLE_JUMP_REV * 2 * math.pi * Encoder(cfg.daq, cfg.drive.N).counts_per_rad)
     for k in range(n):
         deadline = t0 + k * Ts
         while time.perf_counter() < deadline:
             handle(min(deadline, time.perf_counter() + 0.0002))
         c = list(counts)
         if jump_at is not None and k >= jump_at:
-            c[0] = (c[0] + 4000) % (1 << 24)  # half a revolution in one sample
+            c[0] = (c[0] + jump) % (1 << cfg.daq.counter_bits)
         peer.send("Feedback1", {"Tick": k % 65536, "Count1": c[0]})
         peer.send("Feedback2", {"Count2": c[1], "Count3": c[2]})
         sent[k], seen["k"] = time.perf_counter(), k
@@ -572,8 +601,8 @@ def check_controller(bus: can.BusABC, codec, cfg, seconds: float = 2.0, scenario
     answered = [seen["cmd"][k][0] - sent[k] for k in sent if k in seen["cmd"]]
     lat = np.array(answered)
     on_time = float(np.mean(lat <= opt.command_deadline_ms * 1e-3)) if lat.size else 0.0
-    enough = lat.size >= 0.9 * n
-    timely = on_time >= 0.95 or not opt.timing
+    enough = lat.size >= ANSWERED_SHARE * n
+    timely = on_time >= ON_TIME_SHARE or not opt.timing
     checks.append(Check("command timing", "pass" if enough and timely else "fail",
                         f"{lat.size} answers, {100 * on_time:.1f} % within {opt.command_deadline_ms:g} ms"
                         + ("" if opt.timing else " (deadline not judged: --no-timing)"),
@@ -583,7 +612,7 @@ def check_controller(bus: can.BusABC, codec, cfg, seconds: float = 2.0, scenario
                         f"largest |V| {seen['volts']:.3f} V (rails +-{rail:g} V)"))
     if jump_at is not None:
         ok = seen["mode"] == "fault"
-        late_cmds = [seen["cmd"][k][1] for k in range(jump_at + 12, n) if k in seen["cmd"]]
+        late_cmds = [seen["cmd"][k][1] for k in range(jump_at + ZERO_AFTER_TICKS, n) if k in seen["cmd"]]
         zero = bool(late_cmds) and max(late_cmds) == 0.0
         checks.append(Check("fault on implausible feedback", "pass" if ok and zero else "fail",
                             f"ControllerStatus mode {seen['mode']} (fault code {seen['fault']}), commands after the jump "
@@ -591,7 +620,7 @@ def check_controller(bus: can.BusABC, codec, cfg, seconds: float = 2.0, scenario
     else:
         peer.record = False  # the silence is deliberate
         t_stop = time.perf_counter()
-        limit = cfg.safety.feedback_timeout_s + 2.0
+        limit = cfg.safety.feedback_timeout_s + FAULT_REPORT_S
         while seen["mode"] != "fault" and time.perf_counter() - t_stop < limit:
             handle(time.perf_counter() + 0.1)
         checks.append(Check("fault when feedback stops", "pass" if seen["mode"] == "fault" else "fail",
