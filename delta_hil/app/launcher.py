@@ -539,6 +539,29 @@ def _collect(cfg: Config, out: Path, duration: float, procs, tap: _Tap, bus_conf
     # the ticks the plant ran; without its results, what its streamed rows hold
     rows = RunRows([out / "controller.rows", out / "plant.rows"], Ts, plant.get("ticks", int(round(duration / Ts))))
     n = rows.n
+    status, reason = _run_status(plant, ctl, procs, aborted)
+    result = RunResult(cfg, rows, status=status, reason=reason, ended_at_s=None if status == RunStatus.COMPLETED else n * Ts, wall_s=wall,
+                       plant_overlay=plant_overlay or None)
+    result.extra.update(b0=ctl.get("b0", [math.nan] * 3), max_constraint_drift_m=plant.get("max_constraint_drift_m"),
+                        window_s=figures_window(cfg, n * Ts))
+    report = summarise(result, mode=plant.get("mode", "unknown"))
+    unwritten(report, [d["rows_error"] for d in (plant, ctl) if d.get("rows_error")])  # a row file hit a full disk
+    report["bus"] = _bus_report(tap, bus_config, choice, log_path, plant, ctl, _read_json(out / "bus_wire.json"))
+    report["timing"] = _timing(rows, plant, Ts, report, t_launch, out, files)
+    report["watchdog"] = plant.get("watchdog")
+    report["id_conflict"] = {"plant": plant.get("id_conflict"), "controller": ctl.get("id_conflict")}
+    report["realtime"] = {"plant": plant.get("realtime"), "controller": ctl.get("realtime")}
+    report["memory"] = {"plant_max_rss_mb": plant.get("max_rss_mb"), "controller_max_rss_mb": ctl.get("max_rss_mb"),
+                        "launcher_max_rss_mb": max_rss_mb()}  # the launcher's before it writes the CSV and figures
+    report["controller_node"] = {"status": ctl.get("status"), "reason": ctl.get("reason"), "fault": ctl.get("fault"),
+                                 "exit_status": procs["controller"].returncode if "controller" in procs else None}
+    return result, report
+
+
+def _run_status(plant: dict[str, Any], ctl: dict[str, Any], procs: dict[str, subprocess.Popen],
+                aborted: str) -> tuple[RunStatus, str]:
+    """How the run ended, from the nodes' results (either may be missing), their exit statuses and the launcher's
+    own reason to stop (``aborted``): the plant's word, unless the controller or the launcher knows worse."""
     status = RunStatus(plant.get("status", "fault"))
     reason = plant.get("reason", "")
     if ctl.get("status") not in (None, "completed") and status == RunStatus.COMPLETED:
@@ -553,36 +576,44 @@ def _collect(cfg: Config, out: Path, duration: float, procs, tap: _Tap, bus_conf
         code = procs.get("plant") and procs["plant"].returncode
         status, reason = ((RunStatus.ABORTED, f"{aborted} while the plant was starting (it wrote no results)") if aborted else
                           (RunStatus.FAULT, f"the plant wrote no results (status {code}); see plant.log"))
-    result = RunResult(cfg, rows, status=status, reason=reason, ended_at_s=None if status == RunStatus.COMPLETED else n * Ts, wall_s=wall,
-                       plant_overlay=plant_overlay or None)
-    result.extra.update(b0=ctl.get("b0", [math.nan] * 3), max_constraint_drift_m=plant.get("max_constraint_drift_m"),
-                        window_s=figures_window(cfg, n * Ts))
-    report = summarise(result, mode=plant.get("mode", "unknown"))
-    unwritten(report, [d["rows_error"] for d in (plant, ctl) if d.get("rows_error")])  # a row file hit a full disk
+    return status, reason
+
+
+def _timing(rows: RunRows, plant: dict[str, Any], Ts: float, report: dict[str, Any], t_launch: float, out: Path,
+            files: list[Path]) -> dict[str, Any]:
+    """report.json's ``timing``: misses and their causes, lateness, latencies, start-up; ``timing.png`` in real time."""
+    n = rows.n
     timing: dict[str, Any] = {"ticks": n, "missed_commands": plant.get("missed_commands"),
                               "late_commands": plant.get("late_commands"),
                               "realtime_factor": round(n * Ts / plant["wall_s"], 3) if plant.get("wall_s") else None,
                               "startup_s": None}
-    if "t_feedback" in rows.groups:
-        acc = Attribution(n, float(plant.get("command_deadline_s", cfg.timing.sample_time_s)))
-        for part in rows.chunks():
-            acc.add(part.k0, {name: part[name] for name in (*PLANT_TIMING, *CONTROLLER_TIMING) if name in part.data})
-            if timing["startup_s"] is None and part.n and math.isfinite(part["t_feedback"][0, 0]):
-                timing["startup_s"] = round(float(part["t_feedback"][0, 0]) - t_launch, 3)
-        timing["tick_lateness_us"] = acc.parts["lateness"].summary_us() if report["mode"] == "realtime" else None
-        timing["feedback_to_command_us"] = acc.parts["latency"].summary_us()
-        timing.update(acc.result(plant.get("plant_overruns")))
-        if report["mode"] == "realtime" and n:
-            overruns = [t for t, _ in plant.get("plant_overruns", {}).get("first", [])]
-            try:
-                files.append(plot_timing(out / "timing.png", acc, Ts, overruns,
-                                         f"{report['status']}: {plant.get('missed_commands', 0)} missed commands"))
-            except Exception as exc:  # a figure must not lose the run's report
-                timing["plot_error"] = str(exc)
+    if "t_feedback" not in rows.groups:
+        return timing
+    acc = Attribution(n, float(plant.get("command_deadline_s", Ts)))
+    for part in rows.chunks():
+        acc.add(part.k0, {name: part[name] for name in (*PLANT_TIMING, *CONTROLLER_TIMING) if name in part.data})
+        if timing["startup_s"] is None and part.n and math.isfinite(part["t_feedback"][0, 0]):
+            timing["startup_s"] = round(float(part["t_feedback"][0, 0]) - t_launch, 3)
+    timing["tick_lateness_us"] = acc.parts["lateness"].summary_us() if report["mode"] == "realtime" else None
+    timing["feedback_to_command_us"] = acc.parts["latency"].summary_us()
+    timing.update(acc.result(plant.get("plant_overruns")))
+    if report["mode"] == "realtime" and n:
+        overruns = [t for t, _ in plant.get("plant_overruns", {}).get("first", [])]
+        try:
+            files.append(plot_timing(out / "timing.png", acc, Ts, overruns,
+                                     f"{report['status']}: {plant.get('missed_commands', 0)} missed commands"))
+        except Exception as exc:  # a figure must not lose the run's report
+            timing["plot_error"] = str(exc)
+    return timing
+
+
+def _bus_report(tap: _Tap, bus_config: dict[str, Any], choice: str, log_path: Path, plant: dict[str, Any],
+                ctl: dict[str, Any], wire: dict[str, Any]) -> dict[str, Any]:
+    """report.json's ``bus``: the recorder's counts and load, what each node rejected and its interface reported,
+    the frames the log lacks; with the emulated wire (``wire``: its bus_wire.json), the wire's own figures."""
     seconds = (tap.last - tap.first) if tap.first and tap.last else 0.0
     load_bitrate = int(bus_config.get("bitrate") or BITRATE)
-    wire = _read_json(out / "bus_wire.json")
-    report["bus"] = {
+    bus = {
         "interface": bus_config.get("interface"), "channel": str(bus_config.get("channel")), "choice": choice,
         "frames": dict(tap.frames), "log": log_path.name,
         "e2e_errors": sum(int(side.get("rx", {}).get("rejected", {}).get(r, 0)) for side in (plant, ctl) for r in ("crc", "counter")),
@@ -597,14 +628,6 @@ def _collect(cfg: Config, out: Path, duration: float, procs, tap: _Tap, bus_conf
                    for name, side in (("plant", plant), ("controller", ctl))},
     }
     if wire:  # the emulated wire measured the real load, per-node error counters and states
-        report["bus"]["load_pct"] = wire.get("load_pct")
-        report["bus"]["wire"] = wire
-    report["timing"] = timing
-    report["watchdog"] = plant.get("watchdog")
-    report["id_conflict"] = {"plant": plant.get("id_conflict"), "controller": ctl.get("id_conflict")}
-    report["realtime"] = {"plant": plant.get("realtime"), "controller": ctl.get("realtime")}
-    report["memory"] = {"plant_max_rss_mb": plant.get("max_rss_mb"), "controller_max_rss_mb": ctl.get("max_rss_mb"),
-                        "launcher_max_rss_mb": max_rss_mb()}  # the launcher's before it writes the CSV and figures
-    report["controller_node"] = {"status": ctl.get("status"), "reason": ctl.get("reason"), "fault": ctl.get("fault"),
-                                 "exit_status": procs["controller"].returncode if "controller" in procs else None}
-    return result, report
+        bus["load_pct"] = wire.get("load_pct")
+        bus["wire"] = wire
+    return bus
