@@ -2,26 +2,37 @@
 and ``package.module:Class``; and the check that a configuration sets nothing the chosen law does not read.
 
 A module of its own so that a law's module (``controller.laws``, ``controller.predictor``, a user's) imports only
-the interface it builds on, never the registry that lists it.
+the interface it builds on, never the registry that lists it; the registry names the built-in laws by
+``module:Class`` and imports one only when it is chosen.
 """
 from __future__ import annotations
 
 import dataclasses
 import importlib
 from importlib.metadata import entry_points
+from typing import cast
 
 from delta_hil.core.params import Config, ConfigError
 
-from .laws import ADRC, PD, ControlLaw, GPISmith
-from .predictor import GPIPredictor
+from .laws import ControlLaw
 
 __all__ = ["BUILTIN_LAWS", "ENTRY_POINT_GROUP", "law_names", "resolve_law", "check_settings"]
 
 #: the entry-point group through which installed distributions register laws by name
 ENTRY_POINT_GROUP = "delta_hil.laws"
 
-#: the laws of this package, by name
-BUILTIN_LAWS: dict[str, type[ControlLaw]] = {cls.name: cls for cls in (GPISmith, ADRC, PD, GPIPredictor)}
+#: the laws of this package: name -> ``module:Class``, imported when resolved (as python-can's interface table)
+BUILTIN_LAWS: dict[str, str] = {
+    "gpi-smith": "controller.laws:GPISmith",
+    "adrc": "controller.laws:ADRC",
+    "pd": "controller.laws:PD",
+    "gpi-predictor": "controller.predictor:GPIPredictor",
+}
+
+
+def _load(target: str) -> object:
+    module, _, attr = target.partition(":")
+    return getattr(importlib.import_module(module), attr)
 
 
 def check_settings(law: type[ControlLaw], config: Config) -> None:
@@ -47,8 +58,8 @@ def law_names() -> list[str]:
 
 def resolve_law(spec: str) -> type[ControlLaw]:
     """The law class for a registered name or ``package.module:Class``; ConfigError naming what is accepted."""
-    if spec in BUILTIN_LAWS:
-        return BUILTIN_LAWS[spec]
+    if spec in BUILTIN_LAWS:  # the package's own: a failure to import is a bug, and keeps its traceback
+        return cast(type[ControlLaw], _load(BUILTIN_LAWS[spec]))
     accepted = f"accepted: {', '.join(law_names())}, or package.module:Class"
     eps = _entry_point_laws()
     if spec not in eps and ":" not in spec:
@@ -57,8 +68,7 @@ def resolve_law(spec: str) -> type[ControlLaw]:
         if spec in eps:
             obj = eps[spec].load()  # type: ignore[attr-defined]
         else:
-            module, _, attr = spec.partition(":")
-            obj = getattr(importlib.import_module(module), attr)
+            obj = _load(spec)
     except (ImportError, AttributeError, ValueError) as exc:
         raise ConfigError(f"controller.law: cannot load {spec!r} ({type(exc).__name__}: {exc}); {accepted}") from None
     if not (isinstance(obj, type) and issubclass(obj, ControlLaw)):

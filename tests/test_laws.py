@@ -37,8 +37,9 @@ def user_law(tmp_path, monkeypatch):
 def test_the_registry_supplies_the_names_and_the_dbc_table_has_each():
     table = choices(load_database(), "ControllerStatus", "Law")
     assert list(BUILTIN_LAWS) == ["gpi-smith", "adrc", "pd", "gpi-predictor"] and law_names()[:4] == list(BUILTIN_LAWS)
-    for name, cls in BUILTIN_LAWS.items():
-        assert resolve_law(name) is cls and cls.dbc_name in table
+    for name, target in BUILTIN_LAWS.items():
+        cls = resolve_law(name)
+        assert cls.name == name and f"{cls.__module__}:{cls.__qualname__}" == target and cls.dbc_name in table
     assert ControlLaw.dbc_name == "custom" and "custom" in table
 
 
@@ -112,7 +113,7 @@ def test_a_law_that_fails_is_the_controllers_fault_not_a_crash(how, words, monke
     from delta_hil.app.experiment import simulate
 
     monkeypatch.setattr(_Broken, "how", how)
-    monkeypatch.setitem(BUILTIN_LAWS, "broken", _Broken)
+    monkeypatch.setitem(BUILTIN_LAWS, "broken", f"{__name__}:_Broken")
     run = simulate(Config().replace(controller={"law": "broken"}), 0.2)
     assert str(run.status) == "fault" and run.ended_at_s == pytest.approx(0.05)
     assert words in run.reason and "tick 50" in run.reason and "broken" in run.reason
@@ -128,9 +129,20 @@ def test_the_report_counts_a_non_finite_command_and_its_figures_stay_finite(how,
     from delta_hil.app.experiment import simulate, summarise
 
     monkeypatch.setattr(_Broken, "how", how)
-    monkeypatch.setitem(BUILTIN_LAWS, "broken", _Broken)
+    monkeypatch.setitem(BUILTIN_LAWS, "broken", f"{__name__}:_Broken")
     run = simulate(Config().replace(controller={"law": "broken"}), 0.2)
     v = summarise(run)["voltage"]
     assert v["non_finite_ticks"] == 1 and v["max_abs_v"] == [0.0, 0.0, 0.0] and v["saturated_fraction"] == 0.0
     assert str(run.telemetry.data["v_cmd"][50, 0]) == how and f"({how}, 0.0, 0.0)" in run.reason
     assert np.all(run.telemetry.data["v_applied"][50] == 0)
+
+
+def test_the_registry_imports_a_law_only_when_it_is_chosen():
+    """Like python-can's interface table: listing the laws imports none of their modules."""
+    import subprocess
+
+    code = ("import sys; from controller.registry import law_names, resolve_law; law_names(); "
+            "assert 'controller.predictor' not in sys.modules; resolve_law('gpi-predictor'); "
+            "assert 'controller.predictor' in sys.modules")
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, r.stderr
