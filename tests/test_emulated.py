@@ -527,3 +527,20 @@ def test_detect_available_configs_lists_the_buses_that_run_and_only_those(tmp_pa
         proc.terminate()
         proc.wait(timeout=10)
     assert {"interface": "emulated", "channel": name} not in can.detect_available_configs(interfaces=["emulated"])
+
+
+def test_the_bus_process_stops_on_sigterm_whenever_it_comes():
+    """SIGTERM right after a client left (the bus busy with its goodbye, not waiting in select): the bus ends
+    within 2 s each time. Its compiled loop runs no Python code while no client speaks, so a Python signal
+    handler alone could wait there for ever: the signal reaches the loop through a wake-up socket."""
+    for i in range(40):
+        name = f"test-sigterm-{os.getpid()}-{i}"
+        proc = _start_bus(name)
+        try:
+            can.Bus(interface="emulated", channel=name, node="a").shutdown()
+            proc.terminate()
+            assert proc.wait(timeout=2) == 0
+        finally:
+            if proc.poll() is None:
+                proc.kill()
+                proc.wait()

@@ -267,8 +267,7 @@ def main(argv: list[str] | None = None) -> int:
     except (OSError, ValueError, KeyError) as exc:
         print(f"delta-hil bus: error: {exc}", file=sys.stderr)
         return 2
-    for sig in (signal.SIGINT, signal.SIGTERM, signal.SIGHUP):
-        signal.signal(sig, lambda *_: server.stop())
+    server.stop_on_signals((signal.SIGINT, signal.SIGTERM, signal.SIGHUP))
     launcher = stop_with_launcher(signal.SIGHUP)  # the run's own bus ends with its launcher
     if launcher is not None and os.getppid() != launcher:
         server.stop()

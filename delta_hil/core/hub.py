@@ -25,6 +25,7 @@ from __future__ import annotations
 import json
 import math
 import select
+import signal
 import socket
 import struct
 import sys
@@ -133,6 +134,8 @@ class BusServer:
     latency: object
     arbitration: object
     t0: cython.double
+    wake: object
+    wake_w: object
 
     def __init__(self, channel: str = DEFAULT_CHANNEL, bitrate: int = 1_000_000, tx_queue: int = 10,
                  restart_ms: float = 100.0, mode: str = "realtime", timeline: Path | None = None,
@@ -169,6 +172,7 @@ class BusServer:
         self.latency = Distribution()  # a frame's time from reaching the bus to its end of frame [s]
         self.arbitration = Distribution()  # ... to winning arbitration (queueing behind others included) [s]
         self.t0 = time.time()  # the start of a real-time run's elapsed time
+        self.wake = self.wake_w = None  # the process's signal wake-up socket pair (stop_on_signals)
 
     # -- clients ------------------------------------------------------------
     def _accept(self) -> None:
@@ -440,12 +444,27 @@ class BusServer:
             timeout = min(timeout, self._flush())
             self._write_timeline()
             for sock in select.select(self.fds, [], [], timeout)[0]:
-                if sock is self.listen:
+                if sock is self.wake:  # a signal: stop (its Python handler may not run in compiled code)
+                    self.stopping = True
+                elif sock is self.listen:
                     self._accept()
                 else:
                     c = self.clients.get(sock)
                     if c is not None:
                         self._read(c)
+
+    def stop_on_signals(self, signals: tuple[int, ...]) -> None:
+        """Stop when one of ``signals`` arrives (the main thread only). A Python signal handler runs only when the
+        interpreter next runs Python code, which the compiled loop may not do for as long as no client speaks: the
+        signals are written to a socket the loop selects on (``signal.set_wakeup_fd``) and stop it at once."""
+        r, w = socket.socketpair()
+        r.setblocking(False)
+        w.setblocking(False)
+        for sig in signals:
+            signal.signal(sig, lambda *_: None)  # not the default action (which would end the process unclean)
+        signal.set_wakeup_fd(w.fileno(), warn_on_full_buffer=False)
+        self.wake, self.wake_w = r, w
+        self.fds.append(r)
 
     def stop(self) -> None:
         self.stopping = True
@@ -471,6 +490,10 @@ class BusServer:
         for c in list(self.clients.values()):
             c.sock.close()
         self.listen.close()
+        if self.wake is not None:
+            signal.set_wakeup_fd(-1)
+            self.wake.close()
+            self.wake_w.close()
         if self.timeline:
             self.timeline.close()
         if self.fault_log:
