@@ -223,3 +223,29 @@ def test_the_alive_counter_is_the_dbc_counter_signal_of_every_e2e_message():
             payload = rng.integers(0, 256, m.length, dtype=np.uint8).tobytes()
             assert alive_counter(payload) == m.decode(payload, decode_choices=False, scaling=False,
                                                       allow_truncated=True)["Counter"]
+
+
+def test_the_message_table_of_docs_protocol_is_the_dbc():
+    """docs/protocol.md's table of messages against the DBC: each message's ID, sender and receiver, cycle, every
+    signal named, and every value table in value order (``Signal (a, b, c)``, or a group ``A, B (each a, b``)."""
+    import re
+    from pathlib import Path
+
+    text = (Path(__file__).resolve().parents[1] / "docs" / "protocol.md").read_text()
+    rows = {r[1]: r for r in (line.strip("|").split("|") for line in text.splitlines()
+                              if re.match(r"\| 0x[0-9A-F]{3} \|", line))}
+    rows = {k.strip(): [c.strip() for c in r] for k, r in rows.items()}
+    db = load_database()
+    assert set(rows) == {m.name for m in db.messages}
+    for m in db.messages:
+        ident, _, route, cycle, signals = rows[m.name]
+        assert int(ident, 16) == m.frame_id
+        assert route == f"{m.senders[0]} -> {' '.join(sorted(m.receivers))}"
+        assert cycle == (f"{m.cycle_time} ms" if m.cycle_time else "on events"), m.name
+        for s in m.signals:
+            named = re.search(rf"\b{s.name}\b", signals) or (re.match(r"V\d$", s.name) and "V1..V3" in signals)
+            assert named, f"{m.name}.{s.name} is not in the table"
+            if s.choices:
+                values = ", ".join(str(v) for _, v in sorted(s.choices.items()))
+                group = re.search(rf"\b{s.name}\b[A-Za-z, ]*\(each {re.escape(values)}\b", signals)
+                assert f"{s.name} ({values})" in signals or group, f"{m.name}.{s.name}: the DBC's table is ({values})"
