@@ -498,12 +498,13 @@ def test_a_run_whose_bus_process_dies_names_it_as_the_reason_and_writes_its_resu
     assert "the emulated bus process died (signal 9)" in report["reason"], report.get("reason")
     assert report["status"] != "completed"
     # the sends that failed once it had gone are counted as failed, not as sent (nor as frames the log lacks):
-    # the plant sends Feedback1 first at every tick, so once a send has failed at tick j (the bus is gone for
-    # good) it has sent Feedback1 for ticks 0..j at most, however many ticks it ran before it was stopped
+    # each counted once among the plant's failures; and as the plant sends Feedback1 first at every tick, once a
+    # send has failed at tick j (the bus is gone for good) it has sent Feedback1 for ticks 0..j at most, however
+    # many ticks it ran before it was stopped (the first failure may also be a final status, after its last tick)
     plant = json.loads((out / "plant.json").read_text())
     first = next(e["t_s"] for e in plant["bus"]["first_events"] if e["error"].startswith("tx_"))
     assert sum(plant["bus"]["tx_errors"].values()) == plant["rx"]["rejected"]["tx_error"] > 0
-    assert plant["rx"]["sent"]["Feedback1"] <= round(first / 1e-3) + 1 <= plant["ticks"]
+    assert plant["rx"]["sent"]["Feedback1"] <= min(round(first / 1e-3) + 1, plant["ticks"])
 
 
 @pytest.mark.parametrize("bitrate", ["-5", "0", "2000000"])
