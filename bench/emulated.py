@@ -39,13 +39,7 @@ def added_latency(frames: int) -> dict:
     name = f"bench-{os.getpid()}"
     server = subprocess.Popen([sys.executable, "-m", "delta_hil.core.emulated", "-c", name], stdout=subprocess.DEVNULL)
     try:
-        for _ in range(100):
-            try:
-                a = can.Bus(interface="emulated", channel=name, node="a")
-                break
-            except can.CanInitializationError:
-                time.sleep(0.05)
-        b = can.Bus(interface="emulated", channel=name, node="b")
+        a, b = _connect("emulated", name, "a"), _connect("emulated", name, "b")
         rng = np.random.default_rng(1)
         extra = []
         for k in range(frames):

@@ -454,14 +454,14 @@ def check_plant(bus: can.BusABC, codec, cfg, seconds: float = 2.0, hold_volts: f
                 options: CheckOptions | None = None) -> Report:
     """Play the controller against a plant: zero-volt (or small hold) commands, then the watchdog and re-enable.
 
-    ``hold_volts`` is limited to +-2 V: enough to see the arms respond, too little to drive them hard.
+    ``hold_volts`` is limited to +-:data:`HOLD_VOLTS_MAX`.
     """
     if not -HOLD_VOLTS_MAX <= hold_volts <= HOLD_VOLTS_MAX:
         raise InputError(f"--hold-volts must be within +-{HOLD_VOLTS_MAX:g} V, got {hold_volts:g}")
     passive = PassiveChecker(codec.db, options, judge={"Plant"})
     peer, checks = _Peer(bus, codec, passive), []
-    lsb = cfg.daq.dac_lsb_v
-    status_every = codec.cycle_ticks("ControllerStatus", cfg.timing.sample_time_s)
+    lsb, Ts = cfg.daq.dac_lsb_v, cfg.timing.sample_time_s
+    status_every = codec.cycle_ticks("ControllerStatus", Ts)
     code = round(hold_volts / lsb)
     wrap = signal_wrap(codec.db, "Command", "Tick")
     status = {"Mode": "ready", "Law": "gpi-smith", "FaultCode": "none", "RxErrors": 0, "LastTick": 0}
@@ -505,9 +505,8 @@ def check_plant(bus: can.BusABC, codec, cfg, seconds: float = 2.0, hold_volts: f
     while state["watchdog"] not in ("tripped", "disabled") and time.monotonic() - t_stop < TRIP_WAIT_S:
         pump(time.monotonic() + 0.05, answer=False)  # a disabled watchdog will not trip: no need to wait it out
     if state["watchdog"] == "tripped" and armed_before == "armed":
-        reaction = state["trip_sim"] - (stop_tick + 1) * cfg.timing.sample_time_s
+        reaction = state["trip_sim"] - (stop_tick + 1) * Ts
         # + one status period of reporting delay, and the sample the last command was applied in
-        Ts = cfg.timing.sample_time_s
         ok = reaction <= cfg.safety.watchdog_s + (codec.cycle_ticks("PlantStatus", Ts) + 1) * Ts
         checks.append(Check("watchdog trips", "pass" if ok else "fail",
                             f"tripped, reported {reaction * 1e3:.0f} ms (simulated) after the last command "

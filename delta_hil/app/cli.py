@@ -462,15 +462,12 @@ def build_parser() -> argparse.ArgumentParser:
 
 def _doctor(args: argparse.Namespace) -> int:
     """``delta-hil doctor -c can0``: the link's settings against the DBC; exit 1 when something must be fixed."""
-    from .doctor import LinkError, diagnose, read_link
+    from .doctor import diagnose, read_link
 
     if args.interface != "socketcan":
         raise UsageError(f"doctor reads SocketCAN links only (-i socketcan), got -i {args.interface}: for a vendor "
                          "interface use its own tool, then `delta-hil check --listen` on it")
-    try:
-        link = read_link(args.channel)
-    except LinkError as exc:
-        raise UsageError(str(exc)) from None
+    link = read_link(args.channel)  # a LinkError: one line, exit 2
     found = diagnose(link, load_database(args.dbc))
     failed = any(f.level == "fail" for f in found)
     if args.json == "-":

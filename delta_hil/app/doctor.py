@@ -17,7 +17,7 @@ from typing import Any
 
 from cantools.database.can import Database
 
-from delta_hil.core.errors import DeltaHilError
+from delta_hil.core.errors import InputError
 from delta_hil.core.protocol import worst_case_bus_load
 
 __all__ = ["Finding", "read_link", "diagnose", "LinkError"]
@@ -28,7 +28,7 @@ LOAD_LIMIT_PCT = 60.0
 STALL_MS = 30.0
 
 
-class LinkError(DeltaHilError):
+class LinkError(InputError):
     """The link cannot be read (no such interface, no ``ip``): one line."""
 
 

@@ -5,11 +5,10 @@
     │   │                         one line naming what is wrong and what is accepted, exit status 2
     │   ├── UsageError            a command line (``OneLineParser``)
     │   ├── ConfigError, RunSpecError, RunFolderError, SweepError, FaultSpecError
-    │   ├── ProtocolError, BusError, NodeError
+    │   ├── ProtocolError, BusError, LinkError
     │   └── UnreachablePoseError, HurwitzError
     ├── WriteError (RuntimeError) a run happened and its results could not be written: exit status 1
-    ├── PlantDiverged (RuntimeError)  the rig left every physical assembly: an outcome the runner reports
-    └── LinkError                 ``delta-hil doctor`` cannot read a link
+    └── PlantDiverged (RuntimeError)  the rig left every physical assembly: an outcome the runner reports
 
 The command line and the nodes catch :class:`InputError` (and :class:`WriteError`) only: any other exception is
 a bug and keeps its traceback. Each class lives beside the code that raises it.

@@ -31,12 +31,12 @@ from .errors import InputError, OneLineParser
 from .faults import FaultInjector
 from .files import write_atomic
 from .params import Config, load_config
-from .protocol import Codec, ProtocolError, check_config_against_dbc, load_database, senders
+from .protocol import Codec, check_config_against_dbc, load_database, senders
 from .rt import RealtimeSetup, enter_realtime, leave_realtime, stop_with_launcher
 from .run import RunSpec, RunStatus, add_run_options, spec_from_args
 from .wire import ERR
 
-__all__ = ["NodeError", "node_parser", "NodeContext", "Node", "StopFlag", "BusHealth", "send_while_useful", "arrival",
+__all__ = ["node_parser", "NodeContext", "Node", "StopFlag", "BusHealth", "send_while_useful", "arrival",
            "max_rss_mb"]
 
 T = TypeVar("T")
@@ -63,10 +63,6 @@ def max_rss_mb() -> float:
     except (OSError, ValueError, IndexError):
         pass
     return round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, 1)
-
-
-class NodeError(InputError):
-    """Bad usage or an environment problem: one line, exit status 2."""
 
 
 def node_parser(prog: str, description: str) -> argparse.ArgumentParser:
@@ -248,10 +244,7 @@ class NodeContext:
         self.last_bus_error = ""  # the interface's last receive error, reported in the results
 
     def _check_config_matches_protocol(self) -> None:
-        try:
-            check_config_against_dbc(self.config, self.codec.db)
-        except ProtocolError as exc:
-            raise NodeError(str(exc)) from None
+        check_config_against_dbc(self.config, self.codec.db)  # a ProtocolError: one line, exit 2 (Node.main)
 
     def recv(self, timeout: float) -> can.Message | None:
         """Next frame within ``timeout`` s, blocking on the interface; frames the fault injection delayed are sent
