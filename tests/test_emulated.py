@@ -66,6 +66,77 @@ def test_frames_arrive_at_their_end_of_frame_with_its_timestamp(bus_name):
         b.shutdown()
 
 
+def test_reading_the_state_keeps_the_frames_for_recv(bus_name):
+    a = can.Bus(interface="emulated", channel=bus_name, node="a")
+    b = can.Bus(interface="emulated", channel=bus_name, node="b")
+    try:
+        for k in range(3):
+            a.send(_frame(0x300 + k))
+        time.sleep(0.05)  # all three have crossed the wire and reached b's socket
+        assert b.state == can.BusState.ACTIVE  # it reads what the bus sent, for the state
+        assert [b.recv(1.0).arbitration_id for _ in range(3)] == [0x300, 0x301, 0x302]
+    finally:
+        a.shutdown()
+        b.shutdown()
+
+
+@pytest.mark.parametrize("mode", ["realtime", "virtual"])
+def test_a_sender_that_never_reads_counts_its_queue_from_the_confirmations(tmp_path, mode):
+    """A client takes in confirmations only when its queue looks full (a send costs one system call), yet a
+    sender that only sends, tx_queue frames at a time with their delivery in between, never gets ENOBUFS, and
+    every one of its frames arrives in order."""
+    name = f"test-confirm-{os.getpid()}-{mode}"
+    proc = _start_bus(name, "--mode", mode)
+    a = can.Bus(interface="emulated", channel=name, node="a")
+    b = can.Bus(interface="emulated", channel=name, node="b")
+    try:
+        got = []
+        for burst in range(20):
+            for k in range(a.tx_queue):
+                a.send(can.Message(arbitration_id=0x100, is_extended_id=False, data=bytes([burst, k]),
+                                   timestamp=(burst * a.tx_queue + k) * 1e-3))  # no timeout: a full queue raises
+            got += [b.recv(1.0) for _ in range(a.tx_queue)]
+        assert all(m is not None for m in got) and [tuple(m.data) for m in got] == \
+            [(burst, k) for burst in range(20) for k in range(a.tx_queue)]
+        while a._read(0.1):  # what the bus sent it: every frame confirmed
+            pass
+        assert a._due() == math.inf and a._pending == 0
+    finally:
+        a.shutdown()
+        b.shutdown()
+        proc.terminate()
+        proc.wait(timeout=10)
+
+
+@pytest.mark.parametrize("compiled", ["1", "0"])
+def test_the_bus_process_carries_frames_compiled_and_interpreted(tmp_path, compiled):
+    """The interpreted bus server (DELTA_HIL_COMPILED=0) reaches the wire's classes through the cimports the
+    compiled one is built with (delta_hil.core.compiled resolves them to the chosen build)."""
+    name, report = f"test-build-{os.getpid()}-{compiled}", tmp_path / "bus.json"
+    proc = subprocess.Popen([sys.executable, "-m", "delta_hil.core.emulated", "-c", name, "--report", str(report)],
+                            stdout=subprocess.DEVNULL, env={**os.environ, "DELTA_HIL_COMPILED": compiled})
+    try:
+        a = b = None
+        for _ in range(200):
+            try:
+                a = can.Bus(interface="emulated", channel=name, node="a")
+                break
+            except can.CanInitializationError:
+                time.sleep(0.05)
+        b = can.Bus(interface="emulated", channel=name, node="b")
+        for k in range(5):
+            a.send(_frame(0x400 + k), timeout=1.0)
+        assert [b.recv(2.0).arbitration_id for _ in range(5)] == [0x400 + k for k in range(5)]
+    finally:
+        for bus in (a, b):
+            if bus is not None:
+                bus.shutdown()
+        proc.terminate()
+        proc.wait(timeout=10)
+    got = json.loads(report.read_text())
+    assert got["compiled"] is (compiled == "1") and got["frames"] == 5
+
+
 def test_a_lone_sender_fills_its_queue_gets_enobufs_and_goes_error_passive(bus_name):
     alone = can.Bus(interface="emulated", channel=bus_name, node="alone", berr_reporting=True)
     try:
@@ -338,7 +409,7 @@ def _exchange_works(name: str) -> None:
     (b"Hx", "a hello that is not"), (b"H[1]", "a hello that is not"), (b"H{}", "a hello that is not"),
     (b'H{"node": "a", "listen_only": "yes"}', "a hello that is not"),
     (b'H{"node": "' + b"n" * 5000 + b'"}', "a hello of"), (b'H{"node": "a,b"}', "node name"),
-    (b"T" + bytes(30), "before the hello"), (b"Z", "before the hello"),
+    (b"T" + bytes(30), "before the hello"), (b"Z", "before the hello"), (b"F", "before the hello"),
 ])
 def test_a_client_that_breaks_the_protocol_is_told_why_and_closed_and_the_bus_serves_on(bus_name, packet, why):
     sock = _raw(bus_name)
@@ -351,7 +422,8 @@ def test_a_client_that_breaks_the_protocol_is_told_why_and_closed_and_the_bus_se
 
 
 def test_after_its_hello_a_short_packet_or_a_second_hello_closes_only_that_connection(bus_name):
-    for extra, why in ((b"T" + bytes(5), "a transmit packet of 6 bytes"), (b'H{"node": "again"}', "a second hello")):
+    for extra, why in ((b"T" + bytes(5), "a transmit packet of 6 bytes"), (b'H{"node": "again"}', "a second hello"),
+                       (b"FF", "a sync packet of 2 bytes")):
         sock = _raw(bus_name)
         sock.send(b'H{"node": "raw"}')
         assert sock.recv(8192)[:1] == b"W"
@@ -360,6 +432,25 @@ def test_after_its_hello_a_short_packet_or_a_second_hello_closes_only_that_conne
         assert reply[:1] == b"E" and why in reply.decode(), reply
         sock.close()
     _exchange_works(bus_name)
+
+
+def test_a_sync_packet_is_answered_after_the_records_the_bus_had_for_the_client(bus_name):
+    from delta_hil.core.hub import RECORD, SYNC
+    sock = _raw(bus_name)
+    sock.send(b'H{"node": "raw"}')
+    assert sock.recv(8192)[:1] == b"W"
+    peer = can.Bus(interface="emulated", channel=bus_name, node="peer")
+    try:
+        sock.send(_transmit(0.0, 0x123) + _transmit(0.0, 0x124))
+        assert [peer.recv(2.0).arbitration_id for _ in range(2)] == [0x123, 0x124]  # both have crossed the wire
+        sock.send(SYNC)
+        got = []
+        while (packet := sock.recv(8192)) != SYNC:
+            got += [packet[at:at + 1] for at in range(0, len(packet), RECORD)]
+        assert got == [b"C", b"C"]  # both confirmations before the answer
+    finally:
+        peer.shutdown()
+        sock.close()
 
 
 def test_frames_the_wire_cannot_carry_are_refused_and_counted_and_the_client_stays(tmp_path):

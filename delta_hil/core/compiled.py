@@ -20,6 +20,7 @@ from __future__ import annotations
 import importlib
 import importlib.util
 import os
+import sys
 from pathlib import Path
 from types import ModuleType
 
@@ -58,7 +59,18 @@ def choose(name: str) -> ModuleType:
         except Exception as exc:  # any failure to load an extension module: the source still runs
             module, why = load(False, name), f"{type(exc).__name__}: {exc}"
     interpreted[name] = why
+    _cimportable(name, module)
     return module
+
+
+def _cimportable(name: str, module: ModuleType) -> None:
+    """Let the interpreted source of a kernel that cimports ``name`` (``from cython.cimports.NAME import X``, its C
+    types when compiled) find ``module``, the build chosen here: Cython's shadow module resolves only the
+    standard library's cimports. A compiled kernel never looks here (it cimports at build time)."""
+    parts = name.split(".")
+    for i in range(1, len(parts)):
+        sys.modules.setdefault("cython.cimports." + ".".join(parts[:i]), ModuleType("cython.cimports." + ".".join(parts[:i])))
+    sys.modules["cython.cimports." + name] = module
 
 
 def notice() -> str:

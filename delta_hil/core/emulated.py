@@ -10,10 +10,13 @@ recorder, ``python -m can.logger -i emulated -c CHANNEL`` and ``can.viewer``
 share one bus with bit timing, arbitration, ACK, error counters and bus-off.
 
 - ``send()`` never blocks on the bus: the client counts its frames the wire
-  has not confirmed yet; when ``tx_queue`` of them are pending it waits up to
-  ``timeout`` for a confirmation and then raises ``can.CanOperationError``
-  with errno ENOBUFS, as python-can's SocketCAN interface does when the
-  kernel's queue is full.
+  has not confirmed yet; when ``tx_queue`` of them are pending it asks the
+  bus for the confirmations on their way (the bus hands a frame to its
+  receivers before it confirms it to its sender), waits up to ``timeout``
+  for one and then raises ``can.CanOperationError`` with errno ENOBUFS, as
+  python-can's SocketCAN interface does when the kernel's queue is full. A
+  send costs one system call; confirmations are read when the queue looks
+  full and with the received frames.
 - Received frames carry the time of their end of frame. Error events arrive
   as python-can error frames in SocketCAN's layout (see
   :mod:`delta_hil.core.wire`); ``bus.state`` follows the node's error state.
@@ -66,7 +69,8 @@ __all__ = ["EmulatedBus", "BusServer", "address", "main"]
 _hub = choose("delta_hil.core.hub")  # the bus process's packets and server: compiled, or the source interpreted
 BusServer, address, frame_error, record = _hub.BusServer, _hub.address, _hub.frame_error, _hub.record
 FRAME, SENT, RECORD, RX_BUFFER, DEFAULT_CHANNEL = _hub.FRAME, _hub.SENT, _hub.RECORD, _hub.RX_BUFFER, _hub.DEFAULT_CHANNEL
-EXT, RTR, ERR_FLAG = _hub.EXT, _hub.RTR, _hub.ERR_FLAG
+EXT, RTR, ERR_FLAG, SYNC = _hub.EXT, _hub.RTR, _hub.ERR_FLAG, _hub.SYNC
+SYNC_WAIT_S = 0.5  # the longest a client whose queue looks full waits for the bus's answer to its F [s]
 SPIN_S = 200e-6  # a held frame due sooner than this is waited for by spinning (a timed sleep wakes 50-100 us late)
 _STATES = {"active": can.BusState.ACTIVE, "passive": can.BusState.PASSIVE, "bus_off": can.BusState.ERROR}
 
@@ -116,7 +120,8 @@ class EmulatedBus(can.BusABC):
 
     @property
     def state(self) -> can.BusState:
-        self._poll(0.0)
+        while self._read(0.0):  # take in what the bus sent (frames wait for recv())
+            pass
         return self._state
 
     @state.setter
@@ -148,19 +153,43 @@ class EmulatedBus(can.BusABC):
                 self._state = _STATES[_hub.STATE_NAMES[can_id]]
 
     def _read(self, timeout: float) -> bool:
-        """Take in what the bus process sent within ``timeout`` s (frames into the hold queue); False on timeout."""
+        """Take in the next packet the bus process sent within ``timeout`` s (its frames into the hold queue);
+        False when none came. One packet carries all the bus had for this client at once."""
         if not select.select([self._sock], [], [], max(0.0, timeout))[0]:  # select: microseconds, not poll's 1 ms
             return False
-        while True:
+        try:
+            packet = self._sock.recv(RX_BUFFER, socket.MSG_DONTWAIT)
+        except BlockingIOError:
+            return False
+        except OSError as exc:
+            raise can.CanOperationError(f"the emulated bus process has gone ({exc.strerror})") from None
+        if not packet:
+            raise can.CanOperationError("the emulated bus process has gone")
+        self._handle(packet)
+        return True
+
+    def _sync(self) -> None:
+        """Take in every confirmation the bus has sent this client: it sends a frame's receivers their records
+        before its sender's confirmation, so a queue that looks full may not be. Asked with an ``F``, the bus
+        answers ``F`` after them."""
+        try:
+            self._sock.sendall(SYNC)
+        except OSError as exc:
+            raise can.CanOperationError(f"the emulated bus process has gone ({exc.strerror})") from None
+        end = time.time() + SYNC_WAIT_S
+        while (left := end - time.time()) > 0 and select.select([self._sock], [], [], left)[0]:
             try:
                 packet = self._sock.recv(RX_BUFFER, socket.MSG_DONTWAIT)
             except BlockingIOError:
-                return True
+                continue
             except OSError as exc:
                 raise can.CanOperationError(f"the emulated bus process has gone ({exc.strerror})") from None
             if not packet:
                 raise can.CanOperationError("the emulated bus process has gone")
+            if packet == SYNC:
+                break
             self._handle(packet)
+        self._due()
 
     def _due(self) -> float:
         """Seconds until the first held frame is due (0: due now; inf: none held); own confirmations that are due
@@ -174,27 +203,27 @@ class EmulatedBus(can.BusABC):
         return max(0.0, self._rx[0].timestamp - now) if self._hold else 0.0
 
     def _poll(self, timeout: float | None) -> can.Message | None:
-        """The next frame whose end of frame has passed, within ``timeout`` s (None: wait as long as it takes)."""
+        """The next frame whose end of frame has passed, within ``timeout`` s (None: wait as long as it takes).
+        Frames already taken in come first (those still in the socket ended later): no system call for them."""
         end = math.inf if timeout is None else time.time() + timeout
         while True:
-            self._read(0.0)
             wait = self._due()
             if wait == 0.0:
                 return self._rx.popleft()
             now = time.time()
-            if now >= end:
-                return None
             if wait <= SPIN_S and wait <= end - now:  # due in a moment: spin to it
                 due = now + wait
                 while time.time() < due:
                     pass
                 continue
             left = min(wait - SPIN_S if wait < math.inf else wait, end - now, 0.5)
-            self._read(left)
+            if not self._read(left) and time.time() >= end:
+                return None
 
     def send(self, msg: can.Message, timeout: float | None = None) -> None:
-        self._read(0.0)  # take in confirmations; frames wait for recv()
         self._due()
+        if self._pending >= self.tx_queue:  # full, or confirmations on their way: ask the bus (frames wait for recv())
+            self._sync()
         if self._pending >= self.tx_queue and timeout:
             end = time.time() + timeout
             while self._pending >= self.tx_queue and (left := end - time.time()) > 0:

@@ -22,6 +22,8 @@ at install, the same file interpreted with ``DELTA_HIL_COMPILED=0``.
 """
 from __future__ import annotations
 
+import array
+import fcntl
 import json
 import math
 import select
@@ -29,6 +31,7 @@ import signal
 import socket
 import struct
 import sys
+import termios
 import time
 from pathlib import Path
 from typing import Any
@@ -38,18 +41,24 @@ import cython
 from .compiled import choose
 from .stats import Distribution
 
-_wire = choose("delta_hil.core.wire")  # compiled, or the same source interpreted
-BitErrors, Wire, WireFrame, frame_error = _wire.BitErrors, _wire.Wire, _wire.WireFrame, _wire.frame_error
+_wire = choose("delta_hil.core.wire")  # compiled, or the same source interpreted: what the cimports below find
+# the wire's classes as C types (delta_hil/core/wire.pxd): compiled, the server reads frames and events and calls the
+# wire without Python attribute lookups; interpreted, these are the classes of the module chosen above
+from cython.cimports.delta_hil.core.wire import Wire, WireEvent, WireFrame  # noqa: E402
+from cython.cimports.delta_hil.core.wire import frame_error as _frame_error  # noqa: E402
+
+BitErrors, frame_error = _wire.BitErrors, _wire.frame_error
 
 __all__ = ["BusServer", "address", "frame_error", "record", "DEFAULT_CHANNEL", "RECORD", "TRANSMIT", "FRAME", "SENT",
-           "RX_BUFFER", "EXT", "RTR", "ERR_FLAG", "STATE_NAMES", "COMPILED", "DEAF_DROP_S"]
+           "RX_BUFFER", "EXT", "RTR", "ERR_FLAG", "STATE_NAMES", "COMPILED", "DEAF_DROP_S", "SYNC"]
 
 #: True in the extension module, False where this source is interpreted
 COMPILED: bool = cython.compiled
 
 # The packets on the bus process's socket (SOCK_SEQPACKET: one send, one packet). To the bus: ``H`` + a JSON hello
-# (once, first), ``T`` + a record + the sender's wall-clock send time (a frame to send). From the bus: ``W`` + a JSON
-# welcome (once), ``E`` + a line of text (why the bus closes this connection), and packets of one or more records
+# (once, first), ``T`` + a record + the sender's wall-clock send time (a frame to send), ``F`` alone (its queue looks
+# full: answer when what the bus had for it has gone). From the bus: ``W`` + a JSON welcome (once), ``E`` + a line of
+# text (why the bus closes this connection), ``F`` alone (the answer to an ``F``), and packets of one or more records
 # of RECORD bytes each: ``R`` a received frame, ``C`` the client's own frame sent (a transmit slot freed), ``c`` its
 # frame refused (a slot freed, nothing sent), ``S`` its error state changed (the state's number in the ID field).
 FRAME = struct.Struct("<dIBB8s")  # time [s], CAN ID, flags, DLC, data
@@ -72,6 +81,8 @@ SENT_WINDOW_S = 0.1
 VIRTUAL_AHEAD_S = 10.0
 #: a client whose receive queue has stayed full this long (wall time: it reads nothing) is dropped [s]
 DEAF_DROP_S = 1.0
+#: the bus's answer to a client's ``F``, a packet of its own after the records it had for the client
+SYNC = b"F"
 
 
 def address(channel: str) -> bytes:
@@ -79,8 +90,11 @@ def address(channel: str) -> bytes:
     return b"\0delta-hil/bus/" + str(channel).encode()
 
 
-def record(kind: bytes, t: float, can_id: int, flags: int, dlc: int, data: bytes) -> bytes:
-    return kind + FRAME.pack(t, can_id, flags, dlc, bytes(data).ljust(8, b"\0"))
+@cython.ccall
+def record(kind: bytes, t: cython.double, can_id: cython.ulonglong, flags: cython.int, dlc: cython.int,
+           data: bytes) -> bytes:
+    """One record of RECORD bytes: its kind, then FRAME (data padded to 8 bytes)."""
+    return kind + FRAME.pack(t, can_id, flags, dlc, data.ljust(8, b"\0"))
 
 
 @cython.cclass
@@ -89,6 +103,7 @@ class Client:
     waiting to go to it, and what it sent that the bus refused."""
 
     sock = cython.declare(object, visibility="readonly")
+    fd: cython.int
     name = cython.declare(str, visibility="public")
     clock = cython.declare(cython.double, visibility="public")  # lockstep: the end of the last frame it received [s]
     berr = cython.declare(cython.bint, visibility="public")
@@ -98,15 +113,19 @@ class Client:
     refused = cython.declare(dict, visibility="readonly")
     full_since = cython.declare(cython.double, visibility="public")
     dropped = cython.declare(str, visibility="public")
+    urgent = cython.declare(cython.bint, visibility="public")
+    sync: cython.bint
 
     def __init__(self, sock: socket.socket) -> None:
-        self.sock, self.name, self.clock, self.berr = sock, "", 0.0, False
+        self.sock, self.fd, self.name, self.clock, self.berr = sock, sock.fileno(), "", 0.0, False
         self.out = []  # records for this client, sent together when the wire's pass ends
         self.held_since = 0.0  # when the oldest record in out was put there [wall s]
         self.batch_s = 0.0  # it reads in batches: its records may wait this long (rx_batch_ms) [s]
         self.refused = {}  # frames the bus did not put on the wire, by reason
         self.full_since = 0.0  # when its receive queue was first found full, since it last took a packet [wall s]
         self.dropped = ""  # why the bus closed this connection
+        self.urgent = False  # out holds a record the client waits for (a frame, a state, a refusal), not confirmations only
+        self.sync = False  # it sent an F: it gets one back after this pass's records
 
 
 @cython.cclass
@@ -116,7 +135,7 @@ class BusServer:
     channel = cython.declare(str, visibility="readonly")
     mode = cython.declare(str, visibility="readonly")
     virtual: cython.bint
-    wire = cython.declare(object, visibility="readonly")
+    wire = cython.declare(Wire, visibility="readonly")
     faults: list
     fault_log: object
     sim_time = cython.declare(cython.double, visibility="readonly")
@@ -124,6 +143,8 @@ class BusServer:
     tx_queue: cython.int
     listen = cython.declare(object, visibility="readonly")
     fds: list
+    poller: object
+    by_fd: dict
     clients = cython.declare(dict, visibility="readonly")
     by_name = cython.declare(dict, visibility="readonly")
     left: dict
@@ -136,6 +157,8 @@ class BusServer:
     t0: cython.double
     wake: object
     wake_w: object
+    cpu0: cython.double
+    queued: object
 
     def __init__(self, channel: str = DEFAULT_CHANNEL, bitrate: int = 1_000_000, tx_queue: int = 10,
                  restart_ms: float = 100.0, mode: str = "realtime", timeline: Path | None = None,
@@ -160,7 +183,8 @@ class BusServer:
             self.listen.close()
             raise OSError(f"an emulated CAN bus {channel!r} is already running") from None
         self.listen.listen(64)
-        self.fds = [self.listen]  # for select(2): it sleeps to the microsecond (poll to 1 ms)
+        self.fds, self.by_fd, self.poller = [], {}, select.epoll()
+        self._watch(self.listen)
         self.clients, self.by_name = {}, {}
         self.left = {}  # clients that went (what the bus refused of them stays in the report)
         self.attempts = []  # timeline events of this pass
@@ -172,13 +196,27 @@ class BusServer:
         self.latency = Distribution()  # a frame's time from reaching the bus to its end of frame [s]
         self.arbitration = Distribution()  # ... to winning arbitration (queueing behind others included) [s]
         self.t0 = time.time()  # the start of a real-time run's elapsed time
+        self.cpu0 = time.process_time()  # the report's CPU time counts from here (imports and set-up before)
+        self.queued = array.array("i", [0])  # FIONREAD's answer
         self.wake = self.wake_w = None  # the process's signal wake-up socket pair (stop_on_signals)
 
     # -- clients ------------------------------------------------------------
     def _accept(self) -> None:
         sock, _ = self.listen.accept()
         self.clients[sock] = Client(sock)
+        self._watch(sock)
+
+    def _watch(self, sock: socket.socket) -> None:
+        """Wait on sock: epoll(7) for its readiness, select(2) for waits under a millisecond (epoll sleeps to the
+        millisecond, select to the microsecond)."""
         self.fds.append(sock)
+        self.by_fd[sock.fileno()] = sock
+        self.poller.register(sock.fileno(), select.EPOLLIN)
+
+    def _unwatch(self, sock: socket.socket) -> None:
+        self.fds.remove(sock)
+        del self.by_fd[sock.fileno()]
+        self.poller.unregister(sock.fileno())
 
     def _drop(self, c: Client, why: str = "") -> None:
         """Close a connection (``why``: the protocol error it made, told to the client and printed)."""
@@ -191,7 +229,7 @@ class BusServer:
             except OSError:
                 pass
         if c.sock in self.clients:
-            self.fds.remove(c.sock)
+            self._unwatch(c.sock)
             del self.clients[c.sock]
         c.sock.close()
         if self.by_name.get(c.name) is c:
@@ -202,12 +240,12 @@ class BusServer:
     @cython.cfunc
     def _read(self, c: Client) -> cython.void:
         """Take in every packet the client has queued (a node's Feedback1 and Feedback2 come back to back: taken
-        in together, they reach the wire and their receivers in one pass)."""
-        flags: cython.int = 0
+        in together, they reach the wire and their receivers in one pass). Whether another waits is asked with
+        FIONREAD (the next packet's length, 0 when none), which costs half the receive that would fail."""
         why: str
         while c.sock in self.clients:
             try:
-                packet = c.sock.recv(max(RX_BUFFER, TRANSMIT * self.tx_queue), flags)
+                packet = c.sock.recv(max(RX_BUFFER, TRANSMIT * self.tx_queue), socket.MSG_DONTWAIT)
             except BlockingIOError:
                 return
             except OSError:
@@ -219,7 +257,10 @@ class BusServer:
             if why:
                 self._drop(c, why)
                 return
-            flags = socket.MSG_DONTWAIT
+            if c.sock in self.clients:
+                fcntl.ioctl(c.fd, termios.FIONREAD, self.queued, True)
+                if self.queued[0] == 0:
+                    return
 
     def _hello(self, c: Client, packet: bytes) -> str:
         """A client's hello: attach its node to the wire. Returns the protocol error ("" when none)."""
@@ -264,6 +305,11 @@ class BusServer:
         kind = packet[:1]
         if kind == b"H":
             return self._hello(c, packet)
+        if kind == b"F" and c.name:  # its queue looks full: an F back once the records of this pass have gone
+            if len(packet) != 1:
+                return f"a sync packet of {len(packet)} bytes (accepted: F alone)"
+            c.sync = True
+            return ""
         if kind != b"T" or not c.name:
             return f"a packet {packet[:8]!r} {'before the hello' if not c.name else 'of an unknown kind'}"
         at: cython.Py_ssize_t
@@ -288,7 +334,7 @@ class BusServer:
         t, can_id, flags, dlc, data = FRAME.unpack_from(packet, at + 1)
         ext: cython.bint = flags & EXT
         rtr: cython.bint = flags & RTR
-        why = frame_error(can_id, ext, rtr, dlc, 0 if rtr else dlc) or ("" if flags & ~(EXT | RTR) == 0 else
+        why = _frame_error(can_id, ext, rtr, dlc, 0 if rtr else dlc) or ("" if flags & ~(EXT | RTR) == 0 else
                                                          "flags other than extended and remote")
         if not self.virtual:  # queued when the client sent it (same host clock), not when this process woke
             now = time.time()
@@ -300,26 +346,37 @@ class BusServer:
             ready = max(t, c.clock)
         if why:
             c.refused[why] = c.refused.get(why, 0) + 1
-            self._put(c, record(b"c", t if math.isfinite(t) else 0.0, can_id, flags, dlc, data))
+            self._put(c, record(b"c", t if math.isfinite(t) else 0.0, can_id, flags, dlc, data), True)
             return
         self.sim_time = max(self.sim_time, t) if math.isfinite(t) else self.sim_time
         if not self.wire.submit(WireFrame(c.name, can_id, ext, rtr, dlc, b"" if rtr else data[:dlc], ready)):
-            self._put(c, record(b"c", t, can_id, flags, dlc, data))  # the client counts its own queue
+            self._put(c, record(b"c", t, can_id, flags, dlc, data), True)  # the client counts its own queue
 
     @cython.cfunc
     def _flush(self) -> cython.double:
         """Send each client the records of this pass, up to BATCH in a packet; a client that does not read loses
         them, as a controller whose receive FIFO is full (counted), and the bus never waits for it; after
         DEAF_DROP_S of that it is dropped.
-        A client that reads in batches (``rx_batch_ms``) gets its records when they are that old or fill a packet.
+        Records a client waits for (frames, states, refusals) go first, to the clients whose records are only
+        confirmations after them (so a receiver may act on a frame before its sender has heard it was sent: a
+        client whose queue looks full asks, with an ``F`` that comes back after the pass's records). A client that
+        reads in batches (``rx_batch_ms``) gets its records when they are that old or fill a packet.
         Returns how long the bus may sleep before held records are due [s]."""
         now: cython.double = time.time()
         wait: cython.double = math.inf
         c: Client
-        for c in [c for c in self.clients.values() if c.out]:
-            if now - c.held_since < c.batch_s and len(c.out) < BATCH:
-                wait = min(wait, c.held_since + c.batch_s - now)
+        due: list = []
+        for c in self.clients.values():
+            if not c.out and not c.sync:
                 continue
+            if now - c.held_since < c.batch_s and len(c.out) < BATCH and not c.sync:
+                wait = min(wait, c.held_since + c.batch_s - now)
+            elif c.urgent:
+                due.insert(0, c)
+            else:
+                due.append(c)
+        for c in due:
+            c.urgent, sync, c.sync = False, c.sync, False
             while c.out:
                 chunk, c.out = c.out[:BATCH], c.out[BATCH:]
                 try:
@@ -339,50 +396,58 @@ class BusServer:
                 except OSError:
                     self._drop(c)
                     break
+            if sync and c.sock in self.clients:
+                try:
+                    c.sock.send(SYNC, socket.MSG_DONTWAIT)  # after its records
+                except OSError:
+                    pass  # its receive queue is full: it stops waiting after its SYNC_WAIT_S
         return wait
 
     @cython.cfunc
-    def _put(self, c: Client, record: bytes) -> cython.void:
+    def _put(self, c: Client, record: bytes, urgent: cython.bint) -> cython.void:
         if not c.out:
             c.held_since = time.time()
         c.out.append(record)
+        c.urgent = c.urgent or urgent
 
     @cython.cfunc
     def _to(self, name: str, record: bytes) -> cython.void:
         c: Client = self.by_name.get(name)
         if c is not None:
-            self._put(c, record)
+            self._put(c, record, True)
 
     @cython.cfunc
     def _dispatch(self, events: list) -> cython.void:
         c: Client
+        e: WireEvent
+        f: WireFrame
         t: cython.double
         for e in events:
             f = e.frame
             t = e.t
             if e.kind == "deliver" and f is not None:
                 self.frames += 1
-                self.latency.push(e.t - f.ready)
+                self.latency.push(t - f.ready)
                 self.arbitration.push(f.won - f.ready)
-                rec = record(b"R", e.t, f.can_id, (EXT if f.extended else 0) | (RTR if f.remote else 0), f.dlc, f.data)
+                rec = record(b"R", t, f.can_id, (EXT if f.extended else 0) | (RTR if f.remote else 0), f.dlc, f.data)
                 for name in e.to:
                     c = self.by_name.get(name)
                     if c is not None:
-                        self._put(c, rec)
+                        self._put(c, rec, True)
                         if self.virtual:
                             c.clock = max(c.clock, t)
             elif e.kind == "confirm" and f is not None:  # the frame itself: a client may echo it (receive_own_messages)
                 c = self.by_name.get(f.node)
                 if c is not None:
                     self._put(c, record(b"C", t, f.can_id, (EXT if f.extended else 0) | (RTR if f.remote else 0),
-                                        f.dlc, f.data))
+                                        f.dlc, f.data), False)
                     if self.virtual:
                         c.clock = max(c.clock, t)
             elif e.kind == "error":
                 for name in e.to:
                     c = self.by_name.get(name)
                     if c is not None and (not e.bus_error or c.berr):
-                        self._put(c, record(b"R", t, e.error_id, ERR_FLAG, 8, e.error_data))
+                        self._put(c, record(b"R", t, e.error_id, ERR_FLAG, 8, e.error_data), True)
             elif e.kind == "state":
                 for name in e.to:
                     self._to(name, record(b"S", t, STATE_NAMES.index(e.info["state"]), 0, 0, b""))
@@ -392,6 +457,8 @@ class BusServer:
     @cython.cfunc
     def _write_timeline(self) -> cython.void:
         rows: list = []
+        e: WireEvent
+        f: WireFrame
         if self.timeline is not None and self.attempts:
             for e in self.attempts:
                 f = e.frame
@@ -443,7 +510,11 @@ class BusServer:
             timeout = self._advance()  # the wire's pass first, then its records go out
             timeout = min(timeout, self._flush())
             self._write_timeline()
-            for sock in select.select(self.fds, [], [], timeout)[0]:
+            if timeout == 0.0 or timeout >= 1e-3:
+                ready = [self.by_fd[fd] for fd, _ in self.poller.poll(timeout)]
+            else:
+                ready = select.select(self.fds, [], [], timeout)[0]
+            for sock in ready:
                 if sock is self.wake:  # a signal: stop (its Python handler may not run in compiled code)
                     self.stopping = True
                 elif sock is self.listen:
@@ -464,7 +535,7 @@ class BusServer:
             signal.signal(sig, lambda *_: None)  # not the default action (which would end the process unclean)
         signal.set_wakeup_fd(w.fileno(), warn_on_full_buffer=False)
         self.wake, self.wake_w = r, w
-        self.fds.append(r)
+        self._watch(r)
 
     def stop(self) -> None:
         self.stopping = True
@@ -472,8 +543,9 @@ class BusServer:
     def report(self) -> dict[str, Any]:
         """What the bus measured: load, per-node counters and states, each frame's time on the way."""
         elapsed = (time.time() - self.t0) if not self.virtual else self.wire.idle_at
-        return {"channel": self.channel, "bitrate": self.bitrate, "mode": self.mode, "frames": self.frames,
+        return {"channel": self.channel, "bitrate": self.bitrate, "mode": self.mode, "compiled": COMPILED, "frames": self.frames,
                 "wire_busy_s": round(self.wire.busy_s, 6), "elapsed_s": round(elapsed, 6),
+                "cpu_s": round(time.process_time() - self.cpu0, 3),
                 "load_pct": round(100.0 * self.wire.busy_s / elapsed, 2) if elapsed > 0 else None,
                 "frame_latency_us": self.latency.summary_us(), "arbitration_delay_us": self.arbitration.summary_us(),
                 "nodes": {name: self._node_report(name, counters) for name, counters in self.wire.counters().items()}}
@@ -490,6 +562,7 @@ class BusServer:
         for c in list(self.clients.values()):
             c.sock.close()
         self.listen.close()
+        self.poller.close()
         if self.wake is not None:
             signal.set_wakeup_fd(-1)
             self.wake.close()

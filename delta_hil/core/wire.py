@@ -287,18 +287,6 @@ class WireFrame:
     """A frame waiting in a node's queue or on the wire; ValueError (:func:`frame_error`'s words) when the wire
     cannot carry it."""
 
-    node = cython.declare(str, visibility="readonly")
-    can_id = cython.declare(cython.ulonglong, visibility="readonly")
-    extended = cython.declare(cython.bint, visibility="readonly")
-    remote = cython.declare(cython.bint, visibility="readonly")
-    dlc = cython.declare(cython.int, visibility="readonly")
-    data = cython.declare(bytes, visibility="readonly")
-    ready = cython.declare(cython.double, visibility="public")  # when it reached the node's queue [s]
-    attempts = cython.declare(cython.int, visibility="readonly")
-    bits = cython.declare(cython.int, visibility="readonly")  # on the wire when sent without error
-    won = cython.declare(cython.double, visibility="readonly")  # when its last attempt started [s]
-    key: cython.ulonglong
-    owner: NodeState  # the node whose queue it is in
 
     def __init__(self, node: str, can_id: cython.longlong, extended: cython.bint = False, remote: cython.bint = False,
                  dlc: cython.int = 0, data: bytes = b"", ready: cython.double = 0.0) -> None:
@@ -317,22 +305,6 @@ class WireEvent:
     frame for ``to``; ``bus_error`` for one failed attempt), ``state`` (a node's new state), ``timeline`` (one
     transmission attempt, when the wire records them)."""
 
-    kind = cython.declare(str, visibility="readonly")
-    t = cython.declare(cython.double, visibility="readonly")
-    frame = cython.declare(object, visibility="readonly")  # a WireFrame or None
-    to = cython.declare(tuple, visibility="readonly")
-    error_id = cython.declare(cython.int, visibility="readonly")
-    error_data = cython.declare(bytes, visibility="readonly")
-    bus_error = cython.declare(cython.bint, visibility="readonly")
-    info = cython.declare(object, visibility="readonly")  # a state event's dict (state, tec, rec), else None
-    # a timeline event: when the attempt ends [s], its bits on the wire, its outcome, which attempt of the frame it
-    # is, how many frames contended, whether it went out on a disconnected node's own stub of wire
-    end = cython.declare(cython.double, visibility="readonly")
-    bits = cython.declare(cython.int, visibility="readonly")
-    outcome = cython.declare(str, visibility="readonly")
-    attempt = cython.declare(cython.int, visibility="readonly")
-    contenders = cython.declare(cython.int, visibility="readonly")
-    stub = cython.declare(cython.bint, visibility="readonly")
 
 
 @cython.cfunc
@@ -356,29 +328,6 @@ def _attempt(t: cython.double, frame: WireFrame, end: cython.double, bits: cytho
 class NodeState:
     """One controller on the bus: its queue, error counters, state and statistics."""
 
-    name = cython.declare(str, visibility="readonly")
-    listen_only = cython.declare(cython.bint, visibility="readonly")
-    connected = cython.declare(cython.bint, visibility="public")
-    queue = cython.declare(object, visibility="readonly")  # deque of WireFrame
-    head: WireFrame  # queue[0], or None when the queue is empty
-    only: tuple  # (name,): the receivers of an event for this node alone
-    attached: cython.bint  # False once it left the wire
-    load: cython.bint  # a background sender of the wire's own, not a client
-    tec = cython.declare(cython.int, visibility="readonly")
-    rec = cython.declare(cython.int, visibility="readonly")
-    bus_off_at = cython.declare(cython.double, visibility="readonly")
-    stub_idle: cython.double  # a disconnected node's own wire stub is idle from here on
-    flags: cython.int  # the controller-status bits last reported
-    code: cython.int  # ACTIVE, PASSIVE or BUS_OFF
-    n_tx: cython.longlong
-    n_rx: cython.longlong
-    n_tx_errors: cython.longlong
-    n_rx_errors: cython.longlong
-    n_ack_errors: cython.longlong
-    n_arbitration_lost: cython.longlong
-    n_bus_off: cython.longlong
-    n_refused: cython.longlong
-    n_rx_overflow: cython.longlong
 
     def __init__(self, name: str, listen_only: bool = False) -> None:
         self.name, self.listen_only, self.connected, self.queue = name, listen_only, True, deque()
@@ -417,13 +366,6 @@ class BitErrors:
     """Bit errors on the wire: probability ``p`` per transmission or the next ``burst`` transmissions, on frames of
     ``ids`` and senders ``nodes`` (all when empty), between ``at`` and ``until`` [s]."""
 
-    p = cython.declare(cython.double, visibility="public")
-    burst = cython.declare(cython.int, visibility="public")
-    ids = cython.declare(frozenset, visibility="public")
-    nodes = cython.declare(frozenset, visibility="public")
-    at = cython.declare(cython.double, visibility="public")
-    until = cython.declare(cython.double, visibility="public")
-    enabled = cython.declare(cython.bint, visibility="public")  # switched by a caller whose clock is not the wire's
 
     def __init__(self, p: float = 0.0, burst: int = 0, ids: frozenset[int] = frozenset(),
                  nodes: frozenset[str] = frozenset(), at: float = 0.0, until: float = math.inf,
@@ -446,12 +388,6 @@ class Load:
     """A background sender (a virtual node): a ``dlc``-byte frame of ``can_id`` every ``period`` s from ``next`` on,
     until ``until``."""
 
-    node = cython.declare(str, visibility="readonly")
-    can_id = cython.declare(cython.int, visibility="readonly")
-    dlc = cython.declare(cython.int, visibility="readonly")
-    period = cython.declare(cython.double, visibility="readonly")
-    next = cython.declare(cython.double, visibility="readonly")
-    until = cython.declare(cython.double, visibility="public")
 
     def __init__(self, node: str, can_id: int, dlc: int, period: float, at: float, until: float) -> None:
         self.node, self.can_id, self.dlc, self.period, self.next, self.until = node, can_id, dlc, period, at, until
@@ -462,24 +398,6 @@ class Wire:
     """The bus: nodes, their queues, the frame on the wire; advanced by :meth:`advance` to a time, event by event.
     ``timeline``: also one ``timeline`` event per transmission attempt."""
 
-    bit_time = cython.declare(cython.double, visibility="readonly")
-    tx_queue = cython.declare(cython.int, visibility="readonly")
-    restart_s = cython.declare(cython.double, visibility="readonly")
-    nodes = cython.declare(dict, visibility="readonly")
-    left = cython.declare(dict, visibility="readonly")  # nodes that detached
-    idle_at = cython.declare(cython.double, visibility="readonly")  # idle from here on (after the interframe space)
-    bit_errors = cython.declare(list, visibility="readonly")
-    stuck = cython.declare(list, visibility="readonly")  # stuck-dominant intervals (start, end) [s]
-    loads = cython.declare(list, visibility="readonly")  # background senders
-    rng = cython.declare(object, visibility="readonly")
-    busy_s = cython.declare(cython.double, visibility="readonly")  # every attempt's wire time, error flags included
-    frames_ok = cython.declare(cython.longlong, visibility="readonly")
-    timeline = cython.declare(cython.bint, visibility="public")
-    order: list  # the nodes in the order they attached
-    cur: WireFrame  # the frame on the wire, or None
-    cur_start: cython.double
-    cur_end: cython.double
-    cur_outcome: cython.int
 
     def __init__(self, bitrate: int = 1_000_000, tx_queue: int = 10, restart_ms: float = 100.0, seed: int = 0,
                  timeline: bool = True) -> None:
