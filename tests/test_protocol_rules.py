@@ -3,7 +3,8 @@ follows the rule, and the passive checker passes that log and fails it once the 
 
 The rules' other sides are tested where they live: the nodes' reactions to foreign, stale and second-sender frames
 (rules 10-13) in test_protocol.py and test_reliability.py, the fault state and the watchdog (rules 7-8) in
-test_hil.py and by the active checker against both nodes (test_checker.py, test_third_party.py).
+test_hil.py and by the active checker against both nodes (test_checker.py, test_third_party.py); here rules 10-13
+are the log's side: our nodes never send such a frame, and the checker names the one put into the log.
 """
 import json
 
@@ -96,3 +97,82 @@ def test_rule_9_a_run_ends_with_the_final_statuses(log):
     assert verdicts(frames)["complete log"] == "pass"
     cut = first(decoded[::-1], "Command")  # frames after the last command: the final statuses
     assert verdicts(frames[:len(frames) - cut])["complete log"] == "fail"
+
+
+def _at(frame: can.Message, data: bytes, t: float, can_id: int | None = None, dlc: int | None = None,
+        remote: bool = False) -> can.Message:
+    """A copy of ``frame`` with other data (and ID, DLC, remote flag), stamped ``t``."""
+    return can.Message(arbitration_id=frame.arbitration_id if can_id is None else can_id, data=data, is_extended_id=False,
+                       dlc=len(data) if dlc is None else dlc, is_remote_frame=remote, timestamp=t)
+
+
+def _pairs(decoded, name):
+    """Indices of the frames of message ``name``."""
+    return [i for i, (n, _) in enumerate(decoded) if n == name]
+
+
+def test_rule_5_each_command_answers_the_tick_just_sent(log):
+    """Lockstep: Command k comes after Feedback2 of tick k and before Feedback1 of tick k + 1. The checker's
+    command answers pass, and fail for a Command for a tick whose feedback was never sent."""
+    frames, decoded = log
+    fb1, cmd = _pairs(decoded, "Feedback1"), _pairs(decoded, "Command")
+    assert len(fb1) == len(cmd) == 1500
+    for k, (i, j) in enumerate(zip(fb1, cmd)):
+        nxt = fb1[k + 1] if k + 1 < len(fb1) else len(decoded)
+        assert decoded[i][1]["Tick"] == k and i < j < nxt and decoded[j][1]["Tick"] == k % 1024
+        assert any(decoded[m][0] == "Feedback2" for m in range(i + 1, j))
+    assert verdicts(frames)["command answers"] == "pass"
+    j = cmd[600]
+    ahead = Codec().encode("Command", {**decoded[j][1], "Tick": (600 + 200) % 1024},
+                           counter=alive_counter(frames[j].data))  # its tick's feedback comes 200 ms later
+    assert verdicts([*frames[:j], _at(frames[j], ahead.data, frames[j].timestamp), *frames[j + 1:]])["command answers"] == "fail"
+
+
+@pytest.mark.parametrize("breach, check", [
+    ("unknown ID", "known IDs"), ("remote frame", "frame format"), ("short frame", "DLC"), ("bit flipped", "E2E CRC"),
+])
+def test_rule_10_no_frame_a_receiver_must_reject(log, breach, check):
+    """Every frame our nodes sent has a DBC ID, its DLC, no remote or error flag and a valid profile-2 CRC; the
+    checker passes the log and fails it with one such frame put in."""
+    frames, decoded = log
+    assert all(verdicts(frames)[c] == "pass" for c in ("known IDs", "frame format", "DLC", "E2E CRC"))
+    j = _pairs(decoded, "Command")[300]
+    f, t = frames[j], frames[j].timestamp
+    bad = {"unknown ID": _at(f, bytes(f.data), t, can_id=0x7F5), "remote frame": _at(f, b"", t, dlc=8, remote=True),
+           "short frame": _at(f, bytes(f.data[:7]), t), "bit flipped": _at(f, bytes([f.data[0], *f.data[1:7], f.data[7] ^ 0x10]), t)}
+    assert verdicts([*frames[:j], bad[breach], *frames[j + 1:]])[check] == "fail"
+
+
+def test_rule_11_alive_counters_never_repeat(log):
+    """Each message's alive counter advances by one per frame, wrap included; a duplicated Command is a repeat."""
+    frames, decoded = log
+    for name in ("Command", "Feedback1", "PlantStatus", "ControllerStatus"):
+        c = [alive_counter(frames[i].data) for i in _pairs(decoded, name)]
+        assert all(b == (a + 1) % 16 for a, b in zip(c, c[1:])), name
+    j = _pairs(decoded, "Command")[400]
+    assert verdicts([*frames[:j + 1], _at(frames[j], bytes(frames[j].data), frames[j].timestamp + 1e-5), *frames[j + 1:]])[
+        "alive counters"] == "fail"
+
+
+def test_rule_12_one_sender_per_id(log):
+    """Every frame of an ID comes from one E2E stream; a frame with the counter just used and other data (a
+    second sender's) fails the checker's single sender."""
+    frames, decoded = log
+    assert verdicts(frames)["single sender"] == "pass"
+    j = _pairs(decoded, "Command")[500]
+    other = Codec().encode("Command", {**decoded[j][1], "V1": 5.0}, counter=alive_counter(frames[j].data))
+    assert other.data != frames[j].data
+    forged = _at(frames[j], bytes(other.data), frames[j].timestamp + 1e-5)
+    assert verdicts([*frames[:j + 1], forged, *frames[j + 1:]])["single sender"] == "fail"
+
+
+def test_rule_13_feedback_ticks_advance_by_one(log):
+    """Feedback1 ticks go 0, 1, 2, ... without a gap; an old Feedback1 again later (with a fresh counter) is a
+    tick going backwards."""
+    frames, decoded = log
+    fb1 = _pairs(decoded, "Feedback1")
+    assert [decoded[i][1]["Tick"] for i in fb1] == list(range(1500))
+    assert verdicts(frames)["ticks"] == "pass"
+    j = fb1[800]
+    stale = Codec().encode("Feedback1", {**decoded[fb1[100]][1]}, counter=alive_counter(frames[j].data))
+    assert verdicts([*frames[:j], _at(frames[j], bytes(stale.data), frames[j].timestamp), *frames[j + 1:]])["ticks"] == "fail"
