@@ -1,4 +1,5 @@
 """The code's own rules: imports only downward (import-linter), ruff and mypy clean, the DBC inside the wheel."""
+import os
 import shutil
 import subprocess
 import sys
@@ -136,3 +137,21 @@ def test_a_bug_in_a_command_keeps_its_traceback_and_bad_input_is_one_line(monkey
     assert cli.main(["run", "--fault", "drop:msg=Nothing"]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and err[0].startswith("delta-hil: error: --fault") and "Traceback" not in err[0]
+
+
+def test_debug_keeps_the_traceback_of_bad_input_too_and_passes_it_on_to_the_nodes(monkeypatch):
+    """``delta-hil --debug`` raises what would be one line (as cantools' --debug) and sets DELTA_HIL_DEBUG, which
+    the nodes it starts inherit: a node's bad input then raises too."""
+    from delta_hil.app import cli
+    from delta_hil.core.errors import DEBUG_ENV, InputError, UsageError
+    from plant_emulator.node import PlantNode
+
+    monkeypatch.delenv(DEBUG_ENV, raising=False)
+    assert cli.main(["run", "--fault", "drop:msg=Nothing"]) == 2 and PlantNode.main(["--no-such-option"]) == 2
+    with pytest.raises(InputError, match="drop:msg=Nothing"):
+        cli.main(["--debug", "run", "--fault", "drop:msg=Nothing"])
+    assert os.environ[DEBUG_ENV] == "1"
+    with pytest.raises(UsageError, match="no-such-option"):
+        PlantNode.main(["--no-such-option"])
+    monkeypatch.setenv(DEBUG_ENV, "0")
+    assert cli.main(["run", "--out", "--debug"]) == 2  # an option's value is not the flag

@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import itertools
 import json
 import math
 import os
@@ -22,7 +23,7 @@ import numpy as np
 from controller.registry import check_settings, law_names, resolve_law
 from delta_hil.core import compiled
 from delta_hil.core.buses import add_bus_options, open_bus, resolve_bus, tap_options
-from delta_hil.core.errors import InputError, OneLineParser, UsageError
+from delta_hil.core.errors import DEBUG_ENV, InputError, OneLineParser, UsageError, debugging
 from delta_hil.core.files import write_atomic
 from delta_hil.core.params import Config, ConfigError, load_config, load_plant_overlay, nest, parse_setting, plant_config
 from delta_hil.core.protocol import Codec, load_database, senders
@@ -401,6 +402,7 @@ def build_parser() -> argparse.ArgumentParser:
     """The argument parser of ``delta-hil``."""
     ap = OneLineParser(prog="delta-hil", description="HIL stack for an input-delayed Delta robot.")
     ap.add_argument("--version", action=_Version, help="the version of delta-hil and of its DBC protocol")
+    ap.add_argument("--debug", action="store_true", help="the traceback of every error, not only of a bug (also in the nodes)")
     sub = ap.add_subparsers(dest="command", required=True, parser_class=OneLineParser)
     demo = sub.add_parser("demo", help="physics demo of the virtual rig (no controller)")
     demo.add_argument("--config", help="TOML configuration file")
@@ -528,6 +530,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     """Entry point; returns the exit status."""
     try:
         argv = list(sys.argv[1:] if argv is None else argv)
+        if "--debug" in itertools.takewhile(lambda a: a.startswith("-"), argv):  # before the subcommand
+            os.environ[DEBUG_ENV] = "1"  # the nodes it starts inherit it
         if argv[:1] == ["bus"]:  # the bus process parses its own options
             return _bus(argparse.Namespace(bus_args=argv[1:]))
         args = build_parser().parse_args(argv)
@@ -535,9 +539,13 @@ def main(argv: Sequence[str] | None = None) -> int:
             print(notice, file=sys.stderr)
         return args.func(args)
     except WriteError as exc:  # the run happened; its results did not fit
+        if debugging():
+            raise
         print(f"delta-hil: error: {exc}", file=sys.stderr)
         return 1
     except InputError as exc:  # bad input or environment, one line; anything else is a bug and keeps its traceback
+        if debugging():
+            raise
         print(f"delta-hil: error: {exc}", file=sys.stderr)
         return 2
     except Terminated:

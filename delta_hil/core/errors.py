@@ -11,14 +11,25 @@
     └── PlantDiverged (RuntimeError)  the rig left every physical assembly: an outcome the runner reports
 
 The command line and the nodes catch :class:`InputError` (and :class:`WriteError`) only: any other exception is
-a bug and keeps its traceback. Each class lives beside the code that raises it.
+a bug and keeps its traceback. With ``delta-hil --debug`` (or ``DELTA_HIL_DEBUG=1``, which it passes on to the
+nodes it starts) every error keeps its traceback, as cantools' ``--debug`` does. Each class lives beside the code
+that raises it.
 """
 from __future__ import annotations
 
 import argparse
+import os
 from typing import NoReturn
 
-__all__ = ["DeltaHilError", "InputError", "UsageError", "OneLineParser"]
+__all__ = ["DeltaHilError", "InputError", "UsageError", "OneLineParser", "DEBUG_ENV", "debugging"]
+
+#: set to 1 for the traceback of every error, bad input included (``delta-hil --debug`` sets it)
+DEBUG_ENV = "DELTA_HIL_DEBUG"
+
+
+def debugging() -> bool:
+    """True when every error should keep its traceback (:data:`DEBUG_ENV` set to anything but 0)."""
+    return os.environ.get(DEBUG_ENV, "").strip() not in ("", "0")
 
 
 class DeltaHilError(Exception):

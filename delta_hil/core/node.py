@@ -27,7 +27,7 @@ import can
 
 from . import compiled
 from .buses import add_bus_options, open_bus, resolve_bus
-from .errors import InputError, OneLineParser
+from .errors import InputError, OneLineParser, debugging
 from .faults import FaultInjector
 from .files import write_atomic
 from .params import Config, load_config
@@ -407,13 +407,17 @@ class Node:
             args = ap.parse_args(argv)
             stop = StopFlag()
             ctx = NodeContext(args, receiver=cls.receiver)
-        except InputError as exc:  # one line; anything else is a bug and keeps its traceback
+        except InputError as exc:  # one line; anything else is a bug and keeps its traceback (every error: --debug)
+            if debugging():
+                raise
             print(f"{cls.prog}: error: {exc}", file=sys.stderr)
             return 2
         try:
             try:
                 node = cls(ctx, stop)
             except InputError as exc:
+                if debugging():
+                    raise
                 print(f"{cls.prog}: error: {exc}", file=sys.stderr)
                 return 2
             node.realtime_setup = enter_realtime(ctx.node, ctx.spec.rt_priority, lockstep=ctx.spec.mode != "realtime")
