@@ -59,6 +59,7 @@ def test_bad_values_name_the_key(tmp_path, text, key):
     ("[timing]\nsample_time_s = 1e-9\n", "timing.sample_time_s", "[1e-05, 0.1] s"),  # a run that never ended
     ("[drive]\nL = 1e-30\n", "drive.L", "[1e-07, 10] H"),
     ("[controller]\nomega_o = [20, 1e9, 20]\n", "controller.omega_o", "[0.001, 10000] rad/s"),
+    ("[daq]\ndac_range_v = 1000\n", "daq.dac_range_v", "[0.1, 100] V"),  # its span sat inside its doc string
 ])
 def test_a_value_no_rig_has_is_refused_naming_the_key_and_the_span(tmp_path, text, key, span):
     path = tmp_path / "absurd.toml"

@@ -219,7 +219,7 @@ class DAQParams(_Section):
 
     _name = "daq"
     dac_bits: int = _f(14, "bit", doc="DAC resolution, two's complement codes")
-    dac_range_v: float = _f(10.0, "V", doc="DAC full scale: codes span [-range, +range, span=(0.1, 100))")
+    dac_range_v: float = _f(10.0, "V", doc="DAC full scale: codes span [-range, +range)", span=(0.1, 100))
     encoder_lines: int = _f(2000, "lines/rev", doc="encoder lines per revolution of its shaft", span=(1, 1e6))
     decoding: int = _f(4, "1", doc="quadrature decoding factor: 1, 2 or 4")
     counter_bits: int = _f(24, "bit", doc="encoder counter width (wraps around)")

@@ -10,7 +10,7 @@ A spec (TOML; every key optional but one axis, see ``docs/sweeps.md`` and ``exam
     repeat = 1                  # runs per point (lockstep with ``faults``: each its own fault seed)
     duration_s = 15.0           # default: the whole experiment
     figures = ["cartesian_rms_mm", "joint_rms_deg_max"]      # default: all of FIGURES
-    faults = ["drop:FeedbackAngles:0.01"]                    # lockstep: --fault specs of every run
+    faults = ["drop:msg=Feedback1,p=0.01"]                   # lockstep: --fault specs of every run
 
     [sweep.table]               # the Markdown table printed at the end
     rows = ["controller.law"]; columns = "timing.delay_s"; figure = "cartesian_rms_mm"
