@@ -25,6 +25,7 @@ from typing import Any
 
 from delta_hil.core.node import Node, NodeContext, StopFlag, arrival
 from delta_hil.core.protocol import alive_counter, signal_wrap
+from delta_hil.core.results import ControllerResults
 from delta_hil.core.run import RunStatus
 from delta_hil.core.telemetry import CONTROLLER_TIMING, GROUPS, PLANT_GROUPS, RowStream
 from delta_hil.core.ticks import FeedbackAssembler
@@ -246,12 +247,11 @@ class ControllerNode(Node):
             self.ctx.send("PlantControl", {"Request": "disable"})
         self._send_status(FINAL_MODE.get(self.status, "fault"))
         self.rows.close()
-        self.write_results({"ticks": self.ctl.tick, "skipped_backlog": self.skipped_backlog, "fault": self.ctl.fault,
-                            "rows_error": self.rows.error, "rows_lost": self.rows.rows_lost,
-                            "reference_waits": self.ctl.reference.waits,
-                            "fault_code": self.ctl.fault_code,
-                            "stale_feedback": self.stale, "b0": list(self.ctl.b0), "law": self.ctl.law_name,
-                            "faults_injected": self.ctx.faults.events, "id_conflict": self.conflict})
+        self.write_results(ControllerResults(
+            ticks=self.ctl.tick, skipped_backlog=self.skipped_backlog, fault=self.ctl.fault, rows_error=self.rows.error,
+            rows_lost=self.rows.rows_lost, reference_waits=self.ctl.reference.waits, fault_code=self.ctl.fault_code,
+            stale_feedback=self.stale, b0=list(self.ctl.b0), law=self.ctl.law_name, faults_injected=self.ctx.faults.events,
+            id_conflict=self.conflict))
 
 
 def main(argv: Sequence[str] | None = None) -> int:

@@ -44,6 +44,7 @@ import can
 from delta_hil.core.clock import TickClock
 from delta_hil.core.node import Node, NodeContext, StopFlag, arrival
 from delta_hil.core.protocol import signal_wrap, signal_wrap_value
+from delta_hil.core.results import PlantResults
 from delta_hil.core.run import RunStatus
 from delta_hil.core.telemetry import PLANT_GROUPS, PLANT_TIMING, RowStream
 from delta_hil.core.ticks import CommandGate
@@ -338,18 +339,16 @@ class PlantNode(Node):
             time.sleep(self.status_every * self.Ts)
         wall = self.clock.elapsed()
         self.rows.close()
-        self.write_results({
-            "mode": self.mode, "ticks": int(k), "rows_error": self.rows.error, "rows_lost": self.rows.rows_lost,
-            "ticks_planned": self.ticks, "wall_s": wall, "missed_commands": self.missed,
-            "late_commands": self.late_commands, "max_constraint_drift_m": self.plant.max_drift_m,
-            "command_deadline_s": self.spec.command_deadline_s,
-            "plant_overruns": {"count": self.overrun_count, "total_s": round(self.overrun_total, 6),
-                               "max_s": round(self.overrun_max, 6), "first": [[t, round(s, 6)] for t, s in self.overruns]},
-            "watchdog": {"state": self.watchdog, "timeout_s": self.watchdog_ticks * self.Ts, "trips": self.trips,
-                         "enable_requests": self.enable_requests},
-            "faults_injected": self.ctx.faults.events, "id_conflict": self.conflict,
-            "implausible_commands": {"count": self.implausible_count, "first": self.implausible},
-        })
+        self.write_results(PlantResults(
+            mode=self.mode, ticks=int(k), rows_error=self.rows.error, rows_lost=self.rows.rows_lost,
+            ticks_planned=self.ticks, wall_s=wall, missed_commands=self.missed, late_commands=self.late_commands,
+            max_constraint_drift_m=self.plant.max_drift_m, command_deadline_s=self.spec.command_deadline_s,
+            plant_overruns={"count": self.overrun_count, "total_s": round(self.overrun_total, 6),
+                            "max_s": round(self.overrun_max, 6), "first": [[t, round(s, 6)] for t, s in self.overruns]},
+            watchdog={"state": self.watchdog, "timeout_s": self.watchdog_ticks * self.Ts, "trips": self.trips,
+                      "enable_requests": self.enable_requests},
+            faults_injected=self.ctx.faults.events, id_conflict=self.conflict,
+            implausible_commands={"count": self.implausible_count, "first": self.implausible}))
 
 
 def main(argv: Sequence[str] | None = None) -> int:

@@ -146,7 +146,7 @@ def test_debug_keeps_the_traceback_of_bad_input_too_and_passes_it_on_to_the_node
     from delta_hil.core.errors import DEBUG_ENV, InputError, UsageError
     from plant_emulator.node import PlantNode
 
-    monkeypatch.delenv(DEBUG_ENV, raising=False)
+    monkeypatch.setenv(DEBUG_ENV, "0")  # recorded as unset: the --debug below sets it, and undoing this removes it
     assert cli.main(["run", "--fault", "drop:msg=Nothing"]) == 2 and PlantNode.main(["--no-such-option"]) == 2
     with pytest.raises(InputError, match="drop:msg=Nothing"):
         cli.main(["--debug", "run", "--fault", "drop:msg=Nothing"])

@@ -34,6 +34,7 @@ from delta_hil.core.faults import WIRE_KINDS, FaultSpec
 from delta_hil.core.node import max_rss_mb
 from delta_hil.core.params import Config, dump_config, plant_config
 from delta_hil.core.protocol import Codec, alive_counter, check_config_against_dbc, frame_bits_worst_case, load_database, worst_case_bus_load
+from delta_hil.core.results import ControllerResults, NodeResults, PlantResults
 from delta_hil.core.rt import LAUNCHER_PID_ENV
 from delta_hil.core.run import RunSpec, RunStatus
 from delta_hil.core.telemetry import CONTROLLER_TIMING, PLANT_TIMING, RunRows
@@ -420,12 +421,12 @@ def _fault_report(specs, out: Path) -> dict[str, Any]:
             "logs": sorted(p.name for p in out.glob("faults-*.jsonl"))}
 
 
-def _not_in_log(recorded: Counter, *nodes: dict[str, Any]) -> dict[str, int]:
+def _not_in_log(recorded: Counter, *nodes: NodeResults) -> dict[str, int]:
     """Frames per message that the nodes put on the bus and the bus log lacks (the recorder fell behind, or the
     bus never carried them: on the emulated wire, frames queued at a node that went bus-off)."""
     sent: Counter = Counter()
     for node in nodes:
-        sent.update(node.get("rx", {}).get("sent", {}))
+        sent.update(node.rx.get("sent", {}))
     return {name: n - recorded.get(name, 0) for name, n in sorted(sent.items()) if n > recorded.get(name, 0)}
 
 
@@ -534,81 +535,81 @@ def _collect(cfg: Config, out: Path, duration: float, procs, tap: _Tap, bus_conf
              plant_overlay: dict[str, dict[str, Any]] | None = None) -> tuple[RunResult, dict[str, Any]]:
     """Merge the nodes' results into one RunResult and its report (``t_launch``: wall clock when the launch began);
     figures it draws are added to ``files``."""
-    plant, ctl = _read_json(out / "plant.json"), _read_json(out / "controller.json")
+    plant, ctl = PlantResults.read(out / "plant.json"), ControllerResults.read(out / "controller.json")
     Ts = cfg.timing.sample_time_s
     # the ticks the plant ran; without its results, what its streamed rows hold
-    rows = RunRows([out / "controller.rows", out / "plant.rows"], Ts, plant.get("ticks", int(round(duration / Ts))))
+    rows = RunRows([out / "controller.rows", out / "plant.rows"], Ts, plant.ticks if plant.ticks is not None else int(round(duration / Ts)))
     n = rows.n
     status, reason = _run_status(plant, ctl, procs, aborted)
     result = RunResult(cfg, rows, status=status, reason=reason, ended_at_s=None if status == RunStatus.COMPLETED else n * Ts, wall_s=wall,
                        plant_overlay=plant_overlay or None)
-    result.extra.update(b0=ctl.get("b0", [math.nan] * 3), max_constraint_drift_m=plant.get("max_constraint_drift_m"),
+    result.extra.update(b0=ctl.b0 if ctl.b0 is not None else [math.nan] * 3, max_constraint_drift_m=plant.max_constraint_drift_m,
                         window_s=figures_window(cfg, n * Ts))
-    report = summarise(result, mode=plant.get("mode", "unknown"))
-    unwritten(report, [d["rows_error"] for d in (plant, ctl) if d.get("rows_error")])  # a row file hit a full disk
+    report = summarise(result, mode=plant.mode or "unknown")
+    unwritten(report, [d.rows_error for d in (plant, ctl) if d.rows_error])  # a row file hit a full disk
     report["bus"] = _bus_report(tap, bus_config, choice, log_path, plant, ctl, _read_json(out / "bus_wire.json"))
     report["timing"] = _timing(rows, plant, Ts, report, t_launch, out, files)
-    report["watchdog"] = plant.get("watchdog")
-    report["id_conflict"] = {"plant": plant.get("id_conflict"), "controller": ctl.get("id_conflict")}
-    report["realtime"] = {"plant": plant.get("realtime"), "controller": ctl.get("realtime")}
-    report["memory"] = {"plant_max_rss_mb": plant.get("max_rss_mb"), "controller_max_rss_mb": ctl.get("max_rss_mb"),
+    report["watchdog"] = plant.watchdog
+    report["id_conflict"] = {"plant": plant.id_conflict, "controller": ctl.id_conflict}
+    report["realtime"] = {"plant": plant.realtime, "controller": ctl.realtime}
+    report["memory"] = {"plant_max_rss_mb": plant.max_rss_mb, "controller_max_rss_mb": ctl.max_rss_mb,
                         "launcher_max_rss_mb": max_rss_mb()}  # the launcher's before it writes the CSV and figures
-    report["controller_node"] = {"status": ctl.get("status"), "reason": ctl.get("reason"), "fault": ctl.get("fault"),
+    report["controller_node"] = {"status": ctl.status, "reason": ctl.reason if ctl.written else None, "fault": ctl.fault,
                                  "exit_status": procs["controller"].returncode if "controller" in procs else None}
     return result, report
 
 
-def _run_status(plant: dict[str, Any], ctl: dict[str, Any], procs: dict[str, subprocess.Popen],
+def _run_status(plant: PlantResults, ctl: ControllerResults, procs: dict[str, subprocess.Popen],
                 aborted: str) -> tuple[RunStatus, str]:
     """How the run ended, from the nodes' results (either may be missing), their exit statuses and the launcher's
     own reason to stop (``aborted``): the plant's word, unless the controller or the launcher knows worse."""
-    status = RunStatus(plant.get("status", "fault"))
-    reason = plant.get("reason", "")
-    if ctl.get("status") not in (None, "completed") and status == RunStatus.COMPLETED:
-        status, reason = RunStatus(ctl["status"]), f"controller: {ctl.get('reason')}"
+    status = RunStatus(plant.status or "fault")
+    reason = plant.reason
+    if ctl.status not in (None, "completed") and status == RunStatus.COMPLETED:
+        status, reason = RunStatus(ctl.status), f"controller: {ctl.reason}"
     ctl_exit = procs["controller"].returncode if "controller" in procs else None
-    if status == RunStatus.COMPLETED and (not ctl or ctl_exit not in (0, None)):  # a dead controller is never "completed"
-        status, reason = RunStatus.FAULT, (f"the controller exited with status {ctl_exit}" + ("" if ctl else " and wrote no results")
+    if status == RunStatus.COMPLETED and (not ctl.written or ctl_exit not in (0, None)):  # a dead controller is never "completed"
+        status, reason = RunStatus.FAULT, (f"the controller exited with status {ctl_exit}" + ("" if ctl.written else " and wrote no results")
                                            + "; see controller.log")
     if aborted:
         status, reason = RunStatus.ABORTED, aborted
-    if not plant:
+    if not plant.written:
         code = procs.get("plant") and procs["plant"].returncode
         status, reason = ((RunStatus.ABORTED, f"{aborted} while the plant was starting (it wrote no results)") if aborted else
                           (RunStatus.FAULT, f"the plant wrote no results (status {code}); see plant.log"))
     return status, reason
 
 
-def _timing(rows: RunRows, plant: dict[str, Any], Ts: float, report: dict[str, Any], t_launch: float, out: Path,
+def _timing(rows: RunRows, plant: PlantResults, Ts: float, report: dict[str, Any], t_launch: float, out: Path,
             files: list[Path]) -> dict[str, Any]:
     """report.json's ``timing``: misses and their causes, lateness, latencies, start-up; ``timing.png`` in real time."""
     n = rows.n
-    timing: dict[str, Any] = {"ticks": n, "missed_commands": plant.get("missed_commands"),
-                              "late_commands": plant.get("late_commands"),
-                              "realtime_factor": round(n * Ts / plant["wall_s"], 3) if plant.get("wall_s") else None,
+    timing: dict[str, Any] = {"ticks": n, "missed_commands": plant.missed_commands,
+                              "late_commands": plant.late_commands,
+                              "realtime_factor": round(n * Ts / plant.wall_s, 3) if plant.wall_s else None,
                               "startup_s": None}
     if "t_feedback" not in rows.groups:
         return timing
-    acc = Attribution(n, float(plant.get("command_deadline_s", Ts)))
+    acc = Attribution(n, float(plant.command_deadline_s if plant.command_deadline_s is not None else Ts))
     for part in rows.chunks():
         acc.add(part.k0, {name: part[name] for name in (*PLANT_TIMING, *CONTROLLER_TIMING) if name in part.data})
         if timing["startup_s"] is None and part.n and math.isfinite(part["t_feedback"][0, 0]):
             timing["startup_s"] = round(float(part["t_feedback"][0, 0]) - t_launch, 3)
     timing["tick_lateness_us"] = acc.parts["lateness"].summary_us() if report["mode"] == "realtime" else None
     timing["feedback_to_command_us"] = acc.parts["latency"].summary_us()
-    timing.update(acc.result(plant.get("plant_overruns")))
+    timing.update(acc.result(plant.plant_overruns))
     if report["mode"] == "realtime" and n:
-        overruns = [t for t, _ in plant.get("plant_overruns", {}).get("first", [])]
+        overruns = [t for t, _ in (plant.plant_overruns or {}).get("first", [])]
         try:
             files.append(plot_timing(out / "timing.png", acc, Ts, overruns,
-                                     f"{report['status']}: {plant.get('missed_commands', 0)} missed commands"))
+                                     f"{report['status']}: {plant.missed_commands or 0} missed commands"))
         except Exception as exc:  # a figure must not lose the run's report
             timing["plot_error"] = str(exc)
     return timing
 
 
-def _bus_report(tap: _Tap, bus_config: dict[str, Any], choice: str, log_path: Path, plant: dict[str, Any],
-                ctl: dict[str, Any], wire: dict[str, Any]) -> dict[str, Any]:
+def _bus_report(tap: _Tap, bus_config: dict[str, Any], choice: str, log_path: Path, plant: PlantResults,
+                ctl: ControllerResults, wire: dict[str, Any]) -> dict[str, Any]:
     """report.json's ``bus``: the recorder's counts and load, what each node rejected and its interface reported,
     the frames the log lacks; with the emulated wire (``wire``: its bus_wire.json), the wire's own figures."""
     seconds = (tap.last - tap.first) if tap.first and tap.last else 0.0
@@ -616,14 +617,14 @@ def _bus_report(tap: _Tap, bus_config: dict[str, Any], choice: str, log_path: Pa
     bus = {
         "interface": bus_config.get("interface"), "channel": str(bus_config.get("channel")), "choice": choice,
         "frames": dict(tap.frames), "log": log_path.name,
-        "e2e_errors": sum(int(side.get("rx", {}).get("rejected", {}).get(r, 0)) for side in (plant, ctl) for r in ("crc", "counter")),
-        "rejected": {"plant": plant.get("rx", {}).get("rejected", {}), "controller": ctl.get("rx", {}).get("rejected", {})},
+        "e2e_errors": sum(int(side.rejected.get(r, 0)) for side in (plant, ctl) for r in ("crc", "counter")),
+        "rejected": {"plant": plant.rejected, "controller": ctl.rejected},
         # at the bus's bitrate (the DBC's 1 Mbit/s when the interface was given none)
         "load_pct": round(100.0 * tap.bits / (seconds * load_bitrate), 2) if seconds > 0 else None,
         "load_bitrate": load_bitrate,
         "not_in_log": _not_in_log(tap.frames, plant, ctl),
         # what each node's interface said: failed sends by kind, error frames by class, its last error state
-        "health": {name: {k: side.get("bus", {}).get(k) for k in ("tx_errors", "tx_retries", "rx_errors", "error_frames", "state",
+        "health": {name: {k: side.bus.get(k) for k in ("tx_errors", "tx_retries", "rx_errors", "error_frames", "state",
                                                                      "first_events")}
                    for name, side in (("plant", plant), ("controller", ctl))},
     }

@@ -12,7 +12,6 @@ from __future__ import annotations
 
 import argparse
 import errno
-import json
 import os
 import resource
 import signal
@@ -32,6 +31,7 @@ from .faults import FaultInjector
 from .files import write_atomic
 from .params import Config, load_config
 from .protocol import Codec, check_config_against_dbc, load_database, senders
+from .results import NodeResults
 from .rt import RealtimeSetup, enter_realtime, leave_realtime, stop_with_launcher
 from .run import RunSpec, RunStatus, add_run_options, spec_from_args
 from .wire import ERR
@@ -323,13 +323,14 @@ class NodeContext:
             os.kill(os.getpid(), signal.SIGKILL)
         time.sleep(seconds)
 
-    def write_json(self, name: str, data: dict[str, Any]) -> None:
-        """Write this node's result file, adding the bus it used and its receive statistics."""
-        data = {**data, "bus": {"choice": self.bus_choice, **{k: str(v) for k, v in self.bus_config.items()},
-                                "last_error": self.last_bus_error, **self.health.as_dict()},
-                "rx": self.codec.stats.as_dict()}
+    def write_results(self, results: NodeResults) -> None:
+        """Write this node's results file (``<node>.json``), adding the bus it used and its receive statistics."""
+        results.bus = {"choice": self.bus_choice, **{k: str(v) for k, v in self.bus_config.items()},
+                       "last_error": self.last_bus_error, **self.health.as_dict()}
+        results.rx = self.codec.stats.as_dict()
+        name = f"{self.node}.json"
         try:
-            write_atomic(self.out / name, json.dumps(data, indent=2) + "\n")
+            write_atomic(self.out / name, results.to_json())
         except OSError as exc:  # a full disk: the launcher reports the missing file; this node says why, once
             print(f"{self.node}: error: {name} could not be written ({exc.strerror or exc})", file=sys.stderr, flush=True)
 
@@ -393,11 +394,12 @@ class Node:
         if self.status == RunStatus.COMPLETED:
             self.status, self.reason = status, reason
 
-    def write_results(self, data: dict[str, Any]) -> None:
-        """``<node>.json``: status, reason, what the node adds, the bus and the receive statistics."""
-        self.ctx.write_json(f"{self.ctx.node}.json", {"status": str(self.status), "reason": self.reason,
-                                                      "realtime": self.realtime_setup.as_dict(),
-                                                      "max_rss_mb": max_rss_mb(), **data})
+    def write_results(self, results: NodeResults) -> None:
+        """``<node>.json``: status, reason, what the node adds (its own :class:`NodeResults`), the bus and the
+        receive statistics."""
+        results.status, results.reason = str(self.status), self.reason
+        results.realtime, results.max_rss_mb = self.realtime_setup.as_dict(), max_rss_mb()
+        self.ctx.write_results(results)
 
     @classmethod
     def main(cls, argv: Sequence[str] | None = None) -> int:
