@@ -335,6 +335,31 @@ def _signal(root: Path, sig: signal.Signals, after_s: float) -> str:
     return f"exit {proc.returncode}, {folder}" + (f"; stderr: {err[-1]}" if err else "")
 
 
+def _refused(root: Path, argv: list[str], files: dict[str, str] | None = None, bus: bool = False) -> str:
+    """A command given bad input: its exit status, the line it printed, and whether its --out folder was left.
+    ``files`` are written under ``root`` first ({name: text}; "{root}" in argv names that folder); ``bus``: a bus
+    process already serves the channel "{bus}"."""
+    for name, text in (files or {}).items():
+        (root / name).write_bytes(text.encode() if not text.startswith("BOM") else b"\xef\xbb\xbf" + text[3:].encode())
+    name, proc = f"run-busy-{os.getpid()}", None  # run-*: a channel a run would start its own wire on
+    argv = [a.replace("{root}", str(root)).replace("{bus}", name) for a in argv]
+    out = Path(argv[argv.index("--out") + 1])
+    shutil.rmtree(out, ignore_errors=True)
+    if bus:
+        proc = _bus_process(name)
+    err = io.StringIO()
+    try:
+        with contextlib.redirect_stdout(io.StringIO()), contextlib.redirect_stderr(err):
+            code = delta_hil(argv)
+    finally:
+        if proc is not None:
+            proc.terminate()
+            proc.wait(timeout=10)
+    lines = err.getvalue().strip().splitlines()
+    return (f"exit {code}, {len(lines)} line{'s' if len(lines) != 1 else ''}: {lines[-1][:160] if lines else ''}; "
+            f"{'a folder left' if out.exists() else 'no folder'}")
+
+
 def hostile_table(root: Path) -> None:
     root.mkdir(parents=True, exist_ok=True)
     cases: list[tuple[str, Callable[[], str]]] = [
@@ -357,6 +382,25 @@ def hostile_table(root: Path) -> None:
         ("run: Ctrl-C 1.0 s after the launch", lambda: _signal(root, signal.SIGINT, 1.0)),
         ("run: SIGTERM 0.3 s after the launch", lambda: _signal(root, signal.SIGTERM, 0.3)),
         ("run: SIGTERM 1.0 s after the launch", lambda: _signal(root, signal.SIGTERM, 1.0)),
+        ("run: its own emulated bus on a channel another bus serves",
+         lambda: _refused(root, ["run", "--bus", "emulated", "-c", "{bus}", "--duration", "1", "--out", "{root}/busy"], bus=True)),
+        ("run: `--bitrate -5` / `--bitrate 0`", lambda: " / ".join(
+            _refused(root, ["run", "--bus", "emulated", "--bitrate", b, "--duration", "1", "--out", "{root}/br"]) for b in ("-5", "0"))),
+        ("run: a configuration with a UTF-8 byte-order mark",
+         lambda: _refused(root, ["run", "--config", "{root}/bom.toml", "--duration", "1", "--out", "{root}/bom"],
+                          {"bom.toml": 'BOM[controller]\nlaw = "pd"\n'})),
+        ("sweep: a fault spec that does not parse",
+         lambda: _refused(root, ["sweep", "{root}/f.toml", "--out", "{root}/sw", "--no-progress"],
+                          {"f.toml": '[sweep]\nkind = "lockstep"\nfaults = ["drop:msg=Nope,p=0.1"]\n[axes]\n"timing.delay_s" = [0.0]\n'})),
+        ("sweep: a grid of 10^9 points", lambda: _refused(root, ["sweep", "{root}/g.toml", "--out", "{root}/sw", "--no-progress"],
+                                                          {"g.toml": '[axes]\n"predictor.omega_c" = { range = [0, 1, 1e-9] }\n'})),
+        ("sweep: a range bound of nan", lambda: _refused(root, ["sweep", "{root}/n.toml", "--out", "{root}/sw", "--no-progress"],
+                                                         {"n.toml": '[axes]\n"predictor.omega_c" = { range = [1, nan, 1] }\n'})),
+        ("sweep: `--scheduler garbage://x`",
+         lambda: _refused(root, ["sweep", "{root}/ok.toml", "--out", "{root}/sw", "--no-progress", "--scheduler", "garbage://x"],
+                          {"ok.toml": '[axes]\n"timing.delay_s" = [0.0]\n'})),
+        ("sweep: a bad law on an axis", lambda: _refused(root, ["sweep", "{root}/l.toml", "--out", "{root}/sw", "--no-progress"],
+                                                         {"l.toml": '[axes]\n"controller.law" = [1]\n'})),
     ]
     print("| hostile input | what it ended as |")
     print("|---|---|")

@@ -388,6 +388,14 @@ def _raw(name: str) -> "socket.socket":
     return sock
 
 
+def _greeted(name: str) -> "socket.socket":
+    """A hand-speaking connection (:func:`_raw`) that said hello as node ``raw`` and was welcomed."""
+    sock = _raw(name)
+    sock.send(b'H{"node": "raw"}')
+    assert sock.recv(8192)[:1] == b"W"
+    return sock
+
+
 def _transmit(t: float, can_id: int, flags: int = 0, dlc: int = 8, sent: float = 0.0) -> bytes:
     from delta_hil.core.hub import SENT, record
     return record(b"T", t, can_id, flags, dlc, bytes(dlc)) + SENT.pack(sent)
@@ -424,9 +432,7 @@ def test_a_client_that_breaks_the_protocol_is_told_why_and_closed_and_the_bus_se
 def test_after_its_hello_a_short_packet_or_a_second_hello_closes_only_that_connection(bus_name):
     for extra, why in ((b"T" + bytes(5), "a transmit packet of 6 bytes"), (b'H{"node": "again"}', "a second hello"),
                        (b"FF", "a sync packet of 2 bytes")):
-        sock = _raw(bus_name)
-        sock.send(b'H{"node": "raw"}')
-        assert sock.recv(8192)[:1] == b"W"
+        sock = _greeted(bus_name)
         sock.send(extra)
         reply = sock.recv(8192)
         assert reply[:1] == b"E" and why in reply.decode(), reply
@@ -436,9 +442,7 @@ def test_after_its_hello_a_short_packet_or_a_second_hello_closes_only_that_conne
 
 def test_a_sync_packet_is_answered_after_the_records_the_bus_had_for_the_client(bus_name):
     from delta_hil.core.hub import RECORD, SYNC
-    sock = _raw(bus_name)
-    sock.send(b'H{"node": "raw"}')
-    assert sock.recv(8192)[:1] == b"W"
+    sock = _greeted(bus_name)
     peer = can.Bus(interface="emulated", channel=bus_name, node="peer")
     try:
         sock.send(_transmit(0.0, 0x123) + _transmit(0.0, 0x124))
@@ -459,9 +463,7 @@ def test_frames_the_wire_cannot_carry_are_refused_and_counted_and_the_client_sta
     proc = _start_bus(name, "--mode", "virtual", "--report", str(report))
     try:
         peer = can.Bus(interface="emulated", channel=name, node="peer")
-        sock = _raw(name)
-        sock.send(b'H{"node": "raw"}')
-        assert sock.recv(8192)[:1] == b"W"
+        sock = _greeted(name)
         from delta_hil.core.hub import RECORD
         bad = [_transmit(0.0, 0x18FF50E5), _transmit(math.nan, 0x100), _transmit(math.inf, 0x100),
                _transmit(-1.0, 0x100), _transmit(0.0, 0x100, dlc=9)]
@@ -524,9 +526,7 @@ def test_a_client_that_never_reads_does_not_stall_the_bus_it_loses_frames_counte
 
 
 def test_a_send_time_from_another_clock_is_replaced_by_the_bus_reading_time(bus_name):
-    sock = _raw(bus_name)
-    sock.send(b'H{"node": "raw"}')
-    assert sock.recv(8192)[:1] == b"W"
+    sock = _greeted(bus_name)
     peer = can.Bus(interface="emulated", channel=bus_name, node="peer")
     try:
         before = time.time()
