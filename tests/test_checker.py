@@ -53,7 +53,8 @@ def checks_of(frames, **opt):
 def test_a_clean_conversation_passes():
     report, c = checks_of(conversation())
     assert report.passed, report.table()
-    assert c["cycle Feedback1"].status == "pass" and c["command answers"].status == "pass"
+    assert c["cycle Feedback1"].status == "pass"
+    assert c["command answers"].status == "pass"
 
 
 @pytest.mark.parametrize("defect, check, words", [
@@ -101,7 +102,8 @@ def test_each_violation_is_detected_and_named(defect, check, words):
         frames.append(f)
     report, c = checks_of(frames)
     assert not report.passed
-    assert c[check].status == "fail" and words in c[check].detail, c[check]
+    assert c[check].status == "fail", c[check]
+    assert words in c[check].detail, c[check]
 
 
 @pytest.mark.hil
@@ -115,7 +117,8 @@ def test_our_own_runs_pass_the_passive_check_in_both_modes(tmp_path, capsys):
         assert main(["check", "--log", str(out / "bus.blf"), "--no-timing", "--json", str(out / "check.json")]) == 0, \
             capsys.readouterr().out
         result = json.loads((out / "check.json").read_text())
-        assert result["passed"] and result["frames"] > 6000
+        assert result["passed"]
+        assert result["frames"] > 6000
         # with timing on, a real-time log's cycles are judged (whatever the verdict), a lockstep log's are not
         main(["check", "--log", str(out / "bus.blf"), "--json", str(out / "timed.json")])
         judged = {c["name"]: c["status"] for c in json.loads((out / "timed.json").read_text())["checks"]}
@@ -200,7 +203,9 @@ def test_check_usage_errors_exit_2(capsys, tmp_path):
     assert main(["check", "--node", "plant", "--hold-volts", "5", "--bus", "loopback", "-c", "239.255.74.1:45440",
                  "--json", str(tmp_path / "x.json")]) == 2
     err = capsys.readouterr().err
-    assert "exactly one of" in err and "does not exist" in err and "+-2 V" in err
+    assert "exactly one of" in err
+    assert "does not exist" in err
+    assert "+-2 V" in err
 
 
 @pytest.mark.hil
@@ -210,7 +215,8 @@ def test_an_empty_unreadable_or_cut_log_and_a_silent_bus_fail(tmp_path):
     garbage.write_text("not\na log\n")
     assert main(["check", "--log", str(garbage), "--json", str(tmp_path / "g.json")]) == 1
     g = json.loads((tmp_path / "g.json").read_text())
-    assert not g["passed"] and g["frames"] == 0
+    assert not g["passed"]
+    assert g["frames"] == 0
     assert main(["check", "--listen", "1", "--bus", "loopback", "-c", "239.255.74.1:45441", "--json", str(tmp_path / "s.json")]) == 1
     assert json.loads((tmp_path / "s.json").read_text())["frames"] == 0
     out = tmp_path / "run"  # a whole run passes; the same log cut before its final status frames does not
@@ -224,7 +230,8 @@ def test_an_empty_unreadable_or_cut_log_and_a_silent_bus_fail(tmp_path):
         assert main(["check", "--log", str(log), "--no-timing", "--json", str(tmp_path / "c.json")]) == code
         complete = {c["name"]: c for c in json.loads((tmp_path / "c.json").read_text())["checks"]}["complete log"]
         assert complete["status"] == ("pass" if code == 0 else "fail")
-    assert "incomplete log" in complete["detail"] and "running" in complete["detail"]
+    assert "incomplete log" in complete["detail"]
+    assert "running" in complete["detail"]
 
 
 def test_plant_status_simtime_is_unwrapped_across_its_4_66_hour_wrap_and_a_real_step_back_still_fails():
@@ -245,7 +252,8 @@ def test_plant_status_simtime_is_unwrapped_across_its_4_66_hour_wrap_and_a_real_
     _, c = checks_of(frames, timing=False)
     assert c["status modes"].status == "pass", c["status modes"].detail
     _, c = checks_of(frames + [status(0.7, 0.05)], timing=False)
-    assert c["status modes"].status == "fail" and "goes backwards" in c["status modes"].detail
+    assert c["status modes"].status == "fail"
+    assert "goes backwards" in c["status modes"].detail
 
 
 def _log(path, frames):
@@ -265,13 +273,16 @@ def test_check_json_to_stdout_and_junit_for_ci(tmp_path, capsys, defect):
     code = main(["check", "--log", str(log), "--no-timing", "--json", "-", "--junit", str(tmp_path / "junit.xml")])
     out, err = capsys.readouterr()
     result = json.loads(out)
-    assert code == (0 if defect is None else 1) and result["passed"] == (defect is None) and "verdict" in err
+    assert code == (0 if defect is None else 1)
+    assert result["passed"] == (defect is None)
+    assert "verdict" in err
     suite = ET.parse(tmp_path / "junit.xml").getroot()
     cases = {c.get("name"): c for c in suite.iter("testcase")}
     assert set(cases) == {c["name"] for c in result["checks"]} | {"traffic"}
     failed = {name for name, c in cases.items() if c.find("failure") is not None}
     assert failed == {c["name"] for c in result["checks"] if c["status"] == "fail"} == (set() if defect is None else {"alive counters"})
-    assert int(suite.get("failures")) == len(failed) and int(suite.get("tests")) == len(cases)
+    assert int(suite.get("failures")) == len(failed)
+    assert int(suite.get("tests")) == len(cases)
     assert int(suite.get("skipped")) == sum(c["status"] == "skip" for c in result["checks"])
     if defect is not None:
         assert "skipped" in cases["alive counters"].find("failure").get("message")
@@ -284,7 +295,9 @@ def test_version_names_the_package_and_the_protocol(capsys):
         main(["--version"])
     assert done.value.code == 0
     out = capsys.readouterr().out.strip()
-    assert out.startswith("delta-hil ") and out.endswith(f"({load_database().version})") and "protocol" in out
+    assert out.startswith("delta-hil ")
+    assert out.endswith(f"({load_database().version})")
+    assert "protocol" in out
 
 
 @pytest.mark.parametrize("after_fb2_us, status", [(700, "pass"), (850, "fail")])
@@ -335,9 +348,11 @@ def test_the_passive_checker_does_not_grow_with_the_log():
     checker.feed_all(_stream(4_000, 12_000, plant, ctl))
     after_16s = tracemalloc.get_traced_memory()[0]
     tracemalloc.stop()
-    assert checker.frames == 48_000 and after_16s - after_4s < 300_000, (after_4s, after_16s)
+    assert checker.frames == 48_000, (after_4s, after_16s)
+    assert after_16s - after_4s < 300_000, (after_4s, after_16s)
     c = {x.name: x for x in checker.report().checks}
-    assert c["command answers"].figures["answered"] == 16_000 and c["cycle Feedback1"].figures["frames"] == 16_000
+    assert c["command answers"].figures["answered"] == 16_000
+    assert c["cycle Feedback1"].figures["frames"] == 16_000
 
 
 def test_the_range_check_skips_only_signals_whose_every_raw_value_is_in_range():

@@ -20,7 +20,8 @@ def run(**controller) -> dict:
 
 def test_paper_settings_meet_the_targets():
     rep = run(law="gpi-smith")
-    assert rep["status"] == "completed" and rep["ticks"] == 15000
+    assert rep["status"] == "completed"
+    assert rep["ticks"] == 15000
     tr = rep["tracking"]
     assert tr["window_s"] == [5.0, 15.0]
     assert max(tr["joint_rms_deg"]) <= 0.6
@@ -32,9 +33,11 @@ def test_paper_settings_meet_the_targets():
 def test_preview_and_effective_b0_meet_the_targets():
     rep = run(law="gpi-smith", preview=True, b0="effective")
     tr = rep["tracking"]
-    assert max(tr["joint_rms_deg"]) <= 0.2 and tr["cartesian_rms_mm"] <= 1.0
+    assert max(tr["joint_rms_deg"]) <= 0.2
+    assert tr["cartesian_rms_mm"] <= 1.0
     # regression margin below the target: with the predictor disabled this run gives 0.99 mm / 0.17 deg
-    assert tr["cartesian_rms_mm"] <= 0.6 and max(tr["joint_rms_deg"]) <= 0.1
+    assert tr["cartesian_rms_mm"] <= 0.6
+    assert max(tr["joint_rms_deg"]) <= 0.1
 
 
 def test_the_predictor_matters(monkeypatch):
@@ -53,7 +56,8 @@ def test_the_predictor_matters(monkeypatch):
 def test_an_unstable_run_ends_diverged_not_with_an_exception():
     rep = run(law="gpi-smith", delay_s=0.1)
     assert rep["status"] == "diverged"
-    assert 0 < rep["ended_at_s"] < 15 and rep["reason"]
+    assert 0 < rep["ended_at_s"] < 15
+    assert rep["reason"]
     assert rep["ticks"] < 15000
 
 
@@ -66,11 +70,13 @@ def test_nan_or_missing_feedback_latches_a_zero_volt_fault():
     assert ctl.step([0.0, math.nan, 0.0]) == (0, 0, 0)
     assert "non-finite" in ctl.fault
     assert ctl.step(list(plant.theta)) == (0, 0, 0)  # latched
-    assert all(np.isfinite(ctl.v_cmd)) and ctl.v_applied == (0.0, 0.0, 0.0)
+    assert all(np.isfinite(ctl.v_cmd))
+    assert ctl.v_applied == (0.0, 0.0, 0.0)
     ctl.reset()
     assert ctl.fault is None
     ctl.step_counts(plant.counts)
-    assert ctl.step_counts(None) == (0, 0, 0) and "missing" in ctl.fault
+    assert ctl.step_counts(None) == (0, 0, 0)
+    assert "missing" in ctl.fault
 
 
 def test_observer_is_fed_the_limited_command_the_plant_applies():
@@ -100,10 +106,16 @@ def test_sim_command_writes_the_run_folder(tmp_path, capsys):
     rep = json.loads((out / "report.json").read_text())
     for key in ("status", "mode", "controller", "delay_ms", "duration_s", "ticks", "wall_s", "tracking", "voltage"):
         assert key in rep
-    assert rep["controller"] == "adrc" and rep["delay_ms"] == 5 and rep["ticks"] == 2000
-    assert len(rep["tracking"]["joint_rms_deg"]) == 3 and len(rep["voltage"]["max_abs_v"]) == 3
+    assert rep["controller"] == "adrc"
+    assert rep["delay_ms"] == 5
+    assert rep["ticks"] == 2000
+    assert len(rep["tracking"]["joint_rms_deg"]) == 3
+    assert len(rep["voltage"]["max_abs_v"]) == 3
     header = (out / "telemetry.csv").read_text().splitlines()[0].split(",")
-    assert header[0] == "t_s" and "theta_ref_1_deg" in header and "psi_pred_3_rad_s2" in header and "p_true_z_mm" in header
+    assert header[0] == "t_s"
+    assert "theta_ref_1_deg" in header
+    assert "psi_pred_3_rad_s2" in header
+    assert "p_true_z_mm" in header
     assert len((out / "telemetry.csv").read_text().splitlines()) == 2001
     for fig in ("fig4_cartesian", "fig5_joints", "fig6_voltages", "fig7_disturbance"):
         assert (out / f"{fig}.png").stat().st_size > 10_000
@@ -121,7 +133,9 @@ def test_sim_command_writes_the_run_folder(tmp_path, capsys):
 def test_bad_command_lines_give_one_line_and_exit_2(argv, words, capsys):
     assert main(argv) == 2
     err = capsys.readouterr().err.strip()
-    assert words in err and "\n" not in err and "Traceback" not in err
+    assert words in err
+    assert "\n" not in err
+    assert "Traceback" not in err
 
 
 def test_every_time_plot_marks_the_trips_a_conflict_and_an_early_end():
@@ -130,7 +144,8 @@ def test_every_time_plot_marks_the_trips_a_conflict_and_an_early_end():
               "id_conflict": {"plant": {"at_s": 1.5, "reason": "x"}, "controller": None}}
     assert run_events(report) == [(1.02, "watchdog trip"), (2.5, "watchdog trip"), (1.5, "ID conflict")]  # went on to its end
     stopped = {"status": "aborted", "ended_at_s": 0.8, "duration_s": 3.0}
-    assert run_events(stopped) == [(0.8, "aborted")] and run_events({"status": "completed"}) == []
+    assert run_events(stopped) == [(0.8, "aborted")]
+    assert run_events({"status": "completed"}) == []
 
 
 def _run_with_joint1_counter_held_from(cfg: Config, frozen_at: int, ticks: int) -> tuple[Controller, int | None]:
@@ -154,8 +169,11 @@ def test_a_stuck_encoder_is_the_controllers_fault_no_sooner_than_its_time_and_so
     the counter stopped (before that the joint moved), and it trips well before the arm is far off."""
     cfg = Config()
     ctl, k = _run_with_joint1_counter_held_from(cfg, 1600, 3000)
-    assert k is not None and ctl.fault_code == "encoder_stuck" and ctl.fault.startswith("joint 1 did not move")
-    assert 1600 + ctl.d + 100 - 1 <= k <= 1600 + 300 and ctl.codes == (0, 0, 0)
+    assert k is not None
+    assert ctl.fault_code == "encoder_stuck"
+    assert ctl.fault.startswith("joint 1 did not move")
+    assert 1600 + ctl.d + 100 - 1 <= k <= 1600 + 300
+    assert ctl.codes == (0, 0, 0)
     off, k_off = _run_with_joint1_counter_held_from(cfg.replace(safety={"stuck_time_s": 0.0}), 1600, 3000)
     assert off.fault_code != "encoder_stuck"  # the check, and only the check, named it
 
@@ -181,4 +199,5 @@ def test_sim_json_to_stdout_is_the_report_it_wrote(tmp_path, capsys):
     out = tmp_path / "sim"
     assert main(["sim", "--duration", "0.3", "--out", str(out), "--no-plots", "--json", "-"]) == 0
     printed = json.loads(capsys.readouterr().out)
-    assert printed == json.loads((out / "report.json").read_text()) and printed["ticks"] == 300
+    assert printed == json.loads((out / "report.json").read_text())
+    assert printed["ticks"] == 300

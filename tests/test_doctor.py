@@ -19,7 +19,8 @@ def _can(bitrate=1_000_000, restart_ms=100, txqlen=100, state="ERROR-ACTIVE", up
 
 def test_a_rig_ready_link_is_all_ok():
     found = diagnose(_can(), load_database())
-    assert [f.level for f in found] == ["ok"] * len(found) and len(found) == 4
+    assert [f.level for f in found] == ["ok"] * len(found)
+    assert len(found) == 4
 
 
 def test_the_mistakes_users_make_are_named_with_their_fix():
@@ -27,14 +28,23 @@ def test_the_mistakes_users_make_are_named_with_their_fix():
     load_250k, _ = worst_case_bus_load(db, 250_000)
     found = diagnose(_can(bitrate=250_000, restart_ms=0, txqlen=10, state="ERROR-PASSIVE", tx=128), db)
     by = {f.what.split()[0]: f for f in found}
-    assert by["bitrate"].level == "fail" and f"{load_250k:.0f} %" in by["bitrate"].what and "bitrate 1000000" in by["bitrate"].fix
-    assert by["txqueuelen"].level == "warn" and "ENOBUFS" in by["txqueuelen"].what and "txqueuelen 100" in by["txqueuelen"].fix
-    assert by["restart-ms"].level == "warn" and "restart-ms 100" in by["restart-ms"].fix
-    assert by["state"].level == "warn" and "tx 128" in by["state"].what and "terminated" in by["state"].fix
+    assert by["bitrate"].level == "fail"
+    assert f"{load_250k:.0f} %" in by["bitrate"].what
+    assert "bitrate 1000000" in by["bitrate"].fix
+    assert by["txqueuelen"].level == "warn"
+    assert "ENOBUFS" in by["txqueuelen"].what
+    assert "txqueuelen 100" in by["txqueuelen"].fix
+    assert by["restart-ms"].level == "warn"
+    assert "restart-ms 100" in by["restart-ms"].fix
+    assert by["state"].level == "warn"
+    assert "tx 128" in by["state"].what
+    assert "terminated" in by["state"].fix
     off = {f.what.split()[0]: f for f in diagnose(_can(state="BUS-OFF", up=True), db)}
-    assert off["state"].level == "fail" and off["state"].fix.endswith("type can restart")
+    assert off["state"].level == "fail"
+    assert off["state"].fix.endswith("type can restart")
     down = {f.what.split()[-1]: f for f in diagnose(_can(up=False), db)}
-    assert down["down"].level == "fail" and "up type can bitrate 1000000" in down["down"].fix
+    assert down["down"].level == "fail"
+    assert "up type can bitrate 1000000" in down["down"].fix
 
 
 def test_a_500k_bus_is_a_warning_and_a_vcan_says_it_has_no_wire():
@@ -43,14 +53,18 @@ def test_a_500k_bus_is_a_warning_and_a_vcan_says_it_has_no_wire():
     assert half["bitrate"].level == "warn"  # 86 %: it carries the frames but they wait for the bus
     vcan = diagnose({"ifname": "vcan0", "flags": ["NOARP", "UP", "LOWER_UP"], "operstate": "UNKNOWN", "txqlen": 1000,
                      "link_type": "none", "linkinfo": {"info_kind": "vcan"}}, db)
-    assert vcan[0].level == "warn" and "no wire" in vcan[0].what and all(f.level != "fail" for f in vcan)
+    assert vcan[0].level == "warn"
+    assert "no wire" in vcan[0].what
+    assert all(f.level != "fail" for f in vcan)
 
 
 def test_doctor_refuses_what_it_cannot_read_with_one_line(capsys):
     assert main(["doctor", "-c", "no-such-if0"]) == 2
     assert main(["doctor", "-i", "pcan", "-c", "PCAN_USBBUS1"]) == 2
     err = capsys.readouterr().err
-    assert "no network interface 'no-such-if0'" in err and "SocketCAN links only" in err and "Traceback" not in err
+    assert "no network interface 'no-such-if0'" in err
+    assert "SocketCAN links only" in err
+    assert "Traceback" not in err
 
 
 @pytest.mark.skipif(shutil.which("ip") is None, reason="no ip command (iproute2)")
@@ -67,5 +81,7 @@ def test_doctor_json_on_stdout_says_what_the_lines_say(capsys):
     lines = capsys.readouterr().out
     assert main(["doctor", "-c", "lo", "--json", "-"]) == 1
     result = json.loads(capsys.readouterr().out)
-    assert result["channel"] == "lo" and result["ready"] is False
-    assert [f["level"] for f in result["findings"]] and all(f["what"] in lines for f in result["findings"])
+    assert result["channel"] == "lo"
+    assert result["ready"] is False
+    assert [f["level"] for f in result["findings"]]
+    assert all(f["what"] in lines for f in result["findings"])

@@ -66,15 +66,19 @@ def test_friction_shape():
 
 def test_amplifier_rails():
     amp = Amplifier()
-    assert amp(3.0) == 3.0 and amp(12.0) == 10.0 and amp(-12.0) == -10.0
+    assert amp(3.0) == 3.0
+    assert amp(12.0) == 10.0
+    assert amp(-12.0) == -10.0
 
 
 def test_dac_codes():
     dac = DAC(DAQParams())
     assert dac.lsb == pytest.approx(1.2207e-3, rel=1e-4)
     assert (dac.lo, dac.hi) == (-8192, 8191)
-    assert dac.volts(-8192) == -10.0 and dac.volts(8191) == pytest.approx(10 - dac.lsb)
-    assert dac.code(1.0) == 819 and dac.code(-1.0) == -819
+    assert dac.volts(-8192) == -10.0
+    assert dac.volts(8191) == pytest.approx(10 - dac.lsb)
+    assert dac.code(1.0) == 819
+    assert dac.code(-1.0) == -819
     for bad in (8192, -8193, 1.5, "3"):
         with pytest.raises(ValueError, match="DAC code"):
             dac.check(bad)
@@ -89,7 +93,8 @@ def test_encoder_counts_and_wrap():
     assert enc.count(0.0, 0.0) == 0
     assert enc.count(10 * q, 0.0) == 10
     assert enc.count(-q, 0.0) == 2**24 - 1  # 24-bit two's complement wrap
-    assert enc.unwrap(2**24 - 1, 0) == -1 and enc.unwrap(3, 2**24 - 2) == 2**24 + 3
+    assert enc.unwrap(2**24 - 1, 0) == -1
+    assert enc.unwrap(3, 2**24 - 2) == 2**24 + 3
     assert enc.angle(enc.unwrap(enc.count(-0.3, 0.1), 0), 0.1) == pytest.approx(-0.3, abs=q / 2)
     motor = Encoder(DAQParams(encoder_location="motor", decoding=2, encoder_lines=500), gear_ratio=16)
     assert motor.count(2 * math.pi, 0.0) == 16 * 1000
@@ -139,8 +144,10 @@ def test_true_state_snapshot():
     plant = Plant()
     plant.step_codes((100, 100, 100))
     s = plant.state()
-    assert s.tick == 1 and s.t == pytest.approx(1e-3)
-    assert len(s.fifo) == 10 and s.fifo[-1] == (100, 100, 100)
+    assert s.tick == 1
+    assert s.t == pytest.approx(1e-3)
+    assert len(s.fifo) == 10
+    assert s.fifo[-1] == (100, 100, 100)
     assert s.constraint_drift_m < 1e-9
     assert s.p == pytest.approx(tuple(np.array(plant.geometry.fk(s.theta))))
     assert s.theta == pytest.approx(tuple(inverse_kinematics(s.p)), abs=1e-9)
@@ -149,7 +156,8 @@ def test_true_state_snapshot():
 def test_without_input_delay_the_command_acts_in_its_own_sample():
     plant = Plant(Config().replace(timing={"delay_s": 0.0}))
     plant.step_codes((4000, -4000, 2000))
-    assert plant.codes_applied == (4000, -4000, 2000) and plant.state().fifo == ()
+    assert plant.codes_applied == (4000, -4000, 2000)
+    assert plant.state().fifo == ()
 
 
 @pytest.mark.parametrize("joint", [0, 1, 2])
@@ -169,4 +177,5 @@ def test_a_positive_volt_raises_its_joint_and_counts_its_counter_up_as_docs_prot
         for _ in range(60):
             plant.step_volts(volts)
         end[v] = (plant.theta[joint], plant.counts[joint])
-    assert end[2.0][0] > end[0.0][0] + 0.01 and end[2.0][1] > end[0.0][1] + 10
+    assert end[2.0][0] > end[0.0][0] + 0.01
+    assert end[2.0][1] > end[0.0][1] + 10

@@ -56,7 +56,9 @@ def test_frames_arrive_at_their_end_of_frame_with_its_timestamp(bus_name):
             a.send(_frame(0x100 + k))
             got = b.recv(2.0)
             now = time.time()
-            assert got is not None and got.arbitration_id == 0x100 + k and bytes(got.data) == bytes(range(8))
+            assert got is not None
+            assert got.arbitration_id == 0x100 + k
+            assert bytes(got.data) == bytes(range(8))
             wire = frame_bits(0x100 + k, dlc=8, data=bytes(range(8))) * 1e-6
             assert got.timestamp >= sent + wire - 1e-4 * 0  # never before its bits could have crossed the wire
             assert now >= got.timestamp  # held until its end of frame
@@ -96,11 +98,13 @@ def test_a_sender_that_never_reads_counts_its_queue_from_the_confirmations(tmp_p
                 a.send(can.Message(arbitration_id=0x100, is_extended_id=False, data=bytes([burst, k]),
                                    timestamp=(burst * a.tx_queue + k) * 1e-3))  # no timeout: a full queue raises
             got += [b.recv(1.0) for _ in range(a.tx_queue)]
-        assert all(m is not None for m in got) and [tuple(m.data) for m in got] == \
-            [(burst, k) for burst in range(20) for k in range(a.tx_queue)]
+        assert all(m is not None for m in got)
+        assert ([tuple(m.data) for m in got] ==
+            [(burst, k) for burst in range(20) for k in range(a.tx_queue)])
         while a._read(0.1):  # what the bus sent it: every frame confirmed
             pass
-        assert a._due() == math.inf and a._pending == 0
+        assert a._due() == math.inf
+        assert a._pending == 0
     finally:
         a.shutdown()
         b.shutdown()
@@ -134,7 +138,8 @@ def test_the_bus_process_carries_frames_compiled_and_interpreted(tmp_path, compi
         proc.terminate()
         proc.wait(timeout=10)
     got = json.loads(report.read_text())
-    assert got["compiled"] is (compiled == "1") and got["frames"] == 5
+    assert got["compiled"] is (compiled == "1")
+    assert got["frames"] == 5
 
 
 def test_a_lone_sender_fills_its_queue_gets_enobufs_and_goes_error_passive(bus_name):
@@ -152,7 +157,8 @@ def test_a_lone_sender_fills_its_queue_gets_enobufs_and_goes_error_passive(bus_n
         errors, until = [], time.time() + 0.3  # with berr-reporting on, an error frame for every failed attempt
         while time.time() < until and (m := alone.recv(0.1)) is not None:
             errors.append(m)
-        assert len(errors) > 100 and all(m.is_error_frame for m in errors)
+        assert len(errors) > 100
+        assert all(m.is_error_frame for m in errors)
         assert any(m.arbitration_id & ERR.ACK and m.data[3] == ERR.PROT_LOC_ACK for m in errors)
         assert any(m.arbitration_id & ERR.CRTL and m.data[1] & ERR.CRTL_TX_PASSIVE for m in errors)
         assert not any(m.arbitration_id & ERR.BUSOFF for m in errors)  # error-passive, never bus-off
@@ -194,7 +200,8 @@ def test_a_bitrate_that_cannot_carry_the_dbc_is_refused_with_the_load(tmp_path, 
 
     assert main(["run", "--bus", "emulated", "--bitrate", "250000", "--out", str(tmp_path / "r"), "--duration", "1"]) == 2
     err = capsys.readouterr().err.strip()
-    assert err.count("\n") == 0 and "worst-case bus load is 173 % at 250000 bit/s" in err
+    assert err.count("\n") == 0
+    assert "worst-case bus load is 173 % at 250000 bit/s" in err
     assert not (tmp_path / "r").exists()
 
 
@@ -216,7 +223,8 @@ def test_lockstep_over_the_emulated_wire_equals_sim_and_its_load_is_the_sum_of_i
     wire = json.loads((out / "report.json").read_text())["bus"]["wire"]
     rows = np.genfromtxt(out / "bus_timeline.csv", delimiter=",", names=True, dtype=None, encoding="utf-8")
     assert wire["load_pct"] == pytest.approx(100 * rows["bits"].sum() * 1e-6 / wire["elapsed_s"], rel=1e-3)
-    assert wire["nodes"]["plant"]["tx"] >= 2000 and wire["nodes"]["controller"]["tx"] >= 1000
+    assert wire["nodes"]["plant"]["tx"] >= 2000
+    assert wire["nodes"]["controller"]["tx"] >= 1000
     assert all(n["state"] == "active" and n["tx_errors"] == 0 for n in wire["nodes"].values())
     db = load_database()
     unstuffed = sum((47 + 8 * m.length) * 1e3 / m.cycle_time for m in db.messages if m.cycle_time) / 1e4
@@ -252,10 +260,13 @@ def test_bit_errors_and_background_load_on_the_wire_delay_frames_but_lose_nothin
     codes = read_rows(out / "controller.rows")[1]["dac_code"]
     assert np.array_equal(codes, np.column_stack([sim[f"dac_code_{j}_code"] for j in (1, 2, 3)]))
     nodes = json.loads((out / "report.json").read_text())["bus"]["wire"]["nodes"]
-    assert nodes["controller"]["tx_errors"] == 20 and nodes["plant"]["rx_errors"] == 20 and nodes["controller"]["tec"] == 0
+    assert nodes["controller"]["tx_errors"] == 20
+    assert nodes["plant"]["rx_errors"] == 20
+    assert nodes["controller"]["tec"] == 0
     assert 900 <= nodes["load-0"]["tx"] <= 1100  # 2000/s for the last half second (virtual time)
     log = [json.loads(line) for line in (out / "faults-bus.jsonl").read_text().splitlines()]
-    assert [e["detail"] for e in log] == ["started", "started"] and log[0]["t_s"] == pytest.approx(0.3, abs=2e-3)
+    assert [e["detail"] for e in log] == ["started", "started"]
+    assert log[0]["t_s"] == pytest.approx(0.3, abs=2e-3)
 
 
 @pytest.mark.hil
@@ -270,11 +281,13 @@ def test_a_controller_whose_interface_goes_bus_off_faults_with_the_reason(tmp_pa
     code = main(["run", "--bus", "emulated", "--mode", "lockstep", "--duration", "2", "--out", str(out), "--no-plots",
                  "--fault", "biterror:burst=40,node=controller,at=1"])
     r = json.loads((out / "report.json").read_text())
-    assert code == 1 and r["controller_node"]["fault"].startswith("the controller's CAN interface went bus-off at t = ")
+    assert code == 1
+    assert r["controller_node"]["fault"].startswith("the controller's CAN interface went bus-off at t = ")
     health = r["bus"]["health"]["controller"]
     kinds = [e["error"] for e in health["first_events"]]
     assert kinds.index("error_warning") < kinds.index("error_passive") < kinds.index("bus_off") < kinds.index("restarted")
-    assert health["error_frames"]["bus_off"] == 1 and r["bus"]["wire"]["nodes"]["controller"]["bus_off"] == 1
+    assert health["error_frames"]["bus_off"] == 1
+    assert r["bus"]["wire"]["nodes"]["controller"]["bus_off"] == 1
     assert all(abs(e["t_s"] - 1.0) < 0.01 for e in health["first_events"])  # stamped with the node's simulated time
 
 
@@ -294,7 +307,8 @@ def test_a_controller_whose_interface_stays_error_passive_faults_after_the_limit
                  "--config", str(cfg), "--fault", "biterror:p=0.15,node=controller"])
     r = json.loads((out / "report.json").read_text())
     fault = r["controller_node"]["fault"]
-    assert code == 1 and fault.startswith("the controller's CAN interface error-passive since t = "), fault
+    assert code == 1, fault
+    assert fault.startswith("the controller's CAN interface error-passive since t = "), fault
     since = float(fault.split("since t = ")[1].split(" s")[0])
     passive = [e["t_s"] for e in r["bus"]["health"]["controller"]["first_events"] if e["error"] == "error_passive"]
     assert any(abs(t - since) < 1e-6 for t in passive)  # the time of an error-passive error frame it read
@@ -313,11 +327,14 @@ def test_own_frames_are_echoed_when_sent_to_a_client_that_asks(bus_name):
         sent = time.time()
         a.send(_frame(0x123, 5))
         echo, got = a.recv(2.0), b.recv(2.0)
-        assert echo is not None and got is not None
+        assert echo is not None
+        assert got is not None
         assert (echo.arbitration_id, bytes(echo.data), echo.is_rx) == (0x123, bytes(range(5)), False)
-        assert got.is_rx and got.timestamp == echo.timestamp >= sent + frame_bits(0x123, dlc=5, data=bytes(range(5))) * 1e-6
+        assert got.is_rx
+        assert got.timestamp == echo.timestamp >= sent + frame_bits(0x123, dlc=5, data=bytes(range(5))) * 1e-6
         b.send(_frame(0x124))
-        assert b.recv(0.2) is None and a.recv(2.0).arbitration_id == 0x124  # b did not ask for its own frames
+        assert b.recv(0.2) is None
+        assert a.recv(2.0).arbitration_id == 0x124  # b did not ask for its own frames
     finally:
         a.shutdown()
         b.shutdown()
@@ -340,7 +357,8 @@ def _python_can_tests(tmp_path_factory):
         tar.extractall(folder, filter="data")
     root = folder / f"python_can-{version}" / "test"
     spec = importlib.util.spec_from_file_location("pycan_tests", root / "__init__.py", submodule_search_locations=[str(root)])
-    assert spec is not None and spec.loader is not None
+    assert spec is not None
+    assert spec.loader is not None
     package = importlib.util.module_from_spec(spec)
     sys.modules["pycan_tests"] = package
     spec.loader.exec_module(package)
@@ -407,7 +425,8 @@ def _exchange_works(name: str) -> None:
     try:
         a.send(_frame(0x123), timeout=1.0)
         got = b.recv(2.0)
-        assert got is not None and got.arbitration_id == 0x123
+        assert got is not None
+        assert got.arbitration_id == 0x123
     finally:
         a.shutdown()
         b.shutdown()
@@ -423,7 +442,8 @@ def test_a_client_that_breaks_the_protocol_is_told_why_and_closed_and_the_bus_se
     sock = _raw(bus_name)
     sock.send(packet)
     reply = sock.recv(8192)
-    assert reply[:1] == b"E" and why in reply.decode(), reply
+    assert reply[:1] == b"E", reply
+    assert why in reply.decode(), reply
     assert sock.recv(8192) == b""  # closed
     sock.close()
     _exchange_works(bus_name)
@@ -435,7 +455,8 @@ def test_after_its_hello_a_short_packet_or_a_second_hello_closes_only_that_conne
         sock = _greeted(bus_name)
         sock.send(extra)
         reply = sock.recv(8192)
-        assert reply[:1] == b"E" and why in reply.decode(), reply
+        assert reply[:1] == b"E", reply
+        assert why in reply.decode(), reply
         sock.close()
     _exchange_works(bus_name)
 
@@ -474,7 +495,8 @@ def test_frames_the_wire_cannot_carry_are_refused_and_counted_and_the_client_sta
         assert [refused[k * RECORD:k * RECORD + 1] for k in range(len(bad))] == [b"c"] * len(bad)
         sock.send(_transmit(0.001, 0x100))  # the same connection still sends
         got = peer.recv(2.0)
-        assert got is not None and got.arbitration_id == 0x100
+        assert got is not None
+        assert got.arbitration_id == 0x100
         with pytest.raises(can.CanOperationError, match="does not fit an 11-bit identifier"):
             peer.send(can.Message(arbitration_id=0x18FF50E5, is_extended_id=False, data=bytes(8), check=False))
         with pytest.raises(can.CanOperationError, match="finite and >= 0"):
@@ -485,7 +507,8 @@ def test_frames_the_wire_cannot_carry_are_refused_and_counted_and_the_client_sta
         proc.terminate()
         proc.wait(timeout=10)
     rejected = json.loads(report.read_text())["nodes"]["raw"]["rejected"]
-    assert sum(rejected.values()) == len(bad) and any("11-bit" in why for why in rejected), rejected
+    assert sum(rejected.values()) == len(bad), rejected
+    assert any("11-bit" in why for why in rejected), rejected
 
 
 def test_a_client_that_never_reads_does_not_stall_the_bus_it_loses_frames_counted_then_it_is_dropped(tmp_path):
@@ -522,7 +545,8 @@ def test_a_client_that_never_reads_does_not_stall_the_bus_it_loses_frames_counte
         if proc.poll() is None:
             proc.kill()
     deaf_report = json.loads(report.read_text())["nodes"]["deaf"]
-    assert deaf_report["rx_overflow"] > 0 and deaf_report["dropped"].startswith("it read nothing for 1.")
+    assert deaf_report["rx_overflow"] > 0
+    assert deaf_report["dropped"].startswith("it read nothing for 1.")
 
 
 def test_a_send_time_from_another_clock_is_replaced_by_the_bus_reading_time(bus_name):
@@ -532,7 +556,9 @@ def test_a_send_time_from_another_clock_is_replaced_by_the_bus_reading_time(bus_
         before = time.time()
         sock.send(_transmit(0.0, 0x155, sent=1.0))  # 1970: decades of retries if the wire believed it
         got = peer.recv(2.0)
-        assert got is not None and got.arbitration_id == 0x155 and got.timestamp >= before
+        assert got is not None
+        assert got.arbitration_id == 0x155
+        assert got.timestamp >= before
         _exchange_works(bus_name)
     finally:
         peer.shutdown()
@@ -550,7 +576,8 @@ def test_a_run_refuses_an_own_wire_channel_another_bus_already_serves(tmp_path, 
     finally:
         proc.terminate()
         proc.wait(timeout=10)
-    assert code == 2 and f"the emulated bus channel '{name}' is already in use by another bus" in capsys.readouterr().err
+    assert code == 2
+    assert f"the emulated bus channel '{name}' is already in use by another bus" in capsys.readouterr().err
     assert not (tmp_path / "r").exists()
 
 
@@ -591,11 +618,12 @@ def test_a_run_whose_bus_process_dies_names_it_as_the_reason_and_writes_its_resu
     # the sends that failed once it had gone are counted as failed, not as sent (nor as frames the log lacks):
     # each counted once among the plant's failures; and as the plant sends Feedback1 first at every tick, once a
     # send has failed at tick j (the bus is gone for good) it has sent Feedback1 for ticks 0..j at most, however
-    # many ticks it ran before it was stopped (the first failure may also be a final status, after its last tick)
+    # many ticks it ran before it was stopped (the first failure may also be a final status, after its last tick);
+    # and for ticks 0..K at most when it completed K ticks (tick K's feedback goes out before its command comes)
     plant = json.loads((out / "plant.json").read_text())
     first = next(e["t_s"] for e in plant["bus"]["first_events"] if e["error"].startswith("tx_"))
     assert sum(plant["bus"]["tx_errors"].values()) == plant["rx"]["rejected"]["tx_error"] > 0
-    assert plant["rx"]["sent"]["Feedback1"] <= min(round(first / 1e-3) + 1, plant["ticks"])
+    assert plant["rx"]["sent"]["Feedback1"] <= min(round(first / 1e-3) + 1, plant["ticks"] + 1)
 
 
 @pytest.mark.parametrize("bitrate", ["-5", "0", "2000000"])

@@ -51,7 +51,8 @@ def test_loopback_bus_is_a_python_can_interface_that_stays_on_lo():
         assert a._tx.getsockopt(socket.IPPROTO_IP, socket.IP_MULTICAST_TTL) == 0
         a.send(can.Message(arbitration_id=0x123, data=b"\x01\x02", is_extended_id=False))
         got = b.recv(1.0)
-        assert got.arbitration_id == 0x123 and bytes(got.data) == b"\x01\x02"
+        assert got.arbitration_id == 0x123
+        assert bytes(got.data) == b"\x01\x02"
         assert a.recv(0.2) is None  # a node does not receive its own frames
     finally:
         a.shutdown()
@@ -90,18 +91,23 @@ def test_bus_auto_picks_vcan0_when_up_else_loopback(monkeypatch):
     monkeypatch.setattr(buses, "_has_config_file", lambda: False)
     monkeypatch.setattr(buses, "vcan_is_up", lambda name="vcan0": False)
     cfg, why = buses.resolve_bus(_bus_args([]))
-    assert cfg["interface"] == "udp_loopback" and "loopback" in why
+    assert cfg["interface"] == "udp_loopback"
+    assert "loopback" in why
     monkeypatch.setattr(buses, "vcan_is_up", lambda name="vcan0": True)
     cfg, why = buses.resolve_bus(_bus_args([]))
-    assert cfg == {"interface": "socketcan", "channel": "vcan0"} and "vcan0" in why
+    assert cfg == {"interface": "socketcan", "channel": "vcan0"}
+    assert "vcan0" in why
     cfg, _ = buses.resolve_bus(_bus_args(["--bus", "loopback"]))
     assert cfg["interface"] == "udp_loopback"
     cfg, why = buses.resolve_bus(_bus_args(["-i", "pcan", "-c", "PCAN_USBBUS1", "-b", "1000000"]))
-    assert cfg == {"interface": "pcan", "channel": "PCAN_USBBUS1", "bitrate": 1000000} and "command line" in why
+    assert cfg == {"interface": "pcan", "channel": "PCAN_USBBUS1", "bitrate": 1000000}
+    assert "command line" in why
     monkeypatch.setenv("CAN_INTERFACE", "virtual")
     monkeypatch.setenv("CAN_CHANNEL", "lab")
     cfg, why = buses.resolve_bus(_bus_args([]))
-    assert cfg["interface"] == "virtual" and cfg["channel"] == "lab" and "python-can" in why
+    assert cfg["interface"] == "virtual"
+    assert cfg["channel"] == "lab"
+    assert "python-can" in why
 
 
 @pytest.fixture(scope="module")
@@ -119,9 +125,12 @@ def test_two_process_lockstep_run_equals_the_in_process_simulation(lockstep_run)
     code, out, _ = lockstep_run
     assert code == 0
     report = json.loads((out / "report.json").read_text())
-    assert report["status"] == "completed" and report["mode"] == "lockstep" and report["ticks"] == 4000
+    assert report["status"] == "completed"
+    assert report["mode"] == "lockstep"
+    assert report["ticks"] == 4000
     cfg = load_config(out / "config.toml")
-    assert cfg.controller.preview and cfg.controller.b0 == "effective"
+    assert cfg.controller.preview
+    assert cfg.controller.b0 == "effective"
     sim = simulate(cfg, 4.0)
     hil_codes = read_rows(out / "controller.rows")[1]["dac_code"]
     assert hil_codes.shape == (4000, 3)
@@ -136,11 +145,16 @@ def test_the_run_reports_bus_and_timing_figures(lockstep_run):
     r = json.loads((out / "report.json").read_text())
     frames = r["bus"]["frames"]
     assert frames["Feedback1"] == frames["Feedback2"] == frames["Command"] == 4000
-    assert frames["PlantStatus"] >= 400 and frames["ControllerStatus"] >= 400 and "unknown" not in frames
-    assert r["bus"]["e2e_errors"] == 0 and r["bus"]["interface"] == "udp_loopback"
+    assert frames["PlantStatus"] >= 400
+    assert frames["ControllerStatus"] >= 400
+    assert "unknown" not in frames
+    assert r["bus"]["e2e_errors"] == 0
+    assert r["bus"]["interface"] == "udp_loopback"
     assert r["bus"]["not_in_log"] == {}  # every frame the nodes put on the bus is in the log
     t = r["timing"]
-    assert t["ticks"] == 4000 and t["missed_commands"] == 0 and t["realtime_factor"] > 0  # its speed is a bench figure
+    assert t["ticks"] == 4000
+    assert t["missed_commands"] == 0
+    assert t["realtime_factor"] > 0  # its speed is a bench figure
     assert 0 < t["feedback_to_command_us"]["p50"] <= t["feedback_to_command_us"]["p99"] <= t["feedback_to_command_us"]["max"]
     for key in ("joint_rms_deg", "cartesian_rms_mm"):
         assert key in r["tracking"]
@@ -190,7 +204,8 @@ def test_a_short_real_time_run_has_plausible_timing(tmp_path):
     assert main(["run", "--duration", "2", "--out", str(out), "--no-plots"]) == 0
     r = json.loads((out / "report.json").read_text())
     t = r["timing"]
-    assert r["mode"] == "realtime" and r["status"] == "completed"
+    assert r["mode"] == "realtime"
+    assert r["status"] == "completed"
     assert 0.8 < t["realtime_factor"] < 1.1  # paced by the wall clock
     assert t["missed_commands"] < 0.05 * 2000  # wide margin: the target (0.5 %) is a benchmark figure
     assert t["tick_lateness_us"]["p50"] < 1000  # not p99: one hypervisor stall of 25 ms makes 30 late ticks
@@ -210,20 +225,26 @@ def test_a_short_real_time_run_has_plausible_timing(tmp_path):
 def test_bad_run_options_give_one_line_and_exit_2(argv, words, capsys, tmp_path):
     assert main([*argv, "--out", str(tmp_path / "x")]) == 2
     err = capsys.readouterr().err.strip()
-    assert words in err and "\n" not in err and "Traceback" not in err
+    assert words in err
+    assert "\n" not in err
+    assert "Traceback" not in err
 
 
 @pytest.mark.parametrize("value", ["nan", "-1", "0", "inf"])
 def test_demo_refuses_a_duration_that_is_not_a_positive_number(value, capsys):
     assert main(["demo", "--duration", value]) == 2
     err = capsys.readouterr().err.strip()
-    assert "--duration" in err and "\n" not in err and "Traceback" not in err
+    assert "--duration" in err
+    assert "\n" not in err
+    assert "Traceback" not in err
 
 
 def test_nodes_reject_bad_usage_with_exit_2(tmp_path):
     for module in ("plant_emulator", "controller"):
         p = subprocess.run([sys.executable, "-m", module, "--config", str(tmp_path / "none.toml")], capture_output=True, text=True)
-        assert p.returncode == 2 and "does not exist" in p.stderr and "Traceback" not in p.stderr
+        assert p.returncode == 2
+        assert "does not exist" in p.stderr
+        assert "Traceback" not in p.stderr
 
 
 @pytest.mark.hil
@@ -316,4 +337,5 @@ def test_run_json_to_stdout_is_the_report_alone_and_its_progress_goes_to_stderr(
     out = tmp_path / "json"
     assert main(["run", "--mode", "lockstep", "--duration", "0.3", "--out", str(out), "--no-plots", "--json", "-"]) == 0
     said, err = capsys.readouterr()
-    assert json.loads(said) == json.loads((out / "report.json").read_text()) and "starting the controller" in err
+    assert json.loads(said) == json.loads((out / "report.json").read_text())
+    assert "starting the controller" in err

@@ -51,10 +51,12 @@ def test_compiled_rig_is_the_interpreted_rig_bit_for_bit(built):
         ended = a.step_checked(codes)
         assert ended == b.step_checked(codes), f"sample {k}"
         assert dataclasses.astuple(a.state()) == dataclasses.astuple(b.state()), f"sample {k}"
-        assert a.stop_hit == b.stop_hit and a.max_drift_m == b.max_drift_m
+        assert a.stop_hit == b.stop_hit
+        assert a.max_drift_m == b.max_drift_m
         stops += bool(a.stop_hit)
         limits += ended is not None
-    assert stops > 100 and limits > 100  # the stops' branch was met, many times
+    assert stops > 100
+    assert limits > 100  # the stops' branch was met, many times
 
 
 def test_the_kernels_model_functions_agree_on_random_states(built):
@@ -114,9 +116,12 @@ def test_a_batch_of_rigs_is_each_rig_run_alone(kernel, request):
                 continue
             alone[r].step_codes(tuple(int(c) for c in codes[r]))
             assert dataclasses.astuple(batch[r].state()) == dataclasses.astuple(alone[r].state()), f"rig {r}, sample {s}"
-    assert broke == 700 and status[2] != 0 and list(status[[0, 1, 3]]) == [0, 0, 0]
+    assert broke == 700
+    assert status[2] != 0
+    assert list(status[[0, 1, 3]]) == [0, 0, 0]
     assert status[2] == k.STATUS["drift"]
-    assert "constraint drift" in str(batch[2].diverged(int(status[2]))) and "at t = 0.701 s" in str(batch[2].diverged(int(status[2])))
+    assert "constraint drift" in str(batch[2].diverged(int(status[2])))
+    assert "at t = 0.701 s" in str(batch[2].diverged(int(status[2])))
     assert batch[2].tick == 701  # not advanced after it diverged
     assert {p.delay_samples for p in batch} == {8, 10, 12, 14}
 
@@ -150,9 +155,12 @@ def test_a_kernel_that_cannot_be_loaded_is_one_line_and_the_run_goes_on(tmp_path
                           f"'--out', {str(tmp_path / 'run')!r}]))", {compiled.ENV: "1"})
     assert run.returncode == 0, run.stderr
     lines = run.stderr.strip().splitlines()
-    assert len(lines) == 1 and ("compiled kernel is not available (delta_hil.core.kernel: ImportError: blocked by the test; "
-                                "controller.tick: ImportError: blocked by the test)") in lines[0]
-    assert "running it interpreted" in lines[0] and f"{compiled.ENV}=0" in lines[0] and "Traceback" not in run.stderr
+    assert len(lines) == 1
+    assert (("compiled kernel is not available (delta_hil.core.kernel: ImportError: blocked by the test; "
+                                "controller.tick: ImportError: blocked by the test)") in lines[0])
+    assert "running it interpreted" in lines[0]
+    assert f"{compiled.ENV}=0" in lines[0]
+    assert "Traceback" not in run.stderr
     assert (tmp_path / "run" / "report.json").exists()
 
 
@@ -201,7 +209,8 @@ def test_the_15_s_experiment_gives_the_same_dac_codes_compiled_and_interpreted(b
     assert ran.returncode == 0, ran.stderr
     other = np.load(tmp_path / "run.npz")
     run = simulate(Config().replace(controller={"law": law}), None, overlay)
-    assert run.telemetry.n == 15000 and str(run.status) == "completed"
+    assert run.telemetry.n == 15000
+    assert str(run.status) == "completed"
     assert np.array_equal(run.telemetry.data["dac_code"], other["dac"])
     assert np.array_equal(run.telemetry.data["theta_true"], other["theta"])
     rep = summarise(run)
@@ -259,4 +268,5 @@ def test_a_kernel_law_given_row_tuples_is_the_kernel_law_reading_the_table(law):
         assert a == b, f"tick {k}"
         plants[0].step_codes(a)
         plants[1].step_codes(b)
-    assert table.v_cmd == rows.v_cmd and max(abs(v) for v in table.v_cmd) > 1.0  # it was driving the rig
+    assert table.v_cmd == rows.v_cmd
+    assert max(abs(v) for v in table.v_cmd) > 1.0  # it was driving the rig

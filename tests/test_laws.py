@@ -36,11 +36,15 @@ def user_law(tmp_path, monkeypatch):
 
 def test_the_registry_supplies_the_names_and_the_dbc_table_has_each():
     table = choices(load_database(), "ControllerStatus", "Law")
-    assert list(BUILTIN_LAWS) == ["gpi-smith", "adrc", "pd", "gpi-predictor"] and law_names()[:4] == list(BUILTIN_LAWS)
+    assert list(BUILTIN_LAWS) == ["gpi-smith", "adrc", "pd", "gpi-predictor"]
+    assert law_names()[:4] == list(BUILTIN_LAWS)
     for name, target in BUILTIN_LAWS.items():
         cls = resolve_law(name)
-        assert cls.name == name and f"{cls.__module__}:{cls.__qualname__}" == target and cls.dbc_name in table
-    assert ControlLaw.dbc_name == "custom" and "custom" in table
+        assert cls.name == name
+        assert f"{cls.__module__}:{cls.__qualname__}" == target
+        assert cls.dbc_name in table
+    assert ControlLaw.dbc_name == "custom"
+    assert "custom" in table
 
 
 @pytest.mark.parametrize("spec, words", [
@@ -115,8 +119,11 @@ def test_a_law_that_fails_is_the_controllers_fault_not_a_crash(how, words, monke
     monkeypatch.setattr(_Broken, "how", how)
     monkeypatch.setitem(BUILTIN_LAWS, "broken", f"{__name__}:_Broken")
     run = simulate(Config().replace(controller={"law": "broken"}), 0.2)
-    assert str(run.status) == "fault" and run.ended_at_s == pytest.approx(0.05)
-    assert words in run.reason and "tick 50" in run.reason and "broken" in run.reason
+    assert str(run.status) == "fault"
+    assert run.ended_at_s == pytest.approx(0.05)
+    assert words in run.reason
+    assert "tick 50" in run.reason
+    assert "broken" in run.reason
     codes = run.telemetry.data["dac_code"]
     assert np.all(codes[50] == 0)
 
@@ -132,8 +139,11 @@ def test_the_report_counts_a_non_finite_command_and_its_figures_stay_finite(how,
     monkeypatch.setitem(BUILTIN_LAWS, "broken", f"{__name__}:_Broken")
     run = simulate(Config().replace(controller={"law": "broken"}), 0.2)
     v = summarise(run)["voltage"]
-    assert v["non_finite_ticks"] == 1 and v["max_abs_v"] == [0.0, 0.0, 0.0] and v["saturated_fraction"] == 0.0
-    assert str(run.telemetry.data["v_cmd"][50, 0]) == how and f"({how}, 0.0, 0.0)" in run.reason
+    assert v["non_finite_ticks"] == 1
+    assert v["max_abs_v"] == [0.0, 0.0, 0.0]
+    assert v["saturated_fraction"] == 0.0
+    assert str(run.telemetry.data["v_cmd"][50, 0]) == how
+    assert f"({how}, 0.0, 0.0)" in run.reason
     assert np.all(run.telemetry.data["v_applied"][50] == 0)
 
 

@@ -49,7 +49,8 @@ def test_every_module_imports_first_in_a_fresh_interpreter():
 
     with ThreadPoolExecutor(4) as pool:
         failed = [line for line in pool.map(alone, modules) if line]
-    assert len(modules) > 40 and not failed, failed
+    assert len(modules) > 40, failed
+    assert not failed, failed
 
 
 @pytest.mark.parametrize("module, upward", [
@@ -63,7 +64,8 @@ def test_the_contract_fails_on_a_deliberate_upward_import(tmp_path, module, upwa
     path = tree / module
     path.write_text(path.read_text() + f"\n{upward}  # noqa: E402,F401\n")
     r = _lint_imports(tree)
-    assert r.returncode == 1 and "BROKEN" in r.stdout, r.stdout + r.stderr
+    assert r.returncode == 1, r.stdout + r.stderr
+    assert "BROKEN" in r.stdout, r.stdout + r.stderr
     assert module.replace("/", ".").removesuffix(".py") in r.stdout  # the report names the offending module
 
 
@@ -82,7 +84,8 @@ def test_the_wheel_ships_the_dbc_and_the_type_marker(tmp_path):
                     str(_copy_tree(tmp_path / "src"))], check=True, capture_output=True, timeout=600)
     wheel = next(tmp_path.glob("delta_hil-*.whl"))
     names = set(zipfile.ZipFile(wheel).namelist())
-    assert "delta_hil/dbc/delta_hil.dbc" in names and "delta_hil/py.typed" in names
+    assert "delta_hil/dbc/delta_hil.dbc" in names
+    assert "delta_hil/py.typed" in names
     shipped = zipfile.ZipFile(wheel).read("delta_hil/dbc/delta_hil.dbc")
     assert shipped == (ROOT / "dbc" / "delta_hil.dbc").read_bytes()  # the file people edit is the file that ships
     entry_points = next(n for n in names if n.endswith("entry_points.txt"))
@@ -117,8 +120,8 @@ def test_every_error_the_packages_define_is_in_one_tree():
                      for pkg in PACKAGES for p in (ROOT / pkg).rglob("*.py") if p.name != "__main__.py")
     errors = {cls for m in modules for _, cls in inspect.getmembers(importlib.import_module(m), inspect.isclass)
               if issubclass(cls, Exception) and cls.__module__ == m}
-    assert len(errors) >= 12 and all(issubclass(cls, DeltaHilError) for cls in errors), \
-        sorted(cls.__qualname__ for cls in errors if not issubclass(cls, DeltaHilError))
+    assert len(errors) >= 12, sorted(cls.__qualname__ for cls in errors if not issubclass(cls, DeltaHilError))
+    assert all(issubclass(cls, DeltaHilError) for cls in errors), sorted(cls.__qualname__ for cls in errors if not issubclass(cls, DeltaHilError))
     inputs = {cls.__name__ for cls in errors if issubclass(cls, InputError)}
     assert {"UsageError", "ConfigError", "RunSpecError", "FaultSpecError", "BusError", "ProtocolError"} <= inputs
     assert not {"WriteError", "PlantDiverged"} & inputs
@@ -136,7 +139,9 @@ def test_a_bug_in_a_command_keeps_its_traceback_and_bad_input_is_one_line(monkey
         cli.main(["demo"])
     assert cli.main(["run", "--fault", "drop:msg=Nothing"]) == 2
     err = capsys.readouterr().err.strip().splitlines()
-    assert len(err) == 1 and err[0].startswith("delta-hil: error: --fault") and "Traceback" not in err[0]
+    assert len(err) == 1
+    assert err[0].startswith("delta-hil: error: --fault")
+    assert "Traceback" not in err[0]
 
 
 def test_debug_keeps_the_traceback_of_bad_input_too_and_passes_it_on_to_the_nodes(monkeypatch):
@@ -147,7 +152,8 @@ def test_debug_keeps_the_traceback_of_bad_input_too_and_passes_it_on_to_the_node
     from plant_emulator.node import PlantNode
 
     monkeypatch.setenv(DEBUG_ENV, "0")  # recorded as unset: the --debug below sets it, and undoing this removes it
-    assert cli.main(["run", "--fault", "drop:msg=Nothing"]) == 2 and PlantNode.main(["--no-such-option"]) == 2
+    assert cli.main(["run", "--fault", "drop:msg=Nothing"]) == 2
+    assert PlantNode.main(["--no-such-option"]) == 2
     with pytest.raises(InputError, match="drop:msg=Nothing"):
         cli.main(["--debug", "run", "--fault", "drop:msg=Nothing"])
     assert os.environ[DEBUG_ENV] == "1"

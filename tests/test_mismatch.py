@@ -32,7 +32,9 @@ def _by_hand(cfg: Config, rig: Config, seconds: float) -> np.ndarray:
 def test_each_law_against_a_rig_that_differs_from_its_model(law):
     cfg = Config().replace(controller={"law": law})
     rig = plant_config(cfg, RIG)
-    assert rig.robot.m_p == pytest.approx(0.3225) and rig.timing.delay_samples == 12 and cfg.timing.delay_samples == 10
+    assert rig.robot.m_p == pytest.approx(0.3225)
+    assert rig.timing.delay_samples == 12
+    assert cfg.timing.delay_samples == 10
     nominal, mismatched = simulate(cfg, SECONDS), simulate(cfg, SECONDS, RIG)
     codes = mismatched.telemetry.data["dac_code"]
     assert np.array_equal(codes, _by_hand(cfg, rig, SECONDS))  # the overlay reaches the plant and only the plant
@@ -54,7 +56,8 @@ def test_a_plant_overlay_may_change_the_rigs_physics_only(tmp_path, capsys):
         bad.write_text(text)
         assert main(["sim", "--plant-config", str(bad), "--duration", "0.1", "--out", str(tmp_path / "x"), "--overwrite"]) == 2
         err = capsys.readouterr().err.strip().splitlines()
-        assert len(err) == 1 and words in err[0], err
+        assert len(err) == 1, err
+        assert words in err[0], err
 
 
 @pytest.mark.hil
@@ -72,7 +75,10 @@ def test_a_lockstep_run_with_a_plant_overlay_equals_sim_and_reports_both(tmp_pat
     assert np.array_equal(ran, simulate(Config(), SECONDS, RIG).telemetry.data["dac_code"])  # tick for tick
     for cmd in ("sim", "run"):
         r = json.loads((tmp_path / cmd / "report.json").read_text())
-        assert r["delay_ms"] == 10 and r["plant_config"]["delay_ms"] == 12 and r["plant_config"]["overlay"] == RIG
-        assert r["config"]["robot"]["m_p"] == 0.215 and r["plant_config"]["config"]["robot"]["m_p"] == 0.3225
+        assert r["delay_ms"] == 10
+        assert r["plant_config"]["delay_ms"] == 12
+        assert r["plant_config"]["overlay"] == RIG
+        assert r["config"]["robot"]["m_p"] == 0.215
+        assert r["plant_config"]["config"]["robot"]["m_p"] == 0.3225
     assert "m_p = 0.3225" in (tmp_path / "run" / "plant_config.toml").read_text()
     assert "m_p = 0.215" in (tmp_path / "run" / "config.toml").read_text()

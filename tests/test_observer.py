@@ -114,7 +114,8 @@ def test_discretisation_equals_scipy_signal_bit_for_bit(method, N):
         B = rng.normal(size=(N, 1))
         Ad, Bd, *_ = cont2discrete((A, B, np.eye(1, N), np.zeros((1, 1))), 1e-3, method=method)
         ad, bd = discretise(A, B, 1e-3, method)
-        assert np.array_equal(ad, Ad) and np.array_equal(bd, Bd)
+        assert np.array_equal(ad, Ad)
+        assert np.array_equal(bd, Bd)
 
 
 def test_a_damped_observer_is_exact_on_the_damped_chain_with_a_constant_disturbance():
@@ -137,6 +138,7 @@ def test_a_damped_observer_is_exact_on_the_damped_chain_with_a_constant_disturba
         # y0: the controller's trapezoid of the samples
         y0 += 0.5 * Ts * (th + th_next)
         th, om = th_next, om_next
-    assert damped.output(0)[0] == pytest.approx(th, abs=1e-9) and damped.output(1)[0] == pytest.approx(om, abs=1e-7)
+    assert damped.output(0)[0] == pytest.approx(th, abs=1e-9)
+    assert damped.output(1)[0] == pytest.approx(om, abs=1e-7)
     assert damped.z[0][0] == pytest.approx(psi, abs=1e-6 * abs(psi))
     assert abs(plain.z[0][0] - psi) > 1e-3 * abs(psi)  # the damping is then part of what it must estimate

@@ -12,7 +12,8 @@ def test_defaults_are_the_papers_values(cfg):
     assert (cfg.robot.a, cfg.robot.b, cfg.robot.r, cfg.robot.h) == (0.25, 0.50, 0.10, 0.045)
     assert (cfg.robot.m_a, cfg.robot.m_b, cfg.robot.m_p) == (0.168, 0.3, 0.215)
     assert (cfg.drive.K1, cfg.drive.Ra, cfg.drive.K2, cfg.drive.N) == (0.0724, 2.983, 0.0687, 16.0)
-    assert cfg.timing.sample_time_s == 1e-3 and cfg.timing.delay_samples == 10
+    assert cfg.timing.sample_time_s == 1e-3
+    assert cfg.timing.delay_samples == 10
     assert cfg.daq.dac_lsb_v == pytest.approx(20 / 2**14)
     # b0 of the paper's eq. (16): N K1 / (Ra (m_a/3 + m_b) a^2) = 17.45 rad/s^2/V
     assert cfg.drive.N * cfg.drive.K1 / (cfg.drive.Ra * cfg.robot.I_a) == pytest.approx(17.45, abs=0.01)
@@ -22,7 +23,8 @@ def test_toml_round_trip(tmp_path):
     path = tmp_path / "rig.toml"
     path.write_text("[drive]\nL = 2e-3\n[timing]\ndelay_s = 0.02\n[robot]\narm_angles_deg = [0, 120, 240]\n")
     cfg = load_config(path)
-    assert cfg.drive.L == 2e-3 and cfg.timing.delay_samples == 20
+    assert cfg.drive.L == 2e-3
+    assert cfg.timing.delay_samples == 20
     assert cfg.robot.phi[1] == pytest.approx(2 * math.pi / 3)
 
 
@@ -66,7 +68,9 @@ def test_a_value_no_rig_has_is_refused_naming_the_key_and_the_span(tmp_path, tex
     path.write_text(text)
     with pytest.raises(ConfigError) as info:
         load_config(path)
-    assert key in str(info.value) and span in str(info.value) and "\n" not in str(info.value)
+    assert key in str(info.value)
+    assert span in str(info.value)
+    assert "\n" not in str(info.value)
 
 
 def test_every_default_lies_inside_its_span():
@@ -123,10 +127,13 @@ def test_a_watchdog_as_long_as_the_command_tick_wrap_is_refused_by_the_run_and_b
     assert main(["run", "--config", str(cfg), "--duration", "1", "--out", str(tmp_path / "run")]) == 2
     assert not (tmp_path / "run").exists()  # refused before anything started
     err = capsys.readouterr().err.strip().splitlines()
-    assert len(err) == 1 and "accepted: 0 (off) to 1.023 s" in err[0]
+    assert len(err) == 1
+    assert "accepted: 0 (off) to 1.023 s" in err[0]
     node = subprocess.run([sys.executable, "-m", "plant_emulator", "--bus", "loopback", "--config", str(cfg),
                            "--out", str(tmp_path / "p")], capture_output=True, text=True, timeout=60)
-    assert node.returncode == 2 and "Command tick's wrap" in node.stderr and "Traceback" not in node.stderr
+    assert node.returncode == 2
+    assert "Command tick's wrap" in node.stderr
+    assert "Traceback" not in node.stderr
 
 
 def test_a_config_with_a_byte_order_mark_is_named_as_such(tmp_path):

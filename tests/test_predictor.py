@@ -79,9 +79,11 @@ def test_it_meets_the_published_targets_on_the_paper_experiment(delay_ms, rms_mm
     from delta_hil.app.experiment import summarise
     rep = summarise(r)
     assert rep["status"] == "completed"
-    assert rep["tracking"]["cartesian_rms_mm"] <= rms_mm and max(rep["tracking"]["joint_rms_deg"]) <= joint_deg
+    assert rep["tracking"]["cartesian_rms_mm"] <= rms_mm
+    assert max(rep["tracking"]["joint_rms_deg"]) <= joint_deg
     v = r.telemetry.data["v_cmd"][500:]
-    assert np.max(np.abs(v)) <= 10.0 and rep["voltage"]["saturated_fraction"] == 0.0
+    assert np.max(np.abs(v)) <= 10.0
+    assert rep["voltage"]["saturated_fraction"] == 0.0
 
 
 @pytest.mark.hil
@@ -102,7 +104,8 @@ def test_an_ablation_row_from_the_command_line_is_the_configured_one(tmp_path):
     assert main(["sim", "--controller", "gpi-predictor", "--delay-ms", "20", "--duration", "1", "--no-plots",
                  "--set", "predictor.input_map=scalar", "--set", "predictor.feedforward=false", "--out", str(out)]) == 0
     report = json.loads((out / "report.json").read_text())
-    assert report["config"]["predictor"]["input_map"] == "scalar" and report["config"]["predictor"]["feedforward"] is False
+    assert report["config"]["predictor"]["input_map"] == "scalar"
+    assert report["config"]["predictor"]["feedforward"] is False
     cfg = LAW.replace(timing={"delay_s": 0.02}, predictor={"input_map": "scalar", "feedforward": False})
     default = simulate(LAW.replace(timing={"delay_s": 0.02}), 1.0).telemetry.data["dac_code"]
     row = simulate(cfg, 1.0).telemetry.data["dac_code"]
@@ -129,5 +132,7 @@ def _column(out, name: str) -> int:
 def test_settings_a_law_does_not_read_and_bad_settings_are_refused_with_one_line(argv, words, capsys, tmp_path):
     assert main(["sim", "--duration", "0.2", "--no-plots", "--out", str(tmp_path / "x"), *argv]) == 2
     err = capsys.readouterr().err.strip()
-    assert words in err and "\n" not in err and "Traceback" not in err
+    assert words in err
+    assert "\n" not in err
+    assert "Traceback" not in err
     assert not (tmp_path / "x").exists()

@@ -17,15 +17,20 @@ def pair():
 def test_dbc_loads_strictly_and_every_message_fits():
     db = load_database()
     assert {m.name for m in db.messages} == {"Command", "Feedback1", "Feedback2", "PlantControl", "PlantStatus", "ControllerStatus"}
-    assert set(db.dbc.attributes) >= {"BusType", "Baudrate"} and db.dbc.attributes["Baudrate"].value == 1_000_000
+    assert set(db.dbc.attributes) >= {"BusType", "Baudrate"}
+    assert db.dbc.attributes["Baudrate"].value == 1_000_000
     for m in db.messages:
-        assert m.length == 8 and not m.is_extended_frame and not m.is_fd
+        assert m.length == 8
+        assert not m.is_extended_frame
+        assert not m.is_fd
         assert sum(s.length for s in m.signals) <= 64
         periodic = m.dbc.attributes.get("GenMsgSendType") is None or m.dbc.attributes["GenMsgSendType"].value == "Cyclic"
         assert (m.cycle_time in (1, 10)) if periodic else not m.cycle_time
-        assert len(m.senders) == 1 and m.receivers
+        assert len(m.senders) == 1
+        assert m.receivers
         for s in m.signals:
-            assert s.minimum is not None and s.maximum is not None
+            assert s.minimum is not None
+            assert s.maximum is not None
     # control frames win arbitration over status frames
     control = [db.get_message_by_name(n).frame_id for n in ("Command", "Feedback1", "Feedback2", "PlantControl")]
     status = [db.get_message_by_name(n).frame_id for n in ("PlantStatus", "ControllerStatus")]
@@ -36,7 +41,8 @@ def test_signal_ranges_cover_what_the_rig_produces(pair):
     tx, rx = pair
     for count in (0, 1, 2**23, 2**24 - 1):  # the whole 24-bit counter, wrap included
         name, v = rx.decode(tx.encode("Feedback1", {"Tick": 65535, "Count1": count}))
-        assert v["Count1"] == count and v["Tick"] == 65535
+        assert v["Count1"] == count
+        assert v["Tick"] == 65535
     lsb = 10 / 8192
     for code in (-8192, -1, 0, 1, 4365, 8191):  # the DAC's codes: -10 V .. +10 V - 1 LSB
         _, v = rx.decode(tx.encode("Command", {"Tick": 1023, "V1": code * lsb, "V2": -code * lsb if code > -8192 else 0, "V3": 0}))
@@ -52,7 +58,8 @@ def test_e2e_counter_and_crc_are_produced_and_checked(pair):
     assert len({f.data[0] for f in frames[:16]}) > 8  # the CRC covers counter and data id
     for f in frames:
         assert rx.decode(f) is not None
-    assert rx.stats.accepted["Feedback2"] == 40 and not rx.stats.rejected
+    assert rx.stats.accepted["Feedback2"] == 40
+    assert not rx.stats.rejected
 
 
 def test_bad_crc_and_stale_or_skipped_counters_are_rejected_and_counted(pair):
@@ -61,16 +68,21 @@ def test_bad_crc_and_stale_or_skipped_counters_are_rejected_and_counted(pair):
     assert rx.decode(good[0]) is not None
     corrupt = can.Message(arbitration_id=good[1].arbitration_id, data=bytes([good[1].data[0] ^ 0x01]) + bytes(good[1].data[1:]),
                           is_extended_id=False)
-    assert rx.decode(corrupt) is None and rx.stats.rejected["crc"] == 1
+    assert rx.decode(corrupt) is None
+    assert rx.stats.rejected["crc"] == 1
     flipped = bytearray(good[1].data)
     flipped[5] ^= 0x10  # a data bit: caught by the CRC as well
     assert rx.decode(can.Message(arbitration_id=0x100, data=flipped, is_extended_id=False)) is None
     assert rx.stats.rejected["crc"] == 2
     assert rx.decode(good[1]) is not None
-    assert rx.decode(good[1]) is None and rx.stats.rejected["counter"] == 1  # repeated (stale) counter
-    assert rx.decode(good[3]) is not None and rx.stats.lost["Command"] == 1  # one frame lost: the next is still good
-    assert rx.decode(good[2]) is None and rx.stats.rejected["counter"] == 2  # a late (reordered) frame
-    assert rx.decode(good[8]) is None and rx.stats.rejected["counter"] == 3  # a jump beyond MaxDeltaCounter
+    assert rx.decode(good[1]) is None
+    assert rx.stats.rejected["counter"] == 1  # repeated (stale) counter
+    assert rx.decode(good[3]) is not None
+    assert rx.stats.lost["Command"] == 1  # one frame lost: the next is still good
+    assert rx.decode(good[2]) is None
+    assert rx.stats.rejected["counter"] == 2  # a late (reordered) frame
+    assert rx.decode(good[8]) is None
+    assert rx.stats.rejected["counter"] == 3  # a jump beyond MaxDeltaCounter
     assert rx.decode(good[9]) is not None  # the stream resynchronises
     assert rx.stats.e2e_errors == 5
 
@@ -94,10 +106,15 @@ def test_status_frames_are_e2e_protected_too(pair):
     name, v = rx.decode(tx.encode("PlantStatus", {"Mode": "running", "TimingMode": "realtime", "Watchdog": "armed", "FaultCommandMissed": 0, "FaultDiverged": 0, "FaultRejected": 0, "FaultWatchdog": 0,
                                          "FaultConflict": 0, "Amplifiers": "enabled",
                                                    "SimTime": 12.345, "MissedCommands": 3}))
-    assert name == "PlantStatus" and v["SimTime"] == pytest.approx(12.345) and v["MissedCommands"] == 3
-    assert v["Mode"] == "running" and v["Watchdog"] == "armed" and v["Watchdog"].value == 0  # choices by name, from the DBC
+    assert name == "PlantStatus"
+    assert v["SimTime"] == pytest.approx(12.345)
+    assert v["MissedCommands"] == 3
+    assert v["Mode"] == "running"
+    assert v["Watchdog"] == "armed"
+    assert v["Watchdog"].value == 0  # choices by name, from the DBC
     spoof = can.Message(arbitration_id=0x300, data=bytes([0, 1, 0, 1, 0, 0, 0, 0]), is_extended_id=False)
-    assert rx.decode(spoof) is None and rx.stats.rejected["crc"] == 1  # a garbage "watchdog tripped" is refused
+    assert rx.decode(spoof) is None
+    assert rx.stats.rejected["crc"] == 1  # a garbage "watchdog tripped" is refused
 
 
 def test_worst_case_bus_load_from_the_dbc_is_below_60_percent():
@@ -113,7 +130,8 @@ def test_filters_pass_only_what_a_node_consumes():
     codec = Codec()
     plant = {f["can_id"] for f in codec.can_filters("Plant")}
     ctl = {f["can_id"] for f in codec.can_filters("Controller")}
-    assert plant == {0x100, 0x120, 0x301} and ctl == {0x110, 0x111, 0x300}
+    assert plant == {0x100, 0x120, 0x301}
+    assert ctl == {0x110, 0x111, 0x300}
 
 
 def test_missing_or_corrupt_dbc_is_one_clear_error(tmp_path):
@@ -191,7 +209,8 @@ def test_two_interleaved_streams_are_a_second_sender_but_a_duplicate_or_a_long_g
     for k in range(8):
         rx.decode(genuine.encode("Command", {"Tick": k, "V1": 0.1, "V2": 0.0, "V3": 0.0}, counter=k % 16))
         rx.decode(forged[k])
-    assert rx.stats.rejected["interleaved"] >= 3 and "two senders of Command (0x100)" in rx.conflict
+    assert rx.stats.rejected["interleaved"] >= 3
+    assert "two senders of Command (0x100)" in rx.conflict
     assert rx.stats.e2e_errors == rx.stats.rejected["interleaved"]
 
     # one stream: a duplicate (the same bytes) is "counter"; a gap of exactly 15 frames brings the counter round to
@@ -200,14 +219,18 @@ def test_two_interleaved_streams_are_a_second_sender_but_a_duplicate_or_a_long_g
     frames = [genuine.encode("Command", {"Tick": k, "V1": 0.1, "V2": 0.0, "V3": 0.0}) for k in range(40)]
     for f in frames[:5] + [frames[4]] + frames[5:10] + frames[25:40]:
         alone.decode(f)
-    assert alone.stats.rejected["counter"] == 1 and alone.stats.rejected["interleaved"] == 1 and not alone.conflict
+    assert alone.stats.rejected["counter"] == 1
+    assert alone.stats.rejected["interleaved"] == 1
+    assert not alone.conflict
 
 
 def test_a_frozen_alive_counter_is_a_counter_failure_not_a_second_sender():
     tx, rx = Codec(), Codec()
     for k in range(20):
         rx.decode(tx.encode("Command", {"Tick": k, "V1": 0.01 * k, "V2": 0.0, "V3": 0.0}, counter=3 if k >= 5 else k))
-    assert rx.stats.rejected["counter"] >= 13 and rx.stats.rejected["interleaved"] <= 1 and not rx.conflict
+    assert rx.stats.rejected["counter"] >= 13
+    assert rx.stats.rejected["interleaved"] <= 1
+    assert not rx.conflict
 
 
 def test_the_alive_counter_is_the_dbc_counter_signal_of_every_e2e_message():

@@ -48,9 +48,11 @@ def test_rules_1_to_3_the_start(log):
     frames, decoded = log
     fb = first(decoded, "Feedback1")
     before = [v for n, v in decoded[:fb] if n == "PlantStatus"]
-    assert before and all(v["Mode"] == "waiting" and v["Amplifiers"] == "disabled" for v in before)
+    assert before
+    assert all(v["Mode"] == "waiting" and v["Amplifiers"] == "disabled" for v in before)
     sent = {(n, v.get("Mode", v.get("Request"))) for n, v in decoded[:fb]}
-    assert ("ControllerStatus", "ready") in sent and ("PlantControl", "enable") in sent
+    assert ("ControllerStatus", "ready") in sent
+    assert ("PlantControl", "enable") in sent
     running = next(v for n, v in decoded if n == "PlantStatus" and v["Mode"] == "running")
     assert running["Amplifiers"] == "enabled"
     assert verdicts(frames)["status modes"] == "pass"
@@ -82,9 +84,11 @@ def test_rule_6_status_every_ten_ticks(log):
     tested on hand-made sequences in test_checker.py)."""
     _, decoded = log
     sim = [round(v["SimTime"] * 1000) for n, v in decoded if n == "PlantStatus" and v["Mode"] == "running"]
-    assert len(sim) >= 140 and all(b - a == 10 for a, b in zip(sim, sim[1:]))
+    assert len(sim) >= 140
+    assert all(b - a == 10 for a, b in zip(sim, sim[1:]))
     last = [v["LastTick"] for n, v in decoded if n == "ControllerStatus" and v["Mode"] == "running"]
-    assert len(last) >= 140 and all(b - a == 10 for a, b in zip(last, last[1:]))
+    assert len(last) >= 140
+    assert all(b - a == 10 for a, b in zip(last, last[1:]))
 
 
 def test_rule_9_a_run_ends_with_the_final_statuses(log):
@@ -92,7 +96,8 @@ def test_rule_9_a_run_ends_with_the_final_statuses(log):
     ControllerStatus finished. The checker's complete-log check passes, and fails for a log cut before them."""
     frames, decoded = log
     plant = [v for n, v in decoded if n == "PlantStatus"][-3:]
-    assert [v["Mode"] for v in plant] == ["finished"] * 3 and all(v["Amplifiers"] == "disabled" for v in plant)
+    assert [v["Mode"] for v in plant] == ["finished"] * 3
+    assert all(v["Amplifiers"] == "disabled" for v in plant)
     assert [v["Mode"] for n, v in decoded if n == "ControllerStatus"][-1] == "finished"
     assert verdicts(frames)["complete log"] == "pass"
     cut = first(decoded[::-1], "Command")  # frames after the last command: the final statuses
@@ -119,7 +124,9 @@ def test_rule_5_each_command_answers_the_tick_just_sent(log):
     assert len(fb1) == len(cmd) == 1500
     for k, (i, j) in enumerate(zip(fb1, cmd)):
         nxt = fb1[k + 1] if k + 1 < len(fb1) else len(decoded)
-        assert decoded[i][1]["Tick"] == k and i < j < nxt and decoded[j][1]["Tick"] == k % 1024
+        assert decoded[i][1]["Tick"] == k
+        assert i < j < nxt
+        assert decoded[j][1]["Tick"] == k % 1024
         assert any(decoded[m][0] == "Feedback2" for m in range(i + 1, j))
     assert verdicts(frames)["command answers"] == "pass"
     j = cmd[600]

@@ -28,7 +28,9 @@ def run(tmp_path, name, *argv):
 @pytest.mark.slow
 def test_killed_controller_plant_reaches_the_safe_state_within_its_watchdog_time(tmp_path):
     code, r, out = run(tmp_path, "kill", "--duration", "2", *LOCKSTEP, "--fault", "kill:node=controller,at=1.0")
-    assert code == 1 and r["status"] == "safe_state" and "watchdog tripped" in r["reason"]
+    assert code == 1
+    assert r["status"] == "safe_state"
+    assert "watchdog tripped" in r["reason"]
     trip = r["watchdog"]["trips"][0]
     assert trip["last_valid_command_s"] == pytest.approx(0.999, abs=1e-9)
     assert trip["reaction_s"] == pytest.approx(0.020, abs=1e-9)  # safety.watchdog_s of simulated time
@@ -36,7 +38,8 @@ def test_killed_controller_plant_reaches_the_safe_state_within_its_watchdog_time
     # the bus log written up to that point is complete and readable; no command after the kill
     frames = list(can.BLFReader(str(out / "bus.blf")))
     commands = [f for f in frames if f.arbitration_id == 0x100]
-    assert len(commands) == 1000 and r["bus"]["frames"]["Command"] == 1000
+    assert len(commands) == 1000
+    assert r["bus"]["frames"]["Command"] == 1000
     db = load_database()
     status = [db.decode_message(0x300, bytes(f.data)) for f in frames if f.arbitration_id == 0x300]
     assert any(v["Watchdog"] == "tripped" for v in status)  # and reported in the status frame
@@ -49,7 +52,9 @@ def test_dropped_commands_trip_the_watchdog_and_partial_drops_do_not(tmp_path):
     assert r["status"] == "safe_state"
     assert r["watchdog"]["trips"][0]["tripped_at_s"] == pytest.approx(1.019, abs=1e-9)
     code, r, _ = run(tmp_path, "drop-some", "--duration", "1.5", *LOCKSTEP, "--fault", "drop:msg=Command,p=0.05")
-    assert code == 0 and r["status"] == "completed" and r["watchdog"]["state"] == "armed"
+    assert code == 0
+    assert r["status"] == "completed"
+    assert r["watchdog"]["state"] == "armed"
     assert 30 < r["timing"]["missed_commands"] < 120  # about 5 % of 1500, each held and counted
     assert r["faults"]["injected"][0]["events"] == r["timing"]["missed_commands"]
 
@@ -84,7 +89,8 @@ def test_a_fresh_command_stream_does_not_re_enable_only_an_explicit_enable_does(
     t.join(timeout=5)
     trip = r["watchdog"]["trips"][0]
     assert trip["tripped_at_s"] == pytest.approx(trip["last_valid_command_s"] + 0.02, abs=1e-9)
-    assert "enable" in seen and trip["reenabled_at_s"] >= seen["enable"] - 0.02  # not before the explicit enable,
+    assert "enable" in seen
+    assert trip["reenabled_at_s"] >= seen["enable"] - 0.02  # not before the explicit enable,
     assert trip["reenabled_at_s"] - trip["tripped_at_s"] > 0.25  # although commands resumed ~80 ms after the trip
     assert r["watchdog"]["state"] == "armed"
     assert "itself stalled" in r["controller_node"]["fault"]  # the controller noticed its own stall and went to 0 V
@@ -97,7 +103,8 @@ def test_frozen_alive_counter_and_corrupted_feedback_put_the_controller_in_its_f
     assert "E2E" in r["controller_node"]["fault"]
     assert r["bus"]["rejected"]["controller"]["counter"] >= 5
     _, r, _ = run(tmp_path, "flip", "--duration", "1.5", *LOCKSTEP, "--fault", "bitflip:msg=Feedback1,p=1,at=1.0")
-    assert r["bus"]["rejected"]["controller"]["crc"] >= 5 and "E2E" in r["controller_node"]["fault"]
+    assert r["bus"]["rejected"]["controller"]["crc"] >= 5
+    assert "E2E" in r["controller_node"]["fault"]
     # with the CRC fixed the corruption passes E2E; the plausibility check must catch it
     _, r, _ = run(tmp_path, "flipfix", "--duration", "1.5", *LOCKSTEP,
                   "--fault", "bitflip:msg=Feedback1,p=1,fix_crc=1,at=1.0,for=0.01", "--fault-seed", "3")
@@ -109,7 +116,9 @@ def test_frozen_alive_counter_and_corrupted_feedback_put_the_controller_in_its_f
 def test_duplicates_and_reordering_are_rejected_counted_and_survived(tmp_path):
     code, r, _ = run(tmp_path, "dup", "--duration", "1.5", *LOCKSTEP, "--fault", "duplicate:msg=Command,p=0.1",
                      "--fault", "reorder:msg=Command,p=0.02")
-    assert code == 0 and r["status"] == "completed" and r["watchdog"]["state"] == "armed"
+    assert code == 0
+    assert r["status"] == "completed"
+    assert r["watchdog"]["state"] == "armed"
     plant = r["bus"]["rejected"]["plant"]
     assert plant.get("counter", 0) >= 100  # the repeated counters of the duplicates, the late reordered frames
     assert "interleaved" not in plant  # a duplicate carries the same bytes: no second sender
@@ -122,8 +131,11 @@ def test_a_flood_on_the_protocols_ids_is_rejected_by_reason_and_found_to_be_a_se
     plant, ctl = r["bus"]["rejected"]["plant"], r["bus"]["rejected"]["controller"]
     # its frames on the protocol's IDs reach the nodes and are rejected by reason (its foreign IDs never do: the
     # receive filters keep them away); those on an ID a node sends itself are a second sender on the bus
-    assert {"dlc", "crc"} <= (set(plant) | set(ctl)) and plant.get("own_id", 0) + ctl.get("own_id", 0) > 0
-    assert code == 1 and r["status"] in ("safe_state", "fault") and "second sender" in r["reason"]
+    assert {"dlc", "crc"} <= (set(plant) | set(ctl))
+    assert plant.get("own_id", 0) + ctl.get("own_id", 0) > 0
+    assert code == 1
+    assert r["status"] in ("safe_state", "fault")
+    assert "second sender" in r["reason"]
     p = json.loads((out / "plant.json").read_text())
     assert 0.5 <= p["id_conflict"]["at_s"] < 1.1  # named, with its time, once the flood began
 
@@ -134,10 +146,12 @@ def test_a_second_sender_of_command_ends_in_the_safe_state_with_the_conflict_nam
     """The issue's case: well-formed Commands from a third node (valid CRC, counter one ahead, the right tick) at
     5.3 V for 2 s. Before, the plant applied them (status completed, RMS 138 mm)."""
     code, r, out = run(tmp_path, "forge", "--duration", "3", *LOCKSTEP, "--fault", "forge:v=5.3,at=1,for=2")
-    assert code == 1 and r["status"] in ("safe_state", "fault")
+    assert code == 1
+    assert r["status"] in ("safe_state", "fault")
     ctl = json.loads((out / "controller.json").read_text())
     plant = json.loads((out / "plant.json").read_text())
-    assert ctl["fault_code"] == "id_conflict" and "second sender of Command (0x100)" in ctl["id_conflict"]["reason"]
+    assert ctl["fault_code"] == "id_conflict"
+    assert "second sender of Command (0x100)" in ctl["id_conflict"]["reason"]
     assert "two senders of Command (0x100)" in plant["id_conflict"]["reason"]  # the plant's own finding
     # the first forged frame on the bus (the log), and the plant's tick then (the last feedback before it)
     db, tick, first = load_database(), None, None
@@ -149,7 +163,8 @@ def test_a_second_sender_of_command_ends_in_the_safe_state_with_the_conflict_nam
         elif name == "Command" and all(abs(values[f"V{j}"] - 5.3) < 1e-3 for j in (1, 2, 3)):
             first = tick
             break
-    assert first is not None and first >= 1000
+    assert first is not None
+    assert first >= 1000
     # found and acted on within the 10 ms input delay: the controller's PlantControl "disable" flushes the plant's
     # delay FIFO, so no forged command that reached the FIFO ever reached the motors
     found = min(ctl["id_conflict"]["at_s"], plant["id_conflict"]["at_s"])
@@ -157,14 +172,16 @@ def test_a_second_sender_of_command_ends_in_the_safe_state_with_the_conflict_nam
     # and the conformance checker finds the second sender in the log
     assert main(["check", "--log", str(out / "bus.blf"), "--no-timing", "--json", str(out / "check.json")]) == 1
     checks = {c["name"]: c for c in json.loads((out / "check.json").read_text())["checks"]}
-    assert checks["single sender"]["status"] == "fail" and "Command" in checks["single sender"]["examples"][0]
+    assert checks["single sender"]["status"] == "fail"
+    assert "Command" in checks["single sender"]["examples"][0]
 
 
 @pytest.mark.hil
 @pytest.mark.slow
 def test_reordered_feedback_is_a_missing_measurement_and_the_controller_fails_safe(tmp_path):
     _, r, _ = run(tmp_path, "reorder-fb", "--duration", "1.5", *LOCKSTEP, "--fault", "reorder:msg=Feedback2,p=0.02")
-    assert "feedback missing" in r["controller_node"]["fault"] and r["status"] == "fault"
+    assert "feedback missing" in r["controller_node"]["fault"]
+    assert r["status"] == "fault"
 
 
 @pytest.mark.hil
@@ -190,7 +207,9 @@ def test_a_signal_to_the_launcher_aborts_cleanly_with_a_readable_log_and_the_she
     proc.send_signal(sig)
     assert proc.wait(timeout=30) == status  # 128 + the signal's number
     r = json.loads((out / "report.json").read_text())
-    assert r["status"] == "aborted" and words in r["reason"] and r["stopped_by"] == sig.name
+    assert r["status"] == "aborted"
+    assert words in r["reason"]
+    assert r["stopped_by"] == sig.name
     assert json.loads((out / "plant.json").read_text())["status"] == "aborted"
     assert json.loads((out / "controller.json").read_text())["status"] == "aborted"
     frames = list(can.BLFReader(str(out / "bus.blf")))
@@ -212,7 +231,9 @@ def test_references_outside_the_workspace_or_limits_and_a_missing_dbc_are_one_li
     argv = [a.replace("{tmp}", str(tmp_path)) for a in argv]
     assert main([*argv, "--out", str(tmp_path / "o")]) == 2
     err = capsys.readouterr().err.strip()
-    assert words in err and "\n" not in err and "Traceback" not in err
+    assert words in err
+    assert "\n" not in err
+    assert "Traceback" not in err
 
 
 @pytest.mark.hil
@@ -224,7 +245,8 @@ def test_references_outside_the_workspace_or_limits_and_a_missing_dbc_are_one_li
 def test_bad_fault_specs_are_one_line_errors(spec, words, capsys, tmp_path):
     assert main(["run", "--fault", spec, "--out", str(tmp_path / "x")]) == 2
     err = capsys.readouterr().err.strip()
-    assert words in err and "\n" not in err
+    assert words in err
+    assert "\n" not in err
 
 
 frames = st.builds(
@@ -246,7 +268,8 @@ def test_any_frames_on_the_receive_path_never_crash_and_are_counted(garbage):
     # state is not corrupted: a fresh valid stream is accepted after at most one counter resynchronisation
     good = [tx.encode("Command", {"Tick": k, "V1": 1.0, "V2": -1.0, "V3": 0.0}) for k in range(3)]
     results = [rx.decode(g) for g in good]
-    assert results[1] is not None and results[2] is not None
+    assert results[1] is not None
+    assert results[2] is not None
     assert results[2][1]["V1"] == pytest.approx(1.0, abs=1e-3)
 
 
@@ -264,7 +287,8 @@ def test_only_a_valid_command_for_its_tick_becomes_dac_codes_through_garbage(gar
         got = rx.decode(frame)
         if got and got[0] == "Command" and (codes := gate.accept(got[1], tick)) is not None:
             applied.append(codes)
-    assert applied == [(819, -1638, 410)] and gate.late == 1
+    assert applied == [(819, -1638, 410)]
+    assert gate.late == 1
     assert sum(rx.stats.accepted.values()) + sum(rx.stats.rejected.values()) == len(foreign) + 2  # every frame accounted for
 
 
@@ -282,7 +306,8 @@ def test_feedback_pairs_correctly_through_garbage(garbage, tick, count, offset):
         got = rx.decode(frame)
         if got and (pair := asm.feed(got[0], got[1], frame.data[1] & 0x0F, expected)) is not None:
             done.append(pair)
-    assert done == [(65536 * 3 + tick, (count, 7, count))] and asm.pending == 0
+    assert done == [(65536 * 3 + tick, (count, 7, count))]
+    assert asm.pending == 0
 
 
 @pytest.mark.hil
@@ -306,7 +331,8 @@ def test_nodes_whose_launcher_was_killed_stop_with_the_amplifiers_off(tmp_path):
     assert subprocess.run(["pgrep", "-f", str(out)], capture_output=True).returncode == 1  # no node left behind
     for node in ("plant", "controller"):
         result = json.loads((out / f"{node}.json").read_text())
-        assert result["status"] == "aborted" and "launcher is gone" in result["reason"], node
+        assert result["status"] == "aborted", node
+        assert "launcher is gone" in result["reason"], node
     assert json.loads((out / "plant.json").read_text())["ticks"] < 30000  # it did not run to the end
 
 
@@ -318,9 +344,11 @@ def test_a_command_corrupted_with_a_valid_crc_is_held_not_applied(tmp_path):
     off the same corrupted commands are applied."""
     flip = ["--duration", "6", *LOCKSTEP, "--fault", "bitflip:msg=Command,p=0.02,fix_crc=1"]
     code, r, out = run(tmp_path, "checked", *flip)
-    assert code == 0 and r["status"] == "completed"
+    assert code == 0
+    assert r["status"] == "completed"
     held = json.loads((out / "plant.json").read_text())["implausible_commands"]
-    assert held["count"] >= 5 and r["bus"]["rejected"]["plant"]["implausible"] == held["count"]
+    assert held["count"] >= 5
+    assert r["bus"]["rejected"]["plant"]["implausible"] == held["count"]
     assert "in one sample (safety.max_command_step_v 2.5 V)" in held["first"][0]["reason"]
     off = tmp_path / "off.toml"
     off.write_text("[safety]\nmax_command_step_v = 0\n")
@@ -339,7 +367,8 @@ def test_a_dead_controller_is_never_completed_even_without_a_watchdog(tmp_path):
     off = tmp_path / "nowatchdog.toml"
     off.write_text("[safety]\nwatchdog_s = 0\n")
     code, r, _ = run(tmp_path, "dead", "--duration", "2", *LOCKSTEP, "--config", str(off), "--fault", "kill:node=controller,at=1.0")
-    assert code == 1 and r["status"] == "fault"
+    assert code == 1
+    assert r["status"] == "fault"
     assert "the controller exited with status -9 and wrote no results" in r["reason"]
 
 
@@ -361,7 +390,8 @@ def test_failed_sends_and_receives_are_counted_by_kind_and_timed_when_they_start
     health.send_failed(can.CanOperationError("Transmit buffer full"), 0.7)  # python-can: no room within the timeout
     health.send_failed(can.CanOperationError("Failed to transmit: [Errno 22] Invalid argument", errno.EINVAL), 0.8)
     d = health.as_dict()
-    assert d["tx_errors"] == {"no_buffer": 4, "down": 1, "timeout": 1, "other": 1} and d["rx_errors"] == {"down": 1}
+    assert d["tx_errors"] == {"no_buffer": 4, "down": 1, "timeout": 1, "other": 1}
+    assert d["rx_errors"] == {"down": 1}
     assert [(e["t_s"], e["error"]) for e in d["first_events"]] == [
         (0.3, "tx_no_buffer"), (0.5, "tx_no_buffer"), (0.6, "tx_down"), (0.6, "rx_down"), (0.7, "tx_timeout"),
         (0.8, "tx_other")]
@@ -393,16 +423,24 @@ def test_a_full_queue_is_retried_within_one_sample_and_only_when_the_failure_is_
     from delta_hil.core.node import BusHealth, send_while_useful
     frame = can.Message(arbitration_id=0x100, data=bytes(8), is_extended_id=False)
     bus, health = _QueueBus(full=3), BusHealth()
-    assert send_while_useful(bus, frame, health, 1.0, 0.5) and bus.sent == [frame] and bus.attempts == 4
-    assert health.tx_retries == 3 and not health.tx_errors  # room came in time: not a failure
+    assert send_while_useful(bus, frame, health, 1.0, 0.5)
+    assert bus.sent == [frame]
+    assert bus.attempts == 4
+    assert health.tx_retries == 3
+    assert not health.tx_errors  # room came in time: not a failure
     bus, health = _QueueBus(full=10**9), BusHealth()
     assert not send_while_useful(bus, frame, health, 0.001, 0.5)  # full for the whole sample: lost, counted
     first = bus.attempts
-    assert first >= 2 and health.tx_errors == {"no_buffer": 1}
-    assert not send_while_useful(bus, frame, health, 1.0, 0.501) and bus.attempts == first + 1  # still full: at once
-    assert health.tx_errors == {"no_buffer": 2} and [e["error"] for e in health.events] == ["tx_no_buffer"]
+    assert first >= 2
+    assert health.tx_errors == {"no_buffer": 1}
+    assert not send_while_useful(bus, frame, health, 1.0, 0.501)
+    assert bus.attempts == first + 1  # still full: at once
+    assert health.tx_errors == {"no_buffer": 2}
+    assert [e["error"] for e in health.events] == ["tx_no_buffer"]
     bus, health = _QueueBus(full=1, error=errno.ENETDOWN), BusHealth()
-    assert not send_while_useful(bus, frame, health, 1.0, 0.5) and bus.attempts == 1 and health.tx_errors == {"down": 1}
+    assert not send_while_useful(bus, frame, health, 1.0, 0.5)
+    assert bus.attempts == 1
+    assert health.tx_errors == {"down": 1}
     bus_after = _QueueBus(full=0)
     assert send_while_useful(bus_after, frame, health, 1.0, 0.6)  # the episode ends with a send that went through
     assert not health.failing("tx")
@@ -415,16 +453,21 @@ def test_a_stuck_encoder_on_the_rig_is_the_controllers_fault_and_the_plant_hears
     no sooner than the input delay plus safety.stuck_time_s after it, and its ControllerStatus says so at its
     10 ms cycle from then on."""
     code, r, out = run(tmp_path, "stuck", "--duration", "2.5", *LOCKSTEP, "--fault", "encoder:joint=1,at=1.6")
-    assert code == 1 and r["status"] == "fault" and "joint 1 did not move" in r["controller_node"]["fault"]
+    assert code == 1
+    assert r["status"] == "fault"
+    assert "joint 1 did not move" in r["controller_node"]["fault"]
     db = load_database()
     status = [(f.timestamp, db.decode_message(0x301, bytes(f.data))) for f in can.BLFReader(str(out / "bus.blf"))
               if f.arbitration_id == 0x301]
     faulted = [v["LastTick"] for _, v in status if str(v["Mode"]) == "fault"]
-    assert faulted and all(str(v["FaultCode"]) == "encoder_stuck" for _, v in status if str(v["Mode"]) == "fault")
+    assert faulted
+    assert all(str(v["FaultCode"]) == "encoder_stuck" for _, v in status if str(v["Mode"]) == "fault")
     assert 1.6 + 0.01 + 0.1 - 0.002 <= faulted[0] * 1e-3 <= 1.6 + 0.3
-    assert len(faulted) > 50 and max(b - a for a, b in zip(faulted, faulted[1:])) <= 10  # every status cycle
+    assert len(faulted) > 50
+    assert max(b - a for a, b in zip(faulted, faulted[1:])) <= 10  # every status cycle
     events = [json.loads(line) for line in (out / "faults-plant.jsonl").read_text().splitlines()]
-    assert events[0]["t_s"] == pytest.approx(1.6, abs=1e-3) and "stopped" in events[0]["detail"]
+    assert events[0]["t_s"] == pytest.approx(1.6, abs=1e-3)
+    assert "stopped" in events[0]["detail"]
 
 
 @pytest.mark.parametrize("spec, words", [("encoder", "encoder needs joint=1, 2 or 3"),
@@ -434,7 +477,9 @@ def test_a_stuck_encoder_on_the_rig_is_the_controllers_fault_and_the_plant_hears
 def test_a_bad_encoder_fault_is_one_line_before_anything_starts(spec, words, tmp_path, capsys):
     assert main(["run", "--fault", spec, "--out", str(tmp_path / "r"), "--duration", "1"]) == 2
     err = capsys.readouterr().err
-    assert words in err and "Traceback" not in err and not (tmp_path / "r").exists()
+    assert words in err
+    assert "Traceback" not in err
+    assert not (tmp_path / "r").exists()
 
 
 @pytest.mark.hil
@@ -458,7 +503,8 @@ def test_a_signal_at_any_moment_of_the_start_exits_128_plus_it_and_leaves_no_fol
     time.sleep(after_s)
     proc.send_signal(sig)
     err = proc.communicate(timeout=60)[1]
-    assert proc.returncode == 128 + sig and "Traceback" not in err, err
+    assert proc.returncode == 128 + sig, err
+    assert "Traceback" not in err, err
     if out.exists():
         assert json.loads((out / "report.json").read_text())["status"] == "aborted"
     assert not subprocess.run(["pgrep", "-f", str(out)], capture_output=True, text=True).stdout.strip()
@@ -476,10 +522,13 @@ def test_plant_status_says_when_the_amplifiers_are_on_and_each_fault_flag_by_nam
     status = [db.decode_message(0x300, bytes(f.data)) for f in can.BLFReader(str(out / "bus.blf")) if f.arbitration_id == 0x300]
     waiting = [v for v in status if str(v["Mode"]) == "waiting"]
     running = [v for v in status if str(v["Mode"]) == "running"]
-    assert waiting and all(str(v["Amplifiers"]) == "disabled" for v in waiting)
+    assert waiting
+    assert all(str(v["Amplifiers"]) == "disabled" for v in waiting)
     before = [v for v in running if v["SimTime"] < 0.99]
     after = [v for v in running if v["SimTime"] >= trip]
-    assert before and all(str(v["Amplifiers"]) == "enabled" and str(v["FaultWatchdog"]) == "clear" for v in before)
-    assert after and all(str(v["Amplifiers"]) == "disabled" and str(v["FaultWatchdog"]) == "set"
-                         and str(v["FaultCommandMissed"]) == "set" for v in after)
+    assert before
+    assert all(str(v["Amplifiers"]) == "enabled" and str(v["FaultWatchdog"]) == "clear" for v in before)
+    assert after
+    assert (all(str(v["Amplifiers"]) == "disabled" and str(v["FaultWatchdog"]) == "set"
+                         and str(v["FaultCommandMissed"]) == "set" for v in after))
     assert all(str(v["FaultConflict"]) == "clear" for v in status)

@@ -11,9 +11,12 @@ def test_what_a_node_writes_reads_back_field_for_field(tmp_path):
                          id_conflict={"at_s": 1.0, "reason": "two senders"})
     (tmp_path / "plant.json").write_text(plant.to_json())
     back = PlantResults.read(tmp_path / "plant.json")
-    assert back.written and back == plant and back.rejected == {"crc": 2}
+    assert back.written
+    assert back == plant
+    assert back.rejected == {"crc": 2}
     data = json.loads((tmp_path / "plant.json").read_text())
-    assert data["version"] == VERSION and "written" not in data  # what is on disk, not how it was read
+    assert data["version"] == VERSION
+    assert "written" not in data  # what is on disk, not how it was read
 
 
 def test_a_missing_foreign_or_other_version_file_reads_as_not_written(tmp_path):
@@ -22,9 +25,12 @@ def test_a_missing_foreign_or_other_version_file_reads_as_not_written(tmp_path):
                  json.dumps({"status": "completed", "version": VERSION, "surprise": 1})):
         (tmp_path / "c.json").write_text(text)
         got = ControllerResults.read(tmp_path / "c.json")
-        assert not got.written and got == ControllerResults()
+        assert not got.written
+        assert got == ControllerResults()
     defaults = ControllerResults()
-    assert defaults.status is None and defaults.b0 is None and defaults.rejected == {}  # nothing a run did not say
+    assert defaults.status is None
+    assert defaults.b0 is None
+    assert defaults.rejected == {}  # nothing a run did not say
 
 
 def test_a_controllers_file_is_not_a_plants():

@@ -10,7 +10,8 @@ from delta_hil.core.run import RunSpec, RunSpecError
 
 def _one_line(capsys) -> str:
     err = capsys.readouterr().err.strip()
-    assert "\n" not in err and "Traceback" not in err
+    assert "\n" not in err
+    assert "Traceback" not in err
     return err
 
 
@@ -19,7 +20,8 @@ def test_a_folder_holding_a_run_is_refused_then_emptied_only_with_overwrite(tmp_
     assert main(["sim", "--duration", "0.2", "--no-plots", "--out", str(out)]) == 0
     (out / "stale-fig.png").write_text("from an earlier run")
     assert main(["sim", "--duration", "0.2", "--no-plots", "--out", str(out)]) == 2
-    assert "not empty" in _one_line(capsys) and (out / "stale-fig.png").exists()
+    assert "not empty" in _one_line(capsys)
+    assert (out / "stale-fig.png").exists()
     assert main(["sim", "--duration", "0.2", "--no-plots", "--out", str(out), "--overwrite"]) == 0
     assert sorted(p.name for p in out.iterdir()) == ["report.json", "telemetry.csv"]  # only this run's files
 
@@ -27,7 +29,8 @@ def test_a_folder_holding_a_run_is_refused_then_emptied_only_with_overwrite(tmp_
 def test_overwrite_never_empties_a_folder_that_holds_no_run(tmp_path, capsys):
     (tmp_path / "thesis.tex").write_text("precious")
     assert main(["sim", "--duration", "0.2", "--no-plots", "--out", str(tmp_path), "--overwrite"]) == 2
-    assert "no run" in _one_line(capsys) and (tmp_path / "thesis.tex").read_text() == "precious"
+    assert "no run" in _one_line(capsys)
+    assert (tmp_path / "thesis.tex").read_text() == "precious"
 
 
 @pytest.mark.parametrize("make, argv_tail, words", [
@@ -68,7 +71,9 @@ def test_the_run_spec_round_trips_and_refuses_unknown_keys(tmp_path, cfg):
 def test_a_run_that_cannot_produce_a_figure_is_refused(argv, words, tmp_path, capsys):
     assert main([*argv, "--out", str(tmp_path / "r")]) == 2
     err = capsys.readouterr().err.strip()
-    assert words in err and "\n" not in err and not (tmp_path / "r").exists()
+    assert words in err
+    assert "\n" not in err
+    assert not (tmp_path / "r").exists()
 
 
 def test_a_run_that_would_not_fit_on_its_disk_is_refused_with_the_figures(tmp_path, monkeypatch, capsys):
@@ -80,10 +85,12 @@ def test_a_run_that_would_not_fit_on_its_disk_is_refused_with_the_figures(tmp_pa
     monkeypatch.setattr(shutil_module, "disk_usage", lambda p: real(p)._replace(free=5_000_000))
     assert main(["sim", "--duration", "15", "--out", str(tmp_path / "s")]) == 2
     err = capsys.readouterr().err
-    assert "a 15 s sim needs about 32 MB" in err and "and 5 MB are free there" in err
+    assert "a 15 s sim needs about 32 MB" in err
+    assert "and 5 MB are free there" in err
     assert main(["run", "--duration", "999999", "--out", str(tmp_path / "r")]) == 2
     assert "a 999999 s run needs about 2000018 MB" in capsys.readouterr().err
-    assert not (tmp_path / "s").exists() and not (tmp_path / "r").exists()
+    assert not (tmp_path / "s").exists()
+    assert not (tmp_path / "r").exists()
 
 
 def test_a_full_disk_while_writing_gives_a_report_that_says_so_and_no_torn_file(tmp_path, monkeypatch):
@@ -105,9 +112,11 @@ def test_a_full_disk_while_writing_gives_a_report_that_says_so_and_no_torn_file(
     monkeypatch.setattr(experiment, "write_csv", full)
     files = experiment.write_run(tmp_path / "a", result, dict(report), plots=False)
     written = json.loads((tmp_path / "a" / "report.json").read_text())
-    assert written["status"] == "write_error" and written["run_status"] == "completed"
+    assert written["status"] == "write_error"
+    assert written["run_status"] == "completed"
     assert written["reason"] == "not written: telemetry.csv (No space left on device)"
-    assert sorted(p.name for p in (tmp_path / "a").iterdir()) == ["report.json"] and files == [tmp_path / "a" / "report.json"]
+    assert sorted(p.name for p in (tmp_path / "a").iterdir()) == ["report.json"]
+    assert files == [tmp_path / "a" / "report.json"]
 
     def no_report(path, text):
         raise OSError(errno.ENOSPC, "No space left on device")
@@ -131,7 +140,8 @@ def test_write_atomic_leaves_the_old_file_when_the_new_one_does_not_fit(tmp_path
     monkeypatch.setattr(os_module, "fsync", fail)
     with pytest.raises(OSError):
         write_atomic(target, "new")
-    assert target.read_text() == "old" and sorted(p.name for p in tmp_path.iterdir()) == ["report.json"]
+    assert target.read_text() == "old"
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["report.json"]
 
 
 @pytest.fixture
@@ -162,13 +172,15 @@ def test_a_run_that_fills_its_disk_ends_with_one_line_and_no_torn_result_files(s
     out = small_disk / "r"
     code = main(["run", "--mode", "lockstep", "--duration", "3", "--out", str(out), "--no-plots"])
     err = capsys.readouterr().err
-    assert code == 1 and "Traceback" not in err
+    assert code == 1
+    assert "Traceback" not in err
     for name in ("plant.json", "controller.json", "report.json"):
         path = out / name
         if path.exists():  # whole: it parses
             data = json.loads(path.read_text())
             if name == "report.json":
-                assert data["status"] == "write_error" and "No space left on device" in data["reason"]
+                assert data["status"] == "write_error"
+                assert "No space left on device" in data["reason"]
         else:
             assert name != "plant.json" or "could not be written" in err or "No space" in err
     if not (out / "report.json").exists():
@@ -190,7 +202,9 @@ def test_ctrl_c_while_the_command_is_still_importing_exits_130_with_one_line():
             "from delta_hil.app.entry import main\n"
             "sys.exit(main(['--help']))\n")
     done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
-    assert done.returncode == 130 and done.stderr == "delta-hil: interrupted\n" and not done.stdout
+    assert done.returncode == 130
+    assert done.stderr == "delta-hil: interrupted\n"
+    assert not done.stdout
 
 
 def test_the_memory_sim_may_use_is_memavailable_not_memfree(tmp_path):
@@ -202,4 +216,5 @@ def test_the_memory_sim_may_use_is_memavailable_not_memfree(tmp_path):
     assert available_memory(str(info)) == 3000000 * 1024
     info.write_text("MemTotal:        8000000 kB\nMemFree:          100000 kB\n")  # an old kernel: the free pages
     free = available_memory(str(info))
-    assert isinstance(free, int) and 0 < free <= os.sysconf("SC_PHYS_PAGES") * os.sysconf("SC_PAGE_SIZE")
+    assert isinstance(free, int)
+    assert 0 < free <= os.sysconf("SC_PHYS_PAGES") * os.sysconf("SC_PAGE_SIZE")

@@ -44,7 +44,8 @@ def test_plant_on_can0_and_controller_on_can1_equal_sim_and_the_capture_passes_t
     try:
         plant = _node("plant_emulator", "can0", tmp_path / "plant")
         controller = _node("controller", "can1", tmp_path / "controller")
-        assert controller.wait(timeout=1200) == 0 and plant.wait(timeout=60) == 0
+        assert controller.wait(timeout=1200) == 0
+        assert plant.wait(timeout=60) == 0
     finally:
         time.sleep(0.5)
         reader.send_signal(signal.SIGINT)
@@ -55,7 +56,9 @@ def test_plant_on_can0_and_controller_on_can1_equal_sim_and_the_capture_passes_t
     assert np.array_equal(codes, simulate(Config(), SECONDS).telemetry["dac_code"])  # tick for tick
     for node in ("plant", "controller"):
         bus = json.loads((tmp_path / node / f"{node}.json").read_text())["bus"]
-        assert bus["state"] == "active" and not bus["tx_errors"] and bus["channel"] == ("can0" if node == "plant" else "can1")
+        assert bus["state"] == "active"
+        assert not bus["tx_errors"]
+        assert bus["channel"] == ("can0" if node == "plant" else "can1")
     # candump on can1 saw both directions (the controller's own frames by SocketCAN's local echo)
     verdict = main(["check", "--log", str(tmp_path / "candump.log"), "--no-timing", "--json", str(tmp_path / "check.json")])
     report = json.loads((tmp_path / "check.json").read_text())
@@ -67,14 +70,16 @@ def test_plant_on_can0_and_controller_on_can1_equal_sim_and_the_capture_passes_t
         # every gap in the capture must be one it counted, and nothing else may fail.
         failed = {c["name"]: c for c in report["checks"] if c["status"] == "fail" and c["name"] != "verdict"}
         overruns = _rx_overruns("can1") - overruns_before
-        assert set(failed) == {"alive counters"} and 0 < failed["alive counters"]["violations"] <= overruns, \
-            f"checker failures {sorted(failed)} with {overruns} RX overruns counted by can1's driver"
+        assert set(failed) == {"alive counters"}, f"checker failures {sorted(failed)} with {overruns} RX overruns counted by can1's driver"
+        assert 0 < failed["alive counters"]["violations"] <= overruns, f"checker failures {sorted(failed)} with {overruns} RX overruns counted by can1's driver"
 
 
 def test_doctor_finds_a_real_controller_ready_and_then_down(capsys):
     assert main(["doctor", "-c", "can0"]) == 0
     ready = capsys.readouterr().out
-    assert "bitrate 1000000 bit/s" in ready and "restart-ms 100" in ready and "ERROR-ACTIVE" in ready
+    assert "bitrate 1000000 bit/s" in ready
+    assert "restart-ms 100" in ready
+    assert "ERROR-ACTIVE" in ready
     subprocess.run(["ip", "link", "set", "can0", "down"], check=True)
     try:
         assert main(["doctor", "-c", "can0"]) == 1
@@ -140,7 +145,8 @@ def test_a_held_tx_queue_bursts_stale_commands_that_the_plant_refuses_and_can1_d
         down = _watch(observer, codec, lambda v: True)
         _watch(observer, codec, lambda v: v["SimTime"] >= down["SimTime"] + 0.03)
         subprocess.run(["ip", "link", "set", "can1", "up"], check=True)
-        assert plant.wait(timeout=1200) == 1 and controller.wait(timeout=120) == 1  # safe state / fault, no crash
+        assert plant.wait(timeout=1200) == 1
+        assert controller.wait(timeout=120) == 1  # safe state / fault, no crash
     finally:
         for p in (plant, controller):
             if p is not None and p.poll() is None:
@@ -158,17 +164,23 @@ def test_a_held_tx_queue_bursts_stale_commands_that_the_plant_refuses_and_can1_d
     # depends on how fast the guest ran the controller: measured 9 on a quiet host, 6 on a loaded one)
     assert burst.sum() >= 1, (int(burst.sum()), p["late_commands"])
     assert np.ptp(rx[burst]) < 0.1 * (t_release - t_held)  # at once: sent over the hold, arrived in a tenth of it
-    assert np.all(rows["missed"][burst, 0] == 1.0) and p["late_commands"] >= burst.sum()  # refused by tick, all
-    assert p["watchdog"]["state"] == "tripped" and len(p["watchdog"]["trips"]) == 1 and p["status"] == "safe_state"
+    assert np.all(rows["missed"][burst, 0] == 1.0)
+    assert p["late_commands"] >= burst.sum()  # refused by tick, all
+    assert p["watchdog"]["state"] == "tripped"
+    assert len(p["watchdog"]["trips"]) == 1
+    assert p["status"] == "safe_state"
     assert "reenabled_at_s" not in p["watchdog"]["trips"][0]  # nothing re-armed it: 0 V to the end
     health = c["bus"]
     # ENOBUFS on the held queue; can1 down sets the socket's error (ENETDOWN), which the next receive or send
     # reports, whichever comes first (both seen in CI runs): the node meets it once and goes on
     down = health["rx_errors"].get("down", 0) + health["tx_errors"].get("down", 0)
-    assert health["tx_errors"].get("no_buffer", 0) >= 1 and down >= 1, health
+    assert health["tx_errors"].get("no_buffer", 0) >= 1, health
+    assert down >= 1, health
     kinds = [e["error"] for e in health["first_events"]]
-    assert "tx_no_buffer" in kinds and ("rx_down" in kinds or "tx_down" in kinds), kinds
-    assert c["status"] == "fault" and "plant watchdog tripped" in c["reason"], c["reason"]
+    assert "tx_no_buffer" in kinds, kinds
+    assert "rx_down" in kinds or "tx_down" in kinds, kinds
+    assert c["status"] == "fault", c["reason"]
+    assert "plant watchdog tripped" in c["reason"], c["reason"]
     print(f"held {t_release - t_held:.2f} s wall; burst of {int(burst.sum())} Commands over {np.ptp(rx[burst]) * 1e3:.2f} ms, "
           f"late (refused by tick) {p['late_commands']}, trip at {p['watchdog']['trips'][0]['tripped_at_s']:.3f} s; "
           f"controller tx_errors {health['tx_errors']}, rx_errors {health['rx_errors']}, first events {health['first_events'][:4]}")
@@ -219,7 +231,9 @@ def test_the_first_real_rig_run_checklist_step_by_step(tmp_path, capsys):
     bad.write_text("[trajectory]\nknd = \"hold\"\n")
     typo = subprocess.run([sys.executable, "-m", "controller", "-i", "socketcan", "-c", "can1", "--config", str(bad),
                            "--out", str(tmp_path / "typo")], capture_output=True, text=True, timeout=120)
-    assert typo.returncode == 2 and "trajectory.knd" in typo.stderr and "Traceback" not in typo.stderr
+    assert typo.returncode == 2
+    assert "trajectory.knd" in typo.stderr
+    assert "Traceback" not in typo.stderr
     # 3 + 5. only the controller on the rig's bus; first motion: hold, then point, then the paper's trajectory
     for kind, seconds in (("hold", 0.3), ("point", 0.5), ("paper", 0.5)):
         rig = tmp_path / f"rig-{kind}.toml"
@@ -228,9 +242,12 @@ def test_the_first_real_rig_run_checklist_step_by_step(tmp_path, capsys):
         ctl = subprocess.run([sys.executable, "-m", "controller", "-i", "socketcan", "-c", "can1", "-b", "1000000",
                               "--config", str(rig), "--duration", str(seconds), "--start-timeout", "600",
                               "--out", str(tmp_path / kind / "controller")], capture_output=True, text=True, timeout=1200)
-        assert ctl.returncode == 0 and plant.wait(timeout=120) == 0, (kind, ctl.stderr[-500:])
+        assert ctl.returncode == 0, (kind, ctl.stderr[-500:])
+        assert plant.wait(timeout=120) == 0, (kind, ctl.stderr[-500:])
         c = json.loads((tmp_path / kind / "controller" / "controller.json").read_text())
-        assert c["status"] == "completed" and c["bus"]["state"] == "active" and not c["bus"]["tx_errors"]
+        assert c["status"] == "completed"
+        assert c["bus"]["state"] == "active"
+        assert not c["bus"]["tx_errors"]
     # 6. the watchdog: the controller killed mid-run, the rig stops by itself and stays off without an enable
     plant = _rig(tmp_path / "kill" / "plant", 1.0)
     ctl = subprocess.Popen([sys.executable, "-m", "controller", "-i", "socketcan", "-c", "can1", "--duration", "1.0",
@@ -249,7 +266,9 @@ def test_the_first_real_rig_run_checklist_step_by_step(tmp_path, capsys):
     assert plant.wait(timeout=600) == 1
     p = json.loads((tmp_path / "kill" / "plant" / "plant.json").read_text())
     trip = p["watchdog"]["trips"][0]
-    assert p["status"] == "safe_state" and trip["reaction_s"] == pytest.approx(0.02) and "reenabled_at_s" not in trip
+    assert p["status"] == "safe_state"
+    assert trip["reaction_s"] == pytest.approx(0.02)
+    assert "reenabled_at_s" not in trip
 
 
 def _rig(out, seconds):

@@ -46,7 +46,8 @@ def _expected(law: str, delay_s: float, mass_factor: float) -> dict:
 
 
 def _check_against_sim(rows) -> None:
-    assert len(rows) == 8 and {r["status"] for r in rows} == {"completed"}
+    assert len(rows) == 8
+    assert {r["status"] for r in rows} == {"completed"}
     for r in rows:
         rep = _expected(r["controller.law"], float(r["timing.delay_s"]), float(r["plant.robot.m_p"]))
         for f, of in FIGURES.items():
@@ -112,10 +113,13 @@ def test_runs_that_diverge_or_cannot_start_are_rows_with_their_status(tmp_path):
     out = tmp_path / "out"
     outcome = run_sweep(load_spec(spec), out, workers=2, plots=True, progress=False)
     rows = {r["case"]: r for r in _rows(out)}
-    assert outcome.failed == 2 and outcome.lost == 0
+    assert outcome.failed == 2
+    assert outcome.lost == 0
     assert rows["fine"]["status"] == "completed"
-    assert rows["diverges"]["status"] == "diverged" and 0.5 < float(rows["diverges"]["ended_at_s"]) < 1.5
-    assert rows["unreachable"]["status"] == "error" and "workspace" in rows["unreachable"]["reason"]
+    assert rows["diverges"]["status"] == "diverged"
+    assert 0.5 < float(rows["diverges"]["ended_at_s"]) < 1.5
+    assert rows["unreachable"]["status"] == "error"
+    assert "workspace" in rows["unreachable"]["reason"]
     assert rows["unreachable"]["cartesian_rms_mm"] == ""
 
 
@@ -143,9 +147,11 @@ def test_a_worker_that_dies_loses_only_runs_and_says_so(tmp_path, monkeypatch, c
     out = tmp_path / "out"
     assert main(["sweep", str(spec), "--out", str(out), "--workers", "1", "--no-progress"]) == 1
     err = capsys.readouterr().err
-    assert "runs lost" in err and "run the same command again to resume" in err
+    assert "runs lost" in err
+    assert "run the same command again to resume" in err
     rows = _rows(out)
-    assert [r["controller.law"] for r in rows] == ["gpi-smith"] and rows[0]["status"] == "completed"
+    assert [r["controller.law"] for r in rows] == ["gpi-smith"]
+    assert rows[0]["status"] == "completed"
 
 
 def test_points_grid_ranges_and_seeded_random_draws(tmp_path):
@@ -182,7 +188,9 @@ def test_points_grid_ranges_and_seeded_random_draws(tmp_path):
         """, "e.toml")).points()
     assert {p["rig"] for p in named} == {"nominal", "heavy"}  # a bundle axis draws one of its names
     m = np.array([p["plant.robot.m_p"] for p in a])
-    assert 1.0 <= m.min() and m.max() <= 1.5 and abs(m.mean() - 1.25) < 0.05
+    assert 1.0 <= m.min()
+    assert m.max() <= 1.5
+    assert abs(m.mean() - 1.25) < 0.05
     spec = load_spec(_spec(tmp_path, random_text.format(seed=1), "d.toml"))
     cfg, overlay = spec.resolve(a[0])
     assert cfg == Config()  # the controller keeps the nominal model
@@ -200,7 +208,8 @@ def test_keep_runs_writes_each_runs_report(tmp_path):
     out = tmp_path / "out"
     run_sweep(load_spec(spec), out, workers=1, keep_runs=True, plots=False, progress=False)
     rep = json.loads((out / "runs" / "p00001-r0" / "report.json").read_text())
-    assert rep["delay_ms"] == 10.0 and rep["tracking"] == summarise(simulate(Config(), 0.3)).get("tracking")
+    assert rep["delay_ms"] == 10.0
+    assert rep["tracking"] == summarise(simulate(Config(), 0.3)).get("tracking")
 
 
 def test_the_table_pivots_rows_by_axes_with_statuses_and_saturation():
@@ -255,7 +264,9 @@ def test_bad_specs_are_refused_with_one_line_before_any_run(tmp_path, capsys, te
     out = tmp_path / "out"
     assert main(["sweep", str(_spec(tmp_path, text)), "--out", str(out), "--no-progress"]) == 2
     err = capsys.readouterr().err.strip()
-    assert words in err and "\n" not in err and "Traceback" not in err
+    assert words in err
+    assert "\n" not in err
+    assert "Traceback" not in err
     assert not out.exists()
     with pytest.raises(SweepError):
         load_spec(_spec(tmp_path, text))
@@ -294,8 +305,10 @@ def test_local_workers_get_single_threaded_blas_unless_the_user_chose(monkeypatc
     monkeypatch.setenv("OMP_NUM_THREADS", "3")
     with _worker_env(), ProcessPoolExecutor(1, mp_context=get_context("spawn")) as pool:
         seen = pool.submit(os.getenv, "OPENBLAS_NUM_THREADS").result(), pool.submit(os.getenv, "OMP_NUM_THREADS").result()
-    assert seen == ("1", "3") and WORKER_ENV["OPENBLAS_NUM_THREADS"] == "1"
-    assert "OPENBLAS_NUM_THREADS" not in os.environ and os.environ["OMP_NUM_THREADS"] == "3"
+    assert seen == ("1", "3")
+    assert WORKER_ENV["OPENBLAS_NUM_THREADS"] == "1"
+    assert "OPENBLAS_NUM_THREADS" not in os.environ
+    assert os.environ["OMP_NUM_THREADS"] == "3"
 
 
 def test_a_corrupted_results_csv_is_checked_row_by_row_against_the_spec_and_bad_rows_are_run_again(tmp_path, capsys):
@@ -313,9 +326,12 @@ def test_a_corrupted_results_csv_is_checked_row_by_row_against_the_spec_and_bad_
     (out / "results.csv").write_text(header + ",".join(bad_point) + ",".join(beyond) + body[2] + body[2] + "".join(body[3:]))
     again = run_sweep(load_spec(spec), out, workers=1, plots=False, progress=False)
     err = capsys.readouterr().err
-    assert "1 row(s)" in err and "not a whole number" in err and "a point the spec does not have" in err
+    assert "1 row(s)" in err
+    assert "not a whole number" in err
+    assert "a point the spec does not have" in err
     assert "a run listed twice" in err
-    assert again.finished == 3 and again.skipped == 5  # rows 0, 1 and the doubled 2 are run again
+    assert again.finished == 3
+    assert again.skipped == 5  # rows 0, 1 and the doubled 2 are run again
     strip = [{k: v for k, v in r.items() if k != "wall_s"} for r in good]
     assert [{k: v for k, v in r.items() if k != "wall_s"} for r in _rows(out)] == strip
 
@@ -325,9 +341,12 @@ def test_a_sweep_that_cannot_start_says_so_in_one_line_and_leaves_no_folder(tmp_
     out = tmp_path / "out"
     assert main(["sweep", str(spec), "--out", str(out), "--no-progress", "--scheduler", "garbage://x"]) == 2
     err = capsys.readouterr().err.strip()
-    assert "Traceback" not in err and "\n" not in err and not out.exists(), err
+    assert "Traceback" not in err, err
+    assert "\n" not in err, err
+    assert not out.exists(), err
     blocker = tmp_path / "a-file"
     blocker.write_text("")  # --out under a file: the folder cannot be made (for root too)
     assert main(["sweep", str(spec), "--out", str(blocker / "o"), "--no-progress"]) == 2
     err = capsys.readouterr().err.strip()
-    assert f"--out {blocker / 'o'}: cannot write there" in err and "\n" not in err
+    assert f"--out {blocker / 'o'}: cannot write there" in err
+    assert "\n" not in err

@@ -26,12 +26,15 @@ def test_a_late_update_lands_while_the_row_is_in_the_ring_and_is_refused_after(t
     rows = _stream(tmp_path, lag=16, block=4)
     for k in range(40):
         rows.record(k, {"missed": 0.0})
-    assert rows.get(30, "theta_true") is not None and np.isnan(rows.get(30, "theta_true"))
+    assert rows.get(30, "theta_true") is not None
+    assert np.isnan(rows.get(30, "theta_true"))
     assert rows.update(30, "missed", 1.0)  # within the lag
-    assert not rows.update(2, "missed", 1.0) and rows.get(2, "missed") is None  # already written
+    assert not rows.update(2, "missed", 1.0)
+    assert rows.get(2, "missed") is None  # already written
     rows.close()
     _, groups = read_rows(tmp_path / "a.rows")
-    assert groups["missed"][30, 0] == 1.0 and groups["missed"][2, 0] == 0.0
+    assert groups["missed"][30, 0] == 1.0
+    assert groups["missed"][2, 0] == 0.0
 
 
 def test_skipped_ticks_are_rows_of_nan_even_past_the_ring(tmp_path):
@@ -67,13 +70,16 @@ def test_a_run_read_back_in_chunks_equals_the_same_telemetry_in_memory(tmp_path)
     disk = RunRows([tmp_path / "controller.rows", tmp_path / "plant.rows"], 1e-3, n)
     assert disk.n == n
     for a, b in zip(disk.chunks(1234), mem.chunks(1234)):
-        assert a.k0 == b.k0 and np.array_equal(a.t, b.t)
+        assert a.k0 == b.k0
+        assert np.array_equal(a.t, b.t)
         for g in names:
             assert np.array_equal(a[g], b[g], equal_nan=True)
     w = disk.window(4990, 6000)
-    assert w.n == 10 and np.array_equal(w["v_cmd"], mem["v_cmd"][4990:], equal_nan=True)
+    assert w.n == 10
+    assert np.array_equal(w["v_cmd"], mem["v_cmd"][4990:], equal_nan=True)
     thin, thin_mem = disk.decimated(700), mem.decimated(700)
-    assert thin.n == thin_mem.n <= 700 and np.array_equal(thin.t, thin_mem.t)
+    assert thin.n == thin_mem.n <= 700
+    assert np.array_equal(thin.t, thin_mem.t)
     assert np.array_equal(thin["p_ref"], thin_mem["p_ref"], equal_nan=True)
     write_csv(disk, tmp_path / "disk.csv")
     write_csv(mem, tmp_path / "mem.csv")
@@ -90,7 +96,8 @@ def test_a_torn_last_row_and_a_missing_file_are_tolerated(tmp_path):
     disk = RunRows([tmp_path / "controller.rows", tmp_path / "plant.rows"], 1e-3, 100)
     assert disk.n == 10
     part = next(disk.chunks())
-    assert np.all(np.isnan(part["v_cmd"])) and part["theta_true"][9, 2] == 3.0
+    assert np.all(np.isnan(part["v_cmd"]))
+    assert part["theta_true"][9, 2] == 3.0
 
 
 @pytest.mark.parametrize("cut", [0, 1])
@@ -100,7 +107,8 @@ def test_reading_rows_from_an_offset(tmp_path, cut):
         rows.record(k + 7, {"missed": float(k)})
     rows.close()
     ticks, groups = read_rows(tmp_path / "a.rows", 20 + cut, 5)
-    assert list(ticks) == list(range(27 + cut, 32 + cut)) and list(groups["missed"][:, 0]) == list(range(20 + cut, 25 + cut))
+    assert list(ticks) == list(range(27 + cut, 32 + cut))
+    assert list(groups["missed"][:, 0]) == list(range(20 + cut, 25 + cut))
 
 
 @pytest.mark.hil
@@ -138,8 +146,10 @@ def test_a_killed_plants_streamed_rows_become_the_report_and_the_telemetry(tmp_p
     assert main(["run", "--mode", "lockstep", "--duration", "4", "--out", str(out), "--no-plots",
                  "--fault", "kill:node=plant,at=2.0"]) == 1
     r = json.loads((out / "report.json").read_text())
-    assert r["status"] == "fault" and "the plant wrote no results" in r["reason"]
-    assert 1850 <= r["ticks"] <= 2000 and r["ended_at_s"] == pytest.approx(r["ticks"] * 1e-3)
+    assert r["status"] == "fault"
+    assert "the plant wrote no results" in r["reason"]
+    assert 1850 <= r["ticks"] <= 2000
+    assert r["ended_at_s"] == pytest.approx(r["ticks"] * 1e-3)
     rows = (out / "telemetry.csv").read_text().splitlines()
     assert len(rows) == r["ticks"] + 1
     assert "tracking" in r  # figures over the rows both nodes recorded
@@ -171,4 +181,5 @@ def test_a_row_file_on_a_full_disk_stops_taking_rows_says_why_and_never_raises(t
         rows.record(k, {"theta_true": (0.1, 0.2, 0.3)})
     rows.close()
     real.close()
-    assert rows.error == "plant.rows: No space left on device" and rows.rows_lost == 40
+    assert rows.error == "plant.rows: No space left on device"
+    assert rows.rows_lost == 40

@@ -52,7 +52,8 @@ def test_the_reference_controller_holds_the_rig_and_its_log_passes_the_checker(t
         notifier.stop()  # stops the logger too: the file is closed whole
         recorder.shutdown()
     result = json.loads((tmp_path / "plant" / "plant.json").read_text())
-    assert result["status"] == "completed" and not result["rx"]["rejected"]
+    assert result["status"] == "completed"
+    assert not result["rx"]["rejected"]
     _, rows = read_rows(tmp_path / "plant" / "plant.rows")
     theta = rows["theta_true"]
     assert np.max(np.abs(theta[-1] - theta[0])) < np.radians(0.5)  # held: back where it started

@@ -45,7 +45,8 @@ def test_each_miss_is_blamed_on_the_part_of_the_chain_that_made_it_late():
     parts = found["components_us"]
     assert parts["feedback_transport"]["p50"] == pytest.approx(50.0, abs=0.5)
     assert parts["plant_pickup"]["p50"] == pytest.approx(10.0, abs=0.5)
-    assert dominant_cause(found["misses_by_cause"]) in ("controller", "bus") and dominant_cause({"controller": 0}) is None
+    assert dominant_cause(found["misses_by_cause"]) in ("controller", "bus")
+    assert dominant_cause({"controller": 0}) is None
 
 
 def test_the_attribution_of_a_run_in_chunks_equals_one_chunk_and_its_percentiles_are_exact_to_the_bin():
@@ -58,14 +59,16 @@ def test_the_attribution_of_a_run_in_chunks_equals_one_chunk_and_its_percentiles
     acc = Attribution(5000, 0.2e-3)
     for a in range(0, 5000, 777):
         acc.add(a, {k: v[a:a + 777] for k, v in {**plant, **ctl}.items()})
-    assert acc.result() == whole and sum(whole["misses_by_cause"].values()) == int(plant["missed"].sum())
+    assert acc.result() == whole
+    assert sum(whole["misses_by_cause"].values()) == int(plant["missed"].sum())
     wake = ctl["t_wake"] - ctl["t_feedback_rx"]
     d = Distribution()
     d.add(wake)
     for q in (50, 99):  # the nearest-rank order statistic, within the bin's half-width
         exact = np.sort(wake)[int(np.ceil(q / 100 * len(wake))) - 1]
         assert d.percentile(q) == pytest.approx(exact, rel=6e-4)
-    assert d.percentile(100) == wake.max() and d.n == 5000
+    assert d.percentile(100) == wake.max()
+    assert d.n == 5000
 
 
 def _run(tmp_path, name, *argv):
@@ -81,8 +84,11 @@ def test_a_plant_overrun_slips_its_schedule_and_trips_nothing(tmp_path):
     and the watchdog stays armed, because simulated time did not advance while it stood still."""
     code, r, _ = _run(tmp_path, "plant-stall", "--duration", "2", "--fault", "stall:node=plant,at=1.0,ms=100")
     t = r["timing"]
-    assert r["watchdog"]["trips"] == [] and r["status"] == "completed" and code == 0
-    assert t["plant_overruns"]["count"] >= 1 and t["plant_overruns"]["max_ms"] >= 90
+    assert r["watchdog"]["trips"] == []
+    assert r["status"] == "completed"
+    assert code == 0
+    assert t["plant_overruns"]["count"] >= 1
+    assert t["plant_overruns"]["max_ms"] >= 90
     assert t["missed_commands"] < 50  # wide: the stall alone would be 100 misses under the old policy
 
 
@@ -92,10 +98,15 @@ def test_a_stalled_controller_still_trips_the_watchdog_and_the_misses_are_its_ow
     code, r, out = _run(tmp_path, "ctl-stall", "--duration", "2", "--fault", "stall:node=controller,at=1.0,ms=100")
     live = capsys.readouterr().err  # warned on stderr while the run went (stdout has the results)
     trip = re.search(r"warning: the plant's watchdog tripped by t = ([\d.]+) s", live)
-    assert trip and 1.0 <= float(trip.group(1)) <= 1.2 and "warning: " in live.replace(trip.group(0), "")  # and the misses
-    assert code == 1 and r["status"] == "safe_state" and len(r["watchdog"]["trips"]) == 1
+    assert trip
+    assert 1.0 <= float(trip.group(1)) <= 1.2
+    assert "warning: " in live.replace(trip.group(0), "")  # and the misses
+    assert code == 1
+    assert r["status"] == "safe_state"
+    assert len(r["watchdog"]["trips"]) == 1
     by = r["timing"]["misses_by_cause"]
-    assert dominant_cause(by) == "controller" and by["controller"] >= 20  # at least the watchdog's 20 ticks
+    assert dominant_cause(by) == "controller"
+    assert by["controller"] >= 20  # at least the watchdog's 20 ticks
     assert (out / "timing.png").stat().st_size > 10_000
 
 
@@ -106,8 +117,11 @@ def test_a_controller_back_from_a_long_stop_resynchronises_and_faults_with_the_r
     tick again instead of staying silent, in its 0 V fault state, and says why."""
     code, r, out = _run(tmp_path, "ctl-stop", "--duration", "2.5", "--fault", "stall:node=controller,at=1.0,ms=500")
     ctl = json.loads((out / "controller.json").read_text())
-    assert r["status"] == "safe_state" and ctl["status"] == "fault" and ctl["fault_code"] == "feedback_missing"
-    assert "stalled" in ctl["fault"] and "resynchronised" in ctl["fault"]
+    assert r["status"] == "safe_state"
+    assert ctl["status"] == "fault"
+    assert ctl["fault_code"] == "feedback_missing"
+    assert "stalled" in ctl["fault"]
+    assert "resynchronised" in ctl["fault"]
     assert ctl["ticks"] >= 2400  # it answered to the end of the run, not only up to the stop
     assert ctl["stale_feedback"] < 50
 
@@ -118,7 +132,8 @@ def test_lockstep_with_a_slow_controller_still_equals_sim(tmp_path):
     """A controller that stops for 0.6 s in the middle (longer than the old 0.25 s command wait): lockstep waits."""
     code, r, out = _run(tmp_path, "slow", "--duration", "1", "--mode", "lockstep",
                         "--fault", "stall:node=controller,at=0.5,ms=600")
-    assert code == 0 and r["timing"]["missed_commands"] == 0
+    assert code == 0
+    assert r["timing"]["missed_commands"] == 0
     assert main(["sim", "--duration", "1", "--out", str(tmp_path / "sim"), "--no-plots"]) == 0
     sim = np.genfromtxt(tmp_path / "sim" / "telemetry.csv", delimiter=",", names=True)
     codes = read_rows(out / "controller.rows")[1]["dac_code"]
@@ -130,8 +145,10 @@ def test_lockstep_with_a_slow_controller_still_equals_sim(tmp_path):
 def test_lockstep_ends_as_a_fault_naming_a_silent_controller(tmp_path):
     code, r, _ = _run(tmp_path, "dead", "--duration", "3", "--mode", "lockstep", "--liveness-timeout", "1",
                       "--fault", "kill:node=controller,at=0.5")
-    assert code == 1 and r["status"] == "fault"
-    assert "controller sent no command" in r["reason"] and "liveness" in r["reason"]
+    assert code == 1
+    assert r["status"] == "fault"
+    assert "controller sent no command" in r["reason"]
+    assert "liveness" in r["reason"]
     assert r["timing"]["missed_commands"] == 0  # a silent node is a fault, never "missed ticks"
 
 
@@ -157,7 +174,8 @@ def test_lockstep_takes_sched_fifo_only_with_a_cpu_per_node(cpus):
     lock, real = got["lockstep"], got["realtime"]
     if cpus == "one":
         assert lock["setup"]["scheduling"].startswith("normal scheduling (SCHED_FIFO 10 not used in lockstep")
-        assert lock["policy"] == os.SCHED_OTHER and lock["setup"]["cpu"].startswith("not pinned")
+        assert lock["policy"] == os.SCHED_OTHER
+        assert lock["setup"]["cpu"].startswith("not pinned")
     else:
         assert lock["setup"]["scheduling"] == real["setup"]["scheduling"]  # the same as real time: FIFO, or refused
         assert lock["setup"]["cpu"] == "pinned to CPU %d" % sorted(os.sched_getaffinity(0))[1]

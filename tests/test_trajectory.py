@@ -13,8 +13,11 @@ H = 1e-5
 
 def test_blend_is_c4_smooth_and_monotone():
     for order in (1, 2):
-        assert blend(0.0, order) == 0.0 and blend(1.0, order) == 0.0
-    assert blend(0.0) == 0.0 and blend(1.0) == 1.0 and blend(0.5) == pytest.approx(0.5)
+        assert blend(0.0, order) == 0.0
+        assert blend(1.0, order) == 0.0
+    assert blend(0.0) == 0.0
+    assert blend(1.0) == 1.0
+    assert blend(0.5) == pytest.approx(0.5)
     taus = np.linspace(0, 1, 201)
     assert np.all(np.diff([blend(t) for t in taus]) >= 0)
     assert blend(1.0, -1) == pytest.approx(0.5)  # integral of s over [0, 1]
@@ -29,12 +32,14 @@ def test_blend_is_c4_smooth_and_monotone():
 def test_paper_geometry_and_timing():
     tp = PATH.params
     p, pd, _ = PATH(0.5)
-    assert np.allclose(p, [0, 0, -0.4]) and np.allclose(pd, 0)
+    assert np.allclose(p, [0, 0, -0.4])
+    assert np.allclose(pd, 0)
     p, _, _ = PATH(tp.hold_s + tp.line_s)
     assert np.allclose(p, [0.2, 0, -0.4])
     for t in np.linspace(PATH.constant_speed_s, PATH.default_duration_s, 17):
         p, pd, _ = PATH(t)
-        assert np.hypot(p[0], p[1]) == pytest.approx(0.2) and p[2] == pytest.approx(-0.4)
+        assert np.hypot(p[0], p[1]) == pytest.approx(0.2)
+        assert p[2] == pytest.approx(-0.4)
         assert np.linalg.norm(pd) == pytest.approx(2 * np.pi * 0.2 / 4.0)
     assert PATH.default_duration_s == pytest.approx(15.0)
     turns = (PATH.default_duration_s - PATH.constant_speed_s) / tp.period_s
@@ -66,10 +71,12 @@ def test_c2_at_every_junction(junction):
 
 def test_hold_and_point_to_point():
     hold = CartesianPath(TrajectoryParams(kind="hold"))
-    assert np.allclose(hold(3.0)[0], [0, 0, -0.4]) and np.allclose(hold(3.0)[1], 0)
+    assert np.allclose(hold(3.0)[0], [0, 0, -0.4])
+    assert np.allclose(hold(3.0)[1], 0)
     ptp = CartesianPath(TrajectoryParams(kind="point", target_m=(0.05, 0.1, -0.45), hold_s=0.5, line_s=1.0))
     assert np.allclose(ptp(0.2)[0], [0, 0, -0.4])
-    assert np.allclose(ptp(1.5)[0], [0.05, 0.1, -0.45]) and np.allclose(ptp(2.0)[1], 0)
+    assert np.allclose(ptp(1.5)[0], [0.05, 0.1, -0.45])
+    assert np.allclose(ptp(2.0)[1], 0)
     assert ptp.default_duration_s == pytest.approx(2.5)
 
 

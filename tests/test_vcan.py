@@ -50,8 +50,10 @@ def test_lockstep_over_vcan0_equals_loopback_and_sim(vcan_run, tmp_path):
     code, out = vcan_run
     assert code == 0
     report = json.loads((out / "report.json").read_text())
-    assert report["bus"]["interface"] == "socketcan" and report["bus"]["channel"] == "vcan0"
-    assert report["status"] == "completed" and report["ticks"] == int(SECONDS * 1000)
+    assert report["bus"]["interface"] == "socketcan"
+    assert report["bus"]["channel"] == "vcan0"
+    assert report["status"] == "completed"
+    assert report["ticks"] == int(SECONDS * 1000)
     loop = tmp_path / "loopback"
     assert main(["run", "--bus", "loopback", "--duration", str(SECONDS), "--out", str(loop), *SLOW]) == 0
     codes_vcan = read_rows(out / "controller.rows")[1]["dac_code"]
@@ -70,7 +72,8 @@ def test_candump_capture_decodes_and_every_frame_is_in_the_dbc(vcan_run):
     seen = {}
     for line in (out.parent / "candump.log").read_text().splitlines():
         m = CANDUMP.match(line)
-        assert m and m["ch"] == "vcan0", line
+        assert m, line
+        assert m["ch"] == "vcan0", line
         assert len(m["id"]) == 3, f"extended frame on the bus: {line}"
         assert not m["rest"].startswith("R"), f"remote frame on the bus: {line}"
         frame = can.Message(arbitration_id=int(m["id"], 16), data=bytes.fromhex(m["rest"]), is_extended_id=False)
@@ -98,7 +101,8 @@ def test_kernel_filters_keep_foreign_ids_away(receiver, wanted, foreign):
         subprocess.run(["cansend", "vcan0", f"{foreign:03X}#1122334455667788"], check=True)
         subprocess.run(["cansend", "vcan0", f"{wanted:03X}#0000000000000000"], check=True)
         got = [bus.recv(2.0), bus.recv(0.5)]
-        assert got[0] is not None and got[0].arbitration_id == wanted
+        assert got[0] is not None
+        assert got[0].arbitration_id == wanted
         assert got[1] is None
     finally:
         bus.shutdown()
@@ -110,7 +114,8 @@ def test_bus_auto_picks_vcan0(monkeypatch):
     ap = argparse.ArgumentParser()
     buses.add_bus_options(ap)
     config, why = buses.resolve_bus(ap.parse_args([]))
-    assert config == {"interface": "socketcan", "channel": "vcan0"} and "vcan0" in why
+    assert config == {"interface": "socketcan", "channel": "vcan0"}
+    assert "vcan0" in why
 
 
 def test_malformed_frames_are_rejected_and_counted_and_the_run_goes_on(tmp_path):
@@ -137,9 +142,12 @@ def test_malformed_frames_are_rejected_and_counted_and_the_run_goes_on(tmp_path)
         done.set()
         t.join(timeout=10)
     report = json.loads((out / "report.json").read_text())
-    assert code == 0 and report["status"] == "completed" and report["ticks"] == 2000
+    assert code == 0
+    assert report["status"] == "completed"
+    assert report["ticks"] == 2000
     rejected = report["bus"]["rejected"]
-    assert rejected["controller"].get("remote_frame", 0) >= 1 and rejected["plant"].get("remote_frame", 0) >= 1
+    assert rejected["controller"].get("remote_frame", 0) >= 1
+    assert rejected["plant"].get("remote_frame", 0) >= 1
     assert rejected["plant"].get("error_frame", 0) + rejected["controller"].get("error_frame", 0) >= 1
     assert report["bus"]["e2e_errors"] == 0
 
@@ -150,10 +158,13 @@ def test_passive_check_of_the_vcan0_conformance_run_passes(vcan_run, tmp_path):
     assert code == 0
     assert main(["check", "--log", str(out.parent / "candump.log"), "--json", str(tmp_path / "check.json")]) == 0
     result = json.loads((tmp_path / "check.json").read_text())
-    assert result["passed"] and result["frames"] >= 3 * int(SECONDS * 1000)
+    assert result["passed"]
+    assert result["frames"] >= 3 * int(SECONDS * 1000)
 
 
 def test_doctor_reads_vcan0_and_says_it_has_no_wire(capsys):
     assert main(["doctor", "-c", "vcan0"]) == 0
     out = capsys.readouterr().out
-    assert "virtual CAN interface: no wire" in out and "txqueuelen" in out and "vcan0: ready" in out
+    assert "virtual CAN interface: no wire" in out
+    assert "txqueuelen" in out
+    assert "vcan0: ready" in out

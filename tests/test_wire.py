@@ -85,18 +85,25 @@ def test_a_lone_node_climbs_to_error_passive_and_stays_there_never_bus_off():
     events = wire.advance(0.5)  # thousands of attempts
     n = wire.nodes["alone"]
     acks = [e for e in events if e.kind == "error" and e.error_id & ERR.ACK]
-    assert len(acks) > 1000 and n.state == "passive" and n.tec == 128 and n.stats["bus_off"] == 0
+    assert len(acks) > 1000
+    assert n.state == "passive"
+    assert n.tec == 128
+    assert n.stats["bus_off"] == 0
     assert [e.error_data[6] for e in acks[:17]] == [8 * k for k in range(1, 17)] + [128]
-    assert acks[0].error_data[3] == ERR.PROT_LOC_ACK and not any(e.kind == "deliver" for e in events)
+    assert acks[0].error_data[3] == ERR.PROT_LOC_ACK
+    assert not any(e.kind == "deliver" for e in events)
     passive = [e for e in events if e.kind == "error" and e.error_id & ERR.CRTL and e.error_data[1] & ERR.CRTL_TX_PASSIVE]
-    assert len(passive) == 1 and passive[0].to == ("alone",)
+    assert len(passive) == 1
+    assert passive[0].to == ("alone",)
     assert len(n.queue) == 1  # the frame waits for an acknowledgement
     for _ in range(9):
         assert wire.submit(WireFrame("alone", 0x100, dlc=8, data=bytes(8)))
     assert not wire.submit(WireFrame("alone", 0x100, dlc=8, data=bytes(8)))  # the 11th: the queue of 10 is full
     wire.attach("peer")  # someone to acknowledge: the queue drains, and each success counts the TEC down
     events = wire.advance(1.0)
-    assert sum(e.kind == "deliver" for e in events) == 10 and n.tec == 118 and n.state == "active"
+    assert sum(e.kind == "deliver" for e in events) == 10
+    assert n.tec == 118
+    assert n.state == "active"
 
 
 def test_a_burst_of_bit_errors_takes_the_sender_bus_off_and_it_recovers_after_the_restart_time():
@@ -108,16 +115,21 @@ def test_a_burst_of_bit_errors_takes_the_sender_bus_off_and_it_recovers_after_th
     events = wire.advance(0.05)
     tx, rx = wire.nodes["tx"], wire.nodes["rx"]
     off = [e for e in events if e.kind == "error" and e.error_id & ERR.BUSOFF]
-    assert tx.state == "bus_off" and len(off) == 1 and tx.stats["tx_errors"] == 32  # 32 x 8 = 256 > 255
-    assert rx.rec == 32 and rx.state == "active"
+    assert tx.state == "bus_off"
+    assert len(off) == 1
+    assert tx.stats["tx_errors"] == 32  # 32 x 8 = 256 > 255
+    assert rx.rec == 32
+    assert rx.state == "active"
     t_off = tx.bus_off_at
     assert not any(e.kind == "deliver" for e in events)
     events = wire.advance(t_off + 0.1 + RECOVERY_BITS * 1e-6 - 1e-6)
     assert tx.state == "bus_off"
     events = wire.advance(1.0)
     restarted = [e for e in events if e.kind == "error" and e.error_id & ERR.RESTARTED]
-    assert len(restarted) == 1 and restarted[0].t == pytest.approx(t_off + 0.1 + RECOVERY_BITS * 1e-6)
-    assert tx.state == "active" and [e.kind for e in events].count("deliver") == 1  # the frame got through at last
+    assert len(restarted) == 1
+    assert restarted[0].t == pytest.approx(t_off + 0.1 + RECOVERY_BITS * 1e-6)
+    assert tx.state == "active"
+    assert [e.kind for e in events].count("deliver") == 1  # the frame got through at last
 
 
 def test_a_disconnected_node_is_heard_by_nobody_and_background_load_shares_the_wire():
@@ -128,9 +140,11 @@ def test_a_disconnected_node_is_heard_by_nobody_and_background_load_shares_the_w
     wire.submit(WireFrame("b", 0x100, dlc=8, data=bytes(8)))
     wire.add_load(0x7F0, 8, 1e-3)
     events = wire.advance(0.1)
-    assert wire.nodes["b"].stats["ack_errors"] > 100 and all(e.frame.node != "b" for e in events if e.kind == "deliver")
+    assert wire.nodes["b"].stats["ack_errors"] > 100
+    assert all(e.frame.node != "b" for e in events if e.kind == "deliver")
     loads = [e for e in events if e.kind == "deliver"]
-    assert len(loads) == 100 and all("b" not in e.to for e in loads)  # the 101st, queued at 0.1 s, is still on the wire
+    assert len(loads) == 100
+    assert all("b" not in e.to for e in loads)  # the 101st, queued at 0.1 s, is still on the wire
     assert wire.busy_s == pytest.approx(100 * frame_bits(0x7F0, dlc=8, data=bytes(8)) * 1e-6)
 
 
@@ -182,7 +196,8 @@ def test_the_compiled_wire_gives_the_interpreted_wires_events_bit_errors_and_cou
     fast, slow = (_scenario(load(c, "delta_hil.core.wire"), 3) for c in (True, False))
     assert fast == slow
     kinds = {e[0] for e in fast[0]}
-    assert {"deliver", "confirm", "error", "timeline"} <= kinds and fast[3] > 100  # the scenario exercised them
+    assert {"deliver", "confirm", "error", "timeline"} <= kinds
+    assert fast[3] > 100  # the scenario exercised them
 
 
 def test_lockstep_run_takes_every_instant_while_a_client_frame_waits_and_not_for_background_load_alone(build):
@@ -190,10 +205,12 @@ def test_lockstep_run_takes_every_instant_while_a_client_frame_waits_and_not_for
     wire.attach("a")
     wire.attach("b")
     wire.add_load(0x7F0, 8, 1e-3)
-    assert not wire.busy() and wire.run(64) == []  # the load alone does not run the clock on
+    assert not wire.busy()
+    assert wire.run(64) == []  # the load alone does not run the clock on
     wire.submit(build.WireFrame("a", 0x100, dlc=8, data=bytes(8), ready=0.005))
     events = wire.run(64)
     delivered = [e.frame.can_id for e in events if e.kind == "deliver"]
     # the load's frames of 0, 1 .. 4 ms went first; at 5 ms both were ready and 0x100 won; the load's frame lost
     # arbitration and was on the wire when 0x100 was done, so it went out; then only load is left: the run ends
-    assert delivered == [0x7F0] * 5 + [0x100, 0x7F0] and not wire.busy()
+    assert delivered == [0x7F0] * 5 + [0x100, 0x7F0]
+    assert not wire.busy()
