@@ -23,7 +23,7 @@ import numpy as np
 from controller.registry import check_settings, law_names, resolve_law
 from delta_hil.core import compiled
 from delta_hil.core.buses import add_bus_options, open_bus, resolve_bus, tap_options
-from delta_hil.core.errors import DEBUG_ENV, InputError, OneLineParser, UsageError, debugging
+from delta_hil.core.errors import DEBUG_ENV, InputError, OneLineParser, UsageError, one_line
 from delta_hil.core.files import write_atomic
 from delta_hil.core.params import Config, ConfigError, load_config, load_plant_overlay, nest, parse_setting, plant_config
 from delta_hil.core.protocol import Codec, load_database, senders
@@ -539,15 +539,9 @@ def main(argv: Sequence[str] | None = None) -> int:
             print(notice, file=sys.stderr)
         return args.func(args)
     except WriteError as exc:  # the run happened; its results did not fit
-        if debugging():
-            raise
-        print(f"delta-hil: error: {exc}", file=sys.stderr)
-        return 1
+        return one_line("delta-hil", exc, 1)
     except InputError as exc:  # bad input or environment, one line; anything else is a bug and keeps its traceback
-        if debugging():
-            raise
-        print(f"delta-hil: error: {exc}", file=sys.stderr)
-        return 2
+        return one_line("delta-hil", exc, 2)
     except Terminated:
         print("delta-hil: terminated (SIGTERM)", file=sys.stderr)
         return 143

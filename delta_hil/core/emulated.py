@@ -152,43 +152,36 @@ class EmulatedBus(can.BusABC):
             elif kind == b"S":
                 self._state = _STATES[_hub.STATE_NAMES[can_id]]
 
-    def _read(self, timeout: float) -> bool:
-        """Take in the next packet the bus process sent within ``timeout`` s (its frames into the hold queue);
-        False when none came. One packet carries all the bus had for this client at once."""
+    def _read(self, timeout: float) -> bytes | None:
+        """Take in the next packet the bus process sent within ``timeout`` s (its frames into the hold queue) and
+        return it; None when none came. One packet carries all the bus had for this client at once."""
         if not select.select([self._sock], [], [], max(0.0, timeout))[0]:  # select: microseconds, not poll's 1 ms
-            return False
+            return None
         try:
             packet = self._sock.recv(RX_BUFFER, socket.MSG_DONTWAIT)
         except BlockingIOError:
-            return False
+            return None
         except OSError as exc:
             raise can.CanOperationError(f"the emulated bus process has gone ({exc.strerror})") from None
         if not packet:
             raise can.CanOperationError("the emulated bus process has gone")
         self._handle(packet)
-        return True
+        return packet
+
+    def _write(self, packet: bytes) -> None:
+        try:
+            self._sock.sendall(packet)
+        except OSError as exc:
+            raise can.CanOperationError(f"the emulated bus process has gone ({exc.strerror})") from None
 
     def _sync(self) -> None:
         """Take in every confirmation the bus has sent this client: it sends a frame's receivers their records
         before its sender's confirmation, so a queue that looks full may not be. Asked with an ``F``, the bus
         answers ``F`` after them."""
-        try:
-            self._sock.sendall(SYNC)
-        except OSError as exc:
-            raise can.CanOperationError(f"the emulated bus process has gone ({exc.strerror})") from None
+        self._write(SYNC)
         end = time.time() + SYNC_WAIT_S
-        while (left := end - time.time()) > 0 and select.select([self._sock], [], [], left)[0]:
-            try:
-                packet = self._sock.recv(RX_BUFFER, socket.MSG_DONTWAIT)
-            except BlockingIOError:
-                continue
-            except OSError as exc:
-                raise can.CanOperationError(f"the emulated bus process has gone ({exc.strerror})") from None
-            if not packet:
-                raise can.CanOperationError("the emulated bus process has gone")
-            if packet == SYNC:
-                break
-            self._handle(packet)
+        while (left := end - time.time()) > 0 and self._read(left) != SYNC:  # the answer holds no record
+            pass
         self._due()
 
     def _due(self) -> float:
@@ -243,10 +236,7 @@ class EmulatedBus(can.BusABC):
         flags = (EXT if msg.is_extended_id else 0) | (RTR if msg.is_remote_frame else 0)
         packet = record(b"T", stamp, msg.arbitration_id, flags, msg.dlc,
                          b"" if msg.is_remote_frame else bytes(msg.data)) + SENT.pack(time.time())
-        try:
-            self._sock.sendall(packet)
-        except OSError as exc:
-            raise can.CanOperationError(f"the emulated bus process has gone ({exc.strerror})") from None
+        self._write(packet)
         self._pending += 1
 
     def _recv_internal(self, timeout: float | None) -> tuple[can.Message | None, bool]:

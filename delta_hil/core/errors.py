@@ -19,9 +19,10 @@ from __future__ import annotations
 
 import argparse
 import os
+import sys
 from typing import NoReturn
 
-__all__ = ["DeltaHilError", "InputError", "UsageError", "OneLineParser", "DEBUG_ENV", "debugging"]
+__all__ = ["DeltaHilError", "InputError", "UsageError", "OneLineParser", "DEBUG_ENV", "debugging", "one_line"]
 
 #: set to 1 for the traceback of every error, bad input included (``delta-hil --debug`` sets it)
 DEBUG_ENV = "DELTA_HIL_DEBUG"
@@ -30,6 +31,15 @@ DEBUG_ENV = "DELTA_HIL_DEBUG"
 def debugging() -> bool:
     """True when every error should keep its traceback (:data:`DEBUG_ENV` set to anything but 0)."""
     return os.environ.get(DEBUG_ENV, "").strip() not in ("", "0")
+
+
+def one_line(prog: str, exc: BaseException, status: int) -> int:
+    """Report an error a command expects (bad input, an unwritable result) as one line on stderr and return the
+    exit ``status``; with :func:`debugging`, raise it again, traceback and all."""
+    if debugging():
+        raise exc
+    print(f"{prog}: error: {exc}", file=sys.stderr)
+    return status
 
 
 class DeltaHilError(Exception):

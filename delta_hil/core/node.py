@@ -26,7 +26,7 @@ import can
 
 from . import compiled
 from .buses import add_bus_options, open_bus, resolve_bus
-from .errors import InputError, OneLineParser, debugging
+from .errors import InputError, OneLineParser, one_line
 from .faults import FaultInjector
 from .files import write_atomic
 from .params import Config, load_config
@@ -410,18 +410,12 @@ class Node:
             stop = StopFlag()
             ctx = NodeContext(args, receiver=cls.receiver)
         except InputError as exc:  # one line; anything else is a bug and keeps its traceback (every error: --debug)
-            if debugging():
-                raise
-            print(f"{cls.prog}: error: {exc}", file=sys.stderr)
-            return 2
+            return one_line(cls.prog, exc, 2)
         try:
             try:
                 node = cls(ctx, stop)
             except InputError as exc:
-                if debugging():
-                    raise
-                print(f"{cls.prog}: error: {exc}", file=sys.stderr)
-                return 2
+                return one_line(cls.prog, exc, 2)
             node.realtime_setup = enter_realtime(ctx.node, ctx.spec.rt_priority, lockstep=ctx.spec.mode != "realtime")
             print(f"{cls.prog}: bus {ctx.bus_config.get('interface')} {ctx.bus_config.get('channel')} ({ctx.bus_choice}), "
                   f"mode {ctx.spec.mode}, {node.realtime_setup.summary()}", flush=True)
