@@ -26,6 +26,7 @@ distribution (:mod:`controller.registry` finds it). Its ``dbc_name`` is the valu
 """
 from __future__ import annotations
 
+from dataclasses import dataclass
 from typing import TYPE_CHECKING, ClassVar, NamedTuple
 
 import numpy as np
@@ -34,14 +35,32 @@ from delta_hil.core.dynamics import DeltaDynamics
 from delta_hil.core.params import Config
 
 from .observer import GPIObserver
-from .trajectory import Columns
+from .trajectory import Columns, ReferenceTable
 
 if TYPE_CHECKING:
-    from .loop import Controller
+    from .tick import Loop
 
-__all__ = ["ControlLaw", "Estimate", "estimate_of", "GPISmith", "ADRC", "PD"]
+__all__ = ["ControlLaw", "LawContext", "Estimate", "estimate_of", "GPISmith", "ADRC", "PD"]
 
 Triple = tuple[float, float, float]
+
+
+@dataclass(frozen=True)
+class LawContext:
+    """What a law may read of the controller that runs it (SI units), and nothing else: the loop's own state is
+    not part of it. ``k0``, ``k1`` are the tracking gains [1/s^2, 1/s] and ``b0`` the input gain [rad/s^2 per V]
+    per joint; ``d`` the known input delay [samples] and ``Ts`` the sample time [s]; ``theta_start`` the start
+    pose [rad]; ``reference`` the run's reference table (``row(k)``, ``columns(k)``); ``config`` the whole
+    configuration (frozen), of which a law reads the settings it does not declare in ``ignores``."""
+
+    k0: Triple
+    k1: Triple
+    b0: Triple
+    d: int
+    Ts: float
+    theta_start: Triple
+    reference: ReferenceTable
+    config: Config
 
 
 class Estimate(NamedTuple):
@@ -63,11 +82,10 @@ def estimate_of(observer: GPIObserver) -> Estimate:
 class ControlLaw:
     """One control law for the three joints. Subclass it, set ``name``, implement :meth:`volts`.
 
-    The controller builds the law once (``law = Class(controller)``) after its
-    configuration, gains (``k0``, ``k1``, ``b0`` per joint), shared observer
-    (``controller.observer``; None for a law with ``own_observer``) and
-    reference table exist, calls :meth:`reset` at the start of every run, and
-    per tick :meth:`volts` then :meth:`applied`. The 1 ms path: no I/O, little allocation.
+    The controller builds the law once (``law = Class(context)``, a :class:`LawContext`: gains, delay, sample
+    time, start pose, reference table, configuration), calls :meth:`bind` with its tick kernel, :meth:`reset` at
+    the start of every run, and per tick :meth:`volts` then :meth:`applied`. The 1 ms path: no I/O, little
+    allocation.
     """
 
     #: the name users give (``--controller NAME``)
@@ -84,8 +102,12 @@ class ControlLaw:
     ignores: ClassVar[tuple[str, ...]] = ()
     ignores_hint: ClassVar[str] = ""
 
-    def __init__(self, ctl: Controller) -> None:
-        self.ctl = ctl
+    def __init__(self, ctx: LawContext) -> None:
+        self.ctx = ctx
+
+    def bind(self, loop: Loop) -> None:
+        """Once, before the first :meth:`reset`: the controller's compiled tick loop, which a built-in law configures
+        with its constants (a law of one's own has nothing to do here)."""
 
     @classmethod
     def reference_columns(cls, config: Config) -> Columns | None:

@@ -31,7 +31,7 @@ from delta_hil.core.kinematics import inverse_kinematics
 from delta_hil.core.params import Config, ConfigError
 
 from .fast import tick
-from .laws import ControlLaw, Estimate, estimate_of
+from .laws import ControlLaw, Estimate, LawContext, estimate_of
 from .observer import GPIObserver, poles_from_coefficients, poles_pairs, poles_real, taylor_weights
 from .registry import check_settings, resolve_law
 from .trajectory import CartesianPath, JointReference, ReferenceTable
@@ -98,7 +98,7 @@ class Controller:
         ticks = int(round(self.duration_s / Ts)) + self.d + 2
         self.reference = ReferenceTable(JointReference(self.path, cfg.robot), Ts, ticks,
                                         columns=law_class.reference_columns(cfg), keep=self.d + 3,
-                                        columns_key=(law_class, cfg))
+                                        columns_key=(law_class.reference_columns, cfg))
         self.theta_start = self.reference.row(0)[0]
         sp = cfg.safety
         self.limits = (math.radians(sp.joint_min_deg), math.radians(sp.joint_max_deg))
@@ -129,7 +129,9 @@ class Controller:
             t = self.table
             self.loop.attach_reference(t.theta, t.rate, t.accel, t.columns if self._cols else None, self.reference.ticks, self._row_ahead,
                                        -1 if self._rate_ahead is None else self._rate_ahead)
-        self.law: ControlLaw = law_class(self)
+        self.law: ControlLaw = law_class(LawContext(tuple(self.k0), tuple(self.k1), tuple(self.b0), self.d, Ts,
+                                                    self.theta_start, self.reference, cfg))
+        self.law.bind(self.loop)
         self.reset()
 
     def _check_reference(self, ticks: int) -> None:
@@ -179,10 +181,6 @@ class Controller:
     def tick(self) -> int:
         """Ticks done."""
         return self._ns[_N["tick"]]
-
-    def loop_index(self, name: str) -> int:
-        """Where ``name`` (:data:`controller.tick.X_INDEX`) starts in the loop's float state ``loop.xs``."""
-        return _X[name]
 
     def _vec(self, name: str) -> tuple[float, float, float]:
         return self.loop.vec(_X[name])

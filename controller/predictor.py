@@ -34,20 +34,28 @@ nominal model of its configuration and the known delay.
 """
 from __future__ import annotations
 
+from typing import TYPE_CHECKING
+
 import numpy as np
 
 from delta_hil.core.dynamics import DeltaDynamics, friction_torque
 from delta_hil.core.params import Config
 
-from .laws import ControlLaw, Estimate, estimate_of
+from .fast import tick
+from .laws import ControlLaw, Estimate, LawContext, estimate_of
 from .observer import GPIObserver, discretise, poles_real
 from .trajectory import Columns
+
+if TYPE_CHECKING:
+    from .tick import Loop
 
 __all__ = ["GPIPredictor"]
 
 
 class GPIPredictor(ControlLaw):
     """Decoupling input map, model feed-forward, damped GPI observer, prediction re-anchored on its estimate."""
+
+    _loop: Loop  # the tick kernel that computes it (:meth:`bind`)
 
     name = dbc_name = kernel = "gpi-predictor"
     own_observer = True
@@ -57,16 +65,16 @@ class GPIPredictor(ControlLaw):
     ignores_hint = ("its input map, observer and gains are in [predictor] (input_map, observer_omega, model_order, "
                     "omega_c, zeta_c), and it always previews the reference")
 
-    def __init__(self, ctl) -> None:
-        super().__init__(ctl)
-        dp, pp = ctl.config.drive, ctl.config.predictor
+    def __init__(self, ctx: LawContext) -> None:
+        super().__init__(ctx)
+        dp, pp = ctx.config.drive, ctx.config.predictor
         self.options = pp
         kt = dp.eta * dp.N * dp.K1 / dp.Ra  # link torque per armature volt at standstill [N m/V]
-        M0 = np.reshape(ctl.reference.columns(0)[0:9], (3, 3))  # M(theta_0), the start pose
+        M0 = np.reshape(ctx.reference.columns(0)[0:9], (3, 3))  # M(theta_0), the start pose
         A = (kt * dp.K2 * dp.N + dp.viscous) * np.linalg.inv(M0) if pp.damping else np.zeros((3, 3))
         a = np.diag(A).copy()
         A_off = A - np.diag(a)  # the coupling the observer's per-joint model leaves to psi
-        Ts, d = ctl.Ts, ctl.d
+        Ts, d = ctx.Ts, ctx.d
         size = 3 + pp.model_order
         poles = poles_real(pp.observer_omega, size).tolist()
         self.observer = GPIObserver(2, pp.model_order, [1.0, 1.0, 1.0], [poles] * 3, Ts, "zoh", damping=a.tolist())
@@ -85,10 +93,15 @@ class GPIPredictor(ControlLaw):
         # a constant input map, as (M, M^-1) rows: M(theta_0), or the effective b0 (input_gain's "effective",
         # kt M^-1(theta_0)_ii) as a diagonal M; None: M(theta*) from the reference columns
         Mc = {"matrix-start": M0, "scalar": np.diag(1.0 / np.diag(np.linalg.inv(M0)))}.get(pp.input_map)
-        consts = np.concatenate([m.ravel() for m in (A, a, A_off, Phi, Gam, PS, K)])
-        ctl.loop.set_predictor(consts, self.observer.kernel_arrays, pp.form == "smith" and d > 0, H, kt,
-                               pp.omega_c**2, 2.0 * pp.zeta_c * pp.omega_c,
-                               None if Mc is None else np.concatenate((Mc.ravel(), np.linalg.inv(Mc).ravel())))
+        self._constants = (np.concatenate([m.ravel() for m in (A, a, A_off, Phi, Gam, PS, K)]),
+                           self.observer.kernel_arrays, pp.form == "smith" and d > 0, H, kt,
+                           pp.omega_c**2, 2.0 * pp.zeta_c * pp.omega_c,
+                           None if Mc is None else np.concatenate((Mc.ravel(), np.linalg.inv(Mc).ravel())))
+
+    def bind(self, loop: Loop) -> None:
+        """The kernel computes this law: its constants (model, prediction kernels, gains, input map) go into it."""
+        loop.set_predictor(*self._constants)
+        self._loop = loop
 
     @classmethod
     def reference_columns(cls, config: Config) -> Columns:
@@ -105,17 +118,17 @@ class GPIPredictor(ControlLaw):
         return columns
 
     def reset(self) -> None:
-        c = self.ctl
+        c, loop = self.ctx, self._loop
         self.observer.reset(c.theta_start)
-        c.loop.predictor_reset()
+        loop.predictor_reset()
         for j in range(c.d):  # the FIFO starts with zero volts: what they do, as the nominal model sees it
-            c.loop.predictor_prime(j, c.reference.row(j), c.reference.columns(j))
+            loop.predictor_prime(j, c.reference.row(j), c.reference.columns(j))
 
     @property
     def predicted(self) -> list[float]:
         """The [theta, w] the law expects at tick k + d, from its last tick [rad, rad/s]."""
-        i = self.ctl.loop_index("predicted")
-        return list(self.ctl.loop.xs[i:i + 6])
+        i = tick.X_INDEX["predicted"]
+        return list(self._loop.xs[i:i + 6])
 
     def estimate(self) -> Estimate:
         return estimate_of(self.observer)

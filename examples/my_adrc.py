@@ -9,7 +9,7 @@ class MyADRC(ControlLaw):
     # dbc_name stays "custom": ControllerStatus.Law reports a law from outside the package
 
     def volts(self, k: int, theta: tuple[float, float, float], est: Estimate) -> tuple[list[float], list[float]]:
-        c = self.ctl  # the controller: gains k0, k1, b0 per joint, the reference table, the delay d
+        c = self.ctx  # the law's context: gains k0, k1, b0 per joint, the reference table, the delay d, ...
         ref = c.reference.row(k)  # (theta*, theta*', theta*'', p*) at tick k [rad, rad/s, rad/s^2, m]
         volts, psi = [], []
         for j in range(3):

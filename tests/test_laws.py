@@ -156,3 +156,39 @@ def test_the_registry_imports_a_law_only_when_it_is_chosen():
             "assert 'controller.predictor' in sys.modules")
     r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
     assert r.returncode == 0, r.stderr
+
+
+class _Inspector(ControlLaw):
+    """A law that keeps what it was given and holds 0 V."""
+
+    name = "inspector"
+
+    def volts(self, k, theta, est):
+        return [0.0, 0.0, 0.0], [0.0, 0.0, 0.0]
+
+
+def test_a_law_sees_the_documented_context_and_not_the_controller(monkeypatch):
+    """The law's context has exactly the fields docs/laws.md's table lists, with the controller's values, and none
+    of the loop's state (a law cannot come to depend on it)."""
+    import dataclasses
+    import re
+
+    from controller.laws import LawContext
+    from controller.loop import Controller
+
+    monkeypatch.setitem(BUILTIN_LAWS, "inspector", f"{__name__}:_Inspector")
+    cfg = Config().replace(controller={"law": "inspector"})
+    ctl = Controller(cfg, 0.1)
+    ctx = ctl.law.ctx
+    assert type(ctx) is LawContext
+    doc = (ROOT / "docs" / "laws.md").read_text().split("| field | what |", 1)[1].split("\n\n", 1)[0]
+    documented = {name for cell in re.findall(r"^\| ([^|]+) \|", doc, re.M) for name in re.findall(r"`(\w+)`", cell)}
+    assert documented == {f.name for f in dataclasses.fields(LawContext)}
+    assert ctx.k0 == tuple(ctl.k0)
+    assert ctx.b0 == tuple(ctl.b0)
+    assert ctx.d == cfg.timing.delay_samples
+    assert ctx.theta_start == ctl.reference.row(0)[0]
+    assert ctx.config is cfg
+    assert not hasattr(ctx, "loop")
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        ctx.d = 0
