@@ -88,6 +88,8 @@ def test_the_wheel_ships_the_dbc_and_the_type_marker(tmp_path):
     assert "delta_hil/py.typed" in names
     shipped = zipfile.ZipFile(wheel).read("delta_hil/dbc/delta_hil.dbc")
     assert shipped == (ROOT / "dbc" / "delta_hil.dbc").read_bytes()  # the file people edit is the file that ships
+    sources = {str(f.relative_to(ROOT)) for pkg in PACKAGES[:-1] for f in (ROOT / pkg).rglob("*.py")}
+    assert sources - names == set()  # every module of the tree ships: a new subpackage is in pyproject's list
     entry_points = next(n for n in names if n.endswith("entry_points.txt"))
     assert "udp_loopback = delta_hil.core.loopback:LoopbackBus" in zipfile.ZipFile(wheel).read(entry_points).decode()
 

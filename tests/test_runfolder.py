@@ -209,7 +209,7 @@ def test_ctrl_c_while_the_command_is_still_importing_exits_130_with_one_line():
 
 def test_the_memory_sim_may_use_is_memavailable_not_memfree(tmp_path):
     """A machine with a warm page cache has little MemFree and much MemAvailable: the latter is what a run can have."""
-    from delta_hil.app.cli import available_memory
+    from delta_hil.app.commands.sim import available_memory
 
     info = tmp_path / "meminfo"
     info.write_text("MemTotal:        8000000 kB\nMemFree:          100000 kB\nMemAvailable:    3000000 kB\nBuffers: 1 kB\n")

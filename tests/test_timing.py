@@ -89,7 +89,9 @@ def test_a_plant_overrun_slips_its_schedule_and_trips_nothing(tmp_path):
     assert code == 0
     assert t["plant_overruns"]["count"] >= 1
     assert t["plant_overruns"]["max_ms"] >= 90
-    assert t["missed_commands"] < 50  # wide: the stall alone would be 100 misses under the old policy
+    # the stall's 100 ticks are not the plant's misses (under the old policy they were); the controller's own misses
+    # depend on how loaded this machine is and are not what this test is about
+    assert t["misses_by_cause"].get("plant", 0) < 50
 
 
 @pytest.mark.hil

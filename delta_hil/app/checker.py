@@ -24,6 +24,7 @@ from cantools.database.can import Database
 
 from delta_hil.core.daq import Encoder
 from delta_hil.core.errors import InputError
+from delta_hil.core.node import handshake
 from delta_hil.core.protocol import alive_counter, is_e2e, profile2_crc, signal_wrap, signal_wrap_value
 from delta_hil.core.stats import Distribution
 from delta_hil.core.ticks import FeedbackAssembler, unwrap_tick
@@ -495,11 +496,15 @@ class _PlantProbe:
 
     def handshake(self) -> bool:
         """Ready + enable until feedback comes (rule 2), at most HANDSHAKE_S."""
-        while self.last_tick is None and time.monotonic() - self.start < HANDSHAKE_S:
+        def announce(_n: int) -> None:
             self.peer.send("ControllerStatus", self.status)
             self.peer.send("PlantControl", {"Request": "enable"})
-            self.pump(time.monotonic() + HANDSHAKE_REPEAT_S, answer=True)
-        if self.last_tick is None:
+
+        def poll(seconds: float) -> int | None:
+            self.pump(time.monotonic() + seconds, answer=True)  # answers the first feedback pair already
+            return self.last_tick
+
+        if handshake(announce, poll, HANDSHAKE_REPEAT_S, HANDSHAKE_S) is None:
             self.checks.append(Check("handshake", "fail",
                                      f"no feedback within {HANDSHAKE_S:g} s of ControllerStatus ready + PlantControl enable"))
             return False
@@ -617,9 +622,11 @@ class _ControllerProbe:
     def handshake(self) -> bool:
         """PlantStatus waiting until ControllerStatus ready (or running) and a PlantControl enable, at most
         HANDSHAKE_S; the amplifiers are then enabled, as the plant confirms an enable."""
-        while not (self.enable and self.mode in ("ready", "running")) and time.perf_counter() - self.start < HANDSHAKE_S:
-            self.peer.send("PlantStatus", self.plant_status)
-            self.handle(time.perf_counter() + HANDSHAKE_REPEAT_S)
+        def poll(seconds: float) -> bool | None:
+            self.handle(time.perf_counter() + seconds)
+            return True if self.enable and self.mode in ("ready", "running") else None
+
+        handshake(lambda _n: self.peer.send("PlantStatus", self.plant_status), poll, HANDSHAKE_REPEAT_S, HANDSHAKE_S)
         if not self.enable:
             self.checks.append(Check("handshake", "fail", f"no ControllerStatus ready + PlantControl enable within {HANDSHAKE_S:g} s"))
             return False

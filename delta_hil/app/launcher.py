@@ -23,6 +23,7 @@ import sys
 import threading
 import time
 from collections import Counter
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, cast
 
@@ -242,12 +243,58 @@ class _Forge(_ThirdNode):
 
 
 
+@dataclass
+class _Setup:
+    """What the set-up made: the run folder with its files, the bus the recorder listens on, the run's own wire."""
+
+    out: Path
+    codec: Codec
+    tap_bus: can.BusABC
+    wire: subprocess.Popen | None
+    configs: dict[str, Path]  # the configuration file of each node
+
+
+@dataclass
+class _Outcome:
+    """How the nodes ran: their processes, the recorder, why the run was cut short ("" when it was not)."""
+
+    procs: dict[str, subprocess.Popen]
+    recorder: _Recorder
+    aborted: str
+    stopped_by: signal.Signals | None
+    wall_s: float
+
+
 def launch(cfg: Config, spec: RunSpec, faults: list[FaultSpec], folder: RunFolder, log_name: str, bus_choice: str,
            plots: bool = True, plant_overlay: dict[str, dict[str, Any]] | None = None) -> tuple[dict[str, Any], list[Path]]:
     """Run one HIL experiment with a validated configuration and run specification (``spec.bus`` resolved);
     returns the report and the files written. ``plant_overlay`` (``--plant-config``): the plant node gets the
     configuration with it applied (``RUN/plant_config.toml``), the controller keeps ``cfg`` as its nominal model."""
     t_launch = time.time()
+    setup = _set_up(cfg, spec, faults, folder, plant_overlay)
+    duration = spec.duration_s if spec.duration_s is not None else cfg.trajectory.default_duration_s
+    log_path = setup.out / log_name
+    tap = _Tap(setup.codec)
+    run = _run_nodes(cfg, spec, faults, setup, tap, log_path, duration)
+    print("  collecting the run: report.json, telemetry.csv" + (", figures" if plots else ""), flush=True)
+    extra: list[Path] = []
+    result, report = _collect(cfg, setup.out, duration, run.procs, tap, spec.bus, bus_choice, log_path, run.aborted,
+                              run.wall_s, t_launch, extra, plant_overlay)
+    report["faults"] = _fault_report(faults, setup.out)
+    if run.stopped_by is not None:
+        report["stopped_by"] = run.stopped_by.name  # the command line exits 128 + its number, as shells do
+    recorder = run.recorder
+    report["realtime"]["recorder"] = {"scheduling": recorder.scheduling, "period_s": recorder.period,
+                                      "error": recorder.error or recorder.write_error}
+    unwritten(report, [recorder.write_error] if recorder.write_error else [])
+    return report, write_run(setup.out, result, report, plots=plots) + extra + [log_path]
+
+
+def _set_up(cfg: Config, spec: RunSpec, faults: list[FaultSpec], folder: RunFolder,
+            plant_overlay: dict[str, dict[str, Any]] | None) -> _Setup:
+    """Check what can be checked before anything starts, open the recorder's bus (a bus that cannot be opened leaves
+    no run folder behind), create the run folder with the nodes' configuration and the run's specification, and
+    start the run's own emulated bus when it has one (a wire that fails to start leaves no folder either)."""
     codec = Codec(load_database(spec.dbc))
     bus_config = spec.bus
     for k, v in bus_config.items():
@@ -259,11 +306,12 @@ def launch(cfg: Config, spec: RunSpec, faults: list[FaultSpec], folder: RunFolde
     rig = plant_config(cfg, plant_overlay)
     check_config_against_dbc(rig, codec.db)
     on_wire = [f for f in faults if f.kind in WIRE_KINDS]
-    if on_wire and not _own_wire(bus_config):
+    own_wire = _own_wire(bus_config)
+    if on_wire and not own_wire:
         raise BusError(f"--fault {on_wire[0].text}: faults on the wire need the run's own emulated bus (--bus emulated)")
     recorder_options = tap_options(bus_config.get("interface"), "recorder")
     wire = None
-    if not _own_wire(bus_config):  # a bus that cannot be opened leaves no run folder behind
+    if not own_wire:
         tap_bus = open_bus(bus_config, **recorder_options)
     out = folder.create()
     # the run's files first: a folder that is interrupted from here on is a run folder (--overwrite takes it)
@@ -271,34 +319,36 @@ def launch(cfg: Config, spec: RunSpec, faults: list[FaultSpec], folder: RunFolde
     if plant_overlay:
         (out / "plant_config.toml").write_text(dump_config(rig))
     (out / "run.json").write_text(spec.to_json())
-    if _own_wire(bus_config):  # the run's own wire writes into the run folder: remove it again if the wire fails
+    if own_wire:  # the run's own wire writes into the run folder: remove it again if the wire fails
         try:
             wire = _start_wire(bus_config, spec, out, on_wire, codec)
             tap_bus = open_bus(bus_config, **recorder_options)
-        except BusError:
+        except (BusError, KeyboardInterrupt):  # or Ctrl-C / SIGTERM while it starts: nothing ran, nothing is kept
             _stop_wire(wire)
             shutil.rmtree(out, ignore_errors=True)
             raise
-        except KeyboardInterrupt:  # Ctrl-C or SIGTERM while the wire starts: nothing ran, nothing is kept
-            _stop_wire(wire)
-            shutil.rmtree(out, ignore_errors=True)
-            raise
-    duration = spec.duration_s if spec.duration_s is not None else cfg.trajectory.default_duration_s
-    log_path = out / log_name
-    common = ["--spec", str(out / "run.json"), "--out", str(out)]
     configs = {"controller": out / "config.toml", "plant": out / ("plant_config.toml" if plant_overlay else "config.toml")}
-    tap = _Tap(codec)
+    return _Setup(out, codec, tap_bus, wire, configs)
+
+
+def _run_nodes(cfg: Config, spec: RunSpec, faults: list[FaultSpec], setup: _Setup, tap: _Tap, log_path: Path,
+               duration: float) -> _Outcome:
+    """Record the bus, start the third nodes (floods, forgers) and the two node processes, supervise them until the
+    run ends, is cut short or is interrupted, then stop everything in order (nodes, recorder, bus, wire)."""
+    out, bus_config = setup.out, spec.bus
     if spec.mode == "realtime":
-        recorder = _Recorder(tap_bus, [can.Logger(str(log_path)), tap])
+        recorder = _Recorder(setup.tap_bus, [can.Logger(str(log_path)), tap])
     else:
-        recorder = _Recorder(tap_bus, [can.Logger(str(log_path)), tap], 0.05, min(99, spec.rt_priority + 1) if spec.rt_priority else 0)
+        recorder = _Recorder(setup.tap_bus, [can.Logger(str(log_path)), tap], 0.05,
+                             min(99, spec.rt_priority + 1) if spec.rt_priority else 0)
     recorder.start()
     procs: dict[str, subprocess.Popen] = {}
-    ids = [m.frame_id for m in codec.db.messages]
+    ids = [m.frame_id for m in setup.codec.db.messages]
     third_nodes: list[_ThirdNode] = [_Flood(f, bus_config, tap, spec.fault_seed, out / "faults-flood.jsonl", ids)
                                      for f in faults if f.kind == "flood"]
-    third_nodes += [_Forge(f, bus_config, tap, out / "faults-forge.jsonl", codec) for f in faults if f.kind == "forge"]
+    third_nodes += [_Forge(f, bus_config, tap, out / "faults-forge.jsonl", setup.codec) for f in faults if f.kind == "forge"]
     aborted, stopped_by = "", None
+    common = ["--spec", str(out / "run.json"), "--out", str(out)]
     t_start = time.perf_counter()
     previous = signal.signal(signal.SIGTERM, terminate)  # as the command line does (for a launch from Python)
     try:
@@ -308,10 +358,10 @@ def launch(cfg: Config, spec: RunSpec, faults: list[FaultSpec], folder: RunFolde
         for name, module in (("controller", "controller"), ("plant", "plant_emulator")):
             with open(out / f"{name}.log", "w") as log:
                 # -P: the nodes import what this interpreter imports, not a source tree in the current folder
-                procs[name] = subprocess.Popen([sys.executable, "-P", "-m", module, *common, "--config", str(configs[name])],
+                procs[name] = subprocess.Popen([sys.executable, "-P", "-m", module, *common, "--config", str(setup.configs[name])],
                                                stdout=log, stderr=subprocess.STDOUT,
                                                stdin=subprocess.DEVNULL, env=_node_env())
-        aborted = _supervise(procs, tap, duration, cfg.timing.sample_time_s, wire)
+        aborted = _supervise(procs, tap, duration, cfg.timing.sample_time_s, setup.wire)
     except Terminated:
         aborted, stopped_by = "terminated (SIGTERM)", signal.SIGTERM
     except KeyboardInterrupt:
@@ -323,20 +373,9 @@ def launch(cfg: Config, spec: RunSpec, faults: list[FaultSpec], folder: RunFolde
         _stop_all(procs)
         time.sleep(0.05)
         recorder.stop()  # drains, then flushes and closes the log
-        tap_bus.shutdown()
-        _stop_wire(wire)
-    wall = time.perf_counter() - t_start
-    print("  collecting the run: report.json, telemetry.csv" + (", figures" if plots else ""), flush=True)
-    extra: list[Path] = []
-    result, report = _collect(cfg, out, duration, procs, tap, bus_config, bus_choice, log_path, aborted, wall, t_launch, extra,
-                              plant_overlay)
-    report["faults"] = _fault_report(faults, out)
-    if stopped_by is not None:
-        report["stopped_by"] = stopped_by.name  # the command line exits 128 + its number, as shells do
-    report["realtime"]["recorder"] = {"scheduling": recorder.scheduling, "period_s": recorder.period,
-                                      "error": recorder.error or recorder.write_error}
-    unwritten(report, [recorder.write_error] if recorder.write_error else [])
-    return report, write_run(out, result, report, plots=plots) + extra + [log_path]
+        setup.tap_bus.shutdown()
+        _stop_wire(setup.wire)
+    return _Outcome(procs, recorder, aborted, stopped_by, time.perf_counter() - t_start)
 
 
 def _check_load(codec: Codec, bus_config: dict[str, Any]) -> None:

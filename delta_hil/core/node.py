@@ -37,7 +37,7 @@ from .run import RunSpec, RunStatus, add_run_options, spec_from_args
 from .wire import ERR
 
 __all__ = ["node_parser", "NodeContext", "Node", "StopFlag", "BusHealth", "send_while_useful", "arrival",
-           "max_rss_mb"]
+           "max_rss_mb", "handshake"]
 
 T = TypeVar("T")
 
@@ -342,6 +342,24 @@ class NodeContext:
             pass
 
 
+def handshake(announce: Callable[[int], None], poll: Callable[[float], T | None], period_s: float, timeout_s: float,
+              waiting: Callable[[], bool] = lambda: True) -> T | None:
+    """One side of the start handshake: ``announce(n)`` once every ``period_s`` (n = 0, 1, ...) and ``poll(seconds)``
+    the bus between announcements, until ``poll`` returns something (returned), ``waiting()`` turns false or
+    ``timeout_s`` pass (None). The nodes and the active checker both start this way."""
+    now = time.perf_counter()
+    until, next_announce, n = now + timeout_s, now, 0
+    while waiting() and (now := time.perf_counter()) < until:
+        if now >= next_announce:
+            announce(n)
+            n += 1
+            next_announce += period_s
+        got = poll(max(0.0, min(next_announce, until) - time.perf_counter()))
+        if got is not None:
+            return got
+    return None
+
+
 class Node:
     """The lifecycle both nodes share; a subclass sets the class attributes and implements :meth:`run`."""
 
@@ -376,18 +394,8 @@ class Node:
         its status message and ``poll(seconds)`` the bus between announcements, until ``poll`` returns something,
         ``waiting()`` turns false, a stop signal arrives or the start timeout passes."""
         self.ctx.drain()
-        period = self.status_every * self.Ts
-        now = time.perf_counter()
-        until, next_announce, n = now + self.spec.start_timeout_s, now, 0
-        while not self.stop and waiting() and (now := time.perf_counter()) < until:
-            if now >= next_announce:
-                announce(n)
-                n += 1
-                next_announce += period
-            got = poll(max(0.0, min(next_announce, until) - time.perf_counter()))
-            if got is not None:
-                return got
-        return None
+        return handshake(announce, poll, self.status_every * self.Ts, self.spec.start_timeout_s,
+                         lambda: not self.stop and waiting())
 
     def end(self, status: RunStatus, reason: str) -> None:
         """Record how this node's run ended (the first ending that is not "completed" stays)."""

@@ -1,0 +1,113 @@
+"""``delta-hil check``: protocol conformance of a node, passive (a live bus or a log) or active (playing its counterpart)."""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+import can
+
+from delta_hil.core.buses import add_bus_options, open_bus, resolve_bus, tap_options
+from delta_hil.core.errors import UsageError
+from delta_hil.core.files import write_atomic
+from delta_hil.core.params import load_config
+from delta_hil.core.protocol import Codec, load_database
+
+__all__ = ["add_parser"]
+
+
+def add_parser(sub: argparse._SubParsersAction) -> None:
+    """``delta-hil check``: its parser."""
+    check = sub.add_parser("check", help="protocol conformance check of a node, passive or active")
+    check.add_argument("--listen", type=float, metavar="SECONDS", help="passive: listen this long to a live bus")
+    check.add_argument("--log", help="passive: check a recorded log (.blf, .asc, candump .log, .csv)")
+    check.add_argument("--node", choices=["plant", "controller"], help="active: play the counterpart of this node")
+    check.add_argument("--until-finished", action="store_true", help="passive: stop early when a PlantStatus ends the run")
+    check.add_argument("--seconds", type=float, default=2.0, help="active: seconds of normal operation (default 2)")
+    check.add_argument("--hold-volts", type=float, default=0.0, help="active plant: command this (|V| <= 2) instead of 0 V")
+    check.add_argument("--scenario", choices=["stop", "implausible"], default="stop",
+                       help="active controller: end by stopping the feedback, or by an implausible counter jump")
+    check.add_argument("--config", help="the rig's configuration (rails, watchdog time, DAC)")
+    check.add_argument("--dbc", help="protocol DBC file (default: dbc/delta_hil.dbc)")
+    check.add_argument("--json", help="where to write every figure (default: check.json beside the --log, else in the "
+                                      "current folder; - for stdout, the table then on stderr)")
+    check.add_argument("--junit", metavar="FILE", help="also write the result as JUnit XML (one test case per check) for CI")
+    check.add_argument("--cycle-tolerance-pct", type=float, default=10.0, help="mean cycle time tolerance (default 10 %%)")
+    check.add_argument("--jitter-fraction", type=float, default=0.5, help="p99 of the late interval error, fraction of the cycle (default 0.5)")
+    check.add_argument("--gap-factor", type=float, default=3.0, help="an interval of more cycles than this is a gap (default 3)")
+    check.add_argument("--command-deadline-ms", type=float, default=0.8, help="Command after its feedback (default 0.8)")
+    check.add_argument("--late-tolerance-pct", type=float, default=1.0, help="share of commands allowed past the deadline (default 1 %%)")
+    check.add_argument("--no-timing", action="store_true", help="do not judge wall-clock timing (replays, slow machines)")
+    add_bus_options(check)
+    check.set_defaults(func=command)
+
+
+def command(args: argparse.Namespace) -> int:
+    """Protocol conformance check: passive (live or from a log) or active against one node."""
+    from ..checker import Check, CheckOptions, PassiveChecker, check_controller, check_plant, listen
+
+    say = sys.stderr if args.json == "-" else sys.stdout  # with --json -, stdout is the JSON alone
+    modes = [m for m in (args.listen is not None, args.log is not None, args.node is not None) if m]
+    if len(modes) != 1:
+        raise UsageError("give exactly one of --listen SECONDS, --log FILE or --node {plant,controller}")
+    if args.listen is not None and not args.listen > 0:
+        raise UsageError(f"--listen must be > 0 s, got {args.listen:g}")
+    db = load_database(args.dbc)
+    cfg = load_config(args.config)
+    opt = CheckOptions(cycle_tolerance_pct=args.cycle_tolerance_pct, jitter_fraction=args.jitter_fraction,
+                       gap_factor=args.gap_factor, command_deadline_ms=args.command_deadline_ms,
+                       late_tolerance_pct=args.late_tolerance_pct, timing=not args.no_timing)
+    if args.log is not None:
+        path = Path(args.log)
+        if not path.exists():
+            raise UsageError(f"--log {path} does not exist")
+        try:
+            reader = can.LogReader(str(path))
+        except Exception as exc:
+            raise UsageError(f"--log {path} cannot be read as a python-can log (.blf, .asc, .log, .csv): {exc}") from None
+        checker = PassiveChecker(db, opt)
+        broken = ""
+        try:  # frame by frame: memory does not grow with the log
+            with reader:
+                checker.feed_all(reader)
+        except Exception as exc:  # a log damaged part way: what came before it is checked, and the damage is a finding
+            broken = f"unreadable after {checker.frames} frames: {type(exc).__name__}: {exc}"
+        report = checker.report()
+        report.checks.append(checker.complete_run())  # a log file is a whole run
+        if broken:
+            report.checks.append(Check("readable log", "fail", broken))
+    else:
+        config, why = resolve_bus(args)
+        print(f"bus: {config.get('interface')} {config.get('channel')} ({why})", file=say, flush=True)
+        bus = open_bus(config, **tap_options(config.get("interface"), "checker"))
+        try:
+            if args.listen is not None:
+                report = listen(bus, args.listen, PassiveChecker(db, opt), until_finished=args.until_finished).report()
+            elif args.node == "plant":
+                report = check_plant(bus, Codec(db), cfg, args.seconds, args.hold_volts, opt)
+            else:
+                report = check_controller(bus, Codec(db), cfg, args.seconds, args.scenario, opt)
+        finally:
+            bus.shutdown()
+    print(report.table(), file=say)
+    if args.junit:
+        write_result("--junit", Path(args.junit), report.junit())
+        print(f"written {args.junit}", file=say)
+    text = json.dumps(report.as_dict(), indent=2) + "\n"
+    if args.json == "-":
+        sys.stdout.write(text)
+    else:
+        out = Path(args.json) if args.json else Path(args.log).with_name("check.json") if args.log else Path("check.json")
+        write_result("--json", out, text)
+        print(f"written {out}", file=say)
+    return 0 if report.passed else 1
+
+
+def write_result(option: str, path: Path, text: str) -> None:
+    """A result file, whole or not at all; a folder that cannot take it is one line (exit 2)."""
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        write_atomic(path, text)
+    except OSError as exc:
+        raise UsageError(f"{option} {path}: cannot be written ({exc.strerror or exc})") from None

@@ -1,0 +1,102 @@
+"""What ``sim`` and ``run`` share: the experiment's options, the configuration they give, and a result file written
+whole or not at all."""
+from __future__ import annotations
+
+import argparse
+from typing import Any
+
+from controller.registry import check_settings, law_names, resolve_law
+from delta_hil.core.errors import UsageError
+from delta_hil.core.params import Config, ConfigError, load_config, load_plant_overlay, nest, parse_setting, plant_config
+
+from ..experiment import check_delay
+
+__all__ = ["positive_seconds", "add_experiment_options", "experiment_config", "duration_of", "plant_overlay_of"]
+
+
+def positive_seconds(text: str) -> float:
+    """A number of seconds > 0 and below 1e6 (an argparse type)."""
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number of seconds, got {text!r}") from None
+    if not (v > 0 and v < 1e6):
+        raise argparse.ArgumentTypeError(f"must be > 0 s and below 1e6 s (11.6 days), got {text}")
+    return v
+
+
+def add_experiment_options(ap: argparse.ArgumentParser) -> None:
+    """Options shared by ``sim`` and ``run``; they override the configuration file."""
+    ap.add_argument("--config", help="TOML configuration file (both nodes load the same one)")
+    ap.add_argument("--json", choices=["-"], help="-: the report (report.json's content) on stdout instead of the "
+                                                   "summary, everything else on stderr")
+    ap.add_argument("--plant-config", metavar="FILE",
+                    help="TOML overlay for the plant alone: a rig that differs from the controller's nominal model "
+                         "([robot], [drive], [amplifier], timing.delay_s: its real delay)")
+    ap.add_argument("--controller", metavar="LAW",
+                    help=f"control law: {', '.join(law_names())} or package.module:Class (default gpi-smith)")
+    ap.add_argument("--delay-ms", type=float, help="input delay in ms, a whole number of samples (default 10)")
+    ap.add_argument("--preview", action=argparse.BooleanOptionalAction, default=None,
+                    help="feed theta*(t+T) to the forward loop (default off, the paper's form)")
+    ap.add_argument("--b0", choices=["paper", "effective"], help="input gain b0 (default paper)")
+    ap.add_argument("--set", action="append", default=[], metavar="SECTION.KEY=VALUE",
+                    help="change one configuration setting after --config, e.g. predictor.input_map=scalar or "
+                         "controller.omega_c=[10,10,10] (TOML values; repeatable; the flags above win)")
+    ap.add_argument("--duration", type=positive_seconds, help="simulated seconds (default: the whole experiment, 15 s)")
+    ap.add_argument("--out", help="run folder, new or empty (default runs/<command>-<time>)")
+    ap.add_argument("--overwrite", action="store_true", help="empty the --out run folder first")
+    ap.add_argument("--no-plots", action="store_true", help="skip the PNG figures")
+
+
+def experiment_config(args: argparse.Namespace) -> Config:
+    """The configuration file with the command-line overrides applied."""
+    cfg = load_config(args.config)
+    if args.set:
+        try:
+            cfg = cfg.replace(**nest(dict(parse_setting(s) for s in args.set)))
+        except ConfigError as exc:
+            raise UsageError(f"--set: {exc}") from None
+    ctl: dict = {}
+    if args.controller is not None:
+        ctl["law"] = args.controller
+    if args.preview is not None:
+        ctl["preview"] = args.preview
+    if args.b0 is not None:
+        ctl["b0"] = args.b0
+    over: dict = {"controller": ctl} if ctl else {}
+    if args.delay_ms is not None:
+        over["timing"] = {"delay_s": args.delay_ms * 1e-3}
+    try:
+        cfg = cfg.replace(**over) if over else cfg
+    except ConfigError as exc:
+        if args.delay_ms is not None and "timing.delay_s" in str(exc):
+            raise UsageError(f"--delay-ms must be >= 0 and a whole number of {cfg.timing.sample_time_s * 1e3:g} ms samples, "
+                             f"got {args.delay_ms:g}") from None
+        raise
+    try:
+        law = resolve_law(cfg.controller.law)
+    except ConfigError as exc:
+        if args.controller is None:
+            raise
+        raise UsageError(str(exc).replace("controller.law", "--controller", 1)) from None
+    check_settings(law, cfg)
+    Ts = cfg.timing.sample_time_s
+    duration = duration_of(args, cfg)
+    if duration < Ts - 1e-12:  # it would run 0 ticks and call that "completed"
+        raise UsageError(f"--duration must be at least one sample ({Ts * 1e3:g} ms), got {duration:g} s")
+    check_delay(cfg, duration, "the input delay")
+    return cfg
+
+
+def duration_of(args: argparse.Namespace, cfg: Config) -> float:
+    """The run's simulated seconds: ``--duration``, else the whole experiment."""
+    return args.duration if args.duration is not None else cfg.trajectory.default_duration_s
+
+
+def plant_overlay_of(args: argparse.Namespace, cfg: Config) -> dict[str, dict[str, Any]] | None:
+    """``--plant-config``: the overlay for the plant alone, checked against ``cfg`` (None without the option)."""
+    if args.plant_config is None:
+        return None
+    overlay = load_plant_overlay(args.plant_config, cfg)
+    check_delay(plant_config(cfg, overlay), duration_of(args, cfg), "the plant's input delay (--plant-config)")
+    return overlay
