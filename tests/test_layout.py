@@ -132,11 +132,12 @@ def test_every_error_the_packages_define_is_in_one_tree():
 def test_a_bug_in_a_command_keeps_its_traceback_and_bad_input_is_one_line(monkeypatch, capsys):
     """A ValueError that no bad input explains is not reported as bad usage (exit 2, no traceback): it propagates."""
     from delta_hil.app import cli
+    from delta_hil.app.commands import demo
 
     def broken(_args):
         raise ValueError("an index computed wrongly")
 
-    monkeypatch.setattr(cli, "_demo", broken)
+    monkeypatch.setattr(demo, "command", broken)
     with pytest.raises(ValueError, match="computed wrongly"):
         cli.main(["demo"])
     assert cli.main(["run", "--fault", "drop:msg=Nothing"]) == 2

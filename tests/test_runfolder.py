@@ -23,7 +23,9 @@ def test_a_folder_holding_a_run_is_refused_then_emptied_only_with_overwrite(tmp_
     assert "not empty" in _one_line(capsys)
     assert (out / "stale-fig.png").exists()
     assert main(["sim", "--duration", "0.2", "--no-plots", "--out", str(out), "--overwrite"]) == 0
-    assert sorted(p.name for p in out.iterdir()) == ["report.json", "telemetry.csv"]  # only this run's files
+    kept = sorted(p.name for p in out.iterdir())
+    assert "stale-fig.png" not in kept  # only this run's files
+    assert set(kept) - {"telemetry.parquet"} == {"report.json", "telemetry.csv"}  # the Parquet copy with pyarrow
 
 
 def test_overwrite_never_empties_a_folder_that_holds_no_run(tmp_path, capsys):

@@ -28,7 +28,7 @@ from delta_hil.core.run import RunStatus
 from delta_hil.core.telemetry import Telemetry, TelemetrySource, write_csv
 from plant_emulator.plant import Plant
 
-from .runfolder import WriteError, write_atomic
+from .runfolder import WriteError, parquet_beside, write_atomic
 
 __all__ = ["RunResult", "simulate", "summarise", "write_run", "DIVERGED_ERROR_DEG", "FIGURE_GROUPS", "check_delay", "figures_window"]
 
@@ -265,6 +265,11 @@ def write_run(out: Path, result: RunResult, report: dict[str, Any], plots: bool 
     except OSError as exc:
         tmp.unlink(missing_ok=True)
         failed[csv_path.name] = exc.strerror or str(exc)
+    if not failed:
+        try:  # the same table for pandas, polars and PlotJuggler, when pyarrow is installed
+            files += [p for p in (parquet_beside(csv_path, numbers=True),) if p is not None]
+        except OSError as exc:
+            failed["telemetry.parquet"] = exc.strerror or str(exc)
     if plots and result.telemetry.n > 1 and not failed:
         from .plots import plot_run  # matplotlib only when figures are wanted
 

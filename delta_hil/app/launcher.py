@@ -18,6 +18,7 @@ import os
 import random
 import shutil
 import signal
+import socket
 import subprocess
 import sys
 import threading
@@ -34,7 +35,15 @@ from delta_hil.core.buses import BITRATE, BusError, open_bus, tap_options
 from delta_hil.core.faults import WIRE_KINDS, FaultSpec
 from delta_hil.core.node import max_rss_mb
 from delta_hil.core.params import Config, dump_config, plant_config
-from delta_hil.core.protocol import Codec, alive_counter, check_config_against_dbc, frame_bits_worst_case, load_database, worst_case_bus_load
+from delta_hil.core.protocol import (
+    Codec,
+    alive_counter,
+    check_config_against_dbc,
+    dbc_path,
+    frame_bits_worst_case,
+    load_database,
+    worst_case_bus_load,
+)
 from delta_hil.core.results import ControllerResults, NodeResults, PlantResults
 from delta_hil.core.rt import LAUNCHER_PID_ENV
 from delta_hil.core.run import RunSpec, RunStatus
@@ -47,6 +56,9 @@ from .timing import MISSED_TARGET, Attribution, plot_timing
 
 __all__ = ["launch"]
 
+#: how long the live page stays up after the run's report is written, so that an open page shows how it ended [s]
+LIVE_LINGER_S = 2.0
+
 
 def _node_env() -> dict[str, str]:
     """The nodes' environment, as it is when they start: one BLAS thread each (OpenBLAS starts a thread per core that
@@ -54,6 +66,14 @@ def _node_env() -> dict[str, str]:
     set is kept."""
     return {**os.environ, "OPENBLAS_NUM_THREADS": os.environ.get("OPENBLAS_NUM_THREADS", "1"),
             LAUNCHER_PID_ENV: str(os.getpid())}
+
+
+def _logger(path: Path, dbc: str | None) -> can.Listener:
+    """python-can's writer for the log's extension; an MF4 log carries the DBC, so that asammdf's viewer shows the
+    decoded signals (``--log`` checked that asammdf is there, :func:`~.runfolder.check_log_name`)."""
+    if path.suffix.lower() == ".mf4":
+        return can.Logger(str(path), database=str(dbc_path(dbc)))
+    return can.Logger(str(path))
 
 
 class _Tap(can.Listener):
@@ -263,22 +283,39 @@ class _Outcome:
     aborted: str
     stopped_by: signal.Signals | None
     wall_s: float
+    page: _LiveRun | None
 
 
 def launch(cfg: Config, spec: RunSpec, faults: list[FaultSpec], folder: RunFolder, log_name: str, bus_choice: str,
-           plots: bool = True, plant_overlay: dict[str, dict[str, Any]] | None = None) -> tuple[dict[str, Any], list[Path]]:
+           plots: bool = True, plant_overlay: dict[str, dict[str, Any]] | None = None,
+           live: socket.socket | None = None) -> tuple[dict[str, Any], list[Path]]:
     """Run one HIL experiment with a validated configuration and run specification (``spec.bus`` resolved);
     returns the report and the files written. ``plant_overlay`` (``--plant-config``): the plant node gets the
-    configuration with it applied (``RUN/plant_config.toml``), the controller keeps ``cfg`` as its nominal model."""
+    configuration with it applied (``RUN/plant_config.toml``), the controller keeps ``cfg`` as its nominal model.
+    ``live``: a bound socket to serve the run's page on (``--live``, :mod:`delta_hil.app.live`)."""
     t_launch = time.time()
     setup = _set_up(cfg, spec, faults, folder, plant_overlay)
     duration = spec.duration_s if spec.duration_s is not None else cfg.trajectory.default_duration_s
     log_path = setup.out / log_name
     tap = _Tap(setup.codec)
-    run = _run_nodes(cfg, spec, faults, setup, tap, log_path, duration)
+    page = _LiveRun(cfg, setup.codec, live, setup.out, float(spec.bus.get("bitrate") or BITRATE)) if live is not None else None
+    try:
+        run = _run_nodes(cfg, spec, faults, setup, tap, log_path, duration, page)
+        report, files = _finish(cfg, setup, run, tap, faults, duration, spec.bus, bus_choice, log_path, t_launch, plots,
+                                plant_overlay)
+    finally:
+        if page is not None:
+            page.close()
+    return report, files
+
+
+def _finish(cfg: Config, setup: _Setup, run: _Outcome, tap: _Tap, faults: list[FaultSpec], duration: float,
+            bus_config: dict[str, Any], bus_choice: str, log_path: Path, t_launch: float, plots: bool,
+            plant_overlay: dict[str, dict[str, Any]] | None) -> tuple[dict[str, Any], list[Path]]:
+    """Collect the nodes' results into the report, telemetry and figures, written into the run folder."""
     print("  collecting the run: report.json, telemetry.csv" + (", figures" if plots else ""), flush=True)
     extra: list[Path] = []
-    result, report = _collect(cfg, setup.out, duration, run.procs, tap, spec.bus, bus_choice, log_path, run.aborted,
+    result, report = _collect(cfg, setup.out, duration, run.procs, tap, bus_config, bus_choice, log_path, run.aborted,
                               run.wall_s, t_launch, extra, plant_overlay)
     report["faults"] = _fault_report(faults, setup.out)
     if run.stopped_by is not None:
@@ -287,7 +324,29 @@ def launch(cfg: Config, spec: RunSpec, faults: list[FaultSpec], folder: RunFolde
     report["realtime"]["recorder"] = {"scheduling": recorder.scheduling, "period_s": recorder.period,
                                       "error": recorder.error or recorder.write_error}
     unwritten(report, [recorder.write_error] if recorder.write_error else [])
-    return report, write_run(setup.out, result, report, plots=plots) + extra + [log_path]
+    files = write_run(setup.out, result, report, plots=plots) + extra + [log_path]
+    if run.page is not None:
+        run.page.feed.ended = str(report["status"])  # the page's banner: how the run ended, once it is written
+    return report, files
+
+
+class _LiveRun:
+    """``--live``: the run's page, fed from the recorder's tap; its stop asks the supervision to end the run."""
+
+    def __init__(self, cfg: Config, codec: Codec, sock: socket.socket, out: Path, bitrate: float) -> None:
+        from .live import LiveFeed, LivePage
+
+        self.feed = LiveFeed(cfg, codec, bitrate)
+        rails = cfg.amplifier.rail_v / cfg.amplifier.gain
+        self.page = LivePage(sock, f"delta-hil run {out.name}", self.feed.snapshot, {"mode": "live", "rails": rails},
+                             on_stop=self.feed.stop_requested.set)
+
+    def start(self) -> None:
+        self.page.start()
+        print(f"  live page: {self.page.url}", flush=True)
+
+    def close(self) -> None:
+        self.page.close(linger_s=LIVE_LINGER_S)
 
 
 def _set_up(cfg: Config, spec: RunSpec, faults: list[FaultSpec], folder: RunFolder,
@@ -332,15 +391,15 @@ def _set_up(cfg: Config, spec: RunSpec, faults: list[FaultSpec], folder: RunFold
 
 
 def _run_nodes(cfg: Config, spec: RunSpec, faults: list[FaultSpec], setup: _Setup, tap: _Tap, log_path: Path,
-               duration: float) -> _Outcome:
+               duration: float, page: _LiveRun | None = None) -> _Outcome:
     """Record the bus, start the third nodes (floods, forgers) and the two node processes, supervise them until the
     run ends, is cut short or is interrupted, then stop everything in order (nodes, recorder, bus, wire)."""
     out, bus_config = setup.out, spec.bus
+    listeners: list[can.Listener] = [_logger(log_path, spec.dbc), tap] + ([page.feed] if page is not None else [])
     if spec.mode == "realtime":
-        recorder = _Recorder(setup.tap_bus, [can.Logger(str(log_path)), tap])
+        recorder = _Recorder(setup.tap_bus, listeners)
     else:
-        recorder = _Recorder(setup.tap_bus, [can.Logger(str(log_path)), tap], 0.05,
-                             min(99, spec.rt_priority + 1) if spec.rt_priority else 0)
+        recorder = _Recorder(setup.tap_bus, listeners, 0.05, min(99, spec.rt_priority + 1) if spec.rt_priority else 0)
     recorder.start()
     procs: dict[str, subprocess.Popen] = {}
     ids = [m.frame_id for m in setup.codec.db.messages]
@@ -352,6 +411,8 @@ def _run_nodes(cfg: Config, spec: RunSpec, faults: list[FaultSpec], setup: _Setu
     t_start = time.perf_counter()
     previous = signal.signal(signal.SIGTERM, terminate)  # as the command line does (for a launch from Python)
     try:
+        if page is not None:
+            page.start()
         for node in third_nodes:  # the floods and forgers: senders of their own on the run's bus
             node.start()
         print(f"  starting the controller and the plant ({spec.mode}, {duration:g} s simulated) in {out}", flush=True)
@@ -361,7 +422,8 @@ def _run_nodes(cfg: Config, spec: RunSpec, faults: list[FaultSpec], setup: _Setu
                 procs[name] = subprocess.Popen([sys.executable, "-P", "-m", module, *common, "--config", str(setup.configs[name])],
                                                stdout=log, stderr=subprocess.STDOUT,
                                                stdin=subprocess.DEVNULL, env=_node_env())
-        aborted = _supervise(procs, tap, duration, cfg.timing.sample_time_s, setup.wire)
+        aborted = _supervise(procs, tap, duration, cfg.timing.sample_time_s, setup.wire,
+                             page.feed.stop_requested if page is not None else None)
     except Terminated:
         aborted, stopped_by = "terminated (SIGTERM)", signal.SIGTERM
     except KeyboardInterrupt:
@@ -375,7 +437,7 @@ def _run_nodes(cfg: Config, spec: RunSpec, faults: list[FaultSpec], setup: _Setu
         recorder.stop()  # drains, then flushes and closes the log
         setup.tap_bus.shutdown()
         _stop_wire(setup.wire)
-    return _Outcome(procs, recorder, aborted, stopped_by, time.perf_counter() - t_start)
+    return _Outcome(procs, recorder, aborted, stopped_by, time.perf_counter() - t_start, page)
 
 
 def _check_load(codec: Codec, bus_config: dict[str, Any]) -> None:
@@ -470,12 +532,13 @@ def _not_in_log(recorded: Counter, *nodes: NodeResults) -> dict[str, int]:
 
 
 def _supervise(procs: dict[str, subprocess.Popen], tap: _Tap, duration: float, Ts: float,
-               wire: subprocess.Popen | None = None) -> str:
+               wire: subprocess.Popen | None = None, stop: threading.Event | None = None) -> str:
     """Wait for both nodes, printing progress; returns why the run was cut short ('' if it was not).
 
     A dead controller is the plant's business (its watchdog takes it to the safe state and
     it finishes the run); a dead plant ends the run after the controller had 3 s to notice.
-    The run's own emulated bus (``wire``) dying ends the run at once: the nodes have no bus left.
+    The run's own emulated bus (``wire``) dying ends the run at once: the nodes have no bus left. ``stop`` set (the
+    live page's stop) ends it as Ctrl-C does: the plant goes to its safe state and both nodes write their results.
     """
     progress = _Progress(duration, Ts)
     try:
@@ -483,6 +546,8 @@ def _supervise(procs: dict[str, subprocess.Popen], tap: _Tap, duration: float, T
             codes = {n: p.poll() for n, p in procs.items()}
             if all(c is not None for c in codes.values()):
                 return ""
+            if stop is not None and stop.is_set():
+                return f"stopped from the live page at t = {tap.sim_time:.2f} s"
             if wire is not None and (code := wire.poll()) is not None:
                 how = f"signal {-code}" if code < 0 else f"exit status {code}"
                 return f"the emulated bus process died ({how}) at t = {tap.sim_time:.2f} s (see bus.log)"

@@ -47,6 +47,11 @@ def check_log_name(name: str | None) -> str:
         raise RunFolderError(f"--log must be a file name inside the run folder (e.g. bus.asc), got {name!r}")
     if p.suffix.lower() not in LOG_SUFFIXES:
         raise RunFolderError(f"--log must end in .blf, .asc, .log (candump), .csv, .trc or .mf4, got {name!r}")
+    if p.suffix.lower() == ".mf4":
+        try:
+            import asammdf  # noqa: F401  (python-can's MF4 writer needs it)
+        except ImportError:
+            raise RunFolderError(f"--log {name}: an MF4 log needs asammdf: pip install 'delta-hil[mf4]'") from None
     return name
 
 
@@ -109,3 +114,29 @@ class RunFolder:
             raise RunFolderError(f"--out {p}: cannot create it: {exc.strerror}") from None
         return p
 
+
+
+def parquet_beside(csv_path: Path, numbers: bool = False) -> Path | None:
+    """The CSV's table as Parquet beside it (``.parquet``), whole or not at all, when pyarrow is installed (the CSV
+    stays the record); None without pyarrow. ``numbers``: every column is float64, read and written batch by batch
+    (a long run's telemetry never in memory at once); else the types are inferred from the whole file."""
+    try:
+        import pyarrow as pa
+        import pyarrow.csv as pacsv
+        import pyarrow.parquet as pq
+    except ImportError:
+        return None
+    out, tmp = csv_path.with_suffix(".parquet"), csv_path.with_name(f".{csv_path.stem}.parquet.tmp")
+    try:
+        if numbers:
+            names = csv_path.open().readline().strip().split(",")
+            reader = pacsv.open_csv(csv_path, convert_options=pacsv.ConvertOptions(column_types={n: pa.float64() for n in names}))
+            with pq.ParquetWriter(tmp, reader.schema) as writer:
+                for batch in reader:
+                    writer.write_batch(batch)
+        else:
+            pq.write_table(pacsv.read_csv(csv_path), tmp)
+        os.replace(tmp, out)
+    finally:
+        tmp.unlink(missing_ok=True)
+    return out

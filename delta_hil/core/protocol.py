@@ -57,6 +57,7 @@ from .errors import InputError
 __all__ = ["alive_counter",
     "DBC_PATH",
     "ProtocolError",
+    "dbc_path",
     "load_database",
     "is_e2e",
     "profile2_crc",
@@ -89,13 +90,18 @@ class ProtocolError(InputError):
     """The DBC is missing or corrupt, or a value cannot be encoded."""
 
 
+def dbc_path(path: str | Path | None = None) -> Path:
+    """The DBC file a run uses: ``path``, else ``DELTA_HIL_DBC``, else the packaged one."""
+    return Path(path or os.environ.get("DELTA_HIL_DBC") or DBC_PATH)
+
+
 def load_database(path: str | Path | None = None) -> Database:
     """Load and check the protocol DBC (strict: overlapping signals or bad sizes are refused).
 
     Messages with the attribute ``E2EProfile = "P02"`` get their profile-2 data ID
     list (``E2EDataID`` + counter, 16 entries) as ``message.autosar.e2e``.
     """
-    p = Path(path or os.environ.get("DELTA_HIL_DBC") or DBC_PATH)
+    p = dbc_path(path)
     try:
         db = cast(Database, cantools.database.load_file(str(p), database_format="dbc", strict=True))
     except FileNotFoundError:

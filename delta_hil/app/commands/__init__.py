@@ -3,9 +3,9 @@ which adds its parser and sets ``func`` to the function that runs it. :mod:`.opt
 ``sim`` and ``run`` share, :mod:`.report` the run summary both print."""
 from __future__ import annotations
 
-from . import bus, check, demo, doctor, run, sim, sweep
+from . import bus, check, demo, doctor, monitor, run, sim, sweep, view
 
 #: in the order ``delta-hil --help`` lists them
-COMMANDS = (demo, sim, run, check, doctor, sweep, bus)
+COMMANDS = (demo, sim, run, check, doctor, sweep, view, monitor, bus)
 
 __all__ = ["COMMANDS"]

@@ -3,6 +3,8 @@ whole or not at all."""
 from __future__ import annotations
 
 import argparse
+import socket
+import sys
 from typing import Any
 
 from controller.registry import check_settings, law_names, resolve_law
@@ -11,7 +13,11 @@ from delta_hil.core.params import Config, ConfigError, load_config, load_plant_o
 
 from ..experiment import check_delay
 
-__all__ = ["positive_seconds", "add_experiment_options", "experiment_config", "duration_of", "plant_overlay_of"]
+__all__ = ["positive_seconds", "add_experiment_options", "experiment_config", "duration_of", "plant_overlay_of",
+           "add_page_options", "page_socket"]
+
+#: the addresses that reach this machine only
+LOOPBACK = ("127.0.0.1", "::1", "localhost")
 
 
 def positive_seconds(text: str) -> float:
@@ -100,3 +106,33 @@ def plant_overlay_of(args: argparse.Namespace, cfg: Config) -> dict[str, dict[st
     overlay = load_plant_overlay(args.plant_config, cfg)
     check_delay(plant_config(cfg, overlay), duration_of(args, cfg), "the plant's input delay (--plant-config)")
     return overlay
+
+
+def _port(text: str) -> int:
+    try:
+        port = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a TCP port number, got {text!r}") from None
+    if not 0 <= port <= 65535:
+        raise argparse.ArgumentTypeError(f"must be 0 (any free port) to 65535, got {port}")
+    return port
+
+
+def add_page_options(ap: argparse.ArgumentParser, option: str, help: str, default: int | None = None,
+                     host_option: str = "--live-host") -> None:
+    """The experiment page's port option (``option [PORT]``, 0: a free one; ``default`` without it) and its host's."""
+    ap.add_argument(option, dest="live", type=_port, nargs="?", const=0, default=default, metavar="PORT", help=help)
+    ap.add_argument(host_option, dest="live_host", default="127.0.0.1", metavar="ADDRESS",
+                    help="serve the page on this address instead of 127.0.0.1 (anyone who reaches it and holds the "
+                         "token can stop the run)")
+
+
+def page_socket(args: argparse.Namespace, option: str) -> socket.socket:
+    """The page's socket, bound before anything starts (a port in use: one line, exit 2)."""
+    from ..live import open_socket, require_live
+
+    require_live(option)
+    if args.live_host not in LOOPBACK:
+        print(f"{option}: the page is served on {args.live_host}: anyone who can reach that address and holds the "
+              "token in its URL can see the run and stop it", file=sys.stderr, flush=True)
+    return open_socket("127.0.0.1" if args.live_host == "localhost" else args.live_host, args.live, option)

@@ -14,7 +14,7 @@ from delta_hil.core.protocol import load_database, senders
 from delta_hil.core.run import RunSpec, RunStatus, add_run_options, spec_from_args
 
 from ..runfolder import RunFolder, check_log_name
-from .options import add_experiment_options, duration_of, experiment_config, plant_overlay_of
+from .options import add_experiment_options, add_page_options, duration_of, experiment_config, page_socket, plant_overlay_of
 from .report import print_results
 
 __all__ = ["add_parser"]
@@ -24,7 +24,10 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     """``delta-hil run``: its parser."""
     run = sub.add_parser("run", help="HIL run: plant and controller as two processes over CAN")
     add_experiment_options(run)
-    run.add_argument("--log", help="bus log file name in the run folder (default bus.blf; .asc, .log, .csv by extension)")
+    run.add_argument("--log", help="bus log file name in the run folder (default bus.blf; .asc, .log, .csv, .trc, "
+                                   ".mf4 by extension; .mf4 needs delta-hil[mf4])")
+    add_page_options(run, "--live", "serve the run's live page (plots, state, a stop) on 127.0.0.1 at PORT (default: "
+                                    "a free one), printed as a URL with the run's token; needs delta-hil[live]")
     add_run_options(run)
     add_bus_options(run)
     run.set_defaults(func=command)
@@ -45,6 +48,7 @@ def _launch_run(args: argparse.Namespace) -> tuple[dict[str, Any], list[Path]]:
 
     cfg = experiment_config(args)
     spec = spec_from_args(args, RunSpec(rt_priority=10))
+    page = page_socket(args, "--live") if args.live is not None else None
     db = load_database(spec.dbc)
     faults = spec.validate(cfg, senders(db))
     log_name = check_log_name(args.log)
@@ -54,4 +58,4 @@ def _launch_run(args: argparse.Namespace) -> tuple[dict[str, Any], list[Path]]:
     print(f"bus: {bus_config.get('interface')} {bus_config.get('channel')} ({choice})", flush=True)
     overlay = plant_overlay_of(args, cfg)
     return launch(cfg, replace(spec, bus=bus_config), faults, folder, log_name, choice, plots=not args.no_plots,
-                  plant_overlay=overlay)
+                  plant_overlay=overlay, live=page)

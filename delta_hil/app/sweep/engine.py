@@ -14,7 +14,8 @@ from dataclasses import dataclass, field
 from multiprocessing import get_context
 from pathlib import Path
 
-from .results import Results, _parquet, fingerprint
+from ..runfolder import parquet_beside
+from .results import Results, fingerprint
 from .runner import Job, run_seed, run_task
 from .spec import TASK_S, WALL_PER_SIM_S, SweepError, SweepSpec
 
@@ -123,7 +124,7 @@ def _run_sweep(spec: SweepSpec, out: Path, workers: int | None, scheduler: str, 
         results.close()
     outcome.files.append(results.path)
     outcome.rows = results.rows
-    if (pq := _parquet(results.path)) is not None:
+    if (pq := parquet_beside(results.path)) is not None:
         outcome.files.append(pq)
     if plots and results.rows:
         from ..plots import plot_sweep

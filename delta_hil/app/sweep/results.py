@@ -98,19 +98,6 @@ def fingerprint(spec: SweepSpec) -> str:
 
 
 
-
-def _parquet(csv_path: Path) -> Path | None:
-    """results.parquet beside the CSV when pyarrow is installed (the CSV stays the record)."""
-    try:
-        import pyarrow.csv as pacsv
-        import pyarrow.parquet as pq
-    except ImportError:
-        return None
-    out = csv_path.with_suffix(".parquet")
-    pq.write_table(pacsv.read_csv(csv_path), out)
-    return out
-
-
 def format_summary(rows: list[dict[str, str]], spec: SweepSpec) -> str:
     """Per kept figure over the completed runs: p5, median, p95 and max (a Markdown table), and the statuses."""
     done = [r for r in rows if r["status"] == "completed"]

@@ -1,0 +1,425 @@
+"""The experiment page: a run's signals in a browser while it runs (``run --live``), and a finished run (``view``).
+
+One page, served on loopback by Starlette under uvicorn, its plots drawn by
+plotly.js from the plotly package (nothing from the internet). Every request
+carries the run's token (``?token=``); without it the server answers 403.
+
+- **Live** (:class:`LiveFeed`): a python-can listener on the launcher's tap of
+  the bus, so the page works on any bus. In the recorder's thread it keeps one
+  tick in ``every`` (50 Hz from the 1 kHz ticks): the encoder counts of its
+  Feedback pair, the volts of its Command and the time from the pair's second
+  frame to the Command; and every frame's count, the status frames' modes,
+  watchdog, amplifiers, fault flags and missed commands. The page polls
+  ``/data`` at 10 Hz for what is new; the server turns counts into angles and
+  computes the reference and the Cartesian error there, off the 1 kHz path.
+  What is not on the bus (the disturbance estimate, the volts the plant
+  applied) the live page cannot show; ``view`` shows them from the telemetry.
+- **Stop** (``POST /stop``, token needed): the launcher ends the run as Ctrl-C
+  does: the plant switches its amplifiers off (the safe state, reported in its
+  final PlantStatus), both nodes write their results, and the run ends
+  ``aborted``.
+- **View** (:func:`run_view`): the same page on a run folder's
+  ``telemetry.csv`` and ``report.json``, every plot zoomable, their time axes
+  linked, the report's figures beside their targets.
+"""
+from __future__ import annotations
+
+import json
+import math
+import secrets
+import socket
+import threading
+import time
+from collections import Counter, deque
+from collections.abc import Callable
+from dataclasses import dataclass
+from importlib import resources
+from pathlib import Path
+from typing import Any, cast
+
+import can
+import numpy as np
+
+from delta_hil.core.buses import BITRATE
+from delta_hil.core.daq import Encoder
+from delta_hil.core.errors import UsageError
+from delta_hil.core.kinematics import forward_kinematics, inverse_kinematics
+from delta_hil.core.params import Config
+from delta_hil.core.protocol import Codec, alive_counter, frame_bits_worst_case
+from delta_hil.core.ticks import unwrap_tick
+
+from .checker import PassiveChecker
+from .timing import MISSED_TARGET
+
+__all__ = ["require_live", "LiveFeed", "MonitorFeed", "LivePage", "open_socket", "run_view", "run_monitor", "read_run",
+           "PAGE_RATE_HZ", "SAMPLE_RATE_HZ"]
+
+#: the rate the page asks for what is new [Hz] (the issue's bound: 50)
+PAGE_RATE_HZ = 10
+#: the rate of the samples the live page plots [Hz], decimated from the ticks
+SAMPLE_RATE_HZ = 50
+#: samples kept for a page that connects late (10 to 20 min at 50 Hz); older ones leave the live plots
+KEPT = 30000
+#: points per signal the view sends of a finished run (decimated evenly; zooming shows them)
+VIEW_POINTS = 6000
+#: the frames the monitor's trace shows
+TRACE = 40
+#: what the view reads of a run folder
+VIEW_GROUPS = ("theta_ref", "theta_meas", "p_ref", "p_true", "v_cmd", "v_applied", "psi_now")
+
+
+def require_live(option: str) -> None:
+    """UsageError (one line) when the live extra is not installed."""
+    missing = []
+    for module in ("starlette", "uvicorn", "plotly"):
+        try:
+            __import__(module)
+        except ImportError:
+            missing.append(module)
+    if missing:
+        raise UsageError(f"{option} needs {', '.join(missing)}: pip install 'delta-hil[live]'")
+
+
+def open_socket(host: str, port: int, option: str) -> socket.socket:
+    """The page's listening socket, bound now (before anything starts): a port in use or a host that is not
+    this machine's is one line (exit 2)."""
+    try:
+        sock = socket.socket(socket.AF_INET6 if ":" in host else socket.AF_INET, socket.SOCK_STREAM)
+        sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        sock.bind((host, port))
+        sock.listen(16)
+    except OSError as exc:
+        raise UsageError(f"{option}: cannot serve the page on {host}:{port} ({exc.strerror or exc}); "
+                         "give another port, or 0 for any free one") from None
+    return sock
+
+
+@dataclass
+class _Pending:
+    """The tick the feed is following: its Feedback1, then its Feedback2, then its Command."""
+
+    tick: int
+    counter: int
+    count1: int
+    counts: tuple[int, int, int] | None = None
+    t_fb2: float = 0.0
+
+
+class LiveFeed(can.Listener):
+    """What the live page shows, taken from the bus (runs in the recorder thread; little work a frame)."""
+
+    def __init__(self, cfg: Config, codec: Codec, bitrate: float = BITRATE) -> None:
+        self.cfg, self.codec, self.bitrate = cfg, codec, bitrate
+        db = codec.db
+        self.msg = {name: db.get_message_by_name(name) for name in
+                    ("Feedback1", "Feedback2", "Command", "PlantStatus", "ControllerStatus")}
+        self.ids = {m.frame_id: m.name for m in db.messages}
+        self.every = max(1, round(1.0 / (SAMPLE_RATE_HZ * cfg.timing.sample_time_s)))
+        self.cmd_wrap = 1 << self.msg["Command"].get_signal_by_name("Tick").length
+        self.fb_bits = self.msg["Feedback1"].get_signal_by_name("Tick").length
+        self.tick: int | None = None  # the last followed tick, unwrapped
+        self.lock = threading.Lock()
+        self.samples: list[tuple[int, int, int, int, float, float, float, float]] = []  # tick, counts, volts, latency
+        self.first_seq = 0  # the sequence number of samples[0]
+        self.pending: _Pending | None = None
+        self.feedbacks = 0  # Feedback1 frames seen: one in ``every`` is followed
+        # every name it can count, from the start: the server's thread copies it while this one counts
+        self.frames: Counter = Counter({name: 0 for name in (*self.ids.values(), "unknown", "error_frame")})
+        self.bits = 0
+        self.window: list[tuple[float, Counter, int]] = []  # (wall s, frame counts, bits) once a second, for rates
+        self.status: dict[str, Any] = {}  # the last PlantStatus's signals (choices as names)
+        self.controller: dict[str, Any] = {}
+        self.ended = ""  # set by the launcher when the run is over: its status
+        self.stop_requested = threading.Event()
+        self._model: tuple[np.ndarray, Encoder, Any] | None = None
+
+    # -- the recorder's thread ------------------------------------------------
+    def on_message_received(self, msg: can.Message) -> None:
+        if msg.is_error_frame:
+            self.frames["error_frame"] += 1
+            return
+        name = self.ids.get(msg.arbitration_id)
+        self.frames[name or "unknown"] += 1
+        self.bits += frame_bits_worst_case(len(msg.data), msg.is_extended_id)
+        if name is None or len(msg.data) != 8:
+            return
+        try:
+            if name == "Feedback1":
+                self.feedbacks += 1
+                if (self.feedbacks - 1) % self.every == 0:  # one tick in every: decoded
+                    v = self._decode(name, msg, False)
+                    raw = int(v["Tick"])  # 16 bits: it wraps at 65 s; a monitor may join at any tick
+                    self.tick = raw if self.tick is None else unwrap_tick(raw, self.tick, self.fb_bits)
+                    self.pending = _Pending(self.tick, alive_counter(msg.data), int(v["Count1"]))
+            elif name == "Feedback2" and (p := self.pending) is not None and p.counts is None:
+                if alive_counter(msg.data) == p.counter:
+                    v = self._decode(name, msg, False)
+                    p.counts, p.t_fb2 = (p.count1, int(v["Count2"]), int(v["Count3"])), float(msg.timestamp)
+            elif name == "Command" and (p := self.pending) is not None and p.counts is not None:
+                v = self._decode(name, msg, False)
+                if int(v["Tick"]) == p.tick % self.cmd_wrap:
+                    latency = float(msg.timestamp) - p.t_fb2
+                    with self.lock:
+                        self.samples.append((p.tick, *p.counts, float(v["V1"]), float(v["V2"]), float(v["V3"]), latency))
+                        if len(self.samples) >= 2 * KEPT:  # memory bounded whether or not a page reads them
+                            del self.samples[:KEPT]
+                            self.first_seq += KEPT
+                    self.pending = None
+            elif name == "PlantStatus":
+                self.status = self._decode(name, msg, True)
+            elif name == "ControllerStatus":
+                self.controller = self._decode(name, msg, True)
+        except Exception:  # a foreign or damaged frame: counted above, not shown
+            return
+
+    def _decode(self, name: str, msg: can.Message, choices: bool) -> dict[str, Any]:
+        return cast(dict[str, Any], self.msg[name].decode(bytes(msg.data), decode_choices=choices))
+
+    # -- the server's thread ----------------------------------------------------
+    def snapshot(self, since: int) -> dict[str, Any]:
+        """What is new since sample ``since``, in SI units at the edges the page shows (deg, mm, V, us), with the
+        frame rates over the last second, the bus load and the run's state."""
+        with self.lock:
+            start = max(since, self.first_seq)
+            rows = self.samples[start - self.first_seq:]
+            seq = self.first_seq + len(self.samples)
+        now = time.perf_counter()
+        self.window.append((now, Counter(self.frames), self.bits))
+        while len(self.window) > 2 and now - self.window[1][0] >= 1.0:
+            self.window.pop(0)
+        t0, frames0, bits0 = self.window[0]
+        span = now - t0
+        rates = {k: (n - frames0[k]) / span for k, n in self.frames.items() if n} if span > 0.2 else {}
+        load = (self.bits - bits0) / span / self.bitrate if span > 0.2 else None
+        return {"seq": seq, "series": self._series(rows), "rates": rates, "bus_load": load, "bitrate": self.bitrate,
+                "state": self.state()}
+
+    def _series(self, rows: list[tuple]) -> dict[str, Any]:
+        if not rows:
+            return {}
+        a = np.array(rows, dtype=float)
+        cfg, Ts = self.cfg, self.cfg.timing.sample_time_s
+        if self._model is None:  # the server thread's, made once
+            self._model = (inverse_kinematics(cfg.trajectory.start_m, cfg.robot), Encoder(cfg.daq, cfg.drive.N),
+                           _reference(cfg))
+        theta0, enc, reference = self._model
+        pre = cfg.daq.counter_preload  # the counters' value at the start pose; a counter wraps far from it
+        theta = np.column_stack([theta0[j] + (np.array([enc.unwrap(int(c), pre) for c in a[:, 1 + j]]) - pre)
+                                 / enc.counts_per_rad for j in range(3)])
+        t = a[:, 0] * Ts
+        ref_theta, _, _, ref_p = reference.sample(t)
+        p = np.array([forward_kinematics(th, cfg.robot) for th in theta])
+        return {"t": t.tolist(), "theta_ref": np.degrees(ref_theta).T.tolist(), "theta_meas": np.degrees(theta).T.tolist(),
+                "err_mm": (np.linalg.norm(p - ref_p, axis=1) * 1e3).tolist(), "v_cmd": a[:, 4:7].T.tolist(),
+                "latency_us": (a[:, 7] * 1e6).tolist()}
+
+    def state(self) -> dict[str, Any]:
+        """The banner: the run's state in one word and what it rests on."""
+        s, c = self.status, self.controller
+        flags = [k[5:] for k, v in s.items() if k.startswith("Fault") and int(getattr(v, "value", v))]
+        mode = str(s.get("Mode", "waiting"))
+        if self.ended:
+            word = self.ended
+        elif str(c.get("Mode", "")) == "fault" or mode == "fault":
+            word = "fault"
+        elif str(s.get("Watchdog", "")) == "tripped":
+            word = "watchdog"
+        elif s and str(s.get("Amplifiers")) == "disabled" and mode != "waiting":
+            word = "safe state"
+        else:
+            word = {"running": "running", "finished": "completed", "aborted": "aborted"}.get(mode, mode)
+        return {"word": word, "plant": mode, "controller": str(c.get("Mode", "")), "fault_code": str(c.get("FaultCode", "")),
+                "watchdog": str(s.get("Watchdog", "")), "amplifiers": str(s.get("Amplifiers", "")), "faults": flags,
+                "sim_time_s": float(s.get("SimTime", 0.0)), "missed": int(s.get("MissedCommands", 0)),
+                "stop_requested": self.stop_requested.is_set()}
+
+
+class MonitorFeed(LiveFeed):
+    """``monitor``: a live bus that this process does not run. Beside what :class:`LiveFeed` keeps, the last
+    :data:`TRACE` frames decoded and the passive checker's findings as they happen (it judges every frame)."""
+
+    def __init__(self, cfg: Config, codec: Codec, checker: PassiveChecker, bitrate: float = BITRATE) -> None:
+        super().__init__(cfg, codec, bitrate)
+        self.checker = checker
+        self.trace: deque[tuple[float, str, str]] = deque(maxlen=TRACE)
+
+    def on_message_received(self, msg: can.Message) -> None:
+        super().on_message_received(msg)
+        self.checker.feed(msg)
+        if msg.is_error_frame:
+            self.trace.append((float(msg.timestamp), "error frame", msg.data.hex()))
+            return
+        got = self.codec.decode(msg)
+        what = ", ".join(f"{k}={v}" for k, v in got[1].items()) if got else f"0x{msg.arbitration_id:X} {msg.data.hex()}"
+        self.trace.append((float(msg.timestamp), got[0] if got else "not in the DBC", what))
+
+    def snapshot(self, since: int) -> dict[str, Any]:
+        got = super().snapshot(since)
+        got["trace"] = [list(t) for t in list(self.trace)]
+        got["warnings"] = {name: {"count": n, "last": self.checker.violations[name][-1]}
+                           for name, n in dict(self.checker.violation_count).items() if n}
+        return got
+
+
+def _reference(cfg: Config) -> Any:
+    """The run's reference (``sample(t)``: joint angles [rad], rates, accelerations, platform position [m])."""
+    from controller.trajectory import CartesianPath, JointReference  # the application may read the controller's model
+
+    return JointReference(CartesianPath(cfg.trajectory), cfg.robot)
+
+
+class LivePage:
+    """The page's server, in a thread of its own: ``start()``, then ``close()``. ``source(since)`` gives the data,
+    ``on_stop`` (None: no stop button) is called once when the page's stop is pressed."""
+
+    def __init__(self, sock: socket.socket, title: str, source: Callable[[int], dict[str, Any]], config: dict[str, Any],
+                 on_stop: Callable[[], None] | None = None) -> None:
+        self.sock, self.title, self.source, self.config, self.on_stop = sock, title, source, config, on_stop
+        self.token = secrets.token_urlsafe(16)
+        host, port = sock.getsockname()[:2]
+        self.url = f"http://{'[' + host + ']' if ':' in host else host}:{port}/?token={self.token}"
+        self._server: Any = None
+        self._thread: threading.Thread | None = None
+
+    def _app(self) -> Any:
+        from plotly.offline import get_plotlyjs
+        from starlette.applications import Starlette
+        from starlette.requests import Request
+        from starlette.responses import HTMLResponse, JSONResponse, Response
+        from starlette.routing import Route
+
+        page = resources.files("delta_hil.app").joinpath("live.html").read_text()
+        config = {"rate_hz": PAGE_RATE_HZ, "missed_target": MISSED_TARGET, **self.config}
+        page = page.replace("__TITLE__", self.title).replace("__TOKEN__", self.token).replace("__CONFIG__", json.dumps(config))
+        plotly_js = get_plotlyjs()
+
+        def allowed(request: Request) -> bool:
+            return secrets.compare_digest(request.query_params.get("token", ""), self.token)
+
+        def refused() -> Response:
+            return Response("wrong or missing token\n", status_code=403, media_type="text/plain")
+
+        async def index(request: Request) -> Response:
+            return HTMLResponse(page) if allowed(request) else refused()
+
+        async def script(request: Request) -> Response:
+            return Response(plotly_js, media_type="application/javascript") if allowed(request) else refused()
+
+        async def data(request: Request) -> Response:
+            if not allowed(request):
+                return refused()
+            try:
+                since = int(request.query_params.get("since", "0"))
+            except ValueError:
+                return Response("since must be a whole number\n", status_code=400, media_type="text/plain")
+            return JSONResponse(_finite(self.source(max(0, since))))
+
+        async def stop(request: Request) -> Response:
+            if not allowed(request):
+                return refused()
+            if self.on_stop is None:
+                return Response("this page has no stop: the run is over\n", status_code=409, media_type="text/plain")
+            self.on_stop()
+            return JSONResponse({"stopping": True})
+
+        return Starlette(routes=[Route("/", index), Route("/plotly.min.js", script), Route("/data", data),
+                                 Route("/stop", stop, methods=["POST"])])
+
+    def start(self) -> None:
+        import uvicorn
+
+        config = uvicorn.Config(self._app(), log_level="warning", access_log=False, lifespan="off")
+        self._server = uvicorn.Server(config)
+        self._thread = threading.Thread(target=self._server.run, kwargs={"sockets": [self.sock]}, name="live-page", daemon=True)
+        self._thread.start()
+
+    def serve_until_interrupted(self) -> None:
+        """Serve in the foreground until Ctrl-C or SIGTERM (which the command line turns into its exit status)."""
+        self.start()
+        try:
+            while self._thread is not None and self._thread.is_alive():
+                time.sleep(0.2)
+        finally:
+            self.close()
+
+    def close(self, linger_s: float = 0.0) -> None:
+        """Stop serving, after ``linger_s`` (so that an open page sees the run's last state)."""
+        if self._server is None:
+            return
+        time.sleep(linger_s)
+        self._server.should_exit = True
+        if self._thread is not None:
+            self._thread.join(timeout=5.0)
+        self.sock.close()
+
+
+def _finite(x: Any) -> Any:
+    """JSON has no NaN or inf: None in their place."""
+    if isinstance(x, float):
+        return x if math.isfinite(x) else None
+    if isinstance(x, dict):
+        return {k: _finite(v) for k, v in x.items()}
+    if isinstance(x, list):
+        return [_finite(v) for v in x]
+    return x
+
+
+# -- view: a finished run --------------------------------------------------------
+
+
+def read_run(folder: Path) -> dict[str, Any]:
+    """A run folder's report and telemetry as the page's data (decimated to :data:`VIEW_POINTS` a signal);
+    UsageError when the folder is not a run."""
+    report_path, csv_path = folder / "report.json", folder / "telemetry.csv"
+    if not folder.is_dir():
+        raise UsageError(f"view: {folder} is not a folder (give a run folder: one with report.json and telemetry.csv)")
+    missing = [p.name for p in (report_path, csv_path) if not p.is_file()]
+    if missing:
+        raise UsageError(f"view: {folder} is not a run folder: it has no {' and no '.join(missing)}")
+    try:
+        report = json.loads(report_path.read_text())
+        names = csv_path.open().readline().strip().split(",")
+        table = np.loadtxt(csv_path, delimiter=",", skiprows=1, ndmin=2)
+    except (OSError, ValueError) as exc:
+        raise UsageError(f"view: {folder}'s report.json or telemetry.csv cannot be read ({exc})") from None
+    step = max(1, math.ceil(len(table) / VIEW_POINTS))
+    rows = table[::step]
+    col = {n: i for i, n in enumerate(names)}
+
+    def group(prefix: str) -> list[list[float]]:
+        return [rows[:, i].tolist() for n, i in col.items() if n.startswith(prefix + "_")]
+
+    series: dict[str, Any] = {"t": rows[:, col["t_s"]].tolist()} if "t_s" in col else {}
+    for g in VIEW_GROUPS:
+        series[g] = group(g)
+    if series.get("p_ref") and series.get("p_true"):
+        series["err_mm"] = np.linalg.norm(np.array(series["p_true"]) - np.array(series["p_ref"]), axis=0).tolist()
+    return {"seq": len(rows), "series": series, "report": report, "state": {"word": str(report.get("status", ""))}}
+
+
+def run_view(folder: Path, sock: socket.socket, data: dict[str, Any]) -> None:
+    """``delta-hil view RUN_DIR``: serve the page on a finished run's data (:func:`read_run`) until Ctrl-C."""
+    page = LivePage(sock, f"delta-hil view {folder}", lambda since: data if since == 0 else
+                    {"seq": data["seq"], "series": {}, "state": data["state"]}, {"mode": "view", "rails": _rails(data["report"])})
+    print(f"view of {folder}: {page.url}  (Ctrl-C to stop)", flush=True)
+    page.serve_until_interrupted()
+
+
+def run_monitor(bus: can.BusABC, sock: socket.socket, feed: MonitorFeed, what: str) -> None:
+    """``delta-hil monitor``: the page on a live bus until Ctrl-C (read-only: it sends nothing)."""
+    cfg = feed.cfg
+    page = LivePage(sock, f"delta-hil monitor {what}", feed.snapshot,
+                    {"mode": "monitor", "rails": cfg.amplifier.rail_v / cfg.amplifier.gain})
+    notifier = can.Notifier(bus, [feed], timeout=0.2)
+    print(f"monitor of {what}: {page.url}  (Ctrl-C to stop)", flush=True)
+    try:
+        page.serve_until_interrupted()
+    finally:
+        notifier.stop()
+
+
+def _rails(report: dict[str, Any]) -> float | None:
+    """The amplifier rails a run's configuration names, in volts of DAC command (the volts plot's limits)."""
+    amp = (report.get("config") or {}).get("amplifier") or {}
+    rail, gain = amp.get("rail_v"), amp.get("gain")
+    return rail / gain if rail and gain else None

@@ -1,0 +1,287 @@
+"""The experiment page (``run --live``, ``view``) in a real browser, its token, and the MF4 bus log.
+
+The browser is Debian's Chromium driven by Playwright (``.ci/run`` installs both); the tests that need it skip
+with the reason where neither can start. Everything is served on 127.0.0.1.
+"""
+from __future__ import annotations
+
+import json
+import os
+import re
+import shutil
+import signal
+import socket
+import subprocess
+import sys
+import urllib.error
+import urllib.request
+from pathlib import Path
+
+import can
+import pytest
+
+from delta_hil.app.cli import main
+from delta_hil.core.protocol import Codec
+
+CHROMIUM = shutil.which("chromium") or "/usr/bin/chromium"
+#: what the machine's notes say Chromium needs as root in a closed network
+CHROMIUM_ARGS = ["--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run", "--disable-background-networking",
+                 "--disable-component-update", "--disable-sync"]
+URL = re.compile(r"(http://127\.0\.0\.1:\d+/\?token=[\w-]+)")
+
+
+@pytest.fixture(scope="module")
+def browser():
+    try:
+        from playwright.sync_api import sync_playwright
+    except ImportError:
+        pytest.skip("playwright is not installed (pip install -e '.[test]')")
+    if not os.path.exists(CHROMIUM):
+        pytest.skip("no Chromium here (Debian's chromium package; .ci/run installs it)")
+    with sync_playwright() as p:
+        try:
+            b = p.chromium.launch(executable_path=CHROMIUM, args=CHROMIUM_ARGS)
+        except Exception as exc:  # a browser that cannot start here
+            pytest.skip(f"Chromium does not start: {exc}")
+        yield b
+        b.close()
+
+
+def _start(args: list[str], cwd: Path) -> tuple[subprocess.Popen, str]:
+    """A delta-hil command that serves a page, and the page's URL from its output."""
+    proc = subprocess.Popen([sys.executable, "-c", "import sys; from delta_hil.app.cli import main; sys.exit(main())", *args], cwd=cwd, stdout=subprocess.PIPE,
+                            stderr=subprocess.STDOUT, text=True)
+    lines = []
+    for line in proc.stdout:
+        lines.append(line)
+        if m := URL.search(line):
+            return proc, m.group(1)
+    proc.wait()
+    raise AssertionError("no page URL in its output:\n" + "".join(lines))
+
+
+def test_the_live_page_shows_the_run_and_its_stop_ends_it_in_the_safe_state(browser, tmp_path):
+    """During a lockstep run the page's plots receive data and its banner says running; the stop ends the run
+    aborted, with every file written, and the plant's last status says the amplifiers are off."""
+    out = tmp_path / "run"
+    proc, url = _start(["run", "--mode", "lockstep", "--duration", "60", "--no-plots", "--live", "--out", str(out)], tmp_path)
+    try:
+        page = browser.new_page()
+        page.goto(url)
+        page.wait_for_function("Number(document.getElementById('plots').dataset.points || 0) >= 25", timeout=60_000)
+        assert page.get_attribute("#banner", "data-state") == "running"
+        page.click("#stop")
+        rest = proc.communicate(timeout=60)[0]
+    finally:
+        proc.kill()
+    assert proc.returncode == 1, rest
+    report = json.loads((out / "report.json").read_text())
+    assert report["status"] == "aborted"
+    assert "stopped from the live page" in report["reason"]
+    assert report["duration_s"] < 60
+    for name in ("telemetry.csv", "bus.blf", "plant.json", "controller.json"):
+        assert (out / name).is_file(), name
+    codec = Codec()
+    last = None
+    for f in can.BLFReader(str(out / "bus.blf")):
+        got = codec.decode(f)
+        if got and got[0] == "PlantStatus":
+            last = got[1]
+    assert last is not None
+    assert str(last["Amplifiers"]) == "disabled"  # the safe state, said on the bus
+    assert str(last["Mode"]) == "aborted"
+
+
+def test_view_shows_the_figures_of_the_report(browser, tmp_path):
+    """``view`` on a finished run: its plots hold the run's samples and its table the report's Cartesian RMS."""
+    run = tmp_path / "sim"
+    assert main(["sim", "--duration", "3", "--no-plots", "--out", str(run)]) == 0
+    report = json.loads((run / "report.json").read_text())
+    proc, url = _start(["view", str(run)], tmp_path)
+    try:
+        page = browser.new_page()
+        page.goto(url)
+        page.wait_for_function("Number(document.getElementById('plots').dataset.points || 0) > 0", timeout=30_000)
+        shown = float(page.get_attribute("#figures", "data-cartesian-rms"))
+        assert shown == pytest.approx(report["tracking"]["cartesian_rms_mm"])
+        assert f"{report['tracking']['cartesian_rms_mm']:.3f} mm" in page.inner_text("#figures")
+        assert page.get_attribute("#banner", "data-state") == "completed"
+        assert page.is_hidden("#stop")  # a finished run has nothing to stop
+    finally:
+        proc.kill()
+        proc.wait()
+
+
+def test_a_wrong_token_is_refused_and_the_page_binds_to_loopback(tmp_path):
+    """Every route needs the token; the socket is bound to 127.0.0.1 only."""
+    run = tmp_path / "sim"
+    assert main(["sim", "--duration", "0.5", "--no-plots", "--out", str(run)]) == 0
+    proc, url = _start(["view", str(run)], tmp_path)
+    try:
+        base, token = url.split("/?token=")
+        for path in ("/", "/data?since=0", "/plotly.min.js", "/data?since=0&token=" + "x" * len(token)):
+            with pytest.raises(urllib.error.HTTPError) as refused:
+                urllib.request.urlopen(base + path, timeout=10)
+            assert refused.value.code == 403, path
+        with urllib.request.urlopen(f"{base}/data?since=0&token={token}", timeout=10) as r:
+            assert json.load(r)["report"]["status"] == "completed"
+        stop = urllib.request.Request(f"{base}/stop?token={token}", method="POST")
+        with pytest.raises(urllib.error.HTTPError) as nothing:
+            urllib.request.urlopen(stop, timeout=10)
+        assert nothing.value.code == 409  # a view has no run to stop
+        assert base.startswith("http://127.0.0.1:")
+    finally:
+        proc.kill()
+        proc.wait()
+
+
+def test_a_port_in_use_is_one_line_and_nothing_starts(tmp_path, capsys):
+    with socket.socket() as taken:
+        taken.bind(("127.0.0.1", 0))
+        taken.listen(1)
+        port = taken.getsockname()[1]
+        out = tmp_path / "run"
+        assert main(["run", "--mode", "lockstep", "--duration", "1", "--live", str(port), "--out", str(out)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1
+    assert f"127.0.0.1:{port}" in err[0]
+    assert not out.exists()
+
+
+def test_view_of_a_folder_that_is_not_a_run_is_one_line(tmp_path, capsys):
+    assert main(["view", str(tmp_path)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1
+    assert "not a run folder" in err[0]
+    assert "report.json" in err[0]
+
+
+@pytest.mark.parametrize("missing, argv", [("starlette", ["run", "--live"]), ("asammdf", ["run", "--log", "bus.mf4"])])
+def test_a_missing_extra_is_named_before_anything_is_written(missing, argv, tmp_path, monkeypatch, capsys):
+    monkeypatch.setitem(sys.modules, missing, None)  # import fails as if it were not installed
+    out = tmp_path / "run"
+    assert main([*argv, "--mode", "lockstep", "--duration", "1", "--out", str(out)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1
+    assert "pip install 'delta-hil[" in err[0]
+    assert not out.exists()
+
+
+def test_an_mf4_bus_log_carries_every_frame_and_the_checker_reads_it(tmp_path):
+    """``--log bus.mf4`` (asammdf): python-can reads back as many frames of each message as the run's tap counted,
+    and the passive checker passes the log."""
+    pytest.importorskip("asammdf")
+    out = tmp_path / "run"
+    assert main(["run", "--mode", "lockstep", "--duration", "1", "--no-plots", "--log", "bus.mf4", "--out", str(out)]) == 0
+    report = json.loads((out / "report.json").read_text())
+    codec = Codec()
+    counts: dict[str, int] = {}
+    for f in can.LogReader(str(out / "bus.mf4")):
+        got = codec.decode(f)
+        if got:
+            counts[got[0]] = counts.get(got[0], 0) + 1
+    assert counts == {k: v for k, v in report["bus"]["frames"].items() if v}
+    assert main(["check", "--log", str(out / "bus.mf4"), "--no-timing"]) == 0
+
+
+def test_monitor_shows_a_bus_it_does_not_run_and_sends_nothing(browser, tmp_path):
+    """``monitor`` on the loopback bus of a lockstep run in another process: the page plots the run and shows a
+    decoded trace; it has no stop, and the run (stopped by Ctrl-C once the page has been read) saw no second sender
+    and no foreign frame."""
+    out = tmp_path / "run"
+    run = subprocess.Popen([sys.executable, "-c", "import sys; from delta_hil.app.cli import main; sys.exit(main())",
+                            "run", "--mode", "lockstep", "--bus", "loopback", "--duration", "300", "--no-plots",
+                            "--out", str(out)], stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, cwd=tmp_path)
+    try:
+        channel = next(m.group(1) for line in run.stdout if (m := re.search(r"udp_loopback (\S+:\d+)", line)))
+        proc, url = _start(["monitor", "-i", "udp_loopback", "-c", channel], tmp_path)
+        try:
+            page = browser.new_page()
+            page.goto(url)
+            page.wait_for_function("Number(document.getElementById('plots').dataset.points || 0) >= 25", timeout=60_000)
+            page.wait_for_function("document.getElementById('trace').innerText.includes('Feedback1')", timeout=10_000)
+            assert page.is_hidden("#stop")
+            assert page.get_attribute("#banner", "data-state") == "running"
+        finally:
+            proc.terminate()
+            proc.wait(timeout=10)
+        run.send_signal(signal.SIGINT)
+        rest = run.communicate(timeout=120)[0]
+    finally:
+        run.kill()
+    assert run.returncode == 130, rest
+    report = json.loads((out / "report.json").read_text())
+    assert report["id_conflict"] == {"plant": None, "controller": None}  # no second sender of the nodes' IDs
+    assert set(report["bus"]["frames"]) <= {m.name for m in Codec().db.messages}  # nothing foreign on the bus
+
+
+def test_the_telemetry_is_also_parquet_with_the_same_table(tmp_path, monkeypatch):
+    """With pyarrow: telemetry.parquet holds the CSV's columns and numbers exactly (a 6 s run: several of the
+    reader's blocks); without it: no Parquet file and the run is as before."""
+    pq = pytest.importorskip("pyarrow.parquet")
+    import numpy as np
+
+    run = tmp_path / "sim"
+    assert main(["sim", "--duration", "6", "--no-plots", "--out", str(run)]) == 0
+    table = pq.read_table(run / "telemetry.parquet")
+    csv = np.loadtxt(run / "telemetry.csv", delimiter=",", skiprows=1)
+    assert table.column_names == (run / "telemetry.csv").open().readline().strip().split(",")
+    assert np.array_equal(np.column_stack([c.to_numpy() for c in table.columns]), csv)
+    monkeypatch.setitem(sys.modules, "pyarrow", None)
+    bare = tmp_path / "bare"
+    assert main(["sim", "--duration", "0.5", "--no-plots", "--out", str(bare)]) == 0
+    assert not (bare / "telemetry.parquet").exists()
+    assert (bare / "telemetry.csv").is_file()
+
+
+def _frames(ticks, counts):
+    """The plant's Feedback pair and the controller's Command for each tick (Command 200 us after Feedback2)."""
+    plant, ctl = Codec(), Codec()
+    for k in ticks:
+        t = k * 1e-3
+        for f, dt in ((plant.encode("Feedback1", {"Tick": k % 65536, "Count1": counts(k)[0]}, strict=False), 0.0),
+                      (plant.encode("Feedback2", {"Count2": counts(k)[1], "Count3": counts(k)[2]}, strict=False), 20e-6),
+                      (ctl.encode("Command", {"Tick": k % 1024, "V1": 1.0, "V2": -2.0, "V3": 0.5}, strict=False), 220e-6)):
+            f.timestamp = t + dt
+            yield f
+
+
+def test_the_live_feed_follows_one_tick_in_twenty_across_the_tick_wrap():
+    """Fed 2 s of frames that cross Feedback1's 16-bit tick wrap (65.536 s), with counters 1000 counts a second
+    above the preload on joint 1: the samples are every 20th tick, their time keeps rising past the wrap, the angle
+    is the preload's start pose plus counts / counts_per_rad, the volts are the Command's and the latency is 200 us.
+    A frame of an unknown ID or a short one is counted, not shown, and breaks nothing."""
+    import math
+
+    import numpy as np
+
+    from delta_hil.app.live import LiveFeed
+    from delta_hil.core.daq import Encoder
+    from delta_hil.core.kinematics import inverse_kinematics
+    from delta_hil.core.params import Config
+
+    cfg = Config()
+    pre, mod = cfg.daq.counter_preload, 2 ** cfg.daq.counter_bits
+    feed = LiveFeed(cfg, Codec())
+    start = 65000
+    for f in _frames(range(start, start + 2000), lambda k: ((pre + (k - start)) % mod, pre, (pre - 2 * (k - start)) % mod)):
+        feed.on_message_received(f)
+    feed.on_message_received(can.Message(arbitration_id=0x7F0, data=b"\x00" * 8, is_extended_id=False))
+    feed.on_message_received(can.Message(arbitration_id=0x110, data=b"\x01\x02", is_extended_id=False))
+    got = feed.snapshot(0)
+    s = got["series"]
+    assert got["seq"] == 100
+    t = np.array(s["t"])
+    assert np.allclose(np.diff(t), 0.02)
+    assert t[0] == pytest.approx(start * 1e-3)
+    assert t[-1] > 65.536  # past the wrap, not back at 0
+    enc, theta0 = Encoder(cfg.daq, cfg.drive.N), inverse_kinematics(cfg.trajectory.start_m, cfg.robot)
+    k = t / 1e-3 - start
+    assert np.allclose(s["theta_meas"][0], np.degrees(theta0[0] + k / enc.counts_per_rad))
+    assert np.allclose(s["theta_meas"][2], np.degrees(theta0[2] - 2 * k / enc.counts_per_rad))
+    lsb = Codec().db.get_message_by_name("Command").get_signal_by_name("V2").scale
+    assert np.allclose(s["v_cmd"][1], -2.0, atol=lsb / 2)  # the DBC's LSB of the volts
+    assert np.allclose(s["latency_us"], 200.0)
+    assert feed.frames["unknown"] == 1
+    assert feed.snapshot(got["seq"])["series"] == {}  # nothing new since
+    assert all(math.isfinite(e) for e in s["err_mm"])
