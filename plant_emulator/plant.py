@@ -96,6 +96,8 @@ class Plant:
                          _etd_coefficients(self.drive.electrical_pole, h), self.dac.lsb, cfg.amplifier.gain,
                          cfg.amplifier.rail_v, self.limits, self.encoder.counts_per_rad, cfg.daq.counter_preload,
                          self.encoder.modulus, self.DRIFT_LIMIT_M)
+        schedule = cfg.robot.payload()  # the payload steps, each from the sample that starts at or after its time
+        self.rig.set_payload(tuple(math.ceil(t / self.dt - 1e-9) for t, _ in schedule), tuple(m for _, m in schedule))
         self._x, self._n = self.rig.xs, self.rig.ns  # the kernel's state arrays (shared, not copies)
         X, N = k.X_INDEX, k.N_INDEX
         self._th, self._w, self._i, self._p, self._pd, self._va = (X[name] for name in (

@@ -171,7 +171,7 @@ def test_the_environment_variable_chooses_the_interpreted_kernel_quietly():
 
 
 #: a rig that differs from the controller's model (--plant-config): payload, friction, inductance, real delay
-RIG = {"robot": {"m_p": 0.215 * 1.4}, "drive": {"coulomb": 0.05, "viscous": 0.015, "L": 1.3e-3}, "timing": {"delay_s": 0.011}}
+RIG = {"robot": {"m_p": 0.215 * 1.4, "payload_steps": [[8.0, 0.3]]}, "drive": {"coulomb": 0.05, "viscous": 0.015, "L": 1.3e-3}, "timing": {"delay_s": 0.011}}
 
 
 INTERPRETED_RUN = """

@@ -400,9 +400,15 @@ class Rig:
     ns = cython.declare(object, visibility="readonly")  # array('q') behind n
     fifo = cython.declare(object, visibility="readonly")  # array('q'), 3 codes a sample
     delay = cython.declare(cython.Py_ssize_t, visibility="readonly")
+    payload_ticks = cython.declare(object, visibility="readonly")  # array('q'): the samples the payload changes at
+    payload_mass = cython.declare(object, visibility="readonly")  # array('d'): the body's m_t from each on [kg]
     x: cython.double[:]
     n: cython.longlong[:]
     q: cython.longlong[:]
+    pt: cython.longlong[:]
+    pm: cython.double[:]
+    m_t0: cython.double  # the body's m_t at the start of a run [kg]
+    next_payload: cython.Py_ssize_t  # the next payload step to apply
     # the sample
     h: cython.double
     substeps: cython.int
@@ -439,7 +445,18 @@ class Rig:
         self.ns = array.array("q", [0] * N_N)
         self.fifo = array.array("q", [0] * (3 * delay))
         self.x, self.n, self.q = self.xs, self.ns, self.fifo
+        self.m_t0 = body.m_t
+        self.set_payload((), ())
 
+    def set_payload(self, ticks: tuple[int, ...], masses: tuple[float, ...]) -> None:
+        """A payload schedule: from sample ``ticks[i]`` on (0 is the first sample of a run), the body's lumped moving
+        mass is ``masses[i]`` [kg]; ticks in increasing order. Back to the start's mass at :meth:`reset`."""
+        if len(ticks) != len(masses) or list(ticks) != sorted(ticks):
+            raise ValueError(f"payload steps need as many masses as increasing ticks, got {ticks!r} and {masses!r}")
+        self.payload_ticks = array.array("q", [0] + list(ticks))  # a sentinel first: a memoryview needs an item
+        self.payload_mass = array.array("d", [self.m_t0] + list(masses))
+        self.pt, self.pm = self.payload_ticks, self.payload_mass
+        self.next_payload = 1
     def reset(self, theta0: tuple[float, float, float]) -> cython.int:
         """At rest at the joint angles theta0 [rad]: zero current, p = FK(theta0), FIFO of zero codes, enabled,
         counters at their preload. Returns the status of FK."""
@@ -451,6 +468,8 @@ class Rig:
         for i in range(3 * self.delay):
             self.q[i] = 0
         self.theta0_0, self.theta0_1, self.theta0_2 = theta0
+        self.body.m_t = self.m_t0
+        self.next_payload = 1
         self.x[TH], self.x[TH + 1], self.x[TH + 2] = theta0
         st, px, py, pz = self.body.arms.fk(self.theta0_0, self.theta0_1, self.theta0_2)
         self.x[P], self.x[P + 1], self.x[P + 2] = px, py, pz
@@ -611,6 +630,9 @@ class Rig:
             q[3 * head + 2], c2 = c2, q[3 * head + 2]
             n[HEAD] = head + 1 if head + 1 < self.delay else 0
         n[CODES], n[CODES + 1], n[CODES + 2] = c0, c1, c2
+        while self.next_payload < len(self.pt) and n[TICK] >= self.pt[self.next_payload]:  # from this sample on
+            self.body.m_t = self.pm[self.next_payload]
+            self.next_payload += 1
         v0: cython.double = self._volts(c0)
         v1: cython.double = self._volts(c1)
         v2: cython.double = self._volts(c2)

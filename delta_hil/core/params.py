@@ -66,11 +66,12 @@ _RULES: dict[str, tuple[Callable[[Any], bool], str]] = {
 
 
 def _f(default: Any, unit: str, rule: str = "positive", doc: str = "", choices: tuple = (),
-       span: tuple[float, float] | None = None) -> Any:
+       span: tuple[float, float] | None = None, pairs: tuple[str, str] | None = None) -> Any:
     """A dataclass field with unit, validity rule, (for strings) allowed choices and (for numbers) the span of
     values the model accepts: a value outside it is not a rig (a 1e308 kg platform makes the dynamics singular, a
-    1 ns sample time a run that never ends), and is refused naming the key and the span."""
-    meta = {"unit": unit, "rule": rule, "doc": doc, "choices": choices, "span": span}
+    1 ns sample time a run that never ends), and is refused naming the key and the span. ``pairs``: the field is a
+    list of [first, second] number pairs with those names (``unit`` names both units, "s, kg")."""
+    meta = {"unit": unit, "rule": rule, "doc": doc, "choices": choices, "span": span, "pairs": pairs}
     if isinstance(default, (list, tuple)):
         return field(default_factory=lambda: tuple(default), metadata=meta)
     return field(default=default, metadata=meta)
@@ -94,6 +95,14 @@ def _check_value(section: str, f: dataclasses.Field, value: Any) -> Any:
         if not isinstance(value, str):  # a free text (a law's name, a path): what it names is checked where it is used
             raise ConfigError(f"{key} must be a string, got {value!r}")
         return value
+    if pairs := f.metadata.get("pairs"):
+        if not isinstance(value, (list, tuple)) or not all(isinstance(v, (list, tuple)) and len(v) == 2 for v in value):
+            raise ConfigError(f"{key} must be a list of [{pairs[0]}, {pairs[1]}] pairs [{unit}], e.g. [[8.0, 0.3]], "
+                              f"got {value!r}")
+        units = unit.split(", ")
+        return tuple((_check_number(f"{key} {pairs[0]}", a, float, check, text, units[0]),
+                      _check_number(f"{key} {pairs[1]}", b, float, _RULES["any"][0], "of either sign", units[-1]))
+                     for a, b in value)
     if isinstance(default, tuple):
         if not isinstance(value, (list, tuple)) or (default and len(value) != len(default)):
             raise ConfigError(f"{key} must be a list of {len(default) or 'any number of'} numbers [{unit}], got {value!r}")
@@ -148,10 +157,31 @@ class RobotParams(_Section):
     m_p: float = _f(0.215, "kg", "nonnegative", doc="platform mass", span=(0, 100))
     g: float = _f(9.81, "m/s^2", "nonnegative", doc="gravity", span=(0, 100))
     arm_angles_deg: tuple = _f((0.0, 120.0, 240.0), "deg", "any", doc="arm azimuths phi_i")
+    payload_steps: tuple = _f((), "s, kg", "nonnegative", pairs=("time", "added mass"),
+                              doc="the rig's payload changes: from each time on, the platform carries that much more "
+                                  "(less, if negative) than before, e.g. [[8.0, 0.3]] (a pick at 8 s) or "
+                                  "[[4.0, 0.3], [9.0, -0.3]] (a pick and its place); the rig's alone: no controller "
+                                  "reads it")
 
     def _validate(self) -> None:
         if self.b <= abs(self.r - self.h):
             self._fail("b", f"must be > |r - h| = {abs(self.r - self.h)} m for any assembly, got {self.b}")
+        mass, last = self.m_p, -1.0
+        for t, dm in self.payload_steps:
+            if t <= last:
+                self._fail("payload_steps", f"times must increase, got {t:g} s after {last:g} s")
+            mass, last = mass + dm, t
+            if not 0.0 <= mass <= 100.0:
+                self._fail("payload_steps", f"would make the platform {mass:g} kg from {t:g} s on (m_p and the "
+                                            "steps before it added up): it must stay in [0, 100] kg")
+
+    def payload(self) -> tuple[tuple[float, float], ...]:
+        """(time [s], lumped moving mass m_t from then on [kg]) for each step of ``payload_steps``."""
+        out, mass = [], self.m_t
+        for t, dm in self.payload_steps:
+            mass += dm
+            out.append((t, mass))
+        return tuple(out)
 
     @property
     def phi(self) -> tuple[float, float, float]:
