@@ -24,6 +24,7 @@ carries the run's token (``?token=``); without it the server answers 403.
 """
 from __future__ import annotations
 
+import itertools
 import json
 import math
 import secrets
@@ -378,12 +379,15 @@ def read_run(folder: Path) -> dict[str, Any]:
         raise UsageError(f"view: {folder} is not a run folder: it has no {' and no '.join(missing)}")
     try:
         report = json.loads(report_path.read_text())
-        names = csv_path.open().readline().strip().split(",")
-        table = np.loadtxt(csv_path, delimiter=",", skiprows=1, ndmin=2)
-    except (OSError, ValueError) as exc:
+        with csv_path.open() as fh:  # every step-th row only: a long run's telemetry is never in memory at once
+            names = fh.readline().strip().split(",")
+            count = sum(1 for _ in fh)
+        step = max(1, math.ceil(count / VIEW_POINTS))
+        with csv_path.open() as fh:
+            next(fh)
+            rows = np.loadtxt(itertools.islice(fh, 0, None, step), delimiter=",", ndmin=2)
+    except (OSError, ValueError, StopIteration) as exc:
         raise UsageError(f"view: {folder}'s report.json or telemetry.csv cannot be read ({exc})") from None
-    step = max(1, math.ceil(len(table) / VIEW_POINTS))
-    rows = table[::step]
     col = {n: i for i, n in enumerate(names)}
 
     def group(prefix: str) -> list[list[float]]:

@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import socket
 import sys
+from collections.abc import Callable
 from typing import Any
 
 from controller.registry import check_settings, law_names, resolve_law
@@ -14,7 +15,7 @@ from delta_hil.core.params import Config, ConfigError, load_config, load_plant_o
 from ..experiment import check_delay
 
 __all__ = ["positive_seconds", "add_experiment_options", "experiment_config", "duration_of", "plant_overlay_of",
-           "add_page_options", "page_socket"]
+           "add_page_options", "page_socket", "whole_number"]
 
 #: the addresses that reach this machine only
 LOOPBACK = ("127.0.0.1", "::1", "localhost")
@@ -108,14 +109,20 @@ def plant_overlay_of(args: argparse.Namespace, cfg: Config) -> dict[str, dict[st
     return overlay
 
 
-def _port(text: str) -> int:
-    try:
-        port = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a TCP port number, got {text!r}") from None
-    if not 0 <= port <= 65535:
-        raise argparse.ArgumentTypeError(f"must be 0 (any free port) to 65535, got {port}")
-    return port
+def whole_number(what: str, lo: int, hi: int, low_means: str = "") -> Callable[[str], int]:
+    """An argparse type: a whole number of ``what`` in [lo, hi] (``low_means``: what ``lo`` stands for)."""
+    def parse(text: str) -> int:
+        try:
+            n = int(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected a whole number of {what}, got {text!r}") from None
+        if not lo <= n <= hi:
+            raise argparse.ArgumentTypeError(f"must be {lo}{f' ({low_means})' if low_means else ''} to {hi}, got {n}")
+        return n
+    return parse
+
+
+_port = whole_number("a TCP port", 0, 65535, "any free port")
 
 
 def add_page_options(ap: argparse.ArgumentParser, option: str, help: str, default: int | None = None,

@@ -5,6 +5,8 @@ import argparse
 import sys
 from pathlib import Path
 
+from .options import whole_number
+
 __all__ = ["add_parser"]
 
 
@@ -14,23 +16,13 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
                                          "this machine's cores or a Dask cluster")
     sweep.add_argument("spec", help="sweep spec (TOML: [sweep] and [axes]; see docs/sweeps.md and examples/)")
     sweep.add_argument("--out", help="results folder; a rerun into it resumes (default runs/sweep-<spec name>)")
-    sweep.add_argument("--workers", type=_workers, help="local worker processes (default: every core)")
+    sweep.add_argument("--workers", type=whole_number("processes", 1, 1024), help="local worker processes (default: every core)")
     sweep.add_argument("--scheduler", metavar="ADDRESS",
                        help="run on this Dask scheduler (tcp://host:8786) instead; needs delta-hil[cluster] on the workers")
     sweep.add_argument("--keep-runs", action="store_true", help="keep each run's report.json in DIR/runs/")
     sweep.add_argument("--no-plots", action="store_true", help="skip sweep.png")
     sweep.add_argument("--no-progress", action="store_true", help="no progress display on stderr")
     sweep.set_defaults(func=command)
-
-
-def _workers(text: str) -> int:
-    try:
-        n = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a whole number of processes, got {text!r}") from None
-    if not 1 <= n <= 1024:
-        raise argparse.ArgumentTypeError(f"must be 1 to 1024, got {n}")
-    return n
 
 
 def command(args: argparse.Namespace) -> int:
