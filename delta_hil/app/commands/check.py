@@ -5,6 +5,7 @@ import argparse
 import json
 import sys
 from pathlib import Path
+from typing import TYPE_CHECKING, TextIO
 
 import can
 
@@ -13,6 +14,11 @@ from delta_hil.core.errors import UsageError
 from delta_hil.core.files import write_atomic
 from delta_hil.core.params import load_config
 from delta_hil.core.protocol import Codec, load_database
+
+if TYPE_CHECKING:
+    from cantools.database.can import Database
+
+    from ..checker import CheckOptions, Report
 
 __all__ = ["add_parser"]
 
@@ -45,7 +51,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
 
 def command(args: argparse.Namespace) -> int:
     """Protocol conformance check: passive (live or from a log) or active against one node."""
-    from ..checker import Check, CheckOptions, PassiveChecker, check_controller, check_plant, listen
+    from ..checker import CheckOptions
 
     say = sys.stderr if args.json == "-" else sys.stdout  # with --json -, stdout is the JSON alone
     modes = [m for m in (args.listen is not None, args.log is not None, args.node is not None) if m]
@@ -54,42 +60,59 @@ def command(args: argparse.Namespace) -> int:
     if args.listen is not None and not args.listen > 0:
         raise UsageError(f"--listen must be > 0 s, got {args.listen:g}")
     db = load_database(args.dbc)
-    cfg = load_config(args.config)
     opt = CheckOptions(cycle_tolerance_pct=args.cycle_tolerance_pct, jitter_fraction=args.jitter_fraction,
                        gap_factor=args.gap_factor, command_deadline_ms=args.command_deadline_ms,
                        late_tolerance_pct=args.late_tolerance_pct, timing=not args.no_timing)
-    if args.log is not None:
-        path = Path(args.log)
-        if not path.exists():
-            raise UsageError(f"--log {path} does not exist")
-        try:
-            reader = can.LogReader(str(path))
-        except Exception as exc:
-            raise UsageError(f"--log {path} cannot be read as a python-can log (.blf, .asc, .log, .csv): {exc}") from None
-        checker = PassiveChecker(db, opt)
-        broken = ""
-        try:  # frame by frame: memory does not grow with the log
-            with reader:
-                checker.feed_all(reader)
-        except Exception as exc:  # a log damaged part way: what came before it is checked, and the damage is a finding
-            broken = f"unreadable after {checker.frames} frames: {type(exc).__name__}: {exc}"
-        report = checker.report()
-        report.checks.append(checker.complete_run())  # a log file is a whole run
-        if broken:
-            report.checks.append(Check("readable log", "fail", broken))
-    else:
-        config, why = resolve_bus(args)
-        print(f"bus: {config.get('interface')} {config.get('channel')} ({why})", file=say, flush=True)
-        bus = open_bus(config, **tap_options(config.get("interface"), "checker"))
-        try:
-            if args.listen is not None:
-                report = listen(bus, args.listen, PassiveChecker(db, opt), until_finished=args.until_finished).report()
-            elif args.node == "plant":
-                report = check_plant(bus, Codec(db), cfg, args.seconds, args.hold_volts, opt)
-            else:
-                report = check_controller(bus, Codec(db), cfg, args.seconds, args.scenario, opt)
-        finally:
-            bus.shutdown()
+    report = _check_log(Path(args.log), db, opt) if args.log is not None else _check_bus(args, db, opt, say)
+    _write_report(args, report, say)
+    return 0 if report.passed else 1
+
+
+def _check_log(path: Path, db: Database, opt: CheckOptions) -> Report:
+    """The passive checks of a recorded log, frame by frame (memory does not grow with the log); a log damaged part
+    way is checked up to the damage, which is a finding."""
+    from ..checker import Check, PassiveChecker
+
+    if not path.exists():
+        raise UsageError(f"--log {path} does not exist")
+    try:
+        reader = can.LogReader(str(path))
+    except Exception as exc:
+        raise UsageError(f"--log {path} cannot be read as a python-can log (.blf, .asc, .log, .csv, .trc, .mf4): {exc}") from None
+    checker = PassiveChecker(db, opt)
+    broken = ""
+    try:
+        with reader:
+            checker.feed_all(reader)
+    except Exception as exc:
+        broken = f"unreadable after {checker.frames} frames: {type(exc).__name__}: {exc}"
+    report = checker.report()
+    report.checks.append(checker.complete_run())  # a log file is a whole run
+    if broken:
+        report.checks.append(Check("readable log", "fail", broken))
+    return report
+
+
+def _check_bus(args: argparse.Namespace, db: Database, opt: CheckOptions, say: TextIO) -> Report:
+    """On a live bus: listen (passive), or play the plant's or the controller's counterpart (active)."""
+    from ..checker import PassiveChecker, check_controller, check_plant, listen
+
+    cfg = load_config(args.config)
+    config, why = resolve_bus(args)
+    print(f"bus: {config.get('interface')} {config.get('channel')} ({why})", file=say, flush=True)
+    bus = open_bus(config, **tap_options(config.get("interface"), "checker"))
+    try:
+        if args.listen is not None:
+            return listen(bus, args.listen, PassiveChecker(db, opt), until_finished=args.until_finished).report()
+        if args.node == "plant":
+            return check_plant(bus, Codec(db), cfg, args.seconds, args.hold_volts, opt)
+        return check_controller(bus, Codec(db), cfg, args.seconds, args.scenario, opt)
+    finally:
+        bus.shutdown()
+
+
+def _write_report(args: argparse.Namespace, report: Report, say: TextIO) -> None:
+    """The table, the JUnit XML (``--junit``) and the JSON (``--json``: a file, beside the log by default, or -)."""
     print(report.table(), file=say)
     if args.junit:
         write_result("--junit", Path(args.junit), report.junit())
@@ -101,7 +124,6 @@ def command(args: argparse.Namespace) -> int:
         out = Path(args.json) if args.json else Path(args.log).with_name("check.json") if args.log else Path("check.json")
         write_result("--json", out, text)
         print(f"written {out}", file=say)
-    return 0 if report.passed else 1
 
 
 def write_result(option: str, path: Path, text: str) -> None:
