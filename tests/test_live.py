@@ -285,3 +285,29 @@ def test_the_live_feed_follows_one_tick_in_twenty_across_the_tick_wrap():
     assert feed.frames["unknown"] == 1
     assert feed.snapshot(got["seq"])["series"] == {}  # nothing new since
     assert all(math.isfinite(e) for e in s["err_mm"])
+
+
+def test_view_of_a_real_time_run_draws_its_timing_from_the_same_rows_as_the_report(browser, tmp_path):
+    """timing.png's content in ``view``: the plant's lateness and feedback to command over the run, whose largest
+    values are the report's maxima (the same rows), and the missed commands; the browser plots them."""
+    run = tmp_path / "rt"
+    main(["run", "--duration", "2", "--no-plots", "--out", str(run)])
+    report = json.loads((run / "report.json").read_text())
+    proc, url = _start(["view", str(run)], tmp_path)
+    try:
+        base, token = url.split("/?token=")
+        with urllib.request.urlopen(f"{base}/data?since=0&token={token}", timeout=10) as r:
+            timing = json.load(r)["timing"]
+        late = [x for x in timing["lateness_us"] if x is not None]
+        assert max(late) == pytest.approx(report["timing"]["tick_lateness_us"]["max"], abs=0.06)
+        lat = [x for x in timing["latency_us"] if x is not None]
+        assert max(lat) == pytest.approx(report["timing"]["feedback_to_command_us"]["max"], abs=0.06)
+        from delta_hil.app.live import VIEW_POINTS
+
+        assert len(timing["missed_t"]) == min(report["timing"]["missed_commands"], VIEW_POINTS)
+        page = browser.new_page()
+        page.goto(url)
+        page.wait_for_function("Number(document.getElementById('plots').dataset.timingPoints || 0) > 0", timeout=30_000)
+    finally:
+        proc.kill()
+        proc.wait()

@@ -47,10 +47,11 @@ from delta_hil.core.errors import UsageError
 from delta_hil.core.kinematics import forward_kinematics, inverse_kinematics
 from delta_hil.core.params import Config
 from delta_hil.core.protocol import Codec, alive_counter, frame_bits_worst_case
+from delta_hil.core.telemetry import RunRows
 from delta_hil.core.ticks import unwrap_tick
 
 from .checker import PassiveChecker
-from .timing import MISSED_TARGET
+from .timing import MISSED_TARGET, bucket_max
 
 __all__ = ["require_live", "LiveFeed", "MonitorFeed", "LivePage", "open_socket", "run_view", "run_monitor", "read_run",
            "PAGE_RATE_HZ", "SAMPLE_RATE_HZ"]
@@ -398,13 +399,35 @@ def read_run(folder: Path) -> dict[str, Any]:
         series[g] = group(g)
     if series.get("p_ref") and series.get("p_true"):
         series["err_mm"] = np.linalg.norm(np.array(series["p_true"]) - np.array(series["p_ref"]), axis=0).tolist()
-    return {"seq": len(rows), "series": series, "report": report, "state": {"word": str(report.get("status", ""))}}
+    timing = _timing_curves(folder, report)
+    return {"seq": len(rows), "series": series, "timing": timing, "report": report,
+            "state": {"word": str(report.get("status", ""))}}
+
+
+def _timing_curves(folder: Path, report: dict[str, Any]) -> dict[str, Any] | None:
+    """timing.png's content for the page: the plant's wake-up lateness and feedback to command over the run (the
+    largest of each bucket of ticks) and the ticks whose command was missed; None without the plant's rows."""
+    Ts = float(report.get("config", {}).get("timing", {}).get("sample_time_s", 1e-3))
+    rows = RunRows([folder / "plant.rows"], Ts, int(report.get("ticks") or 0))
+    if "lateness_s" not in rows.groups or not rows.n:
+        return None
+    bucket = max(1, math.ceil(rows.n / VIEW_POINTS))
+    late, lat, missed = [], [], []
+    for part in rows.chunks(bucket * 1000):  # whole buckets in each chunk
+        late.append(bucket_max(part["lateness_s"][:, 0], bucket))
+        lat.append(bucket_max(part["latency_s"][:, 0], bucket))
+        missed.append(part.k0 + np.flatnonzero(part["missed"][:, 0] > 0))
+    ticks_missed = np.concatenate(missed)[:VIEW_POINTS]
+    return {"t": (np.arange(sum(len(x) for x in late)) * bucket * Ts).tolist(),
+            "lateness_us": (np.concatenate(late) * 1e6).tolist(), "latency_us": (np.concatenate(lat) * 1e6).tolist(),
+            "missed_t": (ticks_missed * Ts).tolist(), "bucket_ticks": bucket}
 
 
 def run_view(folder: Path, sock: socket.socket, data: dict[str, Any]) -> None:
     """``delta-hil view RUN_DIR``: serve the page on a finished run's data (:func:`read_run`) until Ctrl-C."""
     page = LivePage(sock, f"delta-hil view {folder}", lambda since: data if since == 0 else
-                    {"seq": data["seq"], "series": {}, "state": data["state"]}, {"mode": "view", "rails": _rails(data["report"])})
+                    {"seq": data["seq"], "series": {}, "state": data["state"]},
+                    {"mode": "view", "rails": _rails(data["report"]), "timing": data["timing"] is not None})
     print(f"view of {folder}: {page.url}  (Ctrl-C to stop)", flush=True)
     page.serve_until_interrupted()
 

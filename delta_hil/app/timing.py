@@ -37,7 +37,8 @@ from delta_hil.core.stats import Distribution
 #: the README's real-time target for missed commands (a share of the ticks)
 MISSED_TARGET = 0.005
 
-__all__ = ["MISSED_TARGET", "CAUSES", "COMPONENTS", "Distribution", "Attribution", "attribute", "plot_timing", "dominant_cause"]
+__all__ = ["MISSED_TARGET", "CAUSES", "COMPONENTS", "Distribution", "Attribution", "attribute", "plot_timing", "dominant_cause",
+           "bucket_max"]
 
 CAUSES = ("controller", "plant", "bus")
 COMPONENTS = ("feedback_transport", "controller_wake", "controller_compute", "command_transport", "plant_pickup")
@@ -47,7 +48,7 @@ MISSES_DRAWN = 100_000
 PLOT_BUCKETS = 20_000
 
 
-def _bucket_max(x: np.ndarray, size: int) -> np.ndarray:
+def bucket_max(x: np.ndarray, size: int) -> np.ndarray:
     """The largest finite value of each run of ``size`` samples (NaN where a bucket has none)."""
     n = len(x) // size * size
     if size == 1 or n == 0:
@@ -108,7 +109,7 @@ class Attribution:
                 self.miss_ticks[c].append(ticks[: MISSES_DRAWN - self._drawn])
                 self._drawn += min(len(ticks), MISSES_DRAWN - self._drawn)
         for name, x in (("lateness", col["lateness_s"]), ("latency", col["latency_s"])):
-            self.curves[name].append(_bucket_max(x, self.bucket))
+            self.curves[name].append(bucket_max(x, self.bucket))
 
     def result(self, overruns: Mapping[str, Any] | None = None) -> dict[str, Any]:
         """``misses_by_cause``, ``components_us`` and ``plant_overruns`` (from the plant's results) for report.json."""
