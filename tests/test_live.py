@@ -69,7 +69,9 @@ def test_the_live_page_shows_the_run_and_its_stop_ends_it_in_the_safe_state(brow
         page = browser.new_page()
         page.goto(url)
         page.wait_for_function("Number(document.getElementById('plots').dataset.points || 0) >= 25", timeout=60_000)
+        page.wait_for_function("Number(document.getElementById('plots').dataset.rowPoints || 0) >= 25", timeout=30_000)
         assert page.get_attribute("#banner", "data-state") == "running"
+        assert json.loads(page.get_attribute("#detail", "data-by-cause")).keys() == {"controller", "plant", "bus"}
         page.click("#stop")
         rest = proc.communicate(timeout=60)[0]
     finally:
@@ -311,3 +313,28 @@ def test_view_of_a_real_time_run_draws_its_timing_from_the_same_rows_as_the_repo
     finally:
         proc.kill()
         proc.wait()
+
+
+def test_the_rows_tail_is_the_nodes_rows_and_the_reports_attribution(tmp_path):
+    """What ``run --live`` adds from the row files, read after a real-time run: one tick in 20 of the controller's
+    psi_hat and applied volts and of the plant's lateness, exactly as the files hold them, and the misses by cause
+    that the report counted from the same rows."""
+    import numpy as np
+
+    from delta_hil.app.live import RowsTail
+    from delta_hil.core.telemetry import read_rows
+
+    run = tmp_path / "rt"
+    main(["run", "--duration", "1.5", "--no-plots", "--out", str(run)])
+    report = json.loads((run / "report.json").read_text())
+    tail = RowsTail(run, 1e-3, report["ticks"], 0.8e-3, 20)
+    got = tail.since(0)
+    ticks, ctl = read_rows(run / "controller.rows")
+    _, plant = read_rows(run / "plant.rows")
+    pick = np.arange(0, min(len(ticks), len(plant["lateness_s"])), 20)
+    assert got["t"] == pytest.approx(pick * 1e-3)
+    assert np.array_equal(np.array(got["psi_now"]), ctl["psi_now"][pick].T)
+    assert np.array_equal(np.array(got["v_applied"]), ctl["v_applied"][pick].T)
+    assert np.allclose(np.array(got["lateness_us"]), plant["lateness_s"][pick, 0] * 1e6, equal_nan=True)
+    assert got["by_cause"] == report["timing"]["misses_by_cause"]
+    assert tail.since(got["seq"]).get("t") is None  # nothing new

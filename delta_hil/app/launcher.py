@@ -298,7 +298,7 @@ def launch(cfg: Config, spec: RunSpec, faults: list[FaultSpec], folder: RunFolde
     duration = spec.duration_s if spec.duration_s is not None else cfg.trajectory.default_duration_s
     log_path = setup.out / log_name
     tap = _Tap(setup.codec)
-    page = _LiveRun(cfg, setup.codec, live, setup.out, float(spec.bus.get("bitrate") or BITRATE)) if live is not None else None
+    page = _LiveRun(cfg, spec, setup.codec, live, setup.out, duration) if live is not None else None
     try:
         run = _run_nodes(cfg, spec, faults, setup, tap, log_path, duration, page)
         report, files = _finish(cfg, setup, run, tap, faults, duration, spec.bus, bus_choice, log_path, t_launch, plots,
@@ -331,12 +331,15 @@ def _finish(cfg: Config, setup: _Setup, run: _Outcome, tap: _Tap, faults: list[F
 
 
 class _LiveRun:
-    """``--live``: the run's page, fed from the recorder's tap; its stop asks the supervision to end the run."""
+    """``--live``: the run's page, fed from the recorder's tap and the nodes' row files as they are written; its stop
+    asks the supervision to end the run."""
 
-    def __init__(self, cfg: Config, codec: Codec, sock: socket.socket, out: Path, bitrate: float) -> None:
-        from .live import LiveFeed, LivePage
+    def __init__(self, cfg: Config, spec: RunSpec, codec: Codec, sock: socket.socket, out: Path, duration: float) -> None:
+        from .live import LiveFeed, LivePage, RowsTail
 
-        self.feed = LiveFeed(cfg, codec, bitrate)
+        self.feed = LiveFeed(cfg, codec, float(spec.bus.get("bitrate") or BITRATE))
+        Ts = cfg.timing.sample_time_s
+        self.feed.rows = RowsTail(out, Ts, int(round(duration / Ts)), spec.command_deadline_s, self.feed.every)
         rails = cfg.amplifier.rail_v / cfg.amplifier.gain
         self.page = LivePage(sock, f"delta-hil run {out.name}", self.feed.snapshot, {"mode": "live", "rails": rails},
                              on_stop=self.feed.stop_requested.set)

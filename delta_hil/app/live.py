@@ -12,8 +12,9 @@ carries the run's token (``?token=``); without it the server answers 403.
   watchdog, amplifiers, fault flags and missed commands. The page polls
   ``/data`` at 10 Hz for what is new; the server turns counts into angles and
   computes the reference and the Cartesian error there, off the 1 kHz path.
-  What is not on the bus (the disturbance estimate, the volts the plant
-  applied) the live page cannot show; ``view`` shows them from the telemetry.
+  What is not on the bus (the disturbance estimate, the applied volts, the
+  plant's lateness, the misses by cause) ``run --live`` reads from the nodes'
+  row files as they are written (:class:`RowsTail`); ``monitor`` cannot.
 - **Stop** (``POST /stop``, token needed): the launcher ends the run as Ctrl-C
   does: the plant switches its amplifiers off (the safe state, reported in its
   final PlantStatus), both nodes write their results, and the run ends
@@ -47,11 +48,11 @@ from delta_hil.core.errors import UsageError
 from delta_hil.core.kinematics import forward_kinematics, inverse_kinematics
 from delta_hil.core.params import Config
 from delta_hil.core.protocol import Codec, alive_counter, frame_bits_worst_case
-from delta_hil.core.telemetry import RunRows
+from delta_hil.core.telemetry import CONTROLLER_TIMING, PLANT_TIMING, RunRows, read_rows
 from delta_hil.core.ticks import unwrap_tick
 
 from .checker import PassiveChecker
-from .timing import MISSED_TARGET, bucket_max
+from .timing import MISSED_TARGET, Attribution, bucket_max
 
 __all__ = ["require_live", "LiveFeed", "MonitorFeed", "LivePage", "open_socket", "run_view", "run_monitor", "read_run",
            "PAGE_RATE_HZ", "SAMPLE_RATE_HZ"]
@@ -66,6 +67,8 @@ KEPT = 30000
 VIEW_POINTS = 6000
 #: the frames the monitor's trace shows
 TRACE = 40
+#: ticks of the nodes' row files read at once
+ROWS_CHUNK = 20000
 #: what the view reads of a run folder
 VIEW_GROUPS = ("theta_ref", "theta_meas", "p_ref", "p_true", "v_cmd", "v_applied", "psi_now")
 
@@ -134,6 +137,7 @@ class LiveFeed(can.Listener):
         self.ended = ""  # set by the launcher when the run is over: its status
         self.stop_requested = threading.Event()
         self._model: tuple[np.ndarray, Encoder, Any] | None = None
+        self.rows: RowsTail | None = None  # run --live: the nodes' row files (set by the launcher)
 
     # -- the recorder's thread ------------------------------------------------
     def on_message_received(self, msg: can.Message) -> None:
@@ -178,9 +182,9 @@ class LiveFeed(can.Listener):
         return cast(dict[str, Any], self.msg[name].decode(bytes(msg.data), decode_choices=choices))
 
     # -- the server's thread ----------------------------------------------------
-    def snapshot(self, since: int) -> dict[str, Any]:
-        """What is new since sample ``since``, in SI units at the edges the page shows (deg, mm, V, us), with the
-        frame rates over the last second, the bus load and the run's state."""
+    def snapshot(self, since: int, rows_since: int = 0) -> dict[str, Any]:
+        """What is new since sample ``since`` (and row sample ``rows_since``), in the units the page shows (deg, mm,
+        V, us), with the frame rates over the last second, the bus load and the run's state."""
         with self.lock:
             start = max(since, self.first_seq)
             rows = self.samples[start - self.first_seq:]
@@ -193,8 +197,11 @@ class LiveFeed(can.Listener):
         span = now - t0
         rates = {k: (n - frames0[k]) / span for k, n in self.frames.items() if n} if span > 0.2 else {}
         load = (self.bits - bits0) / span / self.bitrate if span > 0.2 else None
-        return {"seq": seq, "series": self._series(rows), "rates": rates, "bus_load": load, "bitrate": self.bitrate,
-                "state": self.state()}
+        got = {"seq": seq, "series": self._series(rows), "rates": rates, "bus_load": load, "bitrate": self.bitrate,
+               "state": self.state()}
+        if self.rows is not None:
+            got["rows"] = self.rows.since(rows_since)
+        return got
 
     def _series(self, rows: list[tuple]) -> dict[str, Any]:
         if not rows:
@@ -236,6 +243,67 @@ class LiveFeed(can.Listener):
                 "stop_requested": self.stop_requested.is_set()}
 
 
+class RowsTail:
+    """``run --live``: what is not on the bus, from the nodes' row files as they are written (they lag the run by
+    0.15 s): the disturbance estimate and the applied volts (controller), the plant's wake-up lateness, and the
+    missed commands by cause (the report's own attribution, fed the same rows in order)."""
+
+    def __init__(self, folder: Path, Ts: float, ticks: int, deadline_s: float, every: int) -> None:
+        self.paths = (folder / "plant.rows", folder / "controller.rows")
+        self.Ts, self.every = Ts, every
+        self.done = 0  # ticks read from both files
+        self.attribution = Attribution(ticks, deadline_s)
+        self.lock = threading.Lock()
+        self.samples: list[tuple[float, ...]] = []
+        self.first_seq = 0
+
+    def _extent(self, path: Path) -> tuple[int, int] | None:
+        """(first tick, one past the last tick) of the rows on disk, or None before the file has its layout."""
+        header = path.with_name(path.name + ".json")
+        if not (path.exists() and header.exists()):
+            return None
+        cols = 1 + sum(int(w) for _, w in json.loads(header.read_text())["groups"])
+        rows = path.stat().st_size // (8 * cols)
+        if not rows:
+            return None
+        first = int(read_rows(path, 0, 1)[0][0])
+        return first, first + rows
+
+    def update(self) -> None:
+        """Read what the nodes wrote since the last call, chunk by chunk (the server's thread; under its lock)."""
+        extents = [self._extent(p) for p in self.paths]
+        if any(e is None for e in extents):
+            return
+        end = min(e[1] for e in extents if e is not None)
+        while self.done < end:
+            start, stop = self.done, min(end, self.done + ROWS_CHUNK)
+            groups: dict[str, np.ndarray] = {}
+            for path, extent in zip(self.paths, extents):
+                assert extent is not None
+                _, got = read_rows(path, max(0, start - extent[0]), stop - max(start, extent[0]))
+                groups.update(got)
+            self.done = stop
+            self.attribution.add(start, {n: groups[n] for n in (*PLANT_TIMING, *CONTROLLER_TIMING) if n in groups})
+            pick = np.arange(-start % self.every, stop - start, self.every)
+            self.samples += zip(((start + pick) * self.Ts).tolist(), *groups["psi_now"][pick].T.tolist(),
+                                *groups["v_applied"][pick].T.tolist(), (groups["lateness_s"][pick, 0] * 1e6).tolist())
+            if len(self.samples) >= 2 * KEPT:
+                del self.samples[:KEPT]
+                self.first_seq += KEPT
+
+    def since(self, seq: int) -> dict[str, Any]:
+        """The samples after ``seq`` (time, psi_hat, applied volts, the plant's lateness) and the misses by cause."""
+        with self.lock:
+            self.update()
+            rows = self.samples[max(seq, self.first_seq) - self.first_seq:]
+            out: dict[str, Any] = {"seq": self.first_seq + len(self.samples), "by_cause": dict(self.attribution.by_cause)}
+        if rows:
+            cols = list(zip(*rows))
+            out.update(t=list(cols[0]), psi_now=[list(c) for c in cols[1:4]], v_applied=[list(c) for c in cols[4:7]],
+                       lateness_us=list(cols[7]))
+        return out
+
+
 class MonitorFeed(LiveFeed):
     """``monitor``: a live bus that this process does not run. Beside what :class:`LiveFeed` keeps, the last
     :data:`TRACE` frames decoded and the passive checker's findings as they happen (it judges every frame)."""
@@ -255,8 +323,8 @@ class MonitorFeed(LiveFeed):
         what = ", ".join(f"{k}={v}" for k, v in got[1].items()) if got else f"0x{msg.arbitration_id:X} {msg.data.hex()}"
         self.trace.append((float(msg.timestamp), got[0] if got else "not in the DBC", what))
 
-    def snapshot(self, since: int) -> dict[str, Any]:
-        got = super().snapshot(since)
+    def snapshot(self, since: int, rows_since: int = 0) -> dict[str, Any]:
+        got = super().snapshot(since, rows_since)
         got["trace"] = [list(t) for t in list(self.trace)]
         got["warnings"] = {name: {"count": n, "last": self.checker.violations[name][-1]}
                            for name, n in dict(self.checker.violation_count).items() if n}
@@ -271,10 +339,10 @@ def _reference(cfg: Config) -> Any:
 
 
 class LivePage:
-    """The page's server, in a thread of its own: ``start()``, then ``close()``. ``source(since)`` gives the data,
+    """The page's server, in a thread of its own: ``start()``, then ``close()``. ``source(since, rows_since)`` gives the data,
     ``on_stop`` (None: no stop button) is called once when the page's stop is pressed."""
 
-    def __init__(self, sock: socket.socket, title: str, source: Callable[[int], dict[str, Any]], config: dict[str, Any],
+    def __init__(self, sock: socket.socket, title: str, source: Callable[[int, int], dict[str, Any]], config: dict[str, Any],
                  on_stop: Callable[[], None] | None = None) -> None:
         self.sock, self.title, self.source, self.config, self.on_stop = sock, title, source, config, on_stop
         self.token = secrets.token_urlsafe(16)
@@ -312,9 +380,10 @@ class LivePage:
                 return refused()
             try:
                 since = int(request.query_params.get("since", "0"))
+                rows = int(request.query_params.get("rows", "0"))
             except ValueError:
-                return Response("since must be a whole number\n", status_code=400, media_type="text/plain")
-            return JSONResponse(_finite(self.source(max(0, since))))
+                return Response("since and rows must be whole numbers\n", status_code=400, media_type="text/plain")
+            return JSONResponse(_finite(self.source(max(0, since), max(0, rows))))
 
         async def stop(request: Request) -> Response:
             if not allowed(request):
@@ -425,7 +494,7 @@ def _timing_curves(folder: Path, report: dict[str, Any]) -> dict[str, Any] | Non
 
 def run_view(folder: Path, sock: socket.socket, data: dict[str, Any]) -> None:
     """``delta-hil view RUN_DIR``: serve the page on a finished run's data (:func:`read_run`) until Ctrl-C."""
-    page = LivePage(sock, f"delta-hil view {folder}", lambda since: data if since == 0 else
+    page = LivePage(sock, f"delta-hil view {folder}", lambda since, _rows: data if since == 0 else
                     {"seq": data["seq"], "series": {}, "state": data["state"]},
                     {"mode": "view", "rails": _rails(data["report"]), "timing": data["timing"] is not None})
     print(f"view of {folder}: {page.url}  (Ctrl-C to stop)", flush=True)
