@@ -1,6 +1,7 @@
 """Median and p99 wall time of one controller tick for all three joints.
 
     python bench/controller_step.py [--controller gpi-smith|adrc|pd|gpi-predictor] [--delay-ms T] [--seconds S]
+                                    [--estimate-payload]
 
 One tick = counter unwrapping, reference lookup, observer, predictor, law,
 rail limiting and DAC quantisation (one call of the compiled tick kernel, or its
@@ -31,8 +32,10 @@ def main() -> None:
     ap.add_argument("--delay-ms", type=float, default=10.0)
     ap.add_argument("--seconds", type=float, default=15.0)
     ap.add_argument("--no-sim", action="store_true", help="only the tick, not the sim run after it")
+    ap.add_argument("--estimate-payload", action="store_true", help="gpi-predictor: with on-line payload estimation")
     args = ap.parse_args()
-    cfg = Config().replace(controller={"law": args.controller}, timing={"delay_s": args.delay_ms * 1e-3})
+    cfg = Config().replace(controller={"law": args.controller}, timing={"delay_s": args.delay_ms * 1e-3},
+                           predictor={"estimate_payload": args.estimate_payload})
     ctl, plant = Controller(cfg, args.seconds), Plant(cfg)
     n = int(args.seconds / cfg.timing.sample_time_s)
     times = np.empty(n)

@@ -130,6 +130,10 @@ class ControlLaw:
         """The estimate of a law with ``own_observer`` (for :meth:`volts` and the telemetry)."""
         raise NotImplementedError
 
+    def estimates(self) -> dict[str, float] | None:
+        """What the law estimated on line, as the run ends (SI units; for the report), or None."""
+        return None
+
 
 class GPISmith(ControlLaw):
     """The paper's law: GPI observer, Taylor prediction of psi over T and a Smith predictor (eqs. 9/23; the

@@ -251,7 +251,7 @@ class ControllerNode(Node):
             ticks=self.ctl.tick, skipped_backlog=self.skipped_backlog, fault=self.ctl.fault, rows_error=self.rows.error,
             rows_lost=self.rows.rows_lost, reference_waits=self.ctl.reference.waits, fault_code=self.ctl.fault_code,
             stale_feedback=self.stale, b0=list(self.ctl.b0), law=self.ctl.law_name, faults_injected=self.ctx.faults.events,
-            id_conflict=self.conflict))
+            id_conflict=self.conflict, estimates=self.ctl.law.estimates()))
 
 
 def main(argv: Sequence[str] | None = None) -> int:

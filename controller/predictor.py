@@ -34,6 +34,8 @@ nominal model of its configuration and the known delay.
 """
 from __future__ import annotations
 
+import math
+from dataclasses import replace
 from typing import TYPE_CHECKING
 
 import numpy as np
@@ -50,6 +52,9 @@ if TYPE_CHECKING:
     from .tick import Loop
 
 __all__ = ["GPIPredictor"]
+
+#: the payload estimate's prior (0 kg beyond robot.m_p) weighs as much as this many ticks of a unit regressor
+PRIOR_TICKS = 100.0
 
 
 class GPIPredictor(ControlLaw):
@@ -93,10 +98,15 @@ class GPIPredictor(ControlLaw):
         # a constant input map, as (M, M^-1) rows: M(theta_0), or the effective b0 (input_gain's "effective",
         # kt M^-1(theta_0)_ii) as a diagonal M; None: M(theta*) from the reference columns
         Mc = {"matrix-start": M0, "scalar": np.diag(1.0 / np.diag(np.linalg.inv(M0)))}.get(pp.input_map)
+        # on-line payload: forgetting per tick, the bounds, the prior's information (a payload of 0 is worth that
+        # many ticks of a unit regressor) and the first tick: once the start's transient (the FIFO's zero volts, the
+        # observer converging) is over
+        estimate = (math.exp(-Ts / pp.payload_memory_s), pp.payload_min_kg, pp.payload_max_kg, PRIOR_TICKS,
+                    d + round(pp.payload_start_s / Ts)) if pp.estimate_payload else None
         self._constants = (np.concatenate([m.ravel() for m in (A, a, A_off, Phi, Gam, PS, K)]),
                            self.observer.kernel_arrays, pp.form == "smith" and d > 0, H, kt,
                            pp.omega_c**2, 2.0 * pp.zeta_c * pp.omega_c,
-                           None if Mc is None else np.concatenate((Mc.ravel(), np.linalg.inv(Mc).ravel())))
+                           None if Mc is None else np.concatenate((Mc.ravel(), np.linalg.inv(Mc).ravel())), estimate)
 
     def bind(self, loop: Loop) -> None:
         """The kernel computes this law: its constants (model, prediction kernels, gains, input map) go into it."""
@@ -106,15 +116,22 @@ class GPIPredictor(ControlLaw):
     @classmethod
     def reference_columns(cls, config: Config) -> Columns:
         """Per reference row: M(theta*) and M(theta*)^-1 (9 each, by rows) [kg m^2, 1/(kg m^2)] and the volts offset
-        K2 N w* + (tau_bias(theta*, w*) + tau_fric(w*)) / kt (3) [V] of the nominal model (0 without feed-forward)."""
-        dp, ff = config.drive, config.predictor.feedforward
+        K2 N w* + (tau_bias(theta*, w*) + tau_fric(w*)) / kt (3) [V] of the nominal model (0 without feed-forward);
+        with payload estimation also dM/dm (9) [m^2] and d tau_bias/dm (3) [N m/kg] (both exact: M and the bias are
+        linear in the platform's mass; without feed-forward the bias's part is 0 too)."""
+        dp, pp = config.drive, config.predictor
         dyn = DeltaDynamics(config.robot, rotor_inertia=dp.N**2 * dp.J_m)
+        heavy = DeltaDynamics(replace(config.robot, m_p=config.robot.m_p + 1.0), rotor_inertia=dp.N**2 * dp.J_m)
         kt, emf = dp.eta * dp.N * dp.K1 / dp.Ra, dp.K2 * dp.N
 
         def columns(th: np.ndarray, w: np.ndarray, _a: np.ndarray, p: np.ndarray) -> np.ndarray:
             M, bias = dyn.bias_many(th, w, p)
-            off = emf * w + (bias + friction_torque(dp, w, np)) / kt if ff else np.zeros_like(w)
-            return np.hstack((M.reshape(-1, 9), np.linalg.inv(M).reshape(-1, 9), off))
+            off = emf * w + (bias + friction_torque(dp, w, np)) / kt if pp.feedforward else np.zeros_like(w)
+            cols = [M.reshape(-1, 9), np.linalg.inv(M).reshape(-1, 9), off]
+            if pp.estimate_payload:
+                M1, bias1 = heavy.bias_many(th, w, p)
+                cols += [(M1 - M).reshape(-1, 9), (bias1 - bias) if pp.feedforward else np.zeros_like(w)]
+            return np.hstack(cols)
         return columns
 
     def reset(self) -> None:
@@ -123,6 +140,23 @@ class GPIPredictor(ControlLaw):
         loop.predictor_reset()
         for j in range(c.d):  # the FIFO starts with zero volts: what they do, as the nominal model sees it
             loop.predictor_prime(j, c.reference.row(j), c.reference.columns(j))
+
+    @property
+    def payload(self) -> float:
+        """The payload the law estimates beyond robot.m_p [kg] (0 without ``estimate_payload``)."""
+        return float(self._loop.xs[tick.X_INDEX["payload"]])
+
+    @property
+    def payload_clamped_ticks(self) -> int:
+        """Ticks the payload estimate was held at one of its bounds."""
+        return int(self._loop.ns[tick.N_INDEX["payload_clamped"]])
+
+    def estimates(self) -> dict[str, float] | None:
+        """With ``estimate_payload``: the payload estimated beyond robot.m_p [kg] and the ticks it was held at a
+        bound (each one is reported: an estimate is never fed back beyond its bounds)."""
+        if not self.options.estimate_payload:
+            return None
+        return {"payload_kg": round(self.payload, 6), "payload_clamped_ticks": self.payload_clamped_ticks}
 
     @property
     def predicted(self) -> list[float]:

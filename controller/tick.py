@@ -71,7 +71,8 @@ REST = cython.declare(cython.Py_ssize_t, 55)  # gpi-predictor: psi_rest
 PRED = cython.declare(cython.Py_ssize_t, 58)  # gpi-predictor: the [theta, w] it expects at tick k + d
 START = cython.declare(cython.Py_ssize_t, 64)  # gpi-predictor: [theta_hat, w_hat, psi_rest] (9)
 ANCHOR = cython.declare(cython.Py_ssize_t, 73)  # where each joint last moved: its angle (3), then the volts then (3)
-N_X = cython.declare(cython.Py_ssize_t, 79)
+PAYLOAD = cython.declare(cython.Py_ssize_t, 79)  # gpi-predictor: the estimated added payload [kg] (1)
+N_X = cython.declare(cython.Py_ssize_t, 80)
 # the integer state, by index into Loop.n: DAC codes, unwrapped counter totals, ticks done, the latched fault's
 # status, the joint a failed check names, the ticks each joint's command has been away from its anchor's volts
 CODES = cython.declare(cython.Py_ssize_t, 0)
@@ -80,14 +81,20 @@ TICK = cython.declare(cython.Py_ssize_t, 6)
 FAULT = cython.declare(cython.Py_ssize_t, 7)
 BAD_JOINT = cython.declare(cython.Py_ssize_t, 8)
 STILL = cython.declare(cython.Py_ssize_t, 9)
-N_N = cython.declare(cython.Py_ssize_t, 12)
+CLAMPED = cython.declare(cython.Py_ssize_t, 12)  # gpi-predictor: ticks its payload estimate was held at a bound
+N_N = cython.declare(cython.Py_ssize_t, 13)
 #: where each part of the state starts in Loop.xs (floats) and Loop.ns (integers)
 X_INDEX: dict[str, int] = {"theta_meas": THETA, "theta_prev": PREV, "y0": Y0, "theta_hat": HAT, "omega_hat": OMEGA_HAT,
                            "psi_now": PSI_NOW, "psi_pred": PSI_PRED, "v_cmd": V_CMD, "v_applied": V_APP,
                            "theta_f": TH_F, "omega_f": OM_F, "velocity": VEL, "bad": BAD, "predicted": PRED,
-                           "anchor": ANCHOR}
+                           "anchor": ANCHOR, "payload": PAYLOAD}
 N_INDEX: dict[str, int] = {"codes": CODES, "totals": TOTALS, "tick": TICK, "fault": FAULT, "bad_joint": BAD_JOINT,
-                           "still": STILL}
+                           "still": STILL, "payload_clamped": CLAMPED}
+#: gpi-predictor's input-map slot of one tick: M (9), M^-1 (9), offset (3), w* (3), and with payload estimation
+#: dM/dm (9), d bias/dm (3) and the estimate it was made with (1)
+SLOT = cython.declare(cython.Py_ssize_t, 37)
+#: the reference columns gpi-predictor reads: M, M^-1, offset (21); with payload estimation dM/dm, d bias/dm (12)
+MAX_COLS = 33
 
 
 @cython.cfunc
@@ -105,6 +112,33 @@ def _round(x: cython.double) -> cython.longlong:
     if d > 0.5 or (d == 0.5 and r - 2.0 * floor(0.5 * r) != 0.0):
         r += 1.0
     return int(r)
+
+
+@cython.cfunc
+def _inverse3(a: cython.double[:], src: cython.Py_ssize_t, dst: cython.Py_ssize_t) -> cython.void:
+    """a[dst:dst + 9] = the inverse of the 3 x 3 matrix a[src:src + 9] (by rows), by its adjugate."""
+    m00: cython.double = a[src]
+    m01: cython.double = a[src + 1]
+    m02: cython.double = a[src + 2]
+    m10: cython.double = a[src + 3]
+    m11: cython.double = a[src + 4]
+    m12: cython.double = a[src + 5]
+    m20: cython.double = a[src + 6]
+    m21: cython.double = a[src + 7]
+    m22: cython.double = a[src + 8]
+    c00: cython.double = m11 * m22 - m12 * m21
+    c01: cython.double = m12 * m20 - m10 * m22
+    c02: cython.double = m10 * m21 - m11 * m20
+    inv: cython.double = 1.0 / (m00 * c00 + m01 * c01 + m02 * c02)
+    a[dst] = c00 * inv
+    a[dst + 1] = (m02 * m21 - m01 * m22) * inv
+    a[dst + 2] = (m01 * m12 - m02 * m11) * inv
+    a[dst + 3] = c01 * inv
+    a[dst + 4] = (m00 * m22 - m02 * m20) * inv
+    a[dst + 5] = (m02 * m10 - m00 * m12) * inv
+    a[dst + 6] = c02 * inv
+    a[dst + 7] = (m01 * m20 - m00 * m21) * inv
+    a[dst + 8] = (m00 * m11 - m01 * m10) * inv
 
 
 @cython.ccall
@@ -169,7 +203,7 @@ class Loop:
     preload: cython.longlong
     modulus: cython.longlong
     th0: cython.double[:]  # the start pose [rad]
-    cols: cython.double[:]  # the reference columns of the row a law reads (21 at most)
+    cols: cython.double[:]  # the reference columns of the row a law reads (MAX_COLS at most)
     # the reference table's arrays, when the whole run is one chunk of it (attach_reference)
     ref_th: cython.double[:, :]
     ref_w: cython.double[:, :]
@@ -182,12 +216,20 @@ class Loop:
     # gpi-predictor
     pc: cython.double[:]  # its constants (set_predictor)
     m_const: cython.double[:]
-    maps: cython.double[:]  # the input map of ticks k .. k + d by tick mod d + 1: M (9), M^-1 (9), offset (3), w* (3)
+    maps: cython.double[:]  # the input map of ticks k .. k + d by tick mod d + 1 (SLOT floats each)
     u_ring: cython.double[:]  # the applied accelerations of ticks k .. k + d
     wbuf: cython.double[:]  # those plus A w*, twice over (the horizon is one slice)
     fwd: cython.double[:]  # the Smith form's forward model of ticks k + 1 .. k + d (6 each)
     work6: cython.double[:]
     const_map: cython.bint
+    # on-line payload estimation (recursive least squares with forgetting, projected onto its bounds)
+    est_on: cython.bint
+    est_lambda: cython.double
+    est_lo: cython.double
+    est_hi: cython.double
+    est_info: cython.double
+    est_info0: cython.double
+    est_start: cython.Py_ssize_t  # the first tick it updates at
     smith: cython.bint
     H: cython.Py_ssize_t
     kt: cython.double
@@ -212,7 +254,7 @@ class Loop:
         self.code_lo, self.code_hi = code_range
         self.scale, self.preload, self.modulus = 1.0 / counts_per_rad, preload, modulus
         self.th0 = array.array("d", theta_start)
-        self.cols = array.array("d", [0.0] * 21)
+        self.cols = array.array("d", [0.0] * MAX_COLS)
         self.gains = array.array("d", list(k0) + list(k1) + list(b0))
         self.alpha = alpha
         self.xs = array.array("d", [0.0] * N_X)
@@ -583,10 +625,17 @@ class Loop:
     # -- gpi-predictor (controller.predictor; the design and its steps are described there) ---------------------
     @cython.ccall
     def set_predictor(self, consts: object, observer: tuple, smith: cython.bint, H: cython.Py_ssize_t,
-                      kt: cython.double, k0: cython.double, k1: cython.double, m_const: object) -> cython.void:
+                      kt: cython.double, k0: cython.double, k1: cython.double, m_const: object,
+                      estimate: object = None) -> cython.void:
         """gpi-predictor's constants: ``consts`` = A (9), a (3), A_off (9), Phi (36), Gamma (18), PS (54), K (18 H) by
         rows; its own observer's arrays; the Smith form or the re-anchored one; the horizon H = d - 1; kt [N m/V];
-        its gains; ``m_const``: a constant input map (M, M^-1: 18 floats) or None (the reference columns')."""
+        its gains; ``m_const``: a constant input map (M, M^-1: 18 floats) or None (the reference columns');
+        ``estimate``: (forgetting factor per tick, lowest and highest added payload [kg], initial information
+        [(rad/s^2 per kg)^2], the first tick to update at) to estimate the payload on line (the reference columns
+        then carry dM/dm and d bias/dm), or None."""
+        self.est_on = estimate is not None
+        if estimate is not None:
+            self.est_lambda, self.est_lo, self.est_hi, self.est_info0, self.est_start = estimate
         self.pc = consts
         self.phi, self.gu, self.gy, self.xo, self.work, self.size = observer
         self.smith, self.H, self.kt, self.pk0, self.pk1 = smith, H, kt, k0, k1
@@ -594,7 +643,7 @@ class Loop:
         if m_const is not None:
             self.m_const = m_const
         R: cython.Py_ssize_t = self.d + 1
-        self.maps = array.array("d", [0.0] * (24 * R))
+        self.maps = array.array("d", [0.0] * (SLOT * R))
         self.u_ring = array.array("d", [0.0] * (3 * R))
         self.wbuf = array.array("d", [0.0] * (6 * R))
         self.fwd = array.array("d", [0.0] * (6 * R))
@@ -614,6 +663,9 @@ class Loop:
             self.x[PRED + i] = 0.0
         for i in range(3):
             self.x[PRED + i] = self.th0[i]
+        self.x[PAYLOAD] = 0.0
+        self.n[CLAMPED] = 0
+        self.est_info = self.est_info0
 
     @cython.ccall
     def predictor_prime(self, j: cython.Py_ssize_t, row: tuple, cols: object) -> cython.void:
@@ -627,21 +679,68 @@ class Loop:
 
     @cython.cfunc
     def _map(self, k: cython.Py_ssize_t) -> cython.void:
-        """The input map of tick k into its ring slot: M, M^-1 (constant or the loaded columns), the volts offset, w*."""
-        o: cython.Py_ssize_t = 24 * (k % (self.d + 1))
+        """The input map of tick k into its ring slot: M, M^-1 (constant or the loaded columns), the volts offset, w*;
+        with payload estimation, M + m dM/dm and its inverse, the offset + m d bias/dm / kt for the estimate m now,
+        and dM/dm, d bias/dm and m (what the estimate's update at tick k reads)."""
+        o: cython.Py_ssize_t = SLOT * (k % (self.d + 1))
         i: cython.Py_ssize_t
-        for i in range(18):
-            self.maps[o + i] = self.m_const[i] if self.const_map else self.cols[i]
+        mp: cython.double[:] = self.maps
+        c: cython.double[:] = self.cols
+        m: cython.double = self.x[PAYLOAD]
+        if self.est_on:
+            for i in range(9):
+                mp[o + i] = c[i] + m * c[21 + i]
+                mp[o + 24 + i] = c[21 + i]
+            for i in range(3):
+                mp[o + 18 + i] = c[18 + i] + m * c[30 + i] / self.kt
+                mp[o + 33 + i] = c[30 + i]
+            mp[o + 36] = m
+            _inverse3(mp, o, o + 9)
+        else:
+            for i in range(18):
+                mp[o + i] = self.m_const[i] if self.const_map else c[i]
+            for i in range(3):
+                mp[o + 18 + i] = c[18 + i]
         for i in range(3):
-            self.maps[o + 18 + i] = self.cols[18 + i]
-            self.maps[o + 21 + i] = self.x[SCRATCH + 3 + i]
+            mp[o + 21 + i] = self.x[SCRATCH + 3 + i]
+
+    @cython.cfunc
+    def _estimate(self, k: cython.Py_ssize_t) -> cython.void:
+        """The payload estimate after tick k's observer update. The model's acceleration error from a payload m
+        the map of tick k lacks is psi_rest = phi (m - m_k), phi = -M^-1 (dM/dm u + d bias/dm) with u tick k's
+        applied acceleration; so y = psi_rest + phi m_k = phi m, and m follows by recursive least squares with
+        forgetting, held inside its bounds (each tick held there is counted)."""
+        if k < self.est_start:
+            return
+        o: cython.Py_ssize_t = SLOT * (k % (self.d + 1))
+        mp: cython.double[:] = self.maps
+        x: cython.double[:] = self.x
+        u: cython.Py_ssize_t = 3 * (k % (self.d + 1))
+        g0: cython.double = mp[o + 24] * self.u_ring[u] + mp[o + 25] * self.u_ring[u + 1] + mp[o + 26] * self.u_ring[u + 2] + mp[o + 33]
+        g1: cython.double = mp[o + 27] * self.u_ring[u] + mp[o + 28] * self.u_ring[u + 1] + mp[o + 29] * self.u_ring[u + 2] + mp[o + 34]
+        g2: cython.double = mp[o + 30] * self.u_ring[u] + mp[o + 31] * self.u_ring[u + 1] + mp[o + 32] * self.u_ring[u + 2] + mp[o + 35]
+        p0: cython.double = -(mp[o + 9] * g0 + mp[o + 10] * g1 + mp[o + 11] * g2)
+        p1: cython.double = -(mp[o + 12] * g0 + mp[o + 13] * g1 + mp[o + 14] * g2)
+        p2: cython.double = -(mp[o + 15] * g0 + mp[o + 16] * g1 + mp[o + 17] * g2)
+        mk: cython.double = mp[o + 36]
+        m: cython.double = x[PAYLOAD]
+        self.est_info = self.est_lambda * self.est_info + p0 * p0 + p1 * p1 + p2 * p2
+        # residual of y = psi_rest + phi m_k against phi m
+        r0: cython.double = x[REST] + p0 * (mk - m)
+        r1: cython.double = x[REST + 1] + p1 * (mk - m)
+        r2: cython.double = x[REST + 2] + p2 * (mk - m)
+        m = m + (p0 * r0 + p1 * r1 + p2 * r2) / self.est_info
+        if m < self.est_lo or m > self.est_hi:
+            m = self.est_lo if m < self.est_lo else self.est_hi
+            self.n[CLAMPED] += 1
+        x[PAYLOAD] = m
 
     @cython.cfunc
     def _store(self, k: cython.Py_ssize_t, v0: cython.double, v1: cython.double, v2: cython.double) -> cython.void:
         """The acceleration the nominal model gives for the volts v applied at tick k, and it plus A w* (twice)."""
         R: cython.Py_ssize_t = self.d + 1
         i: cython.Py_ssize_t = k % R
-        m: cython.Py_ssize_t = 24 * i
+        m: cython.Py_ssize_t = SLOT * i
         c: cython.double[:] = self.pc
         kt: cython.double = self.kt
         t0: cython.double = kt * (v0 - self.maps[m + 18])
@@ -689,7 +788,7 @@ class Loop:
         inp: cython.double[:] = self.obs_in
         j: cython.Py_ssize_t
         for j in range(3):
-            inp[j] = self.u_ring[3 * i + j] + c[9 + j] * self.maps[24 * i + 21 + j]
+            inp[j] = self.u_ring[3 * i + j] + c[9 + j] * self.maps[SLOT * i + 21 + j]
             inp[3 + j] = self.x[Y0 + j]
         observer_step(self.phi, self.gu, self.gy, self.xo, inp, self.work, 3, self.size)
 
@@ -715,6 +814,8 @@ class Loop:
         e2: cython.double = x[OMEGA_HAT + 2] - x[AHEAD + 2]
         for j in range(3):  # psi_rest = z1 + (A - diag a)(w_hat - w*)
             x[REST + j] = xo[j * N + 3] + c[12 + 3 * j] * e0 + c[13 + 3 * j] * e1 + c[14 + 3 * j] * e2
+        if self.est_on:
+            self._estimate(k)
         s: cython.double
         q: cython.Py_ssize_t
         if self.smith and d:  # the forward model at k + d, plus the estimate's error against it at k + 1
@@ -738,7 +839,7 @@ class Loop:
             for i in range(3):
                 x[PRED + i], x[PRED + 3 + i] = x[HAT + i], x[OMEGA_HAT + i]
         self._map(k + d)
-        m: cython.Py_ssize_t = 24 * ((k + d) % R)
+        m: cython.Py_ssize_t = SLOT * ((k + d) % R)
         Rw: cython.Py_ssize_t = SCRATCH  # the reference row of k + d: angle, rate, acceleration
         f0: cython.double = x[PRED + 3] - x[Rw + 3]
         f1: cython.double = x[PRED + 4] - x[Rw + 4]

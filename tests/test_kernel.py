@@ -182,8 +182,8 @@ from delta_hil.core.params import Config
 from delta_hil.core import compiled
 from controller.fast import tick
 assert not compiled.compiled and not tick.COMPILED
-law, overlay, out = sys.argv[1], json.loads(sys.argv[2]), sys.argv[3]
-run = simulate(Config().replace(controller={"law": law}), None, overlay)
+law, overlay, out, settings = sys.argv[1], json.loads(sys.argv[2]), sys.argv[3], json.loads(sys.argv[4])
+run = simulate(Config().replace(controller={"law": law}, **settings), None, overlay)
 rep = summarise(run)
 np.savez(out, dac=run.telemetry.data["dac_code"], theta=run.telemetry.data["theta_true"])
 print(json.dumps({"tracking": rep["tracking"], "voltage": rep["voltage"]}))
@@ -192,11 +192,14 @@ print(json.dumps({"tracking": rep["tracking"], "voltage": rep["voltage"]}))
 
 @pytest.mark.slow
 @pytest.mark.parametrize("overlay", [None, RIG], ids=["nominal", "plant-config"])
-@pytest.mark.parametrize("law", ["gpi-smith", "adrc", "pd", "gpi-predictor"])
-def test_the_15_s_experiment_gives_the_same_dac_codes_compiled_and_interpreted(built, law, overlay, tmp_path):
-    """The paper's whole experiment, every built-in law, with and without a rig that differs from the model: the
-    compiled kernels (rig and controller tick, this process) and their interpreted sources (DELTA_HIL_COMPILED=0,
-    another process) give the same DAC codes tick for tick, the same true motion and the same figures."""
+@pytest.mark.parametrize("law, settings", [("gpi-smith", {}), ("adrc", {}), ("pd", {}), ("gpi-predictor", {}),
+                                           ("gpi-predictor", {"predictor": {"estimate_payload": True}})],
+                         ids=["gpi-smith", "adrc", "pd", "gpi-predictor", "gpi-predictor-payload"])
+def test_the_15_s_experiment_gives_the_same_dac_codes_compiled_and_interpreted(built, law, settings, overlay, tmp_path):
+    """The paper's whole experiment, every built-in law (gpi-predictor also with its payload estimate), with and
+    without a rig that differs from the model: the compiled kernels (rig and controller tick, this process) and
+    their interpreted sources (DELTA_HIL_COMPILED=0, another process) give the same DAC codes tick for tick, the
+    same true motion and the same figures."""
     import json
 
     from controller.fast import tick
@@ -204,11 +207,11 @@ def test_the_15_s_experiment_gives_the_same_dac_codes_compiled_and_interpreted(b
 
     assert tick.COMPILED
     ran = subprocess.run(
-        [sys.executable, "-c", INTERPRETED_RUN, law, json.dumps(overlay), str(tmp_path / "run.npz")],
+        [sys.executable, "-c", INTERPRETED_RUN, law, json.dumps(overlay), str(tmp_path / "run.npz"), json.dumps(settings)],
         capture_output=True, text=True, timeout=600, env={**os.environ, compiled.ENV: "0"})
     assert ran.returncode == 0, ran.stderr
     other = np.load(tmp_path / "run.npz")
-    run = simulate(Config().replace(controller={"law": law}), None, overlay)
+    run = simulate(Config().replace(controller={"law": law}, **settings), None, overlay)
     assert run.telemetry.n == 15000
     assert str(run.status) == "completed"
     assert np.array_equal(run.telemetry.data["dac_code"], other["dac"])

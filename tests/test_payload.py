@@ -73,3 +73,54 @@ def test_a_bad_schedule_on_the_command_line_is_one_line(capsys):
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1
     assert "robot.payload_steps" in err[0]
+
+
+PREDICTOR = BASE.replace(controller={"law": "gpi-predictor"}, timing={"delay_s": 0.05})
+
+
+def _study(estimate: bool, overlay: dict | None = None):
+    """gpi-predictor at 50 ms over the 15 s experiment: its report and the Cartesian RMS over 10-15 s [mm]."""
+    from delta_hil.app.experiment import summarise
+
+    run = simulate(PREDICTOR.replace(predictor={"estimate_payload": estimate}), None, overlay)
+    rep = summarise(run)
+    e = np.linalg.norm(run.telemetry.data["p_true"] - run.telemetry.data["p_ref"], axis=1) * 1e3
+    return rep, float(np.sqrt(np.mean(e[10000:15000] ** 2)))
+
+
+@pytest.mark.slow
+def test_estimation_leaves_a_rig_that_matches_the_model_as_it_was():
+    """On the nominal rig the estimate stays within 5 % of the true payload (the nominal platform: 0 kg added),
+    the tracking within 10 % of the law without it, and no tick saturates."""
+    off, _ = _study(False)
+    on, _ = _study(True)
+    assert str(on["status"]) == "completed"
+    assert abs(on["estimates"]["payload_kg"]) <= 0.05 * BASE.robot.m_p
+    assert on["tracking"]["cartesian_rms_mm"] <= 1.1 * off["tracking"]["cartesian_rms_mm"]
+    assert on["voltage"]["saturated_fraction"] == 0.0
+    assert on["estimates"]["payload_clamped_ticks"] == 0
+    assert "estimates" not in off
+
+
+@pytest.mark.slow
+def test_a_pick_of_0_3_kg_is_learnt_and_tracked_again():
+    """+0.3 kg at 8 s: by the end the estimate is within 5 % of 0.3 kg and the tracking over 10-15 s is back
+    under 0.2 mm (the issue's target); without the estimate it is far above."""
+    step = {"robot": {"payload_steps": [[8.0, 0.3]]}}
+    _, rms_off = _study(False, step)
+    on, rms_on = _study(True, step)
+    assert on["estimates"]["payload_kg"] == pytest.approx(0.3, rel=0.05)
+    assert rms_on <= 0.2
+    assert rms_off > 2 * rms_on
+
+
+@pytest.mark.parametrize("settings, words", [
+    ({"payload_min_kg": 0.1}, "must bracket 0"),
+    ({"payload_max_kg": -0.1}, "must bracket 0"),
+    ({"estimate_payload": True, "input_map": "scalar"}, "needs input_map = matrix-reference"),
+    ({"payload_memory_s": 0.0}, "predictor.payload_memory_s"),
+])
+def test_bad_estimation_settings_are_refused_naming_them(settings, words):
+    with pytest.raises(ConfigError, match="predictor.") as bad:
+        BASE.replace(predictor=settings)
+    assert words in str(bad.value)

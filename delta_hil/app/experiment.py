@@ -92,6 +92,7 @@ def simulate(config: Config, duration_s: float | None = None,
     result.wall_s = time.perf_counter() - t0
     result.extra["loop_wall_s"] = time.perf_counter() - t_loop
     result.extra["b0"] = list(ctl.b0)
+    result.extra["estimates"] = ctl.law.estimates()
     result.extra["max_constraint_drift_m"] = plant.max_drift_m
     result.extra["window_s"] = figures_window(ctl.config, ticks * ctl.Ts)
     return result
@@ -228,6 +229,8 @@ def summarise(result: RunResult, mode: str = "in-process") -> dict[str, Any]:
         "non_finite_ticks": non_finite,
     }
     report["plant"] = {"max_constraint_drift_m": result.extra["max_constraint_drift_m"]}
+    if result.extra.get("estimates"):  # what the law estimated on line (gpi-predictor's payload)
+        report["estimates"] = result.extra["estimates"]
     report["config"] = cfg.to_dict()
     if result.plant_overlay:  # the plant is not the controller's nominal model: what differs, and the real delay
         plant_cfg = plant_config(cfg, result.plant_overlay)

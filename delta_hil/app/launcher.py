@@ -651,7 +651,7 @@ def _collect(cfg: Config, out: Path, duration: float, procs, tap: _Tap, bus_conf
     result = RunResult(cfg, rows, status=status, reason=reason, ended_at_s=None if status == RunStatus.COMPLETED else n * Ts, wall_s=wall,
                        plant_overlay=plant_overlay or None)
     result.extra.update(b0=ctl.b0 if ctl.b0 is not None else [math.nan] * 3, max_constraint_drift_m=plant.max_constraint_drift_m,
-                        window_s=figures_window(cfg, n * Ts))
+                        window_s=figures_window(cfg, n * Ts), estimates=ctl.estimates)
     report = summarise(result, mode=plant.mode or "unknown")
     unwritten(report, [d.rows_error for d in (plant, ctl) if d.rows_error])  # a row file hit a full disk
     report["bus"] = _bus_report(tap, bus_config, choice, log_path, plant, ctl, _read_json(out / "bus_wire.json"))

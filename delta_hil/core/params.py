@@ -338,6 +338,26 @@ class PredictorParams(_Section):
     model_order: int = _f(2, "1", doc="observer internal-model order p", span=(1, 8))
     omega_c: float = _f(8.0, "rad/s", doc="closed-loop natural frequency (k0 = omega_c^2)", span=(1e-3, 1e4))
     zeta_c: float = _f(1.0, "1", doc="closed-loop damping (k1 = 2 zeta_c omega_c)", span=(1e-3, 1000))
+    estimate_payload: bool = _f(False, "", "any", doc="estimate the payload on line (recursive least squares on the "
+                                "observer's psi_rest, with forgetting, held inside payload_min_kg..payload_max_kg) and "
+                                "feed it to the input map and feed-forward; needs input_map = matrix-reference")
+    payload_memory_s: float = _f(1.0, "s", doc="the estimate's memory: forgetting factor exp(-Ts / payload_memory_s)",
+                                 span=(1e-2, 1e4))
+    payload_start_s: float = _f(0.5, "s", "nonnegative", doc="the estimate starts this long after the delay's first "
+                                "samples (the start's transient: the FIFO's zero volts, the observer converging)",
+                                span=(0, 1e4))
+    payload_min_kg: float = _f(-0.1, "kg", "any", doc="the lowest payload the estimate may take, added to robot.m_p",
+                               span=(-100, 100))
+    payload_max_kg: float = _f(1.5, "kg", "any", doc="the highest payload the estimate may take, added to robot.m_p",
+                               span=(-100, 100))
+
+    def _validate(self) -> None:
+        if self.payload_min_kg > 0 or self.payload_max_kg < 0 or self.payload_min_kg >= self.payload_max_kg:
+            self._fail("payload_min_kg", f"and payload_max_kg must bracket 0 (the nominal payload), got "
+                                         f"{self.payload_min_kg:g} and {self.payload_max_kg:g}")
+        if self.estimate_payload and self.input_map != "matrix-reference":
+            self._fail("estimate_payload", f"needs input_map = matrix-reference (the estimate changes M along the "
+                                           f"reference), got input_map = {self.input_map}")
 
 
 @dataclass(frozen=True)

@@ -89,3 +89,4 @@ class ControllerResults(NodeResults):
     stale_feedback: int | None = None
     b0: list[float] | None = None
     law: str | None = None
+    estimates: dict[str, float] | None = None  # what the law estimated on line (ControlLaw.estimates)
