@@ -1,7 +1,7 @@
 """Median and p99 wall time of one controller tick for all three joints.
 
     python bench/controller_step.py [--controller gpi-smith|adrc|pd|gpi-predictor] [--delay-ms T] [--seconds S]
-                                    [--estimate-payload]
+                                    [--estimate-payload] [--estimate-friction]
 
 One tick = counter unwrapping, reference lookup, observer, predictor, law,
 rail limiting and DAC quantisation (one call of the compiled tick kernel, or its
@@ -33,9 +33,11 @@ def main() -> None:
     ap.add_argument("--seconds", type=float, default=15.0)
     ap.add_argument("--no-sim", action="store_true", help="only the tick, not the sim run after it")
     ap.add_argument("--estimate-payload", action="store_true", help="gpi-predictor: with on-line payload estimation")
+    ap.add_argument("--estimate-friction", action="store_true", help="gpi-predictor: and the friction scale")
     args = ap.parse_args()
     cfg = Config().replace(controller={"law": args.controller}, timing={"delay_s": args.delay_ms * 1e-3},
-                           predictor={"estimate_payload": args.estimate_payload})
+                           predictor={"estimate_payload": args.estimate_payload or args.estimate_friction,
+                                      "estimate_friction": args.estimate_friction})
     ctl, plant = Controller(cfg, args.seconds), Plant(cfg)
     n = int(args.seconds / cfg.timing.sample_time_s)
     times = np.empty(n)

@@ -102,7 +102,8 @@ class GPIPredictor(ControlLaw):
         # many ticks of a unit regressor) and the first tick: once the start's transient (the FIFO's zero volts, the
         # observer converging) is over
         estimate = (math.exp(-Ts / pp.payload_memory_s), pp.payload_min_kg, pp.payload_max_kg, PRIOR_TICKS,
-                    d + round(pp.payload_start_s / Ts)) if pp.estimate_payload else None
+                    d + round(pp.payload_start_s / Ts), pp.estimate_friction,
+                    pp.friction_scale_min - 1.0, pp.friction_scale_max - 1.0) if pp.estimate_payload else None
         self._constants = (np.concatenate([m.ravel() for m in (A, a, A_off, Phi, Gam, PS, K)]),
                            self.observer.kernel_arrays, pp.form == "smith" and d > 0, H, kt,
                            pp.omega_c**2, 2.0 * pp.zeta_c * pp.omega_c,
@@ -130,7 +131,8 @@ class GPIPredictor(ControlLaw):
             cols = [M.reshape(-1, 9), np.linalg.inv(M).reshape(-1, 9), off]
             if pp.estimate_payload:
                 M1, bias1 = heavy.bias_many(th, w, p)
-                cols += [(M1 - M).reshape(-1, 9), (bias1 - bias) if pp.feedforward else np.zeros_like(w)]
+                cols += [(M1 - M).reshape(-1, 9), (bias1 - bias) if pp.feedforward else np.zeros_like(w),
+                         friction_torque(dp, w, np) if pp.feedforward else np.zeros_like(w)]
             return np.hstack(cols)
         return columns
 
@@ -147,16 +149,20 @@ class GPIPredictor(ControlLaw):
         return float(self._loop.xs[tick.X_INDEX["payload"]])
 
     @property
-    def payload_clamped_ticks(self) -> int:
-        """Ticks the payload estimate was held at one of its bounds."""
-        return int(self._loop.ns[tick.N_INDEX["payload_clamped"]])
+    def clamped_ticks(self) -> int:
+        """Ticks an estimate (the payload, the friction scale) was held at one of its bounds."""
+        return int(self._loop.ns[tick.N_INDEX["estimate_clamped"]])
 
     def estimates(self) -> dict[str, float] | None:
-        """With ``estimate_payload``: the payload estimated beyond robot.m_p [kg] and the ticks it was held at a
-        bound (each one is reported: an estimate is never fed back beyond its bounds)."""
+        """With ``estimate_payload``: the payload estimated beyond robot.m_p [kg], with ``estimate_friction`` the
+        friction scale, and the ticks an estimate was held at a bound (each is reported: an estimate is never fed
+        back beyond its bounds)."""
         if not self.options.estimate_payload:
             return None
-        return {"payload_kg": round(self.payload, 6), "payload_clamped_ticks": self.payload_clamped_ticks}
+        out: dict[str, float] = {"payload_kg": round(self.payload, 6), "clamped_ticks": self.clamped_ticks}
+        if self.options.estimate_friction:
+            out["friction_scale"] = round(1.0 + float(self._loop.xs[tick.X_INDEX["friction"]]), 6)
+        return out
 
     @property
     def predicted(self) -> list[float]:

@@ -72,7 +72,8 @@ PRED = cython.declare(cython.Py_ssize_t, 58)  # gpi-predictor: the [theta, w] it
 START = cython.declare(cython.Py_ssize_t, 64)  # gpi-predictor: [theta_hat, w_hat, psi_rest] (9)
 ANCHOR = cython.declare(cython.Py_ssize_t, 73)  # where each joint last moved: its angle (3), then the volts then (3)
 PAYLOAD = cython.declare(cython.Py_ssize_t, 79)  # gpi-predictor: the estimated added payload [kg] (1)
-N_X = cython.declare(cython.Py_ssize_t, 80)
+FRICTION = cython.declare(cython.Py_ssize_t, 80)  # gpi-predictor: the estimated friction scale error (1)
+N_X = cython.declare(cython.Py_ssize_t, 81)
 # the integer state, by index into Loop.n: DAC codes, unwrapped counter totals, ticks done, the latched fault's
 # status, the joint a failed check names, the ticks each joint's command has been away from its anchor's volts
 CODES = cython.declare(cython.Py_ssize_t, 0)
@@ -81,20 +82,22 @@ TICK = cython.declare(cython.Py_ssize_t, 6)
 FAULT = cython.declare(cython.Py_ssize_t, 7)
 BAD_JOINT = cython.declare(cython.Py_ssize_t, 8)
 STILL = cython.declare(cython.Py_ssize_t, 9)
-CLAMPED = cython.declare(cython.Py_ssize_t, 12)  # gpi-predictor: ticks its payload estimate was held at a bound
+CLAMPED = cython.declare(cython.Py_ssize_t, 12)  # gpi-predictor: ticks an estimate of its was held at a bound
 N_N = cython.declare(cython.Py_ssize_t, 13)
 #: where each part of the state starts in Loop.xs (floats) and Loop.ns (integers)
 X_INDEX: dict[str, int] = {"theta_meas": THETA, "theta_prev": PREV, "y0": Y0, "theta_hat": HAT, "omega_hat": OMEGA_HAT,
                            "psi_now": PSI_NOW, "psi_pred": PSI_PRED, "v_cmd": V_CMD, "v_applied": V_APP,
                            "theta_f": TH_F, "omega_f": OM_F, "velocity": VEL, "bad": BAD, "predicted": PRED,
-                           "anchor": ANCHOR, "payload": PAYLOAD}
+                           "anchor": ANCHOR, "payload": PAYLOAD, "friction": FRICTION}
 N_INDEX: dict[str, int] = {"codes": CODES, "totals": TOTALS, "tick": TICK, "fault": FAULT, "bad_joint": BAD_JOINT,
-                           "still": STILL, "payload_clamped": CLAMPED}
-#: gpi-predictor's input-map slot of one tick: M (9), M^-1 (9), offset (3), w* (3), and with payload estimation
-#: dM/dm (9), d bias/dm (3) and the estimate it was made with (1)
-SLOT = cython.declare(cython.Py_ssize_t, 37)
-#: the reference columns gpi-predictor reads: M, M^-1, offset (21); with payload estimation dM/dm, d bias/dm (12)
-MAX_COLS = 33
+                           "still": STILL, "estimate_clamped": CLAMPED}
+#: gpi-predictor's input-map slot of one tick: M (9), M^-1 (9), offset (3), w* (3), and with the estimation
+#: dM/dm (9), d bias/dm (3), the payload estimate it was made with (1), the nominal friction torque (3) and the
+#: friction estimate it was made with (1)
+SLOT = cython.declare(cython.Py_ssize_t, 41)
+#: the reference columns gpi-predictor reads: M, M^-1, offset (21); with the estimation dM/dm, d bias/dm and the
+#: nominal friction torque (15)
+MAX_COLS = 36
 
 
 @cython.cfunc
@@ -227,9 +230,15 @@ class Loop:
     est_lambda: cython.double
     est_lo: cython.double
     est_hi: cython.double
-    est_info: cython.double
     est_info0: cython.double
     est_start: cython.Py_ssize_t  # the first tick it updates at
+    est_friction: cython.bint  # the friction scale too
+    est_flo: cython.double
+    est_fhi: cython.double
+    # the information matrix of (payload, friction scale): [[i_mm, i_mf], [i_mf, i_ff]]
+    i_mm: cython.double
+    i_mf: cython.double
+    i_ff: cython.double
     smith: cython.bint
     H: cython.Py_ssize_t
     kt: cython.double
@@ -630,12 +639,13 @@ class Loop:
         """gpi-predictor's constants: ``consts`` = A (9), a (3), A_off (9), Phi (36), Gamma (18), PS (54), K (18 H) by
         rows; its own observer's arrays; the Smith form or the re-anchored one; the horizon H = d - 1; kt [N m/V];
         its gains; ``m_const``: a constant input map (M, M^-1: 18 floats) or None (the reference columns');
-        ``estimate``: (forgetting factor per tick, lowest and highest added payload [kg], initial information
-        [(rad/s^2 per kg)^2], the first tick to update at) to estimate the payload on line (the reference columns
-        then carry dM/dm and d bias/dm), or None."""
+        ``estimate``: (forgetting factor per tick, lowest and highest added payload [kg], the prior's information,
+        the first tick to update at, whether to estimate the friction scale too, its lowest and highest error) to
+        estimate on line (the reference columns then carry dM/dm, d bias/dm and the nominal friction torque), or
+        None."""
         self.est_on = estimate is not None
-        if estimate is not None:
-            self.est_lambda, self.est_lo, self.est_hi, self.est_info0, self.est_start = estimate
+        (self.est_lambda, self.est_lo, self.est_hi, self.est_info0, self.est_start, self.est_friction, self.est_flo,
+         self.est_fhi) = estimate if estimate is not None else (1.0, 0.0, 0.0, 0.0, 0, False, 0.0, 0.0)
         self.pc = consts
         self.phi, self.gu, self.gy, self.xo, self.work, self.size = observer
         self.smith, self.H, self.kt, self.pk0, self.pk1 = smith, H, kt, k0, k1
@@ -664,8 +674,9 @@ class Loop:
         for i in range(3):
             self.x[PRED + i] = self.th0[i]
         self.x[PAYLOAD] = 0.0
+        self.x[FRICTION] = 0.0
         self.n[CLAMPED] = 0
-        self.est_info = self.est_info0
+        self.i_mm, self.i_mf, self.i_ff = self.est_info0, 0.0, self.est_info0
 
     @cython.ccall
     def predictor_prime(self, j: cython.Py_ssize_t, row: tuple, cols: object) -> cython.void:
@@ -687,14 +698,17 @@ class Loop:
         mp: cython.double[:] = self.maps
         c: cython.double[:] = self.cols
         m: cython.double = self.x[PAYLOAD]
+        f: cython.double = self.x[FRICTION]
         if self.est_on:
             for i in range(9):
                 mp[o + i] = c[i] + m * c[21 + i]
                 mp[o + 24 + i] = c[21 + i]
             for i in range(3):
-                mp[o + 18 + i] = c[18 + i] + m * c[30 + i] / self.kt
+                mp[o + 18 + i] = c[18 + i] + (m * c[30 + i] + f * c[33 + i]) / self.kt
                 mp[o + 33 + i] = c[30 + i]
+                mp[o + 37 + i] = c[33 + i]
             mp[o + 36] = m
+            mp[o + 40] = f
             _inverse3(mp, o, o + 9)
         else:
             for i in range(18):
@@ -706,10 +720,12 @@ class Loop:
 
     @cython.cfunc
     def _estimate(self, k: cython.Py_ssize_t) -> cython.void:
-        """The payload estimate after tick k's observer update. The model's acceleration error from a payload m
-        the map of tick k lacks is psi_rest = phi (m - m_k), phi = -M^-1 (dM/dm u + d bias/dm) with u tick k's
-        applied acceleration; so y = psi_rest + phi m_k = phi m, and m follows by recursive least squares with
-        forgetting, held inside its bounds (each tick held there is counted)."""
+        """The payload (and friction scale) estimate after tick k's observer update. A payload m and a friction scale
+        error f that the map of tick k (made with m_k, f_k) lacks give psi_rest = phi_m (m - m_k) + phi_f (f - f_k),
+        phi_m = -M^-1 (dM/dm u + d bias/dm) with u tick k's applied acceleration, phi_f = -M^-1 tau_fric(w*); so
+        y = psi_rest + phi_m m_k + phi_f f_k = phi_m m + phi_f f, solved by recursive least squares with forgetting
+        and a prior of 0 that forgetting never forgets (its information is added back each tick), each estimate held
+        inside its bounds (each tick one is held there is counted)."""
         if k < self.est_start:
             return
         o: cython.Py_ssize_t = SLOT * (k % (self.d + 1))
@@ -722,18 +738,37 @@ class Loop:
         p0: cython.double = -(mp[o + 9] * g0 + mp[o + 10] * g1 + mp[o + 11] * g2)
         p1: cython.double = -(mp[o + 12] * g0 + mp[o + 13] * g1 + mp[o + 14] * g2)
         p2: cython.double = -(mp[o + 15] * g0 + mp[o + 16] * g1 + mp[o + 17] * g2)
-        mk: cython.double = mp[o + 36]
+        q0: cython.double = 0.0
+        q1: cython.double = 0.0
+        q2: cython.double = 0.0
+        if self.est_friction:
+            q0 = -(mp[o + 9] * mp[o + 37] + mp[o + 10] * mp[o + 38] + mp[o + 11] * mp[o + 39])
+            q1 = -(mp[o + 12] * mp[o + 37] + mp[o + 13] * mp[o + 38] + mp[o + 14] * mp[o + 39])
+            q2 = -(mp[o + 15] * mp[o + 37] + mp[o + 16] * mp[o + 38] + mp[o + 17] * mp[o + 39])
         m: cython.double = x[PAYLOAD]
-        self.est_info = self.est_lambda * self.est_info + p0 * p0 + p1 * p1 + p2 * p2
-        # residual of y = psi_rest + phi m_k against phi m
-        r0: cython.double = x[REST] + p0 * (mk - m)
-        r1: cython.double = x[REST + 1] + p1 * (mk - m)
-        r2: cython.double = x[REST + 2] + p2 * (mk - m)
-        m = m + (p0 * r0 + p1 * r1 + p2 * r2) / self.est_info
-        if m < self.est_lo or m > self.est_hi:
-            m = self.est_lo if m < self.est_lo else self.est_hi
+        f: cython.double = x[FRICTION]
+        dm: cython.double = mp[o + 36] - m
+        df: cython.double = mp[o + 40] - f
+        lam: cython.double = self.est_lambda
+        prior: cython.double = (1.0 - lam) * self.est_info0
+        self.i_mm = lam * self.i_mm + p0 * p0 + p1 * p1 + p2 * p2 + prior
+        self.i_mf = lam * self.i_mf + p0 * q0 + p1 * q1 + p2 * q2
+        self.i_ff = lam * self.i_ff + q0 * q0 + q1 * q1 + q2 * q2 + prior
+        # the residual of y against phi_m m + phi_f f, its gradient, less the prior's pull towards 0
+        r0: cython.double = x[REST] + p0 * dm + q0 * df
+        r1: cython.double = x[REST + 1] + p1 * dm + q1 * df
+        r2: cython.double = x[REST + 2] + p2 * dm + q2 * df
+        b_m: cython.double = p0 * r0 + p1 * r1 + p2 * r2 - prior * m
+        b_f: cython.double = q0 * r0 + q1 * r1 + q2 * r2 - prior * f
+        det: cython.double = self.i_mm * self.i_ff - self.i_mf * self.i_mf
+        m = m + (self.i_ff * b_m - self.i_mf * b_f) / det
+        f = f + (self.i_mm * b_f - self.i_mf * b_m) / det
+        if m < self.est_lo or m > self.est_hi or f < self.est_flo or f > self.est_fhi:
+            m = min(max(m, self.est_lo), self.est_hi)
+            f = min(max(f, self.est_flo), self.est_fhi)
             self.n[CLAMPED] += 1
         x[PAYLOAD] = m
+        x[FRICTION] = f
 
     @cython.cfunc
     def _store(self, k: cython.Py_ssize_t, v0: cython.double, v1: cython.double, v2: cython.double) -> cython.void:

@@ -193,7 +193,7 @@ print(json.dumps({"tracking": rep["tracking"], "voltage": rep["voltage"]}))
 @pytest.mark.slow
 @pytest.mark.parametrize("overlay", [None, RIG], ids=["nominal", "plant-config"])
 @pytest.mark.parametrize("law, settings", [("gpi-smith", {}), ("adrc", {}), ("pd", {}), ("gpi-predictor", {}),
-                                           ("gpi-predictor", {"predictor": {"estimate_payload": True}})],
+                                           ("gpi-predictor", {"predictor": {"estimate_payload": True, "estimate_friction": True}})],
                          ids=["gpi-smith", "adrc", "pd", "gpi-predictor", "gpi-predictor-payload"])
 def test_the_15_s_experiment_gives_the_same_dac_codes_compiled_and_interpreted(built, law, settings, overlay, tmp_path):
     """The paper's whole experiment, every built-in law (gpi-predictor also with its payload estimate), with and

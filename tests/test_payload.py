@@ -76,13 +76,14 @@ def test_a_bad_schedule_on_the_command_line_is_one_line(capsys):
 
 
 PREDICTOR = BASE.replace(controller={"law": "gpi-predictor"}, timing={"delay_s": 0.05})
+BOTH = {"estimate_payload": True, "estimate_friction": True}
 
 
-def _study(estimate: bool, overlay: dict | None = None):
+def _study(settings: dict, overlay: dict | None = None):
     """gpi-predictor at 50 ms over the 15 s experiment: its report and the Cartesian RMS over 10-15 s [mm]."""
     from delta_hil.app.experiment import summarise
 
-    run = simulate(PREDICTOR.replace(predictor={"estimate_payload": estimate}), None, overlay)
+    run = simulate(PREDICTOR.replace(predictor=settings), None, overlay)
     rep = summarise(run)
     e = np.linalg.norm(run.telemetry.data["p_true"] - run.telemetry.data["p_ref"], axis=1) * 1e3
     return rep, float(np.sqrt(np.mean(e[10000:15000] ** 2)))
@@ -90,15 +91,16 @@ def _study(estimate: bool, overlay: dict | None = None):
 
 @pytest.mark.slow
 def test_estimation_leaves_a_rig_that_matches_the_model_as_it_was():
-    """On the nominal rig the estimate stays within 5 % of the true payload (the nominal platform: 0 kg added),
-    the tracking within 10 % of the law without it, and no tick saturates."""
-    off, _ = _study(False)
-    on, _ = _study(True)
+    """On the nominal rig the estimates stay within 5 % of the truth (0 kg added, friction x1), the tracking within
+    10 % of the law without them, and no tick saturates or holds an estimate at a bound."""
+    off, _ = _study({})
+    on, _ = _study(BOTH)
     assert str(on["status"]) == "completed"
     assert abs(on["estimates"]["payload_kg"]) <= 0.05 * BASE.robot.m_p
+    assert on["estimates"]["friction_scale"] == pytest.approx(1.0, rel=0.05)
     assert on["tracking"]["cartesian_rms_mm"] <= 1.1 * off["tracking"]["cartesian_rms_mm"]
     assert on["voltage"]["saturated_fraction"] == 0.0
-    assert on["estimates"]["payload_clamped_ticks"] == 0
+    assert on["estimates"]["clamped_ticks"] == 0
     assert "estimates" not in off
 
 
@@ -107,11 +109,25 @@ def test_a_pick_of_0_3_kg_is_learnt_and_tracked_again():
     """+0.3 kg at 8 s: by the end the estimate is within 5 % of 0.3 kg and the tracking over 10-15 s is back
     under 0.2 mm (the issue's target); without the estimate it is far above."""
     step = {"robot": {"payload_steps": [[8.0, 0.3]]}}
-    _, rms_off = _study(False, step)
-    on, rms_on = _study(True, step)
+    _, rms_off = _study({}, step)
+    on, rms_on = _study(BOTH, step)
     assert on["estimates"]["payload_kg"] == pytest.approx(0.3, rel=0.05)
     assert rms_on <= 0.2
     assert rms_off > 2 * rms_on
+
+
+@pytest.mark.slow
+def test_twice_the_friction_is_learnt_by_its_scale():
+    """A rig with twice the model's friction (Coulomb, Stribeck, viscous): the friction scale's estimate comes out
+    well above 1 (1.5 .. 2.5; the reference's velocity stands in for the joints' own, so it is biased low), and the
+    tracking is better than with the payload alone estimated by more than a third."""
+    d = BASE.drive
+    rig = {"drive": {"coulomb": 2 * d.coulomb, "stribeck_peak": 2 * d.stribeck_peak, "viscous": 2 * d.viscous}}
+    payload_only, _ = _study({"estimate_payload": True}, rig)
+    both, _ = _study(BOTH, rig)
+    assert 1.5 <= both["estimates"]["friction_scale"] <= 2.5
+    assert "friction_scale" not in payload_only["estimates"]
+    assert both["tracking"]["cartesian_rms_mm"] < 0.66 * payload_only["tracking"]["cartesian_rms_mm"]
 
 
 @pytest.mark.parametrize("settings, words", [
@@ -119,6 +135,8 @@ def test_a_pick_of_0_3_kg_is_learnt_and_tracked_again():
     ({"payload_max_kg": -0.1}, "must bracket 0"),
     ({"estimate_payload": True, "input_map": "scalar"}, "needs input_map = matrix-reference"),
     ({"payload_memory_s": 0.0}, "predictor.payload_memory_s"),
+    ({"friction_scale_min": 1.5}, "must bracket 1"),
+    ({"estimate_friction": True}, "needs estimate_payload = true"),
 ])
 def test_bad_estimation_settings_are_refused_naming_them(settings, words):
     with pytest.raises(ConfigError, match="predictor.") as bad:

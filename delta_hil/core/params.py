@@ -340,7 +340,8 @@ class PredictorParams(_Section):
     zeta_c: float = _f(1.0, "1", doc="closed-loop damping (k1 = 2 zeta_c omega_c)", span=(1e-3, 1000))
     estimate_payload: bool = _f(False, "", "any", doc="estimate the payload on line (recursive least squares on the "
                                 "observer's psi_rest, with forgetting, held inside payload_min_kg..payload_max_kg) and "
-                                "feed it to the input map and feed-forward; needs input_map = matrix-reference")
+                                "feed it to the input map and feed-forward; needs input_map = matrix-reference "
+                                "(docs/model.md, \"On-line payload estimation\")")
     payload_memory_s: float = _f(1.0, "s", doc="the estimate's memory: forgetting factor exp(-Ts / payload_memory_s)",
                                  span=(1e-2, 1e4))
     payload_start_s: float = _f(0.5, "s", "nonnegative", doc="the estimate starts this long after the delay's first "
@@ -351,10 +352,21 @@ class PredictorParams(_Section):
     payload_max_kg: float = _f(1.5, "kg", "any", doc="the highest payload the estimate may take, added to robot.m_p",
                                span=(-100, 100))
 
+    estimate_friction: bool = _f(False, "", "any", doc="with estimate_payload: also a scale on the nominal friction "
+                                 "torque, in the same least squares (needs feedforward)")
+    friction_scale_min: float = _f(0.2, "1", doc="the lowest friction scale the estimate may take", span=(0, 100))
+    friction_scale_max: float = _f(3.0, "1", doc="the highest friction scale the estimate may take", span=(0, 100))
+
     def _validate(self) -> None:
+        if not self.friction_scale_min <= 1.0 <= self.friction_scale_max or self.friction_scale_min == self.friction_scale_max:
+            self._fail("friction_scale_min", f"and friction_scale_max must bracket 1 (the nominal friction), got "
+                                             f"{self.friction_scale_min:g} and {self.friction_scale_max:g}")
         if self.payload_min_kg > 0 or self.payload_max_kg < 0 or self.payload_min_kg >= self.payload_max_kg:
             self._fail("payload_min_kg", f"and payload_max_kg must bracket 0 (the nominal payload), got "
                                          f"{self.payload_min_kg:g} and {self.payload_max_kg:g}")
+        if self.estimate_friction and not (self.estimate_payload and self.feedforward):
+            self._fail("estimate_friction", "needs estimate_payload = true and feedforward = true (the friction scale "
+                                            "is estimated with the payload, on the feed-forward's friction torque)")
         if self.estimate_payload and self.input_map != "matrix-reference":
             self._fail("estimate_payload", f"needs input_map = matrix-reference (the estimate changes M along the "
                                            f"reference), got input_map = {self.input_map}")
