@@ -40,10 +40,12 @@ def test_a_pick_at_one_second_changes_the_rig_from_that_sample_on():
 
 def test_lockstep_with_a_payload_on_the_plant_alone_equals_sim(tmp_path):
     """--plant-config carries the schedule to the plant node alone: lockstep over the loopback bus gives sim's DAC
-    codes tick for tick, and the report records the rig's schedule (the controller's model has none)."""
+    codes tick for tick with gpi-predictor estimating payload and friction, both reports carry the same estimates,
+    and the report records the rig's schedule (the controller's model has none)."""
     rig = tmp_path / "rig.toml"
     rig.write_text("[robot]\npayload_steps = [[0.5, 0.3], [1.2, -0.1]]\n")
-    args = ["--duration", "1.5", "--no-plots", "--plant-config", str(rig)]
+    args = ["--duration", "1.5", "--no-plots", "--plant-config", str(rig), "--controller", "gpi-predictor", "--delay-ms",
+            "50", "--set", "predictor.estimate_payload=true", "--set", "predictor.estimate_friction=true"]
     assert main(["sim", *args, "--out", str(tmp_path / "sim")]) == 0
     assert main(["run", *args, "--mode", "lockstep", "--bus", "loopback", "--out", str(tmp_path / "hil")]) == 0
     sim = np.genfromtxt(tmp_path / "sim" / "telemetry.csv", delimiter=",", names=True)
@@ -52,6 +54,9 @@ def test_lockstep_with_a_payload_on_the_plant_alone_equals_sim(tmp_path):
     report = json.loads((tmp_path / "hil" / "report.json").read_text())
     assert report["plant_config"]["config"]["robot"]["payload_steps"] == [[0.5, 0.3], [1.2, -0.1]]
     assert report["config"]["robot"]["payload_steps"] == []
+    sim_report = json.loads((tmp_path / "sim" / "report.json").read_text())
+    assert report["estimates"] == sim_report["estimates"]
+    assert report["estimates"]["payload_kg"] > 0.05  # it saw the pick
 
 
 @pytest.mark.parametrize("steps, words", [
