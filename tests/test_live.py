@@ -338,3 +338,44 @@ def test_the_rows_tail_is_the_nodes_rows_and_the_reports_attribution(tmp_path):
     assert np.allclose(np.array(got["lateness_us"]), plant["lateness_s"][pick, 0] * 1e6, equal_nan=True)
     assert got["by_cause"] == report["timing"]["misses_by_cause"]
     assert tail.since(got["seq"]).get("t") is None  # nothing new
+
+
+def test_ten_pages_and_a_closed_browser_change_nothing_for_the_run(browser, tmp_path):
+    """A lockstep run with --live while ten clients poll its page as fast as they can and a browser opens it and
+    closes: the run completes with sim's DAC codes tick for tick."""
+    import threading
+
+    import numpy as np
+
+    from delta_hil.core.telemetry import read_rows
+
+    out = tmp_path / "run"
+    args = ["--duration", "4", "--no-plots"]
+    assert main(["sim", *args, "--out", str(tmp_path / "sim")]) == 0
+    proc, url = _start(["run", *args, "--mode", "lockstep", "--live", "--out", str(out)], tmp_path)
+    base, token = url.split("/?token=")
+    done = threading.Event()
+
+    def poll() -> None:
+        while not done.is_set():
+            try:
+                urllib.request.urlopen(f"{base}/data?since=0&rows=0&token={token}", timeout=5).read()
+            except OSError:  # the page closes when the run is over
+                return
+
+    clients = [threading.Thread(target=poll, daemon=True) for _ in range(10)]
+    try:
+        for c in clients:
+            c.start()
+        page = browser.new_page()
+        page.goto(url)
+        page.wait_for_function("Number(document.getElementById('plots').dataset.points || 0) >= 5", timeout=60_000)
+        page.close()
+        rest = proc.communicate(timeout=120)[0]
+    finally:
+        done.set()
+        proc.kill()
+    assert proc.returncode == 0, rest
+    sim = np.genfromtxt(tmp_path / "sim" / "telemetry.csv", delimiter=",", names=True)
+    _, hil = read_rows(out / "controller.rows")
+    assert np.array_equal(hil["dac_code"], np.column_stack([sim[f"dac_code_{j}_code"] for j in (1, 2, 3)]))
