@@ -64,10 +64,11 @@ def test_the_live_page_shows_the_run_and_its_stop_ends_it_in_the_safe_state(brow
     """During a lockstep run the page's plots receive data and its banner says running; the stop ends the run
     aborted, with every file written, and the plant's last status says the amplifiers are off."""
     out = tmp_path / "run"
-    proc, url = _start(["run", "--mode", "lockstep", "--duration", "60", "--no-plots", "--live", "--out", str(out)], tmp_path)
+    # long enough that the stop, not the end, ends it, however slowly the page loads on a loaded machine
+    proc, url = _start(["run", "--mode", "lockstep", "--duration", "600", "--no-plots", "--live", "--out", str(out)], tmp_path)
     try:
         page = browser.new_page()
-        page.goto(url)
+        page.goto(url, timeout=90_000)  # a loaded machine: the page's 4.8 MB of plotly.js
         page.wait_for_function("Number(document.getElementById('plots').dataset.points || 0) >= 25", timeout=60_000)
         page.wait_for_function("Number(document.getElementById('plots').dataset.rowPoints || 0) >= 25", timeout=30_000)
         assert page.get_attribute("#banner", "data-state") == "running"
@@ -80,7 +81,7 @@ def test_the_live_page_shows_the_run_and_its_stop_ends_it_in_the_safe_state(brow
     report = json.loads((out / "report.json").read_text())
     assert report["status"] == "aborted"
     assert "stopped from the live page" in report["reason"]
-    assert report["duration_s"] < 60
+    assert report["duration_s"] < 600
     for name in ("telemetry.csv", "bus.blf", "plant.json", "controller.json"):
         assert (out / name).is_file(), name
     codec = Codec()
@@ -102,7 +103,7 @@ def test_view_shows_the_figures_of_the_report(browser, tmp_path):
     proc, url = _start(["view", str(run)], tmp_path)
     try:
         page = browser.new_page()
-        page.goto(url)
+        page.goto(url, timeout=90_000)  # a loaded machine: the page's 4.8 MB of plotly.js
         page.wait_for_function("Number(document.getElementById('plots').dataset.points || 0) > 0", timeout=30_000)
         shown = float(page.get_attribute("#figures", "data-cartesian-rms"))
         assert shown == pytest.approx(report["tracking"]["cartesian_rms_mm"])
@@ -199,7 +200,7 @@ def test_monitor_shows_a_bus_it_does_not_run_and_sends_nothing(browser, tmp_path
         proc, url = _start(["monitor", "-i", "udp_loopback", "-c", channel], tmp_path)
         try:
             page = browser.new_page()
-            page.goto(url)
+            page.goto(url, timeout=90_000)  # a loaded machine: the page's 4.8 MB of plotly.js
             page.wait_for_function("Number(document.getElementById('plots').dataset.points || 0) >= 25", timeout=60_000)
             page.wait_for_function("document.getElementById('trace').innerText.includes('Feedback1')", timeout=10_000)
             assert page.is_hidden("#stop")
@@ -308,7 +309,7 @@ def test_view_of_a_real_time_run_draws_its_timing_from_the_same_rows_as_the_repo
 
         assert len(timing["missed_t"]) == min(report["timing"]["missed_commands"], VIEW_POINTS)
         page = browser.new_page()
-        page.goto(url)
+        page.goto(url, timeout=90_000)  # a loaded machine: the page's 4.8 MB of plotly.js
         page.wait_for_function("Number(document.getElementById('plots').dataset.timingPoints || 0) > 0", timeout=30_000)
     finally:
         proc.kill()
@@ -350,7 +351,7 @@ def test_ten_pages_and_a_closed_browser_change_nothing_for_the_run(browser, tmp_
     from delta_hil.core.telemetry import read_rows
 
     out = tmp_path / "run"
-    args = ["--duration", "4", "--no-plots"]
+    args = ["--duration", "20", "--no-plots"]  # long enough for the browser to load the page on a loaded machine
     assert main(["sim", *args, "--out", str(tmp_path / "sim")]) == 0
     proc, url = _start(["run", *args, "--mode", "lockstep", "--live", "--out", str(out)], tmp_path)
     base, token = url.split("/?token=")
@@ -368,7 +369,7 @@ def test_ten_pages_and_a_closed_browser_change_nothing_for_the_run(browser, tmp_
         for c in clients:
             c.start()
         page = browser.new_page()
-        page.goto(url)
+        page.goto(url, timeout=90_000)  # a loaded machine: the page's 4.8 MB of plotly.js
         page.wait_for_function("Number(document.getElementById('plots').dataset.points || 0) >= 5", timeout=60_000)
         page.close()
         rest = proc.communicate(timeout=120)[0]

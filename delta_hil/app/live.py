@@ -311,21 +311,27 @@ class MonitorFeed(LiveFeed):
     def __init__(self, cfg: Config, codec: Codec, checker: PassiveChecker, bitrate: float = BITRATE) -> None:
         super().__init__(cfg, codec, bitrate)
         self.checker = checker
-        self.trace: deque[tuple[float, str, str]] = deque(maxlen=TRACE)
+        self.trace: deque[can.Message] = deque(maxlen=TRACE)  # decoded when a page asks, not per frame
 
     def on_message_received(self, msg: can.Message) -> None:
         super().on_message_received(msg)
         self.checker.feed(msg)
+        self.trace.append(msg)
+
+    def _decoded(self, msg: can.Message) -> list[Any]:
+        """One line of the trace: time, message, its signals (or the raw frame)."""
         if msg.is_error_frame:
-            self.trace.append((float(msg.timestamp), "error frame", msg.data.hex()))
-            return
-        got = self.codec.decode(msg)
+            return [float(msg.timestamp), "error frame", msg.data.hex()]
+        try:
+            got = self.codec.decode(msg)
+        except Exception:  # a damaged frame of a known ID
+            got = None
         what = ", ".join(f"{k}={v}" for k, v in got[1].items()) if got else f"0x{msg.arbitration_id:X} {msg.data.hex()}"
-        self.trace.append((float(msg.timestamp), got[0] if got else "not in the DBC", what))
+        return [float(msg.timestamp), got[0] if got else "not in the DBC", what]
 
     def snapshot(self, since: int, rows_since: int = 0) -> dict[str, Any]:
         got = super().snapshot(since, rows_since)
-        got["trace"] = [list(t) for t in list(self.trace)]
+        got["trace"] = [self._decoded(m) for m in list(self.trace)]
         got["warnings"] = {name: {"count": n, "last": self.checker.violations[name][-1]}
                            for name, n in dict(self.checker.violation_count).items() if n}
         return got
