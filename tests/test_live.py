@@ -47,6 +47,32 @@ def browser():
         b.close()
 
 
+class Page:
+    """A browser page on one of our URLs. ``wait(js)`` waits for a condition for as long as a loaded machine may
+    need (the page polls at 20 Hz; how soon it gets there is not what these tests are about) and, if it never comes,
+    fails with what the page itself reported: its JavaScript errors and failed polls."""
+
+    LIMIT_MS = 120_000
+
+    def __init__(self, browser, url: str) -> None:
+        self.page = browser.new_page()
+        self.errors: list[str] = []
+        self.page.on("pageerror", lambda exc: self.errors.append(f"page error: {exc}"))
+        self.page.on("console", lambda m: self.errors.append(m.text) if m.type == "error" else None)
+        self.page.goto(url, timeout=self.LIMIT_MS)  # the page's 4.8 MB of plotly.js
+
+    def wait(self, condition: str) -> None:
+        from playwright.sync_api import TimeoutError as PageTimeout
+
+        try:
+            self.page.wait_for_function(condition, timeout=self.LIMIT_MS)
+        except PageTimeout:
+            raise AssertionError(f"the page never got to {condition!r}; it reported: {self.errors[-10:]}") from None
+
+    def __getattr__(self, name: str):
+        return getattr(self.page, name)
+
+
 def _start(args: list[str], cwd: Path) -> tuple[subprocess.Popen, str]:
     """A delta-hil command that serves a page, and the page's URL from its output."""
     proc = subprocess.Popen([sys.executable, "-c", "import sys; from delta_hil.app.cli import main; sys.exit(main())", *args], cwd=cwd, stdout=subprocess.PIPE,
@@ -67,12 +93,12 @@ def test_the_live_page_shows_the_run_and_its_stop_ends_it_in_the_safe_state(brow
     # long enough that the stop, not the end, ends it, however slowly the page loads on a loaded machine
     proc, url = _start(["run", "--mode", "lockstep", "--duration", "600", "--no-plots", "--live", "--out", str(out)], tmp_path)
     try:
-        page = browser.new_page()
-        page.goto(url, timeout=90_000)  # a loaded machine: the page's 4.8 MB of plotly.js
-        page.wait_for_function("Number(document.getElementById('plots').dataset.points || 0) >= 25", timeout=60_000)
-        page.wait_for_function("Number(document.getElementById('plots').dataset.rowPoints || 0) >= 25", timeout=30_000)
+        page = Page(browser, url)
+        page.wait("Number(document.getElementById('plots').dataset.points || 0) >= 25")
+        page.wait("Number(document.getElementById('plots').dataset.rowPoints || 0) >= 25")
         assert page.get_attribute("#banner", "data-state") == "running"
         assert json.loads(page.get_attribute("#detail", "data-by-cause")).keys() == {"controller", "plant", "bus"}
+        assert page.get_attribute("body", "data-errors") is None, page.errors
         page.click("#stop")
         rest = proc.communicate(timeout=60)[0]
     finally:
@@ -102,14 +128,14 @@ def test_view_shows_the_figures_of_the_report(browser, tmp_path):
     report = json.loads((run / "report.json").read_text())
     proc, url = _start(["view", str(run)], tmp_path)
     try:
-        page = browser.new_page()
-        page.goto(url, timeout=90_000)  # a loaded machine: the page's 4.8 MB of plotly.js
-        page.wait_for_function("Number(document.getElementById('plots').dataset.points || 0) > 0", timeout=30_000)
+        page = Page(browser, url)
+        page.wait("Number(document.getElementById('plots').dataset.points || 0) > 0")
         shown = float(page.get_attribute("#figures", "data-cartesian-rms"))
         assert shown == pytest.approx(report["tracking"]["cartesian_rms_mm"])
         assert f"{report['tracking']['cartesian_rms_mm']:.3f} mm" in page.inner_text("#figures")
         assert page.get_attribute("#banner", "data-state") == "completed"
         assert page.is_hidden("#stop")  # a finished run has nothing to stop
+        assert page.get_attribute("body", "data-errors") is None, page.errors
     finally:
         proc.kill()
         proc.wait()
@@ -199,12 +225,12 @@ def test_monitor_shows_a_bus_it_does_not_run_and_sends_nothing(browser, tmp_path
         channel = next(m.group(1) for line in run.stdout if (m := re.search(r"udp_loopback (\S+:\d+)", line)))
         proc, url = _start(["monitor", "-i", "udp_loopback", "-c", channel], tmp_path)
         try:
-            page = browser.new_page()
-            page.goto(url, timeout=90_000)  # a loaded machine: the page's 4.8 MB of plotly.js
-            page.wait_for_function("Number(document.getElementById('plots').dataset.points || 0) >= 25", timeout=60_000)
-            page.wait_for_function("document.getElementById('trace').innerText.includes('Feedback1')", timeout=10_000)
+            page = Page(browser, url)
+            page.wait("Number(document.getElementById('plots').dataset.points || 0) >= 25")
+            page.wait("document.getElementById('trace').innerText.includes('Feedback1')")
             assert page.is_hidden("#stop")
             assert page.get_attribute("#banner", "data-state") == "running"
+            assert page.get_attribute("body", "data-errors") is None, page.errors  # every part of the page drew
         finally:
             proc.terminate()
             proc.wait(timeout=10)
@@ -290,6 +316,32 @@ def test_the_live_feed_follows_one_tick_in_twenty_across_the_tick_wrap():
     assert all(math.isfinite(e) for e in s["err_mm"])
 
 
+def test_the_monitors_trace_decodes_each_frame_by_the_dbc_in_every_snapshot():
+    """The trace shows the last frames decoded whatever their counters: the same frames asked for twice (a page
+    that polls faster than the bus moves) are decoded twice, not rejected as repeats; a frame whose CRC is wrong is
+    shown as such, one of an unknown ID or of a wrong length as raw bytes."""
+    from delta_hil.app.checker import PassiveChecker
+    from delta_hil.app.live import MonitorFeed
+    from delta_hil.core.params import Config
+
+    codec = Codec()
+    feed = MonitorFeed(Config(), codec, PassiveChecker(codec.db))
+    frames = list(_frames(range(10), lambda k: (k, 2 * k, 3 * k)))
+    bad = can.Message(arbitration_id=frames[-3].arbitration_id, data=bytes([frames[-3].data[0] ^ 0xFF]) + frames[-3].data[1:],
+                      is_extended_id=False, timestamp=0.011)
+    for f in [*frames, bad, can.Message(arbitration_id=0x7F0, data=b"\x01" * 8, is_extended_id=False, timestamp=0.012),
+              can.Message(arbitration_id=frames[0].arbitration_id, data=b"\x01\x02", is_extended_id=False, timestamp=0.013)]:
+        feed.on_message_received(f)
+    first, second = feed.snapshot(0)["trace"], feed.snapshot(0)["trace"]
+    assert first == second
+    names = [m for _, m, _ in first]
+    assert names[:30] == ["Feedback1", "Feedback2", "Command"] * 10
+    assert [v for _, m, v in first[:30] if m == "Feedback2"][-1].endswith("Count2=18, Count3=27")  # tick 9's counts
+    assert first[30][1] == "Feedback1" and first[30][2].endswith("(CRC wrong)")
+    assert first[31][1:] == ["not in the DBC", "0x7F0 " + "01" * 8]
+    assert first[32][1].startswith("Feedback1 (length 2")
+
+
 def test_view_of_a_real_time_run_draws_its_timing_from_the_same_rows_as_the_report(browser, tmp_path):
     """timing.png's content in ``view``: the plant's lateness and feedback to command over the run, whose largest
     values are the report's maxima (the same rows), and the missed commands; the browser plots them."""
@@ -308,9 +360,8 @@ def test_view_of_a_real_time_run_draws_its_timing_from_the_same_rows_as_the_repo
         from delta_hil.app.live import VIEW_POINTS
 
         assert len(timing["missed_t"]) == min(report["timing"]["missed_commands"], VIEW_POINTS)
-        page = browser.new_page()
-        page.goto(url, timeout=90_000)  # a loaded machine: the page's 4.8 MB of plotly.js
-        page.wait_for_function("Number(document.getElementById('plots').dataset.timingPoints || 0) > 0", timeout=30_000)
+        page = Page(browser, url)
+        page.wait("Number(document.getElementById('plots').dataset.timingPoints || 0) > 0")
     finally:
         proc.kill()
         proc.wait()
@@ -368,9 +419,8 @@ def test_ten_pages_and_a_closed_browser_change_nothing_for_the_run(browser, tmp_
     try:
         for c in clients:
             c.start()
-        page = browser.new_page()
-        page.goto(url, timeout=90_000)  # a loaded machine: the page's 4.8 MB of plotly.js
-        page.wait_for_function("Number(document.getElementById('plots').dataset.points || 0) >= 5", timeout=60_000)
+        page = Page(browser, url)
+        page.wait("Number(document.getElementById('plots').dataset.points || 0) >= 5")
         page.close()
         rest = proc.communicate(timeout=120)[0]
     finally:

@@ -40,6 +40,7 @@ from pathlib import Path
 from typing import Any, cast
 
 import can
+import cantools
 import numpy as np
 
 from delta_hil.core.buses import BITRATE
@@ -47,7 +48,7 @@ from delta_hil.core.daq import Encoder
 from delta_hil.core.errors import UsageError
 from delta_hil.core.kinematics import forward_kinematics, inverse_kinematics
 from delta_hil.core.params import Config
-from delta_hil.core.protocol import Codec, alive_counter, frame_bits_worst_case
+from delta_hil.core.protocol import Codec, alive_counter, frame_bits_worst_case, is_e2e, profile2_crc
 from delta_hil.core.telemetry import CONTROLLER_TIMING, PLANT_TIMING, RunRows, read_rows
 from delta_hil.core.ticks import unwrap_tick
 
@@ -319,15 +320,26 @@ class MonitorFeed(LiveFeed):
         self.trace.append(msg)
 
     def _decoded(self, msg: can.Message) -> list[Any]:
-        """One line of the trace: time, message, its signals (or the raw frame)."""
+        """One line of the trace: time, message, its signals (or the raw frame). Decoded by the DBC alone: the
+        trace shows every frame as it came, whatever its counter, and a frame may be shown by several snapshots
+        (the codec's E2E state would reject it the second time)."""
         if msg.is_error_frame:
             return [float(msg.timestamp), "error frame", msg.data.hex()]
+        name = self.ids.get(msg.arbitration_id)
+        raw = f"0x{msg.arbitration_id:X} {msg.data.hex()}"
+        if name is None or msg.is_extended_id:
+            return [float(msg.timestamp), "not in the DBC", raw]
+        message = self.codec.db.get_message_by_name(name)
+        data = bytes(msg.data)
+        if len(data) != message.length:
+            return [float(msg.timestamp), f"{name} (length {len(data)}, not {message.length})", raw]
         try:
-            got = self.codec.decode(msg)
-        except Exception:  # a damaged frame of a known ID
-            got = None
-        what = ", ".join(f"{k}={v}" for k, v in got[1].items()) if got else f"0x{msg.arbitration_id:X} {msg.data.hex()}"
-        return [float(msg.timestamp), got[0] if got else "not in the DBC", what]
+            what = ", ".join(f"{k}={v}" for k, v in message.decode(data, decode_choices=True).items())
+        except cantools.database.DecodeError as exc:  # a foreign frame of a known ID and length
+            return [float(msg.timestamp), f"{name} (cannot be decoded: {exc})", raw]
+        if is_e2e(message) and profile2_crc(data, message) != data[0]:
+            what += " (CRC wrong)"
+        return [float(msg.timestamp), name, what]
 
     def snapshot(self, since: int, rows_since: int = 0) -> dict[str, Any]:
         got = super().snapshot(since, rows_since)
