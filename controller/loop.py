@@ -194,6 +194,9 @@ class Controller:
     psi_pred = property(lambda self: self._vec("psi_pred"), doc="the psi_hat the law used [rad/s^2]")
     v_cmd = property(lambda self: self._vec("v_cmd"), doc="the law's volts, before the rails [V]")
     v_applied = property(lambda self: self._vec("v_applied"), doc="the volts the plant will apply (rails, DAC) [V]")
+    estimate = property(lambda self: self._vec("estimate"),
+                        doc="gpi-predictor's on-line estimates: payload beyond robot.m_p [kg], friction scale error, "
+                            "1.0 when this tick held one at a bound (NaN where none is made)")
     codes = property(lambda self: self.loop.codes(), doc="the last tick's DAC codes")
     observer_input = property(lambda self: tuple(self.loop.inputs),
                               doc="the shared observer's last input: the volts applied d ticks before, and y0")
@@ -287,4 +290,4 @@ class Controller:
         r = self.reference.row(k)
         return {"theta_ref": r[0], "p_ref": r[3], "dac_code": self.codes, "theta_meas": self.theta_meas,
                 "theta_hat": self.theta_hat, "omega_hat": self.omega_hat, "psi_now": self.psi_now,
-                "psi_pred": self.psi_pred, "v_cmd": self.v_cmd, "v_applied": self.v_applied}
+                "psi_pred": self.psi_pred, "v_cmd": self.v_cmd, "v_applied": self.v_applied, "estimate": self.estimate}

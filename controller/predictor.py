@@ -122,14 +122,15 @@ class GPIPredictor(ControlLaw):
         linear in the platform's mass; without feed-forward the bias's part is 0 too)."""
         dp, pp = config.drive, config.predictor
         dyn = DeltaDynamics(config.robot, rotor_inertia=dp.N**2 * dp.J_m)
-        heavy = DeltaDynamics(replace(config.robot, m_p=config.robot.m_p + 1.0), rotor_inertia=dp.N**2 * dp.J_m)
+        heavy = (DeltaDynamics(replace(config.robot, m_p=config.robot.m_p + 1.0), rotor_inertia=dp.N**2 * dp.J_m)
+                 if pp.estimate_payload else None)  # dM/dm and d bias/dm: the model with 1 kg more, less the model
         kt, emf = dp.eta * dp.N * dp.K1 / dp.Ra, dp.K2 * dp.N
 
         def columns(th: np.ndarray, w: np.ndarray, _a: np.ndarray, p: np.ndarray) -> np.ndarray:
             M, bias = dyn.bias_many(th, w, p)
             off = emf * w + (bias + friction_torque(dp, w, np)) / kt if pp.feedforward else np.zeros_like(w)
             cols = [M.reshape(-1, 9), np.linalg.inv(M).reshape(-1, 9), off]
-            if pp.estimate_payload:
+            if heavy is not None:
                 M1, bias1 = heavy.bias_many(th, w, p)
                 cols += [(M1 - M).reshape(-1, 9), (bias1 - bias) if pp.feedforward else np.zeros_like(w),
                          friction_torque(dp, w, np) if pp.feedforward else np.zeros_like(w)]
@@ -145,7 +146,7 @@ class GPIPredictor(ControlLaw):
 
     @property
     def payload(self) -> float:
-        """The payload the law estimates beyond robot.m_p [kg] (0 without ``estimate_payload``)."""
+        """The payload the law estimates beyond robot.m_p [kg] (NaN without ``estimate_payload``)."""
         return float(self._loop.xs[tick.X_INDEX["payload"]])
 
     @property

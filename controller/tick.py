@@ -73,7 +73,10 @@ START = cython.declare(cython.Py_ssize_t, 64)  # gpi-predictor: [theta_hat, w_ha
 ANCHOR = cython.declare(cython.Py_ssize_t, 73)  # where each joint last moved: its angle (3), then the volts then (3)
 PAYLOAD = cython.declare(cython.Py_ssize_t, 79)  # gpi-predictor: the estimated added payload [kg] (1)
 FRICTION = cython.declare(cython.Py_ssize_t, 80)  # gpi-predictor: the estimated friction scale error (1)
-N_X = cython.declare(cython.Py_ssize_t, 81)
+CLAMP_NOW = cython.declare(cython.Py_ssize_t, 81)  # gpi-predictor: 1.0 when this tick held an estimate at a bound
+N_X = cython.declare(cython.Py_ssize_t, 82)
+#: the estimate's telemetry (payload, friction scale error, held at a bound this tick) where no estimate is made
+NOT_ESTIMATED = cython.declare(cython.double, float("nan"))
 # the integer state, by index into Loop.n: DAC codes, unwrapped counter totals, ticks done, the latched fault's
 # status, the joint a failed check names, the ticks each joint's command has been away from its anchor's volts
 CODES = cython.declare(cython.Py_ssize_t, 0)
@@ -88,7 +91,8 @@ N_N = cython.declare(cython.Py_ssize_t, 13)
 X_INDEX: dict[str, int] = {"theta_meas": THETA, "theta_prev": PREV, "y0": Y0, "theta_hat": HAT, "omega_hat": OMEGA_HAT,
                            "psi_now": PSI_NOW, "psi_pred": PSI_PRED, "v_cmd": V_CMD, "v_applied": V_APP,
                            "theta_f": TH_F, "omega_f": OM_F, "velocity": VEL, "bad": BAD, "predicted": PRED,
-                           "anchor": ANCHOR, "payload": PAYLOAD, "friction": FRICTION}
+                           "anchor": ANCHOR, "payload": PAYLOAD, "friction": FRICTION,
+                           "estimate": PAYLOAD}  # the three floats from PAYLOAD: payload, friction, CLAMP_NOW
 N_INDEX: dict[str, int] = {"codes": CODES, "totals": TOTALS, "tick": TICK, "fault": FAULT, "bad_joint": BAD_JOINT,
                            "still": STILL, "estimate_clamped": CLAMPED}
 #: gpi-predictor's input-map slot of one tick: M (9), M^-1 (9), offset (3), w* (3), and with the estimation
@@ -284,6 +288,8 @@ class Loop:
         i: cython.Py_ssize_t
         for i in range(N_X):
             self.x[i] = 0.0
+        for i in range(3):
+            self.x[PAYLOAD + i] = NOT_ESTIMATED
         for i in range(N_N):
             self.n[i] = 0
         for i in range(3 * (self.d + 1)):
@@ -673,8 +679,10 @@ class Loop:
             self.x[PRED + i] = 0.0
         for i in range(3):
             self.x[PRED + i] = self.th0[i]
-        self.x[PAYLOAD] = 0.0
-        self.x[FRICTION] = 0.0
+        for i in range(3):
+            self.x[PAYLOAD + i] = 0.0 if self.est_on else NOT_ESTIMATED
+        if not self.est_friction:
+            self.x[FRICTION] = NOT_ESTIMATED
         self.n[CLAMPED] = 0
         self.i_mm, self.i_mf, self.i_ff = self.est_info0, 0.0, self.est_info0
 
@@ -698,7 +706,7 @@ class Loop:
         mp: cython.double[:] = self.maps
         c: cython.double[:] = self.cols
         m: cython.double = self.x[PAYLOAD]
-        f: cython.double = self.x[FRICTION]
+        f: cython.double = self.x[FRICTION] if self.est_friction else 0.0
         if self.est_on:
             for i in range(9):
                 mp[o + i] = c[i] + m * c[21 + i]
@@ -746,7 +754,7 @@ class Loop:
             q1 = -(mp[o + 12] * mp[o + 37] + mp[o + 13] * mp[o + 38] + mp[o + 14] * mp[o + 39])
             q2 = -(mp[o + 15] * mp[o + 37] + mp[o + 16] * mp[o + 38] + mp[o + 17] * mp[o + 39])
         m: cython.double = x[PAYLOAD]
-        f: cython.double = x[FRICTION]
+        f: cython.double = x[FRICTION] if self.est_friction else 0.0
         dm: cython.double = mp[o + 36] - m
         df: cython.double = mp[o + 40] - f
         lam: cython.double = self.est_lambda
@@ -767,8 +775,12 @@ class Loop:
             m = min(max(m, self.est_lo), self.est_hi)
             f = min(max(f, self.est_flo), self.est_fhi)
             self.n[CLAMPED] += 1
+            x[CLAMP_NOW] = 1.0
+        else:
+            x[CLAMP_NOW] = 0.0
         x[PAYLOAD] = m
-        x[FRICTION] = f
+        if self.est_friction:
+            x[FRICTION] = f
 
     @cython.cfunc
     def _store(self, k: cython.Py_ssize_t, v0: cython.double, v1: cython.double, v2: cython.double) -> cython.void:

@@ -255,7 +255,7 @@ def test_the_telemetry_is_also_parquet_with_the_same_table(tmp_path, monkeypatch
     table = pq.read_table(run / "telemetry.parquet")
     csv = np.loadtxt(run / "telemetry.csv", delimiter=",", skiprows=1)
     assert table.column_names == (run / "telemetry.csv").open().readline().strip().split(",")
-    assert np.array_equal(np.column_stack([c.to_numpy() for c in table.columns]), csv)
+    assert np.array_equal(np.column_stack([c.to_numpy() for c in table.columns]), csv, equal_nan=True)
     monkeypatch.setitem(sys.modules, "pyarrow", None)
     bare = tmp_path / "bare"
     assert main(["sim", "--duration", "0.5", "--no-plots", "--out", str(bare)]) == 0
@@ -385,8 +385,8 @@ def test_the_rows_tail_is_the_nodes_rows_and_the_reports_attribution(tmp_path):
     _, plant = read_rows(run / "plant.rows")
     pick = np.arange(0, min(len(ticks), len(plant["lateness_s"])), 20)
     assert got["t"] == pytest.approx(pick * 1e-3)
-    assert np.array_equal(np.array(got["psi_now"]), ctl["psi_now"][pick].T)
-    assert np.array_equal(np.array(got["v_applied"]), ctl["v_applied"][pick].T)
+    assert np.array_equal(np.array(got["psi_now"]), ctl["psi_now"][pick].T, equal_nan=True)
+    assert np.array_equal(np.array(got["v_applied"]), ctl["v_applied"][pick].T, equal_nan=True)
     assert np.allclose(np.array(got["lateness_us"]), plant["lateness_s"][pick, 0] * 1e6, equal_nan=True)
     assert got["by_cause"] == report["timing"]["misses_by_cause"]
     assert tail.since(got["seq"]).get("t") is None  # nothing new

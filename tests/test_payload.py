@@ -51,6 +51,9 @@ def test_lockstep_with_a_payload_on_the_plant_alone_equals_sim(tmp_path):
     sim = np.genfromtxt(tmp_path / "sim" / "telemetry.csv", delimiter=",", names=True)
     _, hil = read_rows(tmp_path / "hil" / "controller.rows")
     assert np.array_equal(hil["dac_code"], np.column_stack([sim[f"dac_code_{j}_code"] for j in (1, 2, 3)]))
+    # the node's telemetry carries the estimates as sim's does (to the CSV's 9 digits)
+    sim_est = np.column_stack([sim[n] for n in ("payload_hat_kg", "friction_scale_error_hat", "estimate_at_bound")])
+    assert np.allclose(hil["estimate"], sim_est, rtol=1e-8, atol=1e-12)
     report = json.loads((tmp_path / "hil" / "report.json").read_text())
     assert report["plant_config"]["config"]["robot"]["payload_steps"] == [[0.5, 0.3], [1.2, -0.1]]
     assert report["config"]["robot"]["payload_steps"] == []
@@ -85,21 +88,22 @@ BOTH = {"estimate_payload": True, "estimate_friction": True}
 
 
 def _study(settings: dict, overlay: dict | None = None):
-    """gpi-predictor at 50 ms over the 15 s experiment: its report and the Cartesian RMS over 10-15 s [mm]."""
+    """gpi-predictor at 50 ms over the 15 s experiment: its report, the Cartesian RMS over 10-15 s [mm] and the
+    telemetry's estimate columns (payload, friction scale error, held at a bound)."""
     from delta_hil.app.experiment import summarise
 
     run = simulate(PREDICTOR.replace(predictor=settings), None, overlay)
     rep = summarise(run)
     e = np.linalg.norm(run.telemetry.data["p_true"] - run.telemetry.data["p_ref"], axis=1) * 1e3
-    return rep, float(np.sqrt(np.mean(e[10000:15000] ** 2)))
+    return rep, float(np.sqrt(np.mean(e[10000:15000] ** 2))), run.telemetry["estimate"]
 
 
 @pytest.mark.slow
 def test_estimation_leaves_a_rig_that_matches_the_model_as_it_was():
     """On the nominal rig the estimates stay within 5 % of the truth (0 kg added, friction x1), the tracking within
     10 % of the law without them, and no tick saturates or holds an estimate at a bound."""
-    off, _ = _study({})
-    on, _ = _study(BOTH)
+    off, _, off_est = _study({})
+    on, _, _ = _study(BOTH)
     assert str(on["status"]) == "completed"
     assert abs(on["estimates"]["payload_kg"]) <= 0.05 * BASE.robot.m_p
     assert on["estimates"]["friction_scale"] == pytest.approx(1.0, rel=0.05)
@@ -107,6 +111,7 @@ def test_estimation_leaves_a_rig_that_matches_the_model_as_it_was():
     assert on["voltage"]["saturated_fraction"] == 0.0
     assert on["estimates"]["clamped_ticks"] == 0
     assert "estimates" not in off
+    assert np.isnan(off_est).all()  # no estimate made: none in the telemetry either
 
 
 @pytest.mark.slow
@@ -114,11 +119,19 @@ def test_a_pick_of_0_3_kg_is_learnt_and_tracked_again():
     """+0.3 kg at 8 s: by the end the estimate is within 5 % of 0.3 kg and the tracking over 10-15 s is back
     under 0.2 mm (the issue's target); without the estimate it is far above."""
     step = {"robot": {"payload_steps": [[8.0, 0.3]]}}
-    _, rms_off = _study({}, step)
-    on, rms_on = _study(BOTH, step)
+    _, rms_off, _ = _study({}, step)
+    on, rms_on, est = _study(BOTH, step)
     assert on["estimates"]["payload_kg"] == pytest.approx(0.3, rel=0.05)
     assert rms_on <= 0.2
     assert rms_off > 2 * rms_on
+    # the telemetry: its last row is the report's estimate; its per-tick flag counts what the kernel's counter
+    # counts, and every span it was held at a bound starts after the pick
+    assert est[-1, 0] == pytest.approx(on["estimates"]["payload_kg"], abs=1e-6)
+    assert 1.0 + est[-1, 1] == pytest.approx(on["estimates"]["friction_scale"], abs=1e-6)
+    held = on["estimates"]["at_bound"]
+    assert held["ticks"] == on["estimates"]["clamped_ticks"] == int((est[:, 2] == 1.0).sum()) > 0
+    assert all(8.0 < a < b <= 15.0 for a, b in held["first_spans_s"])
+    assert held["spans"] == len(held["first_spans_s"])
 
 
 @pytest.mark.slow
@@ -128,10 +141,11 @@ def test_twice_the_friction_is_learnt_by_its_scale():
     tracking is better than with the payload alone estimated by more than a third."""
     d = BASE.drive
     rig = {"drive": {"coulomb": 2 * d.coulomb, "stribeck_peak": 2 * d.stribeck_peak, "viscous": 2 * d.viscous}}
-    payload_only, _ = _study({"estimate_payload": True}, rig)
-    both, _ = _study(BOTH, rig)
+    payload_only, _, payload_est = _study({"estimate_payload": True}, rig)
+    both, _, _ = _study(BOTH, rig)
     assert 1.5 <= both["estimates"]["friction_scale"] <= 2.5
     assert "friction_scale" not in payload_only["estimates"]
+    assert np.isnan(payload_est[:, 1]).all() and np.isfinite(payload_est[:, 0]).all()
     assert both["tracking"]["cartesian_rms_mm"] < 0.66 * payload_only["tracking"]["cartesian_rms_mm"]
 
 

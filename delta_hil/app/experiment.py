@@ -123,7 +123,7 @@ def _sources() -> dict[str, tuple[int, str]]:
     """Where each telemetry group is in the compiled loop: (source, name of its index there)."""
     S = _closedloop.SOURCES
     loop = {g: (S["loop_x"], g) for g in ("theta_meas", "theta_hat", "omega_hat", "psi_now", "psi_pred", "v_cmd",
-                                           "v_applied")}
+                                           "v_applied", "estimate")}
     return {**loop, "dac_code": (S["loop_n"], "codes"), "theta_true": (S["rig_x"], "theta"), "p_true": (S["rig_x"], "p"),
             "theta_ref": (S["ref_theta"], ""), "p_ref": (S["ref_p"], "")}
 
@@ -195,7 +195,10 @@ def summarise(result: RunResult, mode: str = "in-process") -> dict[str, Any]:
         report["reason"] = result.reason
     n_err, je2, je_max, ce2, ce_max = 0, np.zeros(3), 0.0, 0.0, 0.0
     n_v, v_max, saturated, non_finite = 0, np.zeros(3), 0, 0
+    bounds = _AtBound(tel.Ts)
     for part in tel.chunks():
+        if "estimate" in part.data:
+            bounds.add(part.t, part["estimate"][:, 2])
         t = part.t
         # rows both sides recorded (a node killed mid-run leaves the rest of its columns empty)
         complete = np.all(np.isfinite(part["theta_true"]), axis=1) & np.all(np.isfinite(part["theta_ref"]), axis=1)
@@ -230,13 +233,57 @@ def summarise(result: RunResult, mode: str = "in-process") -> dict[str, Any]:
     }
     report["plant"] = {"max_constraint_drift_m": result.extra["max_constraint_drift_m"]}
     if result.extra.get("estimates"):  # what the law estimated on line (gpi-predictor's payload)
-        report["estimates"] = result.extra["estimates"]
+        report["estimates"] = {**result.extra["estimates"], "at_bound": bounds.summary()}
     report["config"] = cfg.to_dict()
     if result.plant_overlay:  # the plant is not the controller's nominal model: what differs, and the real delay
         plant_cfg = plant_config(cfg, result.plant_overlay)
         report["plant_config"] = {"overlay": result.plant_overlay, "config": plant_cfg.to_dict(),
                                   "delay_ms": plant_cfg.timing.delay_samples * plant_cfg.timing.sample_time_s * 1e3}
     return report
+
+
+class _AtBound:
+    """The spans of ticks in which the law held an on-line estimate at one of its bounds (the telemetry's
+    ``estimate_at_bound``), accumulated chunk by chunk: their count, the ticks and the first :data:`SPANS` spans."""
+
+    SPANS = 20
+
+    def __init__(self, Ts: float) -> None:
+        self.Ts = Ts
+        self.ticks, self.count = 0, 0
+        self.spans: list[list[float]] = []
+        self.open: float | None = None  # the start of a span still running at the end of the last chunk [s]
+        self.end = 0.0  # one tick past the last row seen [s]
+        self.seen = False  # whether the telemetry had the group (a sweep point's keeps only what its figures read)
+
+    def add(self, t: np.ndarray, flag: np.ndarray) -> None:
+        self.seen = True
+        held = flag == 1.0
+        self.ticks += int(held.sum())
+        edges = np.flatnonzero(np.diff(np.concatenate(([self.open is not None], held)).astype(np.int8)))
+        for i in edges:
+            if held[i]:
+                self.open = float(t[i])
+            else:
+                self._close(float(t[i]))
+        if len(t):
+            self.end = float(t[-1]) + self.Ts
+
+    def _close(self, end: float) -> None:
+        assert self.open is not None
+        self.count += 1
+        if len(self.spans) < self.SPANS:
+            self.spans.append([round(self.open, 6), round(end, 6)])
+        self.open = None
+
+    def summary(self) -> dict[str, Any] | None:
+        """ticks held, spans (their count; the first ones as [from, to) in s; a span open at the end ends there);
+        None without the telemetry's estimate group."""
+        if not self.seen:
+            return None
+        if self.open is not None:
+            self._close(self.end)
+        return {"ticks": self.ticks, "spans": self.count, "first_spans_s": self.spans}
 
 
 def unwritten(report: dict[str, Any], what: list[str]) -> None:

@@ -72,7 +72,7 @@ MAX_POINTS = 20_000
 
 
 def plot_run(source: TelemetrySource, out: Path, report: dict[str, Any]) -> list[Path]:
-    """Write fig4..fig8 PNGs into ``out``."""
+    """Write fig4..fig8 PNGs into ``out`` (and estimates.png when the law estimated on line)."""
     tel = source.decimated(MAX_POINTS)
     t = tel.t
     deg = np.degrees(1.0)
@@ -100,6 +100,9 @@ def plot_run(source: TelemetrySource, out: Path, report: dict[str, Any]) -> list
         files.append(_three(zoom.t, [(r"$\hat\psi(t)$", zoom["psi_now"]), (r"$\hat\psi(t+T)$", zoom["psi_pred"])],
                             [r"$\psi_1$", r"$\psi_2$", r"$\psi_3$"], "rad/s²",
                             f"Fig. 8: zoom on the disturbance prediction ({status})", out / "fig8_disturbance_zoom.png"))
+    est = tel.data.get("estimate")
+    if est is not None and np.isfinite(tel["estimate"][:, 0]).any():
+        files.append(_estimates(t, tel["estimate"], report, name, out / "estimates.png", events))
     fig, ax = plt.subplots(figsize=(6, 6))
     ax.plot(tel["p_ref"][:, 0] * 1e3, tel["p_ref"][:, 1] * 1e3, "--", lw=1, label="reference")
     ax.plot(tel["p_true"][:, 0] * 1e3, tel["p_true"][:, 1] * 1e3, "-", lw=1, label="robot")
@@ -114,6 +117,54 @@ def plot_run(source: TelemetrySource, out: Path, report: dict[str, Any]) -> list
     fig.savefig(files[-1], dpi=110)
     plt.close(fig)
     return files
+
+
+FRICTION = ("coulomb", "stribeck_peak", "viscous")
+
+
+def _truth(t: np.ndarray, report: dict[str, Any]) -> tuple[np.ndarray, float | None]:
+    """What the law estimates, on the rig of the report: the payload beyond the controller's robot.m_p at each t
+    [kg] (the rig's m_p and its payload steps) and the rig's friction over the controller's, or None when its
+    friction terms are not one common scale of the controller's."""
+    ctl = report["config"]
+    rig = (report.get("plant_config") or {}).get("config") or ctl
+    added = np.full(len(t), rig["robot"]["m_p"] - ctl["robot"]["m_p"])
+    for at, dm in rig["robot"].get("payload_steps") or ():
+        added[t >= at] += dm
+    ratios = {rig["drive"][k] / ctl["drive"][k] for k in FRICTION if ctl["drive"][k]}
+    scale = ratios.pop() if len(ratios) == 1 else None
+    return added, scale
+
+
+def _estimates(t, est, report, name, path, events) -> Path:
+    """gpi-predictor's on-line estimates against the rig's values, the spans in which one was held at a bound
+    shaded."""
+    added, scale = _truth(t, report)
+    friction = np.isfinite(est[:, 1]).any()
+    fig, axes = plt.subplots(2 if friction else 1, 1, sharex=True, figsize=(9, 5.5 if friction else 3.5), squeeze=False)
+    axes = axes[:, 0]
+    axes[0].plot(t, added, "--", lw=1.0, label="rig")
+    axes[0].plot(t, est[:, 0], "-", lw=1.0, label="estimate")
+    axes[0].set_ylabel("payload beyond m_p [kg]")
+    if friction:
+        if scale is not None:
+            axes[1].axhline(scale, ls="--", lw=1.0, color="C0", label="rig")
+        axes[1].plot(t, 1.0 + est[:, 1], "-", lw=1.0, color="C1", label="estimate")
+        axes[1].set_ylabel("friction scale [1]")
+    held = est[:, 2] == 1.0
+    for ax in axes:
+        ax.fill_between(t, 0, 1, where=held, transform=ax.get_xaxis_transform(), color="r", alpha=0.15, lw=0,
+                        label="held at a bound")
+        ax.grid(True, alpha=0.3)
+        for te, _ in events:
+            ax.axvline(te, color="r", ls=":", lw=1.2)
+        ax.legend(loc="lower right", fontsize=8)
+    axes[0].set_title(f"On-line estimates ({name})", fontsize=10)
+    axes[-1].set_xlabel("t [s]")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
 
 
 def _number(v: str) -> float | None:

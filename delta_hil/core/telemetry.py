@@ -23,7 +23,7 @@ import numpy as np
 
 from .rt import follow_main_thread
 
-__all__ = ["Telemetry", "TelemetrySource", "RowStream", "RunRows", "read_rows", "write_csv", "GROUPS",
+__all__ = ["Telemetry", "TelemetrySource", "RowStream", "RunRows", "read_rows", "row_layout", "write_csv", "GROUPS",
            "PLANT_GROUPS", "PLANT_TIMING", "CONTROLLER_TIMING", "CHUNK_TICKS"]
 
 # column groups of telemetry.csv: (name, unit, SI-to-unit factor, width)
@@ -40,7 +40,11 @@ GROUPS = [
     ("dac_code", "code", 1.0, 3),
     ("p_true", "mm", 1e3, 3),
     ("p_ref", "mm", 1e3, 3),
+    ("estimate", "", 1.0, 3),  # columns named in COLUMNS
 ]
+#: groups whose columns are not "<group>_<joint or axis>_<unit>": gpi-predictor's on-line estimates, NaN where the
+#: law makes none (the friction's also when only the payload is estimated)
+COLUMNS = {"estimate": ("payload_hat_kg", "friction_scale_error_hat", "estimate_at_bound")}
 #: the groups the rig knows (the controller knows the others)
 PLANT_GROUPS = ("theta_true", "p_true")
 #: per-tick timing the nodes stream beside their telemetry (wall clock ``time.time()`` [s]; see delta_hil.app.timing)
@@ -135,7 +139,7 @@ def header() -> list[str]:
     cols = ["t_s"]
     for name, unit, _, w in GROUPS:
         axes = "xyz" if name.startswith("p_") else "123"
-        cols += [f"{name}_{axes[j]}_{unit}" for j in range(w)]
+        cols += COLUMNS.get(name) or [f"{name}_{axes[j]}_{unit}" for j in range(w)]
     return cols
 
 
@@ -154,7 +158,9 @@ def _header_path(path: Path) -> Path:
     return path.with_name(path.name + ".json")
 
 
-def _layout(path: Path) -> tuple[list[tuple[str, int]], int]:
+def row_layout(path: Path) -> tuple[list[tuple[str, int]], int]:
+    """The (group, width) list of a :class:`RowStream` file and its floats per row (the tick first); OSError or
+    ValueError while the file's layout is not written yet."""
     groups = [(g, int(w)) for g, w in json.loads(_header_path(Path(path)).read_text())["groups"]]
     return groups, 1 + sum(w for _, w in groups)
 
@@ -162,7 +168,7 @@ def _layout(path: Path) -> tuple[list[tuple[str, int]], int]:
 def read_rows(path: Path, start: int = 0, count: int | None = None) -> tuple[np.ndarray, dict[str, np.ndarray]]:
     """(tick numbers, rows per group) of rows start .. start+count-1 of a :class:`RowStream` file (all by default);
     a torn last row is ignored."""
-    groups, cols = _layout(path)
+    groups, cols = row_layout(path)
     with open(path, "rb") as fh:
         fh.seek(start * cols * 8)
         flat = np.fromfile(fh, dtype="<f8", count=-1 if count is None else count * cols)
@@ -284,7 +290,7 @@ class RunRows:
         for path in paths:
             if not (Path(path).exists() and _header_path(Path(path)).exists()):
                 continue
-            groups, cols = _layout(path)
+            groups, cols = row_layout(path)
             rows = Path(path).stat().st_size // (8 * cols)
             first = read_rows(path, 0, 1)[0]
             if rows and first.size:

@@ -10,7 +10,7 @@ from typing import Any
 
 from ..timing import MISSED_TARGET, dominant_cause
 
-__all__ = ["timing_rows", "print_summary", "print_results"]
+__all__ = ["timing_rows", "estimates_line", "print_summary", "print_results"]
 
 
 def timing_rows(report: dict) -> list[tuple[str, str]]:
@@ -48,6 +48,23 @@ def timing_rows(report: dict) -> list[tuple[str, str]]:
     return rows
 
 
+def estimates_line(est: dict[str, Any]) -> str:
+    """What the law estimated on line at the end, and when an estimate was held at a bound."""
+    line = f"payload {est['payload_kg']:+.3f} kg beyond robot.m_p"
+    if "friction_scale" in est:
+        line += f", friction x{est['friction_scale']:.3f}"
+    held = est.get("at_bound")
+    if held and held["spans"]:
+        first = held["first_spans_s"][0]
+        line += (f"; held at a bound {held['ticks']} ticks in {held['spans']} span(s), the first "
+                 f"{first[0]:.3f} .. {first[1]:.3f} s")
+    elif est.get("clamped_ticks"):
+        line += f"; held at a bound {est['clamped_ticks']} ticks"
+    else:
+        line += "; never at a bound"
+    return line
+
+
 def print_summary(report: dict, files: list[Path]) -> None:
     """Short summary table of a run on stdout."""
     status = report["status"]
@@ -75,6 +92,8 @@ def print_summary(report: dict, files: list[Path]) -> None:
     v = report["voltage"]
     rows += [("|V| max", " / ".join(f"{x:.2f}" for x in v["max_abs_v"]) + f" V, saturated {100 * v['saturated_fraction']:.2f} % of ticks"
               + (f", {v['non_finite_ticks']} non-finite command(s)" if v.get("non_finite_ticks") else ""))]
+    if est := report.get("estimates"):
+        rows.append(("estimates", estimates_line(est)))
     rows += timing_rows(report)
     bus = report.get("bus") or {}
     if bus.get("not_in_log"):
