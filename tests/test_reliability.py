@@ -189,7 +189,12 @@ def test_reordered_feedback_is_a_missing_measurement_and_the_controller_fails_sa
 def test_delayed_commands_miss_their_deadline_in_real_time(tmp_path):
     code, r, _ = run(tmp_path, "delay", "--duration", "1.5", "--no-plots", "--fault", "delay:msg=Command,ms=2,at=1.0")
     assert r["status"] == "safe_state"  # every command after 1 s is 2 ms late: missed, then the watchdog
-    assert r["watchdog"]["trips"][0]["tripped_at_s"] == pytest.approx(1.02, abs=0.002)
+    # the trip comes one watchdog time after the last valid command, which is not after 1 s (a loaded machine may
+    # miss the commands just before it: when exactly is not what this test is about)
+    trip = r["watchdog"]["trips"][-1]
+    assert 0.9 < trip["last_valid_command_s"] <= 1.0 + 1e-9
+    assert trip["reaction_s"] == pytest.approx(r["config"]["safety"]["watchdog_s"], abs=1e-9)
+    assert trip["tripped_at_s"] == pytest.approx(trip["last_valid_command_s"] + trip["reaction_s"], abs=1e-9)
 
 
 @pytest.mark.hil

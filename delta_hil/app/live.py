@@ -49,7 +49,7 @@ from delta_hil.core.errors import UsageError
 from delta_hil.core.kinematics import forward_kinematics, inverse_kinematics
 from delta_hil.core.params import Config
 from delta_hil.core.protocol import Codec, alive_counter, frame_bits_worst_case, is_e2e, profile2_crc
-from delta_hil.core.telemetry import CONTROLLER_TIMING, PLANT_TIMING, RunRows, read_rows
+from delta_hil.core.telemetry import CONTROLLER_TIMING, PLANT_TIMING, RunRows, read_rows, row_layout
 from delta_hil.core.ticks import unwrap_tick
 
 from .checker import PassiveChecker
@@ -260,11 +260,11 @@ class RowsTail:
 
     def _extent(self, path: Path) -> tuple[int, int] | None:
         """(first tick, one past the last tick) of the rows on disk, or None before the file has its layout."""
-        header = path.with_name(path.name + ".json")
-        if not (path.exists() and header.exists()):
+        try:
+            cols = row_layout(path)[1]
+            rows = path.stat().st_size // (8 * cols)
+        except (OSError, ValueError):  # not written yet, or its layout half written
             return None
-        cols = 1 + sum(int(w) for _, w in json.loads(header.read_text())["groups"])
-        rows = path.stat().st_size // (8 * cols)
         if not rows:
             return None
         first = int(read_rows(path, 0, 1)[0][0])
@@ -334,7 +334,8 @@ class MonitorFeed(LiveFeed):
         if len(data) != message.length:
             return [float(msg.timestamp), f"{name} (length {len(data)}, not {message.length})", raw]
         try:
-            what = ", ".join(f"{k}={v}" for k, v in message.decode(data, decode_choices=True).items())
+            values = cast(dict[str, Any], message.decode(data, decode_choices=True))
+            what = ", ".join(f"{k}={v}" for k, v in values.items())
         except cantools.database.DecodeError as exc:  # a foreign frame of a known ID and length
             return [float(msg.timestamp), f"{name} (cannot be decoded: {exc})", raw]
         if is_e2e(message) and profile2_crc(data, message) != data[0]:
