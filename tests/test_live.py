@@ -362,9 +362,41 @@ def test_view_of_a_real_time_run_draws_its_timing_from_the_same_rows_as_the_repo
         assert len(timing["missed_t"]) == min(report["timing"]["missed_commands"], VIEW_POINTS)
         page = Page(browser, url)
         page.wait("Number(document.getElementById('plots').dataset.timingPoints || 0) > 0")
+        page.wait("Number(document.getElementById('plots').dataset.busPoints || 0) > 0")  # and its bus log
+        assert page.get_attribute("body", "data-errors") is None, page.errors
     finally:
         proc.kill()
         proc.wait()
+
+
+def test_the_view_plots_the_bus_log_per_message_in_simulated_time(tmp_path):
+    """``view``'s bus plot of a lockstep run: each message's frames per simulated second add up to the frames the
+    report counted; Feedback1 and Command come once a tick (their DBC cycle time) in every whole bucket, however
+    fast lockstep ran; an error frame and a frame not in the DBC, put into the log after tick 500's Feedback1, are
+    marked at 0.5 s."""
+    from delta_hil.app.live import read_run
+
+    run = tmp_path / "ls"
+    assert main(["run", "--mode", "lockstep", "--duration", "1", "--no-plots", "--out", str(run)]) == 0
+    report = json.loads((run / "report.json").read_text())
+    frames = list(can.BLFReader(str(run / "bus.blf")))
+    codec = Codec()
+    at = next(i for i, f in enumerate(frames) if (got := codec.decode(f)) and got[0] == "Feedback1" and got[1]["Tick"] == 500)
+    t = frames[at].timestamp
+    extra = [can.Message(timestamp=t, is_error_frame=True), can.Message(timestamp=t, arbitration_id=0x7F0, data=b"\x00" * 8)]
+    with can.BLFWriter(str(run / "bus.blf")) as w:
+        for f in frames[:at + 1] + extra + frames[at + 1:]:
+            w.on_message_received(f)
+    data = read_run(run)
+    assert data["timing"] is None  # lockstep: no timing curves, as no timing.png
+    bus = data["bus"]
+    width = bus["bucket_ticks"] * 1e-3
+    assert {m: round(sum(r) * width) for m, r in bus["rates"].items()} == report["bus"]["frames"]
+    for name in ("Feedback1", "Command"):
+        cycle_s = codec.db.get_message_by_name(name).cycle_time * 1e-3
+        assert bus["rates"][name][:-1] == pytest.approx([1 / cycle_s] * (len(bus["t"]) - 1))
+    assert bus["error_t"] == [pytest.approx(0.5)] and bus["foreign_t"] == [pytest.approx(0.5)]
+    assert bus["frames"] == sum(report["bus"]["frames"].values()) + 2
 
 
 def test_the_rows_tail_is_the_nodes_rows_and_the_reports_attribution(tmp_path):

@@ -66,6 +66,10 @@ SAMPLE_RATE_HZ = 50
 KEPT = 30000
 #: points per signal the view sends of a finished run (decimated evenly; zooming shows them)
 VIEW_POINTS = 6000
+#: the view's bus plot: frames of a log read at most (five minutes of this protocol at 1 kHz) and its buckets'
+#: least width in ticks
+VIEW_BUS_FRAMES = 1_000_000
+BUS_BUCKET_TICKS = 100
 #: the frames the monitor's trace shows
 TRACE = 40
 #: ticks of the nodes' row files read at once
@@ -488,13 +492,65 @@ def read_run(folder: Path) -> dict[str, Any]:
     if series.get("p_ref") and series.get("p_true"):
         series["err_mm"] = np.linalg.norm(np.array(series["p_true"]) - np.array(series["p_ref"]), axis=0).tolist()
     timing = _timing_curves(folder, report)
-    return {"seq": len(rows), "series": series, "timing": timing, "report": report,
-            "state": {"word": str(report.get("status", ""))}}
+    bus, note = _bus_curves(folder, report)
+    state = {"word": str(report.get("status", ""))}
+    if note:
+        state["note"] = note
+    return {"seq": len(rows), "series": series, "timing": timing, "bus": bus, "report": report, "state": state}
+
+
+def _bus_curves(folder: Path, report: dict[str, Any]) -> tuple[dict[str, Any] | None, str]:
+    """The run's bus log on the page: each message's frames per simulated second, in buckets of at least
+    :data:`BUS_BUCKET_TICKS` ticks (a frame counts in the tick of the Feedback1 before it, so a lockstep run reads
+    as a real-time one), and when an error frame or a frame not in the DBC came. Reads the first
+    :data:`VIEW_BUS_FRAMES` frames at most. (None, why) without a log or when it cannot be read."""
+    name = (report.get("bus") or {}).get("log")
+    if not name or not (folder / name).is_file():
+        return None, ""
+    Ts = float(report.get("config", {}).get("timing", {}).get("sample_time_s", 1e-3))
+    bucket = max(BUS_BUCKET_TICKS, math.ceil(int(report.get("ticks") or 0) / VIEW_POINTS))
+    db = Codec().db
+    ids = {m.frame_id: m.name for m in db.messages}
+    fb = db.get_message_by_name("Feedback1")
+    bits = fb.get_signal_by_name("Tick").length
+    counts: dict[str, Counter] = {n: Counter() for n in ids.values()}
+    errors: list[int] = []
+    foreign: list[int] = []
+    tick, last, read = 0, None, 0
+    try:
+        with can.LogReader(folder / name) as reader:
+            for msg in reader:
+                if read == VIEW_BUS_FRAMES:
+                    break
+                read += 1
+                if msg.is_error_frame:
+                    errors.append(tick)
+                    continue
+                got = None if msg.is_extended_id else ids.get(msg.arbitration_id)
+                if got is None:
+                    foreign.append(tick)
+                    continue
+                if got == "Feedback1" and len(msg.data) == fb.length:
+                    raw = int(cast(dict[str, Any], fb.decode(bytes(msg.data)))["Tick"])
+                    last = raw if last is None else unwrap_tick(raw, last, bits)
+                    tick = last
+                counts[got][tick // bucket] += 1
+    except Exception as exc:  # a damaged log, or one whose format needs an extra: the page says so, the rest stands
+        return None, f"the bus log {name} cannot be read: {exc}"
+    n = 1 + max([k for c in counts.values() for k in c] + [0])
+    per_s = 1.0 / (bucket * Ts)
+    note = f"the bus plot shows the first {read} frames of {name}" if read == VIEW_BUS_FRAMES else ""
+    return {"t": (np.arange(n) * bucket * Ts).tolist(), "bucket_ticks": bucket, "frames": read,
+            "rates": {m: [c[i] * per_s for i in range(n)] for m, c in counts.items() if c},
+            "error_t": [k * Ts for k in errors[:VIEW_POINTS]], "foreign_t": [k * Ts for k in foreign[:VIEW_POINTS]]}, note
 
 
 def _timing_curves(folder: Path, report: dict[str, Any]) -> dict[str, Any] | None:
     """timing.png's content for the page: the plant's wake-up lateness and feedback to command over the run (the
-    largest of each bucket of ticks) and the ticks whose command was missed; None without the plant's rows."""
+    largest of each bucket of ticks) and the ticks whose command was missed; None without the plant's rows or for a
+    run that was not in real time (lockstep's plant waits for each command: its wall-clock lateness means nothing)."""
+    if report.get("mode") != "realtime":
+        return None
     Ts = float(report.get("config", {}).get("timing", {}).get("sample_time_s", 1e-3))
     rows = RunRows([folder / "plant.rows"], Ts, int(report.get("ticks") or 0))
     if "lateness_s" not in rows.groups or not rows.n:
@@ -515,7 +571,8 @@ def run_view(folder: Path, sock: socket.socket, data: dict[str, Any]) -> None:
     """``delta-hil view RUN_DIR``: serve the page on a finished run's data (:func:`read_run`) until Ctrl-C."""
     page = LivePage(sock, f"delta-hil view {folder}", lambda since, _rows: data if since == 0 else
                     {"seq": data["seq"], "series": {}, "state": data["state"]},
-                    {"mode": "view", "rails": _rails(data["report"]), "timing": data["timing"] is not None})
+                    {"mode": "view", "rails": _rails(data["report"]), "timing": data["timing"] is not None,
+                     "bus": sorted(data["bus"]["rates"]) if data["bus"] else None})
     print(f"view of {folder}: {page.url}  (Ctrl-C to stop)", flush=True)
     page.serve_until_interrupted()
 
