@@ -373,6 +373,7 @@ class LivePage:
         self.url = f"http://{'[' + host + ']' if ':' in host else host}:{port}/?token={self.token}"
         self._server: Any = None
         self._thread: threading.Thread | None = None
+        self.last_poll = -math.inf  # when a page last asked for data (time.monotonic())
 
     def _app(self) -> Any:
         from plotly.offline import get_plotlyjs
@@ -406,6 +407,7 @@ class LivePage:
                 rows = int(request.query_params.get("rows", "0"))
             except ValueError:
                 return Response("since and rows must be whole numbers\n", status_code=400, media_type="text/plain")
+            self.last_poll = time.monotonic()
             return JSONResponse(_finite(self.source(max(0, since), max(0, rows))))
 
         async def stop(request: Request) -> Response:
@@ -437,10 +439,12 @@ class LivePage:
             self.close()
 
     def close(self, linger_s: float = 0.0) -> None:
-        """Stop serving, after ``linger_s`` (so that an open page sees the run's last state)."""
+        """Stop serving, after ``linger_s`` if a page asked for data within the last ``linger_s`` (so that an open
+        page sees the run's last state; with none open it stops at once)."""
         if self._server is None:
             return
-        time.sleep(linger_s)
+        if time.monotonic() - self.last_poll < linger_s:
+            time.sleep(linger_s)
         self._server.should_exit = True
         if self._thread is not None:
             self._thread.join(timeout=5.0)
