@@ -78,27 +78,31 @@ def _logger(path: Path, dbc: str | None) -> can.Listener:
 
 class _Tap(can.Listener):
     """Counts frames per message and follows the plant's simulated time, missed commands and watchdog and the
-    controller's mode from their status frames (runs in the recorder thread)."""
+    controller's mode from their status frames (runs in the recorder thread). The bus load is measured over the
+    run itself: the frames from the first Feedback1 on, over their receive timestamps' span (the start-up's
+    handshake, however long a loaded machine makes it, carries a few status frames and would dilute it)."""
 
     def __init__(self, codec: Codec) -> None:
         self.codec = codec
         self.ids = {m.frame_id: m.name for m in codec.db.messages}
         self.status_id = codec.db.get_message_by_name("PlantStatus").frame_id
+        self.feedback_id = codec.db.get_message_by_name("Feedback1").frame_id
         self.controller_id = codec.db.get_message_by_name("ControllerStatus").frame_id
         self.missed, self.watchdog, self.controller = 0, "", ""
         self.frames: Counter = Counter()
-        self.bits = 0
+        self.bits = 0  # from the first Feedback1 on
         self.sim_time = 0.0
-        self.first: float | None = None
-        self.last: float | None = None
+        self.first: float | None = None  # the first Feedback1's receive timestamp [s]
+        self.last: float | None = None  # the last frame's
 
     def on_message_received(self, msg: can.Message) -> None:
-        now = time.perf_counter()
-        self.first = self.first or now
-        self.last = now
         name = self.ids.get(msg.arbitration_id, "unknown") if not msg.is_error_frame else "error_frame"
         self.frames[name] += 1
-        self.bits += frame_bits_worst_case(len(msg.data), msg.is_extended_id)
+        if self.first is None and msg.arbitration_id == self.feedback_id and not msg.is_error_frame:
+            self.first = msg.timestamp
+        if self.first is not None:
+            self.bits += frame_bits_worst_case(len(msg.data), msg.is_extended_id)
+            self.last = msg.timestamp
         if msg.arbitration_id in (self.status_id, self.controller_id) and len(msg.data) == 8:
             try:
                 values = cast(dict[str, Any], self.codec.db.decode_message(msg.arbitration_id, bytes(msg.data)))
@@ -719,14 +723,15 @@ def _bus_report(tap: _Tap, bus_config: dict[str, Any], choice: str, log_path: Pa
                 ctl: ControllerResults, wire: dict[str, Any]) -> dict[str, Any]:
     """report.json's ``bus``: the recorder's counts and load, what each node rejected and its interface reported,
     the frames the log lacks; with the emulated wire (``wire``: its bus_wire.json), the wire's own figures."""
-    seconds = (tap.last - tap.first) if tap.first and tap.last else 0.0
+    seconds = (tap.last - tap.first) if tap.first is not None and tap.last is not None else 0.0
     load_bitrate = int(bus_config.get("bitrate") or BITRATE)
     bus = {
         "interface": bus_config.get("interface"), "channel": str(bus_config.get("channel")), "choice": choice,
         "frames": dict(tap.frames), "log": log_path.name,
         "e2e_errors": sum(int(side.rejected.get(r, 0)) for side in (plant, ctl) for r in ("crc", "counter")),
         "rejected": {"plant": plant.rejected, "controller": ctl.rejected},
-        # at the bus's bitrate (the DBC's 1 Mbit/s when the interface was given none)
+        # at the bus's bitrate (the DBC's 1 Mbit/s when the interface was given none), over the run from its first
+        # Feedback1
         "load_pct": round(100.0 * tap.bits / (seconds * load_bitrate), 2) if seconds > 0 else None,
         "load_bitrate": load_bitrate,
         "not_in_log": _not_in_log(tap.frames, plant, ctl),
