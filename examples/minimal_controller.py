@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import argparse
 import math
+import sys
 import time
 from pathlib import Path
 
@@ -110,6 +111,7 @@ def main() -> int:
         if first is None:
             state["mode"], state["fault"] = "fault", "feedback_missing"
             status()
+            print(f"no feedback from the plant within {args.start_timeout:g} s", file=sys.stderr)
             return 1
         state["mode"] = "running"
         return run(bus, proto, state, status, first[0], plant_modes)
@@ -150,6 +152,9 @@ def run(bus: can.BusABC, proto: Protocol, state: dict, status, fb1: dict, plant_
             for _ in range(3):
                 status()
                 time.sleep(0.01)
+            if not done:
+                print(f"the plant ended {plant_modes[v['Mode']]} at t = {float(v['SimTime']):.3f} s; this controller "
+                      f"was {state['mode']} ({state['fault']})", file=sys.stderr)
             return 0 if done else 1
         if name == "Feedback1":
             pending = v

@@ -537,3 +537,23 @@ def test_plant_status_says_when_the_amplifiers_are_on_and_each_fault_flag_by_nam
     assert (all(str(v["Amplifiers"]) == "disabled" and str(v["FaultWatchdog"]) == "set"
                          and str(v["FaultCommandMissed"]) == "set" for v in after))
     assert all(str(v["FaultConflict"]) == "clear" for v in status)
+
+
+def test_a_signal_whose_exception_was_lost_is_raised_where_the_program_looks():
+    """A handler's KeyboardInterrupt raised inside C code that clears errors never reaches Python (on a loaded
+    machine a Ctrl-C during the import once let a whole run complete): the handlers record the signal, and
+    check_interrupted raises what it asked for; once an interrupt is handled, nothing is raised again."""
+    from delta_hil.app import entry
+
+    with pytest.raises(KeyboardInterrupt):
+        entry.interrupt(signal.SIGINT, None)  # delivered: raised at once, and recorded
+    entry.handled()
+    entry.check_interrupted()  # handled: nothing more
+    entry._received.append(signal.SIGINT)  # as the handler records a signal whose exception C code then lost
+    with pytest.raises(KeyboardInterrupt) as got:
+        entry.check_interrupted()
+    assert not isinstance(got.value, entry.Terminated)
+    entry._received.append(signal.SIGTERM)
+    with pytest.raises(entry.Terminated):
+        entry.check_interrupted()
+    entry.check_interrupted()  # raised once, then forgotten

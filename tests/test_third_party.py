@@ -35,14 +35,18 @@ def _example(channel: str, log: Path) -> subprocess.Popen:
 def test_the_reference_controller_holds_the_rig_and_its_log_passes_the_checker(tmp_path, mode, port):
     """Against the plant emulator: the run completes, the arms end where they started (a PID hold), and the
     recorded bus log passes `delta-hil check` (timing not judged: a loaded test machine is not the node's fault;
-    bench/third_party.py measures it beside our own controller)."""
+    bench/third_party.py measures it beside our own controller). In real time the plant's watchdog is 0.5 s, not
+    20 ms: a loaded machine's stall of 20 ms would trip it, and what trips it is not what this test is about."""
     channel = f"239.255.74.1:{port}"
+    config = tmp_path / "plant.toml"
+    config.write_text("[safety]\nwatchdog_s = 0.5\n")
     recorder = can.Bus(interface="udp_loopback", channel=channel)
     logger = can.Logger(str(tmp_path / "bus.blf"))
     notifier = can.Notifier(recorder, [logger])
     try:
         plant = subprocess.Popen([sys.executable, "-m", "plant_emulator", "-i", "udp_loopback", "-c", channel, "--mode", mode,
-                                  "--duration", "3", "--out", str(tmp_path / "plant")],
+                                  "--duration", "3", "--out", str(tmp_path / "plant"),
+                                  *(["--config", str(config)] if mode == "realtime" else [])],
                                  stdout=open(tmp_path / "plant.log", "w"), stderr=subprocess.STDOUT)
         controller = _example(channel, tmp_path / "controller.log")
         assert controller.wait(timeout=120) == 0, (tmp_path / "controller.log").read_text()

@@ -18,7 +18,7 @@ from delta_hil.core.errors import DEBUG_ENV, InputError, OneLineParser, one_line
 from delta_hil.core.protocol import load_database
 
 from . import commands
-from .entry import Terminated
+from .entry import Terminated, handled
 from .runfolder import WriteError
 
 __all__ = ["main", "build_parser"]
@@ -70,9 +70,11 @@ def main(argv: Sequence[str] | None = None) -> int:
     except InputError as exc:  # bad input or environment, one line; anything else is a bug and keeps its traceback
         return one_line("delta-hil", exc, 2)
     except Terminated:
+        handled()
         print("delta-hil: terminated (SIGTERM)", file=sys.stderr)
         return 143
     except KeyboardInterrupt:
+        handled()
         print("delta-hil: interrupted", file=sys.stderr)
         return 130
     except BrokenPipeError:  # stdout's reader went away (``| head``): the run's files are written, nothing to say

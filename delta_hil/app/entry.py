@@ -1,6 +1,11 @@
 """The ``delta-hil`` command's first step: Ctrl-C or SIGTERM while the application is still being imported (about
 0.7 s) exits 130 or 143 with one line, as it does once the command runs, not with a traceback or a folder left half
-made. SIGTERM is raised as :class:`Terminated`, a KeyboardInterrupt, so every clean-up Ctrl-C gets runs for it too."""
+made. SIGTERM is raised as :class:`Terminated`, a KeyboardInterrupt, so every clean-up Ctrl-C gets runs for it too.
+
+A handler's exception can be lost: raised inside C code that clears the errors it meets (a library's import), it
+never reaches Python, and on a loaded machine a Ctrl-C in the import's 0.7 s once let a whole run complete. So the
+handlers also record the signal, and :func:`check_interrupted` raises what a recorded signal asked for where the
+program looks (after the import; the launcher's supervision loop); :func:`handled` forgets it once caught."""
 from __future__ import annotations
 
 import os
@@ -9,23 +14,50 @@ import sys
 from collections.abc import Sequence
 from typing import Any, NoReturn
 
-__all__ = ["main", "Terminated", "terminate"]
+__all__ = ["main", "Terminated", "terminate", "interrupt", "check_interrupted", "handled"]
 
 
 class Terminated(KeyboardInterrupt):
     """SIGTERM to delta-hil: handled where Ctrl-C is (the exit status is 143, not 130)."""
 
 
-def terminate(_signum: int, _frame: Any) -> NoReturn:
-    """The SIGTERM handler: raise :class:`Terminated` where the program is."""
+#: the signals received and not yet handled (SIGINT, SIGTERM)
+_received: list[int] = []
+
+
+def terminate(signum: int, _frame: Any) -> NoReturn:
+    """The SIGTERM handler: raise :class:`Terminated` where the program is (recorded)."""
+    _received.append(signum)
     raise Terminated()
+
+
+def interrupt(signum: int, _frame: Any) -> NoReturn:
+    """The command's SIGINT handler: raise KeyboardInterrupt where the program is (recorded)."""
+    _received.append(signum)
+    raise KeyboardInterrupt()
+
+
+def check_interrupted() -> None:
+    """Raise the Terminated or KeyboardInterrupt that a recorded signal asked for and that never arrived."""
+    if _received:
+        sigterm = signal.SIGTERM in _received
+        _received.clear()
+        raise Terminated() if sigterm else KeyboardInterrupt()
+
+
+def handled() -> None:
+    """The interrupt was caught: forget the signals behind it."""
+    _received.clear()
 
 
 def main(argv: Sequence[str] | None = None) -> int:
     """Import the command line and run it (see :func:`delta_hil.app.cli.main`)."""
     signal.signal(signal.SIGTERM, terminate)
+    signal.signal(signal.SIGINT, interrupt)
     try:
         from .cli import main as run
+
+        check_interrupted()  # a signal whose exception an import lost
     except KeyboardInterrupt as exc:
         terminated = isinstance(exc, Terminated)
         print("delta-hil: terminated (SIGTERM)" if terminated else "delta-hil: interrupted", file=sys.stderr, flush=True)

@@ -49,7 +49,7 @@ from delta_hil.core.rt import LAUNCHER_PID_ENV
 from delta_hil.core.run import RunSpec, RunStatus
 from delta_hil.core.telemetry import CONTROLLER_TIMING, PLANT_TIMING, RunRows
 
-from .entry import Terminated, terminate
+from .entry import Terminated, check_interrupted, handled, terminate
 from .experiment import RunResult, figures_window, summarise, unwritten, write_run
 from .runfolder import RunFolder
 from .timing import MISSED_TARGET, Attribution, plot_timing
@@ -433,8 +433,10 @@ def _run_nodes(cfg: Config, spec: RunSpec, faults: list[FaultSpec], setup: _Setu
                              page.feed.stop_requested if page is not None else None)
     except Terminated:
         aborted, stopped_by = "terminated (SIGTERM)", signal.SIGTERM
+        handled()
     except KeyboardInterrupt:
         aborted, stopped_by = "interrupted (Ctrl-C)", signal.SIGINT
+        handled()
     finally:
         signal.signal(signal.SIGTERM, previous)
         for node in third_nodes:
@@ -565,6 +567,7 @@ def _supervise(procs: dict[str, subprocess.Popen], tap: _Tap, duration: float, T
                     return f"plant exited with status {codes['plant']}"
             progress.update(tap)
             time.sleep(0.05)
+            check_interrupted()  # a Ctrl-C or SIGTERM whose exception C code lost
     finally:
         progress.close()
 
