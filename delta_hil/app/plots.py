@@ -100,8 +100,7 @@ def plot_run(source: TelemetrySource, out: Path, report: dict[str, Any]) -> list
         files.append(_three(zoom.t, [(r"$\hat\psi(t)$", zoom["psi_now"]), (r"$\hat\psi(t+T)$", zoom["psi_pred"])],
                             [r"$\psi_1$", r"$\psi_2$", r"$\psi_3$"], "rad/s²",
                             f"Fig. 8: zoom on the disturbance prediction ({status})", out / "fig8_disturbance_zoom.png"))
-    est = tel.data.get("estimate")
-    if est is not None and np.isfinite(tel["estimate"][:, 0]).any():
+    if "estimate" in tel.data and np.isfinite(tel["estimate"][:, 0]).any():
         files.append(_estimates(t, tel["estimate"], report, name, out / "estimates.png", events))
     fig, ax = plt.subplots(figsize=(6, 6))
     ax.plot(tel["p_ref"][:, 0] * 1e3, tel["p_ref"][:, 1] * 1e3, "--", lw=1, label="reference")
