@@ -478,6 +478,43 @@ def test_a_sync_packet_is_answered_after_the_records_the_bus_had_for_the_client(
         sock.close()
 
 
+def test_a_senders_confirmation_alone_waits_for_its_next_frame_and_an_echoing_sender_gets_it_at_once(bus_name):
+    """A send to a client that sleeps in select wakes it: the bus holds a sender's confirmations up to
+    CONFIRM_HOLD_S for the next record it waits for. So a confirmation comes in the packet of the peer's answer,
+    or alone no sooner than CONFIRM_HOLD_S after its frame was sent (a loaded machine only makes it later); a
+    sender that echoes its own frames (receive_own_messages) gets its confirmation without waiting."""
+    import time as clock
+
+    from delta_hil.core.hub import CONFIRM_HOLD_S, RECORD
+    sock, echo = _greeted(bus_name), None
+    peer = can.Bus(interface="emulated", channel=bus_name, node="peer")
+    try:
+        for _ in range(5):
+            sent = clock.time()
+            sock.send(_transmit(0.0, 0x123, sent=sent))
+            assert peer.recv(2.0).arbitration_id == 0x123
+            peer.send(_frame(0x321), timeout=1.0)
+            kinds = []
+            while b"R" not in kinds:
+                packet = sock.recv(8192)
+                got = [packet[at:at + 1] for at in range(0, len(packet), RECORD)]
+                assert b"C" not in got or b"R" in got or clock.time() - sent >= CONFIRM_HOLD_S, got
+                kinds += got
+            assert kinds.count(b"C") == 1  # the frame's confirmation, with or before the answer
+        echo = _raw(bus_name)
+        echo.send(b'H{"node": "echo", "receive_own_messages": true}')
+        assert echo.recv(8192)[:1] == b"W"
+        t0 = clock.time()
+        echo.send(_transmit(0.0, 0x124, sent=t0))
+        assert echo.recv(8192)[:1] == b"C"  # its own frame at once: nobody answers it
+        assert peer.recv(2.0).arbitration_id == 0x124
+    finally:
+        peer.shutdown()
+        sock.close()
+        if echo is not None:
+            echo.close()
+
+
 def test_frames_the_wire_cannot_carry_are_refused_and_counted_and_the_client_stays(tmp_path):
     name = f"test-refuse-{os.getpid()}"
     report = tmp_path / "bus.json"

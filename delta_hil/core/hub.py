@@ -83,6 +83,11 @@ VIRTUAL_AHEAD_S = 10.0
 DEAF_DROP_S = 1.0
 #: the bus's answer to a client's ``F``, a packet of its own after the records it had for the client
 SYNC = b"F"
+#: a client's confirmations alone (no frame, state or refusal for it) wait this long for its next such record, which
+#: they then join: a send to a client that sleeps in select wakes it, and one that only waits for its peer's answer
+#: would wake for nothing twice a tick. A client whose queue looks full asks with an ``F``; one that echoes its own
+#: frames (receive_own_messages) gets them at once [wall s]
+CONFIRM_HOLD_S = 0.02
 
 
 def address(channel: str) -> bytes:
@@ -115,6 +120,7 @@ class Client:
     dropped = cython.declare(str, visibility="public")
     urgent = cython.declare(cython.bint, visibility="public")
     sync: cython.bint
+    echo: cython.bint
 
     def __init__(self, sock: socket.socket) -> None:
         self.sock, self.fd, self.name, self.clock, self.berr = sock, sock.fileno(), "", 0.0, False
@@ -126,6 +132,7 @@ class Client:
         self.dropped = ""  # why the bus closed this connection
         self.urgent = False  # out holds a record the client waits for (a frame, a state, a refusal), not confirmations only
         self.sync = False  # it sent an F: it gets one back after this pass's records
+        self.echo = False  # it receives its own frames (receive_own_messages): its confirmations are urgent
 
 
 @cython.cclass
@@ -289,6 +296,7 @@ class BusServer:
             unique = f"{name}-{n}"
         c.name, c.berr = unique, hello.get("berr_reporting", False)
         c.batch_s = hello.get("rx_batch_ms", 0) * 1e-3
+        c.echo = hello.get("receive_own_messages", False)
         self.by_name[c.name] = c
         self.wire.attach(c.name, hello.get("listen_only", False))
         try:
@@ -360,17 +368,20 @@ class BusServer:
         Records a client waits for (frames, states, refusals) go first, to the clients whose records are only
         confirmations after them (so a receiver may act on a frame before its sender has heard it was sent: a
         client whose queue looks full asks, with an ``F`` that comes back after the pass's records). A client that
-        reads in batches (``rx_batch_ms``) gets its records when they are that old or fill a packet.
+        reads in batches (``rx_batch_ms``) gets its records when they are that old or fill a packet, and a client's
+        confirmations alone wait up to CONFIRM_HOLD_S for a record it waits for.
         Returns how long the bus may sleep before held records are due [s]."""
         now: cython.double = time.time()
         wait: cython.double = math.inf
+        hold: cython.double
         c: Client
         due: list = []
         for c in self.clients.values():
             if not c.out and not c.sync:
                 continue
-            if now - c.held_since < c.batch_s and len(c.out) < BATCH and not c.sync:
-                wait = min(wait, c.held_since + c.batch_s - now)
+            hold = c.batch_s if c.urgent else max(c.batch_s, CONFIRM_HOLD_S)
+            if now - c.held_since < hold and len(c.out) < BATCH and not c.sync:
+                wait = min(wait, c.held_since + hold - now)
             elif c.urgent:
                 due.insert(0, c)
             else:
@@ -440,7 +451,7 @@ class BusServer:
                 c = self.by_name.get(f.node)
                 if c is not None:
                     self._put(c, record(b"C", t, f.can_id, (EXT if f.extended else 0) | (RTR if f.remote else 0),
-                                        f.dlc, f.data), False)
+                                        f.dlc, f.data), c.echo)
                     if self.virtual:
                         c.clock = max(c.clock, t)
             elif e.kind == "error":
