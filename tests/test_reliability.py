@@ -88,6 +88,8 @@ def test_a_fresh_command_stream_does_not_re_enable_only_an_explicit_enable_does(
                      "--fault", "stall:node=controller,at=1.0,ms=100")
     t.join(timeout=5)
     trip = r["watchdog"]["trips"][0]
+    # a trip before the injected stall (a host that stalled the loop 20 ms) leaves the plant off: another scenario
+    assert trip["last_valid_command_s"] >= 1.0 - 0.02, f"a trip before the injected stall at 1.0 s: {trip}"
     assert trip["tripped_at_s"] == pytest.approx(trip["last_valid_command_s"] + 0.02, abs=1e-9)
     assert "enable" in seen
     assert trip["reenabled_at_s"] >= seen["enable"] - 0.02  # not before the explicit enable,

@@ -77,8 +77,8 @@ def plot_run(source: TelemetrySource, out: Path, report: dict[str, Any]) -> list
     t = tel.t
     deg = np.degrees(1.0)
     status = report.get("status", "completed")
-    name = (f"{report['controller']}{' +preview' if report.get('preview') else ''}, b0 {report.get('b0')}, "
-            f"T = {report['delay_ms']:g} ms; {status}")
+    b0 = f", b0 {report['b0']}" if report.get("b0") is not None else ""  # gpi-predictor has none
+    name = f"{report['controller']}{' +preview' if report.get('preview') else ''}{b0}, T = {report['delay_ms']:g} ms; {status}"
     events = run_events(report)
     p_err = (tel["p_true"] - tel["p_ref"]) * 1e3
     th_err = (tel["theta_true"] - tel["theta_ref"]) * deg
