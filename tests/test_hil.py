@@ -19,6 +19,10 @@ from delta_hil.core.telemetry import read_rows
 from delta_hil.core.params import load_config
 from delta_hil.core.protocol import DBC_PATH, load_database
 
+# a real-time run whose subject is not the watchdog: the plant's 20 ms watchdog (and the controller's backlog limit,
+# which follows it) would trip on a loaded machine's 20 ms stall and end the run in its safe state; 0.5 s does not
+TOLERANT = ("--set", "safety.watchdog_s=0.5")
+
 GROUP_HEX = "014AFFEF"  # 239.255.74.1 as /proc/net/igmp prints it
 
 
@@ -201,7 +205,7 @@ def test_candump_log_decodes_with_the_cantools_command(tmp_path):
 @pytest.mark.slow
 def test_a_short_real_time_run_has_plausible_timing(tmp_path):
     out = tmp_path / "rt"
-    assert main(["run", "--duration", "2", "--out", str(out), "--no-plots"]) == 0
+    assert main(["run", "--duration", "2", "--out", str(out), "--no-plots", *TOLERANT]) == 0
     r = json.loads((out / "report.json").read_text())
     t = r["timing"]
     assert r["mode"] == "realtime"
@@ -331,7 +335,7 @@ def test_the_measured_bus_load_is_at_the_bitrate_the_bus_was_given(tmp_path):
     from delta_hil.core.protocol import frame_bits_worst_case, load_database
 
     out = tmp_path / "half"
-    assert main(["run", "--bus", "loopback", "-b", "500000", "--duration", "2", "--out", str(out), "--no-plots"]) == 0
+    assert main(["run", "--bus", "loopback", "-b", "500000", "--duration", "2", "--out", str(out), "--no-plots", *TOLERANT]) == 0
     bus = json.loads((out / "report.json").read_text())["bus"]
     feedback = load_database().get_message_by_name("Feedback1").frame_id
     frames = list(can.BLFReader(str(out / "bus.blf")))
