@@ -90,6 +90,49 @@ def _bus_args(argv):
     return ap.parse_args(argv)
 
 
+def test_the_bus_log_is_written_in_receive_time_order_whatever_order_the_frames_came_in(tmp_path):
+    """On the loopback bus each sender's datagrams are queued on the CPU that sent them, and a stalled CPU delivers
+    late: a CI run's recorder got a Command 1.9 ms after the next Feedback1, though the Command's kernel receive
+    timestamp was the earlier. The log is written in timestamp order (arrival order among equal ones and across a
+    clock that stepped back), nothing lost, nothing written twice."""
+    from delta_hil.app.launcher import CLOCK_STEP_S, REORDER_S, _InTimeOrder
+
+    class Keep(can.Listener):
+        def __init__(self):
+            self.got, self.stopped = [], False
+
+        def on_message_received(self, msg):
+            self.got.append(msg)
+
+        def stop(self):
+            self.stopped = True
+
+    rng = np.random.default_rng(7)
+    t = np.arange(3000) * 1e-3 / 3  # three frames a millisecond
+    late = t + np.where(rng.random(t.size) < 0.05, rng.uniform(0, 0.8 * REORDER_S, t.size), 0.0)  # 5 % delivered late
+    arrival = np.argsort(late, kind="stable")
+    frames = [can.Message(timestamp=float(t[i]), arbitration_id=0x100 + i % 3, data=int(i).to_bytes(2, "little"))
+              for i in arrival]
+    keep = Keep()
+    order = _InTimeOrder(keep)
+    for k, f in enumerate(frames):
+        order.on_message_received(f)
+        newest = max(g.timestamp for g in frames[:k + 1])
+        assert all(g.timestamp <= newest - REORDER_S for g in keep.got)  # held until REORDER_S of later traffic
+    order.stop()
+    assert keep.stopped
+    assert [int.from_bytes(g.data, "little") for g in keep.got] == list(range(t.size))  # every frame once, in time order
+    assert any(int(frames[k].data[0]) != k % 256 for k in range(len(frames)))  # (they did come out of order)
+
+    keep = Keep()
+    order = _InTimeOrder(keep)
+    stepped = [10.0, 10.001, 10.002, 10.002 - 2 * CLOCK_STEP_S, 10.003 - 2 * CLOCK_STEP_S]  # the clock steps back 2 s
+    for k, ts in enumerate(stepped):
+        order.on_message_received(can.Message(timestamp=ts, arbitration_id=0x100, data=[k]))
+    order.stop()
+    assert [g.data[0] for g in keep.got] == [0, 1, 2, 3, 4]
+
+
 def test_bus_auto_picks_vcan0_when_up_else_loopback(monkeypatch):
     monkeypatch.delenv("CAN_INTERFACE", raising=False)
     monkeypatch.setattr(buses, "_has_config_file", lambda: False)
