@@ -17,6 +17,14 @@ def ideal_cfg() -> Config:
     )
 
 
+@pytest.fixture
+def tolerant() -> tuple[str, ...]:
+    """`delta-hil run` arguments for a real-time run whose subject is not the watchdog: the plant's 20 ms watchdog
+    (and the controller's backlog limit, which follows it) would trip on a loaded machine's 20 ms stall and end the
+    run in its safe state; 0.5 s does not (test_third_party gives the node itself the same, by a config file)."""
+    return ("--set", "safety.watchdog_s=0.5")
+
+
 def pytest_collection_modifyitems(config, items):
     """vcan (sja1000) tests skip where vcan0 (can0 and can1) are not up; with DELTA_HIL_REQUIRE_VCAN=1
     (DELTA_HIL_REQUIRE_SJA1000=1), inside the VM, they must run."""

@@ -11,10 +11,6 @@ from delta_hil.app.checker import CheckOptions, PassiveChecker
 from delta_hil.app.cli import main
 from delta_hil.core.protocol import Codec, load_database
 
-# a real-time run whose subject is not the watchdog: the plant's 20 ms watchdog (and the controller's backlog limit,
-# which follows it) would trip on a loaded machine's 20 ms stall and end the run in its safe state; 0.5 s does not
-TOLERANT = ("--set", "safety.watchdog_s=0.5")
-
 
 def conversation(ticks=200, skip_counter_at=None, bad_crc_at=None, status_every=10, cycle_ms=1.0, finished=False):
     """A clean hand-made exchange, optionally with one defect; timestamps follow the DBC's cycles; ``finished``:
@@ -112,10 +108,10 @@ def test_each_violation_is_detected_and_named(defect, check, words):
 
 @pytest.mark.hil
 @pytest.mark.slow
-def test_our_own_runs_pass_the_passive_check_in_both_modes(tmp_path, capsys):
+def test_our_own_runs_pass_the_passive_check_in_both_modes(tmp_path, capsys, tolerant):
     for mode in ("lockstep", "realtime"):
         out = tmp_path / mode
-        assert main(["run", "--mode", mode, "--duration", "2", "--out", str(out), "--no-plots", *TOLERANT]) == 0
+        assert main(["run", "--mode", mode, "--duration", "2", "--out", str(out), "--no-plots", *tolerant]) == 0
         # every rule but wall-clock timing: a loaded test machine's stalls (this 2-core VM has slowed a real-time
         # run to 1.35 ms a tick) are not the nodes' fault; the timing verdicts are tested on hand-made sequences above
         assert main(["check", "--log", str(out / "bus.blf"), "--no-timing", "--json", str(out / "check.json")]) == 0, \
@@ -131,13 +127,13 @@ def test_our_own_runs_pass_the_passive_check_in_both_modes(tmp_path, capsys):
 
 @pytest.mark.hil
 @pytest.mark.slow
-def test_a_replayed_log_passes_when_heard_live(tmp_path, capsys):
+def test_a_replayed_log_passes_when_heard_live(tmp_path, capsys, tolerant):
     """The recorded log of a real-time run, replayed through python-can's player, passes a live passive check.
 
     Timing is not judged: a replay's timing is the player's, not the nodes' (the log itself is checked
     with timing in the test above)."""
     out = tmp_path / "rt"
-    assert main(["run", "--duration", "1.5", "--out", str(out), "--no-plots", *TOLERANT]) == 0
+    assert main(["run", "--duration", "1.5", "--out", str(out), "--no-plots", *tolerant]) == 0
     channel = "239.255.74.1:45411"
     listener = subprocess.Popen([sys.executable, "-m", "delta_hil", "check", "--listen", "30", "--until-finished", "--no-timing",
                                  "-i", "udp_loopback", "-c", channel, "--json", str(tmp_path / "live.json")],

@@ -19,10 +19,6 @@ from delta_hil.core.telemetry import read_rows
 from delta_hil.core.params import load_config
 from delta_hil.core.protocol import DBC_PATH, load_database
 
-# a real-time run whose subject is not the watchdog: the plant's 20 ms watchdog (and the controller's backlog limit,
-# which follows it) would trip on a loaded machine's 20 ms stall and end the run in its safe state; 0.5 s does not
-TOLERANT = ("--set", "safety.watchdog_s=0.5")
-
 GROUP_HEX = "014AFFEF"  # 239.255.74.1 as /proc/net/igmp prints it
 
 
@@ -115,10 +111,12 @@ def test_the_bus_log_is_written_in_receive_time_order_whatever_order_the_frames_
               for i in arrival]
     keep = Keep()
     order = _InTimeOrder(keep)
-    for k, f in enumerate(frames):
+    newest, checked = -np.inf, 0
+    for f in frames:
         order.on_message_received(f)
-        newest = max(g.timestamp for g in frames[:k + 1])
-        assert all(g.timestamp <= newest - REORDER_S for g in keep.got)  # held until REORDER_S of later traffic
+        newest = max(newest, f.timestamp)
+        assert all(g.timestamp <= newest - REORDER_S for g in keep.got[checked:])  # held until REORDER_S of later traffic
+        checked = len(keep.got)
     order.stop()
     assert keep.stopped
     assert [int.from_bytes(g.data, "little") for g in keep.got] == list(range(t.size))  # every frame once, in time order
@@ -246,9 +244,9 @@ def test_candump_log_decodes_with_the_cantools_command(tmp_path):
 
 @pytest.mark.hil
 @pytest.mark.slow
-def test_a_short_real_time_run_has_plausible_timing(tmp_path):
+def test_a_short_real_time_run_has_plausible_timing(tmp_path, tolerant):
     out = tmp_path / "rt"
-    assert main(["run", "--duration", "2", "--out", str(out), "--no-plots", *TOLERANT]) == 0
+    assert main(["run", "--duration", "2", "--out", str(out), "--no-plots", *tolerant]) == 0
     r = json.loads((out / "report.json").read_text())
     t = r["timing"]
     assert r["mode"] == "realtime"
@@ -369,7 +367,7 @@ def test_each_end_of_a_run_has_one_consistent_controller_mode_and_fault_code(tmp
 
 @pytest.mark.hil
 @pytest.mark.slow
-def test_the_measured_bus_load_is_at_the_bitrate_the_bus_was_given(tmp_path):
+def test_the_measured_bus_load_is_at_the_bitrate_the_bus_was_given(tmp_path, tolerant):
     """At 500 kbit/s the load is the run's frames' worst-case bits over 500 kbit/s (it was computed at 1 Mbit/s
     whatever the bus), over the run from its first Feedback1: what the bus log, read afterwards, gives. (How many
     frames a second the run made depends on how loaded the machine is: a plant whose schedule slips sends fewer.)"""
@@ -378,7 +376,7 @@ def test_the_measured_bus_load_is_at_the_bitrate_the_bus_was_given(tmp_path):
     from delta_hil.core.protocol import frame_bits_worst_case, load_database
 
     out = tmp_path / "half"
-    assert main(["run", "--bus", "loopback", "-b", "500000", "--duration", "2", "--out", str(out), "--no-plots", *TOLERANT]) == 0
+    assert main(["run", "--bus", "loopback", "-b", "500000", "--duration", "2", "--out", str(out), "--no-plots", *tolerant]) == 0
     bus = json.loads((out / "report.json").read_text())["bus"]
     feedback = load_database().get_message_by_name("Feedback1").frame_id
     frames = list(can.BLFReader(str(out / "bus.blf")))

@@ -15,6 +15,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from controller.node import main as controller_main
 from delta_hil.app.cli import main
 from delta_hil.app.experiment import simulate
 from delta_hil.core.params import Config
@@ -229,11 +230,12 @@ def test_the_first_real_rig_run_checklist_step_by_step(tmp_path, capsys):
     # 4. the configuration: a typo is refused with one line, the rig's file is accepted
     bad = tmp_path / "typo.toml"
     bad.write_text("[trajectory]\nknd = \"hold\"\n")
-    typo = subprocess.run([sys.executable, "-m", "controller", "-i", "socketcan", "-c", "can1", "--config", str(bad),
-                           "--out", str(tmp_path / "typo")], capture_output=True, text=True, timeout=120)
-    assert typo.returncode == 2
-    assert "trajectory.knd" in typo.stderr
-    assert "Traceback" not in typo.stderr
+    capsys.readouterr()
+    # python -m controller's main, in-process (a process of its own costs the guest a minute of imports)
+    assert controller_main(["-i", "socketcan", "-c", "can1", "--config", str(bad), "--out", str(tmp_path / "typo")]) == 2
+    typo = capsys.readouterr().err
+    assert "trajectory.knd" in typo
+    assert "Traceback" not in typo
     # 3 + 5. only the controller on the rig's bus; first motion: hold, then point, then the paper's trajectory
     for kind, seconds in (("hold", 0.3), ("point", 0.5), ("paper", 0.5)):
         rig = tmp_path / f"rig-{kind}.toml"

@@ -25,7 +25,11 @@ from delta_hil.core.protocol import Codec, load_database
 pytestmark = pytest.mark.vcan
 
 SECONDS = 4.0
-SLOW = ["--start-timeout", "600", "--no-plots", "--mode", "lockstep"]  # default lockstep options: the guest is ~10x slower
+# lockstep with wall-clock limits a slow guest meets: its Python runs ~70x slower than the host's, and in CI the VM
+# runs beside the host's tests at idle priority, where it can be starved for seconds (the nodes' start, the plant's
+# wait for a silent controller, the controller's for feedback)
+SLOW = ["--start-timeout", "600", "--liveness-timeout", "600", "--set", "safety.feedback_timeout_s=600", "--no-plots",
+        "--mode", "lockstep"]
 CANDUMP = re.compile(r"^\((?P<t>[\d.]+)\)\s+(?P<ch>\S+)\s+(?P<id>[0-9A-F]+)#(?P<rest>\S*)")
 
 
@@ -46,7 +50,9 @@ def vcan_run(tmp_path_factory):
     return code, out
 
 
-def test_lockstep_over_vcan0_equals_loopback_and_sim(vcan_run, tmp_path):
+def test_lockstep_over_vcan0_equals_sim(vcan_run):
+    """vcan0 gives sim's DAC codes tick for tick, as the loopback bus does (test_hil, on the host: the guest would
+    spend two minutes on that run's node start-ups)."""
     code, out = vcan_run
     assert code == 0
     report = json.loads((out / "report.json").read_text())
@@ -54,13 +60,9 @@ def test_lockstep_over_vcan0_equals_loopback_and_sim(vcan_run, tmp_path):
     assert report["bus"]["channel"] == "vcan0"
     assert report["status"] == "completed"
     assert report["ticks"] == int(SECONDS * 1000)
-    loop = tmp_path / "loopback"
-    assert main(["run", "--bus", "loopback", "--duration", str(SECONDS), "--out", str(loop), *SLOW]) == 0
     codes_vcan = read_rows(out / "controller.rows")[1]["dac_code"]
-    codes_loop = read_rows(loop / "controller.rows")[1]["dac_code"]
     codes_sim = simulate(load_config(out / "config.toml"), SECONDS).telemetry["dac_code"]
     assert codes_vcan.shape == (int(SECONDS * 1000), 3)
-    assert np.array_equal(codes_vcan, codes_loop)
     assert np.array_equal(codes_vcan, codes_sim)
 
 
