@@ -57,6 +57,32 @@ def test_a_clean_conversation_passes():
     assert c["command answers"].status == "pass"
 
 
+def test_a_live_bus_is_judged_in_receive_time_order_and_listening_ends_at_the_final_status():
+    """On the loopback bus a stalled CPU delivers its sender's frames late: a CI run's recorder got a Command after
+    the next Feedback1, the Command's timestamp the earlier. ``check --listen`` takes the frames in timestamp order,
+    as a run's log is written, and stops at the plant's final status after one silent wait."""
+    from delta_hil.app.checker import listen
+
+    class Bus:
+        def __init__(self, frames):
+            self.frames, self.silent = iter(frames), 0
+
+        def recv(self, timeout):
+            f = next(self.frames, None)
+            self.silent += f is None
+            return f
+
+    frames = conversation(finished=True)
+    command = load_database().get_message_by_name("Command").frame_id
+    late = {id(f) for f in [f for f in frames if f.arbitration_id == command][10::40]}  # five Commands, 1.5 ms late
+    arrival = sorted(frames, key=lambda f: f.timestamp + (1.5e-3 if id(f) in late else 0.0))
+    assert not checks_of(arrival)[0].passed  # taken in arrival order, the conversation looks broken
+    bus = Bus(arrival)
+    report = listen(bus, 60.0, PassiveChecker(load_database(), CheckOptions()), until_finished=True).report()
+    assert report.passed, report.table()
+    assert bus.silent == 1
+
+
 @pytest.mark.parametrize("defect, check, words", [
     ("unknown_id", "known IDs", "not in the DBC"),
     ("dlc", "DLC", "DLC 4"),

@@ -91,7 +91,7 @@ def test_the_bus_log_is_written_in_receive_time_order_whatever_order_the_frames_
     late: a CI run's recorder got a Command 1.9 ms after the next Feedback1, though the Command's kernel receive
     timestamp was the earlier. The log is written in timestamp order (arrival order among equal ones and across a
     clock that stepped back), nothing lost, nothing written twice."""
-    from delta_hil.app.launcher import CLOCK_STEP_S, REORDER_S, _InTimeOrder
+    from delta_hil.core.buses import CLOCK_STEP_S, REORDER_S, InTimeOrder
 
     class Keep(can.Listener):
         def __init__(self):
@@ -110,7 +110,7 @@ def test_the_bus_log_is_written_in_receive_time_order_whatever_order_the_frames_
     frames = [can.Message(timestamp=float(t[i]), arbitration_id=0x100 + i % 3, data=int(i).to_bytes(2, "little"))
               for i in arrival]
     keep = Keep()
-    order = _InTimeOrder(keep)
+    order = InTimeOrder(keep)
     newest, checked = -np.inf, 0
     for f in frames:
         order.on_message_received(f)
@@ -123,7 +123,7 @@ def test_the_bus_log_is_written_in_receive_time_order_whatever_order_the_frames_
     assert any(int(frames[k].data[0]) != k % 256 for k in range(len(frames)))  # (they did come out of order)
 
     keep = Keep()
-    order = _InTimeOrder(keep)
+    order = InTimeOrder(keep)
     stepped = [10.0, 10.001, 10.002, 10.002 - 2 * CLOCK_STEP_S, 10.003 - 2 * CLOCK_STEP_S]  # the clock steps back 2 s
     for k, ts in enumerate(stepped):
         order.on_message_received(can.Message(timestamp=ts, arbitration_id=0x100, data=[k]))

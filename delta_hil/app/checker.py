@@ -22,6 +22,7 @@ import can
 import numpy as np
 from cantools.database.can import Database
 
+from delta_hil.core.buses import InTimeOrder
 from delta_hil.core.daq import Encoder
 from delta_hil.core.errors import InputError
 from delta_hil.core.node import handshake
@@ -412,15 +413,29 @@ class PassiveChecker:
         return out
 
 
+class _Feed(can.Listener):
+    def __init__(self, checker: PassiveChecker) -> None:
+        self.checker = checker
+
+    def on_message_received(self, msg: can.Message) -> None:
+        self.checker.feed(msg)
+
+
 def listen(bus: can.BusABC, seconds: float, checker: PassiveChecker, until_finished: bool = False) -> PassiveChecker:
-    """Feed ``seconds`` of live traffic (or until a PlantStatus says the run ended) into ``checker``."""
+    """Feed ``seconds`` of live traffic (or until a PlantStatus says the run ended) into ``checker``, in the order of
+    the frames' receive timestamps, as a run's log is written (:class:`~delta_hil.core.buses.InTimeOrder`: on the
+    loopback bus two senders' frames can arrive out of it); what is held goes in after 0.2 s of silence."""
+    order = InTimeOrder(_Feed(checker))
     end = time.monotonic() + seconds
     while (remaining := end - time.monotonic()) > 0:
         frame = bus.recv(timeout=min(remaining, 0.2))
-        if frame is not None:
-            checker.feed(frame)
-            if until_finished and checker.mode.get("PlantStatus") in RUN_OVER:
-                break
+        if frame is None:
+            order.flush()
+        else:
+            order.on_message_received(frame)
+        if until_finished and checker.mode.get("PlantStatus") in RUN_OVER:
+            break
+    order.flush()
     return checker
 
 

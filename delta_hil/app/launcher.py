@@ -12,7 +12,6 @@ as ``delta-hil sim``, plus the bus and timing figures.
 """
 from __future__ import annotations
 
-import heapq
 import json
 import math
 import os
@@ -32,7 +31,7 @@ from typing import Any, cast
 import can
 from tqdm import tqdm
 
-from delta_hil.core.buses import BITRATE, BusError, open_bus, tap_options
+from delta_hil.core.buses import BITRATE, BusError, InTimeOrder, open_bus, tap_options
 from delta_hil.core.faults import WIRE_KINDS, FaultSpec
 from delta_hil.core.node import max_rss_mb
 from delta_hil.core.params import Config, dump_config, plant_config
@@ -70,48 +69,12 @@ def _node_env() -> dict[str, str]:
 
 
 def _logger(path: Path, dbc: str | None) -> can.Listener:
-    """python-can's writer for the log's extension, fed in time order (:class:`_InTimeOrder`); an MF4 log carries
+    """python-can's writer for the log's extension, fed in time order (:class:`~delta_hil.core.buses.InTimeOrder`); an MF4 log carries
     the DBC, so that asammdf's viewer shows the decoded signals (``--log`` checked that asammdf is there,
     :func:`~.runfolder.check_log_name`)."""
     if path.suffix.lower() == ".mf4":
-        return _InTimeOrder(can.Logger(str(path), database=str(dbc_path(dbc))))
-    return _InTimeOrder(can.Logger(str(path)))
-
-
-#: how far a frame may reach the recorder behind a later one [s]. On the loopback bus each sender's datagrams are
-#: queued on the CPU that sent them, and a CPU the hypervisor stalls delivers its queue late: a CI run's log held a
-#: Command 1.9 ms after the next Feedback1, though the Command's kernel receive timestamp was the earlier one
-REORDER_S = 0.05
-#: a frame this much older than the newest one is a clock that stepped back, not a late delivery [s]
-CLOCK_STEP_S = 1.0
-
-
-class _InTimeOrder(can.Listener):
-    """Passes frames to ``listener`` in the order of their receive timestamps (arrival order among equal ones): each
-    is held until a frame REORDER_S newer has arrived, or the end. Across a clock that stepped back, arrival order."""
-
-    def __init__(self, listener: can.Listener) -> None:
-        self.listener = listener
-        self._held: list[tuple[float, int, can.Message]] = []  # a heap by (timestamp, arrival)
-        self._arrivals = 0
-        self._newest = -math.inf
-
-    def on_message_received(self, msg: can.Message) -> None:
-        if msg.timestamp < self._newest - CLOCK_STEP_S:
-            self._release(math.inf)
-            self._newest = -math.inf
-        heapq.heappush(self._held, (msg.timestamp, self._arrivals, msg))
-        self._arrivals += 1
-        self._newest = max(self._newest, msg.timestamp)
-        self._release(self._newest - REORDER_S)
-
-    def _release(self, until: float) -> None:
-        while self._held and self._held[0][0] <= until:
-            self.listener.on_message_received(heapq.heappop(self._held)[2])
-
-    def stop(self) -> None:
-        self._release(math.inf)
-        self.listener.stop()
+        return InTimeOrder(can.Logger(str(path), database=str(dbc_path(dbc))))
+    return InTimeOrder(can.Logger(str(path)))
 
 
 class _Tap(can.Listener):

@@ -13,6 +13,8 @@ emulated`` asks for an emulated CAN wire of its own for the run
 from __future__ import annotations
 
 import argparse
+import heapq
+import math
 import os
 import random
 from pathlib import Path
@@ -25,7 +27,7 @@ import can.util
 from .errors import InputError
 from .loopback import DEFAULT_GROUP
 
-__all__ = ["BusError", "add_bus_options", "resolve_bus", "choose_bus", "open_bus", "tap_options", "vcan_is_up"]
+__all__ = ["BusError", "InTimeOrder", "add_bus_options", "resolve_bus", "choose_bus", "open_bus", "tap_options", "vcan_is_up"]
 
 BITRATE = 1_000_000
 #: the largest nominal bitrate (classic CAN, ISO 11898-1) and CAN FD data bitrate accepted [bit/s]
@@ -130,3 +132,45 @@ def open_bus(config: dict[str, Any], can_filters: list[dict[str, int]] | None = 
     except Exception as exc:
         msg = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
         raise BusError(f"cannot open CAN bus interface={config.get('interface')!r} channel={config.get('channel')!r}: {msg}") from None
+
+
+#: how far a frame may reach a listener (the run's recorder, ``check --listen``) behind a later one [s]. On the
+#: loopback bus each sender's datagrams are queued on the CPU that sent them, and a CPU the hypervisor stalls delivers
+#: its queue late: a CI run's log held a Command 1.9 ms after the next Feedback1, though the Command's kernel receive
+#: timestamp was the earlier one
+REORDER_S = 0.05
+#: a frame this much older than the newest one is a clock that stepped back, not a late delivery [s]
+CLOCK_STEP_S = 1.0
+
+
+class InTimeOrder(can.Listener):
+    """Passes frames to ``listener`` in the order of their receive timestamps (arrival order among equal ones): each
+    is held until a frame REORDER_S newer has arrived, or :meth:`flush` or the end. Across a clock that stepped back,
+    arrival order."""
+
+    def __init__(self, listener: can.Listener) -> None:
+        self.listener = listener
+        self._held: list[tuple[float, int, can.Message]] = []  # a heap by (timestamp, arrival)
+        self._arrivals = 0
+        self._newest = -math.inf
+
+    def on_message_received(self, msg: can.Message) -> None:
+        if msg.timestamp < self._newest - CLOCK_STEP_S:
+            self._release(math.inf)
+            self._newest = -math.inf
+        heapq.heappush(self._held, (msg.timestamp, self._arrivals, msg))
+        self._arrivals += 1
+        self._newest = max(self._newest, msg.timestamp)
+        self._release(self._newest - REORDER_S)
+
+    def _release(self, until: float) -> None:
+        while self._held and self._held[0][0] <= until:
+            self.listener.on_message_received(heapq.heappop(self._held)[2])
+
+    def flush(self) -> None:
+        """Pass on every frame held (the bus has been silent: nothing is on its way)."""
+        self._release(math.inf)
+
+    def stop(self) -> None:
+        self.flush()
+        self.listener.stop()
