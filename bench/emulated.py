@@ -3,7 +3,9 @@
     python bench/emulated.py [--frames 2000] [--duration 15] [--out runs/bench-emulated]
 
 In order: the bus process's added latency per frame (a sender at 1 kHz, a
-receiver; send() to recv() minus the frame's wire time, real time); the round
+receiver; send() to recv() minus the frame's wire time, real time), beside
+the same through a bare relay process (the floor of a process between
+sender and receiver on this machine); the round
 trip of a frame and its answer between two python-can clients over the
 emulated bus (lockstep) and over the loopback bus, beside the floor of a bus
 process: two processes exchanging the same packets over Unix sockets
@@ -34,30 +36,66 @@ from delta_hil.core.hub import TRANSMIT
 from delta_hil.core.wire import frame_bits
 
 
-def added_latency(frames: int) -> dict:
-    """p50/p99/max [us] of recv time minus send time minus wire time, one frame per millisecond."""
-    name = f"bench-{os.getpid()}"
-    server = subprocess.Popen([sys.executable, "-m", "delta_hil.core.emulated", "-c", name], stdout=subprocess.DEVNULL)
-    try:
+def added_latency(frames: int, kind: str = "emulated") -> dict:
+    """p50/p99/max [us] of recv time minus send time minus wire time, one frame per millisecond, sender and receiver
+    in this thread: over the emulated bus, or (``relay``) through a process that only forwards the packets, the
+    floor of any bus process on this machine (its two wake-ups), the same frames' wire times subtracted."""
+    pids, server = [], None
+    if kind == "emulated":
+        name = f"bench-{os.getpid()}"
+        server = subprocess.Popen([sys.executable, "-m", "delta_hil.core.emulated", "-c", name], stdout=subprocess.DEVNULL)
         a, b = _connect("emulated", name, "a"), _connect("emulated", name, "b")
+
+        def exchange(data: bytes) -> bool:
+            a.send(can.Message(arbitration_id=0x110, is_extended_id=False, data=data))
+            return b.recv(1.0) is not None
+    else:
+        pids.append(_relay(*(pair := socket.socketpair(socket.AF_UNIX, socket.SOCK_SEQPACKET)),
+                           *(other := socket.socketpair(socket.AF_UNIX, socket.SOCK_SEQPACKET))))
+        tx, rx = pair[0], other[1]
+        packet = bytearray(TRANSMIT)
+
+        def exchange(data: bytes) -> bool:
+            packet[1:9] = data
+            tx.send(packet)
+            return bool(select.select([rx], [], [], 1.0)[0] and rx.recv(4096))
+    try:
         rng = np.random.default_rng(1)
         extra = []
-        for k in range(frames):
+        for _ in range(frames):
             data = bytes(rng.integers(0, 256, 8, dtype=np.uint8).tobytes())
             wire = frame_bits(0x110, dlc=8, data=data) * 1e-6
             t0 = time.time()
-            a.send(can.Message(arbitration_id=0x110, is_extended_id=False, data=data))
-            got = b.recv(1.0)
-            if got is not None:
-                extra.append(time.time() - t0 - wire)
+            if exchange(data):  # (a relay faster than the wire: 0, as the bus's clients hold a frame to its end)
+                extra.append(max(0.0, time.time() - t0 - wire) if server is None else time.time() - t0 - wire)
             time.sleep(max(0.0, t0 + 1e-3 - time.time()))
-        a.shutdown()
-        b.shutdown()
     finally:
-        server.terminate()
-        server.wait()
+        if server is not None:
+            a.shutdown()
+            b.shutdown()
+            server.terminate()
+            server.wait()
+        else:
+            tx.close(), rx.close()
+        for pid in pids:
+            os.waitpid(pid, 0)
     x = np.array(extra) * 1e6
     return {"p50": float(np.percentile(x, 50)), "p99": float(np.percentile(x, 99)), "max": float(x.max()), "n": len(x)}
+
+
+def _relay(a: socket.socket, x: socket.socket, y: socket.socket, b: socket.socket) -> int:
+    """Fork a process that forwards x's packets to y and y's to x until either closes (or 2 s idle); the caller keeps
+    a and b (x's and y's peers). Returns its pid."""
+    if (pid := os.fork()) == 0:
+        a.close(), b.close()
+        while ready := select.select([x, y], [], [], 2.0)[0]:
+            for s in ready:
+                if not (packet := s.recv(4096)):
+                    os._exit(0)
+                (y if s is x else x).send(packet)
+        os._exit(0)
+    x.close(), y.close()
+    return pid
 
 
 def _connect(kind: str, name: str, node: str) -> can.BusABC:
@@ -83,16 +121,7 @@ def round_trip(kind: str, n: int) -> float:
         a, b = socket.socketpair(socket.AF_UNIX, socket.SOCK_SEQPACKET)
         if kind == "relay":
             (a, x), (y, b) = (a, b), socket.socketpair(socket.AF_UNIX, socket.SOCK_SEQPACKET)
-            if (pid := os.fork()) == 0:
-                a.close(), b.close()
-                while ready := select.select([x, y], [], [], 2.0)[0]:  # until A and B have gone (or 2 s idle)
-                    for s in ready:
-                        if not (packet := s.recv(4096)):
-                            os._exit(0)
-                        (y if s is x else x).send(packet)
-                os._exit(0)
-            pids.append(pid)
-            x.close(), y.close()
+            pids.append(_relay(a, x, y, b))
         if (pid := os.fork()) == 0:
             a.close()
             while select.select([b], [], [], 2.0)[0] and (packet := b.recv(4096)):
@@ -147,11 +176,14 @@ def main() -> None:
     args = ap.parse_args()
     base, d = Path(args.out), str(args.duration)
     lat = added_latency(args.frames)
+    floor = added_latency(args.frames, "relay")
     rt = {kind: round_trip(kind, args.round_trips) for kind in ("emulated", "loopback", "relay", "direct")}
     loop = run(["run", "--mode", "lockstep", "--duration", d], base / "lockstep-loopback")
     emu = run(["run", "--mode", "lockstep", "--duration", d, "--bus", "emulated"], base / "lockstep-emulated")
     rows = [("added latency per frame beyond its wire time (real time)",
              f"p50 {lat['p50']:.0f} / p99 {lat['p99']:.0f} / max {lat['max']:.0f} us ({lat['n']} frames)", "p99 <= 100 us"),
+            ("... the floor: the same frames through a bare relay process (its wake-ups), the same wire times subtracted",
+             f"p50 {floor['p50']:.0f} / p99 {floor['p99']:.0f} / max {floor['max']:.0f} us ({floor['n']} frames)", ""),
             ("round trip, frame and answer: emulated (lockstep) / loopback bus",
              f"{rt['emulated']:.0f} / {rt['loopback']:.0f} us: the bus process adds {rt['emulated'] - rt['loopback']:.0f} us", ""),
             ("... the floor: Unix sockets through a bare relay / direct",
