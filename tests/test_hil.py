@@ -325,9 +325,10 @@ def test_while_feedback_is_missing_the_controller_keeps_its_status_cycle(tmp_pat
 
 @pytest.mark.hil
 @pytest.mark.slow
-def test_each_end_of_a_run_has_one_consistent_controller_mode_and_fault_code(tmp_path):
+def test_each_end_of_a_run_has_one_consistent_controller_mode_and_fault_code(tmp_path, tolerant):
     """The last ControllerStatus: finished/none for a completed run; aborted/none when the plant ends the run first
-    (it was fault/none); fault/feedback_missing when feedback stops (it was fault/none)."""
+    (it was fault/none); fault/feedback_missing when feedback stops (it was fault/none). The real-time runs have the
+    tolerant watchdog: a loaded machine's 20 ms stall tripped the plant's before the kill (fault/plant_lost)."""
     import can
 
     from delta_hil.app.cli import main
@@ -344,7 +345,7 @@ def test_each_end_of_a_run_has_one_consistent_controller_mode_and_fault_code(tmp
     assert last_status(done) == ("finished", "none")
     killed = tmp_path / "plant-killed"  # the plant gone: the controller's feedback stops
     main(["run", "--duration", "3", "--out", str(killed), "--no-plots", "--fault", "kill:node=plant,at=0.5",
-          "--set", "safety.feedback_timeout_s=0.3"])
+          "--set", "safety.feedback_timeout_s=0.3", *tolerant])
     assert last_status(killed) == ("fault", "feedback_missing")
     report = json.loads((killed / "report.json").read_text())
     assert "feedback stopped for 0.3 s" in report["controller_node"]["fault"]
@@ -354,7 +355,7 @@ def test_each_end_of_a_run_has_one_consistent_controller_mode_and_fault_code(tmp
     import time
     stopped = tmp_path / "stopped"  # Ctrl-C: the run is aborted from outside
     proc = subprocess.Popen([sys.executable, "-m", "delta_hil", "run", "--duration", "10", "--out", str(stopped),
-                             "--no-plots"], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+                             "--no-plots", *tolerant], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     for _ in range(200):
         time.sleep(0.05)
         if (stopped / "controller.rows").exists() and (stopped / "controller.rows").stat().st_size > 0:

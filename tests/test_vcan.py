@@ -24,12 +24,8 @@ from delta_hil.core.protocol import Codec, load_database
 
 pytestmark = pytest.mark.vcan
 
-SECONDS = 4.0
-# lockstep with wall-clock limits a slow guest meets: its Python runs ~70x slower than the host's, and in CI the VM
-# runs beside the host's tests at idle priority, where it can be starved for seconds (the nodes' start, the plant's
-# wait for a silent controller, the controller's for feedback)
-SLOW = ["--start-timeout", "600", "--liveness-timeout", "600", "--set", "safety.feedback_timeout_s=600", "--no-plots",
-        "--mode", "lockstep"]
+SECONDS = 2.0  # 2000 ticks: the 10-bit tick wraps once
+SLOW = ["--start-timeout", "600", "--no-plots", "--mode", "lockstep"]  # default lockstep options: the guest is ~70x slower
 CANDUMP = re.compile(r"^\((?P<t>[\d.]+)\)\s+(?P<ch>\S+)\s+(?P<id>[0-9A-F]+)#(?P<rest>\S*)")
 
 
