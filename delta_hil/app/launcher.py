@@ -69,9 +69,9 @@ def _node_env() -> dict[str, str]:
 
 
 def _logger(path: Path, dbc: str | None) -> can.Listener:
-    """python-can's writer for the log's extension, fed in time order (:class:`~delta_hil.core.buses.InTimeOrder`); an MF4 log carries
-    the DBC, so that asammdf's viewer shows the decoded signals (``--log`` checked that asammdf is there,
-    :func:`~.runfolder.check_log_name`)."""
+    """python-can's writer for the log's extension, fed in time order (:class:`~delta_hil.core.buses.InTimeOrder`);
+    an MF4 log carries the DBC, so that asammdf's viewer shows the decoded signals (``--log`` checked that asammdf
+    is there, :func:`~.runfolder.check_log_name`)."""
     if path.suffix.lower() == ".mf4":
         return InTimeOrder(can.Logger(str(path), database=str(dbc_path(dbc))))
     return InTimeOrder(can.Logger(str(path)))
