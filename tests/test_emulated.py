@@ -515,6 +515,53 @@ def test_a_senders_confirmation_alone_waits_for_its_next_frame_and_an_echoing_se
             echo.close()
 
 
+def test_a_sender_that_only_sends_gets_its_confirmations_unasked_once_they_free_half_its_queue(monkeypatch):
+    """With the bus holding a sender's lone confirmations for an hour (its bus in this process, CONFIRM_HOLD_S
+    patched), fewer than half a transmit queue of them stay held, half of it comes unasked, and a client whose
+    queue looks full takes those in before it would ask with an ``F``: a python-can user who only sends never pays
+    the bus's round trip."""
+    import select
+    import threading
+
+    from delta_hil.core import emulated
+
+    monkeypatch.setattr(emulated._hub, "CONFIRM_HOLD_S", 3600.0)
+    name = f"test-half-{os.getpid()}"
+    server = emulated.BusServer(name)
+    thread = threading.Thread(target=server.serve, daemon=True)
+    thread.start()
+    sock = _greeted(name)
+    a = can.Bus(interface="emulated", channel=name, node="a")
+    peer = can.Bus(interface="emulated", channel=name, node="peer")
+    try:
+        half = a.tx_queue // 2
+        sock.send(b"".join(_transmit(0.0, 0x120 + k, sent=time.time()) for k in range(half - 1)))
+        assert [peer.recv(2.0).arbitration_id for _ in range(half - 1)] == [0x120 + k for k in range(half - 1)]
+        assert not select.select([sock], [], [], 0.2)[0]  # fewer than half: held
+        sock.send(_transmit(0.0, 0x130, sent=time.time()))
+        assert peer.recv(2.0).arbitration_id == 0x130
+        packet = sock.recv(8192)
+        assert [packet[at:at + 1] for at in range(0, len(packet), emulated.RECORD)] == [b"C"] * half
+
+        def no_sync() -> None:
+            raise AssertionError("the client asked the bus with an F")
+
+        for k in range(a.tx_queue):
+            a.send(_frame(0x140 + k))  # no timeout: a full queue raises
+        assert [peer.recv(2.0).arbitration_id for _ in range(a.tx_queue)] == [0x140 + k for k in range(a.tx_queue)]
+        assert select.select([a._sock], [], [], 10.0)[0]  # the first half's confirmations, unasked
+        a._sync = no_sync
+        a.send(_frame(0x150))
+        assert peer.recv(2.0).arbitration_id == 0x150
+    finally:
+        sock.close()
+        a.shutdown()
+        peer.shutdown()
+        server.stop()
+        thread.join(10)
+        server.close()
+
+
 def test_frames_the_wire_cannot_carry_are_refused_and_counted_and_the_client_stays(tmp_path):
     name = f"test-refuse-{os.getpid()}"
     report = tmp_path / "bus.json"

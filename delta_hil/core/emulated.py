@@ -10,8 +10,10 @@ recorder, ``python -m can.logger -i emulated -c CHANNEL`` and ``can.viewer``
 share one bus with bit timing, arbitration, ACK, error counters and bus-off.
 
 - ``send()`` never blocks on the bus: the client counts its frames the wire
-  has not confirmed yet; when ``tx_queue`` of them are pending it asks the
-  bus for the confirmations on their way (the bus hands a frame to its
+  has not confirmed yet; when ``tx_queue`` of them are pending it takes in the
+  confirmations the bus has sent (the bus sends them at the latest when they
+  free half the queue), and when it still looks full it asks the bus for those
+  on their way (the bus hands a frame to its
   receivers before it confirms it to its sender), waits up to ``timeout``
   for one and then raises ``can.CanOperationError`` with errno ENOBUFS, as
   python-can's SocketCAN interface does when the kernel's queue is full. A
@@ -120,8 +122,7 @@ class EmulatedBus(can.BusABC):
 
     @property
     def state(self) -> can.BusState:
-        while self._read(0.0):  # take in what the bus sent (frames wait for recv())
-            pass
+        self._drain()
         return self._state
 
     @state.setter
@@ -167,6 +168,11 @@ class EmulatedBus(can.BusABC):
             raise can.CanOperationError("the emulated bus process has gone")
         self._handle(packet)
         return packet
+
+    def _drain(self) -> None:
+        """Take in every packet the bus has sent so far, without waiting (its frames wait for recv())."""
+        while self._read(0.0):
+            pass
 
     def _write(self, packet: bytes) -> None:
         try:
@@ -215,7 +221,10 @@ class EmulatedBus(can.BusABC):
 
     def send(self, msg: can.Message, timeout: float | None = None) -> None:
         self._due()
-        if self._pending >= self.tx_queue:  # full, or confirmations on their way: ask the bus (frames wait for recv())
+        if self._pending >= self.tx_queue:  # the confirmations the bus has sent free slots
+            self._drain()
+            self._due()
+        if self._pending >= self.tx_queue:  # still full, or confirmations on their way: ask the bus
             self._sync()
         if self._pending >= self.tx_queue and timeout:
             end = time.time() + timeout

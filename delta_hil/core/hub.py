@@ -85,8 +85,9 @@ DEAF_DROP_S = 1.0
 SYNC = b"F"
 #: a client's confirmations alone (no frame, state or refusal for it) wait this long for its next such record, which
 #: they then join: a send to a client that sleeps in select wakes it, and one that only waits for its peer's answer
-#: would wake for nothing twice a tick. A client whose queue looks full asks with an ``F``; one that echoes its own
-#: frames (receive_own_messages) gets them at once [wall s]
+#: would wake for nothing twice a tick. They go at once when they free half its transmit queue (a client that only
+#: sends), when the client asks with an ``F`` (its queue looks full) and when it echoes its own frames
+#: (receive_own_messages) [wall s]
 CONFIRM_HOLD_S = 0.02
 
 
@@ -416,10 +417,12 @@ class BusServer:
 
     @cython.cfunc
     def _put(self, c: Client, record: bytes, urgent: cython.bint) -> cython.void:
+        """Queue a record for c; confirmations alone stop being held once they free half its transmit queue (a
+        client that only sends then finds its slots free without asking with an ``F``)."""
         if not c.out:
             c.held_since = time.time()
         c.out.append(record)
-        c.urgent = c.urgent or urgent
+        c.urgent = c.urgent or urgent or 2 * len(c.out) >= self.tx_queue
 
     @cython.cfunc
     def _to(self, name: str, record: bytes) -> cython.void:
