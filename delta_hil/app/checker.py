@@ -176,8 +176,9 @@ def _always_in_range(s: Any) -> bool:
     return s.minimum - 1e-9 <= min(ends) and max(ends) <= s.maximum + 1e-9
 
 
-class PassiveChecker:
-    """Feed frames with :meth:`feed` (timestamps in seconds), then :meth:`report`."""
+class PassiveChecker(can.Listener):
+    """Feed frames with :meth:`feed` (timestamps in seconds; as a python-can listener, each frame it receives), then
+    :meth:`report`."""
 
     def __init__(self, db: Database, options: CheckOptions | None = None, judge: set[str] | None = None,
                  reactive: frozenset[str] = frozenset()) -> None:
@@ -277,6 +278,9 @@ class PassiveChecker:
         for name, table in self.named[msg.name]:  # the value-table names the semantics read (modes)
             values[name] = table.get(values[name], values[name])
         self._semantics(msg.name, values, t, f)
+
+    def on_message_received(self, msg: can.Message) -> None:
+        self.feed(msg)
 
     def _semantics(self, name: str, v: dict[str, Any], t: float, f: can.Message) -> None:
         if name == "Feedback1":
@@ -413,19 +417,11 @@ class PassiveChecker:
         return out
 
 
-class _Feed(can.Listener):
-    def __init__(self, checker: PassiveChecker) -> None:
-        self.checker = checker
-
-    def on_message_received(self, msg: can.Message) -> None:
-        self.checker.feed(msg)
-
-
 def listen(bus: can.BusABC, seconds: float, checker: PassiveChecker, until_finished: bool = False) -> PassiveChecker:
     """Feed ``seconds`` of live traffic (or until a PlantStatus says the run ended) into ``checker``, in the order of
     the frames' receive timestamps, as a run's log is written (:class:`~delta_hil.core.buses.InTimeOrder`: on the
     loopback bus two senders' frames can arrive out of it); what is held goes in after 0.2 s of silence."""
-    order = InTimeOrder(_Feed(checker))
+    order = InTimeOrder(checker)
     end = time.monotonic() + seconds
     while (remaining := end - time.monotonic()) > 0:
         frame = bus.recv(timeout=min(remaining, 0.2))
