@@ -46,19 +46,20 @@ def added_latency(frames: int, kind: str = "emulated") -> dict:
         server = subprocess.Popen([sys.executable, "-m", "delta_hil.core.emulated", "-c", name], stdout=subprocess.DEVNULL)
         a, b = _connect("emulated", name, "a"), _connect("emulated", name, "b")
 
-        def exchange(data: bytes) -> bool:
+        def exchange(data: bytes, end: float) -> float | None:
             a.send(can.Message(arbitration_id=0x110, is_extended_id=False, data=data))
-            return b.recv(1.0) is not None
+            return time.time() if b.recv(1.0) is not None else None
     else:
         pids.append(_relay(*(pair := socket.socketpair(socket.AF_UNIX, socket.SOCK_SEQPACKET)),
                            *(other := socket.socketpair(socket.AF_UNIX, socket.SOCK_SEQPACKET))))
         tx, rx = pair[0], other[1]
         packet = bytearray(TRANSMIT)
 
-        def exchange(data: bytes) -> bool:
+        # received no sooner than its end of frame, as the bus's clients hold a frame
+        def exchange(data: bytes, end: float) -> float | None:
             packet[1:9] = data
             tx.send(packet)
-            return bool(select.select([rx], [], [], 1.0)[0] and rx.recv(4096))
+            return max(time.time(), end) if select.select([rx], [], [], 1.0)[0] and rx.recv(4096) else None
     try:
         rng = np.random.default_rng(1)
         extra = []
@@ -66,8 +67,8 @@ def added_latency(frames: int, kind: str = "emulated") -> dict:
             data = bytes(rng.integers(0, 256, 8, dtype=np.uint8).tobytes())
             wire = frame_bits(0x110, dlc=8, data=data) * 1e-6
             t0 = time.time()
-            if exchange(data):  # (a relay faster than the wire: 0, as the bus's clients hold a frame to its end)
-                extra.append(max(0.0, time.time() - t0 - wire) if server is None else time.time() - t0 - wire)
+            if (got := exchange(data, t0 + wire)) is not None:
+                extra.append(got - t0 - wire)
             time.sleep(max(0.0, t0 + 1e-3 - time.time()))
     finally:
         if server is not None:
