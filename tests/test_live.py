@@ -213,13 +213,14 @@ def test_an_mf4_bus_log_carries_every_frame_and_the_checker_reads_it(tmp_path):
     assert main(["check", "--log", str(out / "bus.mf4"), "--no-timing"]) == 0
 
 
-def test_monitor_shows_a_bus_it_does_not_run_and_sends_nothing(browser, tmp_path):
-    """``monitor`` on the loopback bus of a lockstep run in another process: the page plots the run and shows a
+def test_monitor_shows_a_bus_it_does_not_run_and_sends_nothing(browser, tmp_path, tolerant):
+    """``monitor`` on the loopback bus of a real-time run in another process: the page plots the run and shows a
     decoded trace; it has no stop, and the run (stopped by Ctrl-C once the page has been read) saw no second sender
-    and no foreign frame."""
+    and no foreign frame. (Real time, not lockstep: lockstep's nodes would take both CPUs from the monitor's start-up
+    and the browser.)"""
     out = tmp_path / "run"
     run = subprocess.Popen([sys.executable, "-c", "import sys; from delta_hil.app.cli import main; sys.exit(main())",
-                            "run", "--mode", "lockstep", "--bus", "loopback", "--duration", "300", "--no-plots",
+                            "run", "--bus", "loopback", "--duration", "300", "--no-plots", *tolerant,
                             "--out", str(out)], stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, cwd=tmp_path)
     try:
         channel = next(m.group(1) for line in run.stdout if (m := re.search(r"udp_loopback (\S+:\d+)", line)))

@@ -15,6 +15,8 @@ from delta_hil.app.cli import main
 from delta_hil.core.protocol import Codec, load_database, signal_wrap
 from delta_hil.core.ticks import CommandGate, FeedbackAssembler
 
+# lockstep, each command waited for 20 ms of wall time: a run whose controller is dead, faulted or muted spends 20 ms a
+# tick to its end, so those runs end 0.1 s after their fault
 LOCKSTEP = ["--mode", "lockstep", "--no-plots", "--command-timeout", "0.02"]
 
 
@@ -27,7 +29,7 @@ def run(tmp_path, name, *argv):
 @pytest.mark.hil
 @pytest.mark.slow
 def test_killed_controller_plant_reaches_the_safe_state_within_its_watchdog_time(tmp_path):
-    code, r, out = run(tmp_path, "kill", "--duration", "2", *LOCKSTEP, "--fault", "kill:node=controller,at=1.0")
+    code, r, out = run(tmp_path, "kill", "--duration", "1.1", *LOCKSTEP, "--fault", "kill:node=controller,at=1.0")
     assert code == 1
     assert r["status"] == "safe_state"
     assert "watchdog tripped" in r["reason"]
@@ -48,7 +50,7 @@ def test_killed_controller_plant_reaches_the_safe_state_within_its_watchdog_time
 @pytest.mark.hil
 @pytest.mark.slow
 def test_dropped_commands_trip_the_watchdog_and_partial_drops_do_not(tmp_path):
-    code, r, _ = run(tmp_path, "drop-all", "--duration", "1.5", *LOCKSTEP, "--fault", "drop:msg=Command,p=1,at=1.0")
+    code, r, _ = run(tmp_path, "drop-all", "--duration", "1.1", *LOCKSTEP, "--fault", "drop:msg=Command,p=1,at=1.0")
     assert r["status"] == "safe_state"
     assert r["watchdog"]["trips"][0]["tripped_at_s"] == pytest.approx(1.019, abs=1e-9)
     code, r, _ = run(tmp_path, "drop-some", "--duration", "1.5", *LOCKSTEP, "--fault", "drop:msg=Command,p=0.05")
@@ -101,14 +103,14 @@ def test_a_fresh_command_stream_does_not_re_enable_only_an_explicit_enable_does(
 @pytest.mark.hil
 @pytest.mark.slow
 def test_frozen_alive_counter_and_corrupted_feedback_put_the_controller_in_its_fault_state(tmp_path):
-    _, r, _ = run(tmp_path, "freeze", "--duration", "1.5", *LOCKSTEP, "--fault", "freeze_counter:msg=Feedback1,at=1.0")
+    _, r, _ = run(tmp_path, "freeze", "--duration", "1.1", *LOCKSTEP, "--fault", "freeze_counter:msg=Feedback1,at=1.0")
     assert "E2E" in r["controller_node"]["fault"]
     assert r["bus"]["rejected"]["controller"]["counter"] >= 5
-    _, r, _ = run(tmp_path, "flip", "--duration", "1.5", *LOCKSTEP, "--fault", "bitflip:msg=Feedback1,p=1,at=1.0")
+    _, r, _ = run(tmp_path, "flip", "--duration", "1.1", *LOCKSTEP, "--fault", "bitflip:msg=Feedback1,p=1,at=1.0")
     assert r["bus"]["rejected"]["controller"]["crc"] >= 5
     assert "E2E" in r["controller_node"]["fault"]
     # with the CRC fixed the corruption passes E2E; the plausibility check must catch it
-    _, r, _ = run(tmp_path, "flipfix", "--duration", "1.5", *LOCKSTEP,
+    _, r, _ = run(tmp_path, "flipfix", "--duration", "1.1", *LOCKSTEP,
                   "--fault", "bitflip:msg=Feedback1,p=1,fix_crc=1,at=1.0,for=0.01", "--fault-seed", "3")
     assert "implausible encoder step" in r["controller_node"]["fault"]
 
@@ -373,7 +375,7 @@ def test_a_dead_controller_is_never_completed_even_without_a_watchdog(tmp_path):
     the end and said "completed", exit 0. A controller that died or wrote no results is a fault."""
     off = tmp_path / "nowatchdog.toml"
     off.write_text("[safety]\nwatchdog_s = 0\n")
-    code, r, _ = run(tmp_path, "dead", "--duration", "2", *LOCKSTEP, "--config", str(off), "--fault", "kill:node=controller,at=1.0")
+    code, r, _ = run(tmp_path, "dead", "--duration", "1.1", *LOCKSTEP, "--config", str(off), "--fault", "kill:node=controller,at=1.0")
     assert code == 1
     assert r["status"] == "fault"
     assert "the controller exited with status -9 and wrote no results" in r["reason"]
@@ -523,7 +525,7 @@ def test_a_signal_at_any_moment_of_the_start_exits_128_plus_it_and_leaves_no_fol
 def test_plant_status_says_when_the_amplifiers_are_on_and_each_fault_flag_by_name(tmp_path):
     """Amplifiers: disabled while waiting, enabled once the controller's enable is heard, disabled from the watchdog
     trip on; FaultWatchdog and FaultCommandMissed set from then on (latched), FaultConflict never."""
-    _, r, out = run(tmp_path, "flags", "--duration", "1.5", *LOCKSTEP, "--fault", "drop:msg=Command,p=1,at=1.0")
+    _, r, out = run(tmp_path, "flags", "--duration", "1.1", *LOCKSTEP, "--fault", "drop:msg=Command,p=1,at=1.0")
     trip = r["watchdog"]["trips"][0]["tripped_at_s"]
     db = load_database()
     status = [db.decode_message(0x300, bytes(f.data)) for f in can.BLFReader(str(out / "bus.blf")) if f.arbitration_id == 0x300]
