@@ -17,13 +17,17 @@ from delta_hil.core.wire import ERR, frame_bits
 def _start_bus(name: str, *options: str) -> subprocess.Popen:
     """A bus process on channel ``name``, once a client can join it."""
     proc = subprocess.Popen([sys.executable, "-m", "delta_hil.core.emulated", "-c", name, *options], stdout=subprocess.DEVNULL)
+    _wait_for_bus(name)
+    return proc
+
+
+def _wait_for_bus(name: str) -> None:
     for _ in range(200):
         try:
             can.Bus(interface="emulated", channel=name, listen_only=True).shutdown()
-            break
+            return
         except can.CanInitializationError:
             time.sleep(0.05)
-    return proc
 
 
 @pytest.fixture
@@ -736,15 +740,24 @@ def test_detect_available_configs_lists_the_buses_that_run_and_only_those(tmp_pa
 def test_the_bus_process_stops_on_sigterm_whenever_it_comes():
     """SIGTERM right after a client left (the bus busy with its goodbye, not waiting in select): the bus ends
     within 2 s each time. Its compiled loop runs no Python code while no client speaks, so a Python signal
-    handler alone could wait there for ever: the signal reaches the loop through a wake-up socket."""
+    handler alone could wait there for ever: the signal reaches the loop through a wake-up socket. Each bus is
+    ``delta-hil bus``'s main in a process forked from this one, its imports done (40 interpreters would spend most
+    of the test importing)."""
+    import multiprocessing
+
+    from delta_hil.core.emulated import main as bus_main
+
     for i in range(40):
         name = f"test-sigterm-{os.getpid()}-{i}"
-        proc = _start_bus(name)
+        proc = multiprocessing.get_context("fork").Process(target=lambda: sys.exit(bus_main(["-c", name])))
+        proc.start()
         try:
+            _wait_for_bus(name)
             can.Bus(interface="emulated", channel=name, node="a").shutdown()
             proc.terminate()
-            assert proc.wait(timeout=2) == 0
+            proc.join(2)
+            assert proc.exitcode == 0
         finally:
-            if proc.poll() is None:
+            if proc.exitcode is None:
                 proc.kill()
-                proc.wait()
+                proc.join()

@@ -6,6 +6,8 @@ every frame crosses a real driver, a real TX queue and the (emulated) wire. The 
 times slower than the host, so the runs are lockstep and short.
 """
 import json
+import multiprocessing
+import os
 import signal
 import subprocess
 import sys
@@ -20,16 +22,51 @@ from delta_hil.app.cli import main
 from delta_hil.app.experiment import simulate
 from delta_hil.core.params import Config
 from delta_hil.core.telemetry import read_rows
+from plant_emulator.node import main as plant_main
 
 pytestmark = pytest.mark.sja1000
 
 SECONDS = 2.0
+MAINS = {"controller": controller_main, "plant_emulator": plant_main}
+
+
+class _Node:
+    """``python -m MODULE ARGS`` in a process forked from this one, its imports done (in the guest a process of its
+    own spends about 25 s importing before it ticks); its stdout and stderr into ``log``. Waited for as a Popen."""
+
+    def __init__(self, module: str, args: list[str], log: Path) -> None:
+        self.module = module
+        self.proc = multiprocessing.get_context("fork").Process(target=self._run, args=(module, args, log))
+        self.proc.start()
+
+    @staticmethod
+    def _run(module: str, args: list[str], log: Path) -> None:
+        fd = os.open(log, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o644)
+        os.dup2(fd, 1)
+        os.dup2(fd, 2)
+        os.close(fd)
+        sys.stdout = sys.stderr = open(1, "w", buffering=1, closefd=False)
+        sys.argv = [module, *args]
+        sys.exit(MAINS[module](args))
+
+    def wait(self, timeout: float) -> int:
+        self.proc.join(timeout)
+        if self.proc.exitcode is None:
+            raise subprocess.TimeoutExpired(f"python -m {self.module}", timeout)
+        return self.proc.exitcode
+
+    def poll(self) -> int | None:
+        return self.proc.exitcode
+
+    def kill(self) -> None:
+        self.proc.kill()
+        self.proc.join()
 
 
 def _node(module, channel, out):
-    return subprocess.Popen([sys.executable, "-m", module, "-i", "socketcan", "-c", channel, "--mode", "lockstep",
-                             "--duration", str(SECONDS), "--start-timeout", "600", "--out", str(out)],
-                            stdout=open(out.parent / f"{module}.log", "w"), stderr=subprocess.STDOUT)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    return _Node(module, ["-i", "socketcan", "-c", channel, "--mode", "lockstep", "--duration", str(SECONDS),
+                          "--start-timeout", "600", "--out", str(out)], out.parent / f"{module}.log")
 
 
 def _rx_overruns(device: str) -> int:
@@ -128,13 +165,11 @@ def test_a_held_tx_queue_bursts_stale_commands_that_the_plant_refuses_and_can1_d
     subprocess.run(["modprobe", "sch_plug"], check=True)
     plant = controller = None
     try:
-        plant = subprocess.Popen([sys.executable, "-m", "plant_emulator", "-i", "socketcan", "-c", "can0", "--mode",
-                                  "lockstep", "--command-timeout", "0.1", "--duration", "1.0", "--start-timeout", "600",
-                                  "--config", str(cfg), "--out", str(tmp_path / "plant")],
-                                 stdout=open(tmp_path / "plant.log", "w"), stderr=subprocess.STDOUT)
-        controller = subprocess.Popen([sys.executable, "-m", "controller", "-i", "socketcan", "-c", "can1",
-                                       "--start-timeout", "600", "--config", str(cfg), "--out", str(tmp_path / "controller")],
-                                      stdout=open(tmp_path / "controller.log", "w"), stderr=subprocess.STDOUT)
+        plant = _Node("plant_emulator", ["-i", "socketcan", "-c", "can0", "--mode", "lockstep", "--command-timeout", "0.1",
+                                         "--duration", "1.0", "--start-timeout", "600", "--config", str(cfg),
+                                         "--out", str(tmp_path / "plant")], tmp_path / "plant.log")
+        controller = _Node("controller", ["-i", "socketcan", "-c", "can1", "--start-timeout", "600", "--config", str(cfg),
+                                          "--out", str(tmp_path / "controller")], tmp_path / "controller.log")
         _watch(observer, codec, lambda v: v["SimTime"] >= 0.2)
         _tc("add", "dev", "can1", "root", "plug", "limit", str(16 * HELD))  # a CAN frame is 16 bytes (CAN_MTU)
         t_held = time.time()
@@ -241,20 +276,20 @@ def test_the_first_real_rig_run_checklist_step_by_step(tmp_path, capsys):
         rig = tmp_path / f"rig-{kind}.toml"
         rig.write_text(f"[trajectory]\nkind = \"{kind}\"\nhold_s = 0.1\nline_s = 0.3\n")
         plant = _rig(tmp_path / kind / "plant", seconds)
-        ctl = subprocess.run([sys.executable, "-m", "controller", "-i", "socketcan", "-c", "can1", "-b", "1000000",
-                              "--config", str(rig), "--duration", str(seconds), "--start-timeout", "600",
-                              "--out", str(tmp_path / kind / "controller")], capture_output=True, text=True, timeout=1200)
-        assert ctl.returncode == 0, (kind, ctl.stderr[-500:])
-        assert plant.wait(timeout=120) == 0, (kind, ctl.stderr[-500:])
+        log = tmp_path / kind / "controller.log"
+        ctl = _Node("controller", ["-i", "socketcan", "-c", "can1", "-b", "1000000", "--config", str(rig),
+                                   "--duration", str(seconds), "--start-timeout", "600",
+                                   "--out", str(tmp_path / kind / "controller")], log)
+        assert ctl.wait(timeout=1200) == 0, (kind, log.read_text()[-500:])
+        assert plant.wait(timeout=120) == 0, (kind, log.read_text()[-500:])
         c = json.loads((tmp_path / kind / "controller" / "controller.json").read_text())
         assert c["status"] == "completed"
         assert c["bus"]["state"] == "active"
         assert not c["bus"]["tx_errors"]
     # 6. the watchdog: the controller killed mid-run, the rig stops by itself and stays off without an enable
     plant = _rig(tmp_path / "kill" / "plant", 1.0)
-    ctl = subprocess.Popen([sys.executable, "-m", "controller", "-i", "socketcan", "-c", "can1", "--duration", "1.0",
-                            "--start-timeout", "600", "--out", str(tmp_path / "kill" / "controller")],
-                           stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    ctl = _Node("controller", ["-i", "socketcan", "-c", "can1", "--duration", "1.0", "--start-timeout", "600",
+                               "--out", str(tmp_path / "kill" / "controller")], tmp_path / "kill" / "controller.log")
     codec = Codec(load_database())
     with can.Bus(interface="socketcan", channel="can1") as bus:  # the controller's Commands, by SocketCAN's local echo
         end = time.monotonic() + 600
@@ -264,7 +299,6 @@ def test_the_first_real_rig_run_checklist_step_by_step(tmp_path, capsys):
             if got and got[0] == "Command" and got[1]["Tick"] >= 100:  # 0.1 s into the run
                 break
     ctl.kill()
-    ctl.wait()
     assert plant.wait(timeout=600) == 1
     p = json.loads((tmp_path / "kill" / "plant" / "plant.json").read_text())
     trip = p["watchdog"]["trips"][0]
@@ -276,6 +310,6 @@ def test_the_first_real_rig_run_checklist_step_by_step(tmp_path, capsys):
 def _rig(out, seconds):
     """The rig's I/O node on can0: the plant emulator (a 0.1 s wall-clock command wait: a dead controller is a miss)."""
     out.parent.mkdir(parents=True, exist_ok=True)
-    return subprocess.Popen([sys.executable, "-m", "plant_emulator", "-i", "socketcan", "-c", "can0", "--mode", "lockstep",
-                             "--command-timeout", "0.1", "--duration", str(seconds), "--start-timeout", "600",
-                             "--out", str(out)], stdout=open(out.parent / "plant.log", "w"), stderr=subprocess.STDOUT)
+    return _Node("plant_emulator", ["-i", "socketcan", "-c", "can0", "--mode", "lockstep", "--command-timeout", "0.1",
+                                    "--duration", str(seconds), "--start-timeout", "600", "--out", str(out)],
+                 out.parent / "plant.log")
