@@ -38,9 +38,10 @@ from delta_hil.core.wire import frame_bits
 
 def added_latency(frames: int, kind: str = "emulated") -> dict:
     """p50/p99/max [us] of recv time minus send time minus wire time, one frame per millisecond, sender and receiver
-    in this thread: over the emulated bus, or (``relay``) through a process that only forwards the packets, the
-    floor of any bus process on this machine (its two wake-ups), the same frames' wire times subtracted."""
-    pids, server = [], None
+    in this thread: over the emulated bus, or through a process that only forwards the packets, the floor of any bus
+    process on this machine (its two wake-ups), the same frames' wire times subtracted: ``relay`` where the scheduler
+    puts it (a forked process stays on its parent's CPU), ``relay-apart`` pinned to another CPU than this process."""
+    pids, server, cpus = [], None, os.sched_getaffinity(0)
     if kind == "emulated":
         name = f"bench-{os.getpid()}"
         server = subprocess.Popen([sys.executable, "-m", "delta_hil.core.emulated", "-c", name], stdout=subprocess.DEVNULL)
@@ -54,6 +55,10 @@ def added_latency(frames: int, kind: str = "emulated") -> dict:
                            *(other := socket.socketpair(socket.AF_UNIX, socket.SOCK_SEQPACKET))))
         tx, rx = pair[0], other[1]
         packet = bytearray(TRANSMIT)
+        if kind == "relay-apart":
+            mine, theirs = sorted(cpus)[:2]
+            os.sched_setaffinity(0, {mine})
+            os.sched_setaffinity(pids[0], {theirs})
 
         # received no sooner than its end of frame, as the bus's clients hold a frame
         def exchange(data: bytes, end: float) -> float | None:
@@ -80,6 +85,7 @@ def added_latency(frames: int, kind: str = "emulated") -> dict:
             tx.close(), rx.close()
         for pid in pids:
             os.waitpid(pid, 0)
+        os.sched_setaffinity(0, cpus)
     x = np.array(extra) * 1e6
     return {"p50": float(np.percentile(x, 50)), "p99": float(np.percentile(x, 99)), "max": float(x.max()), "n": len(x)}
 
@@ -178,13 +184,18 @@ def main() -> None:
     base, d = Path(args.out), str(args.duration)
     lat = added_latency(args.frames)
     floor = added_latency(args.frames, "relay")
+    apart = added_latency(args.frames, "relay-apart") if len(os.sched_getaffinity(0)) > 1 else None
     rt = {kind: round_trip(kind, args.round_trips) for kind in ("emulated", "loopback", "relay", "direct")}
     loop = run(["run", "--mode", "lockstep", "--duration", d], base / "lockstep-loopback")
     emu = run(["run", "--mode", "lockstep", "--duration", d, "--bus", "emulated"], base / "lockstep-emulated")
-    rows = [("added latency per frame beyond its wire time (real time)",
-             f"p50 {lat['p50']:.0f} / p99 {lat['p99']:.0f} / max {lat['max']:.0f} us ({lat['n']} frames)", "p99 <= 100 us"),
-            ("... the floor: the same frames through a bare relay process (its wake-ups), the same wire times subtracted",
-             f"p50 {floor['p50']:.0f} / p99 {floor['p99']:.0f} / max {floor['max']:.0f} us ({floor['n']} frames)", ""),
+    def figures(x: dict) -> str:
+        return f"p50 {x['p50']:.0f} / p99 {x['p99']:.0f} / max {x['max']:.0f} us ({x['n']} frames)"
+
+    rows = [("added latency per frame beyond its wire time (real time)", figures(lat), "p99 <= 100 us"),
+            ("... the floor: the same frames through a bare relay process (its wake-ups), the same wire times "
+             "subtracted; the relay on the bench's CPU", figures(floor), ""),
+            *([("... the same relay pinned to the other CPU (a bus process between nodes on two CPUs)", figures(apart), "")]
+              if apart else []),
             ("round trip, frame and answer: emulated (lockstep) / loopback bus",
              f"{rt['emulated']:.0f} / {rt['loopback']:.0f} us: the bus process adds {rt['emulated'] - rt['loopback']:.0f} us", ""),
             ("... the floor: Unix sockets through a bare relay / direct",
