@@ -7,6 +7,8 @@ Everything else about the package is in pyproject.toml. The extension is optiona
 (no C compiler, no Python headers) the install still succeeds and the same source runs interpreted;
 delta_hil.core.compiled says so in one line when a run starts.
 """
+import os
+
 from Cython.Build import cythonize
 from setuptools import Extension, setup
 
@@ -17,6 +19,7 @@ KERNELS = [
     for name in ("delta_hil.core.kernel", "delta_hil.core.wire", "delta_hil.core.hub", "controller.tick", "delta_hil.app.closedloop")
 ]
 
-setup(ext_modules=cythonize(KERNELS, language_level=3, compiler_directives={
+# the kernels are translated and compiled side by side, on every CPU (a clean install builds them all)
+setup(ext_modules=cythonize(KERNELS, language_level=3, nthreads=os.cpu_count() or 1, compiler_directives={
     "boundscheck": False, "wraparound": False, "initializedcheck": False, "cdivision": False,
-}))
+}), options={"build_ext": {"parallel": True}})
