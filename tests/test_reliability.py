@@ -561,3 +561,32 @@ def test_a_signal_whose_exception_was_lost_is_raised_where_the_program_looks():
     with pytest.raises(entry.Terminated):
         entry.check_interrupted()
     entry.check_interrupted()  # raised once, then forgotten
+
+
+@pytest.mark.parametrize("terminated", [False, True])
+def test_a_handled_signal_exits_128_plus_it_even_when_cpython_kept_an_unhandled_interrupt_flag(tmp_path, terminated):
+    """A CI run of `python -m delta_hil run` interrupted during its start printed its one line and then died by
+    SIGINT (-2), not 130: an interrupt that lands inside an extension module's code run (a lazy import) leaves
+    CPython's "unhandled KeyboardInterrupt" flag set, and `python -m` turns the exit into a SIGINT. The command
+    here handles an interrupt raised where that flag was set (as such an import sets it) and still exits 130 or
+    143 with its one line."""
+    import ctypes
+
+    try:
+        ctypes.c_int.in_dll(ctypes.pythonapi, "_Py_UnhandledKeyboardInterrupt")
+    except (ValueError, AttributeError):
+        pytest.skip("this Python does not export the flag")
+    (tmp_path / "interrupted_cli.py").write_text(f'''
+import ctypes, sys
+from delta_hil.app import cli, entry
+
+def parser():
+    ctypes.c_int.in_dll(ctypes.pythonapi, "_Py_UnhandledKeyboardInterrupt").value = 1
+    raise {"entry.Terminated" if terminated else "KeyboardInterrupt"}()
+
+cli.build_parser = parser
+sys.exit(entry.main(["sim"]))
+''')
+    r = subprocess.run([sys.executable, "-m", "interrupted_cli"], cwd=tmp_path, capture_output=True, text=True, timeout=120)
+    assert r.returncode == (143 if terminated else 130), r.stderr
+    assert r.stderr.strip() == ("delta-hil: terminated (SIGTERM)" if terminated else "delta-hil: interrupted")

@@ -5,7 +5,8 @@ made. SIGTERM is raised as :class:`Terminated`, a KeyboardInterrupt, so every cl
 A handler's exception can be lost: raised inside C code that clears the errors it meets (a library's import), it
 never reaches Python, and on a loaded machine a Ctrl-C in the import's 0.7 s once let a whole run complete. So the
 handlers also record the signal, and :func:`check_interrupted` raises what a recorded signal asked for where the
-program looks (after the import; the launcher's supervision loop); :func:`handled` forgets it once caught."""
+program looks (after the import; the launcher's supervision loop); :func:`handled` forgets it once caught. A command
+that handled a signal ends the process itself, with its status (130 or 143), for the same reason."""
 from __future__ import annotations
 
 import os
@@ -65,4 +66,12 @@ def main(argv: Sequence[str] | None = None) -> int:
         # KeyboardInterrupt" flag set, and the interpreter would then end this process by SIGINT (-2), not 130;
         # nothing has been written yet, so there is nothing to flush or close
         os._exit(143 if terminated else 130)
-    return run(list(argv) if argv is not None else None)
+    code = run(list(argv) if argv is not None else None)
+    if code in (130, 143):
+        # the command handled Ctrl-C or SIGTERM and its clean-up has run (every file written and closed); end here:
+        # an interrupt that landed inside an extension module's code run (a lazy import) can have left CPython's
+        # "unhandled KeyboardInterrupt" flag set, and `python -m delta_hil` would then still die by SIGINT (-2)
+        sys.stdout.flush()
+        sys.stderr.flush()
+        os._exit(code)
+    return code
