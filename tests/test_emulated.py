@@ -86,6 +86,29 @@ def test_reading_the_state_keeps_the_frames_for_recv(bus_name):
         b.shutdown()
 
 
+def test_a_client_that_never_calls_recv_holds_a_bounded_queue_and_counts_what_it_dropped(bus_name, monkeypatch):
+    """A client that reads only for its state or its sends (never recv()) takes in every frame the bus sends it; it
+    holds RX_HOLD_MAX of them for recv() (patched to 20 here) and drops and counts the newer ones, as a full receive
+    queue does, instead of growing without bound."""
+    from delta_hil.core import emulated
+
+    monkeypatch.setattr(emulated, "RX_HOLD_MAX", 20)
+    a = can.Bus(interface="emulated", channel=bus_name, node="a")
+    b = can.Bus(interface="emulated", channel=bus_name, node="b")
+    try:
+        for k in range(30):
+            a.send(can.Message(arbitration_id=0x300, is_extended_id=False, data=[k]), timeout=1.0)
+            end = time.monotonic() + 2.0
+            while len(b._rx) + b.rx_overflow <= k and time.monotonic() < end:
+                assert b.state == can.BusState.ACTIVE  # reading the state takes in what the bus sent
+        assert b.rx_overflow == 10
+        assert [b.recv(1.0).data[0] for _ in range(20)] == list(range(20))  # the oldest, in order
+        assert b.recv(0.1) is None
+    finally:
+        a.shutdown()
+        b.shutdown()
+
+
 @pytest.mark.parametrize("mode", ["realtime", "virtual"])
 def test_a_sender_that_never_reads_counts_its_queue_from_the_confirmations(tmp_path, mode):
     """A client takes in confirmations only when its queue looks full (a send costs one system call), yet a

@@ -22,6 +22,9 @@ share one bus with bit timing, arbitration, ACK, error counters and bus-off.
 - Received frames carry the time of their end of frame. Error events arrive
   as python-can error frames in SocketCAN's layout (see
   :mod:`delta_hil.core.wire`); ``bus.state`` follows the node's error state.
+- A client holds at most RX_HOLD_MAX frames for ``recv()``; one that never
+  reads on a busy bus drops the newest beyond them and counts them in
+  ``rx_overflow``, as a full receive queue does.
 - ``receive_own_messages=True``: each frame the client sent comes back to it
   when the wire has sent it (end of frame, ``is_rx=False``), as SocketCAN's
   ``CAN_RAW_RECV_OWN_MSGS``.
@@ -74,6 +77,10 @@ FRAME, SENT, RECORD, RX_BUFFER, DEFAULT_CHANNEL = _hub.FRAME, _hub.SENT, _hub.RE
 EXT, RTR, ERR_FLAG, SYNC = _hub.EXT, _hub.RTR, _hub.ERR_FLAG, _hub.SYNC
 SYNC_WAIT_S = 0.5  # the longest a client whose queue looks full waits for the bus's answer to its F [s]
 SPIN_S = 200e-6  # a held frame due sooner than this is waited for by spinning (a timed sleep wakes 50-100 us late)
+#: frames a client holds for recv() (taken in while it sends or reads its state, or not yet at their end of frame):
+#: a client that never calls recv() on a busy bus would otherwise grow without bound; beyond, new frames are dropped
+#: and counted in ``rx_overflow``, as a full socket receive queue drops them
+RX_HOLD_MAX = 4096
 _STATES = {"active": can.BusState.ACTIVE, "passive": can.BusState.PASSIVE, "bus_off": can.BusState.ERROR}
 
 
@@ -116,6 +123,7 @@ class EmulatedBus(can.BusABC):
         self._pending = 0
         self._confirms: deque[float] = deque()  # end times of own frames not yet done
         self._rx: deque[can.Message] = deque()  # frames due or held, in order of their end of frame
+        self.rx_overflow = 0  # frames dropped: RX_HOLD_MAX were held
         self._state = can.BusState.ACTIVE
         self.channel_info = f"emulated CAN {channel} at {self.bitrate} bit/s ({hello['mode']}), node {self.node}"
         super().__init__(channel, **kwargs)
@@ -136,20 +144,19 @@ class EmulatedBus(can.BusABC):
         for at in range(0, len(packet) - RECORD + 1, RECORD):
             kind = packet[at:at + 1]
             t, can_id, flags, dlc, data = FRAME.unpack_from(packet, at + 1)
-            if kind == b"R":
-                self._rx.append(can.Message(
-                    timestamp=t, arbitration_id=can_id, is_extended_id=bool(flags & EXT),
-                    is_remote_frame=bool(flags & RTR), is_error_frame=bool(flags & ERR_FLAG), dlc=dlc,
-                    data=b"" if flags & RTR else data[:dlc], channel=self.channel_info, check=False))
-            elif kind == b"c":  # refused by the wire (a full queue): a slot freed, nothing sent
+            if kind == b"R" or (kind == b"C" and self._own):  # a frame for recv(); an own one as sent, not received
+                if len(self._rx) < RX_HOLD_MAX:
+                    self._rx.append(can.Message(
+                        timestamp=t, arbitration_id=can_id, is_extended_id=bool(flags & EXT),
+                        is_remote_frame=bool(flags & RTR), is_error_frame=bool(flags & ERR_FLAG), dlc=dlc,
+                        data=b"" if flags & RTR else data[:dlc], channel=self.channel_info, is_rx=kind == b"R",
+                        check=False))
+                else:
+                    self.rx_overflow += 1
+            if kind == b"c":  # refused by the wire (a full queue): a slot freed, nothing sent
                 self._confirms.append(0.0)
             elif kind == b"C":
                 self._confirms.append(t)
-                if self._own:  # the frame as sent, at its end of frame, marked as not received from others
-                    self._rx.append(can.Message(
-                        timestamp=t, arbitration_id=can_id, is_extended_id=bool(flags & EXT),
-                        is_remote_frame=bool(flags & RTR), dlc=dlc, data=b"" if flags & RTR else data[:dlc],
-                        channel=self.channel_info, is_rx=False, check=False))
             elif kind == b"S":
                 self._state = _STATES[_hub.STATE_NAMES[can_id]]
 
