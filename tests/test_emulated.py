@@ -247,7 +247,12 @@ def test_lockstep_over_the_emulated_wire_equals_sim_and_its_load_is_the_sum_of_i
     sim = np.genfromtxt(tmp_path / "sim" / "telemetry.csv", delimiter=",", names=True)
     codes = read_rows(out / "controller.rows")[1]["dac_code"]
     assert np.array_equal(codes, np.column_stack([sim[f"dac_code_{j}_code"] for j in (1, 2, 3)]))
-    wire = json.loads((out / "report.json").read_text())["bus"]["wire"]
+    report = json.loads((out / "report.json").read_text())
+    wire, realtime = report["bus"]["wire"], report["realtime"]
+    if len(os.sched_getaffinity(0)) >= 2:  # the bus process shares the controller's CPU, the plant's stays its own
+        assert realtime["bus"]["cpu"] == realtime["controller"]["cpu"] != realtime["plant"]["cpu"]
+    else:
+        assert realtime["bus"]["cpu"].startswith("not pinned")
     rows = np.genfromtxt(out / "bus_timeline.csv", delimiter=",", names=True, dtype=None, encoding="utf-8")
     assert wire["load_pct"] == pytest.approx(100 * rows["bits"].sum() * 1e-6 / wire["elapsed_s"], rel=1e-3)
     assert wire["nodes"]["plant"]["tx"] >= 2000

@@ -492,6 +492,7 @@ def _start_wire(bus_config: dict[str, Any], spec: RunSpec, out: Path, faults: li
            "--fault-log", str(out / "faults-bus.jsonl")]
     if spec.rt_priority:  # above the nodes in both modes: starved by them it delays every frame (lockstep 0.99x -> 1.09x)
         cmd += ["--rt-priority", str(min(99, spec.rt_priority + 1))]
+    cmd += ["--pin"]  # on the controller's CPU (delta_hil.core.rt.CPU_SLOT): lockstep 74 % -> 81 % of the loopback bus
     with open(out / "bus.log", "w") as log:
         proc = subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL, env=_node_env())
     try:  # until it answers; whatever ends the wait (Ctrl-C too) stops it: the caller has no handle on it yet
@@ -667,6 +668,8 @@ def _collect(cfg: Config, out: Path, duration: float, procs, tap: _Tap, bus_conf
     report["watchdog"] = plant.watchdog
     report["id_conflict"] = {"plant": plant.id_conflict, "controller": ctl.id_conflict}
     report["realtime"] = {"plant": plant.realtime, "controller": ctl.realtime}
+    if "realtime" in report["bus"].get("wire", {}):  # the emulated bus process's own steps, from its bus_wire.json
+        report["realtime"]["bus"] = report["bus"]["wire"].pop("realtime")
     report["memory"] = {"plant_max_rss_mb": plant.max_rss_mb, "controller_max_rss_mb": ctl.max_rss_mb,
                         "launcher_max_rss_mb": max_rss_mb()}  # the launcher's before it writes the CSV and figures
     report["controller_node"] = {"status": ctl.status, "reason": ctl.reason if ctl.written else None, "fault": ctl.fault,

@@ -293,6 +293,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--fault-log", help="JSON-lines file: when each wire fault started and ended")
     ap.add_argument("--rt-priority", type=int, default=0,
                     help="SCHED_FIFO priority (above the nodes': a starved bus delays every frame; 0 = off)")
+    ap.add_argument("--pin", action="store_true",
+                    help="pin the bus process to the CPU a run's controller node is pinned to (the second allowed CPU)")
     args = ap.parse_args(argv)
     try:
         faults = json.loads(Path(args.faults).read_text()) if args.faults else []
@@ -306,14 +308,14 @@ def main(argv: list[str] | None = None) -> int:
     launcher = stop_with_launcher(signal.SIGHUP)  # the run's own bus ends with its launcher
     if launcher is not None and os.getppid() != launcher:
         server.stop()
-    setup = enter_realtime("bus", args.rt_priority, pin=False, lock=args.rt_priority > 0)
+    setup = enter_realtime("bus", args.rt_priority, pin=args.pin, lock=args.rt_priority > 0)
     print(f"delta-hil bus: emulated CAN {args.channel!r} at {args.bitrate} bit/s ({args.mode}); "
           f"python-can: interface='emulated', channel={args.channel!r}; {setup.summary()}", flush=True)
     try:
         server.serve()
     finally:
         if args.report:
-            Path(args.report).write_text(json.dumps(server.report(), indent=2) + "\n")
+            Path(args.report).write_text(json.dumps({**server.report(), "realtime": setup.as_dict()}, indent=2) + "\n")
         server.close()
     return 0
 

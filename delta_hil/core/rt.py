@@ -45,8 +45,10 @@ __all__ = ["RealtimeSetup", "enter_realtime", "leave_realtime", "follow_main_thr
            "LAUNCHER_PID_ENV"]
 
 _MCL_CURRENT, _MCL_FUTURE, _MCL_ONFAULT = 1, 2, 4
-#: the CPU index each node asks for (among the CPUs this process may use)
-CPU_SLOT = {"plant": 0, "controller": 1}
+#: the CPU index each process of a run asks for (among the CPUs this process may use); the emulated bus process
+#: shares the controller's: a Command then reaches it without waking another CPU, and the plant's CPU stays the
+#: plant's (docs/buses.md, "Measured")
+CPU_SLOT = {"plant": 0, "controller": 1, "bus": 1}
 #: the thread switch interval in the loop [s] (CPython's default is 5 ms)
 SWITCH_INTERVAL_S = 1e-4
 _DEFAULT_SWITCH_S = sys.getswitchinterval()
@@ -80,7 +82,7 @@ def _scheduling(priority: int) -> str:
 
 
 def _pin(node: str, nodes: int = 2) -> tuple[bool, str]:
-    """(pinned to a CPU of its own, what was done)."""
+    """(pinned to the CPU of ``node``'s slot, a CPU of its own for a node; what was done)."""
     try:
         allowed = sorted(os.sched_getaffinity(0))
     except (AttributeError, OSError) as exc:
