@@ -1,4 +1,11 @@
-"""Shared fixtures: parameter sets used across the tests."""
+"""Shared fixtures: parameter sets used across the tests, and programs' mains in forked processes."""
+import multiprocessing
+import os
+import subprocess
+import sys
+from collections.abc import Callable, Iterator
+from pathlib import Path
+
 import pytest
 
 from delta_hil.core.params import Config
@@ -23,6 +30,60 @@ def tolerant() -> tuple[str, ...]:
     (and the controller's backlog limit, which follows it) would trip on a loaded machine's 20 ms stall and end the
     run in its safe state; 0.5 s does not (test_third_party gives the node itself the same, by a config file)."""
     return ("--set", "safety.watchdog_s=0.5")
+
+
+class Forked:
+    """``main(argv)`` in a process forked from the test process, its imports done (a process of its own spends
+    seconds importing first, about 25 s in the vcan guest); its stdout and stderr into ``log`` (the test process's
+    without one). Waited for as a Popen."""
+
+    def __init__(self, main: Callable[[list[str]], int], argv: list[str], log: Path | None = None) -> None:
+        self.name = f"{main.__module__}.{main.__name__}"
+        self.proc = multiprocessing.get_context("fork").Process(target=self._run, args=(main, argv, log))
+        self.proc.start()
+
+    @staticmethod
+    def _run(main: Callable[[list[str]], int], argv: list[str], log: Path | None) -> None:
+        if log is not None:
+            fd = os.open(log, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o644)
+            os.dup2(fd, 1)
+            os.dup2(fd, 2)
+            os.close(fd)
+            sys.stdout = sys.stderr = open(1, "w", buffering=1, closefd=False)
+        sys.argv = [main.__module__, *argv]
+        sys.exit(main(argv))
+
+    def wait(self, timeout: float) -> int:
+        self.proc.join(timeout)
+        if self.proc.exitcode is None:
+            raise subprocess.TimeoutExpired(self.name, timeout)
+        return self.proc.exitcode
+
+    def poll(self) -> int | None:
+        return self.proc.exitcode
+
+    def terminate(self) -> None:
+        self.proc.terminate()
+
+    def kill(self) -> None:
+        self.proc.kill()
+        self.proc.join()
+
+
+@pytest.fixture
+def forked() -> Iterator[Callable[..., Forked]]:
+    """Start ``main(argv)`` in a forked process: ``forked(main, argv, log=None)`` gives its :class:`Forked`; what is
+    still running when the test ends is killed."""
+    started: list[Forked] = []
+
+    def start(main: Callable[[list[str]], int], argv: list[str], log: Path | None = None) -> Forked:
+        started.append(process := Forked(main, argv, log))
+        return process
+
+    yield start
+    for process in started:
+        if process.poll() is None:
+            process.kill()
 
 
 def pytest_collection_modifyitems(config, items):

@@ -765,27 +765,18 @@ def test_detect_available_configs_lists_the_buses_that_run_and_only_those(tmp_pa
     assert {"interface": "emulated", "channel": name} not in can.detect_available_configs(interfaces=["emulated"])
 
 
-def test_the_bus_process_stops_on_sigterm_whenever_it_comes():
+def test_the_bus_process_stops_on_sigterm_whenever_it_comes(forked):
     """SIGTERM right after a client left (the bus busy with its goodbye, not waiting in select): the bus ends
     within 2 s each time. Its compiled loop runs no Python code while no client speaks, so a Python signal
     handler alone could wait there for ever: the signal reaches the loop through a wake-up socket. Each bus is
-    ``delta-hil bus``'s main in a process forked from this one, its imports done (40 interpreters would spend most
-    of the test importing)."""
-    import multiprocessing
-
+    ``delta-hil bus``'s main in a process forked from this one (conftest's ``forked``), its imports done (40
+    interpreters would spend most of the test importing)."""
     from delta_hil.core.emulated import main as bus_main
 
     for i in range(40):
         name = f"test-sigterm-{os.getpid()}-{i}"
-        proc = multiprocessing.get_context("fork").Process(target=lambda: sys.exit(bus_main(["-c", name])))
-        proc.start()
-        try:
-            _wait_for_bus(name)
-            can.Bus(interface="emulated", channel=name, node="a").shutdown()
-            proc.terminate()
-            proc.join(2)
-            assert proc.exitcode == 0
-        finally:
-            if proc.exitcode is None:
-                proc.kill()
-                proc.join()
+        bus = forked(bus_main, ["-c", name])
+        _wait_for_bus(name)
+        can.Bus(interface="emulated", channel=name, node="a").shutdown()
+        bus.terminate()
+        assert bus.wait(2) == 0

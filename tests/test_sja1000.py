@@ -6,11 +6,8 @@ every frame crosses a real driver, a real TX queue and the (emulated) wire. The 
 times slower than the host, so the runs are lockstep and short.
 """
 import json
-import multiprocessing
-import os
 import signal
 import subprocess
-import sys
 import time
 from pathlib import Path
 
@@ -27,46 +24,14 @@ from plant_emulator.node import main as plant_main
 pytestmark = pytest.mark.sja1000
 
 SECONDS = 2.0
-MAINS = {"controller": controller_main, "plant_emulator": plant_main}
 
 
-class _Node:
-    """``python -m MODULE ARGS`` in a process forked from this one, its imports done (in the guest a process of its
-    own spends about 25 s importing before it ticks); its stdout and stderr into ``log``. Waited for as a Popen."""
-
-    def __init__(self, module: str, args: list[str], log: Path) -> None:
-        self.module = module
-        self.proc = multiprocessing.get_context("fork").Process(target=self._run, args=(module, args, log))
-        self.proc.start()
-
-    @staticmethod
-    def _run(module: str, args: list[str], log: Path) -> None:
-        fd = os.open(log, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o644)
-        os.dup2(fd, 1)
-        os.dup2(fd, 2)
-        os.close(fd)
-        sys.stdout = sys.stderr = open(1, "w", buffering=1, closefd=False)
-        sys.argv = [module, *args]
-        sys.exit(MAINS[module](args))
-
-    def wait(self, timeout: float) -> int:
-        self.proc.join(timeout)
-        if self.proc.exitcode is None:
-            raise subprocess.TimeoutExpired(f"python -m {self.module}", timeout)
-        return self.proc.exitcode
-
-    def poll(self) -> int | None:
-        return self.proc.exitcode
-
-    def kill(self) -> None:
-        self.proc.kill()
-        self.proc.join()
-
-
-def _node(module, channel, out):
+def _node(forked, main, channel, out):
+    """A node's main on ``channel``, forked (conftest's ``forked``: in the guest a process of its own spends about
+    25 s importing before it ticks), its output in ``out``'s folder."""
     out.parent.mkdir(parents=True, exist_ok=True)
-    return _Node(module, ["-i", "socketcan", "-c", channel, "--mode", "lockstep", "--duration", str(SECONDS),
-                          "--start-timeout", "600", "--out", str(out)], out.parent / f"{module}.log")
+    return forked(main, ["-i", "socketcan", "-c", channel, "--mode", "lockstep", "--duration", str(SECONDS),
+                          "--start-timeout", "600", "--out", str(out)], out.parent / f"{out.name}.log")
 
 
 def _rx_overruns(device: str) -> int:
@@ -74,14 +39,14 @@ def _rx_overruns(device: str) -> int:
     return int(Path(f"/sys/class/net/{device}/statistics/rx_over_errors").read_text())
 
 
-def test_plant_on_can0_and_controller_on_can1_equal_sim_and_the_capture_passes_the_checker(tmp_path):
+def test_plant_on_can0_and_controller_on_can1_equal_sim_and_the_capture_passes_the_checker(tmp_path, forked):
     overruns_before = _rx_overruns("can1")
     dump = open(tmp_path / "candump.log", "w")
     reader = subprocess.Popen(["candump", "-L", "can1"], stdout=dump, stderr=subprocess.DEVNULL)
     time.sleep(0.5)
     try:
-        plant = _node("plant_emulator", "can0", tmp_path / "plant")
-        controller = _node("controller", "can1", tmp_path / "controller")
+        plant = _node(forked, plant_main, "can0", tmp_path / "plant")
+        controller = _node(forked, controller_main, "can1", tmp_path / "controller")
         assert controller.wait(timeout=1200) == 0
         assert plant.wait(timeout=60) == 0
     finally:
@@ -144,7 +109,7 @@ def _watch(bus, codec, done, timeout=600.0):
     raise AssertionError("the plant's status never showed what the test waits for")
 
 
-def test_a_held_tx_queue_bursts_stale_commands_that_the_plant_refuses_and_can1_down_is_silence(tmp_path):
+def test_a_held_tx_queue_bursts_stale_commands_that_the_plant_refuses_and_can1_down_is_silence(tmp_path, forked):
     """What a bus does to a controller's frames (can-utils #562, cannelloni #88), on the real driver:
 
     1. can1's TX queue held as a controller's is while nobody ACKs or it is bus-off (a ``plug`` qdisc of HELD
@@ -165,10 +130,10 @@ def test_a_held_tx_queue_bursts_stale_commands_that_the_plant_refuses_and_can1_d
     subprocess.run(["modprobe", "sch_plug"], check=True)
     plant = controller = None
     try:
-        plant = _Node("plant_emulator", ["-i", "socketcan", "-c", "can0", "--mode", "lockstep", "--command-timeout", "0.1",
+        plant = forked(plant_main, ["-i", "socketcan", "-c", "can0", "--mode", "lockstep", "--command-timeout", "0.1",
                                          "--duration", "1.0", "--start-timeout", "600", "--config", str(cfg),
                                          "--out", str(tmp_path / "plant")], tmp_path / "plant.log")
-        controller = _Node("controller", ["-i", "socketcan", "-c", "can1", "--start-timeout", "600", "--config", str(cfg),
+        controller = forked(controller_main, ["-i", "socketcan", "-c", "can1", "--start-timeout", "600", "--config", str(cfg),
                                           "--out", str(tmp_path / "controller")], tmp_path / "controller.log")
         _watch(observer, codec, lambda v: v["SimTime"] >= 0.2)
         _tc("add", "dev", "can1", "root", "plug", "limit", str(16 * HELD))  # a CAN frame is 16 bytes (CAN_MTU)
@@ -228,7 +193,7 @@ def _sh(fix: str) -> None:
         subprocess.run(part.replace("sudo ", "").split(), check=True)
 
 
-def test_the_first_real_rig_run_checklist_step_by_step(tmp_path, capsys):
+def test_the_first_real_rig_run_checklist_step_by_step(tmp_path, capsys, forked):
     """docs/buses.md "Checklist for a first real-rig run", followed as a user would on can1, the plant emulator on
     can0 standing in for the rig's I/O node (in real time on a rig; lockstep here: the guest is ten times slower)."""
     import can
@@ -275,9 +240,9 @@ def test_the_first_real_rig_run_checklist_step_by_step(tmp_path, capsys):
     for kind, seconds in (("hold", 0.3), ("point", 0.5), ("paper", 0.5)):
         rig = tmp_path / f"rig-{kind}.toml"
         rig.write_text(f"[trajectory]\nkind = \"{kind}\"\nhold_s = 0.1\nline_s = 0.3\n")
-        plant = _rig(tmp_path / kind / "plant", seconds)
+        plant = _rig(forked, tmp_path / kind / "plant", seconds)
         log = tmp_path / kind / "controller.log"
-        ctl = _Node("controller", ["-i", "socketcan", "-c", "can1", "-b", "1000000", "--config", str(rig),
+        ctl = forked(controller_main, ["-i", "socketcan", "-c", "can1", "-b", "1000000", "--config", str(rig),
                                    "--duration", str(seconds), "--start-timeout", "600",
                                    "--out", str(tmp_path / kind / "controller")], log)
         assert ctl.wait(timeout=1200) == 0, (kind, log.read_text()[-500:])
@@ -287,8 +252,8 @@ def test_the_first_real_rig_run_checklist_step_by_step(tmp_path, capsys):
         assert c["bus"]["state"] == "active"
         assert not c["bus"]["tx_errors"]
     # 6. the watchdog: the controller killed mid-run, the rig stops by itself and stays off without an enable
-    plant = _rig(tmp_path / "kill" / "plant", 1.0)
-    ctl = _Node("controller", ["-i", "socketcan", "-c", "can1", "--duration", "1.0", "--start-timeout", "600",
+    plant = _rig(forked, tmp_path / "kill" / "plant", 1.0)
+    ctl = forked(controller_main, ["-i", "socketcan", "-c", "can1", "--duration", "1.0", "--start-timeout", "600",
                                "--out", str(tmp_path / "kill" / "controller")], tmp_path / "kill" / "controller.log")
     codec = Codec(load_database())
     with can.Bus(interface="socketcan", channel="can1") as bus:  # the controller's Commands, by SocketCAN's local echo
@@ -307,9 +272,9 @@ def test_the_first_real_rig_run_checklist_step_by_step(tmp_path, capsys):
     assert "reenabled_at_s" not in trip
 
 
-def _rig(out, seconds):
+def _rig(forked, out, seconds):
     """The rig's I/O node on can0: the plant emulator (a 0.1 s wall-clock command wait: a dead controller is a miss)."""
     out.parent.mkdir(parents=True, exist_ok=True)
-    return _Node("plant_emulator", ["-i", "socketcan", "-c", "can0", "--mode", "lockstep", "--command-timeout", "0.1",
+    return forked(plant_main, ["-i", "socketcan", "-c", "can0", "--mode", "lockstep", "--command-timeout", "0.1",
                                     "--duration", str(seconds), "--start-timeout", "600", "--out", str(out)],
                  out.parent / "plant.log")
