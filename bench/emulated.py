@@ -174,6 +174,14 @@ def run(argv: list[str], out: Path) -> dict:
     return json.loads((out / "report.json").read_text())
 
 
+def _hops(report: dict) -> str:
+    """A lockstep run's two hops per tick [us, p50 of each part, summed]: from the plant's feedback to the controller
+    having read it, and from the controller's command to the plant having read it (the bus's passes are in them)."""
+    c = report["timing"]["components_us"]
+    return (f"{c['feedback_transport']['p50'] + c['controller_wake']['p50']:.0f} / "
+            f"{c['command_transport']['p50'] + c['plant_pickup']['p50']:.0f} us")
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--frames", type=int, default=2000)
@@ -202,7 +210,9 @@ def main() -> None:
              f"{rt['relay']:.0f} / {rt['direct']:.0f} us: a process in between costs {rt['relay'] - rt['direct']:.0f} us", ""),
             ("lockstep speed: emulated / loopback",
              f"{emu['timing']['realtime_factor']:.2f}x / {loop['timing']['realtime_factor']:.2f}x = "
-             f"{emu['timing']['realtime_factor'] / loop['timing']['realtime_factor']:.0%}", ">= 80 %")]
+             f"{emu['timing']['realtime_factor'] / loop['timing']['realtime_factor']:.0%}", ">= 80 %"),
+            ("... a lockstep tick's two hops, p50: feedback sent to read by the controller / command sent to read by "
+             "the plant, emulated vs loopback", f"{_hops(emu)} vs {_hops(loop)}", "")]
     three = sum(frame_bits(i, dlc=8, data=bytes(8)) for i in (0x110, 0x111, 0x100)) * 1e-6
     for bitrate in (1_000_000, 500_000):
         r = run(["run", "--duration", d, "--bus", "emulated", "--bitrate", str(bitrate)], base / f"realtime-{bitrate}")
