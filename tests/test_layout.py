@@ -164,3 +164,28 @@ def test_debug_keeps_the_traceback_of_bad_input_too_and_passes_it_on_to_the_node
         PlantNode.main(["--no-such-option"])
     monkeypatch.setenv(DEBUG_ENV, "0")
     assert cli.main(["run", "--out", "--debug"]) == 2  # an option's value is not the flag
+
+
+_PROBE = """import runpy, sys
+sys.argv = [{module!r}, "--help"]
+try:
+    runpy.run_module({module!r}, run_name="__main__", alter_sys=True)
+except SystemExit:
+    pass
+print(sorted(m for m in ("asammdf", "can", "pandas") if sys.modules.get(m) is not None))
+"""
+
+
+@pytest.mark.parametrize("module", ["plant_emulator", "controller", "delta_hil.core.emulated"])
+def test_the_nodes_and_the_bus_process_keep_python_cans_mf4_libraries_out(module):
+    """Where asammdf is installed, ``import can`` imports it and pandas (python-can's MF4 reader and writer): 0.4 s
+    and 80 MB. The nodes and the bus process never log MF4, and their entry points keep them out."""
+    import importlib.util
+
+    if importlib.util.find_spec("asammdf") is None:
+        pytest.skip("asammdf is not installed here: python-can imports nothing of it anyway")
+    plain = subprocess.run([sys.executable, "-c", "import can, sys; print('pandas' in sys.modules)"], capture_output=True,
+                           text=True, check=True)
+    assert plain.stdout.strip() == "True"  # the premise: python-can pulls them in
+    probe = subprocess.run([sys.executable, "-c", _PROBE.format(module=module)], capture_output=True, text=True, check=True)
+    assert probe.stdout.strip().splitlines()[-1] == "['can']"

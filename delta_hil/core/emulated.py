@@ -64,10 +64,15 @@ from collections import deque
 from pathlib import Path
 from typing import Any
 
-import can
+from .startup import skip_mf4
 
-from .compiled import choose
-from .rt import enter_realtime, stop_with_launcher
+if __name__ == "__main__":  # the bus process never reads or writes an MF4 log: python-can need not import asammdf
+    skip_mf4()
+
+import can  # noqa: E402
+
+from .compiled import choose  # noqa: E402
+from .rt import enter_realtime, stop_with_launcher  # noqa: E402
 
 __all__ = ["EmulatedBus", "BusServer", "address", "main"]
 

@@ -1,0 +1,21 @@
+"""What a process that never reads or writes an MF4 log does before its first ``import can``.
+
+python-can imports asammdf (and with it pandas and pyarrow) at ``import can``
+whenever asammdf is installed, for its MF4 log reader and writer: with
+``delta-hil[mf4]`` installed that is about 0.4 s and 80 MB more in every
+process. The nodes and the emulated bus process never log to a file of their
+own (the launcher's recorder does), so their entry points keep it out; the
+command line keeps it (``run --log bus.mf4``, ``check``, ``view``).
+"""
+from __future__ import annotations
+
+import sys
+
+__all__ = ["skip_mf4"]
+
+
+def skip_mf4() -> None:
+    """Keep asammdf out of this process: python-can then reports MF4 as unavailable here. Call it before the first
+    ``import can`` (after it, this does nothing)."""
+    if "can" not in sys.modules:
+        sys.modules.setdefault("asammdf", None)  # type: ignore[arg-type]  # None in sys.modules: its import raises
