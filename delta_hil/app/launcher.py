@@ -492,7 +492,7 @@ def _start_wire(bus_config: dict[str, Any], spec: RunSpec, out: Path, faults: li
            "--fault-log", str(out / "faults-bus.jsonl")]
     if spec.rt_priority:  # above the nodes in both modes: starved by them it delays every frame (lockstep 0.99x -> 1.09x)
         cmd += ["--rt-priority", str(min(99, spec.rt_priority + 1))]
-    cmd += ["--pin"]  # on the controller's CPU (delta_hil.core.rt.CPU_SLOT): lockstep 72 % -> 82 % of the loopback bus
+    cmd += ["--pin"]  # on the controller's CPU (delta_hil.core.rt.CPU_SLOT): lockstep 70-72 % -> 79-82 % of loopback (buses.md)
     with open(out / "bus.log", "w") as log:
         proc = subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL, env=_node_env())
     try:  # until it answers; whatever ends the wait (Ctrl-C too) stops it: the caller has no handle on it yet
