@@ -563,6 +563,29 @@ def test_a_signal_whose_exception_was_lost_is_raised_where_the_program_looks():
     entry.check_interrupted()  # raised once, then forgotten
 
 
+def test_a_signal_whose_exception_python_dropped_in_a_weakref_callback_prints_no_traceback():
+    """A CI run's SIGTERM, 0.7 s into `delta-hil run`, landed in the import system's module-lock weakref callback:
+    Python dropped the handler's Terminated there and printed "Exception ignored" with its traceback before the
+    command's one line. Here the signal arrives inside such a callback: nothing is printed, and the recorded
+    signal is raised where the program looks."""
+    code = """
+import signal, weakref
+from delta_hil.app import entry
+entry.install_handlers()
+class Held:
+    pass
+held = Held()
+ref = weakref.ref(held, lambda _: signal.raise_signal(signal.SIGTERM))  # its handler runs inside the callback
+del held
+try:
+    entry.check_interrupted()
+except entry.Terminated:
+    print("raised")
+"""
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
+    assert (r.returncode, r.stdout.strip(), r.stderr) == (0, "raised", "")
+
+
 @pytest.mark.parametrize("terminated", [False, True])
 def test_a_handled_signal_exits_128_plus_it_even_when_cpython_kept_an_unhandled_interrupt_flag(tmp_path, terminated):
     """A CI run of `python -m delta_hil run` interrupted during its start printed its one line and then died by

@@ -5,7 +5,9 @@ made. SIGTERM is raised as :class:`Terminated`, a KeyboardInterrupt, so every cl
 A handler's exception can be lost: raised inside C code that clears the errors it meets (a library's import), it
 never reaches Python, and on a loaded machine a Ctrl-C in the import's 0.7 s once let a whole run complete. So the
 handlers also record the signal, and :func:`check_interrupted` raises what a recorded signal asked for where the
-program looks (after the import; the launcher's supervision loop); :func:`handled` forgets it once caught. A command
+program looks (after the import; the launcher's supervision loop); :func:`handled` forgets it once caught. Raised
+where Python can only drop it (a weakref callback, such as the import system's module locks, or a finaliser), it is
+not printed as an ignored exception with its traceback: the recorded signal is acted on all the same. A command
 that handled a signal ends the process itself, with its status (130 or 143), for the same reason."""
 from __future__ import annotations
 
@@ -15,7 +17,7 @@ import sys
 from collections.abc import Sequence
 from typing import Any, NoReturn
 
-__all__ = ["main", "Terminated", "terminate", "interrupt", "check_interrupted", "handled"]
+__all__ = ["main", "Terminated", "terminate", "interrupt", "check_interrupted", "handled", "install_handlers"]
 
 
 class Terminated(KeyboardInterrupt):
@@ -51,10 +53,24 @@ def handled() -> None:
     _received.clear()
 
 
-def main(argv: Sequence[str] | None = None) -> int:
-    """Import the command line and run it (see :func:`delta_hil.app.cli.main`)."""
+def _unraisable(unraisable: Any) -> None:
+    """``sys.unraisablehook``: a handler's exception that Python dropped goes unprinted (its signal is recorded);
+    anything else as Python prints it."""
+    if isinstance(unraisable.exc_value, KeyboardInterrupt) and _received:
+        return
+    sys.__unraisablehook__(unraisable)
+
+
+def install_handlers() -> None:
+    """SIGTERM and SIGINT raise :class:`Terminated` and KeyboardInterrupt, recorded; one that Python drops is silent."""
     signal.signal(signal.SIGTERM, terminate)
     signal.signal(signal.SIGINT, interrupt)
+    sys.unraisablehook = _unraisable
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Import the command line and run it (see :func:`delta_hil.app.cli.main`)."""
+    install_handlers()
     try:
         from .cli import main as run
 
