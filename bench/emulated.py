@@ -1,6 +1,7 @@
 """The emulated CAN bus: what it adds beyond the modelled wire time, and what the HIL does on it.
 
-    python bench/emulated.py [--frames 2000] [--duration 15] [--out runs/bench-emulated]
+    python bench/emulated.py [--frames 2000] [--duration 15] [--rounds 5] [--lockstep-duration 6]
+                             [--out runs/bench-emulated]
 
 In order: the bus process's added latency per frame (a sender at 1 kHz, a
 receiver; send() to recv() minus the frame's wire time, real time), beside
@@ -10,7 +11,9 @@ trip of a frame and its answer between two python-can clients over the
 emulated bus (lockstep) and over the loopback bus, beside the floor of a bus
 process: two processes exchanging the same packets over Unix sockets
 directly and through a bare relay process that only forwards them; lockstep
-HIL speed over the emulated bus beside the same run over the loopback bus;
+HIL speed over the emulated bus beside the same run over the loopback bus,
+in ``--rounds`` interleaved pairs (the target holds when the median of their
+ratios does: single pairs on this host scatter by +-15 %);
 real-time HIL runs over the emulated bus at 1 Mbit/s and 500 kbit/s (load,
 misses, feedback-to-command latency beside the three frames' wire time).
 Prints a Markdown table; a figure from this noisy 2-core VM means something
@@ -185,8 +188,10 @@ def _hops(report: dict) -> str:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--frames", type=int, default=2000)
-    ap.add_argument("--duration", type=float, default=15.0)
+    ap.add_argument("--duration", type=float, default=15.0, help="simulated s of each real-time run")
     ap.add_argument("--round-trips", type=int, default=5000)
+    ap.add_argument("--rounds", type=int, default=5, help="interleaved lockstep pairs, loopback then emulated")
+    ap.add_argument("--lockstep-duration", type=float, default=6.0, help="simulated s of each lockstep run")
     ap.add_argument("--out", default="runs/bench-emulated")
     args = ap.parse_args()
     base, d = Path(args.out), str(args.duration)
@@ -194,8 +199,12 @@ def main() -> None:
     floor = added_latency(args.frames, "relay")
     apart = added_latency(args.frames, "relay-apart") if len(os.sched_getaffinity(0)) > 1 else None
     rt = {kind: round_trip(kind, args.round_trips) for kind in ("emulated", "loopback", "relay", "direct")}
-    loop = run(["run", "--mode", "lockstep", "--duration", d], base / "lockstep-loopback")
-    emu = run(["run", "--mode", "lockstep", "--duration", d, "--bus", "emulated"], base / "lockstep-emulated")
+    lockstep = ["run", "--mode", "lockstep", "--duration", str(args.lockstep_duration)]
+    pairs = [(run(lockstep, base / "lockstep-loopback"), run([*lockstep, "--bus", "emulated"], base / "lockstep-emulated"))
+             for _ in range(args.rounds)]
+    speed = np.array([[r["timing"]["realtime_factor"] for r in pair] for pair in pairs])  # rounds x (loopback, emulated)
+    ratio = speed[:, 1] / speed[:, 0]
+    loop, emu = pairs[int(np.argsort(ratio)[len(ratio) // 2])]  # the median round's runs, for their hops
     def figures(x: dict) -> str:
         return f"p50 {x['p50']:.0f} / p99 {x['p99']:.0f} / max {x['max']:.0f} us ({x['n']} frames)"
 
@@ -208,11 +217,12 @@ def main() -> None:
              f"{rt['emulated']:.0f} / {rt['loopback']:.0f} us: the bus process adds {rt['emulated'] - rt['loopback']:.0f} us", ""),
             ("... the floor: Unix sockets through a bare relay / direct",
              f"{rt['relay']:.0f} / {rt['direct']:.0f} us: a process in between costs {rt['relay'] - rt['direct']:.0f} us", ""),
-            ("lockstep speed: emulated / loopback",
-             f"{emu['timing']['realtime_factor']:.2f}x / {loop['timing']['realtime_factor']:.2f}x = "
-             f"{emu['timing']['realtime_factor'] / loop['timing']['realtime_factor']:.0%}", ">= 80 %"),
+            (f"lockstep speed: emulated / loopback, median of {len(ratio)} interleaved pairs "
+             f"({args.lockstep_duration:g} s runs)",
+             f"{np.median(speed[:, 1]):.2f}x / {np.median(speed[:, 0]):.2f}x; ratio {np.median(ratio):.0%} "
+             f"(pairs {', '.join(f'{r:.0%}' for r in ratio)})", ">= 80 % (the median)"),
             ("... a lockstep tick's two hops, p50: feedback sent to read by the controller / command sent to read by "
-             "the plant, emulated vs loopback", f"{_hops(emu)} vs {_hops(loop)}", "")]
+             "the plant, emulated vs loopback (the median pair)", f"{_hops(emu)} vs {_hops(loop)}", "")]
     three = sum(frame_bits(i, dlc=8, data=bytes(8)) for i in (0x110, 0x111, 0x100)) * 1e-6
     for bitrate in (1_000_000, 500_000):
         r = run(["run", "--duration", d, "--bus", "emulated", "--bitrate", str(bitrate)], base / f"realtime-{bitrate}")
