@@ -189,3 +189,30 @@ def test_the_nodes_and_the_bus_process_keep_python_cans_mf4_libraries_out(module
     assert plain.stdout.strip() == "True"  # the premise: python-can pulls them in
     probe = subprocess.run([sys.executable, "-c", _PROBE.format(module=module)], capture_output=True, text=True, check=True)
     assert probe.stdout.strip().splitlines()[-1] == "['can']"
+
+
+_COMMAND_PROBE = """import sys
+from delta_hil.app.entry import main
+try:
+    main({argv!r})
+except SystemExit:
+    pass
+import can  # what the command line's process has once python-can is in, whether or not the command imported it
+print(sorted(m for m in ("asammdf", "pandas") if sys.modules.get(m) is not None))
+"""
+
+
+@pytest.mark.parametrize(("argv", "mf4"), [
+    (["sim", "--help"], False), (["--debug", "sweep", "--help"], False), (["run", "--help"], False),
+    (["run", "--log", "bus.MF4", "--help"], True), (["run", "--log=bus.mf4", "--help"], True),
+    (["check", "--help"], True), (["doctor", "--help"], True)])
+def test_the_command_line_keeps_python_cans_mf4_libraries_out_where_its_command_needs_no_mf4_log(argv, mf4):
+    """sim and sweep never touch a CAN log, and run writes MF4 only when its command line names an .mf4 file: their
+    processes stay 60 MB lighter; commands that read logs of any format keep python-can's MF4 reader."""
+    import importlib.util
+
+    if importlib.util.find_spec("asammdf") is None:
+        pytest.skip("asammdf is not installed here: python-can imports nothing of it anyway")
+    probe = subprocess.run([sys.executable, "-c", _COMMAND_PROBE.format(argv=argv)], capture_output=True, text=True,
+                           check=True)
+    assert probe.stdout.strip().splitlines()[-1] == ("['asammdf', 'pandas']" if mf4 else "[]")

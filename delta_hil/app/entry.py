@@ -8,7 +8,13 @@ handlers also record the signal, and :func:`check_interrupted` raises what a rec
 program looks (after the import; the launcher's supervision loop); :func:`handled` forgets it once caught. Raised
 where Python can only drop it (a weakref callback, such as the import system's module locks, or a finaliser), it is
 not printed as an ignored exception with its traceback: the recorded signal is acted on all the same. A command
-that handled a signal ends the process itself, with its status (130 or 143), for the same reason."""
+that handled a signal ends the process itself, with its status (130 or 143), for the same reason.
+
+Where ``delta-hil[mf4]`` is installed, ``import can`` brings python-can's MF4 libraries (asammdf, pandas) into the
+process: 60 MB. ``sim`` and ``sweep`` never read or write a CAN log, and ``run`` writes an MF4 one only when its
+command line names one (``--log bus.mf4``): these keep them out (:func:`delta_hil.core.startup.skip_mf4`). The
+other commands, which read logs of any format (``check``, ``view``) or report what is installed (``doctor``), keep
+them."""
 from __future__ import annotations
 
 import os
@@ -17,12 +23,19 @@ import sys
 from collections.abc import Sequence
 from typing import Any, NoReturn
 
-__all__ = ["main", "Terminated", "terminate", "interrupt", "check_interrupted", "handled", "install_handlers"]
+from delta_hil.core.startup import skip_mf4
+
+__all__ = ["main", "needs_mf4", "Terminated", "terminate", "interrupt", "check_interrupted", "handled", "install_handlers"]
 
 
 class Terminated(KeyboardInterrupt):
     """SIGTERM to delta-hil: handled where Ctrl-C is (the exit status is 143, not 130)."""
 
+
+#: the commands that never read or write a CAN log (a sweep's lockstep points log BLF)
+NO_LOG_COMMANDS = frozenset({"sim", "sweep"})
+#: the commands that write a log of the format their command line names, and read none
+WRITE_LOG_COMMANDS = frozenset({"run"})
 
 #: the signals received and not yet handled (SIGINT, SIGTERM)
 _received: list[int] = []
@@ -68,9 +81,19 @@ def install_handlers() -> None:
     sys.unraisablehook = _unraisable
 
 
+def needs_mf4(argv: Sequence[str]) -> bool:
+    """Whether the command ``argv`` names (its first word that is not an option) may read or write an MF4 log."""
+    command = next((a for a in argv if not a.startswith("-")), "")
+    if command in NO_LOG_COMMANDS:
+        return False
+    return command not in WRITE_LOG_COMMANDS or any(a.lower().endswith(".mf4") for a in argv)
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     """Import the command line and run it (see :func:`delta_hil.app.cli.main`)."""
     install_handlers()
+    if not needs_mf4(sys.argv[1:] if argv is None else argv):
+        skip_mf4()
     try:
         from .cli import main as run
 

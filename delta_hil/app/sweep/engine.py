@@ -14,6 +14,8 @@ from dataclasses import dataclass, field
 from multiprocessing import get_context
 from pathlib import Path
 
+from delta_hil.core.startup import skip_mf4
+
 from ..runfolder import parquet_beside
 from .results import Results, fingerprint
 from .runner import Job, run_seed, run_task
@@ -166,8 +168,9 @@ def _worker_env() -> Iterator[None]:
 
 def _local(workers: int):
     def run(tasks: list, job: Job, outcome: Outcome) -> Iterator[list[dict]]:
-        # spawn: a worker starts clean (no copy of this process's threads), imports once and keeps its caches
-        with _worker_env(), ProcessPoolExecutor(workers, mp_context=get_context("spawn")) as pool:
+        # spawn: a worker starts clean (no copy of this process's threads), imports once and keeps its caches; it
+        # never touches a CAN log (lockstep points log BLF): python-can's MF4 libraries stay out (60 MB a worker)
+        with _worker_env(), ProcessPoolExecutor(workers, mp_context=get_context("spawn"), initializer=skip_mf4) as pool:
             futures = {pool.submit(run_task, t, job): len(t) for t in tasks}
             for fut in as_completed(futures):
                 try:
