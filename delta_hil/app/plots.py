@@ -1,6 +1,7 @@
 """Figures like the paper's 4 to 8: Cartesian and joint tracking, voltages, disturbance predictions."""
 from __future__ import annotations
 
+import gc
 from pathlib import Path
 from typing import Any
 
@@ -20,6 +21,15 @@ __all__ = ["plot_run", "plot_sweep", "run_events"]
 TRACK = ({"ls": "--", "lw": 1.0}, {"ls": "-", "lw": 1.0})
 VOLTS = ({"ls": "-", "lw": 0.8, "color": "k"}, {"ls": "-", "lw": 3.0, "alpha": 0.35, "color": "C1"})
 PAIR = ({"ls": "-", "lw": 1.0}, {"ls": "--", "lw": 1.0})
+
+
+def _save(fig: Any, path: Path) -> Path:
+    """Write a figure and free it now: a closed figure is a web of reference cycles that waits for the collector's
+    oldest generation, and a run's figures would otherwise all stay in memory (about 30 MB of a 15 s run's)."""
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    gc.collect()
+    return path
 
 
 def _three(t, series, labels, ylabel, title, path, styles=PAIR, error=None, events=()) -> Path:
@@ -49,9 +59,7 @@ def _three(t, series, labels, ylabel, title, path, styles=PAIR, error=None, even
     axes[0].set_title(title, fontsize=10)
     axes[-1].set_xlabel("t [s]")
     fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+    return _save(fig, path)
 
 
 def run_events(report: dict[str, Any]) -> list[tuple[float, str]]:
@@ -112,9 +120,7 @@ def plot_run(source: TelemetrySource, out: Path, report: dict[str, Any]) -> list
     ax.legend()
     ax.set_title(f"Platform path, top view ({status})")
     fig.tight_layout()
-    files.append(out / "xy_path.png")
-    fig.savefig(files[-1], dpi=110)
-    plt.close(fig)
+    files.append(_save(fig, out / "xy_path.png"))
     return files
 
 
@@ -161,9 +167,7 @@ def _estimates(t, est, report, name, path, events) -> Path:
     axes[0].set_title(f"On-line estimates ({name})", fontsize=10)
     axes[-1].set_xlabel("t [s]")
     fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+    return _save(fig, path)
 
 
 def _number(v: str) -> float | None:
@@ -244,9 +248,7 @@ def plot_sweep(rows: list[dict[str, str]], spec: Any, path: Path) -> Path:
         ax.legend(fontsize=7)
         ax.set_title(f"{len(rows)} runs (x: not completed, drawn at the top)", fontsize=10)
     fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+    return _save(fig, path)
 
 
 def _decades(values: np.ndarray) -> float:

@@ -139,4 +139,5 @@ def parquet_beside(csv_path: Path, numbers: bool = False) -> Path | None:
         os.replace(tmp, out)
     finally:
         tmp.unlink(missing_ok=True)
+        pa.default_memory_pool().release_unused()  # its allocator keeps what it freed (25 MB of a 15 s run's): back now
     return out
