@@ -204,11 +204,12 @@ print(sorted(m for m in ("asammdf", "pandas") if sys.modules.get(m) is not None)
 
 @pytest.mark.parametrize(("argv", "mf4"), [
     (["sim", "--help"], False), (["--debug", "sweep", "--help"], False), (["run", "--help"], False),
+    (["bus", "--help"], False), (["monitor", "--help"], False),
     (["run", "--log", "bus.MF4", "--help"], True), (["run", "--log=bus.mf4", "--help"], True),
     (["check", "--help"], True), (["doctor", "--help"], True)])
 def test_the_command_line_keeps_python_cans_mf4_libraries_out_where_its_command_needs_no_mf4_log(argv, mf4):
-    """sim and sweep never touch a CAN log, and run writes MF4 only when its command line names an .mf4 file: their
-    processes stay 60 MB lighter; commands that read logs of any format keep python-can's MF4 reader."""
+    """sim, sweep, bus and monitor never touch a CAN log, and run writes MF4 only when its command line names an .mf4
+    file: their processes stay 60 MB lighter; commands that read logs of any format keep python-can's MF4 reader."""
     import importlib.util
 
     if importlib.util.find_spec("asammdf") is None:

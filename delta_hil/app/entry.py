@@ -11,8 +11,9 @@ not printed as an ignored exception with its traceback: the recorded signal is a
 that handled a signal ends the process itself, with its status (130 or 143), for the same reason.
 
 Where ``delta-hil[mf4]`` is installed, ``import can`` brings python-can's MF4 libraries (asammdf, pandas) into the
-process: 60 MB. ``sim`` and ``sweep`` never read or write a CAN log, and ``run`` writes an MF4 one only when its
-command line names one (``--log bus.mf4``): these keep them out (:func:`delta_hil.core.startup.skip_mf4`). The
+process: 60 MB. ``sim``, ``sweep``, ``bus`` and ``monitor`` never read or write a CAN log, and ``run`` writes an
+MF4 one only when its command line names one (``--log bus.mf4``): these keep them out
+(:func:`delta_hil.core.startup.skip_mf4`). The
 other commands, which read logs of any format (``check``, ``view``) or report what is installed (``doctor``), keep
 them."""
 from __future__ import annotations
@@ -32,8 +33,9 @@ class Terminated(KeyboardInterrupt):
     """SIGTERM to delta-hil: handled where Ctrl-C is (the exit status is 143, not 130)."""
 
 
-#: the commands that never read or write a CAN log (a sweep's lockstep points log BLF)
-NO_LOG_COMMANDS = frozenset({"sim", "sweep"})
+#: the commands that never read or write a CAN log (a sweep's lockstep points log BLF; the bus process writes its
+#: timeline as CSV of its own; the live page of a bus reads frames, not files)
+NO_LOG_COMMANDS = frozenset({"sim", "sweep", "bus", "monitor"})
 #: the commands that write a log of the format their command line names, and read none
 WRITE_LOG_COMMANDS = frozenset({"run"})
 
