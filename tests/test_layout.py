@@ -180,15 +180,17 @@ print(sorted(m for m in ("asammdf", "can", "pandas") if sys.modules.get(m) is no
 def test_the_nodes_and_the_bus_process_keep_python_cans_mf4_libraries_out(module):
     """Where asammdf is installed, ``import can`` imports it and pandas (python-can's MF4 reader and writer): 0.4 s
     and 80 MB. The nodes and the bus process never log MF4, and their entry points keep them out."""
+    assert _last_line_of("import can, sys; print('pandas' in sys.modules)") == "True"  # the premise: python-can pulls them in
+    assert _last_line_of(_PROBE.format(module=module)) == "['can']"
+
+
+def _last_line_of(code: str) -> str:
+    """What a fresh interpreter running ``code`` printed last; the test skips where asammdf is not installed."""
     import importlib.util
 
     if importlib.util.find_spec("asammdf") is None:
         pytest.skip("asammdf is not installed here: python-can imports nothing of it anyway")
-    plain = subprocess.run([sys.executable, "-c", "import can, sys; print('pandas' in sys.modules)"], capture_output=True,
-                           text=True, check=True)
-    assert plain.stdout.strip() == "True"  # the premise: python-can pulls them in
-    probe = subprocess.run([sys.executable, "-c", _PROBE.format(module=module)], capture_output=True, text=True, check=True)
-    assert probe.stdout.strip().splitlines()[-1] == "['can']"
+    return subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout.strip().splitlines()[-1]
 
 
 _COMMAND_PROBE = """import sys
@@ -210,10 +212,4 @@ print(sorted(m for m in ("asammdf", "pandas") if sys.modules.get(m) is not None)
 def test_the_command_line_keeps_python_cans_mf4_libraries_out_where_its_command_needs_no_mf4_log(argv, mf4):
     """sim, sweep, bus and monitor never touch a CAN log, and run writes MF4 only when its command line names an .mf4
     file: their processes stay 60 MB lighter; commands that read logs of any format keep python-can's MF4 reader."""
-    import importlib.util
-
-    if importlib.util.find_spec("asammdf") is None:
-        pytest.skip("asammdf is not installed here: python-can imports nothing of it anyway")
-    probe = subprocess.run([sys.executable, "-c", _COMMAND_PROBE.format(argv=argv)], capture_output=True, text=True,
-                           check=True)
-    assert probe.stdout.strip().splitlines()[-1] == ("['asammdf', 'pandas']" if mf4 else "[]")
+    assert _last_line_of(_COMMAND_PROBE.format(argv=argv)) == ("['asammdf', 'pandas']" if mf4 else "[]")

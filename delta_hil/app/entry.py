@@ -13,9 +13,8 @@ that handled a signal ends the process itself, with its status (130 or 143), for
 Where ``delta-hil[mf4]`` is installed, ``import can`` brings python-can's MF4 libraries (asammdf, pandas) into the
 process: 60 MB. ``sim``, ``sweep``, ``bus`` and ``monitor`` never read or write a CAN log, and ``run`` writes an
 MF4 one only when its command line names one (``--log bus.mf4``): these keep them out
-(:func:`delta_hil.core.startup.skip_mf4`). The
-other commands, which read logs of any format (``check``, ``view``) or report what is installed (``doctor``), keep
-them."""
+(:func:`delta_hil.core.startup.skip_mf4`). The other commands, which read logs of any format (``check``, ``view``)
+or report what is installed (``doctor``), keep them."""
 from __future__ import annotations
 
 import os

@@ -5,7 +5,8 @@ whenever asammdf is installed, for its MF4 log reader and writer: with
 ``delta-hil[mf4]`` installed that is about 0.4 s and 80 MB more in every
 process. The nodes and the emulated bus process never log to a file of their
 own (the launcher's recorder does), so their entry points keep it out; the
-command line keeps it (``run --log bus.mf4``, ``check``, ``view``).
+command line keeps it out where its command needs no MF4 log
+(:func:`delta_hil.app.entry.needs_mf4`).
 """
 from __future__ import annotations
 
