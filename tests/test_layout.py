@@ -167,21 +167,28 @@ def test_debug_keeps_the_traceback_of_bad_input_too_and_passes_it_on_to_the_node
 
 
 _PROBE = """import runpy, sys
-sys.argv = [{module!r}, "--help"]
+from importlib.metadata import entry_points
+sys.argv = [{entry!r}, "--help"]
 try:
-    runpy.run_module({module!r}, run_name="__main__", alter_sys=True)
+    if {script!r}:  # as the installed command runs it: its console_scripts entry point, called
+        entry_points(group="console_scripts")[{entry!r}].load()()
+    else:
+        runpy.run_module({entry!r}, run_name="__main__", alter_sys=True)
 except SystemExit:
     pass
 print(sorted(m for m in ("asammdf", "can", "pandas") if sys.modules.get(m) is not None))
 """
 
 
-@pytest.mark.parametrize("module", ["plant_emulator", "controller", "delta_hil.core.emulated"])
-def test_the_nodes_and_the_bus_process_keep_python_cans_mf4_libraries_out(module):
+@pytest.mark.parametrize(("entry", "script"), [
+    ("plant_emulator", False), ("controller", False), ("delta_hil.core.emulated", False),
+    ("delta-hil-plant", True), ("delta-hil-controller", True)])
+def test_the_nodes_and_the_bus_process_keep_python_cans_mf4_libraries_out(entry, script):
     """Where asammdf is installed, ``import can`` imports it and pandas (python-can's MF4 reader and writer): 0.4 s
-    and 80 MB. The nodes and the bus process never log MF4, and their entry points keep them out."""
+    and 80 MB. The nodes and the bus process never log MF4, and their entry points (``python -m`` and the installed
+    commands) keep them out."""
     assert _last_line_of("import can, sys; print('pandas' in sys.modules)") == "True"  # the premise: python-can pulls them in
-    assert _last_line_of(_PROBE.format(module=module)) == "['can']"
+    assert _last_line_of(_PROBE.format(entry=entry, script=script)) == "['can']"
 
 
 def _last_line_of(code: str) -> str:
