@@ -169,6 +169,59 @@ def test_the_bus_process_carries_frames_compiled_and_interpreted(tmp_path, compi
     assert got["frames"] == 5
 
 
+def _virtual_session(tmp_path, compiled: str) -> tuple[bytes, bytes, bytes, dict]:
+    """One scripted lockstep session on a bus process of the given build: a hand-speaking sender's one packet of
+    frames the wire cannot carry and frames of every shape, then its sync. Returns the record streams the sender
+    and a receiver got (up to the sender's sync answer; packet boundaries aside), the timeline and the report."""
+    from delta_hil.core.hub import RECORD, SYNC
+    name, report, timeline = f"test-same-{os.getpid()}-{compiled}", tmp_path / f"bus-{compiled}.json", tmp_path / f"tl-{compiled}.csv"
+    proc = subprocess.Popen([sys.executable, "-m", "delta_hil.core.emulated", "-c", name, "--mode", "virtual",
+                             "--report", str(report), "--timeline", str(timeline)],
+                            stdout=subprocess.DEVNULL, env={**os.environ, "DELTA_HIL_COMPILED": compiled})
+    try:
+        _wait_for_bus(name)
+        sender, peer = _greeted(name), _raw(name)
+        peer.send(b'H{"node": "peer"}')
+        assert peer.recv(8192)[:1] == b"W"
+        bad = [_transmit(0.0, 0x18FF50E5), _transmit(math.nan, 0x100), _transmit(-1.0, 0x100),
+               _transmit(0.0, 0x100, dlc=9), _transmit(0.0, 0x100, flags=8)]
+        good = [_transmit(1e-3, 0x7FF), _transmit(1e-3, 0x100, dlc=0), _transmit(2e-3, 0x123, dlc=5),
+                _transmit(2e-3, 0x1ABCDEF, flags=1), _transmit(3e-3, 0x200, flags=2, dlc=4),
+                _transmit(4e-3, 0x18FF50E5, flags=3, dlc=8)]
+        sender.send(b"".join(bad + good))
+        sender.send(SYNC)
+        mine = b""
+        while not mine.endswith(SYNC) or len(mine) % RECORD != 1:
+            mine += sender.recv(8192)
+        theirs = b""
+        while len(theirs) < RECORD * len(good):
+            theirs += peer.recv(8192)
+        sender.close()
+        peer.close()
+    finally:
+        proc.terminate()
+        proc.wait(timeout=10)
+    return mine, theirs, timeline.read_bytes(), json.loads(report.read_text())
+
+
+def test_the_compiled_bus_process_sends_and_writes_what_the_interpreted_one_does(tmp_path):
+    """Compiled, the server reads, builds and writes its packets and timeline rows with C (recv, send, snprintf);
+    interpreted, with the socket and struct modules and f-strings: the same session gives the same bytes."""
+    compiled, interpreted = _virtual_session(tmp_path, "1"), _virtual_session(tmp_path, "0")
+    assert compiled[3]["compiled"] is True
+    assert interpreted[3]["compiled"] is False
+    from delta_hil.core.hub import RECORD
+    mine, theirs, timeline, report = compiled
+    assert [mine[k:k + 1] for k in range(0, len(mine) - 1, RECORD)] == [b"c"] * 5 + [b"C"] * 6  # refused, then sent
+    assert [theirs[k:k + 1] for k in range(0, len(theirs), RECORD)] == [b"R"] * 6
+    assert len(timeline.splitlines()) == 1 + 6  # the header and one attempt per frame
+    assert mine == interpreted[0]
+    assert theirs == interpreted[1]
+    assert timeline == interpreted[2]
+    assert report["nodes"] == interpreted[3]["nodes"]
+    assert report["frame_latency_us"] == interpreted[3]["frame_latency_us"]
+
+
 def test_a_lone_sender_fills_its_queue_gets_enobufs_and_goes_error_passive(bus_name):
     alone = can.Bus(interface="emulated", channel=bus_name, node="alone", berr_reporting=True)
     try:

@@ -18,7 +18,14 @@ receive queue stays full for DEAF_DROP_S (it reads nothing at all) is dropped,
 and its node leaves the wire.
 
 Written in Cython's pure Python mode, as :mod:`delta_hil.core.wire`: compiled
-at install, the same file interpreted with ``DELTA_HIL_COMPILED=0``.
+at install, the same file interpreted with ``DELTA_HIL_COMPILED=0``. Compiled,
+its I/O is C (sysio.pxd): epoll_wait, ppoll, recv, send and ioctl on the
+sockets' file descriptors, each packet read into one buffer, records built in
+place, timeline rows printed with snprintf, the wall clock read with
+clock_gettime; interpreted, the same functions go through the socket, select,
+fcntl, struct and time modules (and where the host is big-endian, the packets'
+little-endian fields are read and built with struct even compiled). The bytes
+on the sockets and in the timeline are the same either way.
 """
 from __future__ import annotations
 
@@ -47,6 +54,30 @@ _wire = choose("delta_hil.core.wire")  # compiled, or the same source interprete
 from cython.cimports.delta_hil.core.wire import Wire, WireEvent, WireFrame  # noqa: E402
 from cython.cimports.delta_hil.core.wire import frame_error as _frame_error  # noqa: E402
 
+if cython.compiled:  # the C side of the I/O; interpreted, the branches that use these names never run
+    from cython.cimports.cpython.bytes import PyBytes_AS_STRING, PyBytes_FromStringAndSize
+    from cython.cimports.cpython.unicode import PyUnicode_AsUTF8
+    from cython.cimports.delta_hil.core.sysio import (
+        C_CLOCK_REALTIME,
+        C_FIONREAD,
+        C_MSG_DONTWAIT,
+        C_MSG_NOSIGNAL,
+        C_POLLIN,
+        EWOULDBLOCK,
+        c_clock_gettime,
+        c_epoll_wait,
+        c_ioctl,
+        c_ppoll,
+        c_recv,
+        c_send,
+        epoll_event,
+        pollfd,
+        timespec,
+    )
+    from cython.cimports.libc.errno import EAGAIN, EINTR, errno
+    from cython.cimports.libc.stdio import snprintf
+    from cython.cimports.libc.string import memcpy, memset
+
 BitErrors, frame_error = _wire.BitErrors, _wire.frame_error
 
 __all__ = ["BusServer", "address", "frame_error", "record", "DEFAULT_CHANNEL", "RECORD", "TRANSMIT", "FRAME", "SENT",
@@ -54,6 +85,8 @@ __all__ = ["BusServer", "address", "frame_error", "record", "DEFAULT_CHANNEL", "
 
 #: True in the extension module, False where this source is interpreted
 COMPILED: bool = cython.compiled
+#: compiled on a little-endian host: packets are read and built with C (their fields are little-endian)
+FAST = cython.declare(cython.bint, cython.compiled and sys.byteorder == "little")
 
 # The packets on the bus process's socket (SOCK_SEQPACKET: one send, one packet). To the bus: ``H`` + a JSON hello
 # (once, first), ``T`` + a record + the sender's wall-clock send time (a frame to send), ``F`` alone (its queue looks
@@ -68,6 +101,8 @@ TRANSMIT = RECORD + SENT.size
 HELLO_MAX = 1024  # bytes of a hello's JSON
 NAME_MAX = 64  # characters of a node's name
 BATCH = 128  # records in one packet from the bus (RECORD x BATCH stays under the clients' receive buffer)
+EPOLL_EVENTS = 64  # ready sockets taken from one epoll_wait
+TIMELINE_BUFFER = 4096  # bytes of timeline rows written in one call (a row is at most about 400: NAME_MAX x 4 + 150)
 RX_BUFFER = 4096
 EXT, RTR, ERR_FLAG = 1, 2, 4  # a record's flags: extended ID, remote frame, error frame
 STATE_NAMES = ("active", "passive", "bus_off")
@@ -99,8 +134,32 @@ def address(channel: str) -> bytes:
 @cython.ccall
 def record(kind: bytes, t: cython.double, can_id: cython.ulonglong, flags: cython.int, dlc: cython.int,
            data: bytes) -> bytes:
-    """One record of RECORD bytes: its kind, then FRAME (data padded to 8 bytes)."""
+    """One record of RECORD bytes: its kind, then FRAME (data padded to 8 bytes, or cut to 8)."""
+    rec: bytes
+    q: cython.p_char
+    id32: cython.uint = can_id
+    if FAST:
+        rec = PyBytes_FromStringAndSize(cython.NULL, RECORD)
+        q = PyBytes_AS_STRING(rec)
+        q[0] = kind[0]
+        memcpy(q + 1, cython.address(t), 8)
+        memcpy(q + 9, cython.address(id32), 4)
+        q[13], q[14] = flags, dlc
+        memset(q + 15, 0, 8)
+        memcpy(q + 15, cython.cast(cython.p_char, data), min(len(data), 8))
+        return rec
     return kind + FRAME.pack(t, can_id, flags, dlc, data.ljust(8, b"\0"))
+
+
+@cython.cfunc
+@cython.inline
+def _now() -> cython.double:
+    """The wall clock [s], as time.time() reads it (compiled: clock_gettime(CLOCK_REALTIME), no Python call)."""
+    if not cython.compiled:
+        return time.time()
+    ts = cython.declare(timespec)
+    c_clock_gettime(C_CLOCK_REALTIME, cython.address(ts))
+    return cython.cast(cython.double, ts.tv_sec * 1_000_000_000 + ts.tv_nsec) / 1e9
 
 
 @cython.cclass
@@ -167,6 +226,10 @@ class BusServer:
     wake_w: object
     cpu0: cython.double
     queued: object
+    rx: bytearray
+    rows: bytearray
+    epfd: cython.int
+    delays: list
 
     def __init__(self, channel: str = DEFAULT_CHANNEL, bitrate: int = 1_000_000, tx_queue: int = 10,
                  restart_ms: float = 100.0, mode: str = "realtime", timeline: Path | None = None,
@@ -196,16 +259,20 @@ class BusServer:
         self.clients, self.by_name = {}, {}
         self.left = {}  # clients that went (what the bus refused of them stays in the report)
         self.attempts = []  # timeline events of this pass
-        self.timeline = open(timeline, "w") if timeline else None  # noqa: SIM115 - closed in close()
+        self.timeline = open(timeline, "wb") if timeline else None  # noqa: SIM115 - closed in close()
         if self.timeline:
-            self.timeline.write("start_s,end_s,node,id,extended,remote,dlc,bits,attempt,outcome,contenders\n")
+            self.timeline.write(b"start_s,end_s,node,id,extended,remote,dlc,bits,attempt,outcome,contenders\n")
         self.stopping = False
         self.frames = 0
         self.latency = Distribution()  # a frame's time from reaching the bus to its end of frame [s]
         self.arbitration = Distribution()  # ... to winning arbitration (queueing behind others included) [s]
         self.t0 = time.time()  # the start of a real-time run's elapsed time
         self.cpu0 = time.process_time()  # the report's CPU time counts from here (imports and set-up before)
-        self.queued = array.array("i", [0])  # FIONREAD's answer
+        self.queued = array.array("i", [0])  # FIONREAD's answer (interpreted)
+        self.rx = bytearray(max(RX_BUFFER, TRANSMIT * tx_queue))  # each packet a client sends is read into this
+        self.rows = bytearray(TIMELINE_BUFFER)  # compiled: a pass's timeline rows are printed into this
+        self.epfd = self.poller.fileno()
+        self.delays = []  # (latency, arbitration) of delivered frames not yet binned into their Distributions [s]
         self.wake = self.wake_w = None  # the process's signal wake-up socket pair (stop_on_signals)
 
     # -- clients ------------------------------------------------------------
@@ -251,24 +318,74 @@ class BusServer:
         in together, they reach the wire and their receivers in one pass). Whether another waits is asked with
         FIONREAD (the next packet's length, 0 when none), which costs half the receive that would fail."""
         why: str
+        n: cython.Py_ssize_t
         while c.sock in self.clients:
-            try:
-                packet = c.sock.recv(max(RX_BUFFER, TRANSMIT * self.tx_queue), socket.MSG_DONTWAIT)
-            except BlockingIOError:
+            n = self._recv(c)
+            if n == -1:  # nothing (more) queued
                 return
-            except OSError:
-                packet = b""
-            if not packet:
+            if n <= 0:  # closed, or gone
                 self._drop(c)
                 return
-            why = self._packet(c, packet)
+            why = self._packet(c, n)
             if why:
                 self._drop(c, why)
                 return
-            if c.sock in self.clients:
-                fcntl.ioctl(c.fd, termios.FIONREAD, self.queued, True)
-                if self.queued[0] == 0:
-                    return
+            if c.sock in self.clients and self._queued(c) == 0:
+                return
+
+    @cython.cfunc
+    def _recv(self, c: Client) -> cython.Py_ssize_t:
+        """The client's next packet into ``rx``: its length, 0 when the client closed, -1 when none is queued, -2
+        when the connection failed."""
+        n: cython.Py_ssize_t
+        buf: cython.p_char
+        if cython.compiled:
+            buf = self.rx
+            while True:
+                n = c_recv(c.fd, buf, len(self.rx), C_MSG_DONTWAIT)
+                if n >= 0:
+                    return n
+                if errno != EINTR:
+                    return -1 if errno == EAGAIN or errno == EWOULDBLOCK else -2
+        else:
+            try:
+                return c.sock.recv_into(self.rx, len(self.rx), socket.MSG_DONTWAIT)
+            except BlockingIOError:
+                return -1
+            except OSError:
+                return -2
+
+    @cython.cfunc
+    def _queued(self, c: Client) -> cython.int:
+        """The length of the client's next queued packet (FIONREAD; 0 when none): half the cost of a receive that
+        would fail."""
+        q: cython.int = 0
+        if cython.compiled:
+            c_ioctl(c.fd, C_FIONREAD, cython.address(q))
+        else:
+            fcntl.ioctl(c.fd, termios.FIONREAD, self.queued, True)
+            q = self.queued[0]
+        return q
+
+    @cython.cfunc
+    def _send(self, c: Client, data: bytes) -> cython.int:
+        """One packet to the client without waiting: 0 sent, 1 its receive queue is full, 2 the connection failed."""
+        n: cython.Py_ssize_t
+        if cython.compiled:
+            while True:
+                n = c_send(c.fd, cython.cast(cython.p_char, data), len(data), C_MSG_DONTWAIT | C_MSG_NOSIGNAL)
+                if n >= 0:
+                    return 0
+                if errno != EINTR:
+                    return 1 if errno == EAGAIN or errno == EWOULDBLOCK else 2
+        else:
+            try:
+                c.sock.send(data, socket.MSG_DONTWAIT)
+                return 0
+            except BlockingIOError:
+                return 1
+            except OSError:
+                return 2
 
     def _hello(self, c: Client, packet: bytes) -> str:
         """A client's hello: attach its node to the wire. Returns the protocol error ("" when none)."""
@@ -308,46 +425,67 @@ class BusServer:
         return ""
 
     @cython.cfunc
-    def _packet(self, c: Client, packet: bytes) -> str:
-        """One packet from a client. Returns the protocol error that closes its connection ("" when none); a
-        well-formed frame the wire cannot carry is refused (a ``c`` record) and counted, the client stays."""
-        kind = packet[:1]
-        if kind == b"H":
-            return self._hello(c, packet)
-        if kind == b"F" and c.name:  # its queue looks full: an F back once the records of this pass have gone
-            if len(packet) != 1:
-                return f"a sync packet of {len(packet)} bytes (accepted: F alone)"
+    def _packet(self, c: Client, n: cython.Py_ssize_t) -> str:
+        """One packet from a client, its ``n`` bytes in ``rx``. Returns the protocol error that closes its
+        connection ("" when none); a well-formed frame the wire cannot carry is refused (a ``c`` record) and
+        counted, the client stays."""
+        rx: bytearray = self.rx
+        kind: cython.int = rx[0]
+        if kind == ord("H"):
+            return self._hello(c, bytes(rx[:n]))
+        if kind == ord("F") and c.name:  # its queue looks full: an F back once the records of this pass have gone
+            if n != 1:
+                return f"a sync packet of {n} bytes (accepted: F alone)"
             c.sync = True
             return ""
-        if kind != b"T" or not c.name:
-            return f"a packet {packet[:8]!r} {'before the hello' if not c.name else 'of an unknown kind'}"
+        if kind != ord("T") or not c.name:
+            return f"a packet {bytes(rx[:min(n, 8)])!r} {'before the hello' if not c.name else 'of an unknown kind'}"
         at: cython.Py_ssize_t
-        n: cython.Py_ssize_t = len(packet)
         step: cython.Py_ssize_t = TRANSMIT
         ok: cython.bint = n % step == 0
-        for at in range(0, n, step):
-            ok = ok and packet[at] == packet[0]
+        at = 0
+        while at < n:
+            ok = ok and rx[at] == kind
+            at += step
         if not ok:
             return f"a transmit packet of {n} bytes (accepted: one or more requests of {TRANSMIT} bytes)"
-        for at in range(0, n, step):
-            self._transmit(c, packet, at)
+        at = 0
+        while at < n:
+            self._transmit(c, at)
+            at += step
         return ""
 
     @cython.cfunc
-    def _transmit(self, c: Client, packet: bytes, at: cython.Py_ssize_t) -> cython.void:
-        """One transmit request: onto the wire, or refused (a ``c`` record) and counted; the client stays."""
-        t: cython.double
+    def _transmit(self, c: Client, at: cython.Py_ssize_t) -> cython.void:
+        """The transmit request at ``at`` in ``rx``: onto the wire, or refused (a ``c`` record) and counted; the
+        client stays."""
+        t: cython.double = 0.0
         ready: cython.double = 0.0
         now: cython.double
-        sent: cython.double
-        t, can_id, flags, dlc, data = FRAME.unpack_from(packet, at + 1)
-        ext: cython.bint = flags & EXT
-        rtr: cython.bint = flags & RTR
+        sent: cython.double = 0.0
+        can_id: cython.ulonglong
+        id32: cython.uint = 0
+        flags: cython.int
+        dlc: cython.int
+        data: bytes
+        p: cython.p_char
+        if FAST:  # FRAME then SENT, read where they lie
+            p = self.rx
+            p += at + 1
+            memcpy(cython.address(t), p, 8)
+            memcpy(cython.address(id32), p + 8, 4)
+            can_id, flags, dlc = id32, cython.cast(cython.uchar, p[12]), cython.cast(cython.uchar, p[13])
+            data = p[14:22]
+            memcpy(cython.address(sent), p + 22, 8)
+        else:
+            t, can_id, flags, dlc, data = FRAME.unpack_from(self.rx, at + 1)
+            sent = SENT.unpack_from(self.rx, at + RECORD)[0]
+        ext: cython.bint = (flags & EXT) != 0  # a bool interpreted too (the wire counts a remote frame's RTR bit as 1)
+        rtr: cython.bint = (flags & RTR) != 0
         why = _frame_error(can_id, ext, rtr, dlc, 0 if rtr else dlc) or ("" if flags & ~(EXT | RTR) == 0 else
                                                          "flags other than extended and remote")
         if not self.virtual:  # queued when the client sent it (same host clock), not when this process woke
-            now = time.time()
-            sent = SENT.unpack_from(packet, at + RECORD)[0]
+            now = _now()
             ready = sent if now - SENT_WINDOW_S <= sent <= now else now
         elif not why:
             if not (math.isfinite(t) and 0.0 <= t <= self.wire.idle_at + VIRTUAL_AHEAD_S):
@@ -372,11 +510,17 @@ class BusServer:
         reads in batches (``rx_batch_ms``) gets its records when they are that old or fill a packet, and a client's
         confirmations alone wait up to CONFIRM_HOLD_S for a record it waits for.
         Returns how long the bus may sleep before held records are due [s]."""
-        now: cython.double = time.time()
+        now: cython.double = _now()
         wait: cython.double = math.inf
         hold: cython.double
         c: Client
         due: list = []
+        out: list
+        at: cython.Py_ssize_t
+        k: cython.Py_ssize_t
+        _i: cython.Py_ssize_t
+        sent: cython.int
+        batch: cython.Py_ssize_t = BATCH
         for c in self.clients.values():
             if not c.out and not c.sync:
                 continue
@@ -389,15 +533,18 @@ class BusServer:
                 due.append(c)
         for c in due:
             c.urgent, sync, c.sync = False, c.sync, False
-            while c.out:
-                chunk, c.out = c.out[:BATCH], c.out[BATCH:]
-                try:
-                    c.sock.send(b"".join(chunk), socket.MSG_DONTWAIT)
+            out, c.out = c.out, []
+            at = 0
+            while at < len(out):
+                k = min(batch, len(out) - at)  # records in this packet
+                sent = self._send(c, out[at] if k == 1 else b"".join(out[at:at + k]))
+                at += k
+                if sent == 0:
                     c.full_since = 0.0
-                except BlockingIOError:
+                elif sent == 1:
                     node = self.wire.nodes.get(c.name)
                     if node is not None:
-                        for _ in chunk:
+                        for _i in range(k):
                             node.overflowed()
                     if c.full_since == 0.0:
                         c.full_since = now
@@ -405,14 +552,11 @@ class BusServer:
                         self._drop(c, f"it read nothing for {now - c.full_since:.1f} s (its receive queue full; "
                                       f"a client must read within {DEAF_DROP_S:g} s)")
                         break
-                except OSError:
+                else:
                     self._drop(c)
                     break
             if sync and c.sock in self.clients:
-                try:
-                    c.sock.send(SYNC, socket.MSG_DONTWAIT)  # after its records
-                except OSError:
-                    pass  # its receive queue is full: it stops waiting after its SYNC_WAIT_S
+                self._send(c, SYNC)  # after its records; its receive queue full: it stops waiting after SYNC_WAIT_S
         return wait
 
     @cython.cfunc
@@ -420,7 +564,7 @@ class BusServer:
         """Queue a record for c; confirmations alone stop being held once they free half its transmit queue (a
         client that only sends then finds its slots free without asking with an ``F``)."""
         if not c.out:
-            c.held_since = time.time()
+            c.held_since = _now()
         c.out.append(record)
         c.urgent = c.urgent or urgent or 2 * len(c.out) >= self.tx_queue
 
@@ -441,8 +585,9 @@ class BusServer:
             t = e.t
             if e.kind == "deliver" and f is not None:
                 self.frames += 1
-                self.latency.push(t - f.ready)
-                self.arbitration.push(f.won - f.ready)
+                self.delays.append((t - f.ready, f.won - f.ready))
+                if len(self.delays) >= Distribution.BLOCK:
+                    self._bin_delays()
                 rec = record(b"R", t, f.can_id, (EXT if f.extended else 0) | (RTR if f.remote else 0), f.dlc, f.data)
                 for name in e.to:
                     c = self.by_name.get(name)
@@ -469,22 +614,55 @@ class BusServer:
                 self.attempts.append(e)  # written after the pass's records have gone out
 
     @cython.cfunc
+    def _bin_delays(self) -> cython.void:
+        """Count the delivered frames' delays gathered so far in their Distributions, in one call each."""
+        if self.delays:
+            latency, arbitration = zip(*self.delays)
+            self.latency.add(latency)
+            self.arbitration.add(arbitration)
+            self.delays = []
+
+    @cython.cfunc
     def _write_timeline(self) -> cython.void:
-        rows: list = []
+        """The pass's transmission attempts, a row each (compiled: printed with snprintf, as the f-string of
+        :meth:`_row` prints them, into ``rows`` and written in one call)."""
         e: WireEvent
         f: WireFrame
-        if self.timeline is not None and self.attempts:
+        buf: cython.p_char
+        size: cython.Py_ssize_t
+        used: cython.Py_ssize_t = 0
+        n: cython.int
+        if not self.attempts:
+            return
+        if self.timeline is not None and cython.compiled:
+            buf, size = self.rows, len(self.rows)
             for e in self.attempts:
                 f = e.frame
-                rows.append(f"{e.t:.9f},{e.end:.9f},{f.node},{f.can_id},{int(f.extended)},{int(f.remote)},"
-                            f"{f.dlc},{e.bits},{e.attempt},{e.outcome},{e.contenders}\n")
-            self.timeline.write("".join(rows))
+                n = snprintf(buf + used, size - used, b"%.9f,%.9f,%s,%llu,%d,%d,%d,%d,%d,%s,%d\n", e.t, e.end,
+                             PyUnicode_AsUTF8(f.node), f.can_id, cython.cast(cython.int, f.extended),
+                             cython.cast(cython.int, f.remote), f.dlc, e.bits, e.attempt, PyUnicode_AsUTF8(e.outcome),
+                             e.contenders)
+                if n >= size - used:  # it did not fit: what fitted before it goes first
+                    self.timeline.write(buf[:used])
+                    used = 0
+                    self.timeline.write(self._row(e).encode())
+                else:
+                    used += n
+            self.timeline.write(buf[:used])
+        elif self.timeline is not None:
+            self.timeline.write("".join([self._row(e) for e in self.attempts]).encode())
         self.attempts = []
+
+    def _row(self, e: WireEvent) -> str:
+        """A transmission attempt's row of the timeline."""
+        f: WireFrame = e.frame
+        return (f"{e.t:.9f},{e.end:.9f},{f.node},{f.can_id},{int(f.extended)},{int(f.remote)},"
+                f"{f.dlc},{e.bits},{e.attempt},{e.outcome},{e.contenders}\n")
 
     # -- the loop ------------------------------------------------------------
     def _apply_faults(self) -> None:
         """Start and end the wire's faults at the simulated time the senders stamp their frames with."""
-        t, now = self.sim_time, (time.time() if not self.virtual else self.wire.idle_at)
+        t, now = self.sim_time, (_now() if not self.virtual else self.wire.idle_at)
         for f in self.faults:
             active = f["at"] <= t < f["until"]
             if f["kind"] == "disconnect" and f["node"] in self.wire.nodes:
@@ -508,9 +686,8 @@ class BusServer:
         if self.faults:
             self._apply_faults()
         if not self.virtual:  # a frame's events go out when it starts; clients hold them to its end
-            self._dispatch(self.wire.advance(time.time()) + self.wire.finish_current())
-            nxt = self.wire.next_event()
-            return 0.2 if nxt is None else min(0.2, max(0.0, nxt - time.time()))
+            self._dispatch(self.wire.advance(_now()) + self.wire.finish_current())
+            return min(0.2, max(0.0, self.wire._next() - _now()))  # the wire's next event (inf: none)
         # virtual time: as fast as the frames come, but a frame nobody acknowledges is retried only VIRTUAL_RETRIES
         # times per millisecond of wall time, so a lone sender cannot run the clock away from its peers
         self._dispatch(self.wire.run(VIRTUAL_RETRIES))
@@ -519,24 +696,54 @@ class BusServer:
     def serve(self, until: float = math.inf) -> None:
         """Serve until :meth:`stop` (or SIGTERM/SIGINT through :func:`main`) or the wall clock reaches ``until``."""
         timeout: cython.double
-        c: Client
-        while not self.stopping and time.time() < until:
+        while not self.stopping and _now() < until:
             timeout = self._advance()  # the wire's pass first, then its records go out
             timeout = min(timeout, self._flush())
             self._write_timeline()
-            if timeout == 0.0 or timeout >= 1e-3:
-                ready = [self.by_fd[fd] for fd, _ in self.poller.poll(timeout)]
+            if cython.compiled:
+                self._wait(timeout)
+            elif timeout == 0.0 or timeout >= 1e-3:
+                for fd, _ in self.poller.poll(timeout, EPOLL_EVENTS):
+                    self._ready(self.by_fd.get(fd))
             else:
-                ready = select.select(self.fds, [], [], timeout)[0]
-            for sock in ready:
-                if sock is self.wake:  # a signal: stop (its Python handler may not run in compiled code)
-                    self.stopping = True
-                elif sock is self.listen:
-                    self._accept()
-                else:
-                    c = self.clients.get(sock)
-                    if c is not None:
-                        self._read(c)
+                for sock in select.select(self.fds, [], [], timeout)[0]:
+                    self._ready(sock)
+
+    @cython.cfunc
+    def _wait(self, timeout: cython.double) -> cython.void:
+        """Compiled: wait up to ``timeout`` s for the sockets and serve the ready ones. A wait under a millisecond is
+        ppoll(2) on the epoll descriptor (to the microsecond, as select), a longer one epoll_wait's own, rounded up
+        to the millisecond as select.epoll.poll rounds it."""
+        events = cython.declare(epoll_event[64])  # EPOLL_EVENTS
+        pfd = cython.declare(pollfd)
+        ts = cython.declare(timespec)
+        ms: cython.int = 0
+        n: cython.int
+        i: cython.int
+        if 0.0 < timeout < 1e-3:
+            pfd.fd, pfd.events, pfd.revents = self.epfd, C_POLLIN, 0
+            ts.tv_sec, ts.tv_nsec = 0, cython.cast(cython.long, timeout * 1e9)
+            c_ppoll(cython.address(pfd), 1, cython.address(ts), cython.NULL)
+        elif timeout > 0.0:
+            ms = cython.cast(cython.int, math.ceil(timeout * 1e3))
+        n = c_epoll_wait(self.epfd, events, EPOLL_EVENTS, ms)
+        for i in range(n):  # none when it failed (EINTR: a signal, whose wake-up socket is then ready)
+            self._ready(self.by_fd.get(events[i].data.fd))
+
+    @cython.cfunc
+    def _ready(self, sock: object) -> cython.void:
+        """A socket epoll or select found readable (None: one closed in this pass)."""
+        c: Client
+        if sock is None:
+            return
+        if sock is self.wake:  # a signal: stop (its Python handler may not run in compiled code)
+            self.stopping = True
+        elif sock is self.listen:
+            self._accept()
+        else:
+            c = self.clients.get(sock)
+            if c is not None:
+                self._read(c)
 
     def stop_on_signals(self, signals: tuple[int, ...]) -> None:
         """Stop when one of ``signals`` arrives (the main thread only). A Python signal handler runs only when the
@@ -557,6 +764,7 @@ class BusServer:
     def report(self) -> dict[str, Any]:
         """What the bus measured: load, per-node counters and states, each frame's time on the way."""
         elapsed = (time.time() - self.t0) if not self.virtual else self.wire.idle_at
+        self._bin_delays()
         return {"channel": self.channel, "bitrate": self.bitrate, "mode": self.mode, "compiled": COMPILED, "frames": self.frames,
                 "wire_busy_s": round(self.wire.busy_s, 6), "elapsed_s": round(elapsed, 6),
                 "cpu_s": round(time.process_time() - self.cpu0, 3),

@@ -101,8 +101,9 @@ cdef class Wire:
     cpdef bint submit(self, WireFrame frame)
     cdef double _stuck_until(self, double t)
     cdef double _arbitration_at(self)
-    cdef double _next(self)
+    cdef double _next(self)  # next_event() as C for the bus's server: INF when nothing is pending
     cpdef list advance(self, double t)
+    cpdef list finish_current(self)
     cpdef bint busy(self)
     cpdef list run(self, int limit)
     cdef void _step(self, double now, list events)

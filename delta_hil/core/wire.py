@@ -545,6 +545,7 @@ class Wire:
                     break
         return events
 
+    @cython.ccall
     def finish_current(self) -> list:
         """Complete the frame on the wire now (its outcome was decided when it started): its events carry its end
         time, and the next arbitration still waits for that time. Lets a caller hand deliveries out early."""
