@@ -10,6 +10,8 @@ import time
 import can
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from delta_hil.core.wire import ERR, frame_bits
 
@@ -220,6 +222,20 @@ def test_the_compiled_bus_process_sends_and_writes_what_the_interpreted_one_does
     assert timeline == interpreted[2]
     assert report["nodes"] == interpreted[3]["nodes"]
     assert report["frame_latency_us"] == interpreted[3]["frame_latency_us"]
+
+
+@settings(max_examples=3000, deadline=None)
+@given(st.one_of(st.floats(min_value=0.0, max_value=2e9), st.floats(allow_nan=True, allow_infinity=True),
+                 st.integers(0, 10**15).map(lambda k: (k + 0.5) * 1e-9),  # halves of a nanosecond, and next to them
+                 st.integers(0, 10**15).map(lambda k: math.nextafter((k + 0.5) * 1e-9, 0.0))))
+def test_the_compiled_timeline_prints_times_as_python_formats_them(x):
+    """Compiled, a timeline row's times are printed from whole nanoseconds, not with %.9f (the bus's largest cost
+    in a lockstep run): they must be the f-string's digits for every double, ties and their neighbours included."""
+    from delta_hil.core import hub
+    if not hub.COMPILED:
+        pytest.skip("the bus process is interpreted here: its rows are the f-string's own")
+    assert hub.fixed9(x) == f"{x:.9f}"
+    assert hub.fixed9(-x) == f"{-x:.9f}"
 
 
 def test_a_lone_sender_fills_its_queue_gets_enobufs_and_goes_error_passive(bus_name):

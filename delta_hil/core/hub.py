@@ -75,13 +75,14 @@ if cython.compiled:  # the C side of the I/O; interpreted, the branches that use
         timespec,
     )
     from cython.cimports.libc.errno import EAGAIN, EINTR, errno
+    from cython.cimports.libc.math import floor, signbit
     from cython.cimports.libc.stdio import snprintf
     from cython.cimports.libc.string import memcpy, memset
 
 BitErrors, frame_error = _wire.BitErrors, _wire.frame_error
 
 __all__ = ["BusServer", "address", "frame_error", "record", "DEFAULT_CHANNEL", "RECORD", "TRANSMIT", "FRAME", "SENT",
-           "RX_BUFFER", "EXT", "RTR", "ERR_FLAG", "STATE_NAMES", "COMPILED", "DEAF_DROP_S", "SYNC"]
+           "RX_BUFFER", "EXT", "RTR", "ERR_FLAG", "STATE_NAMES", "COMPILED", "DEAF_DROP_S", "SYNC", "fixed9"]
 
 #: True in the extension module, False where this source is interpreted
 COMPILED: bool = cython.compiled
@@ -160,6 +161,63 @@ def _now() -> cython.double:
     ts = cython.declare(timespec)
     c_clock_gettime(C_CLOCK_REALTIME, cython.address(ts))
     return cython.cast(cython.double, ts.tv_sec * 1_000_000_000 + ts.tv_nsec) / 1e9
+
+
+@cython.cfunc
+@cython.exceptval(check=False)
+def _fixed9(q: cython.p_char, x: cython.double) -> cython.int:
+    """Write x at q as ``f"{x:.9f}"`` prints it (at most 27 bytes, NUL-terminated), from whole nanoseconds: the
+    characters written, or -1 where that cannot be sure of the rounding (x negative, -0.0, not below 2**53, or
+    its nanoseconds within 1e-6 of a half), for the caller to print it the slow way. floor(x) and x - floor(x) are
+    exact, and the fraction's nanoseconds are within 1.2e-7 of their true value, so away from a half they round
+    as the exact value does."""
+    sec: cython.double
+    ns: cython.double
+    whole: cython.longlong
+    n: cython.longlong
+    digits = cython.declare(cython.char[20])
+    k: cython.int = 0
+    i: cython.int = 0
+    if not (0.0 <= x < 9007199254740992.0) or signbit(x):
+        return -1
+    sec = floor(x)
+    ns = (x - sec) * 1e9
+    n = cython.cast(cython.longlong, floor(ns))
+    if -1e-6 < ns - n - 0.5 < 1e-6:
+        return -1
+    if ns - n > 0.5:
+        n += 1
+    whole = cython.cast(cython.longlong, sec)
+    if n == 1_000_000_000:
+        whole, n = whole + 1, 0
+    while True:  # the whole seconds, least significant digit first
+        digits[k] = 48 + whole % 10
+        whole //= 10
+        k += 1
+        if whole == 0:
+            break
+    while k > 0:
+        k -= 1
+        q[i] = digits[k]
+        i += 1
+    q[i] = 46  # "."
+    for k in range(9, 0, -1):
+        q[i + k] = 48 + n % 10
+        n //= 10
+    q[i + 10] = 0
+    return i + 10
+
+
+@cython.ccall
+def fixed9(x: cython.double) -> str:
+    """``f"{x:.9f}"``, as the timeline's rows print their times (compiled: from whole nanoseconds, see _fixed9)."""
+    q = cython.declare(cython.char[32])
+    n: cython.int
+    if cython.compiled:
+        n = _fixed9(q, x)
+        if n >= 0:
+            return q[:n].decode("ascii")
+    return f"{x:.9f}"
 
 
 @cython.cclass
@@ -624,25 +682,29 @@ class BusServer:
 
     @cython.cfunc
     def _write_timeline(self) -> cython.void:
-        """The pass's transmission attempts, a row each (compiled: printed with snprintf, as the f-string of
-        :meth:`_row` prints them, into ``rows`` and written in one call)."""
+        """The pass's transmission attempts, a row each (compiled: printed into ``rows`` as the f-string of
+        :meth:`_row` prints them, the times from whole nanoseconds (_fixed9), and written in one call)."""
         e: WireEvent
         f: WireFrame
         buf: cython.p_char
         size: cython.Py_ssize_t
         used: cython.Py_ssize_t = 0
         n: cython.int
+        start = cython.declare(cython.char[32])
+        end = cython.declare(cython.char[32])
         if not self.attempts:
             return
         if self.timeline is not None and cython.compiled:
             buf, size = self.rows, len(self.rows)
             for e in self.attempts:
                 f = e.frame
-                n = snprintf(buf + used, size - used, b"%.9f,%.9f,%s,%llu,%d,%d,%d,%d,%d,%s,%d\n", e.t, e.end,
-                             PyUnicode_AsUTF8(f.node), f.can_id, cython.cast(cython.int, f.extended),
-                             cython.cast(cython.int, f.remote), f.dlc, e.bits, e.attempt, PyUnicode_AsUTF8(e.outcome),
-                             e.contenders)
-                if n >= size - used:  # it did not fit: what fitted before it goes first
+                n = -1
+                if _fixed9(start, e.t) >= 0 and _fixed9(end, e.end) >= 0:  # else the row the slow way, below
+                    n = snprintf(buf + used, size - used, b"%s,%s,%s,%llu,%d,%d,%d,%d,%d,%s,%d\n", start, end,
+                                 PyUnicode_AsUTF8(f.node), f.can_id, cython.cast(cython.int, f.extended),
+                                 cython.cast(cython.int, f.remote), f.dlc, e.bits, e.attempt,
+                                 PyUnicode_AsUTF8(e.outcome), e.contenders)
+                if n < 0 or n >= size - used:  # the slow way, or it did not fit: what fitted before it goes first
                     self.timeline.write(buf[:used])
                     used = 0
                     self.timeline.write(self._row(e).encode())
