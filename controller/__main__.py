@@ -4,18 +4,15 @@ from __future__ import annotations
 import sys
 from collections.abc import Sequence
 
-from delta_hil.core.startup import skip_mf4
+from delta_hil.core.startup import run_without_mf4
 
 __all__ = ["main"]
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    """Keep python-can's MF4 libraries out (a node never reads or writes an MF4 log), then run the node
-    (:func:`controller.node.main`): the same exit codes."""
-    skip_mf4()
-    from .node import main as run
-
-    return run(argv)
+    """Run the node (:func:`controller.node.main`, the same exit codes) without python-can's MF4 libraries: a node never
+    reads or writes an MF4 log."""
+    return run_without_mf4("controller.node", argv)
 
 
 if __name__ == "__main__":

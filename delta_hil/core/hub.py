@@ -782,13 +782,18 @@ class BusServer:
         ms: cython.int = 0
         n: cython.int
         i: cython.int
-        if 0.0 < timeout < 1e-3:
-            pfd.fd, pfd.events, pfd.revents = self.epfd, C_POLLIN, 0
+        epfd: cython.int = self.epfd
+        most: cython.int = min(EPOLL_EVENTS, 64)  # no more than events holds
+        short: cython.bint = 0.0 < timeout < 1e-3
+        if short:
+            pfd.fd, pfd.events, pfd.revents = epfd, C_POLLIN, 0
             ts.tv_sec, ts.tv_nsec = 0, cython.cast(cython.long, timeout * 1e9)
-            c_ppoll(cython.address(pfd), 1, cython.address(ts), cython.NULL)
         elif timeout > 0.0:
             ms = cython.cast(cython.int, math.ceil(timeout * 1e3))
-        n = c_epoll_wait(self.epfd, events, EPOLL_EVENTS, ms)
+        with cython.nogil:  # as the select module does: another thread of this process (a test's) runs meanwhile
+            if short:
+                c_ppoll(cython.address(pfd), 1, cython.address(ts), cython.NULL)
+            n = c_epoll_wait(epfd, events, most, ms)
         for i in range(n):  # none when it failed (EINTR: a signal, whose wake-up socket is then ready)
             self._ready(self.by_fd.get(events[i].data.fd))
 

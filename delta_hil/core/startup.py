@@ -10,9 +10,11 @@ command line keeps it out where its command needs no MF4 log
 """
 from __future__ import annotations
 
+import importlib
 import sys
+from collections.abc import Sequence
 
-__all__ = ["skip_mf4"]
+__all__ = ["skip_mf4", "run_without_mf4"]
 
 
 def skip_mf4() -> None:
@@ -20,3 +22,10 @@ def skip_mf4() -> None:
     ``import can`` (after it, this does nothing)."""
     if "can" not in sys.modules:
         sys.modules.setdefault("asammdf", None)  # type: ignore[arg-type]  # None in sys.modules: its import raises
+
+
+def run_without_mf4(module: str, argv: Sequence[str] | None = None) -> int:
+    """A node's entry point (``python -m`` and its installed command): keep asammdf out, then import ``module``
+    and return what its ``main(argv)`` returns."""
+    skip_mf4()
+    return importlib.import_module(module).main(argv)
