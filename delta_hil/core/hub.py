@@ -538,8 +538,8 @@ class BusServer:
         else:
             t, can_id, flags, dlc, data = FRAME.unpack_from(self.rx, at + 1)
             sent = SENT.unpack_from(self.rx, at + RECORD)[0]
-        ext: cython.bint = (flags & EXT) != 0  # a bool interpreted too (the wire counts a remote frame's RTR bit as 1)
-        rtr: cython.bint = (flags & RTR) != 0
+        ext: cython.bint = flags & EXT
+        rtr: cython.bint = flags & RTR
         why = _frame_error(can_id, ext, rtr, dlc, 0 if rtr else dlc) or ("" if flags & ~(EXT | RTR) == 0 else
                                                          "flags other than extended and remote")
         if not self.virtual:  # queued when the client sent it (same host clock), not when this process woke
@@ -718,7 +718,7 @@ class BusServer:
     def _row(self, e: WireEvent) -> str:
         """A transmission attempt's row of the timeline."""
         f: WireFrame = e.frame
-        return (f"{e.t:.9f},{e.end:.9f},{f.node},{f.can_id},{int(f.extended)},{int(f.remote)},"
+        return (f"{fixed9(e.t)},{fixed9(e.end)},{f.node},{f.can_id},{int(f.extended)},{int(f.remote)},"
                 f"{f.dlc},{e.bits},{e.attempt},{e.outcome},{e.contenders}\n")
 
     # -- the loop ------------------------------------------------------------

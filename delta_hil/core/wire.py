@@ -290,6 +290,7 @@ class WireFrame:
 
     def __init__(self, node: str, can_id: cython.longlong, extended: cython.bint = False, remote: cython.bint = False,
                  dlc: cython.int = 0, data: bytes = b"", ready: cython.double = 0.0) -> None:
+        extended, remote = extended != 0, remote != 0  # booleans interpreted too (a flag word's bit is 1 on the wire)
         why: str = frame_error(can_id, extended, remote, dlc, len(data))
         if why:
             raise ValueError(why)
