@@ -171,6 +171,10 @@ def test_the_bus_process_carries_frames_compiled_and_interpreted(tmp_path, compi
     assert got["frames"] == 5
 
 
+LONG_NAME = "ñ" * 63 + "x"  # NAME_MAX characters, 127 bytes of UTF-8 in a timeline row
+LONG_BURSTS = 8  # of 8 frames: 64 rows of about 175 bytes, more than two TIMELINE_BUFFERs
+
+
 def _virtual_session(tmp_path, compiled: str) -> tuple[bytes, bytes, bytes, dict]:
     """One scripted lockstep session on a bus process of the given build: a hand-speaking sender's one packet of
     frames the wire cannot carry and frames of every shape, then its sync. Returns the record streams the sender
@@ -198,8 +202,22 @@ def _virtual_session(tmp_path, compiled: str) -> tuple[bytes, bytes, bytes, dict
         theirs = b""
         while len(theirs) < RECORD * len(good):
             theirs += peer.recv(8192)
-        sender.close()
-        peer.close()
+        # then more rows than the compiled server gathers in one write, from a node of the longest name, not ASCII
+        long = _raw(name)
+        long.send(b"H" + json.dumps({"node": LONG_NAME}).encode())
+        assert long.recv(8192)[:1] == b"W"
+        for burst in range(LONG_BURSTS):
+            long.send(b"".join(_transmit(5e-3 + 1e-3 * burst, 0x300 + k, dlc=8) for k in range(8)))
+            long.send(SYNC)
+            got = b""
+            while not got.endswith(SYNC) or len(got) % RECORD != 1:
+                packet = long.recv(8192)
+                assert packet[:1] in (b"C", SYNC), packet[:80]
+                got += packet
+        while len(theirs) < RECORD * (len(good) + 8 * LONG_BURSTS):
+            theirs += peer.recv(8192)
+        for sock in (sender, peer, long):
+            sock.close()
     finally:
         proc.terminate()
         proc.wait(timeout=10)
@@ -207,16 +225,21 @@ def _virtual_session(tmp_path, compiled: str) -> tuple[bytes, bytes, bytes, dict
 
 
 def test_the_compiled_bus_process_sends_and_writes_what_the_interpreted_one_does(tmp_path):
-    """Compiled, the server reads, builds and writes its packets and timeline rows with C (recv, send, snprintf);
-    interpreted, with the socket and struct modules and f-strings: the same session gives the same bytes."""
+    """Compiled, the server reads, builds and writes its packets and timeline rows with C (recv, send, rows printed
+    digit by digit and gathered over passes); interpreted, with the socket and struct modules and f-strings: the same
+    session gives the same bytes."""
     compiled, interpreted = _virtual_session(tmp_path, "1"), _virtual_session(tmp_path, "0")
     assert compiled[3]["compiled"] is True
     assert interpreted[3]["compiled"] is False
     from delta_hil.core.hub import RECORD
     mine, theirs, timeline, report = compiled
     assert [mine[k:k + 1] for k in range(0, len(mine) - 1, RECORD)] == [b"c"] * 5 + [b"C"] * 6  # refused, then sent
-    assert [theirs[k:k + 1] for k in range(0, len(theirs), RECORD)] == [b"R"] * 6
-    assert len(timeline.splitlines()) == 1 + 6  # the header and one attempt per frame
+    assert [theirs[k:k + 1] for k in range(0, len(theirs), RECORD)] == [b"R"] * (6 + 8 * LONG_BURSTS)
+    assert len(timeline.splitlines()) == 1 + 6 + 8 * LONG_BURSTS  # the header and one attempt per frame
+    from delta_hil.core.hub import NAME_MAX, TIMELINE_BUFFER
+    assert len(LONG_NAME) == NAME_MAX
+    assert timeline.count(LONG_NAME.encode()) == 8 * LONG_BURSTS
+    assert len(timeline) > 2 * TIMELINE_BUFFER
     assert mine == interpreted[0]
     assert theirs == interpreted[1]
     assert timeline == interpreted[2]

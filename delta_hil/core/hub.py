@@ -21,8 +21,8 @@ Written in Cython's pure Python mode, as :mod:`delta_hil.core.wire`: compiled
 at install, the same file interpreted with ``DELTA_HIL_COMPILED=0``. Compiled,
 its I/O is C (sysio.pxd): epoll_wait, ppoll, recv, send and ioctl on the
 sockets' file descriptors, each packet read into one buffer, records built in
-place, timeline rows printed with snprintf, the wall clock read with
-clock_gettime; interpreted, the same functions go through the socket, select,
+place, timeline rows printed digit by digit into a buffer that is written when
+full, the wall clock read with clock_gettime; interpreted, the same functions go through the socket, select,
 fcntl, struct and time modules (and where the host is big-endian, the packets'
 little-endian fields are read and built with struct even compiled). The bytes
 on the sockets and in the timeline are the same either way.
@@ -51,12 +51,12 @@ from .stats import Distribution
 _wire = choose("delta_hil.core.wire")  # compiled, or the same source interpreted: what the cimports below find
 # the wire's classes as C types (delta_hil/core/wire.pxd): compiled, the server reads frames and events and calls the
 # wire without Python attribute lookups; interpreted, these are the classes of the module chosen above
-from cython.cimports.delta_hil.core.wire import Wire, WireEvent, WireFrame  # noqa: E402
+from cython.cimports.delta_hil.core.wire import Wire, WireEvent, WireFrame, new_frame  # noqa: E402
 from cython.cimports.delta_hil.core.wire import frame_error as _frame_error  # noqa: E402
 
 if cython.compiled:  # the C side of the I/O; interpreted, the branches that use these names never run
     from cython.cimports.cpython.bytes import PyBytes_AS_STRING, PyBytes_FromStringAndSize
-    from cython.cimports.cpython.unicode import PyUnicode_AsUTF8
+    from cython.cimports.cpython.unicode import PyUnicode_AsUTF8AndSize
     from cython.cimports.delta_hil.core.sysio import (
         C_CLOCK_REALTIME,
         C_FIONREAD,
@@ -76,7 +76,6 @@ if cython.compiled:  # the C side of the I/O; interpreted, the branches that use
     )
     from cython.cimports.libc.errno import EAGAIN, EINTR, errno
     from cython.cimports.libc.math import floor, signbit
-    from cython.cimports.libc.stdio import snprintf
     from cython.cimports.libc.string import memcpy, memset
 
 BitErrors, frame_error = _wire.BitErrors, _wire.frame_error
@@ -103,7 +102,8 @@ HELLO_MAX = 1024  # bytes of a hello's JSON
 NAME_MAX = 64  # characters of a node's name
 BATCH = 128  # records in one packet from the bus (RECORD x BATCH stays under the clients' receive buffer)
 EPOLL_EVENTS = 64  # ready sockets taken from one epoll_wait
-TIMELINE_BUFFER = 4096  # bytes of timeline rows written in one call (a row is at most about 400: NAME_MAX x 4 + 150)
+TIMELINE_BUFFER = 4096  # bytes of timeline rows gathered and written in one call
+ROW_FIXED = 2 * 28 + 5 * 20 + 2 + 10 + 1  # a row's bytes beside its node's name and outcome: times, integers, flags, commas
 RX_BUFFER = 4096
 EXT, RTR, ERR_FLAG = 1, 2, 4  # a record's flags: extended ID, remote frame, error frame
 STATE_NAMES = ("active", "passive", "bus_off")
@@ -165,6 +165,27 @@ def _now() -> cython.double:
 
 @cython.cfunc
 @cython.exceptval(check=False)
+def _decimal(q: cython.p_char, v: cython.ulonglong) -> cython.int:
+    """Write v in decimal at q, as ``str(v)`` prints it (at most 20 bytes, not NUL-terminated): the characters
+    written. The timeline's integers are counts and identifiers, none negative."""
+    digits = cython.declare(cython.char[20])
+    k: cython.int = 0
+    i: cython.int = 0
+    while True:  # least significant digit first
+        digits[k] = 48 + v % 10
+        v //= 10
+        k += 1
+        if v == 0:
+            break
+    while k > 0:
+        k -= 1
+        q[i] = digits[k]
+        i += 1
+    return i
+
+
+@cython.cfunc
+@cython.exceptval(check=False)
 def _fixed9(q: cython.p_char, x: cython.double) -> cython.int:
     """Write x at q as ``f"{x:.9f}"`` prints it (at most 27 bytes, NUL-terminated), from whole nanoseconds: the
     characters written, or -1 where that cannot be sure of the rounding (x negative, -0.0, not below 2**53, or
@@ -175,9 +196,8 @@ def _fixed9(q: cython.p_char, x: cython.double) -> cython.int:
     ns: cython.double
     whole: cython.longlong
     n: cython.longlong
-    digits = cython.declare(cython.char[20])
-    k: cython.int = 0
-    i: cython.int = 0
+    k: cython.int
+    i: cython.int
     if not (0.0 <= x < 9007199254740992.0) or signbit(x):
         return -1
     sec = floor(x)
@@ -190,22 +210,23 @@ def _fixed9(q: cython.p_char, x: cython.double) -> cython.int:
     whole = cython.cast(cython.longlong, sec)
     if n == 1_000_000_000:
         whole, n = whole + 1, 0
-    while True:  # the whole seconds, least significant digit first
-        digits[k] = 48 + whole % 10
-        whole //= 10
-        k += 1
-        if whole == 0:
-            break
-    while k > 0:
-        k -= 1
-        q[i] = digits[k]
-        i += 1
+    i = _decimal(q, whole)
     q[i] = 46  # "."
     for k in range(9, 0, -1):
         q[i + k] = 48 + n % 10
         n //= 10
     q[i + 10] = 0
     return i + 10
+
+
+@cython.cfunc
+@cython.exceptval(check=False)
+def _text(q: cython.p_char, s: str) -> cython.int:
+    """Write s's UTF-8 at q (not NUL-terminated): the bytes written."""
+    n: cython.Py_ssize_t = 0
+    u: cython.p_const_char = PyUnicode_AsUTF8AndSize(s, cython.address(n))
+    memcpy(q, u, n)
+    return cython.cast(cython.int, n)
 
 
 @cython.ccall
@@ -286,6 +307,7 @@ class BusServer:
     queued: object
     rx: bytearray
     rows: bytearray
+    used: cython.Py_ssize_t
     epfd: cython.int
     delays: list
 
@@ -328,7 +350,8 @@ class BusServer:
         self.cpu0 = time.process_time()  # the report's CPU time counts from here (imports and set-up before)
         self.queued = array.array("i", [0])  # FIONREAD's answer (interpreted)
         self.rx = bytearray(max(RX_BUFFER, TRANSMIT * tx_queue))  # each packet a client sends is read into this
-        self.rows = bytearray(TIMELINE_BUFFER)  # compiled: a pass's timeline rows are printed into this
+        self.rows = bytearray(TIMELINE_BUFFER)  # compiled: timeline rows are printed into this, over passes
+        self.used = 0  # ... its first used bytes
         self.epfd = self.poller.fileno()
         self.delays = []  # (latency, arbitration) of delivered frames not yet binned into their Distributions [s]
         self.wake = self.wake_w = None  # the process's signal wake-up socket pair (stop_on_signals)
@@ -554,7 +577,7 @@ class BusServer:
             self._put(c, record(b"c", t if math.isfinite(t) else 0.0, can_id, flags, dlc, data), True)
             return
         self.sim_time = max(self.sim_time, t) if math.isfinite(t) else self.sim_time
-        if not self.wire.submit(WireFrame(c.name, can_id, ext, rtr, dlc, b"" if rtr else data[:dlc], ready)):
+        if not self.wire.submit(new_frame(c.name, can_id, ext, rtr, dlc, b"" if rtr else data[:dlc], ready)):
             self._put(c, record(b"c", t, can_id, flags, dlc, data), True)  # the client counts its own queue
 
     @cython.cfunc
@@ -682,38 +705,77 @@ class BusServer:
 
     @cython.cfunc
     def _write_timeline(self) -> cython.void:
-        """The pass's transmission attempts, a row each (compiled: printed into ``rows`` as the f-string of
-        :meth:`_row` prints them, the times from whole nanoseconds (_fixed9), and written in one call)."""
+        """The pass's transmission attempts, a row each. Compiled, the rows are printed into ``rows`` as the f-string
+        of :meth:`_row` prints them (the times from whole nanoseconds, _fixed9; the integers with _decimal) and
+        gathered there over passes: written when the next row might not fit, and at :meth:`close`."""
         e: WireEvent
-        f: WireFrame
-        buf: cython.p_char
-        size: cython.Py_ssize_t
-        used: cython.Py_ssize_t = 0
-        n: cython.int
-        start = cython.declare(cython.char[32])
-        end = cython.declare(cython.char[32])
         if not self.attempts:
             return
         if self.timeline is not None and cython.compiled:
-            buf, size = self.rows, len(self.rows)
             for e in self.attempts:
-                f = e.frame
-                n = -1
-                if _fixed9(start, e.t) >= 0 and _fixed9(end, e.end) >= 0:  # else the row the slow way, below
-                    n = snprintf(buf + used, size - used, b"%s,%s,%s,%llu,%d,%d,%d,%d,%d,%s,%d\n", start, end,
-                                 PyUnicode_AsUTF8(f.node), f.can_id, cython.cast(cython.int, f.extended),
-                                 cython.cast(cython.int, f.remote), f.dlc, e.bits, e.attempt,
-                                 PyUnicode_AsUTF8(e.outcome), e.contenders)
-                if n < 0 or n >= size - used:  # the slow way, or it did not fit: what fitted before it goes first
-                    self.timeline.write(buf[:used])
-                    used = 0
+                if not self._print_row(e):  # the slow way: what was gathered before it goes first
+                    self._write_rows()
                     self.timeline.write(self._row(e).encode())
-                else:
-                    used += n
-            self.timeline.write(buf[:used])
         elif self.timeline is not None:
             self.timeline.write("".join([self._row(e) for e in self.attempts]).encode())
         self.attempts = []
+
+    @cython.cfunc
+    def _print_row(self, e: WireEvent) -> cython.bint:
+        """Compiled: e's row at the end of ``rows`` (written out first when it might not fit); False where its
+        times need the slow way (_fixed9) or its names do not fit an empty buffer."""
+        f: WireFrame = e.frame
+        q: cython.p_char
+        name_len: cython.Py_ssize_t = 0
+        i: cython.Py_ssize_t
+        PyUnicode_AsUTF8AndSize(f.node, cython.address(name_len))
+        need: cython.Py_ssize_t = name_len + len(e.outcome) + ROW_FIXED
+        if need > len(self.rows):
+            return False
+        if self.used + need > len(self.rows):
+            self._write_rows()
+        q = self.rows
+        q += self.used
+        i = _fixed9(q, e.t)
+        if i < 0:
+            return False
+        q[i] = 44  # ","
+        i += 1
+        k: cython.int = _fixed9(q + i, e.end)
+        if k < 0:
+            return False
+        i += k
+        q[i] = 44
+        i += 1
+        i += _text(q + i, f.node)
+        q[i] = 44
+        i += 1
+        i += _decimal(q + i, f.can_id)
+        q[i], q[i + 1], q[i + 2], q[i + 3], q[i + 4] = 44, 49 if f.extended else 48, 44, 49 if f.remote else 48, 44
+        i += 5
+        i += _decimal(q + i, f.dlc)
+        q[i] = 44
+        i += 1
+        i += _decimal(q + i, e.bits)
+        q[i] = 44
+        i += 1
+        i += _decimal(q + i, e.attempt)
+        q[i] = 44
+        i += 1
+        i += _text(q + i, e.outcome)
+        q[i] = 44
+        i += 1
+        i += _decimal(q + i, e.contenders)
+        q[i] = 10  # "\n"
+        self.used += i + 1
+        return True
+
+    @cython.cfunc
+    def _write_rows(self) -> cython.void:
+        """The rows gathered in ``rows`` to the timeline file."""
+        if self.used:
+            self.timeline.write(self.rows[:self.used])
+            self.used = 0
 
     def _row(self, e: WireEvent) -> str:
         """A transmission attempt's row of the timeline."""
@@ -857,6 +919,8 @@ class BusServer:
             self.wake.close()
             self.wake_w.close()
         if self.timeline:
+            if cython.compiled:
+                self._write_rows()
             self.timeline.close()
         if self.fault_log:
             self.fault_log.close()

@@ -16,6 +16,8 @@ cdef class WireFrame:
     cdef unsigned long long key  # arbitration_key as one integer
     cdef NodeState owner  # the node whose queue it is in
 
+    cdef void _set(self, str node, long long can_id, bint extended, bint remote, int dlc, bytes data, double ready)
+
 
 cdef class WireEvent:
     cdef readonly str kind
@@ -118,4 +120,5 @@ cdef class Wire:
 
 cpdef unsigned int crc15(unsigned long long can_id, bint extended=*, bint remote=*, int dlc=*, bytes data=*)
 cpdef int frame_bits(unsigned long long can_id, bint extended=*, bint remote=*, int dlc=*, bytes data=*)
+cpdef WireFrame new_frame(str node, long long can_id, bint extended, bint remote, int dlc, bytes data, double ready)
 cpdef str frame_error(object can_id, bint extended, bint remote, long long dlc, Py_ssize_t data_len)

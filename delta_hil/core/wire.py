@@ -63,7 +63,7 @@ from collections import deque
 
 import cython
 
-__all__ = ["frame_bits", "frame_error", "crc15", "arbitration_key", "WireFrame", "WireEvent", "NodeState", "Wire", "BitErrors", "Load",
+__all__ = ["frame_bits", "frame_error", "crc15", "arbitration_key", "WireFrame", "new_frame", "WireEvent", "NodeState", "Wire", "BitErrors", "Load",
            "ERR", "ERROR_FLAG_BITS", "TAIL_BITS", "RECOVERY_BITS", "COMPILED"]
 
 #: True in the extension module, False where this source is interpreted
@@ -290,6 +290,11 @@ class WireFrame:
 
     def __init__(self, node: str, can_id: cython.longlong, extended: cython.bint = False, remote: cython.bint = False,
                  dlc: cython.int = 0, data: bytes = b"", ready: cython.double = 0.0) -> None:
+        self._set(node, can_id, extended, remote, dlc, data, ready)
+
+    @cython.cfunc
+    def _set(self, node: str, can_id: cython.longlong, extended: cython.bint, remote: cython.bint, dlc: cython.int,
+             data: bytes, ready: cython.double) -> cython.void:
         extended, remote = extended != 0, remote != 0  # booleans interpreted too (a flag word's bit is 1 on the wire)
         why: str = frame_error(can_id, extended, remote, dlc, len(data))
         if why:
@@ -298,6 +303,16 @@ class WireFrame:
         self.data, self.ready, self.attempts, self.won = data, ready, 0, 0.0
         self.bits = frame_bits(can_id, extended, remote, dlc, self.data)
         self.key, self.owner = _key(can_id, extended, remote), None
+
+
+@cython.ccall
+def new_frame(node: str, can_id: cython.longlong, extended: cython.bint, remote: cython.bint, dlc: cython.int,
+              data: bytes, ready: cython.double) -> WireFrame:
+    """``WireFrame(node, can_id, extended, remote, dlc, data, ready)``, called as C by the bus process's server (no
+    argument tuple, no boxing)."""
+    f: WireFrame = WireFrame.__new__(WireFrame)
+    f._set(node, can_id, extended, remote, dlc, data, ready)
+    return f
 
 
 @cython.cclass
@@ -562,7 +577,7 @@ class Wire:
         ld: Load
         for ld in self.loads:
             if ld.next <= now and ld.next < ld.until:
-                self.submit(WireFrame(ld.node, ld.can_id, dlc=ld.dlc, data=bytes(ld.dlc), ready=ld.next))
+                self.submit(new_frame(ld.node, ld.can_id, False, False, ld.dlc, bytes(ld.dlc), ld.next))
                 ld.next += ld.period
         for n in self.order:
             if n.code == BUS_OFF and self.restart_s > 0 and \
