@@ -639,9 +639,9 @@ def test_a_senders_confirmation_alone_waits_for_its_next_frame_and_an_echoing_se
             echo.close()
 
 
-def test_a_sender_that_only_sends_gets_its_confirmations_unasked_once_they_free_half_its_queue(monkeypatch):
-    """With the bus holding a sender's lone confirmations for an hour (its bus in this process, CONFIRM_HOLD_S
-    patched), fewer than half a transmit queue of them stay held, half of it comes unasked, and a client whose
+def test_a_sender_that_only_sends_gets_its_confirmations_unasked_once_they_free_half_its_queue():
+    """With the bus holding a sender's lone confirmations for an hour (its bus in this process, confirm_hold_s
+    given), fewer than half a transmit queue of them stay held, half of it comes unasked, and a client whose
     queue looks full takes those in before it would ask with an ``F``: a python-can user who only sends never pays
     the bus's round trip."""
     import select
@@ -649,9 +649,8 @@ def test_a_sender_that_only_sends_gets_its_confirmations_unasked_once_they_free_
 
     from delta_hil.core import emulated
 
-    monkeypatch.setattr(emulated._hub, "CONFIRM_HOLD_S", 3600.0)
     name = f"test-half-{os.getpid()}"
-    server = emulated.BusServer(name)
+    server = emulated.BusServer(name, confirm_hold_s=3600.0)
     thread = threading.Thread(target=server.serve, daemon=True)
     thread.start()
     sock = _greeted(name)

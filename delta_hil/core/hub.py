@@ -75,7 +75,7 @@ if cython.compiled:  # the C side of the I/O; interpreted, the branches that use
         timespec,
     )
     from cython.cimports.libc.errno import EAGAIN, EINTR, errno
-    from cython.cimports.libc.math import floor, signbit
+    from cython.cimports.libc.math import ceil, floor, isfinite, signbit
     from cython.cimports.libc.string import memcpy, memset
 
 BitErrors, frame_error = _wire.BitErrors, _wire.frame_error
@@ -125,6 +125,21 @@ SYNC = b"F"
 #: sends), when the client asks with an ``F`` (its queue looks full) and when it echoes its own frames
 #: (receive_own_messages) [wall s]
 CONFIRM_HOLD_S = 0.02
+# the same as C constants for the server's passes (compiled, a module's Python constant is a dictionary lookup and a
+# boxed value at each use)
+_EXT = cython.declare(cython.int, EXT)
+_RTR = cython.declare(cython.int, RTR)
+_ERR_FLAG = cython.declare(cython.int, ERR_FLAG)
+_BATCH = cython.declare(cython.Py_ssize_t, BATCH)
+_TRANSMIT = cython.declare(cython.Py_ssize_t, TRANSMIT)
+_EPOLL_EVENTS = cython.declare(cython.int, EPOLL_EVENTS)
+_ROW_FIXED = cython.declare(cython.Py_ssize_t, ROW_FIXED)
+_RETRIES = cython.declare(cython.int, VIRTUAL_RETRIES)
+_WINDOW = cython.declare(cython.double, SENT_WINDOW_S)
+_AHEAD = cython.declare(cython.double, VIRTUAL_AHEAD_S)
+_DEAF = cython.declare(cython.double, DEAF_DROP_S)
+_BLOCK = cython.declare(cython.Py_ssize_t, Distribution.BLOCK)
+INF = cython.declare(cython.double, math.inf)
 
 
 def address(channel: str) -> bytes:
@@ -161,6 +176,15 @@ def _now() -> cython.double:
     ts = cython.declare(timespec)
     c_clock_gettime(C_CLOCK_REALTIME, cython.address(ts))
     return cython.cast(cython.double, ts.tv_sec * 1_000_000_000 + ts.tv_nsec) / 1e9
+
+
+@cython.cfunc
+@cython.inline
+def _finite(x: cython.double) -> cython.bint:
+    """math.isfinite(x) (compiled: C's isfinite, no Python call)."""
+    if not cython.compiled:
+        return math.isfinite(x)
+    return isfinite(x)
 
 
 @cython.cfunc
@@ -287,6 +311,7 @@ class BusServer:
     sim_time = cython.declare(cython.double, visibility="readonly")
     bitrate = cython.declare(cython.longlong, visibility="readonly")
     tx_queue: cython.int
+    hold_s: cython.double
     listen = cython.declare(object, visibility="readonly")
     fds: list
     poller: object
@@ -313,10 +338,12 @@ class BusServer:
 
     def __init__(self, channel: str = DEFAULT_CHANNEL, bitrate: int = 1_000_000, tx_queue: int = 10,
                  restart_ms: float = 100.0, mode: str = "realtime", timeline: Path | None = None,
-                 faults: list[dict[str, Any]] | None = None, fault_log: Path | None = None, seed: int = 0) -> None:
+                 faults: list[dict[str, Any]] | None = None, fault_log: Path | None = None, seed: int = 0,
+                 confirm_hold_s: float = CONFIRM_HOLD_S) -> None:
         if mode not in ("realtime", "virtual"):
             raise ValueError(f"mode must be realtime or virtual, got {mode!r}")
         self.channel, self.mode, self.virtual, self.tx_queue = channel, mode, mode == "virtual", tx_queue
+        self.hold_s = confirm_hold_s
         self.wire = Wire(bitrate, tx_queue, restart_ms, seed, timeline=timeline is not None)
         self.faults = [dict(f, active=False) for f in faults or []]
         for f in self.faults:
@@ -522,7 +549,7 @@ class BusServer:
         if kind != ord("T") or not c.name:
             return f"a packet {bytes(rx[:min(n, 8)])!r} {'before the hello' if not c.name else 'of an unknown kind'}"
         at: cython.Py_ssize_t
-        step: cython.Py_ssize_t = TRANSMIT
+        step: cython.Py_ssize_t = _TRANSMIT
         ok: cython.bint = n % step == 0
         at = 0
         while at < n:
@@ -561,22 +588,22 @@ class BusServer:
         else:
             t, can_id, flags, dlc, data = FRAME.unpack_from(self.rx, at + 1)
             sent = SENT.unpack_from(self.rx, at + RECORD)[0]
-        ext: cython.bint = flags & EXT
-        rtr: cython.bint = flags & RTR
-        why = _frame_error(can_id, ext, rtr, dlc, 0 if rtr else dlc) or ("" if flags & ~(EXT | RTR) == 0 else
+        ext: cython.bint = flags & _EXT
+        rtr: cython.bint = flags & _RTR
+        why = _frame_error(can_id, ext, rtr, dlc, 0 if rtr else dlc) or ("" if flags & ~(_EXT | _RTR) == 0 else
                                                          "flags other than extended and remote")
         if not self.virtual:  # queued when the client sent it (same host clock), not when this process woke
             now = _now()
-            ready = sent if now - SENT_WINDOW_S <= sent <= now else now
+            ready = sent if now - _WINDOW <= sent <= now else now
         elif not why:
-            if not (math.isfinite(t) and 0.0 <= t <= self.wire.idle_at + VIRTUAL_AHEAD_S):
+            if not (_finite(t) and 0.0 <= t <= self.wire.idle_at + _AHEAD):
                 why = f"timestamp {t} (accepted: 0 .. {VIRTUAL_AHEAD_S:g} s after the wire's time)"
             ready = max(t, c.clock)
         if why:
             c.refused[why] = c.refused.get(why, 0) + 1
-            self._put(c, record(b"c", t if math.isfinite(t) else 0.0, can_id, flags, dlc, data), True)
+            self._put(c, record(b"c", t if _finite(t) else 0.0, can_id, flags, dlc, data), True)
             return
-        self.sim_time = max(self.sim_time, t) if math.isfinite(t) else self.sim_time
+        self.sim_time = max(self.sim_time, t) if _finite(t) else self.sim_time
         if not self.wire.submit(new_frame(c.name, can_id, ext, rtr, dlc, b"" if rtr else data[:dlc], ready)):
             self._put(c, record(b"c", t, can_id, flags, dlc, data), True)  # the client counts its own queue
 
@@ -589,10 +616,10 @@ class BusServer:
         confirmations after them (so a receiver may act on a frame before its sender has heard it was sent: a
         client whose queue looks full asks, with an ``F`` that comes back after the pass's records). A client that
         reads in batches (``rx_batch_ms``) gets its records when they are that old or fill a packet, and a client's
-        confirmations alone wait up to CONFIRM_HOLD_S for a record it waits for.
+        confirmations alone wait up to ``confirm_hold_s`` (CONFIRM_HOLD_S) for a record it waits for.
         Returns how long the bus may sleep before held records are due [s]."""
         now: cython.double = _now()
-        wait: cython.double = math.inf
+        wait: cython.double = INF
         hold: cython.double
         c: Client
         due: list = []
@@ -601,12 +628,11 @@ class BusServer:
         k: cython.Py_ssize_t
         _i: cython.Py_ssize_t
         sent: cython.int
-        batch: cython.Py_ssize_t = BATCH
         for c in self.clients.values():
             if not c.out and not c.sync:
                 continue
-            hold = c.batch_s if c.urgent else max(c.batch_s, CONFIRM_HOLD_S)
-            if now - c.held_since < hold and len(c.out) < BATCH and not c.sync:
+            hold = c.batch_s if c.urgent else max(c.batch_s, self.hold_s)
+            if now - c.held_since < hold and len(c.out) < _BATCH and not c.sync:
                 wait = min(wait, c.held_since + hold - now)
             elif c.urgent:
                 due.insert(0, c)
@@ -617,7 +643,7 @@ class BusServer:
             out, c.out = c.out, []
             at = 0
             while at < len(out):
-                k = min(batch, len(out) - at)  # records in this packet
+                k = min(_BATCH, len(out) - at)  # records in this packet
                 sent = self._send(c, out[at] if k == 1 else b"".join(out[at:at + k]))
                 at += k
                 if sent == 0:
@@ -629,7 +655,7 @@ class BusServer:
                             node.overflowed()
                     if c.full_since == 0.0:
                         c.full_since = now
-                    elif now - c.full_since >= DEAF_DROP_S:
+                    elif now - c.full_since >= _DEAF:
                         self._drop(c, f"it read nothing for {now - c.full_since:.1f} s (its receive queue full; "
                                       f"a client must read within {DEAF_DROP_S:g} s)")
                         break
@@ -667,9 +693,9 @@ class BusServer:
             if e.kind == "deliver" and f is not None:
                 self.frames += 1
                 self.delays.append((t - f.ready, f.won - f.ready))
-                if len(self.delays) >= Distribution.BLOCK:
+                if len(self.delays) >= _BLOCK:
                     self._bin_delays()
-                rec = record(b"R", t, f.can_id, (EXT if f.extended else 0) | (RTR if f.remote else 0), f.dlc, f.data)
+                rec = record(b"R", t, f.can_id, (_EXT if f.extended else 0) | (_RTR if f.remote else 0), f.dlc, f.data)
                 for name in e.to:
                     c = self.by_name.get(name)
                     if c is not None:
@@ -679,7 +705,7 @@ class BusServer:
             elif e.kind == "confirm" and f is not None:  # the frame itself: a client may echo it (receive_own_messages)
                 c = self.by_name.get(f.node)
                 if c is not None:
-                    self._put(c, record(b"C", t, f.can_id, (EXT if f.extended else 0) | (RTR if f.remote else 0),
+                    self._put(c, record(b"C", t, f.can_id, (_EXT if f.extended else 0) | (_RTR if f.remote else 0),
                                         f.dlc, f.data), c.echo)
                     if self.virtual:
                         c.clock = max(c.clock, t)
@@ -687,7 +713,7 @@ class BusServer:
                 for name in e.to:
                     c = self.by_name.get(name)
                     if c is not None and (not e.bus_error or c.berr):
-                        self._put(c, record(b"R", t, e.error_id, ERR_FLAG, 8, e.error_data), True)
+                        self._put(c, record(b"R", t, e.error_id, _ERR_FLAG, 8, e.error_data), True)
             elif e.kind == "state":
                 for name in e.to:
                     self._to(name, record(b"S", t, STATE_NAMES.index(e.info["state"]), 0, 0, b""))
@@ -729,7 +755,7 @@ class BusServer:
         name_len: cython.Py_ssize_t = 0
         i: cython.Py_ssize_t
         PyUnicode_AsUTF8AndSize(f.node, cython.address(name_len))
-        need: cython.Py_ssize_t = name_len + len(e.outcome) + ROW_FIXED
+        need: cython.Py_ssize_t = name_len + len(e.outcome) + _ROW_FIXED
         if need > len(self.rows):
             return False
         if self.used + need > len(self.rows):
@@ -814,7 +840,7 @@ class BusServer:
             return min(0.2, max(0.0, self.wire._next() - _now()))  # the wire's next event (inf: none)
         # virtual time: as fast as the frames come, but a frame nobody acknowledges is retried only VIRTUAL_RETRIES
         # times per millisecond of wall time, so a lone sender cannot run the clock away from its peers
-        self._dispatch(self.wire.run(VIRTUAL_RETRIES))
+        self._dispatch(self.wire.run(_RETRIES))
         return 1e-3 if self.wire.busy() else 0.2
 
     def serve(self, until: float = math.inf) -> None:
@@ -845,13 +871,13 @@ class BusServer:
         n: cython.int
         i: cython.int
         epfd: cython.int = self.epfd
-        most: cython.int = min(EPOLL_EVENTS, 64)  # no more than events holds
+        most: cython.int = min(_EPOLL_EVENTS, 64)  # no more than events holds
         short: cython.bint = 0.0 < timeout < 1e-3
         if short:
             pfd.fd, pfd.events, pfd.revents = epfd, C_POLLIN, 0
             ts.tv_sec, ts.tv_nsec = 0, cython.cast(cython.long, timeout * 1e9)
         elif timeout > 0.0:
-            ms = cython.cast(cython.int, math.ceil(timeout * 1e3))
+            ms = cython.cast(cython.int, ceil(timeout * 1e3))
         with cython.nogil:  # as the select module does: another thread of this process (a test's) runs meanwhile
             if short:
                 c_ppoll(cython.address(pfd), 1, cython.address(ts), cython.NULL)
