@@ -48,6 +48,27 @@ def _frame(can_id=0x100, n=8):
     return can.Message(arbitration_id=can_id, is_extended_id=False, data=bytes(range(n)))
 
 
+def test_a_received_frame_names_its_bus_as_socketcan_names_its_interface(bus_name, tmp_path):
+    """A frame's ``channel`` is the bus's name, one word (as SocketCAN's is ``vcan0``), not the bus's description:
+    a candump log of the emulated bus is one frame a line and reads back through python-can and cantools."""
+    a = can.Bus(interface="emulated", channel=bus_name, node="a")
+    b = can.Bus(interface="emulated", channel=bus_name, node="b")
+    try:
+        a.send(_frame(0x123), timeout=1.0)
+        got = b.recv(2.0)
+    finally:
+        a.shutdown()
+        b.shutdown()
+    assert got is not None and got.channel == bus_name
+    log = tmp_path / "bus.log"
+    with can.CanutilsLogWriter(log) as writer:
+        writer(got)
+    (line,) = log.read_text().splitlines()
+    assert line.split()[1] == bus_name
+    (back,) = list(can.CanutilsLogReader(log))
+    assert (back.channel, back.arbitration_id, bytes(back.data)) == (bus_name, 0x123, bytes(range(8)))
+
+
 def test_a_client_without_a_bus_gets_one_clear_line():
     with pytest.raises(can.CanInitializationError, match="no emulated CAN bus 'nobody-here' is running"):
         can.Bus(interface="emulated", channel="nobody-here")

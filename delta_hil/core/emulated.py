@@ -131,6 +131,7 @@ class EmulatedBus(can.BusABC):
         self.rx_overflow = 0  # frames dropped: RX_HOLD_MAX were held
         self._state = can.BusState.ACTIVE
         self.channel_info = f"emulated CAN {channel} at {self.bitrate} bit/s ({hello['mode']}), node {self.node}"
+        self._channel = channel  # a received frame's channel, as SocketCAN's is its interface's name (one word in a candump log)
         super().__init__(channel, **kwargs)
 
     @property
@@ -154,7 +155,7 @@ class EmulatedBus(can.BusABC):
                     self._rx.append(can.Message(
                         timestamp=t, arbitration_id=can_id, is_extended_id=bool(flags & EXT),
                         is_remote_frame=bool(flags & RTR), is_error_frame=bool(flags & ERR_FLAG), dlc=dlc,
-                        data=b"" if flags & RTR else data[:dlc], channel=self.channel_info, is_rx=kind == b"R",
+                        data=b"" if flags & RTR else data[:dlc], channel=self._channel, is_rx=kind == b"R",
                         check=False))
                 else:
                     self.rx_overflow += 1
