@@ -12,6 +12,7 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from delta_hil.app.cli import main
+from delta_hil.app.entry import Terminated
 from delta_hil.core.protocol import Codec, load_database, signal_wrap
 from delta_hil.core.ticks import CommandGate, FeedbackAssembler
 
@@ -518,6 +519,32 @@ def test_a_signal_at_any_moment_of_the_start_exits_128_plus_it_and_leaves_no_fol
         assert json.loads((out / "report.json").read_text())["status"] == "aborted"
     assert not subprocess.run(["pgrep", "-f", str(out)], capture_output=True, text=True).stdout.strip()
     assert main(["run", "--bus", bus, "--duration", "0.2", "--out", str(out), "--no-plots", "--overwrite"]) == 0
+
+
+@pytest.mark.hil
+@pytest.mark.parametrize("bus", ["loopback", "emulated"])
+@pytest.mark.parametrize("where, interruption, code", [
+    ("_Tap", Terminated, 143),  # between the set-up (folder, files, wire) and the nodes' supervision
+    ("_Recorder.start", KeyboardInterrupt, 130)])  # the supervision's first step
+def test_an_interruption_on_either_side_of_the_supervision_leaves_no_folder_or_an_aborted_run(
+        tmp_path, monkeypatch, bus, where, interruption, code):
+    """A signal that lands once the run folder holds its files but before the nodes' supervision took over used to
+    leave a folder with config.toml and run.json and no report (a CI run, SIGTERM 0.7 s after the launch): it is
+    removed, the run's own wire stopped; from the supervision's first step on, the run is aborted with its report."""
+    from delta_hil.app import launcher
+
+    def interrupt(*_args, **_kwargs):
+        raise interruption()
+
+    owner, name = (launcher._Recorder, "start") if "." in where else (launcher, where)
+    monkeypatch.setattr(owner, name, interrupt)
+    out = tmp_path / "run"
+    assert main(["run", "--bus", bus, "--mode", "lockstep", "--duration", "0.2", "--out", str(out), "--no-plots"]) == code
+    if where == "_Tap":
+        assert not out.exists()
+    else:
+        assert json.loads((out / "report.json").read_text())["status"] == "aborted"
+    assert not subprocess.run(["pgrep", "-f", str(out)], capture_output=True, text=True).stdout.strip()
 
 
 @pytest.mark.hil

@@ -159,7 +159,8 @@ class _Recorder(threading.Thread):
         """Drain, then stop the listeners (the log flushed and closed); a log that does not fit on the disk is
         :attr:`write_error`, not an exception."""
         self._stop_event.set()
-        self.join(timeout=5.0)
+        if self.ident is not None:  # started
+            self.join(timeout=5.0)
         for listener in self.listeners:
             try:
                 listener.stop()
@@ -208,7 +209,8 @@ class _ThirdNode(threading.Thread):
 
     def stop(self) -> None:
         self._stop_event.set()
-        self.join(timeout=5.0)
+        if self.ident is not None:  # started
+            self.join(timeout=5.0)
 
 
 class _Flood(_ThirdNode):
@@ -277,6 +279,13 @@ class _Setup:
     tap_bus: can.BusABC
     wire: subprocess.Popen | None
     configs: dict[str, Path]  # the configuration file of each node
+    supervised: bool = False  # the nodes' supervision has begun: an interruption from here on is an aborted run
+
+    def discard(self) -> None:
+        """Nothing ran: close the recorder's bus, stop the run's own wire and remove the run folder."""
+        self.tap_bus.shutdown()
+        _stop_wire(self.wire)
+        shutil.rmtree(self.out, ignore_errors=True)
 
 
 @dataclass
@@ -300,12 +309,20 @@ def launch(cfg: Config, spec: RunSpec, faults: list[FaultSpec], folder: RunFolde
     ``live``: a bound socket to serve the run's page on (``--live``, :mod:`delta_hil.app.live`)."""
     t_launch = time.time()
     setup = _set_up(cfg, spec, faults, folder, plant_overlay)
-    duration = spec.duration_s if spec.duration_s is not None else cfg.trajectory.default_duration_s
-    log_path = setup.out / log_name
-    tap = _Tap(setup.codec)
-    page = _LiveRun(cfg, spec, setup.codec, live, setup.out, duration) if live is not None else None
-    try:
+    page = None
+    try:  # a Ctrl-C or SIGTERM before the nodes' supervision leaves no folder; from its start on, an aborted run
+        duration = spec.duration_s if spec.duration_s is not None else cfg.trajectory.default_duration_s
+        log_path = setup.out / log_name
+        tap = _Tap(setup.codec)
+        page = _LiveRun(cfg, spec, setup.codec, live, setup.out, duration) if live is not None else None
         run = _run_nodes(cfg, spec, faults, setup, tap, log_path, duration, page)
+    except KeyboardInterrupt:
+        if page is not None:
+            page.close()
+        if not setup.supervised:
+            setup.discard()
+        raise
+    try:
         report, files = _finish(cfg, setup, run, tap, faults, duration, spec.bus, bus_choice, log_path, t_launch, plots,
                                 plant_overlay)
     finally:
@@ -381,19 +398,20 @@ def _set_up(cfg: Config, spec: RunSpec, faults: list[FaultSpec], folder: RunFold
     if not own_wire:
         tap_bus = open_bus(bus_config, **recorder_options)
     out = folder.create()
-    # the run's files first: a folder that is interrupted from here on is a run folder (--overwrite takes it)
-    (out / "config.toml").write_text(dump_config(cfg))
-    if plant_overlay:
-        (out / "plant_config.toml").write_text(dump_config(rig))
-    (out / "run.json").write_text(spec.to_json())
-    if own_wire:  # the run's own wire writes into the run folder: remove it again if the wire fails
-        try:
+    try:  # the run's files, then its own wire, which writes into the run folder
+        (out / "config.toml").write_text(dump_config(cfg))
+        if plant_overlay:
+            (out / "plant_config.toml").write_text(dump_config(rig))
+        (out / "run.json").write_text(spec.to_json())
+        if own_wire:
             wire = _start_wire(bus_config, spec, out, on_wire, codec)
             tap_bus = open_bus(bus_config, **recorder_options)
-        except (BusError, KeyboardInterrupt):  # or Ctrl-C / SIGTERM while it starts: nothing ran, nothing is kept
-            _stop_wire(wire)
-            shutil.rmtree(out, ignore_errors=True)
-            raise
+    except (BusError, KeyboardInterrupt):  # the wire did not start, or Ctrl-C / SIGTERM: nothing ran, nothing is kept
+        if not own_wire:
+            tap_bus.shutdown()
+        _stop_wire(wire)
+        shutil.rmtree(out, ignore_errors=True)
+        raise
     configs = {"controller": out / "config.toml", "plant": out / ("plant_config.toml" if plant_overlay else "config.toml")}
     return _Setup(out, codec, tap_bus, wire, configs)
 
@@ -401,24 +419,27 @@ def _set_up(cfg: Config, spec: RunSpec, faults: list[FaultSpec], folder: RunFold
 def _run_nodes(cfg: Config, spec: RunSpec, faults: list[FaultSpec], setup: _Setup, tap: _Tap, log_path: Path,
                duration: float, page: _LiveRun | None = None) -> _Outcome:
     """Record the bus, start the third nodes (floods, forgers) and the two node processes, supervise them until the
-    run ends, is cut short or is interrupted, then stop everything in order (nodes, recorder, bus, wire)."""
+    run ends, is cut short or is interrupted, then stop everything in order (nodes, recorder, bus, wire). Nothing
+    starts before its ``try``: an interruption before it leaves nothing running (the caller removes the folder)."""
     out, bus_config = setup.out, spec.bus
     listeners: list[can.Listener] = [_logger(log_path, spec.dbc), tap] + ([page.feed] if page is not None else [])
     if spec.mode == "realtime":
         recorder = _Recorder(setup.tap_bus, listeners)
     else:
         recorder = _Recorder(setup.tap_bus, listeners, 0.05, min(99, spec.rt_priority + 1) if spec.rt_priority else 0)
-    recorder.start()
     procs: dict[str, subprocess.Popen] = {}
-    ids = [m.frame_id for m in setup.codec.db.messages]
-    third_nodes: list[_ThirdNode] = [_Flood(f, bus_config, tap, spec.fault_seed, out / "faults-flood.jsonl", ids)
-                                     for f in faults if f.kind == "flood"]
-    third_nodes += [_Forge(f, bus_config, tap, out / "faults-forge.jsonl", setup.codec) for f in faults if f.kind == "forge"]
+    third_nodes: list[_ThirdNode] = []
     aborted, stopped_by = "", None
     common = ["--spec", str(out / "run.json"), "--out", str(out)]
     t_start = time.perf_counter()
     previous = signal.signal(signal.SIGTERM, terminate)  # as the command line does (for a launch from Python)
     try:
+        setup.supervised = True  # from here on an interruption is an aborted run, with its report
+        recorder.start()
+        ids = [m.frame_id for m in setup.codec.db.messages]
+        third_nodes += [_Flood(f, bus_config, tap, spec.fault_seed, out / "faults-flood.jsonl", ids)
+                        for f in faults if f.kind == "flood"]
+        third_nodes += [_Forge(f, bus_config, tap, out / "faults-forge.jsonl", setup.codec) for f in faults if f.kind == "forge"]
         if page is not None:
             page.start()
         for node in third_nodes:  # the floods and forgers: senders of their own on the run's bus
