@@ -1,6 +1,6 @@
-"""HIL figures over the loopback bus, each beside a baseline measured in the same run.
+"""HIL figures over the run's default bus (or ``--bus``), each beside a baseline measured in the same run.
 
-    python bench/hil.py [--duration 15] [--repeat 1] [--out runs/bench-hil]
+    python bench/hil.py [--duration 15] [--repeat 1] [--bus {auto,loopback,emulated}] [--out runs/bench-hil]
 
 In order: the machine's bare sleep-then-spin 1 kHz loop (the same TickClock the
 plant uses, SCHED_FIFO and pinned as the nodes are, where permitted) for the
@@ -52,16 +52,19 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--duration", type=float, default=15.0)
     ap.add_argument("--repeat", type=int, default=1, help="real-time runs (the target: 20 in a row, all completed)")
+    ap.add_argument("--bus", choices=["auto", "loopback", "emulated"], default="auto",
+                    help="the runs' bus (auto: delta-hil run's default, an emulated wire of its own without vcan0)")
     ap.add_argument("--out", default="runs/bench-hil")
     args = ap.parse_args()
     base, d = Path(args.out), args.duration
     bare = bare_loop(d)
     _, sim, _ = run(["sim", "--duration", str(d)], base / "sim")
     sim_speed = d / sim["loop_wall_s"]  # the tick loop alone, as the lockstep factor counts the plant's loop
-    _, lock, lock_wall = run(["run", "--mode", "lockstep", "--duration", str(d)], base / "lockstep")
+    bus = ["--bus", args.bus]
+    _, lock, lock_wall = run(["run", "--mode", "lockstep", "--duration", str(d), *bus], base / "lockstep")
     rts = []
     for i in range(args.repeat):
-        code, rep, _ = run(["run", "--duration", str(d)], base / f"realtime-{i + 1}")
+        code, rep, _ = run(["run", "--duration", str(d), *bus], base / f"realtime-{i + 1}")
         rts.append(rep)
         print(f"real-time run {i + 1}: {rep['status']}" + (f" ({rep.get('reason')})" if code else ""), flush=True)
     completed = sum(r["status"] == "completed" for r in rts)
@@ -75,7 +78,8 @@ def main() -> None:
     bare_p99 = bare["p99"] * 1e6
     lock_speed = lock["timing"]["realtime_factor"]
     p99_target = f"<= 1.5x baseline ({1.5 * bare_p99:.1f} us)" + (" and <= 300 us" if bare_p99 <= 200 else "")
-    print(f"\nbaseline: bare 1 kHz loop ({bare['setup']}): lateness p50 / p99 / max "
+    print(f"\nbus: {lock['bus']['interface']} ({lock['bus']['choice']})")
+    print(f"baseline: bare 1 kHz loop ({bare['setup']}): lateness p50 / p99 / max "
           f"{bare['p50'] * 1e6:.1f} / {bare_p99:.1f} / {bare['max'] * 1e6:.0f} us; "
           f"in-process sim {sim_speed:.2f}x real time")
     print("\n| figure | measured | baseline, ratio | target |\n|---|---|---|---|")

@@ -131,17 +131,28 @@ def test_the_bus_log_is_written_in_receive_time_order_whatever_order_the_frames_
     assert [g.data[0] for g in keep.got] == [0, 1, 2, 3, 4]
 
 
-def test_bus_auto_picks_vcan0_when_up_else_loopback(monkeypatch):
+def test_bus_auto_picks_vcan0_when_up_else_the_runs_own_wire_or_loopback(monkeypatch):
+    """Without vcan0, ``delta-hil run`` (which starts a bus process: own_wire) gets an emulated wire of its own; a
+    node alone, the checker and the monitor, which start none, get the loopback bus. vcan0 and python-can's
+    configuration come first for both; --bus loopback forces the loopback bus on a run."""
     monkeypatch.delenv("CAN_INTERFACE", raising=False)
     monkeypatch.setattr(buses, "_has_config_file", lambda: False)
     monkeypatch.setattr(buses, "vcan_is_up", lambda name="vcan0": False)
     cfg, why = buses.resolve_bus(_bus_args([]))
     assert cfg["interface"] == "udp_loopback"
     assert "loopback" in why
+    cfg, why = buses.resolve_bus(_bus_args([]), own_wire=True)
+    assert cfg["interface"] == "emulated" and cfg["channel"].startswith("run-") and cfg["bitrate"] == 1_000_000
+    assert why.startswith("auto: no vcan0")
+    cfg, _ = buses.resolve_bus(_bus_args(["-b", "500000"]), own_wire=True)
+    assert (cfg["interface"], cfg["bitrate"]) == ("emulated", 500_000)
+    cfg, _ = buses.resolve_bus(_bus_args(["--bus", "loopback"]), own_wire=True)
+    assert cfg["interface"] == "udp_loopback"
     monkeypatch.setattr(buses, "vcan_is_up", lambda name="vcan0": True)
-    cfg, why = buses.resolve_bus(_bus_args([]))
-    assert cfg == {"interface": "socketcan", "channel": "vcan0"}
-    assert "vcan0" in why
+    for own_wire in (False, True):
+        cfg, why = buses.resolve_bus(_bus_args([]), own_wire=own_wire)
+        assert cfg == {"interface": "socketcan", "channel": "vcan0"}
+        assert "vcan0" in why
     cfg, _ = buses.resolve_bus(_bus_args(["--bus", "loopback"]))
     assert cfg["interface"] == "udp_loopback"
     cfg, why = buses.resolve_bus(_bus_args(["-i", "pcan", "-c", "PCAN_USBBUS1", "-b", "1000000"]))
@@ -149,6 +160,7 @@ def test_bus_auto_picks_vcan0_when_up_else_loopback(monkeypatch):
     assert "command line" in why
     monkeypatch.setenv("CAN_INTERFACE", "virtual")
     monkeypatch.setenv("CAN_CHANNEL", "lab")
+    assert buses.resolve_bus(_bus_args([]), own_wire=True)[0]["interface"] == "virtual"
     cfg, why = buses.resolve_bus(_bus_args([]))
     assert cfg["interface"] == "virtual"
     assert cfg["channel"] == "lab"
@@ -157,17 +169,16 @@ def test_bus_auto_picks_vcan0_when_up_else_loopback(monkeypatch):
 
 @pytest.fixture(scope="module")
 def lockstep_run(tmp_path_factory):
+    """A lockstep run on the run's default bus (without vcan0: an emulated CAN wire of its own)."""
     out = tmp_path_factory.mktemp("lockstep")
-    before = _tx_packets_off_loopback()
     code = main(["run", "--mode", "lockstep", "--duration", "4", "--out", str(out), "--no-plots", "--preview", "--b0", "effective"])
-    after = _tx_packets_off_loopback()
-    return code, out, after - before
+    return code, out
 
 
 @pytest.mark.hil
 @pytest.mark.slow
 def test_two_process_lockstep_run_equals_the_in_process_simulation(lockstep_run):
-    code, out, _ = lockstep_run
+    code, out = lockstep_run
     assert code == 0
     report = json.loads((out / "report.json").read_text())
     assert report["status"] == "completed"
@@ -186,7 +197,7 @@ def test_two_process_lockstep_run_equals_the_in_process_simulation(lockstep_run)
 @pytest.mark.hil
 @pytest.mark.slow
 def test_the_run_reports_bus_and_timing_figures(lockstep_run):
-    _, out, _ = lockstep_run
+    _, out = lockstep_run
     r = json.loads((out / "report.json").read_text())
     frames = r["bus"]["frames"]
     assert frames["Feedback1"] == frames["Feedback2"] == frames["Command"] == 4000
@@ -194,7 +205,7 @@ def test_the_run_reports_bus_and_timing_figures(lockstep_run):
     assert frames["ControllerStatus"] >= 400
     assert "unknown" not in frames
     assert r["bus"]["e2e_errors"] == 0
-    assert r["bus"]["interface"] == "udp_loopback"
+    assert r["bus"]["interface"] == ("socketcan" if buses.vcan_is_up("vcan0") else "emulated")  # the run's default
     assert r["bus"]["not_in_log"] == {}  # every frame the nodes put on the bus is in the log
     t = r["timing"]
     assert t["ticks"] == 4000
@@ -208,7 +219,7 @@ def test_the_run_reports_bus_and_timing_figures(lockstep_run):
 @pytest.mark.hil
 @pytest.mark.slow
 def test_the_recorded_log_decodes_frame_by_frame(lockstep_run):
-    _, out, _ = lockstep_run
+    _, out = lockstep_run
     db = load_database()
     n = 0
     for frame in can.BLFReader(str(out / "bus.blf")):
@@ -222,9 +233,13 @@ def test_the_recorded_log_decodes_frame_by_frame(lockstep_run):
 
 @pytest.mark.hil
 @pytest.mark.slow
-def test_a_run_sends_nothing_off_the_host(lockstep_run):
-    _, _, off_host_packets = lockstep_run
-    # the run put ~20 000 frames on the bus; any leak would show as thousands of packets
+def test_a_loopback_run_sends_nothing_off_the_host(tmp_path):
+    """The loopback bus is IPv4 multicast pinned to lo: a run over it moves no packets through another interface."""
+    before = _tx_packets_off_loopback()
+    assert main(["run", "--bus", "loopback", "--mode", "lockstep", "--duration", "2", "--out", str(tmp_path / "run"),
+                 "--no-plots"]) == 0
+    off_host_packets = _tx_packets_off_loopback() - before
+    # the run put ~10 000 frames on the bus; any leak would show as thousands of packets
     assert off_host_packets < 50
 
 

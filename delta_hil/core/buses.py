@@ -39,10 +39,11 @@ class BusError(InputError):
 
 
 def add_bus_options(ap: argparse.ArgumentParser) -> None:
-    """python-can's bus options plus ``--bus {auto,loopback}``."""
+    """python-can's bus options plus ``--bus {auto,loopback,emulated}``."""
     can.cli.add_bus_arguments(ap)
     ap.add_argument("--bus", choices=["auto", "loopback", "emulated"], default="auto",
-                    help="without --interface or python-can configuration: auto = vcan0 if up, else the loopback bus; "
+                    help="without --interface or python-can configuration: auto = vcan0 if up, else (delta-hil run) "
+                         "an emulated bus started for the run or (a node alone, check, monitor) the loopback bus; "
                          "emulated = a CAN wire with bit timing, arbitration and error confinement, started for the run")
 
 
@@ -64,20 +65,22 @@ def _python_can_config() -> dict[str, Any] | None:
 
 
 def resolve_bus(args: argparse.Namespace, fresh_loopback_port: bool = False,
-                from_spec: dict[str, Any] | None = None) -> tuple[dict[str, Any], str]:
+                from_spec: dict[str, Any] | None = None, own_wire: bool = False) -> tuple[dict[str, Any], str]:
     """:func:`choose_bus` from a command line of :func:`add_bus_options` (``--bus``, python-can's own options and
     ``--bus-kwargs``)."""
     given = {k: getattr(args, k) for k in ("interface", "channel", "bitrate", "fd", "data_bitrate", "timing") if k in args}
     given.update(getattr(args, "bus_kwargs", {}) or {})
-    return choose_bus(getattr(args, "bus", "auto"), given, fresh_loopback_port, from_spec)
+    return choose_bus(getattr(args, "bus", "auto"), given, fresh_loopback_port, from_spec, own_wire)
 
 
 def choose_bus(bus: str = "auto", given: dict[str, Any] | None = None, fresh_loopback_port: bool = False,
-               from_spec: dict[str, Any] | None = None) -> tuple[dict[str, Any], str]:
+               from_spec: dict[str, Any] | None = None, own_wire: bool = False) -> tuple[dict[str, Any], str]:
     """(python-can bus configuration, how it was chosen) from what was ``given`` (python-can's arguments:
     interface, channel, bitrate, ...), a run specification's ``bus`` (what the launcher chose for both nodes) and
     python-can's configuration, in that order; ``bus`` (``auto``, ``loopback``, ``emulated``) decides when none
-    names an interface. ``fresh_loopback_port``: a loopback bus of its own (a random port), not the default one."""
+    names an interface. ``fresh_loopback_port``: a loopback bus of its own (a random port), not the default one.
+    ``own_wire``: the caller starts an emulated bus for ``emulated`` (``delta-hil run``), so ``auto`` without a
+    ``vcan0`` chooses that, not the loopback bus (a node alone, the checker and the monitor start no bus)."""
     explicit = dict(given or {})
     for key in ("bitrate", "data_bitrate"):
         value = explicit.get(key)
@@ -97,10 +100,13 @@ def choose_bus(bus: str = "auto", given: dict[str, Any] | None = None, fresh_loo
                 return {**cfg, **explicit}, "from python-can's configuration"
         if vcan_is_up("vcan0"):
             return {"interface": "socketcan", "channel": "vcan0", **explicit}, "auto: SocketCAN vcan0 is up"
-    if bus == "emulated":
-        channel = explicit.pop("channel", None) or f"run-{os.getpid()}-{random.randint(0, 99999)}"
+    if bus == "emulated" or (bus == "auto" and own_wire and "channel" not in explicit):
+        # a name that ends in a letter: python-can's log writers read a channel's trailing digits as its number
+        # (channel2int: "can1" is channel 1, BLF keeps it in 16 bits)
+        channel = explicit.pop("channel", None) or f"run-{os.getpid()}-{random.randint(0, 99999)}-wire"
+        why = "forced by --bus emulated" if bus == "emulated" else "auto: no vcan0"
         return {"interface": "emulated", "channel": channel, "bitrate": explicit.pop("bitrate", None) or BITRATE,
-                **explicit}, "forced by --bus emulated: an emulated CAN wire for this run"
+                **explicit}, f"{why}: an emulated CAN wire for this run"
     channel = explicit.pop("channel", None)
     if channel is None:
         port = random.randint(40000, 59999) if fresh_loopback_port else 43114

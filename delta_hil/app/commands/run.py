@@ -54,7 +54,7 @@ def _launch_run(args: argparse.Namespace) -> tuple[dict[str, Any], list[Path]]:
     log_name = check_log_name(args.log)
     folder = RunFolder(args.out, "run", args.overwrite)
     folder.check_space("run", duration_of(args, cfg))
-    bus_config, choice = resolve_bus(args, fresh_loopback_port=True)
+    bus_config, choice = resolve_bus(args, fresh_loopback_port=True, own_wire=True)
     print(f"bus: {bus_config.get('interface')} {bus_config.get('channel')} ({choice})", flush=True)
     overlay = plant_overlay_of(args, cfg)
     return launch(cfg, replace(spec, bus=bus_config), faults, folder, log_name, choice, plots=not args.no_plots,
