@@ -189,9 +189,9 @@ def _finite(x: cython.double) -> cython.bint:
 
 @cython.cfunc
 @cython.exceptval(check=False)
-def _decimal(q: cython.p_char, v: cython.ulonglong) -> cython.int:
-    """Write v in decimal at q, as ``str(v)`` prints it (at most 20 bytes, not NUL-terminated): the characters
-    written. The timeline's integers are counts and identifiers, none negative."""
+def _decimal(q: cython.p_char, v: cython.ulonglong, end: cython.char) -> cython.int:
+    """Write v in decimal at q, as ``str(v)`` prints it, then ``end`` (at most 21 bytes, not NUL-terminated): the
+    characters written. The timeline's integers are counts, flags and identifiers, none negative."""
     digits = cython.declare(cython.char[20])
     k: cython.int = 0
     i: cython.int = 0
@@ -205,7 +205,8 @@ def _decimal(q: cython.p_char, v: cython.ulonglong) -> cython.int:
         k -= 1
         q[i] = digits[k]
         i += 1
-    return i
+    q[i] = end
+    return i + 1
 
 
 @cython.cfunc
@@ -234,8 +235,7 @@ def _fixed9(q: cython.p_char, x: cython.double) -> cython.int:
     whole = cython.cast(cython.longlong, sec)
     if n == 1_000_000_000:
         whole, n = whole + 1, 0
-    i = _decimal(q, whole)
-    q[i] = 46  # "."
+    i = _decimal(q, whole, 46) - 1  # the seconds and "."; i: where the "." is
     for k in range(9, 0, -1):
         q[i + k] = 48 + n % 10
         n //= 10
@@ -245,12 +245,13 @@ def _fixed9(q: cython.p_char, x: cython.double) -> cython.int:
 
 @cython.cfunc
 @cython.exceptval(check=False)
-def _text(q: cython.p_char, s: str) -> cython.int:
-    """Write s's UTF-8 at q (not NUL-terminated): the bytes written."""
+def _text(q: cython.p_char, s: str, end: cython.char) -> cython.int:
+    """Write s's UTF-8 at q, then ``end`` (not NUL-terminated): the bytes written."""
     n: cython.Py_ssize_t = 0
     u: cython.p_const_char = PyUnicode_AsUTF8AndSize(s, cython.address(n))
     memcpy(q, u, n)
-    return cython.cast(cython.int, n)
+    q[n] = end
+    return cython.cast(cython.int, n + 1)
 
 
 @cython.ccall
@@ -773,27 +774,15 @@ class BusServer:
         i += k
         q[i] = 44
         i += 1
-        i += _text(q + i, f.node)
-        q[i] = 44
-        i += 1
-        i += _decimal(q + i, f.can_id)
-        q[i], q[i + 1], q[i + 2], q[i + 3], q[i + 4] = 44, 49 if f.extended else 48, 44, 49 if f.remote else 48, 44
-        i += 5
-        i += _decimal(q + i, f.dlc)
-        q[i] = 44
-        i += 1
-        i += _decimal(q + i, e.bits)
-        q[i] = 44
-        i += 1
-        i += _decimal(q + i, e.attempt)
-        q[i] = 44
-        i += 1
-        i += _text(q + i, e.outcome)
-        q[i] = 44
-        i += 1
-        i += _decimal(q + i, e.contenders)
-        q[i] = 10  # "\n"
-        self.used += i + 1
+        i += _text(q + i, f.node, 44)
+        i += _decimal(q + i, f.can_id, 44)
+        i += _decimal(q + i, f.extended, 44)
+        i += _decimal(q + i, f.remote, 44)
+        i += _decimal(q + i, f.dlc, 44)
+        i += _decimal(q + i, e.bits, 44)
+        i += _decimal(q + i, e.attempt, 44)
+        i += _text(q + i, e.outcome, 44)
+        self.used += i + _decimal(q + i, e.contenders, 10)  # the row's "\n"
         return True
 
     @cython.cfunc
