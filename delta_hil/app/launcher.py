@@ -281,11 +281,13 @@ class _Setup:
     configs: dict[str, Path]  # the configuration file of each node
     supervised: bool = False  # the nodes' supervision has begun: an interruption from here on is an aborted run
 
-    def discard(self) -> None:
-        """Nothing ran: close the recorder's bus, stop the run's own wire and remove the run folder."""
-        self.tap_bus.shutdown()
-        _stop_wire(self.wire)
-        shutil.rmtree(self.out, ignore_errors=True)
+
+def _discard(out: Path, tap_bus: can.BusABC | None, wire: subprocess.Popen | None) -> None:
+    """Nothing ran: close the recorder's bus (when it was opened), stop the run's own wire, remove the run folder."""
+    if tap_bus is not None:
+        tap_bus.shutdown()
+    _stop_wire(wire)
+    shutil.rmtree(out, ignore_errors=True)
 
 
 @dataclass
@@ -320,7 +322,7 @@ def launch(cfg: Config, spec: RunSpec, faults: list[FaultSpec], folder: RunFolde
         if page is not None:
             page.close()
         if not setup.supervised:
-            setup.discard()
+            _discard(setup.out, setup.tap_bus, setup.wire)
         raise
     try:
         report, files = _finish(cfg, setup, run, tap, faults, duration, spec.bus, bus_choice, log_path, t_launch, plots,
@@ -394,7 +396,7 @@ def _set_up(cfg: Config, spec: RunSpec, faults: list[FaultSpec], folder: RunFold
     if on_wire and not own_wire:
         raise BusError(f"--fault {on_wire[0].text}: faults on the wire need the run's own emulated bus (--bus emulated)")
     recorder_options = tap_options(bus_config.get("interface"), "recorder")
-    wire = None
+    wire, tap_bus = None, None
     if not own_wire:
         tap_bus = open_bus(bus_config, **recorder_options)
     out = folder.create()
@@ -407,11 +409,9 @@ def _set_up(cfg: Config, spec: RunSpec, faults: list[FaultSpec], folder: RunFold
             wire = _start_wire(bus_config, spec, out, on_wire, codec)
             tap_bus = open_bus(bus_config, **recorder_options)
     except (BusError, KeyboardInterrupt):  # the wire did not start, or Ctrl-C / SIGTERM: nothing ran, nothing is kept
-        if not own_wire:
-            tap_bus.shutdown()
-        _stop_wire(wire)
-        shutil.rmtree(out, ignore_errors=True)
+        _discard(out, tap_bus, wire)
         raise
+    assert tap_bus is not None  # opened before the folder, or after the run's own wire
     configs = {"controller": out / "config.toml", "plant": out / ("plant_config.toml" if plant_overlay else "config.toml")}
     return _Setup(out, codec, tap_bus, wire, configs)
 

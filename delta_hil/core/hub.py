@@ -103,7 +103,6 @@ NAME_MAX = 64  # characters of a node's name
 BATCH = 128  # records in one packet from the bus (RECORD x BATCH stays under the clients' receive buffer)
 EPOLL_EVENTS = 64  # ready sockets taken from one epoll_wait
 TIMELINE_BUFFER = 4096  # bytes of timeline rows gathered and written in one call
-ROW_FIXED = 2 * 28 + 5 * 20 + 2 + 10 + 1  # a row's bytes beside its node's name and outcome: times, integers, flags, commas
 RX_BUFFER = 4096
 EXT, RTR, ERR_FLAG = 1, 2, 4  # a record's flags: extended ID, remote frame, error frame
 STATE_NAMES = ("active", "passive", "bus_off")
@@ -133,7 +132,8 @@ _ERR_FLAG = cython.declare(cython.int, ERR_FLAG)
 _BATCH = cython.declare(cython.Py_ssize_t, BATCH)
 _TRANSMIT = cython.declare(cython.Py_ssize_t, TRANSMIT)
 _EPOLL_EVENTS = cython.declare(cython.int, EPOLL_EVENTS)
-_ROW_FIXED = cython.declare(cython.Py_ssize_t, ROW_FIXED)
+# a timeline row's bytes beside its node's name and outcome: two times, five integers, two flags, commas, newline
+_ROW_FIXED = cython.declare(cython.Py_ssize_t, 2 * 28 + 5 * 20 + 2 + 10 + 1)
 _RETRIES = cython.declare(cython.int, VIRTUAL_RETRIES)
 _WINDOW = cython.declare(cython.double, SENT_WINDOW_S)
 _AHEAD = cython.declare(cython.double, VIRTUAL_AHEAD_S)
