@@ -26,7 +26,7 @@ from delta_hil.core.buses import InTimeOrder
 from delta_hil.core.daq import Encoder
 from delta_hil.core.errors import InputError
 from delta_hil.core.node import handshake
-from delta_hil.core.protocol import alive_counter, is_e2e, profile2_crc, signal_wrap, signal_wrap_value
+from delta_hil.core.protocol import alive_counter, codecs, is_e2e, profile2_crc, signal_wrap, signal_wrap_value
 from delta_hil.core.stats import Distribution
 from delta_hil.core.ticks import FeedbackAssembler, unwrap_tick
 
@@ -187,6 +187,7 @@ class PassiveChecker(can.Listener):
         self.db, self.opt = db, options or CheckOptions()
         self.judge, self.reactive = judge, reactive
         self.by_id = {m.frame_id: m for m in db.messages}
+        self.codecs = codecs(db)
         #: per message, the DBC ranges (name, min, max, unit) of the signals whose raw values can fall outside them
         #: (a signal whose every raw value lies in its range, as a 16-bit tick of 0..65535, cannot), and the value
         #: tables of the signals whose names the semantic checks read
@@ -270,7 +271,7 @@ class PassiveChecker(can.Listener):
         if not self.ranges[msg.name] and msg.name not in SEMANTIC_VALUES:
             self._semantics(msg.name, {}, t, f)
             return
-        values = cast(dict[str, Any], msg.decode(data, decode_choices=False, scaling=True))  # numbers: ranges are numeric
+        values = cast(dict[str, Any], self.codecs[msg.name].decode(data, decode_choices=False))  # numbers: ranges are numeric
         for name, lo, hi, unit in self.ranges[msg.name]:
             v = values[name]
             if not lo - 1e-9 <= v <= hi + 1e-9:

@@ -106,7 +106,7 @@ class _Tap(can.Listener):
             self.last = msg.timestamp
         if msg.arbitration_id in (self.status_id, self.controller_id) and len(msg.data) == 8:
             try:
-                values = cast(dict[str, Any], self.codec.db.decode_message(msg.arbitration_id, bytes(msg.data)))
+                values = cast(dict[str, Any], self.codec.codecs[self.ids[msg.arbitration_id]].decode(bytes(msg.data), decode_choices=True))
             except Exception:
                 return
             if msg.arbitration_id == self.status_id:
@@ -253,6 +253,7 @@ class _Forge(_ThirdNode):
         super().__init__(spec, bus_config, tap, log_path)
         self.codec = Codec(codec.db)
         self.command = codec.db.get_message_by_name("Command")
+        self.command_codec = self.codec.codecs["Command"]
 
     def bus_options(self) -> dict[str, Any]:
         return {"can_filters": [{"can_id": self.command.frame_id, "can_mask": 0x7FF, "extended": False}]}
@@ -261,7 +262,7 @@ class _Forge(_ThirdNode):
         frame = bus.recv(0.05)
         if frame is None or frame.arbitration_id != self.command.frame_id or len(frame.data) != self.command.length:
             return
-        tick = cast(dict[str, Any], self.command.decode(bytes(frame.data)))["Tick"]
+        tick = cast(dict[str, Any], self.command_codec.decode(bytes(frame.data), decode_choices=True))["Tick"]
         v = self.spec.extra["v"]
         self.put(bus, self.codec.encode("Command", {"Tick": tick, "V1": v, "V2": v, "V3": v}, counter=(alive_counter(frame.data) + 1) % 16))
 

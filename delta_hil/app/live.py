@@ -48,7 +48,7 @@ from delta_hil.core.daq import Encoder
 from delta_hil.core.errors import UsageError
 from delta_hil.core.kinematics import forward_kinematics, inverse_kinematics
 from delta_hil.core.params import Config
-from delta_hil.core.protocol import Codec, alive_counter, frame_bits_worst_case, is_e2e, profile2_crc
+from delta_hil.core.protocol import Codec, alive_counter, codecs, frame_bits_worst_case, is_e2e, profile2_crc
 from delta_hil.core.telemetry import CONTROLLER_TIMING, PLANT_TIMING, RunRows, read_rows, row_layout
 from delta_hil.core.ticks import unwrap_tick
 
@@ -123,6 +123,7 @@ class LiveFeed(can.Listener):
         db = codec.db
         self.msg = {name: db.get_message_by_name(name) for name in
                     ("Feedback1", "Feedback2", "Command", "PlantStatus", "ControllerStatus")}
+        self.codecs = codecs(db)
         self.ids = {m.frame_id: m.name for m in db.messages}
         self.every = max(1, round(1.0 / (SAMPLE_RATE_HZ * cfg.timing.sample_time_s)))
         self.cmd_wrap = 1 << self.msg["Command"].get_signal_by_name("Tick").length
@@ -184,7 +185,7 @@ class LiveFeed(can.Listener):
             return
 
     def _decode(self, name: str, msg: can.Message, choices: bool) -> dict[str, Any]:
-        return cast(dict[str, Any], self.msg[name].decode(bytes(msg.data), decode_choices=choices))
+        return cast(dict[str, Any], self.codecs[name].decode(bytes(msg.data), decode_choices=choices))
 
     # -- the server's thread ----------------------------------------------------
     def snapshot(self, since: int, rows_since: int = 0) -> dict[str, Any]:
@@ -338,7 +339,7 @@ class MonitorFeed(LiveFeed):
         if len(data) != message.length:
             return [float(msg.timestamp), f"{name} (length {len(data)}, not {message.length})", raw]
         try:
-            values = cast(dict[str, Any], message.decode(data, decode_choices=True))
+            values = cast(dict[str, Any], codecs(self.codec.db)[name].decode(data, decode_choices=True))
             what = ", ".join(f"{k}={v}" for k, v in values.items())
         except cantools.database.DecodeError as exc:  # a foreign frame of a known ID and length
             return [float(msg.timestamp), f"{name} (cannot be decoded: {exc})", raw]
@@ -516,6 +517,7 @@ def _bus_curves(folder: Path, report: dict[str, Any]) -> tuple[dict[str, Any] | 
     db = Codec().db
     ids = {m.frame_id: m.name for m in db.messages}
     fb = db.get_message_by_name("Feedback1")
+    fb_codec = codecs(db)["Feedback1"]
     bits = fb.get_signal_by_name("Tick").length
     counts: dict[str, Counter] = {n: Counter() for n in ids.values()}
     errors: list[int] = []
@@ -535,7 +537,7 @@ def _bus_curves(folder: Path, report: dict[str, Any]) -> tuple[dict[str, Any] | 
                     foreign.append(tick)
                     continue
                 if got == "Feedback1" and len(msg.data) == fb.length:
-                    raw = int(cast(dict[str, Any], fb.decode(bytes(msg.data)))["Tick"])
+                    raw = int(cast(dict[str, Any], fb_codec.decode(bytes(msg.data), decode_choices=True))["Tick"])
                     last = raw if last is None else unwrap_tick(raw, last, bits)
                     tick = last
                 counts[got][tick // bucket] += 1

@@ -40,11 +40,13 @@ message on the bus (the nodes go to their safe state).
 from __future__ import annotations
 
 import os
+import sys
 from collections import Counter, deque
 from dataclasses import dataclass, field
 from importlib.resources import files
 from pathlib import Path
 from typing import Any, cast
+from weakref import WeakKeyDictionary
 
 import anycrc
 import can
@@ -53,6 +55,7 @@ from cantools.database.can import Database, Message
 from cantools.database.can.formats.arxml import AutosarEnd2EndProperties, AutosarMessageSpecifics
 
 from .errors import InputError
+from .framecodec import Layout, layout
 
 __all__ = ["alive_counter",
     "DBC_PATH",
@@ -65,6 +68,7 @@ __all__ = ["alive_counter",
     "signal_wrap", "signal_wrap_value",
     "check_config_against_dbc",
     "Codec",
+    "codecs",
     "RxStats",
     "frame_bits_worst_case",
     "worst_case_bus_load",
@@ -206,17 +210,43 @@ class RxStats:
                 "rejected": {r: n for r, n in self.rejected.items() if n}, "lost": dict(self.lost)}
 
 
+#: each database's message codecs, built once (the nodes, the recorder and the checker share a database object)
+_CODECS: WeakKeyDictionary[Database, dict[str, Layout | Message]] = WeakKeyDictionary()
+
+
+def codecs(db: Database) -> dict[str, Layout | Message]:
+    """Each message's codec by name: the one generated from its cantools objects (:mod:`delta_hil.core.framecodec`),
+    or the cantools message itself where none can be (one line on stderr, once per database, says which and why).
+    Both encode with ``.encode(values, strict=...)`` (scaled, no padding) and decode with
+    ``.decode(data, decode_choices=...)`` (scaled)."""
+    got = _CODECS.get(db)
+    if got is None:
+        got, slow = {}, {}
+        for m in db.messages:
+            fast = layout(m)
+            got[m.name] = m if isinstance(fast, str) else fast
+            if isinstance(fast, str):
+                slow[m.name] = fast
+        if slow:
+            print("delta-hil: the DBC's " + ", ".join(f"{n} ({why})" for n, why in sorted(slow.items()))
+                  + ": encoded and decoded through cantools", file=sys.stderr, flush=True)
+        _CODECS[db] = got
+    return got
+
+
 class Codec:
     """Encode and decode this protocol's frames through the DBC, with E2E on the control frames.
 
     One Codec per node: it owns the node's transmit alive counters and its
-    receive counters and statistics.
+    receive counters and statistics. Each message goes through the codec
+    generated from its cantools objects (:func:`codecs`).
     """
 
     def __init__(self, db: Database | None = None, max_delta_counter: int = 3) -> None:
         self.db = db or load_database()
         self.max_delta = max_delta_counter
         self.by_id = {m.frame_id: m for m in self.db.messages}
+        self.codecs = codecs(self.db)
         self._e2e = {m.name: is_e2e(m) for m in self.db.messages}
         self._tx_counter: dict[str, int] = {}
         self._rx_counter: dict[str, int] = {}
@@ -242,7 +272,7 @@ class Codec:
             self._tx_counter[name] = c
             signals = {**signals, "CRC": 0, "Counter": c}
         try:
-            data = msg.encode(signals, scaling=True, padding=False, strict=strict)
+            data = self.codecs[name].encode(signals, strict=strict)
         except Exception as exc:
             raise ProtocolError(f"cannot encode {name}: {exc}") from None
         if e2e:
@@ -258,7 +288,7 @@ class Codec:
             self.stats.rejected[reason] += 1
             return None
         msg = self.by_id[frame.arbitration_id]
-        values = cast(dict[str, Any], msg.decode(bytes(frame.data), decode_choices=True, scaling=True))
+        values = cast(dict[str, Any], self.codecs[msg.name].decode(bytes(frame.data), decode_choices=True))
         self.stats.accepted[msg.name] += 1
         return msg.name, values
 
