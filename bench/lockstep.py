@@ -167,8 +167,8 @@ def codec_figures(n: int = 20000) -> dict[str, tuple[float, float]]:
         m, fast = db.get_message_by_name(name), codecs[name]
         data = m.encode(values, strict=False)
         for who, c in (("cantools", m), ("generated", fast)):
-            enc = timeit.timeit(lambda c=c: c.encode(values, strict=False), number=n) / n * 1e6
-            dec = timeit.timeit(lambda c=c: c.decode(data, decode_choices=True), number=n) / n * 1e6
+            enc = timeit.timeit(lambda c=c, values=values: c.encode(values, strict=False), number=n) / n * 1e6
+            dec = timeit.timeit(lambda c=c, data=data: c.decode(data, decode_choices=True), number=n) / n * 1e6
             out[f"{name} {who}"] = (enc, dec)
     return out
 
