@@ -201,9 +201,14 @@ class PlantNode(Node):
         agrees with its own previous frame). 0 V on all joints, the safe state a faulting controller sends, is
         always plausible; the run's first command is held to ``safety.max_command_v`` only (a law that starts
         with its gravity feed-forward steps from the FIFO's 0 V to the holding voltage at once)."""
-        if not any(codes):
+        c1, c2, c3 = codes
+        if not (c1 or c2 or c3):
             return ""
-        lsb, step = self.ctx.config.daq.dac_lsb_v, self.max_step_codes
+        top, step, a = self.max_codes, self.max_step_codes, self.last_codes
+        if (abs(c1) <= top and abs(c2) <= top and abs(c3) <= top
+                and abs(c1 - a[0]) <= step and abs(c2 - a[1]) <= step and abs(c3 - a[2]) <= step):
+            return ""  # the common case, every tick: within range and near the applied command
+        lsb = self.ctx.config.daq.dac_lsb_v
         for j in range(3):
             if abs(codes[j]) > self.max_codes:
                 return f"joint {j + 1} at {codes[j] * lsb:+.3f} V (safety.max_command_v {self.max_codes * lsb:g} V)"
