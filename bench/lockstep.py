@@ -11,10 +11,11 @@ means something only beside the baseline of the same minutes):
   one CPU each (a wake-up across CPUs costs tens of microseconds on a VM). The
   better placement is the floor every lockstep figure is a fraction of;
 - a lockstep ``delta-hil run`` of ``--duration`` simulated seconds over
-  ``--bus loopback`` and over the default emulated wire: its realtime factor, its
-  fraction of the floor, and each process's CPU per tick (the process's CPU time
-  over a window of the tick loop, over the ticks the run's mean rate puts in
-  that window);
+  ``--bus loopback`` and over the default emulated wire, each as the nodes place
+  themselves (one CPU each) and with the whole run on one CPU: its realtime
+  factor, its fraction of the floor, and each process's CPU per tick (the
+  process's CPU time over a window of the tick loop, over the ticks the run's
+  mean rate puts in that window);
 
 then, once, the frames' path without a bus: a frame encoded and decoded by
 cantools and by the codec generated from its objects, and the passive checker
@@ -117,13 +118,16 @@ def _cpu_s(pid: int) -> float | None:
     return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
 
 
-def lockstep(bus: str, duration: float, out: Path) -> dict:
+def lockstep(bus: str, duration: float, out: Path, one_cpu: bool = False) -> dict:
     """A lockstep run: its report's realtime factor and each process's CPU per tick [s] over its tick loop (sampled
-    every 50 ms from the plant's first row on, 0.1 s after it to the sample before the first process ended)."""
+    every 50 ms from the plant's first row on, 0.1 s after it to the sample before the first process ended).
+    ``one_cpu``: the launcher and all it starts on the first CPU (the nodes then pin nothing: one CPU for two)."""
     shutil.rmtree(out, ignore_errors=True)  # a new folder: its plant.rows appears with this run's first tick
     cmd = [sys.executable, "-c", LAUNCH, "run", "--mode", "lockstep", "--duration", str(duration), "--no-plots",
            "--out", str(out), *(["--bus", bus] if bus != "default" else [])]
-    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, stdin=subprocess.DEVNULL)
+    first = {min(os.sched_getaffinity(0))}
+    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, stdin=subprocess.DEVNULL,
+                            preexec_fn=(lambda: os.sched_setaffinity(0, first)) if one_cpu else None)
     rows = out / "plant.rows"
     samples: list[tuple[float, dict[int, float | None]]] = []
     try:
@@ -204,6 +208,7 @@ def main() -> None:
         r = {"one CPU": floor(args.floor_ticks, True), "one CPU each": floor(args.floor_ticks, False)}
         for bus in ("loopback", "default"):
             r[bus] = lockstep(bus, args.duration, base / bus)
+            r[f"{bus} on one CPU"] = lockstep(bus, args.duration, base / f"{bus}-one-cpu", one_cpu=True)
         rounds.append(r)
         print(f"round {i + 1}: floor {r['one CPU'] * 1e6:.1f} / {r['one CPU each'] * 1e6:.1f} us, lockstep "
               f"{r['loopback']['factor']:.2f}x / {r['default']['factor']:.2f}x", file=sys.stderr, flush=True)
@@ -218,12 +223,13 @@ def main() -> None:
     for p, xs in floors.items():
         rows.append((f"floor: bare serial exchange, {p}", med([r[p] * 1e6 for r in rounds], "{:.1f}") + " us a tick; "
                      + med(xs, "{:.0f}x") + " real time", ""))
-    for bus, target in (("loopback", 0.33), ("default", 0.25)):
+    for bus, target in (("loopback", 0.33), ("default", 0.25), ("loopback on one CPU", 0), ("default on one CPU", 0)):
         factors = [r[bus]["factor"] for r in rounds]
         share = [f * b / Ts for f, b in zip(factors, best)]  # realtime factor over the floor's
-        label = "--bus loopback" if bus == "loopback" else "the default bus (emulated wire)"
+        name, _, where = bus.partition(" on ")
+        label = ("--bus loopback" if name == "loopback" else "the default bus (emulated wire)") + (f", all on {where}" if where else "")
         rows.append((f"lockstep, {label}, {args.duration:g} s", med(factors, "{:.2f}x") + "; " + med(share, "{:.1%}")
-                     + " of the floor", f">= {target:.0%} of the floor"))
+                     + " of the floor", f">= {target:.0%} of the floor" if target else ""))
         roles = sorted({role for r in rounds for role in r[bus]["cpu"]})
         rows.append((f"... CPU per tick of each process ({label})",
                      "; ".join(f"{role} " + med([r[bus]["cpu"].get(role, float('nan')) * 1e6 for r in rounds], "{:.0f}") + " us"

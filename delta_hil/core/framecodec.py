@@ -32,14 +32,17 @@ from typing import Any
 from cantools.database.can import Message
 from cantools.database.conversion import IdentityConversion, LinearConversion, LinearIntegerConversion, NamedSignalConversion
 
+from .errors import DeltaHilError
+
 __all__ = ["Layout", "layout", "EncodeFailure"]
 
 #: how a signal's raw value becomes its physical one (cantools' conversion classes)
 IDENTITY, LINEAR_INT, LINEAR = 0, 1, 2
 
 
-class EncodeFailure(ValueError):
-    """A value the message cannot carry (the caller names the message)."""
+class EncodeFailure(DeltaHilError, ValueError):
+    """A value the message cannot carry (the caller names the message: :class:`delta_hil.core.protocol.Codec` raises
+    its ProtocolError)."""
 
 
 @dataclass(frozen=True)
