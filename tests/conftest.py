@@ -1,6 +1,7 @@
 """Shared fixtures: parameter sets used across the tests, and programs' mains in forked processes."""
 import multiprocessing
 import os
+import signal
 import subprocess
 import sys
 from collections.abc import Callable, Iterator
@@ -9,6 +10,13 @@ from pathlib import Path
 import pytest
 
 from delta_hil.core.params import Config
+
+# A suite started in the background (`nohup python -m pytest ... &`, a CI runner's job) inherits SIGINT ignored, and
+# an ignored signal stays ignored across exec: every process a test starts (python-can's logger, `delta-hil run`) would
+# then ignore the SIGINT the test stops it with, and outlive it. Python's own handler is reset at exec, so with it
+# here each child starts with SIGINT's default disposition, as it would from a terminal.
+if signal.getsignal(signal.SIGINT) is signal.SIG_IGN:
+    signal.signal(signal.SIGINT, signal.default_int_handler)
 
 
 @pytest.fixture
