@@ -877,6 +877,7 @@ def test_detect_available_configs_lists_the_buses_that_run_and_only_those(tmp_pa
     assert {"interface": "emulated", "channel": name} not in can.detect_available_configs(interfaces=["emulated"])
 
 
+@pytest.mark.slow
 def test_the_bus_process_stops_on_sigterm_whenever_it_comes(forked):
     """SIGTERM right after a client left (the bus busy with its goodbye, not waiting in select): the bus ends
     within 2 s each time. Its compiled loop runs no Python code while no client speaks, so a Python signal

@@ -35,6 +35,7 @@ def test_the_layer_contract_holds():
     assert "1 kept, 0 broken" in r.stdout
 
 
+@pytest.mark.slow
 def test_every_module_imports_first_in_a_fresh_interpreter():
     """No import cycle that only an order of imports hides: each module of the packages, imported alone in a
     fresh interpreter (a law's module, as docs/laws.md has users import it, used to fail this way)."""

@@ -86,6 +86,7 @@ def _start(args: list[str], cwd: Path) -> tuple[subprocess.Popen, str]:
     raise AssertionError("no page URL in its output:\n" + "".join(lines))
 
 
+@pytest.mark.slow
 def test_the_live_page_shows_the_run_and_its_stop_ends_it_in_the_safe_state(browser, tmp_path):
     """During a lockstep run the page's plots receive data and its banner says running; the stop ends the run
     aborted, with every file written, and the plant's last status says the amplifiers are off."""
@@ -121,6 +122,7 @@ def test_the_live_page_shows_the_run_and_its_stop_ends_it_in_the_safe_state(brow
     assert str(last["Mode"]) == "aborted"
 
 
+@pytest.mark.slow
 def test_view_shows_the_figures_of_the_report(browser, tmp_path):
     """``view`` on a finished run: its plots hold the run's samples and its table the report's Cartesian RMS."""
     run = tmp_path / "sim"
@@ -213,6 +215,7 @@ def test_an_mf4_bus_log_carries_every_frame_and_the_checker_reads_it(tmp_path):
     assert main(["check", "--log", str(out / "bus.mf4"), "--no-timing"]) == 0
 
 
+@pytest.mark.slow
 def test_monitor_shows_a_bus_it_does_not_run_and_sends_nothing(browser, tmp_path, tolerant):
     """``monitor`` on the loopback bus of a real-time run in another process: the page plots the run and shows a
     decoded trace; it has no stop, and the run (stopped by Ctrl-C once the page has been read) saw no second sender
@@ -343,6 +346,7 @@ def test_the_monitors_trace_decodes_each_frame_by_the_dbc_in_every_snapshot():
     assert first[32][1].startswith("Feedback1 (length 2")
 
 
+@pytest.mark.slow
 def test_view_of_a_real_time_run_draws_its_timing_from_the_same_rows_as_the_report(browser, tmp_path):
     """timing.png's content in ``view``: the plant's lateness and feedback to command over the run, whose largest
     values are the report's maxima (the same rows), and the missed commands; the browser plots them."""
@@ -425,6 +429,7 @@ def test_the_rows_tail_is_the_nodes_rows_and_the_reports_attribution(tmp_path):
     assert tail.since(got["seq"]).get("t") is None  # nothing new
 
 
+@pytest.mark.slow
 def test_ten_pages_and_a_closed_browser_change_nothing_for_the_run(browser, tmp_path):
     """A lockstep run with --live while ten clients poll its page as fast as they can and a browser opens it and
     closes: the run completes with sim's DAC codes tick for tick."""

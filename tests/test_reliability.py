@@ -267,6 +267,7 @@ frames = st.builds(
     st.booleans())
 
 
+@pytest.mark.slow
 @settings(max_examples=400, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 @given(st.lists(frames, max_size=40))
 def test_any_frames_on_the_receive_path_never_crash_and_are_counted(garbage):
