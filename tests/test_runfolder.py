@@ -35,6 +35,36 @@ def test_overwrite_never_empties_a_folder_that_holds_no_run(tmp_path, capsys):
     assert (tmp_path / "thesis.tex").read_text() == "precious"
 
 
+def test_overwrite_never_empties_a_project_that_holds_a_config_toml(tmp_path, capsys):
+    """A project's folder with a config.toml, a source folder and a .git: no run marker, nothing deleted."""
+    proj = tmp_path / "proj"
+    (proj / "src").mkdir(parents=True)
+    (proj / ".git").mkdir()
+    (proj / "config.toml").write_text("[tool]\n")
+    (proj / "src" / "main.py").write_text("x\n")
+    assert main(["sim", "--duration", "0.2", "--no-plots", "--out", str(proj), "--overwrite"]) == 2
+    assert "no run" in _one_line(capsys)
+    assert sorted(p.name for p in proj.iterdir()) == [".git", "config.toml", "src"]
+    assert (proj / "src" / "main.py").read_text() == "x\n"
+
+
+def test_overwrite_refuses_a_run_folder_that_also_holds_a_folder_or_a_link(tmp_path, capsys):
+    """A report.json beside what no run writes (a folder, a link to a file elsewhere): refused, all of it kept."""
+    out = tmp_path / "r"
+    assert main(["sim", "--duration", "0.2", "--no-plots", "--out", str(out)]) == 0
+    (out / "notes").mkdir()
+    (out / "notes" / "n.txt").write_text("mine")
+    outside = tmp_path / "elsewhere.txt"
+    outside.write_text("kept")
+    (out / "link.txt").symlink_to(outside)
+    before = sorted(p.name for p in out.iterdir())
+    assert main(["sim", "--duration", "0.2", "--no-plots", "--out", str(out), "--overwrite"]) == 2
+    err = _one_line(capsys)
+    assert "what no run writes (link.txt, notes/)" in err and "regular files alone" in err
+    assert sorted(p.name for p in out.iterdir()) == before
+    assert (out / "notes" / "n.txt").read_text() == "mine" and outside.read_text() == "kept"
+
+
 @pytest.mark.parametrize("make, argv_tail, words", [
     (lambda t: (t / "file").write_text("x"), ["--out", "{t}/file"], "not a folder"),
     (lambda t: None, ["--out", "{t}/ok", "--log", "sub/dir/bus.blf"], "file name inside the run folder"),

@@ -2,9 +2,11 @@
 
 A run writes into a new folder (``runs/<command>-<time>``, or ``--out DIR``).
 An ``--out`` that already holds anything is refused with one line; with
-``--overwrite`` a folder that looks like a run folder (it holds a
-``report.json``, ``config.toml`` or ``run.json``) is emptied first, anything
-else is still refused. The folder is checked before anything runs and created
+``--overwrite`` a run folder (it holds a ``report.json`` or ``run.json``, the
+files only a run writes, and nothing but regular files: a run writes no
+folders and no links) is emptied first, anything else is still refused, so
+``--overwrite`` never deletes a project that happens to hold a
+``config.toml``. The folder is checked before anything runs and created
 only once the configuration, the run options and the bus have been validated,
 so a refused run leaves nothing behind.
 """
@@ -27,7 +29,7 @@ BYTES_PER_SIM_S = {"sim": 0.4e6, "run": 1.0e6}
 
 #: bus log formats python-can writes, by file extension
 LOG_SUFFIXES = (".blf", ".asc", ".log", ".csv", ".trc", ".mf4")
-_RUN_MARKERS = ("report.json", "config.toml", "run.json")
+_RUN_MARKERS = ("report.json", "run.json")
 
 
 class RunFolderError(InputError):
@@ -77,9 +79,14 @@ class RunFolder:
         if p.is_dir() and any(p.iterdir()):
             if not self.overwrite:
                 raise RunFolderError(f"--out {p} is not empty: give a new folder, or --overwrite to empty a run folder")
-            if not any((p / m).exists() for m in _RUN_MARKERS):
-                raise RunFolderError(f"--out {p} holds files but no run (no {', '.join(_RUN_MARKERS)}): "
+            if not any((p / m).is_file() for m in _RUN_MARKERS):
+                raise RunFolderError(f"--out {p} holds files but no run (no {' or '.join(_RUN_MARKERS)}): "
                                      "--overwrite empties only run folders")
+            foreign = sorted(c.name + "/" if c.is_dir() else c.name for c in p.iterdir() if c.is_symlink() or not c.is_file())
+            if foreign:
+                raise RunFolderError(f"--out {p} holds what no run writes ({', '.join(foreign[:3])}"
+                                     f"{', ...' if len(foreign) > 3 else ''}): --overwrite empties only run folders, "
+                                     "which hold regular files alone")
         existing = p
         while not existing.exists():
             existing = existing.parent
@@ -103,11 +110,9 @@ class RunFolder:
         """Make the folder (emptied with ``--overwrite``); returns its path."""
         p = self.path
         if p.is_dir() and self.overwrite:
+            self._check()  # again, at the moment of deleting: the folder may have changed since the command started
             for child in p.iterdir():
-                if child.is_dir() and not child.is_symlink():
-                    shutil.rmtree(child)
-                else:
-                    child.unlink()
+                child.unlink()
         try:
             p.mkdir(parents=True, exist_ok=True)
         except OSError as exc:
