@@ -132,6 +132,30 @@ def test_each_violation_is_detected_and_named(defect, check, words):
     assert words in c[check].detail, c[check]
 
 
+@pytest.mark.parametrize("option, value", [("--late-tolerance-pct", "nan"), ("--command-deadline-ms", "nan"),
+                                           ("--cycle-tolerance-pct", "nan"), ("--gap-factor", "nan"), ("--jitter-fraction", "nan"),
+                                           ("--late-tolerance-pct", "-1"), ("--command-deadline-ms", "-0.8"),
+                                           ("--cycle-tolerance-pct", "-5"), ("--gap-factor", "0.5"), ("--late-tolerance-pct", "inf"),
+                                           ("--seconds", "nan")])
+def test_a_threshold_that_is_not_a_number_in_its_range_is_refused_not_a_pass(tmp_path, capsys, option, value):
+    """A log whose every Command comes 2 ms after its feedback fails the deadline check; a NaN or out-of-range
+    threshold, which used to turn that FAIL into a PASS or drop the check, is refused in one line, exit 2."""
+    frames = conversation(ticks=300)
+    for f in frames:
+        if f.arbitration_id == 0x100:
+            f.timestamp += 2e-3
+    log = tmp_path / "late.blf"
+    with can.Logger(str(log)) as writer:
+        for f in sorted(frames, key=lambda f: f.timestamp):
+            writer(f)
+    assert main(["check", "--log", str(log), "--json", str(tmp_path / "c.json")]) == 1  # the deadline check fails
+    capsys.readouterr()
+    assert main(["check", "--log", str(log), "--json", str(tmp_path / "c.json"), option, value]) == 2
+    err = capsys.readouterr().err.strip()
+    assert "\n" not in err and "Traceback" not in err
+    assert option in err and value in err and ("from" in err or "above" in err or "> 0" in err)
+
+
 @pytest.mark.hil
 @pytest.mark.slow
 def test_our_own_runs_pass_the_passive_check_in_both_modes(tmp_path, capsys, tolerant):

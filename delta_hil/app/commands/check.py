@@ -15,6 +15,8 @@ from delta_hil.core.files import write_atomic
 from delta_hil.core.params import load_config
 from delta_hil.core.protocol import Codec, load_database
 
+from .options import number_in, positive_seconds
+
 if TYPE_CHECKING:
     from cantools.database.can import Database
 
@@ -30,7 +32,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     check.add_argument("--log", help="passive: check a recorded log (.blf, .asc, candump .log, .csv)")
     check.add_argument("--node", choices=["plant", "controller"], help="active: play the counterpart of this node")
     check.add_argument("--until-finished", action="store_true", help="passive: stop early when a PlantStatus ends the run")
-    check.add_argument("--seconds", type=float, default=2.0, help="active: seconds of normal operation (default 2)")
+    check.add_argument("--seconds", type=positive_seconds, default=2.0, help="active: seconds of normal operation (default 2)")
     check.add_argument("--hold-volts", type=float, default=0.0, help="active plant: command this (|V| <= 2) instead of 0 V")
     check.add_argument("--scenario", choices=["stop", "implausible"], default="stop",
                        help="active controller: end by stopping the feedback, or by an implausible counter jump")
@@ -39,11 +41,14 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     check.add_argument("--json", help="where to write every figure (default: check.json beside the --log, else in the "
                                       "current folder; - for stdout, the table then on stderr)")
     check.add_argument("--junit", metavar="FILE", help="also write the result as JUnit XML (one test case per check) for CI")
-    check.add_argument("--cycle-tolerance-pct", type=float, default=10.0, help="mean cycle time tolerance (default 10 %%)")
-    check.add_argument("--jitter-fraction", type=float, default=0.5, help="p99 of the late interval error, fraction of the cycle (default 0.5)")
-    check.add_argument("--gap-factor", type=float, default=3.0, help="an interval of more cycles than this is a gap (default 3)")
-    check.add_argument("--command-deadline-ms", type=float, default=0.8, help="Command after its feedback (default 0.8)")
-    check.add_argument("--late-tolerance-pct", type=float, default=1.0, help="share of commands allowed past the deadline (default 1 %%)")
+    check.add_argument("--cycle-tolerance-pct", type=number_in(0, 100, " %"), default=10.0, help="mean cycle time tolerance (default 10 %%)")
+    check.add_argument("--jitter-fraction", type=number_in(0, 100), default=0.5,
+                       help="p99 of the late interval error, fraction of the cycle (default 0.5)")
+    check.add_argument("--gap-factor", type=number_in(1, 1e6), default=3.0, help="an interval of more cycles than this is a gap (default 3)")
+    check.add_argument("--command-deadline-ms", type=number_in(0, 1e6, " ms", above=True), default=0.8,
+                       help="Command after its feedback (default 0.8)")
+    check.add_argument("--late-tolerance-pct", type=number_in(0, 100, " %"), default=1.0,
+                       help="share of commands allowed past the deadline (default 1 %%)")
     check.add_argument("--no-timing", action="store_true", help="do not judge wall-clock timing (replays, slow machines)")
     add_bus_options(check)
     check.set_defaults(func=command)

@@ -14,7 +14,7 @@ from delta_hil.core.params import Config, ConfigError, load_config, load_plant_o
 
 from ..experiment import check_delay
 
-__all__ = ["positive_seconds", "add_experiment_options", "experiment_config", "duration_of", "plant_overlay_of",
+__all__ = ["positive_seconds", "number_in", "add_experiment_options", "experiment_config", "duration_of", "plant_overlay_of",
            "add_page_options", "page_socket", "whole_number"]
 
 #: the addresses that reach this machine only
@@ -30,6 +30,23 @@ def positive_seconds(text: str) -> float:
     if not (v > 0 and v < 1e6):
         raise argparse.ArgumentTypeError(f"must be > 0 s and below 1e6 s (11.6 days), got {text}")
     return v
+
+
+def number_in(lo: float, hi: float, unit: str = "", above: bool = False) -> Callable[[str], float]:
+    """An argparse type: a finite number from ``lo`` (excluded when ``above``) to ``hi``; NaN, infinities and anything
+    outside are refused in one line that says what is accepted."""
+    accepted = f"{'above' if above else 'from'} {lo:g}{unit} {'up ' if above else ''}to {hi:g}{unit}"
+
+    def parse(text: str) -> float:
+        try:
+            v = float(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected a number {accepted}, got {text!r}") from None
+        if not (v > lo if above else v >= lo) or not v <= hi:  # NaN fails both comparisons
+            raise argparse.ArgumentTypeError(f"must be a number {accepted}, got {text}")
+        return v
+
+    return parse
 
 
 def add_experiment_options(ap: argparse.ArgumentParser) -> None:
