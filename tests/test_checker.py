@@ -156,6 +156,62 @@ def test_a_threshold_that_is_not_a_number_in_its_range_is_refused_not_a_pass(tmp
     assert option in err and value in err and ("from" in err or "above" in err or "> 0" in err)
 
 
+def _clean_log(tmp_path):
+    log = tmp_path / "clean.blf"
+    with can.Logger(str(log)) as writer:
+        for f in conversation(ticks=100, finished=True):
+            writer(f)
+    return log
+
+
+def test_check_results_follow_a_link_and_write_a_fifo_in_place_never_replacing_either(tmp_path):
+    """--json through a symbolic link writes the link's target (the link stays a link); --junit into a FIFO is
+    written into the FIFO, which a reader gets whole, and the FIFO stays a FIFO."""
+    import os
+    import stat
+    import threading
+
+    log = _clean_log(tmp_path)
+    target = tmp_path / "real.json"
+    target.write_text("old")
+    link = tmp_path / "link.json"
+    link.symlink_to(target)
+    fifo = tmp_path / "junit.fifo"
+    os.mkfifo(fifo)
+    got: list[str] = []
+    reader = threading.Thread(target=lambda: got.append(fifo.read_text()), daemon=True)
+    reader.start()
+    assert main(["check", "--log", str(log), "--json", str(link), "--junit", str(fifo)]) == 0
+    reader.join(timeout=30)
+    assert link.is_symlink() and link.resolve() == target
+    assert json.loads(target.read_text())["passed"] is True
+    assert stat.S_ISFIFO(os.stat(fifo).st_mode)
+    assert got and got[0].startswith("<?xml") and "</testsuite>" in got[0]
+
+
+def test_check_writes_a_device_as_a_device(tmp_path, capsys):
+    """A character device (a /dev/null made in the test's folder; making one needs root) is written, not replaced by
+    a regular file; /dev/full's refusal is one line, exit 2 (the device written, not replaced)."""
+    import os
+    import stat
+
+    null = tmp_path / "null"
+    try:
+        os.mknod(null, stat.S_IFCHR | 0o666, os.makedev(1, 3))
+    except PermissionError:
+        pytest.skip("making a device node needs root")
+    log = _clean_log(tmp_path)
+    assert main(["check", "--log", str(log), "--json", str(null)]) == 0
+    assert stat.S_ISCHR(os.stat(null).st_mode)
+    full = tmp_path / "full"
+    os.mknod(full, stat.S_IFCHR | 0o666, os.makedev(1, 7))
+    capsys.readouterr()
+    assert main(["check", "--log", str(log), "--json", str(full)]) == 2
+    err = capsys.readouterr().err.strip()
+    assert "\n" not in err and "cannot be written (No space left on device)" in err
+    assert stat.S_ISCHR(os.stat(full).st_mode)
+
+
 @pytest.mark.hil
 @pytest.mark.slow
 def test_our_own_runs_pass_the_passive_check_in_both_modes(tmp_path, capsys, tolerant):

@@ -2,22 +2,37 @@
 from __future__ import annotations
 
 import os
+import stat
 from pathlib import Path
 
 __all__ = ["write_atomic"]
 
 
 def write_atomic(path: Path, text: str) -> None:
-    """Write ``text`` to ``path`` so that it is there whole or not at all: a temporary file beside it, flushed to
-    the disk, then renamed over it (a full disk leaves the old file, or none, never a torn one). OSError as the
-    system gave it."""
-    tmp = path.with_name(f".{path.name}.tmp")
+    """Write ``text`` to ``path`` so that a regular file is there whole or not at all: a temporary file beside it,
+    flushed to the disk, then renamed over it (a full disk leaves the old file, or none, never a torn one).
+
+    What is not a regular file is never replaced: a symbolic link is followed and its target written that way (the
+    link stays), a FIFO or a device (``/dev/stdout``) is opened and written as it is, a folder is an error. OSError
+    as the system gave it."""
+    try:
+        mode = os.stat(path).st_mode  # through links
+    except FileNotFoundError:
+        mode = None
+    if mode is not None and stat.S_ISDIR(mode):
+        raise IsADirectoryError(21, "Is a directory", str(path))
+    if mode is not None and not stat.S_ISREG(mode):
+        with open(path, "w") as fh:
+            fh.write(text)
+        return
+    target = Path(os.path.realpath(path))  # a link's target (also a dangling link's), or the path itself
+    tmp = target.with_name(f".{target.name}.tmp")
     try:
         with open(tmp, "w") as fh:
             fh.write(text)
             fh.flush()
             os.fsync(fh.fileno())
-        os.replace(tmp, path)
+        os.replace(tmp, target)
     except BaseException:
         tmp.unlink(missing_ok=True)
         raise
