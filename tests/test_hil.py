@@ -15,6 +15,7 @@ import pytest
 from delta_hil.core import buses
 from delta_hil.app.cli import main
 from delta_hil.app.experiment import simulate
+from delta_hil.app.runfolder import BUS_PROCESS_LOG, LOG_SUFFIXES, RunFolderError, check_log_name
 from delta_hil.core.telemetry import read_rows
 from delta_hil.core.params import load_config
 from delta_hil.core.protocol import DBC_PATH, load_database
@@ -255,6 +256,15 @@ def test_candump_log_decodes_with_the_cantools_command(tmp_path):
     assert len(decoded) == len(text)
     assert not [line for line in decoded if "Unknown frame id" in line]
     assert sum("Command(" in line for line in decoded) == 500
+    # every line is a frame (python-can reads each back): the emulated bus process writes its own output elsewhere
+    assert sum(1 for _ in can.CanutilsLogReader(str(out / "bus.log"))) == len(text)
+    assert (out / BUS_PROCESS_LOG).is_file()
+    # no other file of the run may be named as its bus log: each one with a log format's extension is refused
+    taken = [p.name for p in out.iterdir() if p.suffix in LOG_SUFFIXES and p.name != "bus.log"]
+    assert {"plant.log", "controller.log", "telemetry.csv"} <= set(taken)
+    for name in taken:
+        with pytest.raises(RunFolderError, match="the run writes a file of that name itself"):
+            check_log_name(name)
 
 
 @pytest.mark.hil

@@ -51,7 +51,7 @@ from delta_hil.core.telemetry import CONTROLLER_TIMING, PLANT_TIMING, RunRows
 
 from .entry import Terminated, check_interrupted, handled, terminate
 from .experiment import RunResult, figures_window, summarise, unwritten, write_run
-from .runfolder import RunFolder
+from .runfolder import BUS_PROCESS_LOG, RunFolder
 from .timing import MISSED_TARGET, Attribution, plot_timing
 
 __all__ = ["launch"]
@@ -515,7 +515,7 @@ def _start_wire(bus_config: dict[str, Any], spec: RunSpec, out: Path, faults: li
     if spec.rt_priority:  # above the nodes in both modes: starved by them it delays every frame (lockstep 0.99x -> 1.09x)
         cmd += ["--rt-priority", str(min(99, spec.rt_priority + 1))]
     cmd += ["--pin"]  # on the controller's CPU (delta_hil.core.rt.CPU_SLOT): lockstep 70-72 % -> 79-82 % of loopback (buses.md)
-    with open(out / "bus.log", "w") as log:
+    with open(out / BUS_PROCESS_LOG, "w") as log:
         proc = subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL, env=_node_env())
     try:  # until it answers; whatever ends the wait (Ctrl-C too) stops it: the caller has no handle on it yet
         deadline = time.perf_counter() + 10.0
@@ -527,7 +527,7 @@ def _start_wire(bus_config: dict[str, Any], spec: RunSpec, out: Path, faults: li
                 continue
             if proc.poll() is None:  # the bus that answered is this run's
                 return proc
-        raise BusError(f"the emulated CAN bus did not start (see {out / 'bus.log'})")
+        raise BusError(f"the emulated CAN bus did not start (see {out / BUS_PROCESS_LOG})")
     except BaseException:
         _stop_wire(proc)
         raise
@@ -583,7 +583,7 @@ def _supervise(procs: dict[str, subprocess.Popen], tap: _Tap, duration: float, T
                 return f"stopped from the live page at t = {tap.sim_time:.2f} s"
             if wire is not None and (code := wire.poll()) is not None:
                 how = f"signal {-code}" if code < 0 else f"exit status {code}"
-                return f"the emulated bus process died ({how}) at t = {tap.sim_time:.2f} s (see bus.log)"
+                return f"the emulated bus process died ({how}) at t = {tap.sim_time:.2f} s (see {BUS_PROCESS_LOG})"
             if codes["plant"] not in (None, 0) and codes["controller"] is None:
                 try:
                     procs["controller"].wait(timeout=3.0)

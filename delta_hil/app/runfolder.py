@@ -20,7 +20,8 @@ from pathlib import Path
 from delta_hil.core.errors import DeltaHilError, InputError
 from delta_hil.core.files import write_atomic
 
-__all__ = ["RunFolderError", "WriteError", "RunFolder", "LOG_SUFFIXES", "check_log_name", "write_atomic", "BYTES_PER_SIM_S"]
+__all__ = ["RunFolderError", "WriteError", "RunFolder", "LOG_SUFFIXES", "check_log_name", "write_atomic", "BYTES_PER_SIM_S",
+           "BUS_PROCESS_LOG", "RUN_FILES_LIKE_LOGS"]
 
 #: what a run folder takes per simulated second, measured (2026-12-17, the 15 s experiment with its figures):
 #: ``sim`` 0.4 MB (telemetry.csv), ``run`` 1.0 MB (telemetry.csv, both nodes' row files, the bus log; the
@@ -30,6 +31,10 @@ BYTES_PER_SIM_S = {"sim": 0.4e6, "run": 1.0e6}
 #: bus log formats python-can writes, by file extension
 LOG_SUFFIXES = (".blf", ".asc", ".log", ".csv", ".trc", ".mf4")
 _RUN_MARKERS = ("report.json", "run.json")
+#: the emulated bus process's own output in a run folder (a name no bus log format uses)
+BUS_PROCESS_LOG = "bus_process.txt"
+#: the files a run writes itself whose names a bus log could take (a log format's extension): never ``--log``
+RUN_FILES_LIKE_LOGS = ("plant.log", "controller.log", "telemetry.csv", "bus_timeline.csv")
 
 
 class RunFolderError(InputError):
@@ -49,6 +54,9 @@ def check_log_name(name: str | None) -> str:
         raise RunFolderError(f"--log must be a file name inside the run folder (e.g. bus.asc), got {name!r}")
     if p.suffix.lower() not in LOG_SUFFIXES:
         raise RunFolderError(f"--log must end in .blf, .asc, .log (candump), .csv, .trc or .mf4, got {name!r}")
+    if name.lower() in RUN_FILES_LIKE_LOGS:
+        raise RunFolderError(f"--log {name}: the run writes a file of that name itself ({', '.join(RUN_FILES_LIKE_LOGS)} "
+                             "are taken); name the bus log otherwise, e.g. bus.blf, bus.asc or bus.log")
     if p.suffix.lower() == ".mf4":
         try:
             import asammdf  # noqa: F401  (python-can's MF4 writer needs it)
