@@ -150,7 +150,8 @@ def test_a_wrong_token_is_refused_and_the_page_binds_to_loopback(tmp_path):
     proc, url = _start(["view", str(run)], tmp_path)
     try:
         base, token = url.split("/?token=")
-        for path in ("/", "/data?since=0", "/plotly.min.js", "/data?since=0&token=" + "x" * len(token)):
+        for path in ("/", "/data?since=0", "/plotly.min.js", "/data?since=0&token=" + "x" * len(token),
+                     "/?token=%C3%A9", "/data?since=0&token=%C3%A9", "/plotly.min.js?token=" + token + "%C3%A9"):
             with pytest.raises(urllib.error.HTTPError) as refused:
                 urllib.request.urlopen(base + path, timeout=10)
             assert refused.value.code == 403, path
@@ -164,6 +165,24 @@ def test_a_wrong_token_is_refused_and_the_page_binds_to_loopback(tmp_path):
     finally:
         proc.kill()
         proc.wait()
+
+
+def test_a_run_folder_path_with_markup_is_shown_as_text_not_run_as_script(tmp_path):
+    """view of a run whose folder path holds markup: the page's title and its configuration carry the path as
+    text (escaped), never as a tag that could read the token."""
+    run = tmp_path / "x" / "run</title><script>document.title=TOKEN</script>"
+    assert main(["sim", "--duration", "0.3", "--no-plots", "--out", str(run)]) == 0
+    proc, url = _start(["view", str(run)], tmp_path)
+    try:
+        with urllib.request.urlopen(url, timeout=10) as r:
+            page = r.read().decode()
+    finally:
+        proc.kill()
+        proc.wait()
+    head = page.split("</head>")[0]
+    assert "<script>document.title" not in page
+    assert "run&lt;/title&gt;&lt;script&gt;document.title=TOKEN&lt;" in head
+    assert head.count("<title>") == 1 and head.count("</title>") == 1
 
 
 def test_a_port_in_use_is_one_line_and_nothing_starts(tmp_path, capsys):

@@ -25,9 +25,11 @@ carries the run's token (``?token=``); without it the server answers 403.
 """
 from __future__ import annotations
 
+import html
 import itertools
 import json
 import math
+import re
 import secrets
 import socket
 import threading
@@ -385,11 +387,16 @@ class LivePage:
 
         page = resources.files("delta_hil.app").joinpath("live.html").read_text()
         config = {"rate_hz": PAGE_RATE_HZ, "missed_target": MISSED_TARGET, **self.config}
-        page = page.replace("__TITLE__", self.title).replace("__TOKEN__", self.token).replace("__CONFIG__", json.dumps(config))
+        # in one pass (no value can bring in another's placeholder): the title escaped as HTML, the configuration as
+        # JSON that cannot close the <script> it stands in (a run folder's path is the user's)
+        values = {"__TITLE__": html.escape(self.title), "__TOKEN__": self.token,
+                  "__CONFIG__": json.dumps(config).replace("<", "\\u003c").replace(">", "\\u003e").replace("&", "\\u0026")}
+        page = re.sub("|".join(values), lambda m: values[m.group(0)], page)
         plotly_js = get_plotlyjs()
 
         def allowed(request: Request) -> bool:
-            return secrets.compare_digest(request.query_params.get("token", ""), self.token)
+            # as bytes: compare_digest refuses str with non-ASCII characters (a TypeError, an error 500)
+            return secrets.compare_digest(request.query_params.get("token", "").encode(), self.token.encode())
 
         def refused() -> Response:
             return Response("wrong or missing token\n", status_code=403, media_type="text/plain")
