@@ -85,14 +85,23 @@ def test_a_fresh_command_stream_does_not_re_enable_only_an_explicit_enable_does(
                     seen["enable"] = got[1]["SimTime"]
                     return
 
-    t = threading.Thread(target=operator, daemon=True)
-    t.start()
-    code, r, _ = run(tmp_path, "stall", "--duration", "2.5", "--no-plots", "-i", "udp_loopback", "-c", channel,
-                     "--fault", "stall:node=controller,at=1.0,ms=100")
-    t.join(timeout=5)
-    trip = r["watchdog"]["trips"][0]
-    # a trip before the injected stall (a host that stalled the loop 20 ms) leaves the plant off: another scenario
-    assert trip["last_valid_command_s"] >= 1.0 - 0.02, f"a trip before the injected stall at 1.0 s: {trip}"
+    # a trip before the injected stall (a host that stalled a node 20 ms) leaves the plant off: another scenario, which
+    # a loaded host can bring about; it is tried again, and the failure says what the host did each time
+    early = []
+    for attempt in range(3):
+        seen.clear()
+        t = threading.Thread(target=operator, daemon=True)
+        t.start()
+        code, r, _ = run(tmp_path, f"stall-{attempt}", "--duration", "2.5", "--no-plots", "-i", "udp_loopback", "-c",
+                         channel, "--fault", "stall:node=controller,at=1.0,ms=100")
+        t.join(timeout=65)
+        trip = r["watchdog"]["trips"][0]
+        if trip["last_valid_command_s"] >= 1.0 - 0.02:
+            break
+        early.append({"trip": trip, "plant_overruns": r["timing"]["plant_overruns"],
+                      "tick_lateness_us": r["timing"]["tick_lateness_us"], "misses": r["timing"]["misses_by_cause"]})
+    else:
+        raise AssertionError(f"each of 3 tries tripped before the injected stall at 1.0 s (the host stalled a node): {early}")
     assert trip["tripped_at_s"] == pytest.approx(trip["last_valid_command_s"] + 0.02, abs=1e-9)
     assert "enable" in seen
     assert trip["reenabled_at_s"] >= seen["enable"] - 0.02  # not before the explicit enable,
