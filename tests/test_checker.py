@@ -189,6 +189,25 @@ def test_check_results_follow_a_link_and_write_a_fifo_in_place_never_replacing_e
     assert got and got[0].startswith("<?xml") and "</testsuite>" in got[0]
 
 
+@pytest.mark.parametrize("where, stamp", [(150, float("inf")), (150, float("nan")), (150, -1e6)])
+def test_a_log_whose_timestamps_are_not_finite_or_go_back_fails_with_finite_json(tmp_path, capsys, where, stamp):
+    """One frame stamped inf, NaN or a million seconds back: the timestamps check fails naming it, the span stays
+    the log's real one, and check.json is JSON (no Infinity or NaN)."""
+    frames = conversation(ticks=100, finished=True)
+    frames[where].timestamp = stamp
+    log = tmp_path / "odd.csv"  # python-can's CSV keeps any timestamp (BLF cannot hold inf, ASC drops the frame)
+    with can.Logger(str(log)) as writer:
+        for f in frames:
+            writer(f)
+    out = tmp_path / "c.json"
+    assert main(["check", "--log", str(log), "--no-timing", "--json", str(out)]) == 1
+    report = json.loads(out.read_text(), parse_constant=lambda c: pytest.fail(f"{c} in check.json"))
+    checks = {c["name"]: c for c in report["checks"]}
+    assert checks["timestamps"]["status"] == "fail" and checks["timestamps"]["violations"] == 1
+    assert 0 < report["seconds"] < 0.2  # 100 ticks of 1 ms, not -999999 s
+    assert "timestamps" in capsys.readouterr().out
+
+
 def test_check_writes_a_device_as_a_device(tmp_path, capsys):
     """A character device (a /dev/null made in the test's folder; making one needs root) is written, not replaced by
     a regular file; /dev/full's refusal is one line, exit 2 (the device written, not replaced)."""

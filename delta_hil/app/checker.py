@@ -111,6 +111,9 @@ class Report:
 
 
 EXAMPLES_KEPT = 20  #: violations of each check kept as examples (all of them are counted)
+#: a frame stamped more than this before the latest frame so far goes back in time (a log's own order may wobble
+#: by less: receivers stamp frames on their own clocks) [s]
+BACKWARDS_S = 0.1
 
 # The active checks' limits (docs/protocol.md, "What delta-hil check --node ... allows"):
 #: the longest the handshake may take, either way [s]
@@ -236,8 +239,15 @@ class PassiveChecker(can.Listener):
     def feed(self, f: can.Message) -> None:
         t = float(f.timestamp)
         self.frames += 1
-        self.first = t if self.first is None else self.first
-        self.last = t
+        if not math.isfinite(t):  # nothing to time it by: counted and named, not judged further
+            self._flag("timestamps", f"frame {self.frames} (0x{f.arbitration_id:X}) is stamped {t}")
+            return
+        if self.last is not None and t < self.last - BACKWARDS_S:  # named; the log's span stays that of the others
+            self._flag("timestamps", f"frame {self.frames} (0x{f.arbitration_id:X}) is stamped {self.last - t:.6f} s "
+                                     "before the latest frame before it")
+        else:
+            self.first = t if self.first is None else min(self.first, t)
+            self.last = t if self.last is None else max(self.last, t)
         if f.is_error_frame:
             self._flag("frame format", f"error frame at {t - self.first:.6f} s")
             return
@@ -332,6 +342,7 @@ class PassiveChecker(can.Listener):
 
     def report(self) -> Report:
         checks = [self._from_violations(name, what) for name, what in (
+            ("timestamps", f"every frame's timestamp finite, none more than {BACKWARDS_S:g} s before the latest before it"),
             ("known IDs", "every ID is in the DBC, standard or extended as defined"),
             ("frame format", "no remote or error frames"),
             ("DLC", "every frame has its DBC length"),

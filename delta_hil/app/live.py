@@ -48,6 +48,7 @@ import numpy as np
 from delta_hil.core.buses import BITRATE
 from delta_hil.core.daq import Encoder
 from delta_hil.core.errors import UsageError
+from delta_hil.core.files import finite_json
 from delta_hil.core.kinematics import forward_kinematics, inverse_kinematics
 from delta_hil.core.params import Config
 from delta_hil.core.protocol import Codec, alive_counter, codecs, frame_bits_worst_case, is_e2e, profile2_crc
@@ -416,7 +417,7 @@ class LivePage:
             except ValueError:
                 return Response("since and rows must be whole numbers\n", status_code=400, media_type="text/plain")
             self.last_poll = time.monotonic()
-            return JSONResponse(_finite(self.source(max(0, since), max(0, rows))))
+            return JSONResponse(finite_json(self.source(max(0, since), max(0, rows))))
 
         async def stop(request: Request) -> Response:
             if not allowed(request):
@@ -457,17 +458,6 @@ class LivePage:
         if self._thread is not None:
             self._thread.join(timeout=5.0)
         self.sock.close()
-
-
-def _finite(x: Any) -> Any:
-    """JSON has no NaN or inf: None in their place."""
-    if isinstance(x, float):
-        return x if math.isfinite(x) else None
-    if isinstance(x, dict):
-        return {k: _finite(v) for k, v in x.items()}
-    if isinstance(x, list):
-        return [_finite(v) for v in x]
-    return x
 
 
 # -- view: a finished run --------------------------------------------------------

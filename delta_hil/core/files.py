@@ -1,11 +1,24 @@
-"""Files that are there whole or not at all."""
+"""Files that are there whole or not at all, and JSON with finite numbers only."""
 from __future__ import annotations
 
+import math
 import os
 import stat
 from pathlib import Path
+from typing import Any
 
-__all__ = ["write_atomic"]
+__all__ = ["write_atomic", "finite_json"]
+
+
+def finite_json(x: Any) -> Any:
+    """``x`` with every NaN or infinite float as None (JSON has neither), through dicts, lists and tuples."""
+    if isinstance(x, float):
+        return x if math.isfinite(x) else None
+    if isinstance(x, dict):
+        return {k: finite_json(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [finite_json(v) for v in x]
+    return x
 
 
 def write_atomic(path: Path, text: str) -> None:

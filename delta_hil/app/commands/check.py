@@ -11,7 +11,7 @@ import can
 
 from delta_hil.core.buses import add_bus_options, open_bus, resolve_bus, tap_options
 from delta_hil.core.errors import UsageError
-from delta_hil.core.files import write_atomic
+from delta_hil.core.files import finite_json, write_atomic
 from delta_hil.core.params import load_config
 from delta_hil.core.protocol import Codec, load_database
 
@@ -122,7 +122,7 @@ def _write_report(args: argparse.Namespace, report: Report, say: TextIO) -> None
     if args.junit:
         write_result("--junit", Path(args.junit), report.junit())
         print(f"written {args.junit}", file=say)
-    text = json.dumps(report.as_dict(), indent=2) + "\n"
+    text = json.dumps(finite_json(report.as_dict()), indent=2, allow_nan=False) + "\n"  # JSON: finite numbers only
     if args.json == "-":
         sys.stdout.write(text)
     else:
