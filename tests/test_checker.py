@@ -2,6 +2,7 @@
 import json
 import subprocess
 import sys
+import threading
 import time
 
 import can
@@ -311,15 +312,32 @@ def test_active_check_passes_against_our_plant_and_fails_without_its_watchdog(tm
         cfg.write_text(f"[safety]\nwatchdog_s = {watchdog}\n")
         node = _node("plant_emulator", channel, tmp_path / str(watchdog), "--config", str(cfg),
                      "--mode", "lockstep", "--command-timeout", "0.1")
+        heard, stop = [], threading.Event()  # what the checker says to the plant, from a third member of the bus
+
+        def listen():
+            codec = Codec()
+            with can.Bus(interface="udp_loopback", channel=channel) as bus:
+                while not stop.is_set():
+                    got = codec.decode(f) if (f := bus.recv(0.1)) is not None else None
+                    if got and got[0] in ("ControllerStatus", "PlantControl"):
+                        heard.append((got[0], str(got[1].get("Mode", got[1].get("Request")))))
+
+        listener = threading.Thread(target=listen, daemon=True)
+        listener.start()
         try:
             code = main(["check", "--node", "plant", "--bus", "loopback", "--channel", channel, "--config", str(cfg),
                          "--no-timing", "--json", str(tmp_path / "plant.json")])
+            time.sleep(0.3)  # the last frames reach the listener
         finally:
+            stop.set()
+            listener.join(timeout=5)
             node.kill()
             node.wait()
         checks = {c["name"]: c["status"] for c in json.loads((tmp_path / "plant.json").read_text())["checks"]}
         assert code == expect, checks
         assert checks["watchdog trips"] == ("pass" if watchdog else "fail")
+        # pass or fail, the plant is told the check is over: amplifiers off, then the run's end
+        assert heard[-2:] == [("PlantControl", "disable"), ("ControllerStatus", "finished" if watchdog else "aborted")]
 
 
 def test_check_usage_errors_exit_2(capsys, tmp_path):

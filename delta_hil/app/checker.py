@@ -576,9 +576,10 @@ class _PlantProbe:
         self.checks.append(Check("re-arm on enable", "pass" if armed else "fail",
                                  "armed again after PlantControl enable" if armed else f"still not armed {REARM_S:g} s after enable"))
 
-    def finish(self) -> None:
+    def finish(self, mode: str) -> None:
+        """The check is over: the amplifiers off, and the run's end (``finished`` after a pass, else ``aborted``)."""
         self.peer.send("PlantControl", {"Request": "disable"})
-        self.peer.send("ControllerStatus", {**self.status, "Mode": "finished"})
+        self.peer.send("ControllerStatus", {**self.status, "Mode": mode})
 
 
 def check_plant(bus: can.BusABC, codec, cfg, seconds: float = 2.0, hold_volts: float = 0.0,
@@ -590,13 +591,15 @@ def check_plant(bus: can.BusABC, codec, cfg, seconds: float = 2.0, hold_volts: f
     if not -HOLD_VOLTS_MAX <= hold_volts <= HOLD_VOLTS_MAX:
         raise InputError(f"--hold-volts must be within +-{HOLD_VOLTS_MAX:g} V, got {hold_volts:g}")
     probe = _PlantProbe(bus, codec, cfg, round(hold_volts / cfg.daq.dac_lsb_v), options)
-    if not probe.handshake():
-        return probe.report()
-    probe.pump(time.monotonic() + seconds, answer=True)
-    if not probe.watchdog_trips():
-        return probe.report()
-    probe.no_rearm_then_rearm()
-    probe.finish()
+    ended = "aborted"  # what the plant is told at the end, whatever ends the check (a failure, an interruption)
+    try:
+        if probe.handshake():
+            probe.pump(time.monotonic() + seconds, answer=True)
+            if probe.watchdog_trips():
+                probe.no_rearm_then_rearm()
+        ended = "finished" if probe.report().passed else "aborted"
+    finally:
+        probe.finish(ended)
     return probe.report()
 
 
