@@ -242,8 +242,9 @@ class PassiveChecker(can.Listener):
         if not math.isfinite(t):  # nothing to time it by: counted and named, not judged further
             self._flag("timestamps", f"frame {self.frames} (0x{f.arbitration_id:X}) is stamped {t}")
             return
-        if self.last is not None and t < self.last - BACKWARDS_S:  # named; the log's span stays that of the others
-            self._flag("timestamps", f"frame {self.frames} (0x{f.arbitration_id:X}) is stamped {self.last - t:.6f} s "
+        latest = self.last
+        if latest is not None and t < latest - BACKWARDS_S:  # named; the log's span stays that of the others
+            self._flag("timestamps", f"frame {self.frames} (0x{f.arbitration_id:X}) is stamped {latest - t:.6f} s "
                                      "before the latest frame before it")
         else:
             self.first = t if self.first is None else min(self.first, t)
