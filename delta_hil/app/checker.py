@@ -250,7 +250,7 @@ class PassiveChecker(can.Listener):
             self.first = t if self.first is None else min(self.first, t)
             self.last = t if self.last is None else max(self.last, t)
         if f.is_error_frame:
-            self._flag("frame format", f"error frame at {t - self.first:.6f} s")
+            self._flag("frame format", f"error frame at {t - (t if self.first is None else self.first):.6f} s")
             return
         msg = self.by_id.get(f.arbitration_id)
         if msg is None or f.is_extended_id != msg.is_extended_frame:
