@@ -73,10 +73,16 @@ class Page:
         return getattr(self.page, name)
 
 
-def _start(args: list[str], cwd: Path) -> tuple[subprocess.Popen, str]:
-    """A delta-hil command that serves a page, and the page's URL from its output."""
+def _start(args: list[str], cwd: Path, max_files: int | None = None) -> tuple[subprocess.Popen, str]:
+    """A delta-hil command that serves a page, and the page's URL from its output; ``max_files``: its limit of open
+    file descriptors."""
+    def limit() -> None:
+        if max_files is not None:
+            import resource
+            resource.setrlimit(resource.RLIMIT_NOFILE, (max_files, max_files))
+
     proc = subprocess.Popen([sys.executable, "-c", "import sys; from delta_hil.app.cli import main; sys.exit(main())", *args], cwd=cwd, stdout=subprocess.PIPE,
-                            stderr=subprocess.STDOUT, text=True)
+                            stderr=subprocess.STDOUT, text=True, preexec_fn=limit)
     lines = []
     for line in proc.stdout:
         lines.append(line)
@@ -165,6 +171,60 @@ def test_a_wrong_token_is_refused_and_the_page_binds_to_loopback(tmp_path):
     finally:
         proc.kill()
         proc.wait()
+
+
+@pytest.mark.hil
+@pytest.mark.slow
+def test_idle_connections_to_the_live_page_cannot_make_the_run_lose_its_results(tmp_path):
+    """600 idle TCP connections to run --live's port, the run limited to 256 open files: the server closes what is
+    over its limit as it accepts it and the rest once they have sent no request for REQUEST_WITHIN_S, the page still
+    stops the run, and the run's report and telemetry are written (uvicorn alone kept every connection: the launcher
+    ran out of descriptors and wrote nothing)."""
+    import resource
+    import time
+
+    from delta_hil.app.live import REQUEST_WITHIN_S
+
+    soft, hard = resource.getrlimit(resource.RLIMIT_NOFILE)
+    if soft < 1000:
+        resource.setrlimit(resource.RLIMIT_NOFILE, (min(hard, 4096), hard))
+    out = tmp_path / "run"
+    proc, url = _start(["run", "--mode", "lockstep", "--duration", "600", "--no-plots", "--live", "--out", str(out)],
+                       tmp_path, max_files=256)
+    clients: list[socket.socket] = []
+    try:
+        host, port = url.split("//")[1].split("/")[0].rsplit(":", 1)
+        for _ in range(600):
+            try:
+                clients.append(socket.create_connection((host, int(port)), timeout=2))
+            except OSError:
+                pass  # refused or reset under the burst: not kept either
+        time.sleep(REQUEST_WITHIN_S + 2.0)
+        assert proc.poll() is None  # the run goes on
+        still_open = 0
+        for c in clients:
+            c.setblocking(False)
+            try:
+                still_open += c.recv(1) != b""
+            except BlockingIOError:
+                still_open += 1  # open, nothing sent
+            except OSError:
+                pass  # reset by the server
+        base, token = url.split("/?token=")
+        with urllib.request.urlopen(urllib.request.Request(f"{base}/stop?token={token}", method="POST"), timeout=30) as r:
+            assert json.load(r) == {"stopping": True}
+        rest = proc.communicate(timeout=120)[0]
+    finally:
+        for c in clients:
+            c.close()
+        proc.kill()
+        proc.wait()
+        resource.setrlimit(resource.RLIMIT_NOFILE, (soft, hard))
+    assert still_open == 0, f"{still_open} of {len(clients)} idle connections still open"
+    assert proc.returncode == 1, rest[-2000:]  # aborted, from the page
+    report = json.loads((out / "report.json").read_text())
+    assert report["status"] == "aborted" and "stopped from the live page" in report["reason"]
+    assert (out / "telemetry.csv").is_file()
 
 
 def test_a_run_folder_path_with_markup_is_shown_as_text_not_run_as_script(tmp_path):

@@ -15,6 +15,12 @@ carries the run's token (``?token=``); without it the server answers 403.
   What is not on the bus (the disturbance estimate, the applied volts, the
   plant's lateness, the misses by cause) ``run --live`` reads from the nodes'
   row files as they are written (:class:`RowsTail`); ``monitor`` cannot.
+- **Connections** are bounded: at most :data:`MAX_CONNECTIONS` at once (one
+  more is closed as it is accepted), and one that has not completed a request
+  :data:`REQUEST_WITHIN_S` after it connected is closed (idle or slow
+  headers); after a response, uvicorn's keep-alive timeout. Local clients
+  cannot make the launcher run out of file descriptors, where it writes the
+  run's results.
 - **Stop** (``POST /stop``, token needed): the launcher ends the run as Ctrl-C
   does: the plant switches its amplifiers off (the safe state, reported in its
   final PlantStatus), both nodes write their results, and the run ends
@@ -63,6 +69,8 @@ __all__ = ["require_live", "LiveFeed", "MonitorFeed", "LivePage", "open_socket",
 
 #: the rate the page asks for what is new [Hz] (the issue's bound: 50)
 PAGE_RATE_HZ = 10
+#: the page's server: connections at once (a page uses one or two), and how soon a connection must complete a request [s]
+MAX_CONNECTIONS, REQUEST_WITHIN_S = 32, 5.0
 #: the rate of the samples the live page plots [Hz], decimated from the ticks
 SAMPLE_RATE_HZ = 50
 #: samples kept for a page that connects late (10 to 20 min at 50 Hz); older ones leave the live plots
@@ -433,7 +441,10 @@ class LivePage:
     def start(self) -> None:
         import uvicorn
 
-        config = uvicorn.Config(self._app(), log_level="warning", access_log=False, lifespan="off")
+        # backlog: the listen queue, and how many connections asyncio accepts in one pass before any is served (with
+        # uvicorn's 2048 a burst took every free descriptor before the limit could close one)
+        config = uvicorn.Config(self._app(), log_level="warning", access_log=False, lifespan="off", http=_bounded_http(),
+                                backlog=MAX_CONNECTIONS)
         self._server = uvicorn.Server(config)
         self._thread = threading.Thread(target=self._server.run, kwargs={"sockets": [self.sock]}, name="live-page", daemon=True)
         self._thread.start()
@@ -458,6 +469,40 @@ class LivePage:
         if self._thread is not None:
             self._thread.join(timeout=5.0)
         self.sock.close()
+
+
+def _bounded_http() -> type:
+    """uvicorn's h11 protocol with :data:`MAX_CONNECTIONS` and :data:`REQUEST_WITHIN_S` (uvicorn has neither for a
+    connection that sends no request: each would hold a file descriptor for as long as its client likes)."""
+    import asyncio
+
+    from uvicorn.protocols.http.h11_impl import H11Protocol
+
+    class Bounded(H11Protocol):
+        served = False
+        _timer: asyncio.TimerHandle | None = None
+
+        def connection_made(self, transport: asyncio.Transport) -> None:  # type: ignore[override]
+            super().connection_made(transport)
+            if len(self.connections) > MAX_CONNECTIONS:
+                transport.abort()  # closed as it is accepted: its descriptor is free at once
+                return
+            self._timer = asyncio.get_running_loop().call_later(REQUEST_WITHIN_S, self._no_request)
+
+        def _no_request(self) -> None:
+            if not self.served and self.cycle is None and not self.transport.is_closing():
+                self.transport.abort()
+
+        def on_response_complete(self) -> None:
+            self.served = True  # from now on uvicorn's keep-alive timeout applies
+            super().on_response_complete()
+
+        def connection_lost(self, exc: Exception | None) -> None:
+            if self._timer is not None:
+                self._timer.cancel()
+            super().connection_lost(exc)
+
+    return Bounded
 
 
 # -- view: a finished run --------------------------------------------------------
