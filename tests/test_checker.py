@@ -58,6 +58,21 @@ def test_a_clean_conversation_passes():
     assert c["command answers"].status == "pass"
 
 
+@pytest.mark.parametrize("joined", range(6))
+def test_a_capture_that_starts_mid_tick_judges_its_commands_from_its_first_whole_tick(joined):
+    """A listener that joins a running bus between a feedback pair and its Command (or inside the pair): the
+    Commands that answer feedback sent before the capture are not judged; one that answers a tick of the capture
+    with no feedback still is."""
+    frames = conversation(ticks=60)[joined:]
+    _, c = checks_of(frames, timing=False)
+    assert c["command answers"].status == "pass", c["command answers"].detail
+    ctl = Codec()
+    stray = ctl.encode("Command", {"Tick": 40, "V1": 0.0, "V2": 0.0, "V3": 0.0})  # tick 40 was answered already
+    stray.timestamp = frames[-1].timestamp + 1e-4
+    _, c = checks_of([*frames, stray], timing=False)
+    assert c["command answers"].status == "fail" and "tick 40" in c["command answers"].detail
+
+
 def test_a_live_bus_is_judged_in_receive_time_order_and_listening_ends_at_the_final_status():
     """On the loopback bus a stalled CPU delivers its sender's frames late: a CI run's recorder got a Command after
     the next Feedback1, the Command's timestamp the earlier. ``check --listen`` takes the frames in timestamp order,

@@ -214,6 +214,7 @@ class PassiveChecker(can.Listener):
         self.fb_time: dict[int, float] = {}
         self.fb1: tuple[int, int] | None = None  # the last Feedback1's (alive counter, tick): its Feedback2 shares the counter
         self.fb_tick: int | None = None
+        self.first_fb_tick: int | None = None  # the capture's first Feedback1 tick: its streams start there
         self.cmd_latency = Distribution()
         self.cmd_late = 0  # commands later than the deadline after their Feedback2
         self.mode: dict[str, str] = {}
@@ -302,6 +303,7 @@ class PassiveChecker(can.Listener):
                 self._flag("ticks", f"Feedback1 tick {self.fb_tick} -> {tick} {self._where(f)}"
                            + (" goes backwards" if backwards else " skips"))
             self.fb_tick = tick
+            self.first_fb_tick = tick if self.first_fb_tick is None else self.first_fb_tick
             self.fb_time[tick % self.tick_wrap] = t
             self.fb1 = (self.counter.get("Feedback1", -1), tick)
         elif name == "Feedback2":
@@ -310,7 +312,9 @@ class PassiveChecker(can.Listener):
         elif name == "Command":
             k = int(v["Tick"])
             t_fb = self.fb_time.pop(k, None)
-            if t_fb is None:
+            if t_fb is None and self._before_capture(k):
+                pass  # it answers a feedback sent before the capture began (a listener joining a run): not judged
+            elif t_fb is None:
                 self._flag("command answers", f"Command for tick {k} {self._where(f)} answers no pending feedback")
             else:
                 self.cmd_latency.push(t - t_fb)
@@ -330,6 +334,15 @@ class PassiveChecker(can.Listener):
                     self._flag("status modes", f"PlantStatus SimTime {self.sim_time:.3f} -> {full * self.sim_lsb:.3f} s "
                                                f"{self._where(f)} goes backwards")
                 self.sim_time = full * self.sim_lsb
+
+    def _before_capture(self, k: int) -> bool:
+        """Whether a Command's tick ``k`` (modulo the Command's wrap) answers a feedback sent before the capture began:
+        no Feedback1 seen yet, or ``k`` unwrapped behind the latest feedback tick lands before the first one (a
+        Command ahead of the latest feedback never does). A capture's streams start at its first whole tick."""
+        if self.fb_tick is None or self.first_fb_tick is None:
+            return True
+        behind = (self.fb_tick - k) % self.tick_wrap
+        return behind < self.tick_wrap // 2 and self.fb_tick - behind < self.first_fb_tick
 
     # -- report ------------------------------------------------------------
     def complete_run(self) -> Check:
