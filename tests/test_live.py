@@ -227,6 +227,45 @@ def test_idle_connections_to_the_live_page_cannot_make_the_run_lose_its_results(
     assert (out / "telemetry.csv").is_file()
 
 
+@pytest.mark.parametrize("damage, note", [
+    ({"config": None}, "config is not an object"), ({"bus": "x"}, "bus is not an object"),
+    ({"ticks": "many"}, "ticks is not a number of ticks"), ({"config": {"timing": [1]}, "tracking": 3}, "tracking is not"),
+    ({"mode": "realtime"}, "timing rows cannot be read"),
+])
+def test_view_reads_a_damaged_run_folder_and_says_what_it_left_out(tmp_path, damage, note):
+    """A report.json whose sections are of the wrong type, or damaged row files of a real-time run: the view's data
+    is read, and its note names what was left out (no traceback)."""
+    from delta_hil.app.live import read_run
+
+    run = tmp_path / "sim"
+    assert main(["sim", "--duration", "0.3", "--no-plots", "--out", str(run)]) == 0
+    report = json.loads((run / "report.json").read_text())
+    (run / "report.json").write_text(json.dumps({**report, **damage}))
+    (run / "plant.rows").write_bytes(b"\x00" * 10)
+    (run / "plant.rows.json").write_text("{not json")
+    data = read_run(run)
+    assert note in data["state"]["note"]
+    assert len(data["series"]["t"]) == data["seq"] > 0
+
+
+def test_view_of_a_run_stopped_before_its_first_tick_and_of_a_report_that_is_not_one(tmp_path, capsys):
+    """A run stopped at t = 0 leaves telemetry.csv with its header alone: the view has no samples and no error. A
+    report.json that is not an object is one line, exit 2, before a port is taken."""
+    from delta_hil.app.live import read_run
+
+    run = tmp_path / "sim"
+    assert main(["sim", "--duration", "0.3", "--no-plots", "--out", str(run)]) == 0
+    header = (run / "telemetry.csv").read_text().splitlines()[0]
+    (run / "telemetry.csv").write_text(header + "\n")
+    data = read_run(run)
+    assert data["seq"] == 0 and data["series"]["t"] == [] and data["series"]["theta_ref"] == [[], [], []]
+    (run / "report.json").write_text("[]")
+    capsys.readouterr()
+    assert main(["view", str(run)]) == 2
+    err = capsys.readouterr().err.strip()
+    assert "\n" not in err and "report.json is not a run's report (a JSON object), it holds a list" in err
+
+
 def test_a_run_folder_path_with_markup_is_shown_as_text_not_run_as_script(tmp_path):
     """view of a run whose folder path holds markup: the page's title and its configuration carry the path as
     text (escaped), never as a tag that could read the token."""

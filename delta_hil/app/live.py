@@ -525,9 +525,16 @@ def read_run(folder: Path) -> dict[str, Any]:
         step = max(1, math.ceil(count / VIEW_POINTS))
         with csv_path.open() as fh:
             next(fh)
-            rows = np.loadtxt(itertools.islice(fh, 0, None, step), delimiter=",", ndmin=2)
+            rows = (np.loadtxt(itertools.islice(fh, 0, None, step), delimiter=",", ndmin=2) if count else
+                    np.empty((0, len(names))))  # a run stopped before its first tick: the header alone
     except (OSError, ValueError, StopIteration) as exc:
         raise UsageError(f"view: {folder}'s report.json or telemetry.csv cannot be read ({exc})") from None
+    if not isinstance(report, dict):
+        raise UsageError(f"view: {folder}'s report.json is not a run's report (a JSON object), it holds a "
+                         f"{type(report).__name__}")
+    if rows.size and rows.shape[1] != len(names):
+        raise UsageError(f"view: {folder}'s telemetry.csv has rows of {rows.shape[1]} values under a header of {len(names)}")
+    notes = _sanitise(report)
     col = {n: i for i, n in enumerate(names)}
 
     def group(prefix: str) -> list[list[float]]:
@@ -538,12 +545,46 @@ def read_run(folder: Path) -> dict[str, Any]:
         series[g] = group(g)
     if series.get("p_ref") and series.get("p_true"):
         series["err_mm"] = np.linalg.norm(np.array(series["p_true"]) - np.array(series["p_ref"]), axis=0).tolist()
-    timing = _timing_curves(folder, report)
+    try:
+        timing = _timing_curves(folder, report)
+    except Exception as exc:  # damaged row files: the page says so, the rest stands
+        timing = None
+        notes.append(f"the plant's timing rows cannot be read: {exc}")
     bus, note = _bus_curves(folder, report)
     state = {"word": str(report.get("status", ""))}
     if note:
-        state["note"] = note
+        notes.append(note)
+    if notes:
+        state["note"] = "; ".join(notes)
     return {"seq": len(rows), "series": series, "timing": timing, "bus": bus, "report": report, "state": state}
+
+
+#: the report's sections the view reads, each an object
+_SECTIONS = ("config", "bus", "timing", "tracking", "voltage", "watchdog", "memory")
+
+
+def _sanitise(report: dict[str, Any]) -> list[str]:
+    """Make a report the view can read whatever a damaged file holds: a section that is not an object becomes empty,
+    ``ticks`` that is not a whole number is dropped; returns what was left out, for the page's note."""
+    notes = []
+    for key in _SECTIONS:
+        if key in report and not isinstance(report[key], dict):
+            notes.append(f"report.json's {key} is not an object ({type(report[key]).__name__}): left out")
+            report[key] = {}
+    ticks = report.get("ticks")
+    if ticks is not None and (isinstance(ticks, bool) or not isinstance(ticks, int) or ticks < 0):
+        notes.append(f"report.json's ticks is not a number of ticks ({ticks!r}): left out")
+        del report["ticks"]
+    return notes
+
+
+def _sample_time(report: dict[str, Any]) -> float:
+    """The run's sample time [s] from its configuration; 1 ms (the DBC's cycle) where the report does not say."""
+    try:
+        Ts = float(report["config"]["timing"]["sample_time_s"])
+    except (KeyError, TypeError, ValueError):
+        return 1e-3
+    return Ts if math.isfinite(Ts) and Ts > 0 else 1e-3
 
 
 def _bus_curves(folder: Path, report: dict[str, Any]) -> tuple[dict[str, Any] | None, str]:
@@ -554,7 +595,7 @@ def _bus_curves(folder: Path, report: dict[str, Any]) -> tuple[dict[str, Any] | 
     name = (report.get("bus") or {}).get("log")
     if not name or not (folder / name).is_file():
         return None, ""
-    Ts = float(report.get("config", {}).get("timing", {}).get("sample_time_s", 1e-3))
+    Ts = _sample_time(report)
     bucket = max(BUS_BUCKET_TICKS, math.ceil(int(report.get("ticks") or 0) / VIEW_POINTS))
     db = Codec().db
     ids = {m.frame_id: m.name for m in db.messages}
@@ -599,7 +640,7 @@ def _timing_curves(folder: Path, report: dict[str, Any]) -> dict[str, Any] | Non
     run that was not in real time (lockstep's plant waits for each command: its wall-clock lateness means nothing)."""
     if report.get("mode") != "realtime":
         return None
-    Ts = float(report.get("config", {}).get("timing", {}).get("sample_time_s", 1e-3))
+    Ts = _sample_time(report)
     rows = RunRows([folder / "plant.rows"], Ts, int(report.get("ticks") or 0))
     if "lateness_s" not in rows.groups or not rows.n:
         return None
@@ -640,6 +681,8 @@ def run_monitor(bus: can.BusABC, sock: socket.socket, feed: MonitorFeed, what: s
 
 def _rails(report: dict[str, Any]) -> float | None:
     """The amplifier rails a run's configuration names, in volts of DAC command (the volts plot's limits)."""
-    amp = (report.get("config") or {}).get("amplifier") or {}
-    rail, gain = amp.get("rail_v"), amp.get("gain")
-    return rail / gain if rail and gain else None
+    amp = report["config"].get("amplifier") if isinstance(report.get("config"), dict) else None
+    rail, gain = (amp.get("rail_v"), amp.get("gain")) if isinstance(amp, dict) else (None, None)
+    if isinstance(rail, (int, float)) and isinstance(gain, (int, float)) and math.isfinite(rail / gain if gain else math.inf):
+        return rail / gain if rail > 0 and gain > 0 else None
+    return None
