@@ -7,6 +7,7 @@ import threading
 import time
 
 import can
+import numpy as np
 import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
@@ -14,6 +15,7 @@ from hypothesis import strategies as st
 from delta_hil.app.cli import main
 from delta_hil.app.entry import Terminated
 from delta_hil.core.protocol import Codec, load_database, signal_wrap
+from delta_hil.core.telemetry import read_rows
 from delta_hil.core.ticks import CommandGate, FeedbackAssembler
 
 # lockstep, each command waited for 20 ms of wall time: a run whose controller is dead, faulted or muted spends 20 ms a
@@ -54,12 +56,19 @@ def test_dropped_commands_trip_the_watchdog_and_partial_drops_do_not(tmp_path):
     code, r, _ = run(tmp_path, "drop-all", "--duration", "1.1", *LOCKSTEP, "--fault", "drop:msg=Command,p=1,at=1.0")
     assert r["status"] == "safe_state"
     assert r["watchdog"]["trips"][0]["tripped_at_s"] == pytest.approx(1.019, abs=1e-9)
-    code, r, _ = run(tmp_path, "drop-some", "--duration", "1.5", *LOCKSTEP, "--fault", "drop:msg=Command,p=0.05")
+    code, r, out = run(tmp_path, "drop-some", "--duration", "1.5", *LOCKSTEP, "--fault", "drop:msg=Command,p=0.05")
     assert code == 0
     assert r["status"] == "completed"
     assert r["watchdog"]["state"] == "armed"
     assert 30 < r["timing"]["missed_commands"] < 120  # about 5 % of 1500, each held and counted
-    assert r["faults"]["injected"][0]["events"] == r["timing"]["missed_commands"]
+    # every dropped command is a miss whose command never came; a miss whose command did come, later than the 20 ms
+    # wall-clock timeout, is the host's (a node stalled that long), not a drop: a loaded host adds those
+    _, rows = read_rows(out / "plant.rows")
+    missed = rows["missed"][:, 0] > 0
+    never = int((missed & np.isnan(rows["t_cmd_rx"][:, 0])).sum())
+    assert int(missed.sum()) == r["timing"]["missed_commands"]
+    assert never == r["faults"]["injected"][0]["events"], (f"{never} misses whose command never came, "
+                                                            f"{int(missed.sum()) - never} late, for {r['faults']['injected'][0]['events']} drops")
 
 
 @pytest.mark.hil
