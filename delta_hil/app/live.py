@@ -683,6 +683,6 @@ def _rails(report: dict[str, Any]) -> float | None:
     """The amplifier rails a run's configuration names, in volts of DAC command (the volts plot's limits)."""
     amp = report["config"].get("amplifier") if isinstance(report.get("config"), dict) else None
     rail, gain = (amp.get("rail_v"), amp.get("gain")) if isinstance(amp, dict) else (None, None)
-    if isinstance(rail, (int, float)) and isinstance(gain, (int, float)) and math.isfinite(rail / gain if gain else math.inf):
-        return rail / gain if rail > 0 and gain > 0 else None
+    if isinstance(rail, (int, float)) and isinstance(gain, (int, float)) and rail > 0 and gain > 0 and math.isfinite(rail / gain):
+        return rail / gain
     return None
