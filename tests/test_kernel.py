@@ -6,9 +6,12 @@ the compiled build is missing these tests fail, unless DELTA_HIL_COMPILED=0 says
 from __future__ import annotations
 
 import dataclasses
+import importlib.util
 import os
+import shutil
 import subprocess
 import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -161,6 +164,64 @@ def test_a_kernel_that_cannot_be_loaded_is_one_line_and_the_run_goes_on(tmp_path
     assert "running it interpreted" in lines[0]
     assert f"{compiled.ENV}=0" in lines[0]
     assert "Traceback" not in run.stderr
+    assert (tmp_path / "run" / "report.json").exists()
+
+
+EXTENSIONS = ["delta_hil.core.kernel", "delta_hil.core.wire", "delta_hil.core.hub", "controller.tick", "delta_hil.app.closedloop"]
+
+
+def _copy_of_the_package(tmp_path: Path, name: str) -> Path:
+    """The installed packages copied under tmp_path (sources, extensions and their build records), with the extension
+    of module ``name``; fails when the build left no record beside it."""
+    import controller
+    import delta_hil
+    import plant_emulator
+
+    for package in (delta_hil, controller, plant_emulator):
+        shutil.copytree(Path(package.__path__[0]), tmp_path / package.__name__,
+                        ignore=shutil.ignore_patterns("*.c", "__pycache__"))
+    so = Path(importlib.util.find_spec(name).origin)
+    assert so.with_name(so.name + compiled.RECORD).exists(), f"the build wrote no record beside {so}"
+    return tmp_path / so.relative_to(Path(delta_hil.__path__[0]).parent)
+
+
+def _choose_in(root: Path, name: str) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-P", "-c", f"from delta_hil.core.compiled import choose, interpreted; "
+                           f"m = choose({name!r}); print(m.COMPILED); print(interpreted[{name!r}])"],
+                          capture_output=True, text=True, timeout=120, cwd=root,
+                          env={**os.environ, "PYTHONPATH": str(root), compiled.ENV: "1"})
+
+
+@pytest.mark.parametrize("name", EXTENSIONS)
+@pytest.mark.parametrize("damage", ["cut short", "no record", "intact"])
+def test_an_extension_that_is_not_its_builds_file_is_not_loaded(built, tmp_path, name, damage):
+    """A compiled module cut short (a full disk, an interrupted copy) is mapped by the dynamic loader, which ends the
+    process with SIGBUS: it is detected before it is loaded and the source runs, with the reason. The hub cimports
+    the wire: a damaged wire keeps the compiled hub from loading too."""
+    so = _copy_of_the_package(tmp_path, "delta_hil.core.wire" if name == "delta_hil.core.hub" and damage == "cut short" else name)
+    if damage == "cut short":
+        os.truncate(so, 4096)
+    elif damage == "no record":
+        so.with_name(so.name + compiled.RECORD).unlink()
+    run = _choose_in(tmp_path, name)
+    assert run.returncode == 0, run.stderr
+    loaded, why = run.stdout.splitlines()
+    if damage == "intact":
+        assert (loaded, why) == ("True", "")
+    else:
+        assert loaded == "False"
+        assert str(so) in why
+        assert ("not the file its build wrote (4096 bytes" if damage == "cut short" else "has no readable build record") in why
+
+
+def test_sim_with_a_kernel_cut_short_says_so_in_one_line_and_completes(built, tmp_path):
+    so = _copy_of_the_package(tmp_path, "delta_hil.core.kernel")
+    os.truncate(so, 4096)
+    run = subprocess.run([sys.executable, "-P", "-m", "delta_hil.app.cli", "sim", "--duration", "0.3", "--no-plots",
+                          "--out", str(tmp_path / "run")], capture_output=True, text=True, timeout=300, cwd=tmp_path,
+                         env={**os.environ, "PYTHONPATH": str(tmp_path), compiled.ENV: "1"})
+    assert run.returncode == 0, run.stderr
+    assert run.stderr.count("\n") == 1 and "cut short or replaced; rebuild it" in run.stderr, run.stderr
     assert (tmp_path / "run" / "report.json").exists()
 
 

@@ -9,32 +9,48 @@ interpreted source is used instead
 - when ``DELTA_HIL_COMPILED=0`` is set (debugging, or as a reference: the tests
   run both and compare them tick for tick), or
 - when the extension is missing or does not load (no C compiler at install
-  time, another platform, a stale build). :func:`notice` then gives the one line
-  a run prints about it.
+  time, another platform, a stale build), or when it is not the file the build
+  wrote. :func:`notice` then gives the one line a run prints about it.
+
+The build writes a record beside each extension, ``NAME.so.sha256`` in
+``sha256sum``'s format (``setup.py``). An extension is loaded only when it and
+every project extension it cimports match their records: a file cut short
+(a full disk, an interrupted copy) would otherwise be mapped by the dynamic
+loader and end the process with SIGBUS at its first page past the end,
+before any Python code could say why.
 
 Both builds can be loaded in one process (:func:`load`): the interpreted one
 under its own module name, so it never shadows the compiled one.
 """
 from __future__ import annotations
 
+import hashlib
 import importlib
+import importlib.machinery
 import importlib.util
 import os
+import re
 import sys
 from pathlib import Path
 from types import ModuleType
 
-__all__ = ["ENV", "load", "choose", "interpreted", "notice", "kernel", "compiled", "why_interpreted"]
+__all__ = ["ENV", "RECORD", "load", "choose", "verify", "interpreted", "notice", "kernel", "compiled", "why_interpreted"]
 
 #: set to 0 to run the interpreted kernels
 ENV = "DELTA_HIL_COMPILED"
 #: why each kernel chosen in this process runs interpreted ("" where it is compiled), by module name
 interpreted: dict[str, str] = {}
+#: the suffix of an extension's build record (its SHA-256 and name, as ``sha256sum`` writes them)
+RECORD = ".sha256"
+#: a project module a kernel's source cimports (the compiled kernel maps that extension when it loads)
+_CIMPORT = re.compile(r"^\s*from cython\.cimports\.((?:delta_hil|controller)(?:\.\w+)+) import", re.MULTILINE)
 
 
 def load(compiled: bool, name: str = "delta_hil.core.kernel") -> ModuleType:
     """The compiled module ``name`` (ImportError when it is missing) or the interpreted source of the same file."""
     if compiled:
+        if name not in sys.modules:
+            verify(name)
         module = importlib.import_module(name)
         if not module.COMPILED:
             raise ImportError(f"no compiled {name} beside {module.__file__} (the source was imported)")
@@ -46,6 +62,31 @@ def load(compiled: bool, name: str = "delta_hil.core.kernel") -> ModuleType:
     module = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(module)
     return module
+
+
+def verify(name: str) -> None:
+    """Check, before anything maps it, that the extension module ``name`` and the project extensions it cimports are
+    the files the build wrote (ImportError naming the file and what is wrong when one is not, or has no record)."""
+    spec = importlib.util.find_spec(name)
+    if spec is None or spec.origin is None or not spec.origin.endswith(tuple(importlib.machinery.EXTENSION_SUFFIXES)):
+        return  # no extension: importing gives the source, which load() refuses with its own reason
+    so = Path(spec.origin)
+    record = so.with_name(so.name + RECORD)
+    try:
+        expected = record.read_text().split()[0]
+    except (OSError, IndexError, UnicodeDecodeError):
+        raise ImportError(f"{so} has no readable build record {record.name} (rebuild it)") from None
+    try:
+        digest = hashlib.sha256(so.read_bytes()).hexdigest()
+    except OSError as exc:
+        raise ImportError(f"{so} cannot be read: {exc.strerror}") from None
+    if digest != expected:
+        raise ImportError(f"{so} is not the file its build wrote ({so.stat().st_size} bytes, SHA-256 {digest[:12]}... "
+                          f"where {record.name} says {expected[:12]}...: cut short or replaced; rebuild it)")
+    source = so.parent / f"{name.rpartition('.')[2]}.py"
+    for cimported in sorted(set(_CIMPORT.findall(source.read_text()))) if source.exists() else ():
+        if cimported not in sys.modules:
+            verify(cimported)
 
 
 def choose(name: str) -> ModuleType:
