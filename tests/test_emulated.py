@@ -13,6 +13,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from delta_hil.core.emulated import address
 from delta_hil.core.wire import ERR, frame_bits
 
 
@@ -893,3 +894,133 @@ def test_the_bus_process_stops_on_sigterm_whenever_it_comes(forked):
         can.Bus(interface="emulated", channel=name, node="a").shutdown()
         bus.terminate()
         assert bus.wait(2) == 0
+
+
+#: a process of another user, as the issue's probe: it found the bus's address in /proc/net/unix and says hello (the
+#: system's Python, with the standard library alone: another user need not reach the project's interpreter)
+STRANGER = """
+import socket, sys
+s = socket.socket(socket.AF_UNIX, socket.SOCK_SEQPACKET)
+s.connect(bytes.fromhex(sys.argv[1]))
+try:
+    s.sendall(b'H{"node": "stranger"}')
+except OSError:
+    pass
+try:
+    reply = s.recv(4096)
+except ConnectionResetError:  # the bus closed with the hello unread: the error comes first, then its E packet
+    reply = s.recv(4096, socket.MSG_DONTWAIT)
+print("joined" if reply[:1] == b"W" else "refused " + reply[1:].decode())
+"""
+
+
+#: an interpreter another user can run (the project's may sit under a home folder of mode 700)
+SYSTEM_PYTHON = "/usr/bin/python3"
+
+
+@pytest.mark.skipif(os.geteuid() != 0 or not os.access(SYSTEM_PYTHON, os.X_OK),
+                    reason="running a process as another user needs root and a system Python")
+@pytest.mark.parametrize("allow, groups, joins", [
+    (None, [], False),  # another user: refused
+    ("65534", [], True),  # the group allowed is its primary group
+    ("users", [100], True),  # ... one of its supplementary groups (SO_PEERGROUPS)
+    ("users", [], False),  # ... a group it is not in
+], ids=["stranger", "primary-group", "supplementary-group", "other-group"])
+def test_the_bus_refuses_another_users_process_unless_its_group_is_allowed(tmp_path, allow, groups, joins):
+    """Any local user could find a bus in /proc/net/unix and send on it (a second sender of Command ends a run as a
+    fault): the bus accepts its own user's processes, root's and, with --allow-group, that group's members; a
+    refused process gets one line saying why, the bus a line and a count by uid in its report, and its clients
+    stay."""
+    name = f"test-{os.getpid()}-{time.monotonic_ns() % 10**9}"
+    report = tmp_path / "bus.json"
+    proc = _start_bus(name, "--report", str(report), *(["--allow-group", allow] if allow else []))
+    own = can.Bus(interface="emulated", channel=name, node="own")
+    try:
+        run = subprocess.run([SYSTEM_PYTHON, "-I", "-c", STRANGER, address(name).hex()], capture_output=True, text=True,
+                             timeout=60, user=65534, group=65534, extra_groups=groups, cwd="/", env={})
+        got = own.recv(0.2)
+    finally:
+        own.shutdown()
+        proc.terminate()
+        proc.wait(timeout=10)
+    assert run.returncode == 0, run.stderr
+    assert got is None  # the own client saw nothing of either
+    if joins:
+        assert run.stdout.strip() == "joined"
+        assert json.loads(report.read_text())["refused_users"] == {}
+    else:
+        assert run.stdout.startswith("refused") and "runs as uid 65534" in run.stdout and "--allow-group" in run.stdout, run.stdout
+        assert json.loads(report.read_text())["refused_users"] == {"65534": 1}
+
+
+def test_a_group_that_does_not_exist_is_one_line_and_exit_2(tmp_path):
+    bus = subprocess.run([sys.executable, "-m", "delta_hil.core.emulated", "-c", "never", "--allow-group", "no-such-group-x"],
+                         capture_output=True, text=True, timeout=60)
+    run = subprocess.run([sys.executable, "-m", "delta_hil.app.cli", "run", "--bus", "loopback", "--bus-group", "users",
+                          "--duration", "0.1", "--no-plots", "--out", str(tmp_path / "never")], capture_output=True, text=True,
+                         timeout=120)
+    assert (bus.returncode, bus.stderr.count("\n")) == (2, 1) and "no such group" in bus.stderr, bus.stderr
+    assert (run.returncode, run.stderr.count("\n")) == (2, 1) and "only the run's own emulated bus" in run.stderr, run.stderr
+    assert not (tmp_path / "never").exists()
+
+
+@pytest.mark.hil
+@pytest.mark.skipif(os.geteuid() != 0 or not os.access(SYSTEM_PYTHON, os.X_OK),
+                    reason="running a process as another user needs root and a system Python")
+def test_another_user_cannot_join_a_runs_own_bus_and_the_run_completes(tmp_path):
+    """The issue's probe: as uid nobody, find the run's bus in /proc/net/unix and say hello. The run completes (a
+    second sender of Command would have ended it as a fault) and its report and summary name the refused uid."""
+    out = tmp_path / "run"
+    run = subprocess.Popen([sys.executable, "-m", "delta_hil.app.cli", "run", "--mode", "lockstep", "--duration", "3",
+                            "--no-plots", "--out", str(out)], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        bus_dir = f"@{address('').decode()[1:]}"  # the abstract namespace's names as /proc/net/unix lists them
+        channel = None
+        for _ in range(600):
+            with open("/proc/net/unix") as table:
+                channel = next((line.split()[-1][len(bus_dir):] for line in table
+                                if line.split()[-1].startswith(f"{bus_dir}run-{run.pid}-")), None)
+            if channel or run.poll() is not None:
+                break
+            time.sleep(0.05)
+        assert channel, "the run's bus never appeared in /proc/net/unix"
+        stranger = subprocess.run([SYSTEM_PYTHON, "-I", "-c", STRANGER, address(channel).hex()], capture_output=True,
+                                  text=True, timeout=60, user=65534, group=65534, cwd="/", env={})
+        stdout, stderr = run.communicate(timeout=300)
+    finally:
+        if run.poll() is None:
+            run.kill()
+            run.wait()
+    assert stranger.stdout.startswith("refused") and "runs as uid 65534" in stranger.stdout, stranger.stdout + stranger.stderr
+    assert run.returncode == 0, stderr
+    report = json.loads((out / "report.json").read_text())
+    assert report["status"] == "completed"
+    assert report["bus"]["wire"]["refused_users"] == {"65534": 1}
+    assert "REFUSED connections of other users: uid 65534 1x" in stdout
+
+
+def test_a_client_the_bus_refuses_at_once_is_told_why():
+    """A bus that refuses a process closes the connection with its hello unread, so the kernel reports a reset
+    before the bus's E packet: the python-can client still raises CanInitializationError with the bus's reason."""
+    import socket
+    import threading
+
+    name = f"test-refusing-{os.getpid()}-{time.monotonic_ns() % 10**9}"
+    listen = socket.socket(socket.AF_UNIX, socket.SOCK_SEQPACKET)
+    listen.bind(address(name))
+    listen.listen(1)
+
+    def refuse() -> None:
+        sock, _ = listen.accept()
+        time.sleep(0.2)  # the client's hello is in: closing now resets the connection
+        sock.send(b"Ethe reason the bus gave")
+        sock.close()
+
+    server = threading.Thread(target=refuse, daemon=True)
+    server.start()
+    try:
+        with pytest.raises(can.CanInitializationError, match="refused this client: the reason the bus gave"):
+            can.Bus(interface="emulated", channel=name, node="refused")
+    finally:
+        server.join(timeout=10)
+        listen.close()

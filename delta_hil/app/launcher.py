@@ -398,6 +398,9 @@ def _set_up(cfg: Config, spec: RunSpec, faults: list[FaultSpec], folder: RunFold
         raise BusError(f"--fault {on_wire[0].text}: faults on the wire need the run's own emulated bus (--bus emulated)")
     recorder_options = tap_options(bus_config.get("interface"), "recorder")
     wire, tap_bus = None, None
+    if spec.bus_group is not None and not own_wire:
+        raise BusError(f"--bus-group {spec.bus_group}: only the run's own emulated bus (--bus emulated) takes it; a bus "
+                       "started with delta-hil bus takes --allow-group")
     if not own_wire:
         tap_bus = open_bus(bus_config, **recorder_options)
     out = folder.create()
@@ -514,6 +517,8 @@ def _start_wire(bus_config: dict[str, Any], spec: RunSpec, out: Path, faults: li
            "--fault-log", str(out / "faults-bus.jsonl")]
     if spec.rt_priority:  # above the nodes in both modes: starved by them it delays every frame (lockstep 0.99x -> 1.09x)
         cmd += ["--rt-priority", str(min(99, spec.rt_priority + 1))]
+    if spec.bus_group is not None:
+        cmd += ["--allow-group", spec.bus_group]
     cmd += ["--pin"]  # on the controller's CPU (delta_hil.core.rt.CPU_SLOT): lockstep 70-72 % -> 79-82 % of loopback (buses.md)
     with open(out / BUS_PROCESS_LOG, "w") as log:
         proc = subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL, env=_node_env())

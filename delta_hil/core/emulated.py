@@ -110,11 +110,19 @@ class EmulatedBus(can.BusABC):
             raise can.CanInitializationError(f"no emulated CAN bus {channel!r} is running (start one with "
                                              f"`delta-hil bus --channel {channel}`)") from None
         name = node or f"{Path(sys.argv[0]).name or 'python'}-{os.getpid()}"
-        self._sock.sendall(b"H" + json.dumps({"node": name, "listen_only": _flag(listen_only),
-                                              "berr_reporting": _flag(berr_reporting),
-                                              "receive_own_messages": self._own,
-                                              "rx_batch_ms": float(rx_batch_ms)}).encode())
-        reply = self._sock.recv(RX_BUFFER)
+        greeting = b"H" + json.dumps({"node": name, "listen_only": _flag(listen_only), "berr_reporting": _flag(berr_reporting),
+                                      "receive_own_messages": self._own, "rx_batch_ms": float(rx_batch_ms)}).encode()
+        try:
+            self._sock.sendall(greeting)
+        except OSError:
+            pass  # the bus closed the connection as it accepted it (it refused this process): its E packet says why
+        try:
+            reply = self._sock.recv(RX_BUFFER)
+        except OSError as exc:  # closed with our hello unread: the reset is reported first, then the bus's E packet
+            try:
+                reply = self._sock.recv(RX_BUFFER, socket.MSG_DONTWAIT)
+            except OSError:
+                reply = b"E" + (exc.strerror or "").encode()
         if reply[:1] != b"W":
             self._sock.close()
             raise can.CanInitializationError(f"the emulated bus {channel!r} refused this client: "
@@ -285,6 +293,17 @@ class EmulatedBus(can.BusABC):
         return [{"interface": "emulated", "channel": name} for name in sorted(names)]
 
 
+def group_id(group: str) -> int:
+    """The group ID of ``group``, a group's name or number (ValueError naming what is accepted)."""
+    import grp
+
+    try:
+        return grp.getgrgid(int(group)).gr_gid if group.strip().isdigit() else grp.getgrnam(group).gr_gid
+    except (KeyError, OverflowError):
+        raise ValueError(f"--allow-group {group!r}: no such group (accepted: a group's name or number from "
+                         "/etc/group, `getent group`)") from None
+
+
 def main(argv: list[str] | None = None) -> int:
     """``delta-hil bus`` / ``python -m delta_hil.core.emulated``: run one emulated bus until SIGINT or SIGTERM."""
     ap = argparse.ArgumentParser(prog="delta-hil bus", description="An emulated classic CAN bus for python-can clients.")
@@ -299,6 +318,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--fault-log", help="JSON-lines file: when each wire fault started and ended")
     ap.add_argument("--rt-priority", type=int, default=0,
                     help="SCHED_FIFO priority (above the nodes': a starved bus delays every frame; 0 = off)")
+    ap.add_argument("--allow-group", metavar="GROUP",
+                    help="also accept the processes of this group's members (a name or a number); without it the bus "
+                         "accepts only its own user's processes (and root's)")
     ap.add_argument("--pin", action="store_true",
                     help="pin the bus process to the CPU a run's controller node is pinned to (the second allowed CPU)")
     args = ap.parse_args(argv)
@@ -306,7 +328,8 @@ def main(argv: list[str] | None = None) -> int:
         faults = json.loads(Path(args.faults).read_text()) if args.faults else []
         server = BusServer(args.channel, args.bitrate, args.tx_queue, args.restart_ms, args.mode,
                            Path(args.timeline) if args.timeline else None, faults,
-                           Path(args.fault_log) if args.fault_log else None)
+                           Path(args.fault_log) if args.fault_log else None,
+                           allow_gid=group_id(args.allow_group) if args.allow_group is not None else None)
     except (OSError, ValueError, KeyError) as exc:
         print(f"delta-hil bus: error: {exc}", file=sys.stderr)
         return 2

@@ -5,6 +5,9 @@
 :class:`~delta_hil.core.wire.Wire`; each connection on its Unix socket in the
 abstract namespace is one node on the wire.
 
+A process of another user is refused as it connects (an ``E`` packet saying why,
+a line on stderr, a count by uid in the report), unless its groups include the
+one the bus was told to allow: any local user can see the bus's address.
 Every byte a client sends is checked before it reaches the wire: a packet that
 breaks the protocol (a hello that is not the JSON object below, a second hello,
 a packet of an unknown kind or length) closes that connection with an ``E``
@@ -33,6 +36,7 @@ import array
 import fcntl
 import json
 import math
+import os
 import select
 import signal
 import socket
@@ -99,6 +103,8 @@ SENT = struct.Struct("<d")  # a transmit request's wall-clock send time [s], aft
 RECORD = 1 + FRAME.size
 TRANSMIT = RECORD + SENT.size
 HELLO_MAX = 1024  # bytes of a hello's JSON
+SO_PEERGROUPS = getattr(socket, "SO_PEERGROUPS", 59)  # Linux >= 4.13 (<asm-generic/socket.h>); the socket module may not name it
+PEER_GROUPS_MAX = 256  # supplementary groups read of a peer (Linux's NGROUPS_MAX is 65536; a longer list counts as none)
 NAME_MAX = 64  # characters of a node's name
 BATCH = 128  # records in one packet from the bus (RECORD x BATCH stays under the clients' receive buffer)
 EPOLL_EVENTS = 64  # ready sockets taken from one epoll_wait
@@ -330,6 +336,8 @@ class BusServer:
     wake: object
     wake_w: object
     cpu0: cython.double
+    allow_gid: object
+    strangers = cython.declare(dict, visibility="readonly")
     queued: object
     rx: bytearray
     rows: bytearray
@@ -340,7 +348,7 @@ class BusServer:
     def __init__(self, channel: str = DEFAULT_CHANNEL, bitrate: int = 1_000_000, tx_queue: int = 10,
                  restart_ms: float = 100.0, mode: str = "realtime", timeline: Path | None = None,
                  faults: list[dict[str, Any]] | None = None, fault_log: Path | None = None, seed: int = 0,
-                 confirm_hold_s: float = CONFIRM_HOLD_S) -> None:
+                 confirm_hold_s: float = CONFIRM_HOLD_S, allow_gid: int | None = None) -> None:
         if mode not in ("realtime", "virtual"):
             raise ValueError(f"mode must be realtime or virtual, got {mode!r}")
         self.channel, self.mode, self.virtual, self.tx_queue = channel, mode, mode == "virtual", tx_queue
@@ -383,12 +391,44 @@ class BusServer:
         self.epfd = self.poller.fileno()
         self.delays = []  # (latency, arbitration) of delivered frames not yet binned into their Distributions [s]
         self.wake = self.wake_w = None  # the process's signal wake-up socket pair (stop_on_signals)
+        self.allow_gid = allow_gid  # besides its own user's processes, the bus accepts this group's members
+        self.strangers = {}  # connections refused for their user: count by uid
 
     # -- clients ------------------------------------------------------------
     def _accept(self) -> None:
         sock, _ = self.listen.accept()
+        why = self._stranger(sock)
+        if why:
+            print(f"delta-hil bus: refused a connection: {why}", file=sys.stderr, flush=True)
+            try:
+                sock.send(b"E" + why.encode()[:RX_BUFFER - 1], socket.MSG_DONTWAIT)
+            except OSError:
+                pass
+            sock.close()
+            return
         self.clients[sock] = Client(sock)
         self._watch(sock)
+
+    def _stranger(self, sock: socket.socket) -> str:
+        """Why the process at the other end of ``sock`` may not join ("" when it may): the bus accepts the processes
+        of its own user, root's, and with ``allow_gid`` those whose primary or supplementary groups include it (the
+        kernel's SO_PEERCRED and SO_PEERGROUPS, taken when the peer connected)."""
+        pid, uid, gid = struct.unpack("3i", sock.getsockopt(socket.SOL_SOCKET, socket.SO_PEERCRED, 12))
+        if uid in (os.geteuid(), 0):
+            return ""
+        if self.allow_gid is not None:
+            if gid == self.allow_gid:
+                return ""
+            try:
+                raw = sock.getsockopt(socket.SOL_SOCKET, SO_PEERGROUPS, 4 * PEER_GROUPS_MAX)
+            except OSError:
+                raw = b""
+            if self.allow_gid in struct.unpack(f"{len(raw) // 4}I", raw):
+                return ""
+        self.strangers[uid] = self.strangers.get(uid, 0) + 1
+        group = f" or a member of group {self.allow_gid}" if self.allow_gid is not None else ""
+        return (f"process {pid} runs as uid {uid}; this bus accepts uid {os.geteuid()}'s processes{group} "
+                f"(delta-hil bus --allow-group GROUP lets a group join)")
 
     def _watch(self, sock: socket.socket) -> None:
         """Wait on sock: epoll(7) for its readiness, select(2) for waits under a millisecond (epoll sleeps to the
@@ -914,6 +954,7 @@ class BusServer:
                 "cpu_s": round(time.process_time() - self.cpu0, 3),
                 "load_pct": round(100.0 * self.wire.busy_s / elapsed, 2) if elapsed > 0 else None,
                 "frame_latency_us": self.latency.summary_us(), "arbitration_delay_us": self.arbitration.summary_us(),
+                "refused_users": {str(uid): n for uid, n in sorted(self.strangers.items())},
                 "nodes": {name: self._node_report(name, counters) for name, counters in self.wire.counters().items()}}
 
     def _node_report(self, name: str, counters: dict[str, Any]) -> dict[str, Any]:

@@ -55,6 +55,7 @@ class RunSpec:
     faults: tuple[str, ...] = ()  # --fault specs (see delta_hil.core.faults)
     fault_seed: int = 0
     dbc: str | None = None  # protocol DBC file; None: the packaged one
+    bus_group: str | None = None  # the run's own emulated bus also accepts this group's processes (name or number)
     bus: dict[str, Any] = field(default_factory=dict)  # python-can bus configuration; empty: from the options
 
     def validate(self, cfg: Config, senders: dict[str, str]) -> list[FaultSpec]:
@@ -76,6 +77,13 @@ class RunSpec:
             raise RunSpecError(f"--start-timeout must be > 0 s and below 100000 s, got {self.start_timeout_s:g}")
         if not 0 <= self.rt_priority <= 99:
             raise RunSpecError(f"--rt-priority must be 0 (off) or 1..99, got {self.rt_priority}")
+        if self.bus_group is not None:
+            from .emulated import group_id
+
+            try:
+                group_id(self.bus_group)
+            except ValueError as exc:
+                raise RunSpecError(str(exc).replace("--allow-group", "--bus-group")) from None
         try:
             return [parse_fault(text, senders) for text in self.faults]
         except ValueError as exc:
@@ -115,6 +123,9 @@ _OPTIONS: list[tuple[str, str, type, float, str]] = [
      "default 10 for delta-hil run, 0 for a node)"),
     ("--fault-seed", "fault_seed", int, 1.0, "seed of the fault injection (default 0)"),
     ("--dbc", "dbc", str, 1.0, "protocol DBC file (default: the packaged dbc/delta_hil.dbc)"),
+    ("--bus-group", "bus_group", str, 1.0,
+     "the run's own emulated bus also accepts the processes of this group's members (a name or number; default: only "
+     "its own user's and root's)"),
 ]
 
 

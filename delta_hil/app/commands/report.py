@@ -96,6 +96,10 @@ def print_summary(report: dict, files: list[Path]) -> None:
         rows.append(("estimates", estimates_line(est)))
     rows += timing_rows(report)
     bus = report.get("bus") or {}
+    refused = (bus.get("wire") or {}).get("refused_users")
+    if refused:
+        rows.append(("bus", "REFUSED connections of other users: " + ", ".join(f"uid {u} {n}x" for u, n in refused.items())
+                     + " (delta-hil run --bus-group GROUP lets a group join)"))
     if bus.get("not_in_log"):
         rows.append(("bus log", "INCOMPLETE: sent but not recorded: " + ", ".join(f"{n} {m}" for m, n in bus["not_in_log"].items())))
     recorder_error = ((report.get("realtime") or {}).get("recorder") or {}).get("error")
