@@ -350,3 +350,42 @@ def test_a_sweep_that_cannot_start_says_so_in_one_line_and_leaves_no_folder(tmp_
     err = capsys.readouterr().err.strip()
     assert f"--out {blocker / 'o'}: cannot write there" in err
     assert "\n" not in err
+
+
+CHECKED = """
+[sweep]
+duration_s = 0.05
+[axes]
+"timing.delay_s" = [0.0, 0.01, 0.02]
+"plant.robot.m_p" = { values = [1.0, 1.5], relative = "factor" }
+"""
+
+
+def test_a_sweep_checks_each_point_once_before_its_first_run_and_says_so(tmp_path, monkeypatch, capsys):
+    """A million points took minutes to check with no output, then every point was resolved again before the first
+    run: the command says first how many points it checks, with a bar, and each point is resolved once in this
+    process (the runs make their configuration where they run)."""
+    from delta_hil.app.sweep.spec import SweepSpec
+
+    resolved: list[dict] = []
+    real = SweepSpec.resolve
+    monkeypatch.setattr(SweepSpec, "resolve", lambda self, point: resolved.append(point) or real(self, point))
+    out = tmp_path / "out"
+    assert main(["sweep", str(_spec(tmp_path, CHECKED)), "--out", str(out), "--workers", "1", "--no-plots"]) == 0
+    captured = capsys.readouterr()
+    assert sorted(map(json.dumps, resolved)) == sorted(map(json.dumps, load_spec(_spec(tmp_path, CHECKED), check=False).points()))
+    assert captured.out.splitlines()[0].endswith(f"6 points x 1 = 6 sim runs -> {out}/")
+    bar = captured.err.split("checking:")
+    assert len(bar) > 1 and "6/6" in bar[-1].split("sweep:")[0], captured.err
+    assert captured.err.index("checking:") < captured.err.index("sweep:")  # checked before the first run
+    assert [r["status"] for r in _rows(out)] == ["completed"] * 6
+
+
+def test_a_spec_goes_to_its_workers_without_its_points(tmp_path):
+    """Each task sends the spec (it makes the point's configuration): its million points stay in this process."""
+    import pickle
+
+    spec = load_spec(_spec(tmp_path, CHECKED))
+    assert len(spec.points()) == spec.count == 6
+    copy = pickle.loads(pickle.dumps(spec))
+    assert "_points" not in copy.__dict__ and copy.points() == spec.points()

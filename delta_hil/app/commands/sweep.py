@@ -29,11 +29,11 @@ def command(args: argparse.Namespace) -> int:
     """``delta-hil sweep SPEC``: every point not yet in the results folder; the table, the files, what failed."""
     from ..sweep import format_summary, format_table, load_spec, run_sweep
 
-    spec = load_spec(args.spec)
+    spec = load_spec(args.spec, check=False)
     out = Path(args.out or f"runs/sweep-{Path(args.spec).stem}")
-    n_points = len(spec.points())
-    print(f"sweep {args.spec}: {n_points} points x {spec.repeat} = {n_points * spec.repeat} {spec.kind} runs -> {out}/",
+    print(f"sweep {args.spec}: {spec.count} points x {spec.repeat} = {spec.count * spec.repeat} {spec.kind} runs -> {out}/",
           flush=True)
+    spec.check(progress=not args.no_progress)  # every point's configuration, once, before the first run
     outcome = run_sweep(spec, out, args.workers, args.scheduler or "", args.keep_runs, plots=not args.no_plots,
                         progress=not args.no_progress)
     if table := format_table(outcome.rows, spec):

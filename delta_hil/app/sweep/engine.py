@@ -95,14 +95,9 @@ def _run_sweep(spec: SweepSpec, out: Path, workers: int | None, scheduler: str, 
     results = Results(out, spec, points)
     for why, n in results.redone.items():
         print(f"delta-hil sweep: warning: {n} row(s) of {results.path} run again: {why}", file=sys.stderr)
-    job = Job(spec.kind, spec.duration_s or None, spec.figures, spec.faults, keep_runs)
-    items, axis_values = [], {}
-    for i, point in enumerate(points):
-        axis_values[i] = point
-        for r in range(spec.repeat):
-            if (i, r) not in results.done:
-                cfg, overlay = spec.resolve(point)
-                items.append((i, r, run_seed(spec, i, r), cfg, overlay))
+    job = Job(spec, keep_runs)
+    items = [(i, r, run_seed(spec, i, r), point) for i, point in enumerate(points) for r in range(spec.repeat)
+             if (i, r) not in results.done]
     outcome = Outcome(len(points) * spec.repeat, len(results.done), 0, 0, 0)
     scheduler = scheduler or spec.scheduler
     workers = workers or os.cpu_count() or 1
@@ -116,7 +111,7 @@ def _run_sweep(spec: SweepSpec, out: Path, workers: int | None, scheduler: str, 
                     run_dir.mkdir(parents=True, exist_ok=True)
                     (run_dir / "report.json").write_text(json.dumps(report, indent=2) + "\n")
                 results.add({**{a: json.dumps(v) if isinstance(v, (list, dict)) else v
-                                for a, v in axis_values[row["point"]].items()}, **row})
+                                for a, v in points[row["point"]].items()}, **row})
                 outcome.finished += 1
                 outcome.failed += row["status"] != "completed"
                 bar.update(1)

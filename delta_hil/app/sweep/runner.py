@@ -22,24 +22,40 @@ from .spec import FIGURES, SweepSpec
 class Job:
     """What every run of a sweep shares (sent once with each task)."""
 
-    kind: str
-    duration_s: float | None
-    figures: tuple[str, ...]
-    faults: tuple[str, ...] = ()
+    spec: SweepSpec  # what makes a point's configuration (:meth:`SweepSpec.resolve`; its points stay behind)
     keep_reports: bool = False
 
+    @property
+    def kind(self) -> str:
+        return self.spec.kind
 
-def run_task(items: list[tuple[int, int, int, Config, dict | None]], job: Job) -> list[dict[str, Any]]:
-    """Run (point, repeat, seed, config, plant overlay) items one after another; a row for each, never an
+    @property
+    def duration_s(self) -> float | None:
+        """Simulated seconds of each run; None: the whole experiment."""
+        return self.spec.duration_s or None
+
+    @property
+    def figures(self) -> tuple[str, ...]:
+        return self.spec.figures
+
+    @property
+    def faults(self) -> tuple[str, ...]:
+        return self.spec.faults
+
+
+def run_task(items: list[tuple[int, int, int, dict[str, Any]]], job: Job) -> list[dict[str, Any]]:
+    """Run (point, repeat, seed, the point's axis values) items one after another; a row for each, never an
     exception for a run (a run that cannot start is a row with status ``error``). The unit a pool or a Dask
-    worker runs: import-level state (the reference rows) is shared between its runs."""
+    worker runs: import-level state (the reference rows) is shared between its runs. Each point's configuration
+    is made here, where it runs (the sweep checked them all before the first run)."""
     return [_run_one(*item, job) for item in items]
 
 
-def _run_one(point: int, repeat: int, seed: int, cfg: Config, overlay: dict | None, job: Job) -> dict[str, Any]:
+def _run_one(point: int, repeat: int, seed: int, values: dict[str, Any], job: Job) -> dict[str, Any]:
     t0 = time.perf_counter()
     row: dict[str, Any] = {"point": point, "repeat": repeat, "seed": seed}
     try:
+        cfg, overlay = job.spec.resolve(values)
         report = _lockstep(cfg, overlay, job, seed) if job.kind == "lockstep" else \
             summarise(simulate(cfg, job.duration_s, overlay, groups=FIGURE_GROUPS))
     except Exception as exc:  # a run's failure is its row, never the sweep's end

@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import itertools
 import math
+import sys
 from collections.abc import Callable
 from dataclasses import dataclass, field, replace
 from pathlib import Path
@@ -103,14 +104,44 @@ class SweepSpec:
         """The header of results.csv."""
         return [*HEAD, *(a.name for a in self.axes), *self.figures, *TAIL]
 
+    @property
+    def count(self) -> int:
+        """How many points (without making them)."""
+        return _count(self.axes, self.sampling, self.samples)
+
     def points(self) -> list[dict[str, Any]]:
         """Every point, {axis name: value}, in a fixed order (grid: the product in spec order; random: drawn with
-        ``seed``): the same spec gives the same points, which is what lets a sweep resume."""
-        if self.sampling == "grid":
-            return [dict(zip((a.name for a in self.axes), combo)) for combo in
-                    itertools.product(*(tuple(a.bundles) if a.bundles else a.values for a in self.axes))]
-        rng = np.random.default_rng(self.seed)
-        return [{a.name: a.draw(rng) for a in self.axes} for _ in range(self.samples)]
+        ``seed``): the same spec gives the same points, which is what lets a sweep resume. Made once (the list is
+        shared: do not change it); not pickled with the spec (a worker gets its points in its task)."""
+        if "_points" not in self.__dict__:
+            if self.sampling == "grid":
+                made = [dict(zip((a.name for a in self.axes), combo)) for combo in
+                        itertools.product(*(tuple(a.bundles) if a.bundles else a.values for a in self.axes))]
+            else:
+                rng = np.random.default_rng(self.seed)
+                made = [{a.name: a.draw(rng) for a in self.axes} for _ in range(self.samples)]
+            self.__dict__["_points"] = made  # a frozen dataclass: its cache goes around __setattr__
+        return self.__dict__["_points"]
+
+    def __getstate__(self) -> dict[str, Any]:
+        return {k: v for k, v in self.__dict__.items() if k != "_points"}
+
+    def check(self, progress: bool = False) -> None:
+        """Resolve every point once (:meth:`resolve`): SweepError naming the first impossible one. ``progress``: a
+        bar on stderr, since a million points take minutes."""
+        from tqdm import tqdm
+
+        points = self.points()
+        with tqdm(total=len(points), unit="point", file=sys.stderr, disable=not progress, desc="checking",
+                  dynamic_ncols=True, mininterval=0.5) as bar:
+            for i, point in enumerate(points):
+                try:
+                    self.resolve(point)
+                except ConfigError as exc:
+                    raise SweepError(f"point {i} ({_describe(point)}): {exc}") from None
+                if i % 256 == 255:
+                    bar.update(256)
+            bar.update(len(points) - bar.n)
 
     def resolve(self, point: dict[str, Any]) -> tuple[Config, dict[str, dict[str, Any]] | None]:
         """The controller's configuration and the plant overlay of one point; ConfigError (one line) if impossible."""
@@ -172,9 +203,10 @@ SWEEP_KEYS = ("config", "plant_config", "kind", "sampling", "samples", "seed", "
 TABLE_KEYS = ("rows", "columns", "figure", "format")
 
 
-def load_spec(path: str | Path) -> SweepSpec:
+def load_spec(path: str | Path, check: bool = True, progress: bool = False) -> SweepSpec:
     """Read and check a spec; SweepError (one line) for anything that would fail later: unknown keys and figures,
-    empty axes, a distribution in a grid, a point whose configuration is impossible."""
+    empty axes, a distribution in a grid and, with ``check`` (:meth:`SweepSpec.check`, ``progress`` its bar), a
+    point whose configuration is impossible."""
     p = Path(path)
     try:
         data = read_toml(p, "sweep spec")
@@ -217,10 +249,7 @@ def load_spec(path: str | Path) -> SweepSpec:
     if bad := [f for f in figures if f not in FIGURES]:
         raise SweepError(f"sweep.figures: unknown figure {bad[0]!r}; accepted: {', '.join(FIGURES)}")
     axes = _axes(data.get("axes", {}), sampling)
-    if sampling == "grid":
-        _check_count("the grid", math.prod(len(a.bundles) if a.bundles else len(a.values) for a in axes))
-    else:
-        _check_count("sweep.samples", samples)
+    _check_count("the grid" if sampling == "grid" else "sweep.samples", _count(axes, sampling, samples))
     if faults:  # every run would be an error row: check them once, here
         try:
             RunSpec(mode="lockstep", faults=faults).validate(base, senders(load_database()))
@@ -228,11 +257,8 @@ def load_spec(path: str | Path) -> SweepSpec:
             raise SweepError(f"sweep.faults: {exc}") from None
     spec = SweepSpec(p, text, axes, base, overlay, kind, sampling, samples, seed, repeat, float(duration), figures,
                      faults, per_task, str(sw.get("scheduler", "")), _table(sw.get("table", {}), axes, figures))
-    for i, point in enumerate(spec.points()):
-        try:
-            spec.resolve(point)
-        except ConfigError as exc:
-            raise SweepError(f"point {i} ({_describe(point)}): {exc}") from None
+    if check:
+        spec.check(progress)
     return spec
 
 
@@ -338,6 +364,11 @@ def _values(name: str, form: str, args: Any, sampling: str) -> tuple[tuple, tupl
                              f"got {args!r}")
         return (), (form, tuple(float(x) for x in nums))
     raise SweepError(f"axis {name}: unknown form {form!r}; accepted: values, range, linspace, {', '.join(DISTRIBUTIONS)}")
+
+
+def _count(axes: tuple[Axis, ...], sampling: str, samples: int) -> int:
+    """The points of a grid (the product of its axes' lengths) or of a random sampling."""
+    return math.prod(len(a.bundles) if a.bundles else len(a.values) for a in axes) if sampling == "grid" else samples
 
 
 def _check_count(what: str, n: int) -> None:
