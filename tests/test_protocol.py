@@ -272,3 +272,32 @@ def test_the_message_table_of_docs_protocol_is_the_dbc():
                 values = ", ".join(str(v) for _, v in sorted(s.choices.items()))
                 group = re.search(rf"\b{s.name}\b[A-Za-z, ]*\(each {re.escape(values)}\b", signals)
                 assert f"{s.name} ({values})" in signals or group, f"{m.name}.{s.name}: the DBC's table is ({values})"
+
+
+def test_the_e2e_recipes_of_protocol_md_give_the_frames_the_nodes_send():
+    """docs/protocol.md tells an engineer writing the rig side how to attach the E2E data IDs with plain cantools
+    (which reads neither attribute from a DBC): both of its recipes, run as written on a database loaded by cantools
+    alone, give the bytes the project's codec sends, for every E2E message and every counter."""
+    import re
+    from pathlib import Path
+
+    from cantools.autosar.end_to_end import check_profile2_crc, compute_profile2_crc
+
+    from delta_hil.core.protocol import DBC_PATH, Codec
+
+    text = (Path(__file__).resolve().parent.parent / "docs" / "protocol.md").read_text()
+    blocks = re.findall(r"```python\n(.*?)```", text, re.S)
+    short = next(b for b in blocks if "compute_profile2_crc(bytes(data), data_id)" in b)
+    attach = next(b for b in blocks if "AutosarEnd2EndProperties()" in b)
+    db = cantools.database.load_file(str(DBC_PATH))
+    codec = Codec()
+    for msg in db.messages:
+        assert "E2EDataID" in msg.dbc.attributes, msg.name
+        signals = {s.name: s.minimum or 0 for s in msg.signals if s.name not in ("CRC", "Counter")}
+        for counter in range(16):
+            sent = bytes(codec.encode(msg.name, signals, counter=counter).data)
+            ns = {"msg": msg, "counter": counter, "signals": signals}
+            exec(short, ns)
+            assert bytes(ns["data"]) == sent and check_profile2_crc(sent, ns["data_id"]), (msg.name, counter)
+            exec(attach, {"msg": msg})
+            assert compute_profile2_crc(sent, msg) == sent[0], (msg.name, counter)

@@ -1,7 +1,8 @@
 """The CAN protocol: the DBC in ``dbc/`` is the model; frames are encoded and decoded only through it.
 
 End-to-end protection: AUTOSAR E2E profile 2 (cantools' ``autosar.end_to_end``)
-on the control frames (Command, Feedback1, Feedback2). Profile 2 was chosen over
+on every frame: the control frames (Command, Feedback1, Feedback2, PlantControl) and the status frames, whose
+watchdog state and final modes matter as much. Profile 2 was chosen over
 profile 5 because it costs 12 bits of an 8-byte classic frame (CRC8-H2F in
 byte 0, 4-bit alive counter in byte 1) where profile 5 costs 24 (CRC16 + 8-bit
 counter), and the per-tick data (3 x 24-bit counters, 3 x 14-bit DAC codes and

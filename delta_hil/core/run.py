@@ -47,7 +47,7 @@ class RunSpec:
 
     mode: str = "realtime"  # "realtime": 1 kHz wall clock; "lockstep": the plant waits for each command
     duration_s: float | None = None  # simulated seconds; None: the whole experiment
-    command_deadline_s: float = 0.8e-3  # realtime: Command k accepted until this long into tick k
+    command_deadline_s: float = 0.8e-3  # realtime: Command k accepted until this long after Feedback2 of tick k
     command_timeout_s: float | None = None  # lockstep: wall seconds after which a command counts as missed; None: wait
     liveness_timeout_s: float = 10.0  # lockstep: a node silent this long (wall seconds) ends the run as a fault
     start_timeout_s: float = 30.0  # wall seconds each node waits for the other
@@ -111,7 +111,8 @@ class RunSpec:
 _OPTIONS: list[tuple[str, str, type, float, str]] = [
     ("--mode", "mode", str, 1.0, "realtime: 1 kHz wall clock (default); lockstep: the plant waits for each command"),
     ("--command-deadline-ms", "command_deadline_s", float, 1e-3,
-     "realtime: a command later than this after its tick started is a miss (default 0.8)"),
+     "realtime: a command later than this after Feedback2 of its tick went to the bus (or the tick's scheduled start, if "
+     "later) is a miss (default 0.8; docs/protocol.md rule 5)"),
     ("--command-timeout", "command_timeout_s", float, 1.0,
      "lockstep: wall seconds after which a command counts as missed, as a late one in real time (default: none, the plant "
      "waits; for fault studies)"),
