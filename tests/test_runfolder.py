@@ -25,7 +25,26 @@ def test_a_folder_holding_a_run_is_refused_then_emptied_only_with_overwrite(tmp_
     assert main(["sim", "--duration", "0.2", "--no-plots", "--out", str(out), "--overwrite"]) == 0
     kept = sorted(p.name for p in out.iterdir())
     assert "stale-fig.png" not in kept  # only this run's files
-    assert set(kept) - {"telemetry.parquet"} == {"report.json", "telemetry.csv"}  # the Parquet copy with pyarrow
+    assert set(kept) - {"telemetry.parquet"} == {".delta-hil-run", "report.json", "telemetry.csv"}  # Parquet with pyarrow
+    marker = json.loads((out / ".delta-hil-run").read_text())
+    assert marker["command"] == "sim" and marker["delta_hil"]
+
+
+def test_overwrite_takes_the_folders_marker_not_a_report_json(tmp_path, capsys):
+    """A folder of someone else's that holds a report.json and regular files alone is no run (the marker written
+    at the folder's creation makes one); a run folder whose run was cut short before its report still is."""
+    other = tmp_path / "other"
+    other.mkdir()
+    (other / "report.json").write_text("{}")
+    (other / "paper.tex").write_text("precious")
+    assert main(["sim", "--duration", "0.2", "--no-plots", "--out", str(other), "--overwrite"]) == 2
+    assert "no .delta-hil-run" in _one_line(capsys)
+    assert sorted(p.name for p in other.iterdir()) == ["paper.tex", "report.json"]
+    cut = tmp_path / "cut"
+    assert main(["sim", "--duration", "0.2", "--no-plots", "--out", str(cut)]) == 0
+    (cut / "report.json").unlink()
+    assert main(["sim", "--duration", "0.2", "--no-plots", "--out", str(cut), "--overwrite"]) == 0
+    assert (cut / "report.json").exists()
 
 
 def test_overwrite_never_empties_a_folder_that_holds_no_run(tmp_path, capsys):

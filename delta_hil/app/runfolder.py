@@ -1,26 +1,30 @@
 """Run folders: every file in one belongs to one run.
 
 A run writes into a new folder (``runs/<command>-<time>``, or ``--out DIR``).
-An ``--out`` that already holds anything is refused with one line; with
-``--overwrite`` a run folder (it holds a ``report.json`` or ``run.json``, the
-files only a run writes, and nothing but regular files: a run writes no
-folders and no links) is emptied first, anything else is still refused, so
-``--overwrite`` never deletes a project that happens to hold a
-``config.toml``. The folder is checked before anything runs and created
-only once the configuration, the run options and the bus have been validated,
-so a refused run leaves nothing behind.
+Creating it writes the folder's marker first, ``.delta-hil-run`` (which
+command made it, when, and which version). An ``--out`` that already holds
+anything is refused with one line; with ``--overwrite`` a run folder (it holds
+the marker, and nothing but regular files: a run writes no folders and no
+links) is emptied first, anything else is still refused, so ``--overwrite``
+never deletes a project that happens to hold a ``config.toml`` or a
+``report.json``, and a run cut short before its report can still be
+overwritten. The folder is checked before anything runs and created only
+once the configuration, the run options and the bus have been validated, so
+a refused run leaves nothing behind.
 """
 from __future__ import annotations
 
+import json
 import os
 import shutil
 import time
 from pathlib import Path
 
+from delta_hil import __version__
 from delta_hil.core.errors import DeltaHilError, InputError
 from delta_hil.core.files import write_atomic
 
-__all__ = ["RunFolderError", "WriteError", "RunFolder", "LOG_SUFFIXES", "check_log_name", "write_atomic", "BYTES_PER_SIM_S",
+__all__ = ["RunFolderError", "WriteError", "RunFolder", "MARKER", "LOG_SUFFIXES", "check_log_name", "write_atomic", "BYTES_PER_SIM_S",
            "BUS_PROCESS_LOG", "RUN_FILES_LIKE_LOGS"]
 
 #: what a run folder takes per simulated second, measured (2026-12-17, the 15 s experiment with its figures):
@@ -30,7 +34,8 @@ BYTES_PER_SIM_S = {"sim": 0.4e6, "run": 1.0e6}
 
 #: bus log formats python-can writes, by file extension
 LOG_SUFFIXES = (".blf", ".asc", ".log", ".csv", ".trc", ".mf4")
-_RUN_MARKERS = ("report.json", "run.json")
+#: the file that makes a folder a run folder, written when the folder is created
+MARKER = ".delta-hil-run"
 #: the emulated bus process's own output in a run folder (a name no bus log format uses)
 BUS_PROCESS_LOG = "bus_process.txt"
 #: the files a run writes itself whose names a bus log could take (a log format's extension): never ``--log``
@@ -77,7 +82,7 @@ class RunFolder:
             while self.path.exists():
                 n += 1
                 self.path = base.with_name(f"{base.name}-{n}")
-        self.overwrite = overwrite
+        self.overwrite, self.command = overwrite, command
         self._check()
 
     def _check(self) -> None:
@@ -87,9 +92,10 @@ class RunFolder:
         if p.is_dir() and any(p.iterdir()):
             if not self.overwrite:
                 raise RunFolderError(f"--out {p} is not empty: give a new folder, or --overwrite to empty a run folder")
-            if not any((p / m).is_file() for m in _RUN_MARKERS):
-                raise RunFolderError(f"--out {p} holds files but no run (no {' or '.join(_RUN_MARKERS)}): "
-                                     "--overwrite empties only run folders")
+            marker = p / MARKER
+            if marker.is_symlink() or not marker.is_file():
+                raise RunFolderError(f"--out {p} holds files but no run (no {MARKER}, which delta-hil writes into every "
+                                     "run folder it makes): --overwrite empties only run folders")
             foreign = sorted(c.name + "/" if c.is_dir() else c.name for c in p.iterdir() if c.is_symlink() or not c.is_file())
             if foreign:
                 raise RunFolderError(f"--out {p} holds what no run writes ({', '.join(foreign[:3])}"
@@ -123,6 +129,8 @@ class RunFolder:
                 child.unlink()
         try:
             p.mkdir(parents=True, exist_ok=True)
+            (p / MARKER).write_text(json.dumps({"command": self.command, "created": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
+                                                "delta_hil": __version__}) + "\n")
         except OSError as exc:
             raise RunFolderError(f"--out {p}: cannot create it: {exc.strerror}") from None
         return p
