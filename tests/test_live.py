@@ -150,7 +150,7 @@ def test_view_shows_the_figures_of_the_report(browser, tmp_path):
 
 
 def test_a_wrong_token_is_refused_and_the_page_binds_to_loopback(tmp_path):
-    """Every route needs the token; the socket is bound to 127.0.0.1 only."""
+    """Every route needs the token and a Host header naming the address served; the socket is bound to 127.0.0.1."""
     run = tmp_path / "sim"
     assert main(["sim", "--duration", "0.5", "--no-plots", "--out", str(run)]) == 0
     proc, url = _start(["view", str(run)], tmp_path)
@@ -163,6 +163,15 @@ def test_a_wrong_token_is_refused_and_the_page_binds_to_loopback(tmp_path):
             assert refused.value.code == 403, path
         with urllib.request.urlopen(f"{base}/data?since=0&token={token}", timeout=10) as r:
             assert json.load(r)["report"]["status"] == "completed"
+        port = base.rpartition(":")[2]
+        for host, code in ((f"localhost:{port}", 200), ("LOCALHOST", 200), (f"127.0.0.1:{port}", 200),
+                           (f"evil.example:{port}", 403), ("127.0.0.1.evil.example", 403), ("", 403)):
+            asked = urllib.request.Request(f"{base}/data?since=0&token={token}", headers={"Host": host})
+            try:
+                got = urllib.request.urlopen(asked, timeout=10).status
+            except urllib.error.HTTPError as exc:  # a DNS name rebound to 127.0.0.1 still names its own host
+                got = exc.code
+            assert got == code, host
         stop = urllib.request.Request(f"{base}/stop?token={token}", method="POST")
         with pytest.raises(urllib.error.HTTPError) as nothing:
             urllib.request.urlopen(stop, timeout=10)
@@ -586,3 +595,16 @@ def test_ten_pages_and_a_closed_browser_change_nothing_for_the_run(browser, tmp_
     sim = np.genfromtxt(tmp_path / "sim" / "telemetry.csv", delimiter=",", names=True)
     _, hil = read_rows(out / "controller.rows")
     assert np.array_equal(hil["dac_code"], np.column_stack([sim[f"dac_code_{j}_code"] for j in (1, 2, 3)]))
+
+
+@pytest.mark.parametrize("bound, header, accepted", [
+    ("127.0.0.1", "127.0.0.1:8000", True), ("127.0.0.1", "localhost", True), ("127.0.0.1", "attacker.example:8000", False),
+    ("::1", "[::1]:8000", True), ("::1", "[::1]", True), ("::1", "localhost:1", True), ("::1", "[::2]:8000", False),
+    ("192.168.1.5", "192.168.1.5:80", True), ("192.168.1.5", "localhost:80", False),
+    ("0.0.0.0", "anything.example", True), ("::", "anything.example", True),
+])
+def test_the_page_accepts_only_host_headers_naming_the_address_it_serves(bound, header, accepted):
+    from delta_hil.app.live import host_of, served_hosts
+
+    hosts = served_hosts(bound)
+    assert (hosts is None or host_of(header) in hosts) == accepted

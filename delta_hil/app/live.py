@@ -21,6 +21,11 @@ carries the run's token (``?token=``); without it the server answers 403.
   headers); after a response, uvicorn's keep-alive timeout. Local clients
   cannot make the launcher run out of file descriptors, where it writes the
   run's results.
+- **Host** header: a request must name the address served (or ``localhost``
+  for a loopback address), with any port: a page of another site that a DNS
+  name rebound to 127.0.0.1 names its own host and is refused (403). Served on
+  every interface (``--live-host 0.0.0.0`` or ``::``) any host is accepted:
+  the token is then the only guard.
 - **Stop** (``POST /stop``, token needed): the launcher ends the run as Ctrl-C
   does: the plant switches its amplifiers off (the safe state, reported in its
   final PlantStatus), both nodes write their results, and the run ends
@@ -373,6 +378,23 @@ def _reference(cfg: Config) -> Any:
     return JointReference(CartesianPath(cfg.trajectory), cfg.robot)
 
 
+def host_of(header: str) -> str:
+    """The host of an HTTP Host header, lower case, without its port (``[::1]:80`` -> ``[::1]``)."""
+    header = header.strip().lower()
+    if header.startswith("["):
+        return header[:header.find("]") + 1] if "]" in header else header
+    return header.rpartition(":")[0] if ":" in header else header
+
+
+def served_hosts(address: str) -> frozenset[str] | None:
+    """The Host header values a page bound to ``address`` accepts (None: any, for a page on every interface)."""
+    if address in ("0.0.0.0", "::"):
+        return None
+    name = f"[{address}]" if ":" in address else address
+    loopback = address.startswith("127.") or address == "::1"
+    return frozenset({name, "localhost"} if loopback else {name})
+
+
 class LivePage:
     """The page's server, in a thread of its own: ``start()``, then ``close()``. ``source(since, rows_since)`` gives the data,
     ``on_stop`` (None: no stop button) is called once when the page's stop is pressed."""
@@ -403,12 +425,16 @@ class LivePage:
         page = re.sub("|".join(values), lambda m: values[m.group(0)], page)
         plotly_js = get_plotlyjs()
 
+        hosts = served_hosts(self.sock.getsockname()[0])
+
         def allowed(request: Request) -> bool:
             # as bytes: compare_digest refuses str with non-ASCII characters (a TypeError, an error 500)
-            return secrets.compare_digest(request.query_params.get("token", "").encode(), self.token.encode())
+            return (hosts is None or host_of(request.headers.get("host", "")) in hosts) and \
+                secrets.compare_digest(request.query_params.get("token", "").encode(), self.token.encode())
 
         def refused() -> Response:
-            return Response("wrong or missing token\n", status_code=403, media_type="text/plain")
+            return Response("wrong or missing token, or a Host header that is not the address served\n", status_code=403,
+                            media_type="text/plain")
 
         async def index(request: Request) -> Response:
             return HTMLResponse(page) if allowed(request) else refused()
