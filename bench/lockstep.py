@@ -16,6 +16,9 @@ means something only beside the baseline of the same minutes):
   factor, its fraction of the floor, and each process's CPU per tick (the
   process's CPU time over a window of the tick loop, over the ticks the run's
   mean rate puts in that window);
+- the loopback lockstep again with the two nodes alone, started as the launcher
+  starts them but without it: no recorder, which receives every frame as a
+  third member of the bus, and no supervision;
 
 then, once, the frames' path without a bus: a frame encoded and decoded by
 cantools and by the codec generated from its objects, and the passive checker
@@ -195,6 +198,36 @@ def checker_figures(log: Path, repeat: int = 5) -> tuple[int, float, float]:
     return n, check / n * 1e6, read / n * 1e6
 
 
+def nodes_alone(duration: float, out: Path) -> dict:
+    """The same lockstep over the loopback bus without the launcher: the two nodes started as ``delta-hil run``
+    starts them, with no recorder (no third receiver of every frame) and no supervision. Its realtime factor is the
+    launcher's formula: ticks over the plant's wall time."""
+    from delta_hil.core.buses import choose_bus
+    from delta_hil.core.params import Config, dump_config
+    from delta_hil.core.run import RunSpec
+
+    shutil.rmtree(out, ignore_errors=True)
+    out.mkdir(parents=True)
+    bus, _ = choose_bus("loopback", fresh_loopback_port=True)
+    (out / "run.json").write_text(RunSpec(mode="lockstep", duration_s=duration, rt_priority=10, bus=bus).to_json())
+    (out / "config.toml").write_text(dump_config(Config()))
+    env = {**os.environ, "OPENBLAS_NUM_THREADS": os.environ.get("OPENBLAS_NUM_THREADS", "1")}
+    procs = [subprocess.Popen([sys.executable, "-P", "-m", module, "--spec", str(out / "run.json"), "--out", str(out),
+                               "--config", str(out / "config.toml")], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+                              stdin=subprocess.DEVNULL, env=env) for module in ("controller", "plant_emulator")]
+    try:
+        for proc in procs:
+            proc.wait(timeout=600)
+    finally:
+        for proc in procs:
+            if proc.poll() is None:
+                proc.kill()
+                proc.wait()
+    plant = json.loads((out / "plant.json").read_text())
+    return {"status": "completed" if all(p.returncode == 0 for p in procs) else "failed",
+            "factor": plant["ticks"] * 1e-3 / plant["wall_s"]}
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--rounds", type=int, default=3)
@@ -209,6 +242,7 @@ def main() -> None:
         for bus in ("loopback", "default"):
             r[bus] = lockstep(bus, args.duration, base / bus)
             r[f"{bus} on one CPU"] = lockstep(bus, args.duration, base / f"{bus}-one-cpu", one_cpu=True)
+        r["nodes alone"] = nodes_alone(args.duration, base / "nodes-alone")
         rounds.append(r)
         print(f"round {i + 1}: floor {r['one CPU'] * 1e6:.1f} / {r['one CPU each'] * 1e6:.1f} us, lockstep "
               f"{r['loopback']['factor']:.2f}x / {r['default']['factor']:.2f}x", file=sys.stderr, flush=True)
@@ -236,6 +270,10 @@ def main() -> None:
                                for role in roles), ""))
         if any(r[bus]["status"] != "completed" for r in rounds):
             rows.append((f"... status ({label})", ", ".join(r[bus]["status"] for r in rounds), "completed"))
+    alone = [r["nodes alone"]["factor"] for r in rounds]
+    rows.append((f"lockstep, --bus loopback, the nodes alone (no launcher: no recorder), {args.duration:g} s",
+                 med(alone, "{:.2f}x") + "; with the recorder " + med([r["loopback"]["factor"] / a for r, a in zip(rounds, alone)],
+                                                                     "{:.0%}") + " of that", ""))
     for name, (enc, dec) in codec_figures().items():
         rows.append((f"frame codec: {name}, encode / decode", f"{enc:.2f} / {dec:.2f} us", ""))
     n, check, read = checker_figures(base / "loopback" / "bus.blf")

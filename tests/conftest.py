@@ -4,6 +4,8 @@ import os
 import signal
 import subprocess
 import sys
+import time
+import warnings
 from collections.abc import Callable, Iterator
 from pathlib import Path
 
@@ -17,6 +19,68 @@ from delta_hil.core.params import Config
 # here each child starts with SIGINT's default disposition, as it would from a terminal.
 if signal.getsignal(signal.SIGINT) is signal.SIG_IGN:
     signal.signal(signal.SIGINT, signal.default_int_handler)
+
+
+#: helpers the standard library starts once and keeps for the session (not a test's to reap)
+SESSION_HELPERS = (b"multiprocessing.resource_tracker", b"multiprocessing.forkserver")
+#: how long a test's processes may take to exit by themselves after it ended [s]
+REAP_GRACE_S = 3.0
+
+
+def _pids() -> set[int]:
+    return {int(name) for name in os.listdir("/proc") if name.isdigit()}
+
+
+def _process(pid: int) -> tuple[int, bytes] | None:
+    """(parent pid, command line) of a live process; None for one that is gone or a zombie."""
+    try:
+        with open(f"/proc/{pid}/stat", "rb") as f:
+            stat = f.read()
+        with open(f"/proc/{pid}/cmdline", "rb") as f:
+            cmd = f.read().replace(b"\0", b" ").strip()
+    except OSError:
+        return None
+    state, ppid = stat[stat.rfind(b")") + 2:].split()[:2]  # after the command name, which may hold anything
+    return None if state == b"Z" else (int(ppid), cmd)
+
+
+def _started_here(before: set[int]) -> dict[int, bytes]:
+    """The processes this test process started since ``before`` was taken, and theirs: new children of ours and
+    everything under them (not the new children of a process that was already there, such as the renderer of a
+    browser a module's fixture started)."""
+    procs = {pid: info for pid in _pids() - before if (info := _process(pid)) is not None}
+    new: dict[int, bytes] = {}
+    grew = True
+    while grew:
+        grew = False
+        for pid, (ppid, cmd) in procs.items():
+            if pid not in new and (ppid == os.getpid() or ppid in new) and not any(h in cmd for h in SESSION_HELPERS):
+                new[pid] = cmd
+                grew = True
+    return new
+
+
+@pytest.fixture(autouse=True)
+def _reaps_what_it_starts(request) -> Iterator[None]:
+    """Whatever a test started and left running when it ended, pass or fail (a child it did not stop, a bus process
+    of a run it abandoned), is killed after REAP_GRACE_S, with a warning naming the test and the processes: nothing
+    outlives its test, and a leak shows in the summary."""
+    if not os.path.isdir("/proc"):
+        yield
+        return
+    before = _pids()
+    yield
+    deadline = time.monotonic() + REAP_GRACE_S
+    while (left := _started_here(before)) and time.monotonic() < deadline:
+        time.sleep(0.05)
+    if left:
+        for pid in left:
+            try:
+                os.kill(pid, signal.SIGKILL)
+            except OSError:
+                pass
+        names = "; ".join(f"{pid} {cmd.decode(errors='replace')[:120]}" for pid, cmd in left.items())
+        warnings.warn(f"{request.node.nodeid} left {len(left)} process(es) running, killed: {names}", stacklevel=1)
 
 
 @pytest.fixture
