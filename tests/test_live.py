@@ -115,6 +115,8 @@ def test_the_live_page_shows_the_run_and_its_stop_ends_it_in_the_safe_state(brow
     assert report["status"] == "aborted"
     assert "stopped from the live page" in report["reason"]
     assert report["duration_s"] < 600
+    # lockstep with the page: the nodes leave the browser its share of the CPUs
+    assert {report["realtime"][n]["scheduling"] for n in ("plant", "controller")} == {"normal scheduling"}
     for name in ("telemetry.csv", "bus.blf", "plant.json", "controller.json"):
         assert (out / name).is_file(), name
     codec = Codec()
@@ -567,7 +569,7 @@ def test_ten_pages_and_a_closed_browser_change_nothing_for_the_run(browser, tmp_
     from delta_hil.core.telemetry import read_rows
 
     out = tmp_path / "run"
-    args = ["--duration", "20", "--no-plots"]  # long enough for the browser to load the page on a loaded machine
+    args = ["--duration", "12", "--no-plots"]  # long enough for the browser to load the page on a loaded machine
     assert main(["sim", *args, "--out", str(tmp_path / "sim")]) == 0
     proc, url = _start(["run", *args, "--mode", "lockstep", "--live", "--out", str(out)], tmp_path)
     base, token = url.split("/?token=")
@@ -608,3 +610,21 @@ def test_the_page_accepts_only_host_headers_naming_the_address_it_serves(bound, 
 
     hosts = served_hosts(bound)
     assert (hosts is None or host_of(header) in hosts) == accepted
+
+
+@pytest.mark.parametrize("argv, priority", [
+    (["--mode", "lockstep", "--live"], 0), (["--mode", "lockstep", "--live", "--rt-priority", "10"], 10),
+    (["--mode", "lockstep"], 10), (["--live"], 10), ([], 10),
+])
+def test_a_lockstep_run_with_its_page_leaves_the_browser_its_share_of_the_cpus(argv, priority):
+    """At SCHED_FIFO two lockstep nodes on two CPUs left the browser the kernel's last 5 %: the page lagged and its
+    stop took 15-20 s to act. With --live a lockstep run's nodes get normal scheduling unless --rt-priority says."""
+    import argparse
+
+    from delta_hil.app.commands import run as run_command
+    from delta_hil.core.run import RunSpec, spec_from_args
+
+    sub = argparse.ArgumentParser().add_subparsers()
+    run_command.add_parser(sub)
+    args = sub.choices["run"].parse_args(argv)
+    assert spec_from_args(args, RunSpec(rt_priority=run_command._default_priority(args))).rt_priority == priority

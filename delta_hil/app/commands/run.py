@@ -43,11 +43,19 @@ def command(args: argparse.Namespace) -> int:
     return 0 if report["status"] == RunStatus.COMPLETED else 1
 
 
+def _default_priority(args: argparse.Namespace) -> int:
+    """The nodes' SCHED_FIFO priority when ``--rt-priority`` is not given: 10, but 0 (normal scheduling) for a lockstep
+    run with ``--live``: lockstep nodes keep both CPUs of a 2-CPU machine busy, and at SCHED_FIFO they leave the
+    browser showing the page the kernel's last 5 % (its plots lagged and its stop took 15-20 s to act)."""
+    lockstep_live = getattr(args, "mode", "realtime") == "lockstep" and args.live is not None
+    return 0 if lockstep_live else 10
+
+
 def _launch_run(args: argparse.Namespace) -> tuple[dict[str, Any], list[Path]]:
     from ..launcher import launch
 
     cfg = experiment_config(args)
-    spec = spec_from_args(args, RunSpec(rt_priority=10))
+    spec = spec_from_args(args, RunSpec(rt_priority=_default_priority(args)))
     page = page_socket(args, "--live") if args.live is not None else None
     db = load_database(spec.dbc)
     faults = spec.validate(cfg, senders(db))
