@@ -308,6 +308,17 @@ def test_a_port_in_use_is_one_line_and_nothing_starts(tmp_path, capsys):
     assert not out.exists()
 
 
+@pytest.mark.parametrize("command", [["run", "--live", "--live-host"], ["view", "{out}", "--host"], ["monitor", "--host"]])
+def test_an_empty_page_address_is_one_line_and_nothing_starts(tmp_path, capsys, command):
+    """An empty address bound every interface and warned "served on :"."""
+    out = tmp_path / "run"
+    assert main([*(a.format(out=tmp_path) for a in command), "", "--duration", "0.2"] if command[0] == "run"
+                else [*(a.format(out=tmp_path) for a in command), " "]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "an empty address" in err[0], err
+    assert not out.exists()
+
+
 def test_view_of_a_folder_that_is_not_a_run_is_one_line(tmp_path, capsys):
     assert main(["view", str(tmp_path)]) == 2
     err = capsys.readouterr().err.strip().splitlines()

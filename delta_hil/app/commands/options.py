@@ -142,11 +142,20 @@ def whole_number(what: str, lo: int, hi: int, low_means: str = "") -> Callable[[
 _port = whole_number("a TCP port", 0, 65535, "any free port")
 
 
+def _host(text: str) -> str:
+    """An argparse type: the page's address, an IP address or a host name; an empty one (which would bind every
+    interface, and print as ":") is refused."""
+    if not text.strip():
+        raise argparse.ArgumentTypeError("an empty address: give an IP address or a host name (default 127.0.0.1; "
+                                         "0.0.0.0 serves every interface)")
+    return text.strip()
+
+
 def add_page_options(ap: argparse.ArgumentParser, option: str, help: str, default: int | None = None,
                      host_option: str = "--live-host") -> None:
     """The experiment page's port option (``option [PORT]``, 0: a free one; ``default`` without it) and its host's."""
     ap.add_argument(option, dest="live", type=_port, nargs="?", const=0, default=default, metavar="PORT", help=help)
-    ap.add_argument(host_option, dest="live_host", default="127.0.0.1", metavar="ADDRESS",
+    ap.add_argument(host_option, dest="live_host", type=_host, default="127.0.0.1", metavar="ADDRESS",
                     help="serve the page on this address instead of 127.0.0.1 (anyone who reaches it and holds the "
                          "token can stop the run)")
 
