@@ -965,6 +965,7 @@ def test_a_group_that_does_not_exist_is_one_line_and_exit_2(tmp_path):
 
 
 @pytest.mark.hil
+@pytest.mark.slow
 @pytest.mark.skipif(os.geteuid() != 0 or not os.access(SYSTEM_PYTHON, os.X_OK),
                     reason="running a process as another user needs root and a system Python")
 def test_another_user_cannot_join_a_runs_own_bus_and_the_run_completes(tmp_path):
