@@ -167,7 +167,15 @@ def test_a_kernel_that_cannot_be_loaded_is_one_line_and_the_run_goes_on(tmp_path
     assert (tmp_path / "run" / "report.json").exists()
 
 
-EXTENSIONS = ["delta_hil.core.kernel", "delta_hil.core.wire", "delta_hil.core.hub", "controller.tick", "delta_hil.app.closedloop"]
+EXTENSIONS = compiled.EXTENSIONS
+
+
+def test_setup_builds_the_extensions_the_package_loads():
+    import re
+
+    setup = (Path(__file__).resolve().parent.parent / "setup.py").read_text()
+    built = re.search(r"for name in \(([^)]*)\)", setup)
+    assert built and tuple(re.findall(r'"([\w.]+)"', built.group(1))) == EXTENSIONS
 
 
 def _copy_of_the_package(tmp_path: Path, name: str) -> Path:

@@ -37,6 +37,7 @@ carries the run's token (``?token=``); without it the server answers 403.
 from __future__ import annotations
 
 import html
+import ipaddress
 import itertools
 import json
 import math
@@ -388,11 +389,11 @@ def host_of(header: str) -> str:
 
 def served_hosts(address: str) -> frozenset[str] | None:
     """The Host header values a page bound to ``address`` accepts (None: any, for a page on every interface)."""
-    if address in ("0.0.0.0", "::"):
+    ip = ipaddress.ip_address(address)
+    if ip.is_unspecified:
         return None
-    name = f"[{address}]" if ":" in address else address
-    loopback = address.startswith("127.") or address == "::1"
-    return frozenset({name, "localhost"} if loopback else {name})
+    name = f"[{address}]" if ip.version == 6 else address
+    return frozenset({name, "localhost"} if ip.is_loopback else {name})
 
 
 class LivePage:

@@ -34,12 +34,14 @@ import sys
 from pathlib import Path
 from types import ModuleType
 
-__all__ = ["ENV", "RECORD", "load", "choose", "verify", "interpreted", "notice", "kernel", "compiled", "why_interpreted"]
+__all__ = ["ENV", "EXTENSIONS", "RECORD", "load", "choose", "verify", "interpreted", "notice", "kernel", "compiled", "why_interpreted"]
 
 #: set to 0 to run the interpreted kernels
 ENV = "DELTA_HIL_COMPILED"
 #: why each kernel chosen in this process runs interpreted ("" where it is compiled), by module name
 interpreted: dict[str, str] = {}
+#: the modules compiled at install (setup.py builds the same list; a test holds the two together)
+EXTENSIONS = ("delta_hil.core.kernel", "delta_hil.core.wire", "delta_hil.core.hub", "controller.tick", "delta_hil.app.closedloop")
 #: the suffix of an extension's build record (its SHA-256 and name, as ``sha256sum`` writes them)
 RECORD = ".sha256"
 #: a project module a kernel's source cimports (the compiled kernel maps that extension when it loads)

@@ -21,32 +21,29 @@ __all__ = ["positive_seconds", "number_in", "add_experiment_options", "experimen
 LOOPBACK = ("127.0.0.1", "::1", "localhost")
 
 
-def positive_seconds(text: str) -> float:
-    """A number of seconds > 0 and below 1e6 (an argparse type)."""
-    try:
-        v = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a number of seconds, got {text!r}") from None
-    if not (v > 0 and v < 1e6):
-        raise argparse.ArgumentTypeError(f"must be > 0 s and below 1e6 s (11.6 days), got {text}")
-    return v
+def number_in(lo: float, hi: float, unit: str = "", above: bool = False, below: bool = False) -> Callable[[str], float]:
+    """An argparse type: a finite number from ``lo`` (excluded when ``above``) to ``hi`` (excluded when ``below``);
+    NaN, infinities and anything outside are refused in one line that says what is accepted."""
+    def num(x: float) -> str:  # 1e6, not 1e+06
+        return f"{x:g}".replace("e+0", "e").replace("e+", "e")
 
-
-def number_in(lo: float, hi: float, unit: str = "", above: bool = False) -> Callable[[str], float]:
-    """An argparse type: a finite number from ``lo`` (excluded when ``above``) to ``hi``; NaN, infinities and anything
-    outside are refused in one line that says what is accepted."""
-    accepted = f"{'above' if above else 'from'} {lo:g}{unit} {'up ' if above else ''}to {hi:g}{unit}"
+    accepted = (f"{'above' if above else 'from'} {num(lo)}{unit} "
+                f"{'and below' if below else 'up to' if above else 'to'} {num(hi)}{unit}")
 
     def parse(text: str) -> float:
         try:
             v = float(text)
         except ValueError:
             raise argparse.ArgumentTypeError(f"expected a number {accepted}, got {text!r}") from None
-        if not (v > lo if above else v >= lo) or not v <= hi:  # NaN fails both comparisons
+        if not (v > lo if above else v >= lo) or not (v < hi if below else v <= hi):  # NaN fails every comparison
             raise argparse.ArgumentTypeError(f"must be a number {accepted}, got {text}")
         return v
 
     return parse
+
+
+#: an argparse type: a number of seconds > 0 and below 1e6 (11.6 days)
+positive_seconds = number_in(0, 1e6, " s", above=True, below=True)
 
 
 def add_experiment_options(ap: argparse.ArgumentParser) -> None:
