@@ -1,7 +1,7 @@
 """Build the compiled numeric kernels at install time, all in Cython's pure Python mode: delta_hil/core/kernel.py
 (the rig), delta_hil/core/wire.py (the emulated CAN wire), delta_hil/core/hub.py (its bus process's
-server), controller/tick.py (the controller's tick) and
-delta_hil/app/closedloop.py (the in-process closed loop).
+server), controller/tick.py (the controller's tick), delta_hil/app/closedloop.py (the in-process closed loop) and
+delta_hil/app/passive.py (the conformance checker's pass over frames).
 
 Everything else about the package is in pyproject.toml. The extension is optional: where it cannot be built
 (no C compiler, no Python headers) the install still succeeds and the same source runs interpreted;
@@ -23,7 +23,8 @@ KERNELS = [
     Extension(name, [name.replace(".", "/") + ".py"],
               # the compiled floats must be the interpreted ones: no fused multiply-adds, no reassociation
               extra_compile_args=["-O2", "-ffp-contract=off", "-fno-fast-math"], optional=True)
-    for name in ("delta_hil.core.kernel", "delta_hil.core.wire", "delta_hil.core.hub", "controller.tick", "delta_hil.app.closedloop")
+    for name in ("delta_hil.core.kernel", "delta_hil.core.wire", "delta_hil.core.hub", "controller.tick", "delta_hil.app.closedloop",
+                 "delta_hil.app.passive")
 ]
 
 

@@ -516,7 +516,9 @@ def test_the_passive_checker_does_not_grow_with_the_log():
 def test_the_range_check_skips_only_signals_whose_every_raw_value_is_in_range():
     """Brute force through cantools: every raw value of each signal up to 14 bits, scaled by cantools; a signal the
     checker does not range-check must never leave its DBC range, and one it checks must be able to."""
-    from delta_hil.app.checker import _always_in_range
+    from delta_hil.core.compiled import choose
+
+    always_in_range = choose("delta_hil.app.passive").always_in_range
 
     db = load_database()
     seen = 0
@@ -529,6 +531,185 @@ def test_the_range_check_skips_only_signals_whose_every_raw_value_is_in_range():
             values = [msg.decode(msg.encode({**zero, s.name: r}, scaling=False, strict=False), decode_choices=False)[s.name]
                       for r in raws]
             inside = s.minimum - 1e-9 <= min(values) and max(values) <= s.maximum + 1e-9
-            assert _always_in_range(s) == inside, (msg.name, s.name, min(values), max(values))
+            assert always_in_range(s) == inside, (msg.name, s.name, min(values), max(values))
             seen += 1
     assert seen > 20
+
+
+def _rules_through_cantools(db, frames):
+    """The passive checker's per-frame rules written a second way: every frame decoded by cantools itself
+    (``Message.decode``) and its CRC checked by cantools' ``check_profile2_crc``. Returns what the pass keeps."""
+    from cantools.autosar.end_to_end import check_profile2_crc
+
+    from delta_hil.core.compiled import load
+    from delta_hil.core.ticks import unwrap_tick
+
+    rules = load(False, "delta_hil.app.passive")  # the rules' constants (the pass itself is not used here)
+    BACKWARDS_S, EXAMPLES_KEPT, TRANSITIONS, always_in_range = (rules.BACKWARDS_S, rules.EXAMPLES_KEPT, rules.TRANSITIONS,
+                                                                 rules.always_in_range)
+
+    count, kept = {}, {}
+
+    def flag(check, text):
+        count[check] = count.get(check, 0) + 1
+        if len(kept.setdefault(check, [])) < EXAMPLES_KEPT:
+            kept[check].append(text)
+
+    by_id = {m.frame_id: m for m in db.messages}
+    wrap = 1 << db.get_message_by_name("Command").get_signal_by_name("Tick").length
+    sim = db.get_message_by_name("PlantStatus").get_signal_by_name("SimTime")
+    first = last = fb_tick = first_fb = fb1 = sim_time = None
+    counter, last_data, fb_time, mode, arrivals, latencies = {}, {}, {}, {}, {}, []
+    lockstep = False
+    for n, f in enumerate(frames, 1):
+        t = float(f.timestamp)
+        if t != t or abs(t) == float("inf"):
+            flag("timestamps", f"frame {n} (0x{f.arbitration_id:X}) is stamped {t}")
+            continue
+        if last is not None and t < last - BACKWARDS_S:
+            flag("timestamps", f"frame {n} (0x{f.arbitration_id:X}) is stamped {last - t:.6f} s before the latest frame before it")
+        else:
+            first, last = (t, t) if first is None else (min(first, t), max(last, t))
+        where = f"0x{f.arbitration_id:X} at {t - (first or 0.0):.6f} s"
+        if f.is_error_frame:
+            flag("frame format", f"error frame at {t - first:.6f} s")
+            continue
+        msg = by_id.get(f.arbitration_id)
+        if msg is None or f.is_extended_id != msg.is_extended_frame:
+            flag("known IDs", f"frame {where} is not in the DBC" + (" (extended)" if f.is_extended_id else ""))
+            continue
+        if f.is_remote_frame:
+            flag("frame format", f"remote frame {where} ({msg.name} defines none)")
+            continue
+        data = bytes(f.data)
+        if f.dlc != msg.length or len(data) != msg.length:
+            flag("DLC", f"{msg.name} {where} has DLC {f.dlc}, the DBC says {msg.length}")
+            continue
+        arrivals.setdefault(msg.name, []).append(t)
+        if msg.autosar is not None and msg.autosar.e2e is not None:
+            if not check_profile2_crc(data, msg):
+                flag("E2E CRC", f"{msg.name} {where}: bad CRC")
+                continue
+            c, before = data[1] & 0x0F, counter.get(msg.name)
+            previous, advanced = last_data.get(msg.name, (b"", False))
+            counter[msg.name], last_data[msg.name] = c, (data, before is None or c == (before + 1) % 16)
+            if before is not None and c == before and data != previous and advanced:
+                flag("single sender", f"{msg.name} {where}: counter {c} repeated with other data right after it advanced: "
+                                      "a second stream of this ID")
+            elif before is not None and c != (before + 1) % 16:
+                flag("alive counters", f"{msg.name} {where}: counter {before} -> {c} ({'repeated' if c == before else 'skipped'})")
+        v = msg.decode(data, decode_choices=False)
+        for s in msg.signals:
+            if not always_in_range(s):
+                lo, hi = -float("inf") if s.minimum is None else s.minimum, float("inf") if s.maximum is None else s.maximum
+                if not lo - 1e-9 <= v[s.name] <= hi + 1e-9:
+                    flag("signal ranges", f"{msg.name}.{s.name} = {float(v[s.name])} {s.unit or ''} outside [{lo}, {hi}] {where}")
+        if msg.name == "Feedback1":
+            tick = int(v["Tick"])
+            if fb_tick is not None and tick != (fb_tick + 1) % 65536:
+                back = (tick - fb_tick) % 65536 > 32768 or tick == fb_tick
+                flag("ticks", f"Feedback1 tick {fb_tick} -> {tick} {where}" + (" goes backwards" if back else " skips"))
+            fb_tick, first_fb = tick, tick if first_fb is None else first_fb
+            fb_time[tick % wrap], fb1 = t, (counter.get("Feedback1", -1), tick)
+        elif msg.name == "Feedback2":
+            if fb1 is not None and fb1[0] == counter.get("Feedback2") and fb1[1] % wrap in fb_time:
+                fb_time[fb1[1] % wrap] = t
+        elif msg.name == "Command":
+            k = int(v["Tick"])
+            t_fb = fb_time.pop(k, None)
+            behind = None if fb_tick is None else (fb_tick - k) % wrap
+            if t_fb is None and (fb_tick is None or (behind < wrap // 2 and fb_tick - behind < first_fb)):
+                pass
+            elif t_fb is None:
+                flag("command answers", f"Command for tick {k} {where} answers no pending feedback")
+            else:
+                latencies.append(t - t_fb)
+        elif msg.name in TRANSITIONS:
+            names = msg.get_signal_by_name("Mode").choices
+            now, before = str(names.get(v["Mode"], v["Mode"])), mode.get(msg.name)
+            if before is not None and now != before and now not in TRANSITIONS[msg.name].get(before, set()):
+                flag("status modes", f"{msg.name} mode {before} -> {now} {where} is not a valid transition")
+            mode[msg.name] = now
+            if msg.name == "PlantStatus":
+                lockstep = lockstep or str(msg.get_signal_by_name("TimingMode").choices.get(v["TimingMode"])) == "lockstep"
+                raw = round(float(v["SimTime"]) / float(sim.scale))
+                old = None if sim_time is None else round(sim_time / float(sim.scale))
+                full = raw if old is None else unwrap_tick(raw, old, sim.length)
+                if old is not None and full < old:
+                    flag("status modes", f"PlantStatus SimTime {sim_time:.3f} -> {full * float(sim.scale):.3f} s {where} goes backwards")
+                sim_time = full * float(sim.scale)
+    return {"count": count, "kept": kept, "latencies": latencies, "mode": mode, "sim_time": sim_time, "lockstep": lockstep,
+            "span": (first, last), "arrivals": {name: (len(ts), ts[0], ts[-1]) for name, ts in arrivals.items()}}
+
+
+def _mutated(frames, rng):
+    """A copy of a clean exchange with what logs and buses do to frames: bits flipped (a CRC recomputed or not),
+    frames lost, repeated, swapped, stamped backwards or not at all, a foreign or extended ID, another DLC, a
+    remote or an error frame, a mode or a tick out of place."""
+    from cantools.autosar.end_to_end import apply_profile2_crc
+
+    db = load_database()
+    by_id = {m.frame_id: m for m in db.messages}
+    out = []
+    for f in frames:
+        g = f._copy() if hasattr(f, "_copy") else can.Message(**{a: getattr(f, a) for a in (
+            "timestamp", "arbitration_id", "is_extended_id", "dlc", "data")})
+        g.data = bytearray(f.data)
+        roll = rng.random()
+        if roll < 0.04:
+            g.data[rng.randrange(len(g.data))] ^= 1 << rng.randrange(8)
+            if rng.random() < 0.5 and g.arbitration_id in by_id and by_id[g.arbitration_id].autosar:
+                g.data = bytearray(apply_profile2_crc(bytes(g.data), by_id[g.arbitration_id]))
+        elif roll < 0.06:
+            continue
+        elif roll < 0.08:
+            out.append(g)
+        elif roll < 0.09:
+            g.timestamp = rng.choice([float("nan"), float("inf"), g.timestamp - rng.choice([0.05, 0.5, 3.0])])
+        elif roll < 0.10:
+            g.arbitration_id, g.is_extended_id = rng.choice([(0x7FF, False), (0x100, True), (0x123, False)])
+        elif roll < 0.11:
+            g.dlc = rng.randrange(9)
+            g.data = g.data[:g.dlc]
+        elif roll < 0.115:
+            g.is_remote_frame = True
+        elif roll < 0.12:
+            g.is_error_frame = True
+        out.append(g)
+        if roll > 0.995 and len(out) > 2:
+            out[-1], out[-2] = out[-2], out[-1]
+    return out
+
+
+@pytest.mark.parametrize("build", ["compiled", "interpreted"])
+def test_the_pass_keeps_every_rule_as_cantools_reads_the_frames(build):
+    """Clean and mangled exchanges (a seeded 6 % of the frames changed as buses and logs change them) give the same
+    violations, counts, examples, command latencies, arrivals, modes and SimTime in the pass, compiled and
+    interpreted, as the rules written again around cantools' own decode and CRC check."""
+    import random
+
+    from delta_hil.core import compiled
+
+    passive = compiled.load(build == "compiled", "delta_hil.app.passive")  # a missing build fails (the install builds it)
+    db = load_database()
+    frames = conversation(ticks=400, finished=True)
+    seen = set()
+    for seed in range(25):
+        log = frames if seed == 0 else _mutated(frames, random.Random(seed))
+        state = passive.Pass(db, 3.0, 0.8e-3)
+        state.feed_all(log)
+        want = _rules_through_cantools(db, log)
+        assert state.frames == len(log)
+        assert dict(state.violation_count) == want["count"], seed
+        assert {k: v for k, v in state.violations.items() if v} == want["kept"], seed
+        got = state.cmd_latency
+        assert got.n == len(want["latencies"]), seed
+        if want["latencies"]:
+            assert (got.min, got.max) == (min(want["latencies"]), max(want["latencies"])), seed
+        assert (state.mode, state.sim_time, state.lockstep) == (want["mode"], want["sim_time"], want["lockstep"]), seed
+        assert (state.first, state.last) == want["span"], seed
+        assert {name: (s.n, s.first, s.last) for name, s in state.streams.items() if s.n} == want["arrivals"], seed
+        seen |= set(want["count"])
+    # the mangling reached every rule a frame alone can break
+    assert seen >= {"timestamps", "known IDs", "frame format", "DLC", "E2E CRC", "alive counters", "ticks",
+                    "command answers"}, seen

@@ -127,6 +127,23 @@ def test_decode_is_cantools_decode(msg, lay, data):
             assert ours[name] == ref[name] and type(ours[name]) is type(ref[name]), (name, payload.hex())
 
 
+@pytest.mark.parametrize("build", ["compiled", "interpreted"])
+@pytest.mark.parametrize("msg,lay", [(m, lay) for m, lay in MESSAGES if lay.length <= 8], ids=[m.name for m, lay in MESSAGES if lay.length <= 8])
+@settings(max_examples=200, deadline=None)
+@given(data=st.data())
+def test_the_checkers_pass_reads_each_signal_as_cantools_decodes_it(build, msg, lay, data):
+    """The passive checker's :class:`~delta_hil.app.passive.Field` (the generated codec's fields read through C
+    integers and doubles), compiled and interpreted, against cantools' decode of random payloads."""
+    from delta_hil.core import compiled
+
+    passive = compiled.load(build == "compiled", "delta_hil.app.passive")
+    payload = data.draw(st.binary(min_size=msg.length, max_size=msg.length))
+    ref = msg.decode(payload, decode_choices=False, scaling=True)
+    little, big = int.from_bytes(payload, "little"), int.from_bytes(payload, "big")
+    for f in lay.fields:
+        assert passive.Field(f).value(little, big) == float(ref[f.name]), (f.name, payload.hex())
+
+
 def test_the_codec_takes_every_message_of_the_protocol_and_leaves_the_rest_to_cantools():
     assert all(isinstance(layout(m), Layout) for m in load_database().messages)
     synthetic = cantools.database.load_string(SYNTHETIC, database_format="dbc", strict=True)

@@ -13,33 +13,27 @@ from __future__ import annotations
 import math
 import time
 import xml.etree.ElementTree as ET
-from collections import defaultdict
 from collections.abc import Iterable
 from dataclasses import dataclass, field
-from typing import Any, cast
+from typing import Any
 
 import can
 import numpy as np
 from cantools.database.can import Database
 
 from delta_hil.core.buses import InTimeOrder
+from delta_hil.core.compiled import choose
 from delta_hil.core.daq import Encoder
 from delta_hil.core.errors import InputError
 from delta_hil.core.node import handshake
-from delta_hil.core.protocol import alive_counter, codecs, is_e2e, profile2_crc, signal_wrap, signal_wrap_value
-from delta_hil.core.stats import Distribution
+from delta_hil.core.protocol import alive_counter, signal_wrap, signal_wrap_value
 from delta_hil.core.ticks import FeedbackAssembler, unwrap_tick
 
 __all__ = ["CheckOptions", "Check", "PassiveChecker", "Report", "listen", "check_plant", "check_controller"]
 
-#: allowed transitions of each status frame's Mode (a mode may always repeat)
-TRANSITIONS: dict[str, dict[str, set[str]]] = {
-    "PlantStatus": {"waiting": {"running", "finished", "fault", "aborted"}, "running": {"finished", "fault", "aborted"},
-                    "finished": set(), "fault": {"aborted"}, "aborted": set()},
-    "ControllerStatus": {"starting": {"ready", "running", "fault", "finished", "aborted"},
-                         "ready": {"running", "fault", "finished", "aborted"}, "running": {"fault", "finished", "aborted"},
-                         "fault": {"finished", "aborted"}, "finished": set(), "aborted": set()},
-}
+#: the per-frame pass, compiled at install (the same source runs interpreted)
+_passive = choose("delta_hil.app.passive")
+BACKWARDS_S = _passive.BACKWARDS_S
 #: PlantStatus modes that end a run
 RUN_OVER = ("finished", "fault", "aborted")
 
@@ -110,11 +104,6 @@ class Report:
         return "\n".join(lines)
 
 
-EXAMPLES_KEPT = 20  #: violations of each check kept as examples (all of them are counted)
-#: a frame stamped more than this before the latest frame so far goes back in time (a log's own order may wobble
-#: by less: receivers stamp frames on their own clocks) [s]
-BACKWARDS_S = 0.1
-
 # The active checks' limits (docs/protocol.md, "What delta-hil check --node ... allows"):
 #: the longest the handshake may take, either way [s]
 HANDSHAKE_S = 30.0
@@ -140,45 +129,6 @@ HOLD_VOLTS_MAX = 2.0
 TRIP_WAIT_S = 20.0
 
 
-class _Arrivals:
-    """One message's arrival times, kept as figures (count, first and last, longest interval, intervals longer than
-    ``gap`` [s]) and the distribution of how much later than its ``cycle`` [s] each frame came after the one before."""
-
-    def __init__(self, cycle: float, gap: float) -> None:
-        self.cycle, self.gap = cycle, gap
-        self.n, self.first, self.last, self.longest, self.gaps = 0, 0.0, 0.0, 0.0, 0
-        self.late = Distribution()
-
-    def add(self, t: float) -> None:
-        if self.n:
-            dt = t - self.last
-            self.longest = max(self.longest, dt)
-            self.gaps += dt > self.gap
-            self.late.push(max(dt - self.cycle, 0.0))
-        else:
-            self.first = t
-        self.n += 1
-        self.last = t
-
-    @property
-    def mean(self) -> float:
-        """The mean interval [s] (at least two frames)."""
-        return (self.last - self.first) / (self.n - 1)
-
-
-#: the messages whose decoded signals :meth:`PassiveChecker._semantics` reads (the others it times and counts only)
-SEMANTIC_VALUES = frozenset({"Feedback1", "Command", *TRANSITIONS})
-
-
-def _always_in_range(s: Any) -> bool:
-    """Whether every raw value of integer signal ``s`` scales into its DBC range (no frame can break it)."""
-    if s.is_float or s.minimum is None or s.maximum is None:
-        return s.minimum is None and s.maximum is None
-    raw = (-(1 << (s.length - 1)), (1 << (s.length - 1)) - 1) if s.is_signed else (0, (1 << s.length) - 1)
-    ends = [s.offset + s.scale * r for r in raw]
-    return s.minimum - 1e-9 <= min(ends) and max(ends) <= s.maximum + 1e-9
-
-
 class PassiveChecker(can.Listener):
     """Feed frames with :meth:`feed` (timestamps in seconds; as a python-can listener, each frame it receives), then
     :meth:`report`."""
@@ -189,160 +139,36 @@ class PassiveChecker(can.Listener):
         ``reactive``: messages whose pace the checker itself sets (their cycle is not judged)."""
         self.db, self.opt = db, options or CheckOptions()
         self.judge, self.reactive = judge, reactive
-        self.by_id = {m.frame_id: m for m in db.messages}
-        self.codecs = codecs(db)
-        #: per message, the DBC ranges (name, min, max, unit) of the signals whose raw values can fall outside them
-        #: (a signal whose every raw value lies in its range, as a 16-bit tick of 0..65535, cannot), and the value
-        #: tables of the signals whose names the semantic checks read
-        self.ranges = {m.name: [(s.name, -np.inf if s.minimum is None else s.minimum, np.inf if s.maximum is None else s.maximum,
-                                 s.unit or "") for s in m.signals if not _always_in_range(s)] for m in db.messages}
-        self.named = {m.name: [(s.name, {int(k): str(v) for k, v in s.choices.items()}) for s in m.signals
-                               if s.choices and s.name in ("Mode", "TimingMode")] for m in db.messages}
-        self.frames = 0
-        self.first: float | None = None
-        self.last: float | None = None
-        self.violations: dict[str, list[str]] = defaultdict(list)  # the first EXAMPLES_KEPT of each check
-        self.violation_count: dict[str, int] = defaultdict(int)
-        self.arrivals = {m.name: _Arrivals(m.cycle_time * 1e-3 if m.cycle_time else 0.0,
-                                           self.opt.gap_factor * m.cycle_time * 1e-3 if m.cycle_time else np.inf)
-                         for m in db.messages}
-        self.counter: dict[str, int] = {}
-        self.last_data: dict[str, tuple[bytes, bool]] = {}  # per E2E message: the last frame and whether it advanced
-        self.tick_wrap = signal_wrap(db, "Command", "Tick")  # Command carries the feedback tick modulo this
-        # tick mod tick_wrap -> when its feedback was complete: its Feedback2 (the pair's second frame, the one the
-        # deadline runs from), or its Feedback1 until that comes
-        self.fb_time: dict[int, float] = {}
-        self.fb1: tuple[int, int] | None = None  # the last Feedback1's (alive counter, tick): its Feedback2 shares the counter
-        self.fb_tick: int | None = None
-        self.first_fb_tick: int | None = None  # the capture's first Feedback1 tick: its streams start there
-        self.cmd_latency = Distribution()
-        self.cmd_late = 0  # commands later than the deadline after their Feedback2
-        self.mode: dict[str, str] = {}
-        self.sim_time: float | None = None  # PlantStatus.SimTime, unwrapped [s]
-        sim = db.get_message_by_name("PlantStatus").get_signal_by_name("SimTime")
-        self.sim_bits, self.sim_lsb = sim.length, float(sim.scale)  # it wraps at 2^bits LSB (4.66 h)
-        self.lockstep = False
+        self.state = _passive.Pass(db, self.opt.gap_factor, self.opt.command_deadline_ms * 1e-3)
+        #: one frame through every per-frame rule (the compiled pass's own method)
+        self.feed = self.state.feed
 
-    def _flag(self, check: str, text: str) -> None:
-        self.violation_count[check] += 1
-        if len(self.violations[check]) < EXAMPLES_KEPT:
-            self.violations[check].append(text)
+    @property
+    def frames(self) -> int:
+        """Frames fed."""
+        return self.state.frames
+
+    @property
+    def violations(self) -> dict[str, list[str]]:
+        """The first EXAMPLES_KEPT violations of each check, by check."""
+        return self.state.violations
+
+    @property
+    def violation_count(self) -> dict[str, int]:
+        """How many violations of each check."""
+        return self.state.violation_count
+
+    @property
+    def mode(self) -> dict[str, str]:
+        """Each status message's last Mode."""
+        return self.state.mode
 
     def feed_all(self, frames: Iterable[can.Message]) -> PassiveChecker:
-        for f in frames:
-            self.feed(f)
+        self.state.feed_all(frames)
         return self
 
-    def _where(self, f: can.Message) -> str:
-        """A frame's ID and time since the first frame, for a violation's text (written only for violations)."""
-        return f"0x{f.arbitration_id:X} at {float(f.timestamp) - (self.first or 0.0):.6f} s"
-
-    def feed(self, f: can.Message) -> None:
-        t = float(f.timestamp)
-        self.frames += 1
-        if not math.isfinite(t):  # nothing to time it by: counted and named, not judged further
-            self._flag("timestamps", f"frame {self.frames} (0x{f.arbitration_id:X}) is stamped {t}")
-            return
-        latest = self.last
-        if latest is not None and t < latest - BACKWARDS_S:  # named; the log's span stays that of the others
-            self._flag("timestamps", f"frame {self.frames} (0x{f.arbitration_id:X}) is stamped {latest - t:.6f} s "
-                                     "before the latest frame before it")
-        else:
-            self.first = t if self.first is None else min(self.first, t)
-            self.last = t if self.last is None else max(self.last, t)
-        if f.is_error_frame:
-            self._flag("frame format", f"error frame at {t - (t if self.first is None else self.first):.6f} s")
-            return
-        msg = self.by_id.get(f.arbitration_id)
-        if msg is None or f.is_extended_id != msg.is_extended_frame:
-            self._flag("known IDs", f"frame {self._where(f)} is not in the DBC" + (" (extended)" if f.is_extended_id else ""))
-            return
-        if f.is_remote_frame:
-            self._flag("frame format", f"remote frame {self._where(f)} ({msg.name} defines none)")
-            return
-        data = bytes(f.data)
-        if f.dlc != msg.length or len(data) != msg.length:
-            self._flag("DLC", f"{msg.name} {self._where(f)} has DLC {f.dlc}, the DBC says {msg.length}")
-            return
-        self.arrivals[msg.name].add(t)
-        if is_e2e(msg):
-            c = alive_counter(data)
-            if profile2_crc(data, msg) != data[0]:  # cantools' check_profile2_crc, table-driven in C (a test compares them)
-                self._flag("E2E CRC", f"{msg.name} {self._where(f)}: bad CRC")
-                return
-            last = self.counter.get(msg.name)
-            before, advanced = self.last_data.get(msg.name, (b"", False))
-            self.counter[msg.name] = c
-            self.last_data[msg.name] = (data, last is None or c == (last + 1) % 16)
-            if last is not None and c == last and data != before and advanced:  # no duplicate, no frozen counter
-                self._flag("single sender", f"{msg.name} {self._where(f)}: counter {c} repeated with other data right after "
-                                            "it advanced: a second stream of this ID")
-            elif last is not None and c != (last + 1) % 16:
-                self._flag("alive counters", f"{msg.name} {self._where(f)}: counter {last} -> {c} "
-                           f"({'repeated' if c == last else 'skipped'})")
-        if not self.ranges[msg.name] and msg.name not in SEMANTIC_VALUES:
-            self._semantics(msg.name, {}, t, f)
-            return
-        values = cast(dict[str, Any], self.codecs[msg.name].decode(data, decode_choices=False))  # numbers: ranges are numeric
-        for name, lo, hi, unit in self.ranges[msg.name]:
-            v = values[name]
-            if not lo - 1e-9 <= v <= hi + 1e-9:
-                self._flag("signal ranges", f"{msg.name}.{name} = {float(v)} {unit} outside [{lo}, {hi}] {self._where(f)}")
-        for name, table in self.named[msg.name]:  # the value-table names the semantics read (modes)
-            values[name] = table.get(values[name], values[name])
-        self._semantics(msg.name, values, t, f)
-
     def on_message_received(self, msg: can.Message) -> None:
-        self.feed(msg)
-
-    def _semantics(self, name: str, v: dict[str, Any], t: float, f: can.Message) -> None:
-        if name == "Feedback1":
-            tick = int(v["Tick"])
-            if self.fb_tick is not None and tick != (self.fb_tick + 1) % 65536:
-                backwards = (tick - self.fb_tick) % 65536 > 32768 or tick == self.fb_tick
-                self._flag("ticks", f"Feedback1 tick {self.fb_tick} -> {tick} {self._where(f)}"
-                           + (" goes backwards" if backwards else " skips"))
-            self.fb_tick = tick
-            self.first_fb_tick = tick if self.first_fb_tick is None else self.first_fb_tick
-            self.fb_time[tick % self.tick_wrap] = t
-            self.fb1 = (self.counter.get("Feedback1", -1), tick)
-        elif name == "Feedback2":
-            if self.fb1 is not None and self.fb1[0] == self.counter.get("Feedback2") and self.fb1[1] % self.tick_wrap in self.fb_time:
-                self.fb_time[self.fb1[1] % self.tick_wrap] = t
-        elif name == "Command":
-            k = int(v["Tick"])
-            t_fb = self.fb_time.pop(k, None)
-            if t_fb is None and self._before_capture(k):
-                pass  # it answers a feedback sent before the capture began (a listener joining a run): not judged
-            elif t_fb is None:
-                self._flag("command answers", f"Command for tick {k} {self._where(f)} answers no pending feedback")
-            else:
-                self.cmd_latency.push(t - t_fb)
-                self.cmd_late += t - t_fb > self.opt.command_deadline_ms * 1e-3
-        elif name in TRANSITIONS:
-            mode = str(v["Mode"])
-            last = self.mode.get(name)
-            if last is not None and mode != last and mode not in TRANSITIONS[name].get(last, set()):
-                self._flag("status modes", f"{name} mode {last} -> {mode} {self._where(f)} is not a valid transition")
-            self.mode[name] = mode
-            if name == "PlantStatus":
-                self.lockstep = self.lockstep or v["TimingMode"] == "lockstep"
-                raw = round(float(v["SimTime"]) / self.sim_lsb)
-                before = None if self.sim_time is None else round(self.sim_time / self.sim_lsb)
-                full = raw if before is None else unwrap_tick(raw, before, self.sim_bits)  # the nearest, across its wrap
-                if before is not None and full < before:
-                    self._flag("status modes", f"PlantStatus SimTime {self.sim_time:.3f} -> {full * self.sim_lsb:.3f} s "
-                                               f"{self._where(f)} goes backwards")
-                self.sim_time = full * self.sim_lsb
-
-    def _before_capture(self, k: int) -> bool:
-        """Whether a Command's tick ``k`` (modulo the Command's wrap) answers a feedback sent before the capture began:
-        no Feedback1 seen yet, or ``k`` unwrapped behind the latest feedback tick lands before the first one (a
-        Command ahead of the latest feedback never does). A capture's streams start at its first whole tick."""
-        if self.fb_tick is None or self.first_fb_tick is None:
-            return True
-        behind = (self.fb_tick - k) % self.tick_wrap
-        return behind < self.tick_wrap // 2 and self.fb_tick - behind < self.first_fb_tick
+        self.state.feed(msg)
 
     # -- report ------------------------------------------------------------
     def complete_run(self) -> Check:
@@ -351,7 +177,7 @@ class PassiveChecker(can.Listener):
         last = self.mode.get("PlantStatus")
         if last in RUN_OVER:
             return Check("complete log", "pass", f"the log ends after the plant's final status ({last})")
-        seen = f"the last PlantStatus says {last!r} at SimTime {self.sim_time:g} s" if last else "no PlantStatus at all"
+        seen = f"the last PlantStatus says {last!r} at SimTime {self.state.sim_time:g} s" if last else "no PlantStatus at all"
         return Check("complete log", "fail", f"incomplete log: it stops before the run's final status frames ({seen})")
 
     def report(self) -> Report:
@@ -373,7 +199,8 @@ class PassiveChecker(can.Listener):
 
     def _span(self) -> float:
         """Seconds from the first frame to the last."""
-        return self.last - self.first if self.first is not None and self.last is not None else 0.0
+        first, last = self.state.first, self.state.last
+        return last - first if first is not None and last is not None else 0.0
 
     def _from_violations(self, name: str, what: str) -> Check:
         count = self.violation_count.get(name, 0)
@@ -386,19 +213,20 @@ class PassiveChecker(can.Listener):
         if self.judge is not None and "Controller" not in self.judge:
             return Check("command answers", "skip", "the commands are the checker's own")
         unanswered = self.violation_count.get("command answers", 0)
-        self.cmd_latency.flush()
-        answered, late = self.cmd_latency.n, self.cmd_late
+        latency = self.state.cmd_latency
+        latency.flush()
+        answered, late = latency.n, self.state.cmd_late
         if not answered and not unanswered:
             return Check("command answers", "skip", "no Command/Feedback traffic seen")
         figures: dict[str, Any] = {"answered": answered, "unanswered_commands": unanswered, "late": late}
         if answered:
-            figures["latency_us"] = self.cmd_latency.summary_us()
+            figures["latency_us"] = latency.summary_us()
         if unanswered:
             return Check("command answers", "fail", f"{unanswered} commands answer no feedback, e.g. "
                          f"{self.violations['command answers'][0]}", figures)
-        if not self.opt.timing or self.lockstep:
+        if not self.opt.timing or self.state.lockstep:
             return Check("command answers", "pass", f"{answered} commands each answer a feedback tick (deadline not checked: "
-                         f"{'lockstep' if self.lockstep else 'timing off'})", figures)
+                         f"{'lockstep' if self.state.lockstep else 'timing off'})", figures)
         if late > self.opt.late_tolerance_pct / 100 * answered:
             return Check("command answers", "fail", f"{late} of {answered} commands later than "
                          f"{self.opt.command_deadline_ms:g} ms after their feedback (tolerance {self.opt.late_tolerance_pct:g} %)", figures)
@@ -407,7 +235,7 @@ class PassiveChecker(can.Listener):
 
     def _cycle_checks(self) -> list[Check]:
         out = []
-        span = self._span()
+        span, lockstep = self._span(), self.state.lockstep
         for m in self.db.messages:
             if not m.cycle_time or (self.judge is not None and not set(m.senders) & self.judge):
                 continue
@@ -415,9 +243,9 @@ class PassiveChecker(can.Listener):
                 out.append(Check(f"cycle {m.name}", "skip", "paced by the checker's own frames (see command timing)"))
                 continue
             name, cycle = f"cycle {m.name}", m.cycle_time * 1e-3
-            a = self.arrivals[m.name]
+            a = self.state.streams[m.name]
             if a.n < 2:
-                if span > 5 * cycle and self.opt.timing and not self.lockstep:
+                if span > 5 * cycle and self.opt.timing and not lockstep:
                     out.append(Check(name, "fail", f"{a.n} frames in {span:.3f} s, expected one every {m.cycle_time} ms",
                                      {"frames": a.n}))
                 else:
@@ -428,8 +256,8 @@ class PassiveChecker(can.Listener):
             mean, jitter, gaps, longest = a.mean, a.late.percentile(99), a.gaps, a.longest
             fig = {"frames": a.n, "mean_ms": round(mean * 1e3, 4), "jitter_p99_ms": round(jitter * 1e3, 4),
                    "gaps": gaps, "max_interval_ms": round(longest * 1e3, 3)}
-            if not self.opt.timing or self.lockstep:
-                out.append(Check(name, "skip", f"wall-clock timing not judged ({'lockstep' if self.lockstep else 'timing off'})", fig))
+            if not self.opt.timing or lockstep:
+                out.append(Check(name, "skip", f"wall-clock timing not judged ({'lockstep' if lockstep else 'timing off'})", fig))
                 continue
             problems = []
             if abs(mean - cycle) > self.opt.cycle_tolerance_pct / 100 * cycle:

@@ -41,7 +41,8 @@ ENV = "DELTA_HIL_COMPILED"
 #: why each kernel chosen in this process runs interpreted ("" where it is compiled), by module name
 interpreted: dict[str, str] = {}
 #: the modules compiled at install (setup.py builds the same list; a test holds the two together)
-EXTENSIONS = ("delta_hil.core.kernel", "delta_hil.core.wire", "delta_hil.core.hub", "controller.tick", "delta_hil.app.closedloop")
+EXTENSIONS = ("delta_hil.core.kernel", "delta_hil.core.wire", "delta_hil.core.hub", "controller.tick", "delta_hil.app.closedloop",
+              "delta_hil.app.passive")
 #: the suffix of an extension's build record (its SHA-256 and name, as ``sha256sum`` writes them)
 RECORD = ".sha256"
 #: a project module a kernel's source cimports (the compiled kernel maps that extension when it loads)
