@@ -22,8 +22,9 @@ means something only beside the baseline of the same minutes):
 
 then, once, the frames' path without a bus: a frame encoded and decoded by
 cantools and by the codec generated from its objects, and the passive checker
-of ``delta-hil check --log`` reading the loopback run's BLF log, per frame,
-beside python-can's bare ``LogReader`` pass over the same file. Prints a Markdown table (medians over the
+of ``delta-hil check --log`` reading the loopback run's BLF log and the same
+frames as a candump log, per frame, beside python-can's bare ``LogReader`` pass
+over the same file. Prints a Markdown table (medians over the
 rounds, every round's figure in brackets).
 """
 from __future__ import annotations
@@ -276,9 +277,15 @@ def main() -> None:
                                                                      "{:.0%}") + " of that", ""))
     for name, (enc, dec) in codec_figures().items():
         rows.append((f"frame codec: {name}, encode / decode", f"{enc:.2f} / {dec:.2f} us", ""))
-    n, check, read = checker_figures(base / "loopback" / "bus.blf")
-    rows.append((f"`check --log`'s checker on the loopback run's BLF ({n} frames) / python-can's bare LogReader, per frame",
-                 f"{check:.1f} / {read:.1f} us: {check / read:.1f}x", "<= 1.5x"))
+    blf = base / "loopback" / "bus.blf"
+    candump = blf.with_name("bus-candump.log")
+    with can.LogReader(str(blf)) as reader, can.Logger(str(candump)) as logger:
+        for frame in reader:
+            logger(frame)
+    for log, what in ((blf, "BLF"), (candump, "candump log")):
+        n, check, read = checker_figures(log)
+        rows.append((f"`check --log`'s checker on the loopback run's {what} ({n} frames) / python-can's bare LogReader, per frame",
+                     f"{check:.2f} / {read:.2f} us: {check / read:.2f}x", "<= 1.5x"))
     print("| figure | measured | target |")
     print("|---|---|---|")
     for row in rows:
