@@ -35,21 +35,48 @@ def test_the_layer_contract_holds():
     assert "1 kept, 0 broken" in r.stdout
 
 
-@pytest.mark.slow
+#: imports each module named on its command line in a child forked from this interpreter, which has imported only
+#: the third-party libraries (no project module: their order cannot hide a cycle of the project's), and prints one
+#: line for each module whose import failed
+_FORKED_IMPORTS = """
+import importlib, os, sys, traceback
+for lib in ("numpy", "scipy.signal", "scipy.linalg", "cantools", "can"):
+    importlib.import_module(lib)
+assert not [m for m in sys.modules if m.split(".")[0] in ("delta_hil", "controller", "plant_emulator")]
+for module in sys.argv[1:]:
+    r, w = os.pipe()
+    pid = os.fork()
+    if pid == 0:
+        os.close(r)
+        try:
+            importlib.import_module(module)
+        except BaseException:
+            os.write(w, (module + ": " + traceback.format_exc().strip().splitlines()[-1]).encode())
+            os._exit(1)
+        os._exit(0)
+    os.close(w)
+    with os.fdopen(r, "rb") as fh:
+        why = fh.read().decode()
+    _, status = os.waitpid(pid, 0)
+    if status:
+        print(why or f"{module}: exit status {status}", flush=True)
+"""
+
+
 def test_every_module_imports_first_in_a_fresh_interpreter():
     """No import cycle that only an order of imports hides: each module of the packages, imported alone in a
-    fresh interpreter (a law's module, as docs/laws.md has users import it, used to fail this way)."""
-    from concurrent.futures import ThreadPoolExecutor
-
+    fresh interpreter (a law's module, as docs/laws.md has users import it, used to fail this way). Each is a child
+    forked from an interpreter that has imported the third-party libraries only, two such parents at once."""
     modules = sorted(".".join(p.relative_to(ROOT).with_suffix("").parts).removesuffix(".__init__")
                      for pkg in PACKAGES for p in (ROOT / pkg).rglob("*.py") if p.name != "__main__.py")
-
-    def alone(module: str) -> str:
-        r = subprocess.run([sys.executable, "-c", f"import {module}"], capture_output=True, text=True, timeout=300)
-        return "" if r.returncode == 0 else f"{module}: {(r.stderr.strip().splitlines() or ['?'])[-1]}"
-
-    with ThreadPoolExecutor(4) as pool:
-        failed = [line for line in pool.map(alone, modules) if line]
+    env = {**os.environ, "OPENBLAS_NUM_THREADS": "1", "PYTHONDONTWRITEBYTECODE": "1"}
+    parents = [subprocess.Popen([sys.executable, "-c", _FORKED_IMPORTS, *modules[i::2]], stdout=subprocess.PIPE,
+                                stderr=subprocess.PIPE, text=True, env=env) for i in range(2)]
+    failed = []
+    for proc in parents:
+        out, err = proc.communicate(timeout=300)
+        assert proc.returncode == 0, err
+        failed += out.splitlines()
     assert len(modules) > 40, failed
     assert not failed, failed
 
