@@ -87,6 +87,7 @@ def always_in_range(s: Any) -> bool:
     return s.minimum - 1e-9 <= min(ends) and max(ends) <= s.maximum + 1e-9
 
 
+@cython.final
 @cython.cclass
 class Field:
     """One signal read from a payload's 64-bit integers: its value is ``raw * scale + offset`` in doubles, exact
@@ -113,6 +114,7 @@ class Field:
         return cython.cast(cython.double, raw) * self.scale + self.offset
 
 
+@cython.final
 @cython.cclass
 class Durations:
     """Durations [s] gathered in C and handed to a :class:`~delta_hil.core.stats.Distribution` in blocks of its
@@ -151,6 +153,7 @@ def _exact(f: Any) -> bool:
     return f.mask < (1 << 53) and top < EXACT
 
 
+@cython.final
 @cython.cclass
 class Stream:
     """One DBC message in the pass: its layout, its arrival figures (count, first and last, longest interval,
@@ -227,6 +230,7 @@ class Stream:
         return (self.last - self.first) / (self.n - 1)
 
 
+@cython.final
 @cython.cclass
 class Pass:
     """Every frame's per-frame rules, in arrival order: :meth:`feed` one python-can message (timestamp in seconds),
@@ -342,10 +346,13 @@ class Pass:
         values: dict | None = None  # the payload decoded by its codec, where a rule reads a signal it has no Field for
         little: cython.ulonglong = 0
         big: cython.ulonglong = 0
-        if s.fields:
-            little = int.from_bytes(data, "little")
+        i: cython.Py_ssize_t
+        if s.fields:  # the payload as one integer each way (at most 8 bytes: a stream reads Fields only then)
+            for i in range(s.length):
+                little |= cython.cast(cython.ulonglong, data[i]) << (8 * i)
             if s.big:
-                big = int.from_bytes(data, "big")
+                for i in range(s.length):
+                    big = (big << 8) | data[i]
         for name, lo, hi, unit in s.ranges:
             fl: Field = s.fields.get(name)
             if fl is not None:
