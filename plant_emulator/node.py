@@ -59,6 +59,9 @@ FAULT_SIGNALS = {"FaultCommandMissed": FAULT_COMMAND_MISSED, "FaultDiverged": FA
                  "FaultRejected": FAULT_REJECTED, "FaultWatchdog": FAULT_WATCHDOG, "FaultConflict": FAULT_CONFLICT}
 #: the final PlantStatus for each way a run ends
 FINAL_MODE = {RunStatus.COMPLETED: "finished", RunStatus.ABORTED: "aborted"}
+#: the most samples a lockstep plant advances ahead of the last command it received (frames in flight: the
+#: receivers' socket buffers hold many times more)
+MAX_AHEAD = 32
 OVERRUNS_KEPT = 1000  # overruns (and implausible commands) listed one by one in plant.json (all are counted)
 IMPLAUSIBLE = (-1, -1, -1)  # _wait_for_command's answer for a command that came in time but is implausible
 
@@ -102,6 +105,9 @@ class PlantNode(Node):
         # the last command that passed E2E and the tick check, plausible or not (None before the first)
         self.last_received: tuple[int, int, int] | None = None
         self.enable_requests = 0
+        self.sent: dict[int, tuple[float, float, float]] = {}  # feedback k: (its deadline, sent (perf_counter, time.time()))
+        self.stopped_ahead: dict[int, str] = {}  # samples advanced ahead that ended at a stop: the run's end if Command k is not 0 V
+        self.ahead_limit, self.ahead_max = self.lookahead(), 0  # samples it may advance ahead of its last command; the most it did
         self.plant.disable()
 
     @property
@@ -247,6 +253,14 @@ class PlantNode(Node):
             self._send_status("running", k)
 
     # -- the loop ------------------------------------------------------------
+    def lookahead(self) -> int:
+        """How many samples a lockstep plant may advance ahead of the last command it received: the rig's delay in
+        samples (no sample before k + D depends on Command k), at most :data:`MAX_AHEAD` and less than half the
+        Command tick's wrap; 0 in real time and with ``--command-timeout`` (a wall-clock miss per tick)."""
+        if self.mode != "lockstep" or self.spec.command_timeout_s is not None:
+            return 0
+        return min(self.plant.delay_samples, MAX_AHEAD, self.gate.wrap // 2 - 1)
+
     def run(self) -> None:
         ready = self.handshake(lambda n: self._send_status("waiting", 0), self._controller_ready)
         if ready is None:
@@ -256,65 +270,8 @@ class PlantNode(Node):
                 self.end(RunStatus.FAULT, f"no controller answered within {self.spec.start_timeout_s:g} s")
             self._finish(0)
             return
-        realtime = self.clock.realtime
         self.clock.start()
-        k = 0
-        for k in range(self.ticks):  # noqa: B007 - k is the tick reached when the loop ends
-            if self.stop:
-                self.end(RunStatus.ABORTED, self.stop.reason)
-                break
-            deadline = self.clock.deadline(k)
-            late = self.clock.wait_until(deadline)
-            if realtime and late > self.Ts:  # the plant itself stalled: simulated time slips, the controller is not blamed
-                self._overrun(k, late)
-                self.clock.reanchor(k)
-                deadline = self.clock.deadline(k)
-            self.ctx.node_fault(k * self.Ts)
-            self.ctx.sim_time = k * self.Ts
-            t_handed = time.time()  # feedback handed to the bus (the transport is measured from here)
-            self._send_feedback(k)
-            t_fb = time.perf_counter()
-            t_fb_wall = time.time()
-            self.rows.record(k, {"theta_true": self.plant.theta, "p_true": self.plant.p, "lateness_s": late,
-                                 "t_feedback": t_handed, "missed": 0.0})
-            if realtime:  # measured from the feedback actually sent: a late plant must not blame the controller
-                until = max(deadline, t_fb) + self.spec.command_deadline_s
-            elif self.spec.command_timeout_s is not None:  # lockstep with a wall-clock miss (fault studies), tripped or not
-                until = t_fb + self.spec.command_timeout_s
-            elif self.watchdog == "tripped":
-                until = t_fb  # safe state in lockstep: nobody to wait for; still serve PlantControl
-            else:  # lockstep: wait; only a silent controller ends the run
-                until = t_fb + self.spec.liveness_timeout_s
-            codes = self._wait_for_command(k, until, t_fb_wall + (until - t_fb))
-            if codes is IMPLAUSIBLE:  # it came in time: not a miss, but not applied either (the watchdog counts on)
-                codes = self.last_codes
-            elif codes is None:
-                if self.stop:
-                    self.end(RunStatus.ABORTED, self.stop.reason)
-                    break
-                if not realtime and self.spec.command_timeout_s is None and self.watchdog != "tripped":
-                    self.end(RunStatus.FAULT, f"the controller sent no command for tick {k} within the lockstep liveness "
-                                              f"limit of {self.spec.liveness_timeout_s:g} s (wall clock)")
-                    break
-                self.missed += 1
-                self.rows.record(k, {"missed": 1.0})
-                self.fault_flags |= FAULT_COMMAND_MISSED
-                codes = self.last_codes
-            else:
-                self.rows.record(k, {"latency_s": time.perf_counter() - t_fb})
-                self.last_valid = k
-            self._check_conflict(k)
-            self._check_watchdog(k)
-            ended = self.plant.step_checked(codes)
-            if ended is not None:
-                self.fault_flags |= FAULT_DIVERGED
-                self.end(*ended)
-                break
-            self.last_codes = codes
-            if self.status_due(k):
-                self._send_status("running", k)
-        else:
-            k = self.ticks
+        k = self._ticks(self.ahead_limit)
         if self.status == RunStatus.COMPLETED and self.conflict is not None:
             self.end(RunStatus.SAFE_STATE, f"ID conflict at t = {self.conflict['at_s']:.3f} s: {self.conflict['reason']}; "
                                            "amplifiers off to the end of the run")
@@ -323,6 +280,115 @@ class PlantNode(Node):
             self.end(RunStatus.SAFE_STATE, f"watchdog tripped at t = {trip['tripped_at_s']:.3f} s: no valid command since "
                                            f"t = {trip['last_valid_command_s']:.3f} s; not re-enabled")
         self._finish(k)
+
+    def _ticks(self, ahead: int) -> int:
+        """The run's ticks; returns the tick it ended at. Tick k: Command k (the answer to feedback k) is taken and
+        written at sample k; sample ``lead`` is the next one advanced, and feedback ``lead`` is out. Up to ``ahead``
+        samples are advanced before their own command has arrived (with zeros where its codes go, which
+        :meth:`Plant.write_late` puts into the FIFO when they come), never one whose watchdog check would need it."""
+        lead = 0
+        if self.ticks and not self._publish(0):
+            return 0
+        for k in range(self.ticks):
+            while lead < min(self.ticks, k + ahead) and self._may_advance(lead):
+                if self._advance(lead, None):
+                    return lead
+                lead += 1
+                if lead < self.ticks and not self._publish(lead):
+                    return k
+            self.ahead_max = max(self.ahead_max, lead - k)
+            codes = self._take(k)
+            if codes is None:
+                return k
+            if k < lead:  # advanced ahead: the codes go into the FIFO now, and the sample's stop ends the run now
+                self.plant.write_late(k, codes)
+                self.last_codes = codes
+                why = self.stopped_ahead.pop(k, "")
+                if why and any(codes):
+                    self.fault_flags |= FAULT_DIVERGED
+                    self.end(RunStatus.LIMIT, why)
+                    return k
+                continue
+            if self._advance(k, codes):
+                return k
+            self.last_codes = codes
+            lead += 1
+            if lead < self.ticks and not self._publish(lead):
+                return k + 1
+        return self.ticks
+
+    def _publish(self, k: int) -> bool:
+        """Start tick k: wait for its deadline (real time), send feedback k, record its row. False when a stop
+        signal came (the run ends aborted)."""
+        if self.stop:
+            self.end(RunStatus.ABORTED, self.stop.reason)
+            return False
+        deadline = self.clock.deadline(k)
+        late = self.clock.wait_until(deadline)
+        if self.clock.realtime and late > self.Ts:  # the plant itself stalled: simulated time slips, the controller is not blamed
+            self._overrun(k, late)
+            self.clock.reanchor(k)
+            deadline = self.clock.deadline(k)
+        self.ctx.node_fault(k * self.Ts)
+        self.ctx.sim_time = k * self.Ts
+        t_handed = time.time()  # feedback handed to the bus (the transport is measured from here)
+        self._send_feedback(k)
+        self.sent[k] = (deadline, time.perf_counter(), time.time())
+        self.rows.record(k, {"theta_true": self.plant.theta, "p_true": self.plant.p, "lateness_s": late,
+                             "t_feedback": t_handed, "missed": 0.0})
+        return True
+
+    def _may_advance(self, m: int) -> bool:
+        """Whether sample m can be advanced before Command m arrives: its watchdog check cannot trip whatever the
+        commands still to come are (a valid command within the window is in already)."""
+        return not (self.watchdog == "armed" and self.plant.enabled and m - self.last_valid >= self.watchdog_ticks)
+
+    def _take(self, k: int) -> tuple[int, int, int] | None:
+        """The codes tick k writes: Command k's, or the held ones for an implausible or missed command; None when
+        the run ends here (a stop signal, a silent controller in lockstep)."""
+        deadline, t_fb, t_fb_wall = self.sent.pop(k)
+        if self.clock.realtime:  # measured from the feedback actually sent: a late plant must not blame the controller
+            until = max(deadline, t_fb) + self.spec.command_deadline_s
+        elif self.spec.command_timeout_s is not None:  # lockstep with a wall-clock miss (fault studies), tripped or not
+            until = t_fb + self.spec.command_timeout_s
+        elif self.watchdog == "tripped":
+            until = t_fb  # safe state in lockstep: nobody to wait for; still serve PlantControl
+        else:  # lockstep: wait; only a silent controller ends the run
+            until = max(t_fb, time.perf_counter()) + self.spec.liveness_timeout_s
+        codes = self._wait_for_command(k, until, t_fb_wall + (until - t_fb))
+        if codes is IMPLAUSIBLE:  # it came in time: not a miss, but not applied either (the watchdog counts on)
+            return self.last_codes
+        if codes is None:
+            if self.stop:
+                self.end(RunStatus.ABORTED, self.stop.reason)
+                return None
+            if not self.clock.realtime and self.spec.command_timeout_s is None and self.watchdog != "tripped":
+                self.end(RunStatus.FAULT, f"the controller sent no command for tick {k} within the lockstep liveness "
+                                          f"limit of {self.spec.liveness_timeout_s:g} s (wall clock)")
+                return None
+            self.missed += 1
+            self.rows.record(k, {"missed": 1.0})
+            self.fault_flags |= FAULT_COMMAND_MISSED
+            return self.last_codes
+        self.rows.record(k, {"latency_s": time.perf_counter() - t_fb})
+        self.last_valid = max(self.last_valid, k)
+        return codes
+
+    def _advance(self, m: int, codes: tuple[int, int, int] | None) -> bool:
+        """Sample m with the codes written at it (None: advanced ahead of its command, zeros in their place);
+        True when the run ends here."""
+        self._check_conflict(m)
+        self._check_watchdog(m)
+        ended = self.plant.step_checked(codes if codes is not None else (0, 0, 0))
+        if ended is None and codes is None and (why := self.plant.at_stop()):
+            self.stopped_ahead[m] = why  # the end of the run if Command m is not 0 V
+        if ended is not None:
+            self.fault_flags |= FAULT_DIVERGED
+            self.end(*ended)
+            return True
+        if self.status_due(m):
+            self._send_status("running", m)
+        return False
 
     def _overrun(self, k: int, late: float) -> None:
         self.overrun_count += 1
@@ -353,7 +419,8 @@ class PlantNode(Node):
             watchdog={"state": self.watchdog, "timeout_s": self.watchdog_ticks * self.Ts, "trips": self.trips,
                       "enable_requests": self.enable_requests},
             faults_injected=self.ctx.faults.events, id_conflict=self.conflict,
-            implausible_commands={"count": self.implausible_count, "first": self.implausible}))
+            implausible_commands={"count": self.implausible_count, "first": self.implausible},
+            lookahead={"limit": self.ahead_limit, "max": self.ahead_max} if self.mode == "lockstep" else None))
 
 
 def main(argv: Sequence[str] | None = None) -> int:

@@ -103,8 +103,12 @@ class Plant:
         self._th, self._w, self._i, self._p, self._pd, self._va = (X[name] for name in (
             "theta", "omega", "current", "p", "p_dot", "v_applied"))
         self._last, self._max, self._hw = X["last_drift"], X["max_drift"], X["hit_omega"]
-        self._counts, self._codes, self._hit, self._tick, self._enabled = (N[name] for name in (
-            "counts", "codes", "hit", "tick", "enabled"))
+        self._counts, self._codes, self._hit, self._tick, self._enabled, self._head = (N[name] for name in (
+            "counts", "codes", "hit", "tick", "enabled", "head"))
+        # whether the amplifiers were on at each of the last delay samples (a code written then was kept), and the
+        # sample before which the FIFO was last flushed: what :meth:`write_late` needs to write as the kernel did
+        self._enabled_at = bytearray(max(1, self.delay_samples))
+        self.flushed_at = 0
         self._status_drift, self._status_non_finite = k.STATUS["drift"], k.STATUS["non_finite"]
         self.reset(start_m if start_m is not None else cfg.trajectory.start_m)
 
@@ -137,6 +141,7 @@ class Plant:
         """Safe state: the amplifiers' enable line drops, 0 V from now on, the delay FIFO is flushed."""
         self._n[self._enabled] = 0
         self.rig.flush()
+        self.flushed_at = self.tick
 
     def enable(self) -> None:
         """Leave the safe state: codes written from now on reach the motors (after the delay)."""
@@ -227,6 +232,8 @@ class Plant:
         if not (type(c0) is int and type(c1) is int and type(c2) is int and lo <= c0 <= hi and lo <= c1 <= hi and lo <= c2 <= hi):
             check = self.dac.check  # the slow path names what is wrong, and takes other integer types
             c0, c1, c2 = check(c0), check(c1), check(c2)
+        n = self._n
+        self._enabled_at[n[self._tick] % len(self._enabled_at)] = n[self._enabled]
         status = self.rig.step(c0, c1, c2)
         if status:
             raise self.diverged(status)
@@ -241,14 +248,36 @@ class Plant:
             return PlantDiverged(f"constraint drift {self.last_drift_m:.2e} m at t = {t:.3f} s (assembly branch lost)")
         return PlantDiverged(f"no assembly at t = {t:.3f} s: {unreachable(status, self.theta)}")
 
+    def write_late(self, tick: int, codes: Sequence[int]) -> None:
+        """Write the DAC codes of sample ``tick``, which was already advanced with zeros in their place, where the
+        FIFO holds them, as :meth:`step_codes` would have written them: nothing where zeros are right (the
+        amplifiers were off at that sample, or the FIFO was flushed since). A pipelined lockstep plant advances the
+        samples that the FIFO's delay makes independent of codes not yet received. ValueError for a sample not yet
+        advanced or whose codes would already have left the FIFO."""
+        D = self.delay_samples
+        if not self.tick - D <= tick < self.tick:
+            raise ValueError(f"the codes of sample {tick} are not in the FIFO after sample {self.tick - 1} (delay {D})")
+        c = [self.dac.check(x) for x in codes]
+        if len(c) != 3:
+            raise ValueError(f"expected 3 DAC codes, got {len(c)}")
+        if tick < self.flushed_at or not self._enabled_at[tick % D]:
+            return
+        slot = (self._n[self._head] - (self.tick - tick)) % D
+        self.rig.fifo[3 * slot:3 * slot + 3] = type(self.rig.fifo)("q", c)
+
+    def at_stop(self) -> str:
+        """Why a run ends after the last sample if its command was not 0 V ("" when it does not): an arm at a
+        mechanical stop while the amplifiers are on (an arm that falls onto its stop at 0 V, after a watchdog trip
+        or a controller fault, is the safe state, not a limit)."""
+        if (self._n[self._hit] or self._n[self._hit + 1] or self._n[self._hit + 2]) and self.enabled:
+            return f"driven into a mechanical stop at t = {self.t:.3f} s: {self.stop_hit}"
+        return ""
+
     def ended(self, codes: Sequence[int]) -> tuple[RunStatus, str] | None:
-        """How the run ends after a sample that went fine with the DAC codes written, if it does: ``limit``, an arm
-        at a mechanical stop while the amplifiers are on and the command is not 0 V (an arm that falls onto its stop
-        at 0 V, after a watchdog trip or a controller fault, is the safe state, not a limit)."""
-        if self._n[self._hit] or self._n[self._hit + 1] or self._n[self._hit + 2]:
-            if self.enabled and any(codes):
-                return RunStatus.LIMIT, f"driven into a mechanical stop at t = {self.t:.3f} s: {self.stop_hit}"
-        return None
+        """How the run ends after a sample that went fine with the DAC codes written, if it does: ``limit``, see
+        :meth:`at_stop`."""
+        why = self.at_stop() if any(codes) else ""
+        return (RunStatus.LIMIT, why) if why else None
 
     def step_checked(self, codes: Sequence[int]) -> tuple[RunStatus, str] | None:
         """:meth:`step_codes`, and how the run ends if this sample ends it: the one rule ``delta-hil sim`` and the

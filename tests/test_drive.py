@@ -179,3 +179,34 @@ def test_a_positive_volt_raises_its_joint_and_counts_its_counter_up_as_docs_prot
         end[v] = (plant.theta[joint], plant.counts[joint])
     assert end[2.0][0] > end[0.0][0] + 0.01
     assert end[2.0][1] > end[0.0][1] + 10
+
+
+@pytest.mark.parametrize("delay, behind", [(1, 1), (10, 10), (10, 3), (37, 20)])
+def test_codes_written_late_into_the_fifo_give_the_samples_of_codes_written_at_their_sample(delay, behind):
+    """A second formulation of the delay FIFO: a rig advanced with zeros in place of each sample's codes and given
+    them ``behind`` samples later (Plant.write_late, as a lockstep plant that runs ahead of its commands does) is in
+    the same state after every sample as a rig given each code at its own sample, bit for bit, through random codes
+    that drive the arms into their stops and amplifiers switched off and on at random samples."""
+    cfg = Config().replace(timing={"delay_s": delay * 1e-3})
+    on_time, late = Plant(cfg), Plant(cfg)
+    rng = np.random.default_rng(delay * 100 + behind)
+    written = []
+    for k in range(1500):
+        roll = rng.random()
+        for p in (on_time, late):  # a PlantControl acts before the sample, on both rigs alike
+            if roll < 0.01:
+                p.disable()
+            elif roll < 0.02:
+                p.enable()
+        codes = tuple(int(c) for c in rng.integers(-6000, 6001, 3))
+        on_time.step_codes(codes)
+        late.step_codes((0, 0, 0))
+        written.append(codes)
+        if k >= behind - 1:
+            late.write_late(k - behind + 1, written[k - behind + 1])
+        a, b = on_time.state(), late.state()
+        assert (a.theta, a.current, a.codes_applied, a.counts) == (b.theta, b.current, b.codes_applied, b.counts), k
+    with pytest.raises(ValueError, match="not in the FIFO"):
+        late.write_late(late.tick, (0, 0, 0))  # a sample not advanced yet
+    with pytest.raises(ValueError, match="not in the FIFO"):
+        late.write_late(late.tick - delay - 1, (0, 0, 0))  # its codes have left the FIFO

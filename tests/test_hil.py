@@ -197,6 +197,29 @@ def test_two_process_lockstep_run_equals_the_in_process_simulation(lockstep_run)
 
 @pytest.mark.hil
 @pytest.mark.slow
+@pytest.mark.parametrize("delay_ms", [0, 1, 10, 100])
+@pytest.mark.parametrize("law", ["gpi-smith", "adrc", "pd", "gpi-predictor"])
+def test_a_plant_that_runs_ahead_of_the_commands_gives_the_dac_codes_of_sim(tmp_path, law, delay_ms):
+    """Lockstep with the plant advancing up to D samples past the last command it received (D = the rig's delay
+    in samples, inside the 20-sample watchdog window): the same DAC codes and true angles as the in-process
+    simulation, tick for tick, for every built-in law; the report says how far ahead the plant was allowed and went
+    (0 for D = 0: a serial exchange)."""
+    seconds = 0.6
+    out = tmp_path / "run"
+    code = main(["run", "--mode", "lockstep", "--bus", "loopback", "--controller", law, "--delay-ms", str(delay_ms),
+                 "--duration", str(seconds), "--out", str(out), "--no-plots"])
+    report = json.loads((out / "report.json").read_text())
+    assert code == 0 and report["status"] == "completed", report["reason"]
+    assert report["timing"]["lookahead"] == {"limit": min(delay_ms, 32), "max": min(delay_ms, 20)}
+    sim = simulate(load_config(out / "config.toml"), seconds)
+    ticks = len(sim.telemetry["dac_code"])
+    assert ticks == report["ticks"] == int(seconds * 1000)
+    assert np.array_equal(read_rows(out / "controller.rows")[1]["dac_code"][:ticks], sim.telemetry["dac_code"])
+    assert np.array_equal(read_rows(out / "plant.rows")[1]["theta_true"][:ticks], sim.telemetry["theta_true"])
+
+
+@pytest.mark.hil
+@pytest.mark.slow
 def test_the_run_reports_bus_and_timing_figures(lockstep_run):
     _, out = lockstep_run
     r = json.loads((out / "report.json").read_text())

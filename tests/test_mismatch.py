@@ -78,6 +78,8 @@ def test_a_lockstep_run_with_a_plant_overlay_equals_sim_and_reports_both(tmp_pat
         assert r["delay_ms"] == 10
         assert r["plant_config"]["delay_ms"] == 12
         assert r["plant_config"]["overlay"] == RIG
+        if cmd == "run":  # the plant ran ahead of the commands by its own delay, not the controller's
+            assert r["timing"]["lookahead"] == {"limit": 12, "max": 12}
         assert r["config"]["robot"]["m_p"] == 0.215
         assert r["plant_config"]["config"]["robot"]["m_p"] == 0.3225
     assert "m_p = 0.3225" in (tmp_path / "run" / "plant_config.toml").read_text()

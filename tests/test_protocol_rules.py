@@ -117,17 +117,21 @@ def _pairs(decoded, name):
 
 
 def test_rule_5_each_command_answers_the_tick_just_sent(log):
-    """Lockstep: Command k comes after Feedback2 of tick k and before Feedback1 of tick k + 1. The checker's
-    command answers pass, and fail for a Command for a tick whose feedback was never sent."""
+    """Lockstep: Command k comes after Feedback2 of tick k, in order, and before Feedback1 of tick k + L + 1: the
+    plant runs at most L = 10 ticks ahead of the last command it received (the rig's 10 samples of delay, inside
+    the 20-sample watchdog window), and it does run that far ahead. The checker's command answers pass, and fail
+    for a Command for a tick whose feedback was never sent."""
     frames, decoded = log
     fb1, cmd = _pairs(decoded, "Feedback1"), _pairs(decoded, "Command")
     assert len(fb1) == len(cmd) == 1500
+    ahead = 10
     for k, (i, j) in enumerate(zip(fb1, cmd)):
-        nxt = fb1[k + 1] if k + 1 < len(fb1) else len(decoded)
+        limit = fb1[k + ahead + 1] if k + ahead + 1 < len(fb1) else len(decoded)
         assert decoded[i][1]["Tick"] == k
-        assert i < j < nxt
+        assert i < j < limit
         assert decoded[j][1]["Tick"] == k % 1024
         assert any(decoded[m][0] == "Feedback2" for m in range(i + 1, j))
+    assert any(fb1[k + ahead] < cmd[k] for k in range(len(cmd) - ahead))  # feedback of tick k + 10 before Command k
     assert verdicts(frames)["command answers"] == "pass"
     j = cmd[600]
     ahead = Codec().encode("Command", {**decoded[j][1], "Tick": (600 + 200) % 1024},

@@ -732,7 +732,7 @@ def _timing(rows: RunRows, plant: PlantResults, Ts: float, report: dict[str, Any
     timing: dict[str, Any] = {"ticks": n, "missed_commands": plant.missed_commands,
                               "late_commands": plant.late_commands,
                               "realtime_factor": round(n * Ts / plant.wall_s, 3) if plant.wall_s else None,
-                              "startup_s": None}
+                              "startup_s": None, "lookahead": plant.lookahead}
     if "t_feedback" not in rows.groups:
         return timing
     acc = Attribution(n, float(plant.command_deadline_s if plant.command_deadline_s is not None else Ts))

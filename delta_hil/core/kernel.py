@@ -384,7 +384,7 @@ N_N = cython.declare(cython.Py_ssize_t, 12)
 #: where each part of the state starts in Rig.xs (floats) and Rig.ns (integers)
 X_INDEX: dict[str, int] = {"theta": TH, "omega": W, "current": CUR, "p": P, "p_dot": PD, "v_applied": VAPP,
                            "last_drift": LAST_DRIFT, "max_drift": MAX_DRIFT, "hit_omega": HIT_W}
-N_INDEX: dict[str, int] = {"counts": COUNTS, "codes": CODES, "hit": HIT, "tick": TICK, "enabled": ENABLED}
+N_INDEX: dict[str, int] = {"counts": COUNTS, "codes": CODES, "hit": HIT, "tick": TICK, "enabled": ENABLED, "head": HEAD}
 
 
 @cython.cclass

@@ -76,6 +76,7 @@ class PlantResults(NodeResults):
     plant_overruns: dict[str, Any] | None = None  # count, total_s, max_s, first: [[t, s], ...]
     watchdog: dict[str, Any] | None = None  # state, timeout_s, trips, enable_requests
     implausible_commands: dict[str, Any] | None = None  # count, first
+    lookahead: dict[str, int] | None = None  # lockstep: limit (samples it may advance ahead of its last command), max (done)
 
 
 @dataclass
