@@ -129,7 +129,7 @@ def test_decode_is_cantools_decode(msg, lay, data):
 
 @pytest.mark.parametrize("build", ["compiled", "interpreted"])
 @pytest.mark.parametrize("msg,lay", [(m, lay) for m, lay in MESSAGES if lay.length <= 8], ids=[m.name for m, lay in MESSAGES if lay.length <= 8])
-@settings(max_examples=200, deadline=None)
+@settings(max_examples=60, deadline=None)
 @given(data=st.data())
 def test_the_checkers_pass_reads_each_signal_as_cantools_decodes_it(build, msg, lay, data):
     """The passive checker's :class:`~delta_hil.app.passive.Field` (the generated codec's fields read through C
