@@ -256,8 +256,10 @@ class PlantNode(Node):
     def lookahead(self) -> int:
         """How many samples a lockstep plant may advance ahead of the last command it received: the rig's delay in
         samples (no sample before k + D depends on Command k), at most :data:`MAX_AHEAD` and less than half the
-        Command tick's wrap; 0 in real time and with ``--command-timeout`` (a wall-clock miss per tick)."""
-        if self.mode != "lockstep" or self.spec.command_timeout_s is not None:
+        Command tick's wrap; 0 in real time, with ``--command-timeout`` (a wall-clock miss per tick) and on the
+        emulated wire, whose virtual time is the run's: its frames' times, arbitration, error counters and faults
+        follow the order frames reach it, which must be the order of simulated time."""
+        if self.mode != "lockstep" or self.spec.command_timeout_s is not None or self.ctx.bus_config.get("interface") == "emulated":
             return 0
         return min(self.plant.delay_samples, MAX_AHEAD, self.gate.wrap // 2 - 1)
 

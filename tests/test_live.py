@@ -516,10 +516,9 @@ def test_view_of_a_real_time_run_draws_its_timing_from_the_same_rows_as_the_repo
 
 def test_the_view_plots_the_bus_log_per_message_in_simulated_time(tmp_path):
     """``view``'s bus plot of a lockstep run: each message's frames per simulated second add up to the frames the
-    report counted; Feedback1 comes once a tick (its DBC cycle time) in every whole bucket, however fast lockstep
-    ran, and Command as often give or take the ticks the plant ran ahead (the emulated wire carries a Command after
-    the feedback sent before it came); an error frame and a frame not in the DBC, put into the log after tick 500's
-    Feedback1, are marked at 0.5 s."""
+    report counted; Feedback1 and Command come once a tick (their DBC cycle time) in every whole bucket, however
+    fast lockstep ran; an error frame and a frame not in the DBC, put into the log after tick 500's Feedback1, are
+    marked at 0.5 s."""
     from delta_hil.app.live import read_run
 
     run = tmp_path / "ls"
@@ -538,11 +537,9 @@ def test_the_view_plots_the_bus_log_per_message_in_simulated_time(tmp_path):
     bus = data["bus"]
     width = bus["bucket_ticks"] * 1e-3
     assert {m: round(sum(r) * width) for m, r in bus["rates"].items()} == report["bus"]["frames"]
-    ahead = report["timing"]["lookahead"]["max"]
-    for name, slack in (("Feedback1", 0), ("Command", ahead + 1)):
-        per_bucket = [round(r * width) for r in bus["rates"][name][:-1]]
-        cycle_ticks = codec.db.get_message_by_name(name).cycle_time
-        assert all(abs(n - bus["bucket_ticks"] / cycle_ticks) <= slack for n in per_bucket), (name, per_bucket)
+    for name in ("Feedback1", "Command"):
+        cycle_s = codec.db.get_message_by_name(name).cycle_time * 1e-3
+        assert bus["rates"][name][:-1] == pytest.approx([1 / cycle_s] * (len(bus["t"]) - 1))
     assert bus["error_t"] == [pytest.approx(0.5)] and bus["foreign_t"] == [pytest.approx(0.5)]
     assert bus["frames"] == sum(report["bus"]["frames"].values()) + 2
 
@@ -628,11 +625,12 @@ def test_the_page_accepts_only_host_headers_naming_the_address_it_serves(bound, 
 
 @pytest.mark.parametrize("argv, priority", [
     (["--mode", "lockstep", "--live"], 0), (["--mode", "lockstep", "--live", "--rt-priority", "10"], 10),
-    (["--mode", "lockstep"], 10), (["--live"], 10), ([], 10),
+    (["--mode", "lockstep"], 0), (["--mode", "lockstep", "--rt-priority", "10"], 10), (["--live"], 10), ([], 10),
 ])
-def test_a_lockstep_run_with_its_page_leaves_the_browser_its_share_of_the_cpus(argv, priority):
-    """At SCHED_FIFO two lockstep nodes on two CPUs left the browser the kernel's last 5 %: the page lagged and its
-    stop took 15-20 s to act. With --live a lockstep run's nodes get normal scheduling unless --rt-priority says."""
+def test_a_lockstep_run_leaves_the_other_processes_their_share_of_the_cpus(argv, priority):
+    """At SCHED_FIFO two lockstep nodes on two CPUs left every other process the kernel's last 5 %: a browser showing
+    the run's page lagged and its stop took 15-20 s to act, a candump beside the run lost frames. A lockstep run's
+    nodes get normal scheduling unless --rt-priority says; real time keeps SCHED_FIFO 10."""
     import argparse
 
     from delta_hil.app.commands import run as run_command

@@ -68,7 +68,7 @@ def test_a_lockstep_run_with_a_plant_overlay_equals_sim_and_reports_both(tmp_pat
                    "[timing]\ndelay_s = 0.012\n")
     assert load_plant_overlay(rig, Config()) == RIG
     for cmd in ("sim", "run"):
-        extra = ["--mode", "lockstep"] if cmd == "run" else []
+        extra = ["--mode", "lockstep", "--bus", "loopback"] if cmd == "run" else []  # loopback: the plant runs ahead
         assert main([cmd, *extra, "--plant-config", str(rig), "--duration", str(SECONDS), "--out", str(tmp_path / cmd),
                      "--no-plots"]) == 0
     ran = read_rows(tmp_path / "run" / "controller.rows")[1]["dac_code"]

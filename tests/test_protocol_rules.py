@@ -18,12 +18,15 @@ from delta_hil.core.protocol import Codec, alive_counter, load_database
 pytestmark = pytest.mark.hil
 
 
-@pytest.fixture(scope="module")
-def log(tmp_path_factory):
-    """(frames, decoded) of a 1.5 s lockstep run: decoded[i] = (message name, signals with value-table names)."""
+@pytest.fixture(scope="module", params=["emulated", "loopback"])
+def log(request, tmp_path_factory):
+    """(frames, decoded) of a 1.5 s lockstep run, on the default emulated wire (a serial exchange) and on the loopback
+    bus (the plant runs ahead of the commands): decoded[i] = (message name, signals with value-table names)."""
     out = tmp_path_factory.mktemp("rules") / "run"
-    assert main(["run", "--mode", "lockstep", "--duration", "1.5", "--out", str(out), "--no-plots"]) == 0
-    assert json.loads((out / "report.json").read_text())["status"] == "completed"
+    assert main(["run", "--mode", "lockstep", "--bus", request.param, "--duration", "1.5", "--out", str(out), "--no-plots"]) == 0
+    report = json.loads((out / "report.json").read_text())
+    assert report["status"] == "completed"
+    assert report["timing"]["lookahead"]["max"] == (0 if request.param == "emulated" else 10)
     frames = list(can.LogReader(str(out / "bus.blf")))
     db = Codec().db
     decoded = [(db.get_message_by_frame_id(f.arbitration_id).name,
@@ -116,22 +119,21 @@ def _pairs(decoded, name):
     return [i for i, (n, _) in enumerate(decoded) if n == name]
 
 
-def test_rule_5_each_command_answers_the_tick_just_sent(log):
-    """Lockstep: Command k comes after Feedback2 of tick k, in order, and before Feedback1 of tick k + L + 1: the
-    plant runs at most L = 10 ticks ahead of the last command it received (the rig's 10 samples of delay, inside
-    the 20-sample watchdog window), and it does run that far ahead. The checker's command answers pass, and fail
-    for a Command for a tick whose feedback was never sent."""
+def test_rule_5_each_command_answers_the_tick_just_sent(log, request):
+    """Lockstep: Command k comes after Feedback2 of tick k, in order, and before Feedback1 of tick k + L + 1: on the
+    loopback bus the plant runs at most L = 10 ticks ahead of the last command it received (the rig's 10 samples of
+    delay, inside the 20-sample watchdog window: the fixture checks that it went that far); on the emulated wire it
+    does not (L = 0). The checker's command answers pass, and fail for a Command for a tick whose feedback was never sent."""
     frames, decoded = log
     fb1, cmd = _pairs(decoded, "Feedback1"), _pairs(decoded, "Command")
     assert len(fb1) == len(cmd) == 1500
-    ahead = 10
+    ahead = 10 if request.node.callspec.params["log"] == "loopback" else 0
     for k, (i, j) in enumerate(zip(fb1, cmd)):
         limit = fb1[k + ahead + 1] if k + ahead + 1 < len(fb1) else len(decoded)
         assert decoded[i][1]["Tick"] == k
         assert i < j < limit
         assert decoded[j][1]["Tick"] == k % 1024
         assert any(decoded[m][0] == "Feedback2" for m in range(i + 1, j))
-    assert any(fb1[k + ahead] < cmd[k] for k in range(len(cmd) - ahead))  # feedback of tick k + 10 before Command k
     assert verdicts(frames)["command answers"] == "pass"
     j = cmd[600]
     ahead = Codec().encode("Command", {**decoded[j][1], "Tick": (600 + 200) % 1024},

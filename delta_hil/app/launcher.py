@@ -430,7 +430,9 @@ def _run_nodes(cfg: Config, spec: RunSpec, faults: list[FaultSpec], setup: _Setu
     if spec.mode == "realtime":
         recorder = _Recorder(setup.tap_bus, listeners)
     else:
-        recorder = _Recorder(setup.tap_bus, listeners, 0.05, min(99, spec.rt_priority + 1) if spec.rt_priority else 0)
+        # above the nodes, also at normal scheduling (a short drain every 50 ms): a log with gaps is worse than a
+        # slower run
+        recorder = _Recorder(setup.tap_bus, listeners, 0.05, min(99, spec.rt_priority + 1))
     procs: dict[str, subprocess.Popen] = {}
     third_nodes: list[_ThirdNode] = []
     aborted, stopped_by = "", None

@@ -43,10 +43,10 @@ share one bus with bit timing, arbitration, ACK, error counters and bus-off.
   process's. A frame is queued at the time its client sent it (the host's
   clock), not when the bus process read it. ``virtual`` (lockstep): no waiting; a frame is ready at the
   later of the simulated time its sender gave it (``msg.timestamp``) and the
-  end of the last frame that sender received. Frames reach the wire in the order
+  end of the last frame that sender received, so a lockstep log shows when
+  each frame would have been on the wire. Frames reach the wire in the order
   they reach the bus process: frames of different senders are arbitrated only
-  when they are pending at the same instant (a lockstep plant that runs ahead
-  of the commands puts its feedback on first, and the Commands follow it).
+  when they are pending at the same instant.
 """
 from __future__ import annotations
 

@@ -44,11 +44,12 @@ def command(args: argparse.Namespace) -> int:
 
 
 def _default_priority(args: argparse.Namespace) -> int:
-    """The nodes' SCHED_FIFO priority when ``--rt-priority`` is not given: 10, but 0 (normal scheduling) for a lockstep
-    run with ``--live``: lockstep nodes keep both CPUs of a 2-CPU machine busy, and at SCHED_FIFO they leave the
-    browser showing the page the kernel's last 5 % (its plots lagged and its stop took 15-20 s to act)."""
-    lockstep_live = getattr(args, "mode", "realtime") == "lockstep" and args.live is not None
-    return 0 if lockstep_live else 10
+    """The nodes' SCHED_FIFO priority when ``--rt-priority`` is not given: 10 in real time, 0 (normal scheduling) in
+    lockstep. Lockstep nodes never wait for the clock and, with the plant running ahead of the commands, keep both
+    CPUs of a 2-CPU machine busy at once: at SCHED_FIFO they left every other process the kernel's last 5 % (a
+    browser showing the run's page lagged and its stop took 15-20 s; a candump beside the run lost frames), and
+    lockstep is as fast without it."""
+    return 0 if getattr(args, "mode", "realtime") == "lockstep" else 10
 
 
 def _launch_run(args: argparse.Namespace) -> tuple[dict[str, Any], list[Path]]:
