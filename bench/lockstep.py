@@ -24,7 +24,7 @@ then, once, the frames' path without a bus: a frame encoded and decoded by
 cantools and by the codec generated from its objects, and the passive checker
 of ``delta-hil check --log`` reading the loopback run's BLF log and the same
 frames as a candump log, per frame, beside python-can's bare ``LogReader`` pass
-over the same file. Prints a Markdown table (medians over the
+over the same file (the median of interleaved pairs). Prints a Markdown table (medians over the
 rounds, every round's figure in brackets).
 """
 from __future__ import annotations
@@ -181,22 +181,25 @@ def codec_figures(n: int = 20000) -> dict[str, tuple[float, float]]:
     return out
 
 
-def checker_figures(log: Path, repeat: int = 5) -> tuple[int, float, float]:
+def checker_figures(log: Path, repeat: int = 9) -> tuple[int, float, float, list[float]]:
     """(frames, us a frame of the passive checker of ``delta-hil check --log`` reading ``log``, us a frame of
-    python-can's bare LogReader pass over it), in this process, the best of ``repeat`` each."""
+    python-can's bare LogReader pass over it, the ratio of each of ``repeat`` interleaved pairs), in this process;
+    the times are the pair whose ratio is the median (a single pair's ratio swings with the host)."""
     db = load_database()
-    read = check = float("inf")
+    pairs = []
     n = 0
     for _ in range(repeat):
         t = time.perf_counter()
         with can.LogReader(str(log)) as reader:
             n = sum(1 for _ in reader)
-        read = min(read, time.perf_counter() - t)
+        read = time.perf_counter() - t
         t = time.perf_counter()
         with can.LogReader(str(log)) as reader:
             PassiveChecker(db, CheckOptions(timing=False)).feed_all(reader).report()
-        check = min(check, time.perf_counter() - t)
-    return n, check / n * 1e6, read / n * 1e6
+        pairs.append((time.perf_counter() - t, read))
+    pairs.sort(key=lambda p: p[0] / p[1])
+    check, read = pairs[len(pairs) // 2]
+    return n, check / n * 1e6, read / n * 1e6, [c / r for c, r in pairs]
 
 
 def nodes_alone(duration: float, out: Path) -> dict:
@@ -283,9 +286,10 @@ def main() -> None:
         for frame in reader:
             logger(frame)
     for log, what in ((blf, "BLF"), (candump, "candump log")):
-        n, check, read = checker_figures(log)
-        rows.append((f"`check --log`'s checker on the loopback run's {what} ({n} frames) / python-can's bare LogReader, per frame",
-                     f"{check:.2f} / {read:.2f} us: {check / read:.2f}x", "<= 1.5x"))
+        n, check, read, ratios = checker_figures(log)
+        rows.append((f"`check --log`'s checker on the loopback run's {what} ({n} frames) / python-can's bare LogReader, per frame "
+                     f"(the median of {len(ratios)} interleaved pairs)",
+                     f"{check:.2f} / {read:.2f} us: {check / read:.2f}x ({min(ratios):.2f}-{max(ratios):.2f}x)", "<= 1.5x"))
     print("| figure | measured | target |")
     print("|---|---|---|")
     for row in rows:
