@@ -43,6 +43,8 @@ EXAMPLES_KEPT = 20  #: violations of each check kept as examples (all of them ar
 #: a frame stamped more than this before the latest frame so far goes back in time (a log's own order may wobble
 #: by less: receivers stamp frames on their own clocks) [s]
 BACKWARDS_S = 0.1
+#: the values of a frame no rule decodes (never written)
+_NOTHING: dict = {}
 #: the largest magnitude a signal read through C doubles may take and stay exact (2^53)
 EXACT = 9007199254740992.0
 
@@ -184,6 +186,7 @@ class Stream:
     ranges = cython.declare(list)  # (name, lo, hi, unit) of the signals whose raw values can leave their DBC range
     tick = cython.declare(object)  # the Tick signal's Field (Feedback1, Command), None where it is decoded
     named = cython.declare(list)  # (signal, raw -> name) of the value-table names the status rules read
+    decoded = cython.declare(cython.bint)  # a rule reads a signal it has no Field for: each frame is decoded
 
     def __init__(self, msg: Any, codec: Any, gap_factor: float) -> None:
         self.name, self.extended, self.length = msg.name, msg.is_extended_frame, msg.length
@@ -206,6 +209,8 @@ class Stream:
         self.tick = self.fields.get("Tick") if self.role in (FEEDBACK1, COMMAND) else None
         self.named = [(s.name, {int(k): str(v) for k, v in s.choices.items()}) for s in msg.signals
                       if s.choices and s.name in ("Mode", "TimingMode")]
+        self.decoded = (self.role == STATUS or (self.role in (FEEDBACK1, COMMAND) and self.tick is None)
+                        or any(name not in self.fields for name, *_ in self.ranges))
 
     @cython.cfunc
     def arrive(self, t: cython.double) -> cython.void:
@@ -343,7 +348,8 @@ class Pass:
         s.arrive(t)
         if s.e2e and not self._e2e(s, data, f):
             return
-        values: dict | None = None  # the payload decoded by its codec, where a rule reads a signal it has no Field for
+        # the payload decoded by its codec where a rule reads a signal the stream has no Field for
+        values: dict = s.codec.decode(bytes(data), decode_choices=False) if s.decoded else _NOTHING
         little: cython.ulonglong = 0
         big: cython.ulonglong = 0
         i: cython.Py_ssize_t
@@ -353,24 +359,14 @@ class Pass:
             if s.big:
                 for i in range(s.length):
                     big = (big << 8) | data[i]
-        for name, lo, hi, unit in s.ranges:
+        for name, lo, hi, unit in s.ranges:  # the signals that can leave their range (status and control frames)
             fl: Field = s.fields.get(name)
-            if fl is not None:
-                x: cython.double = fl.value(little, big)
-                if not lo - 1e-9 <= x <= hi + 1e-9:
-                    self.flag("signal ranges", f"{s.name}.{name} = {x} {unit} outside [{lo}, {hi}] {self._where(f)}")
-                continue
-            if values is None:
-                values = s.codec.decode(bytes(data), decode_choices=False)  # numbers: ranges are numeric
-            v = values[name]
+            v = fl.value(little, big) if fl is not None else values[name]
             if not lo - 1e-9 <= v <= hi + 1e-9:
                 self.flag("signal ranges", f"{s.name}.{name} = {float(v)} {unit} outside [{lo}, {hi}] {self._where(f)}")
         if s.role == FEEDBACK1 or s.role == COMMAND:
-            tick: cython.longlong
-            if s.tick is not None:
-                tick = cython.cast(cython.longlong, cython.cast(Field, s.tick).value(little, big))
-            else:
-                tick = int((values if values is not None else s.codec.decode(bytes(data), decode_choices=False))["Tick"])
+            tick: cython.longlong = (cython.cast(cython.longlong, cython.cast(Field, s.tick).value(little, big))
+                                     if s.tick is not None else int(values["Tick"]))
             if s.role == FEEDBACK1:
                 self._feedback1(s, tick, t, f)
             else:
@@ -379,7 +375,7 @@ class Pass:
             if self.has_fb1 and s.counter >= 0 and self.fb1_counter == s.counter and self.fb1_tick % self.tick_wrap in self.fb_time:
                 self.fb_time[self.fb1_tick % self.tick_wrap] = t
         elif s.role == STATUS:
-            self._status(s, values if values is not None else s.codec.decode(bytes(data), decode_choices=False), f)
+            self._status(s, values, f)
 
     @cython.cfunc
     def _e2e(self, s: Stream, data: bytearray, f: can.Message) -> cython.bint:
