@@ -213,7 +213,7 @@ def nodes_alone(duration: float, out: Path) -> dict:
     shutil.rmtree(out, ignore_errors=True)
     out.mkdir(parents=True)
     bus, _ = choose_bus("loopback", fresh_loopback_port=True)
-    (out / "run.json").write_text(RunSpec(mode="lockstep", duration_s=duration, rt_priority=10, bus=bus).to_json())
+    (out / "run.json").write_text(RunSpec(mode="lockstep", duration_s=duration, bus=bus).to_json())  # normal scheduling, as run's
     (out / "config.toml").write_text(dump_config(Config()))
     env = {**os.environ, "OPENBLAS_NUM_THREADS": os.environ.get("OPENBLAS_NUM_THREADS", "1")}
     procs = [subprocess.Popen([sys.executable, "-P", "-m", module, "--spec", str(out / "run.json"), "--out", str(out),
