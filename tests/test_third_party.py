@@ -12,6 +12,7 @@ import numpy as np
 import pytest
 
 from delta_hil.app.cli import main
+from delta_hil.core.buses import tap_options
 from delta_hil.core.telemetry import read_rows
 
 EXAMPLE = Path(__file__).resolve().parent.parent / "examples" / "minimal_controller.py"
@@ -35,12 +36,14 @@ def _example(channel: str, log: Path) -> subprocess.Popen:
 def test_the_reference_controller_holds_the_rig_and_its_log_passes_the_checker(tmp_path, mode, port):
     """Against the plant emulator: the run completes, the arms end where they started (a PID hold), and the
     recorded bus log passes `delta-hil check` (timing not judged: a loaded test machine is not the node's fault;
-    bench/third_party.py measures it beside our own controller). In real time the plant's watchdog is 0.5 s, not
+    bench/third_party.py measures it beside our own controller). The test's recorder is a python-can Notifier in
+    this process, given the socket room the run's own recorder takes (a lockstep run moves about 10k frames/s; the
+    default 208 KiB holds 20 ms of them, less than a stall of this process on a busy machine). In real time the plant's watchdog is 0.5 s, not
     20 ms: a loaded machine's stall of 20 ms would trip it, and what trips it is not what this test is about."""
     channel = f"239.255.74.1:{port}"
     config = tmp_path / "plant.toml"
     config.write_text("[safety]\nwatchdog_s = 0.5\n")
-    recorder = can.Bus(interface="udp_loopback", channel=channel)
+    recorder = can.Bus(interface="udp_loopback", channel=channel, **tap_options("udp_loopback", "recorder"))
     logger = can.Logger(str(tmp_path / "bus.blf"))
     notifier = can.Notifier(recorder, [logger])
     try:

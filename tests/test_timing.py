@@ -80,15 +80,18 @@ def _run(tmp_path, name, *argv):
 @pytest.mark.hil
 @pytest.mark.slow
 def test_a_plant_overrun_slips_its_schedule_and_trips_nothing(tmp_path):
-    """The plant stalls 100 ms (five watchdog times): its schedule re-anchors, no command counts as missed for it
-    and the watchdog stays armed, because simulated time did not advance while it stood still."""
-    code, r, _ = _run(tmp_path, "plant-stall", "--duration", "2", "--fault", "stall:node=plant,at=1.0,ms=100")
+    """The plant stalls 500 ms (five watchdog times): its schedule re-anchors, no command counts as missed for it
+    and the watchdog stays armed, because simulated time did not advance while it stood still. The watchdog is
+    100 ms, not 20 ms: a loaded machine's own 20 ms stall of the controller would trip it, and that is not what this
+    test is about (the controller-stall tests below keep the 20 ms)."""
+    code, r, _ = _run(tmp_path, "plant-stall", "--duration", "2", "--set", "safety.watchdog_s=0.1",
+                      "--fault", "stall:node=plant,at=1.0,ms=500")
     t = r["timing"]
     assert r["watchdog"]["trips"] == []
     assert r["status"] == "completed"
     assert code == 0
     assert t["plant_overruns"]["count"] >= 1
-    assert t["plant_overruns"]["max_ms"] >= 90
+    assert t["plant_overruns"]["max_ms"] >= 450
     # the stall's 100 ticks are not the plant's misses (under the old policy they were); the controller's own misses
     # depend on how loaded this machine is and are not what this test is about
     assert t["misses_by_cause"].get("plant", 0) < 50

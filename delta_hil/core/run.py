@@ -121,7 +121,7 @@ _OPTIONS: list[tuple[str, str, type, float, str]] = [
     ("--start-timeout", "start_timeout_s", float, 1.0, "seconds the nodes wait for each other (default 30)"),
     ("--rt-priority", "rt_priority", int, 1.0,
      "SCHED_FIFO priority of the nodes where permitted, both modes (lockstep only with a CPU per node; 0 = off; "
-     "default 10 for delta-hil run, 0 for a lockstep run with --live and for a node)"),
+     "default 10 for a real-time delta-hil run, 0 for a lockstep run and for a node)"),
     ("--fault-seed", "fault_seed", int, 1.0, "seed of the fault injection (default 0)"),
     ("--dbc", "dbc", str, 1.0, "protocol DBC file (default: the packaged dbc/delta_hil.dbc)"),
     ("--bus-group", "bus_group", str, 1.0,
