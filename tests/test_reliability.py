@@ -209,8 +209,9 @@ def test_reordered_feedback_is_a_missing_measurement_and_the_controller_fails_sa
 
 @pytest.mark.hil
 @pytest.mark.slow
-def test_delayed_commands_miss_their_deadline_in_real_time(tmp_path):
-    code, r, _ = run(tmp_path, "delay", "--duration", "1.5", "--no-plots", "--fault", "delay:msg=Command,ms=2,at=1.0")
+def test_delayed_commands_miss_their_deadline_in_real_time(tmp_path, tolerant):
+    """The watchdog is 0.5 s (``tolerant``): with 20 ms a loaded machine's own stall before 1 s tripped it first."""
+    code, r, _ = run(tmp_path, "delay", "--duration", "2", "--no-plots", *tolerant, "--fault", "delay:msg=Command,ms=2,at=1.0")
     assert r["status"] == "safe_state"  # every command after 1 s is 2 ms late: missed, then the watchdog
     # the trip comes one watchdog time after the last valid command, which is not after 1 s (a loaded machine may
     # miss the commands just before it: when exactly is not what this test is about)

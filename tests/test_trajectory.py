@@ -121,7 +121,7 @@ def test_a_chunk_a_late_worker_delivers_behind_the_loop_is_not_kept():
     table = ReferenceTable(JOINTS, 1e-3, 9000, chunk=1000)
     for k in range(0, 5000, 7):
         table.row(k)
-    assert sorted(table._chunks) == [3, 4]
+    assert {3, 4} <= set(table._chunks) <= {3, 4, 5}  # 5: the worker's sample ahead, if it has finished yet
     table._fill(1)  # what the late worker does
     table._fill(5)  # a chunk ahead is still welcome
     assert sorted(table._chunks) == [3, 4, 5]
