@@ -13,6 +13,8 @@ import pytest
 
 from delta_hil.core.params import Config
 
+pytest_plugins = ("hostload",)  # a failing test says how busy the host was meanwhile
+
 # A suite started in the background (`nohup python -m pytest ... &`, a CI runner's job) inherits SIGINT ignored, and
 # an ignored signal stays ignored across exec: every process a test starts (python-can's logger, `delta-hil run`) would
 # then ignore the SIGINT the test stops it with, and outlive it. Python's own handler is reset at exec, so with it
