@@ -538,7 +538,9 @@ def test_a_signal_at_any_moment_of_the_start_exits_128_plus_it_and_leaves_no_fol
     if out.exists():
         assert json.loads((out / "report.json").read_text())["status"] == "aborted"
     assert not subprocess.run(["pgrep", "-f", str(out)], capture_output=True, text=True).stdout.strip()
-    assert main(["run", "--bus", bus, "--duration", "0.2", "--out", str(out), "--no-plots", "--overwrite"]) == 0
+    # lockstep: what this asks is whether the folder is taken, not whether a loaded host meets the first 20 ms
+    assert main(["run", "--bus", bus, "--mode", "lockstep", "--duration", "0.2", "--out", str(out), "--no-plots",
+                 "--overwrite"]) == 0
 
 
 @pytest.mark.hil
