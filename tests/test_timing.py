@@ -8,6 +8,7 @@ import os
 import re
 import subprocess
 import sys
+import time
 
 import numpy as np
 import pytest
@@ -71,6 +72,10 @@ def test_the_attribution_of_a_run_in_chunks_equals_one_chunk_and_its_percentiles
     assert d.n == 5000
 
 
+#: the stall tests' watchdog: five times shorter than their 500 ms stalls, five times longer than a loaded host's own
+WATCHDOG_100_MS = ("--set", "safety.watchdog_s=0.1")
+
+
 def _run(tmp_path, name, *argv):
     out = tmp_path / name
     code = main(["run", "--out", str(out), "--no-plots", *argv])
@@ -84,7 +89,7 @@ def test_a_plant_overrun_slips_its_schedule_and_trips_nothing(tmp_path):
     and the watchdog stays armed, because simulated time did not advance while it stood still. The watchdog is
     100 ms, not 20 ms: a loaded machine's own 20 ms stall of the controller would trip it, and that is not what this
     test is about (the controller-stall tests below keep the 20 ms)."""
-    code, r, _ = _run(tmp_path, "plant-stall", "--duration", "2", "--set", "safety.watchdog_s=0.1",
+    code, r, _ = _run(tmp_path, "plant-stall", "--duration", "2", *WATCHDOG_100_MS,
                       "--fault", "stall:node=plant,at=1.0,ms=500")
     t = r["timing"]
     assert r["watchdog"]["trips"] == []
@@ -100,27 +105,31 @@ def test_a_plant_overrun_slips_its_schedule_and_trips_nothing(tmp_path):
 @pytest.mark.hil
 @pytest.mark.slow
 def test_a_stalled_controller_still_trips_the_watchdog_and_the_misses_are_its_own(tmp_path, capsys):
-    code, r, out = _run(tmp_path, "ctl-stall", "--duration", "2", "--fault", "stall:node=controller,at=1.0,ms=100")
+    """A 500 ms stall of the controller against a 100 ms watchdog (five times it, as the plant's stall above: a loaded
+    machine's own 20 ms stall would trip a 20 ms watchdog before the injected one)."""
+    code, r, out = _run(tmp_path, "ctl-stall", "--duration", "2", *WATCHDOG_100_MS,
+                        "--fault", "stall:node=controller,at=1.0,ms=500")
     live = capsys.readouterr().err  # warned on stderr while the run went (stdout has the results)
     trip = re.search(r"warning: the plant's watchdog tripped by t = ([\d.]+) s", live)
     assert trip
-    assert 1.0 <= float(trip.group(1)) <= 1.2
+    assert 1.1 <= float(trip.group(1)) <= 1.3
     assert "warning: " in live.replace(trip.group(0), "")  # and the misses
     assert code == 1
     assert r["status"] == "safe_state"
     assert len(r["watchdog"]["trips"]) == 1
     by = r["timing"]["misses_by_cause"]
     assert dominant_cause(by) == "controller"
-    assert by["controller"] >= 20  # at least the watchdog's 20 ticks
+    assert by["controller"] >= 100  # at least the watchdog's 100 ticks
     assert (out / "timing.png").stat().st_size > 10_000
 
 
 @pytest.mark.hil
 @pytest.mark.slow
 def test_a_controller_back_from_a_long_stop_resynchronises_and_faults_with_the_reason(tmp_path):
-    """Stopped for 0.5 s (25 watchdog times): the queued feedback is stale, so the controller answers the current
+    """Stopped for 0.5 s (five watchdog times): the queued feedback is stale, so the controller answers the current
     tick again instead of staying silent, in its 0 V fault state, and says why."""
-    code, r, out = _run(tmp_path, "ctl-stop", "--duration", "2.5", "--fault", "stall:node=controller,at=1.0,ms=500")
+    code, r, out = _run(tmp_path, "ctl-stop", "--duration", "2.5", *WATCHDOG_100_MS,
+                        "--fault", "stall:node=controller,at=1.0,ms=500")
     ctl = json.loads((out / "controller.json").read_text())
     assert r["status"] == "safe_state"
     assert ctl["status"] == "fault"
@@ -185,3 +194,75 @@ def test_lockstep_takes_sched_fifo_only_with_a_cpu_per_node(cpus):
         assert lock["setup"]["scheduling"] == real["setup"]["scheduling"]  # the same as real time: FIFO, or refused
         assert lock["setup"]["cpu"] == "pinned to CPU %d" % sorted(os.sched_getaffinity(0))[1]
     assert real["setup"]["scheduling"].startswith(("SCHED_FIFO priority 10", "normal scheduling (SCHED_FIFO 10 refused"))
+
+
+def test_the_real_time_slot_is_one_runs_at_a_time_and_the_next_says_whom_it_waits_for(tmp_path):
+    """Two holders of one slot file (each its own open file, as two processes have): the second waits, says for
+    whom, and takes the slot the moment the first gives it back."""
+    import threading
+
+    from delta_hil.core.rt import RealtimeSlot
+
+    first, second = RealtimeSlot(tmp_path / "slot"), RealtimeSlot(tmp_path / "slot")
+    said: list[str] = []
+    assert first.acquire("pid 1, runs/a", said.append)
+    assert said == []
+    got = threading.Event()
+    waiter = threading.Thread(target=lambda: (second.acquire("pid 2, runs/b", said.append), got.set()))
+    waiter.start()
+    try:
+        assert not got.wait(0.3)  # held: it waits
+        assert said == ["waiting for the real-time run already on this machine to end (pid 1, runs/a); "
+                        "--mode lockstep does not wait"]
+    finally:
+        first.release()
+    assert got.wait(10)
+    waiter.join()
+    assert (tmp_path / "slot").read_text() == "pid 2, runs/b"
+    second.release()
+
+
+def test_a_killed_holder_frees_the_slot_and_a_foreign_file_is_not_used(tmp_path):
+    from delta_hil.core.rt import RealtimeSlot
+
+    slot = tmp_path / "slot"
+    pid = os.fork()
+    if pid == 0:  # a run that holds the slot and is killed
+        try:
+            RealtimeSlot(slot).acquire("pid x", lambda _: None)
+            os.kill(os.getpid(), 9)
+        finally:
+            os._exit(1)
+    os.waitpid(pid, 0)
+    said: list[str] = []
+    mine = RealtimeSlot(slot)
+    assert mine.acquire("pid y", said.append) and said == []  # no wait: the kernel let go with the process
+    mine.release()
+    (tmp_path / "elsewhere").write_text("")
+    (tmp_path / "link").symlink_to(tmp_path / "elsewhere")
+    assert not RealtimeSlot(tmp_path / "link").acquire("pid z", said.append)
+    assert said and "running without the machine's real-time slot" in said[-1]
+
+
+@pytest.mark.hil
+@pytest.mark.slow
+def test_a_second_real_time_run_waits_for_the_first_instead_of_starving_it(tmp_path, tolerant, capsys):
+    """Two real-time runs at once pinned their nodes to the same CPUs at the same SCHED_FIFO priority and tripped
+    each other's watchdog (seven runs of eight): the second now starts its nodes after the first's have ended."""
+    first = tmp_path / "first"
+    proc = subprocess.Popen([sys.executable, "-m", "delta_hil", "run", "--duration", "1.5", "--no-plots", *tolerant,
+                             "--out", str(first)], stdout=subprocess.DEVNULL, stderr=subprocess.STDOUT)
+    try:
+        rows = first / "plant.rows"
+        deadline = time.monotonic() + 120
+        while time.monotonic() < deadline and not (rows.exists() and rows.stat().st_size > 0):
+            time.sleep(0.05)
+        second = tmp_path / "second"
+        assert main(["run", "--duration", "0.5", "--no-plots", *tolerant, "--out", str(second)]) == 0
+        assert proc.wait(timeout=60) == 0
+    finally:
+        proc.kill()
+        proc.wait()
+    assert f"waiting for the real-time run already on this machine to end (pid {proc.pid}, {first})" in capsys.readouterr().out
+    # the first's plant had written its results before the second made its folder
+    assert (first / "plant.json").stat().st_mtime <= (second / "config.toml").stat().st_mtime

@@ -45,7 +45,7 @@ from delta_hil.core.protocol import (
     worst_case_bus_load,
 )
 from delta_hil.core.results import ControllerResults, NodeResults, PlantResults
-from delta_hil.core.rt import LAUNCHER_PID_ENV
+from delta_hil.core.rt import LAUNCHER_PID_ENV, RealtimeSlot
 from delta_hil.core.run import RunSpec, RunStatus
 from delta_hil.core.telemetry import CONTROLLER_TIMING, PLANT_TIMING, RunRows
 
@@ -310,21 +310,27 @@ def launch(cfg: Config, spec: RunSpec, faults: list[FaultSpec], folder: RunFolde
     returns the report and the files written. ``plant_overlay`` (``--plant-config``): the plant node gets the
     configuration with it applied (``RUN/plant_config.toml``), the controller keeps ``cfg`` as its nominal model.
     ``live``: a bound socket to serve the run's page on (``--live``, :mod:`delta_hil.app.live`)."""
-    t_launch = time.time()
-    setup = _set_up(cfg, spec, faults, folder, plant_overlay)
-    page = None
-    try:  # a Ctrl-C or SIGTERM before the nodes' supervision leaves no folder; from its start on, an aborted run
-        duration = spec.duration_s if spec.duration_s is not None else cfg.trajectory.default_duration_s
-        log_path = setup.out / log_name
-        tap = _Tap(setup.codec)
-        page = _LiveRun(cfg, spec, setup.codec, live, setup.out, duration) if live is not None else None
-        run = _run_nodes(cfg, spec, faults, setup, tap, log_path, duration, page)
-    except KeyboardInterrupt:
-        if page is not None:
-            page.close()
-        if not setup.supervised:
-            _discard(setup.out, setup.tap_bus, setup.wire)
-        raise
+    slot = RealtimeSlot()
+    if spec.mode == "realtime":  # before the folder and the clock of the start-up: a wait is neither
+        slot.acquire(f"pid {os.getpid()}, {folder.path}", lambda line: print(f"  {line}", flush=True))
+    try:
+        t_launch = time.time()
+        setup = _set_up(cfg, spec, faults, folder, plant_overlay)
+        page = None
+        try:  # a Ctrl-C or SIGTERM before the nodes' supervision leaves no folder; from its start on, an aborted run
+            duration = spec.duration_s if spec.duration_s is not None else cfg.trajectory.default_duration_s
+            log_path = setup.out / log_name
+            tap = _Tap(setup.codec)
+            page = _LiveRun(cfg, spec, setup.codec, live, setup.out, duration) if live is not None else None
+            run = _run_nodes(cfg, spec, faults, setup, tap, log_path, duration, page)
+        except KeyboardInterrupt:
+            if page is not None:
+                page.close()
+            if not setup.supervised:
+                _discard(setup.out, setup.tap_bus, setup.wire)
+            raise
+    finally:
+        slot.release()  # the nodes have ended: collecting the run needs no real-time CPU
     try:
         report, files = _finish(cfg, setup, run, tap, faults, duration, spec.bus, bus_choice, log_path, t_launch, plots,
                                 plant_overlay)

@@ -36,13 +36,18 @@ from __future__ import annotations
 
 import ctypes
 import ctypes.util
+import fcntl
 import gc
 import os
+import stat
 import sys
+import tempfile
+from collections.abc import Callable
 from dataclasses import dataclass
+from pathlib import Path
 
-__all__ = ["RealtimeSetup", "enter_realtime", "leave_realtime", "follow_main_thread", "stop_with_launcher",
-           "LAUNCHER_PID_ENV"]
+__all__ = ["RealtimeSetup", "RealtimeSlot", "enter_realtime", "leave_realtime", "follow_main_thread",
+           "stop_with_launcher", "LAUNCHER_PID_ENV"]
 
 _MCL_CURRENT, _MCL_FUTURE, _MCL_ONFAULT = 1, 2, 4
 #: the CPU index each process of a run asks for (among the CPUs this process may use); the emulated bus process
@@ -105,6 +110,56 @@ def _lock_memory() -> str:
     if libc.mlockall(_MCL_CURRENT | _MCL_FUTURE | _MCL_ONFAULT) != 0:
         return f"not locked (mlockall: {os.strerror(ctypes.get_errno())})"
     return "locked on fault (mlockall)"
+
+
+class RealtimeSlot:
+    """The machine's real-time CPUs, held by one real-time run at a time: an exclusive ``flock`` on a file of this
+    user's (in ``$XDG_RUNTIME_DIR``, else the system's temporary folder). Two runs whose nodes are pinned to the same
+    CPUs at the same SCHED_FIFO priority starve each other's ticks, so a second real-time run waits for the first
+    to end; the kernel releases the lock when its holder ends, however it ends. Runs of other users, and nodes
+    started alone, do not take it (an assumption: one user drives a machine's HIL runs)."""
+
+    def __init__(self, path: Path | None = None) -> None:
+        folder = os.environ.get("XDG_RUNTIME_DIR") or tempfile.gettempdir()
+        self.path = path if path is not None else Path(folder) / f"delta-hil-realtime-{os.getuid()}.lock"
+        self._fd: int | None = None
+
+    def acquire(self, holder: str, say: Callable[[str], None]) -> bool:
+        """Take the slot, waiting (interruptibly) while another run holds it; ``holder`` (who takes it, for the
+        next one's message) is written into the file, ``say`` tells the user once that this run waits and for whom.
+        False, and said, where the file cannot be used (not this user's, not a regular file): the run goes on
+        without the slot."""
+        try:
+            fd = os.open(self.path, os.O_RDWR | os.O_CREAT | os.O_NOFOLLOW | os.O_CLOEXEC, 0o600)
+        except OSError as exc:
+            say(f"running without the machine's real-time slot: cannot open {self.path}: {exc.strerror}")
+            return False
+        info = os.fstat(fd)
+        if info.st_uid != os.getuid() or not stat.S_ISREG(info.st_mode):
+            os.close(fd)
+            say(f"running without the machine's real-time slot: {self.path} is not a file of this user's")
+            return False
+        try:
+            try:
+                fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            except BlockingIOError:
+                other = os.pread(fd, 512, 0).decode(errors="replace").strip() or "another process"
+                say(f"waiting for the real-time run already on this machine to end ({other}); "
+                    "--mode lockstep does not wait")
+                fcntl.flock(fd, fcntl.LOCK_EX)
+            os.ftruncate(fd, 0)
+            os.pwrite(fd, holder.encode(), 0)
+        except BaseException:
+            os.close(fd)  # a Ctrl-C while waiting: nothing held
+            raise
+        self._fd = fd
+        return True
+
+    def release(self) -> None:
+        """Give the slot back (nothing when it is not held)."""
+        if self._fd is not None:
+            os.close(self._fd)
+            self._fd = None
 
 
 #: set by ``delta-hil run`` for the processes it starts: its process id
