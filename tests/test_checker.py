@@ -287,6 +287,37 @@ def test_a_replayed_log_passes_when_heard_live(tmp_path, capsys, tolerant):
     assert json.loads((tmp_path / "live.json").read_text())["passed"]
 
 
+def test_the_active_checker_judges_both_sides_in_time_order_when_it_reads_its_socket_late():
+    """The checker plays the plant: its own frames are stamped when it sends them, the controller's when the kernel
+    queued them. A checker that fell 0.2 s behind reading its socket (a CI host under load: 107 ms) read the
+    controller's Commands after its own later Feedback, and its timestamps rule failed the node for it."""
+    from delta_hil.app.checker import _Peer
+
+    frames = conversation(ticks=400, status_every=0)
+    node_side = [f for f in frames if f.arbitration_id == Codec().db.get_message_by_name("Command").frame_id]
+
+    class LateSocket:  # answers each recv with the node's next frame, whose stamp lies 0.2 s in the past
+        def send(self, frame):
+            pass
+
+        def recv(self, timeout):
+            frame = node_side.pop(0)
+            frame.timestamp = time.time() - 0.2
+            return frame
+
+    passive = PassiveChecker(load_database(), CheckOptions(), judge={"Controller"}, reactive=frozenset({"Command"}))
+    peer = _Peer(LateSocket(), Codec(), passive)
+    for k in range(400):
+        peer.send("Feedback1", {"Tick": k, "Count1": 100})
+        peer.send("Feedback2", {"Count2": 100, "Count3": 100})
+        time.sleep(0.001)
+        peer.recv(0.0)
+    peer.order.flush()
+    checks = {c.name: c for c in passive.report().checks}
+    assert checks["timestamps"].status == "pass", checks["timestamps"].detail
+    assert passive.frames == 1200
+
+
 def _node(module, channel, out, *extra):
     return subprocess.Popen([sys.executable, "-m", module, "--bus", "loopback", "--channel", channel, "--out", str(out),
                              "--duration", "60", *extra], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)

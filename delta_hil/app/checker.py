@@ -292,26 +292,35 @@ def listen(bus: can.BusABC, seconds: float, checker: PassiveChecker, until_finis
 # -- active mode --------------------------------------------------------------
 
 
+#: how far behind its own frames the checker may read the node's [s]: its own are stamped when sent, the node's when
+#: the kernel queued them, and a checker that falls behind reading its socket (a loaded host: 107 ms seen) reads the
+#: node's after its own later ones; the passive rules see both sides in time order
+PEER_REORDER_S = 0.5
+
+
 class _Peer:
-    """The checker's own node on the bus: encodes through the DBC, feeds what it receives to a passive checker."""
+    """The checker's own node on the bus: encodes through the DBC, feeds what it sends and receives to a passive
+    checker in time order (:meth:`flush` before its report)."""
 
     def __init__(self, bus: can.BusABC, codec, passive: PassiveChecker) -> None:
         self.bus, self.codec, self.passive = bus, codec, passive
+        self.order = InTimeOrder(passive, window_s=PEER_REORDER_S)
         self.record = True  # False during deliberate silences, which the timing checks must not see
 
     def send(self, name: str, signals: dict[str, Any]) -> None:
         frame = self.codec.encode(name, signals)
+        sent = time.time()  # taken before it is sent: an answer to it cannot be stamped earlier
         self.bus.send(frame)
-        frame.timestamp = time.time()  # the checker judges both sides of the conversation
+        frame.timestamp = sent  # set after: a lockstep wire reads a frame's own timestamp as its virtual time
         if self.record:
-            self.passive.feed(frame)
+            self.order.on_message_received(frame)
 
     def recv(self, timeout: float):
         frame = self.bus.recv(timeout=max(0.0, timeout))
         if frame is None:
             return None
         if self.record:
-            self.passive.feed(frame)
+            self.order.on_message_received(frame)
         got = self.codec.decode(frame)
         return (got[0], got[1], frame) if got else None
 
@@ -357,6 +366,7 @@ class _PlantProbe:
                     self.peer.send("ControllerStatus", {**self.status, "Mode": "running", "LastTick": tick % 65536})
 
     def report(self) -> Report:
+        self.peer.order.flush()
         return Report(self.checks + self.passive.report().checks, self.passive.frames, time.monotonic() - self.start)
 
     def handshake(self) -> bool:
@@ -485,6 +495,7 @@ class _ControllerProbe:
                 self.volts = max(self.volts, largest)
 
     def report(self) -> Report:
+        self.peer.order.flush()
         return Report(self.checks + self.passive.report().checks, self.passive.frames, time.perf_counter() - self.start)
 
     def handshake(self) -> bool:

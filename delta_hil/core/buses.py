@@ -151,11 +151,12 @@ CLOCK_STEP_S = 1.0
 
 class InTimeOrder(can.Listener):
     """Passes frames to ``listener`` in the order of their receive timestamps (arrival order among equal ones): each
-    is held until a frame REORDER_S newer has arrived, or :meth:`flush` or the end. Across a clock that stepped back,
-    arrival order."""
+    is held until a frame ``window_s`` newer (REORDER_S unless given, below CLOCK_STEP_S) has arrived, or :meth:`flush`
+    or the end. Across a clock that stepped back, arrival order."""
 
-    def __init__(self, listener: can.Listener) -> None:
+    def __init__(self, listener: can.Listener, window_s: float = REORDER_S) -> None:
         self.listener = listener
+        self.window_s = window_s
         self._held: list[tuple[float, int, can.Message]] = []  # a heap by (timestamp, arrival)
         self._arrivals = 0
         self._newest = -math.inf
@@ -167,7 +168,7 @@ class InTimeOrder(can.Listener):
         heapq.heappush(self._held, (msg.timestamp, self._arrivals, msg))
         self._arrivals += 1
         self._newest = max(self._newest, msg.timestamp)
-        self._release(self._newest - REORDER_S)
+        self._release(self._newest - self.window_s)
 
     def _release(self, until: float) -> None:
         while self._held and self._held[0][0] <= until:
