@@ -62,6 +62,32 @@ def test_loopback_bus_is_a_python_can_interface_that_stays_on_lo():
         can.Bus(interface="udp_loopback", channel="10.0.0.1:5")
 
 
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="socket filters are Linux's")
+def test_a_loopback_buses_own_frames_never_reach_its_socket_and_the_others_still_do():
+    """The kernel drops a bus's own datagrams before they are queued (its socket filter on the source port): its raw
+    socket holds only the other member's frame, in order, and the other member gets every frame of both."""
+    a = can.Bus(interface="udp_loopback", channel="239.255.74.1:45212")
+    b = can.Bus(interface="udp_loopback", channel="239.255.74.1:45212")
+    try:
+        assert a.own_frames_dropped_in_kernel and b.own_frames_dropped_in_kernel
+        for i in range(20):
+            a.send(can.Message(arbitration_id=0x100 + i, data=bytes([i]), is_extended_id=False))
+        b.send(can.Message(arbitration_id=0x200, data=b"\x07", is_extended_id=False))
+        got_b = [b.recv(1.0) for _ in range(20)]
+        assert [m.arbitration_id for m in got_b] == [0x100 + i for i in range(20)]
+        queued = []
+        end = time.monotonic() + 1.0
+        while time.monotonic() < end and not queued:
+            while (datagram := a._read()) is not None:  # the raw socket, below the bus's own check of the port
+                queued.append(datagram)
+        assert len(queued) == 1, queued  # b's frame only: none of a's 20
+        assert queued[0][1][1] == b._own_port
+        assert a.recv(0.1) is None and b.recv(0.1) is None
+    finally:
+        a.shutdown()
+        b.shutdown()
+
+
 @pytest.mark.hil
 @pytest.mark.slow
 def test_python_can_logger_listens_from_a_third_process(tmp_path):

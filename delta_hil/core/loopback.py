@@ -21,8 +21,10 @@ applied in user space.
 """
 from __future__ import annotations
 
+import ctypes
 import socket
 import struct
+import sys
 import time
 from typing import Any
 
@@ -37,6 +39,9 @@ DEFAULT_GROUP = "239.255.74.1"
 DEFAULT_PORT = 43114
 LOOPBACK = "127.0.0.1"
 SO_TIMESTAMPNS = 35
+SO_ATTACH_FILTER = 26
+#: classic BPF (linux/filter.h): load a half-word at an absolute offset, jump if equal to k, return k
+_BPF_LDH_ABS, _BPF_JEQ_K, _BPF_RET_K = 0x28, 0x15, 0x06
 
 
 def parse_channel(channel: Any, port: int | None = None) -> tuple[str, int]:
@@ -81,6 +86,22 @@ class _LoopbackMulticast(GeneralPurposeUdpMulticastBus):
             raise
 
 
+def _drop_from_port(sock: socket.socket, port: int) -> bool:
+    """Have the kernel drop, before they are queued, the datagrams that ``sock`` receives from source port ``port``
+    (a socket filter: offset 0 of what a UDP socket's filter sees is its UDP header, whose first half-word is the
+    source port). True when it took; False off Linux (the option's number is Linux's) or where the kernel refuses
+    it: the receive path then drops them itself."""
+    if not sys.platform.startswith("linux"):
+        return False
+    program = ((_BPF_LDH_ABS, 0, 0, 0), (_BPF_JEQ_K, 0, 1, port), (_BPF_RET_K, 0, 0, 0), (_BPF_RET_K, 0, 0, 0xFFFFFFFF))
+    code = ctypes.create_string_buffer(b"".join(struct.pack("HBBI", *op) for op in program))
+    try:  # the kernel copies the program: the buffer need not outlive the call
+        sock.setsockopt(socket.SOL_SOCKET, SO_ATTACH_FILTER, struct.pack("HP", len(program), ctypes.addressof(code)))
+    except OSError:
+        return False
+    return True
+
+
 def _sender_socket() -> socket.socket:
     """An unbound UDP socket that sends to multicast groups through loopback only, TTL 0."""
     sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
@@ -100,7 +121,10 @@ class LoopbackBus(UdpMulticastBus):
 
     Frames are sent from a second, unbound socket of this bus, so the bus can
     recognise its own datagrams by their source port and drop them before
-    unpacking: a CAN controller does not receive its own frames either.
+    unpacking: a CAN controller does not receive its own frames either. On
+    Linux a socket filter on the receive socket drops them in the kernel, before
+    they are queued (:attr:`own_frames_dropped_in_kernel`); the receive path
+    checks the port all the same.
     """
 
     def __init__(self, channel: Any = None, port: int | None = None, receive_own_messages: bool = False,
@@ -119,6 +143,8 @@ class LoopbackBus(UdpMulticastBus):
         self._tx = _sender_socket()
         self._tx_destination = (group, p)
         self._own_port = self._tx.getsockname()[1]
+        #: the kernel drops this bus's own datagrams (no receive, no wake-up for them); else the receive path does
+        self.own_frames_dropped_in_kernel = _drop_from_port(self._multicast._socket, self._own_port)
         self._can_protocol = CanProtocol.CAN_FD if fd else CanProtocol.CAN_20
         self.channel_info = f"udp_loopback {group}:{p} on {LOOPBACK}"
 
