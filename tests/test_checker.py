@@ -293,8 +293,8 @@ def test_the_active_checker_judges_both_sides_in_time_order_when_it_reads_its_so
     controller's Commands after its own later Feedback, and its timestamps rule failed the node for it."""
     from delta_hil.app.checker import _Peer
 
-    frames = conversation(ticks=400, status_every=0)
-    node_side = [f for f in frames if f.arbitration_id == Codec().db.get_message_by_name("Command").frame_id]
+    command_id = load_database().get_message_by_name("Command").frame_id
+    node_side = [f for f in conversation(ticks=400, status_every=0) if f.arbitration_id == command_id]
 
     class LateSocket:  # answers each recv with the node's next frame, whose stamp lies 0.2 s in the past
         def send(self, frame):
