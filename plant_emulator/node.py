@@ -41,6 +41,7 @@ from typing import Any
 
 import can
 
+from delta_hil.core.buses import delivered_by_copy
 from delta_hil.core.clock import TickClock
 from delta_hil.core.node import Node, NodeContext, StopFlag, arrival
 from delta_hil.core.protocol import signal_wrap, signal_wrap_value
@@ -256,10 +257,13 @@ class PlantNode(Node):
     def lookahead(self) -> int:
         """How many samples a lockstep plant may advance ahead of the last command it received: the rig's delay in
         samples (no sample before k + D depends on Command k), at most :data:`MAX_AHEAD` and less than half the
-        Command tick's wrap; 0 in real time, with ``--command-timeout`` (a wall-clock miss per tick) and on the
-        emulated wire, whose virtual time is the run's: its frames' times, arbitration, error counters and faults
-        follow the order frames reach it, which must be the order of simulated time."""
-        if self.mode != "lockstep" or self.spec.command_timeout_s is not None or self.ctx.bus_config.get("interface") == "emulated":
+        Command tick's wrap; 0 in real time, with ``--command-timeout`` (a wall-clock miss per tick), on the
+        emulated wire, whose virtual time is the run's (its frames' times, arbitration, error counters and faults
+        follow the order frames reach it, which must be the order of simulated time), and on a CAN controller: a
+        burst of D samples' feedback overruns its receiver's hardware FIFO wherever the bus does not pace the frames
+        (:func:`~delta_hil.core.buses.delivered_by_copy`)."""
+        if (self.mode != "lockstep" or self.spec.command_timeout_s is not None
+                or not delivered_by_copy(self.ctx.bus_config)):
             return 0
         return min(self.plant.delay_samples, MAX_AHEAD, self.gate.wrap // 2 - 1)
 

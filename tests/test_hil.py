@@ -158,6 +158,19 @@ def test_the_bus_log_is_written_in_receive_time_order_whatever_order_the_frames_
     assert [g.data[0] for g in keep.got] == [0, 1, 2, 3, 4]
 
 
+def test_only_a_bus_that_delivers_by_copy_lets_the_lockstep_plant_run_ahead(tmp_path):
+    """The loopback bus and a SocketCAN interface with no device behind it (vcan) take any burst; a CAN controller
+    (a SocketCAN interface with a device: its hardware FIFO), the emulated wire, other python-can interfaces and a
+    channel that does not exist do not."""
+    (tmp_path / "vcan0").mkdir()
+    (tmp_path / "can0").mkdir()
+    (tmp_path / "can0" / "device").symlink_to(tmp_path)
+    by_copy = {(i, c): buses.delivered_by_copy({"interface": i, "channel": c}, sysfs=tmp_path)
+               for i, c in [("udp_loopback", "239.255.74.1:1"), ("socketcan", "vcan0"), ("socketcan", "can0"),
+                            ("socketcan", "nosuch"), ("emulated", "run-1"), ("pcan", "PCAN_USBBUS1"), ("virtual", "0")]}
+    assert [k for k, v in by_copy.items() if v] == [("udp_loopback", "239.255.74.1:1"), ("socketcan", "vcan0")]
+
+
 def test_bus_auto_picks_vcan0_when_up_else_the_runs_own_wire_or_loopback(monkeypatch):
     """Without vcan0, ``delta-hil run`` (which starts a bus process: own_wire) gets an emulated wire of its own; a
     node alone, the checker and the monitor, which start none, get the loopback bus. vcan0 and python-can's

@@ -34,6 +34,16 @@ def _node(forked, main, channel, out):
                           "--start-timeout", "600", "--out", str(out)], out.parent / f"{out.name}.log")
 
 
+def _logs(folder: Path) -> str:
+    """The ends of both nodes' logs and results, for a failure's message (what the guest's nodes said)."""
+    parts = []
+    for name in ("controller.log", "plant.log", "controller/controller.json", "plant/plant.json"):
+        f = folder / name
+        text = f.read_text(errors="replace") if f.exists() else "(none)"
+        parts.append(f"--- {name}: {text[-600:]}")
+    return "\n".join(parts)
+
+
 def _rx_overruns(device: str) -> int:
     """Frames the controller's RX FIFO had no room for, as its driver counts them (sja1000: data overrun)."""
     return int(Path(f"/sys/class/net/{device}/statistics/rx_over_errors").read_text())
@@ -47,8 +57,8 @@ def test_plant_on_can0_and_controller_on_can1_equal_sim_and_the_capture_passes_t
     try:
         plant = _node(forked, plant_main, "can0", tmp_path / "plant")
         controller = _node(forked, controller_main, "can1", tmp_path / "controller")
-        assert controller.wait(timeout=1200) == 0
-        assert plant.wait(timeout=60) == 0
+        assert controller.wait(timeout=1200) == 0, _logs(tmp_path)
+        assert plant.wait(timeout=60) == 0, _logs(tmp_path)
     finally:
         time.sleep(0.5)
         reader.send_signal(signal.SIGINT)
@@ -57,6 +67,9 @@ def test_plant_on_can0_and_controller_on_can1_equal_sim_and_the_capture_passes_t
     codes = read_rows(tmp_path / "controller" / "controller.rows")[1]["dac_code"]
     assert codes.shape == (int(SECONDS * 1000), 3)
     assert np.array_equal(codes, simulate(Config(), SECONDS).telemetry["dac_code"])  # tick for tick
+    # a burst of the plant's feedback ahead of the commands overran can1's RX FIFO (Feedback2 lost, the controller's
+    # feedback_missing fault): on a CAN controller the lockstep exchange stays serial
+    assert json.loads((tmp_path / "plant" / "plant.json").read_text())["lookahead"] == {"limit": 0, "max": 0}
     for node in ("plant", "controller"):
         bus = json.loads((tmp_path / node / f"{node}.json").read_text())["bus"]
         assert bus["state"] == "active"

@@ -56,6 +56,7 @@ def test_lockstep_over_vcan0_equals_sim(vcan_run):
     assert report["bus"]["channel"] == "vcan0"
     assert report["status"] == "completed"
     assert report["ticks"] == int(SECONDS * 1000)
+    assert report["timing"]["lookahead"]["limit"] == 10  # vcan0 copies each frame: the plant runs ahead, as on loopback
     codes_vcan = read_rows(out / "controller.rows")[1]["dac_code"]
     codes_sim = simulate(load_config(out / "config.toml"), SECONDS).telemetry["dac_code"]
     assert codes_vcan.shape == (int(SECONDS * 1000), 3)

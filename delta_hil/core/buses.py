@@ -27,7 +27,8 @@ import can.util
 from .errors import InputError
 from .loopback import DEFAULT_GROUP
 
-__all__ = ["BusError", "InTimeOrder", "add_bus_options", "resolve_bus", "choose_bus", "open_bus", "tap_options", "vcan_is_up"]
+__all__ = ["BusError", "InTimeOrder", "add_bus_options", "resolve_bus", "choose_bus", "open_bus", "tap_options", "vcan_is_up",
+           "delivered_by_copy"]
 
 BITRATE = 1_000_000
 #: the largest nominal bitrate (classic CAN, ISO 11898-1) and CAN FD data bitrate accepted [bit/s]
@@ -53,6 +54,20 @@ def vcan_is_up(name: str = "vcan0") -> bool:
         return bool(int(Path(f"/sys/class/net/{name}/flags").read_text(), 16) & 0x1)
     except (OSError, ValueError):
         return False
+
+
+def delivered_by_copy(bus_config: dict[str, Any], sysfs: Path = Path("/sys/class/net")) -> bool:
+    """True when the bus hands a frame to every receiver by a copy into its socket buffer, however many are sent back
+    to back: ``udp_loopback`` and a SocketCAN interface with no device behind it (vcan). A CAN controller (a
+    SocketCAN interface with a device, PCAN, Kvaser, ...) receives into a hardware FIFO of a few frames, which a
+    burst overruns where the bus does not pace it (an SJA1000 holds 64 bytes: four 8-byte frames)."""
+    interface = bus_config.get("interface")
+    if interface == "udp_loopback":
+        return True
+    if interface == "socketcan":
+        folder = sysfs / str(bus_config.get("channel"))
+        return folder.is_dir() and not (folder / "device").exists()
+    return False
 
 
 def _python_can_config() -> dict[str, Any] | None:
