@@ -570,6 +570,65 @@ def test_an_interruption_on_either_side_of_the_supervision_leaves_no_folder_or_a
 
 
 @pytest.mark.hil
+@pytest.mark.parametrize("bus, module", [("emulated", "delta_hil.core.emulated"), ("emulated", "controller"),
+                                         ("emulated", "plant_emulator"), ("loopback", "controller"),
+                                         ("loopback", "plant_emulator")])
+def test_a_signal_while_a_process_of_the_run_starts_leaves_it_stopped_not_orphaned(tmp_path, monkeypatch, bus, module):
+    """Ctrl-C that lands inside ``subprocess.Popen`` once the child exists (Popen waits for its exec) used to raise
+    before the launcher held the child's handle: the run ended with 130 and the wire or a node ran on (a CI run,
+    SIGTERM 1.3 s after an emulated launch). Raised there on purpose, it reaches the launcher after the handle is
+    kept: the wire's start leaves no folder, a node's an aborted run; no process is left either way."""
+    from delta_hil.app import launcher
+
+    class InterruptedAtExec(subprocess.Popen):
+        def _execute_child(self, args, *rest):
+            super()._execute_child(args, *rest)
+            if module in args:
+                signal.raise_signal(signal.SIGINT)
+
+    monkeypatch.setattr(launcher.subprocess, "Popen", InterruptedAtExec)
+    out = tmp_path / "run"
+    code = main(["run", "--bus", bus, "--mode", "lockstep", "--duration", "0.2", "--out", str(out), "--no-plots"])
+    monkeypatch.undo()
+    left = subprocess.run(["pgrep", "-af", str(out)], capture_output=True, text=True).stdout.strip()
+    subprocess.run(["pkill", "-KILL", "-f", str(out)])  # reaped here if the launcher lost them
+    assert code == 130
+    assert not left
+    if module == "delta_hil.core.emulated":
+        assert not out.exists()
+    else:
+        assert json.loads((out / "report.json").read_text())["status"] == "aborted"
+
+
+@pytest.mark.hil
+def test_a_second_ctrl_c_while_the_run_stops_cannot_cut_its_stop_short(tmp_path, monkeypatch):
+    """Ctrl-C again while the launcher stops the nodes after a first one (a user to whom the stop seems slow) used to
+    raise inside the stop: the nodes ran on and no report was written. The stop finishes: exit 130, the aborted
+    run's report, no process left."""
+    from delta_hil.app import launcher
+
+    stop_all = launcher._stop_all
+
+    def first_ctrl_c(*_args, **_kwargs):
+        raise KeyboardInterrupt()
+
+    def ctrl_c_again(procs):
+        signal.raise_signal(signal.SIGINT)
+        stop_all(procs)
+
+    monkeypatch.setattr(launcher, "_supervise", first_ctrl_c)
+    monkeypatch.setattr(launcher, "_stop_all", ctrl_c_again)
+    out = tmp_path / "run"
+    code = main(["run", "--bus", "loopback", "--mode", "lockstep", "--duration", "0.2", "--out", str(out), "--no-plots"])
+    monkeypatch.undo()
+    left = subprocess.run(["pgrep", "-af", str(out)], capture_output=True, text=True).stdout.strip()
+    subprocess.run(["pkill", "-KILL", "-f", str(out)])  # reaped here if the launcher lost them
+    assert code == 130
+    assert not left
+    assert json.loads((out / "report.json").read_text())["status"] == "aborted"
+
+
+@pytest.mark.hil
 @pytest.mark.slow
 def test_plant_status_says_when_the_amplifiers_are_on_and_each_fault_flag_by_name(tmp_path):
     """Amplifiers: disabled while waiting, enabled once the controller's enable is heard, disabled from the watchdog
@@ -610,6 +669,33 @@ def test_a_signal_whose_exception_was_lost_is_raised_where_the_program_looks():
     with pytest.raises(entry.Terminated):
         entry.check_interrupted()
     entry.check_interrupted()  # raised once, then forgotten
+
+
+def test_signals_held_in_a_block_reach_the_handler_in_place_once_it_ends_or_are_left_to_the_caller():
+    """Inside ``signals_held`` a SIGINT or SIGTERM is recorded, not raised; at the block's end the handler that was
+    in place gets it (SIGTERM alone when both came), or the caller reads them; the handlers are restored."""
+    from delta_hil.app import entry
+
+    before = signal.getsignal(signal.SIGINT), signal.getsignal(signal.SIGTERM)
+    with pytest.raises(KeyboardInterrupt):
+        with entry.signals_held() as came:
+            signal.raise_signal(signal.SIGINT)
+            reached = True  # the signal did not cut the block short
+    assert reached and came == [signal.SIGINT]
+    with entry.signals_held(deliver=False) as came:
+        signal.raise_signal(signal.SIGINT)
+        signal.raise_signal(signal.SIGINT)
+    assert came == [signal.SIGINT, signal.SIGINT]
+    assert (signal.getsignal(signal.SIGINT), signal.getsignal(signal.SIGTERM)) == before
+    seen: list[int] = []
+    previous = signal.signal(signal.SIGTERM, lambda signum, _frame: seen.append(signum))
+    try:
+        with entry.signals_held():
+            signal.raise_signal(signal.SIGINT)
+            signal.raise_signal(signal.SIGTERM)
+    finally:
+        signal.signal(signal.SIGTERM, previous)
+    assert seen == [signal.SIGTERM]  # one stop was asked for, the stronger of the two (exit 143)
 
 
 def test_a_signal_whose_exception_python_dropped_in_a_weakref_callback_prints_no_traceback():

@@ -20,12 +20,15 @@ from __future__ import annotations
 import os
 import signal
 import sys
-from collections.abc import Sequence
+import threading
+from collections.abc import Iterator, Sequence
+from contextlib import contextmanager
 from typing import Any, NoReturn
 
 from delta_hil.core.startup import skip_mf4
 
-__all__ = ["main", "needs_mf4", "Terminated", "terminate", "interrupt", "check_interrupted", "handled", "install_handlers"]
+__all__ = ["main", "needs_mf4", "Terminated", "terminate", "interrupt", "check_interrupted", "handled", "install_handlers",
+           "signals_held"]
 
 
 class Terminated(KeyboardInterrupt):
@@ -65,6 +68,26 @@ def check_interrupted() -> None:
 def handled() -> None:
     """The interrupt was caught: forget the signals behind it."""
     _received.clear()
+
+
+@contextmanager
+def signals_held(deliver: bool = True) -> Iterator[list[int]]:
+    """SIGINT and SIGTERM that arrive inside the block are recorded, not acted on, until it ends: a child process
+    started inside always reaches the handle that stops it, a clean-up inside always finishes. At the end each is
+    raised again to the handler that was in place (``deliver``), or left to the caller, who gets the list of the
+    signals that came. Outside the main thread, where signals are never handled, it holds nothing."""
+    came: list[int] = []
+    if threading.current_thread() is not threading.main_thread():
+        yield came
+        return
+    previous = {sig: signal.signal(sig, lambda signum, _frame: came.append(signum)) for sig in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        yield came
+    finally:
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
+        if deliver and came:  # SIGTERM before SIGINT, as check_interrupted ranks them
+            signal.raise_signal(signal.SIGTERM if signal.SIGTERM in came else signal.SIGINT)
 
 
 def _unraisable(unraisable: Any) -> None:

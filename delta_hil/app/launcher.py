@@ -24,6 +24,7 @@ import sys
 import threading
 import time
 from collections import Counter
+from collections.abc import Iterable
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, cast
@@ -49,7 +50,7 @@ from delta_hil.core.rt import LAUNCHER_PID_ENV, RealtimeSlot
 from delta_hil.core.run import RunSpec, RunStatus
 from delta_hil.core.telemetry import CONTROLLER_TIMING, PLANT_TIMING, RunRows
 
-from .entry import Terminated, check_interrupted, handled, terminate
+from .entry import Terminated, check_interrupted, handled, signals_held, terminate
 from .experiment import RunResult, figures_window, summarise, unwritten, write_run
 from .runfolder import BUS_PROCESS_LOG, RunFolder
 from .timing import MISSED_TARGET, Attribution, plot_timing
@@ -278,17 +279,32 @@ class _Setup:
     out: Path
     codec: Codec
     tap_bus: can.BusABC
-    wire: subprocess.Popen | None
+    started: dict[str, subprocess.Popen]  # the run's own wire ("bus") when it has one
     configs: dict[str, Path]  # the configuration file of each node
     supervised: bool = False  # the nodes' supervision has begun: an interruption from here on is an aborted run
 
+    @property
+    def wire(self) -> subprocess.Popen | None:
+        return self.started.get("bus")
 
-def _discard(out: Path, tap_bus: can.BusABC | None, wire: subprocess.Popen | None) -> None:
-    """Nothing ran: close the recorder's bus (when it was opened), stop the run's own wire, remove the run folder."""
+
+def _discard(out: Path | None, tap_bus: can.BusABC | None, started: dict[str, subprocess.Popen]) -> None:
+    """Nothing ran: close the recorder's bus (when it was opened), stop what was started (the run's own wire), remove
+    the run folder (when it was made)."""
     if tap_bus is not None:
         tap_bus.shutdown()
-    _stop_wire(wire)
-    shutil.rmtree(out, ignore_errors=True)
+    _stop_all(started.values())
+    if out is not None:
+        shutil.rmtree(out, ignore_errors=True)
+
+
+def _spawn(into: dict[str, subprocess.Popen], name: str, cmd: list[str], log_path: Path) -> subprocess.Popen:
+    """Start one of the run's processes, its output into ``log_path``, kept in ``into`` under ``name`` before a signal
+    can act: Ctrl-C or SIGTERM inside ``Popen`` (which waits for the child's exec) is raised once the handle that
+    stops the child is kept, not before, when the child would run on."""
+    with open(log_path, "w") as log, signals_held():
+        into[name] = subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL, env=_node_env())
+    return into[name]
 
 
 @dataclass
@@ -313,22 +329,24 @@ def launch(cfg: Config, spec: RunSpec, faults: list[FaultSpec], folder: RunFolde
     slot = RealtimeSlot()
     if spec.mode == "realtime":  # before the folder and the clock of the start-up: a wait is neither
         slot.acquire(f"pid {os.getpid()}, {folder.path}", lambda line: print(f"  {line}", flush=True))
-    try:
+    started: dict[str, subprocess.Popen] = {}
+    setup, page = None, None
+    try:  # a Ctrl-C or SIGTERM before the nodes' supervision leaves no folder; from its start on, an aborted run
         t_launch = time.time()
-        setup = _set_up(cfg, spec, faults, folder, plant_overlay)
-        page = None
-        try:  # a Ctrl-C or SIGTERM before the nodes' supervision leaves no folder; from its start on, an aborted run
-            duration = spec.duration_s if spec.duration_s is not None else cfg.trajectory.default_duration_s
-            log_path = setup.out / log_name
-            tap = _Tap(setup.codec)
-            page = _LiveRun(cfg, spec, setup.codec, live, setup.out, duration) if live is not None else None
-            run = _run_nodes(cfg, spec, faults, setup, tap, log_path, duration, page)
-        except KeyboardInterrupt:
-            if page is not None:
-                page.close()
-            if not setup.supervised:
-                _discard(setup.out, setup.tap_bus, setup.wire)
-            raise
+        setup = _set_up(cfg, spec, faults, folder, plant_overlay, started)
+        duration = spec.duration_s if spec.duration_s is not None else cfg.trajectory.default_duration_s
+        log_path = setup.out / log_name
+        tap = _Tap(setup.codec)
+        page = _LiveRun(cfg, spec, setup.codec, live, setup.out, duration) if live is not None else None
+        run = _run_nodes(cfg, spec, faults, setup, tap, log_path, duration, page)
+    except KeyboardInterrupt:
+        if page is not None:
+            page.close()
+        if setup is None:  # inside the set-up (which cleared up after itself) or as it returned
+            _discard(folder.path if folder.made else None, None, started)
+        elif not setup.supervised:
+            _discard(setup.out, setup.tap_bus, started)
+        raise
     finally:
         slot.release()  # the nodes have ended: collecting the run needs no real-time CPU
     try:
@@ -384,10 +402,11 @@ class _LiveRun:
 
 
 def _set_up(cfg: Config, spec: RunSpec, faults: list[FaultSpec], folder: RunFolder,
-            plant_overlay: dict[str, dict[str, Any]] | None) -> _Setup:
+            plant_overlay: dict[str, dict[str, Any]] | None, started: dict[str, subprocess.Popen]) -> _Setup:
     """Check what can be checked before anything starts, open the recorder's bus (a bus that cannot be opened leaves
     no run folder behind), create the run folder with the nodes' configuration and the run's specification, and
-    start the run's own emulated bus when it has one (a wire that fails to start leaves no folder either)."""
+    start the run's own emulated bus when it has one, kept in ``started`` (a wire that fails to start leaves no folder
+    either)."""
     codec = Codec(load_database(spec.dbc))
     bus_config = spec.bus
     for k, v in bus_config.items():
@@ -403,27 +422,28 @@ def _set_up(cfg: Config, spec: RunSpec, faults: list[FaultSpec], folder: RunFold
     if on_wire and not own_wire:
         raise BusError(f"--fault {on_wire[0].text}: faults on the wire need the run's own emulated bus (--bus emulated)")
     recorder_options = tap_options(bus_config.get("interface"), "recorder")
-    wire, tap_bus = None, None
+    tap_bus = None
     if spec.bus_group is not None and not own_wire:
         raise BusError(f"--bus-group {spec.bus_group}: only the run's own emulated bus (--bus emulated) takes it; a bus "
                        "started with delta-hil bus takes --allow-group")
     if not own_wire:
         tap_bus = open_bus(bus_config, **recorder_options)
-    out = folder.create()
-    try:  # the run's files, then its own wire, which writes into the run folder
+    out = None
+    try:  # the folder and the run's files, then its own wire, which writes into the run folder
+        out = folder.create()
         (out / "config.toml").write_text(dump_config(cfg))
         if plant_overlay:
             (out / "plant_config.toml").write_text(dump_config(rig))
         (out / "run.json").write_text(spec.to_json())
         if own_wire:
-            wire = _start_wire(bus_config, spec, out, on_wire, codec)
+            _start_wire(bus_config, spec, out, on_wire, codec, started)
             tap_bus = open_bus(bus_config, **recorder_options)
     except (BusError, KeyboardInterrupt):  # the wire did not start, or Ctrl-C / SIGTERM: nothing ran, nothing is kept
-        _discard(out, tap_bus, wire)
+        _discard(out if folder.made else None, tap_bus, started)
         raise
     assert tap_bus is not None  # opened before the folder, or after the run's own wire
     configs = {"controller": out / "config.toml", "plant": out / ("plant_config.toml" if plant_overlay else "config.toml")}
-    return _Setup(out, codec, tap_bus, wire, configs)
+    return _Setup(out, codec, tap_bus, started, configs)
 
 
 def _run_nodes(cfg: Config, spec: RunSpec, faults: list[FaultSpec], setup: _Setup, tap: _Tap, log_path: Path,
@@ -458,11 +478,9 @@ def _run_nodes(cfg: Config, spec: RunSpec, faults: list[FaultSpec], setup: _Setu
             node.start()
         print(f"  starting the controller and the plant ({spec.mode}, {duration:g} s simulated) in {out}", flush=True)
         for name, module in (("controller", "controller"), ("plant", "plant_emulator")):
-            with open(out / f"{name}.log", "w") as log:
-                # -P: the nodes import what this interpreter imports, not a source tree in the current folder
-                procs[name] = subprocess.Popen([sys.executable, "-P", "-m", module, *common, "--config", str(setup.configs[name])],
-                                               stdout=log, stderr=subprocess.STDOUT,
-                                               stdin=subprocess.DEVNULL, env=_node_env())
+            # -P: the nodes import what this interpreter imports, not a source tree in the current folder
+            _spawn(procs, name, [sys.executable, "-P", "-m", module, *common, "--config", str(setup.configs[name])],
+                   out / f"{name}.log")
         aborted = _supervise(procs, tap, duration, cfg.timing.sample_time_s, setup.wire,
                              page.feed.stop_requested if page is not None else None)
     except Terminated:
@@ -473,13 +491,17 @@ def _run_nodes(cfg: Config, spec: RunSpec, faults: list[FaultSpec], setup: _Setu
         handled()
     finally:
         signal.signal(signal.SIGTERM, previous)
-        for node in third_nodes:
-            node.stop()
-        _stop_all(procs)
-        time.sleep(0.05)
-        recorder.stop()  # drains, then flushes and closes the log
-        setup.tap_bus.shutdown()
-        _stop_wire(setup.wire)
+        with signals_held(deliver=False) as came:  # a second Ctrl-C asks for what this does: it cannot cut it short
+            for node in third_nodes:
+                node.stop()
+            _stop_all(procs.values())
+            time.sleep(0.05)
+            recorder.stop()  # drains, then flushes and closes the log
+            setup.tap_bus.shutdown()
+            _stop_wire(setup.wire)
+    if came and not aborted:  # the run had ended; the signal came as it was being stopped
+        stopped_by = signal.SIGTERM if signal.SIGTERM in came else signal.SIGINT
+        aborted = "terminated (SIGTERM)" if stopped_by == signal.SIGTERM else "interrupted (Ctrl-C)"
     return _Outcome(procs, recorder, aborted, stopped_by, time.perf_counter() - t_start, page)
 
 
@@ -499,12 +521,13 @@ def _own_wire(bus_config: dict[str, Any]) -> bool:
     return bus_config.get("interface") == "emulated" and str(bus_config.get("channel", "")).startswith("run-")
 
 
-def _start_wire(bus_config: dict[str, Any], spec: RunSpec, out: Path, faults: list[FaultSpec],
-                codec: Codec) -> subprocess.Popen | None:
-    """The emulated CAN wire of a ``--bus emulated`` run (its own process; None for other buses): virtual time in
-    lockstep, the wall clock in real time; its timeline, report and the wire's faults go into the run folder."""
+def _start_wire(bus_config: dict[str, Any], spec: RunSpec, out: Path, faults: list[FaultSpec], codec: Codec,
+                started: dict[str, subprocess.Popen]) -> None:
+    """Start the emulated CAN wire of a ``--bus emulated`` run, its own process kept in ``started`` as "bus" (nothing
+    for other buses), and wait until it answers: virtual time in lockstep, the wall clock in real time; its timeline,
+    report and the wire's faults go into the run folder."""
     if not _own_wire(bus_config):
-        return None  # -i emulated -c NAME: a bus somebody started (delta-hil bus)
+        return  # -i emulated -c NAME: a bus somebody started (delta-hil bus)
     try:  # the run's own wire, on a channel another bus already serves, would join that bus and its run
         open_bus(bus_config, node="startup-probe", listen_only=True).shutdown()
     except BusError:
@@ -528,22 +551,17 @@ def _start_wire(bus_config: dict[str, Any], spec: RunSpec, out: Path, faults: li
     if spec.bus_group is not None:
         cmd += ["--allow-group", spec.bus_group]
     cmd += ["--pin"]  # on the controller's CPU (delta_hil.core.rt.CPU_SLOT): lockstep 70-72 % -> 79-82 % of loopback (buses.md)
-    with open(out / BUS_PROCESS_LOG, "w") as log:
-        proc = subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL, env=_node_env())
-    try:  # until it answers; whatever ends the wait (Ctrl-C too) stops it: the caller has no handle on it yet
-        deadline = time.perf_counter() + 10.0
-        while time.perf_counter() < deadline and proc.poll() is None:
-            try:
-                open_bus(bus_config, node="startup-probe", listen_only=True).shutdown()
-            except BusError:
-                time.sleep(0.05)
-                continue
-            if proc.poll() is None:  # the bus that answered is this run's
-                return proc
-        raise BusError(f"the emulated CAN bus did not start (see {out / BUS_PROCESS_LOG})")
-    except BaseException:
-        _stop_wire(proc)
-        raise
+    proc = _spawn(started, "bus", cmd, out / BUS_PROCESS_LOG)
+    deadline = time.perf_counter() + 10.0  # until it answers; whatever ends the wait (Ctrl-C too) is the caller's to clear
+    while time.perf_counter() < deadline and proc.poll() is None:
+        try:
+            open_bus(bus_config, node="startup-probe", listen_only=True).shutdown()
+        except BusError:
+            time.sleep(0.05)
+            continue
+        if proc.poll() is None:  # the bus that answered is this run's
+            return
+    raise BusError(f"the emulated CAN bus did not start (see {out / BUS_PROCESS_LOG})")
 
 
 def _stop_wire(proc: subprocess.Popen | None) -> None:
@@ -655,10 +673,11 @@ class _Progress:
             self.bar.close()
 
 
-def _stop_all(procs: dict[str, subprocess.Popen]) -> None:
+def _stop_all(procs: Iterable[subprocess.Popen]) -> None:
     """SIGINT, then SIGTERM, then SIGKILL, each after a grace period."""
+    procs = list(procs)
     for sig_method, grace in (("send_signal", 3.0), ("terminate", 2.0), ("kill", 2.0)):
-        alive = [p for p in procs.values() if p.poll() is None]
+        alive = [p for p in procs if p.poll() is None]
         if not alive:
             return
         for p in alive:

@@ -24,6 +24,8 @@ from delta_hil import __version__
 from delta_hil.core.errors import DeltaHilError, InputError
 from delta_hil.core.files import write_atomic
 
+from .entry import signals_held
+
 __all__ = ["RunFolderError", "WriteError", "RunFolder", "MARKER", "LOG_SUFFIXES", "check_log_name", "write_atomic", "BYTES_PER_SIM_S",
            "BUS_PROCESS_LOG", "RUN_FILES_LIKE_LOGS"]
 
@@ -83,6 +85,7 @@ class RunFolder:
                 n += 1
                 self.path = base.with_name(f"{base.name}-{n}")
         self.overwrite, self.command = overwrite, command
+        self.made = False  # create() made (or emptied) it: this command's to remove when nothing ran
         self._check()
 
     def _check(self) -> None:
@@ -128,7 +131,9 @@ class RunFolder:
             for child in p.iterdir():
                 child.unlink()
         try:
-            p.mkdir(parents=True, exist_ok=True)
+            with signals_held():  # the folder and the word that it is this command's, together
+                p.mkdir(parents=True, exist_ok=True)
+                self.made = True
             (p / MARKER).write_text(json.dumps({"command": self.command, "created": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
                                                 "delta_hil": __version__}) + "\n")
         except OSError as exc:
