@@ -5,6 +5,7 @@ import json
 import os
 import subprocess
 import sys
+import threading
 import time
 
 import can
@@ -1025,3 +1026,45 @@ def test_a_client_the_bus_refuses_at_once_is_told_why():
     finally:
         server.join(timeout=10)
         listen.close()
+
+
+def test_a_flood_that_starts_late_on_a_busy_bus_is_not_dropped_as_deaf_before_or_while_it_floods(bus_name, tmp_path):
+    """A CI run's forger joined the run's bus at the run's start and read nothing until its fault began: the bus
+    dropped it as deaf (its queue full for a second) and the fault never happened (0 frames forged, the run
+    completed). A third node now joins at its fault's start and reads what the bus sends it while it paces its
+    frames: 2 s of traffic before its start, 2.5 s of flooding, every frame it meant to send sent."""
+    from types import SimpleNamespace
+
+    from delta_hil.app import launcher
+    from delta_hil.core.faults import parse_fault
+    from delta_hil.core.hub import DEAF_DROP_S
+
+    spec = parse_fault("flood:rate=200,at=0.5,for=2.5", {})
+    tap = SimpleNamespace(sim_time=0.0)
+    log = tmp_path / "faults-flood.jsonl"
+    flood = launcher._Flood(spec, {"interface": "emulated", "channel": bus_name}, tap, 1, log, [0x7F0])
+    stop = threading.Event()
+
+    def traffic() -> None:  # a node that sends a frame a millisecond, and one that hears them
+        with can.Bus(interface="emulated", channel=bus_name, node="a") as a, \
+                can.Bus(interface="emulated", channel=bus_name, node="b") as b:
+            while not stop.is_set():
+                a.send(_frame(0x100), timeout=1.0)
+                while b.recv(0) is not None:
+                    pass
+                time.sleep(0.001)
+
+    busy = threading.Thread(target=traffic)
+    busy.start()
+    try:
+        flood.start()
+        time.sleep(DEAF_DROP_S + 1.0)  # the fault has not begun: the flood reads nothing yet
+        tap.sim_time = 1.0
+        flood.join(timeout=30)
+    finally:
+        stop.set()
+        flood.stop()
+        busy.join(timeout=10)
+    event = json.loads(log.read_text())
+    assert "error" not in event, event
+    assert flood.sent >= 0.9 * 200 * 2.5, event

@@ -180,17 +180,25 @@ class _ThirdNode(threading.Thread):
         self.sent = 0
 
     def run(self) -> None:
-        bus = open_bus(self.bus_config, **self.bus_options())
+        # on the bus from the fault's start only: a node that reads nothing fills its receive queue, and the emulated
+        # bus drops a client whose queue stays full for a second (a CI run's forger, before it had forged a frame)
+        while not self._stop_event.is_set() and self.tap.sim_time < self.spec.at:
+            time.sleep(0.01)
+        error = ""
         try:
-            while not self._stop_event.is_set() and self.tap.sim_time < self.spec.at:
-                time.sleep(0.01)
-            t0 = time.perf_counter()
-            while not self._stop_event.is_set() and time.perf_counter() - t0 < self.spec.duration:
-                self.act(bus, t0)
-        finally:
-            bus.shutdown()
-            with open(self.log_path, "a") as fh:
-                fh.write(json.dumps({"node": self.spec.kind, "fault": self.spec.text, "detail": self.detail()}) + "\n")
+            if not self._stop_event.is_set():
+                bus = open_bus(self.bus_config, **self.bus_options())
+                try:
+                    t0 = time.perf_counter()
+                    while not self._stop_event.is_set() and time.perf_counter() - t0 < self.spec.duration:
+                        self.act(bus, t0)
+                finally:
+                    bus.shutdown()
+        except (BusError, can.CanError) as exc:  # the bus refused or dropped this node: said in its log, not raised
+            error = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
+        with open(self.log_path, "a") as fh:
+            fh.write(json.dumps({"node": self.spec.kind, "fault": self.spec.text, "detail": self.detail()}
+                                | ({"error": error} if error else {})) + "\n")
 
     def bus_options(self) -> dict[str, Any]:
         return {}
@@ -239,7 +247,9 @@ class _Flood(_ThirdNode):
         if msg.is_remote_frame:
             msg.data = bytearray()
         self.put(bus, msg)
-        time.sleep(max(0.0, t0 + self.sent / self.spec.rate - time.perf_counter()))
+        next_at = t0 + self.sent / self.spec.rate
+        while (left := next_at - time.perf_counter()) > 0:  # paced by reading what the bus sends it (it keeps none)
+            bus.recv(left)
 
     def detail(self) -> str:
         return f"{self.sent} random frames sent"
