@@ -193,11 +193,13 @@ def test_the_stuck_encoder_defaults_sit_far_below_the_motion_the_rig_model_gives
     assert abs(moved[1] - moved[0]) > 5 * sp.stuck_motion_rad
 
 
-def test_sim_json_to_stdout_is_the_report_it_wrote(tmp_path, capsys):
+def test_sim_json_to_stdout_is_the_report_it_wrote_and_stderr_says_where(tmp_path, capsys):
     import json
 
     out = tmp_path / "sim"
     assert main(["sim", "--duration", "0.3", "--out", str(out), "--no-plots", "--json", "-"]) == 0
-    printed = json.loads(capsys.readouterr().out)
+    said, err = capsys.readouterr()
+    printed = json.loads(said)
     assert printed == json.loads((out / "report.json").read_text())
     assert printed["ticks"] == 300
+    assert err.strip().splitlines()[-1] == f"written: {out}/"

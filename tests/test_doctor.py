@@ -85,3 +85,34 @@ def test_doctor_json_on_stdout_says_what_the_lines_say(capsys):
     assert result["ready"] is False
     assert [f["level"] for f in result["findings"]]
     assert all(f["what"] in lines for f in result["findings"])
+
+
+def test_doctor_without_a_channel_checks_every_can_link_here_and_says_how_to_make_one_when_there_is_none(
+        capsys, monkeypatch):
+    """``delta-hil doctor`` alone used to stop at "the following arguments are required: -c/--channel": it checks
+    each SocketCAN link ``ip link`` lists (not the others), and where there is none says how to make a vcan0."""
+    from delta_hil.app import doctor
+
+    vcan = {"ifname": "vcan0", "flags": ["NOARP", "UP", "LOWER_UP"], "operstate": "UNKNOWN", "txqlen": 0,
+            "link_type": "none", "linkinfo": {"info_kind": "vcan"}}
+    lo = {"ifname": "lo", "flags": ["LOOPBACK", "UP"], "operstate": "UNKNOWN", "txqlen": 1000, "link_type": "loopback"}
+    monkeypatch.setattr(doctor, "_ip_links", lambda *dev: [lo, _can(bitrate=125_000), vcan])
+    assert main(["doctor"]) == 1  # can0 at 125 kbit/s cannot carry the protocol
+    out = capsys.readouterr().out
+    assert "can0: must be fixed before a run" in out
+    assert "vcan0: ready (see the warnings)" in out
+    assert "lo" not in out.split()
+    monkeypatch.setattr(doctor, "_ip_links", lambda *dev: [lo])
+    assert main(["doctor"]) == 1
+    out = capsys.readouterr().out
+    assert out.startswith("no SocketCAN interface here")
+    assert doctor.make_vcan() in out
+
+
+@pytest.mark.skipif(shutil.which("ip") is None, reason="no ip command (iproute2)")
+def test_doctor_on_a_vcan_that_is_not_there_says_how_to_make_it(capsys):
+    assert main(["doctor", "-c", "vcan9"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1
+    assert "no network interface 'vcan9' here" in err[0]
+    assert "sudo modprobe vcan && sudo ip link add dev vcan9 type vcan && sudo ip link set up vcan9" in err[0]

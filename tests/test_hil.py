@@ -5,6 +5,7 @@ import signal
 import socket
 import subprocess
 import sys
+import threading
 import time
 from pathlib import Path
 
@@ -232,6 +233,55 @@ def test_two_process_lockstep_run_equals_the_in_process_simulation(lockstep_run)
     assert hil_codes.shape == (4000, 3)
     assert np.array_equal(hil_codes, sim.telemetry["dac_code"])  # the same DAC codes, tick for tick
     assert np.allclose(read_rows(out / "plant.rows")[1]["theta_true"], sim.telemetry["theta_true"], atol=0, rtol=0)
+
+
+@pytest.mark.hil
+@pytest.mark.parametrize("frame_id, refused", [(0x300, True), (0x110, True), (0x7FF, False), (0x100, False)])
+def test_a_run_refuses_a_bus_where_a_plant_already_sends_and_not_one_with_other_traffic(tmp_path, frame_id, refused):
+    """``delta-hil run -i socketcan -c can0`` on the robot's own bus would start a second plant beside the rig:
+    PlantStatus or Feedback1 heard on the bus before the run's own plant starts refuses the run with one line that
+    points at the controller-alone recipe, and leaves no folder; a foreign frame or another node's does not."""
+    port = 45440 + frame_id % 97
+    channel = f"239.255.74.1:{port}"
+    stop = threading.Event()
+
+    def other_node() -> None:
+        with can.Bus(interface="udp_loopback", channel=channel) as bus:
+            while not stop.wait(0.01):
+                bus.send(can.Message(arbitration_id=frame_id, data=bytes(8), is_extended_id=False))
+
+    sender = threading.Thread(target=other_node, daemon=True)
+    sender.start()
+    out = tmp_path / "run"
+    try:
+        err = subprocess.run([sys.executable, "-m", "delta_hil", "run", "-i", "udp_loopback", "-c", channel, "--mode",
+                              "lockstep", "--duration", "0.2", "--no-plots", "--out", str(out)],
+                             capture_output=True, text=True, timeout=300)
+    finally:
+        stop.set()
+        sender.join(5)
+    if refused:
+        assert err.returncode == 2, err.stderr
+        lines = err.stderr.strip().splitlines()
+        assert len(lines) == 1, err.stderr
+        assert "a plant already sends on this bus" in lines[0] and f"0x{frame_id:03X}" in lines[0]
+        assert f"python -m controller -i udp_loopback -c {channel}" in lines[0]
+        assert not out.exists()
+    else:  # the Commands from another node are the conflict the plant itself reports, not a reason to refuse here
+        assert err.returncode in (0, 1), err.stderr
+        assert json.loads((out / "report.json").read_text())["status"] != "aborted"
+
+
+@pytest.mark.hil
+@pytest.mark.slow
+def test_every_file_of_a_run_folder_is_named_in_the_readme(lockstep_run):
+    """The README's "What a run folder holds" names each file a run writes (it once left out the bus process's
+    output, the wire's timeline, figures and faults): a user who finds a file there can look it up."""
+    section = (Path(__file__).parents[1] / "README.md").read_text().split("What a run folder holds:")[1].split("\n## ")[0]
+    _, out = lockstep_run
+    files = sorted(p.name for p in out.iterdir())
+    assert "report.json" in files
+    assert [f for f in files if f"`{f}`" not in section] == []
 
 
 @pytest.mark.hil

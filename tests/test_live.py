@@ -21,6 +21,7 @@ import can
 import pytest
 
 from delta_hil.app.cli import main
+from delta_hil.core.errors import install_hint
 from delta_hil.core.protocol import Codec
 
 CHROMIUM = shutil.which("chromium") or "/usr/bin/chromium"
@@ -334,8 +335,38 @@ def test_a_missing_extra_is_named_before_anything_is_written(missing, argv, tmp_
     assert main([*argv, "--mode", "lockstep", "--duration", "1", "--out", str(out)]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1
-    assert "pip install 'delta-hil[" in err[0]
+    assert install_hint("live" if missing == "starlette" else "mf4") in err[0]
     assert not out.exists()
+
+
+@pytest.mark.parametrize("recorded, hint", [
+    (None, "pip install 'delta-hil[live]'"),  # from an index: no direct_url.json
+    ({"url": "file://{wheel}", "archive_info": {}}, "pip install '{wheel}[live]'"),  # pip install ./delta_hil-...whl
+    ({"url": "file://{clone}", "dir_info": {}}, "pip install '{clone}[live]'"),  # pip install . (the README's)
+    ({"url": "file:///gone/delta_hil-0.3.0-py3-none-any.whl", "archive_info": {}}, "pip install 'delta-hil[live]'")])
+def test_the_install_hint_names_the_checkout_or_wheel_the_package_came_from(tmp_path, monkeypatch, recorded, hint):
+    """"view needs starlette, uvicorn: pip install 'delta-hil[live]'" sent a user who had installed from a clone to
+    an index that has no such package: the hint names where this installation came from, as pip recorded it, and
+    the checkout itself (``-e .``) when the code runs from one."""
+    from delta_hil.core import errors
+
+    monkeypatch.chdir(tmp_path)
+    assert errors.install_hint("live") == f"pip install -e '{Path(errors.__file__).parents[2]}[live]'"  # this checkout
+    monkeypatch.chdir(Path(errors.__file__).parents[2])
+    assert errors.install_hint("live") == "pip install -e '.[live]'"
+    site = tmp_path / "site"
+    shutil.copytree(Path(errors.__file__).parents[1], site / "delta_hil", ignore=shutil.ignore_patterns("__pycache__"))
+    wheel, clone = tmp_path / "delta_hil-0.3.0-py3-none-any.whl", tmp_path / "clone"
+    wheel.write_bytes(b"")
+    clone.mkdir()
+    info = site / "delta_hil-0.3.0.dist-info"
+    info.mkdir()
+    (info / "METADATA").write_text("Metadata-Version: 2.1\nName: delta-hil\nVersion: 0.3.0\n")
+    if recorded is not None:
+        (info / "direct_url.json").write_text(json.dumps(recorded).replace("{wheel}", str(wheel)).replace("{clone}", str(clone)))
+    said = subprocess.run([sys.executable, "-c", "from delta_hil.core.errors import install_hint; print(install_hint('live'))"],
+                          cwd=tmp_path, env={**os.environ, "PYTHONPATH": str(site)}, capture_output=True, text=True, check=True)
+    assert said.stdout.strip() == hint.format(wheel=wheel, clone=clone)
 
 
 def test_an_mf4_bus_log_carries_every_frame_and_the_checker_reads_it(tmp_path):

@@ -266,3 +266,44 @@ def test_a_second_real_time_run_waits_for_the_first_instead_of_starving_it(tmp_p
     assert f"waiting for the real-time run already on this machine to end (pid {proc.pid}, {first})" in capsys.readouterr().out
     # the first's plant had written its results before the second made its folder
     assert (first / "plant.json").stat().st_mtime <= (second / "config.toml").stat().st_mtime
+
+
+def test_the_summary_gives_the_realtime_factor_over_the_ticks_and_over_the_whole_wall_time_and_judges_the_start_up():
+    """A lockstep run that printed "15 s, 15000 ticks in 9.31 s wall" beside "realtime factor 2.113" (15 / 9.31 is
+    1.61): the factor's row says what it divides by, the ticks' own 7.10 s, and gives the whole run's 1.611 beside
+    it; the start-up is judged against its < 2 s target."""
+    from delta_hil.app.commands.report import timing_rows
+
+    report = {"duration_s": 15.0, "ticks": 15000, "wall_s": 9.31,
+              "timing": {"ticks": 15000, "missed_commands": 0, "realtime_factor": 2.113, "startup_s": 2.21}}
+    rows = dict(timing_rows(report))
+    assert rows["realtime factor"] == ("2.113 (simulated over the 7.10 s the ticks took; 1.611 over the 9.31 s wall "
+                                       "with the start and stop)")
+    assert rows["start-up"].endswith("(target < 2 s: NOT MET)")
+    report["timing"]["startup_s"] = 1.44
+    assert dict(timing_rows(report))["start-up"].endswith("(target < 2 s: met)")
+
+
+def test_progress_judges_missed_commands_over_a_second_of_ticks_and_gives_lockstep_its_rate(capsys, monkeypatch):
+    """A warning of "3 missed commands by t = 0.25 s" on a run that ended at 0.20 %, met: the share so far is judged
+    from a second of ticks on, and said to be so far; a lockstep run's progress gives its rate, not missed commands."""
+    from types import SimpleNamespace
+
+    from delta_hil.app import launcher
+
+    tap = SimpleNamespace(sim_time=0.25, missed=3, watchdog="", controller="running")
+    progress = launcher._Progress(15.0, 1e-3, realtime=True)
+    progress.update(tap)
+    assert "missed" not in capsys.readouterr().err
+    tap.sim_time, tap.missed = 1.0, 6
+    progress.update(tap)
+    assert "warning: 6 missed commands in the first 1.00 s (0.60 %): above the 0.5 % target so far" in capsys.readouterr().err
+    now = [100.0]
+    monkeypatch.setattr(launcher.time, "perf_counter", lambda: now[0])
+    lockstep = launcher._Progress(15.0, 1e-3, realtime=False)
+    tap.sim_time = 0.5
+    lockstep.update(tap)  # the first ticks seen at 100 s
+    now[0], tap.sim_time = 106.0, 12.5
+    lockstep.update(tap)  # 12 simulated seconds in 6 wall seconds
+    line = capsys.readouterr().err.strip()
+    assert line == "t =  12.50 s / 15 s, 2.0x real time"

@@ -20,7 +20,7 @@ from cantools.database.can import Database
 from delta_hil.core.errors import InputError
 from delta_hil.core.protocol import worst_case_bus_load
 
-__all__ = ["Finding", "read_link", "diagnose", "LinkError"]
+__all__ = ["Finding", "read_link", "can_links", "diagnose", "LinkError", "make_vcan"]
 
 #: load above which the deadline's margin is gone (the bus-physics issue's target)
 LOAD_LIMIT_PCT = 60.0
@@ -41,18 +41,42 @@ class Finding:
     fix: str = ""
 
 
-def read_link(channel: str) -> dict[str, Any]:
-    """The link as ``ip -details -json link show dev CHANNEL`` describes it."""
+def make_vcan(name: str = "vcan0") -> str:
+    """The three commands that make a virtual CAN interface ``name`` (docs/buses.md)."""
+    return f"sudo modprobe vcan && sudo ip link add dev {name} type vcan && sudo ip link set up {name}"
+
+#: the link kinds that are SocketCAN interfaces
+CAN_KINDS = ("can", "vcan")
+
+
+def _ip_links(*dev: str) -> list[dict[str, Any]]:
+    """The links as ``ip -details -json link show [dev NAME]`` describes them."""
     ip = shutil.which("ip")
     if ip is None:
         raise LinkError("the `ip` command (iproute2) is not installed: it is what reads a SocketCAN link")
-    out = subprocess.run([ip, "-details", "-json", "link", "show", "dev", channel], capture_output=True, text=True)
+    out = subprocess.run([ip, "-details", "-json", "link", "show", *dev], capture_output=True, text=True)
     if out.returncode != 0:
-        raise LinkError(f"no network interface {channel!r} here ({out.stderr.strip() or 'ip link failed'})")
+        what = f"no network interface {dev[-1]!r} here" if dev else "`ip link` cannot list this machine's interfaces"
+        how = f"; for a virtual one: {make_vcan(dev[-1])}" if dev and dev[-1].startswith("vcan") else \
+            "; a CAN adapter's interface appears once its driver is loaded (`ip -details link show type can`)" if dev else ""
+        raise LinkError(f"{what} ({out.stderr.strip() or 'ip link failed'}){how}")
     try:
-        return dict(json.loads(out.stdout)[0])
-    except (ValueError, IndexError, TypeError):
+        return [dict(link) for link in json.loads(out.stdout)]
+    except (ValueError, TypeError):
         raise LinkError(f"`ip -json link` printed what this cannot read: {out.stdout[:80]!r}") from None
+
+
+def read_link(channel: str) -> dict[str, Any]:
+    """The link as ``ip -details -json link show dev CHANNEL`` describes it."""
+    links = _ip_links("dev", channel)
+    if not links:
+        raise LinkError(f"`ip -json link show dev {channel}` printed no link")
+    return links[0]
+
+
+def can_links() -> list[dict[str, Any]]:
+    """This machine's SocketCAN interfaces (CAN controllers and vcan), as :func:`read_link` describes each."""
+    return [link for link in _ip_links() if (link.get("linkinfo") or {}).get("info_kind") in CAN_KINDS]
 
 
 def _frames_per_ms(db: Database) -> float:
@@ -66,7 +90,7 @@ def diagnose(link: dict[str, Any], db: Database) -> list[Finding]:
     kind = info.get("info_kind")
     up = "UP" in (link.get("flags") or []) or link.get("operstate") in ("UP", "UNKNOWN")
     found: list[Finding] = []
-    if kind not in ("can", "vcan"):
+    if kind not in CAN_KINDS:
         return [Finding("fail", f"{name} is a {kind or link.get('link_type', 'non-CAN')} link, not a CAN interface",
                         "give the CAN interface: `ip -details link show type can`")]
     if kind == "vcan":

@@ -438,6 +438,11 @@ def _set_up(cfg: Config, spec: RunSpec, faults: list[FaultSpec], folder: RunFold
                        "started with delta-hil bus takes --allow-group")
     if not own_wire:
         tap_bus = open_bus(bus_config, **recorder_options)
+        try:
+            _refuse_a_second_plant(tap_bus, codec, bus_config)
+        except BusError:
+            tap_bus.shutdown()
+            raise
     out = None
     try:  # the folder and the run's files, then its own wire, which writes into the run folder
         out = folder.create()
@@ -454,6 +459,27 @@ def _set_up(cfg: Config, spec: RunSpec, faults: list[FaultSpec], folder: RunFold
     assert tap_bus is not None  # opened before the folder, or after the run's own wire
     configs = {"controller": out / "config.toml", "plant": out / ("plant_config.toml" if plant_overlay else "config.toml")}
     return _Setup(out, codec, tap_bus, started, configs)
+
+
+#: how long the launcher listens on a bus it did not start for a plant already there, before it starts its own [s]
+PLANT_PRESENCE_S = 0.1
+
+
+def _refuse_a_second_plant(bus: can.BusABC, codec: Codec, bus_config: dict[str, Any]) -> None:
+    """BusError (one line) when a frame that only a plant sends (the DBC's senders) is heard on ``bus`` within
+    :data:`PLANT_PRESENCE_S`, before this run's plant exists: a run on the robot's own bus would put a second plant
+    beside the rig, answering the controller twice. Other traffic on a shared bus is no reason to refuse."""
+    plant_ids = {m.frame_id: m.name for m in codec.db.messages if "Plant" in m.senders}
+    end = time.monotonic() + PLANT_PRESENCE_S
+    while (left := end - time.monotonic()) > 0:
+        frame = bus.recv(left)
+        if frame is None or frame.is_error_frame or frame.is_extended_id or frame.arbitration_id not in plant_ids:
+            continue
+        where = f"-i {bus_config.get('interface')} -c {bus_config.get('channel')}"
+        raise BusError(f"a plant already sends on this bus ({plant_ids[frame.arbitration_id]}, "
+                       f"0x{frame.arbitration_id:03X}, heard before this run's plant started): a run would put a second "
+                       f"plant on it; to drive that one, start the controller alone: python -m controller {where} "
+                       "--config rig.toml (docs/buses.md, \"The controller alone on a real bus\")")
 
 
 def _run_nodes(cfg: Config, spec: RunSpec, faults: list[FaultSpec], setup: _Setup, tap: _Tap, log_path: Path,
@@ -491,7 +517,7 @@ def _run_nodes(cfg: Config, spec: RunSpec, faults: list[FaultSpec], setup: _Setu
             # -P: the nodes import what this interpreter imports, not a source tree in the current folder
             _spawn(procs, name, [sys.executable, "-P", "-m", module, *common, "--config", str(setup.configs[name])],
                    out / f"{name}.log")
-        aborted = _supervise(procs, tap, duration, cfg.timing.sample_time_s, setup.wire,
+        aborted = _supervise(procs, tap, duration, cfg.timing.sample_time_s, spec.mode == "realtime", setup.wire,
                              page.feed.stop_requested if page is not None else None)
     except Terminated:
         aborted, stopped_by = "terminated (SIGTERM)", signal.SIGTERM
@@ -605,7 +631,7 @@ def _not_in_log(recorded: Counter, *nodes: NodeResults) -> dict[str, int]:
     return {name: n - recorded.get(name, 0) for name, n in sorted(sent.items()) if n > recorded.get(name, 0)}
 
 
-def _supervise(procs: dict[str, subprocess.Popen], tap: _Tap, duration: float, Ts: float,
+def _supervise(procs: dict[str, subprocess.Popen], tap: _Tap, duration: float, Ts: float, realtime: bool,
                wire: subprocess.Popen | None = None, stop: threading.Event | None = None) -> str:
     """Wait for both nodes, printing progress; returns why the run was cut short ('' if it was not).
 
@@ -614,7 +640,7 @@ def _supervise(procs: dict[str, subprocess.Popen], tap: _Tap, duration: float, T
     The run's own emulated bus (``wire``) dying ends the run at once: the nodes have no bus left. ``stop`` set (the
     live page's stop) ends it as Ctrl-C does: the plant goes to its safe state and both nodes write their results.
     """
-    progress = _Progress(duration, Ts)
+    progress = _Progress(duration, Ts, realtime)
     try:
         while True:
             codes = {n: p.poll() for n, p in procs.items()}
@@ -639,31 +665,49 @@ def _supervise(procs: dict[str, subprocess.Popen], tap: _Tap, duration: float, T
 
 class _Progress:
     """What the user sees while a run goes, on stderr (stdout keeps the results, as a sweep does): on a terminal a
-    tqdm bar of simulated seconds with the elapsed and remaining wall time, else a plain line every 5 s; and a
-    warning line, once each, when the missed commands pass the target, the plant's watchdog trips or the controller
-    faults, at the simulated time they did."""
+    tqdm bar of simulated seconds with the elapsed and remaining wall time, else a plain line every 5 s; in real
+    time with the missed commands so far, in lockstep with its rate (simulated over wall seconds since the first
+    tick). A warning line, once each, when the missed commands so far pass the target over at least a second of
+    ticks, the plant's watchdog trips or the controller faults, at the simulated time they did."""
 
-    def __init__(self, duration: float, Ts: float) -> None:
-        self.duration, self.Ts = duration, Ts
+    #: the fewest ticks over which a share of missed commands is judged while the run goes
+    JUDGED_AFTER_TICKS = 1000
+
+    def __init__(self, duration: float, Ts: float, realtime: bool) -> None:
+        self.duration, self.Ts, self.realtime = duration, Ts, realtime
         self.bar = tqdm(total=duration, unit="s", file=sys.stderr, dynamic_ncols=True, leave=False,
                         bar_format="  t = {n:.2f} / {total:g} s |{bar}| {elapsed} elapsed, {remaining} to go{postfix}") \
             if sys.stderr.isatty() else None
         self.last_line = time.perf_counter()
+        self.first: tuple[float, float] | None = None  # (wall clock, simulated time) when the ticks were first seen
         self.warned: set[str] = set()
+
+    def _so_far(self, tap: _Tap) -> str:
+        """The missed commands in real time; the rate in lockstep (empty before it can be told)."""
+        if self.realtime:
+            return f"{tap.missed} missed commands"
+        now = time.perf_counter()
+        if self.first is None:
+            if tap.sim_time > 0:
+                self.first = now, tap.sim_time
+            return ""
+        wall, sim = now - self.first[0], tap.sim_time - self.first[1]
+        return f"{sim / wall:.1f}x real time" if wall > 0.2 and sim > 0 else ""
 
     def update(self, tap: _Tap) -> None:
         t = min(self.duration, tap.sim_time)
+        so_far = self._so_far(tap)
         if self.bar is not None:
             self.bar.n = t
-            self.bar.set_postfix_str(f", {tap.missed} missed", refresh=False)
+            self.bar.set_postfix_str(f", {so_far}" if so_far else "", refresh=False)
             self.bar.refresh()
         elif time.perf_counter() - self.last_line > 5.0:
-            print(f"  t = {t:6.2f} s / {self.duration:g} s, {tap.missed} missed commands", file=sys.stderr, flush=True)
+            print(f"  t = {t:6.2f} s / {self.duration:g} s" + (f", {so_far}" if so_far else ""), file=sys.stderr, flush=True)
             self.last_line = time.perf_counter()
         ticks = tap.sim_time / self.Ts
-        if ticks > 100 and tap.missed > MISSED_TARGET * ticks:
-            self._warn("misses", f"{tap.missed} missed commands by t = {tap.sim_time:.2f} s: above the "
-                                 f"{100 * MISSED_TARGET:g} % target")
+        if ticks >= self.JUDGED_AFTER_TICKS and tap.missed > MISSED_TARGET * ticks:
+            self._warn("misses", f"{tap.missed} missed commands in the first {tap.sim_time:.2f} s "
+                                 f"({100 * tap.missed / ticks:.2f} %): above the {100 * MISSED_TARGET:g} % target so far")
         if tap.watchdog == "tripped":
             self._warn("watchdog", f"the plant's watchdog tripped by t = {tap.sim_time:.2f} s: amplifiers off")
         if tap.controller.startswith("fault"):

@@ -59,7 +59,7 @@ import numpy as np
 
 from delta_hil.core.buses import BITRATE
 from delta_hil.core.daq import Encoder
-from delta_hil.core.errors import UsageError
+from delta_hil.core.errors import UsageError, install_hint
 from delta_hil.core.files import finite_json
 from delta_hil.core.kinematics import forward_kinematics, inverse_kinematics
 from delta_hil.core.params import Config
@@ -104,7 +104,7 @@ def require_live(option: str) -> None:
         except ImportError:
             missing.append(module)
     if missing:
-        raise UsageError(f"{option} needs {', '.join(missing)}: pip install 'delta-hil[live]'")
+        raise UsageError(f"{option} needs {', '.join(missing)}: {install_hint('live')}")
 
 
 def open_socket(host: str, port: int, option: str) -> socket.socket:

@@ -21,7 +21,7 @@ import time
 from pathlib import Path
 
 from delta_hil import __version__
-from delta_hil.core.errors import DeltaHilError, InputError
+from delta_hil.core.errors import DeltaHilError, InputError, install_hint
 from delta_hil.core.files import write_atomic
 
 from .entry import signals_held
@@ -68,7 +68,7 @@ def check_log_name(name: str | None) -> str:
         try:
             import asammdf  # noqa: F401  (python-can's MF4 writer needs it)
         except ImportError:
-            raise RunFolderError(f"--log {name}: an MF4 log needs asammdf: pip install 'delta-hil[mf4]'") from None
+            raise RunFolderError(f"--log {name}: an MF4 log needs asammdf: {install_hint('mf4')}") from None
     return name
 
 

@@ -36,8 +36,10 @@ from delta_hil.core.stats import Distribution
 
 #: the README's real-time target for missed commands (a share of the ticks)
 MISSED_TARGET = 0.005
+#: the README's target for a run's start-up, from the launch to the first tick [s]
+STARTUP_TARGET_S = 2.0
 
-__all__ = ["MISSED_TARGET", "CAUSES", "COMPONENTS", "Distribution", "Attribution", "attribute", "plot_timing", "dominant_cause",
+__all__ = ["MISSED_TARGET", "STARTUP_TARGET_S", "CAUSES", "COMPONENTS", "Distribution", "Attribution", "attribute", "plot_timing", "dominant_cause",
            "bucket_max"]
 
 CAUSES = ("controller", "plant", "bus")

@@ -18,14 +18,42 @@ that raises it.
 from __future__ import annotations
 
 import argparse
+import json
 import os
 import sys
+from importlib import metadata
+from pathlib import Path
 from typing import NoReturn
+from urllib.parse import unquote, urlparse
 
-__all__ = ["DeltaHilError", "InputError", "UsageError", "OneLineParser", "DEBUG_ENV", "debugging", "one_line"]
+__all__ = ["DeltaHilError", "InputError", "UsageError", "OneLineParser", "DEBUG_ENV", "debugging", "one_line",
+           "install_hint"]
 
 #: set to 1 for the traceback of every error, bad input included (``delta-hil --debug`` sets it)
 DEBUG_ENV = "DELTA_HIL_DEBUG"
+
+
+def install_hint(extra: str) -> str:
+    """The pip command that adds the optional dependencies ``extra`` to this installation: the checkout's (``-e``)
+    when this code runs from one, the checkout or wheel file it was installed from (``pip install .``, as pip's
+    ``direct_url.json`` records it), else the published package's name; ``.`` for the current folder."""
+    def spelled(source: Path, editable: str) -> str:
+        where = "." if source.is_dir() and source.resolve() == Path.cwd().resolve() else str(source)
+        return f"pip install {editable}'{where}[{extra}]'"
+
+    package = Path(__file__).resolve().parents[1]
+    if (package.parent / "pyproject.toml").is_file():
+        return spelled(package.parent, "-e ")
+    for dist in metadata.distributions(name="delta-hil"):
+        if Path(str(dist.locate_file("delta_hil"))).resolve() != package:
+            continue  # another installation's record
+        try:
+            url = urlparse(str(json.loads(dist.read_text("direct_url.json") or "{}").get("url", "")))
+        except ValueError:
+            continue
+        if url.scheme == "file" and Path(unquote(url.path)).exists():
+            return spelled(Path(unquote(url.path)), "")
+    return f"pip install 'delta-hil[{extra}]'"
 
 
 def debugging() -> bool:

@@ -15,6 +15,7 @@ from delta_hil.core.files import finite_json, write_atomic
 from delta_hil.core.params import load_config
 from delta_hil.core.protocol import Codec, load_database
 
+from ..runfolder import LOG_SUFFIXES
 from .options import number_in, positive_seconds
 
 if TYPE_CHECKING:
@@ -29,7 +30,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     """``delta-hil check``: its parser."""
     check = sub.add_parser("check", help="protocol conformance check of a node, passive or active")
     check.add_argument("--listen", type=float, metavar="SECONDS", help="passive: listen this long to a live bus")
-    check.add_argument("--log", help="passive: check a recorded log (.blf, .asc, candump .log, .csv)")
+    check.add_argument("--log", help=f"passive: check a recorded log ({', '.join(LOG_SUFFIXES)}; .log is candump's)")
     check.add_argument("--node", choices=["plant", "controller"], help="active: play the counterpart of this node")
     check.add_argument("--until-finished", action="store_true", help="passive: stop early when a PlantStatus ends the run")
     check.add_argument("--seconds", type=positive_seconds, default=2.0, help="active: seconds of normal operation (default 2)")
@@ -83,7 +84,7 @@ def _check_log(path: Path, db: Database, opt: CheckOptions) -> Report:
     try:
         reader = can.LogReader(str(path))
     except Exception as exc:
-        raise UsageError(f"--log {path} cannot be read as a python-can log (.blf, .asc, .log, .csv, .trc, .mf4): {exc}") from None
+        raise UsageError(f"--log {path} cannot be read as a python-can log ({', '.join(LOG_SUFFIXES)}): {exc}") from None
     checker = PassiveChecker(db, opt)
     broken = ""
     try:

@@ -8,7 +8,7 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from ..timing import MISSED_TARGET, dominant_cause
+from ..timing import MISSED_TARGET, STARTUP_TARGET_S, dominant_cause
 
 __all__ = ["timing_rows", "estimates_line", "print_summary", "print_results"]
 
@@ -42,9 +42,14 @@ def timing_rows(report: dict) -> list[tuple[str, str]]:
         rows.append(("tick lateness", pct(t["tick_lateness_us"])))
     rows.append(("feedback->command", pct(t.get("feedback_to_command_us"))))
     if t.get("startup_s") is not None:
-        rows.append(("start-up", f"{t['startup_s']:.2f} s from the launch to the first tick"))
-    if t.get("realtime_factor") is not None:
-        rows.append(("realtime factor", f"{t['realtime_factor']:.3f} (simulated over wall time)"))
+        met = "met" if t["startup_s"] < STARTUP_TARGET_S else "NOT MET"
+        rows.append(("start-up", f"{t['startup_s']:.2f} s from the launch to the first tick (target < {STARTUP_TARGET_S:g} s: {met})"))
+    if t.get("realtime_factor"):
+        simulated = report["duration_s"]
+        line = f"{t['realtime_factor']:.3f} (simulated over the {simulated / t['realtime_factor']:.2f} s the ticks took"
+        if report.get("wall_s"):
+            line += f"; {simulated / report['wall_s']:.3f} over the {report['wall_s']:.2f} s wall with the start and stop"
+        rows.append(("realtime factor", line + ")"))
     return rows
 
 
@@ -116,8 +121,11 @@ def print_summary(report: dict, files: list[Path]) -> None:
 
 
 def print_results(args: argparse.Namespace, report: dict[str, Any], files: list[Path]) -> None:
-    """The run's summary table, or with ``--json -`` its report as JSON (the one thing on stdout)."""
+    """The run's summary table, or with ``--json -`` its report as JSON (the one thing on stdout; where the run
+    folder is goes to stderr)."""
     if args.json == "-":
         sys.stdout.write(json.dumps(report, indent=2) + "\n")
+        if files:
+            print(f"written: {files[0].parent}/", file=sys.stderr)
     else:
         print_summary(report, files)

@@ -14,6 +14,7 @@ from dataclasses import dataclass, field
 from multiprocessing import get_context
 from pathlib import Path
 
+from delta_hil.core.errors import install_hint
 from delta_hil.core.startup import skip_mf4
 
 from ..runfolder import parquet_beside
@@ -182,7 +183,7 @@ def _dask(address: str):
             from distributed import Client
             from distributed import as_completed as dask_completed
         except ImportError:
-            raise SweepError("--scheduler needs Dask distributed: pip install 'delta-hil[cluster]'") from None
+            raise SweepError(f"--scheduler needs Dask distributed: {install_hint('cluster')}") from None
         try:
             client = Client(address, timeout="10s")
         except (OSError, TimeoutError, ValueError, TypeError) as exc:
