@@ -160,6 +160,42 @@ def forked() -> Iterator[Callable[..., Forked]]:
             process.kill()
 
 
+@pytest.fixture
+def can_logger() -> Iterator[Callable[..., subprocess.Popen]]:
+    """Start python-can's own logger (``python -m can.logger ARGS``) and return once it says it listens (its
+    "Can Logger (Started on ...)" line comes after it joined the bus): its import takes 1-2 s on a quiet host and far
+    longer on a loaded one, so a fixed wait loses the first frames. What is still running at the end is stopped."""
+    started: list[subprocess.Popen] = []
+
+    def start(*args: str) -> subprocess.Popen:
+        proc = subprocess.Popen([sys.executable, "-m", "can.logger", *args], stdout=subprocess.PIPE,
+                                stderr=subprocess.STDOUT, text=True)
+        started.append(proc)
+        said = []
+        for line in proc.stdout:
+            said.append(line)
+            if line.startswith("Can Logger (Started on"):
+                return proc
+        raise AssertionError("python-can's logger ended before it listened:\n" + "".join(said))
+
+    yield start
+    for proc in started:
+        stop_can_logger(proc)
+
+
+def stop_can_logger(proc: subprocess.Popen) -> None:
+    """SIGINT, as a user stops python-can's logger (it then closes its file); killed if it has not ended in 60 s."""
+    if proc.poll() is None:
+        proc.send_signal(signal.SIGINT)
+        try:
+            proc.wait(timeout=60)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait()
+    if proc.stdout is not None:
+        proc.stdout.close()
+
+
 def pytest_collection_modifyitems(config, items):
     """vcan (sja1000) tests skip where vcan0 (can0 and can1) are not up; with DELTA_HIL_REQUIRE_VCAN=1
     (DELTA_HIL_REQUIRE_SJA1000=1), inside the VM, they must run."""

@@ -744,3 +744,33 @@ def test_the_pass_keeps_every_rule_as_cantools_reads_the_frames(build):
     # the mangling reached every rule a frame alone can break
     assert seen >= {"timestamps", "known IDs", "frame format", "DLC", "E2E CRC", "alive counters", "ticks",
                     "command answers"}, seen
+
+
+def test_a_timing_failure_says_whether_the_runs_own_report_explains_it_by_host_stalls():
+    """``check --log`` on the main job's own log failed "cycle Command 4 gaps (longest 4.0 ms)" after the run said
+    met, with no word on why: each timing failure now says what the run's report.json beside the log holds on the
+    plant's own late wake-ups and the host's load (and when the overruns are too short to explain the longest gap),
+    or that a sender which did not run makes such gaps; and that --no-timing judges the rest."""
+    from delta_hil.app.checker import Check, Report, explain_timing
+
+    def report():
+        return Report([Check("cycle Command", "fail", "1 gap (longest 3.1 ms)", {"max_interval_ms": 3.1, "mean_ms": 1.0}),
+                       Check("cycle PlantStatus", "pass", "no gaps", {"max_interval_ms": 10.2, "mean_ms": 10.0}),
+                       Check("E2E CRC", "fail", "1 violations")], 100, 1.0)
+
+    run = {"timing": {"plant_overruns": {"count": 2, "max_ms": 2.1}}, "host": {"cpu_wait_pct": 47.0}}
+    explained = report()
+    explain_timing(explained, run)
+    cycle, status, crc = explained.checks
+    assert cycle.detail == ("1 gap (longest 3.1 ms); the run's report.json counts 2 plant overruns (the plant itself "
+                            "woke late, max 2.1 ms) and its host was loaded (some task waited for a CPU 47 % of the "
+                            "time); --no-timing judges the rest")
+    assert status.detail == "no gaps" and crc.detail == "1 violations"  # a pass, and a check that is not timing
+    longer = report()
+    longer.checks[0].figures["max_interval_ms"] = 9.0
+    explain_timing(longer, {"timing": {"plant_overruns": {"count": 2, "max_ms": 2.1}}, "host": {"cpu_wait_pct": 5.0}})
+    assert longer.checks[0].detail.endswith("max 2.1 ms), which do not explain a 9.0 ms gap; --no-timing judges the rest")
+    bare = report()
+    explain_timing(bare, None)
+    assert bare.checks[0].detail.endswith("; a sender that did not run for that long makes these (a loaded machine in a "
+                                          "real-time run); --no-timing judges the rest")

@@ -315,24 +315,17 @@ def test_a_lone_sender_fills_its_queue_gets_enobufs_and_goes_error_passive(bus_n
         alone.shutdown()
 
 
-def test_python_cans_own_logger_attaches_and_sees_every_frame(bus_name, tmp_path):
+def test_python_cans_own_logger_attaches_and_sees_every_frame(bus_name, tmp_path, can_logger):
+    from conftest import stop_can_logger
+
     log = tmp_path / "log.asc"
-    logger = subprocess.Popen([sys.executable, "-m", "can.logger", "-i", "emulated", "-c", bus_name, "-f", str(log)],
-                              stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
-    a = can.Bus(interface="emulated", channel=bus_name, node="a")
-    try:
-        deadline = time.time() + 20
-        while time.time() < deadline and not log.exists():
-            time.sleep(0.1)
-        time.sleep(1.0)  # the logger is connected once it has opened its file
+    logger = can_logger("-i", "emulated", "-c", bus_name, "-f", str(log))
+    with can.Bus(interface="emulated", channel=bus_name, node="a") as a:
         for k in range(50):
             a.send(_frame(0x200 + k % 4), timeout=1.0)
             time.sleep(0.002)
         time.sleep(0.5)
-    finally:
-        a.shutdown()
-        logger.send_signal(2)
-        logger.wait(timeout=10)
+    stop_can_logger(logger)
     frames = [line for line in log.read_text().splitlines() if " Rx " in line and "d 8" in line]
     assert len(frames) == 50
 

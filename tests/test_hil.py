@@ -91,19 +91,16 @@ def test_a_loopback_buses_own_frames_never_reach_its_socket_and_the_others_still
 
 @pytest.mark.hil
 @pytest.mark.slow
-def test_python_can_logger_listens_from_a_third_process(tmp_path):
+def test_python_can_logger_listens_from_a_third_process(tmp_path, can_logger):
+    from conftest import stop_can_logger
+
     log = tmp_path / "third.asc"
-    proc = subprocess.Popen([sys.executable, "-m", "can.logger", "-i", "udp_loopback", "-c", "239.255.74.1:45211",
-                             "-f", str(log)], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-    try:
-        time.sleep(2.0)  # python-can's start-up
-        with can.Bus(interface="udp_loopback", channel="239.255.74.1:45211") as bus:
-            for k in range(5):
-                bus.send(can.Message(arbitration_id=0x110, data=bytes([k] * 8), is_extended_id=False))
-            time.sleep(0.3)
-    finally:
-        proc.send_signal(signal.SIGINT)
-        proc.wait(timeout=10)
+    proc = can_logger("-i", "udp_loopback", "-c", "239.255.74.1:45211", "-f", str(log))
+    with can.Bus(interface="udp_loopback", channel="239.255.74.1:45211") as bus:
+        for k in range(5):
+            bus.send(can.Message(arbitration_id=0x110, data=bytes([k] * 8), is_extended_id=False))
+        time.sleep(0.3)
+    stop_can_logger(proc)  # it writes the frames it heard as it closes its file
     frames = list(can.ASCReader(str(log)))
     assert [f.data[0] for f in frames] == [0, 1, 2, 3, 4]
 

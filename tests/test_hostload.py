@@ -4,7 +4,8 @@ import time
 
 import pytest
 
-from hostload import SECTION, HostCounters, describe
+from delta_hil.core.hostload import HostCounters, describe, host_load
+from hostload import SECTION
 
 pytest_plugins = ("pytester",)
 
@@ -22,11 +23,11 @@ def test_the_counters_read_the_kernels_files_as_they_are_laid_out(tmp_path):
 
 
 def test_the_line_is_the_share_of_the_wall_time_and_the_stolen_time():
-    line = describe(HostCounters(10.0, 1.0, 100.0), HostCounters(13.0, 1.25, 104.0))
+    line = describe(host_load(HostCounters(10.0, 1.0, 100.0), HostCounters(13.0, 1.25, 104.0)))
     assert "over 4.0 s" in line
     assert "waited for a CPU 75 % of the time" in line
     assert "stole 0.25 s" in line
-    assert "not available" in describe(HostCounters(None, None, 0.0), HostCounters(None, None, 1.0))
+    assert "not available" in describe(host_load(HostCounters(None, None, 0.0), HostCounters(None, None, 1.0)))
 
 
 @pytest.mark.skipif(not os.path.exists("/proc/pressure/cpu"), reason="no pressure-stall figures in this kernel")
@@ -54,7 +55,7 @@ def test_two_processes_busy_on_one_cpu_show_as_waiting():
         os.waitpid(pid, 0)
     after = HostCounters.now()
     share = (after.cpu_wait_s - before.cpu_wait_s) / (after.wall_s - before.wall_s)
-    assert share > 0.3, describe(before, after)
+    assert share > 0.3, describe(host_load(before, after))
 
 
 def test_a_failing_test_carries_the_section_and_a_passing_one_does_not(pytester):

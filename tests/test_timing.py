@@ -125,13 +125,20 @@ def test_a_stalled_controller_still_trips_the_watchdog_and_the_misses_are_its_ow
 
 @pytest.mark.hil
 @pytest.mark.slow
-def test_a_controller_back_from_a_long_stop_resynchronises_and_faults_with_the_reason(tmp_path):
+def test_a_controller_back_from_a_long_stop_resynchronises_and_faults_with_the_reason(tmp_path, capsys):
     """Stopped for 0.5 s (five watchdog times): the queued feedback is stale, so the controller answers the current
-    tick again instead of staying silent, in its 0 V fault state, and says why."""
+    tick again instead of staying silent, in its 0 V fault state, and says why. The summary names the controller's
+    own stall beside the plant's watchdog trip (the status), and how busy the host was meanwhile."""
     code, r, out = _run(tmp_path, "ctl-stop", "--duration", "2.5", *WATCHDOG_100_MS,
                         "--fault", "stall:node=controller,at=1.0,ms=500")
+    summary = capsys.readouterr().out
     ctl = json.loads((out / "controller.json").read_text())
     assert r["status"] == "safe_state"
+    assert re.search(r"^controller fault +the controller itself stalled: .* \(feedback_missing\)$", summary, re.M), summary
+    assert re.search(r"^host +over [\d.]+ s", summary, re.M), summary
+    host = r["host"]
+    assert 2.5 <= host["wall_s"] <= r["wall_s"] + 1.0
+    assert host["cpu_wait_pct"] is None or 0.0 <= host["cpu_wait_pct"] <= 100.0
     assert ctl["status"] == "fault"
     assert ctl["fault_code"] == "feedback_missing"
     assert "stalled" in ctl["fault"]
@@ -307,3 +314,31 @@ def test_progress_judges_missed_commands_over_a_second_of_ticks_and_gives_lockst
     lockstep.update(tap)  # 12 simulated seconds in 6 wall seconds
     line = capsys.readouterr().err.strip()
     assert line == "t =  12.50 s / 15 s, 2.0x real time"
+
+
+def test_the_summary_names_the_controllers_own_stall_and_blames_the_host_only_when_it_was_loaded():
+    """A real-time run on a busy machine ended "safe_state: watchdog tripped" with the controller's
+    "feedback_missing", while its log said it had stalled itself: the controller's own fault is a row of its own,
+    and the host's share of time with a task waiting for a CPU is given; "try lockstep" only when that share is
+    above what a run's own processes make, a target was missed or the run did not complete, and no fault was
+    injected to cause it."""
+    from delta_hil.app.commands.report import cause_rows
+    from delta_hil.core.hostload import LOADED_PCT
+
+    def report(wait_pct, missed, injected=(), mode="realtime"):
+        return {"status": "safe_state", "reason": "watchdog tripped at t = 0.405 s", "mode": mode,
+                "controller_node": {"fault": "the controller itself stalled: frames waited 30 ms at its socket",
+                                    "fault_code": "feedback_missing"},
+                "timing": {"ticks": 1000, "missed_commands": missed}, "faults": {"injected": list(injected)},
+                "host": {"wall_s": 1.0, "cpu_wait_pct": wait_pct, "steal_s": 0.0, "load_average": 2.9, "cpus": 2}}
+
+    rows = dict(cause_rows(report(LOADED_PCT + 17, 30)))
+    assert rows["controller fault"] == "the controller itself stalled: frames waited 30 ms at its socket (feedback_missing)"
+    assert rows["host"].startswith("over 1.0 s, some task waited for a CPU 42 % of the time")
+    assert rows["host"].endswith("--mode lockstep does not depend on it")
+    assert "lockstep" not in dict(cause_rows(report(LOADED_PCT - 13, 30)))["host"]  # what the run itself makes
+    assert "lockstep" not in dict(cause_rows(report(LOADED_PCT + 17, 30, injected=[{"spec": "stall"}])))["host"]
+    assert "host" not in dict(cause_rows(report(LOADED_PCT + 17, 30, mode="lockstep")))
+    completed = report(LOADED_PCT + 17, 2) | {"status": "completed", "reason": None, "controller_node": {}}
+    assert cause_rows(completed) == [("host", cause_rows(completed)[0][1])]
+    assert "lockstep" not in cause_rows(completed)[0][1]  # 0.2 % missed: the target was met

@@ -25,11 +25,13 @@ from delta_hil.core.buses import InTimeOrder
 from delta_hil.core.compiled import choose
 from delta_hil.core.daq import Encoder
 from delta_hil.core.errors import InputError
+from delta_hil.core.hostload import LOADED_PCT
 from delta_hil.core.node import handshake
 from delta_hil.core.protocol import alive_counter, signal_wrap, signal_wrap_value
 from delta_hil.core.ticks import FeedbackAssembler, unwrap_tick
 
-__all__ = ["CheckOptions", "Check", "PassiveChecker", "Report", "listen", "check_plant", "check_controller"]
+__all__ = ["CheckOptions", "Check", "PassiveChecker", "Report", "listen", "check_plant", "check_controller",
+           "explain_timing"]
 
 #: the per-frame pass, compiled at install (the same source runs interpreted)
 _passive = choose("delta_hil.app.passive")
@@ -229,9 +231,11 @@ class PassiveChecker(can.Listener):
                          f"{'lockstep' if self.state.lockstep else 'timing off'})", figures)
         if late > self.opt.late_tolerance_pct / 100 * answered:
             return Check("command answers", "fail", f"{late} of {answered} commands later than "
-                         f"{self.opt.command_deadline_ms:g} ms after their feedback (tolerance {self.opt.late_tolerance_pct:g} %)", figures)
+                         f"{self.opt.command_deadline_ms:g} ms after their feedback as the log timestamps both "
+                         f"(tolerance {self.opt.late_tolerance_pct:g} %; p99 {figures['latency_us']['p99']:.0f} us)", figures)
         return Check("command answers", "pass", f"{answered} commands, {late} later than {self.opt.command_deadline_ms:g} ms "
-                     f"(tolerance {self.opt.late_tolerance_pct:g} %; p99 {figures['latency_us']['p99']:.0f} us)", figures)
+                     f"after their feedback as the log timestamps both (tolerance {self.opt.late_tolerance_pct:g} %; "
+                     f"p99 {figures['latency_us']['p99']:.0f} us)", figures)
 
     def _cycle_checks(self) -> list[Check]:
         out = []
@@ -265,10 +269,35 @@ class PassiveChecker(can.Listener):
             if jitter > self.opt.jitter_fraction * cycle:
                 problems.append(f"jitter p99 {jitter * 1e3:.3f} ms")
             if gaps:
-                problems.append(f"{gaps} gaps (longest {longest * 1e3:.1f} ms)")
+                problems.append(f"{gaps} gap{'' if gaps == 1 else 's'} (longest {longest * 1e3:.1f} ms)")
             out.append(Check(name, "fail" if problems else "pass",
                              "; ".join(problems) or f"mean {mean * 1e3:.3f} ms, jitter p99 {jitter * 1e3:.3f} ms, no gaps", fig))
         return out
+
+
+def explain_timing(report: Report, run: dict[str, Any] | None) -> None:
+    """Add to each failing timing check (a message's cycle, the command answers) whether host stalls explain it, from
+    the run's own ``report.json`` (``run``; None for a log without one): the plant's overruns (its own late wake-ups)
+    against the longest gap, and the host's load during the run; and what to pass to judge the rest without timing.
+    A gap or a late answer in a log is a sender that did not run for that long: on a machine that also runs other
+    work, the scheduler's, not the protocol's."""
+    timing = (run or {}).get("timing") or {}
+    over, host = timing.get("plant_overruns") or {}, (run or {}).get("host") or {}
+    for c in report.checks:
+        if c.status != "fail" or not (c.name.startswith("cycle ") or c.name == "command answers"):
+            continue
+        why = []
+        if over.get("count"):
+            why.append(f"the run's report.json counts {over['count']} plant overruns (the plant itself woke late, "
+                       f"max {over['max_ms']:.1f} ms)")
+            longest, cycle = c.figures.get("max_interval_ms"), c.figures.get("mean_ms")
+            if longest is not None and cycle is not None and longest > over["max_ms"] + 2 * cycle:
+                why[-1] += f", which do not explain a {longest:.1f} ms gap"
+        if (host.get("cpu_wait_pct") or 0) >= LOADED_PCT:
+            why.append(f"its host was loaded (some task waited for a CPU {host['cpu_wait_pct']:.0f} % of the time)")
+        cause = ("; " + " and ".join(why)) if why else \
+            "; a sender that did not run for that long makes these (a loaded machine in a real-time run)"
+        c.detail += cause + "; --no-timing judges the rest"
 
 
 def listen(bus: can.BusABC, seconds: float, checker: PassiveChecker, until_finished: bool = False) -> PassiveChecker:

@@ -34,6 +34,7 @@ from tqdm import tqdm
 
 from delta_hil.core.buses import BITRATE, BusError, InTimeOrder, open_bus, tap_options
 from delta_hil.core.faults import WIRE_KINDS, FaultSpec
+from delta_hil.core.hostload import HostCounters, host_load
 from delta_hil.core.node import max_rss_mb
 from delta_hil.core.params import Config, dump_config, plant_config
 from delta_hil.core.protocol import (
@@ -95,6 +96,7 @@ class _Tap(can.Listener):
         self.bits = 0  # from the first Feedback1 on
         self.sim_time = 0.0
         self.first: float | None = None  # the first Feedback1's receive timestamp [s]
+        self.host_first: HostCounters | None = None  # the host's counters then
         self.last: float | None = None  # the last frame's
 
     def on_message_received(self, msg: can.Message) -> None:
@@ -102,6 +104,7 @@ class _Tap(can.Listener):
         self.frames[name] += 1
         if self.first is None and msg.arbitration_id == self.feedback_id and not msg.is_error_frame:
             self.first = msg.timestamp
+            self.host_first = HostCounters.now()
         if self.first is not None:
             self.bits += frame_bits_worst_case(len(msg.data), msg.is_extended_id)
             self.last = msg.timestamp
@@ -327,6 +330,7 @@ class _Outcome:
     stopped_by: signal.Signals | None
     wall_s: float
     page: _LiveRun | None
+    host: dict[str, Any]  # what the host did from the first tick to the end of the supervision (core.hostload.host_load)
 
 
 def launch(cfg: Config, spec: RunSpec, faults: list[FaultSpec], folder: RunFolder, log_name: str, bus_choice: str,
@@ -377,6 +381,7 @@ def _finish(cfg: Config, setup: _Setup, run: _Outcome, tap: _Tap, faults: list[F
     result, report = _collect(cfg, setup.out, duration, run.procs, tap, bus_config, bus_choice, log_path, run.aborted,
                               run.wall_s, t_launch, extra, plant_overlay)
     report["faults"] = _fault_report(faults, setup.out)
+    report["host"] = run.host
     if run.stopped_by is not None:
         report["stopped_by"] = run.stopped_by.name  # the command line exits 128 + its number, as shells do
     recorder = run.recorder
@@ -527,6 +532,7 @@ def _run_nodes(cfg: Config, spec: RunSpec, faults: list[FaultSpec], setup: _Setu
         handled()
     finally:
         signal.signal(signal.SIGTERM, previous)
+        host_end = HostCounters.now()
         with signals_held(deliver=False) as came:  # a second Ctrl-C asks for what this does: it cannot cut it short
             for node in third_nodes:
                 node.stop()
@@ -538,7 +544,8 @@ def _run_nodes(cfg: Config, spec: RunSpec, faults: list[FaultSpec], setup: _Setu
     if came and not aborted:  # the run had ended; the signal came as it was being stopped
         stopped_by = signal.SIGTERM if signal.SIGTERM in came else signal.SIGINT
         aborted = "terminated (SIGTERM)" if stopped_by == signal.SIGTERM else "interrupted (Ctrl-C)"
-    return _Outcome(procs, recorder, aborted, stopped_by, time.perf_counter() - t_start, page)
+    return _Outcome(procs, recorder, aborted, stopped_by, time.perf_counter() - t_start, page,
+                    host_load(tap.host_first, host_end) if tap.host_first is not None else {})
 
 
 def _check_load(codec: Codec, bus_config: dict[str, Any]) -> None:
@@ -781,6 +788,7 @@ def _collect(cfg: Config, out: Path, duration: float, procs, tap: _Tap, bus_conf
     report["memory"] = {"plant_max_rss_mb": plant.max_rss_mb, "controller_max_rss_mb": ctl.max_rss_mb,
                         "launcher_max_rss_mb": max_rss_mb()}  # the launcher's before it writes the CSV and figures
     report["controller_node"] = {"status": ctl.status, "reason": ctl.reason if ctl.written else None, "fault": ctl.fault,
+                                 "fault_code": ctl.fault_code,
                                  "exit_status": procs["controller"].returncode if "controller" in procs else None}
     return result, report
 

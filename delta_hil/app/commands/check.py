@@ -77,7 +77,7 @@ def command(args: argparse.Namespace) -> int:
 def _check_log(path: Path, db: Database, opt: CheckOptions) -> Report:
     """The passive checks of a recorded log, frame by frame (memory does not grow with the log); a log damaged part
     way is checked up to the damage, which is a finding."""
-    from ..checker import Check, PassiveChecker
+    from ..checker import Check, PassiveChecker, explain_timing
 
     if not path.exists():
         raise UsageError(f"--log {path} does not exist")
@@ -96,7 +96,17 @@ def _check_log(path: Path, db: Database, opt: CheckOptions) -> Report:
     report.checks.append(checker.complete_run())  # a log file is a whole run
     if broken:
         report.checks.append(Check("readable log", "fail", broken))
+    explain_timing(report, _run_report(path))
     return report
+
+
+def _run_report(log: Path) -> dict | None:
+    """The run's own report.json beside ``log`` (a log in its run folder), None without a readable one."""
+    try:
+        run = json.loads(log.with_name("report.json").read_text())
+    except (OSError, ValueError):
+        return None
+    return run if isinstance(run, dict) else None
 
 
 def _check_bus(args: argparse.Namespace, db: Database, opt: CheckOptions, say: TextIO) -> Report:

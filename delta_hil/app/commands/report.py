@@ -8,9 +8,11 @@ import sys
 from pathlib import Path
 from typing import Any
 
+from delta_hil.core.hostload import LOADED_PCT, describe
+
 from ..timing import MISSED_TARGET, STARTUP_TARGET_S, dominant_cause
 
-__all__ = ["timing_rows", "estimates_line", "print_summary", "print_results"]
+__all__ = ["timing_rows", "cause_rows", "estimates_line", "print_summary", "print_results"]
 
 
 def timing_rows(report: dict) -> list[tuple[str, str]]:
@@ -50,6 +52,26 @@ def timing_rows(report: dict) -> list[tuple[str, str]]:
         if report.get("wall_s"):
             line += f"; {simulated / report['wall_s']:.3f} over the {report['wall_s']:.2f} s wall with the start and stop"
         rows.append(("realtime factor", line + ")"))
+    return rows
+
+
+def cause_rows(report: dict) -> list[tuple[str, str]]:
+    """Who stalled or failed, beside the status: the controller's own fault where the plant's word is the status
+    (a watchdog trip whose cause is the controller's stall), and in real time how busy the host was during the ticks,
+    with the advice when a loaded host may explain a missed target, a trip or a fault that no injected fault did."""
+    rows = []
+    ctl = report.get("controller_node") or {}
+    if ctl.get("fault") and ctl["fault"] not in str(report.get("reason", "")):
+        rows.append(("controller fault", f"{ctl['fault']}" + (f" ({ctl['fault_code']})" if ctl.get("fault_code") else "")))
+    host = report.get("host")
+    if host and report.get("mode") == "realtime":
+        line = describe(host)
+        t = report.get("timing") or {}
+        missed = (t.get("missed_commands") or 0) > MISSED_TARGET * (t.get("ticks") or 0)
+        injected = (report.get("faults") or {}).get("injected")
+        if (host["cpu_wait_pct"] or 0) >= LOADED_PCT and (missed or report["status"] != "completed") and not injected:
+            line += "; a loaded host delays the nodes' ticks: --mode lockstep does not depend on it"
+        rows.append(("host", line))
     return rows
 
 
@@ -100,6 +122,7 @@ def print_summary(report: dict, files: list[Path]) -> None:
     if est := report.get("estimates"):
         rows.append(("estimates", estimates_line(est)))
     rows += timing_rows(report)
+    rows += cause_rows(report)
     bus = report.get("bus") or {}
     refused = (bus.get("wire") or {}).get("refused_users")
     if refused:
