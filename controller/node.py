@@ -19,6 +19,7 @@ buffer: a SIGKILL loses at most the last 0.15 s) and ``controller.json``.
 """
 from __future__ import annotations
 
+import argparse
 import time
 from collections.abc import Sequence
 from typing import Any
@@ -31,6 +32,7 @@ from delta_hil.core.telemetry import CONTROLLER_TIMING, GROUPS, PLANT_GROUPS, Ro
 from delta_hil.core.ticks import FeedbackAssembler
 
 from .loop import Controller
+from .registry import check_settings, law_names, resolve_law, with_law
 
 __all__ = ["ControllerNode", "main"]
 
@@ -47,7 +49,15 @@ class ControllerNode(Node):
     receiver, prog, status_message = "Controller", "controller", "ControllerStatus"
     description = "The Delta controller as a CAN node."
 
+    @classmethod
+    def add_options(cls, ap: argparse.ArgumentParser) -> None:
+        ap.add_argument("--controller", metavar="LAW", help=f"control law: {', '.join(law_names())} or "
+                        "package.module:Class (default: the configuration's controller.law)")
+
     def __init__(self, ctx: NodeContext, stop: StopFlag) -> None:
+        if ctx.args.controller is not None:  # as delta-hil sim and run take it
+            ctx.config = with_law(ctx.config, ctx.args.controller)
+            check_settings(resolve_law(ctx.config.controller.law), ctx.config)
         super().__init__(ctx, stop)
         self.ctl = Controller(ctx.config, ctx.spec.duration_s)
         self.ticks = int(round(self.ctl.duration_s / self.ctl.Ts))

@@ -16,7 +16,7 @@ from delta_hil.core.params import Config, ConfigError
 
 from .laws import ControlLaw
 
-__all__ = ["BUILTIN_LAWS", "ENTRY_POINT_GROUP", "law_names", "resolve_law", "check_settings"]
+__all__ = ["BUILTIN_LAWS", "ENTRY_POINT_GROUP", "law_names", "resolve_law", "with_law", "check_settings"]
 
 #: the entry-point group through which installed distributions register laws by name
 ENTRY_POINT_GROUP = "delta_hil.laws"
@@ -54,6 +54,15 @@ def _entry_point_laws() -> dict[str, object]:
 def law_names() -> list[str]:
     """Every registered name: the built-in laws, then those of installed ``delta_hil.laws`` entry points."""
     return [*BUILTIN_LAWS, *sorted(_entry_point_laws())]
+
+
+def with_law(config: Config, spec: str, option: str = "--controller") -> Config:
+    """``config`` with the law ``spec`` (a command line's ``option``): an error names the option, not the setting."""
+    try:
+        resolve_law(spec)
+    except ConfigError as exc:
+        raise ConfigError(str(exc).replace("controller.law", option, 1)) from None
+    return config.replace(controller={"law": spec})
 
 
 def resolve_law(spec: str) -> type[ControlLaw]:

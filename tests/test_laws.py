@@ -192,3 +192,27 @@ def test_a_law_sees_the_documented_context_and_not_the_controller(monkeypatch):
     assert not hasattr(ctx, "loop")
     with pytest.raises(dataclasses.FrozenInstanceError):
         ctx.d = 0
+
+
+@pytest.mark.hil
+def test_the_controller_node_alone_takes_controller_as_run_and_sim_do(tmp_path, forked, monkeypatch, capsys):
+    """``python -m controller`` is what drives the real robot, and it took no ``--controller``: a law of one's own
+    needed a configuration file. It takes the option as ``sim`` and ``run`` do (the same names, ``module:Class``),
+    records the law it ran, and a law it cannot load is one line, exit 2, before any frame."""
+    from controller.node import main as controller_main
+    from plant_emulator.node import main as plant_main
+
+    monkeypatch.syspath_prepend(str(EXAMPLE.parent))
+    assert controller_main(["--controller", "no_such_module:Law", "--bus", "loopback", "--out", str(tmp_path / "bad")]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("controller: error: --controller: cannot load 'no_such_module:Law'"), err
+    channel = f"239.255.74.1:{45461}"
+    common = ["-i", "udp_loopback", "-c", channel, "--mode", "lockstep", "--duration", "0.3", "--start-timeout", "120"]
+    plant = forked(plant_main, [*common, "--out", str(tmp_path / "plant")], tmp_path / "plant.log")
+    ctl = forked(controller_main, [*common, "--controller", "my_adrc:MyADRC", "--out", str(tmp_path / "controller")],
+                 tmp_path / "controller.log")
+    assert ctl.wait(timeout=300) == 0, (tmp_path / "controller.log").read_text()
+    assert plant.wait(timeout=300) == 0, (tmp_path / "plant.log").read_text()
+    result = json.loads((tmp_path / "controller" / "controller.json").read_text())
+    assert result["status"] == "completed"
+    assert result["law"] == "my_adrc:MyADRC"  # as it was named

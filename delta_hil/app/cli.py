@@ -44,7 +44,10 @@ class _Version(argparse.Action):
 
 def build_parser() -> argparse.ArgumentParser:
     """The argument parser of ``delta-hil``."""
-    ap = OneLineParser(prog="delta-hil", description="HIL stack for an input-delayed Delta robot.")
+    ap = OneLineParser(prog="delta-hil", description="HIL stack for an input-delayed Delta robot.",
+                       epilog="Each node alone (on a real bus, the controller with the robot as its plant): "
+                              "python -m controller, python -m plant_emulator (both take --help); "
+                              "a first hour: docs/tutorial.md")
     ap.add_argument("--version", action=_Version, help="the version of delta-hil and of its DBC protocol")
     ap.add_argument("--debug", action="store_true", help="the traceback of every error, not only of a bug (also in the nodes)")
     sub = ap.add_subparsers(dest="command", required=True, parser_class=OneLineParser)

@@ -410,10 +410,15 @@ class Node:
         self.ctx.write_results(results)
 
     @classmethod
+    def add_options(cls, ap: argparse.ArgumentParser) -> None:
+        """The node's own options beside :func:`node_parser`'s (none here)."""
+
+    @classmethod
     def main(cls, argv: Sequence[str] | None = None) -> int:
         """Parse, build, run; exit 0 completed, 1 otherwise, 2 bad usage or environment (one line on stderr)."""
         try:
             ap = node_parser(cls.prog, cls.description)
+            cls.add_options(ap)
             args = ap.parse_args(argv)
             stop = StopFlag()
             ctx = NodeContext(args, receiver=cls.receiver)

@@ -8,7 +8,7 @@ import sys
 from collections.abc import Callable
 from typing import Any
 
-from controller.registry import check_settings, law_names, resolve_law
+from controller.registry import check_settings, law_names, resolve_law, with_law
 from delta_hil.core.errors import UsageError
 from delta_hil.core.params import Config, ConfigError, load_config, load_plant_overlay, nest, parse_setting, plant_config
 
@@ -77,9 +77,9 @@ def experiment_config(args: argparse.Namespace) -> Config:
             cfg = cfg.replace(**nest(dict(parse_setting(s) for s in args.set)))
         except ConfigError as exc:
             raise UsageError(f"--set: {exc}") from None
-    ctl: dict = {}
     if args.controller is not None:
-        ctl["law"] = args.controller
+        cfg = with_law(cfg, args.controller)
+    ctl: dict = {}
     if args.preview is not None:
         ctl["preview"] = args.preview
     if args.b0 is not None:
@@ -94,13 +94,7 @@ def experiment_config(args: argparse.Namespace) -> Config:
             raise UsageError(f"--delay-ms must be >= 0 and a whole number of {cfg.timing.sample_time_s * 1e3:g} ms samples, "
                              f"got {args.delay_ms:g}") from None
         raise
-    try:
-        law = resolve_law(cfg.controller.law)
-    except ConfigError as exc:
-        if args.controller is None:
-            raise
-        raise UsageError(str(exc).replace("controller.law", "--controller", 1)) from None
-    check_settings(law, cfg)
+    check_settings(resolve_law(cfg.controller.law), cfg)
     Ts = cfg.timing.sample_time_s
     duration = duration_of(args, cfg)
     if duration < Ts - 1e-12:  # it would run 0 ticks and call that "completed"

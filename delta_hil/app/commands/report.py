@@ -138,8 +138,9 @@ def print_summary(report: dict, files: list[Path]) -> None:
         print(f"{k:<{width}}  {val}")
     if files:
         folder = files[0].parent
-        count = sum(1 for p in folder.iterdir() if p.is_file())
-        more = f"; {count} files in all, with the nodes' logs, results and row files" if count > len(files) else ""
+        count = sum(1 for p in folder.iterdir() if p.is_file() and not p.name.startswith("."))  # not the run-folder mark
+        more = f"; {count} files in all, with the nodes' logs, results and row files" \
+            if count > len(files) and report.get("mode") != "in-process" else ""
         print(f"{'written':<{width}}  {folder}/ ({', '.join(f.name for f in files)}{more})")
 
 
