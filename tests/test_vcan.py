@@ -10,6 +10,7 @@ import signal
 import subprocess
 import threading
 import time
+from pathlib import Path
 
 import can
 import numpy as np
@@ -167,3 +168,28 @@ def test_doctor_reads_vcan0_and_says_it_has_no_wire(capsys):
     assert "virtual CAN interface: no wire" in out
     assert "txqueuelen" in out
     assert "vcan0: ready" in out
+
+
+def test_the_tutorials_real_robot_recipe_completes_on_vcan0(tmp_path, forked):
+    """docs/tutorial.md's last step without the robot, as the page gives it: the plant emulator alone on vcan0
+    standing in for the rig, the controller alone on it with the rig's configuration (a copy of examples/rig.toml
+    with the first motion's hold trajectory). Here both run in lockstep for a short time (the guest is ~70x slower
+    than real time) and as forked processes (a process of its own spends a minute of the guest's on imports)."""
+    from controller.node import main as controller_main
+    from plant_emulator.node import main as plant_main
+
+    root = Path(__file__).resolve().parents[1]
+    page = " ".join((root / "docs" / "tutorial.md").read_text().split())
+    assert "python -m plant_emulator -i socketcan -c vcan0" in page
+    assert "python -m controller -i socketcan -c can0 -b 1000000 --config rig.toml --out runs/rig-1" in page
+    rig = tmp_path / "rig.toml"
+    rig.write_text((root / "examples" / "rig.toml").read_text() + '\n[trajectory]\nkind = "hold"\n')
+    short = ["--mode", "lockstep", "--duration", "0.3", "--start-timeout", "600"]
+    plant = forked(plant_main, ["-i", "socketcan", "-c", "vcan0", *short, "--out", str(tmp_path / "plant")],
+                   tmp_path / "plant.log")
+    ctl = forked(controller_main, ["-i", "socketcan", "-c", "vcan0", "-b", "1000000", "--config", str(rig), *short,
+                                   "--out", str(tmp_path / "runs" / "rig-1")], tmp_path / "controller.log")
+    assert ctl.wait(timeout=1200) == 0, (tmp_path / "controller.log").read_text()[-800:]
+    assert plant.wait(timeout=600) == 0, (tmp_path / "plant.log").read_text()[-800:]
+    result = json.loads((tmp_path / "runs" / "rig-1" / "controller.json").read_text())
+    assert result["status"] == "completed"
