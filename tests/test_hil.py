@@ -269,6 +269,30 @@ def test_a_run_refuses_a_bus_where_a_plant_already_sends_and_not_one_with_other_
         assert json.loads((out / "report.json").read_text())["status"] != "aborted"
 
 
+def test_a_bus_that_fails_while_the_run_listens_for_another_plant_is_one_line_and_no_folder(tmp_path, monkeypatch,
+                                                                                               capsys):
+    """The 0.1 s of listening for a plant already on the bus is the run's first receive: a bus that fails there (an
+    adapter unplugged, a socket error) is one line, exit 2, and nothing is started or left behind."""
+    from delta_hil.app import launcher
+
+    opened = launcher.open_bus
+
+    def failing(config, *args, **kwargs):
+        bus = opened(config, *args, **kwargs)
+
+        def recv(timeout=None):
+            raise can.CanOperationError("Failed to receive: [Errno 100] Network is down")
+        bus.recv = recv
+        return bus
+
+    monkeypatch.setattr(launcher, "open_bus", failing)
+    out = tmp_path / "run"
+    assert main(["run", "--bus", "loopback", "--mode", "lockstep", "--duration", "0.2", "--out", str(out)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "cannot listen on CAN bus" in err[0] and "Network is down" in err[0], err
+    assert not out.exists()
+
+
 @pytest.mark.hil
 @pytest.mark.slow
 def test_every_file_of_a_run_folder_is_named_in_the_readme(lockstep_run):

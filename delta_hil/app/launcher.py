@@ -477,7 +477,11 @@ def _refuse_a_second_plant(bus: can.BusABC, codec: Codec, bus_config: dict[str, 
     plant_ids = {m.frame_id: m.name for m in codec.db.messages if "Plant" in m.senders}
     end = time.monotonic() + PLANT_PRESENCE_S
     while (left := end - time.monotonic()) > 0:
-        frame = bus.recv(left)
+        try:
+            frame = bus.recv(left)
+        except can.CanError as exc:  # a bus that fails already: one line, before anything starts
+            raise BusError(f"cannot listen on CAN bus interface={bus_config.get('interface')!r} channel="
+                           f"{bus_config.get('channel')!r} before the run: {str(exc).splitlines()[0] if str(exc) else type(exc).__name__}") from None
         if frame is None or frame.is_error_frame or frame.is_extended_id or frame.arbitration_id not in plant_ids:
             continue
         where = f"-i {bus_config.get('interface')} -c {bus_config.get('channel')}"
