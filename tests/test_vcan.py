@@ -26,7 +26,9 @@ from delta_hil.core.protocol import Codec, load_database
 pytestmark = pytest.mark.vcan
 
 SECONDS = 2.0  # 2000 ticks: the 10-bit tick wraps once
-SLOW = ["--start-timeout", "600", "--no-plots", "--mode", "lockstep"]  # default lockstep options: the guest is ~70x slower
+# default lockstep options: the guest is ~70x slower (10 s of its time are about 0.15 s of the host's, and a CI run's
+# controller once took longer than the default 10 s liveness limit to answer its first tick there)
+SLOW = ["--start-timeout", "600", "--liveness-timeout", "300", "--no-plots", "--mode", "lockstep"]
 CANDUMP = re.compile(r"^\((?P<t>[\d.]+)\)\s+(?P<ch>\S+)\s+(?P<id>[0-9A-F]+)#(?P<rest>\S*)")
 
 
@@ -184,7 +186,7 @@ def test_the_tutorials_real_robot_recipe_completes_on_vcan0(tmp_path, forked):
     assert "python -m controller -i socketcan -c can0 -b 1000000 --config rig.toml --out runs/rig-1" in page
     rig = tmp_path / "rig.toml"
     rig.write_text((root / "examples" / "rig.toml").read_text() + '\n[trajectory]\nkind = "hold"\n')
-    short = ["--mode", "lockstep", "--duration", "0.3", "--start-timeout", "600"]
+    short = ["--mode", "lockstep", "--duration", "0.3", "--start-timeout", "600", "--liveness-timeout", "300"]
     plant = forked(plant_main, ["-i", "socketcan", "-c", "vcan0", *short, "--out", str(tmp_path / "plant")],
                    tmp_path / "plant.log")
     ctl = forked(controller_main, ["-i", "socketcan", "-c", "vcan0", "-b", "1000000", "--config", str(rig), *short,
