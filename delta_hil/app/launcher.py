@@ -33,6 +33,7 @@ import can
 from tqdm import tqdm
 
 from delta_hil.core.buses import BITRATE, BusError, InTimeOrder, open_bus, tap_options
+from delta_hil.core.errors import first_line
 from delta_hil.core.faults import WIRE_KINDS, FaultSpec
 from delta_hil.core.hostload import HostCounters, host_load
 from delta_hil.core.node import max_rss_mb
@@ -198,7 +199,7 @@ class _ThirdNode(threading.Thread):
                 finally:
                     bus.shutdown()
         except (BusError, can.CanError) as exc:  # the bus refused or dropped this node: said in its log, not raised
-            error = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
+            error = first_line(exc)
         with open(self.log_path, "a") as fh:
             fh.write(json.dumps({"node": self.spec.kind, "fault": self.spec.text, "detail": self.detail()}
                                 | ({"error": error} if error else {})) + "\n")
@@ -481,7 +482,7 @@ def _refuse_a_second_plant(bus: can.BusABC, codec: Codec, bus_config: dict[str, 
             frame = bus.recv(left)
         except can.CanError as exc:  # a bus that fails already: one line, before anything starts
             raise BusError(f"cannot listen on CAN bus interface={bus_config.get('interface')!r} channel="
-                           f"{bus_config.get('channel')!r} before the run: {str(exc).splitlines()[0] if str(exc) else type(exc).__name__}") from None
+                           f"{bus_config.get('channel')!r} before the run: {first_line(exc)}") from None
         if frame is None or frame.is_error_frame or frame.is_extended_id or frame.arbitration_id not in plant_ids:
             continue
         where = f"-i {bus_config.get('interface')} -c {bus_config.get('channel')}"

@@ -24,7 +24,7 @@ import can
 import can.cli
 import can.util
 
-from .errors import InputError
+from .errors import InputError, first_line
 from .loopback import DEFAULT_GROUP
 
 __all__ = ["BusError", "InTimeOrder", "add_bus_options", "resolve_bus", "choose_bus", "open_bus", "tap_options", "vcan_is_up",
@@ -151,7 +151,7 @@ def open_bus(config: dict[str, Any], can_filters: list[dict[str, int]] | None = 
     try:
         return can.Bus(**kw, can_filters=can_filters)
     except Exception as exc:
-        msg = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
+        msg = first_line(exc)
         raise BusError(f"cannot open CAN bus interface={config.get('interface')!r} channel={config.get('channel')!r}: {msg}") from None
 
 

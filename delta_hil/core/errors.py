@@ -27,10 +27,15 @@ from typing import NoReturn
 from urllib.parse import unquote, urlparse
 
 __all__ = ["DeltaHilError", "InputError", "UsageError", "OneLineParser", "DEBUG_ENV", "debugging", "one_line",
-           "install_hint"]
+           "install_hint", "first_line"]
 
 #: set to 1 for the traceback of every error, bad input included (``delta-hil --debug`` sets it)
 DEBUG_ENV = "DELTA_HIL_DEBUG"
+
+
+def first_line(exc: BaseException) -> str:
+    """An exception's message for a one-line error: its first line, or its type's name when it has none."""
+    return str(exc).splitlines()[0] if str(exc) else type(exc).__name__
 
 
 def install_hint(extra: str) -> str:
