@@ -215,8 +215,11 @@ class ControllerNode(Node):
                 self.stale += 1
                 ctl.trip("measurement_invalid", f"implausible feedback tick {k} while expecting {ctl.tick}")
             else:
-                while ctl.tick < k:  # feedback ticks skipped: missing measurements
-                    ctl.step_counts(None)
+                while ctl.tick < k:  # feedback ticks skipped (frames lost): missing measurements
+                    j = ctl.tick
+                    held = ctl.step_counts(None)
+                    if not self.realtime:  # a lockstep plant waits for every tick's command, in order
+                        self._command(j, held)
                 self.ctx.node_fault(k * ctl.Ts)
                 self.ctx.sim_time = k * ctl.Ts
                 if self.ctx.conflict and not self.conflict:
@@ -224,8 +227,7 @@ class ControllerNode(Node):
                 t_wake = time.time()
                 codes = ctl.step_counts(counts)
                 t_sent = time.time()  # the law is done; encoding and sending count as transport
-                self.ctx.send("Command", {"Tick": k % self.tick_wrap, "V1": codes[0] * self.lsb, "V2": codes[1] * self.lsb,
-                                          "V3": codes[2] * self.lsb}, k * ctl.Ts, strict=False)
+                self._command(k, codes)
                 if k < self.ticks:
                     self.rows.record(k, ctl.signals(k))
                     self.rows.record(k, {"t_feedback_rx": self._rx_time, "t_wake": t_wake, "t_sent": t_sent})
@@ -245,6 +247,11 @@ class ControllerNode(Node):
             else:
                 self._fault("feedback_missing", f"feedback stopped for {self.feedback_timeout:g} s at tick {ctl.tick}")
         self._finish()
+
+    def _command(self, k: int, codes: tuple[int, int, int]) -> None:
+        """Command k: the answer to feedback k, DAC codes as volts on the wire."""
+        self.ctx.send("Command", {"Tick": k % self.tick_wrap, "V1": codes[0] * self.lsb, "V2": codes[1] * self.lsb,
+                                  "V3": codes[2] * self.lsb}, k * self.ctl.Ts, strict=False)
 
     def _fault(self, code: str, reason: str) -> None:
         """End the run in the fault state with its FaultCode (ControllerStatus says fault and why, never fault with

@@ -208,6 +208,21 @@ def test_reordered_feedback_is_a_missing_measurement_and_the_controller_fails_sa
 
 
 @pytest.mark.hil
+def test_a_feedback_frame_lost_in_lockstep_is_a_missing_measurement_still_answered_not_a_hang(tmp_path):
+    """Feedback2 of tick 500 lost on the way, on the loopback bus where the lockstep plant runs ahead: the controller
+    completes tick 501 first, and still answers tick 500 (protocol.md: every tick, in order; its fault state's 0 V).
+    The plant, which waits for Command 500, goes on to the end: the run ends in the controller's fault, naming the
+    lost tick, not at the plant's liveness limit blaming a silent controller."""
+    code, r, _ = run(tmp_path, "lost-feedback", "--bus", "loopback", "--duration", "0.6", "--mode", "lockstep",
+                     "--no-plots", "--liveness-timeout", "5", "--fault", "drop:msg=Feedback2,p=1,at=0.5,for=0.001")
+    assert r["faults"]["injected"][0]["events"] == 1
+    assert r["ticks"] == 600, r["reason"]
+    assert r["controller_node"]["fault"].startswith("feedback missing at tick 500"), r["controller_node"]["fault"]
+    assert r["status"] == "fault"
+    assert "liveness" not in r["reason"]
+
+
+@pytest.mark.hil
 @pytest.mark.slow
 def test_delayed_commands_miss_their_deadline_in_real_time(tmp_path, tolerant):
     """The watchdog is 0.5 s (``tolerant``): with 20 ms a loaded machine's own stall before 1 s tripped it first."""
