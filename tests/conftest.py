@@ -196,6 +196,17 @@ def stop_can_logger(proc: subprocess.Popen) -> None:
         proc.stdout.close()
 
 
+def nodes_said(folder: Path, names: tuple[str, ...] = ("controller.log", "plant.log", "controller.json",
+                                                      "plant.json")) -> str:
+    """The ends of the nodes' logs and results in ``folder``, for a failure's message: what the nodes said."""
+    parts = []
+    for name in names:
+        f = folder / name
+        text = f.read_text(errors="replace") if f.exists() else "(none)"
+        parts.append(f"--- {name}: {text[-600:]}")
+    return "\n".join(parts)
+
+
 def pytest_collection_modifyitems(config, items):
     """vcan (sja1000) tests skip where vcan0 (can0 and can1) are not up; with DELTA_HIL_REQUIRE_VCAN=1
     (DELTA_HIL_REQUIRE_SJA1000=1), inside the VM, they must run."""

@@ -21,9 +21,13 @@ from delta_hil.core.params import Config
 from delta_hil.core.telemetry import read_rows
 from plant_emulator.node import main as plant_main
 
+from conftest import nodes_said
+
 pytestmark = pytest.mark.sja1000
 
 SECONDS = 2.0
+#: the nodes' files of a test's two-node run, for a failure's message
+LAYOUT = ("controller.log", "plant.log", "controller/controller.json", "plant/plant.json")
 
 
 def _node(forked, main, channel, out):
@@ -32,16 +36,6 @@ def _node(forked, main, channel, out):
     out.parent.mkdir(parents=True, exist_ok=True)
     return forked(main, ["-i", "socketcan", "-c", channel, "--mode", "lockstep", "--duration", str(SECONDS),
                           "--start-timeout", "600", "--out", str(out)], out.parent / f"{out.name}.log")
-
-
-def _logs(folder: Path) -> str:
-    """The ends of both nodes' logs and results, for a failure's message (what the guest's nodes said)."""
-    parts = []
-    for name in ("controller.log", "plant.log", "controller/controller.json", "plant/plant.json"):
-        f = folder / name
-        text = f.read_text(errors="replace") if f.exists() else "(none)"
-        parts.append(f"--- {name}: {text[-600:]}")
-    return "\n".join(parts)
 
 
 def _rx_overruns(device: str) -> int:
@@ -57,8 +51,8 @@ def test_plant_on_can0_and_controller_on_can1_equal_sim_and_the_capture_passes_t
     try:
         plant = _node(forked, plant_main, "can0", tmp_path / "plant")
         controller = _node(forked, controller_main, "can1", tmp_path / "controller")
-        assert controller.wait(timeout=1200) == 0, _logs(tmp_path)
-        assert plant.wait(timeout=60) == 0, _logs(tmp_path)
+        assert controller.wait(timeout=1200) == 0, nodes_said(tmp_path, LAYOUT)
+        assert plant.wait(timeout=60) == 0, nodes_said(tmp_path, LAYOUT)
     finally:
         time.sleep(0.5)
         reader.send_signal(signal.SIGINT)

@@ -23,6 +23,8 @@ from delta_hil.core.telemetry import read_rows
 from delta_hil.core.params import load_config
 from delta_hil.core.protocol import Codec, load_database
 
+from conftest import nodes_said
+
 pytestmark = pytest.mark.vcan
 
 SECONDS = 2.0  # 2000 ticks: the 10-bit tick wraps once
@@ -53,7 +55,7 @@ def test_lockstep_over_vcan0_equals_sim(vcan_run):
     """vcan0 gives sim's DAC codes tick for tick, as the loopback bus does (test_hil, on the host: the guest would
     spend two minutes on that run's node start-ups)."""
     code, out = vcan_run
-    assert code == 0
+    assert code == 0, nodes_said(out)
     report = json.loads((out / "report.json").read_text())
     assert report["bus"]["interface"] == "socketcan"
     assert report["bus"]["channel"] == "vcan0"
@@ -144,7 +146,7 @@ def test_malformed_frames_are_rejected_and_counted_and_the_run_goes_on(tmp_path)
         done.set()
         t.join(timeout=10)
     report = json.loads((out / "report.json").read_text())
-    assert code == 0
+    assert code == 0, nodes_said(out)
     assert report["status"] == "completed"
     assert report["ticks"] == 2000
     rejected = report["bus"]["rejected"]
