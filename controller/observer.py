@@ -30,7 +30,6 @@ import math
 from collections.abc import Sequence
 
 import numpy as np
-from scipy.linalg import block_diag, expm
 
 from delta_hil.core.errors import InputError
 
@@ -131,6 +130,8 @@ def discretise(A: np.ndarray, B: np.ndarray, Ts: float, method: str = "zoh") -> 
     """
     n, m = A.shape[0], B.shape[1]
     if method == "zoh":
+        from scipy.linalg import expm  # here, not at the top: a process that builds no observer (the launcher)
+        # never imports scipy.linalg, the largest import of a node
         em = np.vstack((np.hstack((A, B)), np.zeros((m, n + m))))
         ms = expm(Ts * em)[:n, :]
         return ms[:, :n], ms[:, n:]
@@ -189,6 +190,7 @@ class GPIObserver:
             blocks.append(Ad - L @ C)
             gus.append(Bd)
             gys.append(L)
+        from scipy.linalg import block_diag
         self.Phi = block_diag(*blocks)
         self.Gamma_u = block_diag(*gus)
         self.Gamma_y = block_diag(*gys)

@@ -248,3 +248,16 @@ def test_the_command_line_keeps_python_cans_mf4_libraries_out_where_its_command_
     """sim, sweep, bus and monitor never touch a CAN log, and run writes MF4 only when its command line names an .mf4
     file: their processes stay 60 MB lighter; commands that read logs of any format keep python-can's MF4 reader."""
     assert _last_line_of(_COMMAND_PROBE.format(argv=argv)) == ("['asammdf', 'pandas']" if mf4 else "[]")
+
+
+def test_scipy_linalg_is_imported_by_the_observer_that_needs_it_not_by_the_launcher_or_the_node_modules():
+    """scipy.linalg (the GPI observer's discretisation) is the largest import of a node's start-up: the launcher and
+    the nodes' modules leave it to the construction of an observer, which is on no process's path to its first
+    tick but a GPI controller's."""
+    def probe(code: str) -> str:
+        return subprocess.run([sys.executable, "-c", "import sys\n" + code + "\nprint('scipy.linalg' in sys.modules)"],
+                              capture_output=True, text=True, check=True).stdout.strip().splitlines()[-1]
+
+    assert probe("import delta_hil.app.launcher, delta_hil.app.cli, controller.node, plant_emulator.node") == "False"
+    assert probe("from controller.loop import Controller\nfrom delta_hil.core.params import Config\n"
+                 "Controller(Config(), 0.01)") == "True"  # the gpi-smith default builds its observer
