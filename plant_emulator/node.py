@@ -109,6 +109,7 @@ class PlantNode(Node):
         self.sent: dict[int, tuple[float, float, float]] = {}  # feedback k: (its deadline, sent (perf_counter, time.time()))
         self.stopped_ahead: dict[int, str] = {}  # samples advanced ahead that ended at a stop: the run's end if Command k is not 0 V
         self.ahead_limit, self.ahead_max = self.lookahead(), 0  # samples it may advance ahead of its last command; the most it did
+        self.answered_ahead = -1  # the latest tick a Command answered while the plant waited for an earlier one's
         self.plant.disable()
 
     @property
@@ -183,6 +184,10 @@ class PlantNode(Node):
             rx = arrival(frame)
             codes = self.gate.accept(got[1], k)
             if codes is None:
+                ahead = (int(got[1]["Tick"]) - k) % self.gate.wrap
+                if ahead <= self.ahead_limit:  # an answer to a feedback sent ahead: Command k was lost, or comes after it
+                    self.answered_ahead = max(self.answered_ahead, k + ahead)
+                    continue
                 j = k - ((k - int(got[1]["Tick"])) % self.gate.wrap)  # the tick this late answer was for
                 seen = self.rows.get(j, "t_cmd_rx")
                 if seen is not None and math.isnan(seen):
@@ -369,8 +374,10 @@ class PlantNode(Node):
                 self.end(RunStatus.ABORTED, self.stop.reason)
                 return None
             if not self.clock.realtime and self.spec.command_timeout_s is None and self.watchdog != "tripped":
+                lost = (f"; it answered later ticks (up to {self.answered_ahead}): Command {k} was lost on the way, or the "
+                        f"controller skipped it" if self.answered_ahead > k else "")
                 self.end(RunStatus.FAULT, f"the controller sent no command for tick {k} within the lockstep liveness "
-                                          f"limit of {self.spec.liveness_timeout_s:g} s (wall clock)")
+                                          f"limit of {self.spec.liveness_timeout_s:g} s (wall clock){lost}")
                 return None
             self.missed += 1
             self.rows.record(k, {"missed": 1.0})

@@ -1,5 +1,6 @@
 """Reliability: watchdog and safe states under built-in fault injection, hostile frames, clean shutdown."""
 import json
+import re
 import signal
 import subprocess
 import sys
@@ -220,6 +221,19 @@ def test_a_feedback_frame_lost_in_lockstep_is_a_missing_measurement_still_answer
     assert r["controller_node"]["fault"].startswith("feedback missing at tick 500"), r["controller_node"]["fault"]
     assert r["status"] == "fault"
     assert "liveness" not in r["reason"]
+
+
+@pytest.mark.hil
+def test_a_command_lost_in_lockstep_ends_the_run_at_the_liveness_limit_naming_the_loss_not_a_silent_controller(tmp_path):
+    """Command 500 dropped on the way (the plant runs ahead on the loopback bus and the controller answers ticks 501 ..
+    510 meanwhile): the lockstep plant still waits for it, as the protocol says, and its reason says that later
+    ticks were answered, so the lost frame is told from a controller that went silent."""
+    _, r, _ = run(tmp_path, "lost-command", "--bus", "loopback", "--duration", "0.6", "--mode", "lockstep",
+                  "--no-plots", "--liveness-timeout", "2", "--fault", "drop:msg=Command,p=1,at=0.5,for=0.001")
+    assert r["faults"]["injected"][0]["events"] == 1
+    assert r["status"] == "fault"
+    assert "no command for tick 500 within the lockstep liveness limit" in r["reason"], r["reason"]
+    assert re.search(r"it answered later ticks \(up to 5(0[1-9]|10)\): Command 500 was lost", r["reason"]), r["reason"]
 
 
 @pytest.mark.hil
