@@ -630,6 +630,27 @@ def test_a_signal_while_a_process_of_the_run_starts_leaves_it_stopped_not_orphan
 
 
 @pytest.mark.hil
+def test_a_ctrl_c_while_the_run_is_collected_comes_after_its_report(tmp_path, monkeypatch):
+    """Ctrl-C as the run's files are being written (a user to whom the collection of a long run seems slow) used to
+    leave the folder without report.json or telemetry: the collection finishes, then the command exits 130."""
+    from delta_hil.app import launcher
+
+    write_run = launcher.write_run
+
+    def ctrl_c_then_write(*args, **kwargs):
+        signal.raise_signal(signal.SIGINT)
+        return write_run(*args, **kwargs)
+
+    monkeypatch.setattr(launcher, "write_run", ctrl_c_then_write)
+    out = tmp_path / "run"
+    code = main(["run", "--bus", "loopback", "--mode", "lockstep", "--duration", "0.2", "--out", str(out), "--no-plots"])
+    monkeypatch.undo()
+    assert code == 130
+    assert json.loads((out / "report.json").read_text())["status"] == "completed"
+    assert len((out / "telemetry.csv").read_text().splitlines()) == 201
+
+
+@pytest.mark.hil
 def test_a_second_ctrl_c_while_the_run_stops_cannot_cut_its_stop_short(tmp_path, monkeypatch):
     """Ctrl-C again while the launcher stops the nodes after a first one (a user to whom the stop seems slow) used to
     raise inside the stop: the nodes ran on and no report was written. The stop finishes: exit 130, the aborted

@@ -364,9 +364,10 @@ def launch(cfg: Config, spec: RunSpec, faults: list[FaultSpec], folder: RunFolde
         raise
     finally:
         slot.release()  # the nodes have ended: collecting the run needs no real-time CPU
-    try:
-        report, files = _finish(cfg, setup, run, tap, faults, duration, spec.bus, bus_choice, log_path, t_launch, plots,
-                                plant_overlay)
+    try:  # a Ctrl-C or SIGTERM while the run is collected comes after it: the folder is whole, with its report
+        with signals_held():
+            report, files = _finish(cfg, setup, run, tap, faults, duration, spec.bus, bus_choice, log_path, t_launch,
+                                    plots, plant_overlay)
     finally:
         if page is not None:
             page.close()
