@@ -233,19 +233,24 @@ def test_two_process_lockstep_run_equals_the_in_process_simulation(lockstep_run)
 
 
 @pytest.mark.hil
-@pytest.mark.parametrize("frame_id, refused", [(0x300, True), (0x110, True), (0x7FF, False), (0x100, False)])
-def test_a_run_refuses_a_bus_where_a_plant_already_sends_and_not_one_with_other_traffic(tmp_path, frame_id, refused):
+@pytest.mark.parametrize("frame_id, remote, refused", [(0x300, False, True), (0x110, False, True), (0x110, True, False),
+                                                     (0x7FF, False, False), (0x100, False, False)])
+def test_a_run_refuses_a_bus_where_a_plant_already_sends_and_not_one_with_other_traffic(tmp_path, frame_id, remote,
+                                                                                          refused):
     """``delta-hil run -i socketcan -c can0`` on the robot's own bus would start a second plant beside the rig:
     PlantStatus or Feedback1 heard on the bus before the run's own plant starts refuses the run with one line that
-    points at the controller-alone recipe, and leaves no folder; a foreign frame or another node's does not."""
-    port = 45440 + frame_id % 97
+    points at the controller-alone recipe, and leaves no folder; a foreign frame, another node's, or a remote frame on
+    a plant's ID (somebody asking for it, as test_vcan's hostile frames do) does not."""
+    port = 45440 + frame_id % 97 + 50 * remote
     channel = f"239.255.74.1:{port}"
     stop = threading.Event()
+    frame = (can.Message(arbitration_id=frame_id, is_remote_frame=True, dlc=8, is_extended_id=False) if remote else
+             can.Message(arbitration_id=frame_id, data=bytes(8), is_extended_id=False))
 
     def other_node() -> None:
         with can.Bus(interface="udp_loopback", channel=channel) as bus:
             while not stop.wait(0.01):
-                bus.send(can.Message(arbitration_id=frame_id, data=bytes(8), is_extended_id=False))
+                bus.send(frame)
 
     sender = threading.Thread(target=other_node, daemon=True)
     sender.start()

@@ -473,9 +473,10 @@ PLANT_PRESENCE_S = 0.1
 
 
 def _refuse_a_second_plant(bus: can.BusABC, codec: Codec, bus_config: dict[str, Any]) -> None:
-    """BusError (one line) when a frame that only a plant sends (the DBC's senders) is heard on ``bus`` within
+    """BusError (one line) when a data frame that only a plant sends (the DBC's senders) is heard on ``bus`` within
     :data:`PLANT_PRESENCE_S`, before this run's plant exists: a run on the robot's own bus would put a second plant
-    beside the rig, answering the controller twice. Other traffic on a shared bus is no reason to refuse."""
+    beside the rig, answering the controller twice. Other traffic on a shared bus, and a remote frame on a plant's
+    ID, are no reason to refuse."""
     plant_ids = {m.frame_id: m.name for m in codec.db.messages if "Plant" in m.senders}
     end = time.monotonic() + PLANT_PRESENCE_S
     while (left := end - time.monotonic()) > 0:
@@ -484,7 +485,8 @@ def _refuse_a_second_plant(bus: can.BusABC, codec: Codec, bus_config: dict[str, 
         except can.CanError as exc:  # a bus that fails already: one line, before anything starts
             raise BusError(f"cannot listen on CAN bus interface={bus_config.get('interface')!r} channel="
                            f"{bus_config.get('channel')!r} before the run: {first_line(exc)}") from None
-        if frame is None or frame.is_error_frame or frame.is_extended_id or frame.arbitration_id not in plant_ids:
+        if (frame is None or frame.is_error_frame or frame.is_remote_frame or frame.is_extended_id
+                or frame.arbitration_id not in plant_ids):  # a remote frame asks for the ID: nobody need send it
             continue
         where = f"-i {bus_config.get('interface')} -c {bus_config.get('channel')}"
         raise BusError(f"a plant already sends on this bus ({plant_ids[frame.arbitration_id]}, "
