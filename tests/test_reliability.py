@@ -213,9 +213,10 @@ def test_a_feedback_frame_lost_in_lockstep_is_a_missing_measurement_still_answer
     """Feedback2 of tick 500 lost on the way, on the loopback bus where the lockstep plant runs ahead: the controller
     completes tick 501 first, and still answers tick 500 (protocol.md: every tick, in order; its fault state's 0 V).
     The plant, which waits for Command 500, goes on to the end: the run ends in the controller's fault, naming the
-    lost tick, not at the plant's liveness limit blaming a silent controller."""
+    lost tick, not at the plant's liveness limit blaming a silent controller. (The limit is long: a passing run never
+    reaches it, and no stall of a loaded host may pass for the hang.)"""
     code, r, _ = run(tmp_path, "lost-feedback", "--bus", "loopback", "--duration", "0.6", "--mode", "lockstep",
-                     "--no-plots", "--liveness-timeout", "5", "--fault", "drop:msg=Feedback2,p=1,at=0.5,for=0.001")
+                     "--no-plots", "--liveness-timeout", "120", "--fault", "drop:msg=Feedback2,p=1,at=0.5,for=0.001")
     assert r["faults"]["injected"][0]["events"] == 1
     assert r["ticks"] == 600, r["reason"]
     assert r["controller_node"]["fault"].startswith("feedback missing at tick 500"), r["controller_node"]["fault"]
