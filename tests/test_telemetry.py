@@ -1,4 +1,7 @@
 """The row files: a ring buffer that loses nothing, late updates, skipped ticks, and reading a run back in chunks."""
+import csv
+import io
+
 import numpy as np
 import pytest
 
@@ -84,6 +87,26 @@ def test_a_run_read_back_in_chunks_equals_the_same_telemetry_in_memory(tmp_path)
     write_csv(disk, tmp_path / "disk.csv")
     write_csv(mem, tmp_path / "mem.csv")
     assert (tmp_path / "disk.csv").read_text() == (tmp_path / "mem.csv").read_text()
+
+
+def test_telemetry_csv_is_what_pythons_csv_writer_writes_of_each_value_to_nine_digits(tmp_path):
+    rng = np.random.default_rng(7)
+    mem = Telemetry(40, 1e-3, k0=5)
+    special = [np.nan, np.inf, -np.inf, -0.0, 0.0, 1e-300, -2.5e300, 123456789.123456, 0.1, 1 / 3]
+    for k in range(40):
+        mem.record(k, {g: rng.normal(scale=10.0 ** rng.integers(-8, 9), size=3) for g, *_ in GROUPS})
+    mem.data["v_cmd"][:10] = np.array(special).reshape(-1, 1)
+    mem.data["estimate"][20:] = np.nan  # a group the law does not fill
+    write_csv(mem, tmp_path / "t.csv")
+    expected = io.StringIO(newline="")
+    w = csv.writer(expected)
+    w.writerow(next(csv.reader(open(tmp_path / "t.csv", newline=""))))
+    table = np.column_stack([mem.t] + [mem[g] * f for g, _, f, _ in GROUPS])
+    w.writerows((f"{v:.9g}" for v in row) for row in table)
+    assert (tmp_path / "t.csv").read_bytes() == expected.getvalue().encode()
+    back = np.genfromtxt(tmp_path / "t.csv", delimiter=",", skip_header=1)
+    assert back.shape == table.shape
+    assert np.allclose(back, table, rtol=1e-8, atol=0, equal_nan=True)
 
 
 def test_a_torn_last_row_and_a_missing_file_are_tolerated(tmp_path):

@@ -146,11 +146,12 @@ def header() -> list[str]:
 def write_csv(source: TelemetrySource, path: Path) -> None:
     """Write telemetry.csv (deg, mm, V; t in s), chunk by chunk."""
     with open(path, "w", newline="") as fh:
-        w = csv.writer(fh)
-        w.writerow(header())
+        cols = header()
+        csv.writer(fh).writerow(cols)
+        line = ",".join(["%.9g"] * len(cols)) + "\r\n"  # csv's own line end; a number needs no quoting
         for part in source.chunks():
             table = np.column_stack([part.t] + [part[name] * f for name, _, f, _ in GROUPS])
-            w.writerows((f"{v:.9g}" for v in row) for row in table)
+            fh.write("".join([line % row for row in map(tuple, table.tolist())]))
 
 
 def _header_path(path: Path) -> Path:
