@@ -207,6 +207,24 @@ def nodes_said(folder: Path, names: tuple[str, ...] = ("controller.log", "plant.
     return "\n".join(parts)
 
 
+def pytest_configure(config):
+    """The project's modules compiled to bytecode once, before the first test, where the environment asks Python not
+    to write it (``PYTHONDONTWRITEBYTECODE``, as on the CI machines): the suite starts some hundreds of launchers and
+    node processes, and each would compile every module it imports from source again. Python reads bytecode that
+    is there whatever that setting says, and recompiles a module whose source changed since. An installed wheel has
+    its bytecode from pip; a folder that cannot be written is left as it is."""
+    if not sys.dont_write_bytecode or hasattr(config, "workerinput"):  # once, in the process that starts the workers
+        return
+    import compileall
+
+    import controller
+    import delta_hil
+    import plant_emulator
+
+    for package in (delta_hil, controller, plant_emulator):
+        compileall.compile_dir(Path(package.__file__).parent, quiet=2)
+
+
 def pytest_collection_modifyitems(config, items):
     """vcan (sja1000) tests skip where vcan0 (can0 and can1) are not up; with DELTA_HIL_REQUIRE_VCAN=1
     (DELTA_HIL_REQUIRE_SJA1000=1), inside the VM, they must run."""
