@@ -32,7 +32,7 @@ def _lint_imports(cwd: Path) -> subprocess.CompletedProcess:
 def test_the_layer_contract_holds():
     r = _lint_imports(ROOT)
     assert r.returncode == 0, r.stdout + r.stderr
-    assert "1 kept, 0 broken" in r.stdout
+    assert "2 kept, 0 broken" in r.stdout
 
 
 #: imports each module named on its command line in a child forked from this interpreter, which has imported only
@@ -95,6 +95,23 @@ def test_the_contract_fails_on_a_deliberate_upward_import(tmp_path, module, upwa
     assert r.returncode == 1, r.stdout + r.stderr
     assert "BROKEN" in r.stdout, r.stdout + r.stderr
     assert module.replace("/", ".").removesuffix(".py") in r.stdout  # the report names the offending module
+
+
+@pytest.mark.parametrize("module, cycle, pair", [
+    ("delta_hil/app/signals.py", "from delta_hil.app import cli", ("signals", "cli")),  # the console entry's old circle
+    ("delta_hil/core/files.py", "from delta_hil.core import node", ("files", "node")),  # a function-level one is one too
+])
+def test_the_contract_fails_on_a_deliberate_import_cycle(tmp_path, module, cycle, pair):
+    tree = _copy_tree(tmp_path)
+    path = tree / module
+    indent = "def _cycle() -> None:\n    " if "files" in module else ""
+    path.write_text(path.read_text() + f"\n\n{indent}{cycle}  # noqa: E402,F401\n")
+    r = _lint_imports(tree)
+    assert r.returncode == 1, r.stdout + r.stderr
+    package = ".".join(module.split("/")[:-1])
+    assert f"No cycles are allowed in {package}." in r.stdout, r.stdout
+    a, b = pair  # the report names the dependencies whose removal breaks the circle: one of this pair's, either way
+    assert f".{a} -> .{b}" in r.stdout or f".{b} -> .{a}" in r.stdout, r.stdout
 
 
 @pytest.mark.slow

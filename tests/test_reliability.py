@@ -14,7 +14,7 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from delta_hil.app.cli import main
-from delta_hil.app.entry import Terminated
+from delta_hil.app.signals import Terminated
 from delta_hil.core.protocol import Codec, load_database, signal_wrap
 from delta_hil.core.telemetry import read_rows
 from delta_hil.core.ticks import CommandGate, FeedbackAssembler
@@ -706,34 +706,34 @@ def test_a_signal_whose_exception_was_lost_is_raised_where_the_program_looks():
     """A handler's KeyboardInterrupt raised inside C code that clears errors never reaches Python (on a loaded
     machine a Ctrl-C during the import once let a whole run complete): the handlers record the signal, and
     check_interrupted raises what it asked for; once an interrupt is handled, nothing is raised again."""
-    from delta_hil.app import entry
+    from delta_hil.app import signals
 
     with pytest.raises(KeyboardInterrupt):
-        entry.interrupt(signal.SIGINT, None)  # delivered: raised at once, and recorded
-    entry.handled()
-    entry.check_interrupted()  # handled: nothing more
-    entry._received.append(signal.SIGINT)  # as the handler records a signal whose exception C code then lost
+        signals.interrupt(signal.SIGINT, None)  # delivered: raised at once, and recorded
+    signals.handled()
+    signals.check_interrupted()  # handled: nothing more
+    signals._received.append(signal.SIGINT)  # as the handler records a signal whose exception C code then lost
     with pytest.raises(KeyboardInterrupt) as got:
-        entry.check_interrupted()
-    assert not isinstance(got.value, entry.Terminated)
-    entry._received.append(signal.SIGTERM)
-    with pytest.raises(entry.Terminated):
-        entry.check_interrupted()
-    entry.check_interrupted()  # raised once, then forgotten
+        signals.check_interrupted()
+    assert not isinstance(got.value, signals.Terminated)
+    signals._received.append(signal.SIGTERM)
+    with pytest.raises(signals.Terminated):
+        signals.check_interrupted()
+    signals.check_interrupted()  # raised once, then forgotten
 
 
 def test_signals_held_in_a_block_reach_the_handler_in_place_once_it_ends_or_are_left_to_the_caller():
     """Inside ``signals_held`` a SIGINT or SIGTERM is recorded, not raised; at the block's end the handler that was
     in place gets it (SIGTERM alone when both came), or the caller reads them; the handlers are restored."""
-    from delta_hil.app import entry
+    from delta_hil.app import signals
 
     before = signal.getsignal(signal.SIGINT), signal.getsignal(signal.SIGTERM)
     with pytest.raises(KeyboardInterrupt):
-        with entry.signals_held() as came:
+        with signals.signals_held() as came:
             signal.raise_signal(signal.SIGINT)
             reached = True  # the signal did not cut the block short
     assert reached and came == [signal.SIGINT]
-    with entry.signals_held(deliver=False) as came:
+    with signals.signals_held(deliver=False) as came:
         signal.raise_signal(signal.SIGINT)
         signal.raise_signal(signal.SIGINT)
     assert came == [signal.SIGINT, signal.SIGINT]
@@ -741,7 +741,7 @@ def test_signals_held_in_a_block_reach_the_handler_in_place_once_it_ends_or_are_
     seen: list[int] = []
     previous = signal.signal(signal.SIGTERM, lambda signum, _frame: seen.append(signum))
     try:
-        with entry.signals_held():
+        with signals.signals_held():
             signal.raise_signal(signal.SIGINT)
             signal.raise_signal(signal.SIGTERM)
     finally:
@@ -756,16 +756,16 @@ def test_a_signal_whose_exception_python_dropped_in_a_weakref_callback_prints_no
     signal is raised where the program looks."""
     code = """
 import signal, weakref
-from delta_hil.app import entry
-entry.install_handlers()
+from delta_hil.app import signals
+signals.install_handlers()
 class Held:
     pass
 held = Held()
 ref = weakref.ref(held, lambda _: signal.raise_signal(signal.SIGTERM))  # its handler runs inside the callback
 del held
 try:
-    entry.check_interrupted()
-except entry.Terminated:
+    signals.check_interrupted()
+except signals.Terminated:
     print("raised")
 """
     r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
@@ -787,11 +787,11 @@ def test_a_handled_signal_exits_128_plus_it_even_when_cpython_kept_an_unhandled_
         pytest.skip("this Python does not export the flag")
     (tmp_path / "interrupted_cli.py").write_text(f'''
 import ctypes, sys
-from delta_hil.app import cli, entry
+from delta_hil.app import cli, entry, signals
 
 def parser():
     ctypes.c_int.in_dll(ctypes.pythonapi, "_Py_UnhandledKeyboardInterrupt").value = 1
-    raise {"entry.Terminated" if terminated else "KeyboardInterrupt"}()
+    raise {"signals.Terminated" if terminated else "KeyboardInterrupt"}()
 
 cli.build_parser = parser
 sys.exit(entry.main(["sim"]))

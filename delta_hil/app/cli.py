@@ -18,8 +18,8 @@ from delta_hil.core.errors import DEBUG_ENV, InputError, OneLineParser, one_line
 from delta_hil.core.protocol import load_database
 
 from . import commands
-from .entry import Terminated, handled
 from .runfolder import WriteError
+from .signals import Terminated, handled
 
 __all__ = ["main", "build_parser"]
 

@@ -52,9 +52,9 @@ from delta_hil.core.rt import LAUNCHER_PID_ENV, RealtimeSlot
 from delta_hil.core.run import RunSpec, RunStatus
 from delta_hil.core.telemetry import CONTROLLER_TIMING, PLANT_TIMING, RunRows
 
-from .entry import Terminated, check_interrupted, handled, signals_held, terminate
 from .experiment import RunResult, figures_window, summarise, unwritten, write_run
 from .runfolder import BUS_PROCESS_LOG, RunFolder
+from .signals import Terminated, check_interrupted, handled, signals_held, terminate
 from .timing import MISSED_TARGET, Attribution, plot_timing
 
 __all__ = ["launch"]

@@ -24,7 +24,7 @@ from delta_hil import __version__
 from delta_hil.core.errors import DeltaHilError, InputError, install_hint
 from delta_hil.core.files import write_atomic
 
-from .entry import signals_held
+from .signals import signals_held
 
 __all__ = ["RunFolderError", "WriteError", "RunFolder", "MARKER", "LOG_SUFFIXES", "check_log_name", "write_atomic", "BYTES_PER_SIM_S",
            "BUS_PROCESS_LOG", "RUN_FILES_LIKE_LOGS"]
