@@ -1028,14 +1028,14 @@ def test_a_flood_that_starts_late_on_a_busy_bus_is_not_dropped_as_deaf_before_or
     frames: 2 s of traffic before its start, 2.5 s of flooding, every frame it meant to send sent."""
     from types import SimpleNamespace
 
-    from delta_hil.app import launcher
+    from delta_hil.app.launcher import third_nodes
     from delta_hil.core.faults import parse_fault
     from delta_hil.core.hub import DEAF_DROP_S
 
     spec = parse_fault("flood:rate=200,at=0.5,for=2.5", {})
     tap = SimpleNamespace(sim_time=0.0)
     log = tmp_path / "faults-flood.jsonl"
-    flood = launcher._Flood(spec, {"interface": "emulated", "channel": bus_name}, tap, 1, log, [0x7F0])
+    flood = third_nodes.Flood(spec, {"interface": "emulated", "channel": bus_name}, tap, 1, log, [0x7F0])
     stop = threading.Event()
 
     def traffic() -> None:  # a node that sends a frame a millisecond, and one that hears them

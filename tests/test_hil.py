@@ -278,9 +278,9 @@ def test_a_bus_that_fails_while_the_run_listens_for_another_plant_is_one_line_an
                                                                                                capsys):
     """The 0.1 s of listening for a plant already on the bus is the run's first receive: a bus that fails there (an
     adapter unplugged, a socket error) is one line, exit 2, and nothing is started or left behind."""
-    from delta_hil.app import launcher
+    from delta_hil.app.launcher import setup as launch_setup
 
-    opened = launcher.open_bus
+    opened = launch_setup.open_bus
 
     def failing(config, *args, **kwargs):
         bus = opened(config, *args, **kwargs)
@@ -290,7 +290,7 @@ def test_a_bus_that_fails_while_the_run_listens_for_another_plant_is_one_line_an
         bus.recv = recv
         return bus
 
-    monkeypatch.setattr(launcher, "open_bus", failing)
+    monkeypatch.setattr(launch_setup, "open_bus", failing)
     out = tmp_path / "run"
     assert main(["run", "--bus", "loopback", "--mode", "lockstep", "--duration", "0.2", "--out", str(out)]) == 2
     err = capsys.readouterr().err.strip().splitlines()

@@ -576,23 +576,23 @@ def test_a_signal_at_any_moment_of_the_start_exits_128_plus_it_and_leaves_no_fol
 @pytest.mark.hil
 @pytest.mark.parametrize("bus", ["loopback", "emulated"])
 @pytest.mark.parametrize("where, interruption, code", [
-    ("_Tap", Terminated, 143),  # between the set-up (folder, files, wire) and the nodes' supervision
-    ("_Recorder.start", KeyboardInterrupt, 130)])  # the supervision's first step
+    ("Tap", Terminated, 143),  # between the set-up (folder, files, wire) and the nodes' supervision
+    ("Recorder.start", KeyboardInterrupt, 130)])  # the supervision's first step
 def test_an_interruption_on_either_side_of_the_supervision_leaves_no_folder_or_an_aborted_run(
         tmp_path, monkeypatch, bus, where, interruption, code):
     """A signal that lands once the run folder holds its files but before the nodes' supervision took over used to
     leave a folder with config.toml and run.json and no report (a CI run, SIGTERM 0.7 s after the launch): it is
     removed, the run's own wire stopped; from the supervision's first step on, the run is aborted with its report."""
-    from delta_hil.app import launcher
+    from delta_hil.app.launcher import run as launch_run
 
     def interrupt(*_args, **_kwargs):
         raise interruption()
 
-    owner, name = (launcher._Recorder, "start") if "." in where else (launcher, where)
+    owner, name = (launch_run.Recorder, "start") if "." in where else (launch_run, where)
     monkeypatch.setattr(owner, name, interrupt)
     out = tmp_path / "run"
     assert main(["run", "--bus", bus, "--mode", "lockstep", "--duration", "0.2", "--out", str(out), "--no-plots"]) == code
-    if where == "_Tap":
+    if where == "Tap":
         assert not out.exists()
     else:
         assert json.loads((out / "report.json").read_text())["status"] == "aborted"
@@ -608,7 +608,7 @@ def test_a_signal_while_a_process_of_the_run_starts_leaves_it_stopped_not_orphan
     before the launcher held the child's handle: the run ended with 130 and the wire or a node ran on (a CI run,
     SIGTERM 1.3 s after an emulated launch). Raised there on purpose, it reaches the launcher after the handle is
     kept: the wire's start leaves no folder, a node's an aborted run; no process is left either way."""
-    from delta_hil.app import launcher
+    from delta_hil.app.launcher import supervise
 
     class InterruptedAtExec(subprocess.Popen):
         def _execute_child(self, args, *rest):
@@ -616,7 +616,7 @@ def test_a_signal_while_a_process_of_the_run_starts_leaves_it_stopped_not_orphan
             if module in args:
                 signal.raise_signal(signal.SIGINT)
 
-    monkeypatch.setattr(launcher.subprocess, "Popen", InterruptedAtExec)
+    monkeypatch.setattr(supervise.subprocess, "Popen", InterruptedAtExec)
     out = tmp_path / "run"
     code = main(["run", "--bus", bus, "--mode", "lockstep", "--duration", "0.2", "--out", str(out), "--no-plots"])
     monkeypatch.undo()
@@ -634,15 +634,15 @@ def test_a_signal_while_a_process_of_the_run_starts_leaves_it_stopped_not_orphan
 def test_a_ctrl_c_while_the_run_is_collected_comes_after_its_report(tmp_path, monkeypatch):
     """Ctrl-C as the run's files are being written (a user to whom the collection of a long run seems slow) used to
     leave the folder without report.json or telemetry: the collection finishes, then the command exits 130."""
-    from delta_hil.app import launcher
+    from delta_hil.app.launcher import run as launch_run
 
-    write_run = launcher.write_run
+    write_run = launch_run.write_run
 
     def ctrl_c_then_write(*args, **kwargs):
         signal.raise_signal(signal.SIGINT)
         return write_run(*args, **kwargs)
 
-    monkeypatch.setattr(launcher, "write_run", ctrl_c_then_write)
+    monkeypatch.setattr(launch_run, "write_run", ctrl_c_then_write)
     out = tmp_path / "run"
     code = main(["run", "--bus", "loopback", "--mode", "lockstep", "--duration", "0.2", "--out", str(out), "--no-plots"])
     monkeypatch.undo()
@@ -656,9 +656,9 @@ def test_a_second_ctrl_c_while_the_run_stops_cannot_cut_its_stop_short(tmp_path,
     """Ctrl-C again while the launcher stops the nodes after a first one (a user to whom the stop seems slow) used to
     raise inside the stop: the nodes ran on and no report was written. The stop finishes: exit 130, the aborted
     run's report, no process left."""
-    from delta_hil.app import launcher
+    from delta_hil.app.launcher import run as launch_run
 
-    stop_all = launcher._stop_all
+    stop_all = launch_run.stop_all
 
     def first_ctrl_c(*_args, **_kwargs):
         raise KeyboardInterrupt()
@@ -667,8 +667,8 @@ def test_a_second_ctrl_c_while_the_run_stops_cannot_cut_its_stop_short(tmp_path,
         signal.raise_signal(signal.SIGINT)
         stop_all(procs)
 
-    monkeypatch.setattr(launcher, "_supervise", first_ctrl_c)
-    monkeypatch.setattr(launcher, "_stop_all", ctrl_c_again)
+    monkeypatch.setattr(launch_run, "supervise", first_ctrl_c)
+    monkeypatch.setattr(launch_run, "stop_all", ctrl_c_again)
     out = tmp_path / "run"
     code = main(["run", "--bus", "loopback", "--mode", "lockstep", "--duration", "0.2", "--out", str(out), "--no-plots"])
     monkeypatch.undo()

@@ -296,18 +296,18 @@ def test_progress_judges_missed_commands_over_a_second_of_ticks_and_gives_lockst
     from a second of ticks on, and said to be so far; a lockstep run's progress gives its rate, not missed commands."""
     from types import SimpleNamespace
 
-    from delta_hil.app import launcher
+    from delta_hil.app.launcher import supervise
 
     tap = SimpleNamespace(sim_time=0.25, missed=3, watchdog="", controller="running")
-    progress = launcher._Progress(15.0, 1e-3, realtime=True)
+    progress = supervise.Progress(15.0, 1e-3, realtime=True)
     progress.update(tap)
     assert "missed" not in capsys.readouterr().err
     tap.sim_time, tap.missed = 1.0, 6
     progress.update(tap)
     assert "warning: 6 missed commands in the first 1.00 s (0.60 %): above the 0.5 % target so far" in capsys.readouterr().err
     now = [100.0]
-    monkeypatch.setattr(launcher.time, "perf_counter", lambda: now[0])
-    lockstep = launcher._Progress(15.0, 1e-3, realtime=False)
+    monkeypatch.setattr(supervise.time, "perf_counter", lambda: now[0])
+    lockstep = supervise.Progress(15.0, 1e-3, realtime=False)
     tap.sim_time = 0.5
     lockstep.update(tap)  # the first ticks seen at 100 s
     now[0], tap.sim_time = 106.0, 12.5
