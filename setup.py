@@ -1,13 +1,13 @@
-"""Build the compiled numeric kernels at install time, all in Cython's pure Python mode: delta_hil/core/kernel.py
-(the rig), delta_hil/core/wire.py (the emulated CAN wire), delta_hil/core/hub.py (its bus process's
+"""Build the compiled numeric kernels at install time, all in Cython's pure Python mode: delta_hil/model/kernel.py
+(the rig), delta_hil/bus/emulated/wire.py (the emulated CAN wire), delta_hil/bus/emulated/server.py (its bus process's
 server), controller/tick.py (the controller's tick), delta_hil/app/closedloop.py (the in-process closed loop) and
 delta_hil/app/passive.py (the conformance checker's pass over frames).
 
 Everything else about the package is in pyproject.toml. The extension is optional: where it cannot be built
 (no C compiler, no Python headers) the install still succeeds and the same source runs interpreted;
-delta_hil.core.compiled says so in one line when a run starts.
+delta_hil.system.compiled says so in one line when a run starts.
 
-Beside each extension the build writes its record, NAME.so.sha256 (sha256sum's format): delta_hil.core.compiled
+Beside each extension the build writes its record, NAME.so.sha256 (sha256sum's format): delta_hil.system.compiled
 loads an extension only when the file matches it, so a file cut short falls back to the source instead of ending the
 process with SIGBUS.
 """
@@ -23,7 +23,7 @@ KERNELS = [
     Extension(name, [name.replace(".", "/") + ".py"],
               # the compiled floats must be the interpreted ones: no fused multiply-adds, no reassociation
               extra_compile_args=["-O2", "-ffp-contract=off", "-fno-fast-math"], optional=True)
-    for name in ("delta_hil.core.kernel", "delta_hil.core.wire", "delta_hil.core.hub", "controller.tick", "delta_hil.app.closedloop",
+    for name in ("delta_hil.model.kernel", "delta_hil.bus.emulated.wire", "delta_hil.bus.emulated.server", "controller.tick", "delta_hil.app.closedloop",
                  "delta_hil.app.passive")
 ]
 

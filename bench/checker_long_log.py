@@ -17,7 +17,7 @@ from pathlib import Path
 
 import can
 
-from delta_hil.core.protocol import Codec
+from delta_hil.bus.protocol import Codec
 
 FLAGS = {"FaultCommandMissed": 0, "FaultDiverged": 0, "FaultRejected": 0, "FaultWatchdog": 0, "FaultConflict": 0}
 

@@ -6,7 +6,7 @@
 One tick = counter unwrapping, reference lookup, observer, predictor, law,
 rail limiting and DAC quantisation (one call of the compiled tick kernel, or its
 interpreted source with DELTA_HIL_COMPILED=0), with the collector frozen and off as in
-the controller node (``delta_hil.core.rt``). The controller drives the virtual rig
+the controller node (``delta_hil.system.rt``). The controller drives the virtual rig
 through the paper's experiment; only the controller's call is timed. Also
 prints the wall time of ``delta-hil sim`` for the default experiment (loop and
 set-up, no files written).
@@ -21,8 +21,8 @@ import numpy as np
 from controller.registry import BUILTIN_LAWS
 from controller.loop import Controller
 from delta_hil.app.experiment import simulate
-from delta_hil.core.params import Config
-from delta_hil.core.rt import enter_realtime, leave_realtime
+from delta_hil.model.params import Config
+from delta_hil.system.rt import enter_realtime, leave_realtime
 from plant_emulator.plant import Plant
 
 

@@ -35,8 +35,8 @@ import can
 import numpy as np
 
 from delta_hil.app.cli import main as delta_hil
-from delta_hil.core.hub import TRANSMIT
-from delta_hil.core.wire import frame_bits
+from delta_hil.bus.emulated.server import TRANSMIT
+from delta_hil.bus.emulated.wire import frame_bits
 
 
 def added_latency(frames: int, kind: str = "emulated") -> dict:
@@ -47,7 +47,7 @@ def added_latency(frames: int, kind: str = "emulated") -> dict:
     pids, server, cpus = [], None, os.sched_getaffinity(0)
     if kind == "emulated":
         name = f"bench-{os.getpid()}"
-        server = subprocess.Popen([sys.executable, "-m", "delta_hil.core.emulated", "-c", name], stdout=subprocess.DEVNULL)
+        server = subprocess.Popen([sys.executable, "-m", "delta_hil.bus.emulated", "-c", name], stdout=subprocess.DEVNULL)
         a, b = _connect("emulated", name, "a"), _connect("emulated", name, "b")
 
         def exchange(data: bytes, end: float) -> float | None:
@@ -125,7 +125,7 @@ def round_trip(kind: str, n: int) -> float:
     process that only forwards packets, the least a bus process can cost)."""
     name, server, pids = f"bench-rt-{os.getpid()}", None, []
     if kind == "emulated":
-        server = subprocess.Popen([sys.executable, "-m", "delta_hil.core.emulated", "-c", name, "--mode", "virtual"],
+        server = subprocess.Popen([sys.executable, "-m", "delta_hil.bus.emulated", "-c", name, "--mode", "virtual"],
                                   stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     if kind in ("direct", "relay"):
         a, b = socket.socketpair(socket.AF_UNIX, socket.SOCK_SEQPACKET)

@@ -24,8 +24,8 @@ from delta_hil.app.cli import main as delta_hil
 
 BARE_LOOP = """
 import json, sys, numpy as np
-from delta_hil.core.clock import TickClock
-from delta_hil.core.rt import enter_realtime
+from delta_hil.runtime.clock import TickClock
+from delta_hil.system.rt import enter_realtime
 setup = enter_realtime("plant", 10)
 n = int(float(sys.argv[1]) * 1000)
 clock, late = TickClock(1e-3, realtime=True), np.empty(n)

@@ -25,8 +25,8 @@ SIM = """
 import json, resource, sys, time
 t0 = time.perf_counter()
 from delta_hil.app.experiment import simulate, summarise
-from delta_hil.core.params import Config
-from delta_hil.core import compiled
+from delta_hil.model.params import Config
+from delta_hil.system import compiled
 imported = time.perf_counter() - t0
 cfg = Config().replace(controller={"law": sys.argv[1]}, timing={"delay_s": float(sys.argv[2])})
 loops = []
@@ -41,8 +41,8 @@ print(json.dumps({"loop_s": sorted(loops)[1], "set_up_s": r.wall_s - r.extra["lo
 
 WIRE = """
 import json, random, time
-from delta_hil.core.compiled import choose
-wire = choose("delta_hil.core.wire")
+from delta_hil.system.compiled import choose
+wire = choose("delta_hil.bus.emulated.wire")
 w = wire.Wire(timeline=True)  # as in a run: the bus process writes its timeline
 for name, listen in (("plant", False), ("controller", False), ("recorder", True)):
     w.attach(name, listen)

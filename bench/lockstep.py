@@ -44,7 +44,7 @@ import can
 import numpy as np
 
 from delta_hil.app.checker import CheckOptions, PassiveChecker
-from delta_hil.core.protocol import Codec, load_database
+from delta_hil.bus.protocol import Codec, load_database
 
 #: the launcher as a user starts it (``delta-hil``), in this interpreter
 LAUNCH = "import sys; from delta_hil.app.entry import main; sys.argv[0] = 'delta-hil'; sys.exit(main())"
@@ -108,7 +108,7 @@ def _role(pid: int) -> str:
     except OSError:
         return "?"
     text = b" ".join(argv).decode(errors="replace")
-    for module, role in (("plant_emulator", "plant"), ("-m controller", "controller"), ("delta_hil.core.emulated", "bus")):
+    for module, role in (("plant_emulator", "plant"), ("-m controller", "controller"), ("delta_hil.bus.emulated", "bus")):
         if module in text:
             return role
     return "other"
@@ -206,9 +206,9 @@ def nodes_alone(duration: float, out: Path) -> dict:
     """The same lockstep over the loopback bus without the launcher: the two nodes started as ``delta-hil run``
     starts them, with no recorder (no third receiver of every frame) and no supervision. Its realtime factor is the
     launcher's formula: ticks over the plant's wall time."""
-    from delta_hil.core.buses import choose_bus
-    from delta_hil.core.params import Config, dump_config
-    from delta_hil.core.run import RunSpec
+    from delta_hil.bus.choose import choose_bus
+    from delta_hil.model.params import Config, dump_config
+    from delta_hil.runtime.spec import RunSpec
 
     shutil.rmtree(out, ignore_errors=True)
     out.mkdir(parents=True)

@@ -30,7 +30,7 @@ from pathlib import Path
 import can
 
 from delta_hil.app.cli import main as delta_hil
-from delta_hil.core.telemetry import read_rows
+from delta_hil.runtime.telemetry import read_rows
 
 SCENARIOS = [
     ("kill:node=controller,at=1.0", "lockstep", "SIGKILL of the controller at 1 s"),
@@ -119,7 +119,7 @@ def fault_table(root: Path) -> None:
 # -- hostile input: each case reproduces one finding and says what it ended as ---------------------------------
 
 def _bus_process(name: str, *options: str) -> subprocess.Popen:
-    proc = subprocess.Popen([sys.executable, "-m", "delta_hil.core.emulated", "-c", name, *options],
+    proc = subprocess.Popen([sys.executable, "-m", "delta_hil.bus.emulated", "-c", name, *options],
                             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     for _ in range(200):
         try:
@@ -131,7 +131,7 @@ def _bus_process(name: str, *options: str) -> subprocess.Popen:
 
 
 def _raw(name: str) -> socket.socket:
-    from delta_hil.core.hub import address
+    from delta_hil.bus.emulated.server import address
     sock = socket.socket(socket.AF_UNIX, socket.SOCK_SEQPACKET)
     sock.connect(address(name))
     sock.settimeout(3.0)
@@ -187,7 +187,7 @@ def _python_can_send(message: can.Message) -> Callable[[str], str]:
 
 
 def _lockstep_times(name: str) -> str:
-    from delta_hil.core.hub import RECORD, SENT, record
+    from delta_hil.bus.emulated.server import RECORD, SENT, record
     sock = _raw(name)
     sock.send(b'H{"node": "raw"}')
     sock.recv(8192)
@@ -202,7 +202,7 @@ def _lockstep_times(name: str) -> str:
 
 
 def _deaf(name: str) -> str:
-    from delta_hil.core.hub import DEAF_DROP_S
+    from delta_hil.bus.emulated.server import DEAF_DROP_S
     deaf = _raw(name)
     deaf.send(b'H{"node": "deaf"}')
     deaf.recv(8192)
@@ -250,7 +250,7 @@ class Broken:
 
 def _law(how: str) -> str:
     from delta_hil.app.experiment import simulate, summarise
-    from delta_hil.core.params import Config
+    from delta_hil.model.params import Config
 
     Broken.how = how
     module = type(sys)("_bench_laws")

@@ -22,7 +22,7 @@ from pathlib import Path
 
 import numpy as np
 
-from delta_hil.core.telemetry import RunRows
+from delta_hil.runtime.telemetry import RunRows
 
 __all__ = ["rss_mb", "soak"]
 

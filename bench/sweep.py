@@ -25,7 +25,7 @@ import numpy as np
 
 from delta_hil.app.experiment import simulate, summarise
 from delta_hil.app.sweep import load_spec, run_sweep
-from delta_hil.core.params import Config
+from delta_hil.model.params import Config
 
 
 def main() -> None:

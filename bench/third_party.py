@@ -25,7 +25,7 @@ from pathlib import Path
 import can
 
 from delta_hil.app.cli import main as delta_hil
-from delta_hil.core.protocol import load_database
+from delta_hil.bus.protocol import load_database
 
 EXAMPLE = Path(__file__).resolve().parent.parent / "examples" / "minimal_controller.py"
 #: a bare 1 ms loop that only sleeps: its oversleeps are the host's stalls while it runs (argv: seconds)

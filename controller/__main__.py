@@ -4,7 +4,7 @@ from __future__ import annotations
 import sys
 from collections.abc import Sequence
 
-from delta_hil.core.startup import run_without_mf4
+from delta_hil.system.startup import run_without_mf4
 
 __all__ = ["main"]
 

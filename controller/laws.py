@@ -31,8 +31,8 @@ from typing import TYPE_CHECKING, ClassVar, NamedTuple
 
 import numpy as np
 
-from delta_hil.core.dynamics import DeltaDynamics
-from delta_hil.core.params import Config
+from delta_hil.model.dynamics import DeltaDynamics
+from delta_hil.model.params import Config
 
 from .observer import GPIObserver
 from .trajectory import Columns, ReferenceTable

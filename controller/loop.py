@@ -25,10 +25,10 @@ from collections.abc import Sequence
 
 import numpy as np
 
-from delta_hil.core.daq import DAC, Encoder
-from delta_hil.core.dynamics import DeltaDynamics
-from delta_hil.core.kinematics import inverse_kinematics
-from delta_hil.core.params import Config, ConfigError
+from delta_hil.model.daq import DAC, Encoder
+from delta_hil.model.dynamics import DeltaDynamics
+from delta_hil.model.kinematics import inverse_kinematics
+from delta_hil.model.params import Config, ConfigError
 
 from .fast import tick
 from .laws import ControlLaw, Estimate, LawContext, estimate_of

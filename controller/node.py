@@ -24,12 +24,12 @@ import time
 from collections.abc import Sequence
 from typing import Any
 
-from delta_hil.core.node import Node, NodeContext, StopFlag, arrival
-from delta_hil.core.protocol import alive_counter, signal_wrap
-from delta_hil.core.results import ControllerResults
-from delta_hil.core.run import RunStatus
-from delta_hil.core.telemetry import CONTROLLER_TIMING, GROUPS, PLANT_GROUPS, RowStream
-from delta_hil.core.ticks import FeedbackAssembler
+from delta_hil.bus.protocol import alive_counter, signal_wrap
+from delta_hil.runtime.node import Node, NodeContext, StopFlag, arrival
+from delta_hil.runtime.results import ControllerResults
+from delta_hil.runtime.spec import RunStatus
+from delta_hil.runtime.telemetry import CONTROLLER_TIMING, GROUPS, PLANT_GROUPS, RowStream
+from delta_hil.runtime.ticks import FeedbackAssembler
 
 from .loop import Controller
 from .registry import check_settings, law_names, resolve_law, with_law

@@ -31,7 +31,7 @@ from collections.abc import Sequence
 
 import numpy as np
 
-from delta_hil.core.errors import InputError
+from delta_hil.errors import InputError
 
 from .fast import tick as _tick
 

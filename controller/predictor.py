@@ -40,8 +40,8 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from delta_hil.core.dynamics import DeltaDynamics, friction_torque
-from delta_hil.core.params import Config
+from delta_hil.model.dynamics import DeltaDynamics, friction_torque
+from delta_hil.model.params import Config
 
 from .fast import tick
 from .laws import ControlLaw, Estimate, LawContext, estimate_of

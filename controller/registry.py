@@ -12,7 +12,7 @@ import importlib
 from importlib.metadata import entry_points
 from typing import cast
 
-from delta_hil.core.params import Config, ConfigError
+from delta_hil.model.params import Config, ConfigError
 
 from .laws import ControlLaw
 

@@ -1,8 +1,8 @@
 """The controller's tick as one call: measurement checks, the output integral, the built-in laws, rails, DAC, observer.
 
-Written in Cython's pure Python mode, like :mod:`delta_hil.core.kernel`: ``pip install``
+Written in Cython's pure Python mode, like :mod:`delta_hil.model.kernel`: ``pip install``
 compiles this file, the same file runs interpreted where the build is missing or
-``DELTA_HIL_COMPILED=0`` (:mod:`delta_hil.core.compiled`), and the tests compare the two
+``DELTA_HIL_COMPILED=0`` (:mod:`delta_hil.system.compiled`), and the tests compare the two
 tick for tick. :class:`controller.loop.Controller` is the Python face of :class:`Loop`.
 
 A tick of a built-in law that uses the shared GPI observer (``gpi-smith``, ``adrc``,

@@ -22,9 +22,9 @@ from typing import Any, NamedTuple
 
 import numpy as np
 
-from delta_hil.core.kinematics import Geometry, solve3
-from delta_hil.core.params import RobotParams, TrajectoryParams
-from delta_hil.core.rt import follow_main_thread
+from delta_hil.model.kinematics import Geometry, solve3
+from delta_hil.model.params import RobotParams, TrajectoryParams
+from delta_hil.system.rt import follow_main_thread
 
 __all__ = ["blend", "blend_many", "CartesianPath", "JointReference", "ReferenceTable"]
 
@@ -348,7 +348,7 @@ def _sample_ahead(table: weakref.ref[ReferenceTable], wanted: queue.SimpleQueue[
         t = table()
         if t is None:
             return
-        follow_main_thread()  # normal priority, on the tick thread's CPU (see delta_hil.core.rt)
+        follow_main_thread()  # normal priority, on the tick thread's CPU (see delta_hil.system.rt)
         if c not in t._chunks:
             t._fill(c)
         del t

@@ -1,3 +1,3 @@
-"""Documented import path of :mod:`delta_hil.core.params` (kept where it was before the core moved)."""
-from delta_hil.core.params import *  # noqa: F401,F403
-from delta_hil.core.params import __all__  # noqa: F401
+"""Documented import path of :mod:`delta_hil.model.params` (kept where it was before the core moved)."""
+from delta_hil.model.params import *  # noqa: F401,F403
+from delta_hil.model.params import __all__  # noqa: F401

@@ -15,15 +15,15 @@ from __future__ import annotations
 
 from types import ModuleType
 
-from delta_hil.core.compiled import kernel as _kernel
-from delta_hil.core.params import AmplifierParams, DriveParams
+from delta_hil.model.params import AmplifierParams, DriveParams
+from delta_hil.system.compiled import kernel as _kernel
 
 __all__ = ["Drive", "Amplifier"]
 
 
 class Drive:
     """Motor + gearbox + friction model of one joint (all joints share the parameters): the kernel's
-    :class:`delta_hil.core.kernel.Motors` (``kernel`` chooses its build) and the closed forms around it."""
+    :class:`delta_hil.model.kernel.Motors` (``kernel`` chooses its build) and the closed forms around it."""
 
     def __init__(self, params: DriveParams | None = None, kernel: ModuleType | None = None) -> None:
         self.params = p = params or DriveParams()

@@ -8,7 +8,7 @@ sample, as the Sensoray loop read, computed and wrote within one 1 ms sample.
   ``--liveness-timeout`` wall seconds ends the run (a fault naming it), or, with
   ``--command-timeout``, the tick counts as missed after that many wall seconds
   (fault studies). Deterministic and as fast as the processes go: both nodes
-  block on their socket (see :mod:`delta_hil.core.rt` for why that is faster
+  block on their socket (see :mod:`delta_hil.system.rt` for why that is faster
   than polling here).
 - ``--mode realtime``: tick k starts at t0 + k Ts (absolute deadlines, sleep then
   spin); Command k is accepted until ``--command-deadline-ms`` after the start of
@@ -29,7 +29,7 @@ SIGINT/SIGTERM: 0 V, status "aborted", results written.
 Results in ``--out``: ``plant.rows`` (per tick: true joint angles and platform
 position, wake-up lateness, feedback-to-command latency, when feedback went out
 and the command arrived and was read, missed; streamed through a ring buffer,
-see :class:`delta_hil.core.telemetry.RowStream`) and ``plant.json`` (status,
+see :class:`delta_hil.runtime.telemetry.RowStream`) and ``plant.json`` (status,
 counts, figures).
 """
 from __future__ import annotations
@@ -41,14 +41,14 @@ from typing import Any
 
 import can
 
-from delta_hil.core.buses import delivered_by_copy
-from delta_hil.core.clock import TickClock
-from delta_hil.core.node import Node, NodeContext, StopFlag, arrival
-from delta_hil.core.protocol import signal_wrap, signal_wrap_value
-from delta_hil.core.results import PlantResults
-from delta_hil.core.run import RunStatus
-from delta_hil.core.telemetry import PLANT_GROUPS, PLANT_TIMING, RowStream
-from delta_hil.core.ticks import CommandGate
+from delta_hil.bus.choose import delivered_by_copy
+from delta_hil.bus.protocol import signal_wrap, signal_wrap_value
+from delta_hil.runtime.clock import TickClock
+from delta_hil.runtime.node import Node, NodeContext, StopFlag, arrival
+from delta_hil.runtime.results import PlantResults
+from delta_hil.runtime.spec import RunStatus
+from delta_hil.runtime.telemetry import PLANT_GROUPS, PLANT_TIMING, RowStream
+from delta_hil.runtime.ticks import CommandGate
 
 from .plant import Plant
 
@@ -266,7 +266,7 @@ class PlantNode(Node):
         emulated wire, whose virtual time is the run's (its frames' times, arbitration, error counters and faults
         follow the order frames reach it, which must be the order of simulated time), and on a CAN controller: a
         burst of D samples' feedback overruns its receiver's hardware FIFO wherever the bus does not pace the frames
-        (:func:`~delta_hil.core.buses.delivered_by_copy`)."""
+        (:func:`~delta_hil.bus.choose.delivered_by_copy`)."""
         if (self.mode != "lockstep" or self.spec.command_timeout_s is not None
                 or not delivered_by_copy(self.ctx.bus_config)):
             return 0

@@ -4,8 +4,8 @@ One call of :meth:`Plant.step_codes` is one sample of the Sensoray loop: the
 three DAC codes written at the sample boundary enter the input-delay FIFO, the
 codes leaving it drive the amplifiers during the sample, and the encoder
 counters at the end of the sample are returned. The sample itself is one call
-of the numeric kernel (:class:`delta_hil.core.kernel.Rig`, compiled at install;
-:mod:`delta_hil.core.compiled`); this class checks the inputs, names what went
+of the numeric kernel (:class:`delta_hil.model.kernel.Rig`, compiled at install;
+:mod:`delta_hil.system.compiled`); this class checks the inputs, names what went
 wrong and presents the state as float tuples. :func:`step_plants` advances many
 rigs, each with its own parameters, in one call.
 
@@ -25,13 +25,13 @@ from types import ModuleType
 
 import numpy as np
 
-from delta_hil.core.compiled import kernel as _kernel
-from delta_hil.core.daq import DAC, Encoder
-from delta_hil.core.dynamics import DeltaDynamics
-from delta_hil.core.errors import DeltaHilError
-from delta_hil.core.kinematics import Geometry, unreachable
-from delta_hil.core.params import Config
-from delta_hil.core.run import RunStatus
+from delta_hil.errors import DeltaHilError
+from delta_hil.model.daq import DAC, Encoder
+from delta_hil.model.dynamics import DeltaDynamics
+from delta_hil.model.kinematics import Geometry, unreachable
+from delta_hil.model.params import Config
+from delta_hil.runtime.spec import RunStatus
+from delta_hil.system.compiled import kernel as _kernel
 
 from .drive import Amplifier, Drive
 

@@ -11,7 +11,7 @@ from pathlib import Path
 
 import pytest
 
-from delta_hil.core.params import Config
+from delta_hil.model.params import Config
 
 pytest_plugins = ("hostload",)  # a failing test says how busy the host was meanwhile
 
@@ -231,7 +231,7 @@ def pytest_collection_modifyitems(config, items):
     import os
     from pathlib import Path
 
-    from delta_hil.core.buses import vcan_is_up
+    from delta_hil.bus.choose import vcan_is_up
 
     need = {"vcan": (vcan_is_up("vcan0"), "DELTA_HIL_REQUIRE_VCAN", "no SocketCAN vcan0 here (run them with tools/vcan-vm)"),
             "sja1000": (all(Path(f"/sys/class/net/{i}/type").exists() for i in ("can0", "can1")), "DELTA_HIL_REQUIRE_SJA1000",

@@ -1,12 +1,12 @@
 """A pytest plugin: a test that fails says how busy the host was while it ran, so a failure on a loaded machine can
-be told from a defect in one reading: the kernel's CPU pressure and stolen time (:mod:`delta_hil.core.hostload`),
+be told from a defect in one reading: the kernel's CPU pressure and stolen time (:mod:`delta_hil.system.hostload`),
 read when the test's call starts and ends. Where the kernel has neither, the section says so.
 """
 from __future__ import annotations
 
 import pytest
 
-from delta_hil.core.hostload import HostCounters, describe, host_load
+from delta_hil.system.hostload import HostCounters, describe, host_load
 
 SECTION = "host during the test"
 

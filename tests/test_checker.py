@@ -10,7 +10,7 @@ import pytest
 
 from delta_hil.app.checker import CheckOptions, PassiveChecker
 from delta_hil.app.cli import main
-from delta_hil.core.protocol import Codec, load_database
+from delta_hil.bus.protocol import Codec, load_database
 
 
 def conversation(ticks=200, skip_counter_at=None, bad_crc_at=None, status_every=10, cycle_ms=1.0, finished=False):
@@ -478,7 +478,7 @@ def test_check_json_to_stdout_and_junit_for_ci(tmp_path, capsys, defect):
 
 
 def test_version_names_the_package_and_the_protocol(capsys):
-    from delta_hil.core.protocol import load_database
+    from delta_hil.bus.protocol import load_database
 
     with pytest.raises(SystemExit) as done:
         main(["--version"])
@@ -547,7 +547,7 @@ def test_the_passive_checker_does_not_grow_with_the_log():
 def test_the_range_check_skips_only_signals_whose_every_raw_value_is_in_range():
     """Brute force through cantools: every raw value of each signal up to 14 bits, scaled by cantools; a signal the
     checker does not range-check must never leave its DBC range, and one it checks must be able to."""
-    from delta_hil.core.compiled import choose
+    from delta_hil.system.compiled import choose
 
     always_in_range = choose("delta_hil.app.passive").always_in_range
 
@@ -572,8 +572,8 @@ def _rules_through_cantools(db, frames):
     (``Message.decode``) and its CRC checked by cantools' ``check_profile2_crc``. Returns what the pass keeps."""
     from cantools.autosar.end_to_end import check_profile2_crc
 
-    from delta_hil.core.compiled import load
-    from delta_hil.core.ticks import unwrap_tick
+    from delta_hil.system.compiled import load
+    from delta_hil.runtime.ticks import unwrap_tick
 
     rules = load(False, "delta_hil.app.passive")  # the rules' constants (the pass itself is not used here)
     BACKWARDS_S, EXAMPLES_KEPT, TRANSITIONS, always_in_range = (rules.BACKWARDS_S, rules.EXAMPLES_KEPT, rules.TRANSITIONS,
@@ -719,7 +719,7 @@ def test_the_pass_keeps_every_rule_as_cantools_reads_the_frames(build):
     interpreted, as the rules written again around cantools' own decode and CRC check."""
     import random
 
-    from delta_hil.core import compiled
+    from delta_hil.system import compiled
 
     passive = compiled.load(build == "compiled", "delta_hil.app.passive")  # a missing build fails (the install builds it)
     db = load_database()

@@ -9,7 +9,7 @@ from controller.loop import Controller
 from delta_hil.app.cli import main
 from delta_hil.app.experiment import simulate, summarise
 from delta_hil.app.plots import run_events
-from delta_hil.core.params import Config
+from delta_hil.model.params import Config
 from plant_emulator.plant import Plant
 
 

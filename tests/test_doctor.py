@@ -5,7 +5,7 @@ import pytest
 
 from delta_hil.app.cli import main
 from delta_hil.app.doctor import diagnose
-from delta_hil.core.protocol import load_database, worst_case_bus_load
+from delta_hil.bus.protocol import load_database, worst_case_bus_load
 
 
 def _can(bitrate=1_000_000, restart_ms=100, txqlen=100, state="ERROR-ACTIVE", up=True, tx=0, rx=0):

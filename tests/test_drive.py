@@ -5,9 +5,9 @@ import numpy as np
 import pytest
 from scipy.integrate import solve_ivp
 
-from delta_hil.core.daq import DAC, Encoder
-from delta_hil.core.kinematics import inverse_kinematics
-from delta_hil.core.params import Config, DAQParams, DriveParams
+from delta_hil.model.daq import DAC, Encoder
+from delta_hil.model.kinematics import inverse_kinematics
+from delta_hil.model.params import Config, DAQParams, DriveParams
 from plant_emulator.drive import Amplifier, Drive
 from plant_emulator.plant import Plant
 
@@ -166,7 +166,7 @@ def test_a_positive_volt_raises_its_joint_and_counts_its_counter_up_as_docs_prot
     rest: that joint's angle ends higher and its raw counter ends higher (no wrap this close to the preload)."""
     from plant_emulator.plant import Plant
 
-    from delta_hil.core.params import Config
+    from delta_hil.model.params import Config
 
     cfg = Config()
     end = {}

@@ -2,9 +2,9 @@
 import numpy as np
 import pytest
 
-from delta_hil.core.kinematics import forward_kinematics, inverse_kinematics
-from delta_hil.core.dynamics import friction_torque
-from delta_hil.core.params import DriveParams, RobotParams
+from delta_hil.model.kinematics import forward_kinematics, inverse_kinematics
+from delta_hil.model.dynamics import friction_torque
+from delta_hil.model.params import DriveParams, RobotParams
 from plant_emulator.dynamics import DeltaDynamics
 from plant_emulator.plant import Plant
 

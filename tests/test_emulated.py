@@ -14,13 +14,13 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from delta_hil.core.emulated import address
-from delta_hil.core.wire import ERR, frame_bits
+from delta_hil.bus.emulated.client import address
+from delta_hil.bus.emulated.wire import ERR, frame_bits
 
 
 def _start_bus(name: str, *options: str) -> subprocess.Popen:
     """A bus process on channel ``name``, once a client can join it."""
-    proc = subprocess.Popen([sys.executable, "-m", "delta_hil.core.emulated", "-c", name, *options], stdout=subprocess.DEVNULL)
+    proc = subprocess.Popen([sys.executable, "-m", "delta_hil.bus.emulated", "-c", name, *options], stdout=subprocess.DEVNULL)
     _wait_for_bus(name)
     return proc
 
@@ -115,7 +115,7 @@ def test_a_client_that_never_calls_recv_holds_a_bounded_queue_and_counts_what_it
     """A client that reads only for its state or its sends (never recv()) takes in every frame the bus sends it; it
     holds RX_HOLD_MAX of them for recv() (patched to 20 here) and drops and counts the newer ones, as a full receive
     queue does, instead of growing without bound."""
-    from delta_hil.core import emulated
+    from delta_hil.bus.emulated import client as emulated
 
     monkeypatch.setattr(emulated, "RX_HOLD_MAX", 20)
     a = can.Bus(interface="emulated", channel=bus_name, node="a")
@@ -167,9 +167,9 @@ def test_a_sender_that_never_reads_counts_its_queue_from_the_confirmations(tmp_p
 @pytest.mark.parametrize("compiled", ["1", "0"])
 def test_the_bus_process_carries_frames_compiled_and_interpreted(tmp_path, compiled):
     """The interpreted bus server (DELTA_HIL_COMPILED=0) reaches the wire's classes through the cimports the
-    compiled one is built with (delta_hil.core.compiled resolves them to the chosen build)."""
+    compiled one is built with (delta_hil.system.compiled resolves them to the chosen build)."""
     name, report = f"test-build-{os.getpid()}-{compiled}", tmp_path / "bus.json"
-    proc = subprocess.Popen([sys.executable, "-m", "delta_hil.core.emulated", "-c", name, "--report", str(report)],
+    proc = subprocess.Popen([sys.executable, "-m", "delta_hil.bus.emulated", "-c", name, "--report", str(report)],
                             stdout=subprocess.DEVNULL, env={**os.environ, "DELTA_HIL_COMPILED": compiled})
     try:
         a = b = None
@@ -202,9 +202,9 @@ def _virtual_session(tmp_path, compiled: str) -> tuple[bytes, bytes, bytes, dict
     """One scripted lockstep session on a bus process of the given build: a hand-speaking sender's one packet of
     frames the wire cannot carry and frames of every shape, then its sync. Returns the record streams the sender
     and a receiver got (up to the sender's sync answer; packet boundaries aside), the timeline and the report."""
-    from delta_hil.core.hub import RECORD, SYNC
+    from delta_hil.bus.emulated.server import RECORD, SYNC
     name, report, timeline = f"test-same-{os.getpid()}-{compiled}", tmp_path / f"bus-{compiled}.json", tmp_path / f"tl-{compiled}.csv"
-    proc = subprocess.Popen([sys.executable, "-m", "delta_hil.core.emulated", "-c", name, "--mode", "virtual",
+    proc = subprocess.Popen([sys.executable, "-m", "delta_hil.bus.emulated", "-c", name, "--mode", "virtual",
                              "--report", str(report), "--timeline", str(timeline)],
                             stdout=subprocess.DEVNULL, env={**os.environ, "DELTA_HIL_COMPILED": compiled})
     try:
@@ -254,12 +254,12 @@ def test_the_compiled_bus_process_sends_and_writes_what_the_interpreted_one_does
     compiled, interpreted = _virtual_session(tmp_path, "1"), _virtual_session(tmp_path, "0")
     assert compiled[3]["compiled"] is True
     assert interpreted[3]["compiled"] is False
-    from delta_hil.core.hub import RECORD
+    from delta_hil.bus.emulated.server import RECORD
     mine, theirs, timeline, report = compiled
     assert [mine[k:k + 1] for k in range(0, len(mine) - 1, RECORD)] == [b"c"] * 5 + [b"C"] * 6  # refused, then sent
     assert [theirs[k:k + 1] for k in range(0, len(theirs), RECORD)] == [b"R"] * (6 + 8 * LONG_BURSTS)
     assert len(timeline.splitlines()) == 1 + 6 + 8 * LONG_BURSTS  # the header and one attempt per frame
-    from delta_hil.core.hub import NAME_MAX, TIMELINE_BUFFER
+    from delta_hil.bus.emulated.server import NAME_MAX, TIMELINE_BUFFER
     assert len(LONG_NAME) == NAME_MAX
     assert timeline.count(LONG_NAME.encode()) == 8 * LONG_BURSTS
     assert len(timeline) > 2 * TIMELINE_BUFFER
@@ -277,7 +277,7 @@ def test_the_compiled_bus_process_sends_and_writes_what_the_interpreted_one_does
 def test_the_compiled_timeline_prints_times_as_python_formats_them(x):
     """Compiled, a timeline row's times are printed from whole nanoseconds, not with %.9f (the bus's largest cost
     in a lockstep run): they must be the f-string's digits for every double, ties and their neighbours included."""
-    from delta_hil.core import hub
+    from delta_hil.bus.emulated import server as hub
     if not hub.COMPILED:
         pytest.skip("the bus process is interpreted here: its rows are the f-string's own")
     assert hub.fixed9(x) == f"{x:.9f}"
@@ -346,8 +346,8 @@ def test_lockstep_over_the_emulated_wire_equals_sim_and_its_load_is_the_sum_of_i
     import numpy as np
 
     from delta_hil.app.cli import main
-    from delta_hil.core.protocol import frame_bits_worst_case, load_database, worst_case_bus_load
-    from delta_hil.core.telemetry import read_rows
+    from delta_hil.bus.protocol import frame_bits_worst_case, load_database, worst_case_bus_load
+    from delta_hil.runtime.telemetry import read_rows
 
     out = tmp_path / "emu"
     assert main(["run", "--bus", "emulated", "--mode", "lockstep", "--duration", "1", "--out", str(out), "--no-plots"]) == 0
@@ -390,7 +390,7 @@ def test_bit_errors_and_background_load_on_the_wire_delay_frames_but_lose_nothin
     import numpy as np
 
     from delta_hil.app.cli import main
-    from delta_hil.core.telemetry import read_rows
+    from delta_hil.runtime.telemetry import read_rows
 
     out = tmp_path / "faulty"
     assert main(["run", "--bus", "emulated", "--mode", "lockstep", "--duration", "1", "--out", str(out), "--no-plots",
@@ -438,7 +438,7 @@ def test_a_controller_whose_interface_stays_error_passive_faults_after_the_limit
     error-passive long before bus-off. Frames still get through, so the controller still runs its ticks; after
     safety.error_passive_fault_s of them in error-passive it goes to its 0 V fault naming when it went passive."""
     from delta_hil.app.cli import main
-    from delta_hil.core.telemetry import read_rows
+    from delta_hil.runtime.telemetry import read_rows
 
     cfg = tmp_path / "passive.toml"
     cfg.write_text("[safety]\nerror_passive_fault_s = 0.05\n")
@@ -539,7 +539,7 @@ def _raw(name: str) -> "socket.socket":
     """A connection to the bus process that speaks its packets by hand, as a foreign or broken client would."""
     import socket
 
-    from delta_hil.core.hub import address
+    from delta_hil.bus.emulated.server import address
     sock = socket.socket(socket.AF_UNIX, socket.SOCK_SEQPACKET)
     sock.connect(address(name))
     sock.settimeout(2.0)
@@ -555,7 +555,7 @@ def _greeted(name: str) -> "socket.socket":
 
 
 def _transmit(t: float, can_id: int, flags: int = 0, dlc: int = 8, sent: float = 0.0) -> bytes:
-    from delta_hil.core.hub import SENT, record
+    from delta_hil.bus.emulated.server import SENT, record
     return record(b"T", t, can_id, flags, dlc, bytes(dlc)) + SENT.pack(sent)
 
 
@@ -602,7 +602,7 @@ def test_after_its_hello_a_short_packet_or_a_second_hello_closes_only_that_conne
 
 
 def test_a_sync_packet_is_answered_after_the_records_the_bus_had_for_the_client(bus_name):
-    from delta_hil.core.hub import RECORD, SYNC
+    from delta_hil.bus.emulated.server import RECORD, SYNC
     sock = _greeted(bus_name)
     peer = can.Bus(interface="emulated", channel=bus_name, node="peer")
     try:
@@ -625,7 +625,7 @@ def test_a_senders_confirmation_alone_waits_for_its_next_frame_and_an_echoing_se
     sender that echoes its own frames (receive_own_messages) gets its confirmation without waiting."""
     import time as clock
 
-    from delta_hil.core.hub import CONFIRM_HOLD_S, RECORD
+    from delta_hil.bus.emulated.server import CONFIRM_HOLD_S, RECORD
     sock, echo = _greeted(bus_name), None
     peer = can.Bus(interface="emulated", channel=bus_name, node="peer")
     try:
@@ -663,7 +663,7 @@ def test_a_sender_that_only_sends_gets_its_confirmations_unasked_once_they_free_
     import select
     import threading
 
-    from delta_hil.core import emulated
+    from delta_hil.bus.emulated import client as emulated
 
     name = f"test-half-{os.getpid()}"
     server = emulated.BusServer(name, confirm_hold_s=3600.0)
@@ -708,7 +708,7 @@ def test_frames_the_wire_cannot_carry_are_refused_and_counted_and_the_client_sta
     try:
         peer = can.Bus(interface="emulated", channel=name, node="peer")
         sock = _greeted(name)
-        from delta_hil.core.hub import RECORD
+        from delta_hil.bus.emulated.server import RECORD
         bad = [_transmit(0.0, 0x18FF50E5), _transmit(math.nan, 0x100), _transmit(math.inf, 0x100),
                _transmit(-1.0, 0x100), _transmit(0.0, 0x100, dlc=9)]
         sock.send(b"".join(bad))  # several transmit requests in one packet, as a lockstep client may send them
@@ -735,7 +735,7 @@ def test_frames_the_wire_cannot_carry_are_refused_and_counted_and_the_client_sta
 
 
 def test_a_client_that_never_reads_does_not_stall_the_bus_it_loses_frames_counted_then_it_is_dropped(tmp_path):
-    from delta_hil.core.hub import DEAF_DROP_S
+    from delta_hil.bus.emulated.server import DEAF_DROP_S
 
     name = f"test-deaf-{os.getpid()}"
     report = tmp_path / "bus.json"
@@ -826,7 +826,7 @@ def test_a_run_whose_bus_process_dies_names_it_as_the_reason_and_writes_its_resu
                 except OSError:
                     continue
                 rows = out / "plant.rows"
-                if marker in cmd and b"delta_hil.core.emulated" in cmd and rows.exists() and rows.stat().st_size > 0:
+                if marker in cmd and b"delta_hil.bus.emulated" in cmd and rows.exists() and rows.stat().st_size > 0:
                     time.sleep(1.0)  # the run is going: its ticks are on the disk
                     os.kill(int(pid), signals.SIGKILL)
                     return
@@ -879,7 +879,7 @@ def test_the_bus_process_stops_on_sigterm_whenever_it_comes(forked):
     handler alone could wait there for ever: the signal reaches the loop through a wake-up socket. Each bus is
     ``delta-hil bus``'s main in a process forked from this one (conftest's ``forked``), its imports done (40
     interpreters would spend most of the test importing)."""
-    from delta_hil.core.emulated import main as bus_main
+    from delta_hil.bus.emulated.client import main as bus_main
 
     for i in range(40):
         name = f"test-sigterm-{os.getpid()}-{i}"
@@ -948,7 +948,7 @@ def test_the_bus_refuses_another_users_process_unless_its_group_is_allowed(tmp_p
 
 
 def test_a_group_that_does_not_exist_is_one_line_and_exit_2(tmp_path):
-    bus = subprocess.run([sys.executable, "-m", "delta_hil.core.emulated", "-c", "never", "--allow-group", "no-such-group-x"],
+    bus = subprocess.run([sys.executable, "-m", "delta_hil.bus.emulated", "-c", "never", "--allow-group", "no-such-group-x"],
                          capture_output=True, text=True, timeout=60)
     run = subprocess.run([sys.executable, "-m", "delta_hil.app.cli", "run", "--bus", "loopback", "--bus-group", "users",
                           "--duration", "0.1", "--no-plots", "--out", str(tmp_path / "never")], capture_output=True, text=True,
@@ -1029,8 +1029,8 @@ def test_a_flood_that_starts_late_on_a_busy_bus_is_not_dropped_as_deaf_before_or
     from types import SimpleNamespace
 
     from delta_hil.app.launcher import third_nodes
-    from delta_hil.core.faults import parse_fault
-    from delta_hil.core.hub import DEAF_DROP_S
+    from delta_hil.runtime.faults import parse_fault
+    from delta_hil.bus.emulated.server import DEAF_DROP_S
 
     spec = parse_fault("flood:rate=200,at=0.5,for=2.5", {})
     tap = SimpleNamespace(sim_time=0.0)

@@ -14,8 +14,8 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from delta_hil.core.framecodec import Layout, layout
-from delta_hil.core.protocol import Codec, load_database
+from delta_hil.bus.framecodec import Layout, layout
+from delta_hil.bus.protocol import Codec, load_database
 
 SYNTHETIC = """VERSION ""
 NS_ :
@@ -134,7 +134,7 @@ def test_decode_is_cantools_decode(msg, lay, data):
 def test_the_checkers_pass_reads_each_signal_as_cantools_decodes_it(build, msg, lay, data):
     """The passive checker's :class:`~delta_hil.app.passive.Field` (the generated codec's fields read through C
     integers and doubles), compiled and interpreted, against cantools' decode of random payloads."""
-    from delta_hil.core import compiled
+    from delta_hil.system import compiled
 
     passive = compiled.load(build == "compiled", "delta_hil.app.passive")
     payload = data.draw(st.binary(min_size=msg.length, max_size=msg.length))
@@ -166,7 +166,7 @@ def test_a_codec_on_a_dbc_with_a_message_it_cannot_generate_says_so_once_and_kee
 def test_the_nodes_codec_frames_equal_cantools_frames_with_e2e():
     """Codec.encode (generated layout, then the E2E CRC and counter) against cantools' encode of the same values
     with the CRC computed over cantools' payload; and Codec.decode returns cantools' decoding."""
-    from delta_hil.core.protocol import profile2_crc
+    from delta_hil.bus.protocol import profile2_crc
     tx, rx = Codec(), Codec()
     db = tx.db
     m = db.get_message_by_name("Command")

@@ -13,13 +13,13 @@ import can
 import numpy as np
 import pytest
 
-from delta_hil.core import buses
+from delta_hil.bus import choose as buses
 from delta_hil.app.cli import main
 from delta_hil.app.experiment import simulate
 from delta_hil.app.runfolder import BUS_PROCESS_LOG, LOG_SUFFIXES, RunFolderError, check_log_name
-from delta_hil.core.telemetry import read_rows
-from delta_hil.core.params import load_config
-from delta_hil.core.protocol import DBC_PATH, load_database
+from delta_hil.runtime.telemetry import read_rows
+from delta_hil.model.params import load_config
+from delta_hil.bus.protocol import DBC_PATH, load_database
 
 GROUP_HEX = "014AFFEF"  # 239.255.74.1 as /proc/net/igmp prints it
 
@@ -116,7 +116,7 @@ def test_the_bus_log_is_written_in_receive_time_order_whatever_order_the_frames_
     late: a CI run's recorder got a Command 1.9 ms after the next Feedback1, though the Command's kernel receive
     timestamp was the earlier. The log is written in timestamp order (arrival order among equal ones and across a
     clock that stepped back), nothing lost, nothing written twice."""
-    from delta_hil.core.buses import CLOCK_STEP_S, REORDER_S, InTimeOrder
+    from delta_hil.bus.choose import CLOCK_STEP_S, REORDER_S, InTimeOrder
 
     class Keep(can.Listener):
         def __init__(self):
@@ -467,7 +467,7 @@ def test_while_feedback_is_missing_the_controller_keeps_its_status_cycle(tmp_pat
     import can
 
     from delta_hil.app.cli import main
-    from delta_hil.core.protocol import load_database
+    from delta_hil.bus.protocol import load_database
 
     out = tmp_path / "gap"
     main(["run", "--duration", "3", "--out", str(out), "--no-plots", "--fault", "drop:msg=Feedback1,p=1,at=1,for=0.4"])
@@ -495,7 +495,7 @@ def test_each_end_of_a_run_has_one_consistent_controller_mode_and_fault_code(tmp
     import can
 
     from delta_hil.app.cli import main
-    from delta_hil.core.protocol import Codec, load_database
+    from delta_hil.bus.protocol import Codec, load_database
 
     def last_status(out):
         codec = Codec(load_database())
@@ -537,7 +537,7 @@ def test_the_measured_bus_load_is_at_the_bitrate_the_bus_was_given(tmp_path, tol
     frames a second the run made depends on how loaded the machine is: a plant whose schedule slips sends fewer.)"""
     import can
 
-    from delta_hil.core.protocol import frame_bits_worst_case, load_database
+    from delta_hil.bus.protocol import frame_bits_worst_case, load_database
 
     out = tmp_path / "half"
     assert main(["run", "--bus", "loopback", "-b", "500000", "--duration", "2", "--out", str(out), "--no-plots", *tolerant]) == 0

@@ -4,7 +4,7 @@ import time
 
 import pytest
 
-from delta_hil.core.hostload import HostCounters, describe, host_load
+from delta_hil.system.hostload import HostCounters, describe, host_load
 from hostload import SECTION
 
 pytest_plugins = ("pytester",)

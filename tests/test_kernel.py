@@ -1,7 +1,7 @@
 """The numeric kernel: the compiled build gives the interpreted source's floats, a batch of rigs gives each rig's own
 run, and a kernel that cannot be loaded is a one-line notice, not a failure.
 
-The interpreted source is the reference (:func:`delta_hil.core.compiled.load`): the same file, run by CPython. Where
+The interpreted source is the reference (:func:`delta_hil.system.compiled.load`): the same file, run by CPython. Where
 the compiled build is missing these tests fail, unless DELTA_HIL_COMPILED=0 says it is meant to be."""
 from __future__ import annotations
 
@@ -16,8 +16,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from delta_hil.core import compiled
-from delta_hil.core.params import Config
+from delta_hil.system import compiled
+from delta_hil.model.params import Config
 from plant_emulator.plant import Plant, step_plants
 
 INTERPRETED = compiled.load(False)
@@ -64,7 +64,7 @@ def test_compiled_rig_is_the_interpreted_rig_bit_for_bit(built):
 
 def test_the_kernels_model_functions_agree_on_random_states(built):
     """FK, the velocity terms, the rigid-body rhs and the drives, one by one, on random states: equal floats."""
-    from delta_hil.core.dynamics import DeltaDynamics
+    from delta_hil.model.dynamics import DeltaDynamics
     from plant_emulator.drive import Drive
 
     rng = np.random.default_rng(0)
@@ -141,7 +141,7 @@ BLOCK = """
 import sys
 class Block:  # the extensions cannot be loaded, as on a platform they were not built for
     def find_spec(self, name, path=None, target=None):
-        if name in ("delta_hil.core.kernel", "controller.tick"):
+        if name in ("delta_hil.model.kernel", "controller.tick"):
             raise ImportError("blocked by the test")
 sys.meta_path.insert(0, Block())
 """
@@ -159,7 +159,7 @@ def test_a_kernel_that_cannot_be_loaded_is_one_line_and_the_run_goes_on(tmp_path
     assert run.returncode == 0, run.stderr
     lines = run.stderr.strip().splitlines()
     assert len(lines) == 1
-    assert (("compiled kernel is not available (delta_hil.core.kernel: ImportError: blocked by the test; "
+    assert (("compiled kernel is not available (delta_hil.model.kernel: ImportError: blocked by the test; "
                                 "controller.tick: ImportError: blocked by the test)") in lines[0])
     assert "running it interpreted" in lines[0]
     assert f"{compiled.ENV}=0" in lines[0]
@@ -194,7 +194,7 @@ def _copy_of_the_package(tmp_path: Path, name: str) -> Path:
 
 
 def _choose_in(root: Path, name: str) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-P", "-c", f"from delta_hil.core.compiled import choose, interpreted; "
+    return subprocess.run([sys.executable, "-P", "-c", f"from delta_hil.system.compiled import choose, interpreted; "
                            f"m = choose({name!r}); print(m.COMPILED); print(interpreted[{name!r}])"],
                           capture_output=True, text=True, timeout=120, cwd=root,
                           env={**os.environ, "PYTHONPATH": str(root), compiled.ENV: "1"})
@@ -206,7 +206,7 @@ def test_an_extension_that_is_not_its_builds_file_is_not_loaded(built, tmp_path,
     """A compiled module cut short (a full disk, an interrupted copy) is mapped by the dynamic loader, which ends the
     process with SIGBUS: it is detected before it is loaded and the source runs, with the reason. The hub cimports
     the wire: a damaged wire keeps the compiled hub from loading too."""
-    so = _copy_of_the_package(tmp_path, "delta_hil.core.wire" if name == "delta_hil.core.hub" and damage == "cut short" else name)
+    so = _copy_of_the_package(tmp_path, "delta_hil.bus.emulated.wire" if name == "delta_hil.bus.emulated.server" and damage == "cut short" else name)
     if damage == "cut short":
         os.truncate(so, 4096)
     elif damage == "no record":
@@ -223,7 +223,7 @@ def test_an_extension_that_is_not_its_builds_file_is_not_loaded(built, tmp_path,
 
 
 def test_sim_with_a_kernel_cut_short_says_so_in_one_line_and_completes(built, tmp_path):
-    so = _copy_of_the_package(tmp_path, "delta_hil.core.kernel")
+    so = _copy_of_the_package(tmp_path, "delta_hil.model.kernel")
     os.truncate(so, 4096)
     run = subprocess.run([sys.executable, "-P", "-m", "delta_hil.app.cli", "sim", "--duration", "0.3", "--no-plots",
                           "--out", str(tmp_path / "run")], capture_output=True, text=True, timeout=300, cwd=tmp_path,
@@ -234,7 +234,7 @@ def test_sim_with_a_kernel_cut_short_says_so_in_one_line_and_completes(built, tm
 
 
 def test_the_environment_variable_chooses_the_interpreted_kernel_quietly():
-    run = _python("from delta_hil.core import compiled; print(compiled.compiled, repr(compiled.notice()), compiled.why_interpreted)",
+    run = _python("from delta_hil.system import compiled; print(compiled.compiled, repr(compiled.notice()), compiled.why_interpreted)",
                   {compiled.ENV: "0"})
     assert run.stdout.split() == ["False", "''", f"{compiled.ENV}=0"], run.stdout + run.stderr
 
@@ -247,8 +247,8 @@ INTERPRETED_RUN = """
 import json, sys
 import numpy as np
 from delta_hil.app.experiment import simulate, summarise
-from delta_hil.core.params import Config
-from delta_hil.core import compiled
+from delta_hil.model.params import Config
+from delta_hil.system import compiled
 from controller.fast import tick
 assert not compiled.compiled and not tick.COMPILED
 law, overlay, out, settings = sys.argv[1], json.loads(sys.argv[2]), sys.argv[3], json.loads(sys.argv[4])
@@ -293,8 +293,8 @@ def _python_loop(cfg: Config, duration: float | None, overlay: dict | None):
     """The same run through the simulator's Python loop (the loop a law in Python runs through)."""
     from controller.loop import Controller
     from delta_hil.app import experiment
-    from delta_hil.core.params import plant_config
-    from delta_hil.core.telemetry import Telemetry
+    from delta_hil.model.params import plant_config
+    from delta_hil.runtime.telemetry import Telemetry
 
     ctl, plant = Controller(cfg, duration), Plant(plant_config(cfg, overlay))
     ticks = int(round(ctl.duration_s / ctl.Ts))

@@ -1,10 +1,10 @@
 import numpy as np
 import pytest
 
-from delta_hil.core.kinematics import (
+from delta_hil.model.kinematics import (
     UnreachablePoseError, forward_kinematics, inverse_kinematics, jacobian, jacobian_dot_theta_dot,
 )
-from delta_hil.core.params import RobotParams
+from delta_hil.model.params import RobotParams
 
 
 def test_check_values_from_the_notes():

@@ -10,9 +10,9 @@ import pytest
 from controller.laws import ControlLaw
 from controller.registry import BUILTIN_LAWS, law_names, resolve_law
 from delta_hil.app.cli import main
-from delta_hil.core.params import Config, ConfigError
-from delta_hil.core.protocol import Codec, choices, load_database
-from delta_hil.core.telemetry import read_rows
+from delta_hil.model.params import Config, ConfigError
+from delta_hil.bus.protocol import Codec, choices, load_database
+from delta_hil.runtime.telemetry import read_rows
 
 ROOT = Path(__file__).resolve().parents[1]
 EXAMPLE = ROOT / "examples" / "my_adrc.py"

@@ -32,7 +32,7 @@ def _lint_imports(cwd: Path) -> subprocess.CompletedProcess:
 def test_the_layer_contract_holds():
     r = _lint_imports(ROOT)
     assert r.returncode == 0, r.stdout + r.stderr
-    assert "2 kept, 0 broken" in r.stdout
+    assert "3 kept, 0 broken" in r.stdout
 
 
 #: imports each module named on its command line in a child forked from this interpreter, which has imported only
@@ -82,10 +82,13 @@ def test_every_module_imports_first_in_a_fresh_interpreter():
 
 
 @pytest.mark.parametrize("module, upward", [
-    ("delta_hil/core/clock.py", "from delta_hil.app import cli"),  # core importing the application
-    ("delta_hil/core/protocol.py", "import controller.laws"),  # core importing a node
+    ("delta_hil/runtime/clock.py", "from delta_hil.app import cli"),  # core importing the application
+    ("delta_hil/bus/protocol.py", "import controller.laws"),  # core importing a node
     ("controller/observer.py", "import plant_emulator.plant"),  # one node importing the other
     ("plant_emulator/drive.py", "from delta_hil.app.experiment import simulate"),  # a node importing the application
+    ("delta_hil/model/params.py", "import delta_hil.bus.protocol"),  # the model importing the bus side
+    ("delta_hil/system/stats.py", "import delta_hil.model.params"),  # the OS helpers importing the model
+    ("delta_hil/bus/emulated/client.py", "import delta_hil.bus.loopback"),  # the emulated bus beyond its own needs
 ])
 def test_the_contract_fails_on_a_deliberate_upward_import(tmp_path, module, upward):
     tree = _copy_tree(tmp_path)
@@ -99,12 +102,12 @@ def test_the_contract_fails_on_a_deliberate_upward_import(tmp_path, module, upwa
 
 @pytest.mark.parametrize("module, cycle, pair", [
     ("delta_hil/app/signals.py", "from delta_hil.app import cli", ("signals", "cli")),  # the console entry's old circle
-    ("delta_hil/core/files.py", "from delta_hil.core import node", ("files", "node")),  # a function-level one is one too
+    ("delta_hil/runtime/faults.py", "from delta_hil.runtime import node", ("faults", "node")),  # a function-level one too
 ])
 def test_the_contract_fails_on_a_deliberate_import_cycle(tmp_path, module, cycle, pair):
     tree = _copy_tree(tmp_path)
     path = tree / module
-    indent = "def _cycle() -> None:\n    " if "files" in module else ""
+    indent = "def _cycle() -> None:\n    " if "faults" in module else ""
     path.write_text(path.read_text() + f"\n\n{indent}{cycle}  # noqa: E402,F401\n")
     r = _lint_imports(tree)
     assert r.returncode == 1, r.stdout + r.stderr
@@ -136,7 +139,7 @@ def test_the_wheel_ships_the_dbc_and_the_type_marker(tmp_path):
     sources = {str(f.relative_to(ROOT)) for pkg in PACKAGES[:-1] for f in (ROOT / pkg).rglob("*.py")}
     assert sources - names == set()  # every module of the tree ships: a new subpackage is in pyproject's list
     entry_points = next(n for n in names if n.endswith("entry_points.txt"))
-    assert "udp_loopback = delta_hil.core.loopback:LoopbackBus" in zipfile.ZipFile(wheel).read(entry_points).decode()
+    assert "udp_loopback = delta_hil.bus.loopback:LoopbackBus" in zipfile.ZipFile(wheel).read(entry_points).decode()
 
 
 def test_a_source_tree_that_is_not_installed_finds_its_own_dbc(tmp_path):
@@ -147,7 +150,7 @@ def test_a_source_tree_that_is_not_installed_finds_its_own_dbc(tmp_path):
     (tree / "dbc").mkdir()
     shutil.copy(ROOT / "dbc" / "delta_hil.dbc", tree / "dbc" / "delta_hil.dbc")  # the file only, not a package
     site = next(p for p in sys.path if p.endswith("site-packages"))
-    code = "from delta_hil.core.protocol import DBC_PATH, load_database; load_database(); print(DBC_PATH)"
+    code = "from delta_hil.bus.protocol import DBC_PATH, load_database; load_database(); print(DBC_PATH)"
     r = subprocess.run([sys.executable, "-S", "-c", code], cwd=tree, capture_output=True, text=True, timeout=120,
                        env={"PYTHONPATH": f"{tree}:{site}", "PATH": "/usr/bin:/bin"})
     assert r.returncode == 0, r.stderr
@@ -161,7 +164,7 @@ def test_every_error_the_packages_define_is_in_one_tree():
     import importlib
     import inspect
 
-    from delta_hil.core.errors import DeltaHilError, InputError
+    from delta_hil.errors import DeltaHilError, InputError
 
     modules = sorted(".".join(p.relative_to(ROOT).with_suffix("").parts).removesuffix(".__init__")
                      for pkg in PACKAGES for p in (ROOT / pkg).rglob("*.py") if p.name != "__main__.py")
@@ -196,7 +199,7 @@ def test_debug_keeps_the_traceback_of_bad_input_too_and_passes_it_on_to_the_node
     """``delta-hil --debug`` raises what would be one line (as cantools' --debug) and sets DELTA_HIL_DEBUG, which
     the nodes it starts inherit: a node's bad input then raises too."""
     from delta_hil.app import cli
-    from delta_hil.core.errors import DEBUG_ENV, InputError, UsageError
+    from delta_hil.errors import DEBUG_ENV, InputError, UsageError
     from plant_emulator.node import PlantNode
 
     monkeypatch.setenv(DEBUG_ENV, "0")  # recorded as unset: the --debug below sets it, and undoing this removes it
@@ -226,7 +229,7 @@ print(sorted(m for m in ("asammdf", "can", "pandas") if sys.modules.get(m) is no
 
 
 @pytest.mark.parametrize(("entry", "script"), [
-    ("plant_emulator", False), ("controller", False), ("delta_hil.core.emulated", False),
+    ("plant_emulator", False), ("controller", False), ("delta_hil.bus.emulated", False),
     ("delta-hil-plant", True), ("delta-hil-controller", True)])
 def test_the_nodes_and_the_bus_process_keep_python_cans_mf4_libraries_out(entry, script):
     """Where asammdf is installed, ``import can`` imports it and pandas (python-can's MF4 reader and writer): 0.4 s
@@ -276,5 +279,31 @@ def test_scipy_linalg_is_imported_by_the_observer_that_needs_it_not_by_the_launc
                               capture_output=True, text=True, check=True).stdout.strip().splitlines()[-1]
 
     assert probe("import delta_hil.app.launcher, delta_hil.app.cli, controller.node, plant_emulator.node") == "False"
-    assert probe("from controller.loop import Controller\nfrom delta_hil.core.params import Config\n"
+    assert probe("from controller.loop import Controller\nfrom delta_hil.model.params import Config\n"
                  "Controller(Config(), 0.01)") == "True"  # the gpi-smith default builds its observer
+
+
+def test_an_old_core_path_is_the_module_at_its_new_place_with_a_warning_that_names_it():
+    """For one release each module that was in delta_hil.core is importable by its old name: the very module at its
+    new place (one module object: a patch through either name is seen through both), with a DeprecationWarning."""
+    code = """
+import importlib, warnings
+from delta_hil.core import MOVED
+for old, new in MOVED.items():
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        module = importlib.import_module(f"delta_hil.core.{old}")
+    assert module is importlib.import_module(new), old
+    assert [str(w.message) for w in caught if w.category is DeprecationWarning] == [f"delta_hil.core.{old} is deprecated: it is {new} now"], (old, caught)
+from delta_hil.core.params import Config  # the form a user's script has
+from delta_hil.model.params import Config as New
+assert Config is New
+print(" ".join(sorted(MOVED.values())))
+"""
+    r = subprocess.run([sys.executable, "-W", "ignore::DeprecationWarning", "-c", code], capture_output=True, text=True,
+                       timeout=120)
+    assert r.returncode == 0, r.stderr
+    # every module the core's packages hold now had its old name (none left out, none made up)
+    now = {".".join(p.relative_to(ROOT).with_suffix("").parts) for pkg in ("system", "model", "bus", "runtime")
+           for p in (ROOT / "delta_hil" / pkg).rglob("*.py") if p.stem not in ("__init__", "__main__")} | {"delta_hil.errors"}
+    assert set(r.stdout.split()) == now

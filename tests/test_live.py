@@ -21,8 +21,8 @@ import can
 import pytest
 
 from delta_hil.app.cli import main
-from delta_hil.core.errors import install_hint
-from delta_hil.core.protocol import Codec
+from delta_hil.errors import install_hint
+from delta_hil.bus.protocol import Codec
 
 CHROMIUM = shutil.which("chromium") or "/usr/bin/chromium"
 #: what the machine's notes say Chromium needs as root in a closed network
@@ -348,14 +348,14 @@ def test_the_install_hint_names_the_checkout_or_wheel_the_package_came_from(tmp_
     """"view needs starlette, uvicorn: pip install 'delta-hil[live]'" sent a user who had installed from a clone to
     an index that has no such package: the hint names where this installation came from, as pip recorded it, and
     the checkout itself (``-e .``) when the code runs from one."""
-    from delta_hil.core import errors
+    from delta_hil import errors
 
     monkeypatch.chdir(tmp_path)
-    assert errors.install_hint("live") == f"pip install -e '{Path(errors.__file__).parents[2]}[live]'"  # this checkout
-    monkeypatch.chdir(Path(errors.__file__).parents[2])
+    assert errors.install_hint("live") == f"pip install -e '{Path(errors.__file__).parents[1]}[live]'"  # this checkout
+    monkeypatch.chdir(Path(errors.__file__).parents[1])
     assert errors.install_hint("live") == "pip install -e '.[live]'"
     site = tmp_path / "site"
-    shutil.copytree(Path(errors.__file__).parents[1], site / "delta_hil", ignore=shutil.ignore_patterns("__pycache__"))
+    shutil.copytree(Path(errors.__file__).parent, site / "delta_hil", ignore=shutil.ignore_patterns("__pycache__"))
     wheel, clone = tmp_path / "delta_hil-0.3.0-py3-none-any.whl", tmp_path / "clone"
     wheel.write_bytes(b"")
     clone.mkdir()
@@ -364,7 +364,7 @@ def test_the_install_hint_names_the_checkout_or_wheel_the_package_came_from(tmp_
     (info / "METADATA").write_text("Metadata-Version: 2.1\nName: delta-hil\nVersion: 0.3.0\n")
     if recorded is not None:
         (info / "direct_url.json").write_text(json.dumps(recorded).replace("{wheel}", str(wheel)).replace("{clone}", str(clone)))
-    said = subprocess.run([sys.executable, "-c", "from delta_hil.core.errors import install_hint; print(install_hint('live'))"],
+    said = subprocess.run([sys.executable, "-c", "from delta_hil.errors import install_hint; print(install_hint('live'))"],
                           cwd=tmp_path, env={**os.environ, "PYTHONPATH": str(site)}, capture_output=True, text=True, check=True)
     assert said.stdout.strip() == hint.format(wheel=wheel, clone=clone)
 
@@ -460,9 +460,9 @@ def test_the_live_feed_follows_one_tick_in_twenty_across_the_tick_wrap():
     import numpy as np
 
     from delta_hil.app.live import LiveFeed
-    from delta_hil.core.daq import Encoder
-    from delta_hil.core.kinematics import inverse_kinematics
-    from delta_hil.core.params import Config
+    from delta_hil.model.daq import Encoder
+    from delta_hil.model.kinematics import inverse_kinematics
+    from delta_hil.model.params import Config
 
     cfg = Config()
     pre, mod = cfg.daq.counter_preload, 2 ** cfg.daq.counter_bits
@@ -497,7 +497,7 @@ def test_the_monitors_trace_decodes_each_frame_by_the_dbc_in_every_snapshot():
     shown as such, one of an unknown ID or of a wrong length as raw bytes."""
     from delta_hil.app.checker import PassiveChecker
     from delta_hil.app.live import MonitorFeed
-    from delta_hil.core.params import Config
+    from delta_hil.model.params import Config
 
     codec = Codec()
     feed = MonitorFeed(Config(), codec, PassiveChecker(codec.db))
@@ -582,7 +582,7 @@ def test_the_rows_tail_is_the_nodes_rows_and_the_reports_attribution(tmp_path):
     import numpy as np
 
     from delta_hil.app.live import RowsTail
-    from delta_hil.core.telemetry import read_rows
+    from delta_hil.runtime.telemetry import read_rows
 
     run = tmp_path / "rt"
     main(["run", "--duration", "1.5", "--no-plots", "--out", str(run)])
@@ -608,7 +608,7 @@ def test_ten_pages_and_a_closed_browser_change_nothing_for_the_run(browser, tmp_
 
     import numpy as np
 
-    from delta_hil.core.telemetry import read_rows
+    from delta_hil.runtime.telemetry import read_rows
 
     out = tmp_path / "run"
     args = ["--duration", "12", "--no-plots"]  # long enough for the browser to load the page on a loaded machine
@@ -665,7 +665,7 @@ def test_a_lockstep_run_leaves_the_other_processes_their_share_of_the_cpus(argv,
     import argparse
 
     from delta_hil.app.commands import run as run_command
-    from delta_hil.core.run import RunSpec, spec_from_args
+    from delta_hil.runtime.spec import RunSpec, spec_from_args
 
     sub = argparse.ArgumentParser().add_subparsers()
     run_command.add_parser(sub)

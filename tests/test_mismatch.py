@@ -7,8 +7,8 @@ import pytest
 from controller.loop import Controller
 from delta_hil.app.cli import main
 from delta_hil.app.experiment import simulate
-from delta_hil.core.params import Config, ConfigError, load_plant_overlay, plant_config
-from delta_hil.core.telemetry import read_rows
+from delta_hil.model.params import Config, ConfigError, load_plant_overlay, plant_config
+from delta_hil.runtime.telemetry import read_rows
 from plant_emulator.plant import Plant
 
 #: a heavier platform, twice the friction, five times the inductance and a delay two samples longer than known

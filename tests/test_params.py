@@ -5,7 +5,7 @@ import sys
 
 import pytest
 
-from delta_hil.core.params import Config, ConfigError, DriveParams, RobotParams, load_config
+from delta_hil.model.params import Config, ConfigError, DriveParams, RobotParams, load_config
 
 
 def test_defaults_are_the_papers_values(cfg):
@@ -114,7 +114,7 @@ def test_a_watchdog_as_long_as_the_command_tick_wrap_is_refused_by_the_run_and_b
     """Command k carries k mod 2**len(Command.Tick) (the DBC's 10 bits: 1024 samples). A command held on the way for a
     whole wrap would pass for the current tick unless the watchdog, shorter than the wrap, has tripped first."""
     from delta_hil.app.cli import main
-    from delta_hil.core.protocol import ProtocolError, check_config_against_dbc, load_database, signal_wrap
+    from delta_hil.bus.protocol import ProtocolError, check_config_against_dbc, load_database, signal_wrap
     db = load_database()
     wrap = signal_wrap(db, "Command", "Tick")
     assert wrap == 1 << db.get_message_by_name("Command").get_signal_by_name("Tick").length == 1024
@@ -137,7 +137,7 @@ def test_a_watchdog_as_long_as_the_command_tick_wrap_is_refused_by_the_run_and_b
 
 
 def test_a_config_with_a_byte_order_mark_is_named_as_such(tmp_path):
-    from delta_hil.core.params import ConfigError, read_toml
+    from delta_hil.model.params import ConfigError, read_toml
     path = tmp_path / "bom.toml"
     path.write_bytes(b"\xef\xbb\xbf[controller]\nlaw = \"pd\"\n")
     with pytest.raises(ConfigError, match="byte-order mark"):
@@ -147,6 +147,6 @@ def test_a_config_with_a_byte_order_mark_is_named_as_such(tmp_path):
 
 
 def test_a_free_text_setting_of_another_type_says_it_must_be_a_string():
-    from delta_hil.core.params import Config, ConfigError
+    from delta_hil.model.params import Config, ConfigError
     with pytest.raises(ConfigError, match=r"^controller.law must be a string, got 1$"):
         Config().replace(controller={"law": 1})

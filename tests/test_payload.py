@@ -7,8 +7,8 @@ import pytest
 
 from delta_hil.app.cli import main
 from delta_hil.app.experiment import simulate
-from delta_hil.core.params import Config, ConfigError
-from delta_hil.core.telemetry import read_rows
+from delta_hil.model.params import Config, ConfigError
+from delta_hil.runtime.telemetry import read_rows
 
 BASE = Config()
 

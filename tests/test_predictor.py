@@ -7,9 +7,9 @@ import pytest
 from controller.loop import Controller
 from delta_hil.app.cli import main
 from delta_hil.app.experiment import simulate
-from delta_hil.core.dynamics import DeltaDynamics, friction_torque
-from delta_hil.core.params import Config
-from delta_hil.core.telemetry import read_rows
+from delta_hil.model.dynamics import DeltaDynamics, friction_torque
+from delta_hil.model.params import Config
+from delta_hil.runtime.telemetry import read_rows
 
 LAW = Config().replace(controller={"law": "gpi-predictor"})
 SHORT = {"hold_s": 0.2, "line_s": 1.0, "ramp_s": 1.0}

@@ -4,7 +4,7 @@ import cantools
 import numpy as np
 import pytest
 
-from delta_hil.core.protocol import (
+from delta_hil.bus.protocol import (
     Codec, ProtocolError, choices, frame_bits_worst_case, load_database, worst_case_bus_load,
 )
 
@@ -172,7 +172,7 @@ def test_the_fast_profile_2_crc_equals_cantools_bit_for_bit(pair):
     every counter of every E2E message and random payloads, and a frame the codec writes passes cantools' check."""
     from cantools.autosar.end_to_end import check_profile2_crc, compute_profile2_crc
 
-    from delta_hil.core.protocol import is_e2e, profile2_crc
+    from delta_hil.bus.protocol import is_e2e, profile2_crc
 
     tx, _ = pair
     rng = np.random.default_rng(3)
@@ -235,7 +235,7 @@ def test_a_frozen_alive_counter_is_a_counter_failure_not_a_second_sender():
 
 def test_the_alive_counter_is_the_dbc_counter_signal_of_every_e2e_message():
     """alive_counter reads the counter where cantools decodes each E2E message's Counter signal, on random payloads."""
-    from delta_hil.core.protocol import alive_counter, is_e2e
+    from delta_hil.bus.protocol import alive_counter, is_e2e
 
     db = load_database()
     rng = np.random.default_rng(5)
@@ -283,7 +283,7 @@ def test_the_e2e_recipes_of_protocol_md_give_the_frames_the_nodes_send():
 
     from cantools.autosar.end_to_end import check_profile2_crc, compute_profile2_crc
 
-    from delta_hil.core.protocol import DBC_PATH, Codec
+    from delta_hil.bus.protocol import DBC_PATH, Codec
 
     text = (Path(__file__).resolve().parent.parent / "docs" / "protocol.md").read_text()
     blocks = re.findall(r"```python\n(.*?)```", text, re.S)

@@ -13,7 +13,7 @@ import pytest
 
 from delta_hil.app.checker import PassiveChecker
 from delta_hil.app.cli import main
-from delta_hil.core.protocol import Codec, alive_counter, load_database
+from delta_hil.bus.protocol import Codec, alive_counter, load_database
 
 pytestmark = pytest.mark.hil
 

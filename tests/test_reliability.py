@@ -15,9 +15,9 @@ from hypothesis import strategies as st
 
 from delta_hil.app.cli import main
 from delta_hil.app.signals import Terminated
-from delta_hil.core.protocol import Codec, load_database, signal_wrap
-from delta_hil.core.telemetry import read_rows
-from delta_hil.core.ticks import CommandGate, FeedbackAssembler
+from delta_hil.bus.protocol import Codec, load_database, signal_wrap
+from delta_hil.runtime.telemetry import read_rows
+from delta_hil.runtime.ticks import CommandGate, FeedbackAssembler
 
 # lockstep, each command waited for 20 ms of wall time: a run whose controller is dead, faulted or muted spends 20 ms a
 # tick to its end, so those runs end 0.1 s after their fault
@@ -437,7 +437,7 @@ def test_failed_sends_and_receives_are_counted_by_kind_and_timed_when_they_start
     queue; ENETDOWN: `ip link set can1 down`); a failure that goes on is one event, a new episode another."""
     import errno
 
-    from delta_hil.core.node import BusHealth
+    from delta_hil.runtime.node import BusHealth
     health = BusHealth()
     full = can.CanOperationError("Failed to transmit: [Errno 105] No buffer space available", errno.ENOBUFS)
     down = can.CanOperationError("Failed to transmit: [Errno 100] Network is down", errno.ENETDOWN)
@@ -480,7 +480,7 @@ def test_a_full_queue_is_retried_within_one_sample_and_only_when_the_failure_is_
     then each send fails at once (the node's loop goes on); a down interface is never retried."""
     import errno
 
-    from delta_hil.core.node import BusHealth, send_while_useful
+    from delta_hil.runtime.node import BusHealth, send_while_useful
     frame = can.Message(arbitration_id=0x100, data=bytes(8), is_extended_id=False)
     bus, health = _QueueBus(full=3), BusHealth()
     assert send_while_useful(bus, frame, health, 1.0, 0.5)
@@ -600,7 +600,7 @@ def test_an_interruption_on_either_side_of_the_supervision_leaves_no_folder_or_a
 
 
 @pytest.mark.hil
-@pytest.mark.parametrize("bus, module", [("emulated", "delta_hil.core.emulated"), ("emulated", "controller"),
+@pytest.mark.parametrize("bus, module", [("emulated", "delta_hil.bus.emulated"), ("emulated", "controller"),
                                          ("emulated", "plant_emulator"), ("loopback", "controller"),
                                          ("loopback", "plant_emulator")])
 def test_a_signal_while_a_process_of_the_run_starts_leaves_it_stopped_not_orphaned(tmp_path, monkeypatch, bus, module):
@@ -624,7 +624,7 @@ def test_a_signal_while_a_process_of_the_run_starts_leaves_it_stopped_not_orphan
     subprocess.run(["pkill", "-KILL", "-f", str(out)])  # reaped here if the launcher lost them
     assert code == 130
     assert not left
-    if module == "delta_hil.core.emulated":
+    if module == "delta_hil.bus.emulated":
         assert not out.exists()
     else:
         assert json.loads((out / "report.json").read_text())["status"] == "aborted"

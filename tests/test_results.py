@@ -2,7 +2,7 @@
 import dataclasses
 import json
 
-from delta_hil.core.results import VERSION, ControllerResults, PlantResults
+from delta_hil.runtime.results import VERSION, ControllerResults, PlantResults
 
 
 def test_what_a_node_writes_reads_back_field_for_field(tmp_path):

@@ -5,7 +5,7 @@ import os
 import pytest
 
 from delta_hil.app.cli import main
-from delta_hil.core.run import RunSpec, RunSpecError
+from delta_hil.runtime.spec import RunSpec, RunSpecError
 
 
 def _one_line(capsys) -> str:
@@ -151,7 +151,7 @@ def test_a_full_disk_while_writing_gives_a_report_that_says_so_and_no_torn_file(
 
     from delta_hil.app import experiment
     from delta_hil.app.runfolder import WriteError
-    from delta_hil.core.params import Config
+    from delta_hil.model.params import Config
 
     result = experiment.simulate(Config(), 0.2)
     report = experiment.summarise(result)

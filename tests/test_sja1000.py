@@ -17,8 +17,8 @@ import pytest
 from controller.node import main as controller_main
 from delta_hil.app.cli import main
 from delta_hil.app.experiment import simulate
-from delta_hil.core.params import Config
-from delta_hil.core.telemetry import read_rows
+from delta_hil.model.params import Config
+from delta_hil.runtime.telemetry import read_rows
 from plant_emulator.node import main as plant_main
 
 from conftest import nodes_said
@@ -128,7 +128,7 @@ def test_a_held_tx_queue_bursts_stale_commands_that_the_plant_refuses_and_can1_d
     Neither crashes a node, and the plant, tripped, applies nothing to the end of the run (no enable follows)."""
     import can
 
-    from delta_hil.core.protocol import Codec, load_database
+    from delta_hil.bus.protocol import Codec, load_database
     cfg = tmp_path / "rig.toml"
     cfg.write_text("[safety]\nfeedback_timeout_s = 60.0\n")  # the controller outlives the deliberate silences
     codec = Codec(load_database())
@@ -205,7 +205,7 @@ def test_the_first_real_rig_run_checklist_step_by_step(tmp_path, capsys, forked)
     can0 standing in for the rig's I/O node (in real time on a rig; lockstep here: the guest is ten times slower)."""
     import can
 
-    from delta_hil.core.protocol import Codec, load_database
+    from delta_hil.bus.protocol import Codec, load_database
     checklist = (Path(__file__).parents[1] / "docs" / "buses.md").read_text().split("Checklist for a first real-rig run")[1]
     for step in ("delta-hil doctor -c can0", "candump -L can0", "Start only `python -m controller`",
                  "unknown keys are refused", '`trajectory.kind = "hold"` first, then `"point"`', "PlantControl \"enable\""):

@@ -3,7 +3,7 @@ import numpy as np
 import pytest
 
 from controller.loop import Controller
-from delta_hil.core.params import Config
+from delta_hil.model.params import Config
 
 
 def run_chain(cfg: Config, seconds: float, psi=lambda t, om: 0.0) -> tuple[np.ndarray, np.ndarray, Controller]:

@@ -10,7 +10,7 @@ import pytest
 from delta_hil.app.cli import main
 from delta_hil.app.experiment import simulate, summarise
 from delta_hil.app.sweep import FIGURES, SweepError, format_table, load_spec, run_sweep
-from delta_hil.core.params import Config
+from delta_hil.model.params import Config
 
 SPEC = """
 [sweep]

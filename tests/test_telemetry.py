@@ -5,7 +5,7 @@ import io
 import numpy as np
 import pytest
 
-from delta_hil.core.telemetry import GROUPS, RowStream, RunRows, Telemetry, read_rows, write_csv
+from delta_hil.runtime.telemetry import GROUPS, RowStream, RunRows, Telemetry, read_rows, write_csv
 
 
 def _stream(tmp_path, name="a.rows", groups=("theta_true", "missed"), **kw):
@@ -182,7 +182,7 @@ def test_a_row_file_on_a_full_disk_stops_taking_rows_says_why_and_never_raises(t
     """The writer thread meets ENOSPC: the node goes on, close() does not raise, error and rows_lost say it."""
     import errno
 
-    from delta_hil.core.telemetry import RowStream
+    from delta_hil.runtime.telemetry import RowStream
     rows = RowStream(tmp_path / "plant.rows", ["theta_true"], 1e-3, lag=2, block=2)
 
     class Full:

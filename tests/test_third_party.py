@@ -12,8 +12,8 @@ import numpy as np
 import pytest
 
 from delta_hil.app.cli import main
-from delta_hil.core.buses import tap_options
-from delta_hil.core.telemetry import read_rows
+from delta_hil.bus.choose import tap_options
+from delta_hil.runtime.telemetry import read_rows
 
 EXAMPLE = Path(__file__).resolve().parent.parent / "examples" / "minimal_controller.py"
 

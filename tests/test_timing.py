@@ -15,7 +15,7 @@ import pytest
 
 from delta_hil.app.cli import main
 from delta_hil.app.timing import Attribution, Distribution, attribute, dominant_cause
-from delta_hil.core.telemetry import read_rows
+from delta_hil.runtime.telemetry import read_rows
 
 
 def _timings(n=10):
@@ -175,7 +175,7 @@ def test_lockstep_ends_as_a_fault_naming_a_silent_controller(tmp_path):
 
 RT_PROBE = """
 import json, os, sys
-from delta_hil.core.rt import enter_realtime
+from delta_hil.system.rt import enter_realtime
 os.sched_setaffinity(0, {sorted(os.sched_getaffinity(0))[0]} if sys.argv[1] == "one" else os.sched_getaffinity(0))
 setup = enter_realtime("controller", 10, lockstep=sys.argv[2] == "lockstep", lock=False)
 print(json.dumps({"setup": setup.as_dict(), "policy": os.sched_getscheduler(0)}))
@@ -208,7 +208,7 @@ def test_the_real_time_slot_is_one_runs_at_a_time_and_the_next_says_whom_it_wait
     whom, and takes the slot the moment the first gives it back."""
     import threading
 
-    from delta_hil.core.rt import RealtimeSlot
+    from delta_hil.system.rt import RealtimeSlot
 
     first, second = RealtimeSlot(tmp_path / "slot"), RealtimeSlot(tmp_path / "slot")
     said: list[str] = []
@@ -230,7 +230,7 @@ def test_the_real_time_slot_is_one_runs_at_a_time_and_the_next_says_whom_it_wait
 
 
 def test_a_killed_holder_frees_the_slot_and_a_foreign_file_is_not_used(tmp_path):
-    from delta_hil.core.rt import RealtimeSlot
+    from delta_hil.system.rt import RealtimeSlot
 
     slot = tmp_path / "slot"
     pid = os.fork()
@@ -323,7 +323,7 @@ def test_the_summary_names_the_controllers_own_stall_and_blames_the_host_only_wh
     above what a run's own processes make, a target was missed or the run did not complete, and no fault was
     injected to cause it."""
     from delta_hil.app.commands.report import cause_rows
-    from delta_hil.core.hostload import LOADED_PCT
+    from delta_hil.system.hostload import LOADED_PCT
 
     def report(wait_pct, missed, injected=(), mode="realtime"):
         return {"status": "safe_state", "reason": "watchdog tripped at t = 0.405 s", "mode": mode,

@@ -3,8 +3,8 @@ import numpy as np
 import pytest
 
 from controller.trajectory import CartesianPath, JointReference, blend
-from delta_hil.core.kinematics import inverse_kinematics
-from delta_hil.core.params import TrajectoryParams
+from delta_hil.model.kinematics import inverse_kinematics
+from delta_hil.model.params import TrajectoryParams
 
 PATH = CartesianPath(TrajectoryParams())
 JOINTS = JointReference(PATH)
@@ -132,8 +132,8 @@ def test_the_reference_table_carries_a_laws_columns_row_by_row():
     worker, equal the scalar nominal model at each row's reference pose, and a table without columns says so."""
     from controller.laws import PD
     from controller.trajectory import ReferenceTable
-    from delta_hil.core.dynamics import DeltaDynamics
-    from delta_hil.core.params import Config
+    from delta_hil.model.dynamics import DeltaDynamics
+    from delta_hil.model.params import Config
 
     cfg = Config()
     dyn, volts_per_nm = DeltaDynamics(cfg.robot), cfg.drive.Ra / (cfg.drive.N * cfg.drive.K1)

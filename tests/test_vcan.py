@@ -16,12 +16,12 @@ import can
 import numpy as np
 import pytest
 
-from delta_hil.core import buses
+from delta_hil.bus import choose as buses
 from delta_hil.app.cli import main
 from delta_hil.app.experiment import simulate
-from delta_hil.core.telemetry import read_rows
-from delta_hil.core.params import load_config
-from delta_hil.core.protocol import Codec, load_database
+from delta_hil.runtime.telemetry import read_rows
+from delta_hil.model.params import load_config
+from delta_hil.bus.protocol import Codec, load_database
 
 from conftest import nodes_said
 

@@ -3,8 +3,8 @@ import random
 
 import pytest
 
-from delta_hil.core.protocol import frame_bits_worst_case
-from delta_hil.core.wire import ERR, RECOVERY_BITS, BitErrors, Wire, WireFrame, arbitration_key, frame_bits
+from delta_hil.bus.protocol import frame_bits_worst_case
+from delta_hil.bus.emulated.wire import ERR, RECOVERY_BITS, BitErrors, Wire, WireFrame, arbitration_key, frame_bits
 
 
 def _frame_string(can_id, extended, remote, dlc, data):
@@ -151,8 +151,8 @@ def test_a_disconnected_node_is_heard_by_nobody_and_background_load_shares_the_w
 @pytest.fixture(params=[True, False], ids=["compiled", "interpreted"])
 def build(request):
     """The wire module as compiled at install, and the same source interpreted."""
-    from delta_hil.core.compiled import load
-    return load(request.param, "delta_hil.core.wire")
+    from delta_hil.system.compiled import load
+    return load(request.param, "delta_hil.bus.emulated.wire")
 
 
 def test_crc15_equals_anycrc_and_frame_lengths_the_reference_in_both_builds(build):
@@ -192,8 +192,8 @@ def _scenario(wire_module, seed):
 
 
 def test_the_compiled_wire_gives_the_interpreted_wires_events_bit_errors_and_counters():
-    from delta_hil.core.compiled import load
-    fast, slow = (_scenario(load(c, "delta_hil.core.wire"), 3) for c in (True, False))
+    from delta_hil.system.compiled import load
+    fast, slow = (_scenario(load(c, "delta_hil.bus.emulated.wire"), 3) for c in (True, False))
     assert fast == slow
     kinds = {e[0] for e in fast[0]}
     assert {"deliver", "confirm", "error", "timeline"} <= kinds

@@ -21,14 +21,14 @@ import can
 import numpy as np
 from cantools.database.can import Database
 
-from delta_hil.core.buses import InTimeOrder
-from delta_hil.core.compiled import choose
-from delta_hil.core.daq import Encoder
-from delta_hil.core.errors import InputError
-from delta_hil.core.hostload import LOADED_PCT
-from delta_hil.core.node import handshake
-from delta_hil.core.protocol import alive_counter, signal_wrap, signal_wrap_value
-from delta_hil.core.ticks import FeedbackAssembler, unwrap_tick
+from delta_hil.bus.choose import InTimeOrder
+from delta_hil.bus.protocol import alive_counter, signal_wrap, signal_wrap_value
+from delta_hil.errors import InputError
+from delta_hil.model.daq import Encoder
+from delta_hil.runtime.node import handshake
+from delta_hil.runtime.ticks import FeedbackAssembler, unwrap_tick
+from delta_hil.system.compiled import choose
+from delta_hil.system.hostload import LOADED_PCT
 
 __all__ = ["CheckOptions", "Check", "PassiveChecker", "Report", "listen", "check_plant", "check_controller",
            "explain_timing"]
@@ -302,7 +302,7 @@ def explain_timing(report: Report, run: dict[str, Any] | None) -> None:
 
 def listen(bus: can.BusABC, seconds: float, checker: PassiveChecker, until_finished: bool = False) -> PassiveChecker:
     """Feed ``seconds`` of live traffic (or until a PlantStatus says the run ended) into ``checker``, in the order of
-    the frames' receive timestamps, as a run's log is written (:class:`~delta_hil.core.buses.InTimeOrder`: on the
+    the frames' receive timestamps, as a run's log is written (:class:`~delta_hil.bus.choose.InTimeOrder`: on the
     loopback bus two senders' frames can arrive out of it); what is held goes in after 0.2 s of silence."""
     order = InTimeOrder(checker)
     end = time.monotonic() + seconds

@@ -13,9 +13,9 @@ import sys
 from collections.abc import Sequence
 from typing import Any
 
-from delta_hil.core import compiled
-from delta_hil.core.errors import DEBUG_ENV, InputError, OneLineParser, one_line
-from delta_hil.core.protocol import load_database
+from delta_hil.bus.protocol import load_database
+from delta_hil.errors import DEBUG_ENV, InputError, OneLineParser, one_line
+from delta_hil.system import compiled
 
 from . import commands
 from .runfolder import WriteError

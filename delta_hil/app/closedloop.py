@@ -1,7 +1,7 @@
 """The in-process closed loop of ``delta-hil sim`` and of sweeps, as one compiled call a run.
 
 Written in Cython's pure Python mode like the kernels it drives (the controller's
-:class:`controller.tick.Loop` and the rig's :class:`delta_hil.core.kernel.Rig`):
+:class:`controller.tick.Loop` and the rig's :class:`delta_hil.model.kernel.Rig`):
 per tick it runs the controller's tick on the rig's counters, records the
 telemetry row, applies the simulator's end rules in the order of
 :func:`delta_hil.app.experiment.simulate` and advances the rig by one sample. It

@@ -17,8 +17,8 @@ from typing import Any
 
 from cantools.database.can import Database
 
-from delta_hil.core.errors import InputError
-from delta_hil.core.protocol import worst_case_bus_load
+from delta_hil.bus.protocol import worst_case_bus_load
+from delta_hil.errors import InputError
 
 __all__ = ["Finding", "read_link", "can_links", "diagnose", "LinkError", "make_vcan"]
 

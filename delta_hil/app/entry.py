@@ -10,7 +10,7 @@ after the import all the same. A command that handled a signal ends the process 
 Where ``delta-hil[mf4]`` is installed, ``import can`` brings python-can's MF4 libraries (asammdf, pandas) into the
 process: 60 MB. ``sim``, ``sweep``, ``bus`` and ``monitor`` never read or write a CAN log, and ``run`` writes an
 MF4 one only when its command line names one (``--log bus.mf4``): these keep them out
-(:func:`delta_hil.core.startup.skip_mf4`). The other commands, which read logs of any format (``check``, ``view``)
+(:func:`delta_hil.system.startup.skip_mf4`). The other commands, which read logs of any format (``check``, ``view``)
 or report what is installed (``doctor``), keep them."""
 from __future__ import annotations
 
@@ -18,7 +18,7 @@ import os
 import sys
 from collections.abc import Sequence
 
-from delta_hil.core.startup import skip_mf4
+from delta_hil.system.startup import skip_mf4
 
 from .signals import Terminated, check_interrupted, install_handlers
 

@@ -22,10 +22,10 @@ import numpy as np
 from controller.fast import tick
 from controller.loop import Controller
 from controller.registry import resolve_law
-from delta_hil.core.compiled import choose, kernel
-from delta_hil.core.params import Config, ConfigError, plant_config
-from delta_hil.core.run import RunStatus
-from delta_hil.core.telemetry import Telemetry, TelemetrySource, write_csv
+from delta_hil.model.params import Config, ConfigError, plant_config
+from delta_hil.runtime.spec import RunStatus
+from delta_hil.runtime.telemetry import Telemetry, TelemetrySource, write_csv
+from delta_hil.system.compiled import choose, kernel
 from plant_emulator.plant import Plant
 
 from .runfolder import WriteError, parquet_beside, write_atomic

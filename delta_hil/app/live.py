@@ -57,15 +57,15 @@ import can
 import cantools
 import numpy as np
 
-from delta_hil.core.buses import BITRATE
-from delta_hil.core.daq import Encoder
-from delta_hil.core.errors import UsageError, install_hint
-from delta_hil.core.files import finite_json
-from delta_hil.core.kinematics import forward_kinematics, inverse_kinematics
-from delta_hil.core.params import Config
-from delta_hil.core.protocol import Codec, alive_counter, codecs, frame_bits_worst_case, is_e2e, profile2_crc
-from delta_hil.core.telemetry import CONTROLLER_TIMING, PLANT_TIMING, RunRows, read_rows, row_layout
-from delta_hil.core.ticks import unwrap_tick
+from delta_hil.bus.choose import BITRATE
+from delta_hil.bus.protocol import Codec, alive_counter, codecs, frame_bits_worst_case, is_e2e, profile2_crc
+from delta_hil.errors import UsageError, install_hint
+from delta_hil.model.daq import Encoder
+from delta_hil.model.kinematics import forward_kinematics, inverse_kinematics
+from delta_hil.model.params import Config
+from delta_hil.runtime.telemetry import CONTROLLER_TIMING, PLANT_TIMING, RunRows, read_rows, row_layout
+from delta_hil.runtime.ticks import unwrap_tick
+from delta_hil.system.files import finite_json
 
 from .checker import PassiveChecker
 from .timing import MISSED_TARGET, Attribution, bucket_max

@@ -1,13 +1,13 @@
 """The passive checker's pass over frames (``delta-hil check --log``, ``check --listen``, the live page's warnings).
 
-Written in Cython's pure Python mode and compiled at install like the kernels (:mod:`delta_hil.core.compiled`
+Written in Cython's pure Python mode and compiled at install like the kernels (:mod:`delta_hil.system.compiled`
 chooses the build; the same file runs interpreted): a log's frames come in at the speed python-can reads them,
 and the pass costs a fraction of that read. :class:`Pass` keeps, per DBC message, a :class:`Stream` (its arrival
 figures, its E2E state and the signals the rules read) and applies every per-frame rule of
 :class:`delta_hil.app.checker.PassiveChecker` in one place; the report is assembled from its state there.
 
 Signals are read as cantools defines them: for a message whose codec is generated from its cantools objects
-(:mod:`delta_hil.core.framecodec`) and whose payload fits 64 bits, straight from the payload's integer with each
+(:mod:`delta_hil.bus.framecodec`) and whose payload fits 64 bits, straight from the payload's integer with each
 signal's shift, mask, sign, scale and offset (the generated codec's own fields, nothing retyped); for any other
 message through its codec's ``decode``. A test holds the pass to the same rules written with cantools' decode.
 """
@@ -21,10 +21,10 @@ import can
 import cython
 from cantools.database.can import Database
 
-from delta_hil.core.framecodec import IDENTITY, Layout
-from delta_hil.core.protocol import _CRC8_H2F, codecs, is_e2e, signal_wrap
-from delta_hil.core.stats import Distribution
-from delta_hil.core.ticks import unwrap_tick
+from delta_hil.bus.framecodec import IDENTITY, Layout
+from delta_hil.bus.protocol import _CRC8_H2F, codecs, is_e2e, signal_wrap
+from delta_hil.runtime.ticks import unwrap_tick
+from delta_hil.system.stats import Distribution
 
 #: True in the extension module, False where this source is interpreted
 COMPILED: bool = cython.compiled
@@ -119,7 +119,7 @@ class Field:
 @cython.final
 @cython.cclass
 class Durations:
-    """Durations [s] gathered in C and handed to a :class:`~delta_hil.core.stats.Distribution` in blocks of its
+    """Durations [s] gathered in C and handed to a :class:`~delta_hil.system.stats.Distribution` in blocks of its
     ``BLOCK`` (a Python call per value would cost as much as the rest of a frame's rules)."""
 
     pending = cython.declare(list)

@@ -11,7 +11,7 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
-from delta_hil.core.telemetry import TelemetrySource  # noqa: E402
+from delta_hil.runtime.telemetry import TelemetrySource  # noqa: E402
 
 __all__ = ["plot_run", "plot_sweep", "run_events"]
 

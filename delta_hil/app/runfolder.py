@@ -21,8 +21,8 @@ import time
 from pathlib import Path
 
 from delta_hil import __version__
-from delta_hil.core.errors import DeltaHilError, InputError, install_hint
-from delta_hil.core.files import write_atomic
+from delta_hil.errors import DeltaHilError, InputError, install_hint
+from delta_hil.system.files import write_atomic
 
 from .signals import signals_held
 

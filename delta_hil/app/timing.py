@@ -32,7 +32,7 @@ from typing import Any
 
 import numpy as np
 
-from delta_hil.core.stats import Distribution
+from delta_hil.system.stats import Distribution
 
 #: the README's real-time target for missed commands (a share of the ticks)
 MISSED_TARGET = 0.005

@@ -15,6 +15,6 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
 
 def command(args: argparse.Namespace) -> int:
     """``delta-hil bus ...``: the emulated bus process (its own options; ``delta-hil bus --help``)."""
-    from delta_hil.core.emulated import main as bus_main
+    from delta_hil.bus.emulated.client import main as bus_main
 
     return bus_main(args.bus_args)

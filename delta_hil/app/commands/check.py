@@ -9,11 +9,11 @@ from typing import TYPE_CHECKING, TextIO
 
 import can
 
-from delta_hil.core.buses import add_bus_options, open_bus, resolve_bus, tap_options
-from delta_hil.core.errors import UsageError
-from delta_hil.core.files import finite_json, write_atomic
-from delta_hil.core.params import load_config
-from delta_hil.core.protocol import Codec, load_database
+from delta_hil.bus.choose import add_bus_options, open_bus, resolve_bus, tap_options
+from delta_hil.bus.protocol import Codec, load_database
+from delta_hil.errors import UsageError
+from delta_hil.model.params import load_config
+from delta_hil.system.files import finite_json, write_atomic
 
 from ..runfolder import LOG_SUFFIXES
 from .options import number_in, positive_seconds

@@ -5,7 +5,7 @@ import argparse
 
 import numpy as np
 
-from delta_hil.core.params import load_config
+from delta_hil.model.params import load_config
 
 from .options import positive_seconds
 

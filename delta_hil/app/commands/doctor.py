@@ -5,8 +5,8 @@ import argparse
 import json
 import sys
 
-from delta_hil.core.errors import UsageError
-from delta_hil.core.protocol import load_database
+from delta_hil.bus.protocol import load_database
+from delta_hil.errors import UsageError
 
 __all__ = ["add_parser"]
 

@@ -7,9 +7,9 @@ from __future__ import annotations
 
 import argparse
 
-from delta_hil.core.buses import BITRATE, add_bus_options, open_bus, resolve_bus, tap_options
-from delta_hil.core.params import load_config
-from delta_hil.core.protocol import Codec, load_database
+from delta_hil.bus.choose import BITRATE, add_bus_options, open_bus, resolve_bus, tap_options
+from delta_hil.bus.protocol import Codec, load_database
+from delta_hil.model.params import load_config
 
 from .options import add_page_options, page_socket
 

@@ -9,8 +9,8 @@ from collections.abc import Callable
 from typing import Any
 
 from controller.registry import check_settings, law_names, resolve_law, with_law
-from delta_hil.core.errors import UsageError
-from delta_hil.core.params import Config, ConfigError, load_config, load_plant_overlay, nest, parse_setting, plant_config
+from delta_hil.errors import UsageError
+from delta_hil.model.params import Config, ConfigError, load_config, load_plant_overlay, nest, parse_setting, plant_config
 
 from ..experiment import check_delay
 

@@ -8,7 +8,7 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from delta_hil.core.hostload import LOADED_PCT, describe
+from delta_hil.system.hostload import LOADED_PCT, describe
 
 from ..timing import MISSED_TARGET, STARTUP_TARGET_S, dominant_cause
 

@@ -9,9 +9,9 @@ from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
-from delta_hil.core.buses import add_bus_options, resolve_bus
-from delta_hil.core.protocol import load_database, senders
-from delta_hil.core.run import RunSpec, RunStatus, add_run_options, spec_from_args
+from delta_hil.bus.choose import add_bus_options, resolve_bus
+from delta_hil.bus.protocol import load_database, senders
+from delta_hil.runtime.spec import RunSpec, RunStatus, add_run_options, spec_from_args
 
 from ..runfolder import RunFolder, check_log_name
 from .options import add_experiment_options, add_page_options, duration_of, experiment_config, page_socket, plant_overlay_of

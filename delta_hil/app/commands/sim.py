@@ -4,9 +4,9 @@ from __future__ import annotations
 import argparse
 import os
 
-from delta_hil.core.errors import UsageError
-from delta_hil.core.run import RunStatus
-from delta_hil.core.telemetry import GROUPS
+from delta_hil.errors import UsageError
+from delta_hil.runtime.spec import RunStatus
+from delta_hil.runtime.telemetry import GROUPS
 
 from ..runfolder import RunFolder
 from .options import add_experiment_options, duration_of, experiment_config, plant_overlay_of

@@ -9,12 +9,12 @@ from collections import Counter
 from pathlib import Path
 from typing import Any
 
-from delta_hil.core.buses import BITRATE
-from delta_hil.core.node import max_rss_mb
-from delta_hil.core.params import Config
-from delta_hil.core.results import ControllerResults, NodeResults, PlantResults
-from delta_hil.core.run import RunStatus
-from delta_hil.core.telemetry import CONTROLLER_TIMING, PLANT_TIMING, RunRows
+from delta_hil.bus.choose import BITRATE
+from delta_hil.model.params import Config
+from delta_hil.runtime.node import max_rss_mb
+from delta_hil.runtime.results import ControllerResults, NodeResults, PlantResults
+from delta_hil.runtime.spec import RunStatus
+from delta_hil.runtime.telemetry import CONTROLLER_TIMING, PLANT_TIMING, RunRows
 
 from ..experiment import RunResult, figures_window, summarise, unwritten
 from ..timing import Attribution, plot_timing

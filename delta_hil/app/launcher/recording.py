@@ -10,15 +10,15 @@ from typing import Any, cast
 
 import can
 
-from delta_hil.core.buses import InTimeOrder
-from delta_hil.core.hostload import HostCounters
-from delta_hil.core.protocol import Codec, dbc_path, frame_bits_worst_case
+from delta_hil.bus.choose import InTimeOrder
+from delta_hil.bus.protocol import Codec, dbc_path, frame_bits_worst_case
+from delta_hil.system.hostload import HostCounters
 
 __all__ = ["Tap", "Recorder", "logger"]
 
 
 def logger(path: Path, dbc: str | None) -> can.Listener:
-    """python-can's writer for the log's extension, fed in time order (:class:`~delta_hil.core.buses.InTimeOrder`);
+    """python-can's writer for the log's extension, fed in time order (:class:`~delta_hil.bus.choose.InTimeOrder`);
     an MF4 log carries the DBC, so that asammdf's viewer shows the decoded signals (``--log`` checked that asammdf
     is there, :func:`~.runfolder.check_log_name`)."""
     if path.suffix.lower() == ".mf4":

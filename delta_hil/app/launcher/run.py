@@ -15,13 +15,13 @@ from typing import Any
 
 import can
 
-from delta_hil.core.buses import BITRATE
-from delta_hil.core.faults import FaultSpec
-from delta_hil.core.hostload import HostCounters, host_load
-from delta_hil.core.params import Config
-from delta_hil.core.protocol import Codec
-from delta_hil.core.rt import RealtimeSlot
-from delta_hil.core.run import RunSpec
+from delta_hil.bus.choose import BITRATE
+from delta_hil.bus.protocol import Codec
+from delta_hil.model.params import Config
+from delta_hil.runtime.faults import FaultSpec
+from delta_hil.runtime.spec import RunSpec
+from delta_hil.system.hostload import HostCounters, host_load
+from delta_hil.system.rt import RealtimeSlot
 
 from ..experiment import unwritten, write_run
 from ..runfolder import RunFolder

@@ -15,12 +15,12 @@ from typing import Any
 
 import can
 
-from delta_hil.core.buses import BusError, open_bus, tap_options
-from delta_hil.core.errors import first_line
-from delta_hil.core.faults import WIRE_KINDS, FaultSpec
-from delta_hil.core.params import Config, dump_config, plant_config
-from delta_hil.core.protocol import Codec, check_config_against_dbc, load_database, worst_case_bus_load
-from delta_hil.core.run import RunSpec
+from delta_hil.bus.choose import BusError, open_bus, tap_options
+from delta_hil.bus.protocol import Codec, check_config_against_dbc, load_database, worst_case_bus_load
+from delta_hil.errors import first_line
+from delta_hil.model.params import Config, dump_config, plant_config
+from delta_hil.runtime.faults import WIRE_KINDS, FaultSpec
+from delta_hil.runtime.spec import RunSpec
 
 from ..runfolder import BUS_PROCESS_LOG, RunFolder
 from .supervise import spawn, stop_all
@@ -168,7 +168,7 @@ def start_wire(bus_config: dict[str, Any], spec: RunSpec, out: Path, faults: lis
                     "id": f.extra.get("id"), "dlc": f.extra.get("dlc")} for f in faults]
     (out / "wire_faults.json").write_text(json.dumps(wire_faults, indent=2) + "\n")
     mode = "realtime" if spec.mode == "realtime" else "virtual"
-    cmd = [sys.executable, "-P", "-m", "delta_hil.core.emulated", "-c", str(bus_config["channel"]), "-b",
+    cmd = [sys.executable, "-P", "-m", "delta_hil.bus.emulated", "-c", str(bus_config["channel"]), "-b",
            str(bus_config.get("bitrate") or 1_000_000), "--mode", mode, "--timeline", str(out / "bus_timeline.csv"),
            "--report", str(out / "bus_wire.json"), "--faults", str(out / "wire_faults.json"),
            "--fault-log", str(out / "faults-bus.jsonl")]
@@ -176,7 +176,7 @@ def start_wire(bus_config: dict[str, Any], spec: RunSpec, out: Path, faults: lis
         cmd += ["--rt-priority", str(min(99, spec.rt_priority + 1))]
     if spec.bus_group is not None:
         cmd += ["--allow-group", spec.bus_group]
-    cmd += ["--pin"]  # on the controller's CPU (delta_hil.core.rt.CPU_SLOT): lockstep 70-72 % -> 79-82 % of loopback (buses.md)
+    cmd += ["--pin"]  # on the controller's CPU (delta_hil.system.rt.CPU_SLOT): lockstep 70-72 % -> 79-82 % of loopback (buses.md)
     proc = spawn(started, "bus", cmd, out / BUS_PROCESS_LOG)
     deadline = time.perf_counter() + 10.0  # until it answers; whatever ends the wait (Ctrl-C too) is the caller's to clear
     while time.perf_counter() < deadline and proc.poll() is None:

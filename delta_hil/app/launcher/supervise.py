@@ -12,7 +12,7 @@ from pathlib import Path
 
 from tqdm import tqdm
 
-from delta_hil.core.rt import LAUNCHER_PID_ENV
+from delta_hil.system.rt import LAUNCHER_PID_ENV
 
 from ..runfolder import BUS_PROCESS_LOG
 from ..signals import check_interrupted, signals_held

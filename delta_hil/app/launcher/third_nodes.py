@@ -11,10 +11,10 @@ from typing import Any, cast
 
 import can
 
-from delta_hil.core.buses import BusError, open_bus
-from delta_hil.core.errors import first_line
-from delta_hil.core.faults import FaultSpec
-from delta_hil.core.protocol import Codec, alive_counter
+from delta_hil.bus.choose import BusError, open_bus
+from delta_hil.bus.protocol import Codec, alive_counter
+from delta_hil.errors import first_line
+from delta_hil.runtime.faults import FaultSpec
 
 from .recording import Tap
 

@@ -14,8 +14,8 @@ from dataclasses import dataclass, field
 from multiprocessing import get_context
 from pathlib import Path
 
-from delta_hil.core.errors import install_hint
-from delta_hil.core.startup import skip_mf4
+from delta_hil.errors import install_hint
+from delta_hil.system.startup import skip_mf4
 
 from ..runfolder import parquet_beside
 from .results import Results, fingerprint

@@ -10,7 +10,7 @@ from typing import Any
 
 import numpy as np
 
-from delta_hil.core.params import dump_config
+from delta_hil.model.params import dump_config
 
 from .spec import SweepError, SweepSpec
 

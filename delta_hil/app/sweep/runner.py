@@ -10,9 +10,9 @@ from typing import Any
 
 import numpy as np
 
-from delta_hil.core.params import Config
-from delta_hil.core.protocol import load_database, senders
-from delta_hil.core.run import RunSpec
+from delta_hil.bus.protocol import load_database, senders
+from delta_hil.model.params import Config
+from delta_hil.runtime.spec import RunSpec
 
 from ..experiment import FIGURE_GROUPS, simulate, summarise
 from .spec import FIGURES, SweepSpec
@@ -73,7 +73,7 @@ def _lockstep(cfg: Config, overlay: dict | None, job: Job, seed: int) -> dict[st
     """A HIL run in lockstep over a loopback bus of its own; its report."""
     import tempfile
 
-    from delta_hil.core.buses import choose_bus
+    from delta_hil.bus.choose import choose_bus
 
     from ..launcher import launch
     from ..runfolder import RunFolder

@@ -12,10 +12,10 @@ from typing import Any
 import numpy as np
 
 from controller.registry import check_settings, resolve_law
-from delta_hil.core.errors import InputError
-from delta_hil.core.params import Config, ConfigError, load_config, load_plant_overlay, nest, plant_config, read_toml
-from delta_hil.core.protocol import load_database, senders
-from delta_hil.core.run import RunSpec, RunSpecError
+from delta_hil.bus.protocol import load_database, senders
+from delta_hil.errors import InputError
+from delta_hil.model.params import Config, ConfigError, load_config, load_plant_overlay, nest, plant_config, read_toml
+from delta_hil.runtime.spec import RunSpec, RunSpecError
 
 from ..experiment import check_delay
 

@@ -16,9 +16,9 @@ from enum import StrEnum
 from pathlib import Path
 from typing import Any
 
-from .errors import InputError
-from .faults import FaultSpec, parse_fault
-from .params import Config
+from delta_hil.errors import InputError
+from delta_hil.model.params import Config
+from delta_hil.runtime.faults import FaultSpec, parse_fault
 
 __all__ = ["RunStatus", "RunSpec", "RunSpecError", "add_run_options", "spec_from_args", "MAX_DURATION_S"]
 
@@ -52,7 +52,7 @@ class RunSpec:
     liveness_timeout_s: float = 10.0  # lockstep: a node silent this long (wall seconds) ends the run as a fault
     start_timeout_s: float = 30.0  # wall seconds each node waits for the other
     rt_priority: int = 0  # SCHED_FIFO priority of the nodes' loops, both modes (0: normal scheduling)
-    faults: tuple[str, ...] = ()  # --fault specs (see delta_hil.core.faults)
+    faults: tuple[str, ...] = ()  # --fault specs (see delta_hil.runtime.faults)
     fault_seed: int = 0
     dbc: str | None = None  # protocol DBC file; None: the packaged one
     bus_group: str | None = None  # the run's own emulated bus also accepts this group's processes (name or number)
@@ -78,7 +78,7 @@ class RunSpec:
         if not 0 <= self.rt_priority <= 99:
             raise RunSpecError(f"--rt-priority must be 0 (off) or 1..99, got {self.rt_priority}")
         if self.bus_group is not None:
-            from .emulated import group_id
+            from delta_hil.bus.emulated.client import group_id
 
             try:
                 group_id(self.bus_group)
@@ -137,7 +137,7 @@ def add_run_options(ap: argparse.ArgumentParser) -> None:
         ap.add_argument(flag, type=kind, default=argparse.SUPPRESS, help=text, **extra)
     ap.add_argument("--fault", action="append", default=argparse.SUPPRESS, metavar="SPEC",
                     help="inject a fault, repeatable: drop|delay|duplicate|reorder|bitflip|freeze_counter:msg=NAME,..., "
-                         "stall|kill:node=controller,..., flood:rate=N (see delta_hil.core.faults)")
+                         "stall|kill:node=controller,..., flood:rate=N (see delta_hil.runtime.faults)")
 
 
 def spec_from_args(args: argparse.Namespace, base: RunSpec) -> RunSpec:

@@ -1,5 +1,5 @@
-# The C declarations of delta_hil/core/wire.py's classes (Cython's augmenting .pxd of a pure Python mode module):
-# the bus process's server (delta_hil/core/hub.py) cimports them, so it reads a frame or an event and calls the wire
+# The C declarations of delta_hil/bus/emulated/wire.py's classes (Cython's augmenting .pxd of a pure Python mode module):
+# the bus process's server (delta_hil/bus/emulated/server.py) cimports them, so it reads a frame or an event and calls the wire
 # as C, not through Python attribute lookups. Interpreted, the same classes keep these attributes as plain ones.
 
 cdef class WireFrame:

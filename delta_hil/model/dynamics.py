@@ -20,16 +20,16 @@ from types import ModuleType
 
 import numpy as np
 
-from .compiled import kernel as _kernel
-from .kinematics import Geometry, _vec3, unreachable
-from .params import DriveParams, RobotParams
+from delta_hil.model.kinematics import Geometry, _vec3, unreachable
+from delta_hil.model.params import DriveParams, RobotParams
+from delta_hil.system.compiled import kernel as _kernel
 
 __all__ = ["DeltaDynamics", "friction_torque"]
 
 
 def friction_torque(p: DriveParams, omega, xp=math):
     """Coulomb + Stribeck + viscous friction torque opposing the link speed omega [N m]: the plant's model
-    (:meth:`delta_hil.core.kernel.Motors.friction`, a test holds the two equal) on arrays, ``xp=numpy``, for a
+    (:meth:`delta_hil.model.kernel.Motors.friction`, a test holds the two equal) on arrays, ``xp=numpy``, for a
     controller's feed-forward along a reference."""
     x = omega / p.stribeck_velocity
     return (p.coulomb + (p.stribeck_peak - p.coulomb) * xp.exp(-x * x)) * xp.tanh(omega / p.smoothing_velocity) \
@@ -37,7 +37,7 @@ def friction_torque(p: DriveParams, omega, xp=math):
 
 
 class DeltaDynamics:
-    """Reduced rigid-body model of the Delta robot in (theta, theta_dot): :class:`delta_hil.core.kernel.Body`
+    """Reduced rigid-body model of the Delta robot in (theta, theta_dot): :class:`delta_hil.model.kernel.Body`
     (``kernel`` chooses its build) with tuple arguments and exceptions."""
 
     def __init__(self, robot_params: RobotParams | None = None, rotor_inertia: float = 0.0,

@@ -4,7 +4,7 @@ from __future__ import annotations
 import math
 import operator
 
-from .params import DAQParams
+from delta_hil.model.params import DAQParams
 
 __all__ = ["DAC", "Encoder"]
 

@@ -3,9 +3,9 @@
 Written in Cython's pure Python mode. ``pip install`` compiles this file into an
 extension module (C doubles, no interpreter inside a sample); the very same file
 runs as ordinary Python where the compiled module is missing, for debugging, and
-as the tests' reference. :mod:`delta_hil.core.compiled` says which one runs.
-There is one copy of each model: :class:`~delta_hil.core.kinematics.Geometry`,
-:class:`~delta_hil.core.dynamics.DeltaDynamics`, ``plant_emulator.drive.Drive``
+as the tests' reference. :mod:`delta_hil.system.compiled` says which one runs.
+There is one copy of each model: :class:`~delta_hil.model.kinematics.Geometry`,
+:class:`~delta_hil.model.dynamics.DeltaDynamics`, ``plant_emulator.drive.Drive``
 and ``plant_emulator.plant.Plant`` call into this module.
 
 Compiled and interpreted give the same floats: the same operations in the same

@@ -26,7 +26,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from .errors import InputError
+from delta_hil.errors import InputError
 
 __all__ = [
     "ConfigError",

@@ -21,7 +21,7 @@ from typing import Protocol
 
 import numpy as np
 
-from .rt import follow_main_thread
+from delta_hil.system.rt import follow_main_thread
 
 __all__ = ["Telemetry", "TelemetrySource", "RowStream", "RunRows", "read_rows", "row_layout", "write_csv", "GROUPS",
            "PLANT_GROUPS", "PLANT_TIMING", "CONTROLLER_TIMING", "CHUNK_TICKS"]

@@ -8,7 +8,7 @@ applies as in its tools. Without any of those, ``--bus auto`` (the default)
 takes SocketCAN ``vcan0`` when it exists and is up, else the loopback-only
 ``udp_loopback`` bus; ``--bus loopback`` forces the latter and ``--bus
 emulated`` asks for an emulated CAN wire of its own for the run
-(:mod:`delta_hil.core.emulated`, at ``--bitrate``, default 1 Mbit/s).
+(:mod:`delta_hil.bus.emulated.client`, at ``--bitrate``, default 1 Mbit/s).
 """
 from __future__ import annotations
 
@@ -24,8 +24,8 @@ import can
 import can.cli
 import can.util
 
-from .errors import InputError, first_line
-from .loopback import DEFAULT_GROUP
+from delta_hil.bus.loopback import DEFAULT_GROUP
+from delta_hil.errors import InputError, first_line
 
 __all__ = ["BusError", "InTimeOrder", "add_bus_options", "resolve_bus", "choose_bus", "open_bus", "tap_options", "vcan_is_up",
            "delivered_by_copy"]

@@ -16,9 +16,9 @@ from types import ModuleType
 
 import numpy as np
 
-from .compiled import kernel as _kernel
-from .errors import InputError
-from .params import RobotParams
+from delta_hil.errors import InputError
+from delta_hil.model.params import RobotParams
+from delta_hil.system.compiled import kernel as _kernel
 
 #: a 3-vector: a tuple, a list or a numpy array
 Vector = Sequence[float] | np.ndarray
@@ -71,7 +71,7 @@ def unreachable(status: int, theta: Vector) -> UnreachablePoseError:
 
 class Geometry:
     """Precomputed geometry of one robot; scalar-tuple kinematics (FK and the velocity terms are the kernel's,
-    :class:`delta_hil.core.kernel.Arms`; ``kernel`` chooses its build, default :data:`delta_hil.core.compiled.kernel`)."""
+    :class:`delta_hil.model.kernel.Arms`; ``kernel`` chooses its build, default :data:`delta_hil.system.compiled.kernel`)."""
 
     def __init__(self, robot: RobotParams | None = None, kernel: ModuleType | None = None) -> None:
         self.robot = robot or RobotParams()

@@ -44,11 +44,11 @@ while state changes (warning, passive, bus-off, restarted) always are. Times are
 clock the caller advances (wall clock in real time, simulated time in
 lockstep); the model itself knows no clock.
 
-Written in Cython's pure Python mode, as :mod:`delta_hil.core.kernel`:
+Written in Cython's pure Python mode, as :mod:`delta_hil.model.kernel`:
 ``pip install`` compiles this file (the frame's bit stream, CRC-15 and
 stuffing, arbitration and fault confinement in C, no interpreter per frame);
 the same file runs interpreted with ``DELTA_HIL_COMPILED=0`` or where the
-extension is missing (:mod:`delta_hil.core.compiled`). The CRC-15 is the
+extension is missing (:mod:`delta_hil.system.compiled`). The CRC-15 is the
 standard's shift register, one bit at a time, fed with the stuffing in the
 same pass (a library call per frame would cost more than the whole frame's
 model); the tests check it against anycrc's CRC15-CAN and a second, separately

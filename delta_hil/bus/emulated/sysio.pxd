@@ -1,7 +1,7 @@
-# C declarations of the system calls the bus process's server makes compiled (delta_hil/core/hub.py cimports them
+# C declarations of the system calls the bus process's server makes compiled (delta_hil/bus/emulated/server.py cimports them
 # under `if cython.compiled:`): it waits, reads and writes its sockets with epoll_wait(2), ppoll(2), recv(2), send(2)
 # and ioctl(2) on their file descriptors, into buffers of its own, and reads the wall clock with clock_gettime(2).
-# Interpreted, hub.py takes the socket, select, fcntl and time modules' way instead; nothing here is seen by Python.
+# Interpreted, server.py takes the socket, select, fcntl and time modules' way instead; nothing here is seen by Python.
 
 cdef extern from "<errno.h>" nogil:
     int EWOULDBLOCK

@@ -55,8 +55,8 @@ import cantools
 from cantools.database.can import Database, Message
 from cantools.database.can.formats.arxml import AutosarEnd2EndProperties, AutosarMessageSpecifics
 
-from .errors import InputError
-from .framecodec import Layout, layout
+from delta_hil.bus.framecodec import Layout, layout
+from delta_hil.errors import InputError
 
 __all__ = ["alive_counter",
     "DBC_PATH",
@@ -174,7 +174,7 @@ def signal_wrap_value(db: Database, message: str, signal: str) -> float:
 
 
 def check_config_against_dbc(config: Any, db: Database) -> None:
-    """ProtocolError (one line) when the configuration (a :class:`delta_hil.core.params.Config`) does not fit the DBC:
+    """ProtocolError (one line) when the configuration (a :class:`delta_hil.model.params.Config`) does not fit the DBC:
     Command.V1 must span the DAC's codes at its LSB, and the plant's watchdog must be shorter than the Command tick's
     wrap (Command k carries k modulo the wrap, so a command held on the way for a whole wrap, in a stopped TX queue
     or a gateway's buffer, would pass for the current tick; a watchdog shorter than that has tripped by then, and a
@@ -216,7 +216,7 @@ _CODECS: WeakKeyDictionary[Database, dict[str, Layout | Message]] = WeakKeyDicti
 
 
 def codecs(db: Database) -> dict[str, Layout | Message]:
-    """Each message's codec by name: the one generated from its cantools objects (:mod:`delta_hil.core.framecodec`),
+    """Each message's codec by name: the one generated from its cantools objects (:mod:`delta_hil.bus.framecodec`),
     or the cantools message itself where none can be (one line on stderr, once per database, says which and why).
     Both encode with ``.encode(values, strict=...)`` (scaled, no padding) and decode with
     ``.decode(data, decode_choices=...)`` (scaled)."""

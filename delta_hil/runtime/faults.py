@@ -42,8 +42,8 @@ from typing import Any
 
 import can
 
-from .errors import InputError
-from .protocol import alive_counter, is_e2e, profile2_crc
+from delta_hil.bus.protocol import alive_counter, is_e2e, profile2_crc
+from delta_hil.errors import InputError
 
 __all__ = ["FaultSpec", "FaultSpecError", "parse_fault", "FaultInjector", "FRAME_KINDS", "NODE_KINDS", "SENSOR_KINDS", "WIRE_KINDS"]
 

@@ -24,17 +24,17 @@ from typing import Any, ClassVar, TypeVar
 
 import can
 
-from . import compiled
-from .buses import add_bus_options, open_bus, resolve_bus
-from .errors import InputError, OneLineParser, one_line
-from .faults import FaultInjector
-from .files import write_atomic
-from .params import Config, load_config
-from .protocol import Codec, check_config_against_dbc, load_database, senders
-from .results import NodeResults
-from .rt import RealtimeSetup, enter_realtime, leave_realtime, stop_with_launcher
-from .run import RunSpec, RunStatus, add_run_options, spec_from_args
-from .wire import ERR
+from delta_hil.bus.choose import add_bus_options, open_bus, resolve_bus
+from delta_hil.bus.emulated.wire import ERR
+from delta_hil.bus.protocol import Codec, check_config_against_dbc, load_database, senders
+from delta_hil.errors import InputError, OneLineParser, one_line
+from delta_hil.model.params import Config, load_config
+from delta_hil.runtime.faults import FaultInjector
+from delta_hil.runtime.results import NodeResults
+from delta_hil.runtime.spec import RunSpec, RunStatus, add_run_options, spec_from_args
+from delta_hil.system import compiled
+from delta_hil.system.files import write_atomic
+from delta_hil.system.rt import RealtimeSetup, enter_realtime, leave_realtime, stop_with_launcher
 
 __all__ = ["node_parser", "NodeContext", "Node", "StopFlag", "BusHealth", "send_while_useful", "arrival",
            "max_rss_mb", "handshake"]

@@ -46,7 +46,7 @@ def install_hint(extra: str) -> str:
         where = "." if source.is_dir() and source.resolve() == Path.cwd().resolve() else str(source)
         return f"pip install {editable}'{where}[{extra}]'"
 
-    package = Path(__file__).resolve().parents[1]
+    package = Path(__file__).resolve().parent
     if (package.parent / "pyproject.toml").is_file():
         return spelled(package.parent, "-e ")
     for dist in metadata.distributions(name="delta-hil"):

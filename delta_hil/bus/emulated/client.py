@@ -1,7 +1,7 @@
 """``emulated``: a python-can interface whose frames cross one bus process that models a classic CAN wire.
 
 One bus process (:class:`BusServer`; ``delta-hil bus`` or ``python -m
-delta_hil.core.emulated``) owns a :class:`~delta_hil.core.wire.Wire` and
+delta_hil.bus.emulated``) owns a :class:`~delta_hil.bus.emulated.wire.Wire` and
 serves any number of processes on this machine through a Unix socket in the
 abstract namespace (``@delta-hil/bus/CHANNEL``: no file, nothing leaves the
 host). Each client (:class:`EmulatedBus`, registered as python-can interface
@@ -21,7 +21,7 @@ share one bus with bit timing, arbitration, ACK, error counters and bus-off.
   full and with the received frames.
 - Received frames carry the time of their end of frame. Error events arrive
   as python-can error frames in SocketCAN's layout (see
-  :mod:`delta_hil.core.wire`); ``bus.state`` follows the node's error state.
+  :mod:`delta_hil.bus.emulated.wire`); ``bus.state`` follows the node's error state.
 - A client holds at most RX_HOLD_MAX frames for ``recv()``; one that never
   reads on a busy bus drops the newest beyond them and counts them in
   ``rx_overflow``, as a full receive queue does.
@@ -64,19 +64,14 @@ from collections import deque
 from pathlib import Path
 from typing import Any
 
-from .startup import skip_mf4
+import can
 
-if __name__ == "__main__":  # the bus process never reads or writes an MF4 log: python-can need not import asammdf
-    skip_mf4()
-
-import can  # noqa: E402
-
-from .compiled import choose  # noqa: E402
-from .rt import enter_realtime, stop_with_launcher  # noqa: E402
+from delta_hil.system.compiled import choose
+from delta_hil.system.rt import enter_realtime, stop_with_launcher
 
 __all__ = ["EmulatedBus", "BusServer", "address", "main"]
 
-_hub = choose("delta_hil.core.hub")  # the bus process's packets and server: compiled, or the source interpreted
+_hub = choose("delta_hil.bus.emulated.server")  # the bus process's packets and server: compiled, or the source interpreted
 BusServer, address, frame_error, record = _hub.BusServer, _hub.address, _hub.frame_error, _hub.record
 FRAME, SENT, RECORD, RX_BUFFER, DEFAULT_CHANNEL = _hub.FRAME, _hub.SENT, _hub.RECORD, _hub.RX_BUFFER, _hub.DEFAULT_CHANNEL
 EXT, RTR, ERR_FLAG, SYNC = _hub.EXT, _hub.RTR, _hub.ERR_FLAG, _hub.SYNC
@@ -305,7 +300,7 @@ def group_id(group: str) -> int:
 
 
 def main(argv: list[str] | None = None) -> int:
-    """``delta-hil bus`` / ``python -m delta_hil.core.emulated``: run one emulated bus until SIGINT or SIGTERM."""
+    """``delta-hil bus`` / ``python -m delta_hil.bus.emulated``: run one emulated bus until SIGINT or SIGTERM."""
     ap = argparse.ArgumentParser(prog="delta-hil bus", description="An emulated classic CAN bus for python-can clients.")
     ap.add_argument("-c", "--channel", default=DEFAULT_CHANNEL, help=f"bus name (default {DEFAULT_CHANNEL})")
     ap.add_argument("-b", "--bitrate", type=int, default=1_000_000, help="bit/s (default 1000000)")
@@ -348,6 +343,3 @@ def main(argv: list[str] | None = None) -> int:
         server.close()
     return 0
 
-
-if __name__ == "__main__":
-    sys.exit(main())

@@ -12,7 +12,7 @@ object per signal (about 4 us a frame against 1 here; ``bench/codec.py``).
 integer signals (signed or not, either byte order) with cantools' identity,
 integer-linear or linear scaling and an optional value table. For any other
 message (multiplexed, a container, a float signal) it returns the reason
-instead, and :class:`delta_hil.core.protocol.Codec` keeps cantools for that
+instead, and :class:`delta_hil.bus.protocol.Codec` keeps cantools for that
 message (saying so in one line at load time). The encode and decode rules are
 cantools' own (``cantools.database.conversion`` and ``Message.encode`` with
 ``scaling=True, padding=False``; ``Message.decode`` with ``scaling=True``):
@@ -32,7 +32,7 @@ from typing import Any
 from cantools.database.can import Message
 from cantools.database.conversion import IdentityConversion, LinearConversion, LinearIntegerConversion, NamedSignalConversion
 
-from .errors import DeltaHilError
+from delta_hil.errors import DeltaHilError
 
 __all__ = ["Layout", "layout", "EncodeFailure"]
 
@@ -41,7 +41,7 @@ IDENTITY, LINEAR_INT, LINEAR = 0, 1, 2
 
 
 class EncodeFailure(DeltaHilError, ValueError):
-    """A value the message cannot carry (the caller names the message: :class:`delta_hil.core.protocol.Codec` raises
+    """A value the message cannot carry (the caller names the message: :class:`delta_hil.bus.protocol.Codec` raises
     its ProtocolError)."""
 
 

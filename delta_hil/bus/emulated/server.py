@@ -1,8 +1,8 @@
 """The emulated bus process: its packets and its server (:class:`BusServer`), the wire's clients on one socket.
 
-:mod:`delta_hil.core.emulated` is the python-can side (the client, and the
+:mod:`delta_hil.bus.emulated.client` is the python-can side (the client, and the
 ``delta-hil bus`` command that runs this server). The server owns a
-:class:`~delta_hil.core.wire.Wire`; each connection on its Unix socket in the
+:class:`~delta_hil.bus.emulated.wire.Wire`; each connection on its Unix socket in the
 abstract namespace is one node on the wire.
 
 A process of another user is refused as it connects (an ``E`` packet saying why,
@@ -20,7 +20,7 @@ read loses frames as a controller with a full receive FIFO (counted); one whose
 receive queue stays full for DEAF_DROP_S (it reads nothing at all) is dropped,
 and its node leaves the wire.
 
-Written in Cython's pure Python mode, as :mod:`delta_hil.core.wire`: compiled
+Written in Cython's pure Python mode, as :mod:`delta_hil.bus.emulated.wire`: compiled
 at install, the same file interpreted with ``DELTA_HIL_COMPILED=0``. Compiled,
 its I/O is C (sysio.pxd): epoll_wait, ppoll, recv, send and ioctl on the
 sockets' file descriptors, each packet read into one buffer, records built in
@@ -49,19 +49,19 @@ from typing import Any
 
 import cython
 
-from .compiled import choose
-from .stats import Distribution
+from delta_hil.system.compiled import choose
+from delta_hil.system.stats import Distribution
 
-_wire = choose("delta_hil.core.wire")  # compiled, or the same source interpreted: what the cimports below find
-# the wire's classes as C types (delta_hil/core/wire.pxd): compiled, the server reads frames and events and calls the
+_wire = choose("delta_hil.bus.emulated.wire")  # compiled, or the same source interpreted: what the cimports below find
+# the wire's classes as C types (delta_hil/bus/emulated/wire.pxd): compiled, the server reads frames and events and calls the
 # wire without Python attribute lookups; interpreted, these are the classes of the module chosen above
-from cython.cimports.delta_hil.core.wire import Wire, WireEvent, WireFrame, new_frame  # noqa: E402
-from cython.cimports.delta_hil.core.wire import frame_error as _frame_error  # noqa: E402
+from cython.cimports.delta_hil.bus.emulated.wire import Wire, WireEvent, WireFrame, new_frame  # noqa: E402
+from cython.cimports.delta_hil.bus.emulated.wire import frame_error as _frame_error  # noqa: E402
 
 if cython.compiled:  # the C side of the I/O; interpreted, the branches that use these names never run
     from cython.cimports.cpython.bytes import PyBytes_AS_STRING, PyBytes_FromStringAndSize
     from cython.cimports.cpython.unicode import PyUnicode_AsUTF8AndSize
-    from cython.cimports.delta_hil.core.sysio import (
+    from cython.cimports.delta_hil.bus.emulated.sysio import (
         C_CLOCK_REALTIME,
         C_FIONREAD,
         C_MSG_DONTWAIT,

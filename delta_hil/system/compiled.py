@@ -1,7 +1,7 @@
 """Which build of the numeric kernels runs: compiled, or the same source interpreted.
 
 The kernels are ``.py`` files written in Cython's pure Python mode:
-:mod:`delta_hil.core.kernel` (the rig's sample and the models it is made of) and
+:mod:`delta_hil.model.kernel` (the rig's sample and the models it is made of) and
 ``controller.tick`` (the controller's tick). ``pip install`` compiles each into
 an extension module beside its source, which Python's import finds first. The
 interpreted source is used instead
@@ -41,7 +41,7 @@ ENV = "DELTA_HIL_COMPILED"
 #: why each kernel chosen in this process runs interpreted ("" where it is compiled), by module name
 interpreted: dict[str, str] = {}
 #: the modules compiled at install (setup.py builds the same list; a test holds the two together)
-EXTENSIONS = ("delta_hil.core.kernel", "delta_hil.core.wire", "delta_hil.core.hub", "controller.tick", "delta_hil.app.closedloop",
+EXTENSIONS = ("delta_hil.model.kernel", "delta_hil.bus.emulated.wire", "delta_hil.bus.emulated.server", "controller.tick", "delta_hil.app.closedloop",
               "delta_hil.app.passive")
 #: the suffix of an extension's build record (its SHA-256 and name, as ``sha256sum`` writes them)
 RECORD = ".sha256"
@@ -49,7 +49,7 @@ RECORD = ".sha256"
 _CIMPORT = re.compile(r"^\s*from cython\.cimports\.((?:delta_hil|controller)(?:\.\w+)+) import", re.MULTILINE)
 
 
-def load(compiled: bool, name: str = "delta_hil.core.kernel") -> ModuleType:
+def load(compiled: bool, name: str = "delta_hil.model.kernel") -> ModuleType:
     """The compiled module ``name`` (ImportError when it is missing) or the interpreted source of the same file."""
     if compiled:
         if name not in sys.modules:
@@ -129,7 +129,7 @@ def notice() -> str:
 
 
 #: the rig's kernel every model uses in this process
-kernel = choose("delta_hil.core.kernel")
+kernel = choose("delta_hil.model.kernel")
 #: True when :data:`kernel` is the compiled extension
 compiled: bool = kernel.COMPILED
-why_interpreted = interpreted["delta_hil.core.kernel"]
+why_interpreted = interpreted["delta_hil.model.kernel"]
