@@ -29,7 +29,7 @@ from .signals import signals_held
 __all__ = ["RunFolderError", "WriteError", "RunFolder", "MARKER", "LOG_SUFFIXES", "check_log_name", "write_atomic", "BYTES_PER_SIM_S",
            "BUS_PROCESS_LOG", "RUN_FILES_LIKE_LOGS"]
 
-#: what a run folder takes per simulated second, measured (2026-12-17, the 15 s experiment with its figures):
+#: what a run folder takes per simulated second, measured on the 15 s experiment with its figures:
 #: ``sim`` 0.4 MB (telemetry.csv), ``run`` 1.0 MB (telemetry.csv, both nodes' row files, the bus log; the
 #: emulated bus's timeline too); :meth:`RunFolder.check_space` asks for twice that and 20 MB more
 BYTES_PER_SIM_S = {"sim": 0.4e6, "run": 1.0e6}

@@ -172,11 +172,11 @@ def start_wire(bus_config: dict[str, Any], spec: RunSpec, out: Path, faults: lis
            str(bus_config.get("bitrate") or 1_000_000), "--mode", mode, "--timeline", str(out / "bus_timeline.csv"),
            "--report", str(out / "bus_wire.json"), "--faults", str(out / "wire_faults.json"),
            "--fault-log", str(out / "faults-bus.jsonl")]
-    if spec.rt_priority:  # above the nodes in both modes: starved by them it delays every frame (lockstep 0.99x -> 1.09x)
+    if spec.rt_priority:  # above the nodes in both modes: starved by them, it delays every frame
         cmd += ["--rt-priority", str(min(99, spec.rt_priority + 1))]
     if spec.bus_group is not None:
         cmd += ["--allow-group", spec.bus_group]
-    cmd += ["--pin"]  # on the controller's CPU (delta_hil.system.rt.CPU_SLOT): lockstep 70-72 % -> 79-82 % of loopback (buses.md)
+    cmd += ["--pin"]  # on the controller's CPU (delta_hil.system.rt.CPU_SLOT), where lockstep runs faster (docs/buses.md)
     proc = spawn(started, "bus", cmd, out / BUS_PROCESS_LOG)
     deadline = time.perf_counter() + 10.0  # until it answers; whatever ends the wait (Ctrl-C too) is the caller's to clear
     while time.perf_counter() < deadline and proc.poll() is None:
