@@ -291,7 +291,7 @@ def test_the_active_checker_judges_both_sides_in_time_order_when_it_reads_its_so
     """The checker plays the plant: its own frames are stamped when it sends them, the controller's when the kernel
     queued them. A checker that fell 0.2 s behind reading its socket (a CI host under load: 107 ms) read the
     controller's Commands after its own later Feedback, and its timestamps rule failed the node for it."""
-    from delta_hil.app.checker import _Peer
+    from delta_hil.app.checker.active import _Peer
 
     command_id = load_database().get_message_by_name("Command").frame_id
     node_side = [f for f in conversation(ticks=400, status_every=0) if f.arbitration_id == command_id]
