@@ -1,5 +1,9 @@
 """The controller's tick as one call: measurement checks, the output integral, the built-in laws, rails, DAC, observer.
 
+One module, kept whole on purpose: its compiled functions and classes call one another
+as C, which across modules would take a ``.pxd`` and a cimport for each, and a module is
+the unit Cython compiles and the tests compare with its interpreted source.
+
 Written in Cython's pure Python mode, like :mod:`delta_hil.model.kernel`: ``pip install``
 compiles this file, the same file runs interpreted where the build is missing or
 ``DELTA_HIL_COMPILED=0`` (:mod:`delta_hil.system.compiled`), and the tests compare the two

@@ -1,5 +1,9 @@
 """The numeric kernel: Delta arms, rigid body, geared drives and the rig's sample, on plain floats.
 
+One module, kept whole on purpose: its compiled functions and classes call one another
+as C, which across modules would take a ``.pxd`` and a cimport for each, and a module is
+the unit Cython compiles and the tests compare with its interpreted source.
+
 Written in Cython's pure Python mode. ``pip install`` compiles this file into an
 extension module (C doubles, no interpreter inside a sample); the very same file
 runs as ordinary Python where the compiled module is missing, for debugging, and

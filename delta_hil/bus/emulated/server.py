@@ -1,5 +1,9 @@
 """The emulated bus process: its packets and its server (:class:`BusServer`), the wire's clients on one socket.
 
+One module, kept whole on purpose: its compiled functions and classes call one another
+as C, which across modules would take a ``.pxd`` and a cimport for each, and a module is
+the unit Cython compiles and the tests compare with its interpreted source.
+
 :mod:`delta_hil.bus.emulated.client` is the python-can side (the client, and the
 ``delta-hil bus`` command that runs this server). The server owns a
 :class:`~delta_hil.bus.emulated.wire.Wire`; each connection on its Unix socket in the

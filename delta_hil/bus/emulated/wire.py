@@ -1,5 +1,9 @@
 """A classic CAN bus frame by frame: bit lengths with stuffing, arbitration, ACK and fault confinement.
 
+One module, kept whole on purpose: its compiled functions and classes call one another
+as C, which across modules would take a ``.pxd`` and a cimport for each, and a module is
+the unit Cython compiles and the tests compare with its interpreted source.
+
 The semantics follow ISO 11898-1 (classic CAN data link layer) at the level
 of whole frames, as the FMI 3.0 LS-BUS CAN layer models a bus (transmit,
 confirm, arbitration lost, bus error, bus status):
