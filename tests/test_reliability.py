@@ -116,7 +116,11 @@ def test_a_fresh_command_stream_does_not_re_enable_only_an_explicit_enable_does(
     assert "enable" in seen
     assert trip["reenabled_at_s"] >= seen["enable"] - 0.02  # not before the explicit enable,
     assert trip["reenabled_at_s"] - trip["tripped_at_s"] > 0.25  # although commands resumed ~80 ms after the trip
-    assert r["watchdog"]["state"] == "armed"
+    # armed from the enable on: so at the end, unless the host stalled a node again later (a CI run with both CPUs hogged
+    # tripped it at 2.45 s), a trip of its own whose last valid command came after the re-enable
+    later = [t for t in r["watchdog"]["trips"][1:] if t["tripped_at_s"] > trip["reenabled_at_s"]]
+    assert r["watchdog"]["state"] == "armed" or later, r["watchdog"]
+    assert all(t["last_valid_command_s"] > trip["reenabled_at_s"] for t in later), r["watchdog"]
     assert "itself stalled" in r["controller_node"]["fault"]  # the controller noticed its own stall and went to 0 V
 
 
