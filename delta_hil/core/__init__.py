@@ -48,6 +48,9 @@ MOVED = {
 class _Moved(importlib.abc.MetaPathFinder, importlib.abc.Loader):
     """Finds ``delta_hil.core.X`` for each X of :data:`MOVED` and loads it as the module at its new place."""
 
+    def __init__(self) -> None:
+        self._specs: dict[str, importlib.machinery.ModuleSpec | None] = {}
+
     def find_spec(self, fullname: str, path: object = None, target: object = None) -> importlib.machinery.ModuleSpec | None:
         package, _, name = fullname.rpartition(".")
         if package != __name__ or name not in MOVED:
@@ -57,10 +60,14 @@ class _Moved(importlib.abc.MetaPathFinder, importlib.abc.Loader):
     def create_module(self, spec: importlib.machinery.ModuleSpec) -> ModuleType:
         new = MOVED[spec.name.rpartition(".")[2]]
         warnings.warn(f"{spec.name} is deprecated: it is {new} now", DeprecationWarning, stacklevel=2)
-        return importlib.import_module(new)
+        module = importlib.import_module(new)
+        self._specs[new] = module.__spec__  # the import system sets the old name's spec on it next
+        return module
 
     def exec_module(self, module: ModuleType) -> None:
-        pass  # the module at its new place ran already
+        """The module at its new place ran already: its own ``__spec__`` is put back (``importlib.reload`` and
+        ``python -m`` find it where it is)."""
+        module.__spec__ = self._specs.pop(module.__name__)
 
 
 if not any(isinstance(f, _Moved) for f in sys.meta_path):
