@@ -39,9 +39,8 @@ import time
 from collections.abc import Sequence
 from typing import Any
 
-import can
-
 from delta_hil.bus.choose import delivered_by_copy
+from delta_hil.bus.frame import Received
 from delta_hil.bus.protocol import signal_wrap, signal_wrap_value
 from delta_hil.runtime.clock import TickClock
 from delta_hil.runtime.node import Node, NodeContext, StopFlag, arrival
@@ -139,7 +138,7 @@ class PlantNode(Node):
         frame = self.ctx.recv(max(0.0, timeout))
         return None if frame is None else self._handle(frame)
 
-    def _handle(self, frame: can.Message) -> tuple[str, dict[str, Any]]:
+    def _handle(self, frame: Received) -> tuple[str, dict[str, Any]]:
         """Decode a frame; serve ControllerStatus and PlantControl; ("rejected", {}) for a frame that is not valid."""
         got = self.ctx.codec.decode(frame)
         if got and got[0] == "ControllerStatus":

@@ -283,6 +283,10 @@ def test_scipy_linalg_is_imported_by_the_observer_that_needs_it_not_by_the_launc
                  "Controller(Config(), 0.01)") == "True"  # the gpi-smith default builds its observer
 
 
+#: modules of the core's packages that never were in delta_hil.core (they have no old name)
+MADE_SINCE_THE_CORE = {"delta_hil.bus.frame"}
+
+
 def test_an_old_core_path_is_the_module_at_its_new_place_with_a_warning_that_names_it():
     """For one release each module that was in delta_hil.core is importable by its old name: the very module at its
     new place (one module object: a patch through either name is seen through both), with a DeprecationWarning."""
@@ -303,7 +307,7 @@ print(" ".join(sorted(MOVED.values())))
     r = subprocess.run([sys.executable, "-W", "ignore::DeprecationWarning", "-c", code], capture_output=True, text=True,
                        timeout=120)
     assert r.returncode == 0, r.stderr
-    # every module the core's packages hold now had its old name (none left out, none made up)
+    # every module the core's packages hold now had its old name (none left out, none made up), but those made since
     now = {".".join(p.relative_to(ROOT).with_suffix("").parts) for pkg in ("system", "model", "bus", "runtime")
            for p in (ROOT / "delta_hil" / pkg).rglob("*.py") if p.stem not in ("__init__", "__main__")} | {"delta_hil.errors"}
-    assert set(r.stdout.split()) == now
+    assert set(r.stdout.split()) == now - MADE_SINCE_THE_CORE

@@ -17,7 +17,10 @@ The channel is ``GROUP[:PORT]`` (IPv4 multicast group, default port 43114);
 
 Like udp_multicast it has no arbitration and no delivery guarantee; it is a
 1 kHz HIL transport, not a load tester (see the platform notes). Filters are
-applied in user space.
+applied in user space. A datagram is a frame as python-can's ``udp_multicast``
+packs it (msgpack); :meth:`LoopbackBus.recv_frame` and
+:meth:`LoopbackBus.send_frame` read and write the same datagrams without a
+:class:`can.Message` (:mod:`delta_hil.bus.frame`).
 """
 from __future__ import annotations
 
@@ -29,9 +32,12 @@ import time
 from typing import Any
 
 import can
+import msgpack
 from can import CanProtocol
 from can.interfaces.udp_multicast.bus import GeneralPurposeUdpMulticastBus, UdpMulticastBus
-from can.interfaces.udp_multicast.utils import pack_message, unpack_message
+from can.interfaces.udp_multicast.utils import unpack_message
+
+from delta_hil.bus.frame import EXT, FD, RTR, FilterMatch, Frame, flags_of
 
 __all__ = ["LoopbackBus", "DEFAULT_GROUP", "DEFAULT_PORT", "parse_channel"]
 
@@ -84,6 +90,14 @@ class _LoopbackMulticast(GeneralPurposeUdpMulticastBus):
         except OSError:
             sock.close()
             raise
+
+
+def _pack(timestamp: float, arbitration_id: int, extended: bool, remote: bool, error: bool, channel: Any, dlc: int,
+          data: bytes | bytearray, fd: bool, brs: bool, esi: bool) -> bytes:
+    """A frame's datagram: python-can's ``udp_multicast.utils.pack_message``, field for field and byte for byte."""
+    return msgpack.packb({"timestamp": timestamp, "arbitration_id": arbitration_id, "is_extended_id": extended,
+                          "is_remote_frame": remote, "is_error_frame": error, "channel": channel, "dlc": dlc, "data": data,
+                          "is_fd": fd, "bitrate_switch": brs, "error_state_indicator": esi}, use_bin_type=True)
 
 
 def _drop_from_port(sock: socket.socket, port: int) -> bool:
@@ -151,29 +165,86 @@ class LoopbackBus(UdpMulticastBus):
     def send(self, msg: can.Message, timeout: float | None = None) -> None:
         if msg.is_fd and self._can_protocol is not CanProtocol.CAN_FD:
             raise can.CanOperationError("cannot send FD message over bus with CAN FD disabled")
+        self._put(_pack(msg.timestamp, msg.arbitration_id, msg.is_extended_id, msg.is_remote_frame, msg.is_error_frame,
+                        msg.channel, msg.dlc, msg.data, msg.is_fd, msg.bitrate_switch, msg.error_state_indicator))
+
+    def send_frame(self, arbitration_id: int, flags: int, dlc: int, data: bytes, timestamp: float,
+                   timeout: float | None = None) -> None:
+        """:meth:`send` of a classic data or remote frame given by its fields (:mod:`delta_hil.bus.frame`): the same
+        datagram as of the Message with these fields."""
+        if flags & FD:
+            raise can.CanOperationError("send_frame sends classic frames; send a CAN FD frame as a Message")
+        self._put(_pack(timestamp, arbitration_id, bool(flags & EXT), bool(flags & RTR), False, None, dlc, data,
+                        False, False, False))
+
+    def _put(self, packet: bytes) -> None:
         try:
-            self._tx.sendto(pack_message(msg), self._tx_destination)
+            self._tx.sendto(packet, self._tx_destination)
         except OSError as error:
             raise can.CanOperationError(f"failed to send via socket: {error}") from error
 
-    def _recv_internal(self, timeout: float | None) -> tuple[can.Message | None, bool]:
-        end = None if timeout is None else time.perf_counter() + timeout
+    def _apply_filters(self, filters: can.typechecking.CanFilters | None) -> None:
+        self._match = FilterMatch(filters)  # recv_frame's test; recv() keeps python-can's own
+
+    def _next(self, end: float | None) -> tuple[bytes, float] | None:
+        """The next datagram another socket sent (payload, kernel receive time) before perf_counter() reaches ``end``
+        (None: wait as long as it takes)."""
         while True:
             result = self._read() or self._wait_and_read(end)
             if not result:
-                return None, False
+                return None
             data, sender, timestamp = result
             if sender[1] != self._own_port:
-                break
+                return data, timestamp
             if end is not None and time.perf_counter() >= end:
-                return None, False
+                return None
+
+    def _message(self, data: bytes, timestamp: float) -> can.Message | None:
+        """python-can's Message of a datagram (CanOperationError when it is none; None for CAN FD on a classic bus)."""
         try:
             msg = unpack_message(data, replace={"timestamp": timestamp}, check=True)
         except Exception as exception:
             raise can.CanOperationError("could not unpack received message") from exception
         if msg.is_fd and self._can_protocol is not CanProtocol.CAN_FD:
-            return None, False
-        return msg, False
+            return None
+        return msg
+
+    def _recv_internal(self, timeout: float | None) -> tuple[can.Message | None, bool]:
+        got = self._next(None if timeout is None else time.perf_counter() + timeout)
+        return (None, False) if got is None else (self._message(*got), False)
+
+    def recv_frame(self, timeout: float | None = None) -> Frame | None:
+        """:meth:`recv` as a :class:`~delta_hil.bus.frame.Frame`: the same frames, filters and errors.
+
+        A datagram as this interface or python-can's ``udp_multicast`` writes a classic data frame is read field by
+        field; any other (a remote, error or FD frame, another sender's layout, a malformed one) goes through
+        python-can's own unpacking and checks, as in :meth:`recv`."""
+        end = None if timeout is None else time.perf_counter() + timeout
+        while True:
+            got = self._next(end)
+            if got is None:
+                return None
+            frame = self._frame(*got)
+            if frame is not None and self._match(frame.arbitration_id, bool(frame.flags & EXT)):
+                return frame
+            if end is not None and time.perf_counter() >= end:
+                return None
+
+    def _frame(self, data: bytes, timestamp: float) -> Frame | None:
+        try:
+            d = msgpack.unpackb(data, raw=False)
+        except Exception as exception:
+            raise can.CanOperationError("could not unpack received message") from exception
+        if type(d) is dict and len(d) == 11:
+            aid, ext, payload, dlc = d.get("arbitration_id"), d.get("is_extended_id"), d.get("data"), d.get("dlc")
+            if (type(aid) is int and type(ext) is bool and type(payload) is bytes and type(dlc) is int
+                    and d.get("is_remote_frame") is False and d.get("is_error_frame") is False and d.get("is_fd") is False
+                    and d.get("bitrate_switch") is False and d.get("error_state_indicator") is False
+                    and "timestamp" in d and "channel" in d
+                    and 0 <= aid <= (0x1FFFFFFF if ext else 0x7FF) and dlc == len(payload) <= 8):
+                return Frame(aid, EXT if ext else 0, dlc, payload, timestamp)
+        msg = self._message(data, timestamp)
+        return None if msg is None else Frame(msg.arbitration_id, flags_of(msg), msg.dlc, bytes(msg.data), timestamp)
 
     def _read(self) -> tuple[bytes, Any, float] | None:
         """One queued datagram (data, sender, kernel receive time) without waiting, or None.

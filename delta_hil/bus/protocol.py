@@ -55,6 +55,7 @@ import cantools
 from cantools.database.can import Database, Message
 from cantools.database.can.formats.arxml import AutosarEnd2EndProperties, AutosarMessageSpecifics
 
+from delta_hil.bus.frame import Received
 from delta_hil.bus.framecodec import Layout, layout
 from delta_hil.errors import InputError
 
@@ -266,6 +267,12 @@ class Codec:
         ``strict=False`` skips cantools' range check, for the per-tick frames whose values
         are in range by construction (DAC codes, 24-bit counters) and must be cheap.
         """
+        frame_id, data = self.encode_data(name, signals, counter, strict)
+        return can.Message(arbitration_id=frame_id, is_extended_id=False, data=data, dlc=len(data))
+
+    def encode_data(self, name: str, signals: dict[str, Any], counter: int | None = None,
+                    strict: bool = True) -> tuple[int, bytes]:
+        """:meth:`encode` as (standard frame ID, payload), without a Message (:mod:`delta_hil.bus.frame`)."""
         msg = self.db.get_message_by_name(name)
         e2e = self._e2e[name]
         if e2e:
@@ -278,10 +285,10 @@ class Codec:
             raise ProtocolError(f"cannot encode {name}: {exc}") from None
         if e2e:
             data = bytes((profile2_crc(data, msg),)) + data[1:]
-        return can.Message(arbitration_id=msg.frame_id, is_extended_id=False, data=data, dlc=msg.length)
+        return msg.frame_id, data
 
     # -- receive -----------------------------------------------------------
-    def decode(self, frame: can.Message) -> tuple[str, dict[str, Any]] | None:
+    def decode(self, frame: Received) -> tuple[str, dict[str, Any]] | None:
         """(message name, physical signal values, enumerations as their DBC choice) of a valid frame;
         None (and counted) otherwise."""
         reason = self._check(frame)
@@ -293,7 +300,7 @@ class Codec:
         self.stats.accepted[msg.name] += 1
         return msg.name, values
 
-    def _check(self, frame: can.Message) -> str | None:
+    def _check(self, frame: Received) -> str | None:
         if frame.is_error_frame:
             return "error_frame"
         if frame.is_remote_frame:

@@ -26,6 +26,7 @@ import can
 
 from delta_hil.bus.choose import add_bus_options, open_bus, resolve_bus
 from delta_hil.bus.emulated.wire import ERR
+from delta_hil.bus.frame import ECHO, FrameSender, Received, flags_of, recv_of, send_of
 from delta_hil.bus.protocol import Codec, check_config_against_dbc, load_database, senders
 from delta_hil.errors import InputError, OneLineParser, one_line
 from delta_hil.model.params import Config, load_config
@@ -46,7 +47,7 @@ T = TypeVar("T")
 _CLOCK_SANITY_S = 1.0
 
 
-def arrival(frame: can.Message) -> float:
+def arrival(frame: Received) -> float:
     """When a frame arrived, on the host's wall clock (``time.time()``): its receive timestamp where the interface
     gives one on the host's clock (SocketCAN and udp_loopback: the kernel's), else now."""
     now = time.time()
@@ -144,7 +145,7 @@ class BusHealth:
 
     def failing(self, way: str) -> bool:
         """A failure of sends (``"tx"``) or receives (``"rx"``) is going on."""
-        return any(f.startswith(f"{way}:") for f in self._failing)
+        return bool(self._failing) and any(f.startswith(f"{way}:") for f in self._failing)
 
     def sent(self) -> None:
         """A send went through: tx failures that follow are a new episode."""
@@ -161,7 +162,7 @@ class BusHealth:
         if len(self.events) < EVENTS_KEPT:
             self.events.append({"t_s": round(t, 6), "error": what})
 
-    def error_frame(self, frame: can.Message, t: float) -> None:
+    def error_frame(self, frame: Received, t: float) -> None:
         """Count an error frame and follow the state it reports."""
         cls, data = frame.arbitration_id, bytes(frame.data)
         kinds = [name for bit, name in _ERR_CLASSES if cls & bit]
@@ -200,11 +201,21 @@ def send_while_useful(bus: can.BusABC, frame: can.Message, health: BusHealth, us
     retry), and only when the queue was not already failing: in a lasting outage each send fails at once and the
     node's loop goes on. Any other failure (the interface down, bus-off, no ACK) is not retried. A failed send is
     counted in ``health`` by kind at simulated time ``t``."""
+    return _while_useful(lambda timeout: bus.send(frame, timeout=timeout), health, useful_s, t)
+
+
+def send_fields_while_useful(send: FrameSender, arbitration_id: int, flags: int, dlc: int, data: bytes, timestamp: float,
+                             health: BusHealth, useful_s: float, t: float) -> bool:
+    """:func:`send_while_useful` of a frame given by its fields, through ``send`` (:func:`delta_hil.bus.frame.send_of`)."""
+    return _while_useful(lambda timeout: send(arbitration_id, flags, dlc, data, timestamp, timeout), health, useful_s, t)
+
+
+def _while_useful(attempt: Callable[[float | None], None], health: BusHealth, useful_s: float, t: float) -> bool:
     end = time.perf_counter() + useful_s
     retry = not health.failing("tx")
     while True:
         try:
-            bus.send(frame, timeout=max(0.0, end - time.perf_counter()) if retry else None)
+            attempt(max(0.0, end - time.perf_counter()) if retry else None)
         except can.CanError as exc:
             if retry and _failure_kind(exc) in ("no_buffer", "timeout") and time.perf_counter() + RETRY_PAUSE_S < end:
                 health.tx_retries += 1
@@ -237,6 +248,7 @@ class NodeContext:
         named = {"node": self.node} if self.bus_config.get("interface") == "emulated" else {}  # its name on the wire
         filters = self.codec.can_filters(receiver) + [{"can_id": i, "can_mask": 0x7FF, "extended": False} for i in self.own_ids]
         self.bus: can.BusABC = open_bus(self.bus_config, filters, **named)
+        self._recv, self._send = recv_of(self.bus), send_of(self.bus)  # without Messages where the interface allows
         self.own_id_conflict = ""
         self.health = BusHealth()
         self.sim_time = 0.0  # the node's simulated time, set by its loop: when the bus events happened
@@ -246,7 +258,7 @@ class NodeContext:
     def _check_config_matches_protocol(self) -> None:
         check_config_against_dbc(self.config, self.codec.db)  # a ProtocolError: one line, exit 2 (Node.main)
 
-    def recv(self, timeout: float) -> can.Message | None:
+    def recv(self, timeout: float) -> Received | None:
         """Next frame within ``timeout`` s, blocking on the interface; frames the fault injection delayed are sent
         when due, in here."""
         if self.faults.pending:
@@ -257,7 +269,7 @@ class NodeContext:
         end = time.perf_counter() + timeout
         try:
             while True:
-                frame = self.bus.recv(timeout=max(0.0, end - time.perf_counter()))
+                frame = self._recv(max(0.0, end - time.perf_counter()))
                 if frame is not None and frame.is_error_frame:
                     self.health.error_frame(frame, self.sim_time)  # and the node's decode counts it rejected
                 if (frame is None or frame.is_error_frame or frame.is_remote_frame or frame.is_extended_id
@@ -296,22 +308,32 @@ class NodeContext:
         ``t`` is the simulated time, for faults that start or stop at a time; ``strict=False``
         skips the range check for the per-tick frames (see :meth:`Codec.encode`).
         """
+        if not self.faults.frame_faults:
+            frame_id, data = self.codec.encode_data(name, signals, strict=strict)
+            self._put(name, frame_id, 0, data, t)
+            return
         frame = self.codec.encode(name, signals, strict=strict)
         frame.timestamp = t  # the simulated send time: the emulated bus's lockstep clock reads it, others ignore it
-        frames = self.faults.outgoing(frame, name, t, time.perf_counter()) if self.faults else (frame,)
-        for f in frames:
-            self._put(f)
+        for f in self.faults.outgoing(frame, name, t, time.perf_counter()):
+            self._put_message(f)
 
     def _send_due(self) -> None:
         for f in self.faults.due(time.perf_counter()):
-            self._put(f)
+            self._put_message(f)
 
-    def _put(self, frame: can.Message) -> None:
-        if not send_while_useful(self.bus, frame, self.health, self.config.timing.sample_time_s, self.sim_time):
+    def _put_message(self, frame: can.Message) -> None:
+        msg = self.codec.by_id.get(frame.arbitration_id)
+        self._put(msg.name if msg else "unknown", frame.arbitration_id, flags_of(frame) & ~ECHO, bytes(frame.data),
+                  frame.timestamp)
+
+    def _put(self, name: str, frame_id: int, flags: int, data: bytes, t: float) -> None:
+        """Send one frame of message ``name`` stamped with simulated time ``t`` (the emulated bus's lockstep clock
+        reads it, others ignore it)."""
+        if not send_fields_while_useful(self._send, frame_id, flags, len(data), data, t, self.health,
+                                        self.config.timing.sample_time_s, self.sim_time):
             self.codec.stats.rejected["tx_error"] += 1  # lost, counted by kind in health, not as sent; the node goes on
             return
-        msg = self.codec.by_id.get(frame.arbitration_id)
-        self.codec.stats.sent[msg.name if msg else "unknown"] += 1
+        self.codec.stats.sent[name] += 1
 
     def node_fault(self, t: float) -> None:
         """Stall or kill this process when a node fault starts at simulated time t."""

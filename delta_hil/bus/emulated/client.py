@@ -66,6 +66,7 @@ from typing import Any
 
 import can
 
+from delta_hil.bus.frame import ECHO, FD, FilterMatch, Frame, flags_of, to_message
 from delta_hil.system.compiled import choose
 from delta_hil.system.rt import enter_realtime, stop_with_launcher
 
@@ -130,7 +131,7 @@ class EmulatedBus(can.BusABC):
         self._hold = hello["mode"] == "realtime"  # frames arrive early: held until their end of frame
         self._pending = 0
         self._confirms: deque[float] = deque()  # end times of own frames not yet done
-        self._rx: deque[can.Message] = deque()  # frames due or held, in order of their end of frame
+        self._rx: deque[Frame] = deque()  # frames due or held, in order of their end of frame
         self.rx_overflow = 0  # frames dropped: RX_HOLD_MAX were held
         self._state = can.BusState.ACTIVE
         self.channel_info = f"emulated CAN {channel} at {self.bitrate} bit/s ({hello['mode']}), node {self.node}"
@@ -155,11 +156,8 @@ class EmulatedBus(can.BusABC):
             t, can_id, flags, dlc, data = FRAME.unpack_from(packet, at + 1)
             if kind == b"R" or (kind == b"C" and self._own):  # a frame for recv(); an own one as sent, not received
                 if len(self._rx) < RX_HOLD_MAX:
-                    self._rx.append(can.Message(
-                        timestamp=t, arbitration_id=can_id, is_extended_id=bool(flags & EXT),
-                        is_remote_frame=bool(flags & RTR), is_error_frame=bool(flags & ERR_FLAG), dlc=dlc,
-                        data=b"" if flags & RTR else data[:dlc], channel=self._channel, is_rx=kind == b"R",
-                        check=False))
+                    self._rx.append(Frame(can_id, flags & (EXT | RTR | ERR_FLAG) | (0 if kind == b"R" else ECHO), dlc,
+                                          b"" if flags & RTR else data[:dlc], t))
                 else:
                     self.rx_overflow += 1
             if kind == b"c":  # refused by the wire (a full queue): a slot freed, nothing sent
@@ -217,7 +215,7 @@ class EmulatedBus(can.BusABC):
             return math.inf
         return max(0.0, self._rx[0].timestamp - now) if self._hold else 0.0
 
-    def _poll(self, timeout: float | None) -> can.Message | None:
+    def _poll(self, timeout: float | None) -> Frame | None:
         """The next frame whose end of frame has passed, within ``timeout`` s (None: wait as long as it takes).
         Frames already taken in come first (those still in the socket ended later): no system call for them."""
         end = math.inf if timeout is None else time.time() + timeout
@@ -236,6 +234,11 @@ class EmulatedBus(can.BusABC):
                 return None
 
     def send(self, msg: can.Message, timeout: float | None = None) -> None:
+        self.send_frame(msg.arbitration_id, flags_of(msg) & ~ECHO, msg.dlc, bytes(msg.data), msg.timestamp, timeout)
+
+    def send_frame(self, arbitration_id: int, flags: int, dlc: int, data: bytes, timestamp: float,
+                   timeout: float | None = None) -> None:
+        """:meth:`send` of a frame given by its fields (:mod:`delta_hil.bus.frame`)."""
         self._due()
         if self._pending >= self.tx_queue:  # the confirmations the bus has sent free slots
             self._drain()
@@ -250,26 +253,41 @@ class EmulatedBus(can.BusABC):
                 self._due()
         if self._pending >= self.tx_queue:
             raise can.CanOperationError("Failed to transmit: No buffer space available", errno.ENOBUFS)
-        if msg.is_fd or msg.is_error_frame:
+        if flags & (FD | ERR_FLAG):
             raise can.CanOperationError("the emulated bus carries classic data and remote frames only")
-        why = frame_error(msg.arbitration_id, msg.is_extended_id, msg.is_remote_frame, msg.dlc, len(msg.data))
-        stamp = msg.timestamp or 0.0
+        why = frame_error(arbitration_id, bool(flags & EXT), bool(flags & RTR), dlc, len(data))
+        stamp = timestamp or 0.0
         if not why and not self._hold and not (math.isfinite(stamp) and stamp >= 0):
             why = f"a lockstep frame's timestamp is its simulated time, finite and >= 0 s; got {stamp}"
         if why:
             raise can.CanOperationError(why)
-        flags = (EXT if msg.is_extended_id else 0) | (RTR if msg.is_remote_frame else 0)
-        packet = record(b"T", stamp, msg.arbitration_id, flags, msg.dlc,
-                         b"" if msg.is_remote_frame else bytes(msg.data)) + SENT.pack(time.time())
+        packet = record(b"T", stamp, arbitration_id, flags & (EXT | RTR), dlc,
+                         b"" if flags & RTR else data) + SENT.pack(time.time())
         self._write(packet)
         self._pending += 1
 
     def _recv_internal(self, timeout: float | None) -> tuple[can.Message | None, bool]:
-        return self._poll(timeout), False
+        frame = self._poll(timeout)
+        return (None if frame is None else to_message(frame, self._channel)), False
 
     def _matches_filters(self, msg: can.Message) -> bool:
         """Error frames pass whatever the ID filters say, as on SocketCAN (its error mask decides, not the filters)."""
         return msg.is_error_frame or super()._matches_filters(msg)
+
+    def _apply_filters(self, filters: can.typechecking.CanFilters | None) -> None:
+        self._match = FilterMatch(filters)  # recv_frame's test; recv() keeps python-can's own
+
+    def recv_frame(self, timeout: float | None = None) -> Frame | None:
+        """:meth:`recv` as a :class:`~delta_hil.bus.frame.Frame`: the same frames, filters and errors."""
+        end = None if timeout is None else time.time() + timeout
+        while True:
+            frame = self._poll(None if end is None else max(0.0, end - time.time()))
+            if frame is None:
+                return None
+            if frame.flags & ERR_FLAG or self._match(frame.arbitration_id, bool(frame.flags & EXT)):
+                return frame
+            if end is not None and time.time() >= end:
+                return None
 
     def shutdown(self) -> None:
         super().shutdown()

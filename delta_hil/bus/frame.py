@@ -1,0 +1,122 @@
+"""A CAN frame as the nodes' per-tick path reads and writes it, without python-can's :class:`can.Message`.
+
+The project's own interfaces (``udp_loopback`` and ``emulated``) offer, beside
+python-can's ``recv()`` and ``send()``, ``recv_frame(timeout)`` and
+``send_frame(arbitration_id, flags, dlc, data, timestamp, timeout)``: the same
+frames, filters and errors, without building a Message for each frame (its
+constructor, its checks and ``BusABC.recv``'s filter loop cost more than the
+system call under it). A :class:`Frame` has the attributes of a Message that a
+receiver reads (``arbitration_id``, ``data``, ``dlc``, ``timestamp`` and the
+``is_*`` flags), so code that takes a received frame takes either.
+:func:`recv_of` and :func:`send_of` pick the fast way where a bus has it and
+python-can's everywhere else.
+"""
+from __future__ import annotations
+
+from collections.abc import Callable, Mapping, Sequence
+from typing import Any, NamedTuple
+
+import can
+
+__all__ = ["Frame", "EXT", "RTR", "ERR", "FD", "ECHO", "flags_of", "to_message", "FilterMatch", "FrameSender", "Received", "recv_of",
+           "send_of"]
+
+#: a frame's flags (the first three are the emulated bus's record flags, :mod:`delta_hil.bus.emulated.server`)
+EXT, RTR, ERR, FD, ECHO = 1, 2, 4, 8, 16  # extended ID, remote, error frame, CAN FD, an own frame sent (not received)
+
+
+#: ``send(arbitration_id, flags, dlc, data, timestamp, timeout)``: one frame onto a bus (python-can's errors)
+FrameSender = Callable[[int, int, int, bytes, float, "float | None"], None]
+
+
+class Frame(NamedTuple):
+    """One received frame: its ID (without flag bits), :data:`EXT` ... flags, DLC, payload and receive time [s]."""
+
+    arbitration_id: int
+    flags: int
+    dlc: int
+    data: bytes
+    timestamp: float
+
+    @property
+    def is_extended_id(self) -> bool:
+        return bool(self.flags & EXT)
+
+    @property
+    def is_remote_frame(self) -> bool:
+        return bool(self.flags & RTR)
+
+    @property
+    def is_error_frame(self) -> bool:
+        return bool(self.flags & ERR)
+
+    @property
+    def is_fd(self) -> bool:
+        return bool(self.flags & FD)
+
+
+#: a received frame: either kind has the attributes a receiver reads
+Received = Frame | can.Message
+
+
+def flags_of(msg: can.Message) -> int:
+    """The :class:`Frame` flags of a python-can Message."""
+    return ((EXT if msg.is_extended_id else 0) | (RTR if msg.is_remote_frame else 0) | (ERR if msg.is_error_frame else 0)
+            | (FD if msg.is_fd else 0) | (0 if msg.is_rx else ECHO))
+
+
+def to_message(frame: Frame, channel: Any = None) -> can.Message:
+    """The python-can Message of a frame (for python-can's listeners and writers)."""
+    f = frame.flags
+    return can.Message(timestamp=frame.timestamp, arbitration_id=frame.arbitration_id, is_extended_id=bool(f & EXT),
+                       is_remote_frame=bool(f & RTR), is_error_frame=bool(f & ERR), is_fd=bool(f & FD), dlc=frame.dlc,
+                       data=frame.data, channel=channel, is_rx=not f & ECHO, check=False)
+
+
+class FilterMatch:
+    """python-can's receive filters (``BusABC.set_filters``: ``can_id``, ``can_mask``, optional ``extended``) as one
+    test per frame: a filter that names one standard or one extended ID by its full mask is a set lookup, any other
+    is tested as python-can's ``BusABC._matches_filters`` tests it."""
+
+    __slots__ = ("all", "std", "ext", "masked")
+
+    def __init__(self, filters: Sequence[Mapping[str, Any]] | None) -> None:
+        self.all = not filters  # None or []: python-can passes everything (BusABC.set_filters)
+        self.std: set[int] = set()
+        self.ext: set[int] = set()
+        self.masked: list[tuple[bool | None, int, int]] = []
+        for f in filters or ():
+            ext, can_id, mask = f.get("extended"), int(f["can_id"]), int(f["can_mask"])
+            if ext is False and mask & 0x7FF == 0x7FF and can_id <= 0x7FF:
+                self.std.add(can_id)  # IDs above 11 bits are not standard IDs: the mask's higher bits test nothing more
+            elif ext is True and mask & 0x1FFFFFFF == 0x1FFFFFFF:
+                self.ext.add(can_id & 0x1FFFFFFF)
+            else:
+                self.masked.append((ext, can_id, mask))
+
+    def __call__(self, arbitration_id: int, extended: bool) -> bool:
+        if self.all or arbitration_id in (self.ext if extended else self.std):
+            return True
+        for ext, can_id, mask in self.masked:
+            if (ext is None or ext == extended) and (can_id ^ arbitration_id) & mask == 0:
+                return True
+        return False
+
+
+def recv_of(bus: can.BusABC) -> Callable[[float | None], Received | None]:
+    """``recv(timeout)`` of ``bus``: its ``recv_frame`` where it has one, else python-can's ``recv``."""
+    return getattr(bus, "recv_frame", bus.recv)
+
+
+def send_of(bus: can.BusABC) -> FrameSender:
+    """``send(arbitration_id, flags, dlc, data, timestamp, timeout)`` of ``bus``: its ``send_frame`` where it has one,
+    else a Message through python-can's ``send``."""
+    fast = getattr(bus, "send_frame", None)
+    if fast is not None:
+        return fast
+
+    def send(arbitration_id: int, flags: int, dlc: int, data: bytes, timestamp: float, timeout: float | None = None) -> None:
+        bus.send(can.Message(timestamp=timestamp, arbitration_id=arbitration_id, is_extended_id=bool(flags & EXT),
+                             is_remote_frame=bool(flags & RTR), is_fd=bool(flags & FD), dlc=dlc, data=data), timeout)
+
+    return send
