@@ -62,10 +62,11 @@ def test_a_datagram_packed_from_fields_is_python_cans_own_packing(msg):
 @settings(max_examples=200, deadline=None)
 @given(messages())
 def test_a_message_and_its_frame_carry_the_same_fields(msg):
-    f = Frame(msg.arbitration_id, flags_of(msg), msg.dlc, bytes(msg.data), msg.timestamp)
+    f = Frame.of(msg)
     back = to_message(f)
     assert _fields(f) == _fields(msg) == _fields(back)
     assert back.is_rx and back.timestamp == msg.timestamp
+    assert flags_of(f) == flags_of(msg) == flags_of(back)
 
 
 def _group(tag: int) -> str:
@@ -207,7 +208,7 @@ def test_the_codec_decodes_a_frame_as_the_message_with_its_fields(name, payload,
     for data in (bytes(valid.data), payload):
         msg = can.Message(arbitration_id=fid, is_extended_id=ext, is_remote_frame=remote, data=b"" if remote else data,
                           dlc=len(data))
-        f = Frame(fid, flags_of(msg), msg.dlc, bytes(msg.data), 0.0)
+        f = Frame.of(msg)
         assert old.decode(msg) == new.decode(f)
     assert old.stats.as_dict() == new.stats.as_dict()
 

@@ -7,7 +7,8 @@ frames, filters and errors, without building a Message for each frame (its
 constructor, its checks and ``BusABC.recv``'s filter loop cost more than the
 system call under it). A :class:`Frame` has the attributes of a Message that a
 receiver reads (``arbitration_id``, ``data``, ``dlc``, ``timestamp`` and the
-``is_*`` flags), so code that takes a received frame takes either.
+``is_*`` flags) as tuple fields, so code that takes a received frame takes
+either.
 :func:`recv_of` and :func:`send_of` pick the fast way where a bus has it and
 python-can's everywhere else.
 """
@@ -21,7 +22,8 @@ import can
 __all__ = ["Frame", "EXT", "RTR", "ERR", "FD", "ECHO", "flags_of", "to_message", "FilterMatch", "FrameSender", "Received", "recv_of",
            "send_of"]
 
-#: a frame's flags (the first three are the emulated bus's record flags, :mod:`delta_hil.bus.emulated.server`)
+#: a frame's flags as ``send_frame`` takes them (the first three are the emulated bus's record flags,
+#: :mod:`delta_hil.bus.emulated.server`)
 EXT, RTR, ERR, FD, ECHO = 1, 2, 4, 8, 16  # extended ID, remote, error frame, CAN FD, an own frame sent (not received)
 
 
@@ -30,47 +32,40 @@ FrameSender = Callable[[int, int, int, bytes, float, "float | None"], None]
 
 
 class Frame(NamedTuple):
-    """One received frame: its ID (without flag bits), :data:`EXT` ... flags, DLC, payload and receive time [s]."""
+    """One received frame: its ID (without flag bits), DLC, payload, receive time [s] and a Message's flags."""
 
     arbitration_id: int
-    flags: int
     dlc: int
     data: bytes
     timestamp: float
+    is_extended_id: bool = False
+    is_remote_frame: bool = False
+    is_error_frame: bool = False
+    is_fd: bool = False
+    is_rx: bool = True  # False: an own frame, sent (an interface that echoes them)
 
-    @property
-    def is_extended_id(self) -> bool:
-        return bool(self.flags & EXT)
-
-    @property
-    def is_remote_frame(self) -> bool:
-        return bool(self.flags & RTR)
-
-    @property
-    def is_error_frame(self) -> bool:
-        return bool(self.flags & ERR)
-
-    @property
-    def is_fd(self) -> bool:
-        return bool(self.flags & FD)
+    @classmethod
+    def of(cls, msg: can.Message) -> Frame:
+        """The frame of a python-can Message."""
+        return cls(msg.arbitration_id, msg.dlc, bytes(msg.data), msg.timestamp, msg.is_extended_id, msg.is_remote_frame,
+                   msg.is_error_frame, msg.is_fd, msg.is_rx)
 
 
 #: a received frame: either kind has the attributes a receiver reads
 Received = Frame | can.Message
 
 
-def flags_of(msg: can.Message) -> int:
-    """The :class:`Frame` flags of a python-can Message."""
+def flags_of(msg: can.Message | Frame) -> int:
+    """The :data:`EXT` ... flags of a python-can Message or a Frame (what ``send_frame`` takes)."""
     return ((EXT if msg.is_extended_id else 0) | (RTR if msg.is_remote_frame else 0) | (ERR if msg.is_error_frame else 0)
             | (FD if msg.is_fd else 0) | (0 if msg.is_rx else ECHO))
 
 
 def to_message(frame: Frame, channel: Any = None) -> can.Message:
     """The python-can Message of a frame (for python-can's listeners and writers)."""
-    f = frame.flags
-    return can.Message(timestamp=frame.timestamp, arbitration_id=frame.arbitration_id, is_extended_id=bool(f & EXT),
-                       is_remote_frame=bool(f & RTR), is_error_frame=bool(f & ERR), is_fd=bool(f & FD), dlc=frame.dlc,
-                       data=frame.data, channel=channel, is_rx=not f & ECHO, check=False)
+    return can.Message(timestamp=frame.timestamp, arbitration_id=frame.arbitration_id, is_extended_id=frame.is_extended_id,
+                       is_remote_frame=frame.is_remote_frame, is_error_frame=frame.is_error_frame, is_fd=frame.is_fd,
+                       dlc=frame.dlc, data=frame.data, channel=channel, is_rx=frame.is_rx, check=False)
 
 
 class FilterMatch:

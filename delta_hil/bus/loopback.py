@@ -37,7 +37,7 @@ from can import CanProtocol
 from can.interfaces.udp_multicast.bus import GeneralPurposeUdpMulticastBus, UdpMulticastBus
 from can.interfaces.udp_multicast.utils import unpack_message
 
-from delta_hil.bus.frame import EXT, FD, RTR, FilterMatch, Frame, flags_of
+from delta_hil.bus.frame import EXT, FD, RTR, FilterMatch, Frame
 
 __all__ = ["LoopbackBus", "DEFAULT_GROUP", "DEFAULT_PORT", "parse_channel"]
 
@@ -225,7 +225,7 @@ class LoopbackBus(UdpMulticastBus):
             if got is None:
                 return None
             frame = self._frame(*got)
-            if frame is not None and self._match(frame.arbitration_id, bool(frame.flags & EXT)):
+            if frame is not None and self._match(frame.arbitration_id, frame.is_extended_id):
                 return frame
             if end is not None and time.perf_counter() >= end:
                 return None
@@ -242,9 +242,9 @@ class LoopbackBus(UdpMulticastBus):
                     and d.get("bitrate_switch") is False and d.get("error_state_indicator") is False
                     and "timestamp" in d and "channel" in d
                     and 0 <= aid <= (0x1FFFFFFF if ext else 0x7FF) and dlc == len(payload) <= 8):
-                return Frame(aid, EXT if ext else 0, dlc, payload, timestamp)
+                return Frame(aid, dlc, payload, timestamp, ext)
         msg = self._message(data, timestamp)
-        return None if msg is None else Frame(msg.arbitration_id, flags_of(msg), msg.dlc, bytes(msg.data), timestamp)
+        return None if msg is None else Frame.of(msg)
 
     def _read(self) -> tuple[bytes, Any, float] | None:
         """One queued datagram (data, sender, kernel receive time) without waiting, or None.

@@ -148,9 +148,19 @@ _CRC8_H2F = anycrc.Model("CRC8-AUTOSAR")
 def profile2_crc(payload: bytes, msg: Message) -> int:
     """The E2E profile-2 CRC of an encoded payload (byte 0 excluded, the counter's data ID appended), as cantools'
     ``compute_profile2_crc(payload, msg)`` computes it."""
+    return _profile2(payload, *_crc_input(msg))
+
+
+def _crc_input(msg: Message) -> tuple[int, tuple[bytes, ...]]:
+    """What an E2E message's CRC covers: the payload up to its E2E length, then the data ID of the alive counter (as
+    one byte, per counter value)."""
     e2e = msg.autosar.e2e if msg.autosar else None
     assert e2e is not None and e2e.data_ids is not None, f"{msg.name} carries no E2E profile 2"
-    return int(_CRC8_H2F.calc(payload[1:e2e.payload_length] + bytes((e2e.data_ids[alive_counter(payload)],))))
+    return e2e.payload_length, tuple(bytes((i,)) for i in e2e.data_ids)
+
+
+def _profile2(payload: bytes, length: int, data_ids: tuple[bytes, ...]) -> int:
+    return int(_CRC8_H2F.calc(payload[1:length] + data_ids[payload[1] & 0x0F]))
 
 
 def senders(db: Database) -> dict[str, str]:
@@ -250,6 +260,7 @@ class Codec:
         self.by_id = {m.frame_id: m for m in self.db.messages}
         self.codecs = codecs(self.db)
         self._e2e = {m.name: is_e2e(m) for m in self.db.messages}
+        self._crc_in = {m.name: _crc_input(m) for m in self.db.messages if self._e2e[m.name]}
         self._tx_counter: dict[str, int] = {}
         self._rx_counter: dict[str, int] = {}
         self._rx_data: dict[str, bytes] = {}  # the last frame seen per E2E message
@@ -274,8 +285,8 @@ class Codec:
                     strict: bool = True) -> tuple[int, bytes]:
         """:meth:`encode` as (standard frame ID, payload), without a Message (:mod:`delta_hil.bus.frame`)."""
         msg = self.db.get_message_by_name(name)
-        e2e = self._e2e[name]
-        if e2e:
+        crc_in = self._crc_in.get(name)
+        if crc_in is not None:
             c = (self._tx_counter.get(name, -1) + 1) % 16 if counter is None else counter
             self._tx_counter[name] = c
             signals = {**signals, "CRC": 0, "Counter": c}
@@ -283,8 +294,8 @@ class Codec:
             data = self.codecs[name].encode(signals, strict=strict)
         except Exception as exc:
             raise ProtocolError(f"cannot encode {name}: {exc}") from None
-        if e2e:
-            data = bytes((profile2_crc(data, msg),)) + data[1:]
+        if crc_in is not None:
+            data = bytes((_profile2(data, *crc_in),)) + data[1:]
         return msg.frame_id, data
 
     # -- receive -----------------------------------------------------------
@@ -310,10 +321,11 @@ class Codec:
             return "unknown_id"
         if frame.dlc != msg.length or len(frame.data) != msg.length or frame.is_fd:
             return "dlc"
-        if self._e2e[msg.name]:
+        crc_in = self._crc_in.get(msg.name)
+        if crc_in is not None:
             data = bytes(frame.data)
             c = alive_counter(data)
-            if profile2_crc(data, msg) != data[0]:
+            if _profile2(data, *crc_in) != data[0]:
                 return "crc"
             self._rx_frames[msg.name] += 1
             last, last_data = self._rx_counter.get(msg.name), self._rx_data.get(msg.name)

@@ -156,8 +156,8 @@ class EmulatedBus(can.BusABC):
             t, can_id, flags, dlc, data = FRAME.unpack_from(packet, at + 1)
             if kind == b"R" or (kind == b"C" and self._own):  # a frame for recv(); an own one as sent, not received
                 if len(self._rx) < RX_HOLD_MAX:
-                    self._rx.append(Frame(can_id, flags & (EXT | RTR | ERR_FLAG) | (0 if kind == b"R" else ECHO), dlc,
-                                          b"" if flags & RTR else data[:dlc], t))
+                    self._rx.append(Frame(can_id, dlc, b"" if flags & RTR else data[:dlc], t, bool(flags & EXT),
+                                          bool(flags & RTR), bool(flags & ERR_FLAG), False, kind == b"R"))
                 else:
                     self.rx_overflow += 1
             if kind == b"c":  # refused by the wire (a full queue): a slot freed, nothing sent
@@ -284,7 +284,7 @@ class EmulatedBus(can.BusABC):
             frame = self._poll(None if end is None else max(0.0, end - time.time()))
             if frame is None:
                 return None
-            if frame.flags & ERR_FLAG or self._match(frame.arbitration_id, bool(frame.flags & EXT)):
+            if frame.is_error_frame or self._match(frame.arbitration_id, frame.is_extended_id):
                 return frame
             if end is not None and time.time() >= end:
                 return None
