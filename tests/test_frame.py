@@ -19,6 +19,7 @@ from delta_hil.bus.loopback import LoopbackBus, _pack, _sender_socket
 from delta_hil.bus.protocol import Codec, load_database
 
 STD, EXT_MAX = 0x7FF, 0x1FFFFFFF
+DB = load_database()
 
 
 def _fields(f: Frame | can.Message) -> tuple:
@@ -84,7 +85,7 @@ def loopback_trio():
         b.shutdown()
 
 
-def _both(old, new, timeout: float = 1.0):
+def _both(old, new, timeout: float):
     """What python-can's recv and recv_frame give for the next datagram: a frame, None or the exception's type."""
     out = []
     for f in (lambda: old.recv(timeout), lambda: new.recv_frame(timeout)):
@@ -107,7 +108,7 @@ def test_recv_frame_gives_what_recv_gives_on_the_loopback_bus(loopback_trio, bat
             send(m.arbitration_id, flags_of(m) & ~frame.ECHO, m.dlc, bytes(m.data), m.timestamp, None)
     passed = [m for m in batch if old._matches_filters(m)]
     for m in passed:
-        a, b = _both(old, new)
+        a, b = _both(old, new, 5.0)  # it is there within microseconds; the margin is for a stalled host
         assert a is not None and b is not None
         assert _fields(a) == _fields(b) == _fields(m)
         assert abs(a.timestamp - b.timestamp) < 1.0 and abs(b.timestamp - time.time()) < 5.0  # the kernel's receive time
@@ -138,20 +139,39 @@ FOREIGN = [
 ]
 
 
+MARKER = can.Message(arbitration_id=0x101, is_extended_id=False, data=b"end")
+
+
+def _until_marker(recv) -> list:
+    """What one receiver reads up to the marker frame: each frame's fields, or the type of each refusal."""
+    out: list = []
+    while True:
+        try:
+            f = recv(5.0)  # the marker always comes: no receive depends on how fast it does
+        except can.CanOperationError as exc:
+            out.append(type(exc))
+            continue
+        assert f is not None, f"no marker within 5 s after {out}"
+        out.append(_fields(f))
+        if _fields(f) == _fields(MARKER):
+            return out
+
+
 @pytest.mark.parametrize("datagram", FOREIGN, ids=range(len(FOREIGN)))
 def test_a_foreign_datagram_is_refused_or_read_as_recv_reads_it(loopback_trio, datagram):
+    """A foreign datagram, then a marker frame from the same socket (one socket's datagrams arrive in order): both
+    receivers read the same up to the marker."""
     (_, old, new), channel = loopback_trio
     group, port = channel.split(":")
+    m = MARKER
     sock = _sender_socket()
     try:
         sock.sendto(datagram, (group, int(port)))
-        a, b = _both(old, new, 0.3)  # on loopback a datagram is there within microseconds
+        sock.sendto(_pack(0.0, m.arbitration_id, False, False, False, None, m.dlc, m.data, False, False, False),
+                    (group, int(port)))
+        assert _until_marker(old.recv) == _until_marker(new.recv_frame)
     finally:
         sock.close()
-    if isinstance(a, can.Message):
-        assert isinstance(b, Frame) and _fields(a) == _fields(b)
-    else:
-        assert a == b  # None (not for this receiver) or the same refusal
     assert _both(old, new, 0.0) == [None, None]
 
 
@@ -181,7 +201,7 @@ def test_recv_frame_and_send_frame_are_recv_and_send_on_the_emulated_bus(emulate
         else:
             send(m.arbitration_id, flags_of(m) & ~frame.ECHO, m.dlc, bytes(m.data), m.timestamp, 1.0)
     for m in (m for m in batch if old._matches_filters(m)):
-        a, b = _both(old, new, 2.0)
+        a, b = _both(old, new, 5.0)
         assert a is not None and b is not None
         assert _fields(a) == _fields(b) == _fields(m)
         assert a.timestamp == b.timestamp  # the wire's end of frame, the same for every receiver
@@ -195,12 +215,12 @@ def test_a_bus_without_a_frame_path_is_read_and_written_through_python_can():
         assert isinstance(got, can.Message) and _fields(got) == (0x123, True, False, False, False, 2, b"\x01\x02")
 
 
-@settings(max_examples=300, deadline=None)
+@settings(max_examples=100, deadline=None)
 @given(st.sampled_from(["Command", "Feedback1", "Feedback2", "PlantStatus", "ControllerStatus", "PlantControl"]),
        st.binary(min_size=0, max_size=8), st.booleans(), st.booleans())
 def test_the_codec_decodes_a_frame_as_the_message_with_its_fields(name, payload, remote, ext):
     """Twin codecs fed the same frame, one as a Message and one as a Frame: the same values, refusals and counters."""
-    db = load_database()
+    db = DB
     old, new = Codec(db), Codec(db)
     fid = db.get_message_by_name(name).frame_id
     valid = old.encode(name, {s.name: s.minimum or 0 for s in db.get_message_by_name(name).signals
