@@ -122,16 +122,17 @@ def _cpu_s(pid: int) -> float | None:
     return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
 
 
-def lockstep(bus: str, duration: float, out: Path, one_cpu: bool = False) -> dict:
+def lockstep(bus: str, duration: float, out: Path, one_cpu: bool = False, env: dict[str, str] | None = None) -> dict:
     """A lockstep run: its report's realtime factor and each process's CPU per tick [s] over its tick loop (sampled
     every 50 ms from the plant's first row on, 0.1 s after it to the sample before the first process ended).
-    ``one_cpu``: the launcher and all it starts on the first CPU (the nodes then pin nothing: one CPU for two)."""
+    ``one_cpu``: the launcher and all it starts on the first CPU (the nodes then pin nothing: one CPU for two);
+    ``env``: the launcher's environment (the nodes inherit it), this process's by default."""
     shutil.rmtree(out, ignore_errors=True)  # a new folder: its plant.rows appears with this run's first tick
     cmd = [sys.executable, "-c", LAUNCH, "run", "--mode", "lockstep", "--duration", str(duration), "--no-plots",
            "--out", str(out), *(["--bus", bus] if bus != "default" else [])]
     first = {min(os.sched_getaffinity(0))}
     proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, stdin=subprocess.DEVNULL,
-                            preexec_fn=(lambda: os.sched_setaffinity(0, first)) if one_cpu else None)
+                            preexec_fn=(lambda: os.sched_setaffinity(0, first)) if one_cpu else None, env=env)
     rows = out / "plant.rows"
     samples: list[tuple[float, dict[int, float | None]]] = []
     try:
