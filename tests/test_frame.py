@@ -43,7 +43,7 @@ filters = st.one_of(st.none(), st.lists(st.fixed_dictionaries(
 
 def test_the_frame_flags_are_the_emulated_bus_records_flags():
     assert (frame.EXT, frame.RTR, frame.ERR) == (server.EXT, server.RTR, server.ERR_FLAG)
-    assert len({frame.EXT, frame.RTR, frame.ERR, frame.FD, frame.ECHO}) == 5
+    assert len({frame.EXT, frame.RTR, frame.ERR, frame.FD}) == 4
 
 
 @settings(max_examples=300, deadline=None)
@@ -105,7 +105,7 @@ def test_recv_frame_gives_what_recv_gives_on_the_loopback_bus(loopback_trio, bat
         if i % 2:
             tx.send(m)
         else:
-            send(m.arbitration_id, flags_of(m) & ~frame.ECHO, m.dlc, bytes(m.data), m.timestamp, None)
+            send(m.arbitration_id, flags_of(m), m.dlc, bytes(m.data), m.timestamp, None)
     passed = [m for m in batch if old._matches_filters(m)]
     for m in passed:
         a, b = _both(old, new, 5.0)  # it is there within microseconds; the margin is for a stalled host
@@ -199,7 +199,7 @@ def test_recv_frame_and_send_frame_are_recv_and_send_on_the_emulated_bus(emulate
         if i % 2:
             tx.send(m, timeout=1.0)
         else:
-            send(m.arbitration_id, flags_of(m) & ~frame.ECHO, m.dlc, bytes(m.data), m.timestamp, 1.0)
+            send(m.arbitration_id, flags_of(m), m.dlc, bytes(m.data), m.timestamp, 1.0)
     for m in (m for m in batch if old._matches_filters(m)):
         a, b = _both(old, new, 5.0)
         assert a is not None and b is not None

@@ -19,12 +19,12 @@ from typing import Any, NamedTuple
 
 import can
 
-__all__ = ["Frame", "EXT", "RTR", "ERR", "FD", "ECHO", "flags_of", "to_message", "FilterMatch", "FrameSender", "Received", "recv_of",
+__all__ = ["Frame", "EXT", "RTR", "ERR", "FD", "flags_of", "to_message", "FilterMatch", "FrameSender", "Received", "recv_of",
            "send_of"]
 
 #: a frame's flags as ``send_frame`` takes them (the first three are the emulated bus's record flags,
 #: :mod:`delta_hil.bus.emulated.server`)
-EXT, RTR, ERR, FD, ECHO = 1, 2, 4, 8, 16  # extended ID, remote, error frame, CAN FD, an own frame sent (not received)
+EXT, RTR, ERR, FD = 1, 2, 4, 8  # extended ID, remote frame, error frame, CAN FD
 
 
 #: ``send(arbitration_id, flags, dlc, data, timestamp, timeout)``: one frame onto a bus (python-can's errors)
@@ -58,7 +58,7 @@ Received = Frame | can.Message
 def flags_of(msg: can.Message | Frame) -> int:
     """The :data:`EXT` ... flags of a python-can Message or a Frame (what ``send_frame`` takes)."""
     return ((EXT if msg.is_extended_id else 0) | (RTR if msg.is_remote_frame else 0) | (ERR if msg.is_error_frame else 0)
-            | (FD if msg.is_fd else 0) | (0 if msg.is_rx else ECHO))
+            | (FD if msg.is_fd else 0))
 
 
 def to_message(frame: Frame, channel: Any = None) -> can.Message:

@@ -26,7 +26,7 @@ import can
 
 from delta_hil.bus.choose import add_bus_options, open_bus, resolve_bus
 from delta_hil.bus.emulated.wire import ERR
-from delta_hil.bus.frame import ECHO, FrameSender, Received, flags_of, recv_of, send_of
+from delta_hil.bus.frame import FrameSender, Received, flags_of, recv_of, send_of
 from delta_hil.bus.protocol import Codec, check_config_against_dbc, load_database, senders
 from delta_hil.errors import InputError, OneLineParser, one_line
 from delta_hil.model.params import Config, load_config
@@ -323,7 +323,7 @@ class NodeContext:
 
     def _put_message(self, frame: can.Message) -> None:
         msg = self.codec.by_id.get(frame.arbitration_id)
-        self._put(msg.name if msg else "unknown", frame.arbitration_id, flags_of(frame) & ~ECHO, bytes(frame.data),
+        self._put(msg.name if msg else "unknown", frame.arbitration_id, flags_of(frame), bytes(frame.data),
                   frame.timestamp)
 
     def _put(self, name: str, frame_id: int, flags: int, data: bytes, t: float) -> None:

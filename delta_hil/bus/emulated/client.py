@@ -66,7 +66,7 @@ from typing import Any
 
 import can
 
-from delta_hil.bus.frame import ECHO, FD, FilterMatch, Frame, flags_of, to_message
+from delta_hil.bus.frame import FD, FilterMatch, Frame, flags_of, to_message
 from delta_hil.system.compiled import choose
 from delta_hil.system.rt import enter_realtime, stop_with_launcher
 
@@ -234,7 +234,7 @@ class EmulatedBus(can.BusABC):
                 return None
 
     def send(self, msg: can.Message, timeout: float | None = None) -> None:
-        self.send_frame(msg.arbitration_id, flags_of(msg) & ~ECHO, msg.dlc, bytes(msg.data), msg.timestamp, timeout)
+        self.send_frame(msg.arbitration_id, flags_of(msg), msg.dlc, bytes(msg.data), msg.timestamp, timeout)
 
     def send_frame(self, arbitration_id: int, flags: int, dlc: int, data: bytes, timestamp: float,
                    timeout: float | None = None) -> None:
